@@ -1,0 +1,49 @@
+# Longest-pitch pipeline: Modelica -> CasADi -> FMUs and plan -> co-simulation -> report.
+# `make cosim` and `make test` set everything up on a fresh machine.
+PY      := .venv/bin/python
+STAMP   := .venv/.installed
+MODEL   ?= LWRPitch.LWR4PlusPitch
+FMU_ME  := fmus/LWR4PlusPitch_me.fmu
+FMU_CS  := fmus/LWR4PlusPitch_cs.fmu
+PLAN_CONFIG  ?= planner/configs/lwr4plus.toml
+PLAN_DIR     ?= out/plan
+COSIM_CONFIG ?= cosim/configs/default.toml
+RUN_DIR      ?= runs/nominal
+
+MODELICA_SRC := $(shell find modelica -name '*.mo' -o -name package.order)
+MODEL_SRC    := $(wildcard model/*.py)
+EXPORT_SRC   := $(shell find export -type f \( -name '*.py' -o -name '*.c' -o -name '*.h' \) 2>/dev/null)
+PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \) 2>/dev/null)
+COSIM_SRC    := $(shell find cosim -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' \) 2>/dev/null)
+
+.PHONY: setup fmu plan cosim test bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	@touch $@
+
+fmu: $(FMU_ME) $(FMU_CS)
+
+$(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC)
+	$(PY) -m export --model $(MODEL) --out fmus
+
+plan: $(PLAN_DIR)/plan.json
+
+$(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(PLAN_CONFIG)
+	$(PY) -m planner --config $(PLAN_CONFIG) --out $(PLAN_DIR)
+
+cosim: fmu plan
+	$(PY) -m cosim --config $(COSIM_CONFIG) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP) fmu
+	$(PY) -m benchmarks
+
+clean:
+	rm -rf fmus/*.fmu fmus/.build* out runs build .pytest_cache

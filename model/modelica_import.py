@@ -1,0 +1,159 @@
+"""Modelica source -> pymoca CasADi model, plus the metadata pymoca drops.
+
+pymoca 0.12 with CasADi 3.8 needs two small shims (see `_install_pymoca_shims`).
+pymoca's CasADi model carries no units or descriptions and ignores
+``annotation(experiment(...))``; we read those from pymoca's own flattened AST
+and from the source text.
+
+Errors in the Modelica source (syntax, unsupported constructs, an unknown
+model) surface as `ModelicaError`, which names the file and, where the parser
+knows it, the line.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+
+MODELICA_DIR = Path(__file__).resolve().parent.parent / "modelica"
+
+
+class ModelicaError(RuntimeError):
+    """A Modelica model could not be read; the message names file and line."""
+
+
+def _install_pymoca_shims() -> None:
+    """Make pymoca 0.12 work with CasADi 3.8.
+
+    - pymoca maps '/' to MX.__div__, which CasADi 3.8 no longer defines.
+    - Functions inside a package get names like 'Pkg.f', which CasADi rejects
+      as Function names; we sanitise them to 'Pkg_f'.
+    """
+    from pymoca.backends.casadi import generator
+
+    if not hasattr(ca.MX, "__div__"):
+        ca.MX.__div__ = ca.MX.__truediv__
+    if getattr(generator.Generator.get_function, "_sanitised", False):
+        return
+    original = generator.Generator.get_function
+
+    def get_function(self, function_name):
+        cls = self.root.classes.get(function_name)
+        if cls is not None:
+            cls.name = re.sub(r"[^A-Za-z0-9]+", "_", cls.name)
+        return original(self, function_name)
+
+    get_function._sanitised = True
+    generator.Generator.get_function = get_function
+
+
+@dataclass(frozen=True)
+class SymbolInfo:
+    """What the flattened Modelica says about one (scalar or array) symbol."""
+
+    name: str
+    unit: str | None
+    description: str
+    prefixes: tuple[str, ...]
+
+
+def source_files(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
+    return sorted(Path(modelica_dir).rglob("*.mo"))
+
+
+def _parse_all(modelica_dir: Path):
+    from pymoca import parser
+
+    root = None
+    for path in source_files(modelica_dir):
+        text = path.read_text(encoding="utf-8")
+        err = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(err):
+                parsed = parser.parse(text)
+        except Exception as exc:  # antlr or pymoca tree errors
+            raise ModelicaError(f"{path}: cannot parse Modelica source: {exc}") from None
+        if parsed is None or err.getvalue().strip():
+            # ANTLR prints 'line L:C message' for syntax errors and recovers.
+            msg = err.getvalue().strip().splitlines()
+            loc = msg[0] if msg else "unknown position"
+            m = re.match(r"line (\d+):(\d+) (.*)", loc)
+            where = f"{path}:{m.group(1)}:{m.group(2)}" if m else str(path)
+            detail = m.group(3) if m else loc
+            raise ModelicaError(f"{where}: Modelica syntax error: {detail}")
+        root = parsed if root is None else (root.extend(parsed) or root)
+    if root is None:
+        raise ModelicaError(f"{modelica_dir}: no .mo files found")
+    return root
+
+
+def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
+    """File that defines `model_name` (package directory layout, one class per file)."""
+    parts = model_name.split(".")
+    candidate = Path(modelica_dir).joinpath(*parts[:-1], parts[-1] + ".mo")
+    if candidate.exists():
+        return candidate
+    for path in source_files(modelica_dir):
+        if re.search(rf"\bmodel\s+{re.escape(parts[-1])}\b", path.read_text(encoding="utf-8")):
+            return path
+    raise ModelicaError(f"{modelica_dir}: model '{model_name}' is not defined in any .mo file")
+
+
+def read_symbols(model_name: str, modelica_dir: Path = MODELICA_DIR) -> dict[str, SymbolInfo]:
+    """Units, descriptions and prefixes of every symbol of the flattened model."""
+    from pymoca import ast, tree
+
+    _install_pymoca_shims()
+    root = _parse_all(modelica_dir)
+    try:
+        flat = tree.flatten(root, ast.ComponentRef.from_string(model_name))
+    except Exception as exc:
+        raise ModelicaError(f"{model_file(model_name, modelica_dir)}: cannot flatten '{model_name}': {exc}") from None
+    cls = flat.classes[model_name]
+    info = {}
+    for name, sym in cls.symbols.items():
+        unit = getattr(getattr(sym, "unit", None), "value", None)
+        info[name] = SymbolInfo(name, unit or None, (sym.comment or "").strip(), tuple(sym.prefixes))
+    return info
+
+
+def read_experiment(model_name: str, modelica_dir: Path = MODELICA_DIR) -> dict[str, float]:
+    """The model's annotation(experiment(...)), which pymoca ignores."""
+    text = model_file(model_name, modelica_dir).read_text(encoding="utf-8")
+    m = re.search(r"experiment\s*\(([^)]*)\)", text)
+    exp = {"StartTime": 0.0, "StopTime": 1.0, "Tolerance": 1e-6, "Interval": 1e-3}
+    if m:
+        for key, val in re.findall(r"(\w+)\s*=\s*([-+0-9.eE]+)", m.group(1)):
+            exp[key] = float(val)
+    return exp
+
+
+def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
+    """pymoca's CasADi model of `model_name` (arrays expanded to scalars)."""
+    from pymoca.backends.casadi.api import transfer_model
+
+    _install_pymoca_shims()
+    path = model_file(model_name, modelica_dir)
+    _parse_all(modelica_dir)  # syntax errors with file and line before pymoca sees them
+    try:
+        return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": True})
+    except ModelicaError:
+        raise
+    except Exception as exc:
+        raise ModelicaError(
+            f"{path}: pymoca cannot translate '{model_name}' ({type(exc).__name__}: {exc}). "
+            "Supported: scalar statements in functions, for-loops and matrix equations in equation "
+            "sections; not supported: for-loops or indexed assignment in functions, reductions "
+            "such as sum(... for ...)."
+        ) from None
+
+
+def scalar_base(name: str) -> str:
+    """'q[2]' -> 'q' (flattened symbol that an expanded array element belongs to)."""
+    return name.split("[", 1)[0]
+
+

@@ -1,0 +1,354 @@
+"""The plant as CasADi expressions, derived from the Modelica source.
+
+Data: a `Plant` holds the explicit ODE  xdot = f(x, u, p),  the outputs
+y = h(x, u, p), and the second-order residual  r(q, qd, qdd, u, p) = 0  that
+the planner uses (the paper's eq. (5)/(6) in implicit form), together with
+names, units, descriptions and defaults of every variable. It is built once
+per model by `load_plant` and is read-only afterwards (the FMU export, the
+planner and the tests all use this one object, so they share one copy of the
+dynamics).
+
+Algorithm (`explicit_ode`): pymoca gives implicit equations F(x, xdot, z, u, p)
+= 0 with algebraic variables z. They are linear in w = (xdot, z); we sort the
+incidence matrix dF/dw into block-triangular form (CasADi's `btf`) and solve
+block by block. Inside a block, unknowns that some equation defines with a
+constant coefficient are torn (substituted) first, so that what is left to
+solve symbolically is the small coupled core (the mass matrix of the chain).
+A nonlinear block is an error, not a guess.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .modelica_import import (
+    MODELICA_DIR,
+    ModelicaError,
+    model_file,
+    read_experiment,
+    read_symbols,
+    scalar_base,
+    source_files,
+    transfer,
+)
+
+
+@dataclass(frozen=True)
+class Variable:
+    """One scalar model variable. `value` is the default of a parameter, `start` the initial value of a state."""
+
+    name: str
+    kind: str  # 'state' | 'input' | 'output' | 'parameter'
+    unit: str | None
+    description: str
+    value: float = 0.0
+    start: float = 0.0
+
+
+@dataclass
+class Plant:
+    name: str
+    source_files: list[Path]
+    states: list[Variable]
+    inputs: list[Variable]
+    outputs: list[Variable]
+    parameters: list[Variable]
+    experiment: dict[str, float]
+    x: ca.SX
+    u: ca.SX
+    p: ca.SX
+    xdot: ca.SX
+    y: ca.SX
+    positions: list[str]  # generalised coordinates (states q with der(q) = v)
+    velocities: list[str]  # their velocity states, same order
+    residual_expr: ca.SX  # r(q, qd, qdd, u, p), one row per generalised coordinate
+    qdd: ca.SX  # symbols for the second derivatives of `positions`
+    ode: ca.Function = field(init=False)
+    output: ca.Function = field(init=False)
+    residual: ca.Function = field(init=False)
+
+    def __post_init__(self):
+        self.ode = ca.Function("ode", [self.x, self.u, self.p], [self.xdot], ["x", "u", "p"], ["xdot"])
+        self.output = ca.Function("output", [self.x, self.u, self.p], [self.y], ["x", "u", "p"], ["y"])
+        q = ca.vertcat(*[self.x[self.state_index(n)] for n in self.positions])
+        qd = ca.vertcat(*[self.x[self.state_index(n)] for n in self.velocities])
+        self.residual = ca.Function(
+            "residual", [q, qd, self.qdd, self.u, self.p], [self.residual_expr], ["q", "qd", "qdd", "u", "p"], ["r"]
+        )
+
+    # --- names and defaults -------------------------------------------------
+    @property
+    def state_names(self) -> list[str]:
+        return [v.name for v in self.states]
+
+    @property
+    def input_names(self) -> list[str]:
+        return [v.name for v in self.inputs]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [v.name for v in self.outputs]
+
+    @property
+    def parameter_names(self) -> list[str]:
+        return [v.name for v in self.parameters]
+
+    def state_index(self, name: str) -> int:
+        return self.state_names.index(name)
+
+    def parameter_vector(self, overrides: dict[str, float] | None = None) -> np.ndarray:
+        """Default parameter values, with `overrides` by name (unknown names are an error)."""
+        values = {v.name: v.value for v in self.parameters}
+        for key, val in (overrides or {}).items():
+            if key not in values:
+                raise KeyError(f"plant {self.name} has no parameter '{key}' (has: {', '.join(values)})")
+            values[key] = float(val)
+        return np.array([values[v.name] for v in self.parameters], dtype=float)
+
+    def start_vector(self) -> np.ndarray:
+        return np.array([v.start for v in self.states], dtype=float)
+
+    @property
+    def units(self) -> list[str]:
+        seen = []
+        for v in self.states + self.inputs + self.outputs + self.parameters:
+            if v.unit and v.unit not in seen:
+                seen.append(v.unit)
+        return seen
+
+
+# --- symbolic solution of the implicit equations ----------------------------
+def _solve_linear_block(eqs: ca.SX, unknowns: ca.SX, where: str) -> ca.SX:
+    """Solve eqs(unknowns) = 0 for unknowns; eqs must be affine in unknowns."""
+    jac = ca.jacobian(eqs, unknowns)
+    if ca.depends_on(jac, unknowns):
+        raise ModelicaError(f"{where}: equations are nonlinear in {unknowns}; only linear blocks are supported")
+    zero = ca.DM.zeros(unknowns.shape)
+    rhs = -ca.substitute(eqs, unknowns, zero)
+    n = unknowns.numel()
+    if n == 1:
+        return rhs / jac
+    # Tearing: an unknown that an equation defines with a constant nonzero
+    # coefficient is eliminated by substitution before the symbolic solve.
+    eq_list = [eqs[i] for i in range(n)]
+    unk = [unknowns[i] for i in range(n)]
+    solved: dict[int, ca.SX] = {}
+    order: list[int] = []
+    changed = True
+    while changed:
+        changed = False
+        for i, e in enumerate(eq_list):
+            if e is None:
+                continue
+            remaining = [j for j in range(n) if j not in solved]
+            for j in remaining:
+                c = ca.jacobian(e, unk[j])
+                if c.is_constant() and float(c) != 0.0:
+                    others = [unk[k] for k in remaining if k != j]
+                    if others and ca.depends_on(c, ca.vertcat(*others)):
+                        continue
+                    expr = unk[j] - e / c
+                    expr = ca.simplify(expr)
+                    solved[j] = expr
+                    order.append(j)
+                    eq_list[i] = None
+                    # substitute into the other equations
+                    for k, ek in enumerate(eq_list):
+                        if ek is not None:
+                            eq_list[k] = ca.substitute(ek, unk[j], expr)
+                    for k in list(solved):
+                        if k != j:
+                            solved[k] = ca.substitute(solved[k], unk[j], expr)
+                    changed = True
+                    break
+            if changed:
+                break
+    core_idx = [j for j in range(n) if j not in solved]
+    core_eqs = [e for e in eq_list if e is not None]
+    values = [None] * n
+    if core_idx:
+        core_unk = ca.vertcat(*[unk[j] for j in core_idx])
+        core = ca.vertcat(*core_eqs)
+        cj = ca.jacobian(core, core_unk)
+        sol = ca.solve(cj, -ca.substitute(core, core_unk, ca.DM.zeros(core_unk.shape)))
+        for pos, j in enumerate(core_idx):
+            values[j] = sol[pos]
+        core_subs = (core_unk, sol)
+    else:
+        core_subs = None
+    for j, expr in solved.items():
+        values[j] = ca.substitute(expr, *core_subs) if core_subs else expr
+    return ca.vertcat(*values)
+
+
+def explicit_ode(residual: ca.SX, unknowns: ca.SX, where: str) -> ca.SX:
+    """Solve residual(unknowns) = 0 (linear in unknowns) by block-triangular sorting."""
+    n = unknowns.numel()
+    if residual.numel() != n:
+        raise ModelicaError(f"{where}: {residual.numel()} equations for {n} unknowns; the model is not balanced")
+    inc = ca.jacobian(residual, unknowns).sparsity()
+    if ca.sprank(inc) < n:
+        raise ModelicaError(f"{where}: the equations are structurally singular (high index or missing equation)")
+    nb, rowperm, colperm, rowblock, colblock, _, _ = inc.btf()
+    solution = ca.SX.zeros(n)
+    known_syms, known_vals = [], []
+    for b in range(nb):
+        rows = [rowperm[i] for i in range(rowblock[b], rowblock[b + 1])]
+        cols = [colperm[i] for i in range(colblock[b], colblock[b + 1])]
+        eqs = ca.vertcat(*[residual[r] for r in rows])
+        if known_syms:
+            eqs = ca.substitute(eqs, ca.vertcat(*known_syms), ca.vertcat(*known_vals))
+        block_unknowns = ca.vertcat(*[unknowns[c] for c in cols])
+        vals = _solve_linear_block(eqs, block_unknowns, where)
+        for k, c in enumerate(cols):
+            solution[c] = vals[k]
+            known_syms.append(unknowns[c])
+            known_vals.append(vals[k])
+    return solution
+
+
+@lru_cache(maxsize=None)
+def load_plant(model_name: str = "LWRPitch.LWR4PlusPitch", modelica_dir: Path = MODELICA_DIR) -> Plant:
+    """Translate `model_name` from the Modelica package in `modelica_dir` into a `Plant`."""
+    modelica_dir = Path(modelica_dir)
+    where = str(model_file(model_name, modelica_dir))
+    pm = transfer(model_name, modelica_dir)
+    info = read_symbols(model_name, modelica_dir)
+
+    def meta(name):
+        s = info.get(scalar_base(name)) or info.get(name)
+        return (s.unit, s.description) if s else (None, "")
+
+    # Top-level states (the chain's q, dq) before component states (the
+    # motors' delta), so that coordinates read [q; delta] as in eq. (5).
+    order = sorted(range(len(pm.states)), key=lambda i: ("." in pm.states[i].symbol.name(), i))
+    pm_states = [pm.states[i] for i in order]
+    X = [v.symbol for v in pm_states]
+    XD = [pm.der_states[i].symbol for i in order]
+    Z = [v.symbol for v in pm.alg_states]
+    U = [v.symbol for v in pm.inputs]
+    params = [v for v in pm.parameters if v.python_type is float or isinstance(v.value, float)]
+    structural = [v for v in pm.parameters if v not in params]
+    P = [v.symbol for v in params]
+    Psub = [v.symbol for v in structural]
+
+    x = ca.SX.sym("x", len(X))
+    xd = ca.SX.sym("xdot", len(X))
+    z = ca.SX.sym("z", len(Z))
+    u = ca.SX.sym("u", len(U))
+    p = ca.SX.sym("p", len(P))
+    eqs = ca.vertcat(*pm.equations)
+    if Psub:
+        eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
+    F = ca.Function("F", [ca.vertcat(*X), ca.vertcat(*XD), ca.vertcat(*Z), ca.vertcat(*U), ca.vertcat(*P)], [eqs])
+    F = F.expand()
+    res = F(x, xd, z, u, p)
+    sol = explicit_ode(res, ca.vertcat(xd, z), where)
+    xdot_expr = sol[: len(X)]
+    z_expr = sol[len(X):]
+
+    names_x = [s.name() for s in X]
+    names_z = [s.name() for s in Z]
+    out_names = [str(o) for o in pm.outputs]
+    y_list = []
+    for o in out_names:
+        if o in names_z:
+            y_list.append(z_expr[names_z.index(o)])
+        elif o in names_x:
+            y_list.append(x[names_x.index(o)])
+        else:
+            raise ModelicaError(f"{where}: output '{o}' is neither a state nor an algebraic variable")
+    y_expr = ca.vertcat(*y_list)
+
+    # Generalised coordinates: states whose derivative is another state.
+    positions, velocities = [], []
+    for i, name in enumerate(names_x):
+        for j in range(len(X)):
+            if j != i and ca.is_equal(ca.simplify(xdot_expr[i] - x[j]), ca.SX(0)):
+                positions.append(name)
+                velocities.append(names_x[j])
+                break
+    if len(positions) * 2 != len(X):
+        raise ModelicaError(f"{where}: cannot split the states into positions and velocities")
+
+    # Second-order residual r(q, qd, qdd, u, p): the implicit equations with
+    # der(q) = qd and the algebraic variables eliminated while qdd stays free.
+    qdd = ca.SX.sym("qdd", len(positions))
+    pos_idx = [names_x.index(n) for n in positions]
+    vel_idx = [names_x.index(n) for n in velocities]
+    xd_given = ca.SX.zeros(len(X))
+    for k, (ip, iv) in enumerate(zip(pos_idx, vel_idx)):
+        xd_given[ip] = x[iv]
+        xd_given[iv] = qdd[k]
+    res2 = F(x, xd_given, z, u, p)
+    # der(q) = qd rows vanish identically once der(q) is replaced by qd
+    res2 = ca.vertcat(*[res2[i] for i in range(res2.numel()) if not ca.simplify(res2[i]).is_zero()])
+    r_rows = _eliminate_algebraics(res2, z, len(positions), where)
+
+    experiment = read_experiment(model_name, modelica_dir)
+
+    def start_of(v):
+        s = v.start
+        try:
+            return float(s)
+        except Exception:
+            return 0.0
+
+    states = [Variable(s.name(), "state", *meta(s.name()), start=start_of(v)) for s, v in zip(X, pm_states)]
+    inputs = [Variable(s.name(), "input", *meta(s.name())) for s in U]
+    outputs = [Variable(o, "output", *meta(o)) for o in out_names]
+    parameters = [Variable(v.symbol.name(), "parameter", *meta(v.symbol.name()), value=float(v.value)) for v in params]
+    for v in parameters:
+        if not np.isfinite(v.value):
+            raise ModelicaError(f"{where}: parameter '{v.name}' has no default value")
+
+    return Plant(
+        name=model_name,
+        source_files=source_files(modelica_dir),
+        states=states,
+        inputs=inputs,
+        outputs=outputs,
+        parameters=parameters,
+        experiment=experiment,
+        x=x,
+        u=u,
+        p=p,
+        xdot=xdot_expr,
+        y=y_expr,
+        positions=positions,
+        velocities=velocities,
+        residual_expr=r_rows,
+        qdd=qdd,
+    )
+
+
+def _eliminate_algebraics(res: ca.SX, z: ca.SX, n_rows: int, where: str) -> ca.SX:
+    """From len(z) + n_rows equations, solve len(z) of them for z and return the other n_rows.
+
+    The equations solved for z are chosen by a maximum matching on the
+    incidence of z; the rest are the dynamics rows r(q, qd, qdd, u) = 0.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    inc = np.array(ca.DM(ca.jacobian(res, z).sparsity(), 1)) != 0
+    n_eq, n_z = inc.shape
+    if n_eq != n_z + n_rows:
+        raise ModelicaError(f"{where}: {n_eq} equations, {n_z} algebraic variables and {n_rows} coordinates do not add up")
+    # Prefer to keep as residual rows those equations that involve qdd most
+    # directly (the balance laws): cost 1 for matching an equation, so any
+    # maximum matching works; ties resolved deterministically by index.
+    cost = np.where(inc, 0.0, 1.0)
+    rows, cols = linear_sum_assignment(cost)
+    matched = [(r, c) for r, c in zip(rows, cols) if inc[r, c]]
+    if len(matched) < n_z:
+        raise ModelicaError(f"{where}: algebraic variables cannot be eliminated (structurally singular)")
+    matched_rows = sorted(r for r, _ in matched)
+    sub_rows = ca.vertcat(*[res[r] for r in matched_rows])
+    zsol = explicit_ode(sub_rows, z, where)
+    rest = [r for r in range(n_eq) if r not in set(matched_rows)]
+    out = ca.vertcat(*[res[r] for r in rest])
+    return ca.substitute(out, z, zsol)

@@ -1,0 +1,1 @@
+"""Longest-pitch planner: stage 1 release state, stage 2 VHC swing (Kolyubin and Shiriaev)."""
