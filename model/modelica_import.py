@@ -76,7 +76,9 @@ def _parse_all(modelica_dir: Path):
             with contextlib.redirect_stderr(err):
                 parsed = parser.parse(text)
         except Exception as exc:  # antlr or pymoca tree errors
-            raise ModelicaError(f"{path}: cannot parse Modelica source: {exc}") from None
+            m = re.search(r"line (\d+)(?::(\d+))?", str(exc))
+            where = f"{path}:{m.group(1)}:{m.group(2) or 0}" if m else str(path)
+            raise ModelicaError(f"{where}: Modelica syntax error: {exc}") from None
         if parsed is None or err.getvalue().strip():
             # ANTLR prints 'line L:C message' for syntax errors and recovers.
             msg = err.getvalue().strip().splitlines()
@@ -85,10 +87,65 @@ def _parse_all(modelica_dir: Path):
             where = f"{path}:{m.group(1)}:{m.group(2)}" if m else str(path)
             detail = m.group(3) if m else loc
             raise ModelicaError(f"{where}: Modelica syntax error: {detail}")
+        _check_functions(parsed, path, text)
         root = parsed if root is None else (root.extend(parsed) or root)
     if root is None:
         raise ModelicaError(f"{modelica_dir}: no .mo files found")
     return root
+
+
+def _iter_classes(cls):
+    for sub in cls.classes.values():
+        yield sub
+        yield from _iter_classes(sub)
+
+
+def _line_of(text: str, pattern: str, after: str) -> int:
+    start = text.find(after)
+    m = re.compile(pattern, re.M).search(text, max(start, 0))
+    return text.count("\n", 0, m.start()) + 1 if m else 0
+
+
+def _has_array(node) -> bool:
+    from pymoca import ast
+
+    if isinstance(node, ast.Array):
+        return True
+    if isinstance(node, (list, tuple)):
+        return any(_has_array(n) for n in node)
+    if isinstance(node, ast.Node):
+        return any(_has_array(v) for v in vars(node).values())
+    return False
+
+
+def _check_functions(tree, path: Path, text: str) -> None:
+    """Refuse function bodies that pymoca 0.12 translates wrongly without a word.
+
+    pymoca handles functions made of scalar assignments only; a for/while
+    loop, an indexed assignment or an array constructor in a function gives a
+    silently wrong CasADi function, so they are errors here.
+    """
+    from pymoca import ast
+
+    for cls in _iter_classes(tree):
+        if cls.type != "function":
+            continue
+        for st in cls.statements:
+            what = None
+            if isinstance(st, (ast.ForStatement, ast.WhileStatement)):
+                what, pat = "a for/while loop", r"^\s*(for|while)\b"
+            elif isinstance(st, ast.AssignmentStatement) and any(
+                getattr(ref, "indices", None) and any(i != [None] for i in ref.indices) for ref in st.left
+            ):
+                what, pat = "an indexed assignment", r"\]\s*:="
+            elif isinstance(st, ast.AssignmentStatement) and _has_array(st.right):
+                what, pat = "an array constructor", r"\{"
+            if what:
+                line = _line_of(text, pat, f"function {cls.name}")
+                raise ModelicaError(
+                    f"{path}:{line}: function {cls.name} uses {what}, which pymoca 0.12 does not translate "
+                    "correctly; write the function with scalar assignments only"
+                )
 
 
 def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:

@@ -1,0 +1,168 @@
+"""The CasADi model derived from the Modelica source (model/).
+
+The Newton-Euler recursion written in Modelica is checked against an
+independent derivation: Lagrange's equations of the same planar chain, built
+here from kinetic and potential energy with CasADi's symbolic derivatives,
+using the plant's own parameter values (read by name, not retyped).
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from model import MODELICA_DIR, ModelicaError, load_plant
+
+CHAINS = {
+    "LWRPitch.LWR4PlusPitch": dict(joint="wrist", elastic=3, rotor={1: "Jr1", 2: "Jr2"}),
+    "LWRPitch.TwoLinkElasticElbow": dict(joint="elbow", elastic=2, rotor={}),
+}
+
+
+def lagrange_qdd(plant, joint, elastic, rotor):
+    """qdd of the chain + motor from Lagrange's equations (eq. (5)), zero friction."""
+    par = {v.name: v.value for v in plant.parameters}
+    n = len([s for s in plant.positions if s.startswith("q[")])
+    q = ca.SX.sym("q", n)
+    qd = ca.SX.sym("qd", n)
+    dl = ca.SX.sym("delta")
+    ddl = ca.SX.sym("ddelta")
+    u = ca.SX.sym("u", len(plant.inputs))
+    T, V = 0, 0
+    ox, oz, ph = 0, par["z0"], 0
+    for k in range(1, n + 1):
+        ph = ph + q[k - 1]
+        c, l, m, inertia = par[f"c[{k}]"], par[f"l[{k}]"], par[f"m[{k}]"], par[f"I[{k}]"]
+        px, pz = ox + c * ca.cos(ph), oz + c * ca.sin(ph)
+        pos = ca.vertcat(px, pz)
+        vel = ca.jtimes(pos, q, qd)
+        w = ca.sum1(qd[:k])
+        T += 0.5 * m * ca.dot(vel, vel) + 0.5 * inertia * w**2
+        V += m * par["g"] * pz
+        ox, oz = ox + l * ca.cos(ph), oz + l * ca.sin(ph)
+    for i, name in rotor.items():
+        T += 0.5 * par[name] * qd[i - 1] ** 2
+    Ks, J = par[f"{joint}.Ks"], par[f"{joint}.J"]
+    T += 0.5 * J * ddl**2
+    V += 0.5 * Ks * (dl - q[elastic - 1]) ** 2
+    gen_q = ca.vertcat(q, dl)
+    gen_qd = ca.vertcat(qd, ddl)
+    L = T - V
+    dL_dqd = ca.gradient(L, gen_qd)
+    M = ca.jacobian(dL_dqd, gen_qd)
+    rhs_force = ca.gradient(L, gen_q) - ca.jtimes(dL_dqd, gen_q, gen_qd)
+    # generalised forces: rigid joints get their input, the motor gets the last input
+    Q = ca.SX.zeros(n + 1)
+    k_in = 0
+    for i in range(n):
+        if i != elastic - 1:
+            Q[i] = u[k_in]
+            k_in += 1
+    Q[n] = u[k_in]
+    qdd = ca.solve(M, rhs_force + Q)
+    return ca.Function("lagrange", [gen_q, gen_qd, u], [qdd])
+
+
+@pytest.mark.parametrize("name", sorted(CHAINS))
+def test_newton_euler_matches_lagrange(name):
+    plant = load_plant(name)
+    ref = lagrange_qdd(plant, **CHAINS[name])
+    p = plant.parameter_vector()
+    rng = np.random.default_rng(1)
+    pos_idx = [plant.state_index(s) for s in plant.positions]
+    vel_idx = [plant.state_index(s) for s in plant.velocities]
+    worst = 0.0
+    for _ in range(200):
+        x = rng.uniform(-2, 2, len(plant.states))
+        u = rng.uniform(-30, 30, len(plant.inputs))
+        xdot = np.array(plant.ode(x, u, p)).ravel()
+        qdd_ref = np.array(ref(x[pos_idx], x[vel_idx], u)).ravel()
+        np.testing.assert_allclose(xdot[pos_idx], x[vel_idx], rtol=0, atol=0)
+        worst = max(worst, np.max(np.abs(xdot[vel_idx] - qdd_ref) / (1 + np.abs(qdd_ref))))
+    assert worst < 1e-10, worst
+
+
+@pytest.mark.parametrize("name", sorted(CHAINS))
+def test_second_order_residual_is_consistent_with_ode(name):
+    plant = load_plant(name)
+    p = plant.parameter_vector()
+    rng = np.random.default_rng(2)
+    pos_idx = [plant.state_index(s) for s in plant.positions]
+    vel_idx = [plant.state_index(s) for s in plant.velocities]
+    for _ in range(50):
+        x = rng.uniform(-2, 2, len(plant.states))
+        u = rng.uniform(-30, 30, len(plant.inputs))
+        qdd = np.array(plant.ode(x, u, p)).ravel()[vel_idx]
+        r = np.array(plant.residual(x[pos_idx], x[vel_idx], qdd, u, p)).ravel()
+        assert np.max(np.abs(r)) < 1e-9
+        # a wrong acceleration must not satisfy it
+        r_bad = np.array(plant.residual(x[pos_idx], x[vel_idx], qdd + 0.1, u, p)).ravel()
+        assert np.max(np.abs(r_bad)) > 1e-3
+
+
+def test_metadata_units_outputs_and_experiment():
+    plant = load_plant()
+    assert plant.input_names == ["tau1", "tau2", "tau3"]
+    for v in plant.states + plant.inputs + plant.outputs:
+        assert v.unit, f"{v.name} has no unit"
+    assert {"x", "z", "xd", "zd", "tau_s3", "delta3"} <= set(plant.output_names)
+    assert plant.experiment["StopTime"] == 2.0
+    ks = next(v for v in plant.parameters if v.name == "wrist.Ks")
+    assert ks.unit == "N.m/rad" and ks.description
+    # the outputs follow eq. (15): straight arm along x at q = 0
+    p = plant.parameter_vector()
+    y = dict(zip(plant.output_names, np.array(plant.output(np.zeros(8), np.zeros(3), p)).ravel()))
+    par = {v.name: v.value for v in plant.parameters}
+    assert y["x"] == pytest.approx(par["l[1]"] + par["l[2]"] + par["l[3]"])
+    assert y["z"] == pytest.approx(par["z0"])
+
+
+def test_parameter_override_by_name():
+    plant = load_plant()
+    p = plant.parameter_vector({"wrist.Ks": 1234.0})
+    assert p[plant.parameter_names.index("wrist.Ks")] == 1234.0
+    with pytest.raises(KeyError, match="no parameter 'nope'"):
+        plant.parameter_vector({"nope": 1.0})
+
+
+def _broken_copy(tmp_path: Path, old: str, new: str, file: str = "ElasticJoint.mo") -> Path:
+    dst = tmp_path / "modelica"
+    shutil.copytree(MODELICA_DIR, dst)
+    f = dst / "LWRPitch" / file
+    assert old in f.read_text()
+    f.write_text(f.read_text().replace(old, new, 1))
+    return dst
+
+
+def test_syntax_error_names_file_and_line(tmp_path):
+    src = _broken_copy(tmp_path, "tau_s = Ks*(delta - q_link);", "tau_s = Ks*(delta - q_link;")
+    with pytest.raises(ModelicaError, match=r"ElasticJoint\.mo:\d+:\d+: Modelica syntax error"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_reduction_expression_is_refused_with_the_model_file(tmp_path):
+    src = _broken_copy(
+        tmp_path, "tj[k] = tau_j[k];", "tj[k] = tau_j[k] + 0*sum(l[i] for i in 1:n);", file="PlanarChain.mo"
+    )
+    with pytest.raises(ModelicaError, match=r"LWR4PlusPitch\.mo: pymoca cannot translate"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_loop_in_function_is_refused_with_file_and_line(tmp_path):
+    # pymoca would translate this silently wrong; we refuse it instead
+    src = _broken_copy(
+        tmp_path,
+        "  tau := b*w + fc*tanh(w/w_eps);",
+        "  tau := 0;\n  for i in 1:2 loop\n    tau := tau + b*w;\n  end for;",
+        file="JointFriction.mo",
+    )
+    with pytest.raises(ModelicaError, match=r"JointFriction\.mo:12: function JointFriction uses a for/while loop"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_unknown_model(tmp_path):
+    with pytest.raises(ModelicaError, match="not defined"):
+        load_plant("LWRPitch.NoSuchArm")
