@@ -1,0 +1,523 @@
+"""Baseline for `make bench`: the pitch swing as a full-state direct-collocation OCP.
+
+This is the planner a user would write without the paper's method: the whole
+state x = (q, qd, delta, ddelta) of the plant is a decision variable on a time
+mesh, the dynamics xdot = f(x, u, p) of the Modelica plant (`plant.ode`, the one
+source of the dynamics) are imposed by orthogonal collocation, and IPOPT looks
+for the swing from rest that releases the ball with the longest pitch.
+
+Problem (free final time T, uniform mesh of `n_intervals` intervals h = T/N):
+
+    max  d(x(T))                                    pitch distance, eq. (2)
+    s.t. x'(t) = f(x, u, p)                         collocation, Radau/Legendre, degree 3
+         qd(0) = 0, f(x(0), u(0), p) = 0            held pose: at rest, spring and motors
+                                                    in static equilibrium with u(0)
+         q(T) = q_e                                 stage-1 release configuration
+         qd(T) = s qd_e, s >= 0                     release velocity along stage 1's
+                                                    (target 'direction'; s = 1 is d_opt)
+         position and velocity limits               at every mesh node AND collocation point
+         torque limits, |du/dt| <= torque-rate      u piecewise linear (continuous torque)
+         Ks in [Ks_min, Ks_max]                     optional: free stiffness as in eq. (13)
+
+Why these choices: limits only at mesh nodes let the compliant link overshoot
+between nodes (planner-notes), so every collocation point is bounded too; a
+piecewise-linear torque makes the torque-rate limit exact (a step would be an
+infinite rate); the start is the held pose the robot really starts from (the
+VHC planner starts there as well, through its charging segment).
+
+Scaling: each state by its limit (positions by 1 rad, velocities by their
+velocity limit), torques by their torque limit, T by its initial guess, Ks in
+thousands; each collocation equation is divided by its state's scale.
+
+Inputs/outputs of the public API:
+    BaselineLimits     bounds by plant variable name (state, input), torque rates
+    ReleaseTarget      q_e, qd_e by plant state name (optionally the motor velocity)
+    CollocationOptions mesh, scheme, guess, IPOPT settings
+    solve_baseline(plant, limits, target, options, params) -> BaselineSolution
+        with timing (build, solve), IPOPT status, the trajectory, `sample(rate)`
+        (collocation polynomial at e.g. 1 kHz), `simulate()` (feed-forward
+        forward simulation of plant.ode with the planned torques, scipy solve_ivp)
+        and `collocation_residual()`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+from scipy.integrate import solve_ivp
+
+
+class BaselineError(RuntimeError):
+    """Bad input to the baseline OCP (unknown variable name, empty bound, ...)."""
+
+
+# --- inputs -------------------------------------------------------------------
+@dataclass(frozen=True)
+class BaselineLimits:
+    """Limits by plant variable name.
+
+    state_bounds:  {state name: (lo, hi)} for positions and velocities, e.g.
+                   {'q[1]': (-0.52, 3.67), 'dq[3]': (-3.2, 3.2), 'wrist.ddelta': (-3.2, 3.2)};
+                   a state without an entry is unbounded.
+    torque_bounds: {input name: (lo, hi)} in N.m, one per plant input.
+    torque_rate:   {input name: max |du/dt|} in N.m/s; an input without an entry has no rate limit.
+    ks_bounds:     (lo, hi) of the spring stiffness when it is a decision variable.
+    """
+
+    state_bounds: dict[str, tuple[float, float]]
+    torque_bounds: dict[str, tuple[float, float]]
+    torque_rate: dict[str, float] = field(default_factory=dict)
+    ks_bounds: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class ReleaseTarget:
+    """Stage-1 release state: q_e and qd_e by plant position / velocity name.
+
+    motor_velocity: optional {velocity state name of a motor: value} to match as well
+    (scaled by the same s as qd_e).
+    """
+
+    q_e: dict[str, float]
+    qd_e: dict[str, float]
+    motor_velocity: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CollocationOptions:
+    """Discretisation and solver settings.
+
+    n_intervals: mesh intervals N (uniform in time, h = T / N).
+    degree, scheme: collocation polynomial degree and points ('radau' or 'legendre').
+    target: 'direction' (qd(T) = s qd_e) or 'configuration' (qd(T) free within limits).
+    T_guess, T_bounds: swing duration guess and bounds (s).
+    ks: None keeps the plant's Ks (or the `params` override); 'free' optimises it within limits.ks_bounds.
+    stiffness_param: plant parameter name of the spring (for ks='free').
+    time_weight: weight of T / T_guess added to -d: among the swings of (nearly) equal
+        pitch prefer the shortest (the pitch alone leaves the swing undetermined).
+    regularisation: weight of the mean squared scaled torque rate added to -d (smooths
+        the torques; long swings lower it, hence the time weight).
+    ipopt: extra IPOPT options (e.g. {'max_iter': 500, 'max_wall_time': 60}).
+    """
+
+    n_intervals: int = 40
+    degree: int = 3
+    scheme: str = "radau"
+    target: str = "direction"
+    T_guess: float = 0.6
+    T_bounds: tuple[float, float] = (0.05, 5.0)
+    ks: str | None = None
+    stiffness_param: str = "wrist.Ks"
+    time_weight: float = 1e-4
+    regularisation: float = 1e-6
+    print_level: int = 0
+    ipopt: dict = field(default_factory=dict)
+
+
+# --- eq. (2) --------------------------------------------------------------------
+def pitch_distance(x, z, xd, zd, g):
+    """Landing distance d of eq. (2) from the release position (x, z) and velocity (xd, zd).
+
+    Works on floats, numpy arrays and CasADi expressions alike.
+    """
+    sqrt = ca.sqrt if isinstance(x, (ca.SX, ca.MX)) else np.sqrt
+    return x + xd * zd / g + xd * sqrt(zd**2 / g**2 + 2 * z / g)
+
+
+def _plant_distance(plant, x, u, p):
+    """d of eq. (2) from the plant's own ball outputs x, z, xd, zd (no second copy of the kinematics)."""
+    y = plant.output(x, u, p)
+    names = plant.output_names
+    try:
+        bx, bz, bxd, bzd = (y[names.index(n)] for n in ("x", "z", "xd", "zd"))
+    except ValueError as exc:
+        raise BaselineError(f"plant {plant.name} lacks the ball outputs x, z, xd, zd (has {names})") from exc
+    g = p[plant.parameter_names.index("g")]
+    return pitch_distance(bx, bz, bxd, bzd, g)
+
+
+# --- collocation coefficients ---------------------------------------------------
+def collocation_coefficients(degree: int, scheme: str):
+    """Points tau_0 = 0, tau_1..tau_d, and matrices C (derivatives), D (end values) of the Lagrange basis."""
+    if scheme not in ("radau", "legendre"):
+        raise BaselineError(f"collocation scheme '{scheme}': expected 'radau' or 'legendre'")
+    tau = np.append(0.0, ca.collocation_points(degree, scheme))
+    C = np.zeros((degree + 1, degree + 1))
+    D = np.zeros(degree + 1)
+    for j in range(degree + 1):
+        basis = np.poly1d([1.0])
+        for r in range(degree + 1):
+            if r != j:
+                basis *= np.poly1d([1.0, -tau[r]]) / (tau[j] - tau[r])
+        D[j] = basis(1.0)
+        dbasis = np.polyder(basis)
+        for r in range(degree + 1):
+            C[j, r] = dbasis(tau[r])
+    return tau, C, D
+
+
+def lagrange_matrix(tau: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Values L[i, j] of the Lagrange basis j over the points `tau` at the local times s[i] in [0, 1]."""
+    L = np.ones((len(s), len(tau)))
+    for j in range(len(tau)):
+        for r in range(len(tau)):
+            if r != j:
+                L[:, j] *= (s - tau[r]) / (tau[j] - tau[r])
+    return L
+
+
+# --- the solution ---------------------------------------------------------------
+@dataclass
+class BaselineSolution:
+    """Result of `solve_baseline`.
+
+    t_nodes (N+1,), x_nodes (N+1, nx): mesh nodes; x_colloc (N, d+1, nx) the state at
+    tau_0..tau_d of each interval; u_nodes (N+1, nu) torques (linear in between).
+    """
+
+    plant: object
+    params: np.ndarray
+    options: CollocationOptions
+    tau: np.ndarray
+    T: float
+    Ks: float
+    t_nodes: np.ndarray
+    x_nodes: np.ndarray
+    x_colloc: np.ndarray
+    u_nodes: np.ndarray
+    distance: float
+    scale_s: float | None
+    success: bool
+    status: str
+    iterations: int
+    build_time: float
+    solve_time: float
+    n_variables: int
+    n_constraints: int
+
+    @property
+    def wall_time(self) -> float:
+        return self.build_time + self.solve_time
+
+    def torque(self, t):
+        """Planned torques (piecewise linear) at times t, shape (len(t), nu)."""
+        t = np.atleast_1d(t)
+        return np.stack([np.interp(t, self.t_nodes, self.u_nodes[:, i]) for i in range(self.u_nodes.shape[1])], 1)
+
+    def sample(self, rate: float = 1000.0):
+        """The collocation polynomial at `rate` Hz: t, x (len, nx), u (len, nu), du/dt (len, nu)."""
+        n = self.options.n_intervals
+        h = self.T / n
+        t = np.arange(0.0, self.T + 0.5 / rate, 1.0 / rate)
+        t = t[t <= self.T + 1e-12]
+        k = np.minimum((t / h).astype(int), n - 1)
+        s = t / h - k
+        L = lagrange_matrix(self.tau, s)
+        x = np.einsum("ij,ijk->ik", L, self.x_colloc[k])
+        du = (self.u_nodes[k + 1] - self.u_nodes[k]) / h
+        return t, x, self.torque(t), du
+
+    def simulate(self, rtol: float = 1e-10, atol: float = 1e-10):
+        """Feed-forward forward simulation of plant.ode from x(0) with the planned torques.
+
+        Integrated interval by interval (the torque is smooth inside each) with scipy's
+        DOP853; returns (t_nodes, x at the nodes (N+1, nx)).
+        """
+        return simulate_feedforward(self.plant, self.params, self.t_nodes, self.u_nodes, self.x_nodes[0], rtol, atol)
+
+    def collocation_residual(self) -> float:
+        """Max |sum_r C[r,j] x_r - h f(x_j, u_j)| / (h * state scale) over all intervals and points.
+
+        Recomputed in double precision from the returned solution (not IPOPT's own figure).
+        """
+        f = self.plant.ode
+        n, d = self.options.n_intervals, self.options.degree
+        _, C, D = collocation_coefficients(d, self.options.scheme)
+        h = self.T / n
+        worst = 0.0
+        for k in range(n):
+            Xk = self.x_colloc[k]
+            for j in range(1, d + 1):
+                u = self.u_nodes[k] + self.tau[j] * (self.u_nodes[k + 1] - self.u_nodes[k])
+                lhs = C[:, j] @ Xk
+                rhs = h * np.array(f(Xk[j], u, self.params)).ravel()
+                worst = max(worst, float(np.max(np.abs(lhs - rhs)) / h))
+            worst = max(worst, float(np.max(np.abs(D @ Xk - self.x_nodes[k + 1]))))
+        return worst
+
+
+def simulate_feedforward(plant, params, t_nodes, u_nodes, x0, rtol=1e-10, atol=1e-10):
+    """Integrate plant.ode from x0 with torques linear between (t_nodes, u_nodes); states at t_nodes."""
+    f = plant.ode
+    xs = [np.asarray(x0, float)]
+    for k in range(len(t_nodes) - 1):
+        t0, t1 = t_nodes[k], t_nodes[k + 1]
+        u0, u1 = u_nodes[k], u_nodes[k + 1]
+
+        def rhs(t, x, t0=t0, t1=t1, u0=u0, u1=u1):
+            u = u0 + (t - t0) / (t1 - t0) * (u1 - u0)
+            return np.array(f(x, u, params)).ravel()
+
+        sol = solve_ivp(rhs, (t0, t1), xs[-1], method="DOP853", rtol=rtol, atol=atol)
+        if not sol.success:
+            raise BaselineError(f"forward simulation failed at t = {t0:.4f} s: {sol.message}")
+        xs.append(sol.y[:, -1])
+    return np.asarray(t_nodes), np.array(xs)
+
+
+# --- building and solving ---------------------------------------------------------
+def _bounds_vector(names, bounds, what):
+    lo = np.full(len(names), -np.inf)
+    hi = np.full(len(names), np.inf)
+    for key, (a, b) in bounds.items():
+        if key not in names:
+            raise BaselineError(f"{what} bound on '{key}': the plant has no such variable (has {names})")
+        if not a < b:
+            raise BaselineError(f"{what} bound on '{key}' is empty: [{a}, {b}]")
+        i = names.index(key)
+        lo[i], hi[i] = a, b
+    return lo, hi
+
+
+def _initial_guess(plant, params, target, x_lo, x_hi, u_lo, u_hi, t_grid, T):
+    """A user's obvious guess: joint velocities ramp linearly from 0 to qd_e, torques by least-squares inverse dynamics.
+
+    Positions q(t) = q_e - qd_e (T^2 - t^2) / (2T), clipped to the limits;
+    motors follow their links (the spring relaxed).
+    """
+    names = plant.state_names
+    nx = len(names)
+    pos = [names.index(n) for n in plant.positions]
+    vel = [names.index(n) for n in plant.velocities]
+    q_e = np.zeros(len(pos))
+    qd_e = np.zeros(len(pos))
+    for k, (ip, iv) in enumerate(zip(pos, vel)):
+        q_e[k] = target.q_e.get(names[ip], np.nan)
+        qd_e[k] = target.qd_e.get(names[iv], target.motor_velocity.get(names[iv], np.nan))
+    # a motor without a target follows the link its spring drives (the last free link)
+    linked = [k for k in range(len(pos)) if np.isnan(q_e[k])]
+    for k in linked:
+        q_e[k] = q_e[len(pos) - len(linked) - 1]
+        qd_e[k] = qd_e[len(pos) - len(linked) - 1] if np.isnan(qd_e[k]) else qd_e[k]
+    X = np.zeros((len(t_grid), nx))
+    for i, t in enumerate(t_grid):
+        X[i, pos] = q_e - qd_e * (T**2 - t**2) / (2 * T)
+        X[i, vel] = qd_e * t / T
+    X = np.clip(X, np.where(np.isfinite(x_lo), x_lo, -1e9), np.where(np.isfinite(x_hi), x_hi, 1e9))
+    qdd = qd_e / T
+    U = np.zeros((len(t_grid), len(plant.input_names)))
+    for i in range(len(t_grid)):
+        r0 = np.array(plant.residual(X[i, pos], X[i, vel], qdd, np.zeros(U.shape[1]), params)).ravel()
+        U[i] = np.linalg.lstsq(_input_matrix(plant, X[i, pos], X[i, vel], qdd, params), r0, rcond=None)[0]
+    U = np.clip(U, u_lo, u_hi)
+    return X, U
+
+
+def _input_matrix(plant, q, qd, qdd, params):
+    """Input matrix S = -dr/du of the second-order residual r = r0 - S u (model/plant.py)."""
+    if not hasattr(plant, "_baseline_S"):
+        q_s = ca.SX.sym("q", len(plant.positions))
+        v_s = ca.SX.sym("v", len(plant.positions))
+        a_s = ca.SX.sym("a", len(plant.positions))
+        u_s = ca.SX.sym("u", len(plant.input_names))
+        p_s = ca.SX.sym("p", len(plant.parameters))
+        r = plant.residual(q_s, v_s, a_s, u_s, p_s)
+        plant._baseline_S = ca.Function("S", [q_s, v_s, a_s, p_s], [-ca.jacobian(r, u_s)])
+    return np.array(plant._baseline_S(q, qd, qdd, params))
+
+
+def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions = CollocationOptions(),
+                   params: np.ndarray | None = None) -> BaselineSolution:
+    """Build and solve the direct-collocation OCP described in the module docstring.
+
+    `params` is the plant parameter vector (default: plant.parameter_vector()). Raises
+    BaselineError on malformed input; an IPOPT failure is reported in the solution
+    (success=False, status) so that a benchmark can print it.
+    """
+    t_build = time.perf_counter()
+    p_num = plant.parameter_vector() if params is None else np.asarray(params, float)
+    names = plant.state_names
+    unames = plant.input_names
+    nx, nu = len(names), len(unames)
+    N, d = int(options.n_intervals), int(options.degree)
+    if N < 1 or d < 1:
+        raise BaselineError(f"collocation mesh: n_intervals = {N} and degree = {d} must be >= 1")
+    if options.target not in ("direction", "configuration"):
+        raise BaselineError(f"collocation target '{options.target}': expected 'direction' or 'configuration'")
+    tau, C, D = collocation_coefficients(d, options.scheme)
+
+    x_lo, x_hi = _bounds_vector(names, limits.state_bounds, "state")
+    u_lo, u_hi = _bounds_vector(unames, limits.torque_bounds, "torque")
+    if not (np.all(np.isfinite(u_lo)) and np.all(np.isfinite(u_hi))):
+        raise BaselineError(f"torque bounds: every input needs one (inputs {unames}, given {list(limits.torque_bounds)})")
+    rate = np.full(nu, np.inf)
+    for key, r in limits.torque_rate.items():
+        if key not in unames:
+            raise BaselineError(f"torque-rate limit on '{key}': the plant has no such input (has {unames})")
+        if not r > 0:
+            raise BaselineError(f"torque-rate limit on '{key}' must be positive, got {r}")
+        rate[unames.index(key)] = r
+    pos = [names.index(n) for n in plant.positions]
+    vel = [names.index(n) for n in plant.velocities]
+    for key in list(target.q_e) + list(target.qd_e) + list(target.motor_velocity):
+        if key not in names:
+            raise BaselineError(f"release target '{key}': the plant has no such state (has {names})")
+
+    # scales: positions by 1 rad, velocities by their limit, torques by their limit
+    x_scale = np.ones(nx)
+    for i in vel:
+        if np.isfinite(x_hi[i]):
+            x_scale[i] = max(abs(x_lo[i]), abs(x_hi[i]))
+    u_scale = np.maximum(np.abs(u_lo), np.abs(u_hi))
+    T_scale = options.T_guess
+
+    # Ks: fixed (from params) or a decision variable
+    ks_index = plant.parameter_names.index(options.stiffness_param) if options.stiffness_param in plant.parameter_names else None
+    if options.ks not in (None, "free"):
+        raise BaselineError(f"collocation option ks = '{options.ks}': expected None or 'free'")
+    free_ks = options.ks == "free"
+    if free_ks and (ks_index is None or limits.ks_bounds is None):
+        raise BaselineError(f"ks = 'free' needs plant parameter '{options.stiffness_param}' and limits.ks_bounds")
+
+    # decision variables (scaled): X[k][j] for k<N, j=0..d; X_N; U[k] k=0..N; T; s; Ks
+    Xs = [[ca.SX.sym(f"x_{k}_{j}", nx) for j in range(d + 1)] for k in range(N)]
+    XN = ca.SX.sym("x_N", nx)
+    Us = [ca.SX.sym(f"u_{k}", nu) for k in range(N + 1)]
+    Ts = ca.SX.sym("T")
+    ss = ca.SX.sym("s")
+    Ks_s = ca.SX.sym("Ks")
+    p_sym = ca.SX(ca.DM(p_num))
+    if free_ks:
+        p_sym[ks_index] = 1000.0 * Ks_s
+    T = T_scale * Ts
+    h = T / N
+    xs_dm, us_dm = ca.DM(x_scale), ca.DM(u_scale)
+    X = [[xs_dm * Xs[k][j] for j in range(d + 1)] for k in range(N)]
+    X_end = xs_dm * XN
+    U = [us_dm * Us[k] for k in range(N + 1)]
+
+    g, g_lo, g_hi = [], [], []
+
+    def add(expr, lo, hi):
+        g.append(expr)
+        g_lo.append(np.broadcast_to(lo, (expr.numel(),)))
+        g_hi.append(np.broadcast_to(hi, (expr.numel(),)))
+
+    f = plant.ode
+    reg = 0
+    for k in range(N):
+        for j in range(1, d + 1):
+            u_kj = U[k] + tau[j] * (U[k + 1] - U[k])
+            xp = sum(C[r, j] * X[k][r] for r in range(d + 1))
+            add((xp - h * f(X[k][j], u_kj, p_sym)) / (xs_dm * T_scale / N), 0.0, 0.0)
+        x_next = sum(D[r] * X[k][r] for r in range(d + 1))
+        nxt = X_end if k == N - 1 else X[k + 1][0]
+        add((x_next - nxt) / xs_dm, 0.0, 0.0)
+        du = (U[k + 1] - U[k]) / h  # torque rate on interval k
+        fin = np.isfinite(rate)
+        if np.any(fin):
+            idx = np.where(fin)[0].tolist()
+            add(ca.vertcat(*[du[i] / rate[i] for i in idx]), -1.0, 1.0)
+        reg = reg + ca.sumsqr(du * T_scale / us_dm) / N
+    # held pose at t = 0: zero velocity and static equilibrium (all accelerations zero)
+    x0 = X[0][0]
+    acc0 = f(x0, U[0], p_sym)
+    add(ca.vertcat(*[acc0[i] / x_scale[i] for i in vel]), 0.0, 0.0)
+    # release target
+    if options.target == "direction":
+        for key, val in list(target.qd_e.items()) + list(target.motor_velocity.items()):
+            i = names.index(key)
+            add((X_end[i] - ss * val) / x_scale[i], 0.0, 0.0)
+
+    dist = _plant_distance(plant, X_end, U[N], p_sym)
+    objective = -dist + options.time_weight * Ts + options.regularisation * reg
+
+    w = ca.vertcat(*[ca.vertcat(*Xs[k]) for k in range(N)], XN, *Us, Ts, ss, Ks_s)
+    # bounds on the scaled variables: limits at every mesh node and collocation point
+    xb_lo, xb_hi = x_lo / x_scale, x_hi / x_scale
+    lbw, ubw = [], []
+    for k in range(N):
+        for j in range(d + 1):
+            lo, hi = xb_lo.copy(), xb_hi.copy()
+            if k == 0 and j == 0:
+                lo[vel] = 0.0
+                hi[vel] = 0.0
+            lbw.append(lo)
+            ubw.append(hi)
+    lo, hi = xb_lo.copy(), xb_hi.copy()
+    for key, val in target.q_e.items():
+        i = names.index(key)
+        lo[i] = hi[i] = val / x_scale[i]
+    lbw.append(lo)
+    ubw.append(hi)
+    for _ in range(N + 1):
+        lbw.append(u_lo / u_scale)
+        ubw.append(u_hi / u_scale)
+    lbw.append([options.T_bounds[0] / T_scale])
+    ubw.append([options.T_bounds[1] / T_scale])
+    if options.target == "direction":
+        lbw.append([0.0])
+        ubw.append([2.0])
+    else:
+        lbw.append([0.0])
+        ubw.append([0.0])
+    if free_ks:
+        lbw.append([limits.ks_bounds[0] / 1000.0])
+        ubw.append([limits.ks_bounds[1] / 1000.0])
+    else:
+        ks0 = p_num[ks_index] / 1000.0 if ks_index is not None else 0.0
+        lbw.append([ks0])
+        ubw.append([ks0])
+    lbw = np.concatenate([np.ravel(a) for a in lbw])
+    ubw = np.concatenate([np.ravel(a) for a in ubw])
+
+    # initial guess
+    t_all = np.array([(k + tau[j]) / N * options.T_guess for k in range(N) for j in range(d + 1)] + [options.T_guess])
+    p_guess = p_num.copy()
+    Xg, Ug_all = _initial_guess(plant, p_guess, target, x_lo, x_hi, u_lo, u_hi, t_all, options.T_guess)
+    t_nodes_guess = np.linspace(0, options.T_guess, N + 1)
+    Ug = np.stack([np.interp(t_nodes_guess, t_all, Ug_all[:, i]) for i in range(nu)], 1)
+    ks_guess = (p_num[ks_index] / 1000.0) if ks_index is not None else 0.0
+    if free_ks:
+        ks_guess = float(np.clip(ks_guess, limits.ks_bounds[0] / 1000.0, limits.ks_bounds[1] / 1000.0))
+    w0 = np.concatenate([(Xg / x_scale).ravel(), (Ug / u_scale).ravel(), [1.0, 0.5 if options.target == "direction" else 0.0, ks_guess]])
+    w0 = np.clip(w0, lbw, ubw)
+
+    nlp = {"x": w, "f": objective, "g": ca.vertcat(*g)}
+    ipopt_opts = {"print_level": options.print_level, "sb": "yes", "max_iter": 3000, "tol": 1e-6,
+                  "acceptable_tol": 1e-6, "mu_strategy": "adaptive"}
+    ipopt_opts.update(options.ipopt)
+    solver = ca.nlpsol("baseline_collocation", "ipopt", nlp,
+                       {"ipopt": ipopt_opts, "print_time": False, "error_on_fail": False})
+    lbg = np.concatenate(g_lo)
+    ubg = np.concatenate(g_hi)
+    build_time = time.perf_counter() - t_build
+
+    t_solve = time.perf_counter()
+    res = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+    solve_time = time.perf_counter() - t_solve
+    stats = solver.stats()
+
+    wv = np.array(res["x"]).ravel()
+    nX = N * (d + 1) * nx
+    Xc = wv[:nX].reshape(N, d + 1, nx) * x_scale
+    XNv = wv[nX:nX + nx] * x_scale
+    Uv = wv[nX + nx:nX + nx + (N + 1) * nu].reshape(N + 1, nu) * u_scale
+    Tv = float(wv[-3] * T_scale)
+    sv = float(wv[-2])
+    Ksv = float(wv[-1] * 1000.0)
+    params_out = p_num.copy()
+    if ks_index is not None:
+        params_out[ks_index] = Ksv
+    x_nodes = np.vstack([Xc[:, 0, :], XNv])
+    dist_val = float(_plant_distance(plant, XNv, Uv[-1], params_out))
+    return BaselineSolution(
+        plant=plant, params=params_out, options=options, tau=tau, T=Tv, Ks=Ksv,
+        t_nodes=np.linspace(0.0, Tv, N + 1), x_nodes=x_nodes, x_colloc=Xc, u_nodes=Uv,
+        distance=dist_val, scale_s=sv if options.target == "direction" else None,
+        success=bool(stats["success"]), status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
+        build_time=build_time, solve_time=solve_time, n_variables=int(w.numel()), n_constraints=int(lbg.size),
+    )
