@@ -1,0 +1,55 @@
+"""Command line: `python -m export --model LWRPitch.LWR4PlusPitch --out fmus`.
+
+Builds <out>/<Model>_me.fmu (FMI 3.0 Model Exchange) and <out>/<Model>_cs.fmu
+(FMI 2.0 Co-Simulation); `--check FILE...` only checks existing FMUs.
+Exit status: 0 success, 2 Modelica source error (message names file and line),
+1 export or check failure. Errors are printed as one paragraph, no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from model import MODELICA_DIR, ModelicaError
+
+from .build import KINDS, build_fmus
+from .errors import ExportError
+from .verify import check_fmu
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m export", description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="LWRPitch.LWR4PlusPitch", help="Modelica model (package.Model)")
+    ap.add_argument("--out", type=Path, default=Path("fmus"), help="output directory for the .fmu files")
+    ap.add_argument("--modelica-dir", type=Path, default=MODELICA_DIR, help="directory holding the Modelica package")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="which FMUs: me, cs or me,cs")
+    ap.add_argument("--check", nargs="+", type=Path, metavar="FMU", help="only check these FMUs for standardness")
+    args = ap.parse_args(argv)
+    try:
+        if args.check:
+            bad = 0
+            for path in args.check:
+                problems = check_fmu(path)
+                print(f"{path}: {'ok' if not problems else f'{len(problems)} problem(s)'}")
+                for p in problems:
+                    print(f"  - {p}")
+                bad += bool(problems)
+            return 1 if bad else 0
+        kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+        unknown = [k for k in kinds if k not in KINDS]
+        if unknown or not kinds:
+            ap.error(f"--kinds: unknown kind(s) {unknown}; choose from {', '.join(KINDS)}")
+        for kind, path in build_fmus(args.model, args.out, args.modelica_dir, kinds).items():
+            print(f"wrote {path} ({'FMI 3.0 Model Exchange' if kind == 'me' else 'FMI 2.0 Co-Simulation'})")
+        return 0
+    except ModelicaError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ExportError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

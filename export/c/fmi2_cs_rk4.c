@@ -1,0 +1,436 @@
+/*
+ * Generic FMI 2.0 Co-Simulation wrapper: explicit fixed-step RK4 around
+ * CasADi-generated model functions. It knows nothing about the robot.
+ *
+ * Inputs (compile time, from generated headers):
+ *   fmu_model.h   variable tables: FMU_NVAR real variables laid out by value
+ *                 reference as [x | der(x) | u | p | h | y], with names,
+ *                 kinds and start values, FMU_GUID and the block offsets.
+ *   fmu_casadi.h  CasADi C functions
+ *                   fmu_step(x, u, p, h) -> x_next   one RK4 step of size h
+ *                   fmu_eval(x, u, p)    -> (y, xdot) outputs and derivatives
+ * Behaviour:
+ *   fmi2DoStep(t, H) takes floor(H/h) internal RK4 steps of size h (h is the
+ *   tunable parameter at FMU_VR_H) plus one shorter step for the remainder, so
+ *   any communication step is integrated exactly to t + H. Inputs are held
+ *   constant over the communication step (zero-order hold, no input
+ *   derivatives). Outputs and derivatives are evaluated lazily: after a step or
+ *   a fmi2SetReal they are recomputed on the next fmi2GetReal.
+ *   fmi2SetReal is accepted for states (initial="exact"), inputs and
+ *   parameters in every mode after instantiation; outputs and derivatives are
+ *   calculated and cannot be set. FMU states (get/set/serialize) are the value
+ *   array plus time.
+ */
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "fmi2Functions.h"
+#include "fmu_casadi.h"
+#include "fmu_model.h"
+
+typedef enum { MODE_INSTANTIATED, MODE_INITIALIZATION, MODE_STEP, MODE_TERMINATED, MODE_ERROR } Mode;
+
+typedef struct {
+    char *name;
+    fmi2CallbackLogger logger;
+    fmi2ComponentEnvironment env;
+    int logging;
+    Mode mode;
+    double v[FMU_NVAR];   /* all real variables, indexed by value reference */
+    double t;             /* current time */
+    double t_start;
+    int evaluated;        /* outputs and derivatives in v[] match x, u, p */
+    /* CasADi work memory, sized for the larger of the two functions */
+    const casadi_real **arg;
+    casadi_real **res;
+    casadi_int *iw;
+    casadi_real *w;
+    double x_next[FMU_NX];
+} Instance;
+
+typedef struct {
+    unsigned magic;
+    double t;
+    Mode mode;
+    double v[FMU_NVAR];
+} SavedState;
+
+#define STATE_MAGIC 0x52b4c5u
+
+static void log_msg(Instance *c, fmi2Status status, const char *category, const char *fmt, ...) {
+    char buf[512];
+    va_list ap;
+    if (!c || !c->logger) return;
+    if (status == fmi2OK && !c->logging) return;
+    va_start(ap, fmt);
+    vsnprintf(buf, sizeof buf, fmt, ap);
+    va_end(ap);
+    c->logger(c->env, c->name, status, category, "%s", buf);
+}
+
+static fmi2Status fail(Instance *c, const char *fmt, ...) {
+    char buf[512];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(buf, sizeof buf, fmt, ap);
+    va_end(ap);
+    log_msg(c, fmi2Error, "logStatusError", "%s", buf);
+    return fmi2Error;
+}
+
+static int check_instance(fmi2Component c, const char *fn) {
+    (void)fn;
+    return c != NULL;
+}
+
+/* ---- model evaluation ---------------------------------------------------- */
+static int eval_outputs(Instance *c) {
+    if (c->evaluated) return 0;
+    c->arg[0] = c->v + FMU_VR_X;
+    c->arg[1] = c->v + FMU_VR_U;
+    c->arg[2] = c->v + FMU_VR_P;
+    c->res[0] = c->v + FMU_VR_Y;
+    c->res[1] = c->v + FMU_VR_DX;
+    if (fmu_eval(c->arg, c->res, c->iw, c->w, 0)) return 1;
+    c->evaluated = 1;
+    return 0;
+}
+
+static int rk4_step(Instance *c, double h) {
+    c->arg[0] = c->v + FMU_VR_X;
+    c->arg[1] = c->v + FMU_VR_U;
+    c->arg[2] = c->v + FMU_VR_P;
+    c->arg[3] = &h;
+    c->res[0] = c->x_next;
+    if (fmu_step(c->arg, c->res, c->iw, c->w, 0)) return 1;
+    memcpy(c->v + FMU_VR_X, c->x_next, sizeof c->x_next);
+    return 0;
+}
+
+static void reset_values(Instance *c) {
+    memcpy(c->v, fmu_var_start, sizeof c->v);
+    c->t = 0.0;
+    c->t_start = 0.0;
+    c->evaluated = 0;
+    c->mode = MODE_INSTANTIATED;
+}
+
+/* ---- common functions ---------------------------------------------------- */
+const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+const char *fmi2GetVersion(void) { return fmi2Version; }
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories, const fmi2String categories[]) {
+    (void)nCategories;
+    (void)categories;
+    if (!check_instance(c, "fmi2SetDebugLogging")) return fmi2Error;
+    ((Instance *)c)->logging = loggingOn ? 1 : 0;
+    return fmi2OK;
+}
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+                              fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
+                              fmi2Boolean visible, fmi2Boolean loggingOn) {
+    Instance *c;
+    casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, i2, w2;
+    (void)fmuResourceLocation;
+    (void)visible;
+    if (fmuType != fmi2CoSimulation || !fmuGUID || strcmp(fmuGUID, FMU_GUID) != 0) {
+        if (functions && functions->logger)
+            functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError",
+                              fmuType != fmi2CoSimulation ? "%s supports Co-Simulation only"
+                                                          : "%s: GUID does not match this binary",
+                              FMU_MODEL_NAME);
+        return NULL;
+    }
+    c = (Instance *)calloc(1, sizeof(Instance));
+    if (!c) return NULL;
+    c->name = (char *)malloc(strlen(instanceName ? instanceName : "") + 1);
+    if (c->name) strcpy(c->name, instanceName ? instanceName : "");
+    c->logger = functions ? functions->logger : NULL;
+    c->env = functions ? functions->componentEnvironment : NULL;
+    c->logging = loggingOn ? 1 : 0;
+    fmu_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+    fmu_eval_work(&a2, &r2, &i2, &w2);
+    if (a2 > sz_arg) sz_arg = a2;
+    if (r2 > sz_res) sz_res = r2;
+    if (i2 > sz_iw) sz_iw = i2;
+    if (w2 > sz_w) sz_w = w2;
+    c->arg = (const casadi_real **)calloc((size_t)sz_arg + 1, sizeof(casadi_real *));
+    c->res = (casadi_real **)calloc((size_t)sz_res + 1, sizeof(casadi_real *));
+    c->iw = (casadi_int *)calloc((size_t)sz_iw + 1, sizeof(casadi_int));
+    c->w = (casadi_real *)calloc((size_t)sz_w + 1, sizeof(casadi_real));
+    if (!c->name || !c->arg || !c->res || !c->iw || !c->w) {
+        fmi2FreeInstance(c);
+        return NULL;
+    }
+    reset_values(c);
+    log_msg(c, fmi2OK, "logCalls", "fmi2Instantiate: %s, %d variables", FMU_MODEL_NAME, FMU_NVAR);
+    return c;
+}
+
+void fmi2FreeInstance(fmi2Component c) {
+    Instance *inst = (Instance *)c;
+    if (!inst) return;
+    free(inst->name);
+    free((void *)inst->arg);
+    free(inst->res);
+    free(inst->iw);
+    free(inst->w);
+    free(inst);
+}
+
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
+                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    Instance *inst = (Instance *)c;
+    (void)toleranceDefined;
+    (void)tolerance;
+    (void)stopTimeDefined;
+    (void)stopTime;
+    if (!check_instance(c, "fmi2SetupExperiment")) return fmi2Error;
+    if (inst->mode != MODE_INSTANTIATED) return fail(inst, "fmi2SetupExperiment: only allowed after instantiation");
+    inst->t_start = startTime;
+    inst->t = startTime;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2EnterInitializationMode")) return fmi2Error;
+    if (inst->mode != MODE_INSTANTIATED) return fail(inst, "fmi2EnterInitializationMode: only allowed after instantiation");
+    inst->mode = MODE_INITIALIZATION;
+    return fmi2OK;
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2ExitInitializationMode")) return fmi2Error;
+    if (inst->mode != MODE_INITIALIZATION) return fail(inst, "fmi2ExitInitializationMode: not in initialization mode");
+    if (!(inst->v[FMU_VR_H] > 0.0)) return fail(inst, "parameter %s must be > 0, is %g", fmu_var_name[FMU_VR_H], inst->v[FMU_VR_H]);
+    if (eval_outputs(inst)) return fail(inst, "model evaluation failed at initialization (t=%g)", inst->t);
+    inst->mode = MODE_STEP;
+    return fmi2OK;
+}
+
+fmi2Status fmi2Terminate(fmi2Component c) {
+    if (!check_instance(c, "fmi2Terminate")) return fmi2Error;
+    ((Instance *)c)->mode = MODE_TERMINATED;
+    return fmi2OK;
+}
+
+fmi2Status fmi2Reset(fmi2Component c) {
+    if (!check_instance(c, "fmi2Reset")) return fmi2Error;
+    reset_values((Instance *)c);
+    return fmi2OK;
+}
+
+/* ---- variable access ----------------------------------------------------- */
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    Instance *inst = (Instance *)c;
+    size_t i;
+    if (!check_instance(c, "fmi2GetReal")) return fmi2Error;
+    if (nvr > 0 && (!vr || !value)) return fmi2Error;
+    for (i = 0; i < nvr; i++)
+        if (vr[i] >= FMU_NVAR) return fail(inst, "fmi2GetReal: no variable with value reference %u", (unsigned)vr[i]);
+    for (i = 0; i < nvr; i++) {
+        if (fmu_var_kind[vr[i]] == FMU_KIND_OUTPUT || fmu_var_kind[vr[i]] == FMU_KIND_DERIVATIVE) {
+            if (eval_outputs(inst)) return fail(inst, "model evaluation failed at t=%g", inst->t);
+            break;
+        }
+    }
+    for (i = 0; i < nvr; i++) value[i] = inst->v[vr[i]];
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    Instance *inst = (Instance *)c;
+    size_t i;
+    if (!check_instance(c, "fmi2SetReal")) return fmi2Error;
+    if (nvr > 0 && (!vr || !value)) return fmi2Error;
+    for (i = 0; i < nvr; i++) {
+        if (vr[i] >= FMU_NVAR) return fail(inst, "fmi2SetReal: no variable with value reference %u", (unsigned)vr[i]);
+        if (fmu_var_kind[vr[i]] == FMU_KIND_OUTPUT || fmu_var_kind[vr[i]] == FMU_KIND_DERIVATIVE)
+            return fail(inst, "fmi2SetReal: '%s' is calculated and cannot be set (value %g)", fmu_var_name[vr[i]], value[i]);
+        if (vr[i] == FMU_VR_H && !(value[i] > 0.0))
+            return fail(inst, "fmi2SetReal: parameter '%s' must be > 0, got %g", fmu_var_name[vr[i]], value[i]);
+    }
+    for (i = 0; i < nvr; i++) inst->v[vr[i]] = value[i];
+    if (nvr > 0) inst->evaluated = 0;
+    return fmi2OK;
+}
+
+/* The FMU has no Integer, Boolean or String variables. */
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    (void)vr; (void)value;
+    return (c && nvr == 0) ? fmi2OK : fmi2Error;
+}
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    (void)vr; (void)value;
+    return (c && nvr == 0) ? fmi2OK : fmi2Error;
+}
+fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    (void)vr; (void)value;
+    return (c && nvr == 0) ? fmi2OK : fmi2Error;
+}
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    (void)vr; (void)value;
+    return (c && nvr == 0) ? fmi2OK : fmi2Error;
+}
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    (void)vr; (void)value;
+    return (c && nvr == 0) ? fmi2OK : fmi2Error;
+}
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    (void)vr; (void)value;
+    return (c && nvr == 0) ? fmi2OK : fmi2Error;
+}
+
+/* ---- FMU state ----------------------------------------------------------- */
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    Instance *inst = (Instance *)c;
+    SavedState *s;
+    if (!check_instance(c, "fmi2GetFMUstate") || !FMUstate) return fmi2Error;
+    s = (SavedState *)(*FMUstate ? *FMUstate : malloc(sizeof(SavedState)));
+    if (!s) return fmi2Error;
+    s->magic = STATE_MAGIC;
+    s->t = inst->t;
+    s->mode = inst->mode;
+    memcpy(s->v, inst->v, sizeof s->v);
+    *FMUstate = s;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
+    Instance *inst = (Instance *)c;
+    const SavedState *s = (const SavedState *)FMUstate;
+    if (!check_instance(c, "fmi2SetFMUstate") || !s || s->magic != STATE_MAGIC) return fmi2Error;
+    inst->t = s->t;
+    inst->mode = s->mode;
+    memcpy(inst->v, s->v, sizeof inst->v);
+    inst->evaluated = 0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    if (!check_instance(c, "fmi2FreeFMUstate") || !FMUstate) return fmi2Error;
+    free(*FMUstate);
+    *FMUstate = NULL;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    (void)FMUstate;
+    if (!check_instance(c, "fmi2SerializedFMUstateSize") || !size) return fmi2Error;
+    *size = sizeof(SavedState);
+    return fmi2OK;
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
+    if (!check_instance(c, "fmi2SerializeFMUstate") || !FMUstate || size < sizeof(SavedState)) return fmi2Error;
+    memcpy(serializedState, FMUstate, sizeof(SavedState));
+    return fmi2OK;
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size, fmi2FMUstate *FMUstate) {
+    SavedState *s;
+    if (!check_instance(c, "fmi2DeSerializeFMUstate") || !FMUstate || size != sizeof(SavedState)) return fmi2Error;
+    s = (SavedState *)malloc(sizeof(SavedState));
+    if (!s) return fmi2Error;
+    memcpy(s, serializedState, sizeof(SavedState));
+    if (s->magic != STATE_MAGIC) {
+        free(s);
+        return fail((Instance *)c, "fmi2DeSerializeFMUstate: not a state of this FMU");
+    }
+    *FMUstate = s;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
+                                        const fmi2ValueReference vKnown_ref[], size_t nKnown,
+                                        const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
+    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
+    return fail((Instance *)c, "fmi2GetDirectionalDerivative is not provided (providesDirectionalDerivative=false)");
+}
+
+/* ---- co-simulation ------------------------------------------------------- */
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], const fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return fail((Instance *)c, "fmi2SetRealInputDerivatives: inputs are held constant (canInterpolateInputs=false)");
+}
+
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                        const fmi2Integer order[], fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return fail((Instance *)c, "fmi2GetRealOutputDerivatives is not provided (maxOutputDerivativeOrder=0)");
+}
+
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    Instance *inst = (Instance *)c;
+    double h, H = communicationStepSize, rest;
+    long n, k;
+    int i;
+    (void)noSetFMUStatePriorToCurrentPoint;
+    if (!check_instance(c, "fmi2DoStep")) return fmi2Error;
+    if (inst->mode != MODE_STEP) return fail(inst, "fmi2DoStep: only allowed after fmi2ExitInitializationMode and before fmi2Terminate");
+    if (!(H >= 0.0)) return fail(inst, "fmi2DoStep: communication step must be >= 0, got %g", H);
+    h = inst->v[FMU_VR_H];
+    /* integer number of internal steps plus one remainder step; a remainder
+       below 1e-9 internal steps is rounding of H, not a step */
+    n = (long)floor(H / h + 1e-9);
+    rest = H - (double)n * h;
+    if (rest < 1e-9 * h) rest = 0.0;
+    for (k = 0; k < n; k++)
+        if (rk4_step(inst, h)) return fail(inst, "model evaluation failed at t=%g", currentCommunicationPoint + k * h);
+    if (rest > 0.0 && rk4_step(inst, rest)) return fail(inst, "model evaluation failed at t=%g", currentCommunicationPoint + n * h);
+    inst->t = currentCommunicationPoint + H;
+    inst->evaluated = 0;
+    for (i = 0; i < FMU_NX; i++) {
+        if (!isfinite(inst->v[FMU_VR_X + i])) {
+            inst->mode = MODE_ERROR;
+            return fail(inst, "state '%s' is not finite at t=%g (integrator diverged: reduce the internal step or the inputs)",
+                        fmu_var_name[FMU_VR_X + i], inst->t);
+        }
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c) {
+    return fail((Instance *)c, "fmi2CancelStep: fmi2DoStep never returns fmi2Pending");
+}
+
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
+    (void)s;
+    if (!check_instance(c, "fmi2GetStatus") || !value) return fmi2Error;
+    *value = fmi2OK;  /* DoStep is synchronous, never pending */
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
+    if (!check_instance(c, "fmi2GetRealStatus") || !value) return fmi2Error;
+    if (s != fmi2LastSuccessfulTime) return fmi2Discard;
+    *value = ((Instance *)c)->t;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
+    (void)s; (void)value;
+    return c ? fmi2Discard : fmi2Error;
+}
+
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+    if (!check_instance(c, "fmi2GetBooleanStatus") || !value) return fmi2Error;
+    if (s != fmi2Terminated) return fmi2Discard;
+    *value = fmi2False;  /* the FMU never requests termination */
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
+    if (!check_instance(c, "fmi2GetStringStatus") || !value) return fmi2Error;
+    if (s != fmi2PendingStatus) return fmi2Discard;
+    *value = "";
+    return fmi2OK;
+}

@@ -1,0 +1,175 @@
+"""Standardness checks of a built FMU, independent of fmpy's own reader.
+
+Input: path of an .fmu (FMI 2.0 or 3.0).
+Output: `check_fmu(path)` returns a list of problems (empty = standard), and
+`open_fmu(path)` raises `ExportError` with one clear paragraph for an FMU
+that is not even readable (not a zip, no modelDescription.xml, broken XML).
+
+Checks, each implemented here from the FMI specification rather than taken
+from fmpy:
+- modelDescription.xml (and FMI 3.0 buildDescription.xml) validate against
+  the official FMI XSD schemas (the copies shipped with fmpy/schema);
+- every variable name follows the 'structured' naming convention grammar
+  (FMI 2.0 section 2.2.9, FMI 3.0 section 2.4.7.5): identifiers, array
+  indices [i,j], dotted components, der(name[,order]);
+- names and value references are unique, every unit is defined in
+  <UnitDefinitions>, states are initial="exact" with a start value, every
+  parameter is tunable and has a start value;
+- the binary for this platform exists in the archive and exports the FMI
+  functions of its interface type.
+Then fmpy's `validate_fmu` is run as a second opinion.
+"""
+from __future__ import annotations
+
+import ctypes
+import re
+import tempfile
+import zipfile
+from pathlib import Path
+
+import fmpy
+from lxml import etree
+
+from .errors import ExportError
+
+SCHEMA_DIR = Path(fmpy.__file__).resolve().parent / "schema"
+
+_BNAME = r"[A-Za-z_][A-Za-z0-9_]*"
+_INDEX = r"\[\d+(?:,\d+)*\]"
+_IDENT = rf"{_BNAME}(?:{_INDEX})?(?:\.{_BNAME}(?:{_INDEX})?)*"
+STRUCTURED_NAME = re.compile(rf"^(?:{_IDENT}|der\({_IDENT}(?:,\d+)?\))$")
+
+FMI2_CS_FUNCTIONS = [
+    "fmi2GetTypesPlatform", "fmi2GetVersion", "fmi2SetDebugLogging", "fmi2Instantiate", "fmi2FreeInstance",
+    "fmi2SetupExperiment", "fmi2EnterInitializationMode", "fmi2ExitInitializationMode", "fmi2Terminate",
+    "fmi2Reset", "fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2GetString", "fmi2SetReal",
+    "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString", "fmi2GetFMUstate", "fmi2SetFMUstate",
+    "fmi2FreeFMUstate", "fmi2SerializedFMUstateSize", "fmi2SerializeFMUstate", "fmi2DeSerializeFMUstate",
+    "fmi2GetDirectionalDerivative", "fmi2SetRealInputDerivatives", "fmi2GetRealOutputDerivatives",
+    "fmi2DoStep", "fmi2CancelStep", "fmi2GetStatus", "fmi2GetRealStatus", "fmi2GetIntegerStatus",
+    "fmi2GetBooleanStatus", "fmi2GetStringStatus",
+]
+FMI3_ME_FUNCTIONS = [
+    "fmi3GetVersion", "fmi3SetDebugLogging", "fmi3InstantiateModelExchange", "fmi3FreeInstance",
+    "fmi3EnterInitializationMode", "fmi3ExitInitializationMode", "fmi3EnterEventMode", "fmi3Terminate",
+    "fmi3Reset", "fmi3GetFloat64", "fmi3SetFloat64", "fmi3EnterContinuousTimeMode",
+    "fmi3CompletedIntegratorStep", "fmi3SetTime", "fmi3SetContinuousStates", "fmi3GetContinuousStateDerivatives",
+    "fmi3GetEventIndicators", "fmi3GetContinuousStates", "fmi3GetNominalsOfContinuousStates",
+    "fmi3GetNumberOfEventIndicators", "fmi3GetNumberOfContinuousStates", "fmi3UpdateDiscreteStates",
+]
+
+
+def open_fmu(path: Path) -> tuple[zipfile.ZipFile, etree._Element]:
+    """The archive and the parsed modelDescription.xml, or ExportError naming the file and the defect."""
+    path = Path(path)
+    if not path.is_file():
+        raise ExportError(f"{path}: no such FMU file")
+    try:
+        zf = zipfile.ZipFile(path)
+        bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise ExportError(f"{path}: not a valid FMU: the file is not a readable zip archive ({exc})") from None
+    if bad is not None:
+        raise ExportError(f"{path}: not a valid FMU: archive member '{bad}' is corrupt (CRC mismatch)")
+    if "modelDescription.xml" not in zf.namelist():
+        raise ExportError(f"{path}: not a valid FMU: modelDescription.xml is missing from the archive")
+    try:
+        root = etree.fromstring(zf.read("modelDescription.xml"))
+    except etree.XMLSyntaxError as exc:
+        raise ExportError(f"{path}: not a valid FMU: modelDescription.xml is not well-formed XML ({exc})") from None
+    if root.tag != "fmiModelDescription" or root.get("fmiVersion") not in ("2.0", "3.0"):
+        raise ExportError(f"{path}: not a valid FMU: modelDescription.xml is not an FMI 2.0 or 3.0 model description")
+    return zf, root
+
+
+def _schema_problems(root: etree._Element, xsd: Path, what: str) -> list[str]:
+    schema = etree.XMLSchema(etree.parse(str(xsd)))
+    if schema.validate(root):
+        return []
+    return [f"{what}: schema {xsd.name}: line {e.line}: {e.message}" for e in schema.error_log]
+
+
+def _variables(root: etree._Element, version: str) -> list[dict]:
+    """name, vr, causality, variability, initial, start, unit, derivative (FMI 2.0 or 3.0 layout)."""
+    out = []
+    for el in root.find("ModelVariables"):
+        if not isinstance(el.tag, str):
+            continue
+        if version == "2.0":
+            typed = next((c for c in el if isinstance(c.tag, str)), None)
+            get = lambda k, el=el, typed=typed: el.get(k) if el.get(k) is not None else (typed.get(k) if typed is not None else None)
+        else:
+            get = el.get
+        out.append(dict(name=el.get("name"), vr=el.get("valueReference"), causality=el.get("causality", "local"),
+                        variability=get("variability"), initial=get("initial"), start=get("start"),
+                        unit=get("unit"), derivative=get("derivative"), sourceline=el.sourceline))
+    return out
+
+
+def check_fmu(path: Path) -> list[str]:
+    """All standardness problems of the FMU at `path` (empty list = none)."""
+    from fmpy.validation import validate_fmu
+
+    path = Path(path)
+    zf, root = open_fmu(path)
+    version = root.get("fmiVersion")
+    problems: list[str] = []
+    sub = "fmi2" if version == "2.0" else "fmi3"
+    problems += _schema_problems(root, SCHEMA_DIR / sub / f"{sub}ModelDescription.xsd", "modelDescription.xml")
+    if version == "3.0" and "sources/buildDescription.xml" in zf.namelist():
+        build = etree.fromstring(zf.read("sources/buildDescription.xml"))
+        problems += _schema_problems(build, SCHEMA_DIR / "fmi3" / "fmi3BuildDescription.xsd", "buildDescription.xml")
+
+    variables = _variables(root, version)
+    if root.get("variableNamingConvention") != "structured":
+        problems.append("variableNamingConvention is not 'structured'")
+    units = {u.get("name") for u in root.iterfind("UnitDefinitions/Unit")}
+    seen_names, seen_vrs = set(), set()
+    states = set()
+    for v in variables:
+        if v["derivative"] is not None:
+            states.add(int(v["derivative"]))
+    for i, v in enumerate(variables, start=1):
+        where = f"variable '{v['name']}' (modelDescription.xml line {v['sourceline']})"
+        if not STRUCTURED_NAME.match(v["name"] or ""):
+            problems.append(f"{where}: name violates the structured naming convention")
+        if v["name"] in seen_names:
+            problems.append(f"{where}: duplicate name")
+        if v["vr"] in seen_vrs:
+            problems.append(f"{where}: duplicate valueReference {v['vr']}")
+        seen_names.add(v["name"])
+        seen_vrs.add(v["vr"])
+        if v["unit"] and v["unit"] not in units:
+            problems.append(f"{where}: unit '{v['unit']}' is not in UnitDefinitions")
+        if v["causality"] == "parameter":
+            if v["variability"] != "tunable":
+                problems.append(f"{where}: parameter is not tunable")
+            if v["start"] is None:
+                problems.append(f"{where}: parameter has no start value")
+        # FMI 2.0 refers to states by ModelVariables index, FMI 3.0 by valueReference
+        key = i if version == "2.0" else int(v["vr"])
+        if key in states and (v["initial"] != "exact" or v["start"] is None):
+            problems.append(f"{where}: state must have initial='exact' and a start value")
+
+    if version == "2.0":
+        ident = root.find("CoSimulation").get("modelIdentifier")
+        binary, functions = f"binaries/linux64/{ident}.so", FMI2_CS_FUNCTIONS
+    else:
+        ident = root.find("ModelExchange").get("modelIdentifier")
+        binary, functions = f"binaries/x86_64-linux/{ident}.so", FMI3_ME_FUNCTIONS
+    if binary not in zf.namelist():
+        problems.append(f"binary {binary} is missing from the archive")
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            so = Path(tmp) / Path(binary).name
+            so.write_bytes(zf.read(binary))
+            try:
+                lib = ctypes.CDLL(str(so))
+                missing = [f for f in functions if not hasattr(lib, f)]
+                if missing:
+                    problems.append(f"{binary} does not export {', '.join(missing)}")
+            except OSError as exc:
+                problems.append(f"{binary} cannot be loaded: {exc}")
+    zf.close()
+    problems += [f"fmpy: {p}" for p in validate_fmu(str(path))]
+    return problems
