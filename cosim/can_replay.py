@@ -1,0 +1,144 @@
+"""Replay of a recorded bus log into the controller: a regression test of the controller's commands.
+
+`ReplayTransport` implements the Transport interface. In place of the live
+plant status it hands the controller the status frames recorded in a BLF/ASC
+log (read with python-can's readers) at the same co-simulation time, through
+the same receiver logic as the live run (cosim/can_bus.FrameReceiver): the
+controller sees exactly the messages, holds and rejections it saw when the log
+was recorded. The commands the controller now computes are encoded with the
+same DBC codec and compared byte for byte with the recorded command frames:
+
+- a recorded frame with the current tick's counter is compared with this tick's
+  replayed frame; a late recorded frame (stale counter) with the replayed frame
+  of the tick it was produced in;
+- a recorded frame that fails its CRC (a corrupted frame) cannot be compared and
+  is counted as `frames_uncomparable`; frames the recording lost are absent.
+
+stats(): frames_compared, frames_matched, frames_mismatched, frames_uncomparable,
+ticks_without_log, plus the controller-side receiver counters; `mismatches`
+lists (tick, frame name, recorded hex, replayed hex) of the first 20 mismatches.
+exchange_command returns the live command, so the master's plant keeps running.
+
+`replay_controller(log, step, n_joints)` drives a controller function without a
+master, over the ticks of the log: step(tick, t, status | None) -> JointCommand.
+"""
+from __future__ import annotations
+
+import bisect
+from pathlib import Path
+from typing import Callable
+
+import can
+
+from .can_codec import FrameError, JointFrameCodec
+from .can_log import read_log
+from .transport import JointCommand, JointStatus
+
+TIME_TOLERANCE_S = 1e-5  # frames of one tick share its time stamp; ASC keeps microseconds
+
+
+class ReplayError(ValueError):
+    """A log that cannot be replayed (names the file)."""
+
+
+class ReplayTransport:
+    """Transport that feeds recorded status frames to the controller and checks its commands."""
+
+    def __init__(self, log_path: str | Path, n_joints: int, dbc_path: str | Path | None = None):
+        from .can_bus import FrameReceiver  # here to keep the import graph one-way (can_bus imports this lazily)
+
+        self.log_path = Path(log_path)
+        self.codec = JointFrameCodec(n_joints, dbc_path)
+        self.frames = read_log(self.log_path)
+        if not self.frames:
+            raise ReplayError(f"bus log '{self.log_path}' holds no frames")
+        self._times = [f.timestamp for f in self.frames]
+        if any(b < a for a, b in zip(self._times, self._times[1:])):
+            raise ReplayError(f"bus log '{self.log_path}': time stamps are not in order")
+        plant_ids = set(self.codec.status_ids) | {self.codec.heartbeat_msgs["Plant"].frame_id}
+        self._plant_ids = plant_ids
+        self._command_ids = set(self.codec.command_ids)
+        self.status_rx = FrameReceiver(self.codec, "status", peer="Plant")
+        self._replayed: dict[tuple[int, int], bytes] = {}  # (frame id, counter) -> replayed payload
+        self.c = dict(frames_compared=0, frames_matched=0, frames_mismatched=0, frames_uncomparable=0, ticks_without_log=0)
+        self.mismatches: list[tuple[int, str, str, str]] = []
+
+    def _at(self, t: float) -> list[can.Message]:
+        lo = bisect.bisect_left(self._times, t - TIME_TOLERANCE_S)
+        hi = bisect.bisect_right(self._times, t + TIME_TOLERANCE_S)
+        return self.frames[lo:hi]
+
+    def exchange_status(self, tick: int, t: float, status: JointStatus) -> JointStatus | None:
+        frames = self._at(t)
+        if not frames:
+            self.c["ticks_without_log"] += 1
+        self.status_rx.begin(tick)
+        for frame in frames:
+            if frame.arbitration_id in self._plant_ids:
+                self.status_rx.feed(frame)
+        return self.status_rx.end()
+
+    def exchange_command(self, tick: int, t: float, command: JointCommand) -> JointCommand | None:
+        counter = tick & 0xFF
+        for frame in self.codec.encode_command(command, tick, t):
+            self._replayed[(frame.arbitration_id, counter)] = bytes(frame.data)
+        for frame in self._at(t):
+            if frame.arbitration_id not in self._command_ids:
+                continue
+            try:
+                _, rec_counter, _ = self.codec.decode_command_frame(frame)
+            except FrameError:
+                self.c["frames_uncomparable"] += 1
+                continue
+            replayed = self._replayed.get((frame.arbitration_id, rec_counter))
+            self.c["frames_compared"] += 1
+            if replayed is not None and replayed == bytes(frame.data):
+                self.c["frames_matched"] += 1
+            else:
+                self.c["frames_mismatched"] += 1
+                if len(self.mismatches) < 20:
+                    name = self.codec._by_id[frame.arbitration_id].name
+                    self.mismatches.append((tick, name, bytes(frame.data).hex(), replayed.hex() if replayed else "-"))
+        return command
+
+    def stats(self) -> dict:
+        out = dict(self.c)
+        for key, v in self.status_rx.c.items():
+            out[key] = v
+        out["status_held"] = out.pop("messages_held")
+        out["signals_clipped"] = self.codec.signals_clipped
+        return out
+
+    def close(self) -> None:
+        pass
+
+    # -- the log's clock -----------------------------------------------------
+    def ticks(self) -> list[tuple[int, float]]:
+        """(tick, t) of every tick the log covers, from the plant's operational heartbeats (Tick, time stamp)."""
+        beats = []
+        hb_id = self.codec.heartbeat_msgs["Plant"].frame_id
+        for frame in self.frames:
+            if frame.arbitration_id == hb_id:
+                try:
+                    _, _, tick, state = self.codec.decode_heartbeat(frame)
+                except FrameError:
+                    continue
+                if state == 1:
+                    beats.append((tick, frame.timestamp))
+        if len(beats) < 2:
+            raise ReplayError(f"bus log '{self.log_path}': fewer than two plant heartbeats, the tick clock cannot be recovered")
+        (k0, t0), (k1, t1) = beats[0], beats[-1]
+        dt = (t1 - t0) / (k1 - k0)
+        last_t = max(f.timestamp for f in self.frames if f.arbitration_id in self._plant_ids)
+        n = int(round((last_t - t0) / dt)) + 1
+        return [(k0 + i, t0 + i * dt) for i in range(n)]
+
+
+def replay_controller(log_path: str | Path, step: Callable[[int, float, JointStatus | None], JointCommand],
+                      n_joints: int, dbc_path: str | Path | None = None) -> ReplayTransport:
+    """Run `step` on the recorded status of every tick of a log; returns the transport (see its stats())."""
+    replay = ReplayTransport(log_path, n_joints, dbc_path)
+    for tick, t in replay.ticks():
+        status = replay.exchange_status(tick, t, None)
+        replay.exchange_command(tick, t, step(tick, t, status))
+    return replay
