@@ -220,13 +220,13 @@ class BaselineSolution:
         du = (self.u_nodes[k + 1] - self.u_nodes[k]) / h
         return t, x, self.torque(t), du
 
-    def simulate(self, rtol: float = 1e-10, atol: float = 1e-10):
+    def simulate(self, rtol: float = 1e-10, atol: float = 1e-10, t_eval=None):
         """Feed-forward forward simulation of plant.ode from x(0) with the planned torques.
 
         Integrated interval by interval (the torque is smooth inside each) with scipy's
-        DOP853; returns (t_nodes, x at the nodes (N+1, nx)).
+        DOP853; returns (t, x (len(t), nx)) at the mesh nodes, or at `t_eval` if given.
         """
-        return simulate_feedforward(self.plant, self.params, self.t_nodes, self.u_nodes, self.x_nodes[0], rtol, atol)
+        return simulate_feedforward(self.plant, self.params, self.t_nodes, self.u_nodes, self.x_nodes[0], rtol, atol, t_eval)
 
     def collocation_residual(self) -> float:
         """Max |sum_r C[r,j] x_r - h f(x_j, u_j)| / (h * state scale) over all intervals and points.
@@ -249,23 +249,38 @@ class BaselineSolution:
         return worst
 
 
-def simulate_feedforward(plant, params, t_nodes, u_nodes, x0, rtol=1e-10, atol=1e-10):
-    """Integrate plant.ode from x0 with torques linear between (t_nodes, u_nodes); states at t_nodes."""
+def simulate_feedforward(plant, params, t_nodes, u_nodes, x0, rtol=1e-10, atol=1e-10, t_eval=None):
+    """Integrate plant.ode from x0 with torques linear between (t_nodes, u_nodes).
+
+    Returns (t, x) at t_nodes, or at the sorted times `t_eval` within [t_nodes[0], t_nodes[-1]]
+    (dense output of each interval). Raises BaselineError if the integration fails.
+    """
     f = plant.ode
-    xs = [np.asarray(x0, float)]
+    t_nodes = np.asarray(t_nodes, float)
+    x = np.asarray(x0, float)
+    at_nodes = [x]
+    t_out = t_nodes if t_eval is None else np.asarray(t_eval, float)
+    x_out = np.zeros((len(t_out), len(x)))
     for k in range(len(t_nodes) - 1):
         t0, t1 = t_nodes[k], t_nodes[k + 1]
-        u0, u1 = u_nodes[k], u_nodes[k + 1]
+        u0, u1 = np.asarray(u_nodes[k], float), np.asarray(u_nodes[k + 1], float)
 
         def rhs(t, x, t0=t0, t1=t1, u0=u0, u1=u1):
-            u = u0 + (t - t0) / (t1 - t0) * (u1 - u0)
-            return np.array(f(x, u, params)).ravel()
+            return np.array(f(x, u0 + (t - t0) / (t1 - t0) * (u1 - u0), params)).ravel()
 
-        sol = solve_ivp(rhs, (t0, t1), xs[-1], method="DOP853", rtol=rtol, atol=atol)
+        sol = solve_ivp(rhs, (t0, t1), x, method="DOP853", rtol=rtol, atol=atol, dense_output=t_eval is not None)
         if not sol.success:
             raise BaselineError(f"forward simulation failed at t = {t0:.4f} s: {sol.message}")
-        xs.append(sol.y[:, -1])
-    return np.asarray(t_nodes), np.array(xs)
+        if t_eval is not None:
+            last = k == len(t_nodes) - 2
+            sel = (t_out >= t0) & ((t_out <= t1) if last else (t_out < t1))
+            if np.any(sel):
+                x_out[sel] = sol.sol(t_out[sel]).T
+        x = sol.y[:, -1]
+        at_nodes.append(x)
+    if t_eval is None:
+        return t_nodes, np.array(at_nodes)
+    return t_out, x_out
 
 
 # --- building and solving ---------------------------------------------------------

@@ -1,0 +1,170 @@
+"""The direct-collocation baseline of `make bench` (planner/baseline_collocation.py).
+
+A coarse mesh keeps these fast (a few seconds each). Checked here: IPOPT converges; the
+returned trajectory satisfies the collocation equations of plant.ode (recomputed, not
+IPOPT's figure); a feed-forward forward simulation of plant.ode with the planned torques
+ends at the planned release state (tolerance: 1e-3 rad on positions, 2e-2 rad/s on
+velocities, 5 mm on the pitch of ~2 m: the 15-interval mesh is coarse); every limit holds at every mesh node and collocation
+point; the start is a held pose (zero velocity, static equilibrium); bad input is refused.
+
+The limits are the LWR4+ figures of the facts file in the paper's coordinates
+(q1 = q_A2 + 90 deg) with a torque-rate limit of 1000 N.m/s; they are test data for the
+OCP, not the planner's config.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from model import load_plant
+from planner.baseline_collocation import (
+    BaselineError,
+    BaselineLimits,
+    CollocationOptions,
+    ReleaseTarget,
+    pitch_distance,
+    solve_baseline,
+)
+
+DEG = math.pi / 180
+VMAX = {"dq[1]": 110 * DEG, "dq[2]": 128 * DEG, "dq[3]": 184 * DEG, "wrist.ddelta": 184 * DEG}
+LIMITS = BaselineLimits(
+    state_bounds={
+        "q[1]": (-30 * DEG, 210 * DEG), "q[2]": (-120 * DEG, 120 * DEG), "q[3]": (-120 * DEG, 120 * DEG),
+        "wrist.delta": (-150 * DEG, 150 * DEG),
+        **{k: (-v, v) for k, v in VMAX.items()},
+    },
+    torque_bounds={"tau1": (-176.0, 176.0), "tau2": (-100.0, 100.0), "tau3": (-38.0, 38.0)},
+    torque_rate={"tau1": 1000.0, "tau2": 1000.0, "tau3": 1000.0},
+    ks_bounds=(100.0, 3000.0),
+)
+# a release state with every link velocity at its limit (the shape of stage 1's optimum)
+TARGET = ReleaseTarget(
+    q_e={"q[1]": -0.233, "q[2]": -0.335, "q[3]": -0.161},
+    qd_e={"dq[1]": VMAX["dq[1]"], "dq[2]": VMAX["dq[2]"], "dq[3]": VMAX["dq[3]"]},
+)
+OPTIONS = CollocationOptions(n_intervals=15, T_guess=0.4)
+
+
+@pytest.fixture(scope="session")
+def plant():
+    return load_plant("LWRPitch.LWR4PlusPitch")
+
+
+@pytest.fixture(scope="session")
+def solution(plant):
+    return solve_baseline(plant, LIMITS, TARGET, OPTIONS, plant.parameter_vector({"wrist.Ks": 700.0}))
+
+
+def _d_of_state(plant, p, x):
+    y = np.array(plant.output(x, np.zeros(3), p)).ravel()
+    n = plant.output_names
+    return pitch_distance(*(y[n.index(k)] for k in ("x", "z", "xd", "zd")), p[plant.parameter_names.index("g")])
+
+
+def test_solves_and_reaches_release_configuration(plant, solution):
+    assert solution.success, solution.status
+    names = plant.state_names
+    for key, val in TARGET.q_e.items():
+        assert solution.x_nodes[-1, names.index(key)] == pytest.approx(val, abs=1e-8)
+    # release velocity along qd_e; velocity limits cap s at 1 (the target's velocities are at their limits)
+    assert 0.5 < solution.scale_s <= 1.0 + 1e-6
+    qd_end = np.array([solution.x_nodes[-1, names.index(k)] for k in TARGET.qd_e])
+    assert np.allclose(qd_end, solution.scale_s * np.array(list(TARGET.qd_e.values())), atol=1e-6)
+    assert solution.distance == pytest.approx(_d_of_state(plant, solution.params, solution.x_nodes[-1]), abs=1e-9)
+    assert solution.build_time > 0 and solution.solve_time > 0
+
+
+def test_collocation_equations_hold(solution):
+    # max residual of the collocation equations in state units per second (rad/s, rad/s^2),
+    # where the accelerations reach ~100 rad/s^2: 1e-4 is a relative 1e-6
+    assert solution.collocation_residual() < 1e-4
+
+
+def test_forward_simulation_matches_plan(plant, solution):
+    t, xs = solution.simulate()
+    names = plant.state_names
+    pos = [names.index(n) for n in plant.positions]
+    vel = [names.index(n) for n in plant.velocities]
+    err = np.abs(xs - solution.x_nodes)
+    assert err[:, pos].max() < 1e-3
+    assert err[:, vel].max() < 2e-2
+    assert _d_of_state(plant, solution.params, xs[-1]) == pytest.approx(solution.distance, abs=5e-3)
+
+
+def test_limits_hold_at_nodes_and_collocation_points(plant, solution):
+    names = plant.state_names
+    X = solution.x_colloc.reshape(-1, len(names))
+    for key, (lo, hi) in LIMITS.state_bounds.items():
+        col = X[:, names.index(key)]
+        assert col.min() >= lo - 1e-7 and col.max() <= hi + 1e-7, key
+    U = solution.u_nodes
+    h = solution.T / OPTIONS.n_intervals
+    for i, key in enumerate(plant.input_names):
+        lo, hi = LIMITS.torque_bounds[key]
+        assert U[:, i].min() >= lo - 1e-7 and U[:, i].max() <= hi + 1e-7
+        assert np.abs(np.diff(U[:, i]) / h).max() <= LIMITS.torque_rate[key] * (1 + 1e-6)
+
+
+def test_start_is_a_held_pose(plant, solution):
+    names = plant.state_names
+    x0, u0 = solution.x_nodes[0], solution.u_nodes[0]
+    assert np.all(x0[[names.index(n) for n in plant.velocities]] == 0.0)
+    xdot0 = np.array(plant.ode(x0, u0, solution.params)).ravel()
+    assert np.abs(xdot0).max() < 1e-6
+
+
+def test_sampled_polynomial_follows_the_simulation(plant, solution):
+    # the collocation polynomial at 1 kHz (what the benchmark re-checks limits on) against
+    # the feed-forward simulation at the same instants, not only at the mesh nodes
+    t, x, u, du = solution.sample(1000.0)
+    assert t[0] == 0.0 and solution.T - 1e-3 < t[-1] <= solution.T
+    assert np.allclose(x[0], solution.x_nodes[0], atol=1e-12)
+    ts, xs = solution.simulate(t_eval=t)
+    names = plant.state_names
+    pos = [names.index(n) for n in plant.positions]
+    vel = [names.index(n) for n in plant.velocities]
+    assert np.abs(x[:, pos] - xs[:, pos]).max() < 1e-3
+    assert np.abs(x[:, vel] - xs[:, vel]).max() < 5e-2
+    assert np.allclose(u, solution.torque(t)) and du.shape == u.shape
+
+
+def test_legendre_and_free_stiffness(plant):
+    opts = CollocationOptions(n_intervals=12, T_guess=0.4, scheme="legendre", ks="free")
+    sol = solve_baseline(plant, LIMITS, TARGET, opts, plant.parameter_vector({"wrist.Ks": 1000.0}))
+    assert sol.success, sol.status
+    assert LIMITS.ks_bounds[0] - 1e-6 <= sol.Ks <= LIMITS.ks_bounds[1] + 1e-6
+    assert sol.collocation_residual() < 1e-4
+
+
+def test_second_chain(plant):
+    two = load_plant("LWRPitch.TwoLinkElasticElbow")
+    lim = BaselineLimits(
+        state_bounds={"q[1]": (-math.pi, math.pi), "q[2]": (-2.0, 2.0), "dq[1]": (-4.0, 4.0), "dq[2]": (-8.0, 8.0),
+                      "elbow.ddelta": (-8.0, 8.0)},
+        torque_bounds={"tau1": (-30.0, 30.0), "tau2": (-10.0, 10.0)},
+        torque_rate={"tau1": 500.0, "tau2": 500.0},
+    )
+    tgt = ReleaseTarget(q_e={"q[1]": 0.3, "q[2]": 0.2}, qd_e={"dq[1]": 4.0, "dq[2]": 6.0})
+    sol = solve_baseline(two, lim, tgt, CollocationOptions(n_intervals=12, T_guess=0.5), two.parameter_vector())
+    assert sol.success, sol.status
+    assert sol.collocation_residual() < 1e-4
+    assert sol.distance > 0
+
+
+@pytest.mark.parametrize(
+    "limits,target,options,message",
+    [
+        (BaselineLimits({"q[9]": (0, 1)}, LIMITS.torque_bounds), TARGET, OPTIONS, r"q\[9\]"),
+        (BaselineLimits({"q[1]": (1, 0)}, LIMITS.torque_bounds), TARGET, OPTIONS, "empty"),
+        (BaselineLimits(LIMITS.state_bounds, {"tau1": (-1, 1)}), TARGET, OPTIONS, "every input"),
+        (LIMITS, ReleaseTarget({"nope": 0.0}, {}), OPTIONS, "nope"),
+        (LIMITS, TARGET, CollocationOptions(scheme="gauss"), "scheme"),
+        (LIMITS, TARGET, CollocationOptions(n_intervals=0), "n_intervals"),
+    ],
+)
+def test_bad_input_is_refused(plant, limits, target, options, message):
+    with pytest.raises(BaselineError, match=message):
+        solve_baseline(plant, limits, target, options)
