@@ -1,0 +1,130 @@
+"""The FMUs are standard: fmpy's validator, an independent XSD/naming check, the model description's content.
+
+Uses the `fmu_paths` fixture (tests/conftest.py): fmus/ if up to date, else
+a session build into a temporary directory.
+"""
+from __future__ import annotations
+
+import zipfile
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+from fmpy.validation import validate_fmu
+from lxml import etree
+
+from export.fmi2_cs import DEFAULT_STEP, STEP_PARAMETER
+from export.verify import STRUCTURED_NAME, check_fmu
+from model import load_plant
+
+PLANT = "LWRPitch.LWR4PlusPitch"
+KINDS = ["me", "cs"]
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return load_plant(PLANT)
+
+
+def model_description(path) -> etree._Element:
+    with zipfile.ZipFile(path) as zf:
+        return etree.fromstring(zf.read("modelDescription.xml"))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_fmpy_validation_reports_no_problem(fmu_paths, kind):
+    assert validate_fmu(str(fmu_paths[kind])) == []
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_independent_check_reports_no_problem(fmu_paths, kind):
+    """XSD schema, naming convention, units, states, parameters, exported binary symbols."""
+    assert check_fmu(fmu_paths[kind]) == []
+
+
+def test_structured_name_grammar():
+    good = ["q[1]", "wrist.delta", "der(q[1])", "der(wrist.ddelta)", "a.b[2,3].c", "rk4.h", "der(x,2)"]
+    bad = ["__assign__der(q[1])__", "q[]", "1x", "der(q[1]", "wrist..delta", "q[1].", "a b"]
+    assert all(STRUCTURED_NAME.match(n) for n in good)
+    assert not any(STRUCTURED_NAME.match(n) for n in bad)
+
+
+def test_me_model_description_is_repaired(fmu_paths, plant):
+    root = model_description(fmu_paths["me"])
+    assert root.get("fmiVersion") == "3.0"
+    variables = {el.get("name"): el for el in root.find("ModelVariables")}
+    assert not [n for n in variables if n.startswith("__")], "CasADi-internal variables left in the FMU"
+    state_vrs = set()
+    for v in plant.states:
+        el = variables[v.name]
+        assert el.get("initial") == "exact" and float(el.get("start")) == v.start
+        assert el.get("unit") == v.unit
+        state_vrs.add(el.get("valueReference"))
+        assert variables[f"der({v.name})"].get("unit"), f"der({v.name}) has no unit"
+    initial_unknowns = {el.get("valueReference") for el in root.iterfind("ModelStructure/InitialUnknown")}
+    assert not initial_unknowns & state_vrs, "exact states must not be InitialUnknowns"
+    expected = {variables[v.name].get("valueReference") for v in plant.outputs}
+    expected |= {variables[f"der({v.name})"].get("valueReference") for v in plant.states}
+    assert initial_unknowns == expected
+    units = {u.get("name") for u in root.iterfind("UnitDefinitions/Unit")}
+    assert set(plant.units) <= units
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_parameters_inputs_outputs_by_name(fmu_paths, plant, kind):
+    """Every plant parameter is a tunable parameter with its Modelica default; inputs/outputs have units and descriptions."""
+    root = model_description(fmu_paths[kind])
+    version = root.get("fmiVersion")
+    variables = {el.get("name"): el for el in root.find("ModelVariables")}
+
+    def attr(el, key):
+        if version == "2.0" and el.get(key) is None:
+            return el[0].get(key)
+        return el.get(key)
+
+    for v in plant.parameters:
+        el = variables[v.name]
+        assert el.get("causality") == "parameter" and el.get("variability") == "tunable"
+        assert float(attr(el, "start")) == v.value
+        assert attr(el, "unit") == v.unit
+        assert el.get("description") == v.description
+    for v in plant.inputs:
+        assert variables[v.name].get("causality") == "input" and attr(variables[v.name], "unit") == v.unit
+    for v in plant.outputs:
+        el = variables[v.name]
+        assert el.get("causality") == "output" and attr(el, "unit") == v.unit and el.get("description")
+    exp = root.find("DefaultExperiment")
+    assert float(exp.get("stopTime")) == plant.experiment["StopTime"]
+    assert float(exp.get("stepSize")) == plant.experiment["Interval"]
+
+
+def test_cs_internal_step_parameter(fmu_paths):
+    root = model_description(fmu_paths["cs"])
+    el = next(e for e in root.find("ModelVariables") if e.get("name") == STEP_PARAMETER)
+    assert el.get("causality") == "parameter" and el.get("variability") == "tunable"
+    assert float(el[0].get("start")) == DEFAULT_STEP <= 2.5e-4
+
+
+def test_cs_model_structure_indices(fmu_paths, plant):
+    """FMI 2.0 ModelStructure refers to 1-based ModelVariables indices; InitialUnknowns are sorted."""
+    root = model_description(fmu_paths["cs"])
+    names = [el.get("name") for el in root.find("ModelVariables")]
+    outputs = [names[int(u.get("index")) - 1] for u in root.iterfind("ModelStructure/Outputs/Unknown")]
+    assert outputs == plant.output_names
+    ders = [names[int(u.get("index")) - 1] for u in root.iterfind("ModelStructure/Derivatives/Unknown")]
+    assert ders == [f"der({n})" for n in plant.state_names]
+    init = [int(u.get("index")) for u in root.iterfind("ModelStructure/InitialUnknowns/Unknown")]
+    assert init == sorted(init)
+    # the tool point x depends on the joint angles, not on motor states or inputs
+    x_deps = next(u for u in root.iterfind("ModelStructure/Outputs/Unknown") if names[int(u.get("index")) - 1] == "x")
+    assert sorted(names[int(i) - 1] for i in x_deps.get("dependencies").split()) == ["q[1]", "q[2]", "q[3]"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_simulates_with_validation(fmu_paths, plant, kind):
+    res = simulate_fmu(str(fmu_paths[kind]), validate=True, stop_time=0.2, output_interval=1e-3,
+                       start_values={"q[1]": 0.5, "tau1": 10.0})
+    assert list(res.dtype.names) == ["time"] + plant.output_names
+    assert len(res) == 201
+    assert all(np.all(np.isfinite(res[n])) for n in plant.output_names)
+    assert res["q1"][0] == 0.5 and res["q1"][-1] != 0.5
