@@ -123,7 +123,7 @@ def pitch_distance(x, z, xd, zd, g):
 
     Works on floats, numpy arrays and CasADi expressions alike.
     """
-    sqrt = ca.sqrt if isinstance(x, (ca.SX, ca.MX)) else np.sqrt
+    sqrt = ca.sqrt if isinstance(x, (ca.DM, ca.SX, ca.MX)) else np.sqrt
     return x + xd * zd / g + xd * sqrt(zd**2 / g**2 + 2 * z / g)
 
 
@@ -208,11 +208,14 @@ class BaselineSolution:
         return np.stack([np.interp(t, self.t_nodes, self.u_nodes[:, i]) for i in range(self.u_nodes.shape[1])], 1)
 
     def sample(self, rate: float = 1000.0):
-        """The collocation polynomial at `rate` Hz: t, x (len, nx), u (len, nu), du/dt (len, nu)."""
+        """The collocation polynomial at `rate` Hz, plus the release instant T as the last sample.
+
+        Returns t, x (len, nx), u (len, nu), du/dt (len, nu; the slope of the interval).
+        """
         n = self.options.n_intervals
         h = self.T / n
-        t = np.arange(0.0, self.T + 0.5 / rate, 1.0 / rate)
-        t = t[t <= self.T + 1e-12]
+        t = np.arange(0.0, self.T, 1.0 / rate)
+        t = np.append(t[t < self.T - 1e-9], self.T)
         k = np.minimum((t / h).astype(int), n - 1)
         s = t / h - k
         L = lagrange_matrix(self.tau, s)

@@ -120,8 +120,9 @@ def test_sampled_polynomial_follows_the_simulation(plant, solution):
     # the collocation polynomial at 1 kHz (what the benchmark re-checks limits on) against
     # the feed-forward simulation at the same instants, not only at the mesh nodes
     t, x, u, du = solution.sample(1000.0)
-    assert t[0] == 0.0 and solution.T - 1e-3 < t[-1] <= solution.T
+    assert t[0] == 0.0 and t[-1] == solution.T and np.all(np.diff(t) > 0)
     assert np.allclose(x[0], solution.x_nodes[0], atol=1e-12)
+    assert np.allclose(x[-1], solution.x_nodes[-1], atol=1e-9)
     ts, xs = solution.simulate(t_eval=t)
     names = plant.state_names
     pos = [names.index(n) for n in plant.positions]

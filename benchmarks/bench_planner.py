@@ -1,0 +1,245 @@
+"""Benchmark: the VHC planner against a full-state direct-collocation baseline (issue 3, `make bench`).
+
+Both plan the same swing on the same plant (model.load_plant), with the same limits
+(positions, velocities, torques, torque rates; from the planner config) and the same
+release target (stage 1's q_e, qd_e, computed once by the VHC planner): the VHC planner
+by eq. (7)-(13), the baseline by planner/baseline_collocation.py (collocation of
+plant.ode, free final time, held-pose start, limits at mesh nodes and collocation points).
+
+Both plans are then judged the same way:
+- limits re-checked at every 1 kHz sample (the baseline's collocation polynomial, the VHC
+  planner's trajectory) with torque rates as finite differences of those samples;
+- the landing point: d of eq. (2) at the planned release sample, and after a feed-forward
+  forward simulation (scipy solve_ivp of plant.ode, torques linear between the 1 kHz
+  samples, no feedback) from the plan's first sample to its last.
+
+Printed: wall times (building + solving, and solving only), their ratio (target: VHC at
+least 20x faster at an equal or longer pitch), both distances, the re-check results; then
+the same for a stiff spring (Ks fixed near 2000 N.m/rad), where the baseline needs a finer
+mesh. Figures only: nothing here asserts on times.
+
+Usage: python -m benchmarks.bench_planner [--config FILE] [--mesh N] [--stiff-ks KS]
+       [--stiff-mesh N ...] [--no-stiff]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import time
+
+import numpy as np
+
+DEFAULT_CONFIG = "planner/configs/lwr4plus.toml"
+
+
+# --- inputs of the baseline, from the VHC planner's parsed config and stage-1 result -------
+def baseline_inputs(result, mode_ks: str | None):
+    """BaselineLimits, ReleaseTarget and the plant for a `PlanResult` (limits of its config, its release state)."""
+    from model import load_plant
+    from planner.baseline_collocation import BaselineLimits, ReleaseTarget
+    from planner.dynamics import build_dynamics
+    from planner.stage1 import compliant_velocity_cap
+
+    cfg = result.config
+    plant = load_plant(result.plant_name)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    lim = cfg.limits
+    vel_of = dict(zip(plant.positions, plant.velocities))
+    ic = dyn.link_names.index(dyn.compliant_link)
+    bounds = {}
+    for i, name in enumerate(dyn.link_names):
+        vmax = compliant_velocity_cap(cfg, dyn, result.release["k"]) if i == ic else lim.qd_max[i]
+        bounds[name] = (lim.q_min[i], lim.q_max[i])
+        bounds[vel_of[name]] = (-vmax, vmax)
+    bounds[dyn.compliant_motor] = (lim.motor_q_min, lim.motor_q_max)
+    bounds[vel_of[dyn.compliant_motor]] = (-lim.motor_qd_max, lim.motor_qd_max)
+    limits = BaselineLimits(
+        state_bounds=bounds,
+        torque_bounds={u: (-m, m) for u, m in zip(plant.input_names, lim.tau_max)},
+        torque_rate=dict(zip(plant.input_names, lim.tau_rate_max)),
+        ks_bounds=(cfg.ks_min, cfg.ks_max),
+    )
+    rel = result.release
+    target = ReleaseTarget(
+        q_e={n: float(v) for n, v in zip(dyn.link_names, rel["q_e"])},
+        qd_e={vel_of[n]: float(v) for n, v in zip(dyn.link_names, rel["qd_e"])},
+    )
+    return plant, dyn, limits, target
+
+
+def vhc_samples(result, plant, dyn):
+    """t, states (plant order), inputs of the VHC plan's 1 kHz trajectory."""
+    from planner.dynamics import column_names
+
+    frame = result.trajectory
+    cols = column_names(dyn)
+    X = np.zeros((len(frame), len(plant.state_names)))
+    for pos, vel in zip(plant.positions, plant.velocities):
+        X[:, plant.state_index(pos)] = frame[cols[pos]].to_numpy()
+        X[:, plant.state_index(vel)] = frame["d" + cols[pos]].to_numpy()
+    U = frame[plant.input_names].to_numpy()
+    return frame["t"].to_numpy(), X, U
+
+
+# --- judging: the same for both plans ---------------------------------------------------------
+def judge(plant, params, t, X, U, limits):
+    """Re-check every limit at the samples and forward-simulate the landing point.
+
+    Returns a dict: worst[group] = largest value / limit over the samples (<= 1 holds; for
+    positions the excess beyond the range in degrees), violations (count of samples over a
+    limit by more than 1e-6 relative), d_plan (eq. (2) at the last sample), d_sim (eq. (2)
+    after the feed-forward simulation), sim_err (largest |simulated - planned| link velocity
+    at release, rad/s), sim_max_velocity_ratio (the simulated states against the velocity limits).
+    """
+    from planner.baseline_collocation import BaselineError, pitch_distance, simulate_feedforward
+
+    names = plant.state_names
+    out = {"worst": {}, "violations": 0}
+
+    def ratio_to_limit(key, values):
+        lo, hi = limits.state_bounds[key]
+        return np.max(np.where(values >= 0, values / hi, values / lo)) if lo < 0 < hi else np.nan
+
+    pos_excess = 0.0
+    for key, (lo, hi) in limits.state_bounds.items():
+        v = X[:, names.index(key)]
+        if key in plant.positions:
+            exc = max(0.0, float(np.max(v - hi)), float(np.max(lo - v)))
+            pos_excess = max(pos_excess, math.degrees(exc))
+            out["violations"] += int(np.sum((v > hi + 1e-6) | (v < lo - 1e-6)))
+        else:
+            r = ratio_to_limit(key, v)
+            out["worst"][key] = float(r)
+            out["violations"] += int(np.sum(np.abs(v) > max(abs(lo), abs(hi)) * (1 + 1e-6)))
+    out["worst"]["positions (deg over)"] = pos_excess
+    dt = np.diff(t)
+    for i, u in enumerate(plant.input_names):
+        lo, hi = limits.torque_bounds[u]
+        out["worst"][u] = float(np.max(np.abs(U[:, i])) / hi)
+        out["violations"] += int(np.sum(np.abs(U[:, i]) > hi * (1 + 1e-6)))
+        if u in limits.torque_rate and len(dt):
+            rate = np.abs(np.diff(U[:, i])) / dt
+            out["worst"][u + " rate"] = float(np.max(rate) / limits.torque_rate[u])
+            out["violations"] += int(np.sum(rate > limits.torque_rate[u] * (1 + 1e-6)))
+
+    def d_of(x, u):
+        y = np.array(plant.output(x, u, params)).ravel()
+        o = plant.output_names
+        return float(pitch_distance(*(y[o.index(k)] for k in ("x", "z", "xd", "zd")),
+                                    params[plant.parameter_names.index("g")]))
+
+    out["d_plan"] = d_of(X[-1], U[-1])
+    vel = [names.index(n) for n in plant.velocities]
+    try:
+        _, Xs = simulate_feedforward(plant, params, t, U, X[0], rtol=1e-9, atol=1e-9, t_eval=t)
+        out["d_sim"] = d_of(Xs[-1], U[-1])
+        out["sim_err"] = float(np.max(np.abs(Xs[-1, vel] - X[-1, vel])))
+        out["sim_max_velocity_ratio"] = max(ratio_to_limit(names[i], Xs[:, i]) for i in vel if names[i] in limits.state_bounds)
+    except BaselineError as exc:
+        out["d_sim"], out["sim_err"], out["sim_max_velocity_ratio"] = float("nan"), float("nan"), float("nan")
+        out["sim_error"] = str(exc)
+    return out
+
+
+# --- running both ------------------------------------------------------------------------------
+def run_vhc(config):
+    from planner import plan
+
+    t0 = time.perf_counter()
+    result = plan(config, out_dir=None, quiet=True)
+    wall = time.perf_counter() - t0
+    tm = result.timings
+    solve = sum(tm.get(k, 0.0) for k in ("stage1", "stage2", "onset"))
+    swing_solve = sum(tm.get(k, 0.0) for k in ("stage2", "onset"))
+    return result, wall, solve, swing_solve
+
+
+def run_baseline(result, mesh, ks_mode, ks_value, T_guess):
+    from planner.baseline_collocation import CollocationOptions, solve_baseline
+
+    plant, dyn, limits, target = baseline_inputs(result, ks_mode)
+    cfg = result.config
+    overrides = dict(cfg.overrides)
+    overrides[cfg.stiffness_parameter] = ks_value
+    params = plant.parameter_vector(overrides)
+    opts = CollocationOptions(n_intervals=mesh, ks=ks_mode, stiffness_param=cfg.stiffness_parameter, T_guess=T_guess,
+                              ipopt={"max_wall_time": 600.0})
+    t0 = time.perf_counter()
+    sol = solve_baseline(plant, limits, target, opts, params)
+    wall = time.perf_counter() - t0
+    return sol, wall, plant, dyn, limits
+
+
+def _fmt_judge(j):
+    w = j["worst"]
+    parts = [f"{k} {v:.3f}" for k, v in w.items()]
+    s = f"      1 kHz re-check (value/limit, max): {', '.join(parts)}\n"
+    s += f"      samples over a limit: {j['violations']}\n"
+    s += f"      d planned {j['d_plan']:.4f} m, d forward-simulated (feed-forward) {j['d_sim']:.4f} m, " \
+         f"release velocity error {j['sim_err']:.2e} rad/s, simulated max |v|/limit {j['sim_max_velocity_ratio']:.3f}"
+    if "sim_error" in j:
+        s += f"\n      simulation failed: {j['sim_error']}"
+    return s
+
+
+def compare(title, config, meshes, ks_mode, ks_value_of, T_guess):
+    """Run the VHC planner once and the baseline on each mesh; print the figures."""
+    print(f"\n=== {title} ===")
+    result, vhc_wall, vhc_solve, vhc_swing = run_vhc(config)
+    plant, dyn, limits, _ = baseline_inputs(result, ks_mode)
+    params_vhc = plant.parameter_vector(result.parameters)
+    tv, Xv, Uv = vhc_samples(result, plant, dyn)
+    jv = judge(plant, params_vhc, tv, Xv, Uv, limits)
+    print(f"VHC planner: wall {vhc_wall:.2f} s (build + solve, stages 1 and 2, 1 kHz trajectory), "
+          f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset {vhc_swing:.2f} s)")
+    print(f"    d_opt {result.d_opt:.4f} m, planned d {result.distance:.4f} m, Ks {result.ks:.0f} N.m/rad, "
+          f"swing {result.swing_time:.3f} s, trajectory {tv[-1]:.3f} s")
+    print(_fmt_judge(jv))
+    rows = []
+    for mesh in meshes:
+        ks_value = ks_value_of(result)
+        sol, wall, plant, dyn, limits = run_baseline(result, mesh, ks_mode, ks_value, T_guess)
+        t, X, U, _ = sol.sample(1000.0)
+        jb = judge(plant, sol.params, t, X, U, limits)
+        print(f"Baseline, {mesh} intervals x Radau-{sol.options.degree} ({sol.n_variables} variables, "
+              f"{sol.n_constraints} constraints): {sol.status}, {sol.iterations} iterations")
+        print(f"    wall {wall:.2f} s (build {sol.build_time:.2f} s + solve {sol.solve_time:.2f} s); "
+              f"d {sol.distance:.4f} m, Ks {sol.Ks:.0f} N.m/rad, swing {sol.T:.3f} s, "
+              f"collocation residual {sol.collocation_residual():.1e}")
+        print(_fmt_judge(jb))
+        print(f"    ratio baseline / VHC: wall {wall / vhc_wall:.1f}x, solve {sol.solve_time / vhc_solve:.1f}x "
+              f"(solve vs VHC swing + onset only {sol.solve_time / max(vhc_swing, 1e-9):.1f}x); "
+              f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
+        rows.append((mesh, wall, sol.solve_time, sol.distance, jb["d_sim"], sol.success))
+    return result, rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_planner", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default=DEFAULT_CONFIG, help="planner config (default %(default)s)")
+    ap.add_argument("--mesh", type=int, nargs="+", default=[40], help="baseline mesh intervals, default case")
+    ap.add_argument("--T-guess", type=float, default=0.6, help="baseline swing-time guess (s)")
+    ap.add_argument("--stiff-ks", type=float, default=2000.0, help="Ks of the stiff case (N.m/rad)")
+    ap.add_argument("--stiff-mesh", type=int, nargs="+", default=[40, 160], help="baseline meshes of the stiff case")
+    ap.add_argument("--no-stiff", action="store_true", help="skip the stiff-spring case")
+    args = ap.parse_args(argv)
+
+    from planner import load_config
+
+    print("Planner benchmark: VHC planner (eq. (7)-(13)) vs full-state direct collocation (CasADi + IPOPT)")
+    # default case: the baseline optimises Ks within the config's bounds, as eq. (13) does,
+    # starting from the config's ks_init
+    compare(f"default config {args.config}: Ks free", args.config, args.mesh, "free",
+            lambda r: r.config.ks_init, args.T_guess)
+    if not args.no_stiff:
+        raw = copy.deepcopy(load_config(args.config).raw)
+        raw.setdefault("stiffness", {}).update(ks_min=args.stiff_ks, ks_max=args.stiff_ks, ks_init=args.stiff_ks)
+        compare(f"stiff spring: Ks fixed at {args.stiff_ks:.0f} N.m/rad", raw, args.stiff_mesh, None,
+                lambda r: args.stiff_ks, args.T_guess)
+    print("\n(figures only; times depend on the machine and its load)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
