@@ -1,0 +1,91 @@
+"""Command line: python -m cosim --config cosim/configs/default.toml --plan out/plan --fmu fmus/LWR4PlusPitch_cs.fmu
+--out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--integrator rk4|rk4-python|cvode]
+
+Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
+Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
+a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cosim", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", required=True, type=Path)
+    ap.add_argument("--plan", required=True, type=Path, help="planner output directory (plan.json, trajectory.csv)")
+    ap.add_argument("--fmu", required=True, type=Path, help="plant FMU: FMI 2.0 CS or FMI 3.0 ME")
+    ap.add_argument("--out", required=True, type=Path, help="run directory, e.g. runs/nominal")
+    ap.add_argument("--scenario", help="scenario of the config (default: [run] scenario)")
+    ap.add_argument("--transport", help="none | virtual | <python-can interface>:<channel> (default: [run] transport)")
+    ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
+    ap.add_argument("--quiet", action="store_true", help="no progress output")
+    args = ap.parse_args(argv)
+
+    from .config import ConfigError, load_config
+    from .fmu_plant import FmuError, SimulationDiverged
+    from .plan import PlanMismatch
+    from .report import summary_rows
+    from .robot_model import RobotModelError
+    from .run import CosimError, CosimSession, partial_table, write_failed, write_run
+
+    bad_input = (ConfigError, PlanMismatch, FmuError, CosimError, RobotModelError)
+    try:
+        from .can_bus import TransportConfigError
+        from .can_faults import FaultConfigError
+
+        bad_input = bad_input + (TransportConfigError, FaultConfigError)
+    except ImportError:  # CAN transports not installed: only 'none'
+        pass
+    session = None
+    try:
+        cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator)
+        if args.quiet:
+            cfg.progress = False
+        if cfg.integrator != "fmu" and _is_cs(args.fmu):
+            cfg.integrator = "fmu"  # a CS FMU integrates itself; the [run] integrator is for ME FMUs
+        t0 = time.perf_counter()
+        if cfg.progress:
+            print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)
+        session = CosimSession(cfg, args.plan, args.fmu)
+        if cfg.progress:
+            print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
+                  f"transport {cfg.transport}", file=sys.stderr, flush=True)
+        try:
+            result = session.run()
+        except (SimulationDiverged, RuntimeError, FloatingPointError) as exc:
+            if isinstance(exc, bad_input):
+                raise
+            partial = getattr(exc, "partial_log", None)
+            failed = write_failed(args.out, exc, partial_table(session, partial) if partial is not None else None)
+            print(f"cosim: the co-simulation failed: {exc}\n  partial log kept in {failed}/ (marked FAILED); "
+                  f"earlier results in {args.out}/ are untouched", file=sys.stderr)
+            return 3
+        write_run(result, args.out)
+    except bad_input as exc:
+        print(f"cosim: error: {exc}", file=sys.stderr)
+        if session is None or not isinstance(exc, ConfigError):
+            pass
+        return 2
+    finally:
+        if session is not None:
+            session.close()
+    rows = summary_rows(result.metrics)
+    w = max(len(a) for a, _ in rows)
+    print(f"co-simulation results -> {args.out}/ ({time.perf_counter() - t0:.1f} s)")
+    for a, b in rows:
+        print(f"  {a:<{w}}  {b}")
+    return 0
+
+
+def _is_cs(path: Path) -> bool:
+    try:
+        from fmpy import read_model_description
+
+        md = read_model_description(str(path), validate=False)
+        return md.fmiVersion == "2.0" and md.coSimulation is not None
+    except Exception:  # noqa: BLE001 - the session reports a broken FMU properly
+        return False

@@ -1,0 +1,198 @@
+"""Co-simulation configuration: the TOML file (cosim/configs/*.toml) read, checked and merged with a scenario.
+
+Input: a TOML file with sections [run], [plant], [controller], [ball], [scenarios.<name>]
+(and optionally [bus] for the CAN transports of cosim/can_bus.py), see
+cosim/configs/default.toml for every field and its meaning.
+Output: a `CosimConfig`; any malformed or unknown field raises `ConfigError`
+naming the file and the field.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    pass
+
+
+RUN_KEYS = {"scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress"}
+PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
+              "parameter_names", "fmu_parameters"}
+CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
+                   "delay_ticks", "lookahead_ticks"}
+BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
+SCENARIO_KEYS = {"description", "seed", "friction", "mismatch", "encoder_resolution", "encoder_noise",
+                 "velocity_noise", "extra_delay_ticks", "command_loss_rate", "status_loss_rate", "bus_faults",
+                 "parameters"}
+
+
+@dataclass
+class Scenario:
+    name: str
+    description: str = ""
+    seed: int = 0
+    friction: dict[str, float] = field(default_factory=dict)  # plant parameters set to these values
+    mismatch: dict[str, float] = field(default_factory=dict)  # plant parameter = factor x planned value
+    parameters: dict[str, float] = field(default_factory=dict)  # other plant parameters set by name
+    encoder_resolution: float = 0.0
+    encoder_noise: float = 0.0
+    velocity_noise: float = 0.0
+    extra_delay_ticks: int = 0
+    command_loss_rate: float = 0.0
+    status_loss_rate: float = 0.0
+    bus_faults: dict = field(default_factory=dict)  # handed to the CAN transport
+
+
+@dataclass
+class CosimConfig:
+    path: Path
+    scenario: Scenario
+    transport: str
+    step: float
+    integrator: str
+    substeps: int
+    cvode_rtol: float
+    release: str
+    extra_time: float
+    progress: bool
+    plant: dict
+    controller: dict
+    ball: dict
+    bus: dict
+    scenarios: list[str]
+
+
+def _check_keys(where: str, table: dict, allowed: set[str], path: Path):
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [{where}] must be a table")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{path}: unknown field(s) {', '.join(unknown)} in [{where}]; allowed: {', '.join(sorted(allowed))}")
+
+
+def _names(path, where, table, key, n=None):
+    v = table.get(key)
+    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+        raise ConfigError(f"{path}: [{where}] {key} must be a list of variable names, got {v!r}")
+    if n is not None and len(v) != n:
+        raise ConfigError(f"{path}: [{where}] {key} must have {n} entries, has {len(v)}")
+    return v
+
+
+def _number(path, where, key, v, lo=None, hi=None, integer=False):
+    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+    if isinstance(v, bool) or not ok:
+        raise ConfigError(f"{path}: [{where}] {key} must be {'an integer' if integer else 'a number'}, got {v!r}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ConfigError(f"{path}: [{where}] {key} = {v} is outside [{lo}, {hi}]")
+    return v
+
+
+def _float_table(path, where, key, v):
+    if not isinstance(v, dict) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values()):
+        raise ConfigError(f"{path}: [{where}] {key} must be a table of name = number, got {v!r}")
+    return {k: float(x) for k, x in v.items()}
+
+
+def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
+                integrator: str | None = None) -> CosimConfig:
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    _check_keys("top level", raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, path)
+    for sec in ("run", "plant", "controller", "ball", "scenarios"):
+        if sec not in raw:
+            raise ConfigError(f"{path}: section [{sec}] is missing")
+    run, plant, ctrl, ball = raw["run"], raw["plant"], raw["controller"], raw["ball"]
+    _check_keys("run", run, RUN_KEYS, path)
+    _check_keys("plant", plant, PLANT_KEYS, path)
+    _check_keys("controller", ctrl, CONTROLLER_KEYS, path)
+    _check_keys("ball", ball, BALL_KEYS, path)
+
+    n = len(_names(path, "plant", plant, "inputs"))
+    for key in ("q", "dq"):
+        _names(path, "plant", plant, key, n)
+    m = len(_names(path, "plant", plant, "motor_q"))
+    for key in ("motor_dq", "spring_torque"):
+        _names(path, "plant", plant, key, m)
+    _names(path, "plant", plant, "end_effector", 4)
+    if not isinstance(plant.get("model"), str):
+        raise ConfigError(f"{path}: [plant] model must be the Modelica class name of the plant")
+    for key in ("start", "parameter_names"):
+        v = plant.get(key, {})
+        if not isinstance(v, dict) or not all(isinstance(s, str) for s in v.values()):
+            raise ConfigError(f"{path}: [plant] {key} must be a table of name = \"FMU variable\"")
+    plant.setdefault("parameter_names", {})
+    plant["fmu_parameters"] = _float_table(path, "plant", "fmu_parameters", plant.get("fmu_parameters", {}))
+
+    _names(path, "controller", ctrl, "link_coordinates", n)
+    _names(path, "controller", ctrl, "drive_coordinates", n)
+    for key in ("stiffness", "damping_ratio", "compliant"):
+        v = ctrl.get(key)
+        if not isinstance(v, list) or len(v) != n:
+            raise ConfigError(f"{path}: [controller] {key} must be a list of {n} entries (one per joint), got {v!r}")
+    if not all(isinstance(b, bool) for b in ctrl["compliant"]):
+        raise ConfigError(f"{path}: [controller] compliant must be a list of true/false")
+    for i, (k, xi) in enumerate(zip(ctrl["stiffness"], ctrl["damping_ratio"])):
+        _number(path, "controller", f"stiffness[{i}]", k, 0.0, 5000.0)  # public descriptions: 0..5000 N.m/rad
+        _number(path, "controller", f"damping_ratio[{i}]", xi, 0.0, 1.0)
+    for i, c in enumerate(ctrl["compliant"]):
+        if c and ctrl["stiffness"][i] != 0:
+            raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper IV.A)")
+    ctrl.setdefault("feedforward", True)
+    _number(path, "controller", "delay_ticks", ctrl.get("delay_ticks", 1), 1, 100, integer=True)
+    _number(path, "controller", "lookahead_ticks", ctrl.get("lookahead_ticks", 1.5), 0.0, 100.0)
+
+    ball.setdefault("drag", False)
+    for key in ("mass", "radius", "drag_coefficient", "air_density"):
+        _number(path, "ball", key, ball.get(key, 1.0), 0.0)
+
+    scenarios = raw["scenarios"]
+    if not isinstance(scenarios, dict) or not scenarios:
+        raise ConfigError(f"{path}: [scenarios] must define at least one [scenarios.<name>] table")
+    name = scenario or run.get("scenario", "nominal")
+    if name not in scenarios:
+        raise ConfigError(f"{path}: scenario '{name}' is not defined; defined: {', '.join(scenarios)}")
+    sc_raw = scenarios[name]
+    where = f"scenarios.{name}"
+    _check_keys(where, sc_raw, SCENARIO_KEYS, path)
+    sc = Scenario(name=name, description=str(sc_raw.get("description", "")))
+    sc.seed = _number(path, where, "seed", sc_raw.get("seed", 0), 0, integer=True)
+    for key in ("friction", "mismatch", "parameters"):
+        setattr(sc, key, _float_table(path, where, key, sc_raw.get(key, {})))
+    for key in ("encoder_resolution", "encoder_noise", "velocity_noise"):
+        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0)))
+    sc.extra_delay_ticks = _number(path, where, "extra_delay_ticks", sc_raw.get("extra_delay_ticks", 0), 0, 100, integer=True)
+    for key in ("command_loss_rate", "status_loss_rate"):
+        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0, 0.9)))
+    sc.bus_faults = sc_raw.get("bus_faults", {})
+    if not isinstance(sc.bus_faults, dict):
+        raise ConfigError(f"{path}: [{where}] bus_faults must be a table")
+
+    integ = integrator or run.get("integrator", "rk4")
+    if integ not in ("fmu", "rk4", "rk4-python", "cvode"):
+        raise ConfigError(f"{path}: [run] integrator '{integ}' unknown; choose fmu, rk4, rk4-python or cvode")
+    release = run.get("release", "time")
+    if release not in ("time", "theta"):
+        raise ConfigError(f"{path}: [run] release must be \"time\" or \"theta\", got {release!r}")
+    bus = raw.get("bus", {})
+    if not isinstance(bus, dict):
+        raise ConfigError(f"{path}: [bus] must be a table")
+    return CosimConfig(
+        path=path, scenario=sc,
+        transport=str(transport or run.get("transport", "none")),
+        step=float(_number(path, "run", "step", run.get("step", 0.001), 1e-5, 0.1)),
+        integrator=integ,
+        substeps=_number(path, "run", "substeps", run.get("substeps", 2), 1, 1000, integer=True),
+        cvode_rtol=float(_number(path, "run", "cvode_rtol", run.get("cvode_rtol", 1e-10), 1e-14, 1e-2)),
+        release=release,
+        extra_time=float(_number(path, "run", "extra_time", run.get("extra_time", 0.0), 0.0, 10.0)),
+        progress=bool(run.get("progress", True)),
+        plant=plant, controller=ctrl, ball=ball, bus=bus, scenarios=list(scenarios),
+    )

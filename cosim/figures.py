@@ -1,0 +1,77 @@
+"""Figures of a run, after the paper: Fig. 4 (joint angles, velocities, torques: reference against
+co-simulation, limits as black horizontal lines) and Fig. 3 (release configuration and ball flight,
+planned against co-simulated). Input: a RunResult; output: PNG files.
+"""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def figure_joints(result, path):
+    plan, log, L = result.plan, result.log, result.layout
+    n = plan.n_joints
+    k = result.release["tick"] + 2
+    t = result.t[:k]
+    y = log.y[:k]
+    lim = plan.limits
+    fig, axes = plt.subplots(3, 1, figsize=(8, 10), sharex=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i in range(n):
+        c = colors[i % len(colors)]
+        axes[0].plot(t, np.degrees(result.ref["q"][:k, i]), "--", color=c, lw=1.2, label=f"q{i + 1} plan")
+        axes[0].plot(t, np.degrees(y[:, L["q"]][:, i]), "-", color=c, lw=1.0, label=f"q{i + 1} co-sim")
+        axes[1].plot(t, np.degrees(result.ref["dq"][:k, i]), "--", color=c, lw=1.2, label=f"dq{i + 1} plan")
+        axes[1].plot(t, np.degrees(y[:, L["dq"]][:, i]), "-", color=c, lw=1.0, label=f"dq{i + 1} co-sim")
+        axes[2].plot(t, result.ref["tau"][:k, i], "--", color=c, lw=1.2, label=f"tau{i + 1} plan")
+        kk = min(k, len(log.tau_applied))
+        axes[2].step(t[:kk], log.tau_applied[:kk, i], where="post", color=c, lw=1.0, label=f"tau{i + 1} applied")
+        for ax, lo, hi in ((axes[0], np.degrees(lim.q_min[i]), np.degrees(lim.q_max[i])),
+                           (axes[1], -np.degrees(lim.dq_max[i]), np.degrees(lim.dq_max[i])),
+                           (axes[2], -lim.tau_max[i], lim.tau_max[i])):
+            for v in (lo, hi):
+                ax.axhline(v, color=c, lw=2.0, alpha=0.35)
+    for j in range(plan.motor_q.shape[1]):
+        axes[0].plot(t, np.degrees(y[:, L["motor_q"]][:, j]), ":", color="k", lw=1.0,
+                     label=f"delta{result.metrics['elastic_joints'][j]} co-sim")
+    axes[0].set_ylabel("joint angle [deg]")
+    axes[1].set_ylabel("joint velocity [deg/s]")
+    axes[2].set_ylabel("motor torque [N m]")
+    axes[2].set_xlabel("time [s]")
+    for ax in axes:
+        ax.axvline(result.release["time"], color="grey", lw=0.8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3, loc="best")
+    m = result.metrics
+    axes[0].set_title(f"{m['scenario']}: reference (dashed) vs co-simulation (solid); limits: thick lines")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figure_flight(result, path):
+    L = result.layout
+    k = result.release["tick"] + 2
+    ee = result.log.y[:k, L["ee"]]
+    fig, ax = plt.subplots(figsize=(9, 5))
+    pf, cf = result.release["planned_flight"], result.release["flight"]
+    ax.plot(pf.x, pf.z, "--", color="C0", label=f"planned flight, d = {result.metrics['planned_distance_m']:.3f} m")
+    ax.plot(cf.x, cf.z, "-", color="C3", label=f"co-simulated flight, d = {cf.distance:.3f} m")
+    ax.plot(ee[:, 0], ee[:, 1], "-", color="C2", lw=1.0, label="ball holder during the swing (co-sim)")
+    rp, rc = result.plan.release_ee, result.release["state"]
+    ax.plot([rp[0]], [rp[1]], "o", color="C0")
+    ax.plot([rc[0]], [rc[1]], "x", color="C3")
+    ax.axhline(0.0, color="k", lw=1.5)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"ball flight ({'quadratic drag' if result.config.ball.get('drag') else 'eq. (1), no drag'}), "
+                 f"scenario {result.metrics['scenario']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

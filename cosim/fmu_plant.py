@@ -1,0 +1,379 @@
+"""The plant side of the master: a plant FMU stepped at the 1 ms communication step with fmpy.
+
+Two FMU kinds are supported, behind one interface (`PlantSide`):
+
+- FMI 2.0 Co-Simulation (`CoSimulationPlant`): the FMU integrates itself
+  (`fmi2DoStep`, RK4 inside for the project's own export).
+- FMI 3.0 Model Exchange (`ModelExchangePlant`): the master integrates, with
+    * `rk4`        fixed-step RK4, `substeps` per 1 ms, the loop in C (`rk4_kernel.c`)
+                   over the FMU's own functions: one Python call per step;
+    * `rk4-python` the same RK4 with one fmpy call per derivative (slow; for comparison);
+    * `cvode`      fmpy's SUNDIALS CVode (BDF), re-initialised at every step because the
+                   zero-order-held input jumps there; `rtol` sets the tolerance.
+
+Plant variables are reached through a name mapping (`[plant]` of the config),
+so an FMU of the same plant from another tool plugs in; an FMU that lacks a
+mapped variable is refused with the list of what is missing. The FMU is
+unzipped and instantiated once; `reset()` re-initialises the same instance
+for the next run (fmi2Reset / fmi3Reset). Per step the Python side does three
+ctypes calls (set inputs, step, get outputs) with preallocated value
+references and buffers.
+
+Interface (`PlantSide`):
+    reset(parameters: {fmu parameter name: value}, start: {fmu variable: value})
+    set_inputs(u)   u (n_in,) held over the next step          [N.m]
+    step()          advance time by h; `outputs` is refreshed
+    outputs         float64 buffer in the order of `output_names`
+    time, h, close()
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+import shutil
+import zipfile
+from ctypes import POINTER, c_double, c_uint32
+from pathlib import Path
+
+import numpy as np
+
+from .native import rk4_library
+
+
+class FmuError(RuntimeError):
+    """An FMU that cannot be used: missing, corrupt, of the wrong kind, or lacking variables."""
+
+
+class SimulationDiverged(RuntimeError):
+    pass
+
+
+_P_DOUBLE = POINTER(c_double)
+_P_UINT = POINTER(c_uint32)
+
+
+def _pointer(arr: np.ndarray, ptype):
+    return arr.ctypes.data_as(ptype)
+
+
+class PlantSide:
+    """Common part: variable lookup with the name mapping, buffers (see module docstring)."""
+
+    kind = "abstract"
+
+    def __init__(self, path: Path, input_names: list[str], output_names: list[str], h: float,
+                 expected_model: str | None = None, expected_states: int | None = None):
+        from fmpy import read_model_description
+        from fmpy.model_description import ValidationError
+
+        self.path = Path(path)
+        self.h = float(h)
+        self.input_names = list(input_names)
+        self.output_names = list(output_names)
+        if not self.path.is_file():
+            raise FmuError(f"FMU {self.path} does not exist (build it with `make fmu`)")
+        try:
+            self.md = read_model_description(str(self.path), validate=True)
+        except (zipfile.BadZipFile, ValidationError, KeyError, OSError, ValueError, Exception) as exc:
+            raise FmuError(f"FMU {self.path} is corrupt or not an FMU: {type(exc).__name__}: {exc}") from exc
+        self.variables = {v.name: v for v in self.md.modelVariables}
+        if expected_model and self.md.modelName != expected_model:
+            raise FmuError(f"FMU {self.path} contains model '{self.md.modelName}', the plan is for '{expected_model}'")
+        self.expected_states = expected_states
+        self.time = 0.0
+        self._unzipdir = None
+
+    # --- variables ------------------------------------------------------------
+    def require(self, names: list[str], role: str) -> None:
+        missing = [n for n in names if n not in self.variables]
+        if missing:
+            raise FmuError(
+                f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks the {role} variables "
+                f"{', '.join(missing)}; fix the name mapping in the [plant] section of the config")
+
+    def value_references(self, names: list[str]) -> np.ndarray:
+        return np.array([self.variables[n].valueReference for n in names], dtype=np.uint32)
+
+    def _setup_buffers(self):
+        self.require(self.input_names, "input")
+        self.require(self.output_names, "output")
+        self._vr_in = self.value_references(self.input_names)
+        self._vr_out = self.value_references(self.output_names)
+        self.inputs = np.zeros(len(self.input_names))
+        self.outputs = np.zeros(len(self.output_names))
+        self._p_vr_in, self._p_in = _pointer(self._vr_in, _P_UINT), _pointer(self.inputs, _P_DOUBLE)
+        self._p_vr_out, self._p_out = _pointer(self._vr_out, _P_UINT), _pointer(self.outputs, _P_DOUBLE)
+
+    def _extract(self) -> str:
+        from fmpy import extract
+
+        try:
+            self._unzipdir = extract(str(self.path))
+        except Exception as exc:  # noqa: BLE001 - any unzip failure is a corrupt FMU
+            raise FmuError(f"FMU {self.path}: cannot extract: {exc}") from exc
+        return self._unzipdir
+
+    def _check_settable(self, names: list[str], role: str) -> None:
+        self.require(names, role)
+        fixed = [n for n in names if self.variables[n].variability == "constant" or self.variables[n].causality == "calculatedParameter"]
+        if fixed:
+            raise FmuError(f"FMU {self.path}: {role} variables {fixed} cannot be set (constant or calculated)")
+
+    def close(self):
+        if self._unzipdir:
+            shutil.rmtree(self._unzipdir, ignore_errors=True)
+            self._unzipdir = None
+
+    def _check_outputs(self):
+        if not np.all(np.isfinite(self.outputs)):
+            bad = [n for n, v in zip(self.output_names, self.outputs) if not math.isfinite(v)]
+            raise SimulationDiverged(f"plant outputs {bad} are not finite at t = {self.time:.4f} s")
+
+
+class CoSimulationPlant(PlantSide):
+    """FMI 2.0 Co-Simulation FMU (the FMU's own solver)."""
+
+    kind = "FMI 2.0 Co-Simulation"
+    integrator = "fmu"
+
+    def __init__(self, path, input_names, output_names, h, **kw):
+        super().__init__(path, input_names, output_names, h, **kw)
+        from fmpy.fmi2 import FMU2Slave
+
+        if self.md.fmiVersion != "2.0" or self.md.coSimulation is None:
+            raise FmuError(f"FMU {self.path} is FMI {self.md.fmiVersion} without FMI 2.0 Co-Simulation; "
+                           f"use --fmu with the _cs.fmu, or the ME FMU through ModelExchangePlant")
+        self._setup_buffers()
+        unzip = self._extract()
+        try:
+            self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=unzip,
+                                 modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName="plant")
+            self.fmu.instantiate()
+        except Exception as exc:
+            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}") from exc
+        f = self.fmu._functions
+        self._set_real, self._do_step, self._get_real = f["fmi2SetReal"], f["fmi2DoStep"], f["fmi2GetReal"]
+        self._c = self.fmu.component
+        self._n_in, self._n_out = len(self.inputs), len(self.outputs)
+        self._initialised = False
+
+    def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
+        self._check_settable(list(parameters), "parameter")
+        self._check_settable(list(start), "start")
+        fmu = self.fmu
+        if self._initialised:
+            fmu.reset()
+        names = list(parameters) + list(start)
+        if names:
+            fmu.setReal(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        self._initialised = True
+        self.time = 0.0
+        self._read_outputs()
+
+    def _read_outputs(self):
+        if self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out) > 1:
+            raise FmuError(f"FMU {self.path}: fmi2GetReal failed at t = {self.time}")
+
+    def set_inputs(self, u: np.ndarray) -> None:
+        self.inputs[:] = u
+        if self._set_real(self._c, self._p_vr_in, self._n_in, self._p_in) > 1:
+            raise FmuError(f"FMU {self.path}: fmi2SetReal failed at t = {self.time}")
+
+    def step(self) -> None:
+        status = self._do_step(self._c, self.time, self.h, 1)
+        if status > 1:
+            raise SimulationDiverged(f"FMU {self.path}: fmi2DoStep returned status {status} at t = {self.time:.4f} s")
+        self.time += self.h
+        self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out)
+
+    def close(self):
+        try:
+            if self._initialised:
+                self.fmu.terminate()
+            self.fmu.freeInstance()
+        except Exception:  # noqa: BLE001 - closing a broken instance must not mask the real error
+            pass
+        super().close()
+
+
+class ModelExchangePlant(PlantSide):
+    """FMI 3.0 Model Exchange FMU with a master-side integrator (module docstring)."""
+
+    kind = "FMI 3.0 Model Exchange"
+    INTEGRATORS = ("rk4", "rk4-python", "cvode")
+
+    def __init__(self, path, input_names, output_names, h, integrator: str = "rk4", substeps: int = 2,
+                 rtol: float = 1e-8, **kw):
+        super().__init__(path, input_names, output_names, h, **kw)
+        from fmpy.fmi3 import FMU3Model
+
+        if not self.md.fmiVersion.startswith("3.") or self.md.modelExchange is None:
+            raise FmuError(f"FMU {self.path} is FMI {self.md.fmiVersion} without FMI 3.0 Model Exchange")
+        if integrator not in self.INTEGRATORS:
+            raise ValueError(f"integrator '{integrator}' unknown for a Model-Exchange FMU; choose one of {self.INTEGRATORS}")
+        if int(substeps) < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.integrator, self.substeps, self.rtol = integrator, int(substeps), float(rtol)
+        self.nx = self.md.numberOfContinuousStates
+        if self.expected_states is not None and self.nx != self.expected_states:
+            raise FmuError(f"FMU {self.path} has {self.nx} continuous states, the plant has {self.expected_states}")
+        if self.md.numberOfEventIndicators:
+            raise FmuError(f"FMU {self.path} has {self.md.numberOfEventIndicators} event indicators; "
+                           "the master supports only event-free plants")
+        self._setup_buffers()
+        unzip = self._extract()
+        try:
+            self.fmu = FMU3Model(guid=self.md.guid, unzipDirectory=unzip,
+                                 modelIdentifier=self.md.modelExchange.modelIdentifier, instanceName="plant")
+            self.fmu.instantiate()
+        except Exception as exc:
+            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}") from exc
+        f = self.fmu._functions
+        self._set_f64, self._get_f64 = f["fmi3SetFloat64"], f["fmi3GetFloat64"]
+        self._set_time, self._set_x = f["fmi3SetTime"], f["fmi3SetContinuousStates"]
+        self._get_x, self._get_dx = f["fmi3GetContinuousStates"], f["fmi3GetContinuousStateDerivatives"]
+        self._c = self.fmu.component
+        self._n_in, self._n_out = len(self.inputs), len(self.outputs)
+        self.x = np.zeros(self.nx)
+        self._p_x = _pointer(self.x, _P_DOUBLE)
+        self._k = np.zeros((5, self.nx))
+        self._p_k = [_pointer(self._k[i], _P_DOUBLE) for i in range(5)]
+        self._kernel = rk4_library() if integrator == "rk4" else None
+        if integrator == "rk4" and self._kernel is None:
+            self.integrator = "rk4-python"  # no C compiler: same method, slower
+        if self._kernel is not None:
+            addr = lambda name: ctypes.cast(getattr(self.fmu.dll, name), ctypes.c_void_p).value  # noqa: E731
+            self._kernel_args = (addr("fmi3SetTime"), addr("fmi3SetContinuousStates"),
+                                 addr("fmi3GetContinuousStateDerivatives"))
+            self._kernel_fn = self._kernel.fmi3_rk4_step
+        self._cvode = None
+        self._initialised = False
+
+    def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
+        self._check_settable(list(parameters), "parameter")
+        self._check_settable(list(start), "start")
+        fmu = self.fmu
+        if self._initialised:
+            fmu.reset()
+        names = list(parameters) + list(start)
+        if names:
+            fmu.setFloat64(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
+        fmu.enterInitializationMode(startTime=0.0)
+        fmu.exitInitializationMode()
+        while True:  # event iteration at initialisation (none expected for this plant)
+            need_update, terminate, *_ = fmu.updateDiscreteStates()
+            if terminate:
+                raise FmuError(f"FMU {self.path} asked to terminate at initialisation")
+            if not need_update:
+                break
+        fmu.enterContinuousTimeMode()
+        self._initialised = True
+        self.time = 0.0
+        self._get_x(self._c, self._p_x, self.nx)
+        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
+        if self.integrator == "cvode":
+            self._make_cvode()
+
+    def set_inputs(self, u: np.ndarray) -> None:
+        self.inputs[:] = u
+        if self._set_f64(self._c, self._p_vr_in, self._n_in, self._p_in, self._n_in) > 1:
+            raise FmuError(f"FMU {self.path}: fmi3SetFloat64 failed at t = {self.time}")
+
+    def step(self) -> None:
+        t0 = self.time
+        if self._kernel is not None:
+            status = self._kernel_fn(self._c, *self._kernel_args, t0, self.h, self.substeps,
+                                     self.x.ctypes.data, self.nx, self._k.ctypes.data)
+        elif self.integrator == "rk4-python":
+            status = self._rk4_python(t0)
+        else:
+            status = self._cvode_step(t0)
+        if status > 1:
+            raise SimulationDiverged(f"FMU {self.path}: integration step failed (FMI status {status}) at t = {t0:.4f} s")
+        self.time = t0 + self.h
+        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
+
+    # --- integrators without the C kernel ---------------------------------------
+    def _deriv(self, t, x_ptr, k_ptr) -> int:
+        s = self._set_time(self._c, t)
+        s = max(s, self._set_x(self._c, x_ptr, self.nx))
+        return max(s, self._get_dx(self._c, k_ptr, self.nx))
+
+    def _rk4_python(self, t0) -> int:
+        x, k, pk = self.x, self._k, self._p_k
+        dt = self.h / self.substeps
+        xs, pxs = k[4], pk[4]
+        status = 0
+        for j in range(self.substeps):
+            t = t0 + j * dt
+            status = max(status, self._deriv(t, self._p_x, pk[0]))
+            np.multiply(k[0], 0.5 * dt, out=xs); xs += x
+            status = max(status, self._deriv(t + 0.5 * dt, pxs, pk[1]))
+            np.multiply(k[1], 0.5 * dt, out=xs); xs += x
+            status = max(status, self._deriv(t + 0.5 * dt, pxs, pk[2]))
+            np.multiply(k[2], dt, out=xs); xs += x
+            status = max(status, self._deriv(t + dt, pxs, pk[3]))
+            x += dt / 6.0 * (k[0] + 2.0 * k[1] + 2.0 * k[2] + k[3])
+        status = max(status, self._set_time(self._c, t0 + self.h), self._set_x(self._c, self._p_x, self.nx))
+        return status
+
+    def _make_cvode(self):
+        from fmpy.sundials import CVodeSolver
+
+        fmu = self.fmu
+
+        class _NoInput:
+            def apply(self, t):
+                pass
+
+        self._cvode = CVodeSolver(
+            nx=self.nx, nz=0, get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates,
+            get_dx=fmu.getContinuousStateDerivatives, get_z=fmu.getEventIndicators,
+            get_nominals=fmu.getNominalsOfContinuousStates, set_time=fmu.setTime, input=_NoInput(),
+            startTime=0.0, maxStep=self.h, relativeTolerance=self.rtol, maxNumSteps=100000)
+
+    def _cvode_step(self, t0) -> int:
+        try:
+            self._cvode.reset(t0)  # the input jumped at t0 (zero-order hold)
+            _, _, t = self._cvode.step(t0, t0 + self.h)
+        except Exception:  # noqa: BLE001 - CVode failure = diverged step
+            return 3
+        self._get_x(self._c, self._p_x, self.nx)
+        return 0 if abs(t - (t0 + self.h)) < 1e-12 else 3
+
+    def close(self):
+        try:
+            self._cvode = None
+            if self._initialised:
+                self.fmu.terminate()
+            self.fmu.freeInstance()
+        except Exception:  # noqa: BLE001
+            pass
+        super().close()
+
+
+def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
+               rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None) -> PlantSide:
+    """Open `path` as the right kind of plant side (CS for FMI 2.0 CS, ME + integrator for FMI 3.0 ME)."""
+    from fmpy import read_model_description
+
+    path = Path(path)
+    if not path.is_file():
+        raise FmuError(f"FMU {path} does not exist (build it with `make fmu`)")
+    try:
+        md = read_model_description(str(path), validate=False)
+    except Exception as exc:  # noqa: BLE001
+        raise FmuError(f"FMU {path} is corrupt or not an FMU: {type(exc).__name__}: {exc}") from exc
+    kw = dict(expected_model=expected_model, expected_states=expected_states)
+    if md.fmiVersion == "2.0" and md.coSimulation is not None and integrator in (None, "fmu"):
+        return CoSimulationPlant(path, input_names, output_names, h, **kw)
+    if md.fmiVersion.startswith("3.") and md.modelExchange is not None:
+        return ModelExchangePlant(path, input_names, output_names, h, integrator=integrator or "rk4",
+                                  substeps=substeps, rtol=rtol, **kw)
+    kinds = [k for k, v in (("CS", md.coSimulation), ("ME", md.modelExchange)) if v is not None]
+    raise FmuError(f"FMU {path} is FMI {md.fmiVersion} ({'/'.join(kinds) or 'no interface'}); the master runs "
+                   f"FMI 2.0 Co-Simulation (integrator 'fmu') or FMI 3.0 Model Exchange (integrators "
+                   f"{', '.join(ModelExchangePlant.INTEGRATORS)}), asked for integrator '{integrator}'")

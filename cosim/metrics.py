@@ -1,0 +1,201 @@
+"""Metrics of one co-simulation run (metrics.json), against the plan.
+
+Inputs: the session (plan, plant, config), the loop log at the ticks, the reference at the ticks.
+Outputs (dict, JSON-ready):
+- planned_distance_m (plan.json, eq. (2)), cosim_distance_m (the co-simulated release state flown
+  with the configured ball model), distance_error_rel = cosim / planned - 1 (with drag on, the
+  planned release state is flown with the same drag model for the comparison);
+- release_time_s, release state planned vs co-simulated, release_speed_error_rel;
+- max_tracking_error_rad / rms_tracking_error_rad per joint (q_cosim - q_plan at the ticks up to
+  the release) and the motor angles' errors;
+- vhc_deviation_rad: distance from the virtual holonomic constraints (eq. (7a)): each joint and
+  motor angle against the plan's Phi(theta) at the co-simulated path variable theta (eq. (16));
+- limit_violations: per kind (position, velocity, motor position/velocity, torque = commanded
+  torque clipped at the limit, torque_rate of the applied torque) count of samples over the limit
+  and the worst excess;
+- realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
+  FMU kind and integrator.
+"""
+from __future__ import annotations
+
+import math
+import platform
+
+import numpy as np
+
+from .ball import fly
+from .plan import path_variable
+
+
+def _hermite(t0, t1, p0, p1, v0, v1, t):
+    h = t1 - t0
+    s = (t - t0) / h
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
+
+
+def release_state(session, log, t) -> dict:
+    """End-effector state at the release (plan's instant, or theta = theta_e), interpolated between ticks."""
+    cfg, plan, L = session.config, session.plan, session.layout
+    y = log.y
+    ee = y[:, L["ee"]]
+    if cfg.release == "theta":
+        lengths = _lengths(session)
+        theta = path_variable(y[:, L["q"]], plan.psi, lengths)
+        above = np.nonzero(theta >= plan.theta_e)[0]
+        above = above[above > 0]
+        if above.size == 0:
+            raise RuntimeError(f"theta never reached theta_e = {plan.theta_e:.4f} m (max {theta.max():.4f} m)")
+        k1 = int(above[0])
+        a = (plan.theta_e - theta[k1 - 1]) / (theta[k1] - theta[k1 - 1])
+        t_rel = t[k1 - 1] + a * (t[k1] - t[k1 - 1])
+    else:
+        t_rel = plan.release_time
+    k0 = min(int(math.floor(t_rel / cfg.step + 1e-9)), len(t) - 2)
+    k1 = k0 + 1
+    s = (t_rel - t[k0]) / (t[k1] - t[k0])
+    x = _hermite(t[k0], t[k1], ee[k0, 0], ee[k1, 0], ee[k0, 2], ee[k1, 2], t_rel)
+    z = _hermite(t[k0], t[k1], ee[k0, 1], ee[k1, 1], ee[k0, 3], ee[k1, 3], t_rel)
+    xd = (1 - s) * ee[k0, 2] + s * ee[k1, 2]
+    zd = (1 - s) * ee[k0, 3] + s * ee[k1, 3]
+    g = gravity(session)
+    drag = _drag(cfg)
+    cosim = np.array([x, z, xd, zd])
+    flight = fly(*cosim, g=g, drag=drag)
+    planned_flight = fly(*plan.release_ee, g=g, drag=drag)
+    return {"time": float(t_rel), "tick": k0, "state": cosim, "flight": flight, "planned_flight": planned_flight}
+
+
+def gravity(session) -> float:
+    names = session.plant.parameter_names
+    if "g" in session.plan.parameters:
+        return float(session.plan.parameters["g"])
+    return float(session.plant.parameter_vector()[names.index("g")]) if "g" in names else 9.81
+
+
+def _lengths(session):
+    p = session.plant.parameter_vector(session.plan.parameters)
+    names = session.plant.parameter_names
+    return np.array([p[names.index(f"l[{i}]")] for i in range(1, session.n + 1)])
+
+
+def _drag(cfg):
+    b = cfg.ball
+    if not b.get("drag"):
+        return None
+    return {k: float(b[k]) for k in ("mass", "radius", "drag_coefficient", "air_density")}
+
+
+def vhc_deviation(session, y_q, y_motor) -> dict:
+    """max |angle - Phi(theta)| per joint and motor along the co-simulated motion (eq. (7a), (16))."""
+    plan = session.plan
+    lengths = _lengths(session)
+    theta_plan = path_variable(plan.q, plan.psi, lengths)
+    # the part of the plan where theta increases strictly (the swing; a charging segment before
+    # it may revisit theta values) defines Phi(theta)
+    d = np.diff(theta_plan)
+    start = 0
+    bad = np.nonzero(d <= 0)[0]
+    if bad.size:
+        start = int(bad[-1]) + 1
+    th = theta_plan[start:]
+    if th.size < 3:
+        return {"theta_range_m": None}
+    theta_sim = path_variable(y_q, plan.psi, lengths)
+    inside = (theta_sim >= th[0]) & (theta_sim <= th[-1])
+    inside[: start] = False  # only after the swing started in the plan's time
+    out = {"theta_range_m": [float(th[0]), float(th[-1])], "samples": int(inside.sum())}
+    if not inside.any():
+        return out
+    for i in range(plan.n_joints):
+        phi = np.interp(theta_sim[inside], th, plan.q[start:, i])
+        out[f"q{i + 1}"] = float(np.max(np.abs(y_q[inside, i] - phi)))
+    for j in range(plan.motor_q.shape[1]):
+        phi = np.interp(theta_sim[inside], th, plan.motor_q[start:, j])
+        out[f"delta{session.elastic_joints[j] + 1}"] = float(np.max(np.abs(y_motor[inside, j] - phi)))
+    return out
+
+
+def _violations(values: np.ndarray, lo, hi, names) -> dict:
+    lo = np.broadcast_to(np.asarray(lo, float), values.shape[1:])
+    hi = np.broadcast_to(np.asarray(hi, float), values.shape[1:])
+    excess = np.maximum(values - hi, lo - values)
+    over = excess > 1e-9
+    worst = float(excess.max()) if excess.size else 0.0
+    j = int(np.unravel_index(np.argmax(excess), excess.shape)[1]) if excess.size else 0
+    return {"count": int(over.sum()), "worst_excess": max(worst, 0.0), "worst_joint": names[j] if over.any() else None}
+
+
+def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters) -> dict:
+    cfg, plan, L = session.config, session.plan, session.layout
+    n = plan.n_joints
+    k_rel = release["tick"] + 1
+    y = log.y
+    q, dq = y[:, L["q"]], y[:, L["dq"]]
+    mq, mdq = y[:, L["motor_q"]], y[:, L["motor_dq"]]
+    err = (q - ref["q"])[: k_rel + 1]
+    merr = (mq - ref["motor_q"])[: k_rel + 1]
+    joint_names = [f"q{i + 1}" for i in range(n)]
+    motor_names = [f"delta{j + 1}" for j in session.elastic_joints]
+    lim = plan.limits
+    sl = slice(0, k_rel + 1)
+    viol = {
+        "position": _violations(q[sl], lim.q_min, lim.q_max, joint_names),
+        "velocity": _violations(dq[sl], -lim.dq_max, lim.dq_max, joint_names),
+        "torque": _violations(log.tau_raw[: k_rel], -lim.tau_max, lim.tau_max, [f"tau{i + 1}" for i in range(n)]),
+    }
+    if lim.tau_rate_max is not None and log.ticks > 1:
+        rate = np.diff(log.tau_applied[: k_rel], axis=0) / cfg.step
+        viol["torque_rate"] = _violations(rate, -lim.tau_rate_max, lim.tau_rate_max, [f"tau{i + 1}" for i in range(n)])
+    if lim.motor_q_min is not None and mq.shape[1]:
+        viol["motor_position"] = _violations(mq[sl], lim.motor_q_min, lim.motor_q_max, motor_names)
+    if lim.motor_dq_max is not None and mq.shape[1]:
+        viol["motor_velocity"] = _violations(mdq[sl], -lim.motor_dq_max, lim.motor_dq_max, motor_names)
+    planned_d = plan.planned_distance
+    compare_d = release["planned_flight"].distance if cfg.ball.get("drag") else planned_d
+    d = release["flight"].distance
+    v_cos = math.hypot(*release["state"][2:])
+    v_plan = math.hypot(*plan.release_ee[2:])
+    sim_time = log.ticks * cfg.step
+    ps = session.plant_side
+    return {
+        "scenario": cfg.scenario.name,
+        "scenario_description": cfg.scenario.description,
+        "seed": cfg.scenario.seed,
+        "planned_distance_m": planned_d,
+        "planned_distance_same_ball_model_m": compare_d,
+        "cosim_distance_m": d,
+        "distance_error_rel": d / compare_d - 1.0,
+        "release_mode": cfg.release,
+        "release_time_s": release["time"],
+        "planned_release_time_s": plan.release_time,
+        "release_state_planned": dict(zip(("x", "z", "xd", "zd"), map(float, plan.release_ee))),
+        "release_state_cosim": dict(zip(("x", "z", "xd", "zd"), map(float, release["state"]))),
+        "release_speed_error_rel": v_cos / v_plan - 1.0,
+        "release_angle_error_rad": math.atan2(release["state"][3], release["state"][2]) - math.atan2(plan.release_ee[3], plan.release_ee[2]),
+        "max_tracking_error_rad": dict(zip(joint_names, map(float, np.max(np.abs(err), axis=0)))),
+        "rms_tracking_error_rad": dict(zip(joint_names, map(float, np.sqrt(np.mean(err**2, axis=0))))),
+        "max_tracking_error_deg": dict(zip(joint_names, map(float, np.degrees(np.max(np.abs(err), axis=0))))),
+        "max_motor_error_rad": dict(zip(motor_names, map(float, np.max(np.abs(merr), axis=0)))) if merr.size else {},
+        "vhc_deviation_rad": vhc_deviation(session, q[sl], mq[sl]),
+        "limit_violations": viol,
+        "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
+        "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
+        "simulated_time_s": sim_time,
+        "wall_time_s": log.wall_time,
+        "ticks": log.ticks,
+        "step_s": cfg.step,
+        "fmu": str(session.fmu_path),
+        "fmu_kind": ps.kind,
+        "integrator": getattr(ps, "integrator", "fmu"),
+        "substeps": getattr(ps, "substeps", None),
+        "transport": cfg.transport,
+        "transport_stats": transport_stats,
+        "commands_lost": int(log.command_lost.sum()),
+        "status_lost": int(log.status_lost.sum()),
+        "plant_parameters": plant_parameters,
+        "controller": {k: v for k, v in cfg.controller.items()},
+        "elastic_joints": [j + 1 for j in session.elastic_joints],
+        "plan_model": plan.model,
+        "python": platform.python_version(),
+    }

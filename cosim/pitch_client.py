@@ -1,0 +1,68 @@
+"""The FRI client that plays the planned pitch: the controller side (paper section IV.A).
+
+Discrete block, sample time h = 1 ms. Each tick it receives the robot's JointStatus (or
+nothing, then it reuses the last one) and sends a JointCommand for the robot's
+joint-impedance law (cosim/impedance_controller.py):
+
+- rigid joint i:      q_ref = q_plan(t_k), k_i = 2000 N.m/rad, xi_i, and the feed-forward
+                      tau_add = tau_plan(t_k + lookahead) - G_i(q_msr) + d_i dq_plan(t_k),
+                      so that the robot applies tau_plan + k (q_ref - q) + d (dq_ref - dq):
+                      PD on the tracking error plus the planned torque. Without it (feedforward
+                      = false) tau_add = 0 and the joint is a pure spring-damper to the reference
+                      (it lags by tau_plan / k, far more than 0.5 deg on this pitch).
+- compliant joint j:  k_j = 0 and tau_add = -D_j(xi) - G_j(q_msr) + tau_c(t_k + lookahead)
+                      (the paper's 'pure torque' mode), so the robot applies the planned torque tau_c.
+D(xi) = -d dq_msr with the same damping design as the robot (d = 2 xi sqrt(k m), zero at k = 0).
+The feed-forward torque is sampled `lookahead_ticks` ahead (default 1.5 = the known one-tick delay
+plus half a zero-order-hold step), which centres each held torque on the interval it acts on.
+
+Inputs:  tick k, JointStatus (q_msr, dq_msr, tau_msr) or None
+Output:  JointCommand (q_ref, stiffness, damping, tau_add)
+Parameters: the plan (t, q, dq, tau), stiffness, damping_ratio, compliant mask, feedforward,
+            lookahead_ticks, h, and the robot model (gravity, inertias).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .impedance_controller import damping_coefficient
+from .robot_model import RobotModel
+from .transport import JointCommand, JointStatus
+
+
+def sample(t_plan: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Linear interpolation of each column of `values` at times t, held at the ends."""
+    return np.column_stack([np.interp(t, t_plan, values[:, i]) for i in range(values.shape[1])])
+
+
+class PitchClient:
+    def __init__(self, model: RobotModel, t_plan, q_plan, dq_plan, tau_plan, n_ticks: int, h: float,
+                 stiffness, damping_ratio, compliant, feedforward: bool = True, lookahead_ticks: float = 1.5):
+        self.model = model
+        t = np.arange(n_ticks) * h
+        self.q_ref = sample(t_plan, q_plan, t)
+        self.dq_ref = sample(t_plan, dq_plan, t)
+        self.tau_ref = sample(t_plan, tau_plan, t + lookahead_ticks * h)
+        self.stiffness = np.asarray(stiffness, dtype=float)
+        self.damping = np.asarray(damping_ratio, dtype=float)
+        self.compliant = np.asarray(compliant, dtype=bool)
+        self.rigid = ~self.compliant
+        self.feedforward = bool(feedforward)
+        self._last_status: JointStatus | None = None
+
+    def command(self, k: int, status: JointStatus | None) -> JointCommand:
+        if status is None:
+            status = self._last_status
+        else:
+            self._last_status = status
+        gravity, inertia = self.model.evaluate(status.q_msr)
+        d = damping_coefficient(self.stiffness, self.damping, inertia)
+        tau_c = self.tau_ref[k]
+        # compliant joints: tau_add = -D(xi) - G(q_msr) + tau_c with D(xi) = -d dq_msr
+        tau_add = d * status.dq_msr - gravity + tau_c
+        if self.feedforward:
+            rigid_add = tau_c - gravity + d * self.dq_ref[k]
+        else:
+            rigid_add = np.zeros_like(tau_c)
+        tau_add = np.where(self.rigid, rigid_add, tau_add)
+        return JointCommand(seq=k, q_ref=self.q_ref[k], stiffness=self.stiffness, damping=self.damping, tau_add=tau_add)

@@ -1,0 +1,47 @@
+"""report.md of a run: the summary table, the limit violations and the figures. Input: RunResult."""
+from __future__ import annotations
+
+import math
+
+
+def summary_rows(m: dict) -> list[tuple[str, str]]:
+    """(quantity, value) rows shared by report.md and the CLI's summary table."""
+    rows = [
+        ("scenario", f"{m['scenario']} (seed {m['seed']})"),
+        ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")),
+        ("transport", m["transport"]),
+        ("planned distance", f"{m['planned_distance_m']:.4f} m"),
+        ("co-simulated distance", f"{m['cosim_distance_m']:.4f} m"),
+        ("distance error", f"{100 * m['distance_error_rel']:+.3f} %"),
+        ("release time", f"{m['release_time_s']:.4f} s ({m['release_mode']})"),
+        ("release speed error", f"{100 * m['release_speed_error_rel']:+.3f} %"),
+    ]
+    for j, v in m["max_tracking_error_deg"].items():
+        rows.append((f"max tracking error {j}", f"{v:.4f} deg (rms {math.degrees(m['rms_tracking_error_rad'][j]):.4f} deg)"))
+    vhc = {k: v for k, v in m["vhc_deviation_rad"].items() if k[0] in "qd" and k != "samples"}
+    if vhc:
+        rows.append(("max distance from the VHC", ", ".join(f"{k} {math.degrees(v):.3f} deg" for k, v in vhc.items())))
+    viol = m["limit_violations"]
+    rows.append(("limit violations", ", ".join(f"{k} {v['count']}" for k, v in viol.items())))
+    rows.append(("lost packets", f"commands {m['commands_lost']}, status {m['status_lost']}"))
+    rows.append(("real-time factor", f"{m['realtime_factor']:.1f} x" if m["realtime_factor"] else "n/a"))
+    return rows
+
+
+def write_report(result, path) -> None:
+    m = result.metrics
+    lines = [f"# Co-simulation of the planned pitch: scenario `{m['scenario']}`", "",
+             m.get("scenario_description", ""), "",
+             "| quantity | value |", "|---|---|"]
+    lines += [f"| {a} | {b} |" for a, b in summary_rows(m)]
+    lines += ["", "## Limit violations (samples over the limit, worst excess)", "", "| kind | count | worst excess | joint |",
+              "|---|---|---|---|"]
+    for kind, v in m["limit_violations"].items():
+        lines.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} | {v['worst_joint'] or '-'} |")
+    lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
+              "## Figures", "",
+              "Joint angles, velocities and torques, reference against co-simulation (paper Fig. 4):", "",
+              "![joints](fig4_joints.png)", "",
+              "Planned and co-simulated ball flight (paper Fig. 3):", "", "![flight](fig3_flight.png)", "",
+              "Data: `cosim.csv` (1 kHz log), `metrics.json` (all metrics).", ""]
+    path.write_text("\n".join(lines))

@@ -1,0 +1,100 @@
+"""The controller's internal robot model: gravity vector and joint inertias from the CasADi plant.
+
+This is what the LWR4+ controller knows about its own arm (KUKA's
+`GetCurrentGravityVector` and the mass matrix of FRI's measured data), built
+from the same Modelica-derived `Plant` the planner uses (model/plant.py), never
+read back from the FMU under test.
+
+Inputs:  q_link (n,)  measured link-side joint angles [rad], one per actuated joint
+Outputs: gravity (n,) holding torques G(q) at the motors [N.m]: the inputs u that keep the
+                      arm at rest at q (eq. (5)/(6) with qd = qdd = 0; an elastic joint's
+                      motor angle is solved with them, so its spring carries the load)
+         inertia (n,) apparent inertia 1/(M^-1)_jj of the coordinate each input drives
+                      [kg.m^2] (link plus reflected rotor inertia at a rigid joint, the
+                      motor inertia J at an elastic one), for the damping design
+Parameters: plant, its parameter overrides (e.g. the planner's wrist.Ks), the names of
+            the link coordinates and of the motor coordinates of elastic joints.
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .native import FastFunction
+
+
+class RobotModelError(ValueError):
+    pass
+
+
+def build_robot_functions(plant, parameters: dict[str, float], link_positions: list[str],
+                          drive_positions: list[str]) -> ca.Function:
+    """CasADi function q_link -> (gravity, inertia) of the module docstring.
+
+    `drive_positions[j]` is the coordinate input j drives (the link angle of a
+    rigid joint, the motor angle of an elastic one).
+    """
+    p = plant.parameter_vector(parameters)
+    n_pos = len(plant.positions)
+    for what, names in (("link", link_positions), ("drive", drive_positions)):
+        missing = [n for n in names if n not in plant.positions]
+        if missing:
+            raise RobotModelError(f"plant {plant.name} has no {what} coordinates {missing} (has {plant.positions})")
+        if len(names) != len(plant.input_names):
+            raise RobotModelError(f"{len(names)} {what} coordinates for the {len(plant.input_names)} inputs of {plant.name}")
+    motors = [n for n in plant.positions if n not in link_positions]
+    q_link = ca.SX.sym("q_link", len(link_positions))
+    delta = ca.SX.sym("delta", len(motors))
+    u = ca.SX.sym("u", len(plant.input_names))
+    q = ca.SX.zeros(n_pos)
+    for k, name in enumerate(link_positions):
+        q[plant.positions.index(name)] = q_link[k]
+    for k, name in enumerate(motors):
+        q[plant.positions.index(name)] = delta[k]
+    zero = ca.SX.zeros(n_pos)
+    r = plant.residual(q, zero, zero, u, p)
+    # Static equilibrium r(q, 0, 0, u) = 0 is affine in (u, delta) (linear springs, inputs enter
+    # affinely) and does not depend on how the residual's rows are combined.
+    w = ca.vertcat(u, delta)
+    jac = ca.jacobian(r, w)
+    if ca.depends_on(jac, w):
+        raise RobotModelError(f"plant {plant.name}: static equilibrium is nonlinear in the inputs/motor angles")
+    w_static = ca.solve(jac, -ca.substitute(r, w, ca.SX.zeros(w.shape)))
+    gravity = w_static[: u.numel()]
+    # Apparent inertia of each drive, 1 / (M^-1)_jj = 1 / (d qdd_j / d u_j), from the explicit ODE,
+    # which is independent of the residual's row order (the residual is not in canonical form).
+    x = ca.SX.zeros(len(plant.state_names))
+    for name, val in zip(plant.positions, ca.vertsplit(ca.substitute(q, delta, w_static[u.numel():]))):
+        x[plant.state_index(name)] = val
+    xdot = plant.ode(x, u, p)
+    acc = [xdot[plant.state_index(plant.velocities[plant.positions.index(name)])] for name in drive_positions]
+    inertia = ca.vertcat(*[1.0 / ca.jacobian(acc[j], u[j]) for j in range(u.numel())])
+    inertia = ca.substitute(inertia, u, gravity)
+    return ca.Function("robot_model", [q_link], [gravity, inertia], ["q_link"], ["gravity", "inertia"])
+
+
+class RobotModel:
+    """Fast evaluation of `build_robot_functions`; `evaluate(q)` returns (gravity, inertia) arrays.
+
+    The result of the last call is reused when called again with the very same
+    array object (the controller and the robot side usually look at the same
+    measurement), so one tick costs one evaluation.
+    """
+
+    def __init__(self, plant, parameters: dict[str, float], link_positions: list[str], drive_positions: list[str],
+                 compiled: bool = True):
+        self.function = build_robot_functions(plant, parameters, link_positions, drive_positions)
+        self._fast = FastFunction(self.function, compiled=compiled)
+        self._q_in = self._fast.inputs[0]
+        self._g_out, self._m_out = self._fast.outputs
+        self._last = None
+        self._result = None
+
+    def evaluate(self, q_link: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if q_link is self._last:
+            return self._result
+        self._q_in[:] = q_link
+        self._fast.evaluate()
+        self._last = q_link
+        self._result = (self._g_out.copy(), self._m_out.copy())
+        return self._result

@@ -1,0 +1,330 @@
+"""One co-simulation run of the planned pitch, and its results written atomically.
+
+`CosimSession(config, plan_dir, fmu_path)` loads the plant model, the plan and the FMU
+once (the FMU is instantiated once and reset per run); `session.run()` co-simulates the
+configured scenario and returns a `RunResult`; `write_run(result, out_dir)` writes
+cosim.csv, metrics.json, fig4_joints.png, fig3_flight.png and report.md into a
+temporary directory and renames it onto `out_dir` (an earlier run there survives any
+failure). `write_failed(...)` keeps a failed run's partial log in `<out_dir>.failed/`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .ball import fly
+from .config import CosimConfig
+from .fmu_plant import PlantSide, open_plant
+from .impedance_controller import JointImpedanceLaw
+from .loop import LoopLog, run_loop
+from .packet_loss import LossyTransport
+from .pitch_client import PitchClient, sample
+from .plan import Plan, PlanMismatch, load_plan
+from .robot_model import RobotModel, build_robot_functions
+from .sensors import JointSensors
+
+
+class CosimError(RuntimeError):
+    pass
+
+
+@dataclass
+class RunResult:
+    config: CosimConfig
+    plan: Plan
+    log: LoopLog
+    t: np.ndarray  # tick times, N + 1
+    ref: dict  # reference arrays at the ticks
+    release: dict  # cosim release state and the ball flights
+    metrics: dict
+    output_names: list[str]
+    layout: dict  # role -> slice into log.y columns
+    plant_parameters: dict = field(default_factory=dict)
+
+
+class CosimSession:
+    """Plant model + plan + FMU, loaded once; `run()` as often as needed (module docstring)."""
+
+    def __init__(self, config: CosimConfig, plan_dir: str | Path, fmu_path: str | Path, plant=None):
+        from model import ModelicaError, load_plant
+
+        self.config = config
+        pc = config.plant
+        try:
+            self.plant = plant or load_plant(pc["model"])
+        except ModelicaError as exc:
+            raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
+        self.plan = load_plan(plan_dir, self.plant)
+        n = self.plan.n_joints
+        self.n = n
+        self.m = self.plan.motor_q.shape[1]
+        links = config.controller["link_coordinates"]
+        drives = config.controller["drive_coordinates"]
+        self.links, self.drives = links, drives
+        self.motors = [c for c in self.plant.positions if c not in links]
+        if len(pc["motor_q"]) != self.m:
+            raise CosimError(f"{config.path}: [plant] motor_q names {len(pc['motor_q'])} motor angles, "
+                             f"the plan has {self.m} elastic joints")
+        self.elastic_joints = [links.index(self._link_of_motor(mc)) for mc in self.motors]
+        names = pc["q"] + pc["dq"] + pc["motor_q"] + pc["motor_dq"] + pc["spring_torque"] + pc["end_effector"]
+        o = 0
+        self.layout = {}
+        for role, size in (("q", n), ("dq", n), ("motor_q", self.m), ("motor_dq", self.m), ("spring", self.m), ("ee", 4)):
+            self.layout[role] = slice(o, o + size)
+            o += size
+        self.output_names = names
+        integ = None if config.integrator == "fmu" else config.integrator
+        self.fmu_path = Path(fmu_path)
+        self.plant_side: PlantSide = open_plant(
+            self.fmu_path, pc["inputs"], names, config.step, integrator=integ, substeps=config.substeps,
+            rtol=config.cvode_rtol, expected_model=self.plant.name, expected_states=len(self.plant.state_names))
+        if integ is not None and self.plant_side.kind.startswith("FMI 2.0"):
+            raise CosimError(f"{self.fmu_path} is a Co-Simulation FMU: it integrates itself, integrator '{integ}' does not apply")
+        # the controller's own model of the robot: the planner's parameters (e.g. its Ks)
+        self.robot_model = RobotModel(self.plant, self.plan.parameters, links, drives)
+
+    def _link_of_motor(self, motor: str) -> str:
+        """The link coordinate whose spring the motor drives: the link coordinate with no drive of its own."""
+        undriven = [c for c in self.links if c not in self.drives]
+        if len(undriven) != len(self.motors):
+            raise CosimError(f"{self.config.path}: [controller] drive_coordinates must replace each elastic joint's link "
+                             f"coordinate by its motor coordinate ({self.motors})")
+        return undriven[self.motors.index(motor)]
+
+    # --- parameters and start state of the plant side ------------------------------
+    def plant_parameters(self) -> dict[str, float]:
+        """Plant-side parameter values by plant name: plan's values, then scenario friction/parameters/mismatch."""
+        sc = self.config.scenario
+        values = dict(self.plan.parameters)
+        defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
+        for table, what in ((sc.friction, "friction"), (sc.parameters, "parameters"), (sc.mismatch, "mismatch")):
+            unknown = [k for k in table if k not in defaults]
+            if unknown:
+                raise CosimError(f"{self.config.path}: [scenarios.{sc.name}] {what} names {unknown} are not parameters "
+                                 f"of {self.plant.name}")
+        values.update(sc.friction)
+        values.update(sc.parameters)
+        for k, factor in sc.mismatch.items():
+            values[k] = factor * values.get(k, defaults[k])
+        return values
+
+    def start_state(self, parameters: dict[str, float]) -> dict[str, float]:
+        """Plant state at t = 0: the plan's first sample; a motor starting at rest sits at the plant's static equilibrium."""
+        plan = self.plan
+        x = {}
+        for i, c in enumerate(self.links):
+            x[c] = plan.q[0, i]
+            x[self.plant.velocities[self.plant.positions.index(c)]] = plan.dq[0, i]
+        at_rest = np.allclose(plan.dq[0], 0.0) and np.allclose(plan.motor_dq[0], 0.0)
+        if at_rest and self.motors:
+            true = build_robot_functions(self.plant, parameters, self.links, self.drives)
+            gravity = np.array(true(plan.q[0])[0]).ravel()
+        for j, c in enumerate(self.motors):
+            x[c] = plan.motor_q[0, j]
+            if at_rest:
+                # equilibrium of this plant (Ks may differ from the plan's): spring holds G at the link
+                x[c] = self._motor_equilibrium(parameters, j, gravity)
+            x[self.plant.velocities[self.plant.positions.index(c)]] = plan.motor_dq[0, j]
+        start_map = self.config.plant.get("start", {})
+        missing = [s for s in self.plant.state_names if s not in start_map]
+        if missing:
+            raise CosimError(f"{self.config.path}: [plant] start has no FMU variable for the states {missing}")
+        return {start_map[s]: float(v) for s, v in x.items()}
+
+    def _motor_equilibrium(self, parameters, j, gravity) -> float:
+        import casadi as ca
+
+        plant = self.plant
+        p = plant.parameter_vector(parameters)
+        # solve r(q, 0, 0, u = gravity) = 0 for the motor angle (affine, see robot_model)
+        q = ca.SX.sym("q", len(plant.positions))
+        motor_idx = plant.positions.index(self.motors[j])
+        r = plant.residual(q, ca.SX.zeros(q.shape), ca.SX.zeros(q.shape), gravity, p)
+        qv = np.zeros(len(plant.positions))
+        for i, c in enumerate(self.links):
+            qv[plant.positions.index(c)] = self.plan.q[0, i]
+        d = ca.SX.sym("d")
+        qs = ca.vertcat(*[d if i == motor_idx else qv[i] for i in range(len(qv))])
+        rr = ca.substitute(r, q, qs)
+        f = ca.Function("f", [d], [rr])
+        r0 = np.array(f(0.0)).ravel()
+        r1 = np.array(f(1.0)).ravel()
+        slope = r1 - r0
+        k = int(np.argmax(np.abs(slope)))
+        return float(-r0[k] / slope[k])
+
+    def fmu_parameters(self, values: dict[str, float]) -> dict[str, float]:
+        names = self.config.plant.get("parameter_names", {})
+        out = {names.get(k, k): v for k, v in values.items()}
+        out.update(self.config.plant.get("fmu_parameters", {}))
+        return out
+
+    # --- the run -------------------------------------------------------------------
+    def n_ticks(self) -> int:
+        h = self.config.step
+        t_end = self.plan.release_time + self.config.extra_time
+        if self.config.release == "theta":
+            t_end = max(t_end, self.plan.release_time + 0.05)  # room to reach theta_e late
+        return int(math.ceil(t_end / h - 1e-9))
+
+    def make_transport(self, n_ticks: int):
+        cfg, sc = self.config, self.config.scenario
+        if cfg.transport == "none" and not cfg.bus:
+            from .transport import DirectTransport
+
+            inner = DirectTransport()
+        else:
+            from .can_bus import make_transport
+
+            spec = cfg.transport if cfg.transport != "none" or not cfg.bus else dict(cfg.bus)
+            faults = sc.bus_faults if (sc.bus_faults and cfg.transport != "none") else None
+            inner = make_transport(spec, self.n, faults=faults)
+        if sc.command_loss_rate > 0 or sc.status_loss_rate > 0:
+            return LossyTransport(inner, n_ticks, sc.command_loss_rate, sc.status_loss_rate, seed=sc.seed)
+        return inner
+
+    def run(self) -> RunResult:
+        cfg, sc, plan = self.config, self.config.scenario, self.plan
+        h = cfg.step
+        n_ticks = self.n_ticks()
+        params = self.plant_parameters()
+        self.plant_side.reset(self.fmu_parameters(params), self.start_state(params))
+        ctrl = cfg.controller
+        law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
+        client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, plan.tau, n_ticks, h, ctrl["stiffness"],
+                             ctrl["damping_ratio"], ctrl["compliant"], ctrl.get("feedforward", True),
+                             ctrl.get("lookahead_ticks", 1.5))
+        sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
+        transport = self.make_transport(n_ticks)
+        lim = plan.limits
+        q_bound = np.maximum(np.abs(lim.q_min), np.abs(lim.q_max)) + math.pi  # far outside any joint range
+        dq_bound = 10.0 * lim.dq_max
+        try:
+            log = run_loop(self.plant_side, law, client, transport, sensors, n_ticks, h,
+                           int(ctrl.get("delay_ticks", 1)) + sc.extra_delay_ticks, plan.tau[0], self.n,
+                           self.elastic_joints, self.layout["spring"], (q_bound, dq_bound),
+                           progress=cfg.progress and n_ticks >= 5000)
+        finally:
+            transport_stats = transport.stats()
+            transport.close()
+        t = np.arange(n_ticks + 1) * h
+        ref = {
+            "q": sample(plan.t, plan.q, t), "dq": sample(plan.t, plan.dq, t),
+            "motor_q": sample(plan.t, plan.motor_q, t), "motor_dq": sample(plan.t, plan.motor_dq, t),
+            "tau": sample(plan.t, plan.tau, t),
+        }
+        from .metrics import compute_metrics, release_state
+
+        release = release_state(self, log, t)
+        metrics = compute_metrics(self, log, t, ref, release, transport_stats, params)
+        return RunResult(cfg, plan, log, t, ref, release, metrics, self.output_names, self.layout, params)
+
+    def close(self):
+        self.plant_side.close()
+
+
+# --- writing results -------------------------------------------------------------------
+def cosim_table(result: RunResult) -> pd.DataFrame:
+    """The 1 kHz log (cosim.csv): one row per tick t_0..t_N."""
+    log, L, n, m = result.log, result.layout, result.plan.n_joints, result.plan.motor_q.shape[1]
+    N = log.ticks
+    y = log.y[: N + 1]
+
+    def ext(a):  # per-tick arrays have N rows; repeat the last for the final sample t_N
+        return np.vstack([a, a[-1:]]) if len(a) else np.zeros((N + 1, a.shape[1]))
+
+    cols = {"t": result.t[: N + 1]}
+    for i in range(n):
+        cols[f"q{i + 1}_ref"] = result.ref["q"][: N + 1, i]
+        cols[f"q{i + 1}"] = y[:, L["q"]][:, i]
+        cols[f"q{i + 1}_msr"] = ext(log.q_msr)[:, i]
+        cols[f"dq{i + 1}_ref"] = result.ref["dq"][: N + 1, i]
+        cols[f"dq{i + 1}"] = y[:, L["dq"]][:, i]
+        cols[f"dq{i + 1}_msr"] = ext(log.dq_msr)[:, i]
+    for j in range(m):
+        jid = result.metrics["elastic_joints"][j]
+        cols[f"delta{jid}_ref"] = result.ref["motor_q"][: N + 1, j]
+        cols[f"delta{jid}"] = y[:, L["motor_q"]][:, j]
+        cols[f"ddelta{jid}_ref"] = result.ref["motor_dq"][: N + 1, j]
+        cols[f"ddelta{jid}"] = y[:, L["motor_dq"]][:, j]
+    for i in range(n):
+        cols[f"tau{i + 1}_ref"] = result.ref["tau"][: N + 1, i]
+        cols[f"tau{i + 1}_cmd_raw"] = ext(log.tau_raw)[:, i]
+        cols[f"tau{i + 1}_cmd"] = ext(log.tau_cmd)[:, i]
+        cols[f"tau{i + 1}_applied"] = ext(log.tau_applied)[:, i]
+    for j in range(m):
+        cols[f"tau_s{result.metrics['elastic_joints'][j]}"] = y[:, L["spring"]][:, j]
+    for k, name in enumerate(("x", "z", "xd", "zd")):
+        cols[name] = y[:, L["ee"]][:, k]
+    cols["command_lost"] = np.append(log.command_lost, False).astype(int) if N else np.zeros(1, int)
+    cols["status_lost"] = np.append(log.status_lost, False).astype(int) if N else np.zeros(1, int)
+    return pd.DataFrame(cols)
+
+
+def _fresh_tmp(out_dir: Path) -> Path:
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+
+
+def _replace_dir(tmp: Path, target: Path) -> None:
+    """Move tmp onto target; an existing target is swapped out first and removed only after."""
+    old = None
+    if target.exists():
+        old = target.parent / f".{target.name}.old-{os.getpid()}-{time.time_ns()}"
+        os.replace(target, old)
+    os.replace(tmp, target)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def write_run(result: RunResult, out_dir: str | Path) -> Path:
+    from .figures import figure_flight, figure_joints
+    from .report import write_report
+
+    out_dir = Path(out_dir)
+    tmp = _fresh_tmp(out_dir)
+    try:
+        cosim_table(result).to_csv(tmp / "cosim.csv", index=False, float_format="%.10g")
+        (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2, allow_nan=False))
+        figure_joints(result, tmp / "fig4_joints.png")
+        figure_flight(result, tmp / "fig3_flight.png")
+        write_report(result, tmp / "report.md")
+        _replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def write_failed(out_dir: str | Path, error: BaseException, partial: dict | None = None) -> Path:
+    """Keep a failed run's partial log and message in <out_dir>.failed/ (FAILED marker); <out_dir> is untouched."""
+    out_dir = Path(out_dir)
+    failed = out_dir.parent / f"{out_dir.name}.failed"
+    tmp = _fresh_tmp(failed)
+    (tmp / "FAILED").write_text(f"{type(error).__name__}: {error}\n")
+    (tmp / "error.txt").write_text("".join(traceback.format_exception(error)))
+    if partial is not None:
+        pd.DataFrame(partial).to_csv(tmp / "cosim_partial.csv", index=False, float_format="%.10g")
+    _replace_dir(tmp, failed)
+    return failed
+
+
+def partial_table(session: CosimSession, log: LoopLog) -> dict:
+    """Columns of a failed run's partial log (no reference: only what was simulated)."""
+    k = log.ticks
+    cols = {"t": np.arange(k + 1) * session.config.step}
+    for j, name in enumerate(session.output_names):
+        cols[name] = log.y[: k + 1, j]
+    for i in range(session.n):
+        cols[f"tau{i + 1}_applied"] = np.append(log.tau_applied[:, i], np.nan) if k else np.full(1, np.nan)
+    return cols
