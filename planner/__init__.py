@@ -1,1 +1,23 @@
-"""Longest-pitch planner: stage 1 release state, stage 2 VHC swing (Kolyubin and Shiriaev)."""
+"""Longest-pitch planner: stage 1 release state, stage 2 VHC swing (Kolyubin and Shiriaev).
+
+Public API (used by the CLI `python -m planner` and by benchmarks/bench_planner.py):
+
+    from planner import plan, PlanResult, PlanError, load_config
+    result = plan("planner/configs/lwr4plus.toml", out_dir=None, quiet=True)   # or plan(dict_config)
+
+`plan(config, out_dir=None, quiet=True) -> PlanResult` runs stage 1 (eq. (1)-(4)), stage 2
+(eq. (7)-(13), with charging segments of eq. (14) when needed) and, if `out_dir` is given,
+writes plan.json, trajectory.csv and release.png there atomically. It raises `PlanError`
+(message names the binding constraints) when the input is invalid or no plan exists.
+
+`PlanResult` fields a baseline can reuse: `config` (parsed `PlannerConfig`, with
+`config.limits` in radians and SI units), `plant_name`, `parameters` (dict of the plant
+parameter values used, Ks the optimised one), `release` (dict: q_e, qd_e, motor_qd_e, psi,
+x, z, xd, zd, d_opt, k), `d_opt`, `distance` (planned), `ks`, `swing_time`, `trajectory`
+(pandas DataFrame at the sample rate), `plan` (the plan.json dict), `timings` (s per stage).
+"""
+from .api import PlanResult, plan
+from .config import PlannerConfig, load_config
+from .errors import PlanError
+
+__all__ = ["plan", "PlanResult", "PlanError", "PlannerConfig", "load_config"]

@@ -1,0 +1,228 @@
+"""Planner configuration: a TOML file (or a dict of the same shape) -> `PlannerConfig`.
+
+Every field is checked here; a bad one raises `PlanError` naming the file and the field.
+Angles in the file are in degrees (paper coordinates: q1 from the horizontal, the others
+relative); they are converted to radians here. Per-joint arrays follow the link order
+q1..qn of the plant; torque arrays follow the plant's inputs. See planner/configs/lwr4plus.toml
+for the documented default and /work/notes/readme_planner.md for the field list.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import PlanError
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "lwr4plus.toml"
+
+
+@dataclass
+class Limits:
+    q_min: list[float]          # rad, per link
+    q_max: list[float]
+    qd_max: list[float]         # rad/s, per link (the compliant link's own cap in `lwr` mode)
+    motor_q_min: float          # rad, motor angle of the compliant joint
+    motor_q_max: float
+    motor_qd_max: float         # rad/s, motor of the compliant joint
+    tau_max: list[float]        # N m, per input (symmetric)
+    tau_rate_max: list[float]   # N m / s, per input (symmetric)
+    z_min: float                # m, lowest release height of the ball
+
+    def as_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, list) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class PlannerConfig:
+    source: str
+    model: str
+    stiffness_parameter: str
+    gravity_parameter: str
+    overrides: dict[str, float]
+    limits: Limits
+    psi: float | None            # rad, None = free
+    mode: str                    # 'lwr' | 'spring'
+    k: float                     # empiric gain qd_c = k * motor velocity (section II.B)
+    k_min: float
+    k_factor: float
+    multistart: int
+    seed: int
+    velocity_margin: float       # release target = (1 - margin) * stage-1 optimum
+    ks_min: float
+    ks_max: float
+    ks_init: float
+    degree: int
+    grid: int
+    guard: float                 # acos argument kept in [-1 + guard, 1 - guard]
+    alpha_min: float             # |alpha| / scale >= alpha_min
+    start_acc_min: float         # m/s^2, thetadd at a turning-point start
+    secondary: str               # 'effort' | 'time'
+    secondary_weight: float
+    ipopt_max_iter: int
+    swing_starts: int
+    charging_enabled: bool
+    charging_speed_max: float    # m/s, thetad at the start of the swing after charging
+    onset_degree: int
+    onset_grid: int
+    onset_duration_min: float
+    onset_duration_max: float
+    sample_rate: float
+    raw: dict = field(repr=False, default_factory=dict)
+
+
+def _get(d: dict, key: str, where: str, kind, default=None, required=False):
+    if key not in d:
+        if required:
+            raise PlanError(f"{where}: missing field '{key}'")
+        return default
+    val = d[key]
+    if kind is float and isinstance(val, int) and not isinstance(val, bool):
+        val = float(val)
+    if kind is list:
+        if not isinstance(val, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in val):
+            raise PlanError(f"{where}: field '{key}' must be a list of numbers, got {val!r}")
+        return [float(x) for x in val]
+    if not isinstance(val, kind) or (kind in (int, float) and isinstance(val, bool)):
+        raise PlanError(f"{where}: field '{key}' must be {kind.__name__}, got {val!r}")
+    if kind is float and not math.isfinite(val):
+        raise PlanError(f"{where}: field '{key}' must be finite, got {val!r}")
+    return val
+
+
+def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
+    """Read and validate a planner config (path to TOML, or an already parsed dict)."""
+    if cfg is None:
+        cfg = DEFAULT_CONFIG
+    if isinstance(cfg, dict):
+        raw, src = copy.deepcopy(cfg), "<dict config>"
+    else:
+        src = str(cfg)
+        try:
+            with open(cfg, "rb") as f:
+                raw = tomllib.load(f)
+        except FileNotFoundError:
+            raise PlanError(f"config file {src} does not exist") from None
+        except tomllib.TOMLDecodeError as e:
+            raise PlanError(f"config file {src} is not valid TOML: {e}") from None
+    known = {"plant", "limits", "release", "stiffness", "vhc", "charging", "output"}
+    unknown = set(raw) - known
+    if unknown:
+        raise PlanError(f"{src}: unknown section(s) {sorted(unknown)} (known: {sorted(known)})")
+    pl = raw.get("plant", {})
+    lim = raw.get("limits", {})
+    rel = raw.get("release", {})
+    st = raw.get("stiffness", {})
+    vh = raw.get("vhc", {})
+    ch = raw.get("charging", {})
+    out = raw.get("output", {})
+    w = lambda s: f"{src} [{s}]"  # noqa: E731
+    deg = math.pi / 180
+    overrides = pl.get("overrides", {})
+    if not isinstance(overrides, dict) or not all(isinstance(v, (int, float)) for v in overrides.values()):
+        raise PlanError(f"{w('plant')}: 'overrides' must be a table of parameter = number")
+    limits = Limits(
+        q_min=[x * deg for x in _get(lim, "q_min_deg", w("limits"), list, required=True)],
+        q_max=[x * deg for x in _get(lim, "q_max_deg", w("limits"), list, required=True)],
+        qd_max=[x * deg for x in _get(lim, "qd_max_deg_s", w("limits"), list, required=True)],
+        motor_q_min=_get(lim, "motor_q_min_deg", w("limits"), float, required=True) * deg,
+        motor_q_max=_get(lim, "motor_q_max_deg", w("limits"), float, required=True) * deg,
+        motor_qd_max=_get(lim, "motor_qd_max_deg_s", w("limits"), float, required=True) * deg,
+        tau_max=_get(lim, "tau_max", w("limits"), list, required=True),
+        tau_rate_max=_get(lim, "tau_rate_max", w("limits"), list, required=True),
+        z_min=_get(lim, "z_min", w("limits"), float, 0.0),
+    )
+    n = len(limits.q_min)
+    for name in ("q_max", "qd_max"):
+        if len(getattr(limits, name)) != n:
+            raise PlanError(f"{w('limits')}: '{name}' has {len(getattr(limits, name))} entries, q_min_deg has {n}")
+    for i in range(n):
+        if not limits.q_min[i] < limits.q_max[i]:
+            raise PlanError(f"{w('limits')}: q_min_deg[{i}] >= q_max_deg[{i}] (empty position range, infeasible limits)")
+    if limits.motor_q_min >= limits.motor_q_max:
+        raise PlanError(f"{w('limits')}: motor_q_min_deg >= motor_q_max_deg (infeasible limits)")
+    for name in ("qd_max", "tau_max", "tau_rate_max"):
+        if any(x <= 0 for x in getattr(limits, name)):
+            raise PlanError(f"{w('limits')}: every entry of '{name}' must be > 0 (infeasible limits), got {getattr(limits, name)}")
+    if limits.motor_qd_max <= 0:
+        raise PlanError(f"{w('limits')}: motor_qd_max_deg_s must be > 0 (infeasible limits)")
+    if len(limits.tau_max) != len(limits.tau_rate_max):
+        raise PlanError(f"{w('limits')}: tau_max and tau_rate_max differ in length")
+    psi_raw = rel.get("psi_deg", "free")
+    if psi_raw == "free":
+        psi = None
+    elif isinstance(psi_raw, (int, float)) and not isinstance(psi_raw, bool) and -90 < psi_raw < 90:
+        psi = float(psi_raw) * deg
+    else:
+        raise PlanError(f"{w('release')}: psi_deg must be \"free\" or a number in (-90, 90), got {psi_raw!r}")
+    mode = _get(rel, "compliant_mode", w("release"), str, "lwr")
+    if mode not in ("lwr", "spring"):
+        raise PlanError(f"{w('release')}: compliant_mode must be 'lwr' or 'spring', got {mode!r}")
+    secondary = _get(vh, "secondary", w("vhc"), str, "effort")
+    if secondary not in ("effort", "time"):
+        raise PlanError(f"{w('vhc')}: secondary must be 'effort' or 'time', got {secondary!r}")
+    c = PlannerConfig(
+        source=src,
+        model=_get(pl, "model", w("plant"), str, "LWRPitch.LWR4PlusPitch"),
+        stiffness_parameter=_get(pl, "stiffness_parameter", w("plant"), str, required=True),
+        gravity_parameter=_get(pl, "gravity_parameter", w("plant"), str, "g"),
+        overrides={k: float(v) for k, v in overrides.items()},
+        limits=limits,
+        psi=psi,
+        mode=mode,
+        k=_get(rel, "k", w("release"), float, 1.0),
+        k_min=_get(rel, "k_min", w("release"), float, 1.0),
+        k_factor=_get(rel, "k_factor", w("release"), float, 0.85),
+        multistart=_get(rel, "multistart", w("release"), int, 12),
+        seed=_get(rel, "seed", w("release"), int, 0),
+        velocity_margin=_get(rel, "velocity_margin", w("release"), float, 0.002),
+        ks_min=_get(st, "ks_min", w("stiffness"), float, 100.0),
+        ks_max=_get(st, "ks_max", w("stiffness"), float, 5000.0),
+        ks_init=_get(st, "ks_init", w("stiffness"), float, 1000.0),
+        degree=_get(vh, "degree", w("vhc"), int, 6),
+        grid=_get(vh, "grid", w("vhc"), int, 40),
+        guard=_get(vh, "acos_guard", w("vhc"), float, 0.02),
+        alpha_min=_get(vh, "alpha_min", w("vhc"), float, 0.02),
+        start_acc_min=_get(vh, "start_acceleration_min", w("vhc"), float, 0.5),
+        secondary=secondary,
+        secondary_weight=_get(vh, "secondary_weight", w("vhc"), float, 1e-3),
+        ipopt_max_iter=_get(vh, "ipopt_max_iter", w("vhc"), int, 1000),
+        swing_starts=_get(vh, "starts", w("vhc"), int, 3),
+        charging_enabled=_get(ch, "enabled", w("charging"), bool, True),
+        charging_speed_max=_get(ch, "speed_max", w("charging"), float, 2.0),
+        onset_degree=_get(ch, "degree", w("charging"), int, 11),
+        onset_grid=_get(ch, "grid", w("charging"), int, 60),
+        onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
+        onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
+        sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
+        raw=raw,
+    )
+    if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:
+        raise PlanError(f"{w('release')}: need 0 < k_min <= k and 0 < k_factor < 1 (got k={c.k}, k_min={c.k_min}, k_factor={c.k_factor})")
+    if not 0 < c.ks_min <= c.ks_init <= c.ks_max:
+        raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max")
+    if c.degree < 3 or c.grid < 4:
+        raise PlanError(f"{w('vhc')}: degree must be >= 3 and grid >= 4")
+    if c.onset_degree < 9:
+        raise PlanError(f"{w('charging')}: degree must be >= 9 (5 start + 3 end conditions per link, eq. (14) junction)")
+    if c.multistart < 1 or c.swing_starts < 1:
+        raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
+    if not 0 <= c.velocity_margin < 0.2:
+        raise PlanError(f"{w('release')}: velocity_margin must be in [0, 0.2)")
+    return c
+
+
+def check_against_plant(cfg: PlannerConfig, dyn) -> None:
+    """Array lengths must match the plant's links and inputs."""
+    n, nu = len(dyn.link_names), dyn.nu
+    if len(cfg.limits.q_min) != n:
+        raise PlanError(f"{cfg.source} [limits]: q_min_deg has {len(cfg.limits.q_min)} entries but {cfg.model} has {n} links {dyn.link_names}")
+    if len(cfg.limits.tau_max) != nu:
+        raise PlanError(f"{cfg.source} [limits]: tau_max has {len(cfg.limits.tau_max)} entries but {cfg.model} has inputs {dyn.plant.input_names}")
+    if cfg.gravity_parameter not in dyn.plant.parameter_names:
+        raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of {cfg.model}")
+    for k in cfg.overrides:
+        if k not in dyn.plant.parameter_names:
+            raise PlanError(f"{cfg.source} [plant]: override '{k}' is not a parameter of {cfg.model}")

@@ -1,0 +1,195 @@
+"""The chain's dynamics as the planner needs them, derived from the one plant (`model.load_plant`).
+
+Inputs: a `model.Plant` (second-order residual r(q, qd, qdd, u, p) = 0 and outputs
+x, z, xd, zd of the ball holder) and the name of the compliant joint's stiffness
+parameter. Nothing here knows how many joints the chain has.
+
+Outputs (`ChainDynamics`): the partition of the generalised coordinates of eq. (6)
+into link angles and motor angles, the compliant link angle q_c and its motor delta_c,
+the input-matrix annihilator B of eq. (9), and CasADi functions
+
+- M̄(q, p) = dr/dqdd, the bias c(q, v, p) = C̄(q, v) v = r(q, v, 0, 0) - r(q, 0, 0, 0)
+  and g(q, p) = Ḡ + K̄ = r(q, 0, 0, 0) (eq. (6));
+- inverse dynamics u = S^+ r(q, qd, qdd, 0, p), S = -dr/du (eq. (8c)-(8f));
+- the passive row B^T r, which does not contain u (eq. (8a));
+- the ball-holder kinematics x, z, xd, zd of the plant's outputs (eq. (3), (15));
+- the path variable theta(q) of eq. (16) and its sinusoidal dependence on q_c,
+  theta = a(q_o) + R(q_o) cos(q_c - phi(q_o)), q_o the other coordinates,
+  used to solve q_c from theta by acos (section IV.A).
+
+Assumptions, checked at construction (violations raise `PlanError`): exactly one
+passive row (m = 1, as in eq. (9)); a constant input matrix; r quadratic in the
+velocities (friction zero, as the paper assumes); the passive row affine in the
+motor angle and free of motor velocity/acceleration (a linear spring, eq. (5)).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from .errors import PlanError
+
+
+@dataclass
+class ChainDynamics:
+    plant: object
+    stiffness_parameter: str
+    link_names: list[str]        # positions that the kinematics depend on (q_1..q_n)
+    motor_names: list[str]       # positions the kinematics do not see (delta)
+    compliant_link: str          # q_c: solved from eq. (16)
+    compliant_motor: str         # delta_c
+    vhc_names: list[str]         # coordinates with a Bezier VHC (eq. (17)), plant position order minus q_c
+    B: np.ndarray                # annihilator of S (eq. (9)), shape (npos,)
+    S_pinv: np.ndarray           # pseudo-inverse of S = -dr/du
+
+    def __post_init__(self):
+        pl = self.plant
+        self.npos = len(pl.positions)
+        self.nu = len(pl.input_names)
+        self.pos_index = {n: i for i, n in enumerate(pl.positions)}
+        self.i_c = self.pos_index[self.compliant_link]
+        self.i_m = self.pos_index[self.compliant_motor]
+        self.link_idx = [self.pos_index[n] for n in self.link_names]
+        self.vhc_idx = [self.pos_index[n] for n in self.vhc_names]
+        self.ks_index = pl.parameter_names.index(self.stiffness_parameter)
+        q = ca.SX.sym("q", self.npos)
+        v = ca.SX.sym("v", self.npos)
+        a = ca.SX.sym("a", self.npos)
+        p = ca.SX.sym("p", pl.p.numel())
+        zu = ca.DM.zeros(self.nu)
+        z = ca.DM.zeros(self.npos)
+        r_full = pl.residual(q, v, a, zu, p)
+        g = pl.residual(q, z, z, zu, p)
+        self.mass = ca.Function("M", [q, p], [ca.jacobian(r_full, a)])
+        self.gravity_spring = ca.Function("GK", [q, p], [g])                          # Ḡ + K̄
+        self.bias = ca.Function("Cv", [q, v, p], [pl.residual(q, v, z, zu, p) - g])   # C̄(q, v) v
+        self.inverse_dynamics = ca.Function("tau", [q, v, a, p], [ca.mtimes(ca.DM(self.S_pinv), r_full)])
+        self.passive_row = ca.Function("Br", [q, v, a, p], [ca.dot(ca.DM(self.B), r_full)])
+        # kinematics of the ball holder from the plant outputs (eq. (3), (15))
+        names = pl.output_names
+        for o in ("x", "z", "xd", "zd"):
+            if o not in names:
+                raise PlanError(f"plant {pl.name} has no output '{o}' (needed for the ball-holder kinematics of eq. (15))")
+        xs = ca.SX.zeros(pl.x.numel())
+        for i, n in enumerate(pl.positions):
+            xs[pl.state_index(n)] = q[i]
+            xs[pl.state_index(pl.velocities[i])] = v[i]
+        y = pl.output(xs, ca.DM.zeros(self.nu), p)
+        kin = ca.vertcat(*[y[names.index(o)] for o in ("x", "z", "xd", "zd")])
+        self.kinematics = ca.Function("kin", [q, v, p], [kin], ["q", "v", "p"], ["xzv"])
+        # eq. (16): theta = projection of the ball position on the release direction
+        # (the constant z0 sin(psi) of the shoulder height is kept; it only shifts theta).
+        psi = ca.SX.sym("psi")
+        theta = kin[0] * ca.cos(psi) + kin[1] * ca.sin(psi)
+        self.theta = ca.Function("theta", [q, psi, p], [theta])
+        # theta is a + b cos(q_c) + c sin(q_c) in q_c (rotation of the distal links about joint c)
+        def at(val):
+            return self.theta(ca.vertcat(*[q[i] if i != self.i_c else val for i in range(self.npos)]), psi, p)
+        f0, f1, f2 = at(0.0), at(np.pi / 2), at(np.pi)
+        aa = (f0 + f2) / 2
+        bb = (f0 - f2) / 2
+        cc = f1 - aa
+        self.theta_sinusoid = ca.Function("theta_sin", [q, psi, p], [aa, ca.sqrt(bb**2 + cc**2), ca.atan2(cc, bb)])
+        # Flatness of the elastic joint (used by the time-domain onset segment): the passive row is
+        # affine in delta_c and free of the motor's velocity and acceleration, so delta_c follows from
+        # the link motion: delta_c = -(B^T r at delta_c = 0) / (d B^T r / d delta_c).
+        br = ca.dot(ca.DM(self.B), r_full)
+        s1 = ca.jacobian(br, q[self.i_m])
+        if ca.depends_on(s1, q) or ca.depends_on(ca.jacobian(br, ca.vertcat(v[self.i_m], a[self.i_m])), ca.vertcat(q, v, a)) \
+                or not ca.jacobian(br, ca.vertcat(v[self.i_m], a[self.i_m])).is_zero():
+            raise PlanError(f"plant {pl.name}: the passive row is not a linear spring in {self.compliant_motor} (eq. (5))")
+        q0 = ca.vertcat(*[q[i] if i != self.i_m else 0.0 for i in range(self.npos)])
+        self.motor_from_links = ca.Function("delta_c", [q, v, a, p], [-ca.substitute(br, q, q0) / s1])
+        self._check_assumptions()
+
+    # --- checks ---------------------------------------------------------------
+    def _check_assumptions(self):
+        pl = self.plant
+        rng = np.random.default_rng(0)
+        p0 = pl.parameter_vector()
+        for _ in range(3):
+            q = rng.uniform(-1, 1, self.npos)
+            v = rng.uniform(-1, 1, self.npos)
+            psi = rng.uniform(-1, 1)
+            a, R, ph = (float(x) for x in self.theta_sinusoid(q, psi, p0))
+            th = float(self.theta(q, psi, p0))
+            if abs(a + R * np.cos(q[self.i_c] - ph) - th) > 1e-9:
+                raise PlanError(f"plant {pl.name}: the path variable of eq. (16) is not sinusoidal in {self.compliant_link}")
+            c1 = np.array(self.bias(q, v, p0)).ravel()
+            c2 = np.array(self.bias(q, 2 * v, p0)).ravel()
+            if np.max(np.abs(c2 - 4 * c1)) > 1e-8 * (1 + np.max(np.abs(c1))):
+                raise PlanError(
+                    f"plant {pl.name}: the dynamics are not quadratic in the velocities (friction?); the reduced "
+                    "dynamics of eq. (8a) need friction-free rows: set the friction parameters to 0 in [plant].overrides"
+                )
+
+
+def build_dynamics(plant, stiffness_parameter: str) -> ChainDynamics:
+    """Analyse `plant` (eq. (6), (9)): find link/motor coordinates, B, S^+ and the compliant joint."""
+    if stiffness_parameter not in plant.parameter_names:
+        raise PlanError(
+            f"config [plant].stiffness_parameter = '{stiffness_parameter}' is not a parameter of {plant.name} "
+            f"(has: {', '.join(plant.parameter_names)})"
+        )
+    npos, nu = len(plant.positions), len(plant.input_names)
+    q = ca.SX.sym("q", npos)
+    v = ca.SX.sym("v", npos)
+    a = ca.SX.sym("a", npos)
+    u = ca.SX.sym("u", nu)
+    r = plant.residual(q, v, a, u, plant.p)
+    S = -ca.jacobian(r, u)
+    if ca.depends_on(S, ca.vertcat(q, v, a, plant.p)):
+        raise PlanError(f"plant {plant.name}: the input matrix S = -dr/du is not constant; eq. (9) needs a constant annihilator")
+    S = np.array(ca.DM(ca.evalf(S)))
+    null = scipy.linalg.null_space(S.T)
+    m = null.shape[1]
+    if m != 1:
+        raise PlanError(f"plant {plant.name}: {m} passive rows (npos {npos} - inputs {nu}); the planner handles m = 1 (eq. (9))")
+    B = null[:, 0]
+    B = B / B[np.argmax(np.abs(B))]  # unit entry on the dominant row: B = [1, 0...] up to row order (eq. (9))
+    B[np.abs(B) < 1e-12] = 0.0
+    # link angles: positions that the ball-holder kinematics depend on
+    names = plant.output_names
+    y = plant.y
+    kin = ca.vertcat(*[y[names.index(o)] for o in ("x", "z") if o in names])
+    if kin.numel() != 2:
+        raise PlanError(f"plant {plant.name} lacks outputs 'x' and 'z' of the ball holder (eq. (15))")
+    links, motors = [], []
+    for n in plant.positions:
+        (links if ca.depends_on(kin, plant.x[plant.state_index(n)]) else motors).append(n)
+    # compliant joint: in eq. (5) the motor row J ddelta = tau + Ks (q_c - delta) couples the motor
+    # to exactly one link angle, so the motor's acceleration in the explicit ODE sees only q_c.
+    if len(motors) != 1:
+        raise PlanError(f"plant {plant.name}: motor angles {motors}; the planner handles one compliant joint (m = 1)")
+    motor = motors[0]
+    motor_acc = plant.xdot[plant.state_index(plant.velocities[plant.positions.index(motor)])]
+    c_links = [n for n in links if ca.depends_on(motor_acc, plant.x[plant.state_index(n)])]
+    if len(c_links) != 1:
+        raise PlanError(f"plant {plant.name}: motor '{motor}' is coupled to links {c_links}; expected one spring (eq. (5))")
+    c_motors = [motor]
+    vhc = [n for n in plant.positions if n != c_links[0]]
+    return ChainDynamics(
+        plant=plant,
+        stiffness_parameter=stiffness_parameter,
+        link_names=links,
+        motor_names=motors,
+        compliant_link=c_links[0],
+        compliant_motor=c_motors[0],
+        vhc_names=vhc,
+        B=B,
+        S_pinv=np.linalg.pinv(S),
+    )
+
+
+def column_names(dyn: ChainDynamics) -> dict[str, str]:
+    """CSV names per position: link q[i] -> 'q{i}', motor of joint i -> 'delta{i}' (trajectory.csv)."""
+    out = {}
+    for k, n in enumerate(dyn.link_names):
+        out[n] = f"q{k + 1}"
+    ci = dyn.link_names.index(dyn.compliant_link) + 1
+    for n in dyn.motor_names:
+        out[n] = f"delta{ci}"
+    return out

@@ -1,0 +1,16 @@
+"""The planner's one error type: a clear message, the binding constraints, a non-zero exit (CLI)."""
+from __future__ import annotations
+
+
+class PlanError(Exception):
+    """Planning failed or the input is invalid.
+
+    `binding` lists the constraints that stop the plan (e.g. 'tau3 max at theta=0.41'),
+    so that the message names them; the CLI prints `str(err)` and exits with status 2.
+    """
+
+    def __init__(self, message: str, binding: list[str] | None = None):
+        self.binding = list(binding or [])
+        if self.binding:
+            message = f"{message} Binding constraints: {', '.join(self.binding)}."
+        super().__init__(message)

@@ -1,0 +1,141 @@
+"""Stage 1: the release state of the longest pitch (eq. (1)-(4)).
+
+Inputs: `ChainDynamics` (kinematics x, z, xd, zd of the plant's outputs), `PlannerConfig`
+(limits, psi given or free, mode, gain k), plant parameter vector p.
+Output: `Stage1Result` with the optimal release configuration q_e and link velocities
+qd_e, the motor velocity at release (qd_c = k * ddelta_c, section II.B), d_opt of eq. (2),
+psi, the active limits and every local optimum of the multi-start.
+
+Problem (4): max d(q_e, qd_e) of eq. (2) s.t. q_e in [q_min, q_max], qd_e in velocity
+bounds, arctan(zd_e / xd_e) = psi (written as zd cos psi - xd sin psi = 0 with the
+velocity pointing forward; dropped when psi is free), the release height z_e >= z_min,
+and the acos guard of eq. (16) at the release point (stage 2 solves q_c from theta there).
+Velocity bounds of the compliant link: mode `lwr` min(qd_max_c, k * motor_qd_max)
+(every joint capped by the LWR limit, section IV.A); mode `spring` k * motor_qd_max
+(a physical spring: the motor keeps its limit, the link may go k times faster).
+The NLP is non-convex: `multistart` deterministic starts (numpy seed `seed`), best kept.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .errors import PlanError
+
+
+@dataclass
+class Stage1Result:
+    q_e: np.ndarray            # link angles at release (rad), link order
+    qd_e: np.ndarray           # link velocities at release (rad/s)
+    motor_qd_e: float          # motor velocity of the compliant joint = qd_c / k
+    psi: float                 # release angle (rad)
+    d_opt: float               # eq. (2) at the optimum (m)
+    k: float
+    release: dict              # x, z, xd, zd, speed
+    active: list[str]
+    local_optima: list[float] = field(default_factory=list)
+    solver: dict = field(default_factory=dict)
+
+
+def pitch_distance(x, z, xd, zd, g, sqrt=np.sqrt):
+    """Eq. (2): distance of the ballistic flight (1) from release (x, z, xd, zd) to the floor z = 0.
+
+    Pass sqrt=ca.sqrt for symbolic arguments.
+    """
+    return x + xd * zd / g + xd * sqrt(zd**2 / g**2 + 2 * z / g)
+
+
+def compliant_velocity_cap(cfg, dyn, k: float) -> float:
+    """Bound on |qd_c| at release for mode `lwr` / `spring` (section II.B, IV.A)."""
+    ic = dyn.link_names.index(dyn.compliant_link)
+    spring_cap = k * cfg.limits.motor_qd_max
+    return min(cfg.limits.qd_max[ic], spring_cap) if cfg.mode == "lwr" else spring_cap
+
+
+def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = None, quiet: bool = True) -> Stage1Result:
+    """Solve (4) by multi-start IPOPT; `qd_cap_c` overrides the compliant-link velocity cap (rigid comparison)."""
+    lim = cfg.limits
+    n = len(dyn.link_names)
+    ic = dyn.link_names.index(dyn.compliant_link)
+    g = float(p[dyn.plant.parameter_names.index(cfg.gravity_parameter)])
+    cap_c = compliant_velocity_cap(cfg, dyn, k) if qd_cap_c is None else qd_cap_c
+    vmax = np.array(lim.qd_max, dtype=float)
+    vmax[ic] = cap_c
+    ql = ca.SX.sym("q", n)
+    vl = ca.SX.sym("v", n)
+    # full coordinate vector: links at their position, the motor does not enter the kinematics
+    qf = ca.SX.zeros(dyn.npos)
+    vf = ca.SX.zeros(dyn.npos)
+    for j, i in enumerate(dyn.link_idx):
+        qf[i] = ql[j]
+        vf[i] = vl[j]
+    x, z, xd, zd = ca.vertsplit(dyn.kinematics(qf, vf, p))
+    d = pitch_distance(x, z, xd, zd, g, sqrt=ca.sqrt)
+    speed = ca.sqrt(xd**2 + zd**2)
+    psi = ca.atan2(zd, xd) if cfg.psi is None else cfg.psi
+    a, R, ph = dyn.theta_sinusoid(qf, psi, p)
+    theta = dyn.theta(qf, psi, p)
+    guard_arg = (theta - a) / R
+    names, gs, lbg, ubg = [], [], [], []
+    names += ["release height z_min"]; gs += [z]; lbg += [lim.z_min]; ubg += [ca.inf]
+    names += ["forward release (xd > 0)"]; gs += [xd]; lbg += [1e-3]; ubg += [ca.inf]
+    if cfg.psi is not None:
+        names += ["release angle psi"]; gs += [zd * np.cos(cfg.psi) - xd * np.sin(cfg.psi)]; lbg += [0.0]; ubg += [0.0]
+        names += ["release direction"]; gs += [xd * np.cos(cfg.psi) + zd * np.sin(cfg.psi)]; lbg += [1e-3]; ubg += [ca.inf]
+    names += ["acos guard of eq. (16) at release"]; gs += [guard_arg]; lbg += [-1 + cfg.guard]; ubg += [1 - cfg.guard]
+    w = ca.vertcat(ql, vl)
+    lbw = np.r_[lim.q_min, -vmax]
+    ubw = np.r_[lim.q_max, vmax]
+    nlp = {"x": w, "f": -d, "g": ca.vertcat(*gs)}
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 500, "ipopt.tol": 1e-10}
+    solver = ca.nlpsol("stage1", "ipopt", nlp, opts)
+    rng = np.random.default_rng(cfg.seed)
+    best, optima, stats = None, [], []
+    for s in range(cfg.multistart):
+        w0 = np.r_[rng.uniform(lim.q_min, lim.q_max), rng.uniform(-vmax, vmax)]
+        w0[n:] = np.abs(w0[n:]) * 0.5 + 0.5 * vmax  # forward-ish velocity guesses
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+        st = solver.stats()
+        ok = st["success"]
+        stats.append(st["return_status"])
+        if not ok:
+            continue
+        dv = -float(sol["f"])
+        optima.append(dv)
+        if best is None or dv > best[0] + 1e-9:
+            best = (dv, np.array(sol["x"]).ravel(), np.array(sol["g"]).ravel())
+    if best is None:
+        raise PlanError(
+            f"stage 1 (eq. (4)) found no feasible release state in {cfg.multistart} starts (IPOPT: {sorted(set(stats))}); "
+            "the limits or the release angle psi cannot be met",
+            binding=[f"release angle psi = {np.degrees(cfg.psi):.1f} deg" if cfg.psi is not None else "position/velocity limits",
+                     f"release height >= {lim.z_min} m"],
+        )
+    dv, wopt, gopt = best
+    q_e, qd_e = wopt[:n], wopt[n:]
+    active = []
+    for j in range(n):
+        nm = dyn.link_names[j]
+        if abs(q_e[j] - lim.q_min[j]) < 1e-5:
+            active.append(f"{nm} position min")
+        if abs(q_e[j] - lim.q_max[j]) < 1e-5:
+            active.append(f"{nm} position max")
+        if abs(abs(qd_e[j]) - vmax[j]) < 1e-5 * vmax[j]:
+            active.append(f"{nm} velocity {'max' if qd_e[j] > 0 else 'min'}" + (" (compliant cap)" if j == ic else ""))
+    for nm, gv, lo, hi in zip(names, gopt, lbg, ubg):
+        if lo != hi and (abs(gv - lo) < 1e-6 or abs(gv - hi) < 1e-6):
+            active.append(nm)
+    qf0 = np.zeros(dyn.npos)
+    vf0 = np.zeros(dyn.npos)
+    qf0[dyn.link_idx] = q_e
+    vf0[dyn.link_idx] = qd_e
+    xe, ze, xde, zde = np.array(dyn.kinematics(qf0, vf0, p)).ravel()
+    psi_e = float(np.arctan2(zde, xde)) if cfg.psi is None else cfg.psi
+    return Stage1Result(
+        q_e=q_e, qd_e=qd_e, motor_qd_e=float(qd_e[ic] / k), psi=psi_e, d_opt=dv, k=k,
+        release={"x": float(xe), "z": float(ze), "xd": float(xde), "zd": float(zde), "speed": float(np.hypot(xde, zde))},
+        active=active, local_optima=sorted(set(round(o, 6) for o in optima), reverse=True),
+        solver={"starts": cfg.multistart, "successful": len(optima), "statuses": sorted(set(stats))},
+    )

@@ -1,0 +1,470 @@
+"""Stage 2: the swing along virtual holonomic constraints (eq. (7)-(13), (16), (17)).
+
+Inputs: `ChainDynamics`, the stage-1 release state (q_e, qd_e, motor velocity, psi),
+limits, Bezier degree N and grid size K (`PlannerConfig`), plant parameters p.
+Output: `SwingSolution` (theta_0, Bezier coefficients, Ks, thetad_0^2, Y = thetad^2 on the
+grid, binding constraints, IPOPT statistics) and `SwingProblem.point` to evaluate the VHC
+anywhere (used by trajectory.py for the fine re-integration and the 1 kHz samples).
+
+Formulation
+- Path variable theta of eq. (16): projection of the ball position on the release
+  direction, theta = x cos psi + z sin psi (plant outputs x, z); s = (theta - theta_0) /
+  (theta_e - theta_0).
+- VHC (7a), (12), (17): every coordinate except the compliant link angle q_c (the rigid
+  links and the motor angle delta_c) is a Bezier polynomial of degree N in s. The release
+  coefficient a_N is q_e (the motor's a_N, i.e. the spring deflection at release, is free),
+  a_{N-1} follows from the release velocity direction: phi'(theta_e) = qd_e / thetad_e.
+- q_c from eq. (16): theta = a(q_o) + R(q_o) cos(q_c - phi(q_o)), so
+  q_c = phi + sigma acos((theta - a) / R). Branch sigma = sign of (q_c,e - phi) at the release
+  configuration (fixed for the whole swing, it cannot change without passing acos(+-1));
+  the argument is kept in [-1 + guard, 1 - guard] at every grid node and midpoint.
+- Reduced dynamics (8a) with (9a)-(9c): alpha = B^T M̄ Phi', beta = B^T [M̄ Phi'' + C̄(q, Phi') Phi'],
+  gamma = B^T (Ḡ + K̄), B the annihilator of the input matrix. Y = thetad^2 satisfies the
+  linear ODE dY/dtheta = -2 beta/alpha Y - 2 gamma/alpha (the differential form of eq. (10));
+  it is integrated by RK4 on the theta grid (coefficients at nodes and midpoints), all
+  inside CasADi so IPOPT gets exact derivatives. Y_e = E Y_0 + Q with Q of eq. (11).
+- Torques (8c)-(8f): tau = S^+ [M̄ (Phi'' Y + Phi' thetadd) + Y C̄(q, Phi') Phi' + Ḡ + K̄] with
+  thetadd = -(beta Y + gamma)/alpha; torque rates by differences over the grid with
+  dt = 2 h / (sqrt(Y_i) + sqrt(Y_i+1)) (exact for piecewise-linear Y).
+- Problem (13): max Y_e/Y_target - w_c Y_0/Y_target - w secondary over theta_0, the free Bezier
+  coefficients, Ks and Y_0 (Y_0 = 0: swing from rest; Y_0 > 0 only with a charging segment,
+  eq. (14)), with Y_e <= Y_target (the release velocity of stage 1 is a cap), limits on
+  positions, velocities (not at the release node: they are fixed there by stage 1, and doubling
+  them with the cap breaks LICQ), torques and torque rates at every node and midpoint;
+  Y >= y_min Y_target after the start; a start from rest must accelerate (thetadd_0 >= a_min,
+  otherwise it is an equilibrium and the swing never starts); |alpha| >= alpha_min relative to
+  |B^T M̄| |Phi'| with the sign of the initial guess. The secondary objective (torque effort
+  or swing time) makes the plan unique when the cap is reached (planner-notes).
+- Scaling: Ks in thousands, Y by Y_target, each constraint by its limit.
+- The NLP is built once per (plant, N, K) with everything else as parameters and reused.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from math import comb
+
+import casadi as ca
+import numpy as np
+
+from .bezier import basis
+from .errors import PlanError
+
+Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
+SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
+CHARGE_WEIGHT = 0.3     # w_c: cost of Y_0 relative to Y_e (charging is used only when it pays)
+
+
+@dataclass
+class SwingSolution:
+    theta0: float
+    theta_e: float
+    coeffs: np.ndarray          # (n_vhc, N+1), rows in dyn.vhc_names order
+    ks: float
+    Y0: float
+    Y_target: float
+    Y: np.ndarray               # Y at the grid nodes (NLP discretisation)
+    Y_e: float
+    sigma: float
+    psi: float
+    E: float                    # dY_e/dY_0 = exp(-2 int beta/alpha), eq. (14)
+    Q: float                    # eq. (11), Y_e for Y_0 = 0
+    binding: list[str]
+    stats: dict
+    params: np.ndarray = field(repr=False, default=None)   # plant parameter vector with the optimal Ks
+
+
+class SwingProblem:
+    """The swing NLP of (13) for one chain, Bezier degree N and grid K; reusable (parameters)."""
+
+    def __init__(self, dyn, N: int, K: int):
+        self.dyn, self.N, self.K = dyn, N, K
+        nv = len(dyn.vhc_idx)
+        self.nv = nv
+        npos, nu = dyn.npos, dyn.nu
+        npar = dyn.plant.p.numel()
+        # ---- one point of the path, symbolic in s (exact derivatives by AD) ----
+        s = ca.SX.sym("s")
+        coef = ca.SX.sym("coef", nv, N + 1)
+        th0, the, ks, psi, sig = (ca.SX.sym(n) for n in ("th0", "the", "ks", "psi", "sigma"))
+        p = ca.SX.sym("p", npar)
+        pk = ca.vertcat(p[: dyn.ks_index], ks, p[dyn.ks_index + 1:])
+        bern = ca.vertcat(*[comb(N, k) * s**k * (1 - s) ** (N - k) for k in range(N + 1)])
+        phi = ca.mtimes(coef, bern)
+        q = ca.SX.zeros(npos)
+        for j, i in enumerate(dyn.vhc_idx):
+            q[i] = phi[j]
+        dth = the - th0
+        theta = th0 + s * dth
+        a, R, ph = dyn.theta_sinusoid(q, psi, pk)
+        arg = (theta - a) / R
+        q[dyn.i_c] = ph + sig * ca.acos(arg)
+        dq = ca.jacobian(q, s)
+        ddq = ca.jacobian(dq, s)
+        P1 = dq / dth
+        P2 = ddq / dth**2
+        M = dyn.mass(q, pk)
+        Bv = ca.DM(dyn.B)
+        mrow = ca.mtimes(Bv.T, M)
+        alpha = ca.mtimes(mrow, P1)
+        cv = dyn.bias(q, P1, pk)
+        gk = dyn.gravity_spring(q, pk)
+        beta = ca.mtimes(mrow, P2) + ca.dot(Bv, cv)
+        gamma = ca.dot(Bv, gk)
+        Sp = ca.DM(dyn.S_pinv)
+        tauY = ca.mtimes(Sp, ca.mtimes(M, P2) + cv)
+        taua = ca.mtimes(Sp, ca.mtimes(M, P1))
+        taug = ca.mtimes(Sp, gk)
+        alpha_rel = alpha / (ca.norm_2(mrow) * ca.norm_2(P1) + 1e-12)
+        self.point = ca.Function(
+            "vhc_point",
+            [s, coef, th0, the, ks, psi, sig, p],
+            [q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, alpha_rel],
+            ["s", "coef", "theta0", "theta_e", "ks", "psi", "sigma", "p"],
+            ["q", "dq", "ddq", "arg", "alpha", "beta", "gamma", "tauY", "taua", "taug", "alpha_rel"],
+        )
+        self._build()
+
+    # ------------------------------------------------------------------------
+    def _build(self):
+        dyn, N, K, nv = self.dyn, self.N, self.K, self.nv
+        nfine = 2 * K + 1
+        s_fine = np.linspace(0.0, 1.0, nfine)
+        self.s_fine = s_fine
+        npar = dyn.plant.p.numel()
+        nu = dyn.nu
+        m_idx = dyn.vhc_names.index(dyn.compliant_motor)
+        # -------- parameters --------
+        P = {}
+        P["q_end"] = ca.MX.sym("q_end", nv)       # a_N of the VHC rows (motor entry unused)
+        P["v_end"] = ca.MX.sym("v_end", nv)       # release velocities of the VHC coordinates
+        P["thd_e"] = ca.MX.sym("thd_e")           # sqrt(Y_target)
+        P["theta_e"] = ca.MX.sym("theta_e")
+        P["psi"] = ca.MX.sym("psi")
+        P["sigma"] = ca.MX.sym("sigma")
+        P["alpha_sign"] = ca.MX.sym("alpha_sign")
+        P["p"] = ca.MX.sym("p", npar)
+        P["qmin"] = ca.MX.sym("qmin", dyn.npos)
+        P["qmax"] = ca.MX.sym("qmax", dyn.npos)
+        P["vmax"] = ca.MX.sym("vmax", dyn.npos)
+        P["taumax"] = ca.MX.sym("taumax", nu)
+        P["ratemax"] = ca.MX.sym("ratemax", nu)
+        P["acc0_min"] = ca.MX.sym("acc0_min")
+        P["w_sec"] = ca.MX.sym("w_sec")
+        P["sec_time"] = ca.MX.sym("sec_time")     # 1: secondary = time, 0: effort
+        P["guard"] = ca.MX.sym("guard")
+        P["alpha_min"] = ca.MX.sym("alpha_min")
+        self.P = P
+        pvec = ca.vertcat(*P.values())
+        self.param_layout = [(k, v.numel()) for k, v in P.items()]
+        # -------- decision variables --------
+        W = {}
+        W["theta0"] = ca.MX.sym("theta0")
+        W["free"] = ca.MX.sym("free", nv, N - 1)    # a_0 .. a_{N-2}
+        W["motor_end"] = ca.MX.sym("motor_end")    # a_N of delta_c (spring deflection at release)
+        W["ks"] = ca.MX.sym("ks_k")                 # Ks / 1000
+        W["y0"] = ca.MX.sym("y0")                   # Y_0 / Y_target
+        self.W = W
+        w = ca.vertcat(W["theta0"], ca.vec(W["free"]), W["motor_end"], W["ks"], W["y0"])
+        self.w_layout = [(k, v.numel()) for k, v in W.items()]
+        Yt = P["thd_e"] ** 2
+        dth = P["theta_e"] - W["theta0"]
+        aN = ca.MX(P["q_end"])
+        aN = ca.vertcat(*[aN[j] if j != m_idx else W["motor_end"] for j in range(nv)])
+        aN1 = aN - P["v_end"] * dth / (N * P["thd_e"])
+        coef = ca.horzcat(W["free"], aN1, aN)
+        self.coef_expr = ca.Function("coef", [w, pvec], [coef])
+        ks = W["ks"] * 1000.0
+        ptmap = self.point.map(nfine)
+        out = ptmap(ca.DM(s_fine).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["p"])
+        q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel = out
+        A = -2 * beta / alpha
+        Bc = -2 * gamma / alpha
+        h = 1.0 / K
+        # RK4 on nodes (even fine indices), coefficients at nodes and midpoints
+        Y = [W["y0"] * Yt]
+        for j in range(K):
+            i0, im, i1 = 2 * j, 2 * j + 1, 2 * j + 2
+            y = Y[-1]
+            f = lambda i, yy: dth * (A[i] * yy + Bc[i])  # noqa: E731  dY/ds
+            k1 = f(i0, y)
+            k2 = f(im, y + h / 2 * k1)
+            k3 = f(im, y + h / 2 * k2)
+            k4 = f(i1, y + h * k3)
+            Y.append(y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+        fn = [dth * (A[2 * j] * Y[j] + Bc[2 * j]) for j in range(K + 1)]
+        Yf = []
+        for j in range(K):
+            Yf.append(Y[j])
+            Yf.append((Y[j] + Y[j + 1]) / 2 + h / 8 * (fn[j] - fn[j + 1]))  # cubic Hermite midpoint
+        Yf.append(Y[K])
+        Yf = ca.horzcat(*Yf)
+        thdd = -(beta * Yf + gamma) / alpha
+        tau = tauY * ca.repmat(Yf, nu, 1) + taua * ca.repmat(thdd, nu, 1) + taug
+        sq = ca.sqrt(ca.fmax(Yf, 0) + SQRT_EPS * Yt)
+        hf = dth / (2 * K)
+        dt = 2 * hf / (sq[:-1] + sq[1:])
+        T = ca.sum2(dt)
+        rate = (tau[:, 1:] - tau[:, :-1]) / ca.repmat(dt, nu, 1)
+        # -------- constraints (named blocks for reporting) --------
+        g, lb, ub, self.gnames = [], [], [], []
+
+        def add(expr, lo, hi, label):
+            expr = ca.vec(expr)
+            n = expr.numel()
+            g.append(expr)
+            lb.append(np.full(n, lo) if np.isscalar(lo) else lo)
+            ub.append(np.full(n, hi) if np.isscalar(hi) else hi)
+            self.gnames.append((label, n))
+
+        qn = (q - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, nfine)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, nfine)
+        add(qn, -1.0, 1.0, "position")
+        vel2 = (P1[:, :-1] ** 2) * ca.repmat(Yf[:-1], dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, nfine - 1)
+        add(vel2, -np.inf, 1.0, "velocity")
+        add(tau / ca.repmat(P["taumax"], 1, nfine), -1.0, 1.0, "torque")
+        add(rate / ca.repmat(P["ratemax"], 1, nfine - 1), -1.0, 1.0, "torque rate")
+        add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
+        add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
+        add(Yf[1:] / Yt, Y_MIN, np.inf, "thetad^2 > 0")
+        add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
+        add((thdd[0] - P["acc0_min"]) / 1.0, 0.0, np.inf, "start acceleration")
+        add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
+        self.lbg = np.concatenate(lb)
+        self.ubg = np.concatenate(ub)
+        effort = ca.sumsqr(tau / ca.repmat(P["taumax"], 1, nfine)) / (nfine * nu)
+        sec = P["sec_time"] * T + (1 - P["sec_time"]) * effort
+        f = -Y[K] / Yt + CHARGE_WEIGHT * W["y0"] + P["w_sec"] * sec
+        self.nlp = {"x": w, "p": pvec, "f": f, "g": ca.vertcat(*g)}
+        self.diag = ca.Function("diag", [w, pvec], [ca.horzcat(*Y), Yf, q, tau, rate, T, arg, arel, thdd, alpha, beta, gamma])
+        # eq. (11)/(14): Y_e is affine in Y_0 -> E = dY_e/dY_0, Q = Y_e(Y_0 = 0)
+        self.EQ = ca.Function("EQ", [w, pvec], [ca.jacobian(Y[K], W["y0"]) / Yt, ca.substitute(Y[K], W["y0"], 0)])
+        self._solvers = {}
+
+    def solver(self, quiet: bool, max_iter: int):
+        key = (quiet, max_iter)
+        if key not in self._solvers:
+            opts = {
+                "ipopt.print_level": 0 if quiet else 5,
+                "print_time": False,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": max_iter,
+                "ipopt.tol": 1e-8,
+                "ipopt.acceptable_tol": 1e-6,
+                "ipopt.mu_strategy": "adaptive",
+            }
+            if not quiet:
+                opts["ipopt.print_frequency_iter"] = 10
+            self._solvers[key] = ca.nlpsol("swing", "ipopt", self.nlp, opts)
+        return self._solvers[key]
+
+    # ------------------------------------------------------------------------
+    def pack_params(self, values: dict) -> np.ndarray:
+        out = []
+        for k, n in self.param_layout:
+            v = np.atleast_1d(np.asarray(values[k], dtype=float)).ravel()
+            if v.size != n:
+                raise ValueError(f"parameter {k}: {v.size} values, expected {n}")
+            out.append(v)
+        return np.concatenate(out)
+
+    def unpack_w(self, w: np.ndarray) -> dict:
+        out, i = {}, 0
+        for k, n in self.w_layout:
+            out[k] = w[i: i + n]
+            i += n
+        out["free"] = out["free"].reshape((self.nv, self.N - 1), order="F")
+        return out
+
+    def binding(self, gval: np.ndarray, lam: np.ndarray | None, s_theta: np.ndarray, tol=1e-4) -> list[str]:
+        """Names of constraints at their bounds (the ones that stop a longer pitch)."""
+        out, i = [], 0
+        coord = self.dyn.plant.positions
+        inputs = self.dyn.plant.input_names
+        for label, n in self.gnames:
+            lo, hi, gv = self.lbg[i: i + n], self.ubg[i: i + n], gval[i: i + n]
+            hits = np.where((np.abs(gv - lo) <= tol * np.maximum(1, np.abs(lo))) | (np.abs(gv - hi) <= tol * np.maximum(1, np.abs(hi))))[0]
+            if lam is not None:
+                hits = [h for h in hits if abs(lam[i + h]) > 1e-7]
+            names = set()
+            for h in hits:
+                if label in ("position", "velocity"):
+                    r = h % self.dyn.npos
+                    names.add(f"{label} {coord[r]}")
+                elif label in ("torque", "torque rate"):
+                    names.add(f"{label} {inputs[h % len(inputs)]}")
+                else:
+                    names.add(label)
+            out += sorted(names)
+            i += n
+        return out
+
+
+_CACHE: dict = {}
+
+
+def swing_problem(dyn, N: int, K: int) -> SwingProblem:
+    """Build (once per process) the swing NLP of (13) for this chain, degree and grid."""
+    key = (dyn.plant.name, dyn.stiffness_parameter, N, K)
+    if key not in _CACHE:
+        _CACHE[key] = SwingProblem(dyn, N, K)
+    return _CACHE[key]
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True) -> SwingSolution:
+    """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest)."""
+    dyn, N, nv = prob.dyn, prob.N, prob.nv
+    lim = cfg.limits
+    qe_full = np.zeros(dyn.npos)
+    ve_full = np.zeros(dyn.npos)
+    qe_full[dyn.link_idx] = st1.q_e
+    ve_full[dyn.link_idx] = st1.qd_e
+    ve_full[dyn.i_m] = st1.motor_qd_e
+    scale = 1.0 - cfg.velocity_margin
+    ve_full *= scale
+    thd_e = st1.release["speed"] * scale
+    theta_e = float(dyn.theta(qe_full, st1.psi, p))
+    a, R, ph = (float(x) for x in np.array(dyn.theta_sinusoid(qe_full, st1.psi, p)).ravel())
+    sigma = 1.0 if _wrap(qe_full[dyn.i_c] - ph) >= 0 else -1.0
+    qmin = np.zeros(dyn.npos); qmax = np.zeros(dyn.npos); vmax = np.zeros(dyn.npos)
+    qmin[dyn.link_idx] = lim.q_min; qmax[dyn.link_idx] = lim.q_max; vmax[dyn.link_idx] = lim.qd_max
+    qmin[dyn.i_m] = lim.motor_q_min; qmax[dyn.i_m] = lim.motor_q_max; vmax[dyn.i_m] = lim.motor_qd_max
+    ic_link = dyn.link_names.index(dyn.compliant_link)
+    if cfg.mode == "spring":
+        vmax[dyn.i_c] = st1.k * lim.motor_qd_max
+    else:
+        vmax[dyn.i_c] = lim.qd_max[ic_link]
+    pv = dict(
+        q_end=qe_full[dyn.vhc_idx], v_end=ve_full[dyn.vhc_idx], thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
+        sigma=sigma, alpha_sign=1.0, p=p, qmin=qmin, qmax=qmax, vmax=vmax, taumax=lim.tau_max,
+        ratemax=lim.tau_rate_max, acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
+        w_sec=cfg.secondary_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
+        guard=cfg.guard, alpha_min=cfg.alpha_min,
+    )
+    solver = prob.solver(quiet, cfg.ipopt_max_iter)
+    nw = prob.nlp["x"].numel()
+    # bounds on the decision variables
+    lbw = np.full(nw, -np.inf); ubw = np.full(nw, np.inf)
+    off = 1 + nv * (N - 1) + 1
+    lbw[off], ubw[off] = cfg.ks_min / 1000, cfg.ks_max / 1000
+    lbw[off + 1], ubw[off + 1] = 0.0, y0_max
+    best, tried, last = None, [], None
+    for guess in _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
+        pv["alpha_sign"] = guess.pop("alpha_sign")
+        pvec = prob.pack_params(pv)
+        w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
+        sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+        stats = solver.stats()
+        tried.append(stats["return_status"])
+        if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            last = (sol, pvec, stats)
+            continue
+        f = float(sol["f"])
+        if best is None or f < best[0] - 1e-9:
+            best = (f, sol, pvec, stats)
+    if best is None and last is None:
+        raise PlanError(
+            "stage 2: every initial guess of the swing passes the singularity of eq. (16) (link "
+            f"{dyn.compliant_link} parallel to the release direction); the release configuration is too close to it",
+            binding=["acos guard (16)"],
+        )
+    if best is None:
+        sol, pvec, stats = last
+        gv = np.array(sol["g"]).ravel()
+        viol = _violations(prob, gv)
+        raise PlanError(
+            f"stage 2 (problem (13)) failed for every initial guess (IPOPT: {sorted(set(tried))}); no swing meets the "
+            f"limits for the release state of stage 1 (k = {st1.k:g}, psi = {np.degrees(st1.psi):.2f} deg)",
+            binding=viol,
+        )
+    f, sol, pvec, stats = best
+    wv = np.array(sol["x"]).ravel()
+    parts = prob.unpack_w(wv)
+    coef = np.array(prob.coef_expr(wv, pvec))
+    Ynodes = np.array(prob.diag(wv, pvec)[0]).ravel()
+    E, Q = (float(x) for x in prob.EQ(wv, pvec))
+    ks = float(parts["ks"][0]) * 1000
+    pk = p.copy(); pk[dyn.ks_index] = ks
+    gv = np.array(sol["g"]).ravel()
+    lam = np.array(sol["lam_g"]).ravel()
+    binding = prob.binding(gv, lam, prob.s_fine)
+    if ks <= cfg.ks_min * (1 + 1e-6) or ks >= cfg.ks_max * (1 - 1e-6):
+        binding.append(f"Ks bound ({ks:.1f} N m/rad)")
+    return SwingSolution(
+        theta0=float(parts["theta0"][0]), theta_e=theta_e, coeffs=coef, ks=ks, Y0=float(parts["y0"][0]) * thd_e**2,
+        Y_target=thd_e**2, Y=Ynodes, Y_e=float(Ynodes[-1]), sigma=sigma, psi=st1.psi, E=E, Q=Q, binding=binding,
+        stats={"return_status": stats["return_status"], "iterations": int(stats["iter_count"]),
+               "objective": f, "t_wall_solve": float(stats.get("t_wall_total", np.nan)), "guesses": tried},
+        params=pk,
+    )
+
+
+def _violations(prob, gv, tol=1e-6):
+    out, i = [], 0
+    for label, n in prob.gnames:
+        lo, hi, g = prob.lbg[i: i + n], prob.ubg[i: i + n], gv[i: i + n]
+        v = np.maximum(lo - g, g - hi)
+        if np.nanmax(v) > tol:
+            out.append(f"{label} (violated by {np.nanmax(v):.3g} of its limit)")
+        i += n
+    return out or ["no single constraint violated at the last iterate (local infeasibility)"]
+
+
+def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
+    """Deterministic guesses: the release motion run backwards over durations T_b, Bezier in s.
+
+    The coordinates start at q_e - qd_e T_b / 2 (a swing with linearly growing speed), clipped to
+    the limits; the acos guard along the guess decides whether a guess is usable.
+    """
+    dyn, N, nv = prob.dyn, prob.N, prob.nv
+    s = prob.s_fine
+    lim = cfg.limits
+    durations = [0.5, 0.8, 0.35, 1.1, 0.25][: cfg.swing_starts]
+    qe_full = qe_full.copy()
+    qe_full[dyn.i_m] = qe_full[dyn.i_c]    # guess: relaxed spring at release (motor = link)
+    for Tb in durations:
+        q0 = qe_full - ve_full * Tb / 2
+        q0[dyn.i_m] = qe_full[dyn.i_c] - ve_full[dyn.i_c] * Tb / 2
+        lo = np.full(dyn.npos, -np.inf); hi = np.full(dyn.npos, np.inf)
+        lo[dyn.link_idx] = np.array(lim.q_min) + 0.05; hi[dyn.link_idx] = np.array(lim.q_max) - 0.05
+        lo[dyn.i_m] = lim.motor_q_min + 0.05; hi[dyn.i_m] = lim.motor_q_max - 0.05
+        q0 = np.clip(q0, lo, hi)
+        th0 = float(dyn.theta(q0, st1.psi, p))
+        if th0 >= theta_e - 1e-3:
+            continue
+        dth = theta_e - th0
+        aN = qe_full[dyn.vhc_idx].copy()
+        aN1 = aN - ve_full[dyn.vhc_idx] * dth / (N * thd_e)
+        free = np.array([np.linspace(q0[i], aN1[j], N)[:-1] for j, i in enumerate(dyn.vhc_idx)])
+        m_idx = dyn.vhc_names.index(dyn.compliant_motor)
+        coef = np.hstack([free, aN1[:, None], aN[:, None]])
+        pk = p.copy(); pk[dyn.ks_index] = cfg.ks_init
+        sig = _sigma(dyn, qe_full, st1.psi, p)
+        pts = prob.point.map(len(s))
+        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, pk)
+        # motor guess: the static spring deflection along the guessed link path (flatness, v = a = 0),
+        # least-squares Bezier fit with the release coefficients a_N, a_{N-1} kept
+        qs = np.array(out[0])
+        dstat = np.array([float(dyn.motor_from_links(qs[:, i], np.zeros(dyn.npos), np.zeros(dyn.npos), pk)) for i in range(len(s))])
+        B0, _, _ = basis(N, s)
+        m_end = dstat[-1]
+        m_end1 = m_end - ve_full[dyn.i_m] * dth / (N * thd_e)
+        rhs = dstat - B0[:, N] * m_end - B0[:, N - 1] * m_end1
+        free[m_idx] = np.linalg.lstsq(B0[:, : N - 1], rhs, rcond=None)[0]
+        aN[m_idx] = m_end
+        aN1[m_idx] = m_end1
+        coef = np.hstack([free, aN1[:, None], aN[:, None]])
+        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, pk)
+        arg = np.array(out[3]).ravel()
+        arel = np.array(out[10]).ravel()
+        if np.any(np.abs(arg) > 1 - cfg.guard / 2) or not np.all(np.isfinite(arel)):
+            continue
+        sign = 1.0 if np.median(arel) >= 0 else -1.0
+        yield {"theta0": th0, "free": free, "motor_end": aN[m_idx], "alpha_sign": sign}
+
+
+def _sigma(dyn, qe_full, psi, p):
+    a, R, ph = (float(x) for x in np.array(dyn.theta_sinusoid(qe_full, psi, p)).ravel())
+    return 1.0 if _wrap(qe_full[dyn.i_c] - ph) >= 0 else -1.0
