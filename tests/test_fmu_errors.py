@@ -1,0 +1,147 @@
+"""Bad input gives clear errors: corrupt FMUs, Modelica errors; failed builds leave earlier FMUs intact."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from export.errors import ExportError
+from export.verify import check_fmu, open_fmu
+from model import MODELICA_DIR
+
+PROJECT_DIR = Path(__file__).resolve().parent.parent
+
+
+def run_export(*args, cwd=PROJECT_DIR):
+    return subprocess.run([sys.executable, "-m", "export", *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+def rewrite_zip(src: Path, dst: Path, drop=(), replace=None):
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            if item.filename in drop:
+                continue
+            data = (replace or {}).get(item.filename, zin.read(item.filename))
+            zout.writestr(item.filename, data)
+
+
+def test_truncated_fmu(fmu_paths, tmp_path):
+    bad = tmp_path / "truncated.fmu"
+    data = fmu_paths["cs"].read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ExportError, match=r"truncated\.fmu: not a valid FMU: the file is not a readable zip"):
+        open_fmu(bad)
+
+
+def test_garbage_model_description(fmu_paths, tmp_path):
+    bad = tmp_path / "garbage.fmu"
+    rewrite_zip(fmu_paths["me"], bad, replace={"modelDescription.xml": b"<fmiModelDescription fmiVersion='3.0'><Mod"})
+    with pytest.raises(ExportError, match=r"garbage\.fmu: not a valid FMU: modelDescription.xml is not well-formed"):
+        check_fmu(bad)
+
+
+def test_missing_model_description(fmu_paths, tmp_path):
+    bad = tmp_path / "nomd.fmu"
+    rewrite_zip(fmu_paths["cs"], bad, drop={"modelDescription.xml"})
+    with pytest.raises(ExportError, match="modelDescription.xml is missing"):
+        check_fmu(bad)
+
+
+def test_missing_binary_is_a_problem(fmu_paths, tmp_path):
+    bad = tmp_path / "nobin.fmu"
+    rewrite_zip(fmu_paths["cs"], bad, drop={"binaries/linux64/LWR4PlusPitch_cs.so"})
+    assert any("binaries/linux64/LWR4PlusPitch_cs.so is missing" in p for p in check_fmu(bad))
+
+
+def test_nonstandard_variable_name_is_a_problem(fmu_paths, tmp_path):
+    with zipfile.ZipFile(fmu_paths["me"]) as zf:
+        xml = zf.read("modelDescription.xml").decode()
+    bad = tmp_path / "badname.fmu"
+    rewrite_zip(fmu_paths["me"], bad, replace={"modelDescription.xml": xml.replace('name="tau1"', 'name="__tau1__(x)"').encode()})
+    problems = check_fmu(bad)
+    assert any("__tau1__(x)" in p and "naming convention" in p for p in problems)
+
+
+def test_cli_check_corrupt_fmu(fmu_paths, tmp_path):
+    bad = tmp_path / "corrupt.fmu"
+    bad.write_bytes(b"PK\x03\x04 this is not a zip archive")
+    proc = run_export("--check", bad)
+    assert proc.returncode == 1
+    assert "corrupt.fmu: not a valid FMU" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_check_good_fmus(fmu_paths):
+    proc = run_export("--check", fmu_paths["me"], fmu_paths["cs"])
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.stdout.count(": ok") == 2
+
+
+@pytest.fixture
+def broken_modelica(tmp_path):
+    """A copy of the Modelica package with a syntax error on a known line."""
+    src = tmp_path / "modelica"
+    shutil.copytree(MODELICA_DIR, src)
+    path = src / "LWRPitch" / "ElasticJoint.mo"
+    lines = path.read_text().splitlines()
+    line_no = next(i for i, ln in enumerate(lines) if "parameter" in ln) + 1
+    lines[line_no - 1] = "  parameter Real Ks(unit=\"N.m/rad\") = ;"
+    path.write_text("\n".join(lines) + "\n")
+    return src, path, line_no
+
+
+def test_modelica_syntax_error_names_file_and_line_and_keeps_old_fmus(broken_modelica, tmp_path):
+    src, path, line_no = broken_modelica
+    out = tmp_path / "fmus"
+    out.mkdir()
+    old = out / "LWR4PlusPitch_cs.fmu"
+    old.write_bytes(b"previous build")
+    proc = run_export("--model", "LWRPitch.LWR4PlusPitch", "--modelica-dir", src, "--out", out)
+    assert proc.returncode == 2
+    assert f"{path}:{line_no}" in proc.stderr
+    assert "syntax error" in proc.stderr.lower()
+    assert "Traceback" not in proc.stderr
+    assert old.read_bytes() == b"previous build"
+    assert sorted(p.name for p in out.iterdir()) == ["LWR4PlusPitch_cs.fmu"]
+
+
+def test_unknown_model_is_a_modelica_error(tmp_path):
+    proc = run_export("--model", "LWRPitch.NoSuchModel", "--out", tmp_path / "out")
+    assert proc.returncode == 2
+    assert "NoSuchModel" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_unsupported_construct_is_a_clear_error(tmp_path):
+    """An implicit equation nonlinear in der(x) is unsupported: exit 2 naming the file, no traceback."""
+    src = tmp_path / "modelica"
+    shutil.copytree(MODELICA_DIR, src)
+    path = src / "LWRPitch" / "TwoLinkElasticElbow.mo"
+    text = path.read_text()
+    assert "equation" in text
+    path.write_text(text.replace("equation", "  Real bad_state;\nequation\n  der(bad_state) = bad_state*bad_state + der(bad_state)^2;", 1))
+    proc = run_export("--model", "LWRPitch.TwoLinkElasticElbow", "--modelica-dir", src, "--out", tmp_path / "out")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert str(path) in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_failed_build_leaves_no_partial_files(tmp_path, monkeypatch):
+    """An error in the middle of a build (after the ME FMU is done) installs nothing and cleans up."""
+    import export.build as build
+
+    out = tmp_path / "fmus"
+
+    def broken_cs(plant, work_dir, fmu_path):
+        Path(fmu_path).write_bytes(b"half-written")
+        raise ExportError(f"{fmu_path}: simulated compiler failure")
+
+    monkeypatch.setattr(build, "build_cs_fmu", broken_cs)
+    with pytest.raises(ExportError, match="simulated compiler failure"):
+        build.build_fmus("LWRPitch.TwoLinkElasticElbow", out)
+    assert list(out.iterdir()) == []
