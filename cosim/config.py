@@ -17,7 +17,7 @@ class ConfigError(ValueError):
     pass
 
 
-RUN_KEYS = {"scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress"}
+RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress"}
 PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
               "parameter_names", "fmu_parameters"}
 CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
@@ -55,6 +55,7 @@ class CosimConfig:
     substeps: int
     cvode_rtol: float
     release: str
+    loop: str
     extra_time: float
     progress: bool
     plant: dict
@@ -181,6 +182,10 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     release = run.get("release", "time")
     if release not in ("time", "theta"):
         raise ConfigError(f"{path}: [run] release must be \"time\" or \"theta\", got {release!r}")
+    loop = run.get("loop", "auto")
+    if loop not in ("auto", "python"):
+        raise ConfigError(f"{path}: [run] loop must be \"auto\" (compiled controller tick when the transport is direct) "
+                          f"or \"python\" (always the Python blocks), got {loop!r}")
     bus = raw.get("bus", {})
     if not isinstance(bus, dict):
         raise ConfigError(f"{path}: [bus] must be a table")
@@ -191,7 +196,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         integrator=integ,
         substeps=_number(path, "run", "substeps", run.get("substeps", 2), 1, 1000, integer=True),
         cvode_rtol=float(_number(path, "run", "cvode_rtol", run.get("cvode_rtol", 1e-10), 1e-14, 1e-2)),
-        release=release,
+        release=release, loop=loop,
         extra_time=float(_number(path, "run", "extra_time", run.get("extra_time", 0.0), 0.0, 10.0)),
         progress=bool(run.get("progress", True)),
         plant=plant, controller=ctrl, ball=ball, bus=bus, scenarios=list(scenarios),

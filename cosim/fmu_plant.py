@@ -56,6 +56,12 @@ def _pointer(arr: np.ndarray, ptype):
     return arr.ctypes.data_as(ptype)
 
 
+def _bare(fn, argtypes):
+    """The same C function as fmpy's `fn`, with address (int) arguments instead of typed pointers."""
+    addr = ctypes.cast(fn, ctypes.c_void_p).value
+    return ctypes.CFUNCTYPE(ctypes.c_int, *argtypes)(addr)
+
+
 class PlantSide:
     """Common part: variable lookup with the name mapping, buffers (see module docstring)."""
 
@@ -188,6 +194,17 @@ class CoSimulationPlant(PlantSide):
             raise SimulationDiverged(f"FMU {self.path}: fmi2DoStep returned status {status} at t = {self.time:.4f} s")
         self.time += self.h
         self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out)
+
+    def raw_calls(self):
+        """(fn, head, tail) triples for set_inputs, step and get_outputs as bare C calls on the FMU's own
+        functions (fmi2SetReal, fmi2DoStep, fmi2GetReal), called fn(*head, X, *tail) with X the buffer
+        address (set/get) or the time (step); used by cosim/fast_loop.py."""
+        dll, c, h = self.fmu.dll, self._c, self.h
+        set_real = _bare(dll.fmi2SetReal, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p])
+        do_step = _bare(dll.fmi2DoStep, [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int])
+        get_real = _bare(dll.fmi2GetReal, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p])
+        vr_in, n_in, vr_out, n_out = self._vr_in.ctypes.data, self._n_in, self._vr_out.ctypes.data, self._n_out
+        return ((set_real, (c, vr_in, n_in), ()), (do_step, (c,), (h, 1)), (get_real, (c, vr_out, n_out), ()))
 
     def close(self):
         try:
@@ -343,6 +360,19 @@ class ModelExchangePlant(PlantSide):
             return 3
         self._get_x(self._c, self._p_x, self.nx)
         return 0 if abs(t - (t0 + self.h)) < 1e-12 else 3
+
+    def raw_calls(self):
+        """As CoSimulationPlant.raw_calls, for the `rk4` integrator (C kernel); None for the others."""
+        if self._kernel is None:
+            return None
+        dll, c = self.fmu.dll, self._c
+        set_f64 = _bare(dll.fmi3SetFloat64, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p, ctypes.c_size_t])
+        get_f64 = _bare(dll.fmi3GetFloat64, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p, ctypes.c_size_t])
+        n_in, n_out = self._n_in, self._n_out
+        step_tail = (self.h, self.substeps, self.x.ctypes.data, self.nx, self._k.ctypes.data)
+        return ((set_f64, (c, self._vr_in.ctypes.data, n_in), (n_in,)),
+                (self._kernel_fn, (c, *self._kernel_args), step_tail),
+                (get_f64, (c, self._vr_out.ctypes.data, n_out), (n_out,)))
 
     def close(self):
         try:

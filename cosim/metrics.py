@@ -189,6 +189,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "fmu_kind": ps.kind,
         "integrator": getattr(ps, "integrator", "fmu"),
         "substeps": getattr(ps, "substeps", None),
+        "loop": getattr(session, "loop_used", "python"),
         "transport": cfg.transport,
         "transport_stats": transport_stats,
         "commands_lost": int(log.command_lost.sum()),

@@ -209,11 +209,23 @@ class CosimSession:
         lim = plan.limits
         q_bound = np.maximum(np.abs(lim.q_min), np.abs(lim.q_max)) + math.pi  # far outside any joint range
         dq_bound = 10.0 * lim.dq_max
+        delay = int(ctrl.get("delay_ticks", 1)) + sc.extra_delay_ticks
+        progress = cfg.progress and n_ticks >= 5000
+        self.loop_used = "python"
         try:
-            log = run_loop(self.plant_side, law, client, transport, sensors, n_ticks, h,
-                           int(ctrl.get("delay_ticks", 1)) + sc.extra_delay_ticks, plan.tau[0], self.n,
-                           self.elastic_joints, self.layout["spring"], (q_bound, dq_bound),
-                           progress=cfg.progress and n_ticks >= 5000)
+            if self._fast_loop_applies(transport):
+                from .fast_loop import controller_tick_function, run_fast_loop
+
+                self.loop_used = "compiled"
+                tick_fn = controller_tick_function(
+                    self.robot_model.function, self.n, len(self.output_names), ctrl["stiffness"], ctrl["damping_ratio"],
+                    ctrl["compliant"], ctrl.get("feedforward", True), plan.limits.tau_max, sc.encoder_resolution)
+                log = run_fast_loop(self.plant_side, tick_fn, np.hstack([client.q_ref, client.dq_ref, client.tau_ref]),
+                                    np.hstack([sensors._nq, sensors._ndq]), n_ticks, h, delay, plan.tau[0], self.n,
+                                    (q_bound, dq_bound), progress=progress)
+            else:
+                log = run_loop(self.plant_side, law, client, transport, sensors, n_ticks, h, delay, plan.tau[0], self.n,
+                               self.elastic_joints, self.layout["spring"], (q_bound, dq_bound), progress=progress)
         finally:
             transport_stats = transport.stats()
             transport.close()
@@ -228,6 +240,15 @@ class CosimSession:
         release = release_state(self, log, t)
         metrics = compute_metrics(self, log, t, ref, release, transport_stats, params)
         return RunResult(cfg, plan, log, t, ref, release, metrics, self.output_names, self.layout, params)
+
+    def _fast_loop_applies(self, transport) -> bool:
+        """The compiled-tick loop (cosim/fast_loop.py) runs the same controller; it needs direct calls."""
+        from .native import compiler
+        from .transport import DirectTransport
+
+        if self.config.loop == "python" or type(transport) is not DirectTransport or compiler() is None:
+            return False
+        return self.plant_side.raw_calls() is not None
 
     def close(self):
         self.plant_side.close()

@@ -1,7 +1,7 @@
 """Joint sensors of the plant side: encoder quantisation and noise (the realistic scenario).
 
 Inputs (per tick k): true link angles q (n,) and velocities dq (n,) from the plant outputs.
-Outputs: q_msr = resolution * round((q + n_q) / resolution), dq_msr = dq + n_dq, with
+Outputs: q_msr = resolution * floor((q + n_q) / resolution + 1/2), dq_msr = dq + n_dq, with
 n_q ~ N(0, encoder_noise^2), n_dq ~ N(0, velocity_noise^2) drawn up front from a seeded
 PCG64 stream (so a run is reproducible and the per-tick work is two array reads).
 Parameters: encoder_resolution [rad/count] (0 = ideal), encoder_noise [rad], velocity_noise
@@ -27,5 +27,5 @@ class JointSensors:
             return q.copy(), dq.copy()
         qm = q + self._nq[k]
         if self.resolution > 0:
-            qm = np.round(qm / self.resolution) * self.resolution
+            qm = np.floor(qm / self.resolution + 0.5) * self.resolution  # nearest count
         return qm, dq + self._ndq[k]
