@@ -1,0 +1,137 @@
+"""FMI API behaviour of the FMUs that importers rely on, and a run in an independent C importer."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+from fmpy.fmi1 import FMICallException  # raised for FMI 2.0 and 3.0 calls too
+
+from export.call_timer import build_call_timer, run_call_timer
+from model import load_plant
+from test_fmu_support import cs_instance, me_instance, me_derivatives
+
+PLANT = "LWRPitch.LWR4PlusPitch"
+START = {"q[1]": 0.4, "dq[2]": 0.3, "tau1": 40.0, "tau3": 0.5}
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return load_plant(PLANT)
+
+
+def states(fmu, vr, plant):
+    return np.array(fmu.getReal([vr[n] for n in plant.state_names]))
+
+
+def test_reset_restores_start_values(fmu_paths, plant):
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        first = []
+        for k in range(20):
+            fmu.doStep(k * 1e-3, 1e-3)
+        first = states(fmu, vr, plant)
+        fmu.reset()
+        defaults = states(fmu, vr, plant)
+        assert np.array_equal(defaults, [v.start for v in plant.states])
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.setReal([vr[k] for k in START], list(START.values()))
+        fmu.exitInitializationMode()
+        for k in range(20):
+            fmu.doStep(k * 1e-3, 1e-3)
+        assert np.array_equal(states(fmu, vr, plant), first)
+
+
+def test_fmu_state_save_restore_and_serialize(fmu_paths, plant):
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        fmu.doStep(0.0, 5e-3)
+        saved = fmu.getFMUstate()
+        blob = fmu.serializeFMUstate(saved)
+        fmu.doStep(5e-3, 7e-3)
+        after = states(fmu, vr, plant)
+        fmu.setFMUstate(saved)
+        fmu.doStep(5e-3, 7e-3)
+        assert np.array_equal(states(fmu, vr, plant), after)
+        restored = fmu.deSerializeFMUstate(blob)
+        fmu.setFMUstate(restored)
+        fmu.doStep(5e-3, 7e-3)
+        assert np.array_equal(states(fmu, vr, plant), after)
+        fmu.freeFMUstate(saved)
+        fmu.freeFMUstate(restored)
+
+
+def test_one_long_step_equals_many_internal_steps(fmu_paths, plant):
+    """DoStep(H) = floor(H/h) internal steps + remainder: 1 step of 10 ms == 40 steps of 0.25 ms."""
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        fmu.doStep(0.0, 10e-3)
+        long_step = states(fmu, vr, plant)
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        for k in range(40):
+            fmu.doStep(k * 2.5e-4, 2.5e-4)
+        short_steps = states(fmu, vr, plant)
+    assert np.abs(long_step - short_steps).max() < 1e-13
+
+
+def test_internal_step_is_a_parameter(fmu_paths, plant):
+    """Changing rk4.h changes the result (slightly), a non-positive value is refused."""
+    def run(h):
+        with cs_instance(fmu_paths["cs"], {**START, "rk4.h": h}) as (fmu, vr):
+            fmu.doStep(0.0, 0.2)
+            return states(fmu, vr, plant)
+    a, b = run(2.5e-4), run(1e-3)
+    assert 1e-12 < np.abs(a - b).max() < 1e-1
+    with cs_instance(fmu_paths["cs"]) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            fmu.setReal([vr["rk4.h"]], [0.0])
+
+
+def test_outputs_cannot_be_set_and_unknown_vr_is_refused(fmu_paths):
+    with cs_instance(fmu_paths["cs"]) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            fmu.setReal([vr["x"]], [1.0])
+        with pytest.raises(FMICallException):
+            fmu.getReal([10_000])
+        fmu.doStep(0.0, 1e-3)  # the instance is still usable
+
+
+def test_status_queries(fmu_paths):
+    with cs_instance(fmu_paths["cs"], START, start_time=1.5) as (fmu, vr):
+        fmu.doStep(1.5, 0.0123)
+        assert fmu.getRealStatus(2) == pytest.approx(1.5123)  # fmi2LastSuccessfulTime
+        assert not fmu.getBooleanStatus(3)  # fmi2Terminated
+
+
+def test_divergence_is_reported(fmu_paths):
+    """A far too large internal step makes RK4 blow up: DoStep fails with an error, not silent NaNs."""
+    with cs_instance(fmu_paths["cs"], {**START, "rk4.h": 0.05}) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            for k in range(400):
+                fmu.doStep(k * 0.05, 0.05)
+
+
+def test_me_unknown_value_reference_is_refused(fmu_paths, plant):
+    with me_instance(fmu_paths["me"]) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            fmu.getFloat64([4_000_000])
+        assert np.all(np.isfinite(me_derivatives(fmu, np.array([v.start for v in plant.states]))))
+
+
+@pytest.fixture(scope="module")
+def call_timer(tmp_path_factory):
+    return build_call_timer(tmp_path_factory.mktemp("call_timer"))
+
+
+def test_independent_c_importer_runs_cs_fmu_like_fmpy(fmu_paths, plant, call_timer):
+    res = run_call_timer(call_timer, fmu_paths["cs"], calls=300, step=1e-3, set_values=START,
+                         get=plant.state_names + ["x", "z"])
+    ref = simulate_fmu(str(fmu_paths["cs"]), start_values=START, stop_time=0.3, output_interval=1e-3,
+                       output=plant.state_names + ["x", "z"])
+    for name, value in res.values.items():
+        assert value == pytest.approx(ref[name][-1], rel=1e-12, abs=1e-12), name
+
+
+def test_independent_c_importer_gets_me_derivatives(fmu_paths, plant, call_timer):
+    res = run_call_timer(call_timer, fmu_paths["me"], calls=10, set_values=START)
+    x = np.array([START.get(v.name, v.start) for v in plant.states])
+    u = np.array([START.get(n, 0.0) for n in plant.input_names])
+    expected = np.asarray(plant.ode(x, u, plant.parameter_vector())).ravel()
+    assert np.abs(np.array(res.derivatives) - expected).max() <= 1e-12 * np.abs(expected).max()
