@@ -29,6 +29,10 @@ Scaling: each state by its limit (positions by 1 rad, velocities by their
 velocity limit), torques by their torque limit, T by its initial guess, Ks in
 thousands; each collocation equation is divided by its state's scale.
 
+Build: the equations of one mesh interval are one CasADi SX function, mapped over
+the mesh on MX decision variables, so that the derivatives IPOPT needs are built
+for one interval only (expanding the whole mesh to SX cost 2-10x more to build).
+
 Inputs/outputs of the public API:
     BaselineLimits     bounds by plant variable name (state, input), torque rates
     ReleaseTarget      q_e, qd_e by plant state name (optionally the motor velocity)
@@ -41,7 +45,6 @@ Inputs/outputs of the public API:
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -334,17 +337,20 @@ def _initial_guess(plant, params, target, x_lo, x_hi, u_lo, u_hi, t_grid, T):
     return X, U
 
 
+_INPUT_MATRIX: dict[str, ca.Function] = {}
+
+
 def _input_matrix(plant, q, qd, qdd, params):
-    """Input matrix S = -dr/du of the second-order residual r = r0 - S u (model/plant.py)."""
-    if not hasattr(plant, "_baseline_S"):
+    """Input matrix S = -dr/du of the second-order residual r = r0 - S u (model/plant.py), cached per plant."""
+    if plant.name not in _INPUT_MATRIX:
         q_s = ca.SX.sym("q", len(plant.positions))
         v_s = ca.SX.sym("v", len(plant.positions))
         a_s = ca.SX.sym("a", len(plant.positions))
         u_s = ca.SX.sym("u", len(plant.input_names))
         p_s = ca.SX.sym("p", len(plant.parameters))
         r = plant.residual(q_s, v_s, a_s, u_s, p_s)
-        plant._baseline_S = ca.Function("S", [q_s, v_s, a_s, p_s], [-ca.jacobian(r, u_s)])
-    return np.array(plant._baseline_S(q, qd, qdd, params))
+        _INPUT_MATRIX[plant.name] = ca.Function("S", [q_s, v_s, a_s, p_s], [-ca.jacobian(r, u_s)])
+    return np.array(_INPUT_MATRIX[plant.name](q, qd, qdd, params))
 
 
 def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions = CollocationOptions(),
@@ -401,59 +407,70 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
         raise BaselineError(f"ks = 'free' needs plant parameter '{options.stiffness_param}' and limits.ks_bounds")
 
     # decision variables (scaled): X[k][j] for k<N, j=0..d; X_N; U[k] k=0..N; T; s; Ks
-    Xs = [[ca.SX.sym(f"x_{k}_{j}", nx) for j in range(d + 1)] for k in range(N)]
-    XN = ca.SX.sym("x_N", nx)
-    Us = [ca.SX.sym(f"u_{k}", nu) for k in range(N + 1)]
-    Ts = ca.SX.sym("T")
-    ss = ca.SX.sym("s")
-    Ks_s = ca.SX.sym("Ks")
-    p_sym = ca.SX(ca.DM(p_num))
-    if free_ks:
-        p_sym[ks_index] = 1000.0 * Ks_s
-    T = T_scale * Ts
-    h = T / N
+    # Decision vector w (scaled): the states at tau_0..tau_d of every interval as the columns
+    # of an (nx, N(d+1)) matrix, the release state x_N, the torques (nu, N+1), T, s, Ks.
+    # The collocation equations of one interval are one SX function mapped over the mesh:
+    # CasADi then differentiates one small function instead of the whole expanded graph,
+    # which keeps building the NLP (derivatives for IPOPT) cheap on fine meshes.
+    nXc = N * (d + 1) * nx
+    nw = nXc + nx + (N + 1) * nu + 3
+    w = ca.MX.sym("w", nw)
+    Xc = ca.reshape(w[:nXc], nx, N * (d + 1))
+    XN = w[nXc:nXc + nx]
+    Um = ca.reshape(w[nXc + nx:nXc + nx + (N + 1) * nu], nu, N + 1)
+    Ts, ss, Ks_s = w[nw - 3], w[nw - 2], w[nw - 1]
     xs_dm, us_dm = ca.DM(x_scale), ca.DM(u_scale)
-    X = [[xs_dm * Xs[k][j] for j in range(d + 1)] for k in range(N)]
-    X_end = xs_dm * XN
-    U = [us_dm * Us[k] for k in range(N + 1)]
 
-    g, g_lo, g_hi = [], [], []
-
-    def add(expr, lo, hi):
-        g.append(expr)
-        g_lo.append(np.broadcast_to(lo, (expr.numel(),)))
-        g_hi.append(np.broadcast_to(hi, (expr.numel(),)))
+    def with_ks(p_base, ks_scaled):
+        if not free_ks:
+            return p_base
+        return ca.vertcat(p_base[:ks_index], 1000.0 * ks_scaled, p_base[ks_index + 1:])
 
     f = plant.ode
-    reg = 0
-    for k in range(N):
-        for j in range(1, d + 1):
-            u_kj = U[k] + tau[j] * (U[k + 1] - U[k])
-            xp = sum(C[r, j] * X[k][r] for r in range(d + 1))
-            add((xp - h * f(X[k][j], u_kj, p_sym)) / (xs_dm * T_scale / N), 0.0, 0.0)
-        x_next = sum(D[r] * X[k][r] for r in range(d + 1))
-        nxt = X_end if k == N - 1 else X[k + 1][0]
-        add((x_next - nxt) / xs_dm, 0.0, 0.0)
-        du = (U[k + 1] - U[k]) / h  # torque rate on interval k
-        fin = np.isfinite(rate)
-        if np.any(fin):
-            idx = np.where(fin)[0].tolist()
-            add(ca.vertcat(*[du[i] / rate[i] for i in idx]), -1.0, 1.0)
-        reg = reg + ca.sumsqr(du * T_scale / us_dm) / N
-    # held pose at t = 0: zero velocity and static equilibrium (all accelerations zero)
-    x0 = X[0][0]
-    acc0 = f(x0, U[0], p_sym)
-    add(ca.vertcat(*[acc0[i] / x_scale[i] for i in vel]), 0.0, 0.0)
-    # release target
+    fin = [i for i in range(nu) if np.isfinite(rate[i])]
+    # one interval: scaled states (nx, d+1), scaled torques at both ends, T and Ks (scaled)
+    xk = ca.SX.sym("xk", nx, d + 1)
+    u0 = ca.SX.sym("u0", nu)
+    u1 = ca.SX.sym("u1", nu)
+    Tk = ca.SX.sym("T")
+    Kk = ca.SX.sym("Ks")
+    pk = with_ks(ca.SX(ca.DM(p_num)), Kk)
+    hk = T_scale * Tk / N
+    Xk = [xs_dm * xk[:, r] for r in range(d + 1)]
+    U0, U1 = us_dm * u0, us_dm * u1
+    coll = []
+    for j in range(1, d + 1):
+        xp = sum(C[r, j] * Xk[r] for r in range(d + 1))
+        coll.append((xp - hk * f(Xk[j], U0 + tau[j] * (U1 - U0), pk)) / (xs_dm * T_scale / N))
+    x_end = sum(D[r] * Xk[r] for r in range(d + 1)) / xs_dm
+    du = (U1 - U0) / hk  # torque rate on the interval
+    g_rate = ca.vertcat(*[du[i] / rate[i] for i in fin]) if fin else ca.SX(0, 1)
+    reg_k = ca.sumsqr(du * T_scale / us_dm) / N
+    interval = ca.Function("interval", [xk, u0, u1, Tk, Kk], [ca.vertcat(*coll), x_end, g_rate, reg_k])
+    G_coll, X_end_s, G_rate, R = interval.map(N)(Xc, Um[:, :N], Um[:, 1:], Ts, Ks_s)
+
+    starts = ca.horzcat(Xc[:, [(d + 1) * k for k in range(1, N)]], XN) if N > 1 else XN
+    g = [ca.vec(G_coll), ca.vec(X_end_s - starts), ca.vec(G_rate)]
+    g_lo = [np.zeros(nx * d * N), np.zeros(nx * N), -np.ones(len(fin) * N)]
+    g_hi = [np.zeros(nx * d * N), np.zeros(nx * N), np.ones(len(fin) * N)]
+
+    p_sym = with_ks(ca.MX(ca.DM(p_num)), Ks_s)
+    # held pose at t = 0: zero velocity (bounds below) and static equilibrium (all accelerations zero)
+    acc0 = f(xs_dm * Xc[:, 0], us_dm * Um[:, 0], p_sym)
+    g.append(ca.vertcat(*[acc0[i] / x_scale[i] for i in vel]))
+    g_lo.append(np.zeros(len(vel)))
+    g_hi.append(np.zeros(len(vel)))
+    # release target: velocity along stage 1's
+    X_end = xs_dm * XN
     if options.target == "direction":
-        for key, val in list(target.qd_e.items()) + list(target.motor_velocity.items()):
-            i = names.index(key)
-            add((X_end[i] - ss * val) / x_scale[i], 0.0, 0.0)
+        items = list(target.qd_e.items()) + list(target.motor_velocity.items())
+        g.append(ca.vertcat(*[(X_end[names.index(key)] - ss * val) / x_scale[names.index(key)] for key, val in items]))
+        g_lo.append(np.zeros(len(items)))
+        g_hi.append(np.zeros(len(items)))
 
-    dist = _plant_distance(plant, X_end, U[N], p_sym)
-    objective = -dist + options.time_weight * Ts + options.regularisation * reg
+    dist = _plant_distance(plant, X_end, us_dm * Um[:, N], p_sym)
+    objective = -dist + options.time_weight * Ts + options.regularisation * ca.sum2(R)
 
-    w = ca.vertcat(*[ca.vertcat(*Xs[k]) for k in range(N)], XN, *Us, Ts, ss, Ks_s)
     # bounds on the scaled variables: limits at every mesh node and collocation point
     xb_lo, xb_hi = x_lo / x_scale, x_hi / x_scale
     lbw, ubw = [], []

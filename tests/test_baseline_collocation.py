@@ -113,7 +113,9 @@ def test_start_is_a_held_pose(plant, solution):
     x0, u0 = solution.x_nodes[0], solution.u_nodes[0]
     assert np.all(x0[[names.index(n) for n in plant.velocities]] == 0.0)
     xdot0 = np.array(plant.ode(x0, u0, solution.params)).ravel()
-    assert np.abs(xdot0).max() < 1e-6
+    # static equilibrium to IPOPT's tolerance: accelerations below 1e-5 rad/s^2
+    # (a free start would accelerate at tens of rad/s^2)
+    assert np.abs(xdot0).max() < 1e-5
 
 
 def test_sampled_polynomial_follows_the_simulation(plant, solution):
