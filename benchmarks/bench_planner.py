@@ -185,8 +185,15 @@ def _fmt_judge(j):
 
 def compare(title, config, meshes, ks_mode, ks_value_of, T_guess):
     """Run the VHC planner once and the baseline on each mesh; print the figures."""
+    from planner import PlanError
+
     print(f"\n=== {title} ===")
-    result, vhc_wall, vhc_solve, vhc_swing = run_vhc(config)
+    try:
+        result, vhc_wall, vhc_solve, vhc_swing = run_vhc(config)
+    except PlanError as exc:
+        # no plan, hence no release target for the baseline either: say so and go on
+        print(f"VHC planner failed: {exc}\n(no comparison for this case)")
+        return None, []
     plant, dyn, limits, _ = baseline_inputs(result, ks_mode)
     params_vhc = plant.parameter_vector(result.parameters)
     tv, Xv, Uv = vhc_samples(result, plant, dyn)

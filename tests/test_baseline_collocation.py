@@ -171,3 +171,23 @@ def test_second_chain(plant):
 def test_bad_input_is_refused(plant, limits, target, options, message):
     with pytest.raises(BaselineError, match=message):
         solve_baseline(plant, limits, target, options)
+
+
+def test_benchmark_judge_catches_violations(plant, solution):
+    # the benchmark's 1 kHz re-check and feed-forward landing (benchmarks/bench_planner.judge),
+    # applied to the baseline's own samples, then to samples pushed over a velocity limit
+    from benchmarks.bench_planner import judge
+
+    t, x, u, _ = solution.sample(1000.0)
+    clean = judge(plant, solution.params, t, x, u, LIMITS)
+    assert clean["violations"] == 0
+    assert clean["d_plan"] == pytest.approx(solution.distance, abs=1e-9)
+    assert clean["d_sim"] == pytest.approx(solution.distance, abs=5e-3)
+    bad = x.copy()
+    i = plant.state_index("dq[2]")
+    bad[:, i] *= 1.1
+    over = judge(plant, solution.params, t, bad, u, LIMITS)
+    assert over["violations"] > 0 and over["worst"]["dq[2]"] == pytest.approx(1.1 * clean["worst"]["dq[2]"])
+    fast = u.copy()
+    fast[len(t) // 2, 0] += 0.01 * LIMITS.torque_rate["tau1"]  # a 10 ms-worth torque step in one 1 ms sample
+    assert judge(plant, solution.params, t, x, fast, LIMITS)["worst"]["tau1 rate"] > 1.0
