@@ -94,8 +94,10 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
             res[0] = o0 + (k + delay_ticks) * os_
             cfun(*cargs)
             set_in(*set_head, o0 + k * os_, *set_tail)
-            if step(*step_head, k * h, *step_tail) > 1:
-                raise SimulationDiverged(f"FMU step failed at t = {k * h:.4f} s")
+            status = step(*step_head, k * h, *step_tail)
+            if status > 1:
+                raise SimulationDiverged(f"the simulation diverged: the FMU's step from t = {k * h:.4f} s failed "
+                                         f"(FMI status {status}; non-finite state or integrator failure)")
             get_out(*get_head, y0 + (k + 1) * ys, *get_tail)
             if k % 16 == 15:
                 row = Y[k + 1]

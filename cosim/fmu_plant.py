@@ -191,7 +191,8 @@ class CoSimulationPlant(PlantSide):
     def step(self) -> None:
         status = self._do_step(self._c, self.time, self.h, 1)
         if status > 1:
-            raise SimulationDiverged(f"FMU {self.path}: fmi2DoStep returned status {status} at t = {self.time:.4f} s")
+            raise SimulationDiverged(f"the simulation diverged: FMU {self.path}: fmi2DoStep from t = {self.time:.4f} s "
+                                     f"returned status {status} (non-finite state or integrator failure)")
         self.time += self.h
         self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out)
 
@@ -309,7 +310,8 @@ class ModelExchangePlant(PlantSide):
         else:
             status = self._cvode_step(t0)
         if status > 1:
-            raise SimulationDiverged(f"FMU {self.path}: integration step failed (FMI status {status}) at t = {t0:.4f} s")
+            raise SimulationDiverged(f"the simulation diverged: FMU {self.path}: integration step from t = {t0:.4f} s "
+                                     f"failed (FMI status {status})")
         self.time = t0 + self.h
         self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
 

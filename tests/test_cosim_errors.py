@@ -1,0 +1,152 @@
+"""Bad input and failing runs of `python -m cosim`: clear message, non-zero exit, earlier results intact.
+
+Runs the CLI in-process (cosim.cli.main) on the synthetic plan, plus one real subprocess.
+Exit codes: 2 bad input, 3 failed simulation (partial log in <out>.failed/ marked FAILED).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from cosim.cli import main
+from cosim.testing import ROOT, synthetic_plan_dir
+
+CONFIG = ROOT / "cosim" / "configs" / "default.toml"
+
+
+@pytest.fixture(scope="session")
+def synplan():
+    return synthetic_plan_dir()
+
+
+def _cli(capsys, plan, fmu, out, *extra, config=CONFIG):
+    code = main(["--config", str(config), "--plan", str(plan), "--fmu", str(fmu), "--out", str(out), "--quiet", *extra])
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+@pytest.fixture
+def good_run(tmp_path, synplan, fmu_paths, capsys):
+    out = tmp_path / "run"
+    code, stdout, _ = _cli(capsys, synplan, fmu_paths["cs"], out)
+    assert code == 0, stdout
+    return out
+
+
+def _unchanged(out, before):
+    return (out / "metrics.json").read_text() == before
+
+
+def test_successful_cli_run_writes_everything(good_run):
+    names = {p.name for p in good_run.iterdir()}
+    assert {"cosim.csv", "metrics.json", "fig4_joints.png", "fig3_flight.png", "report.md"} <= names
+    m = json.loads((good_run / "metrics.json").read_text())
+    for key in ("planned_distance_m", "cosim_distance_m", "distance_error_rel", "release_time_s",
+                "release_speed_error_rel", "max_tracking_error_rad", "rms_tracking_error_rad", "limit_violations",
+                "realtime_factor", "scenario", "transport_stats"):
+        assert key in m
+    assert not list(good_run.parent.glob(".run.tmp-*"))  # no temp dir left behind
+
+
+def test_missing_fmu(tmp_path, synplan, good_run, capsys):
+    before = (good_run / "metrics.json").read_text()
+    code, _, err = _cli(capsys, synplan, tmp_path / "nope.fmu", good_run)
+    assert code == 2 and "does not exist" in err and "nope.fmu" in err
+    assert _unchanged(good_run, before)
+
+
+def test_corrupt_fmu(tmp_path, synplan, good_run, capsys):
+    bad = tmp_path / "corrupt.fmu"
+    bad.write_bytes(b"PK\x03\x04 this is not a zip archive")
+    before = (good_run / "metrics.json").read_text()
+    code, _, err = _cli(capsys, synplan, bad, good_run)
+    assert code == 2 and "corrupt" in err and "corrupt.fmu" in err
+    assert _unchanged(good_run, before)
+
+
+def test_fmu_lacking_mapped_variables_is_refused_with_the_list(tmp_path, synplan, fmu_paths, capsys):
+    text = CONFIG.read_text().replace('inputs = ["tau1", "tau2", "tau3"]', 'inputs = ["tau1", "motor2", "motor3"]')
+    cfg = tmp_path / "renamed.toml"
+    cfg.write_text(text)
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=cfg)
+    assert code == 2 and "motor2, motor3" in err and "lacks" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_fmu_of_another_model_is_refused(tmp_path, synplan, build_model_fmus, capsys):
+    other = build_model_fmus("LWRPitch.TwoLinkElasticElbow")["cs"]
+    code, _, err = _cli(capsys, synplan, other, tmp_path / "run")
+    assert code == 2 and "TwoLinkElasticElbow" in err
+
+
+def _broken_plan(tmp_path, synplan, edit_json=None, edit_csv=None):
+    d = tmp_path / "plan"
+    shutil.copytree(synplan, d)
+    if edit_json:
+        data = json.loads((d / "plan.json").read_text())
+        edit_json(data)
+        (d / "plan.json").write_text(json.dumps(data))
+    if edit_csv:
+        import pandas as pd
+
+        df = pd.read_csv(d / "trajectory.csv")
+        edit_csv(df).to_csv(d / "trajectory.csv", index=False)
+    return d
+
+
+@pytest.mark.parametrize("case, message", [
+    ("model", "LWRPitch.SomethingElse"),
+    ("parameter", "wrist.Kx"),
+    ("joints", "columns"),
+    ("json", "not valid JSON"),
+])
+def test_plan_not_matching_the_plant(tmp_path, synplan, fmu_paths, capsys, case, message):
+    if case == "model":
+        d = _broken_plan(tmp_path, synplan, edit_json=lambda p: p["plant"].update(model="LWRPitch.SomethingElse"))
+    elif case == "parameter":
+        d = _broken_plan(tmp_path, synplan, edit_json=lambda p: p["parameters"].update({"wrist.Kx": 1.0}))
+    elif case == "joints":
+        d = _broken_plan(tmp_path, synplan, edit_csv=lambda df: df.drop(columns=["tau3"]))
+    else:
+        d = _broken_plan(tmp_path, synplan)
+        (d / "plan.json").write_text("{ not json")
+    code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and message in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(CONFIG.read_text().replace("stiffness = [2000.0, 2000.0, 0.0]", "stiffness = [2000.0, 2000.0]"))
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=cfg)
+    assert code == 2 and "stiffness" in err and "bad.toml" in err
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "windy")
+    assert code == 2 and "windy" in err
+
+
+def test_diverging_simulation_keeps_partial_log_and_earlier_results(tmp_path, synplan, fmu_paths, good_run, capsys):
+    # a spring 10^6 times stiffer: the FMU's RK4 (h = 0.25 ms) is far outside its stability region
+    cfg = tmp_path / "stiff.toml"
+    cfg.write_text(CONFIG.read_text() + '\n[scenarios.stiff]\ndescription = "unstable"\nmismatch = { "wrist.Ks" = 1e6 }\n')
+    before = (good_run / "metrics.json").read_text()
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], good_run, "--scenario", "stiff", config=cfg)
+    assert code == 3 and "diverged" in err
+    failed = good_run.parent / f"{good_run.name}.failed"
+    assert (failed / "FAILED").is_file() and (failed / "cosim_partial.csv").is_file()
+    assert _unchanged(good_run, before)
+
+
+def test_python_dash_m_cosim_exit_code(tmp_path, synplan, fmu_paths):
+    proc = subprocess.run([sys.executable, "-m", "cosim", "--config", str(CONFIG), "--plan", str(synplan),
+                           "--fmu", str(tmp_path / "missing.fmu"), "--out", str(tmp_path / "r")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "missing.fmu" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "cosim", "--config", str(CONFIG), "--plan", str(synplan),
+                           "--fmu", str(fmu_paths["cs"]), "--out", str(tmp_path / "r")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "co-simulated distance" in proc.stdout and (tmp_path / "r" / "metrics.json").is_file()

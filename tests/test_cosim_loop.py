@@ -1,0 +1,140 @@
+"""Co-simulation building blocks on a short synthetic plan: loops, controller, ball, sensors, packet loss.
+
+The synthetic plan (cosim/synthetic_plan.py) is a dynamics-consistent trajectory of the
+plant itself, so a correct master must reproduce it closely; it needs no planner run.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cosim.ball import fly, vacuum_distance
+from cosim.config import load_config
+from cosim.run import CosimSession
+from cosim.testing import ROOT, synthetic_plan_dir
+
+CONFIG = ROOT / "cosim" / "configs" / "default.toml"
+
+
+@pytest.fixture(scope="session")
+def synplan():
+    return synthetic_plan_dir()
+
+
+def _session(plan, fmu, integrator="fmu", scenario="nominal", loop="auto", **changes):
+    cfg = load_config(CONFIG, scenario=scenario, integrator=integrator)
+    cfg.loop, cfg.progress = loop, False
+    for k, v in changes.items():
+        setattr(cfg, k, v)
+    return CosimSession(cfg, plan, fmu)
+
+
+@pytest.fixture(scope="session")
+def cs_runs(synplan, fmu_paths):
+    """Nominal run on the CS FMU with the compiled-tick loop and with the Python blocks."""
+    out = {}
+    for loop in ("auto", "python"):
+        s = _session(synplan, fmu_paths["cs"], loop=loop)
+        out[loop] = (s.run(), s.loop_used)
+        s.close()
+    return out
+
+
+def test_compiled_tick_and_python_blocks_give_the_same_run(cs_runs):
+    (fast, used_fast), (slow, used_slow) = cs_runs["auto"], cs_runs["python"]
+    assert (used_fast, used_slow) == ("compiled", "python")
+    assert np.max(np.abs(fast.log.y - slow.log.y)) < 1e-9
+    assert np.max(np.abs(fast.log.tau_applied - slow.log.tau_applied)) < 1e-8
+
+
+def test_nominal_run_reproduces_a_dynamics_consistent_plan(cs_runs):
+    m = cs_runs["auto"][0].metrics
+    assert abs(m["distance_error_rel"]) < 1e-3
+    assert max(m["max_tracking_error_deg"].values()) < 0.05
+    assert all(v["count"] == 0 for v in m["limit_violations"].values())
+
+
+def test_python_loop_with_losses_and_noise_matches_its_own_seed(synplan, fmu_paths):
+    s = _session(synplan, fmu_paths["cs"], scenario="realistic")
+    a, b = s.run(), s.run()  # the same FMU instance, reset between runs
+    s.close()
+    assert s.loop_used == "python"
+    assert np.array_equal(a.log.y, b.log.y) and np.array_equal(a.log.command_lost, b.log.command_lost)
+    assert a.metrics["commands_lost"] == int(a.log.command_lost.sum()) > 0
+
+
+def test_lossy_transport_drops_the_drawn_packets():
+    from cosim.packet_loss import LossyTransport
+    from cosim.transport import DirectTransport
+
+    lossy = LossyTransport(DirectTransport(), 10, command_loss_rate=0.5, seed=3)
+    cmds = []
+    for k in range(10):
+        got = lossy.exchange_command(k, k * 1e-3, f"cmd{k}")
+        cmds.append(got)
+    assert [c is None for c in cmds] == list(lossy.command_lost)
+    assert lossy.stats()["commands_lost"] == int(lossy.command_lost.sum())
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "rk4-python", "cvode"])
+def test_model_exchange_integrators_agree_with_the_cs_fmu(synplan, fmu_paths, cs_runs, integrator):
+    s = _session(synplan, fmu_paths["me"], integrator=integrator, substeps=4)
+    r = s.run()
+    s.close()
+    cs = cs_runs["auto"][0]
+    tol = 2e-6 if integrator == "cvode" else 1e-8  # RK4 h = 0.25 ms on both sides; CVode at rtol 1e-10
+    assert np.max(np.abs(r.log.y[:, :8] - cs.log.y[:, :8])) < tol
+
+
+def test_gravity_model_holds_the_arm_still(synplan, fmu_paths):
+    """The controller's G(q) is the plant's static equilibrium: applied open loop, nothing moves."""
+    s = _session(synplan, fmu_paths["cs"])
+    q = s.plan.q[0]
+    gravity, inertia = s.robot_model.evaluate(q.copy())
+    ps = s.plant_side
+    ps.reset(s.fmu_parameters(s.plant_parameters()), s.start_state(s.plant_parameters()))
+    for _ in range(200):
+        ps.set_inputs(gravity)
+        ps.step()
+    moved = np.max(np.abs(ps.outputs[:3] - q))
+    s.close()
+    assert moved < 1e-6
+    assert np.all(inertia > 0)
+
+
+def test_ball_flight_vacuum_and_drag():
+    x, z, xd, zd = 0.5, 1.2, 6.0, 4.0
+    f = fly(x, z, xd, zd)
+    assert f.distance == pytest.approx(vacuum_distance(x, z, xd, zd))
+    t_land = f.t[-1]
+    assert z + zd * t_land - 0.5 * 9.81 * t_land**2 == pytest.approx(0.0, abs=1e-9)
+    drag = fly(x, z, xd, zd, drag={"mass": 0.057, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
+    assert x < drag.distance < f.distance
+    # negligible drag -> the vacuum result
+    tiny = fly(x, z, xd, zd, drag={"mass": 1e6, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
+    assert tiny.distance == pytest.approx(f.distance, rel=1e-6)
+
+
+def test_sensor_quantisation_and_noise_are_seeded():
+    from cosim.sensors import JointSensors
+
+    a = JointSensors(3, 50, resolution=1e-3, noise=1e-4, velocity_noise=1e-2, seed=7)
+    b = JointSensors(3, 50, resolution=1e-3, noise=1e-4, velocity_noise=1e-2, seed=7)
+    q, dq = np.array([0.1234567, -0.2, 1.0]), np.zeros(3)
+    qa, dqa = a.measure(5, q, dq)
+    qb, dqb = b.measure(5, q, dq)
+    assert np.array_equal(qa, qb) and np.array_equal(dqa, dqb)
+    assert np.allclose(qa / 1e-3, np.round(qa / 1e-3), atol=1e-9)  # on the encoder grid
+    assert np.max(np.abs(qa - q)) < 1e-3
+    c = JointSensors(3, 50, resolution=1e-3, noise=1e-4, velocity_noise=1e-2, seed=8)
+    assert not np.array_equal(c.measure(5, q, dq)[1], dqa)
+
+
+def test_damping_design_is_zero_without_stiffness():
+    from cosim.impedance_controller import damping_coefficient
+
+    d = damping_coefficient(np.array([2000.0, 0.0]), np.array([0.7, 0.7]), np.array([4.0, 0.39]))
+    assert d[0] == pytest.approx(2 * 0.7 * math.sqrt(2000 * 4.0))
+    assert d[1] == 0.0
