@@ -1,0 +1,126 @@
+"""The co-simulation of the planner's pitch (issue 4, "What it must show").
+
+Plan: out/plan when current, else the planner run once into a temporary directory
+(cosim/testing.py); FMUs: the session fixture `fmu_paths` (tests/conftest.py).
+
+Stated tolerances:
+- nominal: landing distance within 1 % of the planned one; rigid joints' max tracking
+  error <= 0.5 deg;
+- virtual constraints (eq. (7a)): every joint and motor angle within VHC_TOL_DEG of the
+  plan's Phi(theta) at the co-simulated path variable theta (eq. (16)), nominal scenario;
+- ME and CS FMUs: landing distances within 0.5 % of each other;
+- realistic: completes, all logged values finite, the degradation is reported;
+- the same seed gives byte-identical outputs, another seed different ones.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cosim.config import load_config
+from cosim.run import CosimSession, write_run
+from cosim.testing import ROOT, planner_plan_dir
+
+CONFIG = ROOT / "cosim" / "configs" / "default.toml"
+VHC_TOL_DEG = 1.0
+
+
+@pytest.fixture(scope="session")
+def plan_dir():
+    return planner_plan_dir()
+
+
+def _run(plan_dir, fmu, scenario="nominal", integrator="fmu", seed=None, out=None):
+    cfg = load_config(CONFIG, scenario=scenario, integrator=integrator)
+    cfg.progress = False
+    if seed is not None:
+        cfg.scenario.seed = seed
+    s = CosimSession(cfg, plan_dir, fmu)
+    try:
+        r = s.run()
+    finally:
+        s.close()
+    if out is not None:
+        write_run(r, out)
+    return r
+
+
+@pytest.fixture(scope="session")
+def nominal_cs(plan_dir, fmu_paths, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cosim") / "nominal"
+    return _run(plan_dir, fmu_paths["cs"], out=out), out
+
+
+@pytest.fixture(scope="session")
+def nominal_me(plan_dir, fmu_paths):
+    return _run(plan_dir, fmu_paths["me"], integrator="rk4")
+
+
+def test_nominal_landing_distance_within_1_percent(nominal_cs):
+    m = nominal_cs[0].metrics
+    assert abs(m["distance_error_rel"]) <= 0.01, m["distance_error_rel"]
+    assert m["cosim_distance_m"] > 0
+
+
+def test_nominal_rigid_joints_track_within_half_a_degree(nominal_cs):
+    r = nominal_cs[0]
+    rigid = [f"q{i + 1}" for i, c in enumerate(r.config.controller["compliant"]) if not c]
+    assert rigid
+    for j in rigid:
+        assert r.metrics["max_tracking_error_deg"][j] <= 0.5, (j, r.metrics["max_tracking_error_deg"])
+
+
+def test_nominal_stays_on_the_virtual_constraints(nominal_cs):
+    vhc = nominal_cs[0].metrics["vhc_deviation_rad"]
+    assert vhc.get("samples", 0) > 100
+    dev = {k: math.degrees(v) for k, v in vhc.items() if k.startswith(("q", "delta"))}
+    assert dev and max(dev.values()) <= VHC_TOL_DEG, dev
+
+
+def test_nominal_outputs_written(nominal_cs):
+    r, out = nominal_cs
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scenario"] == "nominal" and m["planned_distance_m"] == pytest.approx(r.plan.planned_distance)
+    df = pd.read_csv(out / "cosim.csv")
+    assert len(df) == r.log.ticks + 1 and np.all(np.isfinite(df.to_numpy()))
+    assert df["t"].diff().dropna().round(9).eq(0.001).all()  # 1 kHz
+    for col in ("q1_ref", "q1", "dq3", "delta3", "ddelta3_ref", "tau3_cmd", "tau3_applied", "tau_s3", "x", "zd",
+                "command_lost"):
+        assert col in df.columns
+    assert "fig4_joints.png" in (out / "report.md").read_text()
+
+
+def test_me_and_cs_fmus_land_within_half_a_percent(nominal_cs, nominal_me):
+    d_cs, d_me = nominal_cs[0].metrics["cosim_distance_m"], nominal_me.metrics["cosim_distance_m"]
+    assert abs(d_me / d_cs - 1.0) <= 0.005, (d_cs, d_me)
+
+
+@pytest.fixture(scope="session")
+def realistic_runs(plan_dir, fmu_paths, tmp_path_factory):
+    base = tmp_path_factory.mktemp("realistic")
+    a = _run(plan_dir, fmu_paths["cs"], scenario="realistic", out=base / "a")
+    b = _run(plan_dir, fmu_paths["cs"], scenario="realistic", out=base / "b")
+    c = _run(plan_dir, fmu_paths["cs"], scenario="realistic", seed=12345, out=base / "c")
+    return a, b, c, base
+
+
+def test_realistic_completes_without_nan_and_reports_degradation(realistic_runs, nominal_cs):
+    a = realistic_runs[0]
+    assert np.all(np.isfinite(a.log.y)) and np.all(np.isfinite(a.log.tau_applied))
+    m = a.metrics
+    for key in ("cosim_distance_m", "distance_error_rel", "release_speed_error_rel"):
+        assert math.isfinite(m[key])
+    assert m["commands_lost"] > 0
+    # friction, mismatch and delay must show: tracking is worse than nominal
+    nom = nominal_cs[0].metrics
+    assert max(m["max_tracking_error_rad"].values()) > max(nom["max_tracking_error_rad"].values())
+
+
+def test_same_seed_gives_identical_outputs(realistic_runs):
+    a, b, c, base = realistic_runs
+    assert (base / "a" / "cosim.csv").read_bytes() == (base / "b" / "cosim.csv").read_bytes()
+    assert not np.array_equal(a.log.q_msr, c.log.q_msr)
