@@ -107,11 +107,15 @@ def vhc_deviation(session, y_q, y_motor) -> dict:
     out = {"theta_range_m": [float(th[0]), float(th[-1])], "samples": int(inside.sum())}
     if not inside.any():
         return out
+    # Phi sampled at 1 kHz, interpolated by a cubic spline in theta (linear interpolation would add
+    # (dtheta^2 / 8) Phi'' of its own where theta moves fast)
+    from scipy.interpolate import CubicSpline
+
     for i in range(plan.n_joints):
-        phi = np.interp(theta_sim[inside], th, plan.q[start:, i])
+        phi = CubicSpline(th, plan.q[start:, i])(theta_sim[inside])
         out[f"q{i + 1}"] = float(np.max(np.abs(y_q[inside, i] - phi)))
     for j in range(plan.motor_q.shape[1]):
-        phi = np.interp(theta_sim[inside], th, plan.motor_q[start:, j])
+        phi = CubicSpline(th, plan.motor_q[start:, j])(theta_sim[inside])
         out[f"delta{session.elastic_joints[j] + 1}"] = float(np.max(np.abs(y_motor[inside, j] - phi)))
     return out
 

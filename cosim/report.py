@@ -11,6 +11,8 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")),
         ("transport", m["transport"]),
         ("planned distance", f"{m['planned_distance_m']:.4f} m"),
+        *([("planned release, same ball model", f"{m['planned_distance_same_ball_model_m']:.4f} m")]
+          if m['planned_distance_same_ball_model_m'] != m['planned_distance_m'] else []),
         ("co-simulated distance", f"{m['cosim_distance_m']:.4f} m"),
         ("distance error", f"{100 * m['distance_error_rel']:+.3f} %"),
         ("release time", f"{m['release_time_s']:.4f} s ({m['release_mode']})"),
