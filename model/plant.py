@@ -65,7 +65,7 @@ class Plant:
     y: ca.SX
     positions: list[str]  # generalised coordinates (states q with der(q) = v)
     velocities: list[str]  # their velocity states, same order
-    residual_expr: ca.SX  # r(q, qd, qdd, u, p), one row per generalised coordinate
+    residual_expr: ca.SX  # r = M qdd + h - S u (Lagrange form, eq. (5)), row j for coordinate j
     qdd: ca.SX  # symbols for the second derivatives of `positions`
     ode: ca.Function = field(init=False)
     output: ca.Function = field(init=False)
@@ -288,6 +288,7 @@ def load_plant(model_name: str = "LWRPitch.LWR4PlusPitch", modelica_dir: Path = 
     # der(q) = qd rows vanish identically once der(q) is replaced by qd
     res2 = ca.vertcat(*[res2[i] for i in range(res2.numel()) if not ca.simplify(res2[i]).is_zero()])
     r_rows = _eliminate_algebraics(res2, z, len(positions), where)
+    r_rows = _lagrange_order(r_rows, x, qdd, u, p, pos_idx, vel_idx, [float(v.value) for v in params], where)
 
     experiment = read_experiment(model_name, modelica_dir)
 
@@ -338,10 +339,19 @@ def _eliminate_algebraics(res: ca.SX, z: ca.SX, n_rows: int, where: str) -> ca.S
     n_eq, n_z = inc.shape
     if n_eq != n_z + n_rows:
         raise ModelicaError(f"{where}: {n_eq} equations, {n_z} algebraic variables and {n_rows} coordinates do not add up")
-    # Prefer to keep as residual rows those equations that involve qdd most
-    # directly (the balance laws): cost 1 for matching an equation, so any
-    # maximum matching works; ties resolved deterministically by index.
-    cost = np.where(inc, 0.0, 1.0)
+    # Solve each algebraic variable from an equation that defines it with a
+    # unit coefficient where possible (e.g. tau_s from tau_s = Ks*(delta - q),
+    # not q from it): then the rows left over are the balance laws with unit
+    # scaling, i.e. Lagrange's equations M qdd + h = S u (eq. (5)), and not
+    # the same laws divided by a parameter such as Ks.
+    jac_z = ca.jacobian(res, z)
+    cost = np.full(inc.shape, 1e6)
+    for r_i, c_i in zip(*np.nonzero(inc)):
+        coeff = jac_z[int(r_i), int(c_i)]
+        if coeff.is_constant():
+            cost[r_i, c_i] = 0.0 if abs(float(coeff)) == 1.0 else 1.0
+        else:
+            cost[r_i, c_i] = 2.0
     rows, cols = linear_sum_assignment(cost)
     matched = [(r, c) for r, c in zip(rows, cols) if inc[r, c]]
     if len(matched) < n_z:
@@ -352,3 +362,38 @@ def _eliminate_algebraics(res: ca.SX, z: ca.SX, n_rows: int, where: str) -> ca.S
     rest = [r for r in range(n_eq) if r not in set(matched_rows)]
     out = ca.vertcat(*[res[r] for r in rest])
     return ca.substitute(out, z, zsol)
+
+
+def _lagrange_order(r: ca.SX, x, qdd, u, p, pos_idx, vel_idx, p_default, where: str) -> ca.SX:
+    """Order and sign the dynamics rows as Lagrange's equations, row j for coordinate j.
+
+    After unit-coefficient elimination the rows are the balance laws up to a
+    signed permutation; we pick the one whose dr/dqdd is symmetric with a
+    positive diagonal (the mass matrix of eq. (5)), checked at random states
+    and parameter values. Then M = dr/dqdd and S = -dr/du are the mass and
+    input matrices, and r(q, 0, 0, 0) is the gravity + spring force G + K.
+    """
+    import itertools
+
+    n = r.numel()
+    M = ca.Function("M", [x, u, p], [ca.jacobian(r, qdd)])
+    rng = np.random.default_rng(0)
+    p0 = np.asarray(p_default)
+    samples = []
+    for _ in range(4):
+        xs = rng.uniform(-1.5, 1.5, x.numel())
+        ps = p0 * rng.uniform(0.7, 1.3, p0.size)
+        samples.append(np.array(M(xs, np.zeros(u.numel()), ps)))
+    scale = max(np.abs(s).max() for s in samples)
+    for perm in itertools.permutations(range(n)) if n <= 7 else []:
+        Ms = [s[list(perm), :] for s in samples]
+        signs = np.sign(np.diag(Ms[0]))
+        if np.any(signs == 0):
+            continue
+        if all(np.allclose(sg := signs[:, None] * m, sg.T, atol=1e-9 * scale) for m in Ms):
+            if all(np.all(np.diag(signs[:, None] * m) > 0) for m in Ms):
+                return ca.vertcat(*[signs[j] * r[perm[j]] for j in range(n)])
+    raise ModelicaError(
+        f"{where}: the dynamics rows are not Lagrange's equations up to sign and order "
+        "(dr/dqdd cannot be made a symmetric mass matrix); write balance laws with unit coefficients"
+    )

@@ -63,7 +63,7 @@ def lagrange_qdd(plant, joint, elastic, rotor):
             k_in += 1
     Q[n] = u[k_in]
     qdd = ca.solve(M, rhs_force + Q)
-    return ca.Function("lagrange", [gen_q, gen_qd, u], [qdd])
+    return ca.Function("lagrange", [gen_q, gen_qd, u], [qdd, M, ca.gradient(V, gen_q)])
 
 
 @pytest.mark.parametrize("name", sorted(CHAINS))
@@ -79,7 +79,7 @@ def test_newton_euler_matches_lagrange(name):
         x = rng.uniform(-2, 2, len(plant.states))
         u = rng.uniform(-30, 30, len(plant.inputs))
         xdot = np.array(plant.ode(x, u, p)).ravel()
-        qdd_ref = np.array(ref(x[pos_idx], x[vel_idx], u)).ravel()
+        qdd_ref = np.array(ref(x[pos_idx], x[vel_idx], u)[0]).ravel()
         np.testing.assert_allclose(xdot[pos_idx], x[vel_idx], rtol=0, atol=0)
         worst = max(worst, np.max(np.abs(xdot[vel_idx] - qdd_ref) / (1 + np.abs(qdd_ref))))
     assert worst < 1e-10, worst
@@ -101,6 +101,32 @@ def test_second_order_residual_is_consistent_with_ode(name):
         # a wrong acceleration must not satisfy it
         r_bad = np.array(plant.residual(x[pos_idx], x[vel_idx], qdd + 0.1, u, p)).ravel()
         assert np.max(np.abs(r_bad)) > 1e-3
+
+
+@pytest.mark.parametrize("name", sorted(CHAINS))
+def test_residual_is_in_lagrange_form(name):
+    """r = M qdd + h - S u (eq. (5)): M the mass matrix, S one-hot, r(q,0,0,0) the potential's gradient."""
+    plant = load_plant(name)
+    ref = lagrange_qdd(plant, **CHAINS[name])
+    n, m = len(plant.positions), len(plant.inputs)
+    p = plant.parameter_vector()
+    zn, zm = np.zeros(n), np.zeros(m)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.uniform(-2, 2, n)
+
+        def r(qd, qdd, u):
+            return np.array(plant.residual(q, qd, qdd, u, p)).ravel()
+
+        G = r(zn, zn, zm)
+        M = np.column_stack([r(zn, e, zm) - G for e in np.eye(n)])
+        S = -np.column_stack([r(zn, zn, e) - G for e in np.eye(m)])
+        _, M_ref, G_ref = ref(q, zn, zm)
+        np.testing.assert_allclose(M, np.array(M_ref), atol=1e-12)
+        np.testing.assert_allclose(G, np.array(G_ref).ravel(), atol=1e-10)
+        one_hot = np.zeros_like(S)
+        one_hot[np.argmax(np.abs(S), axis=0), np.arange(m)] = 1.0
+        np.testing.assert_allclose(S, one_hot, atol=1e-12)
 
 
 def test_metadata_units_outputs_and_experiment():
