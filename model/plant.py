@@ -122,11 +122,15 @@ class Plant:
 
 
 # --- symbolic solution of the implicit equations ----------------------------
-def _solve_linear_block(eqs: ca.SX, unknowns: ca.SX, where: str) -> ca.SX:
+def _solve_linear_block(eqs: ca.SX, unknowns: ca.SX, where: str, names: list[str] | None = None) -> ca.SX:
     """Solve eqs(unknowns) = 0 for unknowns; eqs must be affine in unknowns."""
     jac = ca.jacobian(eqs, unknowns)
     if ca.depends_on(jac, unknowns):
-        raise ModelicaError(f"{where}: equations are nonlinear in {unknowns}; only linear blocks are supported")
+        what = ", ".join(names) if names else str(unknowns)
+        raise ModelicaError(
+            f"{where}: the equations that determine {what} are nonlinear in them; only equations linear "
+            "in the derivatives and algebraic variables are supported (no implicit nonlinear algebraic loops)"
+        )
     zero = ca.DM.zeros(unknowns.shape)
     rhs = -ca.substitute(eqs, unknowns, zero)
     n = unknowns.numel()
@@ -185,7 +189,7 @@ def _solve_linear_block(eqs: ca.SX, unknowns: ca.SX, where: str) -> ca.SX:
     return ca.vertcat(*values)
 
 
-def explicit_ode(residual: ca.SX, unknowns: ca.SX, where: str) -> ca.SX:
+def explicit_ode(residual: ca.SX, unknowns: ca.SX, where: str, names: list[str] | None = None) -> ca.SX:
     """Solve residual(unknowns) = 0 (linear in unknowns) by block-triangular sorting."""
     n = unknowns.numel()
     if residual.numel() != n:
@@ -203,7 +207,7 @@ def explicit_ode(residual: ca.SX, unknowns: ca.SX, where: str) -> ca.SX:
         if known_syms:
             eqs = ca.substitute(eqs, ca.vertcat(*known_syms), ca.vertcat(*known_vals))
         block_unknowns = ca.vertcat(*[unknowns[c] for c in cols])
-        vals = _solve_linear_block(eqs, block_unknowns, where)
+        vals = _solve_linear_block(eqs, block_unknowns, where, [names[c] for c in cols] if names else None)
         for k, c in enumerate(cols):
             solution[c] = vals[k]
             known_syms.append(unknowns[c])
@@ -247,7 +251,8 @@ def load_plant(model_name: str = "LWRPitch.LWR4PlusPitch", modelica_dir: Path = 
     F = ca.Function("F", [ca.vertcat(*X), ca.vertcat(*XD), ca.vertcat(*Z), ca.vertcat(*U), ca.vertcat(*P)], [eqs])
     F = F.expand()
     res = F(x, xd, z, u, p)
-    sol = explicit_ode(res, ca.vertcat(xd, z), where)
+    unknown_names = [f"der({s.name()})" for s in X] + [s.name() for s in Z]
+    sol = explicit_ode(res, ca.vertcat(xd, z), where, unknown_names)
     xdot_expr = sol[: len(X)]
     z_expr = sol[len(X):]
 

@@ -192,3 +192,9 @@ def test_loop_in_function_is_refused_with_file_and_line(tmp_path):
 def test_unknown_model(tmp_path):
     with pytest.raises(ModelicaError, match="not defined"):
         load_plant("LWRPitch.NoSuchArm")
+
+
+def test_nonlinear_block_names_the_variable(tmp_path):
+    src = _broken_copy(tmp_path, "J*der(ddelta) = tau_m", "J*der(ddelta)^2 = tau_m")
+    with pytest.raises(ModelicaError, match=r"determine der\(wrist\.ddelta\) are nonlinear"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
