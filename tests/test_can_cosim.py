@@ -1,0 +1,203 @@
+"""The co-simulation master (cosim/run.py) over the CAN transports of cosim/can_bus.py.
+
+Plan: cosim/synthetic_plan.py's short stand-in pitch (cosim.testing.synthetic_plan_dir; the
+planner's own plan is used by tests/test_cosim.py); plant: the FMI 2.0 CS FMU (fixture `fmu_paths`).
+
+Bound on |d_virtual - d_direct| (the landing distance over the virtual bus against direct calls),
+derived from the DBC quantisation:
+  1. On the bus every transported value is rounded to its signal's LSB: the error is at most
+     half an LSB per value and tick (DBC comments; JointFrameCodec.quantisation()).
+  2. Both rounding errors act on the plant as joint torque errors. The command's errors enter the
+     robot's impedance law tau_cmd = k (q_ref - q_msr) - d dq_msr + G + tau_add directly:
+        e_cmd_j = dtau_add + k_j dq_ref + |k_j - Q(k_j)| |q_ref - q_msr|max + |d(xi_j) - d(Q(xi_j))| |dq|max
+     (k and xi of this config are exact on the bus, so the last two terms vanish). The status's
+     errors enter through the FRI client's tau_add (G(q_msr), d(m(q_msr)), d dq_msr):
+        e_st_j = max over the run of sum_i |dtau_add_j/dq_msr_i| dq_i + |dtau_add_j/ddq_msr_i| ddq_i
+     with the partial derivatives of the real client taken by central differences along the direct run.
+  3. The landing distance responds to a torque error w_j(t) on joint j through a kernel g_j(t):
+     |dd| <= sum_j e_j integral |g_j| dt. The integral is measured on the direct transport with a
+     small torque bias b on joint j in each of W windows: integral |g_j| ~ sum_w |dd_jw| / b.
+  4. Bound = 2 sum_j (e_cmd_j + e_st_j) sum_w |dd_jw| / b. The factor 2 covers sign changes of
+     g_j inside a window and the linearisation (b = 0.01 N.m is ~1000 x the rounding errors and
+     still in the linear range; checked by the +b/-b symmetry below).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import cosim.run as run_module
+from cosim.can_bus import CanTransport
+from cosim.can_codec import JointFrameCodec
+from cosim.config import load_config
+from cosim.run import CosimSession, write_run
+from cosim.testing import ROOT, synthetic_plan_dir
+from cosim.transport import DirectTransport, JointCommand, JointStatus
+
+CONFIG = ROOT / "cosim" / "configs" / "default.toml"
+WINDOWS = 10
+BIAS = 0.01  # N.m
+
+
+def _session(fmu, transport="none"):
+    cfg = load_config(CONFIG, scenario="nominal", transport=transport, integrator="fmu")
+    cfg.progress, cfg.loop = False, "python"  # the same Python loop for every transport
+    return CosimSession(cfg, synthetic_plan_dir(), fmu)
+
+
+class BiasedTransport(DirectTransport):
+    """Direct calls, with `bias` N.m added to joint j's tau_add over ticks [k0, k1)."""
+
+    def __init__(self, j, k0, k1, bias):
+        super().__init__()
+        self.j, self.k0, self.k1, self.bias = j, k0, k1, bias
+
+    def exchange_command(self, tick, t, command):
+        if self.k0 <= tick < self.k1:
+            tau = command.tau_add.copy()
+            tau[self.j] += self.bias
+            command = JointCommand(command.seq, command.q_ref, command.stiffness, command.damping, tau)
+        return super().exchange_command(tick, t, command)
+
+
+@pytest.fixture(scope="session")
+def can_session(fmu_paths):
+    s = _session(fmu_paths["cs"])
+    yield s
+    s.close()
+
+
+def _run_with(session, transport):
+    session.make_transport = lambda n_ticks: transport
+    try:
+        return session.run()
+    finally:
+        del session.make_transport
+
+
+@pytest.fixture(scope="session")
+def direct_and_virtual(can_session):
+    clients = []
+    original = run_module.PitchClient
+
+    class Capturing(original):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            clients.append(self)
+    run_module.PitchClient = Capturing
+    try:
+        direct = _run_with(can_session, DirectTransport())
+    finally:
+        run_module.PitchClient = original
+    virtual = _run_with(can_session, CanTransport(can_session.n))
+    return direct, virtual, clients[0]
+
+
+def _status_torque_error(client, log, quant, stride=5):
+    """e_st_j: worst-case change of the client's tau_add from the status rounding, along the run."""
+    n = log.q_msr.shape[1]
+    worst = np.zeros(n)
+    for k in range(0, log.q_msr.shape[0], stride):
+        q, dq = log.q_msr[k].copy(), log.dq_msr[k].copy()
+        total = np.zeros(n)
+        for i in range(n):
+            for field, x, h, lsb in (("q", q, 1e-6, quant["status.q_msr"]), ("dq", dq, 1e-4, quant["status.dq_msr"])):
+                xp, xm = x.copy(), x.copy()
+                xp[i] += h
+                xm[i] -= h
+                qp, qm = (xp, xm) if field == "q" else (q.copy(), q.copy())
+                dp, dm = (dq.copy(), dq.copy()) if field == "q" else (xp, xm)
+                tp = client.command(k, JointStatus(k, qp, dp, np.zeros(n))).tau_add
+                tm = client.command(k, JointStatus(k, qm, dm, np.zeros(n))).tau_add
+                total += np.abs(tp - tm) / (2 * h) * lsb
+        worst = np.maximum(worst, total)
+    return worst
+
+
+@pytest.fixture(scope="session")
+def quantisation_bound(can_session, direct_and_virtual):
+    direct, _, client = direct_and_virtual
+    d0 = direct.metrics["cosim_distance_m"]
+    codec = JointFrameCodec(can_session.n)
+    quant = codec.quantisation()
+    ctrl = can_session.config.controller
+    k = np.asarray(ctrl["stiffness"], float)
+    xi = np.asarray(ctrl["damping_ratio"], float)
+    # the configured k and xi after the bus (decoded exactly as the plant sees them)
+    cmd = JointCommand(0, np.zeros(can_session.n), k, xi, np.zeros(can_session.n))
+    dec = [codec.decode_command_frame(f)[2] for f in codec.encode_command(cmd, 0, 0.0)]
+    assert np.allclose([v["stiffness"] for v in dec], k, atol=1e-9, rtol=0)
+    assert np.allclose([v["damping"] for v in dec], xi, atol=1e-12, rtol=0)
+    e_cmd = quant["command.tau_add"] + k * quant["command.q_ref"]
+    e_st = _status_torque_error(client, direct.log, quant)
+    n_ticks = direct.log.q_msr.shape[0]
+    edges = np.linspace(0, n_ticks, WINDOWS + 1).astype(int)
+    kernel_l1 = np.zeros(can_session.n)
+    for j in range(can_session.n):
+        for k0, k1 in zip(edges[:-1], edges[1:]):
+            dd = _run_with(can_session, BiasedTransport(j, k0, k1, BIAS)).metrics["cosim_distance_m"] - d0
+            kernel_l1[j] += abs(dd) / BIAS
+    # linearity check of the probe on the most sensitive joint, whole run
+    j = int(np.argmax(kernel_l1))
+    up = _run_with(can_session, BiasedTransport(j, 0, n_ticks, BIAS)).metrics["cosim_distance_m"] - d0
+    down = _run_with(can_session, BiasedTransport(j, 0, n_ticks, -BIAS)).metrics["cosim_distance_m"] - d0
+    assert abs(up + down) <= 0.05 * max(abs(up), abs(down)) + 1e-12, (up, down)
+    bound = 2.0 * float(np.sum((e_cmd + e_st) * kernel_l1))
+    return dict(bound=bound, e_cmd=e_cmd, e_st=e_st, kernel_l1=kernel_l1)
+
+
+def test_virtual_bus_gives_the_direct_landing_distance_within_the_quantisation_bound(direct_and_virtual, quantisation_bound):
+    direct, virtual, _ = direct_and_virtual
+    d_direct, d_virtual = direct.metrics["cosim_distance_m"], virtual.metrics["cosim_distance_m"]
+    bound = quantisation_bound["bound"]
+    print(f"\nlanding distance direct {d_direct:.9f} m, virtual bus {d_virtual:.9f} m, "
+          f"difference {abs(d_virtual - d_direct):.3e} m, bound {bound:.3e} m; "
+          f"e_cmd {quantisation_bound['e_cmd']}, e_st {quantisation_bound['e_st']}, "
+          f"int|g| {quantisation_bound['kernel_l1']} m/(N.m)")
+    assert d_virtual != d_direct  # the frames really went through the DBC rounding
+    assert abs(d_virtual - d_direct) <= bound
+    assert bound < 1e-4 * d_direct  # the bus costs far less than the 1 % the co-simulation is judged by
+    s = virtual.metrics["transport_stats"]
+    assert s["frames_lost"] == s["frames_late"] == s["frames_rejected"] == s["signals_clipped"] == 0
+    assert s["frames_received"] == 2 * direct.log.q_msr.shape[0] * 3
+
+
+def test_injected_bus_faults_land_in_metrics_json_and_the_run_completes(can_session, tmp_path):
+    faults = dict(drop_rate=0.01, delay_rate=0.01, delay_ticks=2, corrupt_rate=0.01, seed=7)
+    result = _run_with(can_session, CanTransport(can_session.n, faults=faults, log_path=tmp_path / "can.blf"))
+    write_run(result, tmp_path / "run")
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    s = m["transport_stats"]
+    assert s["frames_lost"] == s["injected_dropped"] + s["injected_delayed"] > 0
+    assert s["frames_late"] == s["injected_delayed"] - s["frames_pending"] > 0
+    assert s["frames_rejected"] == s["injected_corrupted"] > 0
+    assert np.isfinite(m["cosim_distance_m"])
+    assert result.log.command_lost.sum() == s["command_held"] and result.log.status_lost.sum() == s["status_held"]
+
+
+def test_master_cli_runs_over_the_virtual_bus(fmu_paths, tmp_path):
+    from cosim.cli import main
+
+    out = tmp_path / "run"
+    code = main(["--config", str(CONFIG), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu_paths["cs"]),
+                 "--out", str(out), "--transport", "virtual", "--quiet"])
+    assert code == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["transport"] == "virtual" and m["transport_stats"]["frames_received"] > 0
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_replayed_master_log_reproduces_the_controller_commands(can_session, tmp_path, suffix):
+    path = tmp_path / f"can{suffix}"
+    faults = dict(drop_rate=0.01, corrupt_rate=0.01, delay_rate=0.01, delay_ticks=1, seed=3)
+    recorded = _run_with(can_session, CanTransport(can_session.n, log_path=path, faults=faults))
+    from cosim.can_bus import make_transport
+
+    replay = make_transport(f"replay:{path}", can_session.n)
+    _run_with(can_session, replay)
+    s = replay.stats()
+    assert s["frames_mismatched"] == 0, replay.mismatches
+    assert s["frames_matched"] > 0.95 * 3 * recorded.log.q_msr.shape[0]
+    assert s["status_held"] == recorded.metrics["transport_stats"]["status_held"]
