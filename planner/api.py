@@ -85,6 +85,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             sw_c = solve_swing(prob, cfg, st1, p, y0_max=cfg.charging_speed_max**2 / sw.Y_target, quiet=quiet)
             if sw_c.Y_e > sw.Y_e:
                 sw, kind = sw_c, "charging"
+        sw.k = k
         t_s2 += time.perf_counter() - tb
         reached = sw.Y_e >= (1 - REACHED_TOL) * sw.Y_target
         attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target, "start": kind,

@@ -51,7 +51,8 @@ from .errors import PlanError
 
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
-CHARGE_WEIGHT = 0.3     # w_c: cost of Y_0 relative to Y_e (charging is used only when it pays)
+CHARGE_WEIGHT = 0.3
+DEFLECTION_SCALE = 0.02  # rad: the motor VHC is delta_c = q_c(theta) + 0.02 * Bezier (spring deflection scaled)     # w_c: cost of Y_0 relative to Y_e (charging is used only when it pays)
 
 
 @dataclass
@@ -86,6 +87,7 @@ class SwingProblem:
         s = ca.SX.sym("s")
         coef = ca.SX.sym("coef", nv, N + 1)
         th0, the, ks, psi, sig = (ca.SX.sym(n) for n in ("th0", "the", "ks", "psi", "sigma"))
+        dscale = ca.SX.sym("dscale")   # motor row: delta_c = q_c(theta) + dscale * Bezier (deflection form)
         p = ca.SX.sym("p", npar)
         pk = ca.vertcat(p[: dyn.ks_index], ks, p[dyn.ks_index + 1:])
         bern = ca.vertcat(*[comb(N, k) * s**k * (1 - s) ** (N - k) for k in range(N + 1)])
@@ -98,6 +100,7 @@ class SwingProblem:
         a, R, ph = dyn.theta_sinusoid(q, psi, pk)
         arg = (theta - a) / R
         q[dyn.i_c] = ph + sig * ca.acos(arg)
+        q[dyn.i_m] = q[dyn.i_c] + dscale * q[dyn.i_m]
         dq = ca.jacobian(q, s)
         ddq = ca.jacobian(dq, s)
         P1 = dq / dth
@@ -117,9 +120,9 @@ class SwingProblem:
         alpha_rel = alpha / (ca.norm_2(mrow) * ca.norm_2(P1) + 1e-12)
         self.point = ca.Function(
             "vhc_point",
-            [s, coef, th0, the, ks, psi, sig, p],
+            [s, coef, th0, the, ks, psi, sig, dscale, p],
             [q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, alpha_rel],
-            ["s", "coef", "theta0", "theta_e", "ks", "psi", "sigma", "p"],
+            ["s", "coef", "theta0", "theta_e", "ks", "psi", "sigma", "dscale", "p"],
             ["q", "dq", "ddq", "arg", "alpha", "beta", "gamma", "tauY", "taua", "taug", "alpha_rel"],
         )
         self._build()
@@ -141,6 +144,7 @@ class SwingProblem:
         P["theta_e"] = ca.MX.sym("theta_e")
         P["psi"] = ca.MX.sym("psi")
         P["sigma"] = ca.MX.sym("sigma")
+        P["dscale"] = ca.MX.sym("dscale")
         P["alpha_sign"] = ca.MX.sym("alpha_sign")
         P["p"] = ca.MX.sym("p", npar)
         P["qmin"] = ca.MX.sym("qmin", dyn.npos)
@@ -175,7 +179,7 @@ class SwingProblem:
         self.coef_expr = ca.Function("coef", [w, pvec], [coef])
         ks = W["ks"] * 1000.0
         ptmap = self.point.map(nfine)
-        out = ptmap(ca.DM(s_fine).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["p"])
+        out = ptmap(ca.DM(s_fine).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["dscale"], P["p"])
         q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel = out
         A = -2 * beta / alpha
         Bc = -2 * gamma / alpha
@@ -336,9 +340,12 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         vmax[dyn.i_c] = st1.k * lim.motor_qd_max
     else:
         vmax[dyn.i_c] = lim.qd_max[ic_link]
+    m_idx = dyn.vhc_names.index(dyn.compliant_motor)
+    v_end = ve_full[dyn.vhc_idx].copy()
+    v_end[m_idx] = (ve_full[dyn.i_m] - ve_full[dyn.i_c]) / DEFLECTION_SCALE   # deflection-rate at release
     pv = dict(
-        q_end=qe_full[dyn.vhc_idx], v_end=ve_full[dyn.vhc_idx], thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
-        sigma=sigma, alpha_sign=1.0, p=p, qmin=qmin, qmax=qmax, vmax=vmax, taumax=lim.tau_max,
+        q_end=qe_full[dyn.vhc_idx], v_end=v_end, thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
+        sigma=sigma, dscale=DEFLECTION_SCALE, alpha_sign=1.0, p=p, qmin=qmin, qmax=qmax, vmax=vmax, taumax=lim.tau_max,
         ratemax=lim.tau_rate_max, acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
         w_sec=cfg.secondary_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
         guard=cfg.guard, alpha_min=cfg.alpha_min,
@@ -439,24 +446,32 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         aN1 = aN - ve_full[dyn.vhc_idx] * dth / (N * thd_e)
         free = np.array([np.linspace(q0[i], aN1[j], N)[:-1] for j, i in enumerate(dyn.vhc_idx)])
         m_idx = dyn.vhc_names.index(dyn.compliant_motor)
+        free[m_idx] = 0.0
+        aN[m_idx] = 0.0
+        aN1[m_idx] = 0.0
         coef = np.hstack([free, aN1[:, None], aN[:, None]])
         pk = p.copy(); pk[dyn.ks_index] = cfg.ks_init
         sig = _sigma(dyn, qe_full, st1.psi, p)
         pts = prob.point.map(len(s))
-        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, pk)
-        # motor guess: the static spring deflection along the guessed link path (flatness, v = a = 0),
-        # least-squares Bezier fit with the release coefficients a_N, a_{N-1} kept
-        qs = np.array(out[0])
-        dstat = np.array([float(dyn.motor_from_links(qs[:, i], np.zeros(dyn.npos), np.zeros(dyn.npos), pk)) for i in range(len(s))])
+        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, DEFLECTION_SCALE, pk)
+        # motor guess by flatness: the deflection that makes the passive row hold for the guessed
+        # link path with Y = Y_target * s (constant thetadd from a turning point); Bezier least squares
+        # with the release coefficients a_N, a_{N-1} kept
+        qs, P1, P2 = (np.array(o) for o in out[:3])
+        Yg = thd_e**2 * s
+        thdd = thd_e**2 / (2 * dth)
+        dfl = np.array([float(dyn.motor_from_links(qs[:, i], P1[:, i] * np.sqrt(Yg[i]), P2[:, i] * Yg[i] + P1[:, i] * thdd, pk))
+                        for i in range(len(s))]) - qs[dyn.i_c]
+        Dv = dfl / DEFLECTION_SCALE
         B0, _, _ = basis(N, s)
-        m_end = dstat[-1]
-        m_end1 = m_end - ve_full[dyn.i_m] * dth / (N * thd_e)
-        rhs = dstat - B0[:, N] * m_end - B0[:, N - 1] * m_end1
+        m_end = Dv[-1]
+        m_end1 = m_end - (ve_full[dyn.i_m] - ve_full[dyn.i_c]) / DEFLECTION_SCALE * dth / (N * thd_e)
+        rhs = Dv - B0[:, N] * m_end - B0[:, N - 1] * m_end1
         free[m_idx] = np.linalg.lstsq(B0[:, : N - 1], rhs, rcond=None)[0]
         aN[m_idx] = m_end
         aN1[m_idx] = m_end1
         coef = np.hstack([free, aN1[:, None], aN[:, None]])
-        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, pk)
+        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, DEFLECTION_SCALE, pk)
         arg = np.array(out[3]).ravel()
         arel = np.array(out[10]).ravel()
         if np.any(np.abs(arg) > 1 - cfg.guard / 2) or not np.all(np.isfinite(arel)):

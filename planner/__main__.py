@@ -1,0 +1,32 @@
+"""CLI: python -m planner --config FILE --out DIR [--quiet]. Exit 0 on success, 2 on PlanError."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .config import DEFAULT_CONFIG
+from .errors import PlanError
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m planner", description="Longest-pitch planner (Kolyubin and Shiriaev)")
+    ap.add_argument("--config", default=str(DEFAULT_CONFIG), help="planner TOML (default: %(default)s)")
+    ap.add_argument("--out", required=True, help="output folder (plan.json, trajectory.csv, release.png)")
+    ap.add_argument("--quiet", action="store_true", help="silence IPOPT's progress output")
+    a = ap.parse_args(argv)
+    from .api import plan
+    try:
+        r = plan(a.config, out_dir=a.out, quiet=a.quiet)
+    except PlanError as e:
+        print(f"planner: error: {e}", file=sys.stderr)
+        return 2
+    d = r.plan["distance"]
+    print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "
+          f"Ks = {r.ks:.1f} N m/rad, swing {r.swing_time:.3f} s, t_e = {r.plan['release']['t_e']:.3f} s -> {a.out}")
+    if not d["within_1_percent"]:
+        print(f"planner: the pitch is {d['shortfall_m']:.3f} m short of d_opt, limited by: {', '.join(d['limited_by'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""The segment before the swing: from the held pose (at rest, static equilibrium) onto the VHC.
+
+Why (planner-notes, section II.B): a VHC swing cannot start from a static equilibrium (the
+reduced dynamics (8a) has an equilibrium there, the swing would take infinite time), and the
+torque-rate limit forbids a torque step. The robot holds its pose before the throw, so the
+plan begins with a time-domain segment from that held pose to the start of the swing:
+- `onset`: the swing starts at rest at a turning point that is not an equilibrium
+  (Y_0 = 0, thetadd_0 > 0); the segment brings the arm there (a short wind-up);
+- `charging` (eq. (14)): the swing needs thetad_0 > 0 because no swing from rest reaches the
+  release velocity; the segment accelerates the arm to that thetad_0.
+
+Formulation (flatness of the elastic joint, eq. (5)): the link angles are Bezier polynomials of
+degree D in sigma = t / T; the motor angle follows exactly from the passive row B^T r = 0
+(delta_c = `ChainDynamics.motor_from_links`), so the segment satisfies the plant's dynamics
+without integration; torques from the inverse dynamics (8c)-(8f). Start: link coefficients
+c_0 = ... = c_4 (at rest, zero acceleration and zero motor acceleration, so the held pose is a
+static equilibrium with continuous torques). End: positions, velocities and accelerations of
+links and motor equal the swing's at theta_0 (torques continuous at the junction). Limits on
+positions, velocities (links and motor), torques and torque rates at `grid` nodes; duration
+T in [duration_min, duration_max]; objective: torque effort + 0.1 T.
+
+Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`.
+Output: `OnsetSegment` with the coefficients, duration, held pose, and `sample(t)`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import comb
+
+import casadi as ca
+import numpy as np
+
+from .errors import PlanError
+from .stage2 import DEFLECTION_SCALE
+
+
+@dataclass
+class OnsetSegment:
+    kind: str                 # 'onset' | 'charging'
+    duration: float
+    coeffs: np.ndarray        # (n_links, D+1) in link order
+    held_pose: np.ndarray     # full coordinate vector at t = 0
+    thetad_end: float         # thetad at the junction (sqrt(Y_0))
+    stats: dict
+    fun: ca.Function          # sigma, coeffs, T, p -> q, qd, qdd, tau, taudot (full coordinates)
+    params: np.ndarray
+
+    def sample(self, t: np.ndarray):
+        """q, qd, qdd, tau, taudot at times t in [0, duration] (arrays, columns = samples)."""
+        sig = np.clip(np.asarray(t, dtype=float) / self.duration, 0, 1)
+        f = self.fun.map(len(sig))
+        out = f(sig[None, :], self.coeffs, self.duration, self.params)
+        return [np.array(o) for o in out]
+
+
+def _segment_function(dyn, D: int) -> ca.Function:
+    n = len(dyn.link_idx)
+    sig = ca.SX.sym("sigma")
+    C = ca.SX.sym("c", n, D + 1)
+    T = ca.SX.sym("T")
+    p = ca.SX.sym("p", dyn.plant.p.numel())
+    bern = ca.vertcat(*[comb(D, k) * sig**k * (1 - sig) ** (D - k) for k in range(D + 1)])
+    ql = ca.mtimes(C, bern)
+    d1 = ca.jacobian(ql, sig) / T
+    d2 = ca.jacobian(d1, sig) / T
+    q = ca.SX.zeros(dyn.npos); v = ca.SX.zeros(dyn.npos); a = ca.SX.zeros(dyn.npos)
+    for j, i in enumerate(dyn.link_idx):
+        q[i], v[i], a[i] = ql[j], d1[j], d2[j]
+    delta = dyn.motor_from_links(q, v, a, p)
+    dd1 = ca.jacobian(delta, sig) / T
+    dd2 = ca.jacobian(dd1, sig) / T
+    q[dyn.i_m], v[dyn.i_m], a[dyn.i_m] = delta, dd1, dd2
+    tau = dyn.inverse_dynamics(q, v, a, p)
+    taud = ca.jacobian(tau, sig) / T
+    return ca.Function("onset", [sig, C, T, p], [q, v, a, tau, taud])
+
+
+_CACHE = {}
+
+
+def solve_onset(dyn, cfg, prob, sw, quiet: bool = True) -> OnsetSegment:
+    """Plan the onset/charging segment ending at the swing's start state (see module doc)."""
+    D, K = cfg.onset_degree, cfg.onset_grid
+    key = (dyn.plant.name, D)
+    if key not in _CACHE:
+        _CACHE[key] = _segment_function(dyn, D)
+    fun = _CACHE[key]
+    n = len(dyn.link_idx)
+    lim = cfg.limits
+    p = sw.params
+    # swing start state (eq. (7a)-(7c) at theta_0)
+    pt = prob.point(0.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, p)
+    q0, P1, P2 = (np.array(o).ravel() for o in pt[:3])
+    alpha, beta, gamma = (float(o) for o in pt[4:7])
+    Y0 = max(sw.Y0, 0.0)
+    thdd0 = -(beta * Y0 + gamma) / alpha
+    v0 = P1 * np.sqrt(Y0)
+    a0 = P2 * Y0 + P1 * thdd0
+    kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
+    # decision variables: c_0 (n), interior c_5..c_{D-3} (n x (D-7)), T
+    c0 = ca.MX.sym("c0", n)
+    mid = ca.MX.sym("mid", n, D - 7)
+    T = ca.MX.sym("T")
+    qe, ve, ae = q0[dyn.link_idx], v0[dyn.link_idx], a0[dyn.link_idx]
+    cD = ca.DM(qe)
+    cD1 = cD - ca.DM(ve) * T / D
+    cD2 = ca.DM(ae) * T**2 / (D * (D - 1)) - cD + 2 * cD1
+    C = ca.horzcat(*([c0] * 5), mid, cD2, cD1, cD)
+    sig = np.linspace(0, 1, K + 1)
+    out = fun.map(K + 1)(ca.DM(sig).T, C, T, ca.DM(p))
+    q, v, a, tau, taud = out
+    qmin = np.zeros(dyn.npos); qmax = np.zeros(dyn.npos); vmax = np.zeros(dyn.npos)
+    qmin[dyn.link_idx] = lim.q_min; qmax[dyn.link_idx] = lim.q_max; vmax[dyn.link_idx] = lim.qd_max
+    qmin[dyn.i_m] = lim.motor_q_min; qmax[dyn.i_m] = lim.motor_q_max; vmax[dyn.i_m] = lim.motor_qd_max
+    if cfg.mode == "spring":
+        vmax[dyn.i_c] = getattr(sw, "k", cfg.k) * lim.motor_qd_max
+    tm = np.array(lim.tau_max); rm = np.array(lim.tau_rate_max)
+    g, lb, ub, names = [], [], [], []
+
+    def add(e, lo, hi, label):
+        e = ca.vec(e)
+        g.append(e); lb.append(np.full(e.numel(), lo)); ub.append(np.full(e.numel(), hi)); names.append((label, e.numel()))
+
+    mid_q = (qmin + qmax) / 2; half_q = (qmax - qmin) / 2
+    add((q - ca.repmat(ca.DM(mid_q), 1, K + 1)) / ca.repmat(ca.DM(half_q), 1, K + 1), -1, 1, "position")
+    add(v / ca.repmat(ca.DM(vmax), 1, K + 1), -1, 1, "velocity")
+    add(tau / ca.repmat(ca.DM(tm), 1, K + 1), -1, 1, "torque")
+    add(taud / ca.repmat(ca.DM(rm), 1, K + 1), -1, 1, "torque rate")
+    # junction: motor angle, velocity, acceleration equal to the swing's
+    scale_m = np.array([DEFLECTION_SCALE, DEFLECTION_SCALE / 0.1, DEFLECTION_SCALE / 0.01])
+    add((q[dyn.i_m, -1] - q0[dyn.i_m]) / scale_m[0], 0, 0, "junction motor angle")
+    add((v[dyn.i_m, -1] - v0[dyn.i_m]) / scale_m[1], 0, 0, "junction motor velocity")
+    add((a[dyn.i_m, -1] - a0[dyn.i_m]) / scale_m[2], 0, 0, "junction motor acceleration")
+    effort = ca.sumsqr(tau / ca.repmat(ca.DM(tm), 1, K + 1)) / ((K + 1) * dyn.nu)
+    w = ca.vertcat(c0, ca.vec(mid), T)
+    nlp = {"x": w, "f": effort + 0.1 * T, "g": ca.vertcat(*g)}
+    opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.max_iter": cfg.ipopt_max_iter, "ipopt.tol": 1e-8, "ipopt.mu_strategy": "adaptive",
+            # the exact Hessian of the fifth derivatives of the flat outputs is costly; quasi-Newton suffices here
+            "ipopt.hessian_approximation": "limited-memory"}
+    solver = ca.nlpsol("onset", "ipopt", nlp, opts)
+    lbw = np.r_[np.full(n + n * (D - 7), -np.inf), cfg.onset_duration_min]
+    ubw = np.r_[np.full(n + n * (D - 7), np.inf), cfg.onset_duration_max]
+    lbg, ubg = np.concatenate(lb), np.concatenate(ub)
+    best, statuses = None, []
+    for Tg in (0.5, 1.0):
+        Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
+        # guess: start a little behind the swing's start, interior on the straight line
+        back = qe - ve * Tg / 2
+        w0 = np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg]
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+        st = solver.stats()
+        statuses.append(st["return_status"])
+        if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            if best is None or float(sol["f"]) < best[0]:
+                best = (float(sol["f"]), sol, st)
+    if best is None:
+        gv = np.array(sol["g"]).ravel()
+        viol, i = [], 0
+        for label, m in names:
+            vv = np.maximum(lbg[i:i + m] - gv[i:i + m], gv[i:i + m] - ubg[i:i + m])
+            if np.nanmax(vv) > 1e-6:
+                viol.append(f"{label} (violated by {np.nanmax(vv):.3g})")
+            i += m
+        raise PlanError(
+            f"the {kind} segment from the held pose to the swing start (theta_0 = {sw.theta0:.3f} m, "
+            f"thetad_0 = {np.sqrt(Y0):.3f} m/s) has no solution within the limits (IPOPT: {sorted(set(statuses))})",
+            binding=viol or ["duration bounds [charging] duration_min/duration_max"],
+        )
+    f, sol, st = best
+    wv = np.array(sol["x"]).ravel()
+    Cf = np.array(ca.Function("C", [w], [C])(wv))
+    Tv = float(wv[-1])
+    qh = np.array(fun(0.0, Cf, Tv, p)[0]).ravel()
+    return OnsetSegment(kind=kind, duration=Tv, coeffs=Cf, held_pose=qh, thetad_end=float(np.sqrt(Y0)),
+                        stats={"return_status": st["return_status"], "iterations": int(st["iter_count"]), "objective": f},
+                        fun=fun, params=p)
+

@@ -1,0 +1,180 @@
+"""plan.json, trajectory.csv and release.png, written atomically.
+
+Inputs: the stage results, the trajectory, the config. `build_plan_dict` gathers everything
+the co-simulation needs (plant name and parameter overrides, limits used, release time t_e,
+theta_e, psi, release state) and the report (d_opt, planned distance and what limits it,
+Ks, Bezier coefficients, segments, active constraints, solver statistics).
+`write_outputs(out_dir, ...)` writes into a temporary sibling folder and renames it over
+`out_dir` only when every file is complete, so a failed run leaves earlier results intact.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .dynamics import column_names
+from .stage1 import pitch_distance
+
+
+def _f(x):
+    return float(x)
+
+
+def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings) -> dict:
+    plant = dyn.plant
+    names = column_names(dyn)
+    vhc_rows = {names.get(n, n): [float(c) for c in row] for n, row in zip(dyn.vhc_names, sw.coeffs)}
+    frac = traj.distance / st1.d_opt
+    reached = frac >= 0.99
+    release_state = {names[n]: _f(traj.release_q[dyn.pos_index[n]]) for n in plant.positions}
+    release_state.update({"d" + names[n]: _f(traj.release_qd[dyn.pos_index[n]]) for n in plant.positions})
+    g = float(p[plant.parameter_names.index(cfg.gravity_parameter)])
+    d = {
+        "format": "longest-pitch-plan/1",
+        "plant": {"model": plant.name, "parameter_overrides": dict(cfg.overrides),
+                  "stiffness_parameter": cfg.stiffness_parameter, "Ks": _f(sw.ks),
+                  "parameters_used": {cfg.stiffness_parameter: _f(sw.ks), **dict(cfg.overrides)},
+                  "coordinates": plant.positions, "inputs": plant.input_names, "csv_names": names},
+        "config": {"source": cfg.source, "mode": cfg.mode, "psi": "free" if cfg.psi is None else _f(cfg.psi),
+                   "degree": cfg.degree, "grid": cfg.grid, "secondary": cfg.secondary},
+        "limits": {**cfg.limits.as_dict(), "units": "rad, rad/s, N m, N m/s, m"},
+        "release": {
+            "t_e": _f(traj.t_release), "theta_e": _f(sw.theta_e), "psi": _f(sw.psi), "psi_deg": _f(np.degrees(sw.psi)),
+            "state": release_state, **traj.release_xz,
+            "speed": _f(np.hypot(traj.release_xz["xd"], traj.release_xz["zd"])),
+            "stage1": {"q_e": [float(x) for x in st1.q_e], "qd_e": [float(x) for x in st1.qd_e],
+                       "motor_qd_e": _f(st1.motor_qd_e), **st1.release, "k": _f(st1.k)},
+            "q_e": [float(x) for x in st1.q_e], "qd_e": [float(x) for x in st1.qd_e],
+            "motor_qd_e": _f(st1.motor_qd_e), "k": _f(st1.k), "x_e": _f(traj.release_xz["x"]), "z_e": _f(traj.release_xz["z"]),
+            "g": g,
+        },
+        "distance": {
+            "d_opt": _f(st1.d_opt), "planned": _f(traj.distance), "fraction_of_d_opt": _f(frac),
+            "within_1_percent": bool(reached),
+            "shortfall_m": _f(st1.d_opt - traj.distance),
+            "limited_by": [] if reached else sw.binding,
+            "stage1_local_optima": st1.local_optima, "stage1_active": st1.active,
+        },
+        "Ks": _f(sw.ks),
+        "bezier": {"degree": cfg.degree, "theta0": _f(sw.theta0), "theta_e": _f(sw.theta_e), "sigma_acos_branch": _f(sw.sigma),
+                   "motor_form": "delta = q_c(theta) + 0.02 * Bezier (deflection)", "coefficients": vhc_rows},
+        "timing": {"onset_duration": _f(traj.onset_duration), "swing_duration": _f(traj.swing_duration),
+                   "t_e": _f(traj.t_release), "sample_rate": _f(cfg.sample_rate), "samples": int(len(traj.frame))},
+        "segments": [
+            {"kind": onset.kind, "t_start": 0.0, "t_end": _f(onset.duration), "held_pose": {names[n]: _f(onset.held_pose[dyn.pos_index[n]]) for n in plant.positions},
+             "form": "time-domain Bezier of the links, motor by flatness", "thetad_end": _f(onset.thetad_end)},
+            {"kind": "swing", "t_start": _f(onset.duration), "t_end": _f(traj.t_release), "theta0": _f(sw.theta0),
+             "theta_e": _f(sw.theta_e), "thetad0": _f(np.sqrt(max(sw.Y0, 0))), "start": kind,
+             "form": "VHC (eq. (7), (17))", "E": _f(sw.E), "Q": _f(sw.Q),
+             "thetad0_eq14": _f(np.sqrt(max((sw.Y_target - sw.Q) / sw.E, 0.0))) if sw.E > 0 else None},
+        ],
+        "active_constraints": {"stage1": st1.active, "stage2": sw.binding},
+        "k_iteration": attempts,
+        "solver": {"stage1": st1.solver, "stage2": sw.stats, "onset": onset.stats},
+    }
+    if rigid is not None:
+        d["spring_vs_rigid"] = {
+            "rigid_d_opt": _f(rigid.d_opt),
+            "rigid_definition": "stage 1 with the compliant link capped at the motor velocity limit (k = 1): the kinematic bound of a rigid arm with the same motor limits",
+            "planned_distance": _f(traj.distance), "gain_m": _f(traj.distance - rigid.d_opt),
+            "gain_percent": _f(100 * (traj.distance / rigid.d_opt - 1)), "Ks_opt": _f(sw.ks),
+        }
+    return d
+
+
+def _figure(path: Path, dyn, traj, sw, plan):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = sw.params
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    # arm at release and at the held pose (joint positions from the plant's kinematics: rotate
+    # the distal part by zeroing link angles one by one is model-specific, so draw the tool path)
+    fr = traj.frame
+    names = column_names(dyn)
+    xs, zs = [], []
+    for _, row in fr.iloc[:: max(1, len(fr) // 200)].iterrows():
+        q = np.zeros(dyn.npos)
+        for n in dyn.plant.positions:
+            q[dyn.pos_index[n]] = row[names[n]]
+        x, z, _, _ = np.array(dyn.kinematics(q, np.zeros(dyn.npos), p)).ravel()
+        xs.append(x); zs.append(z)
+    ax.plot(xs, zs, "-", color="0.5", lw=1, label="ball holder path (charging + swing)")
+    # link chain at release: kinematics of truncated chains via the sinusoid structure is not
+    # needed; draw joint points from partial sums using the plant's tool point for prefixes
+    qe = traj.release_q
+    pts = _joint_points(dyn, qe, p)
+    ax.plot(pts[:, 0], pts[:, 1], "o-", color="k", lw=3, label="release configuration")
+    r = plan["release"]
+    g = r["g"]
+    tf = (r["zd"] + np.sqrt(r["zd"] ** 2 + 2 * g * r["z"])) / g
+    t = np.linspace(0, tf, 200)
+    ax.plot(r["x"] + r["xd"] * t, r["z"] + r["zd"] * t - g * t**2 / 2, "--", color="C1", label="ballistic flight (eq. (1))")
+    ax.axhline(0, color="0.3", lw=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]"); ax.set_ylabel("z [m]")
+    ax.set_title(f"release psi = {r['psi_deg']:.1f} deg, d = {plan['distance']['planned']:.3f} m (d_opt {plan['distance']['d_opt']:.3f} m)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _joint_points(dyn, q, p):
+    """Joint positions of the chain: the tool point with the distal links folded onto the proximal ones.
+
+    For joint j the tool point of the chain with links j+1..n at zero length is unavailable from the
+    plant outputs, so the points are the tool positions for q with the distal joint angles chosen to
+    point back along the link (generic fallback: the base, and the tool point).
+    """
+    x, z, _, _ = np.array(dyn.kinematics(q, np.zeros(dyn.npos), p)).ravel()
+    base_z = float(p[dyn.plant.parameter_names.index("z0")]) if "z0" in dyn.plant.parameter_names else 0.0
+    pts = [(0.0, base_z)]
+    # joint c (the compliant one) is the centre of the circle traced by the tool when q_c varies:
+    # three tool points at q_c = 0, pi/2, pi give it (rotation about the joint)
+    tips = []
+    for ang in (0.0, np.pi / 2, np.pi):
+        qq = q.copy(); qq[dyn.i_c] = ang
+        tips.append(np.array(dyn.kinematics(qq, np.zeros(dyn.npos), p)).ravel()[:2])
+    (x0, z0), (x1, z1), (x2, z2) = tips
+    centre = ((x0 + x2) / 2, (z0 + z2) / 2)
+    pts.append(centre)
+    pts.append((x, z))
+    return np.array(pts)
+
+
+def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw) -> None:
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    try:
+        with open(tmp / "plan.json", "w") as f:
+            json.dump(plan, f, indent=2, default=_jsonable)
+        traj.frame.to_csv(tmp / "trajectory.csv", index=False, float_format="%.9g")
+        _figure(tmp / "release.png", dyn, traj, sw, plan)
+        old = None
+        if out_dir.exists():
+            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+            os.rename(out_dir, old)
+        os.rename(tmp, out_dir)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _jsonable(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")

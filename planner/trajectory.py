@@ -1,0 +1,139 @@
+"""Time parametrisation of the swing and the chained, resampled trajectory.
+
+Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem` (point function of the VHC),
+stage-1 result, `SwingSolution`, `OnsetSegment`.
+Output: `Trajectory` with a pandas DataFrame at `sample_rate` (default 1 kHz) and the release
+time/state. Columns: t, q1..qn, dq1..dqn, ddq1..ddqn, delta<c>, ddelta<c> (motor angle and
+velocity), the plant's inputs (tau1..), then extra columns dddelta<c> (motor acceleration),
+dtau1.. (torque rates), theta, segment.
+
+Swing (after the optimiser): Y = thetad^2 is integrated again on a fine theta grid (RK4 on the
+exact VHC of the solution, `fine` intervals) so that the samples follow the VHC's reduced
+dynamics (8a) closely rather than the optimiser's coarse grid; t(theta) is the sum of
+2 h / (sqrt(Y_k) + sqrt(Y_k+1)) (exact for piecewise-linear Y, finite at the start where
+Y_0 = 0). At each sample time theta is found on that table, and q, qd = Phi' thetad,
+qdd = Phi'' Y + Phi' thetadd with thetadd = -(beta Y + gamma)/alpha, and the torques are
+the inverse dynamics (8c)-(8f) of the plant at that state.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .dynamics import column_names
+from .stage1 import pitch_distance
+from .stage2 import DEFLECTION_SCALE
+
+FINE = 4000
+
+
+@dataclass
+class Trajectory:
+    frame: pd.DataFrame
+    t_release: float
+    onset_duration: float
+    swing_duration: float
+    release_q: np.ndarray       # full coordinates at theta_e
+    release_qd: np.ndarray
+    release_Y: float
+    release_xz: dict
+    distance: float
+    swing_table: dict           # theta, Y, t on the fine grid
+
+
+def integrate_swing(prob, sw, fine: int = FINE):
+    """Fine RK4 integration of dY/dtheta = -2 beta/alpha Y - 2 gamma/alpha for the solution's VHC."""
+    s = np.linspace(0, 1, 2 * fine + 1)
+    out = prob.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, sw.params)
+    alpha, beta, gamma = (np.array(o).ravel() for o in out[4:7])
+    A = -2 * beta / alpha
+    B = -2 * gamma / alpha
+    dth = sw.theta_e - sw.theta0
+    h = dth / fine
+    Y = np.empty(fine + 1)
+    Y[0] = max(sw.Y0, 0.0)
+    for j in range(fine):
+        y = Y[j]
+        i0, im, i1 = 2 * j, 2 * j + 1, 2 * j + 2
+        k1 = A[i0] * y + B[i0]
+        k2 = A[im] * (y + h / 2 * k1) + B[im]
+        k3 = A[im] * (y + h / 2 * k2) + B[im]
+        k4 = A[i1] * (y + h * k3) + B[i1]
+        Y[j + 1] = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    theta = sw.theta0 + dth * s[::2]
+    sq = np.sqrt(np.maximum(Y, 0.0))
+    with np.errstate(divide="ignore"):
+        dt = 2 * h / (sq[:-1] + sq[1:])
+    t = np.r_[0.0, np.cumsum(dt)]
+    return theta, Y, t
+
+
+def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
+    theta_f, Y_f, t_f = integrate_swing(prob, sw)
+    if np.any(Y_f[1:] <= 0) or not np.all(np.isfinite(t_f)):
+        from .errors import PlanError
+        raise PlanError("the swing's thetad^2 reaches zero on the fine re-integration (theta not increasing); the VHC "
+                        "solution is not a valid swing (refine [vhc] grid)", binding=["thetad^2 > 0"])
+    T_sw = float(t_f[-1])
+    T_on = onset.duration
+    T_tot = T_on + T_sw
+    rate = cfg.sample_rate
+    ts = np.arange(0, int(np.floor(T_tot * rate + 1e-9)) + 1) / rate
+    npos = dyn.npos
+    Q = np.zeros((npos, len(ts))); V = np.zeros_like(Q); A = np.zeros_like(Q)
+    TAU = np.zeros((dyn.nu, len(ts))); TH = np.full(len(ts), np.nan); SEG = np.empty(len(ts), dtype=object)
+    m_on = ts < T_on
+    if m_on.any():
+        q, v, a, tau, _ = onset.sample(ts[m_on])
+        Q[:, m_on], V[:, m_on], A[:, m_on], TAU[:, m_on] = q, v, a, tau
+        SEG[m_on] = onset.kind
+    m_sw = ~m_on
+    if m_sw.any():
+        tt = ts[m_sw] - T_on
+        th = np.interp(tt, t_f, theta_f)
+        Yv = np.interp(th, theta_f, Y_f)
+        s = (th - sw.theta0) / (sw.theta_e - sw.theta0)
+        out = prob.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, sw.params)
+        q, P1, P2 = (np.array(o) for o in out[:3])
+        alpha, beta, gamma = (np.array(o).ravel() for o in out[4:7])
+        thdd = -(beta * Yv + gamma) / alpha
+        v = P1 * np.sqrt(np.maximum(Yv, 0))
+        a = P2 * Yv + P1 * thdd
+        tau = np.array(dyn.inverse_dynamics.map(len(s))(q, v, a, sw.params))
+        Q[:, m_sw], V[:, m_sw], A[:, m_sw], TAU[:, m_sw] = q, v, a, tau
+        TH[m_sw] = th
+        SEG[m_sw] = "swing"
+    names = column_names(dyn)
+    cols = {"t": ts}
+    for n in dyn.link_names:
+        cols[names[n]] = Q[dyn.pos_index[n]]
+    for n in dyn.link_names:
+        cols["d" + names[n]] = V[dyn.pos_index[n]]
+    for n in dyn.link_names:
+        cols["dd" + names[n]] = A[dyn.pos_index[n]]
+    mname = names[dyn.compliant_motor]
+    cols[mname] = Q[dyn.i_m]
+    cols["d" + mname] = V[dyn.i_m]
+    for k, u in enumerate(dyn.plant.input_names):
+        cols[u] = TAU[k]
+    cols["dd" + mname] = A[dyn.i_m]
+    dtau = np.gradient(TAU, ts, axis=1) if len(ts) > 2 else np.zeros_like(TAU)
+    for k, u in enumerate(dyn.plant.input_names):
+        cols["d" + u] = dtau[k]
+    cols["theta"] = TH
+    cols["segment"] = SEG
+    frame = pd.DataFrame(cols)
+    # release state at theta_e (exact end of the table)
+    out = prob.point(1.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, sw.params)
+    qe = np.array(out[0]).ravel()
+    qde = np.array(out[1]).ravel() * np.sqrt(Y_f[-1])
+    x, z, xd, zd = np.array(dyn.kinematics(qe, qde, sw.params)).ravel()
+    g = float(sw.params[dyn.plant.parameter_names.index(cfg.gravity_parameter)])
+    dist = float(pitch_distance(x, z, xd, zd, g))
+    return Trajectory(
+        frame=frame, t_release=T_tot, onset_duration=T_on, swing_duration=T_sw, release_q=qe, release_qd=qde,
+        release_Y=float(Y_f[-1]), release_xz={"x": float(x), "z": float(z), "xd": float(xd), "zd": float(zd)},
+        distance=dist, swing_table={"theta": theta_f, "Y": Y_f, "t": t_f},
+    )
