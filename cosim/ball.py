@@ -28,10 +28,16 @@ class Flight:
     t: np.ndarray
     x: np.ndarray
     z: np.ndarray
+    below_floor: bool = False  # released under the floor plane: no flight, d = x_e
 
 
 def fly(x, z, xd, zd, g=9.81, drag: dict | None = None, samples: int = 200) -> Flight:
-    """Flight to z = 0. `drag` = {mass, radius, drag_coefficient, air_density} or None for eq. (1)."""
+    """Flight to z = 0. `drag` = {mass, radius, drag_coefficient, air_density} or None for eq. (1).
+
+    A release below the floor (a degraded swing that ends too low) gives no flight: d = x_e, flagged.
+    """
+    if z < 0:
+        return Flight(float(x), np.zeros(1), np.array([x]), np.array([z]), below_floor=True)
     if not drag:
         d = vacuum_distance(x, z, xd, zd, g)
         t_land = (zd + math.sqrt(zd**2 + 2 * g * z)) / g

@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from .config import ConfigError, load_config
-    from .fmu_plant import FmuError, SimulationDiverged
+    from .fmu_plant import FmuError
     from .plan import PlanMismatch
     from .report import summary_rows
     from .robot_model import RobotModelError
@@ -56,9 +56,9 @@ def main(argv=None) -> int:
                   f"transport {cfg.transport}", file=sys.stderr, flush=True)
         try:
             result = session.run()
-        except (SimulationDiverged, RuntimeError, FloatingPointError) as exc:
-            if isinstance(exc, bad_input):
-                raise
+        except bad_input:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure of the run itself: keep its log, exit 3
             partial = getattr(exc, "partial_log", None)
             failed = write_failed(args.out, exc, partial_table(session, partial) if partial is not None else None)
             print(f"cosim: the co-simulation failed: {exc}\n  partial log kept in {failed}/ (marked FAILED); "
@@ -67,8 +67,6 @@ def main(argv=None) -> int:
         write_run(result, args.out)
     except bad_input as exc:
         print(f"cosim: error: {exc}", file=sys.stderr)
-        if session is None or not isinstance(exc, ConfigError):
-            pass
         return 2
     finally:
         if session is not None:

@@ -61,6 +61,9 @@ def figure_flight(result, path):
     ax.plot(pf.x, pf.z, "--", color="C0", label=f"planned flight, d = {result.metrics['planned_distance_m']:.3f} m")
     ax.plot(cf.x, cf.z, "-", color="C3", label=f"co-simulated flight, d = {cf.distance:.3f} m")
     ax.plot(ee[:, 0], ee[:, 1], "-", color="C2", lw=1.0, label="ball holder during the swing (co-sim)")
+    arm = result.release.get("arm")
+    if arm is not None:  # the arm at the release (eq. (15)), co-simulated
+        ax.plot(arm[:, 0], arm[:, 1], "o-", color="0.3", lw=3, ms=5, label="arm at release (co-sim)")
     rp, rc = result.plan.release_ee, result.release["state"]
     ax.plot([rp[0]], [rp[1]], "o", color="C0")
     ax.plot([rc[0]], [rc[1]], "x", color="C3")

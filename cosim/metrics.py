@@ -63,7 +63,21 @@ def release_state(session, log, t) -> dict:
     cosim = np.array([x, z, xd, zd])
     flight = fly(*cosim, g=g, drag=drag)
     planned_flight = fly(*plan.release_ee, g=g, drag=drag)
-    return {"time": float(t_rel), "tick": k0, "state": cosim, "flight": flight, "planned_flight": planned_flight}
+    q_rel = (1 - s) * y[k0, L["q"]] + s * y[k1, L["q"]]
+    return {"time": float(t_rel), "tick": k0, "state": cosim, "flight": flight, "planned_flight": planned_flight,
+            "arm": arm_points(session, q_rel)}
+
+
+def arm_points(session, q) -> np.ndarray:
+    """Joint positions of the planar chain at q (eq. (15)): shoulder at (0, z0), then each link end."""
+    p = session.plant.parameter_vector(session.plan.parameters)
+    names = session.plant.parameter_names
+    z0 = float(p[names.index("z0")]) if "z0" in names else 0.0
+    phi = np.cumsum(q)
+    lengths = _lengths(session)
+    x = np.concatenate([[0.0], np.cumsum(lengths * np.cos(phi))])
+    z = z0 + np.concatenate([[0.0], np.cumsum(lengths * np.sin(phi))])
+    return np.column_stack([x, z])
 
 
 def gravity(session) -> float:
@@ -134,11 +148,13 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     cfg, plan, L = session.config, session.plan, session.layout
     n = plan.n_joints
     k_rel = release["tick"] + 1
+    # tracking is judged where the plan has samples (it may stop one sample short of the release)
+    k_trk = min(k_rel, int(np.searchsorted(t, plan.t[-1] + 1e-9)) - 1)
     y = log.y
     q, dq = y[:, L["q"]], y[:, L["dq"]]
     mq, mdq = y[:, L["motor_q"]], y[:, L["motor_dq"]]
-    err = (q - ref["q"])[: k_rel + 1]
-    merr = (mq - ref["motor_q"])[: k_rel + 1]
+    err = (q - ref["q"])[: k_trk + 1]
+    merr = (mq - ref["motor_q"])[: k_trk + 1]
     joint_names = [f"q{i + 1}" for i in range(n)]
     motor_names = [f"delta{j + 1}" for j in session.elastic_joints]
     lim = plan.limits
@@ -155,6 +171,16 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         viol["motor_position"] = _violations(mq[sl], lim.motor_q_min, lim.motor_q_max, motor_names)
     if lim.motor_dq_max is not None and mq.shape[1]:
         viol["motor_velocity"] = _violations(mdq[sl], -lim.motor_dq_max, lim.motor_dq_max, motor_names)
+    # the same checks on the plan itself at 1 kHz, to tell inherited violations from co-simulation ones
+    pt = plan.t
+    viol_plan = {
+        "position": _violations(plan.q, lim.q_min, lim.q_max, joint_names),
+        "velocity": _violations(plan.dq, -lim.dq_max, lim.dq_max, joint_names),
+        "torque": _violations(plan.tau, -lim.tau_max, lim.tau_max, [f"tau{i + 1}" for i in range(n)]),
+    }
+    if lim.tau_rate_max is not None:
+        viol_plan["torque_rate"] = _violations(np.diff(plan.tau, axis=0) / np.diff(pt)[:, None], -lim.tau_rate_max,
+                                               lim.tau_rate_max, [f"tau{i + 1}" for i in range(n)])
     planned_d = plan.planned_distance
     compare_d = release["planned_flight"].distance if cfg.ball.get("drag") else planned_d
     d = release["flight"].distance
@@ -176,6 +202,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "release_state_planned": dict(zip(("x", "z", "xd", "zd"), map(float, plan.release_ee))),
         "release_state_cosim": dict(zip(("x", "z", "xd", "zd"), map(float, release["state"]))),
         "release_speed_error_rel": v_cos / v_plan - 1.0,
+        "release_below_floor": bool(release["flight"].below_floor),
+        "min_ball_holder_height_m": float(np.min(y[sl, L["ee"]][:, 1])),
         "release_angle_error_rad": math.atan2(release["state"][3], release["state"][2]) - math.atan2(plan.release_ee[3], plan.release_ee[2]),
         "max_tracking_error_rad": dict(zip(joint_names, map(float, np.max(np.abs(err), axis=0)))),
         "rms_tracking_error_rad": dict(zip(joint_names, map(float, np.sqrt(np.mean(err**2, axis=0))))),
@@ -183,6 +211,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "max_motor_error_rad": dict(zip(motor_names, map(float, np.max(np.abs(merr), axis=0)))) if merr.size else {},
         "vhc_deviation_rad": vhc_deviation(session, q[sl], mq[sl]),
         "limit_violations": viol,
+        "limit_violations_of_the_plan": viol_plan,
         "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
         "simulated_time_s": sim_time,

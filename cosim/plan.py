@@ -160,19 +160,23 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
     model = _first(raw, "plant.model", "plant_name", "model", "plant", where=where)
     if isinstance(model, dict):
         model = _first(model, "model", "name", where=where)
-    params = _first(raw, "parameters", "plant.parameters", "parameter_overrides", "overrides", where=where,
+    params = _first(raw, "plant.parameters_used", "parameters", "plant.parameters", "plant.parameter_overrides", where=where,
                     required=False, default={})
     if not isinstance(params, dict):
         raise PlanMismatch(f"{where}: parameters must be an object name -> value")
     params = {k: float(v) for k, v in params.items()}
     rel = _first(raw, "release", where=where, required=False, default={}) or {}
-    release_time = float(_first(raw, "release_time", "release.t", "release.time", "swing_time", where=where,
+    release_time = float(_first(raw, "release.t_e", "release_time", "release.t", "timing.t_e", where=where,
                                 required=False, default=t[-1]))
-    if not (t[0] < release_time <= t[-1] + 1e-9):
+    # the 1 kHz samples may stop just short of the release instant (at most one sample)
+    if not (t[0] < release_time <= t[-1] + 1.0001 * (t[-1] - t[-2])):
         raise PlanMismatch(f"{where}: release time {release_time} s is outside the trajectory [{t[0]}, {t[-1]}] s")
-    psi = float(_first(raw, "psi", "release.psi", where=where))
-    theta_e = _first(raw, "theta_e", "release.theta_e", where=where, required=False)
-    planned = float(_first(raw, "planned_distance", "distance", "planned_distance_m", "release.d", where=where))
+    psi = float(_first(raw, "release.psi", "psi", where=where))
+    theta_e = _first(raw, "release.theta_e", "theta_e", where=where, required=False)
+    planned = _first(raw, "distance.planned", "planned_distance", "planned_distance_m", where=where)
+    if not isinstance(planned, (int, float)) or not math.isfinite(planned):
+        raise PlanMismatch(f"{where}: the planned distance must be a number, got {planned!r}")
+    planned = float(planned)
     ee = np.array([float(_first(rel, k, f"{k}_e", where=where + " [release]")) for k in ("x", "z", "xd", "zd")])
     q_e = _vec(_first(rel, "q_e", "q", where=where + " [release]"), n, where, "release.q_e")
     dq_e = _vec(_first(rel, "qd_e", "dq_e", "qd", where=where + " [release]"), n, where, "release.qd_e")

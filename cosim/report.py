@@ -40,6 +40,10 @@ def write_report(result, path) -> None:
               "|---|---|---|---|"]
     for kind, v in m["limit_violations"].items():
         lines.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} | {v['worst_joint'] or '-'} |")
+    lines += ["", "The plan's own samples (1 kHz) against the same limits:", "", "| kind | count | worst excess | joint |",
+              "|---|---|---|---|"]
+    for kind, v in m.get("limit_violations_of_the_plan", {}).items():
+        lines.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} | {v['worst_joint'] or '-'} |")
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
               "## Figures", "",
               "Joint angles, velocities and torques, reference against co-simulation (paper Fig. 4):", "",

@@ -2,12 +2,18 @@
 
 - `planner_plan_dir()`: out/plan when it is newer than every source it is made from
   (modelica/, model/, planner/ and the planner config), else the planner run once
-  through its Python API into a temporary directory (out/ is never written by tests).
+  through its Python API into a temporary directory on the default config with the
+  small VHC degree/grids the planner's own tests use (the full config takes tens of
+  minutes on two cores); out/ is never written by tests.
 - `synthetic_plan_dir()`: cosim/synthetic_plan.py's short stand-in plan in a temporary directory.
 """
 from __future__ import annotations
 
+import atexit
+import copy
+import shutil
 import tempfile
+import tomllib
 from functools import lru_cache
 from pathlib import Path
 
@@ -37,13 +43,24 @@ def planner_plan_dir() -> Path:
         return out
     from planner import plan
 
-    tmp = Path(tempfile.mkdtemp(prefix="cosim-test-plan-"))
-    plan(str(PLANNER_CONFIG), out_dir=tmp / "plan", quiet=True)
+    cfg = tomllib.loads(PLANNER_CONFIG.read_text())
+    small = copy.deepcopy(cfg)
+    small["vhc"].update({"degree": 5, "grid": 24, "starts": 2})
+    small["release"]["multistart"] = 6
+    small["charging"].update({"grid": 40})
+    tmp = _tmpdir("cosim-test-plan-")
+    plan(small, out_dir=tmp / "plan", quiet=True)
     return tmp / "plan"
+
+
+def _tmpdir(prefix: str) -> Path:
+    d = Path(tempfile.mkdtemp(prefix=prefix))
+    atexit.register(shutil.rmtree, d, True)
+    return d
 
 
 @lru_cache(maxsize=None)
 def synthetic_plan_dir() -> Path:
     from .synthetic_plan import write_synthetic_plan
 
-    return write_synthetic_plan(Path(tempfile.mkdtemp(prefix="cosim-test-synplan-")) / "plan")
+    return write_synthetic_plan(_tmpdir("cosim-test-synplan-") / "plan")
