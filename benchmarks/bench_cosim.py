@@ -3,7 +3,7 @@ against a tight-tolerance reference (`make bench`; prints figures, asserts nothi
 
 The reference is the same closed loop (same controller, Python blocks) on the CasADi plant
 integrated by CVODES at rtol = atol = 1e-12 (cosim/reference_plant.py). Each variant runs the
-nominal scenario of cosim/configs/default.toml on the plan in out/plan (or, if there is none,
+nominal scenario of cosim/configs/default.toml on the plan in $COSIM_BENCH_PLAN or out/plan (or, if there is none,
 on the synthetic stand-in plan of cosim/synthetic_plan.py); the state error is the largest
 absolute difference of q, dq, delta, ddelta over all ticks. Real-time factor = simulated time /
 wall time of the tick loop, best and median of several repetitions (the machine is shared).
@@ -38,6 +38,10 @@ VARIANTS = [
 
 
 def _plan_dir(tmp: Path) -> tuple[Path, str]:
+    import os
+
+    if os.environ.get("COSIM_BENCH_PLAN"):
+        return Path(os.environ["COSIM_BENCH_PLAN"]), f"{os.environ['COSIM_BENCH_PLAN']} ($COSIM_BENCH_PLAN)"
     plan = ROOT / "out" / "plan"
     if (plan / "plan.json").is_file() and (plan / "trajectory.csv").is_file():
         return plan, "out/plan (planner)"
