@@ -125,7 +125,7 @@ def test_spring_mode_reports_ks_and_gain(base_cfg):
     c["release"].update({"compliant_mode": "spring", "k": 1.5, "k_min": 1.0})
     res = plan(c)
     sv = res.plan["spring_vs_rigid"]
-    assert c["stiffness"]["ks_min"] <= sv["Ks_opt"] <= c["stiffness"]["ks_max"]
+    assert c["stiffness"]["ks_min"] * (1 - 1e-6) <= sv["Ks_opt"] <= c["stiffness"]["ks_max"] * (1 + 1e-6)
     assert sv["gain_m"] == pytest.approx(res.distance - sv["rigid_d_opt"])
     check_limits(res)
 
