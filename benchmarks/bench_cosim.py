@@ -25,11 +25,12 @@ TARGET_RTF, TARGET_ERR = 100.0, 1e-6
 
 # (label, fmu, integrator, substeps, loop, fmu_parameters)
 VARIANTS = [
-    ("CS, FMU's RK4 h=0.25 ms", FMU_CS, "fmu", None, "auto", {}),
+    ("CS, FMU's RK4 h=0.25 ms (default)", FMU_CS, "fmu", None, "auto", {}),
     ("CS, FMU's RK4 h=0.5 ms", FMU_CS, "fmu", None, "auto", {"rk4.h": 5e-4}),
-    ("CS, FMU's RK4 h=0.25 ms, Python blocks", FMU_CS, "fmu", None, "python", {}),
+    ("CS, FMU's RK4 h=0.25 ms (default), Python blocks", FMU_CS, "fmu", None, "python", {}),
     ("ME, master RK4 (C) 1 sub-step", FMU_ME, "rk4", 1, "auto", {}),
     ("ME, master RK4 (C) 2 sub-steps", FMU_ME, "rk4", 2, "auto", {}),
+    ("ME, master RK4 (C) 3 sub-steps (default)", FMU_ME, "rk4", 3, "auto", {}),
     ("ME, master RK4 (C) 4 sub-steps", FMU_ME, "rk4", 4, "auto", {}),
     ("ME, master RK4 (C) 2 sub-steps, Python blocks", FMU_ME, "rk4", 2, "python", {}),
     ("ME, master RK4 in Python 2 sub-steps", FMU_ME, "rk4-python", 2, "auto", {}),
