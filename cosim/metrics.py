@@ -24,7 +24,7 @@ import platform
 import numpy as np
 
 from .ball import fly
-from .plan import path_variable
+from .plan import chain_geometry, path_variable
 
 
 def _hermite(t0, t1, p0, p1, v0, v1, t):
@@ -40,8 +40,7 @@ def release_state(session, log, t) -> dict:
     y = log.y
     ee = y[:, L["ee"]]
     if cfg.release == "theta":
-        lengths = _lengths(session)
-        theta = path_variable(y[:, L["q"]], plan.psi, lengths)
+        theta = path_variable(y[:, L["q"]], plan.psi, *chain_geometry(session.plant, plan.parameters, plan.n_joints))
         above = np.nonzero(theta >= plan.theta_e)[0]
         above = above[above > 0]
         if above.size == 0:
@@ -70,11 +69,8 @@ def release_state(session, log, t) -> dict:
 
 def arm_points(session, q) -> np.ndarray:
     """Joint positions of the planar chain at q (eq. (15)): shoulder at (0, z0), then each link end."""
-    p = session.plant.parameter_vector(session.plan.parameters)
-    names = session.plant.parameter_names
-    z0 = float(p[names.index("z0")]) if "z0" in names else 0.0
+    lengths, z0 = chain_geometry(session.plant, session.plan.parameters, session.n)
     phi = np.cumsum(q)
-    lengths = _lengths(session)
     x = np.concatenate([[0.0], np.cumsum(lengths * np.cos(phi))])
     z = z0 + np.concatenate([[0.0], np.cumsum(lengths * np.sin(phi))])
     return np.column_stack([x, z])
@@ -87,12 +83,6 @@ def gravity(session) -> float:
     return float(session.plant.parameter_vector()[names.index("g")]) if "g" in names else 9.81
 
 
-def _lengths(session):
-    p = session.plant.parameter_vector(session.plan.parameters)
-    names = session.plant.parameter_names
-    return np.array([p[names.index(f"l[{i}]")] for i in range(1, session.n + 1)])
-
-
 def _drag(cfg):
     b = cfg.ball
     if not b.get("drag"):
@@ -103,22 +93,23 @@ def _drag(cfg):
 def vhc_deviation(session, y_q, y_motor) -> dict:
     """max |angle - Phi(theta)| per joint and motor along the co-simulated motion (eq. (7a), (16))."""
     plan = session.plan
-    lengths = _lengths(session)
-    theta_plan = path_variable(plan.q, plan.psi, lengths)
-    # the part of the plan where theta increases strictly (the swing; a charging segment before
-    # it may revisit theta values) defines Phi(theta)
-    d = np.diff(theta_plan)
-    start = 0
-    bad = np.nonzero(d <= 0)[0]
-    if bad.size:
-        start = int(bad[-1]) + 1
+    geometry = chain_geometry(session.plant, plan.parameters, plan.n_joints)
+    theta_plan = path_variable(plan.q, plan.psi, *geometry)
+    # Phi(theta) is defined on the swing segment (trajectory.csv `segment`); without that column, on
+    # the last part of the plan where theta increases strictly (a charging segment may revisit theta)
+    if plan.swing is not None and plan.swing.any():
+        start = int(np.argmax(plan.swing))
+    else:
+        bad = np.nonzero(np.diff(theta_plan) <= 0)[0]
+        start = int(bad[-1]) + 1 if bad.size else 0
     th = theta_plan[start:]
-    if th.size < 3:
-        return {"theta_range_m": None}
-    theta_sim = path_variable(y_q, plan.psi, lengths)
+    if th.size < 3 or np.any(np.diff(th) <= 0):
+        return {"theta_range_m": None, "samples": 0, "plan_samples": int(th.size)}
+    theta_sim = path_variable(y_q, plan.psi, *geometry)
     inside = (theta_sim >= th[0]) & (theta_sim <= th[-1])
-    inside[: start] = False  # only after the swing started in the plan's time
-    out = {"theta_range_m": [float(th[0]), float(th[-1])], "samples": int(inside.sum())}
+    t_swing = plan.t[start]
+    inside[: int(np.ceil(t_swing / session.config.step - 1e-9))] = False  # only once the swing has begun
+    out = {"theta_range_m": [float(th[0]), float(th[-1])], "samples": int(inside.sum()), "plan_samples": int(th.size)}
     if not inside.any():
         return out
     # Phi sampled at 1 kHz, interpolated by a cubic spline in theta (linear interpolation would add

@@ -61,6 +61,7 @@ class Plan:
     planned_distance: float  # m, eq. (2)
     limits: Limits
     raw: dict = field(repr=False, default_factory=dict)
+    swing: np.ndarray | None = None  # per sample: True on the VHC swing segment (trajectory.csv `segment`)
 
     @property
     def n_joints(self) -> int:
@@ -190,17 +191,24 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
         theta_e=float(theta_e) if theta_e is not None else float("nan"), planned_distance=planned,
         limits=_limits(raw, n, len(motors), where), raw=raw,
     )
-    if math.isnan(plan.theta_e):
-        plan.theta_e = float(path_variable(q_e[None, :], psi, _link_lengths_from(raw, plant, params))[0]) if plant else float("nan")
+    plan.swing = df["segment"].to_numpy() == "swing" if "segment" in cols else None
+    if math.isnan(plan.theta_e) and plant is not None:
+        lengths, z0 = chain_geometry(plant, params, n)
+        plan.theta_e = float(path_variable(q_e[None, :], psi, lengths, z0)[0])
     if plant is not None:
         check_against_plant(plan, plant)
     return plan
 
 
-def _link_lengths_from(raw, plant, params):
+def chain_geometry(plant, params: dict, n: int) -> tuple[np.ndarray, float]:
+    """Link lengths l[1..n] and shoulder height z0 of the planar chain (plant parameters, eq. (15))."""
     p = plant.parameter_vector(params)
     names = plant.parameter_names
-    return np.array([p[names.index(f"l[{i}]")] for i in range(1, 1 + sum(1 for n in names if n.startswith("l[")))])
+    try:
+        lengths = np.array([p[names.index(f"l[{i}]")] for i in range(1, n + 1)])
+    except ValueError:
+        raise PlanMismatch(f"plant {plant.name} has no link lengths l[1..{n}]") from None
+    return lengths, float(p[names.index("z0")]) if "z0" in names else 0.0
 
 
 def check_against_plant(plan: Plan, plant) -> None:
@@ -218,7 +226,11 @@ def check_against_plant(plan: Plan, plant) -> None:
         raise PlanMismatch(f"{where}: the plan has {plan.motor_q.shape[1]} motor columns, {plant.name} has {n_motor} elastic joints")
 
 
-def path_variable(q: np.ndarray, psi: float, lengths: np.ndarray) -> np.ndarray:
-    """theta = sum_k l_k cos(q_1 + ... + q_k - psi), eq. (16): ball position projected on the release direction."""
+def path_variable(q: np.ndarray, psi: float, lengths: np.ndarray, z0: float = 0.0) -> np.ndarray:
+    """theta = x cos(psi) + z sin(psi): the ball position projected on the release direction (Fig. 1).
+
+    With x, z of eq. (15) this is eq. (16), sum_k l_k cos(q_1 + ... + q_k - psi), plus the constant
+    z0 sin(psi) of the shoulder height z0 = h + l0 (the planner's theta, measured from the floor origin).
+    """
     phi = np.cumsum(q, axis=1)
-    return np.sum(lengths[None, :] * np.cos(phi - psi), axis=1)
+    return np.sum(lengths[None, :] * np.cos(phi - psi), axis=1) + z0 * math.sin(psi)

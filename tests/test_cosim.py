@@ -76,7 +76,7 @@ def test_nominal_rigid_joints_track_within_half_a_degree(nominal_cs):
 
 def test_nominal_stays_on_the_virtual_constraints(nominal_cs):
     vhc = nominal_cs[0].metrics["vhc_deviation_rad"]
-    assert vhc.get("samples", 0) > 100
+    assert vhc["plan_samples"] > 20 and vhc["samples"] >= 0.9 * vhc["plan_samples"]
     dev = {k: math.degrees(v) for k, v in vhc.items() if k.startswith(("q", "delta"))}
     assert dev and max(dev.values()) <= VHC_TOL_DEG, dev
 
