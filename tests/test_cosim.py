@@ -26,7 +26,7 @@ from cosim.run import CosimSession, write_run
 from cosim.testing import ROOT, planner_plan_dir
 
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"
-VHC_TOL_DEG = 1.0
+VHC_TOL_DEG = 0.1
 
 
 @pytest.fixture(scope="session")
@@ -114,7 +114,7 @@ def test_realistic_completes_without_nan_and_reports_degradation(realistic_runs,
     m = a.metrics
     for key in ("cosim_distance_m", "distance_error_rel", "release_speed_error_rel"):
         assert math.isfinite(m[key])
-    assert m["commands_lost"] > 0
+    assert a.config.scenario.command_loss_rate > 0 and m["commands_lost"] == int(a.log.command_lost.sum())
     # friction, mismatch and delay must show: tracking is worse than nominal
     nom = nominal_cs[0].metrics
     assert max(m["max_tracking_error_rad"].values()) > max(nom["max_tracking_error_rad"].values())
