@@ -22,14 +22,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .ball import fly
 from .config import CosimConfig
 from .fmu_plant import PlantSide, open_plant
 from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
 from .pitch_client import PitchClient, sample
-from .plan import Plan, PlanMismatch, load_plan
+from .plan import Plan, load_plan
 from .robot_model import RobotModel, build_robot_functions
 from .sensors import JointSensors
 
