@@ -124,3 +124,19 @@ def test_same_seed_gives_identical_outputs(realistic_runs):
     a, b, c, base = realistic_runs
     assert (base / "a" / "cosim.csv").read_bytes() == (base / "b" / "cosim.csv").read_bytes()
     assert not np.array_equal(a.log.q_msr, c.log.q_msr)
+
+
+def test_release_at_theta_e_and_with_drag(plan_dir, fmu_paths, nominal_cs):
+    """Release when theta (eq. (16)) reaches theta_e: same landing within 1 %; quadratic drag shortens the throw."""
+    cfg = load_config(CONFIG, scenario="nominal", integrator="fmu")
+    cfg.progress, cfg.release = False, "theta"
+    cfg.ball["drag"] = True
+    s = CosimSession(cfg, plan_dir, fmu_paths["cs"])
+    try:
+        r = s.run()
+    finally:
+        s.close()
+    m = r.metrics
+    assert abs(m["release_time_s"] - r.plan.release_time) < 2e-3
+    assert abs(m["distance_error_rel"]) <= 0.01  # against the planned release flown with the same drag
+    assert m["planned_distance_same_ball_model_m"] < m["planned_distance_m"]
