@@ -1,5 +1,6 @@
 """Command line: python -m cosim --config cosim/configs/default.toml --plan out/plan --fmu fmus/LWR4PlusPitch_cs.fmu
---out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--integrator rk4|rk4-python|cvode]
+--out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--can-log FILE.blf|.asc]
+[--integrator rk4|rk4-python|cvode]
 
 Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
@@ -21,6 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, type=Path, help="run directory, e.g. runs/nominal")
     ap.add_argument("--scenario", help="scenario of the config (default: [run] scenario)")
     ap.add_argument("--transport", help="none | virtual | <python-can interface>:<channel> (default: [run] transport)")
+    ap.add_argument("--can-log", type=Path, help="log all bus traffic to this .blf or .asc file (needs a CAN transport)")
     ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
@@ -51,6 +53,7 @@ def main(argv=None) -> int:
         if cfg.progress:
             print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)
         session = CosimSession(cfg, args.plan, args.fmu)
+        session.can_log = args.can_log
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
                   f"transport {cfg.transport}", file=sys.stderr, flush=True)

@@ -45,3 +45,6 @@ class LossyTransport:
 
     def close(self) -> None:
         self.inner.close()
+
+    def abort(self) -> None:
+        getattr(self.inner, "abort", self.inner.close)()

@@ -177,17 +177,29 @@ class CosimSession:
         return int(math.ceil(t_end / h - 1e-9))
 
     def make_transport(self, n_ticks: int):
+        """The controller/plant exchange: direct calls, or a CAN bus (cosim/can_bus.py).
+
+        The [bus] table of the config gives the bus settings; --transport (cfg.transport) picks
+        the interface and overrides the table's kind; --can-log (self.can_log) the traffic log.
+        """
         cfg, sc = self.config, self.config.scenario
-        if cfg.transport == "none" and not cfg.bus:
+        log_path = getattr(self, "can_log", None)
+        if cfg.transport == "none" and not cfg.bus and log_path is None:
             from .transport import DirectTransport
 
             inner = DirectTransport()
         else:
             from .can_bus import make_transport
 
-            spec = cfg.transport if cfg.transport != "none" or not cfg.bus else dict(cfg.bus)
-            faults = sc.bus_faults if (sc.bus_faults and cfg.transport != "none") else None
-            inner = make_transport(spec, self.n, faults=faults)
+            if cfg.bus:
+                spec = dict(cfg.bus)
+                if cfg.transport != "none":
+                    spec.pop("interface", None)
+                    spec["kind"] = cfg.transport
+            else:
+                spec = cfg.transport
+            faults = sc.bus_faults if (sc.bus_faults and (cfg.transport != "none" or cfg.bus)) else None
+            inner = make_transport(spec, self.n, faults=faults, log_path=log_path)
         if sc.command_loss_rate > 0 or sc.status_loss_rate > 0:
             return LossyTransport(inner, n_ticks, sc.command_loss_rate, sc.status_loss_rate, seed=sc.seed)
         return inner
@@ -225,9 +237,12 @@ class CosimSession:
             else:
                 log = run_loop(self.plant_side, law, client, transport, sensors, n_ticks, h, delay, plan.tau[0], self.n,
                                self.elastic_joints, self.layout["spring"], (q_bound, dq_bound), progress=progress)
-        finally:
-            transport_stats = transport.stats()
-            transport.close()
+        except BaseException:
+            # a failed run must not replace an earlier traffic log with a partial one
+            getattr(transport, "abort", transport.close)()
+            raise
+        transport_stats = transport.stats()
+        transport.close()
         t = np.arange(n_ticks + 1) * h
         ref = {
             "q": sample(plan.t, plan.q, t), "dq": sample(plan.t, plan.dq, t),

@@ -188,6 +188,22 @@ def test_master_cli_runs_over_the_virtual_bus(fmu_paths, tmp_path):
     assert m["transport"] == "virtual" and m["transport_stats"]["frames_received"] > 0
 
 
+def test_master_cli_logs_bus_traffic_and_refuses_a_log_without_a_bus(fmu_paths, tmp_path):
+    import can
+
+    from cosim.cli import main
+
+    args = ["--config", str(CONFIG), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu_paths["cs"]), "--quiet"]
+    log = tmp_path / "traffic.asc"
+    assert main(args + ["--out", str(tmp_path / "run"), "--transport", "virtual", "--can-log", str(log)]) == 0
+    frames = list(can.LogReader(str(log)))
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert len(frames) >= m["transport_stats"]["frames_received"] > 0
+    # direct calls have nothing to log: a clear refusal, exit 2, no results written
+    assert main(args + ["--out", str(tmp_path / "run2"), "--can-log", str(tmp_path / "x.blf")]) == 2
+    assert not (tmp_path / "run2").exists() and not (tmp_path / "x.blf").exists()
+
+
 @pytest.mark.parametrize("suffix", [".blf", ".asc"])
 def test_replayed_master_log_reproduces_the_controller_commands(can_session, tmp_path, suffix):
     path = tmp_path / f"can{suffix}"
