@@ -16,9 +16,11 @@ without integration; torques from the inverse dynamics (8c)-(8f). Start: link co
 c_0 = ... = c_4 (at rest, zero acceleration and zero motor acceleration, so the held pose is a
 static equilibrium with continuous torques). End: positions, velocities and accelerations of
 links and motor equal the swing's at theta_0 (torques continuous at the junction). Limits on
-positions, velocities (links and motor), torques and torque rates at `grid` nodes; duration
-T in [duration_min, duration_max]; objective: torque effort + 0.1 T.
+positions, velocities (links and motor), torques, torque rates and the heights of the tool point
+and the moving joints (>= z_min) at `grid` + 1 checkpoints; duration
+T in [duration_min, duration_max]; objective: torque effort + ONSET_TIME_WEIGHT x T.
 
+The NLP is built once per (chain, D, grid) with the junction state and limits as parameters.
 Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`.
 Output: `OnsetSegment` with the coefficients, duration, held pose, and `sample(t)`.
 """
@@ -42,15 +44,16 @@ class OnsetSegment:
     held_pose: np.ndarray     # full coordinate vector at t = 0
     thetad_end: float         # thetad at the junction (sqrt(Y_0))
     stats: dict
-    fun: ca.Function          # sigma, coeffs, T, p -> q, qd, qdd, tau, taudot (full coordinates)
+    fun: ca.Function          # sigma, coeffs, T, p -> q, qd, qdd, tau, taudot, heights (full coordinates)
     params: np.ndarray
+    w: np.ndarray = None      # NLP solution (warm start of a re-solve)
 
     def sample(self, t: np.ndarray):
         """q, qd, qdd, tau, taudot at times t in [0, duration] (arrays, columns = samples)."""
         sig = np.clip(np.asarray(t, dtype=float) / self.duration, 0, 1)
         f = self.fun.map(len(sig))
         out = f(sig[None, :], self.coeffs, self.duration, self.params)
-        return [np.array(o) for o in out]
+        return [np.array(o) for o in out[:5]]
 
 
 def _segment_function(dyn, D: int) -> ca.Function:
@@ -72,21 +75,100 @@ def _segment_function(dyn, D: int) -> ca.Function:
     q[dyn.i_m], v[dyn.i_m], a[dyn.i_m] = delta, dd1, dd2
     tau = dyn.inverse_dynamics(q, v, a, p)
     taud = ca.jacobian(tau, sig) / T
-    return ca.Function("onset", [sig, C, T, p], [q, v, a, tau, taud])
+    return ca.Function("onset", [sig, C, T, p], [q, v, a, tau, taud, dyn.heights(q, p)])
+
+
+ONSET_EXPAND = True
+ONSET_TIME_WEIGHT = 0.1   # objective: torque effort + this x T (s); favours a short, decisive wind-up
+
+
+class OnsetProblem:
+    """The onset/charging NLP for one chain, degree D and K checkpoints, built once (parameters).
+
+    Parameters: the swing's start state (link q, v, a; motor q, v, a), plant parameters, limits
+    (full-coordinate position/velocity bounds, torque and torque-rate bounds, lowest height).
+    Decision variables: c_0 (held pose, n), the interior coefficients c_5..c_{D-3} (n x (D-7)), T.
+    Limits are checked at K+1 checkpoints sigma_k = k / K.
+    """
+
+    def __init__(self, dyn, D: int, K: int):
+        self.dyn, self.D, self.K = dyn, D, K
+        self.fun = _segment_function(dyn, D)
+        n, npos, nu = len(dyn.link_idx), dyn.npos, dyn.nu
+        P = {k: ca.MX.sym(k, m) for k, m in (
+            ("qe", n), ("ve", n), ("ae", n), ("m0", 3), ("p", dyn.plant.p.numel()), ("qmin", npos), ("qmax", npos),
+            ("vmax", npos), ("taumax", nu), ("ratemax", nu), ("zmin", 1))}
+        self.P = P
+        self.param_layout = [(k, v.numel()) for k, v in P.items()]
+        c0 = ca.MX.sym("c0", n)
+        mid = ca.MX.sym("mid", n, D - 7)
+        T = ca.MX.sym("T")
+        cD = P["qe"]
+        cD1 = cD - P["ve"] * T / D
+        cD2 = P["ae"] * T**2 / (D * (D - 1)) - cD + 2 * cD1
+        C = ca.horzcat(*([c0] * 5), mid, cD2, cD1, cD)
+        sig = np.linspace(0, 1, K + 1)
+        q, v, a, tau, taud, hts = self.fun.map(K + 1)(ca.DM(sig).T, C, T, P["p"])
+        g, lb, ub, names = [], [], [], []
+
+        def add(e, lo, hi, label):
+            e = ca.vec(e)
+            g.append(e); lb.append(np.full(e.numel(), lo)); ub.append(np.full(e.numel(), hi)); names.append((label, e.numel()))
+
+        rep = lambda x: ca.repmat(x, 1, K + 1)  # noqa: E731
+        add((q - rep((P["qmin"] + P["qmax"]) / 2)) / rep((P["qmax"] - P["qmin"]) / 2), -1, 1, "position")
+        add(v / rep(P["vmax"]), -1, 1, "velocity")
+        add(tau / rep(P["taumax"]), -1, 1, "torque")
+        add(taud / rep(P["ratemax"]), -1, 1, "torque rate")
+        add(hts - P["zmin"], 0, np.inf, "height z_min")
+        # junction: motor angle, velocity, acceleration equal to the swing's
+        scale_m = np.array([DEFLECTION_SCALE, DEFLECTION_SCALE / 0.1, DEFLECTION_SCALE / 0.01])
+        add((q[dyn.i_m, -1] - P["m0"][0]) / scale_m[0], 0, 0, "junction motor angle")
+        add((v[dyn.i_m, -1] - P["m0"][1]) / scale_m[1], 0, 0, "junction motor velocity")
+        add((a[dyn.i_m, -1] - P["m0"][2]) / scale_m[2], 0, 0, "junction motor acceleration")
+        effort = ca.sumsqr(tau / rep(P["taumax"])) / ((K + 1) * nu)
+        self.w = ca.vertcat(c0, ca.vec(mid), T)
+        self.coeffs = ca.Function("C", [self.w, ca.vertcat(*P.values())], [C])
+        self.nlp = {"x": self.w, "p": ca.vertcat(*P.values()), "f": effort + ONSET_TIME_WEIGHT * T, "g": ca.vertcat(*g)}
+        self.lbg, self.ubg, self.gnames = np.concatenate(lb), np.concatenate(ub), names
+        self._solvers = {}
+
+    def solver(self, quiet: bool, max_iter: int):
+        key = (quiet, max_iter)
+        if key not in self._solvers:
+            opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
+                    "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.mu_strategy": "adaptive",
+                    # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
+                    "expand": ONSET_EXPAND}
+            self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, opts)
+        return self._solvers[key]
+
+    def pack(self, values: dict) -> np.ndarray:
+        return np.concatenate([np.atleast_1d(np.asarray(values[k], float)).ravel() for k, _ in self.param_layout])
 
 
 _CACHE = {}
 
 
-def solve_onset(dyn, cfg, prob, sw, quiet: bool = True) -> OnsetSegment:
-    """Plan the onset/charging segment ending at the swing's start state (see module doc)."""
-    D, K = cfg.onset_degree, cfg.onset_grid
-    key = (dyn.plant.name, D)
+def onset_problem(dyn, D: int, K: int) -> OnsetProblem:
+    key = (dyn.plant.name, dyn.stiffness_parameter, D, K)
     if key not in _CACHE:
-        _CACHE[key] = _segment_function(dyn, D)
-    fun = _CACHE[key]
+        _CACHE[key] = OnsetProblem(dyn, D, K)
+    return _CACHE[key]
+
+
+def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = None,
+                warm: "OnsetSegment | None" = None) -> OnsetSegment:
+    """Plan the onset/charging segment ending at the swing's start state (see module doc).
+
+    `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
+    first initial guess.
+    """
+    from .stage2 import limit_vectors
+
+    D, K = cfg.onset_degree, cfg.onset_grid
+    op = onset_problem(dyn, D, K)
     n = len(dyn.link_idx)
-    lim = cfg.limits
     p = sw.params
     # swing start state (eq. (7a)-(7c) at theta_0)
     pt = prob.point(0.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, p)
@@ -97,68 +179,35 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True) -> OnsetSegment:
     v0 = P1 * np.sqrt(Y0)
     a0 = P2 * Y0 + P1 * thdd0
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
-    # decision variables: c_0 (n), interior c_5..c_{D-3} (n x (D-7)), T
-    c0 = ca.MX.sym("c0", n)
-    mid = ca.MX.sym("mid", n, D - 7)
-    T = ca.MX.sym("T")
     qe, ve, ae = q0[dyn.link_idx], v0[dyn.link_idx], a0[dyn.link_idx]
-    cD = ca.DM(qe)
-    cD1 = cD - ca.DM(ve) * T / D
-    cD2 = ca.DM(ae) * T**2 / (D * (D - 1)) - cD + 2 * cD1
-    C = ca.horzcat(*([c0] * 5), mid, cD2, cD1, cD)
-    sig = np.linspace(0, 1, K + 1)
-    out = fun.map(K + 1)(ca.DM(sig).T, C, T, ca.DM(p))
-    q, v, a, tau, taud = out
-    qmin = np.zeros(dyn.npos); qmax = np.zeros(dyn.npos); vmax = np.zeros(dyn.npos)
-    qmin[dyn.link_idx] = lim.q_min; qmax[dyn.link_idx] = lim.q_max; vmax[dyn.link_idx] = lim.qd_max
-    qmin[dyn.i_m] = lim.motor_q_min; qmax[dyn.i_m] = lim.motor_q_max; vmax[dyn.i_m] = lim.motor_qd_max
-    if cfg.mode == "spring":
-        vmax[dyn.i_c] = getattr(sw, "k", cfg.k) * lim.motor_qd_max
-    tm = np.array(lim.tau_max); rm = np.array(lim.tau_rate_max)
-    g, lb, ub, names = [], [], [], []
-
-    def add(e, lo, hi, label):
-        e = ca.vec(e)
-        g.append(e); lb.append(np.full(e.numel(), lo)); ub.append(np.full(e.numel(), hi)); names.append((label, e.numel()))
-
-    mid_q = (qmin + qmax) / 2; half_q = (qmax - qmin) / 2
-    add((q - ca.repmat(ca.DM(mid_q), 1, K + 1)) / ca.repmat(ca.DM(half_q), 1, K + 1), -1, 1, "position")
-    add(v / ca.repmat(ca.DM(vmax), 1, K + 1), -1, 1, "velocity")
-    add(tau / ca.repmat(ca.DM(tm), 1, K + 1), -1, 1, "torque")
-    add(taud / ca.repmat(ca.DM(rm), 1, K + 1), -1, 1, "torque rate")
-    # junction: motor angle, velocity, acceleration equal to the swing's
-    scale_m = np.array([DEFLECTION_SCALE, DEFLECTION_SCALE / 0.1, DEFLECTION_SCALE / 0.01])
-    add((q[dyn.i_m, -1] - q0[dyn.i_m]) / scale_m[0], 0, 0, "junction motor angle")
-    add((v[dyn.i_m, -1] - v0[dyn.i_m]) / scale_m[1], 0, 0, "junction motor velocity")
-    add((a[dyn.i_m, -1] - a0[dyn.i_m]) / scale_m[2], 0, 0, "junction motor acceleration")
-    effort = ca.sumsqr(tau / ca.repmat(ca.DM(tm), 1, K + 1)) / ((K + 1) * dyn.nu)
-    w = ca.vertcat(c0, ca.vec(mid), T)
-    nlp = {"x": w, "f": effort + 0.1 * T, "g": ca.vertcat(*g)}
-    opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
-            "ipopt.max_iter": cfg.ipopt_max_iter, "ipopt.tol": 1e-8, "ipopt.mu_strategy": "adaptive",
-            # the exact Hessian of the fifth derivatives of the flat outputs is costly; quasi-Newton suffices here
-            "ipopt.hessian_approximation": "limited-memory"}
-    solver = ca.nlpsol("onset", "ipopt", nlp, opts)
+    lv = limit_vectors(dyn, cfg, getattr(sw, "k", cfg.k), margins)
+    pvec = op.pack(dict(qe=qe, ve=ve, ae=ae, m0=[q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m]], p=p, qmin=lv["qmin"],
+                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
+    solver = op.solver(quiet, cfg.ipopt_max_iter)
     lbw = np.r_[np.full(n + n * (D - 7), -np.inf), cfg.onset_duration_min]
     ubw = np.r_[np.full(n + n * (D - 7), np.inf), cfg.onset_duration_max]
-    lbg, ubg = np.concatenate(lb), np.concatenate(ub)
-    best, statuses = None, []
-    for Tg in (0.5, 1.0):
+    guesses = []
+    if warm is not None:
+        guesses.append(warm.w)
+    for Tg in (1.0, 0.5, 0.25):
         Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
         # guess: start a little behind the swing's start, interior on the straight line
         back = qe - ve * Tg / 2
-        w0 = np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg]
-        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+        guesses.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
+    best, statuses = None, []
+    for w0 in guesses:
+        sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
         st = solver.stats()
         statuses.append(st["return_status"])
         if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             if best is None or float(sol["f"]) < best[0]:
                 best = (float(sol["f"]), sol, st)
+            break      # first success in the fixed guess order (deterministic; later guesses cost more)
     if best is None:
         gv = np.array(sol["g"]).ravel()
         viol, i = [], 0
-        for label, m in names:
-            vv = np.maximum(lbg[i:i + m] - gv[i:i + m], gv[i:i + m] - ubg[i:i + m])
+        for label, m in op.gnames:
+            vv = np.maximum(op.lbg[i:i + m] - gv[i:i + m], gv[i:i + m] - op.ubg[i:i + m])
             if np.nanmax(vv) > 1e-6:
                 viol.append(f"{label} (violated by {np.nanmax(vv):.3g})")
             i += m
@@ -169,10 +218,9 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True) -> OnsetSegment:
         )
     f, sol, st = best
     wv = np.array(sol["x"]).ravel()
-    Cf = np.array(ca.Function("C", [w], [C])(wv))
+    Cf = np.array(op.coeffs(wv, pvec))
     Tv = float(wv[-1])
-    qh = np.array(fun(0.0, Cf, Tv, p)[0]).ravel()
+    qh = np.array(op.fun(0.0, Cf, Tv, p)[0]).ravel()
     return OnsetSegment(kind=kind, duration=Tv, coeffs=Cf, held_pose=qh, thetad_end=float(np.sqrt(Y0)),
                         stats={"return_status": st["return_status"], "iterations": int(st["iter_count"]), "objective": f},
-                        fun=fun, params=p)
-
+                        fun=op.fun, params=p, w=wv)

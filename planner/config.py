@@ -50,6 +50,7 @@ class PlannerConfig:
     k_factor: float
     multistart: int
     seed: int
+    clearance_time: float        # s, stage 1: z_e - zd_e * clearance_time >= z_min
     velocity_margin: float       # release target = (1 - margin) * stage-1 optimum
     ks_min: float
     ks_max: float
@@ -70,6 +71,7 @@ class PlannerConfig:
     onset_duration_min: float
     onset_duration_max: float
     sample_rate: float
+    verify_rounds: int           # verify-and-tighten rounds at the sample rate (api.py)
     raw: dict = field(repr=False, default_factory=dict)
 
 
@@ -178,6 +180,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         multistart=_get(rel, "multistart", w("release"), int, 12),
         seed=_get(rel, "seed", w("release"), int, 0),
         velocity_margin=_get(rel, "velocity_margin", w("release"), float, 0.002),
+        clearance_time=_get(rel, "clearance_time", w("release"), float, 0.03),
         ks_min=_get(st, "ks_min", w("stiffness"), float, 100.0),
         ks_max=_get(st, "ks_max", w("stiffness"), float, 5000.0),
         ks_init=_get(st, "ks_init", w("stiffness"), float, 1000.0),
@@ -197,6 +200,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
         sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
+        verify_rounds=_get(out, "verify_rounds", w("output"), int, 4),
         raw=raw,
     )
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:
@@ -209,6 +213,10 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('charging')}: degree must be >= 9 (5 start + 3 end conditions per link, eq. (14) junction)")
     if c.multistart < 1 or c.swing_starts < 1:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
+    if not 0 <= c.clearance_time < 1:
+        raise PlanError(f"{w('release')}: clearance_time must be in [0, 1) s")
+    if c.verify_rounds < 0:
+        raise PlanError(f"{w('output')}: verify_rounds must be >= 0")
     if not 0 <= c.velocity_margin < 0.2:
         raise PlanError(f"{w('release')}: velocity_margin must be in [0, 0.2)")
     return c

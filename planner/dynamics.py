@@ -12,7 +12,8 @@ the input-matrix annihilator B of eq. (9), and CasADi functions
   and g(q, p) = Ḡ + K̄ = r(q, 0, 0, 0) (eq. (6));
 - inverse dynamics u = S^+ r(q, qd, qdd, 0, p), S = -dr/du (eq. (8c)-(8f));
 - the passive row B^T r, which does not contain u (eq. (8a));
-- the ball-holder kinematics x, z, xd, zd of the plant's outputs (eq. (3), (15));
+- the ball-holder kinematics x, z, xd, zd of the plant's outputs (eq. (3), (15)), and the
+  joint positions derived from them (for Fig. 3 and the height path constraint z >= z_min);
 - the path variable theta(q) of eq. (16) and its sinusoidal dependence on q_c,
   theta = a(q_o) + R(q_o) cos(q_c - phi(q_o)), q_o the other coordinates,
   used to solve q_c from theta by acos (section IV.A).
@@ -103,6 +104,23 @@ class ChainDynamics:
             raise PlanError(f"plant {pl.name}: the passive row is not a linear spring in {self.compliant_motor} (eq. (5))")
         q0 = ca.vertcat(*[q[i] if i != self.i_m else 0.0 for i in range(self.npos)])
         self.motor_from_links = ca.Function("delta_c", [q, v, a, p], [-ca.substitute(br, q, q0) / s1])
+        # Joint positions (Fig. 3 and the height path constraint): joint j is the centre of the
+        # circle the tool point traces when link angle q_j turns (q_j rotates the distal links about
+        # joint j), i.e. the mean of the tool points at q_j and q_j + pi. Columns: joints 1..n, tool.
+        tool = kin[:2]
+        pts = []
+        for i in self.link_idx:
+            q_pi = ca.vertcat(*[q[k] if k != i else q[k] + np.pi for k in range(self.npos)])
+            pts.append((tool + self.kinematics(q_pi, v, p)[:2]) / 2)
+        pts.append(tool)
+        self.joint_points = ca.Function("joints", [q, p], [ca.horzcat(*pts)])
+        # heights that can move: every joint but the fixed first one, and the tool point
+        zs = ca.horzcat(*pts)[1, :].T
+        dz = ca.Function("dz", [q, p], [ca.jacobian(zs, q)])
+        q_test = np.random.default_rng(1).uniform(-1, 1, self.npos)
+        dz_test = np.abs(np.array(dz(q_test, pl.parameter_vector())))
+        self.moving_points = [k for k in range(zs.numel()) if dz_test[k].max() > 1e-12]
+        self.heights = ca.Function("heights", [q, p], [zs[self.moving_points]])
         self._check_assumptions()
 
     # --- checks ---------------------------------------------------------------
@@ -118,6 +136,12 @@ class ChainDynamics:
             th = float(self.theta(q, psi, p0))
             if abs(a + R * np.cos(q[self.i_c] - ph) - th) > 1e-9:
                 raise PlanError(f"plant {pl.name}: the path variable of eq. (16) is not sinusoidal in {self.compliant_link}")
+            pts = np.array(self.joint_points(q, p0))
+            for j, i in enumerate(self.link_idx):   # the tool stays on the circle about joint j
+                qq = q.copy(); qq[i] += np.pi / 2
+                tip = np.array(self.kinematics(qq, v, p0)).ravel()[:2]
+                if abs(np.hypot(*(tip - pts[:, j])) - np.hypot(*(pts[:, -1] - pts[:, j]))) > 1e-9:
+                    raise PlanError(f"plant {pl.name}: link angle {self.link_names[j]} does not rotate the distal links about a joint")
             c1 = np.array(self.bias(q, v, p0)).ravel()
             c2 = np.array(self.bias(q, 2 * v, p0)).ravel()
             if np.max(np.abs(c2 - 4 * c1)) > 1e-8 * (1 + np.max(np.abs(c1))):

@@ -8,7 +8,9 @@ psi, the active limits and every local optimum of the multi-start.
 
 Problem (4): max d(q_e, qd_e) of eq. (2) s.t. q_e in [q_min, q_max], qd_e in velocity
 bounds, arctan(zd_e / xd_e) = psi (written as zd cos psi - xd sin psi = 0 with the
-velocity pointing forward; dropped when psi is free), the release height z_e >= z_min,
+velocity pointing forward; dropped when psi is free), the release height z_e >= z_min and the
+clearance z_e - zd_e t_c >= z_min (an upward release comes from below z_e; the swing keeps the
+ball holder above z_min, so it needs room: t_c = [release] clearance_time),
 and the acos guard of eq. (16) at the release point (stage 2 solves q_c from theta there).
 Velocity bounds of the compliant link: mode `lwr` min(qd_max_c, k * motor_qd_max)
 (every joint capped by the LWR limit, section IV.A); mode `spring` k * motor_qd_max
@@ -80,6 +82,10 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
     guard_arg = (theta - a) / R
     names, gs, lbg, ubg = [], [], [], []
     names += ["release height z_min"]; gs += [z]; lbg += [lim.z_min]; ubg += [ca.inf]
+    # the ball holder must stay above z_min along the whole swing (stage 2 path constraint); a release
+    # moving upwards comes from below z_e, so the height the tool had `clearance_time` before release
+    # on a straight path, z_e - zd_e t_c, must be above z_min as well
+    names += ["release clearance z_e - zd_e t_c >= z_min"]; gs += [z - zd * cfg.clearance_time]; lbg += [lim.z_min]; ubg += [ca.inf]
     names += ["forward release (xd > 0)"]; gs += [xd]; lbg += [1e-3]; ubg += [ca.inf]
     if cfg.psi is not None:
         names += ["release angle psi"]; gs += [zd * np.cos(cfg.psi) - xd * np.sin(cfg.psi)]; lbg += [0.0]; ubg += [0.0]

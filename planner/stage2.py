@@ -40,6 +40,7 @@ Formulation
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from math import comb
 
@@ -72,6 +73,10 @@ class SwingSolution:
     binding: list[str]
     stats: dict
     params: np.ndarray = field(repr=False, default=None)   # plant parameter vector with the optimal Ks
+    w: np.ndarray = field(repr=False, default=None)        # NLP solution (warm start of a re-solve)
+    alpha_sign: float = 1.0
+    y0_max: float = 0.0
+    k: float = 1.0
 
 
 class SwingProblem:
@@ -118,12 +123,13 @@ class SwingProblem:
         taua = ca.mtimes(Sp, ca.mtimes(M, P1))
         taug = ca.mtimes(Sp, gk)
         alpha_rel = alpha / (ca.norm_2(mrow) * ca.norm_2(P1) + 1e-12)
+        heights = dyn.heights(q, pk)
         self.point = ca.Function(
             "vhc_point",
             [s, coef, th0, the, ks, psi, sig, dscale, p],
-            [q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, alpha_rel],
+            [q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, alpha_rel, heights],
             ["s", "coef", "theta0", "theta_e", "ks", "psi", "sigma", "dscale", "p"],
-            ["q", "dq", "ddq", "arg", "alpha", "beta", "gamma", "tauY", "taua", "taug", "alpha_rel"],
+            ["q", "dq", "ddq", "arg", "alpha", "beta", "gamma", "tauY", "taua", "taug", "alpha_rel", "heights"],
         )
         self._build()
 
@@ -157,6 +163,7 @@ class SwingProblem:
         P["sec_time"] = ca.MX.sym("sec_time")     # 1: secondary = time, 0: effort
         P["guard"] = ca.MX.sym("guard")
         P["alpha_min"] = ca.MX.sym("alpha_min")
+        P["zmin"] = ca.MX.sym("zmin")             # lowest height of the tool point and the moving joints
         self.P = P
         pvec = ca.vertcat(*P.values())
         self.param_layout = [(k, v.numel()) for k, v in P.items()]
@@ -180,7 +187,7 @@ class SwingProblem:
         ks = W["ks"] * 1000.0
         ptmap = self.point.map(nfine)
         out = ptmap(ca.DM(s_fine).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["dscale"], P["p"])
-        q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel = out
+        q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel, hts = out
         A = -2 * beta / alpha
         Bc = -2 * gamma / alpha
         h = 1.0 / K
@@ -227,6 +234,7 @@ class SwingProblem:
         add(tau / ca.repmat(P["taumax"], 1, nfine), -1.0, 1.0, "torque")
         add(rate / ca.repmat(P["ratemax"], 1, nfine - 1), -1.0, 1.0, "torque rate")
         add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
+        add(hts - P["zmin"], 0.0, np.inf, "height z_min")
         add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
         add(Yf[1:] / Yt, Y_MIN, np.inf, "thetad^2 > 0")
         add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
@@ -254,6 +262,7 @@ class SwingProblem:
                 "ipopt.tol": 1e-8,
                 "ipopt.acceptable_tol": 1e-6,
                 "ipopt.mu_strategy": "adaptive",
+                "expand": True,   # SX graph: several times faster evaluations of the Hessian
             }
             if not quiet:
                 opts["ipopt.print_frequency_iter"] = 10
@@ -317,10 +326,42 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True) -> SwingSolution:
-    """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest)."""
-    dyn, N, nv = prob.dyn, prob.N, prob.nv
+def limit_vectors(dyn, cfg, k: float, margins: dict | None = None):
+    """Limits of the full coordinate vector (links and motor), in the plant's position order.
+
+    `margins` (from the 1 kHz verify-and-tighten loop, api.py) holds absolute amounts taken off
+    each limit: 'q_min'/'q_max'/'qd' (npos), 'tau'/'tau_rate' (nu), 'z' (scalar).
+    Returns dict qmin, qmax, vmax, taumax, ratemax, zmin.
+    """
     lim = cfg.limits
+    qmin = np.zeros(dyn.npos); qmax = np.zeros(dyn.npos); vmax = np.zeros(dyn.npos)
+    qmin[dyn.link_idx] = lim.q_min; qmax[dyn.link_idx] = lim.q_max; vmax[dyn.link_idx] = lim.qd_max
+    qmin[dyn.i_m] = lim.motor_q_min; qmax[dyn.i_m] = lim.motor_q_max; vmax[dyn.i_m] = lim.motor_qd_max
+    if cfg.mode == "spring":
+        vmax[dyn.i_c] = k * lim.motor_qd_max
+    out = {"qmin": qmin, "qmax": qmax, "vmax": vmax, "taumax": np.array(lim.tau_max, float),
+           "ratemax": np.array(lim.tau_rate_max, float), "zmin": float(lim.z_min)}
+    if margins:
+        out["qmin"] = qmin + margins["q_min"]
+        out["qmax"] = qmax - margins["q_max"]
+        out["vmax"] = vmax - margins["qd"]
+        out["taumax"] = out["taumax"] - margins["tau"]
+        out["ratemax"] = out["ratemax"] - margins["tau_rate"]
+        out["zmin"] = out["zmin"] + margins["z"]
+    return out
+
+
+def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True,
+                margins: dict | None = None, warm: "SwingSolution | None" = None,
+                seeds: list | None = None) -> SwingSolution:
+    """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest).
+
+    `margins`: limits tightened by the verify loop (see `limit_vectors`); `warm`: a previous
+    solution of the same release state used as the only initial guess (re-solve after tightening);
+    `seeds`: solutions of earlier k (or from rest) tried before the generated guesses.
+    Guesses are tried in a fixed order; the first that reaches the release velocity ends the search.
+    """
+    dyn, N, nv = prob.dyn, prob.N, prob.nv
     qe_full = np.zeros(dyn.npos)
     ve_full = np.zeros(dyn.npos)
     qe_full[dyn.link_idx] = st1.q_e
@@ -330,25 +371,17 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     ve_full *= scale
     thd_e = st1.release["speed"] * scale
     theta_e = float(dyn.theta(qe_full, st1.psi, p))
-    a, R, ph = (float(x) for x in np.array(dyn.theta_sinusoid(qe_full, st1.psi, p)).ravel())
-    sigma = 1.0 if _wrap(qe_full[dyn.i_c] - ph) >= 0 else -1.0
-    qmin = np.zeros(dyn.npos); qmax = np.zeros(dyn.npos); vmax = np.zeros(dyn.npos)
-    qmin[dyn.link_idx] = lim.q_min; qmax[dyn.link_idx] = lim.q_max; vmax[dyn.link_idx] = lim.qd_max
-    qmin[dyn.i_m] = lim.motor_q_min; qmax[dyn.i_m] = lim.motor_q_max; vmax[dyn.i_m] = lim.motor_qd_max
-    ic_link = dyn.link_names.index(dyn.compliant_link)
-    if cfg.mode == "spring":
-        vmax[dyn.i_c] = st1.k * lim.motor_qd_max
-    else:
-        vmax[dyn.i_c] = lim.qd_max[ic_link]
+    sigma = _sigma(dyn, qe_full, st1.psi, p)
+    lv = limit_vectors(dyn, cfg, st1.k, margins)
     m_idx = dyn.vhc_names.index(dyn.compliant_motor)
     v_end = ve_full[dyn.vhc_idx].copy()
     v_end[m_idx] = (ve_full[dyn.i_m] - ve_full[dyn.i_c]) / DEFLECTION_SCALE   # deflection-rate at release
     pv = dict(
         q_end=qe_full[dyn.vhc_idx], v_end=v_end, thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
-        sigma=sigma, dscale=DEFLECTION_SCALE, alpha_sign=1.0, p=p, qmin=qmin, qmax=qmax, vmax=vmax, taumax=lim.tau_max,
-        ratemax=lim.tau_rate_max, acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
+        sigma=sigma, dscale=DEFLECTION_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
+        taumax=lv["taumax"], ratemax=lv["ratemax"], acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
         w_sec=cfg.secondary_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
-        guard=cfg.guard, alpha_min=cfg.alpha_min,
+        guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"],
     )
     solver = prob.solver(quiet, cfg.ipopt_max_iter)
     nw = prob.nlp["x"].numel()
@@ -357,11 +390,20 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     off = 1 + nv * (N - 1) + 1
     lbw[off], ubw[off] = cfg.ks_min / 1000, cfg.ks_max / 1000
     lbw[off + 1], ubw[off + 1] = 0.0, y0_max
+    if warm is not None:
+        guesses = [{"w0": warm.w, "alpha_sign": warm.alpha_sign}]
+    else:
+        guesses = itertools.chain([{"w0": sd.w, "alpha_sign": sd.alpha_sign} for sd in (seeds or [])],
+                                  _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p))
     best, tried, last = None, [], None
-    for guess in _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
-        pv["alpha_sign"] = guess.pop("alpha_sign")
+    for guess in guesses:
+        pv["alpha_sign"] = guess["alpha_sign"]
         pvec = prob.pack_params(pv)
-        w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
+        if "w0" in guess:
+            w0 = np.array(guess["w0"], dtype=float).copy()
+            w0[off + 1] = min(w0[off + 1], y0_max)
+        else:
+            w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
         stats = solver.stats()
         tried.append(stats["return_status"])
@@ -370,7 +412,10 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             continue
         f = float(sol["f"])
         if best is None or f < best[0] - 1e-9:
-            best = (f, sol, pvec, stats)
+            best = (f, sol, pvec, stats, guess["alpha_sign"])
+        Ye = float(prob.diag(sol["x"], pvec)[0][-1]) / thd_e**2
+        if Ye >= 1 - 1e-4:
+            break          # release velocity reached: further guesses cannot lengthen the pitch
     if best is None and last is None:
         raise PlanError(
             "stage 2: every initial guess of the swing passes the singularity of eq. (16) (link "
@@ -386,7 +431,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             f"limits for the release state of stage 1 (k = {st1.k:g}, psi = {np.degrees(st1.psi):.2f} deg)",
             binding=viol,
         )
-    f, sol, pvec, stats = best
+    f, sol, pvec, stats, asign = best
     wv = np.array(sol["x"]).ravel()
     parts = prob.unpack_w(wv)
     coef = np.array(prob.coef_expr(wv, pvec))
@@ -403,8 +448,8 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         theta0=float(parts["theta0"][0]), theta_e=theta_e, coeffs=coef, ks=ks, Y0=float(parts["y0"][0]) * thd_e**2,
         Y_target=thd_e**2, Y=Ynodes, Y_e=float(Ynodes[-1]), sigma=sigma, psi=st1.psi, E=E, Q=Q, binding=binding,
         stats={"return_status": stats["return_status"], "iterations": int(stats["iter_count"]),
-               "objective": f, "t_wall_solve": float(stats.get("t_wall_total", np.nan)), "guesses": tried},
-        params=pk,
+               "objective": f, "guesses": tried},
+        params=pk, w=wv, alpha_sign=asign, y0_max=y0_max,
     )
 
 
@@ -477,7 +522,7 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         if np.any(np.abs(arg) > 1 - cfg.guard / 2) or not np.all(np.isfinite(arel)):
             continue
         sign = 1.0 if np.median(arel) >= 0 else -1.0
-        yield {"theta0": th0, "free": free, "motor_end": aN[m_idx], "alpha_sign": sign}
+        yield {"theta0": th0, "free": free.copy(), "motor_end": aN[m_idx], "alpha_sign": sign}
 
 
 def _sigma(dyn, qe_full, psi, p):

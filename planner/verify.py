@@ -1,0 +1,127 @@
+"""Check of the resampled plan against every limit, by re-evaluating the plant (not the optimiser).
+
+Inputs: `ChainDynamics`, `PlannerConfig`, the compliant-link velocity gain k (spring mode cap),
+the `Trajectory` (1 kHz samples of q, qd, qdd of every coordinate, segment labels) and the plant
+parameter vector with the plan's Ks.
+Output: `check_samples(...) -> SampleCheck`: the torques recomputed from `plant.residual`
+(u = S^+ r(q, qd, qdd, 0, p), eq. (8c)-(8f)), the residual of the passive row (eq. (8a), must be
+~0: the samples are a motion of the plant), and a list of `Violation`s: limit name, index,
+segment, worst excess and where. Torque rates are finite differences of consecutive samples
+(what a controller sampling at 1 kHz sees); heights are the tool point and the moving joints.
+
+`tighten(margins, violations, limits)` turns violations into larger margins for the NLPs of the
+segment where they occur: margin += excess + MARGIN_EXTRA x limit (api.py's verify-and-tighten loop).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .dynamics import column_names
+
+MARGIN_EXTRA = 2e-3      # added to each excess when tightening, relative to the limit
+TOL = 1e-9               # relative tolerance of the check (round-off only)
+
+
+@dataclass
+class Violation:
+    limit: str            # 'q_min' | 'q_max' | 'qd' | 'tau' | 'tau_rate' | 'z'
+    index: int            # coordinate (plant position order) or input index; 0 for 'z'
+    name: str             # variable name (e.g. 'q[1]', 'tau2', 'height of point 3')
+    segment: str          # 'swing' or the onset/charging segment kind
+    excess: float         # worst amount over the limit (SI)
+    limit_value: float
+    t: float              # time of the worst sample
+
+    def describe(self) -> str:
+        return f"{self.limit} {self.name} over by {self.excess:.4g} (limit {self.limit_value:.4g}) at t = {self.t:.3f} s in the {self.segment} segment"
+
+
+@dataclass
+class SampleCheck:
+    tau: np.ndarray                   # (nu, n_samples) recomputed from plant.residual
+    tau_rate: np.ndarray              # (nu, n_samples - 1)
+    passive_residual: float           # max |B^T r| over the samples (N m)
+    torque_mismatch: float            # max |tau_csv - tau_recomputed| (N m)
+    violations: list[Violation] = field(default_factory=list)
+    worst_ratio: dict = field(default_factory=dict)   # limit name -> max |value| / limit over the samples
+
+
+def zero_margins(dyn) -> dict:
+    return {"q_min": np.zeros(dyn.npos), "q_max": np.zeros(dyn.npos), "qd": np.zeros(dyn.npos),
+            "tau": np.zeros(dyn.nu), "tau_rate": np.zeros(dyn.nu), "z": 0.0}
+
+
+def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
+    from .stage2 import limit_vectors
+
+    plant = dyn.plant
+    fr = traj.frame
+    names = column_names(dyn)
+    mname = names[dyn.compliant_motor]
+    acc_name = {n: ("dd" + names[n]) for n in plant.positions}
+    Q = np.array([fr[names[n]].to_numpy() for n in plant.positions])
+    V = np.array([fr["d" + names[n]].to_numpy() for n in plant.positions])
+    A = np.array([fr[acc_name[n]].to_numpy() for n in plant.positions])
+    ns = Q.shape[1]
+    r0 = np.array(plant.residual.map(ns)(Q, V, A, np.zeros((dyn.nu, ns)), params))   # = S u at the samples
+    tau = dyn.S_pinv @ r0
+    passive = float(np.max(np.abs(dyn.B @ r0))) if ns else 0.0
+    tau_csv = np.array([fr[u].to_numpy() for u in plant.input_names])
+    mismatch = float(np.max(np.abs(tau_csv - tau))) if ns else 0.0
+    t = fr["t"].to_numpy()
+    rate = np.diff(tau, axis=1) / np.diff(t)[None, :]
+    H = np.array(dyn.heights.map(ns)(Q, params))
+    seg = fr["segment"].to_numpy()
+    lv = limit_vectors(dyn, cfg, k)
+    out: list[Violation] = []
+    ratios = {}
+
+    def scan(limit, idx, name, excess, lim_value, seg_of):
+        # excess: array over samples (value - limit); a violation per segment
+        for sname in dict.fromkeys(seg_of):
+            m = seg_of == sname
+            e = np.where(m, excess, -np.inf)
+            j = int(np.argmax(e))
+            if e[j] > TOL * max(1.0, abs(lim_value)):
+                out.append(Violation(limit, idx, name, str(sname), float(e[j]), float(lim_value), float(t[min(j, len(t) - 1)])))
+
+    for i, n in enumerate(plant.positions):
+        scan("q_min", i, n, lv["qmin"][i] - Q[i], lv["qmin"][i], seg)
+        scan("q_max", i, n, Q[i] - lv["qmax"][i], lv["qmax"][i], seg)
+        scan("qd", i, n, np.abs(V[i]) - lv["vmax"][i], lv["vmax"][i], seg)
+        ratios[f"velocity {n}"] = float(np.max(np.abs(V[i])) / lv["vmax"][i])
+    # torque rates: the sample pair belongs to the segment of its later sample
+    for k_u, u in enumerate(plant.input_names):
+        scan("tau", k_u, u, np.abs(tau[k_u]) - lv["taumax"][k_u], lv["taumax"][k_u], seg)
+        scan("tau_rate", k_u, u, np.abs(rate[k_u]) - lv["ratemax"][k_u], lv["ratemax"][k_u], seg[1:])
+        ratios[f"torque {u}"] = float(np.max(np.abs(tau[k_u])) / lv["taumax"][k_u])
+        ratios[f"torque rate {u}"] = float(np.max(np.abs(rate[k_u])) / lv["ratemax"][k_u]) if rate.size else 0.0
+    for j in range(H.shape[0]):
+        point = dyn.moving_points[j] + 1
+        label = "tool point" if point == len(dyn.link_idx) + 1 else f"joint {point}"
+        scan("z", 0, f"height of the {label}", lv["zmin"] - H[j], lv["zmin"], seg)
+    ratios["lowest height [m]"] = float(H.min()) if H.size else float("nan")
+    return SampleCheck(tau=tau, tau_rate=rate, passive_residual=passive, torque_mismatch=mismatch,
+                       violations=out, worst_ratio=ratios)
+
+
+def tighten(margins: dict, violations: list[Violation]) -> dict:
+    """margins[limit][index] += excess + MARGIN_EXTRA x |limit| for each violation (z: scalar)."""
+    m = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in margins.items()}
+    for v in violations:
+        add = v.excess + MARGIN_EXTRA * max(abs(v.limit_value), 1e-3 if v.limit == "z" else 1e-6)
+        if v.limit == "z":
+            m["z"] = max(m["z"], 0.0) + add
+        else:
+            m[v.limit][v.index] += add
+    return m
+
+
+def margins_as_dict(dyn, margins: dict) -> dict:
+    """JSON form of the margins (names per coordinate/input)."""
+    pos, inp = dyn.plant.positions, dyn.plant.input_names
+    return {"q_min": dict(zip(pos, map(float, margins["q_min"]))), "q_max": dict(zip(pos, map(float, margins["q_max"]))),
+            "qd": dict(zip(pos, map(float, margins["qd"]))), "tau": dict(zip(inp, map(float, margins["tau"]))),
+            "tau_rate": dict(zip(inp, map(float, margins["tau_rate"]))), "z": float(margins["z"])}
