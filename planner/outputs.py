@@ -88,65 +88,55 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
 
 
 def _figure(path: Path, dyn, traj, sw, plan):
+    """Fig. 3 of the paper: the whole arm (base, joints, tool) at release and at the held pose, the
+    ball-holder path of the whole plan (onset/charging and swing), the ballistic flight, the floor and z_min."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     p = sw.params
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    # arm at release and at the held pose (joint positions from the plant's kinematics: rotate
-    # the distal part by zeroing link angles one by one is model-specific, so draw the tool path)
     fr = traj.frame
     names = column_names(dyn)
-    xs, zs = [], []
-    for _, row in fr.iloc[:: max(1, len(fr) // 200)].iterrows():
-        q = np.zeros(dyn.npos)
-        for n in dyn.plant.positions:
-            q[dyn.pos_index[n]] = row[names[n]]
-        x, z, _, _ = np.array(dyn.kinematics(q, np.zeros(dyn.npos), p)).ravel()
-        xs.append(x); zs.append(z)
-    ax.plot(xs, zs, "-", color="0.5", lw=1, label="ball holder path (charging + swing)")
-    # link chain at release: kinematics of truncated chains via the sinusoid structure is not
-    # needed; draw joint points from partial sums using the plant's tool point for prefixes
-    qe = traj.release_q
-    pts = _joint_points(dyn, qe, p)
-    ax.plot(pts[:, 0], pts[:, 1], "o-", color="k", lw=3, label="release configuration")
+    Q = np.array([fr[names[n]].to_numpy() for n in dyn.plant.positions])
+    pts = np.array(dyn.joint_points.map(Q.shape[1])(Q, p))          # (2, n_points * samples)
+    npt = len(dyn.link_idx) + 1
+    tool = pts[:, npt - 1:: npt]
+    fig, ax = plt.subplots(figsize=(9, 5))
+    seg = fr["segment"].to_numpy()
+    for sname, style in ((sw_kind, ":") for sw_kind in dict.fromkeys(seg)):
+        m = seg == sname
+        ax.plot(tool[0, m], tool[1, m], style if sname != "swing" else "-", color="C0" if sname == "swing" else "C2",
+                lw=1.5, label=f"ball holder path ({sname})")
     r = plan["release"]
+
+    def arm(q, color, label, lw):
+        jp = np.array(dyn.joint_points(q, p))
+        xs = np.r_[jp[0, 0], jp[0]]
+        zs = np.r_[0.0, jp[1]]                       # base on the floor below the first joint
+        ax.plot(xs, zs, "-", color=color, lw=lw, label=label, solid_capstyle="round")
+        ax.plot(jp[0, :-1], jp[1, :-1], "o", color=color, ms=6)
+        ax.plot(jp[0, -1], jp[1, -1], "s", color=color, ms=6)
+
+    arm(np.array(plan_state(dyn, plan["segments"][0]["held_pose"], names)), "0.6", "held pose (t = 0)", 3)
+    arm(traj.release_q, "k", "release configuration", 4)
     g = r["g"]
     tf = (r["zd"] + np.sqrt(r["zd"] ** 2 + 2 * g * r["z"])) / g
     t = np.linspace(0, tf, 200)
     ax.plot(r["x"] + r["xd"] * t, r["z"] + r["zd"] * t - g * t**2 / 2, "--", color="C1", label="ballistic flight (eq. (1))")
     ax.axhline(0, color="0.3", lw=0.8)
+    ax.axhline(plan["limits"]["z_min"], color="C3", lw=0.6, ls=":", label="z_min")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]"); ax.set_ylabel("z [m]")
     ax.set_title(f"release psi = {r['psi_deg']:.1f} deg, d = {plan['distance']['planned']:.3f} m (d_opt {plan['distance']['d_opt']:.3f} m)")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def _joint_points(dyn, q, p):
-    """Joint positions of the chain: the tool point with the distal links folded onto the proximal ones.
-
-    For joint j the tool point of the chain with links j+1..n at zero length is unavailable from the
-    plant outputs, so the points are the tool positions for q with the distal joint angles chosen to
-    point back along the link (generic fallback: the base, and the tool point).
-    """
-    x, z, _, _ = np.array(dyn.kinematics(q, np.zeros(dyn.npos), p)).ravel()
-    base_z = float(p[dyn.plant.parameter_names.index("z0")]) if "z0" in dyn.plant.parameter_names else 0.0
-    pts = [(0.0, base_z)]
-    # joint c (the compliant one) is the centre of the circle traced by the tool when q_c varies:
-    # three tool points at q_c = 0, pi/2, pi give it (rotation about the joint)
-    tips = []
-    for ang in (0.0, np.pi / 2, np.pi):
-        qq = q.copy(); qq[dyn.i_c] = ang
-        tips.append(np.array(dyn.kinematics(qq, np.zeros(dyn.npos), p)).ravel()[:2])
-    (x0, z0), (x1, z1), (x2, z2) = tips
-    centre = ((x0 + x2) / 2, (z0 + z2) / 2)
-    pts.append(centre)
-    pts.append((x, z))
-    return np.array(pts)
+def plan_state(dyn, state: dict, names: dict) -> list[float]:
+    """Full coordinate vector (plant position order) from a {csv name: value} dict."""
+    return [float(state[names[n]]) for n in dyn.plant.positions]
 
 
 def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw) -> None:

@@ -22,7 +22,7 @@ from planner.dynamics import build_dynamics, column_names
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "planner" / "configs" / "lwr4plus.toml"
-RTOL = 1e-3   # relative tolerance of a limit check at 1 kHz (the plan targets (1 - 0.2 %) of the velocity caps)
+RTOL = 1e-6   # relative tolerance of a limit check at 1 kHz: round-off only (the planner's verify loop tightens limits)
 
 
 def small(cfg: dict, **vhc) -> dict:
@@ -74,7 +74,10 @@ def check_limits(res, rtol=RTOL):
     for k, n in enumerate(plant.input_names):
         assert np.max(np.abs(fr[n])) <= lim.tau_max[k] * (1 + rtol), f"torque {n}"
         rate = np.diff(fr[n].to_numpy()) / np.diff(fr["t"].to_numpy())
-        assert np.max(np.abs(rate)) <= lim.tau_rate_max[k] * (1 + 5e-2), f"torque rate {n}: {np.max(np.abs(rate))}"
+        assert np.max(np.abs(rate)) <= lim.tau_rate_max[k] * (1 + rtol), f"torque rate {n}: {np.max(np.abs(rate))}"
+    # the tool point and every moving joint stay above z_min along the whole plan (not only at release)
+    heights = np.array(dyn.heights.map(Q.shape[1])(Q, p))
+    assert heights.min() >= lim.z_min - 1e-9, f"height {heights.min():.4f} m below z_min {lim.z_min} m"
     # continuity of the chained trajectory (position and velocity) at 1 kHz
     dt = 1.0 / cfg.sample_rate
     for n in plant.positions:
