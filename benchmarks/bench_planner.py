@@ -19,7 +19,7 @@ the same for a stiff spring (Ks fixed near 2000 N.m/rad), where the baseline nee
 mesh. Figures only: nothing here asserts on times.
 
 Usage: python -m benchmarks.bench_planner [--config FILE] [--mesh N] [--stiff-ks KS]
-       [--stiff-mesh N ...] [--no-stiff]
+       [--stiff-mesh N ...] [--cases default stiff]
 """
 from __future__ import annotations
 
@@ -69,17 +69,37 @@ def baseline_inputs(result, mode_ks: str | None):
 
 
 def vhc_samples(result, plant, dyn):
-    """t, states (plant order), inputs of the VHC plan's 1 kHz trajectory."""
+    """t, states (plant order), inputs of the VHC plan's 1 kHz trajectory, ending at the release.
+
+    The release instant t_e falls between two samples; the planned release state
+    (plan.json `release.state`) is appended at t_e, with the torque continued by the
+    last sample's torque rate, so that both plans are judged up to their release.
+    """
     from planner.dynamics import column_names
 
     frame = result.trajectory
     cols = column_names(dyn)
+    t = frame["t"].to_numpy()
     X = np.zeros((len(frame), len(plant.state_names)))
     for pos, vel in zip(plant.positions, plant.velocities):
         X[:, plant.state_index(pos)] = frame[cols[pos]].to_numpy()
         X[:, plant.state_index(vel)] = frame["d" + cols[pos]].to_numpy()
     U = frame[plant.input_names].to_numpy()
-    return frame["t"].to_numpy(), X, U
+    rel = result.release
+    t_e = float(rel.get("t_e", t[-1]))
+    if t_e > t[-1] + 1e-9 and "state" in rel:
+        x_e = np.array([rel["state"][cols[pos]] for pos in plant.positions] +
+                       [rel["state"]["d" + cols[pos]] for pos in plant.positions])
+        order = plant.positions + plant.velocities
+        x_row = np.zeros(len(plant.state_names))
+        for name, val in zip(order, x_e):
+            x_row[plant.state_index(name)] = val
+        rate_cols = ["d" + u for u in plant.input_names]
+        du = frame[rate_cols].to_numpy()[-1] if all(c in frame for c in rate_cols) else np.zeros(len(plant.input_names))
+        t = np.append(t, t_e)
+        X = np.vstack([X, x_row])
+        U = np.vstack([U, U[-1] + du * (t_e - t[-2])])
+    return t, X, U
 
 
 # --- judging: the same for both plans ---------------------------------------------------------
@@ -155,6 +175,23 @@ def run_vhc(config):
     return result, wall, solve, swing_solve
 
 
+def stage1_target(config):
+    """Stage 1 alone (eq. (4), the config's first k): the release target when the VHC planner gives no plan."""
+    from types import SimpleNamespace
+
+    from model import load_plant
+    from planner import load_config
+    from planner.dynamics import build_dynamics
+    from planner.stage1 import solve_stage1
+
+    cfg = load_config(config)
+    plant = load_plant(cfg.model)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    st1 = solve_stage1(dyn, cfg, plant.parameter_vector(cfg.overrides), cfg.k, quiet=True)
+    return SimpleNamespace(config=cfg, plant_name=plant.name, d_opt=st1.d_opt,
+                           release={"q_e": list(st1.q_e), "qd_e": list(st1.qd_e), "k": st1.k})
+
+
 def run_baseline(result, mesh, ks_mode, ks_value, T_guess):
     from planner.baseline_collocation import CollocationOptions, solve_baseline
 
@@ -183,26 +220,30 @@ def _fmt_judge(j):
     return s
 
 
-def compare(title, config, meshes, ks_mode, ks_value_of, T_guess):
+def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=False):
     """Run the VHC planner once and the baseline on each mesh; print the figures."""
     from planner import PlanError
 
+    t_case = time.perf_counter()
     print(f"\n=== {title} ===")
+    jv = None
     try:
         result, vhc_wall, vhc_solve, vhc_swing = run_vhc(config)
     except PlanError as exc:
-        # no plan, hence no release target for the baseline either: say so and go on
-        print(f"VHC planner failed: {exc}\n(no comparison for this case)")
-        return None, []
-    plant, dyn, limits, _ = baseline_inputs(result, ks_mode)
-    params_vhc = plant.parameter_vector(result.parameters)
-    tv, Xv, Uv = vhc_samples(result, plant, dyn)
-    jv = judge(plant, params_vhc, tv, Xv, Uv, limits)
-    print(f"VHC planner: wall {vhc_wall:.2f} s (build + solve, stages 1 and 2, 1 kHz trajectory), "
-          f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset {vhc_swing:.2f} s)")
-    print(f"    d_opt {result.d_opt:.4f} m, planned d {result.distance:.4f} m, Ks {result.ks:.0f} N.m/rad, "
-          f"swing {result.swing_time:.3f} s, trajectory {tv[-1]:.3f} s")
-    print(_fmt_judge(jv))
+        # no VHC plan: the baseline still gets stage 1's release target (same config, first k)
+        print(f"VHC planner failed ({time.perf_counter() - t_case:.1f} s): {exc}")
+        result = stage1_target(config)
+        print(f"    baseline alone, on stage 1's release target (k = {result.release['k']:.3g}, d_opt {result.d_opt:.4f} m)")
+    if hasattr(result, "trajectory"):
+        plant, dyn, limits, _ = baseline_inputs(result, ks_mode)
+        params_vhc = plant.parameter_vector(result.parameters)
+        tv, Xv, Uv = vhc_samples(result, plant, dyn)
+        jv = judge(plant, params_vhc, tv, Xv, Uv, limits)
+        print(f"VHC planner: wall {vhc_wall:.2f} s (build + solve, stages 1 and 2, 1 kHz trajectory), "
+              f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset {vhc_swing:.2f} s)")
+        print(f"    d_opt {result.d_opt:.4f} m, planned d {result.distance:.4f} m, Ks {result.ks:.0f} N.m/rad, "
+              f"swing {result.swing_time:.3f} s, trajectory {tv[-1]:.3f} s")
+        print(_fmt_judge(jv))
     rows = []
     for mesh in meshes:
         ks_value = ks_value_of(result)
@@ -215,10 +256,22 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess):
               f"d {sol.distance:.4f} m, Ks {sol.Ks:.0f} N.m/rad, swing {sol.T:.3f} s, "
               f"collocation residual {sol.collocation_residual():.1e}")
         print(_fmt_judge(jb))
-        print(f"    ratio baseline / VHC: wall {wall / vhc_wall:.1f}x, solve {sol.solve_time / vhc_solve:.1f}x "
-              f"(solve vs VHC swing + onset only {sol.solve_time / max(vhc_swing, 1e-9):.1f}x); "
-              f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
         rows.append((mesh, wall, sol.solve_time, sol.distance, jb["d_sim"], sol.success))
+        if jv is None:
+            continue
+        # speed-up of the VHC planner = baseline time / VHC time (target >= 20 at an equal or longer pitch)
+        print(f"    VHC speed-up (baseline time / VHC time): wall {wall / vhc_wall:.3g}x, solve {sol.solve_time / vhc_solve:.3g}x "
+              f"(baseline solve / VHC swing + onset solve {sol.solve_time / max(vhc_swing, 1e-9):.3g}x); "
+              f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
+    if extra_first_k and hasattr(result, "trajectory") and result.release["k"] != result.config.k:
+        # the VHC planner lowered k (section II.B iteration); the baseline may reach the first target
+        first = stage1_target(config)
+        sol, wall, plant, dyn, limits = run_baseline(first, meshes[0], ks_mode, ks_value_of(first), T_guess)
+        t, X, U, _ = sol.sample(1000.0)
+        jb = judge(plant, sol.params, t, X, U, limits)
+        print(f"Baseline on stage 1's first target (k = {first.release['k']:.3g}, d_opt {first.d_opt:.4f} m), "
+              f"{meshes[0]} intervals: {sol.status}, wall {wall:.2f} s, d {sol.distance:.4f} m, Ks {sol.Ks:.0f} N.m/rad")
+        print(_fmt_judge(jb))
     return result, rows
 
 
@@ -229,7 +282,8 @@ def main(argv=None):
     ap.add_argument("--T-guess", type=float, default=0.6, help="baseline swing-time guess (s)")
     ap.add_argument("--stiff-ks", type=float, default=2000.0, help="Ks of the stiff case (N.m/rad)")
     ap.add_argument("--stiff-mesh", type=int, nargs="+", default=[40, 160], help="baseline meshes of the stiff case")
-    ap.add_argument("--no-stiff", action="store_true", help="skip the stiff-spring case")
+    ap.add_argument("--cases", nargs="+", choices=["default", "stiff"], default=["default", "stiff"],
+                    help="which cases to run (default: both)")
     args = ap.parse_args(argv)
 
     from planner import load_config
@@ -237,9 +291,10 @@ def main(argv=None):
     print("Planner benchmark: VHC planner (eq. (7)-(13)) vs full-state direct collocation (CasADi + IPOPT)")
     # default case: the baseline optimises Ks within the config's bounds, as eq. (13) does,
     # starting from the config's ks_init
-    compare(f"default config {args.config}: Ks free", args.config, args.mesh, "free",
-            lambda r: r.config.ks_init, args.T_guess)
-    if not args.no_stiff:
+    if "default" in args.cases:
+        compare(f"default config {args.config}: Ks free", args.config, args.mesh, "free",
+                lambda r: r.config.ks_init, args.T_guess, extra_first_k=True)
+    if "stiff" in args.cases:
         raw = copy.deepcopy(load_config(args.config).raw)
         raw.setdefault("stiffness", {}).update(ks_min=args.stiff_ks, ks_max=args.stiff_ks, ks_init=args.stiff_ks)
         compare(f"stiff spring: Ks fixed at {args.stiff_ks:.0f} N.m/rad", raw, args.stiff_mesh, None,
