@@ -523,7 +523,8 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
 
     nlp = {"x": w, "f": objective, "g": ca.vertcat(*g)}
     ipopt_opts = {"print_level": options.print_level, "sb": "yes", "max_iter": 3000, "tol": 1e-6,
-                  "acceptable_tol": 1e-6, "mu_strategy": "adaptive"}
+                  "acceptable_tol": 1e-6, "constr_viol_tol": 1e-7, "acceptable_constr_viol_tol": 1e-6,
+                  "mu_strategy": "adaptive"}
     ipopt_opts.update(options.ipopt)
     solver = ca.nlpsol("baseline_collocation", "ipopt", nlp,
                        {"ipopt": ipopt_opts, "print_time": False, "error_on_fail": False})

@@ -134,15 +134,20 @@ def test_sampled_polynomial_follows_the_simulation(plant, solution):
     assert np.allclose(u, solution.torque(t)) and du.shape == u.shape
 
 
-def test_legendre_and_free_stiffness(plant):
-    opts = CollocationOptions(n_intervals=12, T_guess=0.4, scheme="legendre", ks="free")
+def test_free_stiffness(plant):
+    # Ks as a decision variable within its bounds, as in eq. (13)
+    opts = CollocationOptions(n_intervals=12, T_guess=0.4, ks="free")
     sol = solve_baseline(plant, LIMITS, TARGET, opts, plant.parameter_vector({"wrist.Ks": 1000.0}))
     assert sol.success, sol.status
     assert LIMITS.ks_bounds[0] - 1e-6 <= sol.Ks <= LIMITS.ks_bounds[1] + 1e-6
+    assert sol.params[plant.parameter_names.index("wrist.Ks")] == sol.Ks
     assert sol.collocation_residual() < 1e-4
+    assert sol.scale_s == pytest.approx(1.0, abs=1e-6)
 
 
-def test_second_chain(plant):
+@pytest.mark.parametrize("scheme", ["radau", "legendre"])
+def test_second_chain(scheme):
+    # nothing is wired to three joints: a two-link arm with an elastic elbow, both schemes
     two = load_plant("LWRPitch.TwoLinkElasticElbow")
     lim = BaselineLimits(
         state_bounds={"q[1]": (-math.pi, math.pi), "q[2]": (-2.0, 2.0), "dq[1]": (-4.0, 4.0), "dq[2]": (-8.0, 8.0),
@@ -150,11 +155,15 @@ def test_second_chain(plant):
         torque_bounds={"tau1": (-30.0, 30.0), "tau2": (-10.0, 10.0)},
         torque_rate={"tau1": 500.0, "tau2": 500.0},
     )
-    tgt = ReleaseTarget(q_e={"q[1]": 0.3, "q[2]": 0.2}, qd_e={"dq[1]": 4.0, "dq[2]": 6.0})
-    sol = solve_baseline(two, lim, tgt, CollocationOptions(n_intervals=12, T_guess=0.5), two.parameter_vector())
+    # arm below the horizontal turning up: the ball leaves forward and upward
+    tgt = ReleaseTarget(q_e={"q[1]": -0.4, "q[2]": 0.3}, qd_e={"dq[1]": 4.0, "dq[2]": 6.0})
+    sol = solve_baseline(two, lim, tgt, CollocationOptions(n_intervals=12, T_guess=0.5, scheme=scheme), two.parameter_vector())
     assert sol.success, sol.status
     assert sol.collocation_residual() < 1e-4
-    assert sol.distance > 0
+    assert sol.scale_s == pytest.approx(1.0, abs=1e-6)  # the full release velocity is reachable
+    _, xs = sol.simulate()
+    # 12 intervals are coarse for the elbow spring: 0.1 rad/s on the release state
+    assert np.abs(xs[-1] - sol.x_nodes[-1]).max() < 0.1
 
 
 @pytest.mark.parametrize(
