@@ -263,9 +263,12 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         print(f"    VHC speed-up (baseline time / VHC time): wall {wall / vhc_wall:.3g}x, solve {sol.solve_time / vhc_solve:.3g}x "
               f"(baseline solve / VHC swing + onset solve {sol.solve_time / max(vhc_swing, 1e-9):.3g}x); "
               f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
-    if extra_first_k and hasattr(result, "trajectory") and result.release["k"] != result.config.k:
-        # the VHC planner lowered k (section II.B iteration); the baseline may reach the first target
+    if extra_first_k and hasattr(result, "trajectory"):
+        # if the VHC planner lowered k (section II.B iteration), its target is shorter than
+        # stage 1's first one: show whether the baseline reaches that first target
         first = stage1_target(config)
+        if abs(first.d_opt - result.d_opt) <= 1e-9 * first.d_opt:
+            return result, rows
         sol, wall, plant, dyn, limits = run_baseline(first, meshes[0], ks_mode, ks_value_of(first), T_guess)
         t, X, U, _ = sol.sample(1000.0)
         jb = judge(plant, sol.params, t, X, U, limits)
