@@ -42,7 +42,7 @@ cosim: fmu plan
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-bench: $(STAMP) fmu
+bench: $(STAMP) fmu plan
 	$(PY) -m benchmarks
 
 clean:
