@@ -9,11 +9,14 @@ Procedure (section II.B): for k = k, k*k_factor, ... >= k_min:
   2. stage 2 (13) from rest (a turning point, Y_0 = 0);
   3. if its release speed falls short and charging is enabled: stage 2 again with a charging
      segment in front (Y_0 > 0, eq. (14));
-  4. stop at the first k whose plan reaches the release state (within the velocity margin);
-     otherwise keep the longest plan and report what stops it and by how much.
-Then the time-domain onset/charging segment from the held pose (charging.py), the chained
-1 kHz trajectory (trajectory.py) and, in `spring` mode, the best rigid plan with the same motor
-limits (stage 1 with the compliant link capped at the motor's velocity, k = 1) for comparison.
+  4. each candidate that reaches the release state is realised: the time-domain onset/charging
+     segment from the held pose (charging.py), the chained 1 kHz trajectory (trajectory.py) and
+     the verify-and-tighten loop; if that fails (e.g. the charging segment to the required
+     thetad_0 is infeasible), the next candidate is tried (charging after a rest swing whose
+     onset fails), then the next k. The first realised candidate ends the iteration.
+If no k reaches the release state, the longest realisable candidate is kept and the plan reports
+what stops it and by how much. In `spring` mode, the best rigid plan with the same motor limits
+(stage 1 with the compliant link capped at the motor's velocity, k = 1) is the comparison.
 """
 from __future__ import annotations
 
@@ -48,13 +51,11 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given."""
     from model import ModelicaError, load_plant
 
-    from .charging import solve_onset
     from .dynamics import build_dynamics
     from .outputs import build_plan_dict, write_outputs
     from .stage1 import solve_stage1
     from .stage2 import solve_swing, swing_problem
-    from .trajectory import assemble
-    from .verify import check_samples, margins_as_dict, tighten, zero_margins
+    from .verify import margins_as_dict
 
     timings = {}
     t0 = time.perf_counter()
@@ -72,92 +73,112 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     timings["build_swing_nlp"] = time.perf_counter() - t1
 
-    attempts, best = [], None
+    attempts = []
     k = cfg.k
-    t_s1 = t_s2 = 0.0
+    t_s1 = t_s2 = t_real = 0.0
     seeds = []            # solutions of earlier k: warm starts of the next swing NLP
-    last_error = None
+    partial = []          # (distance, order, st1, sw): swings short of the release state, realised last
+    errors_all = []
+    done = None           # (st1, sw, onset, traj, chk, rounds, margins) of the plan that is kept
+
+    def realise(st1, sw, label):
+        """Onset/charging segment + 1 kHz verify-and-tighten for one swing candidate, or None (recorded)."""
+        nonlocal t_real
+        tr = time.perf_counter()
+        try:
+            return _realise(dyn, cfg, prob, p, st1, sw, quiet)
+        except PlanError as e:
+            errors_all.append(e)
+            attempts.append({"k": sw.k, "candidate": label, "realised": False, "error": str(e),
+                             "binding": list(e.binding)})
+            return None
+        finally:
+            t_real += time.perf_counter() - tr
+
     while True:
         ta = time.perf_counter()
         st1 = solve_stage1(dyn, cfg, p, k, quiet=quiet)
         tb = time.perf_counter()
         t_s1 += tb - ta
-        # a stage-2 failure at this k means "k not reachable": record it and try the next k
-        sw, kind, errors = None, "rest", []
+        # a stage-2 failure at this k means "k not reachable": record it and try the next k.
+        # Candidates in order: the swing from rest, then (if it falls short, or if its onset segment
+        # is infeasible) the swing after a charging segment (eq. (14)).
+        errors = []
+        cands = []
         try:
             sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[s for s in seeds if s.y0_max == 0.0])
+            sw.k = k
+            cands.append((sw, "rest"))
         except PlanError as e:
             errors.append(e)
-        if (sw is None or sw.Y_e < (1 - REACHED_TOL) * sw.Y_target) and cfg.charging_enabled:
+
+        def charging_candidate():
             y0_max = cfg.charging_speed_max**2 / (st1.release["speed"] * (1 - cfg.velocity_margin)) ** 2
             try:
                 sw_c = solve_swing(prob, cfg, st1, p, y0_max=y0_max, quiet=quiet,
-                                   seeds=([sw] if sw is not None else []) + [s for s in seeds if s.y0_max > 0.0])
-                if sw is None or sw_c.Y_e > sw.Y_e:
-                    sw, kind = sw_c, "charging"
+                                   seeds=[c[0] for c in cands] + [s for s in seeds if s.y0_max > 0.0])
             except PlanError as e:
                 errors.append(e)
-        if sw is None:
-            t_s2 += time.perf_counter() - tb
+                return None
+            sw_c.k = k
+            if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
+                return None   # the optimum needs no charging: the same as the swing from rest
+            return sw_c
+
+        rest_reached = bool(cands) and _reached(cands[0][0])
+        if not rest_reached and cfg.charging_enabled:
+            sw_c = charging_candidate()
+            if sw_c is not None:
+                cands.append((sw_c, "charging"))
+        t_s2 += time.perf_counter() - tb
+        if not cands:
             attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": None, "reached": False,
                              "binding": [b for e in errors for b in e.binding], "error": str(errors[-1])})
-            last_error = errors[-1]
-            k_next = k * cfg.k_factor
-            if k_next < cfg.k_min - 1e-12:
+            errors_all.append(errors[-1])
+        # reached first; among reached ones the swing from rest (charging only when needed); then longer first
+        cands.sort(key=lambda c: (not _reached(c[0]), c[1] != "rest" and _reached(c[0]), -_distance_fraction(c[0])))
+        for sw, kind in cands:
+            attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target, "start": kind,
+                             "reached": _reached(sw), "binding": sw.binding})
+        if cands:
+            seeds = [cands[0][0]]
+        for sw, kind in cands:
+            if not _reached(sw):
+                partial.append((_distance_fraction(sw) * st1.d_opt, len(partial), st1, sw))
+                continue
+            done = realise(st1, sw, kind)
+            if done is not None:
                 break
-            k = k_next
-            continue
-        sw.k = k
-        seeds = [sw]
-        t_s2 += time.perf_counter() - tb
-        reached = sw.Y_e >= (1 - REACHED_TOL) * sw.Y_target
-        attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target, "start": kind,
-                         "reached": bool(reached), "binding": sw.binding})
-        cand = (st1, sw, kind)
-        if best is None or _distance_fraction(sw) * st1.d_opt > _distance_fraction(best[1]) * best[0].d_opt or reached:
-            best = cand
-        if reached:
+        if done is None and rest_reached and cfg.charging_enabled:
+            # the swing from rest reaches the release state but its onset is infeasible: charging instead
+            tc = time.perf_counter()
+            sw_c = charging_candidate()
+            t_s2 += time.perf_counter() - tc
+            if sw_c is not None:
+                attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
+                                 "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
+                if _reached(sw_c):
+                    done = realise(st1, sw_c, "charging")
+                else:
+                    partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
+        if done is not None:
             break
         k_next = k * cfg.k_factor
         if k_next < cfg.k_min - 1e-12:
             break
         k = k_next
+    # no candidate reaches the release state: the longest one that can be realised, reported as short
+    for _, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
+        if done is not None:
+            break
+        done = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
     timings["stage1"] = t_s1
     timings["stage2"] = t_s2
-    if best is None:
-        raise last_error
-    st1, sw, kind = best
-    t3 = time.perf_counter()
-    onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet)
-    timings["onset"] = time.perf_counter() - t3
-    # verify-and-tighten: resample at 1 kHz, re-evaluate every limit on the plant; a limit that is
-    # exceeded in a segment is tightened in that segment's NLP by the excess plus a margin, and the
-    # segments are solved again (warm-started), at most cfg.verify_rounds times.
-    t4 = time.perf_counter()
-    margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
-    rounds = []
-    for rnd in range(cfg.verify_rounds + 1):
-        traj = assemble(dyn, cfg, prob, st1, sw, onset)
-        chk = check_samples(dyn, cfg, sw.k, traj, sw.params)
-        rounds.append({"round": rnd, "violations": [v.describe() for v in chk.violations],
-                       "distance": traj.distance, "Y_e/Y_target": sw.Y_e / sw.Y_target})
-        if not chk.violations:
-            break
-        if rnd == cfg.verify_rounds:
-            raise PlanError(
-                f"the plan still exceeds limits at {cfg.sample_rate:g} Hz after {cfg.verify_rounds} verify-and-tighten "
-                "rounds (refine [vhc] grid or [charging] grid)", binding=[v.describe() for v in chk.violations])
-        on_sw = [v for v in chk.violations if v.segment == "swing"]
-        on_on = [v for v in chk.violations if v.segment != "swing"]
-        margins["onset"] = tighten(margins["onset"], on_on)
-        if on_sw:
-            margins["swing"] = tighten(margins["swing"], on_sw)
-            k_sw = sw.k
-            sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], warm=sw)
-            sw.k = k_sw
-        onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+    timings["onset_and_verify"] = t_real
+    if done is None:
+        raise errors_all[-1]
+    st1, sw, onset, traj, chk, rounds, margins = done
     kind = "charging" if sw.Y0 > 1e-9 * sw.Y_target else "rest"
-    timings["verify_and_tighten"] = time.perf_counter() - t4
     verification = {"sample_rate": cfg.sample_rate, "rounds": rounds,
                     "margins": {seg: margins_as_dict(dyn, m) for seg, m in margins.items()},
                     "worst_ratio_to_limit": chk.worst_ratio,
@@ -177,6 +198,53 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
         trajectory=traj.frame, plan=plan_dict, timings=timings,
     )
+
+
+def _reached(sw) -> bool:
+    return bool(sw.Y_e >= (1 - REACHED_TOL) * sw.Y_target)
+
+
+def _realise(dyn, cfg, prob, p, st1, sw, quiet):
+    """Onset/charging segment from the held pose and the 1 kHz verify-and-tighten loop for one swing.
+
+    The 1 kHz samples are re-evaluated on the plant; every limit exceeded in a segment is tightened
+    in that segment's NLP by the excess plus a margin (verify.tighten), a limit tightened past the
+    shared junction state is moved in the swing too (verify.junction_margins), and the segments are
+    re-solved warm-started, at most cfg.verify_rounds times. Raises PlanError if a segment has no
+    solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
+    """
+    from .charging import solve_onset, swing_start_state
+    from .stage2 import solve_swing
+    from .trajectory import assemble
+    from .verify import check_samples, junction_margins, tighten, zero_margins
+
+    onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet)
+    margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
+    rounds = []
+    for rnd in range(cfg.verify_rounds + 1):
+        traj = assemble(dyn, cfg, prob, st1, sw, onset)
+        chk = check_samples(dyn, cfg, sw.k, traj, sw.params)
+        rounds.append({"round": rnd, "violations": [v.describe() for v in chk.violations],
+                       "distance": traj.distance, "Y_e/Y_target": sw.Y_e / sw.Y_target})
+        if not chk.violations:
+            return st1, sw, onset, traj, chk, rounds, margins
+        if rnd == cfg.verify_rounds:
+            raise PlanError(
+                f"the plan still exceeds limits at {cfg.sample_rate:g} Hz after {cfg.verify_rounds} verify-and-tighten "
+                "rounds (refine [vhc] grid or [charging] grid)", binding=[v.describe() for v in chk.violations])
+        on_sw = [v for v in chk.violations if v.segment == "swing"]
+        on_on = [v for v in chk.violations if v.segment != "swing"]
+        margins["onset"] = tighten(margins["onset"], on_on)
+        # the junction is shared: an onset limit tightened past the swing's start state moves the swing's too
+        margins["swing"], moved = junction_margins(dyn, cfg, sw.k, *swing_start_state(prob, sw), sw.params,
+                                                   margins["onset"], margins["swing"])
+        rounds[-1]["junction_margins_shared"] = moved
+        if on_sw or moved:
+            margins["swing"] = tighten(margins["swing"], on_sw)
+            k_sw = sw.k
+            sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], warm=sw)
+            sw.k = k_sw
+        onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
 
 
 def _distance_fraction(sw) -> float:

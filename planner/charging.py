@@ -147,6 +147,19 @@ class OnsetProblem:
         return np.concatenate([np.atleast_1d(np.asarray(values[k], float)).ravel() for k, _ in self.param_layout])
 
 
+def swing_start_state(prob, sw):
+    """Full-coordinate q, qd, qdd of the swing at theta_0 (eq. (7a)-(7c)): the junction state.
+
+    qd = Phi' thetad_0, qdd = Phi'' Y_0 + Phi' thetadd_0 with thetadd_0 = -(beta Y_0 + gamma) / alpha (8a).
+    """
+    pt = prob.point(0.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, sw.params)
+    q0, P1, P2 = (np.array(o).ravel() for o in pt[:3])
+    alpha, beta, gamma = (float(o) for o in pt[4:7])
+    Y0 = max(sw.Y0, 0.0)
+    thdd0 = -(beta * Y0 + gamma) / alpha
+    return q0, P1 * np.sqrt(Y0), P2 * Y0 + P1 * thdd0
+
+
 _CACHE = {}
 
 
@@ -170,14 +183,8 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     op = onset_problem(dyn, D, K)
     n = len(dyn.link_idx)
     p = sw.params
-    # swing start state (eq. (7a)-(7c) at theta_0)
-    pt = prob.point(0.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, p)
-    q0, P1, P2 = (np.array(o).ravel() for o in pt[:3])
-    alpha, beta, gamma = (float(o) for o in pt[4:7])
+    q0, v0, a0 = swing_start_state(prob, sw)
     Y0 = max(sw.Y0, 0.0)
-    thdd0 = -(beta * Y0 + gamma) / alpha
-    v0 = P1 * np.sqrt(Y0)
-    a0 = P2 * Y0 + P1 * thdd0
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
     qe, ve, ae = q0[dyn.link_idx], v0[dyn.link_idx], a0[dyn.link_idx]
     lv = limit_vectors(dyn, cfg, getattr(sw, "k", cfg.k), margins)

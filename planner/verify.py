@@ -125,3 +125,44 @@ def margins_as_dict(dyn, margins: dict) -> dict:
     return {"q_min": dict(zip(pos, map(float, margins["q_min"]))), "q_max": dict(zip(pos, map(float, margins["q_max"]))),
             "qd": dict(zip(pos, map(float, margins["qd"]))), "tau": dict(zip(inp, map(float, margins["tau"]))),
             "tau_rate": dict(zip(inp, map(float, margins["tau_rate"]))), "z": float(margins["z"])}
+
+
+def junction_margins(dyn, cfg, k: float, q0, v0, a0, params, onset_margins: dict, swing_margins: dict):
+    """Swing margins that keep the junction state inside the onset's tightened limits.
+
+    The onset/charging segment ends exactly at the swing's start state (q, qd, qdd and so the
+    torques are continuous there). When the verify loop tightens a limit of the onset segment
+    that the swing's start lies at (e.g. a swing starting at a joint's position limit), the onset
+    NLP becomes infeasible unless the swing starts inside the tightened limit too. For every
+    limit (position, velocity, torque, height) that the start state q0, v0, a0 (full coordinates)
+    violates under `onset_margins`, the swing's margin is raised to the onset's plus
+    MARGIN_EXTRA x |limit|. Returns (new swing margins, list of the limit names moved).
+    """
+    from .stage2 import limit_vectors
+
+    lv = limit_vectors(dyn, cfg, k, onset_margins)
+    base = limit_vectors(dyn, cfg, k)
+    tau = np.array(dyn.inverse_dynamics(q0, v0, a0, params)).ravel()
+    hts = np.array(dyn.heights(q0, params)).ravel()
+    m = {key: (val.copy() if isinstance(val, np.ndarray) else val) for key, val in swing_margins.items()}
+    moved = []
+
+    def share(key, idx, over, lim_value, name):
+        if over <= 0:
+            return
+        extra = MARGIN_EXTRA * max(abs(lim_value), 1e-3 if key == "z" else 1e-6)
+        if key == "z":
+            m["z"] = max(m["z"], onset_margins["z"]) + extra
+        else:
+            m[key][idx] = max(m[key][idx], onset_margins[key][idx]) + extra
+        moved.append(f"{key} {name}")
+
+    for i, n in enumerate(dyn.plant.positions):
+        share("q_min", i, lv["qmin"][i] - q0[i], base["qmin"][i], n)
+        share("q_max", i, q0[i] - lv["qmax"][i], base["qmax"][i], n)
+        share("qd", i, abs(v0[i]) - lv["vmax"][i], base["vmax"][i], n)
+    for i, u in enumerate(dyn.plant.input_names):
+        share("tau", i, abs(tau[i]) - lv["taumax"][i], base["taumax"][i], u)
+    if hts.size:
+        share("z", 0, lv["zmin"] - hts.min(), base["zmin"], "height")
+    return m, moved
