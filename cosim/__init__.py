@@ -8,5 +8,5 @@ Modules, in data-flow order:
     sensors.py, packet_loss.py, transport.py (+ can_*.py)       what lies between the two sides
     loop.py, fast_loop.py    the 1 kHz closed loop (Python blocks / compiled controller tick)
     ball.py, metrics.py, figures.py, report.py, run.py, cli.py   results; `python -m cosim`
-    reference_plant.py, synthetic_plan.py, testing.py            references and test inputs
+    reference_plant.py, synthetic_plan.py                        references and a stand-in plan (tests, benchmarks)
 """

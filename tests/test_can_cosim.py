@@ -1,6 +1,6 @@
 """The co-simulation master (cosim/run.py) over the CAN transports of cosim/can_bus.py.
 
-Plan: cosim/synthetic_plan.py's short stand-in pitch (cosim.testing.synthetic_plan_dir; the
+Plan: cosim/synthetic_plan.py's short stand-in pitch (test_cosim_support.synthetic_plan_dir; the
 planner's own plan is used by tests/test_cosim.py); plant: the FMI 2.0 CS FMU (fixture `fmu_paths`).
 
 Bound on |d_virtual - d_direct| (the landing distance over the virtual bus against direct calls),
@@ -33,7 +33,7 @@ from cosim.can_bus import CanTransport
 from cosim.can_codec import JointFrameCodec
 from cosim.config import load_config
 from cosim.run import CosimSession, write_run
-from cosim.testing import ROOT, synthetic_plan_dir
+from test_cosim_support import ROOT, synthetic_plan_dir
 from cosim.transport import DirectTransport, JointCommand, JointStatus
 
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"

@@ -1,7 +1,7 @@
 """The co-simulation of the planner's pitch (issue 4, "What it must show").
 
 Plan: out/plan when current, else the planner run once into a temporary directory
-(cosim/testing.py); FMUs: the session fixture `fmu_paths` (tests/conftest.py).
+(tests/test_cosim_support.py); FMUs: the session fixture `fmu_paths` (tests/conftest.py).
 
 Stated tolerances:
 - nominal: landing distance within 1 % of the planned one; rigid joints' max tracking
@@ -23,7 +23,7 @@ import pytest
 
 from cosim.config import load_config
 from cosim.run import CosimSession, write_run
-from cosim.testing import ROOT, planner_plan_dir
+from test_cosim_support import ROOT, planner_plan_dir
 
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"
 VHC_TOL_DEG = 0.1

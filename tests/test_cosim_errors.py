@@ -13,7 +13,7 @@ import sys
 import pytest
 
 from cosim.cli import main
-from cosim.testing import ROOT, synthetic_plan_dir
+from test_cosim_support import ROOT, synthetic_plan_dir
 
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"
 

@@ -13,7 +13,7 @@ import pytest
 from cosim.ball import fly, vacuum_distance
 from cosim.config import load_config
 from cosim.run import CosimSession
-from cosim.testing import ROOT, synthetic_plan_dir
+from test_cosim_support import ROOT, synthetic_plan_dir
 
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"
 

@@ -1,4 +1,4 @@
-"""Inputs for the co-simulation tests, built once per process: the planner's plan and a synthetic plan.
+"""Inputs for the co-simulation tests (no tests here), built once per process: the planner's plan and a synthetic plan.
 
 - `planner_plan_dir()`: out/plan when it is newer than every source it is made from
   (modelica/, model/, planner/ and the planner config), else the planner run once
@@ -61,6 +61,6 @@ def _tmpdir(prefix: str) -> Path:
 
 @lru_cache(maxsize=None)
 def synthetic_plan_dir() -> Path:
-    from .synthetic_plan import write_synthetic_plan
+    from cosim.synthetic_plan import write_synthetic_plan
 
     return write_synthetic_plan(_tmpdir("cosim-test-synplan-") / "plan")
