@@ -45,6 +45,8 @@ class PlanResult:
     trajectory: object            # pandas.DataFrame
     plan: dict                    # contents of plan.json
     timings: dict = field(default_factory=dict)
+    onset: object = None          # charging.OnsetSegment (the onset/charging segment from the held pose)
+    swing: object = None          # stage2.SwingSolution (the VHC swing)
 
 
 def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanResult:
@@ -119,6 +121,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
                                    seeds=[c[0] for c in cands] + [s for s in seeds if s.y0_max > 0.0])
             except PlanError as e:
                 errors.append(e)
+                attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
+                                 "binding": list(e.binding), "error": str(e)})
                 return None
             sw_c.k = k
             if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
@@ -196,7 +200,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     return PlanResult(
         config=cfg, plant_name=plant.name, parameters=params, release=plan_dict["release"], d_opt=st1.d_opt,
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
-        trajectory=traj.frame, plan=plan_dict, timings=timings,
+        trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw,
     )
 
 

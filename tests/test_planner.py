@@ -113,23 +113,86 @@ def test_determinism(base_cfg, lwr_plan):
     np.testing.assert_allclose(res2.trajectory["q1"].to_numpy(), res1.trajectory["q1"].to_numpy(), rtol=1e-9, atol=1e-12)
 
 
-def test_charging_segment_when_no_swing_from_rest_suffices(base_cfg):
+# Charging (eq. (14)): the default arm with 80 % of its torque limits. No swing from a turning point
+# reaches the release velocity, the swing then starts with thetad_0 > 0 after a charging segment
+# from the held pose; speed_max lets the charging segment reach the thetad_0 that eq. (14) asks for.
+CHARGING = {"limits": {"tau_max": [140.8, 80.0, 30.4]}, "charging": {"speed_max": 3.0}}
+
+
+@pytest.fixture(scope="module")
+def charging_plan(base_cfg):
     c = small(base_cfg)
-    c["release"].update({"compliant_mode": "spring", "k": 2.5, "k_min": 2.5})
-    res = plan(c)
+    for sec, d in CHARGING.items():
+        c[sec].update(d)
+    return plan(c)
+
+
+def check_junction(res):
+    """The chained trajectory is continuous in q and qd where the onset/charging segment meets the swing:
+    analytically (the segment's end from its time-domain Bezier and flatness vs the VHC at theta_0 with
+    thetad_0, eq. (7)) and on the 1 kHz samples (no jump larger than the local motion explains)."""
+    from planner.charging import swing_start_state
+    from planner.stage2 import swing_problem
+
+    cfg = res.config
+    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    prob = swing_problem(dyn, cfg.degree, cfg.grid)
+    q0, v0, a0 = swing_start_state(prob, res.swing)
+    q, v, a, _, _ = res.onset.sample(np.array([res.onset.duration]))
+    np.testing.assert_allclose(q[:, 0], q0, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(v[:, 0], v0, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(a[:, 0], a0, rtol=0, atol=1e-3 * max(1.0, np.max(np.abs(a0))))
+    fr = res.trajectory
+    names = column_names(dyn)
+    seg = fr["segment"].to_numpy()
+    j = int(np.argmax(seg == "swing"))
+    assert j > 0 and seg[j - 1] == res.onset.kind
+    dt = float(fr["t"].iloc[j] - fr["t"].iloc[j - 1])
+    for n in dyn.plant.positions:
+        qn, vn = fr[names[n]].to_numpy(), fr["d" + names[n]].to_numpy()
+        an = np.abs(fr["dd" + names[n]].to_numpy())
+        amax = max(an[j - 1], an[j])
+        assert abs(qn[j] - qn[j - 1] - (vn[j] + vn[j - 1]) / 2 * dt) <= amax * dt**2 + 1e-9, f"position jump {n}"
+        assert abs(vn[j] - vn[j - 1]) <= 1.5 * amax * dt + 1e-9, f"velocity jump {n}"
+    return v0
+
+
+def test_charging_segment_when_no_swing_from_rest_suffices(charging_plan):
+    res = charging_plan
     seg = res.plan["segments"]
-    assert seg[1]["start"] == "charging" and seg[0]["kind"] == "charging", seg
-    assert seg[1]["thetad0"] > 0
+    assert seg[0]["kind"] == "charging" and seg[1]["start"] == "charging", seg
+    its = res.plan["k_iteration"]
+    assert not any(a.get("start") == "rest" and a.get("reached") for a in its), "a swing from rest reaches the release state"
+    # the charging segment ends at the thetad_0 of the swing, which eq. (14) asks for the release velocity
+    thd0 = seg[1]["thetad0"]
+    assert thd0 > 0.1 and seg[0]["thetad_end"] == pytest.approx(thd0, rel=1e-12)
+    sw = res.swing
+    assert sw.E * thd0**2 + sw.Q == pytest.approx(sw.Y_e, rel=1e-9)          # Y_e = E Y_0 + Q, eq. (14)
+    assert sw.Y_e >= (1 - 1e-3) * sw.Y_target and thd0 == pytest.approx(seg[1]["thetad0_eq14"], rel=2e-3)
+    assert res.plan["distance"]["within_1_percent"], res.plan["distance"]
+    v0 = check_junction(res)
+    assert np.linalg.norm(v0) > 0.1          # the arm is moving at the junction
     check_limits(res)
 
 
-def test_spring_mode_reports_ks_and_gain(base_cfg):
+@pytest.fixture(scope="module")
+def spring_plan(base_cfg):
     c = small(base_cfg)
     c["release"].update({"compliant_mode": "spring", "k": 1.5, "k_min": 1.0})
-    res = plan(c)
+    return c, plan(c)
+
+
+def test_spring_mode_reports_ks_and_gain(spring_plan):
+    c, res = spring_plan
     sv = res.plan["spring_vs_rigid"]
     assert c["stiffness"]["ks_min"] * (1 - 1e-6) <= sv["Ks_opt"] <= c["stiffness"]["ks_max"] * (1 + 1e-6)
+    assert sv["Ks_opt"] == pytest.approx(res.ks) and res.plan["plant"]["Ks"] == pytest.approx(res.ks)
     assert sv["gain_m"] == pytest.approx(res.distance - sv["rigid_d_opt"])
+    # the rigid bound caps the compliant link at the motor's limit: it cannot exceed the spring bound (k >= 1)
+    assert 0 < sv["rigid_d_opt"] <= res.d_opt * (1 + 1e-9)
+    d = res.plan["distance"]
+    assert d["within_1_percent"] or d["limited_by"], "a plan short of d_opt must say what stops it"
+    check_junction(res)
     check_limits(res)
 
 
@@ -141,7 +204,10 @@ def test_second_chain_two_link_elastic_elbow(base_cfg):
                         "tau_max": [40.0, 15.0], "tau_rate_max": [800.0, 400.0]})
     c["stiffness"].update({"ks_min": 20.0, "ks_max": 500.0, "ks_init": 150.0})
     res = plan(c)
-    assert list(res.trajectory.columns[:12]) == ["t", "q1", "q2", "dq1", "dq2", "ddq1", "ddq2", "delta2", "ddelta2", "tau1", "tau2", "dddelta2"][:12]
+    assert list(res.trajectory.columns[:12]) == ["t", "q1", "q2", "dq1", "dq2", "ddq1", "ddq2", "delta2", "ddelta2", "tau1", "tau2", "dddelta2"]
+    d = res.plan["distance"]
+    assert d["within_1_percent"] or d["limited_by"], d
+    check_junction(res)
     check_limits(res)
 
 
