@@ -97,9 +97,14 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         finally:
             t_real += time.perf_counter() - tr
 
+    rigid = None
+    if cfg.mode == "spring":
+        # the best rigid plan with the same motor limits (comparison, and a start of every spring stage 1)
+        rigid = solve_stage1(dyn, cfg, p, 1.0, qd_cap_c=cfg.limits.motor_qd_max, quiet=quiet)
     while True:
         ta = time.perf_counter()
-        st1 = solve_stage1(dyn, cfg, p, k, quiet=quiet)
+        st1 = solve_stage1(dyn, cfg, p, k, quiet=quiet,
+                           extra_starts=[(rigid.q_e, rigid.qd_e)] if rigid is not None else None)
         tb = time.perf_counter()
         t_s1 += tb - ta
         # a stage-2 failure at this k means "k not reachable": record it and try the next k.
@@ -187,9 +192,6 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
                     "margins": {seg: margins_as_dict(dyn, m) for seg, m in margins.items()},
                     "worst_ratio_to_limit": chk.worst_ratio,
                     "torque_recomputed_max_diff": chk.torque_mismatch, "passive_row_residual_max": chk.passive_residual}
-    rigid = None
-    if cfg.mode == "spring":
-        rigid = solve_stage1(dyn, cfg, p, 1.0, qd_cap_c=cfg.limits.motor_qd_max, quiet=quiet)
     plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings)
     plan_dict["verification"] = verification
     timings["total"] = time.perf_counter() - t0

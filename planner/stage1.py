@@ -56,8 +56,13 @@ def compliant_velocity_cap(cfg, dyn, k: float) -> float:
     return min(cfg.limits.qd_max[ic], spring_cap) if cfg.mode == "lwr" else spring_cap
 
 
-def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = None, quiet: bool = True) -> Stage1Result:
-    """Solve (4) by multi-start IPOPT; `qd_cap_c` overrides the compliant-link velocity cap (rigid comparison)."""
+def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = None, quiet: bool = True,
+                 extra_starts: list | None = None) -> Stage1Result:
+    """Solve (4) by multi-start IPOPT; `qd_cap_c` overrides the compliant-link velocity cap (rigid comparison).
+
+    `extra_starts`: earlier optima (q_e, qd_e) tried after the random starts, e.g. the rigid optimum in
+    `spring` mode, a feasible point of the looser problem: the spring bound is then never below it.
+    """
     lim = cfg.limits
     n = len(dyn.link_names)
     ic = dyn.link_names.index(dyn.compliant_link)
@@ -99,9 +104,13 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
     solver = ca.nlpsol("stage1", "ipopt", nlp, opts)
     rng = np.random.default_rng(cfg.seed)
     best, optima, stats = None, [], []
+    starts = []
     for s in range(cfg.multistart):
         w0 = np.r_[rng.uniform(lim.q_min, lim.q_max), rng.uniform(-vmax, vmax)]
         w0[n:] = np.abs(w0[n:]) * 0.5 + 0.5 * vmax  # forward-ish velocity guesses
+        starts.append(w0)
+    starts += [np.r_[np.asarray(q, float), np.clip(np.asarray(v, float), -vmax, vmax)] for q, v in (extra_starts or [])]
+    for w0 in starts:
         sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
         st = solver.stats()
         ok = st["success"]
@@ -143,5 +152,5 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
         q_e=q_e, qd_e=qd_e, motor_qd_e=float(qd_e[ic] / k), psi=psi_e, d_opt=dv, k=k,
         release={"x": float(xe), "z": float(ze), "xd": float(xde), "zd": float(zde), "speed": float(np.hypot(xde, zde))},
         active=active, local_optima=sorted(set(round(o, 6) for o in optima), reverse=True),
-        solver={"starts": cfg.multistart, "successful": len(optima), "statuses": sorted(set(stats))},
+        solver={"starts": len(starts), "successful": len(optima), "statuses": sorted(set(stats))},
     )
