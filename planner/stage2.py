@@ -52,7 +52,8 @@ from .errors import PlanError
 
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
-CHARGE_WEIGHT = 0.01   # w_c: cost of Y_0 relative to Y_e: a tie-breaker (smallest thetad_0 of eq. (14) at the cap); it must stay below E = dY_e/dY_0, or charging never pays
+CHARGE_WEIGHT = 0.3    # w_c: cost of Y_0 relative to Y_e. NB: charging pays only where E = dY_e/dY_0 > w_c;
+                       # 0.01 lets the tau x 0.8 charging swing reach the release (k = 1.5) but costs the default 8 s
 DEFLECTION_SCALE = 0.02  # rad: the motor VHC is delta_c = q_c(theta) + 0.02 * Bezier (spring deflection scaled)
 
 
