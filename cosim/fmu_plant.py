@@ -119,6 +119,19 @@ class PlantSide:
             raise FmuError(f"FMU {self.path}: cannot extract: {exc}") from exc
         return self._unzipdir
 
+    def _reset_and_set(self, parameters: dict[str, float], start: dict[str, float], set_values) -> None:
+        """Common start of reset(): check the names, reset a used instance, set parameters and start values.
+
+        set_values is the FMI version's real setter (fmi2 setReal / fmi3 setFloat64).
+        """
+        self._check_settable(list(parameters), "parameter")
+        self._check_settable(list(start), "start")
+        if self._initialised:
+            self.fmu.reset()
+        names = list(parameters) + list(start)
+        if names:
+            set_values(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
+
     def _check_settable(self, names: list[str], role: str) -> None:
         self.require(names, role)
         fixed = [n for n in names if self.variables[n].variability == "constant" or self.variables[n].causality == "calculatedParameter"]
@@ -164,14 +177,8 @@ class CoSimulationPlant(PlantSide):
         self._initialised = False
 
     def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
-        self._check_settable(list(parameters), "parameter")
-        self._check_settable(list(start), "start")
         fmu = self.fmu
-        if self._initialised:
-            fmu.reset()
-        names = list(parameters) + list(start)
-        if names:
-            fmu.setReal(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
+        self._reset_and_set(parameters, start, fmu.setReal)
         fmu.setupExperiment(startTime=0.0)
         fmu.enterInitializationMode()
         fmu.exitInitializationMode()
@@ -271,14 +278,8 @@ class ModelExchangePlant(PlantSide):
         self._initialised = False
 
     def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
-        self._check_settable(list(parameters), "parameter")
-        self._check_settable(list(start), "start")
         fmu = self.fmu
-        if self._initialised:
-            fmu.reset()
-        names = list(parameters) + list(start)
-        if names:
-            fmu.setFloat64(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
+        self._reset_and_set(parameters, start, fmu.setFloat64)
         fmu.enterInitializationMode(startTime=0.0)
         fmu.exitInitializationMode()
         while True:  # event iteration at initialisation (none expected for this plant)
