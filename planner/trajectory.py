@@ -11,7 +11,8 @@ Swing (after the optimiser): Y = thetad^2 is integrated again on a fine theta gr
 exact VHC of the solution, `fine` intervals) so that the samples follow the VHC's reduced
 dynamics (8a) closely rather than the optimiser's coarse grid; t(theta) is the sum of
 2 h / (sqrt(Y_k) + sqrt(Y_k+1)) (exact for piecewise-linear Y, finite at the start where
-Y_0 = 0). At each sample time theta is found on that table, and q, qd = Phi' thetad,
+Y_0 = 0). At each sample time theta and Y are found on that table by `theta_at` (constant
+thetadd within a fine interval, the same piecewise-linear Y), and q, qd = Phi' thetad,
 qdd = Phi'' Y + Phi' thetadd with thetadd = -(beta Y + gamma)/alpha, and the torques are
 the inverse dynamics (8c)-(8f) of the plant at that state.
 """
@@ -70,6 +71,25 @@ def integrate_swing(prob, sw, fine: int = FINE):
     return theta, Y, t
 
 
+def theta_at(t, theta_f, Y_f, t_f):
+    """theta(t) and Y(t) on the fine table, exact for Y piecewise linear in theta.
+
+    On [theta_k, theta_k+1] with Y = Y_k + m (theta - theta_k), thetadd = m / 2 is constant, so
+    theta = theta_k + sqrt(Y_k) tau + m tau^2 / 4 and thetad = sqrt(Y_k) + m tau / 2 (tau = t - t_k),
+    consistent with t_k+1 - t_k = 2 h / (sqrt(Y_k) + sqrt(Y_k+1)). A linear interpolation of theta in t
+    would be wrong right after a start from rest, where theta grows like t^2 over the first
+    fine interval (tens of 1 kHz samples).
+    """
+    k = np.clip(np.searchsorted(t_f, t, side="right") - 1, 0, len(t_f) - 2)
+    tau = np.clip(t - t_f[k], 0.0, t_f[k + 1] - t_f[k])
+    h = theta_f[k + 1] - theta_f[k]
+    m = (Y_f[k + 1] - Y_f[k]) / h
+    r0 = np.sqrt(np.maximum(Y_f[k], 0.0))
+    thd = np.maximum(r0 + m * tau / 2, 0.0)
+    th = np.minimum(theta_f[k] + r0 * tau + m * tau**2 / 4, theta_f[k + 1])
+    return th, thd**2
+
+
 def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     theta_f, Y_f, t_f = integrate_swing(prob, sw)
     if np.any(Y_f[1:] <= 0) or not np.all(np.isfinite(t_f)):
@@ -92,8 +112,7 @@ def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     m_sw = ~m_on
     if m_sw.any():
         tt = ts[m_sw] - T_on
-        th = np.interp(tt, t_f, theta_f)
-        Yv = np.interp(th, theta_f, Y_f)
+        th, Yv = theta_at(tt, theta_f, Y_f, t_f)
         s = (th - sw.theta0) / (sw.theta_e - sw.theta0)
         out = prob.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, DEFLECTION_SCALE, sw.params)
         q, P1, P2 = (np.array(o) for o in out[:3])

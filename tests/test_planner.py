@@ -223,9 +223,6 @@ def test_second_chain_two_link_elastic_elbow(second_chain_plan):
     check_limits(res, continuity=False)
 
 
-@pytest.mark.xfail(reason="known gap (issue 3 open): the 1 kHz resampling interpolates theta linearly in time, but "
-                   "theta grows like t^2 just after a swing from rest, so dq1 jumps 0.096 rad/s in 1 ms at the "
-                   "junction where the accelerations allow 0.078")
 def test_second_chain_1khz_samples_continuous_at_the_junction(second_chain_plan):
     check_junction(second_chain_plan, samples=True)
     check_limits(second_chain_plan)
