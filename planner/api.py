@@ -4,7 +4,7 @@ Inputs: a config (TOML path or dict, see config.py), an optional output folder, 
 (False prints IPOPT's progress). Output: `PlanResult` (see planner/__init__.py); with
 `out_dir`, plan.json, trajectory.csv and release.png are written atomically (outputs.py).
 
-Procedure (section II.B): for k = k, k*k_factor, ... >= k_min:
+Procedure (section II.B): for k = k, k*k_factor, ..., k_min (the last step clamped to k_min):
   1. stage 1 (eq. (4)) with gain k -> release state, d_opt;
   2. stage 2 (13) from rest (a turning point, Y_0 = 0);
   3. if its release speed falls short and charging is enabled: stage 2 again with a charging
@@ -172,10 +172,11 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
                     partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
         if done is not None:
             break
-        k_next = k * cfg.k_factor
-        if k_next < cfg.k_min - 1e-12:
+        # the last step lands on k_min itself (k = 1: the link moves with its motor, which a stiff
+        # spring can always follow), instead of stopping just above it
+        if k <= cfg.k_min * (1 + 1e-12):
             break
-        k = k_next
+        k = max(k * cfg.k_factor, cfg.k_min)
     # no candidate reaches the release state: the longest one that can be realised, reported as short
     for _, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
         if done is not None:
@@ -213,19 +214,28 @@ def _reached(sw) -> bool:
 def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     """Onset/charging segment from the held pose and the 1 kHz verify-and-tighten loop for one swing.
 
-    The 1 kHz samples are re-evaluated on the plant; every limit exceeded in a segment is tightened
+    If no segment from a held pose reaches the swing's start, segment and swing are re-planned as one
+    NLP (charging.solve_chained), and so are their re-solves. The 1 kHz samples are re-evaluated on the plant; every limit exceeded in a segment is tightened
     in that segment's NLP by the excess plus a margin (verify.tighten), a limit tightened past the
     shared junction state is moved in the swing too (verify.junction_margins), and the segments are
     re-solved warm-started, at most cfg.verify_rounds times. Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
-    from .charging import solve_onset, swing_start_state
+    from .charging import solve_chained, solve_onset, swing_start_state
     from .stage2 import solve_swing
     from .trajectory import assemble
     from .verify import check_samples, junction_margins, tighten, zero_margins
 
-    onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet)
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
+    try:
+        onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet)
+    except PlanError as e_onset:
+        # the swing's start cannot be reached from a held pose: plan segment and swing together
+        try:
+            sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet)
+        except PlanError as e_joint:
+            raise PlanError(f"{e_onset}; planned together with the swing: {e_joint}",
+                            binding=list(e_onset.binding) + list(e_joint.binding)) from None
     rounds = []
     for rnd in range(cfg.verify_rounds + 1):
         traj = assemble(dyn, cfg, prob, st1, sw, onset)
@@ -245,12 +255,22 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         margins["swing"], moved = junction_margins(dyn, cfg, sw.k, *swing_start_state(prob, sw), sw.params,
                                                    margins["onset"], margins["swing"])
         rounds[-1]["junction_margins_shared"] = moved
+        if sw.chained:
+            # one NLP: both segments' margins, warm-started from both
+            margins["swing"] = tighten(margins["swing"], on_sw)
+            sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+            continue
         if on_sw or moved:
             margins["swing"] = tighten(margins["swing"], on_sw)
             k_sw = sw.k
-            sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], warm=sw)
+            # warm start first; if it fails under the tightened limits, the generated guesses follow
+            sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], seeds=[sw])
             sw.k = k_sw
-        onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+        try:
+            onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+        except PlanError:
+            # the tightened segment cannot reach the swing's start any more: plan both together from here on
+            sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
 
 
 def _distance_fraction(sw) -> float:

@@ -15,7 +15,8 @@ degree D in sigma = t / T; the motor angle follows exactly from the passive row 
 without integration; torques from the inverse dynamics (8c)-(8f). Start: link coefficients
 c_0 = ... = c_4 (at rest, zero acceleration and zero motor acceleration, so the held pose is a
 static equilibrium with continuous torques). End: positions, velocities and accelerations of
-links and motor equal the swing's at theta_0 (torques continuous at the junction). Limits on
+links and motor equal the swing's at theta_0 (torques continuous at the junction); the motor angle
+there follows from the links' by flatness and is checked, not constrained. Limits on
 positions, velocities (links and motor), torques, torque rates and the heights of the tool point
 and the moving joints (>= z_min) at `grid` + 1 checkpoints; duration
 T in [duration_min, duration_max]; objective: torque effort + ONSET_TIME_WEIGHT x T.
@@ -121,9 +122,11 @@ class OnsetProblem:
         add(tau / rep(P["taumax"]), -1, 1, "torque")
         add(taud / rep(P["ratemax"]), -1, 1, "torque rate")
         add(hts - P["zmin"], 0, np.inf, "height z_min")
-        # junction: motor angle, velocity, acceleration equal to the swing's
+        # junction: motor velocity and acceleration equal to the swing's. The motor angle is not a
+        # constraint: with the links' q, v, a pinned to the swing's, flatness gives the swing's motor angle
+        # identically (the swing satisfies the passive row at theta_0, eq. (8a)); as an equality it has a
+        # zero gradient, which broke LICQ and left IPOPT "locally infeasible" at 1e-5 (checked after the solve)
         scale_m = np.array([DEFLECTION_SCALE, DEFLECTION_SCALE / 0.1, DEFLECTION_SCALE / 0.01])
-        add((q[dyn.i_m, -1] - P["m0"][0]) / scale_m[0], 0, 0, "junction motor angle")
         add((v[dyn.i_m, -1] - P["m0"][1]) / scale_m[1], 0, 0, "junction motor velocity")
         add((a[dyn.i_m, -1] - P["m0"][2]) / scale_m[2], 0, 0, "junction motor acceleration")
         effort = ca.sumsqr(tau / rep(P["taumax"])) / ((K + 1) * nu)
@@ -177,30 +180,16 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
     first initial guess.
     """
-    from .stage2 import limit_vectors
-
-    D, K = cfg.onset_degree, cfg.onset_grid
-    op = onset_problem(dyn, D, K)
-    n = len(dyn.link_idx)
+    op = onset_problem(dyn, cfg.onset_degree, cfg.onset_grid)
     p = sw.params
     q0, v0, a0 = swing_start_state(prob, sw)
     Y0 = max(sw.Y0, 0.0)
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
-    qe, ve, ae = q0[dyn.link_idx], v0[dyn.link_idx], a0[dyn.link_idx]
-    lv = limit_vectors(dyn, cfg, getattr(sw, "k", cfg.k), margins)
-    pvec = op.pack(dict(qe=qe, ve=ve, ae=ae, m0=[q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m]], p=p, qmin=lv["qmin"],
-                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
+    qe, ve = q0[dyn.link_idx], v0[dyn.link_idx]
+    pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins)
     solver = op.solver(quiet, cfg.ipopt_max_iter)
-    lbw = np.r_[np.full(n + n * (D - 7), -np.inf), cfg.onset_duration_min]
-    ubw = np.r_[np.full(n + n * (D - 7), np.inf), cfg.onset_duration_max]
-    guesses = []
-    if warm is not None:
-        guesses.append(warm.w)
-    for Tg in (1.0, 0.5, 0.25):
-        Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
-        # guess: start a little behind the swing's start, interior on the straight line
-        back = qe - ve * Tg / 2
-        guesses.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
+    lbw, ubw = _onset_bounds(cfg, op)
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, qe, ve)
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
@@ -211,23 +200,167 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
                 best = (float(sol["f"]), sol, st)
             break      # first success in the fixed guess order (deterministic; later guesses cost more)
     if best is None:
-        gv = np.array(sol["g"]).ravel()
-        viol, i = [], 0
-        for label, m in op.gnames:
-            vv = np.maximum(op.lbg[i:i + m] - gv[i:i + m], gv[i:i + m] - op.ubg[i:i + m])
-            if np.nanmax(vv) > 1e-6:
-                viol.append(f"{label} (violated by {np.nanmax(vv):.3g})")
-            i += m
+        viol = _onset_violations(op, np.array(sol["g"]).ravel())
         raise PlanError(
             f"the {kind} segment from the held pose to the swing start (theta_0 = {sw.theta0:.3f} m, "
             f"thetad_0 = {np.sqrt(Y0):.3f} m/s) has no solution within the limits (IPOPT: {sorted(set(statuses))})",
             binding=viol or ["duration bounds [charging] duration_min/duration_max"],
         )
     f, sol, st = best
-    wv = np.array(sol["x"]).ravel()
+    return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, f, q0)
+
+
+def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins):
+    from .stage2 import limit_vectors
+
+    lv = limit_vectors(dyn, cfg, k, margins)
+    L = dyn.link_idx
+    return op.pack(dict(qe=q0[L], ve=v0[L], ae=a0[L], m0=[q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m]], p=p, qmin=lv["qmin"],
+                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
+
+
+def _onset_bounds(cfg, op):
+    n, D = len(op.dyn.link_idx), op.D
+    lbw = np.r_[np.full(n + n * (D - 7), -np.inf), cfg.onset_duration_min]
+    ubw = np.r_[np.full(n + n * (D - 7), np.inf), cfg.onset_duration_max]
+    return lbw, ubw
+
+
+def _onset_guesses(cfg, qe, ve):
+    """Deterministic guesses: start a little behind the swing's start, interior on the straight line."""
+    D = cfg.onset_degree
+    out = []
+    for Tg in (1.0, 0.5, 0.25):
+        Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
+        back = qe - ve * Tg / 2
+        out.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
+    return out
+
+
+def _onset_violations(op, gv):
+    viol, i = [], 0
+    for label, m in op.gnames:
+        vv = np.maximum(op.lbg[i:i + m] - gv[i:i + m], gv[i:i + m] - op.ubg[i:i + m])
+        if np.nanmax(vv) > 1e-6:
+            viol.append(f"{label} (violated by {np.nanmax(vv):.3g})")
+        i += m
+    return viol
+
+
+def _onset_segment(op, wv, pvec, p, kind, Y0, st, f, q_junction) -> OnsetSegment:
     Cf = np.array(op.coeffs(wv, pvec))
     Tv = float(wv[-1])
     qh = np.array(op.fun(0.0, Cf, Tv, p)[0]).ravel()
+    q_end = np.array(op.fun(1.0, Cf, Tv, p)[0]).ravel()
+    gap = float(np.max(np.abs(q_end - q_junction)))
+    if gap > 1e-6:   # the motor angle follows from flatness (not a constraint): make sure it did
+        raise PlanError(f"the {kind} segment ends {gap:.3g} rad away from the swing's start configuration "
+                        "(the passive row (8a) does not hold there)", binding=["junction angle"])
     return OnsetSegment(kind=kind, duration=Tv, coeffs=Cf, held_pose=qh, thetad_end=float(np.sqrt(Y0)),
                         stats={"return_status": st["return_status"], "iterations": int(st["iter_count"]), "objective": f},
                         fun=op.fun, params=p, w=wv)
+
+
+# ---------------------------------------------------------------------------------------------
+# Segment and swing as one NLP: when the segment to a given swing start has no solution (the
+# start state that eq. (14) asks for cannot be reached from a held pose within the limits), the
+# swing's start (theta_0, thetad_0, coefficients, Ks) is chosen together with the segment, so the
+# junction is feasible by construction. Objective: that of (13) + JOINT_ONSET_WEIGHT x the segment's.
+JOINT_ONSET_WEIGHT = 1e-2
+
+
+class ChainedProblem:
+    """Onset/charging segment + swing (13) in one NLP, built once per (chain, N, K, D, grid).
+
+    Decision variables: the swing's (stage2.SwingProblem) then the segment's (OnsetProblem).
+    Parameters: the swing's, then the segment's limits (qmin, qmax, vmax, taumax, ratemax, zmin);
+    the segment's junction state and plant parameters are the swing's start-state expressions
+    (SwingProblem.start_state, eq. (7a)-(7c) at theta_0) with the decision Ks.
+    """
+
+    def __init__(self, prob, op: OnsetProblem):
+        self.prob, self.op, dyn = prob, op, prob.dyn
+        w_sw, p_sw = prob.nlp["x"], prob.nlp["p"]
+        n_front = sum(n for k, n in op.param_layout if k in ("qe", "ve", "ae", "m0", "p"))
+        p_lim = ca.MX.sym("onset_limits", op.nlp["p"].numel() - n_front)
+        q0, v0, a0, pk = prob.start_state(w_sw, p_sw)
+        L = list(dyn.link_idx)
+        p_on = ca.vertcat(q0[L], v0[L], a0[L], q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m], pk, p_lim)
+        onset_fg = ca.Function("onset_fg", [op.nlp["x"], op.nlp["p"]], [op.nlp["f"], op.nlp["g"]])
+        w_on = ca.MX.sym("w_onset", op.nlp["x"].numel())
+        f_on, g_on = onset_fg(w_on, p_on)
+        self.n_sw, self.ng_sw = w_sw.numel(), prob.nlp["g"].numel()
+        self.nlp = {"x": ca.vertcat(w_sw, w_on), "p": ca.vertcat(p_sw, p_lim),
+                    "f": prob.nlp["f"] + JOINT_ONSET_WEIGHT * f_on, "g": ca.vertcat(prob.nlp["g"], g_on)}
+        self.lbg = np.r_[prob.lbg, op.lbg]
+        self.ubg = np.r_[prob.ubg, op.ubg]
+        self._solvers = {}
+
+    def solver(self, quiet: bool, max_iter: int):
+        key = (quiet, max_iter)
+        if key not in self._solvers:
+            opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
+                    "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
+                    "ipopt.mu_strategy": "adaptive", "expand": True}
+            self._solvers[key] = ca.nlpsol("chained", "ipopt", self.nlp, opts)
+        return self._solvers[key]
+
+
+def chained_problem(dyn, prob, D: int, K: int) -> ChainedProblem:
+    key = ("chained", dyn.plant.name, dyn.stiffness_parameter, prob.N, prob.K, D, K)
+    if key not in _CACHE:
+        _CACHE[key] = ChainedProblem(prob, onset_problem(dyn, D, K))
+    return _CACHE[key]
+
+
+def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | None = None,
+                  warm_onset: "OnsetSegment | None" = None):
+    """Re-plan swing `sw` (its release state, y0_max and alpha sign) together with its segment from a
+    held pose. Returns (SwingSolution, OnsetSegment); raises PlanError naming the violated limits.
+    `margins`: {'swing': ..., 'onset': ...} from the verify loop; the swing part starts from `sw`.
+    """
+    from .stage2 import limit_vectors, swing_setup, swing_solution
+
+    cp = chained_problem(dyn, prob, cfg.onset_degree, cfg.onset_grid)
+    op = cp.op
+    margins = margins or {}
+    p = sw.params.copy()
+    S = swing_setup(prob, cfg, st1, p, sw.y0_max, margins.get("swing"))
+    S["pv"]["alpha_sign"] = sw.alpha_sign
+    S["pv"]["p"] = p
+    pvec_sw = prob.pack_params(S["pv"])
+    lv = limit_vectors(dyn, cfg, sw.k, margins.get("onset"))
+    p_lim = np.concatenate([np.atleast_1d(lv[k]) for k in ("qmin", "qmax", "vmax", "taumax", "ratemax", "zmin")])
+    lbo, ubo = _onset_bounds(cfg, op)
+    lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
+    q0, v0, _ = swing_start_state(prob, sw)
+    L = dyn.link_idx
+    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(cfg, q0[L], v0[L])
+    solver = cp.solver(quiet, cfg.ipopt_max_iter)
+    w_sw0 = np.array(sw.w, dtype=float).copy()
+    w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)
+    statuses, sol = [], None
+    for w_on0 in guesses:
+        sol = solver(x0=np.r_[w_sw0, w_on0], p=np.r_[pvec_sw, p_lim], lbx=lbw, ubx=ubw, lbg=cp.lbg, ubg=cp.ubg)
+        st = solver.stats()
+        statuses.append(st["return_status"])
+        if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            break
+    else:
+        from .stage2 import _violations
+
+        gv = np.array(sol["g"]).ravel()
+        viol = _violations(prob, gv[: cp.ng_sw]) + _onset_violations(op, gv[cp.ng_sw:])
+        raise PlanError(
+            f"the segment from a held pose and the swing, planned together, have no solution within the limits "
+            f"(IPOPT: {sorted(set(statuses))}; k = {sw.k:g})", binding=viol)
+    x = np.array(sol["x"]).ravel()
+    f = float(sol["f"])
+    swing = swing_solution(prob, cfg, sol, pvec_sw, st, f, sw.alpha_sign, sw.y0_max, S["thd_e"], S["theta_e"],
+                           S["sigma"], st1.psi, p, wv=x[: cp.n_sw], g_slice=slice(0, cp.ng_sw))
+    swing.k, swing.chained = sw.k, True
+    q0, v0, a0 = swing_start_state(prob, swing)
+    pvec_on = _onset_pvec(dyn, op, cfg, sw.k, q0, v0, a0, swing.params, margins.get("onset"))
+    Y0 = max(swing.Y0, 0.0)
+    kind = "charging" if Y0 > 1e-9 * swing.Y_target else "onset"
+    return swing, _onset_segment(op, x[cp.n_sw:], pvec_on, swing.params, kind, Y0, st, f, q0)

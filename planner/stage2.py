@@ -78,6 +78,7 @@ class SwingSolution:
     alpha_sign: float = 1.0
     y0_max: float = 0.0
     k: float = 1.0
+    chained: bool = False       # planned together with its onset/charging segment (charging.solve_chained)
 
 
 class SwingProblem:
@@ -247,6 +248,13 @@ class SwingProblem:
         sec = P["sec_time"] * T + (1 - P["sec_time"]) * effort
         f = -Y[K] / Yt + CHARGE_WEIGHT * W["y0"] + P["w_sec"] * sec
         self.nlp = {"x": w, "p": pvec, "f": f, "g": ca.vertcat(*g)}
+        # the swing's start state (eq. (7a)-(7c) at theta_0) and its plant parameters with the decision Ks,
+        # symbolic in (w, p): the junction of a charging segment solved together with the swing (charging.py)
+        Y0 = Yf[0]
+        self.start_state = ca.Function(
+            "start_state", [w, pvec],
+            [q[:, 0], P1[:, 0] * ca.sqrt(Y0 + SQRT_EPS * Yt), P2[:, 0] * Y0 + P1[:, 0] * thdd[0],
+             ca.vertcat(P["p"][: dyn.ks_index], ks, P["p"][dyn.ks_index + 1:])])
         self.diag = ca.Function("diag", [w, pvec], [ca.horzcat(*Y), Yf, q, tau, rate, T, arg, arel, thdd, alpha, beta, gamma])
         # eq. (11)/(14): Y_e is affine in Y_0 -> E = dY_e/dY_0, Q = Y_e(Y_0 = 0)
         self.EQ = ca.Function("EQ", [w, pvec], [ca.jacobian(Y[K], W["y0"]) / Yt, ca.substitute(Y[K], W["y0"], 0)])
@@ -352,16 +360,10 @@ def limit_vectors(dyn, cfg, k: float, margins: dict | None = None):
     return out
 
 
-def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True,
-                margins: dict | None = None, warm: "SwingSolution | None" = None,
-                seeds: list | None = None) -> SwingSolution:
-    """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest).
-
-    `margins`: limits tightened by the verify loop (see `limit_vectors`); `warm`: a previous
-    solution of the same release state used as the only initial guess (re-solve after tightening);
-    `seeds`: solutions of earlier k (or from rest) tried before the generated guesses.
-    Guesses are tried in a fixed order; the first that reaches the release velocity ends the search.
-    """
+def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
+    """Parameter values and variable bounds of (13) for a stage-1 release state (shared by the joint
+    charging + swing problem of charging.py): pv (by name), lbw, ubw, off (index of Ks in w), the
+    release coordinates qe_full / ve_full (scaled by the velocity margin), thd_e, theta_e, sigma."""
     dyn, N, nv = prob.dyn, prob.N, prob.nv
     qe_full = np.zeros(dyn.npos)
     ve_full = np.zeros(dyn.npos)
@@ -384,13 +386,31 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         w_sec=cfg.secondary_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
         guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"],
     )
-    solver = prob.solver(quiet, cfg.ipopt_max_iter)
     nw = prob.nlp["x"].numel()
     # bounds on the decision variables
     lbw = np.full(nw, -np.inf); ubw = np.full(nw, np.inf)
     off = 1 + nv * (N - 1) + 1
     lbw[off], ubw[off] = cfg.ks_min / 1000, cfg.ks_max / 1000
     lbw[off + 1], ubw[off + 1] = 0.0, y0_max
+    return dict(pv=pv, lbw=lbw, ubw=ubw, off=off, qe_full=qe_full, ve_full=ve_full, thd_e=thd_e,
+                theta_e=theta_e, sigma=sigma)
+
+
+def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True,
+                margins: dict | None = None, warm: "SwingSolution | None" = None,
+                seeds: list | None = None) -> SwingSolution:
+    """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest).
+
+    `margins`: limits tightened by the verify loop (see `limit_vectors`); `warm`: a previous
+    solution of the same release state used as the only initial guess (re-solve after tightening);
+    `seeds`: solutions of earlier k (or from rest) tried before the generated guesses.
+    Guesses are tried in a fixed order; the first that reaches the release velocity ends the search.
+    """
+    S = swing_setup(prob, cfg, st1, p, y0_max, margins)
+    pv, lbw, ubw, off = S["pv"], S["lbw"], S["ubw"], S["off"]
+    qe_full, ve_full, thd_e, theta_e, sigma = S["qe_full"], S["ve_full"], S["thd_e"], S["theta_e"], S["sigma"]
+    solver = prob.solver(quiet, cfg.ipopt_max_iter)
+    dyn = prob.dyn
     if warm is not None:
         guesses = [{"w0": warm.w, "alpha_sign": warm.alpha_sign}]
     else:
@@ -433,23 +453,31 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             binding=viol,
         )
     f, sol, pvec, stats, asign = best
-    wv = np.array(sol["x"]).ravel()
+    return swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e, sigma, st1.psi, p,
+                          tried=tried)
+
+
+def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e, sigma, psi, p,
+                   wv=None, g_slice=slice(None), tried=None) -> SwingSolution:
+    """`SwingSolution` from an IPOPT solution of (13) (`wv`, `g_slice`: the swing's part of a larger NLP)."""
+    dyn = prob.dyn
+    wv = np.array(sol["x"]).ravel() if wv is None else wv
     parts = prob.unpack_w(wv)
     coef = np.array(prob.coef_expr(wv, pvec))
     Ynodes = np.array(prob.diag(wv, pvec)[0]).ravel()
     E, Q = (float(x) for x in prob.EQ(wv, pvec))
     ks = float(parts["ks"][0]) * 1000
     pk = p.copy(); pk[dyn.ks_index] = ks
-    gv = np.array(sol["g"]).ravel()
-    lam = np.array(sol["lam_g"]).ravel()
+    gv = np.array(sol["g"]).ravel()[g_slice]
+    lam = np.array(sol["lam_g"]).ravel()[g_slice]
     binding = prob.binding(gv, lam, prob.s_fine)
     if ks <= cfg.ks_min * (1 + 1e-6) or ks >= cfg.ks_max * (1 - 1e-6):
         binding.append(f"Ks bound ({ks:.1f} N m/rad)")
     return SwingSolution(
         theta0=float(parts["theta0"][0]), theta_e=theta_e, coeffs=coef, ks=ks, Y0=float(parts["y0"][0]) * thd_e**2,
-        Y_target=thd_e**2, Y=Ynodes, Y_e=float(Ynodes[-1]), sigma=sigma, psi=st1.psi, E=E, Q=Q, binding=binding,
+        Y_target=thd_e**2, Y=Ynodes, Y_e=float(Ynodes[-1]), sigma=sigma, psi=psi, E=E, Q=Q, binding=binding,
         stats={"return_status": stats["return_status"], "iterations": int(stats["iter_count"]),
-               "objective": f, "guesses": tried},
+               "objective": f, "guesses": tried or [stats["return_status"]]},
         params=pk, w=wv, alpha_sign=asign, y0_max=y0_max,
     )
 
