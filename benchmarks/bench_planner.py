@@ -14,7 +14,9 @@ Both plans are then judged the same way:
   samples, no feedback) from the plan's first sample to its last.
 
 Printed: wall times (building + solving, and solving only), their ratio (target: VHC at
-least 20x faster at an equal or longer pitch), both distances, the re-check results; then
+least 20x faster at an equal or longer pitch), both distances, the re-check results, and the
+like-for-like ratio: the VHC planner run again with k fixed at the value its section II.B
+iteration ended at, so that it plans exactly the baseline's release target in one pass; then
 the same for a stiff spring (Ks fixed near 2000 N.m/rad), where the baseline needs a finer
 mesh. Figures only: nothing here asserts on times.
 
@@ -170,8 +172,8 @@ def run_vhc(config):
     result = plan(config, out_dir=None, quiet=True)
     wall = time.perf_counter() - t0
     tm = result.timings
-    solve = sum(tm.get(k, 0.0) for k in ("stage1", "stage2", "onset"))
-    swing_solve = sum(tm.get(k, 0.0) for k in ("stage2", "onset"))
+    solve = sum(tm.get(k, 0.0) for k in ("stage1", "stage2", "onset_and_verify"))
+    swing_solve = sum(tm.get(k, 0.0) for k in ("stage2", "onset_and_verify"))
     return result, wall, solve, swing_solve
 
 
@@ -240,10 +242,24 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         tv, Xv, Uv = vhc_samples(result, plant, dyn)
         jv = judge(plant, params_vhc, tv, Xv, Uv, limits)
         print(f"VHC planner: wall {vhc_wall:.2f} s (build + solve, stages 1 and 2, 1 kHz trajectory), "
-              f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset {vhc_swing:.2f} s)")
+              f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset + verify {vhc_swing:.2f} s)")
         print(f"    d_opt {result.d_opt:.4f} m, planned d {result.distance:.4f} m, Ks {result.ks:.0f} N.m/rad, "
               f"swing {result.swing_time:.3f} s, trajectory {tv[-1]:.3f} s")
         print(_fmt_judge(jv))
+    fixed = None
+    if hasattr(result, "trajectory"):
+        # like for like: the VHC planner given the baseline's release target, i.e. with k fixed at the
+        # value its own section II.B iteration ended at (stage 1 once, stage 2 once, onset, 1 kHz verify)
+        raw = copy.deepcopy(result.config.raw)
+        raw.setdefault("release", {}).update(k=float(result.release["k"]), k_min=float(result.release["k"]))
+        try:
+            r_fixed, fixed_wall, _, fixed_swing = run_vhc(raw)
+            fixed = (fixed_wall, r_fixed.distance)
+            print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}): wall {fixed_wall:.2f} s "
+                  f"(stage 2 + onset + 1 kHz verify {fixed_swing:.2f} s), "
+                  f"planned d {r_fixed.distance:.4f} m")
+        except PlanError as exc:
+            print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}) failed: {exc}")
     rows = []
     for mesh in meshes:
         ks_value = ks_value_of(result)
@@ -263,6 +279,9 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         print(f"    VHC speed-up (baseline time / VHC time): wall {wall / vhc_wall:.3g}x, solve {sol.solve_time / vhc_solve:.3g}x "
               f"(baseline solve / VHC swing + onset solve {sol.solve_time / max(vhc_swing, 1e-9):.3g}x); "
               f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
+        if fixed is not None:
+            print(f"    like for like (same release target, both from scratch): baseline wall / VHC wall "
+                  f"{wall / fixed[0]:.3g}x (target >= 20x), planned d VHC - baseline {fixed[1] - sol.distance:+.4f} m")
     if extra_first_k and hasattr(result, "trajectory"):
         # if the VHC planner lowered k (section II.B iteration), its target is shorter than
         # stage 1's first one: show whether the baseline reaches that first target
