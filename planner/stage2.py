@@ -25,7 +25,8 @@ Formulation
   inside CasADi so IPOPT gets exact derivatives. Y_e = E Y_0 + Q with Q of eq. (11).
 - Torques (8c)-(8f): tau = S^+ [M̄ (Phi'' Y + Phi' thetadd) + Y C̄(q, Phi') Phi' + Ḡ + K̄] with
   thetadd = -(beta Y + gamma)/alpha; torque rates by differences over the grid with
-  dt = 2 h / (sqrt(Y_i) + sqrt(Y_i+1)) (exact for piecewise-linear Y).
+  dt = 2 h / (sqrt(Y_i) + sqrt(Y_i+1)) (exact for piecewise-linear Y), and on the first interval
+  also with thetad at its end (after a start from rest the rate there is twice the mean).
 - Problem (13): max Y_e/Y_target - w_c Y_0/Y_target - w secondary over theta_0, the free Bezier
   coefficients, Ks and Y_0 (Y_0 = 0: swing from rest; Y_0 > 0 only with a charging segment,
   eq. (14)), with Y_e <= Y_target (the release velocity of stage 1 is a cap), limits on
@@ -218,6 +219,9 @@ class SwingProblem:
         dt = 2 * hf / (sq[:-1] + sq[1:])
         T = ca.sum2(dt)
         rate = (tau[:, 1:] - tau[:, :-1]) / ca.repmat(dt, nu, 1)
+        # first interval: the rate with thetad at its end (dtau/dtheta * thetad_1), not with its mean speed:
+        # after a start from rest thetad grows from 0, tau ~ t^2 there and the rate at the end is twice the mean
+        rate = ca.horzcat(rate, (tau[:, 1] - tau[:, 0]) / hf * sq[1])
         # -------- constraints (named blocks for reporting) --------
         g, lb, ub, self.gnames = [], [], [], []
 
@@ -234,7 +238,7 @@ class SwingProblem:
         vel2 = (P1[:, :-1] ** 2) * ca.repmat(Yf[:-1], dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, nfine - 1)
         add(vel2, -np.inf, 1.0, "velocity")
         add(tau / ca.repmat(P["taumax"], 1, nfine), -1.0, 1.0, "torque")
-        add(rate / ca.repmat(P["ratemax"], 1, nfine - 1), -1.0, 1.0, "torque rate")
+        add(rate / ca.repmat(P["ratemax"], 1, nfine), -1.0, 1.0, "torque rate")
         add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
         add(hts - P["zmin"], 0.0, np.inf, "height z_min")
         add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")

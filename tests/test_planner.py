@@ -161,9 +161,20 @@ def check_junction(res, samples=True):
     return v0
 
 
-@pytest.mark.xfail(reason="known gap (issue 3 open): with torque limits x 0.8 no swing from rest reaches the release "
-                   "speed, and the charging segment to the swing start that eq. (14) asks for is infeasible "
-                   "(torque rate, motor velocity at the junction), so the plan falls back to a short swing from rest")
+def test_low_torque_config_is_planned_within_limits(charging_plan):
+    """Torque limits x 0.8: the k iteration finds a swing that reaches the release state, its onset from the
+    held pose solves (no motor-angle equality at the junction), and every limit holds at 1 kHz."""
+    res = charging_plan
+    assert res.plan["distance"]["within_1_percent"], res.plan["distance"]
+    assert np.max(np.abs(res.trajectory[["tau1", "tau2", "tau3"]].to_numpy()) / [140.8, 80.0, 30.4]) <= 1 + RTOL
+    check_junction(res)
+    check_limits(res)
+
+
+@pytest.mark.xfail(reason="known gap (issue 3 open): charging (eq. (14)) is not realised. This config (torque limits "
+                   "x 0.8) is now planned in full by a swing from rest at k = 1.084 (1.984 m, the k iteration), so "
+                   "it does not need charging; with k fixed at 1.5 the charging solve returns Y_0 = 0 (charging does "
+                   "not pay against the weight w_c in (13)) and the plan is a short swing from rest (0.36 m)")
 def test_charging_segment_when_no_swing_from_rest_suffices(charging_plan):
     res = charging_plan
     seg = res.plan["segments"]
