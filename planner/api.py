@@ -215,8 +215,9 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     """Onset/charging segment from the held pose and the 1 kHz verify-and-tighten loop for one swing.
 
     If no segment from a held pose reaches the swing's start, segment and swing are re-planned as one
-    NLP (charging.solve_chained), and so are their re-solves. The 1 kHz samples are re-evaluated on the plant; every limit exceeded in a segment is tightened
-    in that segment's NLP by the excess plus a margin (verify.tighten), a limit tightened past the
+    NLP (charging.solve_chained), and so are their re-solves (plan.json: the swing segment's
+    `planned_with_segment`). The 1 kHz samples are re-evaluated on the plant; every limit exceeded
+    in a segment is tightened in that segment's NLP by the excess plus a margin (verify.tighten), a limit tightened past the
     shared junction state is moved in the swing too (verify.junction_margins), and the segments are
     re-solved warm-started, at most cfg.verify_rounds times. Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).

@@ -71,6 +71,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
             {"kind": "swing", "t_start": _f(onset.duration), "t_end": _f(traj.t_release), "theta0": _f(sw.theta0),
              "theta_e": _f(sw.theta_e), "thetad0": _f(np.sqrt(max(sw.Y0, 0))), "start": kind,
              "form": "VHC (eq. (7), (17))", "E": _f(sw.E), "Q": _f(sw.Q),
+             "planned_with_segment": bool(getattr(sw, "chained", False)),   # charging.solve_chained
              "thetad0_eq14": _f(np.sqrt(max((sw.Y_target - sw.Q) / sw.E, 0.0))) if sw.E > 0 else None},
         ],
         "active_constraints": {"stage1": st1.active, "stage2": sw.binding},
