@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
-from .stage2 import DEFLECTION_SCALE
+from .stage2 import DEFLECTION_SCALE, ipopt_options
 
 
 @dataclass
@@ -139,11 +139,8 @@ class OnsetProblem:
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
-            opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
-                    "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.mu_strategy": "adaptive",
-                    # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
-                    "expand": ONSET_EXPAND}
-            self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, opts)
+            # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
+            self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, ipopt_options(quiet, max_iter, expand=ONSET_EXPAND))
         return self._solvers[key]
 
     def pack(self, values: dict) -> np.ndarray:
@@ -299,10 +296,7 @@ class ChainedProblem:
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
-            opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
-                    "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
-                    "ipopt.mu_strategy": "adaptive", "expand": True}
-            self._solvers[key] = ca.nlpsol("chained", "ipopt", self.nlp, opts)
+            self._solvers[key] = ca.nlpsol("chained", "ipopt", self.nlp, ipopt_options(quiet, max_iter))
         return self._solvers[key]
 
 

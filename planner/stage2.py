@@ -267,18 +267,8 @@ class SwingProblem:
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
-            opts = {
-                "ipopt.print_level": 0 if quiet else 5,
-                "print_time": False,
-                "ipopt.sb": "yes",
-                "ipopt.max_iter": max_iter,
-                "ipopt.tol": 1e-8,
-                "ipopt.acceptable_tol": 1e-6,
-                "ipopt.mu_strategy": "adaptive",
-                "expand": True,   # SX graph: several times faster evaluations of the Hessian
-            }
-            if not quiet:
-                opts["ipopt.print_frequency_iter"] = 10
+            # expand: SX graph, several times faster evaluations of the Hessian
+            opts = ipopt_options(quiet, max_iter, expand=True, print_every=10)
             self._solvers[key] = ca.nlpsol("swing", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
@@ -322,6 +312,16 @@ class SwingProblem:
             out += sorted(names)
             i += n
         return out
+
+
+def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: int | None = None) -> dict:
+    """IPOPT options shared by the planner's NLPs (swing, onset/charging segment, both chained)."""
+    opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
+            "ipopt.mu_strategy": "adaptive", "expand": expand}
+    if print_every and not quiet:
+        opts["ipopt.print_frequency_iter"] = print_every
+    return opts
 
 
 _CACHE: dict = {}
