@@ -278,8 +278,9 @@ class ChainedProblem:
     def __init__(self, prob, op: OnsetProblem):
         self.prob, self.op, dyn = prob, op, prob.dyn
         w_sw, p_sw = prob.nlp["x"], prob.nlp["p"]
-        n_front = sum(n for k, n in op.param_layout if k in ("qe", "ve", "ae", "m0", "p"))
-        p_lim = ca.MX.sym("onset_limits", op.nlp["p"].numel() - n_front)
+        front = ("qe", "ve", "ae", "m0", "p")      # the junction state and plant parameters, from the swing
+        self.limit_keys = [k for k, _ in op.param_layout if k not in front]   # the rest, in the segment's order
+        p_lim = ca.MX.sym("onset_limits", sum(n for k, n in op.param_layout if k not in front))
         q0, v0, a0, pk = prob.start_state(w_sw, p_sw)
         L = list(dyn.link_idx)
         p_on = ca.vertcat(q0[L], v0[L], a0[L], q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m], pk, p_lim)
@@ -324,7 +325,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     S["pv"]["p"] = p
     pvec_sw = prob.pack_params(S["pv"])
     lv = limit_vectors(dyn, cfg, sw.k, margins.get("onset"))
-    p_lim = np.concatenate([np.atleast_1d(lv[k]) for k in ("qmin", "qmax", "vmax", "taumax", "ratemax", "zmin")])
+    p_lim = np.concatenate([np.atleast_1d(lv[k]) for k in cp.limit_keys])
     lbo, ubo = _onset_bounds(cfg, op)
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
     q0, v0, _ = swing_start_state(prob, sw)
