@@ -82,6 +82,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     partial = []          # (distance, order, st1, sw): swings short of the release state, realised last
     errors_all = []
     done = None           # (st1, sw, onset, traj, chk, rounds, margins) of the plan that is kept
+    short = []            # realised plans that end short of the release state (their segment, planned
+                          # together with the swing, cost release speed): kept if no k reaches it
 
     def realise(st1, sw, label):
         """Onset/charging segment + 1 kHz verify-and-tighten for one swing candidate, or None (recorded)."""
@@ -155,7 +157,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             if not _reached(sw):
                 partial.append((_distance_fraction(sw) * st1.d_opt, len(partial), st1, sw))
                 continue
-            done = realise(st1, sw, kind)
+            done = _keep(realise(st1, sw, kind), short)
             if done is not None:
                 break
         if done is None and rest_reached and cfg.charging_enabled:
@@ -167,7 +169,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
                 attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
                                  "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
                 if _reached(sw_c):
-                    done = realise(st1, sw_c, "charging")
+                    done = _keep(realise(st1, sw_c, "charging"), short)
                 else:
                     partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
         if done is not None:
@@ -178,10 +180,17 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             break
         k = max(k * cfg.k_factor, cfg.k_min)
     # no candidate reaches the release state: the longest one that can be realised, reported as short
-    for _, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
-        if done is not None:
-            break
-        done = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
+    # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings)
+    if done is None:
+        for d_est, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
+            if short and d_est <= max(r[3].distance for r in short):
+                break      # an upper estimate (its swing alone) that cannot beat a realised plan
+            r = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
+            if r is not None:
+                short.append(r)
+                break
+        if short:
+            done = max(short, key=lambda r: r[3].distance)
     timings["stage1"] = t_s1
     timings["stage2"] = t_s2
     timings["onset_and_verify"] = t_real
@@ -205,6 +214,14 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
         trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw,
     )
+
+
+def _keep(realised, short):
+    """`realised` if its swing still reaches the release state, else None (and it joins `short`)."""
+    if realised is not None and not _reached(realised[1]):
+        short.append(realised)
+        return None
+    return realised
 
 
 def _reached(sw) -> bool:

@@ -66,6 +66,7 @@ class PlannerConfig:
     swing_starts: int
     charging_enabled: bool
     charging_speed_max: float    # m/s, thetad at the start of the swing after charging
+    charging_weight: float       # w_c of (13): cost of Y_0 / Y_target against Y_e / Y_target
     onset_degree: int
     onset_grid: int
     onset_duration_min: float
@@ -195,6 +196,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         swing_starts=_get(vh, "starts", w("vhc"), int, 3),
         charging_enabled=_get(ch, "enabled", w("charging"), bool, True),
         charging_speed_max=_get(ch, "speed_max", w("charging"), float, 2.0),
+        charging_weight=_get(ch, "weight", w("charging"), float, 0.01),
         onset_degree=_get(ch, "degree", w("charging"), int, 11),
         onset_grid=_get(ch, "grid", w("charging"), int, 60),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
@@ -215,6 +217,9 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
     if not 0 <= c.clearance_time < 1:
         raise PlanError(f"{w('release')}: clearance_time must be in [0, 1) s")
+    if not 0 < c.charging_weight < 1:
+        raise PlanError(f"{w('charging')}: weight must be in (0, 1): charging pays only where dY_e/dY_0 > weight "
+                        f"(got {c.charging_weight})")
     if c.verify_rounds < 0:
         raise PlanError(f"{w('output')}: verify_rounds must be >= 0")
     if not 0 <= c.velocity_margin < 0.2:

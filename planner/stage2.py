@@ -53,8 +53,6 @@ from .errors import PlanError
 
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
-CHARGE_WEIGHT = 0.3    # w_c: cost of Y_0 relative to Y_e. NB: charging pays only where E = dY_e/dY_0 > w_c;
-                       # 0.01 lets the tau x 0.8 charging swing reach the release (k = 1.5) but costs the default 8 s
 DEFLECTION_SCALE = 0.02  # rad: the motor VHC is delta_c = q_c(theta) + 0.02 * Bezier (spring deflection scaled)
 
 
@@ -163,6 +161,7 @@ class SwingProblem:
         P["ratemax"] = ca.MX.sym("ratemax", nu)
         P["acc0_min"] = ca.MX.sym("acc0_min")
         P["w_sec"] = ca.MX.sym("w_sec")
+        P["w_charge"] = ca.MX.sym("w_charge")     # w_c of (13): cost of Y_0 relative to Y_e
         P["sec_time"] = ca.MX.sym("sec_time")     # 1: secondary = time, 0: effort
         P["guard"] = ca.MX.sym("guard")
         P["alpha_min"] = ca.MX.sym("alpha_min")
@@ -250,7 +249,7 @@ class SwingProblem:
         self.ubg = np.concatenate(ub)
         effort = ca.sumsqr(tau / ca.repmat(P["taumax"], 1, nfine)) / (nfine * nu)
         sec = P["sec_time"] * T + (1 - P["sec_time"]) * effort
-        f = -Y[K] / Yt + CHARGE_WEIGHT * W["y0"] + P["w_sec"] * sec
+        f = -Y[K] / Yt + P["w_charge"] * W["y0"] + P["w_sec"] * sec
         self.nlp = {"x": w, "p": pvec, "f": f, "g": ca.vertcat(*g)}
         # the swing's start state (eq. (7a)-(7c) at theta_0) and its plant parameters with the decision Ks,
         # symbolic in (w, p): the junction of a charging segment solved together with the swing (charging.py)
@@ -387,7 +386,7 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
         q_end=qe_full[dyn.vhc_idx], v_end=v_end, thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
         sigma=sigma, dscale=DEFLECTION_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
         taumax=lv["taumax"], ratemax=lv["ratemax"], acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
-        w_sec=cfg.secondary_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
+        w_sec=cfg.secondary_weight, w_charge=cfg.charging_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
         guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"],
     )
     nw = prob.nlp["x"].numel()
