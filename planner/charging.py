@@ -18,7 +18,7 @@ static equilibrium with continuous torques). End: positions, velocities and acce
 links and motor equal the swing's at theta_0 (torques continuous at the junction); the motor angle
 there follows from the links' by flatness and is checked, not constrained. Limits on
 positions, velocities (links and motor), torques, torque rates and the heights of the tool point
-and the moving joints (>= z_min) at `grid` + 1 checkpoints; duration
+and the moving joints (>= z_min) at `grid` + 1 checkpoints (Chebyshev-Lobatto in sigma); duration
 T in [duration_min, duration_max]; objective: torque effort + ONSET_TIME_WEIGHT x T.
 
 The NLP is built once per (chain, D, grid) with the junction state and limits as parameters.
@@ -89,7 +89,8 @@ class OnsetProblem:
     Parameters: the swing's start state (link q, v, a; motor q, v, a), plant parameters, limits
     (full-coordinate position/velocity bounds, torque and torque-rate bounds, lowest height).
     Decision variables: c_0 (held pose, n), the interior coefficients c_5..c_{D-3} (n x (D-7)), T.
-    Limits are checked at K+1 checkpoints sigma_k = k / K.
+    Limits are checked at K+1 Chebyshev-Lobatto checkpoints sigma_k = (1 - cos(pi k / K)) / 2, dense at both
+    ends, where the segment leaves its held pose and where it meets the swing (torque rates peak there).
     """
 
     def __init__(self, dyn, D: int, K: int):
@@ -108,7 +109,9 @@ class OnsetProblem:
         cD1 = cD - P["ve"] * T / D
         cD2 = P["ae"] * T**2 / (D * (D - 1)) - cD + 2 * cD1
         C = ca.horzcat(*([c0] * 5), mid, cD2, cD1, cD)
-        sig = np.linspace(0, 1, K + 1)
+        # dense at both ends: uniform checkpoints let the torque rate near the junction exceed its limit by 10 %
+        # between them (tau x 0.8, k = 1.5 charging); the default plan's onset solves faster with these too
+        sig = (1 - np.cos(np.pi * np.arange(K + 1) / K)) / 2
         q, v, a, tau, taud, hts = self.fun.map(K + 1)(ca.DM(sig).T, C, T, P["p"])
         g, lb, ub, names = [], [], [], []
 
@@ -334,14 +337,18 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     solver = cp.solver(quiet, cfg.ipopt_max_iter)
     w_sw0 = np.array(sw.w, dtype=float).copy()
     w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)
-    statuses, sol = [], None
+    statuses, sol, best = [], None, None
     for w_on0 in guesses:
         sol = solver(x0=np.r_[w_sw0, w_on0], p=np.r_[pvec_sw, p_lim], lbx=lbw, ubx=ubw, lbg=cp.lbg, ubg=cp.ubg)
         st = solver.stats()
         statuses.append(st["return_status"])
         if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-            break
-    else:
+            if best is None or float(sol["f"]) < float(best[0]["f"]) - 1e-9:
+                best = (sol, st)
+            # the best of all guesses, the previous segment's (a re-solve) among them: the local optima differ a
+            # lot (tau x 0.8, k = 1.5: Y_e/Y_target 0.49 from the 1 s guess, 0.93 from the 0.5 s and 0.25 s ones,
+            # and a re-solve under tightened limits warm-started from the 0.93 plan fell to 0.46)
+    if best is None:
         from .stage2 import _violations
 
         gv = np.array(sol["g"]).ravel()
@@ -349,6 +356,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
         raise PlanError(
             f"the segment from a held pose and the swing, planned together, have no solution within the limits "
             f"(IPOPT: {sorted(set(statuses))}; k = {sw.k:g})", binding=viol)
+    sol, st = best
     x = np.array(sol["x"]).ravel()
     f = float(sol["f"])
     swing = swing_solution(prob, cfg, sol, pvec_sw, st, f, sw.alpha_sign, sw.y0_max, S["thd_e"], S["theta_e"],

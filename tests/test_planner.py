@@ -185,8 +185,8 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     """Eq. (14): the swing starts with thetad_0 > 0 after a charging segment from the held pose, the chained
     trajectory is continuous and within every limit at 1 kHz. As measured: the charging swing alone reaches
     the release state, but no segment from a held pose reaches its start, so segment and swing are planned as
-    one NLP (charging.solve_chained), which ends short (1.27 m of d_opt 1.99 m, torque rates binding); the plan
-    must then say so. The direct-collocation baseline reaches 1.989 m from rest on this target."""
+    one NLP (charging.solve_chained), which ends short (1.86 m of d_opt 1.99 m, torque rates and Ks_min
+    binding); the plan must then say so. The direct-collocation baseline reaches 1.989 m from rest on this target."""
     res = charging_k_fixed_plan
     seg = res.plan["segments"]
     assert seg[0]["kind"] == "charging" and seg[1]["start"] == "charging", seg
