@@ -129,7 +129,7 @@ class OnsetProblem:
         # constraint: with the links' q, v, a pinned to the swing's, flatness gives the swing's motor angle
         # identically (the swing satisfies the passive row at theta_0, eq. (8a)); as an equality it has a
         # zero gradient, which broke LICQ and left IPOPT "locally infeasible" at 1e-5 (checked after the solve)
-        scale_m = np.array([DEFLECTION_SCALE, DEFLECTION_SCALE / 0.1, DEFLECTION_SCALE / 0.01])
+        scale_m = np.array([0.02, 0.2, 2.0])    # rad, rad/s, rad/s^2: motor junction residuals of a plan's size
         add((v[dyn.i_m, -1] - P["m0"][1]) / scale_m[1], 0, 0, "junction motor velocity")
         add((a[dyn.i_m, -1] - P["m0"][2]) / scale_m[2], 0, 0, "junction motor acceleration")
         effort = ca.sumsqr(tau / rep(P["taumax"])) / ((K + 1) * nu)

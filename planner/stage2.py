@@ -11,7 +11,9 @@ Formulation
   direction, theta = x cos psi + z sin psi (plant outputs x, z); s = (theta - theta_0) /
   (theta_e - theta_0).
 - VHC (7a), (12), (17): every coordinate except the compliant link angle q_c (the rigid
-  links and the motor angle delta_c) is a Bezier polynomial of degree N in s. The release
+  links and the motor angle delta_c) is a Bezier polynomial of degree N in s; the motor's is written
+  in spring-torque form, delta_c = q_c + (DEFLECTION_SCALE / Ks) x Bezier, so that the passive row
+  (8a) sees Ks (delta_c - q_c) = DEFLECTION_SCALE x Bezier whatever Ks is. The release
   coefficient a_N is q_e (the motor's a_N, i.e. the spring deflection at release, is free),
   a_{N-1} follows from the release velocity direction: phi'(theta_e) = qd_e / thetad_e.
 - q_c from eq. (16): theta = a(q_o) + R(q_o) cos(q_c - phi(q_o)), so
@@ -53,7 +55,8 @@ from .errors import PlanError
 
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
-DEFLECTION_SCALE = 0.02  # rad: the motor VHC is delta_c = q_c(theta) + 0.02 * Bezier (spring deflection scaled)
+DEFLECTION_SCALE = 20.0  # N m: the motor VHC is delta_c = q_c(theta) + (20 N m / Ks) * Bezier, i.e. the Bezier
+                         # describes the spring torque Ks (delta_c - q_c) in units of 20 N m (0.02 rad at Ks 1000)
 
 
 @dataclass
@@ -93,7 +96,7 @@ class SwingProblem:
         s = ca.SX.sym("s")
         coef = ca.SX.sym("coef", nv, N + 1)
         th0, the, ks, psi, sig = (ca.SX.sym(n) for n in ("th0", "the", "ks", "psi", "sigma"))
-        dscale = ca.SX.sym("dscale")   # motor row: delta_c = q_c(theta) + dscale * Bezier (deflection form)
+        dscale = ca.SX.sym("dscale")   # motor row: delta_c = q_c(theta) + dscale / Ks * Bezier (spring-torque form)
         p = ca.SX.sym("p", npar)
         pk = ca.vertcat(p[: dyn.ks_index], ks, p[dyn.ks_index + 1:])
         bern = ca.vertcat(*[comb(N, k) * s**k * (1 - s) ** (N - k) for k in range(N + 1)])
@@ -106,7 +109,9 @@ class SwingProblem:
         a, R, ph = dyn.theta_sinusoid(q, psi, pk)
         arg = (theta - a) / R
         q[dyn.i_c] = ph + sig * ca.acos(arg)
-        q[dyn.i_m] = q[dyn.i_c] + dscale * q[dyn.i_m]
+        # the passive row (8a) sees the spring torque Ks (delta_c - q_c) = dscale * Bezier, whatever Ks is: the
+        # reduced dynamics does not stiffen with Ks (an angle-deflection Bezier made gamma ~ Ks x coefficient)
+        q[dyn.i_m] = q[dyn.i_c] + dscale / ks * q[dyn.i_m]
         dq = ca.jacobian(q, s)
         ddq = ca.jacobian(dq, s)
         P1 = dq / dth
@@ -183,10 +188,12 @@ class SwingProblem:
         dth = P["theta_e"] - W["theta0"]
         aN = ca.MX(P["q_end"])
         aN = ca.vertcat(*[aN[j] if j != m_idx else W["motor_end"] for j in range(nv)])
-        aN1 = aN - P["v_end"] * dth / (N * P["thd_e"])
+        ks = W["ks"] * 1000.0
+        # release slope of the motor row: the deflection rate (v_end's motor entry) in spring-torque units
+        vscale = ca.vertcat(*[1.0 if j != m_idx else ks / P["dscale"] for j in range(nv)])
+        aN1 = aN - P["v_end"] * vscale * dth / (N * P["thd_e"])
         coef = ca.horzcat(W["free"], aN1, aN)
         self.coef_expr = ca.Function("coef", [w, pvec], [coef])
-        ks = W["ks"] * 1000.0
         ptmap = self.point.map(nfine)
         out = ptmap(ca.DM(s_fine).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["dscale"], P["p"])
         q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel, hts = out
@@ -381,7 +388,7 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     lv = limit_vectors(dyn, cfg, st1.k, margins)
     m_idx = dyn.vhc_names.index(dyn.compliant_motor)
     v_end = ve_full[dyn.vhc_idx].copy()
-    v_end[m_idx] = (ve_full[dyn.i_m] - ve_full[dyn.i_c]) / DEFLECTION_SCALE   # deflection-rate at release
+    v_end[m_idx] = ve_full[dyn.i_m] - ve_full[dyn.i_c]   # deflection rate at release (scaled by Ks in the NLP)
     pv = dict(
         q_end=qe_full[dyn.vhc_idx], v_end=v_end, thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
         sigma=sigma, dscale=DEFLECTION_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
@@ -539,10 +546,10 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         thdd = thd_e**2 / (2 * dth)
         dfl = np.array([float(dyn.motor_from_links(qs[:, i], P1[:, i] * np.sqrt(Yg[i]), P2[:, i] * Yg[i] + P1[:, i] * thdd, pk))
                         for i in range(len(s))]) - qs[dyn.i_c]
-        Dv = dfl / DEFLECTION_SCALE
+        Dv = dfl * cfg.ks_init / DEFLECTION_SCALE
         B0, _, _ = basis(N, s)
         m_end = Dv[-1]
-        m_end1 = m_end - (ve_full[dyn.i_m] - ve_full[dyn.i_c]) / DEFLECTION_SCALE * dth / (N * thd_e)
+        m_end1 = m_end - (ve_full[dyn.i_m] - ve_full[dyn.i_c]) * cfg.ks_init / DEFLECTION_SCALE * dth / (N * thd_e)
         rhs = Dv - B0[:, N] * m_end - B0[:, N - 1] * m_end1
         free[m_idx] = np.linalg.lstsq(B0[:, : N - 1], rhs, rcond=None)[0]
         aN[m_idx] = m_end
