@@ -19,7 +19,7 @@ import numpy as np
 
 from .dynamics import column_names
 from .stage1 import pitch_distance
-from .stage2 import DEFLECTION_SCALE
+from .stage2 import SPRING_TORQUE_SCALE
 
 
 def _f(x):
@@ -63,7 +63,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         },
         "Ks": _f(sw.ks),
         "bezier": {"degree": cfg.degree, "theta0": _f(sw.theta0), "theta_e": _f(sw.theta_e), "sigma_acos_branch": _f(sw.sigma),
-                   "motor_form": f"delta = q_c(theta) + ({DEFLECTION_SCALE:g} N m / Ks) * Bezier (spring torque)", "coefficients": vhc_rows},
+                   "motor_form": f"delta = q_c(theta) + ({SPRING_TORQUE_SCALE:g} N m / Ks) * Bezier (spring torque)", "coefficients": vhc_rows},
         "timing": {"onset_duration": _f(traj.onset_duration), "swing_duration": _f(traj.swing_duration),
                    "t_e": _f(traj.t_release), "sample_rate": _f(cfg.sample_rate), "samples": int(len(traj.frame))},
         "segments": [

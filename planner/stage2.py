@@ -12,9 +12,9 @@ Formulation
   (theta_e - theta_0).
 - VHC (7a), (12), (17): every coordinate except the compliant link angle q_c (the rigid
   links and the motor angle delta_c) is a Bezier polynomial of degree N in s; the motor's is written
-  in spring-torque form, delta_c = q_c + (DEFLECTION_SCALE / Ks) x Bezier, so that the passive row
-  (8a) sees Ks (delta_c - q_c) = DEFLECTION_SCALE x Bezier whatever Ks is. The release
-  coefficient a_N is q_e (the motor's a_N, i.e. the spring deflection at release, is free),
+  in spring-torque form, delta_c = q_c + (SPRING_TORQUE_SCALE / Ks) x Bezier, so that the passive row
+  (8a) sees Ks (delta_c - q_c) = SPRING_TORQUE_SCALE x Bezier whatever Ks is. The release
+  coefficient a_N is q_e (the motor's a_N, i.e. the spring torque at release, is free),
   a_{N-1} follows from the release velocity direction: phi'(theta_e) = qd_e / thetad_e.
 - q_c from eq. (16): theta = a(q_o) + R(q_o) cos(q_c - phi(q_o)), so
   q_c = phi + sigma acos((theta - a) / R). Branch sigma = sign of (q_c,e - phi) at the release
@@ -55,7 +55,7 @@ from .errors import PlanError
 
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
-DEFLECTION_SCALE = 20.0  # N m: the motor VHC is delta_c = q_c(theta) + (20 N m / Ks) * Bezier, i.e. the Bezier
+SPRING_TORQUE_SCALE = 20.0  # N m: the motor VHC is delta_c = q_c(theta) + (20 N m / Ks) * Bezier, i.e. the Bezier
                          # describes the spring torque Ks (delta_c - q_c) in units of 20 N m (0.02 rad at Ks 1000)
 
 
@@ -178,7 +178,7 @@ class SwingProblem:
         W = {}
         W["theta0"] = ca.MX.sym("theta0")
         W["free"] = ca.MX.sym("free", nv, N - 1)    # a_0 .. a_{N-2}
-        W["motor_end"] = ca.MX.sym("motor_end")    # a_N of delta_c (spring deflection at release)
+        W["motor_end"] = ca.MX.sym("motor_end")    # a_N of the motor row (spring torque at release / scale)
         W["ks"] = ca.MX.sym("ks_k")                 # Ks / 1000
         W["y0"] = ca.MX.sym("y0")                   # Y_0 / Y_target
         self.W = W
@@ -391,7 +391,7 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     v_end[m_idx] = ve_full[dyn.i_m] - ve_full[dyn.i_c]   # deflection rate at release (scaled by Ks in the NLP)
     pv = dict(
         q_end=qe_full[dyn.vhc_idx], v_end=v_end, thd_e=thd_e, theta_e=theta_e, psi=st1.psi,
-        sigma=sigma, dscale=DEFLECTION_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
+        sigma=sigma, dscale=SPRING_TORQUE_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
         taumax=lv["taumax"], ratemax=lv["ratemax"], acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
         w_sec=cfg.secondary_weight, w_charge=cfg.charging_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
         guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"],
@@ -537,7 +537,7 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         pk = p.copy(); pk[dyn.ks_index] = cfg.ks_init
         sig = _sigma(dyn, qe_full, st1.psi, p)
         pts = prob.point.map(len(s))
-        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, DEFLECTION_SCALE, pk)
+        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, SPRING_TORQUE_SCALE, pk)
         # motor guess by flatness: the deflection that makes the passive row hold for the guessed
         # link path with Y = Y_target * s (constant thetadd from a turning point); Bezier least squares
         # with the release coefficients a_N, a_{N-1} kept
@@ -546,16 +546,16 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         thdd = thd_e**2 / (2 * dth)
         dfl = np.array([float(dyn.motor_from_links(qs[:, i], P1[:, i] * np.sqrt(Yg[i]), P2[:, i] * Yg[i] + P1[:, i] * thdd, pk))
                         for i in range(len(s))]) - qs[dyn.i_c]
-        Dv = dfl * cfg.ks_init / DEFLECTION_SCALE
+        Dv = dfl * cfg.ks_init / SPRING_TORQUE_SCALE
         B0, _, _ = basis(N, s)
         m_end = Dv[-1]
-        m_end1 = m_end - (ve_full[dyn.i_m] - ve_full[dyn.i_c]) * cfg.ks_init / DEFLECTION_SCALE * dth / (N * thd_e)
+        m_end1 = m_end - (ve_full[dyn.i_m] - ve_full[dyn.i_c]) * cfg.ks_init / SPRING_TORQUE_SCALE * dth / (N * thd_e)
         rhs = Dv - B0[:, N] * m_end - B0[:, N - 1] * m_end1
         free[m_idx] = np.linalg.lstsq(B0[:, : N - 1], rhs, rcond=None)[0]
         aN[m_idx] = m_end
         aN1[m_idx] = m_end1
         coef = np.hstack([free, aN1[:, None], aN[:, None]])
-        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, DEFLECTION_SCALE, pk)
+        out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, SPRING_TORQUE_SCALE, pk)
         arg = np.array(out[3]).ravel()
         arel = np.array(out[10]).ravel()
         if np.any(np.abs(arg) > 1 - cfg.guard / 2) or not np.all(np.isfinite(arel)):
