@@ -8,7 +8,9 @@ Procedure (section II.B): for k = k, k*k_factor, ..., k_min (the last step clamp
   1. stage 1 (eq. (4)) with gain k -> release state, d_opt;
   2. stage 2 (13) from rest (a turning point, Y_0 = 0);
   3. if its release speed falls short and charging is enabled: stage 2 again with a charging
-     segment in front (Y_0 > 0, eq. (14));
+     segment in front (Y_0 > 0, eq. (14)), at once if the next k has a shorter d_opt (`spring`
+     mode), else only after no k gave a swing from rest that reaches (`lwr` mode: d_opt does not
+     depend on k, so a swing from rest at a smaller k loses nothing and needs no charging);
   4. each candidate that reaches the release state is realised: the time-domain onset/charging
      segment from the held pose (charging.py), the chained 1 kHz trajectory (trajectory.py) and
      the verify-and-tighten loop; if that fails (e.g. the charging segment to the required
@@ -103,12 +105,37 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     if cfg.mode == "spring":
         # the best rigid plan with the same motor limits (comparison, and a start of every spring stage 1)
         rigid = solve_stage1(dyn, cfg, p, 1.0, qd_cap_c=cfg.limits.motor_qd_max, quiet=quiet)
+    stage1_memo = {}
+
+    def stage1_at(kk):
+        """Stage 1 at gain kk (memoised: the charging decision looks one k ahead)."""
+        nonlocal t_s1
+        if kk not in stage1_memo:
+            ta = time.perf_counter()
+            stage1_memo[kk] = solve_stage1(dyn, cfg, p, kk, quiet=quiet,
+                                           extra_starts=[(rigid.q_e, rigid.qd_e)] if rigid is not None else None)
+            t_s1 += time.perf_counter() - ta
+        return stage1_memo[kk]
+
+    def charging_candidate(st1, k, seeds_c, errors):
+        """Stage 2 after a charging segment (eq. (14)), or None if it fails or needs no charging."""
+        y0_max = cfg.charging_speed_max**2 / (st1.release["speed"] * (1 - cfg.velocity_margin)) ** 2
+        try:
+            sw_c = solve_swing(prob, cfg, st1, p, y0_max=y0_max, quiet=quiet, seeds=seeds_c)
+        except PlanError as e:
+            errors.append(e)
+            attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
+                             "binding": list(e.binding), "error": str(e)})
+            return None
+        sw_c.k = k
+        if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
+            return None   # the optimum needs no charging: the same as the swing from rest
+        return sw_c
+
+    deferred = []   # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
     while True:
-        ta = time.perf_counter()
-        st1 = solve_stage1(dyn, cfg, p, k, quiet=quiet,
-                           extra_starts=[(rigid.q_e, rigid.qd_e)] if rigid is not None else None)
+        st1 = stage1_at(k)
         tb = time.perf_counter()
-        t_s1 += tb - ta
         # a stage-2 failure at this k means "k not reachable": record it and try the next k.
         # Candidates in order: the swing from rest, then (if it falls short, or if its onset segment
         # is infeasible) the swing after a charging segment (eq. (14)).
@@ -120,27 +147,18 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             cands.append((sw, "rest"))
         except PlanError as e:
             errors.append(e)
-
-        def charging_candidate():
-            y0_max = cfg.charging_speed_max**2 / (st1.release["speed"] * (1 - cfg.velocity_margin)) ** 2
-            try:
-                sw_c = solve_swing(prob, cfg, st1, p, y0_max=y0_max, quiet=quiet,
-                                   seeds=[c[0] for c in cands] + [s for s in seeds if s.y0_max > 0.0])
-            except PlanError as e:
-                errors.append(e)
-                attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
-                                 "binding": list(e.binding), "error": str(e)})
-                return None
-            sw_c.k = k
-            if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
-                return None   # the optimum needs no charging: the same as the swing from rest
-            return sw_c
-
+        seeds_c = [c[0] for c in cands] + [s for s in seeds if s.y0_max > 0.0]
         rest_reached = bool(cands) and _reached(cands[0][0])
+        k_next = _next_k(cfg, k)
         if not rest_reached and cfg.charging_enabled:
-            sw_c = charging_candidate()
-            if sw_c is not None:
-                cands.append((sw_c, "charging"))
+            if k_next is not None and stage1_at(k_next).d_opt >= st1.d_opt * (1 - REACHED_TOL):
+                # the next k loses no distance (lwr mode: d_opt does not depend on k): a swing from rest
+                # there is tried first, charging at this k only if no k reaches the release state
+                deferred.append((st1, k, seeds_c))
+            else:
+                sw_c = charging_candidate(st1, k, seeds_c, errors)
+                if sw_c is not None:
+                    cands.append((sw_c, "charging"))
         t_s2 += time.perf_counter() - tb
         if not cands:
             attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": None, "reached": False,
@@ -163,7 +181,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         if done is None and rest_reached and cfg.charging_enabled:
             # the swing from rest reaches the release state but its onset is infeasible: charging instead
             tc = time.perf_counter()
-            sw_c = charging_candidate()
+            sw_c = charging_candidate(st1, k, seeds_c, errors)
             t_s2 += time.perf_counter() - tc
             if sw_c is not None:
                 attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
@@ -174,11 +192,24 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
                     partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
         if done is not None:
             break
-        # the last step lands on k_min itself (k = 1: the link moves with its motor, which a stiff
-        # spring can always follow), instead of stopping just above it
-        if k <= cfg.k_min * (1 + 1e-12):
+        if k_next is None:
             break
-        k = max(k * cfg.k_factor, cfg.k_min)
+        k = k_next
+    # no swing from rest reaches the release state at any k: the deferred charging candidates, largest k first
+    for st1_d, k_d, seeds_d in deferred:
+        if done is not None:
+            break
+        tc = time.perf_counter()
+        sw_c = charging_candidate(st1_d, k_d, seeds_d, errors_all)
+        t_s2 += time.perf_counter() - tc
+        if sw_c is None:
+            continue
+        attempts.append({"k": k_d, "d_opt": st1_d.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
+                         "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
+        if _reached(sw_c):
+            done = _keep(realise(st1_d, sw_c, "charging"), short)
+        else:
+            partial.append((_distance_fraction(sw_c) * st1_d.d_opt, len(partial), st1_d, sw_c))
     # no candidate reaches the release state: the longest one that can be realised, reported as short
     # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings)
     if done is None:
@@ -214,6 +245,14 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
         trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw,
     )
+
+
+def _next_k(cfg, k):
+    """The k iteration's next gain, or None after k_min. The last step lands on k_min itself (k = 1: the
+    link moves with its motor, which a stiff spring can always follow) instead of stopping just above it."""
+    if k <= cfg.k_min * (1 + 1e-12):
+        return None
+    return max(k * cfg.k_factor, cfg.k_min)
 
 
 def _keep(realised, short):
