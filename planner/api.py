@@ -196,14 +196,16 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             break
         k = k_next
     # no swing from rest reaches the release state at any k: the deferred charging candidates, largest k first
+    prev_c = []     # the last deferred charging swing seeds the next (as the k iteration seeds each k)
     for st1_d, k_d, seeds_d in deferred:
         if done is not None:
             break
         tc = time.perf_counter()
-        sw_c = charging_candidate(st1_d, k_d, seeds_d, errors_all)
+        sw_c = charging_candidate(st1_d, k_d, seeds_d + prev_c, errors_all)
         t_s2 += time.perf_counter() - tc
         if sw_c is None:
             continue
+        prev_c = [sw_c]
         attempts.append({"k": k_d, "d_opt": st1_d.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
                          "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
         if _reached(sw_c):
@@ -211,7 +213,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         else:
             partial.append((_distance_fraction(sw_c) * st1_d.d_opt, len(partial), st1_d, sw_c))
     # no candidate reaches the release state: the longest one that can be realised, reported as short
-    # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings)
+    # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings;
+    # realising one can cost most of its distance, so the next is tried while its estimate is longer)
     if done is None:
         for d_est, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
             if short and d_est <= max(r[3].distance for r in short):
@@ -219,7 +222,6 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             r = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
             if r is not None:
                 short.append(r)
-                break
         if short:
             done = max(short, key=lambda r: r[3].distance)
     timings["stage1"] = t_s1
