@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
-from .stage2 import SPRING_TORQUE_SCALE, ipopt_options
+from .stage2 import LOCAL_INFEASIBILITY, SPRING_TORQUE_SCALE, ipopt_options, violated_blocks
 
 
 @dataclass
@@ -200,7 +200,7 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
                 best = (float(sol["f"]), sol, st)
             break      # first success in the fixed guess order (deterministic; later guesses cost more)
     if best is None:
-        viol = _onset_violations(op, np.array(sol["g"]).ravel())
+        viol = violated_blocks(op, np.array(sol["g"]).ravel())
         raise PlanError(
             f"the {kind} segment from the held pose to the swing start (theta_0 = {sw.theta0:.3f} m, "
             f"thetad_0 = {np.sqrt(Y0):.3f} m/s) has no solution within the limits (IPOPT: {sorted(set(statuses))})",
@@ -235,16 +235,6 @@ def _onset_guesses(cfg, qe, ve):
         back = qe - ve * Tg / 2
         out.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
     return out
-
-
-def _onset_violations(op, gv):
-    viol, i = [], 0
-    for label, m in op.gnames:
-        vv = np.maximum(op.lbg[i:i + m] - gv[i:i + m], gv[i:i + m] - op.ubg[i:i + m])
-        if np.nanmax(vv) > 1e-6:
-            viol.append(f"{label} (violated by {np.nanmax(vv):.3g})")
-        i += m
-    return viol
 
 
 def _onset_segment(op, wv, pvec, p, kind, Y0, st, f, q_junction) -> OnsetSegment:
@@ -349,10 +339,8 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
             # lot (tau x 0.8, k = 1.5: Y_e/Y_target 0.49 from the 1 s guess, 0.93 from the 0.5 s and 0.25 s ones,
             # and a re-solve under tightened limits warm-started from the 0.93 plan fell to 0.46)
     if best is None:
-        from .stage2 import _violations
-
         gv = np.array(sol["g"]).ravel()
-        viol = _violations(prob, gv[: cp.ng_sw]) + _onset_violations(op, gv[cp.ng_sw:])
+        viol = violated_blocks(prob, gv[: cp.ng_sw]) + violated_blocks(op, gv[cp.ng_sw:]) or [LOCAL_INFEASIBILITY]
         raise PlanError(
             f"the segment from a held pose and the swing, planned together, have no solution within the limits "
             f"(IPOPT: {sorted(set(statuses))}; k = {sw.k:g})", binding=viol)

@@ -456,7 +456,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     if best is None:
         sol, pvec, stats = last
         gv = np.array(sol["g"]).ravel()
-        viol = _violations(prob, gv)
+        viol = violated_blocks(prob, gv) or [LOCAL_INFEASIBILITY]
         raise PlanError(
             f"stage 2 (problem (13)) failed for every initial guess (IPOPT: {sorted(set(tried))}); no swing meets the "
             f"limits for the release state of stage 1 (k = {st1.k:g}, psi = {np.degrees(st1.psi):.2f} deg)",
@@ -492,15 +492,19 @@ def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e
     )
 
 
-def _violations(prob, gv, tol=1e-6):
+def violated_blocks(problem, gv, tol=1e-6) -> list[str]:
+    """The named constraint blocks of an NLP (`gnames`, `lbg`, `ubg`: the swing, onset and chained problems)
+    that `gv` violates by more than tol, with the largest excess in the NLP's scaling (mostly / the limit)."""
     out, i = [], 0
-    for label, n in prob.gnames:
-        lo, hi, g = prob.lbg[i: i + n], prob.ubg[i: i + n], gv[i: i + n]
-        v = np.maximum(lo - g, g - hi)
+    for label, n in problem.gnames:
+        v = np.maximum(problem.lbg[i: i + n] - gv[i: i + n], gv[i: i + n] - problem.ubg[i: i + n])
         if np.nanmax(v) > tol:
-            out.append(f"{label} (violated by {np.nanmax(v):.3g} of its limit)")
+            out.append(f"{label} (violated by {np.nanmax(v):.3g}, scaled)")
         i += n
-    return out or ["no single constraint violated at the last iterate (local infeasibility)"]
+    return out
+
+
+LOCAL_INFEASIBILITY = "no single constraint violated at the last iterate (local infeasibility)"
 
 
 def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
