@@ -132,6 +132,16 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             return None   # the optimum needs no charging: the same as the swing from rest
         return sw_c
 
+    def take_charging(st1, sw_c):
+        """Record a charging swing solved outside a k's candidate list; realise it if it reaches the release
+        state (the kept plan, or None), else keep it as a partial candidate."""
+        attempts.append({"k": sw_c.k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
+                         "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
+        if _reached(sw_c):
+            return _keep(realise(st1, sw_c, "charging"), short)
+        partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
+        return None
+
     deferred = []   # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
     while True:
         st1 = stage1_at(k)
@@ -184,12 +194,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             sw_c = charging_candidate(st1, k, seeds_c, errors)
             t_s2 += time.perf_counter() - tc
             if sw_c is not None:
-                attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
-                                 "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
-                if _reached(sw_c):
-                    done = _keep(realise(st1, sw_c, "charging"), short)
-                else:
-                    partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
+                done = take_charging(st1, sw_c)
         if done is not None:
             break
         if k_next is None:
@@ -206,12 +211,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         if sw_c is None:
             continue
         prev_c = [sw_c]
-        attempts.append({"k": k_d, "d_opt": st1_d.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
-                         "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
-        if _reached(sw_c):
-            done = _keep(realise(st1_d, sw_c, "charging"), short)
-        else:
-            partial.append((_distance_fraction(sw_c) * st1_d.d_opt, len(partial), st1_d, sw_c))
+        done = take_charging(st1_d, sw_c)
     # no candidate reaches the release state: the longest one that can be realised, reported as short
     # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings;
     # realising one can cost most of its distance, so the next is tried while its estimate is longer)
