@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
-from .stage2 import LOCAL_INFEASIBILITY, SPRING_TORQUE_SCALE, ipopt_options, violated_blocks
+from .stage2 import LOCAL_INFEASIBILITY, ipopt_options, violated_blocks
 
 
 @dataclass
@@ -155,9 +155,9 @@ def swing_start_state(prob, sw):
 
     qd = Phi' thetad_0, qdd = Phi'' Y_0 + Phi' thetadd_0 with thetadd_0 = -(beta Y_0 + gamma) / alpha (8a).
     """
-    pt = prob.point(0.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, SPRING_TORQUE_SCALE, sw.params)
-    q0, P1, P2 = (np.array(o).ravel() for o in pt[:3])
-    alpha, beta, gamma = (float(o) for o in pt[4:7])
+    pt = prob.along(sw, 0.0)
+    q0, P1, P2 = (o.ravel() for o in pt[:3])
+    alpha, beta, gamma = (o.item() for o in pt[4:7])
     Y0 = max(sw.Y0, 0.0)
     thdd0 = -(beta * Y0 + gamma) / alpha
     return q0, P1 * np.sqrt(Y0), P2 * Y0 + P1 * thdd0

@@ -278,6 +278,13 @@ class SwingProblem:
             self._solvers[key] = ca.nlpsol("swing", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
+    def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
+        """The `point` outputs of solution `sw`'s VHC at path coordinates s (array; columns = points)."""
+        s = np.atleast_1d(np.asarray(s, dtype=float))
+        out = self.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma,
+                                     SPRING_TORQUE_SCALE, sw.params)
+        return [np.array(o) for o in out]
+
     # ------------------------------------------------------------------------
     def pack_params(self, values: dict) -> np.ndarray:
         out = []

@@ -25,7 +25,6 @@ import pandas as pd
 
 from .dynamics import column_names
 from .stage1 import pitch_distance
-from .stage2 import SPRING_TORQUE_SCALE
 
 FINE = 4000
 
@@ -47,7 +46,7 @@ class Trajectory:
 def integrate_swing(prob, sw, fine: int = FINE):
     """Fine RK4 integration of dY/dtheta = -2 beta/alpha Y - 2 gamma/alpha for the solution's VHC."""
     s = np.linspace(0, 1, 2 * fine + 1)
-    out = prob.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, SPRING_TORQUE_SCALE, sw.params)
+    out = prob.along(sw, s)
     alpha, beta, gamma = (np.array(o).ravel() for o in out[4:7])
     A = -2 * beta / alpha
     B = -2 * gamma / alpha
@@ -114,7 +113,7 @@ def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
         tt = ts[m_sw] - T_on
         th, Yv = theta_at(tt, theta_f, Y_f, t_f)
         s = (th - sw.theta0) / (sw.theta_e - sw.theta0)
-        out = prob.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, SPRING_TORQUE_SCALE, sw.params)
+        out = prob.along(sw, s)
         q, P1, P2 = (np.array(o) for o in out[:3])
         alpha, beta, gamma = (np.array(o).ravel() for o in out[4:7])
         thdd = -(beta * Yv + gamma) / alpha
@@ -145,7 +144,7 @@ def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     cols["segment"] = SEG
     frame = pd.DataFrame(cols)
     # release state at theta_e (exact end of the table)
-    out = prob.point(1.0, sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma, SPRING_TORQUE_SCALE, sw.params)
+    out = prob.along(sw, 1.0)
     qe = np.array(out[0]).ravel()
     qde = np.array(out[1]).ravel() * np.sqrt(Y_f[-1])
     x, z, xd, zd = np.array(dyn.kinematics(qe, qde, sw.params)).ravel()
