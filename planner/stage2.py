@@ -273,8 +273,11 @@ class SwingProblem:
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
-            # expand: SX graph, several times faster evaluations of the Hessian
+            # expand: SX graph, faster evaluations. Quasi-Newton (L-BFGS) Hessian: with 16 decision variables
+            # (default chain) it needs about as many iterations as the exact one (57 vs 51 at k = 1.084), and
+            # the exact Hessian was 70 % of the evaluation time and most of the build: stage 2 17 s -> 9 s
             opts = ipopt_options(quiet, max_iter, expand=True, print_every=10)
+            opts["ipopt.hessian_approximation"] = "limited-memory"
             self._solvers[key] = ca.nlpsol("swing", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
