@@ -53,6 +53,7 @@ import numpy as np
 from .bezier import basis
 from .errors import PlanError
 
+LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
 SPRING_TORQUE_SCALE = 20.0  # N m: the motor VHC is delta_c = q_c(theta) + (20 N m / Ks) * Bezier, i.e. the Bezier
@@ -425,11 +426,15 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     solution of the same release state used as the only initial guess (re-solve after tightening);
     `seeds`: solutions of earlier k (or from rest) tried before the generated guesses.
     Guesses are tried in a fixed order; the first that reaches the release velocity ends the search.
+    Once a guess has converged, the later ones only compete for a better local optimum and get half of
+    IPOPT's iteration budget (LATER_GUESS_BUDGET): in the default plan they either converge within it
+    or run to the cap without converging (3 s each at 300 iterations).
     """
     S = swing_setup(prob, cfg, st1, p, y0_max, margins)
     pv, lbw, ubw, off = S["pv"], S["lbw"], S["ubw"], S["off"]
     qe_full, ve_full, thd_e, theta_e, sigma = S["qe_full"], S["ve_full"], S["thd_e"], S["theta_e"], S["sigma"]
-    solver = prob.solver(quiet, cfg.ipopt_max_iter)
+    solver_first = prob.solver(quiet, cfg.ipopt_max_iter)
+    solver_later = prob.solver(quiet, max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET)))
     dyn = prob.dyn
     if warm is not None:
         guesses = [{"w0": warm.w, "alpha_sign": warm.alpha_sign}]
@@ -445,6 +450,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             w0[off + 1] = min(w0[off + 1], y0_max)
         else:
             w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
+        solver = solver_first if best is None else solver_later
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
         stats = solver.stats()
         tried.append(stats["return_status"])
