@@ -80,6 +80,7 @@ def _segment_function(dyn, D: int) -> ca.Function:
 
 
 ONSET_EXPAND = True
+ONSET_HESSIAN = "per point"   # "per point": OnsetProblem.hess_lag; "casadi": CasADi's from the expanded NLP
 ONSET_TIME_WEIGHT = 0.1   # objective: torque effort + this x T (s); favours a short, decisive wind-up
 
 
@@ -105,45 +106,106 @@ class OnsetProblem:
         c0 = ca.MX.sym("c0", n)
         mid = ca.MX.sym("mid", n, D - 7)
         T = ca.MX.sym("T")
-        cD = P["qe"]
-        cD1 = cD - P["ve"] * T / D
-        cD2 = P["ae"] * T**2 / (D * (D - 1)) - cD + 2 * cD1
-        C = ca.horzcat(*([c0] * 5), mid, cD2, cD1, cD)
+        self.w = ca.vertcat(c0, ca.vec(mid), T)
+        pvec = ca.vertcat(*P.values())
+        C = self._coefficients(self.w, P)
         # dense at both ends: uniform checkpoints let the torque rate near the junction exceed its limit by 10 %
         # between them (tau x 0.8, k = 1.5 charging); the default plan's onset solves faster with these too
         sig = (1 - np.cos(np.pi * np.arange(K + 1) / K)) / 2
-        q, v, a, tau, taud, hts = self.fun.map(K + 1)(ca.DM(sig).T, C, T, P["p"])
+        point = self._point_constraints(D, K)
+        G = point.map(K + 1)(ca.DM(sig).T, self.w, pvec)      # one column per checkpoint
+        rows = {label: ca.vec(G[i]) for i, (label, _, _) in enumerate(self.POINT_BLOCKS)}
         g, lb, ub, names = [], [], [], []
-
-        def add(e, lo, hi, label):
-            e = ca.vec(e)
-            g.append(e); lb.append(np.full(e.numel(), lo)); ub.append(np.full(e.numel(), hi)); names.append((label, e.numel()))
-
-        rep = lambda x: ca.repmat(x, 1, K + 1)  # noqa: E731
-        add((q - rep((P["qmin"] + P["qmax"]) / 2)) / rep((P["qmax"] - P["qmin"]) / 2), -1, 1, "position")
-        add(v / rep(P["vmax"]), -1, 1, "velocity")
-        add(tau / rep(P["taumax"]), -1, 1, "torque")
-        add(taud / rep(P["ratemax"]), -1, 1, "torque rate")
-        add(hts - P["zmin"], 0, np.inf, "height z_min")
+        for label, lo, hi in self.POINT_BLOCKS:
+            g.append(rows[label]); lb.append(np.full(rows[label].numel(), lo)); ub.append(np.full(rows[label].numel(), hi))
+            names.append((label, rows[label].numel()))
         # junction: motor velocity and acceleration equal to the swing's. The motor angle is not a
         # constraint: with the links' q, v, a pinned to the swing's, flatness gives the swing's motor angle
         # identically (the swing satisfies the passive row at theta_0, eq. (8a)); as an equality it has a
         # zero gradient, which broke LICQ and left IPOPT "locally infeasible" at 1e-5 (checked after the solve)
-        scale_m = np.array([0.02, 0.2, 2.0])    # rad, rad/s, rad/s^2: motor junction residuals of a plan's size
-        add((v[dyn.i_m, -1] - P["m0"][1]) / scale_m[1], 0, 0, "junction motor velocity")
-        add((a[dyn.i_m, -1] - P["m0"][2]) / scale_m[2], 0, 0, "junction motor acceleration")
-        effort = ca.sumsqr(tau / rep(P["taumax"])) / ((K + 1) * nu)
-        self.w = ca.vertcat(c0, ca.vec(mid), T)
-        self.coeffs = ca.Function("C", [self.w, ca.vertcat(*P.values())], [C])
-        self.nlp = {"x": self.w, "p": ca.vertcat(*P.values()), "f": effort + ONSET_TIME_WEIGHT * T, "g": ca.vertcat(*g)}
+        junction = G[len(self.POINT_BLOCKS)][:, -1]
+        for i, label in enumerate(("junction motor velocity", "junction motor acceleration")):
+            g.append(junction[i]); lb.append(np.zeros(1)); ub.append(np.zeros(1)); names.append((label, 1))
+        effort = ca.sum2(G[len(self.POINT_BLOCKS) + 1]) / ((K + 1) * nu)
+        self.coeffs = ca.Function("C", [self.w, pvec], [C])
+        self.nlp = {"x": self.w, "p": pvec, "f": effort + ONSET_TIME_WEIGHT * T, "g": ca.vertcat(*g)}
         self.lbg, self.ubg, self.gnames = np.concatenate(lb), np.concatenate(ub), names
+        self.hess_lag = self._hessian_of_lagrangian(point, sig, pvec)
         self._solvers = {}
+
+    # constraint blocks evaluated at every checkpoint, in the order of g (scaled by their limits)
+    POINT_BLOCKS = (("position", -1, 1), ("velocity", -1, 1), ("torque", -1, 1), ("torque rate", -1, 1),
+                    ("height z_min", 0, np.inf))
+    JUNCTION_SCALE = (0.2, 2.0)   # rad/s, rad/s^2: motor junction residuals of a plan's size
+
+    def _coefficients(self, w, P):
+        """Bezier coefficients C (n x D+1) from the decision vector w = (c_0, interior, T) and parameters P:
+        c_0..c_4 = c_0 (held pose at rest), c_{D-2}, c_{D-1}, c_D from the junction's q, v, a."""
+        n, D = len(self.dyn.link_idx), self.D
+        c0, mid, T = w[:n], ca.reshape(w[n: n + n * (D - 7)], n, D - 7), w[-1]
+        cD = P["qe"]
+        cD1 = cD - P["ve"] * T / D
+        cD2 = P["ae"] * T**2 / (D * (D - 1)) - cD + 2 * cD1
+        return ca.horzcat(*([c0] * 5), mid, cD2, cD1, cD)
+
+    def _split(self, pvec):
+        out, i = {}, 0
+        for k, m in self.param_layout:
+            out[k] = pvec[i: i + m]
+            i += m
+        return out
+
+    def _point_constraints(self, D, K):
+        """SX function (sigma, w, p) -> the scaled constraint blocks at one checkpoint, the motor junction
+        residuals (velocity, acceleration; used at sigma = 1) and the checkpoint's torque effort."""
+        dyn = self.dyn
+        sg = ca.SX.sym("sigma")
+        w = ca.SX.sym("w", self.w.numel())
+        pv = ca.SX.sym("p", sum(m for _, m in self.param_layout))
+        P = self._split(pv)
+        C = self._coefficients(w, P)
+        q, v, a, tau, taud, hts = self.fun(sg, C, w[-1], P["p"])
+        blocks = [(q - (P["qmin"] + P["qmax"]) / 2) / ((P["qmax"] - P["qmin"]) / 2), v / P["vmax"], tau / P["taumax"],
+                  taud / P["ratemax"], hts - P["zmin"]]
+        junction = ca.vertcat((v[dyn.i_m] - P["m0"][1]) / self.JUNCTION_SCALE[0],
+                              (a[dyn.i_m] - P["m0"][2]) / self.JUNCTION_SCALE[1])
+        return ca.Function("onset_point", [sg, w, pv], blocks + [junction, ca.sumsqr(tau / P["taumax"])])
+
+    def _hessian_of_lagrangian(self, point, sig, pvec):
+        """Hessian of the Lagrangian (IPOPT's `hess_lag`), built for one checkpoint in SX and summed over the
+        checkpoints by a reducing map. CasADi's own, from the expanded NLP, cost 5-8 s to build (41 copies of
+        the flatness + inverse-dynamics graph differentiated twice); unexpanded it cost 230 ms per evaluation."""
+        K = self.K
+        nb = len(self.POINT_BLOCKS)
+        sg, w, pv = point.sx_in()
+        outs = point(sg, w, pv)
+        lam = [ca.SX.sym(f"lam{i}", outs[i].numel()) for i in range(nb + 1)]
+        lam_f = ca.SX.sym("lam_f")
+        lag = lam_f * outs[nb + 1] / ((K + 1) * len(self.dyn.plant.input_names))
+        lag += sum(ca.dot(lam[i], outs[i]) for i in range(nb + 1))
+        H = ca.triu(ca.hessian(lag, w)[0])
+        hp = ca.Function("onset_hess_point", [sg, w, pv, lam_f] + lam, [H])
+        hmap = hp.map("onset_hess", "serial", K + 1, [1, 2, 3], [0])
+        x, p = self.w, pvec
+        lf = ca.MX.sym("lam_f")
+        lg = ca.MX.sym("lam_g", self.nlp["g"].numel())
+        mats, i = [], 0     # the multipliers of g by checkpoint: one column each (blocks are point-major)
+        for j in range(nb):
+            m = point.size1_out(j) * (K + 1)
+            mats.append(ca.reshape(lg[i: i + m], point.size1_out(j), K + 1))
+            i += m
+        mats.append(ca.horzcat(ca.MX.zeros(2, K), lg[i: i + 2]))   # the junction rows act at sigma = 1 only
+        return ca.Function("nlp_hess_l", [x, p, lf, lg], [hmap(ca.DM(sig).T, x, p, lf, *mats)],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
             # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
-            self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, ipopt_options(quiet, max_iter, expand=ONSET_EXPAND))
+            opts = ipopt_options(quiet, max_iter, expand=ONSET_EXPAND)
+            if ONSET_HESSIAN == "per point":
+                opts["hess_lag"] = self.hess_lag
+            self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
     def pack(self, values: dict) -> np.ndarray:

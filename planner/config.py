@@ -4,7 +4,7 @@ Every field is checked here; a bad one raises `PlanError` naming the file and th
 Angles in the file are in degrees (paper coordinates: q1 from the horizontal, the others
 relative); they are converted to radians here. Per-joint arrays follow the link order
 q1..qn of the plant; torque arrays follow the plant's inputs. See planner/configs/lwr4plus.toml
-for the documented default and /work/notes/readme_planner.md for the field list.
+for the documented default (every field, with its unit and the source of its value).
 """
 from __future__ import annotations
 
