@@ -21,7 +21,8 @@ positions, velocities (links and motor), torques, torque rates and the heights o
 and the moving joints (>= z_min) at `grid` + 1 checkpoints (Chebyshev-Lobatto in sigma); duration
 T in [duration_min, duration_max]; objective: torque effort + ONSET_TIME_WEIGHT x T.
 
-The NLP is built once per (chain, D, grid) with the junction state and limits as parameters.
+The NLP is built once per (chain, D, grid) with the junction state and limits as parameters; its exact
+Hessian of the Lagrangian is built for one checkpoint and summed over them (`OnsetProblem.hess_lag`).
 Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`.
 Output: `OnsetSegment` with the coefficients, duration, held pose, and `sample(t)`.
 """
@@ -80,7 +81,6 @@ def _segment_function(dyn, D: int) -> ca.Function:
 
 
 ONSET_EXPAND = True
-ONSET_HESSIAN = "per point"   # "per point": OnsetProblem.hess_lag; "casadi": CasADi's from the expanded NLP
 ONSET_TIME_WEIGHT = 0.1   # objective: torque effort + this x T (s); favours a short, decisive wind-up
 
 
@@ -203,8 +203,7 @@ class OnsetProblem:
         if key not in self._solvers:
             # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
             opts = ipopt_options(quiet, max_iter, expand=ONSET_EXPAND)
-            if ONSET_HESSIAN == "per point":
-                opts["hess_lag"] = self.hess_lag
+            opts["hess_lag"] = self.hess_lag      # per checkpoint (see _hessian_of_lagrangian)
             self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
