@@ -11,16 +11,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
-import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from atomicdir import atomic_directory
 
 from .config import CosimConfig
 from .fmu_plant import PlantSide, open_plant
@@ -306,38 +304,17 @@ def cosim_table(result: RunResult) -> pd.DataFrame:
     return pd.DataFrame(cols)
 
 
-def _fresh_tmp(out_dir: Path) -> Path:
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
-
-
-def _replace_dir(tmp: Path, target: Path) -> None:
-    """Move tmp onto target; an existing target is swapped out first and removed only after."""
-    old = None
-    if target.exists():
-        old = target.parent / f".{target.name}.old-{os.getpid()}-{time.time_ns()}"
-        os.replace(target, old)
-    os.replace(tmp, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def write_run(result: RunResult, out_dir: str | Path) -> Path:
     from .figures import figure_flight, figure_joints
     from .report import write_report
 
     out_dir = Path(out_dir)
-    tmp = _fresh_tmp(out_dir)
-    try:
+    with atomic_directory(out_dir) as tmp:
         cosim_table(result).to_csv(tmp / "cosim.csv", index=False, float_format="%.10g")
         (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2, allow_nan=False))
         figure_joints(result, tmp / "fig4_joints.png")
         figure_flight(result, tmp / "fig3_flight.png")
         write_report(result, tmp / "report.md")
-        _replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 
@@ -345,12 +322,11 @@ def write_failed(out_dir: str | Path, error: BaseException, partial: dict | None
     """Keep a failed run's partial log and message in <out_dir>.failed/ (FAILED marker); <out_dir> is untouched."""
     out_dir = Path(out_dir)
     failed = out_dir.parent / f"{out_dir.name}.failed"
-    tmp = _fresh_tmp(failed)
-    (tmp / "FAILED").write_text(f"{type(error).__name__}: {error}\n")
-    (tmp / "error.txt").write_text("".join(traceback.format_exception(error)))
-    if partial is not None:
-        pd.DataFrame(partial).to_csv(tmp / "cosim_partial.csv", index=False, float_format="%.10g")
-    _replace_dir(tmp, failed)
+    with atomic_directory(failed) as tmp:
+        (tmp / "FAILED").write_text(f"{type(error).__name__}: {error}\n")
+        (tmp / "error.txt").write_text("".join(traceback.format_exception(error)))
+        if partial is not None:
+            pd.DataFrame(partial).to_csv(tmp / "cosim_partial.csv", index=False, float_format="%.10g")
     return failed
 
 

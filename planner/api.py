@@ -161,7 +161,10 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         rest_reached = bool(cands) and _reached(cands[0][0])
         k_next = _next_k(cfg, k)
         if not rest_reached and cfg.charging_enabled:
-            if k_next is not None and stage1_at(k_next).d_opt >= st1.d_opt * (1 - REACHED_TOL):
+            t_s1_before = t_s1
+            next_d_opt = stage1_at(k_next).d_opt if k_next is not None else None
+            tb += t_s1 - t_s1_before      # the next k's stage 1 counts as stage 1, not stage 2
+            if next_d_opt is not None and next_d_opt >= st1.d_opt * (1 - REACHED_TOL):
                 # the next k loses no distance (lwr mode: d_opt does not depend on k): a swing from rest
                 # there is tried first, charging at this k only if no k reaches the release state
                 deferred.append((st1, k, seeds_c))

@@ -10,12 +10,11 @@ Ks, Bezier coefficients, segments, active constraints, solver statistics).
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from atomicdir import atomic_directory
 
 from .dynamics import column_names
 from .stage1 import pitch_distance
@@ -142,24 +141,11 @@ def plan_state(dyn, state: dict, names: dict) -> list[float]:
 
 
 def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw) -> None:
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
-    try:
+    with atomic_directory(out_dir) as tmp:
         with open(tmp / "plan.json", "w") as f:
             json.dump(plan, f, indent=2, default=_jsonable)
         traj.frame.to_csv(tmp / "trajectory.csv", index=False, float_format="%.9g")
         _figure(tmp / "release.png", dyn, traj, sw, plan)
-        old = None
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.rename(out_dir, old)
-        os.rename(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _jsonable(o):
