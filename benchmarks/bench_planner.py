@@ -16,7 +16,8 @@ Both plans are then judged the same way:
 Printed: wall times (building + solving, and solving only), their ratio (target: VHC at
 least 20x faster at an equal or longer pitch), both distances, the re-check results, and the
 like-for-like ratio: the VHC planner run again with k fixed at the value its section II.B
-iteration ended at, so that it plans exactly the baseline's release target in one pass; then
+iteration ended at, so that it plans exactly the baseline's release target in one pass, once
+cold (its NLPs built anew) and once warm (reusing the NLPs, built once per process); then
 the same for a stiff spring (Ks fixed near 2000 N.m/rad), where the baseline needs a finer
 mesh. Figures only: nothing here asserts on times.
 
@@ -229,6 +230,9 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
     t_case = time.perf_counter()
     print(f"\n=== {title} ===")
     jv = None
+    from planner.api import clear_problem_caches
+
+    clear_problem_caches()     # each case's first run builds its NLPs (cold), whatever ran before it
     try:
         result, vhc_wall, vhc_solve, vhc_swing = run_vhc(config)
     except PlanError as exc:
@@ -252,13 +256,20 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         # value its own section II.B iteration ended at (stage 1 once, stage 2 once, onset, 1 kHz verify)
         raw = copy.deepcopy(result.config.raw)
         raw.setdefault("release", {}).update(k=float(result.release["k"]), k_min=float(result.release["k"]))
+        # twice: cold (its NLPs built anew, as the baseline builds its own) and warm (the NLPs built by the run
+        # before reused, as a tool planning several pitches in one process does)
         try:
-            r_fixed, fixed_wall, _, fixed_swing = run_vhc(raw)
-            fixed = (fixed_wall, r_fixed.distance)
-            print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}): wall {fixed_wall:.2f} s "
-                  f"(stage 2 + onset + 1 kHz verify {fixed_swing:.2f} s), "
-                  f"planned d {r_fixed.distance:.4f} m")
+            fixed = {}
+            for kind in ("cold", "warm"):
+                if kind == "cold":
+                    clear_problem_caches()
+                r_fixed, fixed_wall, _, fixed_swing = run_vhc(raw)
+                fixed[kind] = (fixed_wall, r_fixed.distance)
+                print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}), {kind}: wall "
+                      f"{fixed_wall:.2f} s (stage 2 + onset + 1 kHz verify {fixed_swing:.2f} s), "
+                      f"planned d {r_fixed.distance:.4f} m")
         except PlanError as exc:
+            fixed = None
             print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}) failed: {exc}")
     rows = []
     for mesh in meshes:
@@ -280,8 +291,9 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
               f"(baseline solve / VHC swing + onset solve {sol.solve_time / max(vhc_swing, 1e-9):.3g}x); "
               f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
         if fixed is not None:
-            print(f"    like for like (same release target, both from scratch): baseline wall / VHC wall "
-                  f"{wall / fixed[0]:.3g}x (target >= 20x), planned d VHC - baseline {fixed[1] - sol.distance:+.4f} m")
+            print(f"    like for like (same release target): baseline wall / VHC wall {wall / fixed['cold'][0]:.3g}x "
+                  f"cold, {wall / fixed['warm'][0]:.3g}x warm (target >= 20x), "
+                  f"planned d VHC - baseline {fixed['cold'][1] - sol.distance:+.4f} m")
     if extra_first_k and hasattr(result, "trajectory"):
         # if the VHC planner lowered k (section II.B iteration), its target is shorter than
         # stage 1's first one: show whether the baseline reaches that first target

@@ -252,6 +252,16 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     )
 
 
+def clear_problem_caches() -> None:
+    """Forget the NLPs built so far in this process (stage 2 swing, onset/charging, chained), so that the next
+    `plan()` builds them anew: a cold-start measurement (benchmarks). They are otherwise built once per
+    (chain, degree, grid) and reused, with the release state and limits as parameters."""
+    from . import charging, stage2
+
+    stage2._CACHE.clear()
+    charging._CACHE.clear()
+
+
 def _next_k(cfg, k):
     """The k iteration's next gain, or None after k_min. The last step lands on k_min itself (k = 1: the
     link moves with its motor, which a stiff spring can always follow) instead of stopping just above it."""
