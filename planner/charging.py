@@ -112,7 +112,7 @@ class OnsetProblem:
         # dense at both ends: uniform checkpoints let the torque rate near the junction exceed its limit by 10 %
         # between them (tau x 0.8, k = 1.5 charging); the default plan's onset solves faster with these too
         sig = (1 - np.cos(np.pi * np.arange(K + 1) / K)) / 2
-        point = self._point_constraints(D, K)
+        point = self._point_constraints()
         G = point.map(K + 1)(ca.DM(sig).T, self.w, pvec)      # one column per checkpoint
         rows = {label: ca.vec(G[i]) for i, (label, _, _) in enumerate(self.POINT_BLOCKS)}
         g, lb, ub, names = [], [], [], []
@@ -155,7 +155,7 @@ class OnsetProblem:
             i += m
         return out
 
-    def _point_constraints(self, D, K):
+    def _point_constraints(self):
         """SX function (sigma, w, p) -> the scaled constraint blocks at one checkpoint, the motor junction
         residuals (velocity, acceleration; used at sigma = 1) and the checkpoint's torque effort."""
         dyn = self.dyn
@@ -181,7 +181,7 @@ class OnsetProblem:
         outs = point(sg, w, pv)
         lam = [ca.SX.sym(f"lam{i}", outs[i].numel()) for i in range(nb + 1)]
         lam_f = ca.SX.sym("lam_f")
-        lag = lam_f * outs[nb + 1] / ((K + 1) * len(self.dyn.plant.input_names))
+        lag = lam_f * outs[nb + 1] / ((K + 1) * self.dyn.nu)
         lag += sum(ca.dot(lam[i], outs[i]) for i in range(nb + 1))
         H = ca.triu(ca.hessian(lag, w)[0])
         hp = ca.Function("onset_hess_point", [sg, w, pv, lam_f] + lam, [H])
