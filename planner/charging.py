@@ -114,11 +114,10 @@ class OnsetProblem:
         sig = (1 - np.cos(np.pi * np.arange(K + 1) / K)) / 2
         point = self._point_constraints()
         G = point.map(K + 1)(ca.DM(sig).T, self.w, pvec)      # one column per checkpoint
-        rows = {label: ca.vec(G[i]) for i, (label, _, _) in enumerate(self.POINT_BLOCKS)}
         g, lb, ub, names = [], [], [], []
-        for label, lo, hi in self.POINT_BLOCKS:
-            g.append(rows[label]); lb.append(np.full(rows[label].numel(), lo)); ub.append(np.full(rows[label].numel(), hi))
-            names.append((label, rows[label].numel()))
+        for i, (label, lo, hi) in enumerate(self.POINT_BLOCKS):
+            e = ca.vec(G[i])
+            g.append(e); lb.append(np.full(e.numel(), lo)); ub.append(np.full(e.numel(), hi)); names.append((label, e.numel()))
         # junction: motor velocity and acceleration equal to the swing's. The motor angle is not a
         # constraint: with the links' q, v, a pinned to the swing's, flatness gives the swing's motor angle
         # identically (the swing satisfies the passive row at theta_0, eq. (8a)); as an equality it has a

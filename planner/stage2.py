@@ -433,8 +433,6 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     S = swing_setup(prob, cfg, st1, p, y0_max, margins)
     pv, lbw, ubw, off = S["pv"], S["lbw"], S["ubw"], S["off"]
     qe_full, ve_full, thd_e, theta_e, sigma = S["qe_full"], S["ve_full"], S["thd_e"], S["theta_e"], S["sigma"]
-    solver_first = prob.solver(quiet, cfg.ipopt_max_iter)
-    solver_later = prob.solver(quiet, max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET)))
     dyn = prob.dyn
     if warm is not None:
         guesses = [{"w0": warm.w, "alpha_sign": warm.alpha_sign}]
@@ -450,7 +448,9 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             w0[off + 1] = min(w0[off + 1], y0_max)
         else:
             w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
-        solver = solver_first if best is None else solver_later
+        # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
+        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None
+                             else max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET)))
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
         stats = solver.stats()
         tried.append(stats["return_status"])
