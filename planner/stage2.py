@@ -38,6 +38,9 @@ Formulation
   otherwise it is an equilibrium and the swing never starts); |alpha| >= alpha_min relative to
   |B^T M̄| |Phi'| with the sign of the initial guess. The secondary objective (torque effort
   or swing time) makes the plan unique when the cap is reached (planner-notes).
+- Solving from a generated guess (a swing from rest): first the pitch alone (secondary weight 0), then
+  with the secondary objective from there; phase 1's swing is kept where phase 2 fails (see
+  `_solve_lexicographic`: with the effort term from the start, IPOPT found no swing at Ks 2000).
 - Scaling: Ks in thousands, Y by Y_target, each constraint by its limit.
 - The NLP is built once per (plant, N, K) with everything else as parameters and reused.
 """
@@ -259,6 +262,7 @@ class SwingProblem:
         sec = P["sec_time"] * T + (1 - P["sec_time"]) * effort
         f = -Y[K] / Yt + P["w_charge"] * W["y0"] + P["w_sec"] * sec
         self.nlp = {"x": w, "p": pvec, "f": f, "g": ca.vertcat(*g)}
+        self.objective = ca.Function("objective", [w, pvec], [f])
         # the swing's start state (eq. (7a)-(7c) at theta_0) and its plant parameters with the decision Ks,
         # symbolic in (w, p): the junction of a charging segment solved together with the swing (charging.py)
         Y0 = Yf[0]
@@ -435,24 +439,36 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     qe_full, ve_full, thd_e, theta_e, sigma = S["qe_full"], S["ve_full"], S["thd_e"], S["theta_e"], S["sigma"]
     dyn = prob.dyn
     if warm is not None:
-        guesses = [{"w0": warm.w, "alpha_sign": warm.alpha_sign}]
+        guesses = [_seed_guess(warm)]
     else:
-        guesses = itertools.chain([{"w0": sd.w, "alpha_sign": sd.alpha_sign} for sd in (seeds or [])],
+        guesses = itertools.chain([_seed_guess(sd) for sd in (seeds or [])],
                                   _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p))
     best, tried, last = None, [], None
     for guess in guesses:
         pv["alpha_sign"] = guess["alpha_sign"]
         pvec = prob.pack_params(pv)
-        if "w0" in guess:
+        # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
+        short_budget = max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET))
+        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None else short_budget)
+        if "w0" in guess:      # a solution of (13) itself (warm re-solve after tightening, earlier k)
             w0 = np.array(guess["w0"], dtype=float).copy()
             w0[off + 1] = min(w0[off + 1], y0_max)
+            # a swing kept from phase 1 of _solve_lexicographic is re-solved as it was found: the pitch alone
+            pitch_only = guess["pitch_only"] and y0_max == 0.0
+            pv_w = {**pv, "w_sec": 0.0} if pitch_only else pv
+            sol = solver(x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+            stats = dict(solver.stats())
+            if pitch_only:
+                sol = {**sol, "f": prob.objective(sol["x"], pvec)}
+                stats["secondary"] = guess["secondary"]
         else:
             w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
-        # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
-        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None
-                             else max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET)))
-        sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
-        stats = solver.stats()
+            if y0_max == 0.0:   # swing from rest
+                sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget), w0, pv, pvec,
+                                                  lbw, ubw, thd_e**2)
+            else:
+                sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+                stats = solver.stats()
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             last = (sol, pvec, stats)
@@ -483,6 +499,41 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                           tried=tried)
 
 
+def _seed_guess(sw: SwingSolution) -> dict:
+    """A solution of (13) as the initial guess of another solve (warm re-solve, earlier k)."""
+    note = sw.stats.get("secondary", "optimised")
+    return {"w0": sw.w, "alpha_sign": sw.alpha_sign, "pitch_only": note != "optimised", "secondary": note}
+
+
+def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target):
+    """(13) from a generated guess in two phases: the pitch alone (no secondary objective), then with it.
+
+    A generated guess violates the torque limits by far (flatness torques of a guessed path), so the
+    effort term is 1e3-1e4 times its size at any swing within the limits and IPOPT, pulled by it, ended
+    in its iteration cap: at Ks 200 for every k <= 1.06 and at Ks 2000 for k = 1, where swings within
+    all limits that reach the release velocity exist (phase 1 finds them in about 20 iterations). Phase 2
+    adds the secondary objective from phase 1's optimum, with `refine` (LATER_GUESS_BUDGET of the
+    iterations: where it converges, it takes 30-50). Where it does not converge or loses pitch (the
+    effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1, even from that start; IPOPT's warm-start
+    options or an exact Hessian did not help), phase 1's swing is kept: it is optimal for the primary
+    objective, Y_e, and deterministic. stats["secondary"] says which.
+    """
+    ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    first = solver(x0=w0, p=prob.pack_params({**pv, "w_sec": 0.0}), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+    st1 = dict(solver.stats())
+    if st1["return_status"] not in ok:
+        return first, st1
+    second = refine(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+    st2 = dict(refine.stats())
+    Y_e = [float(prob.diag(s["x"], pvec)[0][-1]) / Y_target for s in (first, second)]
+    if st2["return_status"] in ok and Y_e[1] >= Y_e[0] - 1e-6:
+        st2["iter_count"] += st1["iter_count"]
+        return second, {**st2, "secondary": "optimised"}
+    first = {**first, "f": prob.objective(first["x"], pvec)}
+    return first, {**st1, "secondary": f"not converged ({st2['return_status']}, Y_e/Y_target {Y_e[1]:.4g}): "
+                                       "phase-1 optimum of the pitch alone kept"}
+
+
 def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e, sigma, psi, p,
                    wv=None, g_slice=slice(None), tried=None) -> SwingSolution:
     """`SwingSolution` from an IPOPT solution of (13) (`wv`, `g_slice`: the swing's part of a larger NLP)."""
@@ -503,7 +554,8 @@ def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e
         theta0=float(parts["theta0"][0]), theta_e=theta_e, coeffs=coef, ks=ks, Y0=float(parts["y0"][0]) * thd_e**2,
         Y_target=thd_e**2, Y=Ynodes, Y_e=float(Ynodes[-1]), sigma=sigma, psi=psi, E=E, Q=Q, binding=binding,
         stats={"return_status": stats["return_status"], "iterations": int(stats["iter_count"]),
-               "objective": f, "guesses": tried or [stats["return_status"]]},
+               "objective": f, "guesses": tried or [stats["return_status"]],
+               "secondary": stats.get("secondary", "optimised")},
         params=pk, w=wv, alpha_sign=asign, y0_max=y0_max,
     )
 

@@ -232,6 +232,23 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     check_limits(res)
 
 
+def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
+    """Ks fixed at 2000 N m/rad (a mode of several hundred rad/s): the k iteration ends at k = 1, where a swing
+    from rest reaches the release state. The first solve of each generated guess is the pitch alone
+    (stage2._solve_lexicographic); with the effort term from the start IPOPT found no swing for any k, and
+    the plan fell back on a charging segment that reached 22 % of d_opt."""
+    c = small(base_cfg)
+    c["stiffness"].update({"ks_min": 2000.0, "ks_max": 2000.0, "ks_init": 2000.0})
+    res = plan(c)
+    d = res.plan["distance"]
+    assert d["within_1_percent"], d
+    assert res.ks == pytest.approx(2000.0)
+    assert [s["kind"] for s in res.plan["segments"]] == ["onset", "swing"]
+    assert res.plan["solver"]["stage2"]["secondary"]    # the plan says whether the effort term was optimised
+    check_junction(res)
+    check_limits(res)
+
+
 @pytest.fixture(scope="module")
 def second_chain_plan(base_cfg):
     c = small(base_cfg)
