@@ -439,9 +439,9 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     qe_full, ve_full, thd_e, theta_e, sigma = S["qe_full"], S["ve_full"], S["thd_e"], S["theta_e"], S["sigma"]
     dyn = prob.dyn
     if warm is not None:
-        guesses = [_seed_guess(warm)]
+        guesses = [_seed_guess(warm, same_release=True)]
     else:
-        guesses = itertools.chain([_seed_guess(sd) for sd in (seeds or [])],
+        guesses = itertools.chain([_seed_guess(sd, same_release=sd.k == st1.k) for sd in (seeds or [])],
                                   _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p))
     best, tried, last = None, [], None
     for guess in guesses:
@@ -450,25 +450,28 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
         short_budget = max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET))
         solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None else short_budget)
-        if "w0" in guess:      # a solution of (13) itself (warm re-solve after tightening, earlier k)
+        if "w0" in guess:      # a solution of (13): of another k (seed) or of this one (warm re-solve)
             w0 = np.array(guess["w0"], dtype=float).copy()
             w0[off + 1] = min(w0[off + 1], y0_max)
-            # a swing kept from phase 1 of _solve_lexicographic is re-solved as it was found: the pitch alone
-            pitch_only = guess["pitch_only"] and y0_max == 0.0
-            pv_w = {**pv, "w_sec": 0.0} if pitch_only else pv
+        else:
+            w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
+        if y0_max > 0.0:
+            # a charging swing: (13) as it is (with the lexicographic solve the charging test plan was 1.7746 m
+            # instead of 1.8629 m; its chained re-plan with segment does not gain from it either)
+            sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+            stats = solver.stats()
+        elif guess.get("same_release"):
+            # the same release state under tightened limits (verify loop): re-solved as it was found (the
+            # pitch alone if _solve_lexicographic kept its phase 1)
+            pv_w = {**pv, "w_sec": 0.0} if guess["pitch_only"] else pv
             sol = solver(x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = dict(solver.stats())
-            if pitch_only:
+            if guess["pitch_only"]:
                 sol = {**sol, "f": prob.objective(sol["x"], pvec)}
                 stats["secondary"] = guess["secondary"]
         else:
-            w0 = np.r_[guess["theta0"], guess["free"].ravel(order="F"), guess["motor_end"], cfg.ks_init / 1000, 0.0]
-            if y0_max == 0.0:   # swing from rest
-                sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget), w0, pv, pvec,
-                                                  lbw, ubw, thd_e**2)
-            else:
-                sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
-                stats = solver.stats()
+            sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget), w0, pv, pvec,
+                                              lbw, ubw, thd_e**2)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             last = (sol, pvec, stats)
@@ -499,14 +502,17 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                           tried=tried)
 
 
-def _seed_guess(sw: SwingSolution) -> dict:
-    """A solution of (13) as the initial guess of another solve (warm re-solve, earlier k)."""
+def _seed_guess(sw: SwingSolution, same_release: bool) -> dict:
+    """A solution of (13) as the initial guess of another solve: of the same release state (a re-solve under
+    tightened limits) or of an earlier k."""
     note = sw.stats.get("secondary", "optimised")
-    return {"w0": sw.w, "alpha_sign": sw.alpha_sign, "pitch_only": note != "optimised", "secondary": note}
+    return {"w0": sw.w, "alpha_sign": sw.alpha_sign, "same_release": same_release,
+            "pitch_only": note != "optimised", "secondary": note}
 
 
 def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target):
-    """(13) from a generated guess in two phases: the pitch alone (no secondary objective), then with it.
+    """(13) from a generated guess or a swing of another k, in two phases: the pitch alone (no secondary
+    objective), then with it.
 
     A generated guess violates the torque limits by far (flatness torques of a guessed path), so the
     effort term is 1e3-1e4 times its size at any swing within the limits and IPOPT, pulled by it, ended
@@ -523,14 +529,20 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     st1 = dict(solver.stats())
     if st1["return_status"] not in ok:
         return first, st1
+    Y_e1 = float(prob.diag(first["x"], pvec)[0][-1]) / Y_target
+    if Y_e1 < 1 - 1e-4:
+        # short of the release velocity: maximising Y_e alone is then a well-defined optimum, and the swing
+        # only serves as a candidate and a seed (the secondary term makes a plan unique once Y_e is capped)
+        first = {**first, "f": prob.objective(first["x"], pvec)}
+        return first, {**st1, "secondary": f"not needed (Y_e/Y_target {Y_e1:.4g} < 1)"}
     second = refine(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
     st2 = dict(refine.stats())
-    Y_e = [float(prob.diag(s["x"], pvec)[0][-1]) / Y_target for s in (first, second)]
-    if st2["return_status"] in ok and Y_e[1] >= Y_e[0] - 1e-6:
+    Y_e2 = float(prob.diag(second["x"], pvec)[0][-1]) / Y_target
+    if st2["return_status"] in ok and Y_e2 >= Y_e1 - 1e-6:
         st2["iter_count"] += st1["iter_count"]
         return second, {**st2, "secondary": "optimised"}
     first = {**first, "f": prob.objective(first["x"], pvec)}
-    return first, {**st1, "secondary": f"not converged ({st2['return_status']}, Y_e/Y_target {Y_e[1]:.4g}): "
+    return first, {**st1, "secondary": f"not converged ({st2['return_status']}, Y_e/Y_target {Y_e2:.4g}): "
                                        "phase-1 optimum of the pitch alone kept"}
 
 
