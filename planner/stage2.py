@@ -56,6 +56,7 @@ import numpy as np
 from .bezier import basis
 from .errors import PlanError
 
+WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (SwingProblem.warm_solver)
 LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
@@ -81,6 +82,8 @@ class SwingSolution:
     stats: dict
     params: np.ndarray = field(repr=False, default=None)   # plant parameter vector with the optimal Ks
     w: np.ndarray = field(repr=False, default=None)        # NLP solution (warm start of a re-solve)
+    lam_x: np.ndarray = field(repr=False, default=None)    # its multipliers (None if part of a larger NLP)
+    lam_g: np.ndarray = field(repr=False, default=None)
     alpha_sign: float = 1.0
     y0_max: float = 0.0
     k: float = 1.0
@@ -286,6 +289,16 @@ class SwingProblem:
             self._solvers[key] = ca.nlpsol("swing", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
+    def warm_solver(self, quiet: bool, max_iter: int):
+        """The solver of `solver` with IPOPT's warm start (initial point and multipliers of a solution kept,
+        small initial barrier): for a re-solve of the same release state under slightly tightened limits."""
+        key = ("warm", quiet, max_iter)
+        if key not in self._solvers:
+            opts = ipopt_options(quiet, max_iter, expand=True, print_every=10, warm_start=True)
+            opts["ipopt.hessian_approximation"] = "limited-memory"
+            self._solvers[key] = ca.nlpsol("swing_warm", "ipopt", self.nlp, opts)
+        return self._solvers[key]
+
     def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
         """The `point` outputs of solution `sw`'s VHC at path coordinates s (array; columns = points)."""
         s = np.atleast_1d(np.asarray(s, dtype=float))
@@ -335,11 +348,19 @@ class SwingProblem:
         return out
 
 
-def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: int | None = None) -> dict:
-    """IPOPT options shared by the planner's NLPs (swing, onset/charging segment, both chained)."""
+def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: int | None = None,
+                  warm_start: bool = False) -> dict:
+    """IPOPT options shared by the planner's NLPs (swing, onset/charging segment, both chained).
+
+    `warm_start`: IPOPT's warm start for a re-solve from a solution and its multipliers (lam_x0, lam_g0)
+    under slightly tightened limits (verify loop): the point kept, a small initial barrier (WARM_MU_INIT)."""
     opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
             "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
             "ipopt.mu_strategy": "adaptive", "expand": expand}
+    if warm_start:
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
+                     "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6,
+                     "ipopt.warm_start_mult_bound_push": 1e-6})
     if print_every and not quiet:
         opts["ipopt.print_frequency_iter"] = print_every
     return opts
@@ -464,7 +485,12 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             # the same release state under tightened limits (verify loop): re-solved as it was found (the
             # pitch alone if _solve_lexicographic kept its phase 1)
             pv_w = {**pv, "w_sec": 0.0} if guess["pitch_only"] else pv
-            sol = solver(x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+            if guess["lam_x"] is not None:
+                solver = prob.warm_solver(quiet, cfg.ipopt_max_iter)
+                sol = solver(x0=w0, lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=prob.pack_params(pv_w),
+                             lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+            else:
+                sol = solver(x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = dict(solver.stats())
             if guess["pitch_only"]:
                 sol = {**sol, "f": prob.objective(sol["x"], pvec)}
@@ -506,7 +532,7 @@ def _seed_guess(sw: SwingSolution, same_release: bool) -> dict:
     """A solution of (13) as the initial guess of another solve: of the same release state (a re-solve under
     tightened limits) or of an earlier k."""
     note = sw.stats.get("secondary", "optimised")
-    return {"w0": sw.w, "alpha_sign": sw.alpha_sign, "same_release": same_release,
+    return {"w0": sw.w, "lam_x": sw.lam_x, "lam_g": sw.lam_g, "alpha_sign": sw.alpha_sign, "same_release": same_release,
             "pitch_only": note != "optimised", "secondary": note}
 
 
@@ -550,6 +576,7 @@ def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e
                    wv=None, g_slice=slice(None), tried=None) -> SwingSolution:
     """`SwingSolution` from an IPOPT solution of (13) (`wv`, `g_slice`: the swing's part of a larger NLP)."""
     dyn = prob.dyn
+    whole = wv is None          # the swing's own NLP (not part of the chained one): its multipliers are kept
     wv = np.array(sol["x"]).ravel() if wv is None else wv
     parts = prob.unpack_w(wv)
     coef = np.array(prob.coef_expr(wv, pvec))
@@ -569,6 +596,7 @@ def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e
                "objective": f, "guesses": tried or [stats["return_status"]],
                "secondary": stats.get("secondary", "optimised")},
         params=pk, w=wv, alpha_sign=asign, y0_max=y0_max,
+        lam_x=np.array(sol["lam_x"]).ravel() if whole else None, lam_g=lam if whole else None,
     )
 
 
