@@ -78,24 +78,28 @@ def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
     out: list[Violation] = []
     ratios = {}
 
-    def scan(limit, idx, name, excess, lim_value, seg_of):
-        # excess: array over samples (value - limit); a violation per segment
+    def scan(limit, idx, name, excess, lim_value, seg_of, pairs=False):
+        # excess: array over samples (value - limit), or over consecutive sample pairs (pairs=True, one shorter
+        # than seg_of); a violation per segment. A pair across a junction counts for both segments: the rate
+        # there is made by the end of one and the start of the other (a swing from rest starts at rate 0, so
+        # charging it to the swing alone left it untouched by the re-solves)
         for sname in dict.fromkeys(seg_of):
-            m = seg_of == sname
+            m = ((seg_of[1:] == sname) | (seg_of[:-1] == sname)) if pairs else seg_of == sname
             e = np.where(m, excess, -np.inf)
             j = int(np.argmax(e))
             if e[j] > TOL * max(1.0, abs(lim_value)):
-                out.append(Violation(limit, idx, name, str(sname), float(e[j]), float(lim_value), float(t[min(j, len(t) - 1)])))
+                tj = t[min(j, len(t) - 1)]     # a pair: its first sample
+                out.append(Violation(limit, idx, name, str(sname), float(e[j]), float(lim_value), float(tj)))
 
     for i, n in enumerate(plant.positions):
         scan("q_min", i, n, lv["qmin"][i] - Q[i], lv["qmin"][i], seg)
         scan("q_max", i, n, Q[i] - lv["qmax"][i], lv["qmax"][i], seg)
         scan("qd", i, n, np.abs(V[i]) - lv["vmax"][i], lv["vmax"][i], seg)
         ratios[f"velocity {n}"] = float(np.max(np.abs(V[i])) / lv["vmax"][i])
-    # torque rates: the sample pair belongs to the segment of its later sample
+    # torque rates: finite differences of consecutive samples (pairs)
     for k_u, u in enumerate(plant.input_names):
         scan("tau", k_u, u, np.abs(tau[k_u]) - lv["taumax"][k_u], lv["taumax"][k_u], seg)
-        scan("tau_rate", k_u, u, np.abs(rate[k_u]) - lv["ratemax"][k_u], lv["ratemax"][k_u], seg[1:])
+        scan("tau_rate", k_u, u, np.abs(rate[k_u]) - lv["ratemax"][k_u], lv["ratemax"][k_u], seg, pairs=True)
         ratios[f"torque {u}"] = float(np.max(np.abs(tau[k_u])) / lv["taumax"][k_u])
         ratios[f"torque rate {u}"] = float(np.max(np.abs(rate[k_u])) / lv["ratemax"][k_u]) if rate.size else 0.0
     for j in range(H.shape[0]):

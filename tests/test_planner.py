@@ -232,6 +232,32 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     check_limits(res)
 
 
+def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
+    """The verify loop tightens the segment a 1 kHz violation is charged to. A torque-rate difference between the
+    last onset sample and the first swing sample is made by both: charged to the swing alone (which starts from
+    rest at rate 0), the re-solves never removed it and a stiff-spring plan failed after 4 rounds."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from planner.verify import check_samples
+
+    res, _ = lwr_plan
+    cfg, fr = res.config, res.trajectory
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    j = int(np.flatnonzero(fr["segment"].to_numpy()[1:] != fr["segment"].to_numpy()[:-1])[0])
+    pair = fr.iloc[j: j + 2].reset_index(drop=True)          # one onset sample, one swing sample
+    assert list(pair["segment"]) == ["onset", "swing"]
+    p = plant.parameter_vector(res.parameters)
+    rate = check_samples(dyn, cfg, res.release["k"], SimpleNamespace(frame=pair), p).tau_rate[:, 0]
+    u = int(np.argmax(np.abs(rate)))
+    rmax = list(cfg.limits.tau_rate_max)
+    rmax[u] = 0.5 * abs(rate[u])                              # only this pair, only input u, exceeds its limit
+    low = dataclasses.replace(cfg, limits=dataclasses.replace(cfg.limits, tau_rate_max=rmax))
+    viol = check_samples(dyn, low, res.release["k"], SimpleNamespace(frame=pair), p).violations
+    assert sorted(v.segment for v in viol if v.limit == "tau_rate") == ["onset", "swing"], [v.describe() for v in viol]
+
+
 def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
     """Ks fixed at 2000 N m/rad (a mode of several hundred rad/s): the k iteration ends at k = 1, where a swing
     from rest reaches the release state. The first solve of each generated guess is the pitch alone
