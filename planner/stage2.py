@@ -38,9 +38,11 @@ Formulation
   otherwise it is an equilibrium and the swing never starts); |alpha| >= alpha_min relative to
   |B^T M̄| |Phi'| with the sign of the initial guess. The secondary objective (torque effort
   or swing time) makes the plan unique when the cap is reached (planner-notes).
-- Solving from a generated guess (a swing from rest): first the pitch alone (secondary weight 0), then
-  with the secondary objective from there; phase 1's swing is kept where phase 2 fails (see
-  `_solve_lexicographic`: with the effort term from the start, IPOPT found no swing at Ks 2000).
+- A swing from rest, from a generated guess or a swing of another k, is solved first for the pitch alone
+  (secondary weight 0) and, if that reaches the release velocity, again with the secondary objective
+  from there; phase 1's swing is kept where phase 2 fails (`_solve_lexicographic`: with the effort
+  term from the start, IPOPT found no swing at Ks 2000). Verify-loop re-solves of the same release
+  state use IPOPT's warm start (`SwingProblem.warm_solver`).
 - Scaling: Ks in thousands, Y by Y_target, each constraint by its limit.
 - The NLP is built once per (plant, N, K) with everything else as parameters and reused.
 """
