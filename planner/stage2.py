@@ -42,7 +42,7 @@ Formulation
   (secondary weight 0) and, if that reaches the release velocity, again with the secondary objective
   from there; phase 1's swing is kept where phase 2 fails (`_solve_lexicographic`: with the effort
   term from the start, IPOPT found no swing at Ks 2000). Verify-loop re-solves of the same release
-  state use IPOPT's warm start (`SwingProblem.warm_solver`).
+  state use IPOPT's warm start (`SwingProblem.solver(..., warm_start=True)`).
 - Scaling: Ks in thousands, Y by Y_target, each constraint by its limit.
 - The NLP is built once per (plant, N, K) with everything else as parameters and reused.
 """
@@ -58,7 +58,7 @@ import numpy as np
 from .bezier import basis
 from .errors import PlanError
 
-WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (SwingProblem.warm_solver)
+WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (ipopt_options)
 LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
@@ -280,25 +280,17 @@ class SwingProblem:
         self.EQ = ca.Function("EQ", [w, pvec], [ca.jacobian(Y[K], W["y0"]) / Yt, ca.substitute(Y[K], W["y0"], 0)])
         self._solvers = {}
 
-    def solver(self, quiet: bool, max_iter: int):
-        key = (quiet, max_iter)
+    def solver(self, quiet: bool, max_iter: int, warm_start: bool = False):
+        """IPOPT for (13); `warm_start`: IPOPT's warm start (the initial point and multipliers of a solution
+        kept, a small initial barrier) for a re-solve of the same release state under tightened limits."""
+        key = (quiet, max_iter, warm_start)
         if key not in self._solvers:
             # expand: SX graph, faster evaluations. Quasi-Newton (L-BFGS) Hessian: with 16 decision variables
             # (default chain) it needs about as many iterations as the exact one (57 vs 51 at k = 1.084), and
             # the exact Hessian was 70 % of the evaluation time and most of the build: stage 2 17 s -> 9 s
-            opts = ipopt_options(quiet, max_iter, expand=True, print_every=10)
+            opts = ipopt_options(quiet, max_iter, expand=True, print_every=10, warm_start=warm_start)
             opts["ipopt.hessian_approximation"] = "limited-memory"
-            self._solvers[key] = ca.nlpsol("swing", "ipopt", self.nlp, opts)
-        return self._solvers[key]
-
-    def warm_solver(self, quiet: bool, max_iter: int):
-        """The solver of `solver` with IPOPT's warm start (initial point and multipliers of a solution kept,
-        small initial barrier): for a re-solve of the same release state under slightly tightened limits."""
-        key = ("warm", quiet, max_iter)
-        if key not in self._solvers:
-            opts = ipopt_options(quiet, max_iter, expand=True, print_every=10, warm_start=True)
-            opts["ipopt.hessian_approximation"] = "limited-memory"
-            self._solvers[key] = ca.nlpsol("swing_warm", "ipopt", self.nlp, opts)
+            self._solvers[key] = ca.nlpsol("swing_warm" if warm_start else "swing", "ipopt", self.nlp, opts)
         return self._solvers[key]
 
     def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
@@ -488,7 +480,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             # pitch alone if _solve_lexicographic kept its phase 1)
             pv_w = {**pv, "w_sec": 0.0} if guess["pitch_only"] else pv
             if guess["lam_x"] is not None:
-                solver = prob.warm_solver(quiet, cfg.ipopt_max_iter)
+                solver = prob.solver(quiet, cfg.ipopt_max_iter, warm_start=True)
                 sol = solver(x0=w0, lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=prob.pack_params(pv_w),
                              lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             else:
