@@ -290,7 +290,8 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     `planned_with_segment`). The 1 kHz samples are re-evaluated on the plant; every limit exceeded
     in a segment is tightened in that segment's NLP by the excess plus a margin (verify.tighten), a limit tightened past the
     shared junction state is moved in the swing too (verify.junction_margins), and the segments are
-    re-solved warm-started, at most cfg.verify_rounds times. Raises PlanError if a segment has no
+    re-solved warm-started, at most cfg.verify_rounds times; a swing that alone exceeds a limit is first
+    re-solved with its start held, keeping the segment (_resolve_holding_start). Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
     from .charging import solve_chained, solve_onset, swing_start_state
@@ -335,6 +336,12 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         if on_sw or moved:
             margins["swing"] = tighten(margins["swing"], on_sw)
             k_sw = sw.k
+            held = _resolve_holding_start(prob, cfg, st1, p, sw, margins["swing"], quiet) if not (on_on or moved) else None
+            if held is not None:
+                # only the swing exceeded a limit and its re-solve kept the junction: the segment stays as it is
+                sw = held
+                rounds[-1]["segment_kept"] = True
+                continue
             # warm start first; if it fails under the tightened limits, the generated guesses follow
             sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], seeds=[sw])
             sw.k = k_sw
@@ -343,6 +350,29 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         except PlanError:
             # the tightened segment cannot reach the swing's start any more: plan both together from here on
             sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+
+
+def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
+    """Re-solve swing `sw` under tightened `margins` with its start state held (stage2.solve_swing
+    `keep_start`), or None if that fails, loses release speed (Y_e below (1 - REACHED_TOL) of `sw`'s) or
+    moves the junction state. Why: verify violations of a swing sit mostly near the release (the torque
+    rates between grid points at the highest speed); a re-solve that keeps the start keeps the segment
+    planned to it, which is otherwise re-solved too (most of a verify round's time)."""
+    from .charging import swing_start_state
+    from .stage2 import solve_swing
+
+    try:
+        held = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins, keep_start=sw)
+    except PlanError:
+        return None
+    held.k = sw.k
+    if held.Y_e < (1 - REACHED_TOL) * sw.Y_e:
+        return None
+    moved = max(float(np.max(np.abs(a - b))) for a, b in zip(swing_start_state(prob, held), swing_start_state(prob, sw)))
+    return held if moved <= JUNCTION_HELD_TOL else None
+
+
+JUNCTION_HELD_TOL = 1e-9   # rad, rad/s, rad/s^2: the held start state equals the old one (fixed variables)
 
 
 def _distance_fraction(sw) -> float:

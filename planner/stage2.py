@@ -42,7 +42,9 @@ Formulation
   (secondary weight 0) and, if that reaches the release velocity, again with the secondary objective
   from there; phase 1's swing is kept where phase 2 fails (`_solve_lexicographic`: with the effort
   term from the start, IPOPT found no swing at Ks 2000). Verify-loop re-solves of the same release
-  state use IPOPT's warm start (`SwingProblem.solver(..., warm_start=True)`).
+  state use IPOPT's warm start (`SwingProblem.solver(..., warm_start=True)`), and may hold the start
+  state (`solve_swing(keep_start=...)`, `SwingProblem.start_variables`) so that the segment before the
+  swing stays valid.
 - Scaling: Ks in thousands, Y by Y_target, each constraint by its limit.
 - The NLP is built once per (plant, N, K) with everything else as parameters and reused.
 """
@@ -300,6 +302,15 @@ class SwingProblem:
                                      SPRING_TORQUE_SCALE, sw.params)
         return [np.array(o) for o in out]
 
+    def start_variables(self, charging: bool) -> np.ndarray:
+        """Indices in w of the variables that set the start state q, qd, qdd at theta_0 (eq. (7a)-(7c)):
+        theta_0, Ks, Y_0 and the Bezier columns a_0, a_1 (q and Phi' at s = 0; with Y_0 = 0, qd = 0 and
+        qdd = Phi' thetadd_0, thetadd_0 from (8a) at that point), plus a_2 (Phi'') for a charging start
+        (qdd = Phi'' Y_0 + Phi' thetadd_0)."""
+        cols = min(3 if charging else 2, self.N - 1)
+        off = 1 + self.nv * (self.N - 1) + 1          # Ks, as in swing_setup
+        return np.r_[0, np.arange(1, 1 + self.nv * cols), off, off + 1]
+
     # ------------------------------------------------------------------------
     def pack_params(self, values: dict) -> np.ndarray:
         out = []
@@ -437,13 +448,15 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
 
 
 def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True,
-                margins: dict | None = None, warm: "SwingSolution | None" = None,
+                margins: dict | None = None, keep_start: "SwingSolution | None" = None,
                 seeds: list | None = None) -> SwingSolution:
     """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest).
 
-    `margins`: limits tightened by the verify loop (see `limit_vectors`); `warm`: a previous
-    solution of the same release state used as the only initial guess (re-solve after tightening);
-    `seeds`: solutions of earlier k (or from rest) tried before the generated guesses.
+    `margins`: limits tightened by the verify loop (see `limit_vectors`); `keep_start`: a solution of
+    the same release state, re-solved from it (its only guess) with its start state held, i.e. the
+    variables of `SwingProblem.start_variables` fixed at its values, so that the segment planned to
+    that start (charging.py) stays valid; `seeds`: solutions of earlier k (or from rest) tried before
+    the generated guesses.
     Guesses are tried in a fixed order; the first that reaches the release velocity ends the search.
     Once a guess has converged, the later ones only compete for a better local optimum and get half of
     IPOPT's iteration budget (LATER_GUESS_BUDGET): in the default plan they either converge within it
@@ -453,8 +466,11 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     pv, lbw, ubw, off = S["pv"], S["lbw"], S["ubw"], S["off"]
     qe_full, ve_full, thd_e, theta_e, sigma = S["qe_full"], S["ve_full"], S["thd_e"], S["theta_e"], S["sigma"]
     dyn = prob.dyn
-    if warm is not None:
-        guesses = [_seed_guess(warm, same_release=True)]
+    if keep_start is not None:
+        guesses = [_seed_guess(keep_start, same_release=True)]
+        held = prob.start_variables(charging=y0_max > 0.0)
+        lbw, ubw = lbw.copy(), ubw.copy()
+        lbw[held] = ubw[held] = np.asarray(keep_start.w, dtype=float)[held]
     else:
         guesses = itertools.chain([_seed_guess(sd, same_release=sd.k == st1.k) for sd in (seeds or [])],
                                   _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p))

@@ -258,6 +258,40 @@ def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
     assert sorted(v.segment for v in viol if v.limit == "tau_rate") == ["onset", "swing"], [v.describe() for v in viol]
 
 
+def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
+    """A verify re-solve of the swing alone (stage2.solve_swing keep_start) holds theta_0, Ks, Y_0 and the
+    Bezier columns that set q, qd, qdd at theta_0: the segment planned to that start stays valid, so the
+    verify loop need not re-solve it (api._resolve_holding_start). Torque rates tightened by 2 % must hold
+    on the NLP grid while the start state stays exactly where it was and the release velocity is still reached."""
+    from planner.charging import swing_start_state
+    from planner.stage1 import solve_stage1
+    from planner.stage2 import solve_swing, swing_problem, swing_setup
+    from planner.verify import zero_margins
+
+    res, _ = lwr_plan
+    cfg, sw = res.config, res.swing
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    p = plant.parameter_vector(cfg.overrides)
+    prob = swing_problem(dyn, cfg.degree, cfg.grid)
+    st1 = solve_stage1(dyn, cfg, p, sw.k, quiet=True)
+    margins = zero_margins(dyn)
+    margins["tau_rate"] = 0.02 * np.asarray(cfg.limits.tau_rate_max, float)
+    S = swing_setup(prob, cfg, st1, p, sw.y0_max, margins)
+    S["pv"]["alpha_sign"] = sw.alpha_sign
+    pvec = prob.pack_params(S["pv"])
+    limit = 0.98 * np.asarray(cfg.limits.tau_rate_max, float)[:, None]
+    rate_of = lambda s: np.array(prob.diag(s.w, pvec)[4])   # noqa: E731  torque rates on the NLP grid
+    assert np.max(np.abs(rate_of(sw)) / limit) > 1.0      # the plan as it is exceeds the tightened rates
+
+    held = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, margins=margins, keep_start=sw)
+    assert np.max(np.abs(rate_of(held)) / limit) <= 1.0 + 1e-6
+    for a, b in zip(swing_start_state(prob, held), swing_start_state(prob, sw)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    assert held.Y_e >= (1 - 1e-3) * held.Y_target
+    assert not np.allclose(held.w, sw.w)                  # the rest of the swing moved to meet the rates
+
+
 def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
     """Ks fixed at 2000 N m/rad (a mode of several hundred rad/s): the k iteration ends at k = 1, where a swing
     from rest reaches the release state. The first solve of each generated guess is the pitch alone
