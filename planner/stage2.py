@@ -361,7 +361,11 @@ def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: 
     under slightly tightened limits (verify loop): the point kept, a small initial barrier (WARM_MU_INIT)."""
     opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
             "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
-            "ipopt.mu_strategy": "adaptive", "expand": expand}
+            "ipopt.mu_strategy": "adaptive", "expand": expand,
+            # a trial point with an acos argument of (16) beyond +-1 evaluates to NaN; IPOPT cuts the step
+            # back by itself, and CasADi's warning per such point was noise on every plan (the final status
+            # still says Invalid_Number_Detected if it never recovers)
+            "show_eval_warnings": False}
     if warm_start:
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
                      "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6,
