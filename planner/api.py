@@ -354,12 +354,16 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
 
 def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
     """Re-solve swing `sw` under tightened `margins` with its start state held (stage2.solve_swing
-    `keep_start`), or None if that fails, loses release speed (Y_e below (1 - REACHED_TOL) of `sw`'s) or
+    `keep_start`), or None if that fails, loses release speed (Y_e below (1 - REACHED_TOL) of `sw`'s),
+    lets a velocity one control period after the release exceed its limit where `sw`'s did not, or
     moves the junction state. Why: verify violations of a swing sit mostly near the release (the torque
     rates between grid points at the highest speed); a re-solve that keeps the start keeps the segment
-    planned to it, which is otherwise re-solved too (most of a verify round's time)."""
+    planned to it, which is otherwise re-solved too (most of a verify round's time). The tick after the
+    release: with the start held, the default plan's first re-solve ended with q1 speeding up at
+    9.6 rad/s^2 at its velocity limit, and co-simulation (which checks that tick, the last command still
+    held) saw q1 and q3 0.16 % over; a free re-solve does not do that there."""
     from .charging import swing_start_state
-    from .stage2 import solve_swing
+    from .stage2 import limit_vectors, solve_swing, velocity_after_release
 
     try:
         held = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins, keep_start=sw)
@@ -367,6 +371,10 @@ def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
         return None
     held.k = sw.k
     if held.Y_e < (1 - REACHED_TOL) * sw.Y_e:
+        return None
+    vmax = limit_vectors(prob.dyn, cfg, sw.k)["vmax"]
+    after = [np.abs(velocity_after_release(prob, s, 1.0 / cfg.sample_rate)) / vmax for s in (held, sw)]
+    if np.any((after[0] > 1.0) & (after[0] > after[1])):
         return None
     moved = max(float(np.max(np.abs(a - b))) for a, b in zip(swing_start_state(prob, held), swing_start_state(prob, sw)))
     return held if moved <= JUNCTION_HELD_TOL else None

@@ -415,6 +415,17 @@ def limit_vectors(dyn, cfg, k: float, margins: dict | None = None):
     return out
 
 
+def velocity_after_release(prob: SwingProblem, sw: SwingSolution, dt: float) -> np.ndarray:
+    """qd_e + qdd_e dt (full coordinates): the velocity one control period after the release if the arm keeps
+    its release acceleration (the controller holds its last command for that tick). qd_e = Phi' thetad_e,
+    qdd_e = Phi'' Y_e + Phi' thetadd_e (eq. (7b), (7c)), thetadd_e from (8a)."""
+    pt = prob.along(sw, 1.0)
+    P1, P2 = pt[1].ravel(), pt[2].ravel()
+    alpha, beta, gamma = (o.item() for o in pt[4:7])
+    Ye = max(sw.Y_e, 0.0)
+    return P1 * np.sqrt(Ye) + (P2 * Ye - P1 * (beta * Ye + gamma) / alpha) * dt
+
+
 def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     """Parameter values and variable bounds of (13) for a stage-1 release state (shared by the joint
     charging + swing problem of charging.py): pv (by name), lbw, ubw, off (index of Ks in w), the

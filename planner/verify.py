@@ -91,11 +91,17 @@ def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
                 tj = t[min(j, len(t) - 1)]     # a pair: its first sample
                 out.append(Violation(limit, idx, name, str(sname), float(e[j]), float(lim_value), float(tj)))
 
+    # the tick after the last sample (the first after the release, which co-simulation checks too): the
+    # controller still holds its last command, so the velocity is about the last one plus one control period
+    # of the last acceleration
+    v_next = V[:, -1] + A[:, -1] / cfg.sample_rate if ns else np.zeros(dyn.npos)
     for i, n in enumerate(plant.positions):
         scan("q_min", i, n, lv["qmin"][i] - Q[i], lv["qmin"][i], seg)
         scan("q_max", i, n, Q[i] - lv["qmax"][i], lv["qmax"][i], seg)
         scan("qd", i, n, np.abs(V[i]) - lv["vmax"][i], lv["vmax"][i], seg)
         ratios[f"velocity {n}"] = float(np.max(np.abs(V[i])) / lv["vmax"][i])
+        if ns:     # reported, not a violation: after the release the plan ends (a braking segment is not planned)
+            ratios[f"velocity {n} one tick after the release"] = float(abs(v_next[i]) / lv["vmax"][i])
     # torque rates: finite differences of consecutive samples (pairs)
     for k_u, u in enumerate(plant.input_names):
         scan("tau", k_u, u, np.abs(tau[k_u]) - lv["taumax"][k_u], lv["taumax"][k_u], seg)

@@ -258,6 +258,28 @@ def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
     assert sorted(v.segment for v in viol if v.limit == "tau_rate") == ["onset", "swing"], [v.describe() for v in viol]
 
 
+def test_velocity_one_tick_after_the_release(lwr_plan):
+    """The tick after the release, the controller still holds its last command: the arm keeps its last
+    acceleration, and co-simulation checks that tick. verify.check_samples reports the last sample's velocity
+    extrapolated by one control period (plan.json verification.worst_ratio_to_limit); for the default plan
+    it must stay within the limits: a verify re-solve with the start held once ended with q1 speeding up at
+    its limit (9.6 rad/s^2, 1.0016 x the limit one tick later) and `make cosim` reported q1 and q3 over."""
+    res, _ = lwr_plan
+    cfg, fr = res.config, res.trajectory
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    names = column_names(dyn)
+    ratios = res.plan["verification"]["worst_ratio_to_limit"]
+    lim = cfg.limits
+    caps = dict(zip(dyn.link_names, lim.qd_max), **{dyn.compliant_motor: lim.motor_qd_max})
+    for n, cap in caps.items():
+        col = names[n]
+        acc = fr["dd" + col].iloc[-1]
+        v_next = fr["d" + col].iloc[-1] + acc / cfg.sample_rate
+        assert ratios[f"velocity {n} one tick after the release"] == pytest.approx(abs(v_next) / cap, rel=1e-12)
+        assert abs(v_next) <= cap, f"{n}: {abs(v_next) / cap:.5f} x its velocity limit one tick after the release"
+
+
 def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
     """A verify re-solve of the swing alone (stage2.solve_swing keep_start) holds theta_0, Ks, Y_0 and the
     Bezier columns that set q, qd, qdd at theta_0: the segment planned to that start stays valid, so the
