@@ -52,6 +52,7 @@ class PlannerConfig:
     seed: int
     clearance_time: float        # s, stage 1: z_e - zd_e * clearance_time >= z_min
     velocity_margin: float       # release target = (1 - margin) * stage-1 optimum
+    limit_after_release: bool    # velocity limits also one control period after the release (stage 2)
     ks_min: float
     ks_max: float
     ks_init: float
@@ -181,6 +182,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         multistart=_get(rel, "multistart", w("release"), int, 12),
         seed=_get(rel, "seed", w("release"), int, 0),
         velocity_margin=_get(rel, "velocity_margin", w("release"), float, 0.002),
+        limit_after_release=_get(rel, "limit_after_release", w("release"), bool, True),
         clearance_time=_get(rel, "clearance_time", w("release"), float, 0.03),
         ks_min=_get(st, "ks_min", w("stiffness"), float, 100.0),
         ks_max=_get(st, "ks_max", w("stiffness"), float, 5000.0),

@@ -60,6 +60,7 @@ import numpy as np
 from .bezier import basis
 from .errors import PlanError
 
+UNBOUNDED_AFTER_RELEASE = 1e6   # vmax_after / vmax when [release] limit_after_release is off
 WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (ipopt_options)
 LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
@@ -182,6 +183,8 @@ class SwingProblem:
         P["guard"] = ca.MX.sym("guard")
         P["alpha_min"] = ca.MX.sym("alpha_min")
         P["zmin"] = ca.MX.sym("zmin")             # lowest height of the tool point and the moving joints
+        P["dt_ctrl"] = ca.MX.sym("dt_ctrl")       # control period (1 / sample rate)
+        P["vmax_after"] = ca.MX.sym("vmax_after", dyn.npos)   # velocity limits one control period after release
         self.P = P
         pvec = ca.vertcat(*P.values())
         self.param_layout = [(k, v.numel()) for k, v in P.items()]
@@ -263,6 +266,13 @@ class SwingProblem:
         add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
         add((thdd[0] - P["acc0_min"]) / 1.0, 0.0, np.inf, "start acceleration")
         add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
+        # the tick after the release: the controller still holds its last command, so the arm keeps its release
+        # acceleration for up to one control period. `[release] limit_after_release` bounds that velocity by
+        # the limits (vmax_after = vmax); otherwise vmax_after is 1e6 x vmax and the row never binds (at k > 1
+        # the spring still accelerates the link at the release: the bound cost the spring plan its elastic gain)
+        v_rel = P1[:, -1] * sq[-1]
+        a_rel = P2[:, -1] * Yf[-1] + P1[:, -1] * thdd[-1]
+        add((v_rel + a_rel * P["dt_ctrl"]) / P["vmax_after"], -1.0, 1.0, "velocity one control period after the release")
         self.lbg = np.concatenate(lb)
         self.ubg = np.concatenate(ub)
         effort = ca.sumsqr(tau / ca.repmat(P["taumax"], 1, nfine)) / (nfine * nu)
@@ -450,7 +460,8 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
         sigma=sigma, dscale=SPRING_TORQUE_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
         taumax=lv["taumax"], ratemax=lv["ratemax"], acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
         w_sec=cfg.secondary_weight, w_charge=cfg.charging_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
-        guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"],
+        guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"], dt_ctrl=1.0 / cfg.sample_rate,
+        vmax_after=lv["vmax"] * (1.0 if cfg.limit_after_release else UNBOUNDED_AFTER_RELEASE),
     )
     nw = prob.nlp["x"].numel()
     # bounds on the decision variables

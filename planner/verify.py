@@ -100,8 +100,12 @@ def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
         scan("q_max", i, n, Q[i] - lv["qmax"][i], lv["qmax"][i], seg)
         scan("qd", i, n, np.abs(V[i]) - lv["vmax"][i], lv["vmax"][i], seg)
         ratios[f"velocity {n}"] = float(np.max(np.abs(V[i])) / lv["vmax"][i])
-        if ns:     # reported, not a violation: after the release the plan ends (a braking segment is not planned)
+        if ns:     # a violation if [release] limit_after_release (stage 2 bounds it), else only reported
             ratios[f"velocity {n} one tick after the release"] = float(abs(v_next[i]) / lv["vmax"][i])
+            ex = abs(v_next[i]) - lv["vmax"][i]
+            if cfg.limit_after_release and ex > TOL * max(1.0, lv["vmax"][i]):
+                out.append(Violation("qd", i, f"{n} one tick after the release", str(seg[-1]), float(ex),
+                                     float(lv["vmax"][i]), float(t[-1] + 1.0 / cfg.sample_rate)))
     # torque rates: finite differences of consecutive samples (pairs)
     for k_u, u in enumerate(plant.input_names):
         scan("tau", k_u, u, np.abs(tau[k_u]) - lv["taumax"][k_u], lv["taumax"][k_u], seg)

@@ -69,8 +69,15 @@ def check_limits(res, rtol=RTOL, continuity=True):
         if n == dyn.compliant_link and cfg.mode == "spring":
             cap = res.release["k"] * lim.motor_qd_max
         assert np.max(np.abs(fr["d" + names[n]])) <= cap * (1 + rtol), f"velocity {n}"
+        if cfg.limit_after_release:
+            # the tick after the release: the last command is held, the arm keeps its last acceleration
+            v_next = fr["d" + names[n]].iloc[-1] + fr["dd" + names[n]].iloc[-1] / cfg.sample_rate
+            assert abs(v_next) <= cap * (1 + rtol), f"velocity {n} one tick after the release: {abs(v_next) / cap:.5f}"
     assert np.max(np.abs(fr[mname])) <= max(abs(lim.motor_q_min), abs(lim.motor_q_max)) * (1 + rtol)
     assert np.max(np.abs(fr["d" + mname])) <= lim.motor_qd_max * (1 + rtol), "motor velocity"
+    if cfg.limit_after_release:
+        v_next = fr["d" + mname].iloc[-1] + fr["dd" + mname].iloc[-1] / cfg.sample_rate
+        assert abs(v_next) <= lim.motor_qd_max * (1 + rtol), "motor velocity one tick after the release"
     for k, n in enumerate(plant.input_names):
         assert np.max(np.abs(fr[n])) <= lim.tau_max[k] * (1 + rtol), f"torque {n}"
         rate = np.diff(fr[n].to_numpy()) / np.diff(fr["t"].to_numpy())
@@ -260,24 +267,42 @@ def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
 
 def test_velocity_one_tick_after_the_release(lwr_plan):
     """The tick after the release, the controller still holds its last command: the arm keeps its last
-    acceleration, and co-simulation checks that tick. verify.check_samples reports the last sample's velocity
-    extrapolated by one control period (plan.json verification.worst_ratio_to_limit); for the default plan
-    it must stay within the limits: a verify re-solve with the start held once ended with q1 speeding up at
-    its limit (9.6 rad/s^2, 1.0016 x the limit one tick later) and `make cosim` reported q1 and q3 over."""
+    acceleration, and co-simulation checks that tick. Stage 2 bounds that velocity by the limits
+    (`[release] limit_after_release`, default on; without it the stiff-spring plan was 1.3 % over there in
+    co-simulation); verify.check_samples extrapolates the last sample by one control period, reports the
+    ratio in plan.json and, with the option on, counts an excess as a violation."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from planner.verify import check_samples
+
     res, _ = lwr_plan
     cfg, fr = res.config, res.trajectory
+    assert cfg.limit_after_release
     plant = load_plant(res.plant_name)
     dyn = build_dynamics(plant, cfg.stiffness_parameter)
     names = column_names(dyn)
     ratios = res.plan["verification"]["worst_ratio_to_limit"]
     lim = cfg.limits
     caps = dict(zip(dyn.link_names, lim.qd_max), **{dyn.compliant_motor: lim.motor_qd_max})
+    dt = 1.0 / cfg.sample_rate
+    grow = {}
     for n, cap in caps.items():
-        col = names[n]
-        acc = fr["dd" + col].iloc[-1]
-        v_next = fr["d" + col].iloc[-1] + acc / cfg.sample_rate
-        assert ratios[f"velocity {n} one tick after the release"] == pytest.approx(abs(v_next) / cap, rel=1e-12)
-        assert abs(v_next) <= cap, f"{n}: {abs(v_next) / cap:.5f} x its velocity limit one tick after the release"
+        v, a = fr["d" + names[n]].iloc[-1], fr["dd" + names[n]].iloc[-1]
+        assert ratios[f"velocity {n} one tick after the release"] == pytest.approx(abs(v + a * dt) / cap, rel=1e-12)
+        assert abs(v + a * dt) <= cap, f"{n}: {abs(v + a * dt) / cap:.5f} x its velocity limit one tick after the release"
+        grow[n] = abs(v + a * dt) - max(np.max(np.abs(fr["d" + names[n]])), abs(v))
+    # a limit between the fastest sample and the extrapolation: only the tick after the release exceeds it
+    n = max((m for m in dyn.link_names), key=lambda m: grow[m])
+    assert grow[n] > 0, "no link speeds up past its fastest sample at the release: nothing to test"
+    j = dyn.link_names.index(n)
+    qd_max = list(lim.qd_max)
+    qd_max[j] = np.max(np.abs(fr["d" + names[n]])) + 0.5 * grow[n]
+    p = plant.parameter_vector(res.parameters)
+    for on in (True, False):
+        low = dataclasses.replace(cfg, limit_after_release=on, limits=dataclasses.replace(lim, qd_max=qd_max))
+        viol = check_samples(dyn, low, res.release["k"], SimpleNamespace(frame=fr), p).violations
+        assert [v.name for v in viol if v.limit == "qd"] == ([f"{n} one tick after the release"] if on else [])
 
 
 def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
