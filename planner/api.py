@@ -361,7 +361,9 @@ def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
     planned to it, which is otherwise re-solved too (most of a verify round's time). The tick after the
     release: with the start held, the default plan's first re-solve ended with q1 speeding up at
     9.6 rad/s^2 at its velocity limit, and co-simulation (which checks that tick, the last command still
-    held) saw q1 and q3 0.16 % over; a free re-solve does not do that there."""
+    held) saw q1 and q3 0.16 % over; a free re-solve does not do that there. With `[release]
+    limit_after_release` (default) the held re-solve itself bounds that velocity; the check guards the
+    plans made without it."""
     from .charging import swing_start_state
     from .stage2 import limit_vectors, solve_swing, velocity_after_release
 

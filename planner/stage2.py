@@ -268,8 +268,8 @@ class SwingProblem:
         add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
         # the tick after the release: the controller still holds its last command, so the arm keeps its release
         # acceleration for up to one control period. `[release] limit_after_release` bounds that velocity by
-        # the limits (vmax_after = vmax); otherwise vmax_after is 1e6 x vmax and the row never binds (at k > 1
-        # the spring still accelerates the link at the release: the bound cost the spring plan its elastic gain)
+        # the limits (vmax_after = vmax, with the verify margins); off, vmax_after is 1e6 x vmax and the row
+        # never binds (the ratio is then only reported). The stiff-spring plan was 1.3 % over there in co-simulation.
         v_rel = P1[:, -1] * sq[-1]
         a_rel = P2[:, -1] * Yf[-1] + P1[:, -1] * thdd[-1]
         add((v_rel + a_rel * P["dt_ctrl"]) / P["vmax_after"], -1.0, 1.0, "velocity one control period after the release")
