@@ -215,12 +215,7 @@ def swing_start_state(prob, sw):
 
     qd = Phi' thetad_0, qdd = Phi'' Y_0 + Phi' thetadd_0 with thetadd_0 = -(beta Y_0 + gamma) / alpha (8a).
     """
-    pt = prob.along(sw, 0.0)
-    q0, P1, P2 = (o.ravel() for o in pt[:3])
-    alpha, beta, gamma = (o.item() for o in pt[4:7])
-    Y0 = max(sw.Y0, 0.0)
-    thdd0 = -(beta * Y0 + gamma) / alpha
-    return q0, P1 * np.sqrt(Y0), P2 * Y0 + P1 * thdd0
+    return prob.motion(sw, 0.0, max(sw.Y0, 0.0))
 
 
 _CACHE = {}

@@ -312,6 +312,14 @@ class SwingProblem:
                                      SPRING_TORQUE_SCALE, sw.params)
         return [np.array(o) for o in out]
 
+    def motion(self, sw: "SwingSolution", s: float, Y: float):
+        """q, qd, qdd (full coordinates) of solution `sw` at path coordinate s with Y = thetad^2 there
+        (eq. (7a)-(7c)): qd = Phi' thetad, qdd = Phi'' Y + Phi' thetadd, thetadd = -(beta Y + gamma) / alpha (8a)."""
+        pt = self.along(sw, s)
+        q, P1, P2 = (o.ravel() for o in pt[:3])
+        alpha, beta, gamma = (o.item() for o in pt[4:7])
+        return q, P1 * np.sqrt(Y), P2 * Y - P1 * (beta * Y + gamma) / alpha
+
     def start_variables(self, charging: bool) -> np.ndarray:
         """Indices in w of the variables that set the start state q, qd, qdd at theta_0 (eq. (7a)-(7c)):
         theta_0, Ks, Y_0 and the Bezier columns a_0, a_1 (q and Phi' at s = 0; with Y_0 = 0, qd = 0 and
@@ -429,11 +437,8 @@ def velocity_after_release(prob: SwingProblem, sw: SwingSolution, dt: float) -> 
     """qd_e + qdd_e dt (full coordinates): the velocity one control period after the release if the arm keeps
     its release acceleration (the controller holds its last command for that tick). qd_e = Phi' thetad_e,
     qdd_e = Phi'' Y_e + Phi' thetadd_e (eq. (7b), (7c)), thetadd_e from (8a)."""
-    pt = prob.along(sw, 1.0)
-    P1, P2 = pt[1].ravel(), pt[2].ravel()
-    alpha, beta, gamma = (o.item() for o in pt[4:7])
-    Ye = max(sw.Y_e, 0.0)
-    return P1 * np.sqrt(Ye) + (P2 * Ye - P1 * (beta * Ye + gamma) / alpha) * dt
+    _, qd, qdd = prob.motion(sw, 1.0, max(sw.Y_e, 0.0))
+    return qd + qdd * dt
 
 
 def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
