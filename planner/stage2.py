@@ -312,6 +312,15 @@ class SwingProblem:
                                      SPRING_TORQUE_SCALE, sw.params)
         return [np.array(o) for o in out]
 
+    def release_Y(self, x, pvec) -> float:
+        """Y_e = thetad_e^2 of the NLP point x (the integral (10) at the release node)."""
+        return float(self.diag(x, pvec)[0][-1])
+
+    def with_objective(self, sol: dict, pvec) -> dict:
+        """`sol` of a solve under other parameters (the pitch alone, w_sec = 0) with "f" replaced by the
+        objective of (13) under `pvec`, so that it competes with the other guesses on the same terms."""
+        return {**sol, "f": self.objective(sol["x"], pvec)}
+
     def motion(self, sw: "SwingSolution", s: float, Y: float):
         """q, qd, qdd (full coordinates) of solution `sw` at path coordinate s with Y = thetad^2 there
         (eq. (7a)-(7c)): qd = Phi' thetad, qdd = Phi'' Y + Phi' thetadd, thetadd = -(beta Y + gamma) / alpha (8a)."""
@@ -534,7 +543,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 sol = solver(x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = dict(solver.stats())
             if guess["pitch_only"]:
-                sol = {**sol, "f": prob.objective(sol["x"], pvec)}
+                sol = prob.with_objective(sol, pvec)
                 stats["secondary"] = guess["secondary"]
         else:
             sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget), w0, pv, pvec,
@@ -546,7 +555,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         f = float(sol["f"])
         if best is None or f < best[0] - 1e-9:
             best = (f, sol, pvec, stats, guess["alpha_sign"])
-        Ye = float(prob.diag(sol["x"], pvec)[0][-1]) / thd_e**2
+        Ye = prob.release_Y(sol["x"], pvec) / thd_e**2
         if Ye >= 1 - 1e-4:
             break          # release velocity reached: further guesses cannot lengthen the pitch
     if best is None and last is None:
@@ -596,19 +605,19 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     st1 = dict(solver.stats())
     if st1["return_status"] not in ok:
         return first, st1
-    Y_e1 = float(prob.diag(first["x"], pvec)[0][-1]) / Y_target
+    Y_e1 = prob.release_Y(first["x"], pvec) / Y_target
     if Y_e1 < 1 - 1e-4:
         # short of the release velocity: maximising Y_e alone is then a well-defined optimum, and the swing
         # only serves as a candidate and a seed (the secondary term makes a plan unique once Y_e is capped)
-        first = {**first, "f": prob.objective(first["x"], pvec)}
+        first = prob.with_objective(first, pvec)
         return first, {**st1, "secondary": f"not needed (Y_e/Y_target {Y_e1:.4g} < 1)"}
     second = refine(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
     st2 = dict(refine.stats())
-    Y_e2 = float(prob.diag(second["x"], pvec)[0][-1]) / Y_target
+    Y_e2 = prob.release_Y(second["x"], pvec) / Y_target
     if st2["return_status"] in ok and Y_e2 >= Y_e1 - 1e-6:
         st2["iter_count"] += st1["iter_count"]
         return second, {**st2, "secondary": "optimised"}
-    first = {**first, "f": prob.objective(first["x"], pvec)}
+    first = prob.with_objective(first, pvec)
     return first, {**st1, "secondary": f"not converged ({st2['return_status']}, Y_e/Y_target {Y_e2:.4g}): "
                                        "phase-1 optimum of the pitch alone kept"}
 
