@@ -55,6 +55,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given."""
     from model import ModelicaError, load_plant
 
+    from .charging import check_held_pose
     from .dynamics import build_dynamics
     from .outputs import build_plan_dict, write_outputs
     from .stage1 import solve_stage1
@@ -71,6 +72,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     dyn = build_dynamics(plant, cfg.stiffness_parameter)
     check_against_plant(cfg, dyn)
     p = plant.parameter_vector(cfg.overrides)
+    check_held_pose(dyn, cfg, p)      # the plan starts at rest: fail at once if no pose can be held
     timings["setup"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()

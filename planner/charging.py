@@ -218,6 +218,67 @@ def swing_start_state(prob, sw):
     return prob.motion(sw, 0.0, max(sw.Y0, 0.0))
 
 
+HELD_POSE_STARTS = 8     # IPOPT starts of check_held_pose (the best points of its grid)
+
+
+def check_held_pose(dyn, cfg, p) -> dict:
+    """The plan starts from a held pose (at rest, static equilibrium): raise PlanError if no link configuration
+    within the position limits holds the arm against gravity within the torque limits.
+
+    A necessary condition only (heights and the swing are not looked at), checked before stage 1: without it,
+    such limits fail only after the k iteration, with every candidate's segment NLP at its iteration cap and a
+    message about segments. min over q of max_i |tau_i(q, 0, 0)| / tau_max_i, the
+    motor angle from flatness (spring torque = link c's gravity load, whatever Ks): a grid over the link
+    ranges, then IPOPT from its best points until one holds the arm. Returns {'ratio': the lowest found (it stops
+    at the first <= 1, so not the minimum then), 'q': the links there}.
+    """
+    n = len(dyn.link_idx)
+    ql = ca.SX.sym("ql", n)
+    q = ca.SX.zeros(dyn.npos)
+    for j, i in enumerate(dyn.link_idx):
+        q[i] = ql[j]
+    zero = ca.DM.zeros(dyn.npos)
+    q[dyn.i_m] = dyn.motor_from_links(q, zero, zero, p)
+    taumax = np.array(cfg.limits.tau_max, float)
+    ratio = dyn.inverse_dynamics(q, zero, zero, p) / ca.DM(taumax)
+    f = ca.Function("holding_ratio", [ql], [ratio])
+    lo, hi = np.array(cfg.limits.q_min, float), np.array(cfg.limits.q_max, float)
+    m = max(3, int(round(4000 ** (1.0 / n))))
+    grid = np.array(np.meshgrid(*[np.linspace(a, b, m) for a, b in zip(lo, hi)], indexing="ij")).reshape(n, -1)
+    worst = np.max(np.abs(np.array(f.map(grid.shape[1])(grid))), axis=0)
+    best, qb = float(worst.min()), grid[:, int(np.argmin(worst))]
+    t = ca.SX.sym("t")
+    solver = ca.nlpsol("holding", "ipopt", {"x": ca.vertcat(ql, t), "f": t, "g": ca.vertcat(ratio - t, ratio + t)},
+                       ipopt_options(True, 100))
+    for i in np.argsort(worst, kind="stable")[:HELD_POSE_STARTS]:   # non-convex: IPOPT from the best grid points
+        if best <= 1:
+            break
+        sol = solver(x0=np.r_[grid[:, i], worst[i]], lbx=np.r_[lo, 0.0], ubx=np.r_[hi, np.inf],
+                     lbg=np.r_[np.full(dyn.nu, -np.inf), np.zeros(dyn.nu)], ubg=np.r_[np.zeros(dyn.nu), np.full(dyn.nu, np.inf)])
+        x = np.array(sol["x"]).ravel()[:n]
+        r = float(np.max(np.abs(np.array(f(x)).ravel())))
+        if solver.stats()["success"] and r < best:
+            best, qb = r, x
+    if best > 1 + 1e-6:
+        r = np.abs(np.array(f(qb)).ravel())
+        names = dyn.plant.input_names
+        raise PlanError(
+            f"{cfg.source} [limits] tau_max: no held pose within the limits. The plan starts at rest, and holding the "
+            f"arm still against gravity needs at least {best:.3g} x tau_max somewhere at every link configuration "
+            f"within q_min/q_max (best found at {np.degrees(qb).round(1).tolist()} deg)",
+            binding=[f"torque {names[i]} at rest {r[i] * taumax[i]:.3g} N m > tau_max {taumax[i]:g} N m"
+                     for i in range(dyn.nu) if r[i] > 1 + 1e-6])
+    return {"ratio": best, "q": qb}
+
+
+def segment_degree(cfg, sw) -> int:
+    """Bezier degree in time of the segment before swing `sw`: `[charging] degree` before a swing from rest
+    (a short onset to a turning point), `charging_degree` before a swing that may start moving (y0_max > 0,
+    eq. (14)). Such a segment does the charging itself, over a few tenths of a second: tau x 0.8, k = 1.5 gave
+    1.8629 m at degree 11, 1.8349 m at 15, 1.9750-1.9831 m at 17-27 (d_opt 1.9889 m)."""
+    return cfg.charging_degree if sw.y0_max > 0 else cfg.onset_degree
+
+
 _CACHE = {}
 
 
@@ -235,16 +296,16 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
     first initial guess.
     """
-    op = onset_problem(dyn, cfg.onset_degree, cfg.onset_grid)
+    op = onset_problem(dyn, segment_degree(cfg, sw), cfg.onset_grid)
     p = sw.params
     q0, v0, a0 = swing_start_state(prob, sw)
     Y0 = max(sw.Y0, 0.0)
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
     qe, ve = q0[dyn.link_idx], v0[dyn.link_idx]
     pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins)
-    solver = op.solver(quiet, cfg.ipopt_max_iter)
+    solver = op.solver(quiet, cfg.onset_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
-    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, qe, ve)
+    guesses = _warm(warm, op) + _onset_guesses(cfg, op.D, qe, ve)
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
@@ -281,9 +342,14 @@ def _onset_bounds(cfg, op):
     return lbw, ubw
 
 
-def _onset_guesses(cfg, qe, ve):
-    """Deterministic guesses: start a little behind the swing's start, interior on the straight line."""
-    D = cfg.onset_degree
+def _warm(segment, op) -> list:
+    """The previous segment's NLP point as the first guess, if it is a point of `op` (same degree)."""
+    return [segment.w] if segment is not None and segment.w is not None and segment.w.size == op.nlp["x"].numel() else []
+
+
+def _onset_guesses(cfg, D, qe, ve):
+    """Deterministic guesses of a degree-D segment: start a little behind the swing's start, interior on the
+    straight line."""
     out = []
     for Tg in (1.0, 0.5, 0.25):
         Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
@@ -368,7 +434,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     """
     from .stage2 import limit_vectors, swing_setup, swing_solution
 
-    cp = chained_problem(dyn, prob, cfg.onset_degree, cfg.onset_grid)
+    cp = chained_problem(dyn, prob, segment_degree(cfg, sw), cfg.onset_grid)
     op = cp.op
     margins = margins or {}
     p = sw.params.copy()
@@ -382,8 +448,8 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
     q0, v0, _ = swing_start_state(prob, sw)
     L = dyn.link_idx
-    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(cfg, q0[L], v0[L])
-    solver = cp.solver(quiet, cfg.ipopt_max_iter)
+    guesses = _warm(warm_onset, op) + _onset_guesses(cfg, op.D, q0[L], v0[L])
+    solver = cp.solver(quiet, cfg.onset_max_iter)
     w_sw0 = np.array(sw.w, dtype=float).copy()
     w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)
     statuses, sol, best = [], None, None

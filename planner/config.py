@@ -69,6 +69,8 @@ class PlannerConfig:
     charging_speed_max: float    # m/s, thetad at the start of the swing after charging
     charging_weight: float       # w_c of (13): cost of Y_0 / Y_target against Y_e / Y_target
     onset_degree: int
+    charging_degree: int
+    onset_max_iter: int
     onset_grid: int
     onset_duration_min: float
     onset_duration_max: float
@@ -200,6 +202,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         charging_speed_max=_get(ch, "speed_max", w("charging"), float, 2.0),
         charging_weight=_get(ch, "weight", w("charging"), float, 0.01),
         onset_degree=_get(ch, "degree", w("charging"), int, 11),
+        charging_degree=_get(ch, "charging_degree", w("charging"), int, 23),
+        onset_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
         onset_grid=_get(ch, "grid", w("charging"), int, 60),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
@@ -213,8 +217,11 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max")
     if c.degree < 3 or c.grid < 4:
         raise PlanError(f"{w('vhc')}: degree must be >= 3 and grid >= 4")
-    if c.onset_degree < 9:
-        raise PlanError(f"{w('charging')}: degree must be >= 9 (5 start + 3 end conditions per link, eq. (14) junction)")
+    if c.onset_degree < 9 or c.charging_degree < 9:
+        raise PlanError(f"{w('charging')}: degree and charging_degree must be >= 9 (5 start + 3 end conditions per link, "
+                        f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")
+    if c.onset_max_iter < 1 or c.ipopt_max_iter < 1:
+        raise PlanError(f"{w('charging')}/[vhc]: ipopt_max_iter must be >= 1")
     if c.multistart < 1 or c.swing_starts < 1:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
     if not 0 <= c.clearance_time < 1:

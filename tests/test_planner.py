@@ -191,9 +191,11 @@ def charging_k_fixed_plan(base_cfg):
 def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan):
     """Eq. (14): the swing starts with thetad_0 > 0 after a charging segment from the held pose, the chained
     trajectory is continuous and within every limit at 1 kHz. As measured: the charging swing alone reaches
-    the release state, but no segment from a held pose reaches its start, so segment and swing are planned as
-    one NLP (charging.solve_chained), which ends short (1.86 m of d_opt 1.99 m, torque rates and Ks_min
-    binding); the plan must then say so. The direct-collocation baseline reaches 1.989 m from rest on this target."""
+    the release state. As measured: with the charging segment's degree 23 (`[charging] charging_degree`) a
+    segment from the held pose reaches that swing's start (0.34 s to thetad_0 2.71 m/s, then a 26 ms swing) and
+    the plan reaches d_opt within 1 % (1.9831 of 1.9889 m). At degree 11 no segment did; segment and swing
+    planned as one NLP (charging.solve_chained) then ended 6 % short (1.8629 m), although the direct-collocation
+    baseline reaches 1.9889 m on this target."""
     res = charging_k_fixed_plan
     seg = res.plan["segments"]
     assert seg[0]["kind"] == "charging" and seg[1]["start"] == "charging", seg
@@ -208,11 +210,9 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     # eq. (14): the thetad_0 that this swing shape needs to reach the release velocity
     assert sw.E * seg[1]["thetad0_eq14"] ** 2 + sw.Q == pytest.approx(sw.Y_target, rel=1e-9)
     d = res.plan["distance"]
-    if sw.Y_e >= (1 - 1e-3) * sw.Y_target:
-        assert d["within_1_percent"] and thd0 == pytest.approx(seg[1]["thetad0_eq14"], rel=2e-3), d
-    else:
-        assert thd0 < seg[1]["thetad0_eq14"] and d["limited_by"], d
-        assert d["shortfall_m"] == pytest.approx(d["d_opt"] - d["planned"]) and d["planned"] > 0.2 * d["d_opt"], d
+    assert d["within_1_percent"] and sw.Y_e >= (1 - 1e-3) * sw.Y_target, d
+    assert thd0 == pytest.approx(seg[1]["thetad0_eq14"], rel=2e-3), d
+    assert seg[0]["degree"] == res.config.charging_degree and res.onset.coeffs.shape[1] == res.config.charging_degree + 1
     v0 = check_junction(res)
     assert np.linalg.norm(v0) > 0.1          # the arm is moving at the junction
     check_limits(res)
@@ -396,26 +396,54 @@ def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     assert not out.exists()
 
 
+def too_weak_to_swing(base_cfg, swing_iterations: int = 300) -> dict:
+    """Torques of 1, 1 and 0.05 N m: the arm can be held upright (no gravity torque) but not swung. With 300
+    swing iterations per guess, charging swings reach the release state at two k and their segments from the
+    held pose fail (30 segment iterations per guess instead of 100: cheaper, the same failure); with 100,
+    stage 2 already fails at every k (a cheap PlanError)."""
+    c = small(base_cfg)
+    c["limits"]["tau_max"] = [1.0, 1.0, 0.05]
+    c["vhc"]["ipopt_max_iter"] = swing_iterations
+    c["charging"]["ipopt_max_iter"] = 30
+    return c
+
+
 def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
     c = small(base_cfg)
     c["limits"]["tau_max"] = [176.0, 100.0, -1.0]
     with pytest.raises(PlanError, match="tau_max"):
         plan(c)
-    c = small(base_cfg)
-    c["limits"]["tau_max"] = [1.0, 1.0, 0.05]      # cannot even hold the arm against gravity
     with pytest.raises(PlanError, match="Binding constraints"):
-        plan(c)
+        plan(too_weak_to_swing(base_cfg))
     with pytest.raises(PlanError, match="stiffness_parameter"):
         c = small(base_cfg); c["plant"]["stiffness_parameter"] = "wrist.nothing"; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*weight"):
         c = small(base_cfg); c["charging"]["weight"] = 1.0; plan(c)
 
 
+def test_no_held_pose_within_the_torque_limits_fails_before_planning(base_cfg):
+    """Low torques and every link kept within 30 deg of its zero: no link configuration holds the arm at rest, so
+    the plan fails at once (charging.check_held_pose) naming tau_max and the joints, not after every segment NLP
+    has run to its iteration cap. Mutation check: with the default ranges the arm can stand upright (zero
+    gravity torque) and the same torque limits pass the check."""
+    from planner.charging import check_held_pose
+    from planner.config import load_config
+
+    c = small(base_cfg)
+    c["limits"].update({"tau_max": [20.0, 20.0, 5.0], "q_min_deg": [-30.0] * 3, "q_max_deg": [30.0] * 3})
+    with pytest.raises(PlanError, match=r"tau_max: no held pose.*Binding constraints: torque tau1 at rest") as e:
+        plan(c)
+    assert "N m > tau_max 20 N m" in str(e.value) and "tau2" not in str(e.value)
+    c["limits"].update({k: base_cfg["limits"][k] for k in ("q_min_deg", "q_max_deg")})
+    cfg = load_config(c)
+    dyn = build_dynamics(load_plant(cfg.model), cfg.stiffness_parameter)
+    held = check_held_pose(dyn, cfg, dyn.plant.parameter_vector(cfg.overrides))
+    assert held["ratio"] <= 1
+
+
 def test_failed_run_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
     res, out = lwr_plan
     before = (out / "plan.json").read_text()
-    c = small(base_cfg)
-    c["limits"]["tau_max"] = [1.0, 1.0, 0.05]
     with pytest.raises(PlanError):
-        plan(c, out_dir=out)
+        plan(too_weak_to_swing(base_cfg, swing_iterations=100), out_dir=out)
     assert (out / "plan.json").read_text() == before
