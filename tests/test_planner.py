@@ -178,14 +178,18 @@ def test_low_torque_config_is_planned_within_limits(charging_plan):
 
 
 @pytest.fixture(scope="module")
-def charging_k_fixed_plan(base_cfg):
+def charging_k_fixed_plan(base_cfg, tmp_path_factory):
     """Torque limits x 0.8 with k held at 1.5 (k_min = k: no k iteration), so that no swing from rest
-    reaches the release velocity and the planner has to put a charging segment in front."""
+    reaches the release velocity and the planner has to put a charging segment in front. Written to a
+    folder (`result.out_dir`) for the co-simulation test."""
     c = small(base_cfg)
     for sec, d in CHARGING.items():
         c[sec].update(d)
     c["release"].update({"k": 1.5, "k_min": 1.5})
-    return plan(c)
+    out = tmp_path_factory.mktemp("plan") / "charging"
+    res = plan(c, out_dir=out)
+    res.out_dir = out
+    return res
 
 
 def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan):
@@ -216,6 +220,26 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     v0 = check_junction(res)
     assert np.linalg.norm(v0) > 0.1          # the arm is moving at the junction
     check_limits(res)
+
+
+def test_charging_plan_co_simulates_within_1_percent(charging_k_fixed_plan, fmu_paths):
+    """The charging plan (a 0.34 s charging segment, then a 26 ms swing) on the plant FMU under the 1 kHz FRI
+    joint-impedance controller (cosim/, nominal scenario, the plan's own limits): it lands within 1 % of the
+    planned distance (measured -0.03 %) and no co-simulated sample exceeds a limit of the plan."""
+    from cosim.config import load_config as load_cosim_config
+    from cosim.run import CosimSession
+
+    cfg = load_cosim_config(ROOT / "cosim" / "configs" / "default.toml", scenario="nominal", integrator="fmu")
+    cfg.progress = False
+    session = CosimSession(cfg, charging_k_fixed_plan.out_dir, fmu_paths["cs"])
+    try:
+        m = session.run().metrics
+    finally:
+        session.close()
+    assert m["planned_distance_m"] == pytest.approx(charging_k_fixed_plan.distance, rel=1e-9)
+    assert abs(m["distance_error_rel"]) <= 0.01, m["distance_error_rel"]
+    assert {k: v["count"] for k, v in m["limit_violations"].items()} == dict.fromkeys(m["limit_violations"], 0), \
+        m["limit_violations"]
 
 
 @pytest.fixture(scope="module")
