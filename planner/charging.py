@@ -247,6 +247,8 @@ def check_held_pose(dyn, cfg, p) -> dict:
     grid = np.array(np.meshgrid(*[np.linspace(a, b, m) for a, b in zip(lo, hi)], indexing="ij")).reshape(n, -1)
     worst = np.max(np.abs(np.array(f.map(grid.shape[1])(grid))), axis=0)
     best, qb = float(worst.min()), grid[:, int(np.argmin(worst))]
+    if best <= 1:
+        return {"ratio": best, "q": qb}
     t = ca.SX.sym("t")
     solver = ca.nlpsol("holding", "ipopt", {"x": ca.vertcat(ql, t), "f": t, "g": ca.vertcat(ratio - t, ratio + t)},
                        ipopt_options(True, 100))
@@ -303,9 +305,9 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
     qe, ve = q0[dyn.link_idx], v0[dyn.link_idx]
     pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins)
-    solver = op.solver(quiet, cfg.onset_max_iter)
+    solver = op.solver(quiet, cfg.segment_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
-    guesses = _warm(warm, op) + _onset_guesses(cfg, op.D, qe, ve)
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, op.D, qe, ve)   # same y0_max: same degree
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
@@ -340,11 +342,6 @@ def _onset_bounds(cfg, op):
     lbw = np.r_[np.full(n + n * (D - 7), -np.inf), cfg.onset_duration_min]
     ubw = np.r_[np.full(n + n * (D - 7), np.inf), cfg.onset_duration_max]
     return lbw, ubw
-
-
-def _warm(segment, op) -> list:
-    """The previous segment's NLP point as the first guess, if it is a point of `op` (same degree)."""
-    return [segment.w] if segment is not None and segment.w is not None and segment.w.size == op.nlp["x"].numel() else []
 
 
 def _onset_guesses(cfg, D, qe, ve):
@@ -448,8 +445,8 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
     q0, v0, _ = swing_start_state(prob, sw)
     L = dyn.link_idx
-    guesses = _warm(warm_onset, op) + _onset_guesses(cfg, op.D, q0[L], v0[L])
-    solver = cp.solver(quiet, cfg.onset_max_iter)
+    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(cfg, op.D, q0[L], v0[L])
+    solver = cp.solver(quiet, cfg.segment_max_iter)
     w_sw0 = np.array(sw.w, dtype=float).copy()
     w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)
     statuses, sol, best = [], None, None

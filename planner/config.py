@@ -70,7 +70,7 @@ class PlannerConfig:
     charging_weight: float       # w_c of (13): cost of Y_0 / Y_target against Y_e / Y_target
     onset_degree: int
     charging_degree: int
-    onset_max_iter: int
+    segment_max_iter: int        # IPOPT iterations per guess of the onset/charging and chained NLPs
     onset_grid: int
     onset_duration_min: float
     onset_duration_max: float
@@ -203,7 +203,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         charging_weight=_get(ch, "weight", w("charging"), float, 0.01),
         onset_degree=_get(ch, "degree", w("charging"), int, 11),
         charging_degree=_get(ch, "charging_degree", w("charging"), int, 23),
-        onset_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
+        segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
         onset_grid=_get(ch, "grid", w("charging"), int, 60),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
@@ -220,7 +220,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if c.onset_degree < 9 or c.charging_degree < 9:
         raise PlanError(f"{w('charging')}: degree and charging_degree must be >= 9 (5 start + 3 end conditions per link, "
                         f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")
-    if c.onset_max_iter < 1 or c.ipopt_max_iter < 1:
+    if c.segment_max_iter < 1 or c.ipopt_max_iter < 1:
         raise PlanError(f"{w('charging')}/[vhc]: ipopt_max_iter must be >= 1")
     if c.multistart < 1 or c.swing_starts < 1:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")

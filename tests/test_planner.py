@@ -195,7 +195,7 @@ def charging_k_fixed_plan(base_cfg, tmp_path_factory):
 def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan):
     """Eq. (14): the swing starts with thetad_0 > 0 after a charging segment from the held pose, the chained
     trajectory is continuous and within every limit at 1 kHz. As measured: the charging swing alone reaches
-    the release state. As measured: with the charging segment's degree 23 (`[charging] charging_degree`) a
+    the release state, and with the charging segment's degree 23 (`[charging] charging_degree`) a
     segment from the held pose reaches that swing's start (0.34 s to thetad_0 2.71 m/s, then a 26 ms swing) and
     the plan reaches d_opt within 1 % (1.9831 of 1.9889 m). At degree 11 no segment did; segment and swing
     planned as one NLP (charging.solve_chained) then ended 6 % short (1.8629 m), although the direct-collocation
