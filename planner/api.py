@@ -145,28 +145,33 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         return None
 
     deferred = []   # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
+    screened = []   # (st1, k, seeds, swing): screening solves that fell short, their other guesses left
     while True:
         st1 = stage1_at(k)
+        k_next = _next_k(cfg, k)
+        # the next k loses no distance (lwr mode: d_opt does not depend on k): a shorter swing at this k only
+        # matters if no k reaches the release state, so the swing from rest is a screening solve
+        no_loss_next = k_next is not None and stage1_at(k_next).d_opt >= st1.d_opt * (1 - REACHED_TOL)
         tb = time.perf_counter()
         # a stage-2 failure at this k means "k not reachable": record it and try the next k.
         # Candidates in order: the swing from rest, then (if it falls short, or if its onset segment
         # is infeasible) the swing after a charging segment (eq. (14)).
         errors = []
         cands = []
+        seeds_rest = [s for s in seeds if s.y0_max == 0.0]
         try:
-            sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[s for s in seeds if s.y0_max == 0.0])
+            sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest,
+                             first_converged=no_loss_next)
             sw.k = k
             cands.append((sw, "rest"))
+            if sw.stats["screened"] and not _reached(sw):
+                screened.append((st1, k, seeds_rest, sw))
         except PlanError as e:
             errors.append(e)
         seeds_c = [c[0] for c in cands] + [s for s in seeds if s.y0_max > 0.0]
         rest_reached = bool(cands) and _reached(cands[0][0])
-        k_next = _next_k(cfg, k)
         if not rest_reached and cfg.charging_enabled:
-            t_s1_before = t_s1
-            next_d_opt = stage1_at(k_next).d_opt if k_next is not None else None
-            tb += t_s1 - t_s1_before      # the next k's stage 1 counts as stage 1, not stage 2
-            if next_d_opt is not None and next_d_opt >= st1.d_opt * (1 - REACHED_TOL):
+            if no_loss_next:
                 # the next k loses no distance (lwr mode: d_opt does not depend on k): a swing from rest
                 # there is tried first, charging at this k only if no k reaches the release state
                 deferred.append((st1, k, seeds_c))
@@ -205,6 +210,23 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         if k_next is None:
             break
         k = k_next
+    # no k's screening solve reached the release state: the guesses they left, largest k first (a swing from
+    # rest before any charging, as in the k iteration); in the default plan only k = 1.5 and 1.275 are
+    # screened, and their other guesses (3.4 s) did not reach either
+    for st1_s, k_s, seeds_s, sw_s in screened:
+        if done is not None:
+            break
+        tc = time.perf_counter()
+        sw = solve_swing(prob, cfg, st1_s, p, y0_max=0.0, quiet=quiet, seeds=seeds_s)   # its first guess converged
+        t_s2 += time.perf_counter() - tc
+        sw.k = k_s
+        attempts.append({"k": k_s, "d_opt": st1_s.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target,
+                         "start": "rest (every guess)", "reached": _reached(sw), "binding": sw.binding})
+        if _reached(sw):
+            done = _keep(realise(st1_s, sw, "rest"), short)
+        else:   # the full search (its first guess is the screening one) replaces it as a partial candidate
+            partial[:] = [(_distance_fraction(sw) * st1_s.d_opt, i, s1, sw) if c is sw_s else (d, i, s1, c)
+                          for d, i, s1, c in partial]
     # no swing from rest reaches the release state at any k: the deferred charging candidates, largest k first
     prev_c = []     # the last deferred charging swing seeds the next (as the k iteration seeds each k)
     for st1_d, k_d, seeds_d in deferred:

@@ -81,6 +81,7 @@ def _segment_function(dyn, D: int) -> ca.Function:
 
 
 ONSET_EXPAND = True
+HESSIAN_THREADS = 2       # threads of the segment Hessian map (_hessian_of_lagrangian): fixed, for a deterministic sum
 ONSET_TIME_WEIGHT = 0.1   # objective: torque effort + this x T (s); favours a short, decisive wind-up
 
 
@@ -184,7 +185,9 @@ class OnsetProblem:
         lag += sum(ca.dot(lam[i], outs[i]) for i in range(nb + 1))
         H = ca.triu(ca.hessian(lag, w)[0])
         hp = ca.Function("onset_hess_point", [sg, w, pv, lam_f] + lam, [H])
-        hmap = hp.map("onset_hess", "serial", K + 1, [1, 2, 3], [0])
+        # two threads (these machines have 2 cores): the Hessian is most of a segment solve (1.25 -> 0.91 s of the
+        # default onset's 36 iterations); fixed at 2, not the core count, so that the sum order and the plan are the same
+        hmap = hp.map("onset_hess", "thread", K + 1, [1, 2, 3], [0], {"max_num_threads": HESSIAN_THREADS})
         x, p = self.w, pvec
         lf = ca.MX.sym("lam_f")
         lg = ca.MX.sym("lam_g", self.nlp["g"].numel())

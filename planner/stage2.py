@@ -489,7 +489,7 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
 
 def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True,
                 margins: dict | None = None, keep_start: "SwingSolution | None" = None,
-                seeds: list | None = None) -> SwingSolution:
+                seeds: list | None = None, first_converged: bool = False) -> SwingSolution:
     """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest).
 
     `margins`: limits tightened by the verify loop (see `limit_vectors`); `keep_start`: a solution of
@@ -501,6 +501,9 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     Once a guess has converged, the later ones only compete for a better local optimum and get half of
     IPOPT's iteration budget (LATER_GUESS_BUDGET): in the default plan they either converge within it
     or run to the cap without converging (3 s each at 300 iterations).
+    `first_converged`: stop at the first guess that converges, reached or not (a screening solve of the k
+    iteration, api.py: a k whose first converged swing falls short is taken as not reachable, and its other
+    guesses are only tried if no k reaches the release state). stats["screened"] says that guesses were left.
     """
     S = swing_setup(prob, cfg, st1, p, y0_max, margins)
     pv, lbw, ubw, off = S["pv"], S["lbw"], S["ubw"], S["off"]
@@ -514,7 +517,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     else:
         guesses = itertools.chain([_seed_guess(sd, same_release=sd.k == st1.k) for sd in (seeds or [])],
                                   _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p))
-    best, tried, last = None, [], None
+    best, tried, last, screened = None, [], None, False
     for guess in guesses:
         pv["alpha_sign"] = guess["alpha_sign"]
         pvec = prob.pack_params(pv)
@@ -546,7 +549,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 sol = prob.with_objective(sol, pvec)
                 stats["secondary"] = guess["secondary"]
         else:
-            sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget), w0, pv, pvec,
+            sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget, warm_start=True), w0, pv, pvec,
                                               lbw, ubw, thd_e**2)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
@@ -558,6 +561,9 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         Ye = prob.release_Y(sol["x"], pvec) / thd_e**2
         if Ye >= 1 - 1e-4:
             break          # release velocity reached: further guesses cannot lengthen the pitch
+        if first_converged:
+            screened = True
+            break
     if best is None and last is None:
         raise PlanError(
             "stage 2: every initial guess of the swing passes the singularity of eq. (16) (link "
@@ -574,8 +580,10 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             binding=viol,
         )
     f, sol, pvec, stats, asign = best
-    return swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e, sigma, st1.psi, p,
-                          tried=tried)
+    sw = swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e, sigma, st1.psi, p,
+                        tried=tried)
+    sw.stats["screened"] = screened
+    return sw
 
 
 def _seed_guess(sw: SwingSolution, same_release: bool) -> dict:
@@ -594,11 +602,12 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     effort term is 1e3-1e4 times its size at any swing within the limits and IPOPT, pulled by it, ended
     in its iteration cap: at Ks 200 for every k <= 1.06 and at Ks 2000 for k = 1, where swings within
     all limits that reach the release velocity exist (phase 1 finds them in about 20 iterations). Phase 2
-    adds the secondary objective from phase 1's optimum, with `refine` (LATER_GUESS_BUDGET of the
-    iterations: where it converges, it takes 30-50). Where it does not converge or loses pitch (the
-    effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1, even from that start; IPOPT's warm-start
-    options or an exact Hessian did not help), phase 1's swing is kept: it is optimal for the primary
-    objective, Y_e, and deterministic. stats["secondary"] says which.
+    adds the secondary objective from phase 1's optimum and its multipliers, with `refine` (IPOPT's warm
+    start, LATER_GUESS_BUDGET of the iterations: the default plan's phase 2 takes 31 iterations, 0.4 s, to
+    the same optimum as 88 from phase 1's point alone). Where it does not converge or loses pitch (the
+    effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1, even from that start; an exact Hessian did not
+    help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
+    stats["secondary"] says which.
     """
     ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     first = solver(x0=w0, p=prob.pack_params({**pv, "w_sec": 0.0}), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
@@ -611,7 +620,8 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
         # only serves as a candidate and a seed (the secondary term makes a plan unique once Y_e is capped)
         first = prob.with_objective(first, pvec)
         return first, {**st1, "secondary": f"not needed (Y_e/Y_target {Y_e1:.4g} < 1)"}
-    second = refine(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+    second = refine(x0=first["x"], lam_x0=first["lam_x"], lam_g0=first["lam_g"], p=pvec, lbx=lbw, ubx=ubw,
+                    lbg=prob.lbg, ubg=prob.ubg)
     st2 = dict(refine.stats())
     Y_e2 = prob.release_Y(second["x"], pvec) / Y_target
     if st2["return_status"] in ok and Y_e2 >= Y_e1 - 1e-6:
