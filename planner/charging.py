@@ -80,7 +80,6 @@ def _segment_function(dyn, D: int) -> ca.Function:
     return ca.Function("onset", [sig, C, T, p], [q, v, a, tau, taud, dyn.heights(q, p)])
 
 
-ONSET_EXPAND = True
 HESSIAN_THREADS = 2       # threads of the segment Hessian map (_hessian_of_lagrangian): fixed, for a deterministic sum
 ONSET_TIME_WEIGHT = 0.1   # objective: torque effort + this x T (s); favours a short, decisive wind-up
 
@@ -131,6 +130,7 @@ class OnsetProblem:
         self.nlp = {"x": self.w, "p": pvec, "f": effort + ONSET_TIME_WEIGHT * T, "g": ca.vertcat(*g)}
         self.lbg, self.ubg, self.gnames = np.concatenate(lb), np.concatenate(ub), names
         self.hess_lag = self._hessian_of_lagrangian(point, sig, pvec)
+        self._point, self._sig, self._pvec = point, sig, pvec
         self._solvers = {}
 
     # constraint blocks evaluated at every checkpoint, in the order of g (scaled by their limits)
@@ -200,13 +200,36 @@ class OnsetProblem:
         return ca.Function("nlp_hess_l", [x, p, lf, lg], [hmap(ca.DM(sig).T, x, p, lf, *mats)],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
+    def _jacobian_of_constraints(self, g):
+        """IPOPT's `jac_g` by checkpoint: the SX Jacobian of one checkpoint's blocks, mapped over the checkpoints
+        and stacked in g's order (block, then checkpoint, then row; the junction rows at sigma = 1). CasADi's own,
+        from the expanded NLP, differentiated 41 copies of the flatness + inverse-dynamics graph: most of the
+        1.5 s that the default onset solver took to build (now 0.6 s); `g` is the expanded constraint vector."""
+        point, nb, nw = self._point, len(self.POINT_BLOCKS), self.w.numel()
+        sg, w, pv = ca.SX.sym("sigma"), ca.SX.sym("w", nw), ca.SX.sym("p", self._pvec.numel())
+        outs = point(sg, w, pv)
+        jp = ca.Function("onset_jac_point", [sg, w, pv], [ca.jacobian(outs[i], w) for i in range(nb + 1)])
+        J = jp.map(self.K + 1)(ca.DM(self._sig).T, self.w, self._pvec)      # block i: rows x (w per checkpoint)
+        rows = [ca.vertcat(*ca.horzsplit(J[i], nw)) for i in range(nb)] + [J[nb][:, -nw:]]
+        return ca.Function("nlp_jac_g", [self.w, self._pvec], [g, ca.vertcat(*rows)], ["x", "p"], ["g", "jac_g_x"])
+
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
+            if not hasattr(self, "_sx"):
+                # f and g expanded (SX: fast evaluations), their derivatives by checkpoint
+                fg = ca.Function("onset_fg", [self.w, self._pvec], [self.nlp["f"], self.nlp["g"]]).expand()
+                xs, ps = ca.SX.sym("x", self.w.numel()), ca.SX.sym("p", self._pvec.numel())
+                f, g = fg(xs, ps)
+                self._sx = ({"x": xs, "p": ps, "f": f, "g": g}, {
+                    "jac_g": self._jacobian_of_constraints(fg(self.w, self._pvec)[1]),
+                    "grad_f": ca.Function("nlp_grad_f", [xs, ps], [f, ca.gradient(f, xs)], ["x", "p"], ["f", "grad_f_x"]),
+                    "hess_lag": self.hess_lag})     # per checkpoint (see _hessian_of_lagrangian)
+            nlp, derivatives = self._sx
             # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
-            opts = ipopt_options(quiet, max_iter, expand=ONSET_EXPAND)
-            opts["hess_lag"] = self.hess_lag      # per checkpoint (see _hessian_of_lagrangian)
-            self._solvers[key] = ca.nlpsol("onset", "ipopt", self.nlp, opts)
+            opts = ipopt_options(quiet, max_iter, expand=False)
+            opts.update(derivatives)
+            self._solvers[key] = ca.nlpsol("onset", "ipopt", nlp, opts)
         return self._solvers[key]
 
     def pack(self, values: dict) -> np.ndarray:
@@ -310,7 +333,7 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins)
     solver = op.solver(quiet, cfg.segment_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
-    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, op.D, qe, ve)   # same y0_max: same degree
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, op.D, qe, ve, kind == "charging")   # same y0_max: same degree
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
@@ -347,11 +370,19 @@ def _onset_bounds(cfg, op):
     return lbw, ubw
 
 
-def _onset_guesses(cfg, D, qe, ve):
-    """Deterministic guesses of a degree-D segment: start a little behind the swing's start, interior on the
-    straight line."""
+# guessed segment durations (s), in the order tried. Before a swing from rest the segment only leaves the held
+# pose for a start at rest: the default onset (0.15 s, at duration_min) took 16 IPOPT iterations from 0.5 s and 36
+# from 1 s, to the same optimum. A charging segment builds up thetad_0: from 1 s first the charging test plan was
+# 1.9831 m, from 0.5 s first 1.9826 m
+ONSET_GUESS_T = (0.5, 0.25, 1.0)
+CHARGING_GUESS_T = (1.0, 0.5, 0.25)
+
+
+def _onset_guesses(cfg, D, qe, ve, charging: bool):
+    """Deterministic guesses of a degree-D segment (ONSET_GUESS_T or, for a charging segment, CHARGING_GUESS_T):
+    start a little behind the swing's start, interior on the straight line."""
     out = []
-    for Tg in (1.0, 0.5, 0.25):
+    for Tg in CHARGING_GUESS_T if charging else ONSET_GUESS_T:
         Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
         back = qe - ve * Tg / 2
         out.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
@@ -448,7 +479,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
     q0, v0, _ = swing_start_state(prob, sw)
     L = dyn.link_idx
-    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(cfg, op.D, q0[L], v0[L])
+    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(cfg, op.D, q0[L], v0[L], sw.y0_max > 0.0)
     solver = cp.solver(quiet, cfg.segment_max_iter)
     w_sw0 = np.array(sw.w, dtype=float).copy()
     w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)

@@ -300,10 +300,26 @@ class SwingProblem:
             # expand: SX graph, faster evaluations. Quasi-Newton (L-BFGS) Hessian: with 16 decision variables
             # (default chain) it needs about as many iterations as the exact one (57 vs 51 at k = 1.084), and
             # the exact Hessian was 70 % of the evaluation time and most of the build: stage 2 17 s -> 9 s
-            opts = ipopt_options(quiet, max_iter, expand=True, print_every=10, warm_start=warm_start)
+            opts = ipopt_options(quiet, max_iter, expand=False, print_every=10, warm_start=warm_start)
             opts["ipopt.hessian_approximation"] = "limited-memory"
-            self._solvers[key] = ca.nlpsol("swing_warm" if warm_start else "swing", "ipopt", self.nlp, opts)
+            nlp, derivatives = self._expanded()
+            opts.update(derivatives)
+            self._solvers[key] = ca.nlpsol("swing_warm" if warm_start else "swing", "ipopt", nlp, opts)
         return self._solvers[key]
+
+    def _expanded(self):
+        """The NLP as an SX graph and its first derivatives (IPOPT's jac_g, grad_f), built once and shared by
+        the solvers of every iteration budget and warm-start setting: each built its own before (0.7 s each,
+        three per plan), now 0.45 s once and 0.16 s per solver."""
+        if not hasattr(self, "_sx"):
+            x, p = self.nlp["x"], self.nlp["p"]
+            fg = ca.Function("swing_fg", [x, p], [self.nlp["f"], self.nlp["g"]]).expand()
+            xs, ps = ca.SX.sym("x", x.numel()), ca.SX.sym("p", p.numel())
+            f, g = fg(xs, ps)
+            self._sx = ({"x": xs, "p": ps, "f": f, "g": g}, {
+                "jac_g": ca.Function("nlp_jac_g", [xs, ps], [g, ca.jacobian(g, xs)], ["x", "p"], ["g", "jac_g_x"]),
+                "grad_f": ca.Function("nlp_grad_f", [xs, ps], [f, ca.gradient(f, xs)], ["x", "p"], ["f", "grad_f_x"])})
+        return self._sx
 
     def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
         """The `point` outputs of solution `sw`'s VHC at path coordinates s (array; columns = points)."""
