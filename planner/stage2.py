@@ -565,8 +565,8 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 sol = prob.with_objective(sol, pvec)
                 stats["secondary"] = guess["secondary"]
         else:
-            sol, stats = _solve_lexicographic(prob, solver, prob.solver(quiet, short_budget, warm_start=True), w0, pv, pvec,
-                                              lbw, ubw, thd_e**2)
+            sol, stats = _solve_lexicographic(prob, solver, lambda warm: prob.solver(quiet, short_budget, warm_start=warm),
+                                              w0, pv, pvec, lbw, ubw, thd_e**2)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             last = (sol, pvec, stats)
@@ -618,11 +618,12 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     effort term is 1e3-1e4 times its size at any swing within the limits and IPOPT, pulled by it, ended
     in its iteration cap: at Ks 200 for every k <= 1.06 and at Ks 2000 for k = 1, where swings within
     all limits that reach the release velocity exist (phase 1 finds them in about 20 iterations). Phase 2
-    adds the secondary objective from phase 1's optimum and its multipliers, with `refine` (IPOPT's warm
-    start, LATER_GUESS_BUDGET of the iterations: the default plan's phase 2 takes 31 iterations, 0.4 s, to
-    the same optimum as 88 from phase 1's point alone). Where it does not converge or loses pitch (the
-    effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1, even from that start; an exact Hessian did not
-    help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
+    adds the secondary objective from phase 1's optimum, with `refine(warm)` (its solver, LATER_GUESS_BUDGET
+    of the iterations): first IPOPT's warm start from phase 1's multipliers too (the default plan's phase 2
+    takes 31 iterations, 0.4 s, to the same optimum as 88 from phase 1's point alone), and if that does not
+    converge, from the point alone (the second chain's phase 2 converges only so). Where neither converges
+    or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1; an exact Hessian did
+    not help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
     stats["secondary"] says which.
     """
     ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -636,13 +637,15 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
         # only serves as a candidate and a seed (the secondary term makes a plan unique once Y_e is capped)
         first = prob.with_objective(first, pvec)
         return first, {**st1, "secondary": f"not needed (Y_e/Y_target {Y_e1:.4g} < 1)"}
-    second = refine(x0=first["x"], lam_x0=first["lam_x"], lam_g0=first["lam_g"], p=pvec, lbx=lbw, ubx=ubw,
-                    lbg=prob.lbg, ubg=prob.ubg)
-    st2 = dict(refine.stats())
-    Y_e2 = prob.release_Y(second["x"], pvec) / Y_target
-    if st2["return_status"] in ok and Y_e2 >= Y_e1 - 1e-6:
-        st2["iter_count"] += st1["iter_count"]
-        return second, {**st2, "secondary": "optimised"}
+    for warm in (True, False):
+        phase2 = refine(warm)
+        start = {"lam_x0": first["lam_x"], "lam_g0": first["lam_g"]} if warm else {}
+        second = phase2(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg, **start)
+        st2 = dict(phase2.stats())
+        Y_e2 = prob.release_Y(second["x"], pvec) / Y_target
+        if st2["return_status"] in ok and Y_e2 >= Y_e1 - 1e-6:
+            st2["iter_count"] += st1["iter_count"]
+            return second, {**st2, "secondary": "optimised"}
     first = prob.with_objective(first, pvec)
     return first, {**st1, "secondary": f"not converged ({st2['return_status']}, Y_e/Y_target {Y_e2:.4g}): "
                                        "phase-1 optimum of the pitch alone kept"}
