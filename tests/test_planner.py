@@ -363,6 +363,24 @@ def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
     assert not np.allclose(held.w, sw.w)                  # the rest of the swing moved to meet the rates
 
 
+def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
+    """lwr mode: at a k whose next k loses no distance the swing from rest is a screening solve (its first
+    converged guess); a k that falls short keeps its other guesses for the case that no k reaches the release
+    state, and they are tried then, before the plan ends short and says why (api.plan). Here k = 1.5 and
+    1.275 without charging: neither reaches (Y_e/Y_target 0.07 and 0.16)."""
+    c = small(base_cfg)
+    c["release"].update({"k": 1.5, "k_min": 1.275})
+    c["charging"]["enabled"] = False
+    res = plan(c)
+    swings = [a for a in res.plan["k_iteration"] if "start" in a]
+    assert [(a["k"], a["start"]) for a in swings] == [(1.5, "rest"), (1.275, "rest"), (1.5, "rest (every guess)")]
+    assert not any(a["reached"] for a in swings)
+    assert swings[2]["Y_e/Y_target"] >= swings[0]["Y_e/Y_target"] - 1e-9     # its guesses include the screening one
+    d = res.plan["distance"]
+    assert not d["within_1_percent"] and d["limited_by"] and d["planned"] < 0.5 * d["d_opt"]
+    check_limits(res)
+
+
 def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
     """Ks fixed at 2000 N m/rad (a mode of several hundred rad/s): the k iteration ends at k = 1, where a swing
     from rest reaches the release state. The first solve of each generated guess is the pitch alone
