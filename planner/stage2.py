@@ -63,6 +63,7 @@ from .errors import PlanError
 UNBOUNDED_AFTER_RELEASE = 1e6   # vmax_after / vmax when [release] limit_after_release is off
 WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (ipopt_options)
 LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
+PHASE2_WARM_BUDGET = 0.2  # share of ipopt_max_iter for phase 2 warm-started from phase 1 (_solve_lexicographic)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
 SPRING_TORQUE_SCALE = 20.0  # N m: the motor VHC is delta_c = q_c(theta) + (20 N m / Ks) * Bezier, i.e. the Bezier
@@ -565,8 +566,10 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 sol = prob.with_objective(sol, pvec)
                 stats["secondary"] = guess["secondary"]
         else:
-            sol, stats = _solve_lexicographic(prob, solver, lambda warm: prob.solver(quiet, short_budget, warm_start=warm),
-                                              w0, pv, pvec, lbw, ubw, thd_e**2)
+            warm_budget = max(1, int(cfg.ipopt_max_iter * PHASE2_WARM_BUDGET))
+            sol, stats = _solve_lexicographic(
+                prob, solver, lambda warm: prob.solver(quiet, warm_budget if warm else short_budget, warm_start=warm),
+                w0, pv, pvec, lbw, ubw, thd_e**2)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             last = (sol, pvec, stats)
@@ -618,10 +621,11 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     effort term is 1e3-1e4 times its size at any swing within the limits and IPOPT, pulled by it, ended
     in its iteration cap: at Ks 200 for every k <= 1.06 and at Ks 2000 for k = 1, where swings within
     all limits that reach the release velocity exist (phase 1 finds them in about 20 iterations). Phase 2
-    adds the secondary objective from phase 1's optimum, with `refine(warm)` (its solver, LATER_GUESS_BUDGET
-    of the iterations): first IPOPT's warm start from phase 1's multipliers too (the default plan's phase 2
-    takes 31 iterations, 0.4 s, to the same optimum as 88 from phase 1's point alone), and if that does not
-    converge, from the point alone (the second chain's phase 2 converges only so). Where neither converges
+    adds the secondary objective from phase 1's optimum, with `refine(warm)` (its solver): first IPOPT's warm
+    start from phase 1's multipliers too, within PHASE2_WARM_BUDGET of the iterations (the default plan's
+    phase 2 takes 31 iterations, 0.4 s, to the same optimum as 88 from phase 1's point alone), and if that
+    does not converge, from the point alone within LATER_GUESS_BUDGET (the second chain's phase 2 converges
+    only so; at Ks 2000, k = 1 neither does, and a warm attempt of 150 iterations cost 1.8 s there). Where neither converges
     or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1; an exact Hessian did
     not help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
     stats["secondary"] says which.
