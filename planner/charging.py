@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
-from .stage2 import LOCAL_INFEASIBILITY, ipopt_options, violated_blocks
+from .stage2 import LOCAL_INFEASIBILITY, expanded_nlp, ipopt_options, violated_blocks
 
 
 @dataclass
@@ -132,6 +132,7 @@ class OnsetProblem:
         self.hess_lag = self._hessian_of_lagrangian(point, sig, pvec)
         self._point, self._sig, self._pvec = point, sig, pvec
         self._solvers = {}
+        self._sx = None         # expanded_nlp(self.nlp) with the Jacobian by checkpoint, built with the first solver
 
     # constraint blocks evaluated at every checkpoint, in the order of g (scaled by their limits)
     POINT_BLOCKS = (("position", -1, 1), ("velocity", -1, 1), ("torque", -1, 1), ("torque rate", -1, 1),
@@ -216,15 +217,11 @@ class OnsetProblem:
     def solver(self, quiet: bool, max_iter: int):
         key = (quiet, max_iter)
         if key not in self._solvers:
-            if not hasattr(self, "_sx"):
-                # f and g expanded (SX: fast evaluations), their derivatives by checkpoint
-                fg = ca.Function("onset_fg", [self.w, self._pvec], [self.nlp["f"], self.nlp["g"]]).expand()
-                xs, ps = ca.SX.sym("x", self.w.numel()), ca.SX.sym("p", self._pvec.numel())
-                f, g = fg(xs, ps)
-                self._sx = ({"x": xs, "p": ps, "f": f, "g": g}, {
-                    "jac_g": self._jacobian_of_constraints(fg(self.w, self._pvec)[1]),
-                    "grad_f": ca.Function("nlp_grad_f", [xs, ps], [f, ca.gradient(f, xs)], ["x", "p"], ["f", "grad_f_x"]),
-                    "hess_lag": self.hess_lag})     # per checkpoint (see _hessian_of_lagrangian)
+            if self._sx is None:
+                # f and g expanded (SX: fast evaluations), Jacobian and Hessian by checkpoint
+                nlp, derivatives = expanded_nlp(
+                    self.nlp, "onset", jac_g=lambda fg: self._jacobian_of_constraints(fg(self.w, self._pvec)[1]))
+                self._sx = (nlp, {**derivatives, "hess_lag": self.hess_lag})
             nlp, derivatives = self._sx
             # exact Hessian: the quasi-Newton one ended in slow multi-second wind-ups (poor local optima)
             opts = ipopt_options(quiet, max_iter, expand=False)

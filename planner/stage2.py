@@ -292,6 +292,7 @@ class SwingProblem:
         # eq. (11)/(14): Y_e is affine in Y_0 -> E = dY_e/dY_0, Q = Y_e(Y_0 = 0)
         self.EQ = ca.Function("EQ", [w, pvec], [ca.jacobian(Y[K], W["y0"]) / Yt, ca.substitute(Y[K], W["y0"], 0)])
         self._solvers = {}
+        self._sx = None         # expanded_nlp(self.nlp), built with the first solver
 
     def solver(self, quiet: bool, max_iter: int, warm_start: bool = False):
         """IPOPT for (13); `warm_start`: IPOPT's warm start (the initial point and multipliers of a solution
@@ -303,24 +304,15 @@ class SwingProblem:
             # the exact Hessian was 70 % of the evaluation time and most of the build: stage 2 17 s -> 9 s
             opts = ipopt_options(quiet, max_iter, expand=False, print_every=10, warm_start=warm_start)
             opts["ipopt.hessian_approximation"] = "limited-memory"
-            nlp, derivatives = self._expanded()
+            # the SX graph and its derivatives are built once and shared by the solvers of every budget and
+            # warm-start setting: each built its own before (0.7 s each, three per plan), now 0.45 s once and
+            # 0.16 s per solver
+            if self._sx is None:
+                self._sx = expanded_nlp(self.nlp, "swing")
+            nlp, derivatives = self._sx
             opts.update(derivatives)
             self._solvers[key] = ca.nlpsol("swing_warm" if warm_start else "swing", "ipopt", nlp, opts)
         return self._solvers[key]
-
-    def _expanded(self):
-        """The NLP as an SX graph and its first derivatives (IPOPT's jac_g, grad_f), built once and shared by
-        the solvers of every iteration budget and warm-start setting: each built its own before (0.7 s each,
-        three per plan), now 0.45 s once and 0.16 s per solver."""
-        if not hasattr(self, "_sx"):
-            x, p = self.nlp["x"], self.nlp["p"]
-            fg = ca.Function("swing_fg", [x, p], [self.nlp["f"], self.nlp["g"]]).expand()
-            xs, ps = ca.SX.sym("x", x.numel()), ca.SX.sym("p", p.numel())
-            f, g = fg(xs, ps)
-            self._sx = ({"x": xs, "p": ps, "f": f, "g": g}, {
-                "jac_g": ca.Function("nlp_jac_g", [xs, ps], [g, ca.jacobian(g, xs)], ["x", "p"], ["g", "jac_g_x"]),
-                "grad_f": ca.Function("nlp_grad_f", [xs, ps], [f, ca.gradient(f, xs)], ["x", "p"], ["f", "grad_f_x"])})
-        return self._sx
 
     def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
         """The `point` outputs of solution `sw`'s VHC at path coordinates s (array; columns = points)."""
@@ -395,6 +387,21 @@ class SwingProblem:
             out += sorted(names)
             i += n
         return out
+
+
+def expanded_nlp(nlp: dict, name: str, jac_g=None):
+    """`nlp` (MX: x, p, f, g) as an SX graph for IPOPT, and its first derivatives as the `jac_g` and `grad_f`
+    options of nlpsol, so that several solvers of one NLP share them instead of each differentiating the
+    expanded graph anew (the swing's solvers, the onset's). `jac_g(fg)`: builds a Jacobian of its own from the
+    expanded Function fg: (x, p) -> (f, g) (the onset's, by checkpoint)."""
+    x, p = nlp["x"], nlp["p"]
+    fg = ca.Function(f"{name}_fg", [x, p], [nlp["f"], nlp["g"]]).expand()
+    xs, ps = ca.SX.sym("x", x.numel()), ca.SX.sym("p", p.numel())
+    f, g = fg(xs, ps)
+    jac = (ca.Function("nlp_jac_g", [xs, ps], [g, ca.jacobian(g, xs)], ["x", "p"], ["g", "jac_g_x"])
+           if jac_g is None else jac_g(fg))
+    grad = ca.Function("nlp_grad_f", [xs, ps], [f, ca.gradient(f, xs)], ["x", "p"], ["f", "grad_f_x"])
+    return {"x": xs, "p": ps, "f": f, "g": g}, {"jac_g": jac, "grad_f": grad}
 
 
 def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: int | None = None,
@@ -625,8 +632,8 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     start from phase 1's multipliers too, within PHASE2_WARM_BUDGET of the iterations (the default plan's
     phase 2 takes 31 iterations, 0.4 s, to the same optimum as 88 from phase 1's point alone), and if that
     does not converge, from the point alone within LATER_GUESS_BUDGET (the second chain's phase 2 converges
-    only so; at Ks 2000, k = 1 neither does, and a warm attempt of 150 iterations cost 1.8 s there). Where neither converges
-    or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1; an exact Hessian did
+    only so; at Ks 2000, k = 1 neither does, and a warm attempt of 150 iterations cost 1.8 s there). Where
+    neither converges or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1; an exact Hessian did
     not help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
     stats["secondary"] says which.
     """
