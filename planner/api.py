@@ -315,7 +315,8 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     in a segment is tightened in that segment's NLP by the excess plus a margin (verify.tighten), a limit tightened past the
     shared junction state is moved in the swing too (verify.junction_margins), and the segments are
     re-solved warm-started, at most cfg.verify_rounds times; a swing that alone exceeds a limit is first
-    re-solved with its start held, keeping the segment (_resolve_holding_start). Raises PlanError if a segment has no
+    re-solved with its start held, keeping the segment (_resolve_holding_start). Before any segment, the swing
+    alone is checked and re-solved the same way (_verify_swing_alone). Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
     from .charging import solve_chained, solve_onset, swing_start_state
@@ -324,6 +325,7 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     from .verify import check_samples, junction_margins, tighten, zero_margins
 
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
+    sw, rounds = _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet)
     try:
         onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet)
     except PlanError as e_onset:
@@ -333,7 +335,6 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         except PlanError as e_joint:
             raise PlanError(f"{e_onset}; planned together with the swing: {e_joint}",
                             binding=list(e_onset.binding) + list(e_joint.binding)) from None
-    rounds = []
     for rnd in range(cfg.verify_rounds + 1):
         traj = assemble(dyn, cfg, prob, st1, sw, onset)
         chk = check_samples(dyn, cfg, sw.k, traj, sw.params)
@@ -374,6 +375,35 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         except PlanError:
             # the tightened segment cannot reach the swing's start any more: plan both together from here on
             sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+
+
+def _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet):
+    """The swing alone at the sample rate (from its own start at t = 0, before a segment is planned to it),
+    re-solved under tightened limits (margins["swing"], updated in place) until no sample exceeds a limit, at
+    most cfg.verify_rounds times. Why: the swing's excesses between the NLP's checkpoints sit near the
+    release, and a swing re-solved after its segment moves the start, so the segment is re-solved too (the
+    default plan's first verify round: 20 IPOPT iterations, 0.67 s). Only a swing from rest: a charging
+    swing's start (thetad_0 of eq. (14)) is what its segment must reach, and with it checked alone first the
+    charging test plan ended at Y_e/Y_target 0.994 (1.9766 instead of 1.9831 m). Returns the swing and its
+    rounds for plan.json (`"segment": "swing alone"`). The chained verify loop (_realise) then checks the
+    whole plan, whose samples are shifted by the segment's duration."""
+    from .stage2 import solve_swing
+    from .trajectory import assemble
+    from .verify import check_samples, tighten
+
+    rounds = []
+    for rnd in range(cfg.verify_rounds if sw.y0_max == 0.0 else 0):
+        traj = assemble(dyn, cfg, prob, st1, sw, None)
+        chk = check_samples(dyn, cfg, sw.k, traj, sw.params)
+        rounds.append({"round": rnd, "segment": "swing alone", "violations": [v.describe() for v in chk.violations],
+                       "Y_e/Y_target": sw.Y_e / sw.Y_target})
+        if not chk.violations:
+            break
+        margins["swing"] = tighten(margins["swing"], chk.violations)
+        k_sw = sw.k
+        sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], seeds=[sw])
+        sw.k = k_sw
+    return sw, rounds
 
 
 def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):

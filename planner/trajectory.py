@@ -90,13 +90,15 @@ def theta_at(t, theta_f, Y_f, t_f):
 
 
 def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
+    """The plan (onset/charging segment, then the swing) sampled at cfg.sample_rate; `onset` None: the swing
+    alone from t = 0 (api's check of the swing before a segment is planned to it)."""
     theta_f, Y_f, t_f = integrate_swing(prob, sw)
     if np.any(Y_f[1:] <= 0) or not np.all(np.isfinite(t_f)):
         from .errors import PlanError
         raise PlanError("the swing's thetad^2 reaches zero on the fine re-integration (theta not increasing); the VHC "
                         "solution is not a valid swing (refine [vhc] grid)", binding=["thetad^2 > 0"])
     T_sw = float(t_f[-1])
-    T_on = onset.duration
+    T_on = onset.duration if onset is not None else 0.0
     T_tot = T_on + T_sw
     rate = cfg.sample_rate
     ts = np.arange(0, int(np.floor(T_tot * rate + 1e-9)) + 1) / rate

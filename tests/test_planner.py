@@ -363,6 +363,21 @@ def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
     assert not np.allclose(held.w, sw.w)                  # the rest of the swing moved to meet the rates
 
 
+def test_swing_checked_alone_before_its_segment(lwr_plan):
+    """A swing from rest is sampled alone and re-solved under tightened limits before its onset is planned
+    (api._verify_swing_alone): its excesses between the NLP's checkpoints sit near the release, and a swing
+    re-solved after the onset moved its start, so the onset had to be re-solved too. In this plan the first
+    swing exceeds torque rates in its last milliseconds; once the swing passes alone, the whole plan passes
+    its first check with the onset solved once."""
+    res, _ = lwr_plan
+    rounds = res.plan["verification"]["rounds"]
+    alone = [r for r in rounds if r.get("segment") == "swing alone"]
+    whole = [r for r in rounds if r.get("segment") != "swing alone"]
+    assert alone and alone[0]["violations"] and not alone[-1]["violations"], alone
+    assert len(whole) == 1 and not whole[0]["violations"], whole
+    assert rounds.index(alone[-1]) < rounds.index(whole[0])
+
+
 def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
     """lwr mode: at a k whose next k loses no distance the swing from rest is a screening solve (its first
     converged guess); a k that falls short keeps its other guesses for the case that no k reaches the release
