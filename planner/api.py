@@ -320,7 +320,6 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
     from .charging import solve_chained, solve_onset, swing_start_state
-    from .stage2 import solve_swing
     from .trajectory import assemble
     from .verify import check_samples, junction_margins, tighten, zero_margins
 
@@ -360,16 +359,13 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
             continue
         if on_sw or moved:
             margins["swing"] = tighten(margins["swing"], on_sw)
-            k_sw = sw.k
             held = _resolve_holding_start(prob, cfg, st1, p, sw, margins["swing"], quiet) if not (on_on or moved) else None
             if held is not None:
                 # only the swing exceeded a limit and its re-solve kept the junction: the segment stays as it is
                 sw = held
                 rounds[-1]["segment_kept"] = True
                 continue
-            # warm start first; if it fails under the tightened limits, the generated guesses follow
-            sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], seeds=[sw])
-            sw.k = k_sw
+            sw = _resolve_swing(prob, cfg, st1, p, sw, margins["swing"], quiet)
         try:
             onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
         except PlanError:
@@ -387,7 +383,6 @@ def _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet):
     charging test plan ended at Y_e/Y_target 0.994 (1.9766 instead of 1.9831 m). Returns the swing and its
     rounds for plan.json (`"segment": "swing alone"`). The chained verify loop (_realise) then checks the
     whole plan, whose samples are shifted by the segment's duration."""
-    from .stage2 import solve_swing
     from .trajectory import assemble
     from .verify import check_samples, tighten
 
@@ -400,10 +395,18 @@ def _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet):
         if not chk.violations:
             break
         margins["swing"] = tighten(margins["swing"], chk.violations)
-        k_sw = sw.k
-        sw = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins["swing"], seeds=[sw])
-        sw.k = k_sw
+        sw = _resolve_swing(prob, cfg, st1, p, sw, margins["swing"], quiet)
     return sw, rounds
+
+
+def _resolve_swing(prob, cfg, st1, p, sw, margins, quiet):
+    """Swing `sw` re-solved under the tightened `margins` (its k kept): warm-started from it first; if that
+    fails under the tightened limits, the generated guesses follow (stage2.solve_swing)."""
+    from .stage2 import solve_swing
+
+    resolved = solve_swing(prob, cfg, st1, p, y0_max=sw.y0_max, quiet=quiet, margins=margins, seeds=[sw])
+    resolved.k = sw.k
+    return resolved
 
 
 def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
