@@ -330,7 +330,8 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins)
     solver = op.solver(quiet, cfg.segment_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
-    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, op.D, qe, ve, kind == "charging")   # same y0_max: same degree
+    # guesses by y0_max, as the degree (segment_degree): a warm segment has the same y0_max, so the same degree
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, op.D, qe, ve, sw.y0_max > 0.0)
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
