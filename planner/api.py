@@ -332,8 +332,8 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         try:
             sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet)
         except PlanError as e_joint:
-            raise PlanError(f"{e_onset}; planned together with the swing: {e_joint}",
-                            binding=list(e_onset.binding) + list(e_joint.binding)) from None
+            raise PlanError(f"{e_onset.reason}; planned together with the swing: {e_joint.reason}",
+                            binding=list(dict.fromkeys(list(e_onset.binding) + list(e_joint.binding)))) from None
     for rnd in range(cfg.verify_rounds + 1):
         traj = assemble(dyn, cfg, prob, st1, sw, onset)
         chk = check_samples(dyn, cfg, sw.k, traj, sw.params)

@@ -11,6 +11,7 @@ class PlanError(Exception):
 
     def __init__(self, message: str, binding: list[str] | None = None):
         self.binding = list(binding or [])
+        self.reason = message        # the message without its binding list: for an error that wraps this one
         if self.binding:
             message = f"{message} Binding constraints: {', '.join(self.binding)}."
         super().__init__(message)

@@ -18,11 +18,24 @@ from atomicdir import atomic_directory
 
 from .dynamics import column_names
 from .stage1 import pitch_distance
-from .stage2 import SPRING_TORQUE_SCALE
+from .stage2 import SPRING_TORQUE_SCALE, limit_vectors
 
 
 def _f(x):
     return float(x)
+
+
+def _limits_used(dyn, cfg, k: float) -> dict:
+    """The limits the plan holds (and the co-simulation checks): the config's, with the compliant link's
+    velocity limit as enforced. In `spring` mode that is k x the motor's (section II.B), not the LWR figure
+    of `qd_max_deg_s`: a plan at k > 1 moves the link faster than that, by design."""
+    lim = cfg.limits.as_dict()
+    qd = np.asarray(limit_vectors(dyn, cfg, k)["vmax"])[dyn.link_idx]
+    lim["qd_max"] = [float(v) for v in qd]
+    lim["qd_max_compliant_rule"] = ("k x motor_qd_max (spring mode)" if cfg.mode == "spring"
+                                    else "qd_max of the config (lwr mode)")
+    lim["units"] = "rad, rad/s, N m, N m/s, m"
+    return lim
 
 
 def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings) -> dict:
@@ -42,7 +55,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
                   "coordinates": plant.positions, "inputs": plant.input_names, "csv_names": names},
         "config": {"source": cfg.source, "mode": cfg.mode, "psi": "free" if cfg.psi is None else _f(cfg.psi),
                    "degree": cfg.degree, "grid": cfg.grid, "secondary": cfg.secondary},
-        "limits": {**cfg.limits.as_dict(), "units": "rad, rad/s, N m, N m/s, m"},
+        "limits": _limits_used(dyn, cfg, sw.k),
         "release": {
             "t_e": _f(traj.t_release), "theta_e": _f(sw.theta_e), "psi": _f(sw.psi), "psi_deg": _f(np.degrees(sw.psi)),
             "state": release_state, **traj.release_xz,

@@ -226,27 +226,36 @@ def test_charging_plan_co_simulates_within_1_percent(charging_k_fixed_plan, fmu_
     """The charging plan (a 0.34 s charging segment, then a 26 ms swing) on the plant FMU under the 1 kHz FRI
     joint-impedance controller (cosim/, nominal scenario, the plan's own limits): it lands within 1 % of the
     planned distance (measured -0.03 %) and no co-simulated sample exceeds a limit of the plan."""
+    check_co_simulation(charging_k_fixed_plan, fmu_paths)
+
+
+def check_co_simulation(res, fmu_paths):
+    """Co-simulate a written plan (`res.out_dir`) on the CS FMU, nominal scenario: it lands within 1 % of the
+    planned distance and no sample exceeds a limit that plan.json states."""
     from cosim.config import load_config as load_cosim_config
     from cosim.run import CosimSession
 
     cfg = load_cosim_config(ROOT / "cosim" / "configs" / "default.toml", scenario="nominal", integrator="fmu")
     cfg.progress = False
-    session = CosimSession(cfg, charging_k_fixed_plan.out_dir, fmu_paths["cs"])
+    session = CosimSession(cfg, res.out_dir, fmu_paths["cs"])
     try:
         m = session.run().metrics
     finally:
         session.close()
-    assert m["planned_distance_m"] == pytest.approx(charging_k_fixed_plan.distance, rel=1e-9)
+    assert m["planned_distance_m"] == pytest.approx(res.distance, rel=1e-9)
     assert abs(m["distance_error_rel"]) <= 0.01, m["distance_error_rel"]
     assert {k: v["count"] for k, v in m["limit_violations"].items()} == dict.fromkeys(m["limit_violations"], 0), \
         m["limit_violations"]
 
 
 @pytest.fixture(scope="module")
-def spring_plan(base_cfg):
+def spring_plan(base_cfg, tmp_path_factory):
     c = small(base_cfg)
     c["release"].update({"compliant_mode": "spring", "k": 1.5, "k_min": 1.0})
-    return c, plan(c)
+    out = tmp_path_factory.mktemp("plan") / "spring"
+    res = plan(c, out_dir=out)
+    res.out_dir = out
+    return c, res
 
 
 def test_spring_mode_reports_ks_and_gain(spring_plan):
@@ -259,8 +268,27 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     assert 0 < sv["rigid_d_opt"] <= res.d_opt * (1 + 1e-9)
     d = res.plan["distance"]
     assert d["within_1_percent"] or d["limited_by"], "a plan short of d_opt must say what stops it"
+    # plan.json states the limits the plan holds, which the co-simulation checks: the compliant link's velocity
+    # limit is k x the motor's in spring mode, not the LWR figure of the config (a false violation before)
+    cfg = res.config
+    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    ic = dyn.link_names.index(dyn.compliant_link)
+    qd_stated = res.plan["limits"]["qd_max"]
+    assert qd_stated[ic] == pytest.approx(res.release["k"] * cfg.limits.motor_qd_max)
+    assert [v for i, v in enumerate(qd_stated) if i != ic] == [v for i, v in enumerate(cfg.limits.qd_max) if i != ic]
+    assert res.plan["limits"]["qd_max_compliant_rule"].endswith("(spring mode)")
     check_junction(res)
     check_limits(res)
+
+
+def test_spring_plan_co_simulates_within_its_limits(spring_plan, fmu_paths):
+    """The spring plan on the plant FMU (nominal): within 1 % of its distance and no sample over a limit of
+    plan.json. Its link A5 moves faster than the LWR's 184 deg/s (up to k x the motor's, section II.B); with the
+    config's figure in plan.json the co-simulation flagged that as velocity violations."""
+    _, res = spring_plan
+    dq_c = res.trajectory["dq3"].abs().max()
+    assert dq_c > res.config.limits.qd_max[2], "the test needs a plan whose link outruns the LWR figure"
+    check_co_simulation(res, fmu_paths)
 
 
 def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
