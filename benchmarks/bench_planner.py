@@ -22,7 +22,7 @@ the same for a stiff spring (Ks fixed near 2000 N.m/rad), where the baseline nee
 mesh. Figures only: nothing here asserts on times.
 
 Usage: python -m benchmarks.bench_planner [--config FILE] [--mesh N] [--stiff-ks KS]
-       [--stiff-mesh N ...] [--cases default stiff]
+       [--stiff-mesh N ...] [--cases default stiff psi45]
 """
 from __future__ import annotations
 
@@ -316,8 +316,9 @@ def main(argv=None):
     ap.add_argument("--T-guess", type=float, default=0.6, help="baseline swing-time guess (s)")
     ap.add_argument("--stiff-ks", type=float, default=2000.0, help="Ks of the stiff case (N.m/rad)")
     ap.add_argument("--stiff-mesh", type=int, nargs="+", default=[40, 160], help="baseline meshes of the stiff case")
-    ap.add_argument("--cases", nargs="+", choices=["default", "stiff"], default=["default", "stiff"],
-                    help="which cases to run (default: both)")
+    ap.add_argument("--cases", nargs="+", choices=["default", "stiff", "psi45"], default=["default", "stiff"],
+                    help="which cases to run (default: default and stiff; psi45, a release angle fixed at 45 deg "
+                         "where the VHC planner falls short of d_opt and the baseline does not, takes minutes)")
     args = ap.parse_args(argv)
 
     from planner import load_config
@@ -333,6 +334,13 @@ def main(argv=None):
         raw.setdefault("stiffness", {}).update(ks_min=args.stiff_ks, ks_max=args.stiff_ks, ks_init=args.stiff_ks)
         compare(f"stiff spring: Ks fixed at {args.stiff_ks:.0f} N.m/rad", raw, args.stiff_mesh, None,
                 lambda r: args.stiff_ks, args.T_guess)
+    if "psi45" in args.cases:
+        # a release angle a user may well fix: the swing from rest falls short there and no charging segment
+        # from the held pose is found, while the baseline reaches d_opt (README, planner known limits)
+        raw = copy.deepcopy(load_config(args.config).raw)
+        raw.setdefault("release", {}).update(psi_deg=45.0)
+        compare("release angle fixed at 45 deg: Ks free", raw, args.mesh, "free", lambda r: r.config.ks_init,
+                args.T_guess)
     print("\n(figures only; times depend on the machine and its load)")
     return 0
 
