@@ -1,14 +1,17 @@
 """Benchmark: the VHC planner against a full-state direct-collocation baseline (issue 3, `make bench`).
 
 Both plan the same swing on the same plant (model.load_plant), with the same limits
-(positions, velocities, torques, torque rates; from the planner config) and the same
+(positions, velocities, torques, torque rates, the floor clearance z_min of the tool point
+and the moving joints, and with `[release] limit_after_release` the velocity limits one control
+period after the release; from the planner config) and the same
 release target (stage 1's q_e, qd_e, computed once by the VHC planner): the VHC planner
 by eq. (7)-(13), the baseline by planner/baseline_collocation.py (collocation of
 plant.ode, free final time, held-pose start, limits at mesh nodes and collocation points).
 
 Both plans are then judged the same way:
 - limits re-checked at every 1 kHz sample (the baseline's collocation polynomial, the VHC
-  planner's trajectory) with torque rates as finite differences of those samples;
+  planner's trajectory) with torque rates as finite differences of those samples, heights
+  against z_min, and the velocities one control period after the last sample;
 - the landing point: d of eq. (2) at the planned release sample, and after a feed-forward
   forward simulation (scipy solve_ivp of plant.ode, torques linear between the 1 kHz
   samples, no feedback) from the plan's first sample to its last.
@@ -62,6 +65,8 @@ def baseline_inputs(result, mode_ks: str | None):
         torque_bounds={u: (-m, m) for u, m in zip(plant.input_names, lim.tau_max)},
         torque_rate=dict(zip(plant.input_names, lim.tau_rate_max)),
         ks_bounds=(cfg.ks_min, cfg.ks_max),
+        heights=dyn.heights, z_min=float(lim.z_min),
+        after_release_dt=1.0 / cfg.sample_rate if cfg.limit_after_release else None,
     )
     rel = result.release
     target = ReleaseTarget(
@@ -145,6 +150,25 @@ def judge(plant, params, t, X, U, limits):
             rate = np.abs(np.diff(U[:, i])) / dt
             out["worst"][u + " rate"] = float(np.max(rate) / limits.torque_rate[u])
             out["violations"] += int(np.sum(rate > limits.torque_rate[u] * (1 + 1e-6)))
+
+    if limits.heights is not None:
+        # floor clearance of the tool point and the moving joints (the planner's `height z_min`)
+        pos = [names.index(n) for n in plant.positions]
+        H = np.array(limits.heights.map(len(t))(X[:, pos].T, params))
+        out["worst"]["height above z_min (m, min)"] = float(H.min() - limits.z_min)
+        out["violations"] += int(np.sum(np.any(H < limits.z_min - 1e-6, axis=0)))
+
+    if limits.after_release_dt is not None:
+        # the tick after the release: the last sample's velocity plus its acceleration (plant.ode) times the period
+        xdot = np.array(plant.ode(X[-1], U[-1], params)).ravel()
+        for n_pos, n_vel in zip(plant.positions, plant.velocities):
+            if n_vel not in limits.state_bounds:
+                continue
+            lo, hi = limits.state_bounds[n_vel]
+            i = names.index(n_vel)
+            v_next = X[-1, i] + limits.after_release_dt * xdot[i]
+            out["worst"][n_vel + " tick after release"] = float(v_next / hi if v_next >= 0 else v_next / lo)
+            out["violations"] += int(v_next > hi * (1 + 1e-6) or v_next < lo * (1 + 1e-6))
 
     def d_of(x, u):
         y = np.array(plant.output(x, u, params)).ravel()

@@ -16,6 +16,9 @@ Problem (free final time T, uniform mesh of `n_intervals` intervals h = T/N):
          qd(T) = s qd_e, s >= 0                     release velocity along stage 1's
                                                     (target 'direction'; s = 1 is d_opt)
          position and velocity limits               at every mesh node AND collocation point
+         heights(q) >= z_min (optional)             floor clearance, at the same points
+         qd(T) + qdd(T) dt within the velocity      the tick after the release (optional)
+           limits
          torque limits, |du/dt| <= torque-rate      u piecewise linear (continuous torque)
          Ks in [Ks_min, Ks_max]                     optional: free stiffness as in eq. (13)
 
@@ -68,12 +71,21 @@ class BaselineLimits:
     torque_bounds: {input name: (lo, hi)} in N.m, one per plant input.
     torque_rate:   {input name: max |du/dt|} in N.m/s; an input without an entry has no rate limit.
     ks_bounds:     (lo, hi) of the spring stiffness when it is a decision variable.
+    heights, z_min: optional floor clearance, the VHC planner's `height z_min`: `heights` is a
+                   CasADi Function (q in plant.positions order, p) -> heights of the points that must
+                   stay at or above z_min (m), e.g. ChainDynamics.heights (tool point, moving joints).
+    after_release_dt: optional control period (s): the velocity bounds hold also one period after the
+                   release, v_e + a_e dt (the controller holds its last command for that tick and the arm
+                   keeps its release acceleration; the VHC planner's `[release] limit_after_release`).
     """
 
     state_bounds: dict[str, tuple[float, float]]
     torque_bounds: dict[str, tuple[float, float]]
     torque_rate: dict[str, float] = field(default_factory=dict)
     ks_bounds: tuple[float, float] | None = None
+    heights: ca.Function | None = None
+    z_min: float | None = None
+    after_release_dt: float | None = None
 
 
 @dataclass(frozen=True)
@@ -386,6 +398,14 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
         rate[unames.index(key)] = r
     pos = [names.index(n) for n in plant.positions]
     vel = [names.index(n) for n in plant.velocities]
+    if limits.heights is not None:
+        if limits.z_min is None or not np.isfinite(limits.z_min):
+            raise BaselineError(f"floor clearance: heights given but z_min = {limits.z_min} (a finite height in m)")
+        if limits.heights.n_in() != 2 or limits.heights.size1_in(0) != len(pos):
+            raise BaselineError(f"floor clearance: heights must map (q of {len(pos)} positions, p) to heights, "
+                                f"got a function of {limits.heights.n_in()} inputs")
+    if limits.after_release_dt is not None and not limits.after_release_dt > 0:
+        raise BaselineError(f"after_release_dt = {limits.after_release_dt}: a control period in s must be > 0")
     for key in list(target.q_e) + list(target.qd_e) + list(target.motor_velocity):
         if key not in names:
             raise BaselineError(f"release target '{key}': the plant has no such state (has {names})")
@@ -455,6 +475,14 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     g_hi = [np.zeros(nx * d * N), np.zeros(nx * N), np.ones(len(fin) * N)]
 
     p_sym = with_ks(ca.MX(ca.DM(p_num)), Ks_s)
+    if limits.heights is not None:
+        # floor clearance at every collocation point and the release (the VHC planner checks it along its path;
+        # without it the baseline's swing at a release angle of 45 deg passed 35 mm below z_min)
+        Q_all = ca.horzcat(Xc, XN)[pos, :] * ca.repmat(ca.DM(x_scale[pos]), 1, N * (d + 1) + 1)
+        H = limits.heights.map(N * (d + 1) + 1)(Q_all, p_sym)
+        g.append(ca.vec(H) - limits.z_min)
+        g_lo.append(np.zeros(H.numel()))
+        g_hi.append(np.full(H.numel(), np.inf))
     # held pose at t = 0: zero velocity (bounds below) and static equilibrium (all accelerations zero)
     acc0 = f(xs_dm * Xc[:, 0], us_dm * Um[:, 0], p_sym)
     g.append(ca.vertcat(*[acc0[i] / x_scale[i] for i in vel]))
@@ -467,6 +495,14 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
         g.append(ca.vertcat(*[(X_end[names.index(key)] - ss * val) / x_scale[names.index(key)] for key, val in items]))
         g_lo.append(np.zeros(len(items)))
         g_hi.append(np.zeros(len(items)))
+
+    if limits.after_release_dt is not None:
+        # one control period after the release the arm still accelerates as at the release
+        xdot_e = f(X_end, us_dm * Um[:, N], p_sym)
+        bounded = [i for i in vel if np.isfinite(x_lo[i]) and np.isfinite(x_hi[i])]
+        g.append(ca.vertcat(*[(X_end[i] + limits.after_release_dt * xdot_e[i]) / x_scale[i] for i in bounded]))
+        g_lo.append(np.array([x_lo[i] / x_scale[i] for i in bounded]))
+        g_hi.append(np.array([x_hi[i] / x_scale[i] for i in bounded]))
 
     dist = _plant_distance(plant, X_end, us_dm * Um[:, N], p_sym)
     objective = -dist + options.time_weight * Ts + options.regularisation * ca.sum2(R)

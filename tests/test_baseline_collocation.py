@@ -200,3 +200,72 @@ def test_benchmark_judge_catches_violations(plant, solution):
     fast = u.copy()
     fast[len(t) // 2, 0] += 0.01 * LIMITS.torque_rate["tau1"]  # a 10 ms-worth torque step in one 1 ms sample
     assert judge(plant, solution.params, t, x, fast, LIMITS)["worst"]["tau1 rate"] > 1.0
+
+
+def _heights_at_points(plant, sol, heights):
+    """Heights of the tool point and moving joints at every mesh node, collocation point and the release."""
+    names = plant.state_names
+    X = np.vstack([sol.x_colloc.reshape(-1, len(names)), sol.x_nodes[-1:]])
+    Q = X[:, [names.index(n) for n in plant.positions]].T
+    return np.array(heights.map(Q.shape[1])(Q, sol.params))
+
+
+def test_floor_clearance_holds_when_given(plant, solution):
+    """The VHC planner keeps the tool point and the moving joints at or above z_min along its path; the baseline
+    does the same when given `heights` and `z_min` (without it, its swing at a 45 deg release angle passed 35 mm
+    below z_min). Here z_min is put 3 cm above the lowest point of the unconstrained solution, so it binds."""
+    from benchmarks.bench_planner import judge
+    from planner.dynamics import build_dynamics
+
+    heights = build_dynamics(plant, "wrist.Ks").heights
+    z_free = _heights_at_points(plant, solution, heights).min()
+    z_min = float(z_free + 0.03)
+    lim = BaselineLimits(LIMITS.state_bounds, LIMITS.torque_bounds, LIMITS.torque_rate, heights=heights, z_min=z_min)
+    sol = solve_baseline(plant, lim, TARGET, OPTIONS, plant.parameter_vector({"wrist.Ks": 700.0}))
+    assert sol.success, sol.status
+    assert _heights_at_points(plant, sol, heights).min() >= z_min - 1e-7
+    # the judge checks the floor at 1 kHz: the unconstrained swing is over this limit, the constrained one
+    # only by the polynomial between its points (within 1 mm)
+    t, x, u, _ = solution.sample(1000.0)
+    assert judge(plant, solution.params, t, x, u, lim)["violations"] > 0
+    t, x, u, _ = sol.sample(1000.0)
+    assert judge(plant, sol.params, t, x, u, lim)["worst"]["height above z_min (m, min)"] > -1e-3
+
+
+def test_floor_clearance_needs_a_height(plant):
+    from planner.dynamics import build_dynamics
+
+    heights = build_dynamics(plant, "wrist.Ks").heights
+    lim = BaselineLimits(LIMITS.state_bounds, LIMITS.torque_bounds, heights=heights)
+    with pytest.raises(BaselineError, match="z_min"):
+        solve_baseline(plant, lim, TARGET, OPTIONS)
+
+
+def test_velocity_limits_hold_one_period_after_the_release(plant, solution):
+    """With `after_release_dt` (the planner's `[release] limit_after_release`: the controller holds its last
+    command for a tick and the arm keeps its release acceleration) v_e + a_e dt stays within the velocity
+    limits. The target's velocities are at their limits, so the unconstrained swing, still accelerating at the
+    release, is over them one period later, and the judge says so."""
+    from benchmarks.bench_planner import judge
+
+    dt = 1e-3
+    lim = BaselineLimits(LIMITS.state_bounds, LIMITS.torque_bounds, LIMITS.torque_rate, after_release_dt=dt)
+    names = plant.state_names
+
+    def worst_next(sol):
+        x, u = sol.x_nodes[-1], sol.u_nodes[-1]
+        xdot = np.array(plant.ode(x, u, sol.params)).ravel()
+        return max(abs(x[names.index(k)] + dt * xdot[names.index(k)]) / VMAX[k] for k in VMAX)
+
+    assert worst_next(solution) > 1 + 1e-4
+    t, x, u, _ = solution.sample(1000.0)
+    assert judge(plant, solution.params, t, x, u, lim)["violations"] > 0
+    sol = solve_baseline(plant, lim, TARGET, OPTIONS, plant.parameter_vector({"wrist.Ks": 700.0}))
+    assert sol.success, sol.status
+    assert worst_next(sol) <= 1 + 1e-6
+
+
+def test_after_release_period_must_be_positive(plant):
+    lim = BaselineLimits(LIMITS.state_bounds, LIMITS.torque_bounds, after_release_dt=0.0)
+    with pytest.raises(BaselineError, match="after_release_dt"):
+        solve_baseline(plant, lim, TARGET, OPTIONS)
