@@ -89,13 +89,16 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     short = []            # realised plans that end short of the release state (their segment, planned
                           # together with the swing, cost release speed): kept if no k reaches it
 
+    failed_charging = 0   # charging candidates whose realisation failed ([charging] failed_max caps them)
+
     def realise(st1, sw, label):
         """Onset/charging segment + 1 kHz verify-and-tighten for one swing candidate, or None (recorded)."""
-        nonlocal t_real
+        nonlocal t_real, failed_charging
         tr = time.perf_counter()
         try:
             return _realise(dyn, cfg, prob, p, st1, sw, quiet)
         except PlanError as e:
+            failed_charging += label == "charging"
             errors_all.append(e)
             attempts.append({"k": sw.k, "candidate": label, "realised": False, "error": str(e),
                              "binding": list(e.binding)})
@@ -119,8 +122,21 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             t_s1 += time.perf_counter() - ta
         return stage1_memo[kk]
 
+    def charging_capped(k, d_opt):
+        """True (and recorded) once [charging] failed_max charging candidates could not be realised: each such
+        failure costs 45-60 s (the segment's guesses alone and planned with the swing), and at a release angle
+        of 45 deg all four candidates of the k iteration failed."""
+        if failed_charging < cfg.charging_failed_max:
+            return False
+        attempts.append({"k": k, "d_opt": d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
+                         "skipped": f"{failed_charging} charging candidate(s) could not be realised "
+                                    f"([charging] failed_max = {cfg.charging_failed_max})"})
+        return True
+
     def charging_candidate(st1, k, seeds_c, errors):
-        """Stage 2 after a charging segment (eq. (14)), or None if it fails or needs no charging."""
+        """Stage 2 after a charging segment (eq. (14)), or None if it fails, needs no charging or is capped."""
+        if charging_capped(k, st1.d_opt):
+            return None
         y0_max = cfg.charging_speed_max**2 / (st1.release["speed"] * (1 - cfg.velocity_margin)) ** 2
         try:
             sw_c = solve_swing(prob, cfg, st1, p, y0_max=y0_max, quiet=quiet, seeds=seeds_c)
@@ -246,6 +262,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         for d_est, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
             if short and d_est <= max(r[3].distance for r in short):
                 break      # an upper estimate (its swing alone) that cannot beat a realised plan
+            if sw_p.y0_max > 0 and charging_capped(sw_p.k, st1_p.d_opt):
+                continue
             r = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
             if r is not None:
                 short.append(r)

@@ -71,6 +71,7 @@ class PlannerConfig:
     onset_degree: int
     charging_degree: int
     segment_max_iter: int        # IPOPT iterations per guess of the onset/charging and chained NLPs
+    charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (api.py)
     onset_grid: int
     onset_duration_min: float
     onset_duration_max: float
@@ -204,6 +205,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         onset_degree=_get(ch, "degree", w("charging"), int, 11),
         charging_degree=_get(ch, "charging_degree", w("charging"), int, 23),
         segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
+        charging_failed_max=_get(ch, "failed_max", w("charging"), int, 1),
         onset_grid=_get(ch, "grid", w("charging"), int, 60),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
@@ -220,6 +222,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if c.onset_degree < 9 or c.charging_degree < 9:
         raise PlanError(f"{w('charging')}: degree and charging_degree must be >= 9 (5 start + 3 end conditions per link, "
                         f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")
+    if c.charging_failed_max < 1:
+        raise PlanError(f"{w('charging')}: failed_max must be >= 1 (got {c.charging_failed_max})")
     if c.segment_max_iter < 1 or c.ipopt_max_iter < 1:
         raise PlanError(f"{w('charging')}/[vhc]: ipopt_max_iter must be >= 1")
     if c.multistart < 1 or c.swing_starts < 1:

@@ -424,6 +424,38 @@ def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
     check_limits(res)
 
 
+def test_charging_search_stops_after_failed_max(base_cfg, monkeypatch):
+    """A charging candidate whose segment from the held pose is not found costs 45-60 s (three guesses alone,
+    three planned with the swing); at a release angle of 45 deg all four of the k iteration failed (230 s).
+    After `[charging] failed_max` (default 1) failed realisations no more charging candidates are tried, each
+    recorded as skipped, and the plan is the longest swing from rest. Here the velocity limits are halved (where
+    that happened: 207 s before the cap, 90 s with it): no swing from rest reaches the release state at any k,
+    charging swings do, and every charging realisation is made to fail at once."""
+    from planner import api
+
+    realise, charging_ks = api._realise, []
+
+    def no_segment(dyn, cfg, prob, p, st1, sw, quiet):
+        if sw.y0_max > 0:
+            charging_ks.append(sw.k)
+            raise PlanError("no charging segment (test)", binding=["charging segment (test)"])
+        return realise(dyn, cfg, prob, p, st1, sw, quiet)
+
+    monkeypatch.setattr(api, "_realise", no_segment)
+    c = small(base_cfg)
+    c["limits"].update({"qd_max_deg_s": [55.0, 64.0, 92.0], "motor_qd_max_deg_s": 92.0})
+    res = plan(c)
+    its = res.plan["k_iteration"]
+    assert len(charging_ks) == c["charging"]["failed_max"] == 1, charging_ks
+    skipped = [a["k"] for a in its if a.get("start") == "charging" and "failed_max = 1" in a.get("skipped", "")]
+    assert skipped and charging_ks[0] not in skipped, its
+    assert not any(a.get("start") == "rest" and a.get("reached") for a in its)
+    assert res.plan["segments"][1]["start"] == "rest"
+    d = res.plan["distance"]
+    assert d["within_1_percent"] or d["limited_by"]
+    check_limits(res)
+
+
 def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
     """Ks fixed at 2000 N m/rad (a mode of several hundred rad/s): the k iteration ends at k = 1, where a swing
     from rest reaches the release state. The first solve of each generated guess is the pitch alone
@@ -504,6 +536,8 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["plant"]["stiffness_parameter"] = "wrist.nothing"; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*weight"):
         c = small(base_cfg); c["charging"]["weight"] = 1.0; plan(c)
+    with pytest.raises(PlanError, match=r"\[charging\].*failed_max"):
+        c = small(base_cfg); c["charging"]["failed_max"] = 0; plan(c)
 
 
 def test_no_held_pose_within_the_torque_limits_fails_before_planning(base_cfg):
