@@ -161,7 +161,7 @@ def judge(plant, params, t, X, U, limits):
     if limits.after_release_dt is not None:
         # the tick after the release: the last sample's velocity plus its acceleration (plant.ode) times the period
         xdot = np.array(plant.ode(X[-1], U[-1], params)).ravel()
-        for n_pos, n_vel in zip(plant.positions, plant.velocities):
+        for n_vel in plant.velocities:
             if n_vel not in limits.state_bounds:
                 continue
             lo, hi = limits.state_bounds[n_vel]
@@ -342,7 +342,7 @@ def main(argv=None):
     ap.add_argument("--stiff-mesh", type=int, nargs="+", default=[40, 160], help="baseline meshes of the stiff case")
     ap.add_argument("--cases", nargs="+", choices=["default", "stiff", "psi45"], default=["default", "stiff"],
                     help="which cases to run (default: default and stiff; psi45, a release angle fixed at 45 deg "
-                         "where the VHC planner falls short of d_opt and the baseline does not, takes minutes)")
+                         "where the VHC planner's charging segments are not found, takes minutes)")
     args = ap.parse_args(argv)
 
     from planner import load_config
@@ -359,8 +359,8 @@ def main(argv=None):
         compare(f"stiff spring: Ks fixed at {args.stiff_ks:.0f} N.m/rad", raw, args.stiff_mesh, None,
                 lambda r: args.stiff_ks, args.T_guess)
     if "psi45" in args.cases:
-        # a release angle a user may well fix: the swing from rest falls short there and no charging segment
-        # from the held pose is found, while the baseline reaches d_opt (README, planner known limits)
+        # a release angle a user may well fix: no swing from rest reaches the release state there and no charging
+        # segment from the held pose is found, so the VHC plan takes minutes (README, planner known limits)
         raw = copy.deepcopy(load_config(args.config).raw)
         raw.setdefault("release", {}).update(psi_deg=45.0)
         compare("release angle fixed at 45 deg: Ks free", raw, args.mesh, "free", lambda r: r.config.ks_init,
