@@ -11,7 +11,7 @@ plant.ode, free final time, held-pose start, limits at mesh nodes and collocatio
 Both plans are then judged the same way:
 - limits re-checked at every 1 kHz sample (the baseline's collocation polynomial, the VHC
   planner's trajectory) with torque rates as finite differences of those samples, heights
-  against z_min, and the velocities one control period after the last sample;
+  against z_min, and the velocities at the first control tick after the release;
 - the landing point: d of eq. (2) at the planned release sample, and after a feed-forward
   forward simulation (scipy solve_ivp of plant.ode, torques linear between the 1 kHz
   samples, no feedback) from the plan's first sample to its last.
@@ -159,14 +159,19 @@ def judge(plant, params, t, X, U, limits):
         out["violations"] += int(np.sum(np.any(H < limits.z_min - 1e-6, axis=0)))
 
     if limits.after_release_dt is not None:
-        # the tick after the release: the last sample's velocity plus its acceleration (plant.ode) times the period
-        xdot = np.array(plant.ode(X[-1], U[-1], params)).ravel()
+        # the first control tick after the release: the command of the last tick at or before it is held, so
+        # the velocity there is that tick's plus its acceleration (plant.ode) times the period, as the VHC
+        # planner's 1 kHz check and the co-simulation take it (both plans end with the release instant
+        # appended after their last tick)
+        dt = limits.after_release_dt
+        j = len(t) - 2 if len(t) > 1 and t[-1] - t[-2] < dt * (1 - 1e-9) else len(t) - 1
+        xdot = np.array(plant.ode(X[j], U[j], params)).ravel()
         for n_vel in plant.velocities:
             if n_vel not in limits.state_bounds:
                 continue
             lo, hi = limits.state_bounds[n_vel]
             i = names.index(n_vel)
-            v_next = X[-1, i] + limits.after_release_dt * xdot[i]
+            v_next = X[j, i] + dt * xdot[i]
             out["worst"][n_vel + " tick after release"] = float(v_next / hi if v_next >= 0 else v_next / lo)
             out["violations"] += int(v_next > hi * (1 + 1e-6) or v_next < lo * (1 + 1e-6))
 
