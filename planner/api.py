@@ -98,7 +98,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         try:
             return _realise(dyn, cfg, prob, p, st1, sw, quiet)
         except PlanError as e:
-            failed_charging += label == "charging"
+            if label == "charging":
+                failed_charging += 1
             errors_all.append(e)
             attempts.append({"k": sw.k, "candidate": label, "realised": False, "error": str(e),
                              "binding": list(e.binding)})
