@@ -442,8 +442,7 @@ class ChainedProblem:
         if key not in self._solvers:
             # quasi-Newton Hessian, as the swing's: the charging test plan is the same (1.8629 m) in 72 s instead
             # of 118 s (an exact Hessian of segment + swing cost 15 s to build), the stiff case 0.4416 m vs 0.4406 m
-            opts = ipopt_options(quiet, max_iter)
-            opts["ipopt.hessian_approximation"] = "limited-memory"
+            opts = ipopt_options(quiet, max_iter, quasi_newton="sherman-morrison")   # as a charging swing's
             self._solvers[key] = ca.nlpsol("chained", "ipopt", self.nlp, opts)
         return self._solvers[key]
 

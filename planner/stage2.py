@@ -294,16 +294,19 @@ class SwingProblem:
         self._solvers = {}
         self._sx = None         # expanded_nlp(self.nlp), built with the first solver
 
-    def solver(self, quiet: bool, max_iter: int, warm_start: bool = False):
+    def solver(self, quiet: bool, max_iter: int, warm_start: bool = False, charging: bool = False):
         """IPOPT for (13); `warm_start`: IPOPT's warm start (the initial point and multipliers of a solution
-        kept, a small initial barrier) for a re-solve of the same release state under tightened limits."""
-        key = (quiet, max_iter, warm_start)
+        kept, a small initial barrier) for a re-solve of the same release state under tightened limits;
+        `charging`: for a swing after a charging segment (y0_max > 0), whose L-BFGS update keeps IPOPT's
+        Sherman-Morrison solves (ipopt_options): with the faster "extended" one the charging test's charging
+        swing stayed at the swing-from-rest optimum (Y_e/Y_target 0.07 instead of 1.0)."""
+        key = (quiet, max_iter, warm_start, charging)
         if key not in self._solvers:
             # expand: SX graph, faster evaluations. Quasi-Newton (L-BFGS) Hessian: with 16 decision variables
             # (default chain) it needs about as many iterations as the exact one (57 vs 51 at k = 1.084), and
             # the exact Hessian was 70 % of the evaluation time and most of the build: stage 2 17 s -> 9 s
-            opts = ipopt_options(quiet, max_iter, expand=False, print_every=10, warm_start=warm_start)
-            opts["ipopt.hessian_approximation"] = "limited-memory"
+            opts = ipopt_options(quiet, max_iter, expand=False, print_every=10, warm_start=warm_start,
+                                 quasi_newton="sherman-morrison" if charging else "extended")
             # the SX graph and its derivatives are built once and shared by the solvers of every budget and
             # warm-start setting: each built its own before (0.7 s each, three per plan), now 0.45 s once and
             # 0.16 s per solver
@@ -311,7 +314,8 @@ class SwingProblem:
                 self._sx = expanded_nlp(self.nlp, "swing")
             nlp, derivatives = self._sx
             opts.update(derivatives)
-            self._solvers[key] = ca.nlpsol("swing_warm" if warm_start else "swing", "ipopt", nlp, opts)
+            name = "swing" + ("_charging" if charging else "") + ("_warm" if warm_start else "")
+            self._solvers[key] = ca.nlpsol(name, "ipopt", nlp, opts)
         return self._solvers[key]
 
     def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
@@ -405,11 +409,17 @@ def expanded_nlp(nlp: dict, name: str, jac_g=None):
 
 
 def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: int | None = None,
-                  warm_start: bool = False) -> dict:
+                  warm_start: bool = False, quasi_newton: str | None = None) -> dict:
     """IPOPT options shared by the planner's NLPs (swing, onset/charging segment, both chained).
 
     `warm_start`: IPOPT's warm start for a re-solve from a solution and its multipliers (lam_x0, lam_g0)
-    under slightly tightened limits (verify loop): the point kept, a small initial barrier (WARM_MU_INIT)."""
+    under slightly tightened limits (verify loop): the point kept, a small initial barrier (WARM_MU_INIT).
+    `quasi_newton`: IPOPT's L-BFGS Hessian, its low-rank update solved "extended" (put into the augmented
+    system, one solve per step) or by "sherman-morrison" back-solves (IPOPT's default, 2 x its history per
+    step). The same step in exact arithmetic, not in rounding: on the default plan's recorded swing solves
+    "extended" takes 1.01 instead of 1.66 s (same optima, iterations within 1-2), but the charging test's
+    charging swing then ends at Y_e/Y_target 0.07 instead of 1.0 (SwingProblem.solver).
+    """
     opts = {"ipopt.print_level": 0 if quiet else 5, "print_time": False, "ipopt.sb": "yes",
             "ipopt.max_iter": max_iter, "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
             "ipopt.mu_strategy": "adaptive", "expand": expand,
@@ -421,6 +431,8 @@ def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: 
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
                      "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6,
                      "ipopt.warm_start_mult_bound_push": 1e-6})
+    if quasi_newton:
+        opts.update({"ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_aug_solver": quasi_newton})
     if print_every and not quiet:
         opts["ipopt.print_frequency_iter"] = print_every
     return opts
@@ -547,7 +559,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         pvec = prob.pack_params(pv)
         # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
         short_budget = max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET))
-        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None else short_budget)
+        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None else short_budget, charging=y0_max > 0.0)
         if "w0" in guess:      # a solution of (13): of another k (seed) or of this one (warm re-solve)
             w0 = np.array(guess["w0"], dtype=float).copy()
             w0[off + 1] = min(w0[off + 1], y0_max)
