@@ -18,7 +18,8 @@ static equilibrium with continuous torques). End: positions, velocities and acce
 links and motor equal the swing's at theta_0 (torques continuous at the junction); the motor angle
 there follows from the links' by flatness and is checked, not constrained. Limits on
 positions, velocities (links and motor), torques, torque rates and the heights of the tool point
-and the moving joints (>= z_min) at `grid` + 1 checkpoints (Chebyshev-Lobatto in sigma); duration
+and the moving joints (>= z_min) at `grid` + 1 checkpoints (Chebyshev-Lobatto in sigma; `[charging] grid`
+before a swing from rest, `charging_grid` before a charging swing, `segment_grid`); duration
 T in [duration_min, duration_max]; objective: torque effort + ONSET_TIME_WEIGHT x T.
 
 The NLP is built once per (chain, D, grid) with the junction state and limits as parameters; its exact
@@ -304,6 +305,15 @@ def segment_degree(cfg, sw) -> int:
     return cfg.charging_degree if sw.y0_max > 0 else cfg.onset_degree
 
 
+def segment_grid(cfg, sw) -> int:
+    """Checkpoints of the segment before swing `sw`, chosen as its degree (segment_degree): `[charging] grid`
+    before a swing from rest, `charging_grid` before a charging swing. The default onset (0.15 s, degree 11)
+    plans the same 1.9840 m with 20 as with 40 (onset + verify 1.6 instead of 2.3 s, its 1 kHz check
+    catches what falls between them); a charging segment of degree 23 over 0.34 s needs 40 (at 20: 1.776
+    instead of 1.863 m in the charging test at degree 11)."""
+    return cfg.charging_grid if sw.y0_max > 0 else cfg.onset_grid
+
+
 _CACHE = {}
 
 
@@ -321,7 +331,7 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
     first initial guess.
     """
-    op = onset_problem(dyn, segment_degree(cfg, sw), cfg.onset_grid)
+    op = onset_problem(dyn, segment_degree(cfg, sw), segment_grid(cfg, sw))
     p = sw.params
     q0, v0, a0 = swing_start_state(prob, sw)
     Y0 = max(sw.Y0, 0.0)
@@ -462,7 +472,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     """
     from .stage2 import limit_vectors, swing_setup, swing_solution
 
-    cp = chained_problem(dyn, prob, segment_degree(cfg, sw), cfg.onset_grid)
+    cp = chained_problem(dyn, prob, segment_degree(cfg, sw), segment_grid(cfg, sw))
     op = cp.op
     margins = margins or {}
     p = sw.params.copy()

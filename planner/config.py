@@ -72,7 +72,8 @@ class PlannerConfig:
     charging_degree: int
     segment_max_iter: int        # IPOPT iterations per guess of the onset/charging and chained NLPs
     charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (api.py)
-    onset_grid: int
+    onset_grid: int              # checkpoints of the segment before a swing from rest (onset)
+    charging_grid: int           # the same before a charging swing (eq. (14))
     onset_duration_min: float
     onset_duration_max: float
     sample_rate: float
@@ -206,7 +207,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         charging_degree=_get(ch, "charging_degree", w("charging"), int, 23),
         segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
         charging_failed_max=_get(ch, "failed_max", w("charging"), int, 1),
-        onset_grid=_get(ch, "grid", w("charging"), int, 60),
+        onset_grid=_get(ch, "grid", w("charging"), int, 20),
+        charging_grid=_get(ch, "charging_grid", w("charging"), int, 40),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
         sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
@@ -222,6 +224,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if c.onset_degree < 9 or c.charging_degree < 9:
         raise PlanError(f"{w('charging')}: degree and charging_degree must be >= 9 (5 start + 3 end conditions per link, "
                         f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")
+    if c.onset_grid < 4 or c.charging_grid < 4:
+        raise PlanError(f"{w('charging')}: grid and charging_grid must be >= 4 (got {c.onset_grid}, {c.charging_grid})")
     if c.charging_failed_max < 1:
         raise PlanError(f"{w('charging')}: failed_max must be >= 1 (got {c.charging_failed_max})")
     if c.segment_max_iter < 1 or c.ipopt_max_iter < 1:

@@ -47,7 +47,6 @@ def planner_plan_dir() -> Path:
     small = copy.deepcopy(cfg)
     small["vhc"].update({"degree": 5, "grid": 24, "starts": 2})
     small["release"]["multistart"] = 6
-    small["charging"].update({"grid": 40})
     tmp = _tmpdir("cosim-test-plan-")
     plan(small, out_dir=tmp / "plan", quiet=True)
     return tmp / "plan"

@@ -29,7 +29,6 @@ def small(cfg: dict, **vhc) -> dict:
     c = copy.deepcopy(cfg)
     c["vhc"].update({"degree": 5, "grid": 24, "starts": 2, **vhc})
     c["release"]["multistart"] = 6
-    c["charging"].update({"grid": 40})
     return c
 
 
@@ -538,6 +537,8 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["weight"] = 1.0; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*failed_max"):
         c = small(base_cfg); c["charging"]["failed_max"] = 0; plan(c)
+    with pytest.raises(PlanError, match=r"\[charging\].*charging_grid.*got 20, 3"):
+        c = small(base_cfg); c["charging"]["charging_grid"] = 3; plan(c)
 
 
 def test_no_held_pose_within_the_torque_limits_fails_before_planning(base_cfg):
