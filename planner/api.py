@@ -338,18 +338,18 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     alone is checked and re-solved the same way (_verify_swing_alone). Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
-    from .charging import solve_chained, solve_onset, swing_start_state
+    from .charging import screened, solve_chained, solve_onset, swing_start_state
     from .trajectory import assemble
     from .verify import check_samples, junction_margins, tighten, zero_margins
 
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
     sw, rounds = _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet)
     try:
-        onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet)
+        onset = screened(solve_onset, cfg, sw, dyn, prob=prob, quiet=quiet)
     except PlanError as e_onset:
         # the swing's start cannot be reached from a held pose: plan segment and swing together
         try:
-            sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet)
+            sw, onset = screened(solve_chained, cfg, sw, dyn, prob=prob, st1=st1, quiet=quiet)
         except PlanError as e_joint:
             raise PlanError(f"{e_onset.reason}; planned together with the swing: {e_joint.reason}",
                             binding=list(dict.fromkeys(list(e_onset.binding) + list(e_joint.binding)))) from None

@@ -29,7 +29,7 @@ Output: `OnsetSegment` with the coefficients, duration, held pose, and `sample(t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from math import comb
 
 import casadi as ca
@@ -312,6 +312,24 @@ def segment_grid(cfg, sw) -> int:
     catches what falls between them); a charging segment of degree 23 over 0.34 s needs 40 (at 20: 1.776
     instead of 1.863 m in the charging test at degree 11)."""
     return cfg.charging_grid if sw.y0_max > 0 else cfg.onset_grid
+
+
+def screened(solve, cfg, sw, *args, **kw):
+    """Solve a charging segment's NLP (`solve`: solve_onset or solve_chained, first solve, no margins) on
+    `[charging] screen_grid` checkpoints before its own grid, and raise at once if that fails. Fewer
+    checkpoints are fewer constraints, so the coarse NLP is a relaxation of the fine one: a segment that is
+    not found there is not expected on the fine grid either (both fail by IPOPT's iteration cap). Why: at psi
+    45 the one charging candidate's segment, alone and with the swing, cost 45 s of a 71 s plan on the fine
+    grid (its wind-up runs into z_min) and 24 s on the coarse one; where the segment exists (the charging
+    test) the coarse solve adds about 2 s and the plan is the same."""
+    g = cfg.charging_screen_grid
+    if g and sw.y0_max > 0:
+        try:
+            solve(*args, cfg=replace(cfg, charging_grid=g, charging_screen_grid=0), sw=sw, **kw)
+        except PlanError as e:
+            raise PlanError(f"{e.reason} (on the {g}-checkpoint screen, a relaxation of the {cfg.charging_grid}-"
+                            "checkpoint segment: [charging] screen_grid)", binding=e.binding) from None
+    return solve(*args, cfg=cfg, sw=sw, **kw)
 
 
 _CACHE = {}

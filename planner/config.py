@@ -74,6 +74,7 @@ class PlannerConfig:
     charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (api.py)
     onset_grid: int              # checkpoints of the segment before a swing from rest (onset)
     charging_grid: int           # the same before a charging swing (eq. (14))
+    charging_screen_grid: int    # checkpoints of the relaxation solved first for a charging segment (0: none)
     onset_duration_min: float
     onset_duration_max: float
     sample_rate: float
@@ -209,6 +210,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         charging_failed_max=_get(ch, "failed_max", w("charging"), int, 1),
         onset_grid=_get(ch, "grid", w("charging"), int, 20),
         charging_grid=_get(ch, "charging_grid", w("charging"), int, 40),
+        charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, 10),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
         sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
@@ -226,6 +228,9 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
                         f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")
     if c.onset_grid < 4 or c.charging_grid < 4:
         raise PlanError(f"{w('charging')}: grid and charging_grid must be >= 4 (got {c.onset_grid}, {c.charging_grid})")
+    if c.charging_screen_grid != 0 and not 4 <= c.charging_screen_grid < c.charging_grid:
+        raise PlanError(f"{w('charging')}: screen_grid must be 0 (no screening) or in [4, charging_grid) "
+                        f"(got {c.charging_screen_grid}, charging_grid {c.charging_grid})")
     if c.charging_failed_max < 1:
         raise PlanError(f"{w('charging')}: failed_max must be >= 1 (got {c.charging_failed_max})")
     if c.segment_max_iter < 1 or c.ipopt_max_iter < 1:

@@ -18,6 +18,7 @@ import pytest
 
 from model import load_plant
 from planner import PlanError, plan
+from planner.config import load_config
 from planner.dynamics import build_dynamics, column_names
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -539,6 +540,38 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["failed_max"] = 0; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*charging_grid.*got 20, 3"):
         c = small(base_cfg); c["charging"]["charging_grid"] = 3; plan(c)
+    with pytest.raises(PlanError, match=r"\[charging\].*screen_grid.*got 40, charging_grid 40"):
+        c = small(base_cfg); c["charging"]["screen_grid"] = 40; plan(c)
+
+
+def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
+    """charging.screened: a charging segment's first solve runs on `[charging] screen_grid` checkpoints (a
+    relaxation) before its own grid; if the relaxation fails, the fine NLP is not solved and the error says
+    so; if it passes, the fine one is solved with the config unchanged. A swing from rest is not screened.
+    (In a real plan: the charging test passes through the screen to the same 1.9831 m; at psi 45 the screen
+    stops the charging candidate in 24 instead of 45 s.)"""
+    from types import SimpleNamespace
+
+    from planner.charging import screened
+
+    cfg = load_config(small(base_cfg))
+    assert (cfg.charging_screen_grid, cfg.charging_grid) == (10, 40)
+    grids = []
+
+    def solve(dyn, cfg, sw, fail_below=0):
+        grids.append(cfg.charging_grid)
+        if cfg.charging_grid < fail_below:
+            raise PlanError("no segment", binding=["height z_min"])
+        return "segment"
+
+    charging_swing, rest_swing = SimpleNamespace(y0_max=0.5), SimpleNamespace(y0_max=0.0)
+    assert screened(solve, cfg, charging_swing, None) == "segment" and grids == [10, 40]
+    grids.clear()
+    with pytest.raises(PlanError, match=r"no segment \(on the 10-checkpoint screen.*screen_grid\)") as err:
+        screened(solve, cfg, charging_swing, None, fail_below=20)
+    assert grids == [10] and err.value.binding == ["height z_min"]
+    grids.clear()
+    assert screened(solve, cfg, rest_swing, None, fail_below=20) == "segment" and grids == [40]
 
 
 def test_no_held_pose_within_the_torque_limits_fails_before_planning(base_cfg):
