@@ -214,7 +214,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
         sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
-        verify_rounds=_get(out, "verify_rounds", w("output"), int, 4),
+        verify_rounds=_get(out, "verify_rounds", w("output"), int, 6),
         raw=raw,
     )
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:

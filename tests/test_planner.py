@@ -574,6 +574,31 @@ def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
     assert screened(solve, cfg, rest_swing, None, fail_below=20) == "segment" and grids == [40]
 
 
+def test_every_failed_candidate_is_named_and_more_verify_rounds_realise_one(base_cfg):
+    """Torque limits x 0.8 with k held at 1.3: two candidates are realised and both fail with 4 verify rounds
+    (the charging swing, Y_e/Y_target 0.87, still 2.3 N m/s over its tau1 rate after 4 rounds; the swing from
+    rest, 0.14, fails the fine re-integration). The error names both, not only the last one tried. With the
+    default 6 rounds the charging swing's plan passes at its 6th check (tau1 rate 149 -> 12.9 -> 2.3 -> 0 N m/s
+    over) and is written: a short plan (1.7549 m of 1.9889 m) within every limit at 1 kHz."""
+    c = small(base_cfg)
+    for sec, d in CHARGING.items():
+        c[sec].update(d)
+    c["release"].update({"k": 1.3, "k_min": 1.3})
+    four = copy.deepcopy(c)
+    four.setdefault("output", {})["verify_rounds"] = 4
+    with pytest.raises(PlanError, match=r"no swing candidate could be realised as a plan: charging swing at "
+                                        r"k = 1.3 .*after 4 verify-and-tighten rounds.*; rest swing at k = 1.3 .*"
+                                        r"thetad\^2 reaches zero") as err:
+        plan(four)
+    assert any("tau_rate tau1" in b for b in err.value.binding) and "thetad^2 > 0" in err.value.binding
+    res = plan(c)
+    assert res.config.verify_rounds == 6 and res.plan["segments"][0]["kind"] == "charging"
+    rounds = [r for r in res.plan["verification"]["rounds"] if r.get("segment") != "swing alone"]
+    assert 4 < len(rounds) <= 7 and not rounds[-1]["violations"], rounds
+    assert not res.plan["distance"]["within_1_percent"] and res.distance > 0.5 * res.d_opt
+    check_limits(res)
+
+
 def test_no_held_pose_within_the_torque_limits_fails_before_planning(base_cfg):
     """Low torques and every link kept within 30 deg of its zero: no link configuration holds the arm at rest, so
     the plan fails at once (charging.check_held_pose) naming tau_max and the joints, not after every segment NLP
