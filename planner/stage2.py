@@ -150,6 +150,11 @@ class SwingProblem:
             ["s", "coef", "theta0", "theta_e", "ks", "psi", "sigma", "dscale", "p"],
             ["q", "dq", "ddq", "arg", "alpha", "beta", "gamma", "tauY", "taua", "taug", "alpha_rel", "heights"],
         )
+        # the coefficients of (8a) alone, for the fine re-integration of (10) (a third of `point`'s work)
+        self.reduced_dynamics = ca.Function(
+            "vhc_reduced_dynamics", [s, coef, th0, the, ks, psi, sig, dscale, p], [alpha, beta, gamma],
+            ["s", "coef", "theta0", "theta_e", "ks", "psi", "sigma", "dscale", "p"], ["alpha", "beta", "gamma"])
+        self._maps = {}         # (function name, points) -> its map: building one costs ~3 ms, a plan asks ~30 times
         self._build()
 
     # ------------------------------------------------------------------------
@@ -318,11 +323,18 @@ class SwingProblem:
             self._solvers[key] = ca.nlpsol(name, "ipopt", nlp, opts)
         return self._solvers[key]
 
-    def along(self, sw: "SwingSolution", s) -> list[np.ndarray]:
-        """The `point` outputs of solution `sw`'s VHC at path coordinates s (array; columns = points)."""
+    def along(self, sw: "SwingSolution", s, fun: ca.Function | None = None) -> list[np.ndarray]:
+        """The outputs of `fun` (default `point`; or `reduced_dynamics`) of solution `sw`'s VHC at path
+        coordinates s (array; columns = points)."""
+        fun = self.point if fun is None else fun
         s = np.atleast_1d(np.asarray(s, dtype=float))
-        out = self.point.map(len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma,
-                                     SPRING_TORQUE_SCALE, sw.params)
+        key = (fun.name(), len(s))
+        if key not in self._maps:
+            if len(self._maps) >= 64:       # sample counts differ from plan to plan: keep the cache bounded
+                self._maps.pop(next(iter(self._maps)))
+            self._maps[key] = fun.map(len(s))
+        out = self._maps[key](s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma,
+                              SPRING_TORQUE_SCALE, sw.params)
         return [np.array(o) for o in out]
 
     def release_Y(self, x, pvec) -> float:

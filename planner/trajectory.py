@@ -46,8 +46,7 @@ class Trajectory:
 def integrate_swing(prob, sw, fine: int = FINE):
     """Fine RK4 integration of dY/dtheta = -2 beta/alpha Y - 2 gamma/alpha for the solution's VHC."""
     s = np.linspace(0, 1, 2 * fine + 1)
-    out = prob.along(sw, s)
-    alpha, beta, gamma = (np.array(o).ravel() for o in out[4:7])
+    alpha, beta, gamma = (o.ravel() for o in prob.along(sw, s, prob.reduced_dynamics))
     A = -2 * beta / alpha
     B = -2 * gamma / alpha
     dth = sw.theta_e - sw.theta0
