@@ -217,7 +217,15 @@ def explicit_ode(residual: ca.SX, unknowns: ca.SX, where: str, names: list[str] 
 
 @lru_cache(maxsize=None)
 def load_plant(model_name: str = "LWRPitch.LWR4PlusPitch", modelica_dir: Path = MODELICA_DIR) -> Plant:
-    """Translate `model_name` from the Modelica package in `modelica_dir` into a `Plant`."""
+    """The `Plant` of `model_name` from the Modelica package in `modelica_dir`: translated by
+    `translate_plant`, through the on-disk cache of `plant_cache` (keyed by the sources), once per process."""
+    from .plant_cache import cached_plant
+
+    return cached_plant(model_name, Path(modelica_dir), translate_plant)
+
+
+def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant:
+    """Translate `model_name` from the Modelica package in `modelica_dir` into a `Plant` (no cache)."""
     modelica_dir = Path(modelica_dir)
     where = str(model_file(model_name, modelica_dir))
     pm = transfer(model_name, modelica_dir)

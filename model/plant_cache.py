@@ -1,0 +1,122 @@
+"""On-disk cache of `load_plant`'s result, keyed by everything the plant is derived from.
+
+Why: translating the Modelica package costs about 0.8 s per process. That is the pymoca parse and flatten,
+the CasADi generation, and the symbolic solution of the implicit equations. Every `python -m planner`,
+`python -m cosim` and `python -m export` would pay it again for the same source.
+
+An entry holds the plant's expressions (xdot, y, the residual r) as one serialised CasADi Function of
+(x, u, p, qdd), called again on fresh symbols when the entry is read. That replays the same operations:
+the ODE's generated C code is identical to a fresh translation's (tested). The names, units, defaults and
+the experiment are stored as JSON. The Modelica source stays the one source of truth; the cache is
+derived from it like the FMUs are.
+
+Key: sha256 of the model name, every `.mo` file of the package (relative path and bytes), the source of
+this package (`model/*.py`, the translation code) and the casadi and pymoca versions. A changed source is a
+different key: it is translated anew, and a Modelica error is raised as before (nothing is cached then).
+
+Location: `build/plant-cache/` of the project, or the directory in `$PLANT_CACHE` (`off` disables the
+cache). Entries are written atomically (temporary file, then rename). An entry that cannot be read (a
+truncated file, another format) is translated anew and overwritten. A cache that cannot be written is
+skipped: it only saves time.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from importlib import metadata
+from pathlib import Path
+from typing import Callable
+
+import casadi as ca
+
+from .modelica_import import source_files
+from .plant import Plant, Variable
+
+FORMAT = 1
+DEFAULT_DIR = Path(__file__).resolve().parent.parent / "build" / "plant-cache"
+_TRANSLATION_CODE = sorted(Path(__file__).resolve().parent.glob("*.py"))
+
+
+def cache_dir() -> Path | None:
+    """The cache directory, or None when `$PLANT_CACHE` is `off`."""
+    env = os.environ.get("PLANT_CACHE", "").strip()
+    if env.lower() == "off":
+        return None
+    return Path(env) if env else DEFAULT_DIR
+
+
+def cache_key(model_name: str, modelica_dir: Path) -> str:
+    h = hashlib.sha256()
+    h.update(f"format {FORMAT}\nmodel {model_name}\n".encode())
+    h.update(f"casadi {ca.__version__}\npymoca {metadata.version('pymoca')}\n".encode())
+    for path in source_files(modelica_dir):
+        h.update(f"mo {path.relative_to(modelica_dir).as_posix()}\n".encode())
+        h.update(path.read_bytes())
+    for path in _TRANSLATION_CODE:
+        h.update(f"py {path.name}\n".encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def cached_plant(model_name: str, modelica_dir: Path, translate: Callable[[str, Path], Plant]) -> Plant:
+    """The plant of `model_name` from the cache, or `translate(model_name, modelica_dir)` stored there."""
+    modelica_dir = Path(modelica_dir)
+    root = cache_dir()
+    if root is None:
+        return translate(model_name, modelica_dir)
+    key = cache_key(model_name, modelica_dir)
+    entry = root / f"{model_name}-{key[:20]}.json"
+    plant = _read(entry, key, modelica_dir)
+    if plant is None:
+        plant = translate(model_name, modelica_dir)
+        _write(entry, key, plant)
+    return plant
+
+
+def _variables(vs: list[Variable]) -> list[dict]:
+    return [dict(name=v.name, kind=v.kind, unit=v.unit, description=v.description, value=v.value, start=v.start)
+            for v in vs]
+
+
+def _write(entry: Path, key: str, plant: Plant) -> None:
+    exprs = ca.Function("plant_expressions", [plant.x, plant.u, plant.p, plant.qdd],
+                        [plant.xdot, plant.y, plant.residual_expr])
+    doc = {
+        "format": FORMAT, "key": key, "name": plant.name,
+        "states": _variables(plant.states), "inputs": _variables(plant.inputs),
+        "outputs": _variables(plant.outputs), "parameters": _variables(plant.parameters),
+        "experiment": plant.experiment, "positions": plant.positions, "velocities": plant.velocities,
+        "expressions": exprs.serialize(),
+    }
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=entry.parent, prefix=f".{entry.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                json.dump(doc, fh)
+            os.chmod(tmp, 0o644)     # mkstemp's 0600 would hide the entry from other users of the checkout
+            os.replace(tmp, entry)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except OSError:
+        pass    # read-only checkout or full disk: the plant was translated, only the time is lost
+
+
+def _read(entry: Path, key: str, modelica_dir: Path) -> Plant | None:
+    try:
+        doc = json.loads(entry.read_text(encoding="utf-8"))
+        if doc.get("format") != FORMAT or doc.get("key") != key:
+            return None
+        exprs = ca.Function.deserialize(doc["expressions"])
+        # the same symbol names as load_plant's, so that printed expressions read the same
+        x, u, p, qdd = (ca.SX.sym(n, exprs.size1_in(i)) for i, n in enumerate(("x", "u", "p", "qdd")))
+        xdot, y, r = exprs(x, u, p, qdd)
+        variables = {k: [Variable(**d) for d in doc[k]] for k in ("states", "inputs", "outputs", "parameters")}
+        return Plant(name=doc["name"], source_files=source_files(modelica_dir), experiment=doc["experiment"],
+                     x=x, u=u, p=p, xdot=xdot, y=y, positions=doc["positions"], velocities=doc["velocities"],
+                     residual_expr=r, qdd=qdd, **variables)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+        return None     # missing, truncated or of another layout: translate anew
