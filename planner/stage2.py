@@ -655,8 +655,10 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     adds the secondary objective from phase 1's optimum, with `refine(warm)` (its solver): first IPOPT's warm
     start from phase 1's multipliers too, within PHASE2_WARM_BUDGET of the iterations (the default plan's
     phase 2 takes 31 iterations, 0.4 s, to the same optimum as 88 from phase 1's point alone), and if that
-    does not converge, from the point alone within LATER_GUESS_BUDGET (the second chain's phase 2 converges
-    only so; at Ks 2000, k = 1 neither does, and a warm attempt of 150 iterations cost 1.8 s there). Where
+    does not converge and the secondary term is the swing time, from the point alone within LATER_GUESS_BUDGET
+    (with the effort term that attempt never converged where the warm one had not, measured 2026-12-16 on the
+    test and variant configs; the second chain's phase 2 converged only so before the "extended" L-BFGS
+    solves). Where
     neither converges or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1; an exact Hessian did
     not help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
     stats["secondary"] says which.
@@ -672,7 +674,10 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
         # only serves as a candidate and a seed (the secondary term makes a plan unique once Y_e is capped)
         first = prob.with_objective(first, pvec)
         return first, {**st1, "secondary": f"not needed (Y_e/Y_target {Y_e1:.4g} < 1)"}
-    for warm in (True, False):
+    # from phase 1's point alone only with the swing time as the secondary term: with the effort term that
+    # attempt ran to its cap on every config where the warm one had (9 of the tests' and variants' configs,
+    # 0.6-1.3 s each), with the time term it converged where the warm one had not (63 iterations)
+    for warm in (True, False) if pv["sec_time"] else (True,):
         phase2 = refine(warm)
         start = {"lam_x0": first["lam_x"], "lam_g0": first["lam_g"]} if warm else {}
         second = phase2(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg, **start)

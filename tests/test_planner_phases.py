@@ -1,0 +1,62 @@
+"""The two-phase solve of a swing from rest (stage2._solve_lexicographic), with stand-in solvers: which
+phase-2 attempts are made, and what is kept when they fail."""
+import numpy as np
+
+from planner.stage2 import _solve_lexicographic
+
+OK, CAP = "Solve_Succeeded", "Maximum_Iterations_Exceeded"
+
+
+class StandInProblem:
+    """The parts of SwingProblem that _solve_lexicographic uses; Y_e = x[0] * Y_target."""
+
+    lbg = ubg = np.zeros(0)
+
+    def pack_params(self, values):
+        return dict(values)
+
+    def release_Y(self, x, pvec):
+        return float(np.asarray(x).ravel()[0])
+
+    def with_objective(self, sol, pvec):
+        return {**sol, "f": -float(np.asarray(sol["x"]).ravel()[0])}
+
+
+class StandInSolver:
+    def __init__(self, status, x, log, tag):
+        self.status, self.x, self.log, self.tag = status, np.array(x, float), log, tag
+
+    def __call__(self, **kw):
+        self.log.append(self.tag)
+        return {"x": self.x, "f": -self.x[0], "lam_x": np.zeros(1), "lam_g": np.zeros(0)}
+
+    def stats(self):
+        return {"return_status": self.status, "iter_count": 7}
+
+
+def _run(sec_time, warm_status, cold_status):
+    log = []
+    phase1 = StandInSolver(OK, [1.0], log, "phase 1")
+    phase2 = {True: StandInSolver(warm_status, [1.0], log, "warm"), False: StandInSolver(cold_status, [1.0], log, "cold")}
+    pv = {"w_sec": 1e-3, "sec_time": float(sec_time)}
+    sol, stats = _solve_lexicographic(StandInProblem(), phase1, lambda warm: phase2[warm], np.zeros(1), pv, pv,
+                                      None, None, 1.0)
+    return log, stats
+
+
+def test_effort_phase_2_is_tried_warm_only_and_phase_1_kept_when_it_fails():
+    log, stats = _run(sec_time=0, warm_status=CAP, cold_status=OK)
+    assert log == ["phase 1", "warm"], "with the effort term the attempt from phase 1's point alone is not made"
+    assert stats["secondary"].startswith("not converged") and "phase-1 optimum" in stats["secondary"]
+
+
+def test_time_phase_2_falls_back_to_the_point_alone():
+    log, stats = _run(sec_time=1, warm_status=CAP, cold_status=OK)
+    assert log == ["phase 1", "warm", "cold"]
+    assert stats["secondary"] == "optimised"
+
+
+def test_phase_2_that_converges_warm_is_kept():
+    log, stats = _run(sec_time=0, warm_status=OK, cold_status=OK)
+    assert log == ["phase 1", "warm"] and stats["secondary"] == "optimised"
+    assert stats["iter_count"] == 14      # both phases' iterations
