@@ -658,9 +658,9 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     does not converge and the secondary term is the swing time, from the point alone within LATER_GUESS_BUDGET
     (with the effort term that attempt never converged where the warm one had not, measured 2026-12-16 on the
     test and variant configs; the second chain's phase 2 converged only so before the "extended" L-BFGS
-    solves). Where
-    neither converges or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at Ks 2000, k = 1; an exact Hessian did
-    not help), phase 1's swing is kept: it is optimal for the primary objective, Y_e, and deterministic.
+    solves). Where neither converges or phase 2 loses pitch (the effort term at Ks 200, k = 1.06 and at
+    Ks 2000, k = 1; an exact Hessian did not help), phase 1's swing is kept: it is optimal for the primary
+    objective, Y_e, and deterministic.
     stats["secondary"] says which.
     """
     ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
