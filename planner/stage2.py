@@ -328,14 +328,18 @@ class SwingProblem:
         coordinates s (array; columns = points)."""
         fun = self.point if fun is None else fun
         s = np.atleast_1d(np.asarray(s, dtype=float))
-        key = (fun.name(), len(s))
+        out = self.mapped(fun, len(s))(s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma,
+                                       SPRING_TORQUE_SCALE, sw.params)
+        return [np.array(o) for o in out]
+
+    def mapped(self, fun: ca.Function, n: int) -> ca.Function:
+        """`fun` mapped over n points, kept (self._maps) for the next call with the same n."""
+        key = (fun.name(), n)
         if key not in self._maps:
             if len(self._maps) >= 64:       # sample counts differ from plan to plan: keep the cache bounded
                 self._maps.pop(next(iter(self._maps)))
-            self._maps[key] = fun.map(len(s))
-        out = self._maps[key](s[None, :], sw.coeffs, sw.theta0, sw.theta_e, sw.ks, sw.psi, sw.sigma,
-                              SPRING_TORQUE_SCALE, sw.params)
-        return [np.array(o) for o in out]
+            self._maps[key] = fun.map(n)
+        return self._maps[key]
 
     def release_Y(self, x, pvec) -> float:
         """Y_e = thetad_e^2 of the NLP point x (the integral (10) at the release node)."""
@@ -767,7 +771,7 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         coef = np.hstack([free, aN1[:, None], aN[:, None]])
         pk = p.copy(); pk[dyn.ks_index] = cfg.ks_init
         sig = _sigma(dyn, qe_full, st1.psi, p)
-        pts = prob.point.map(len(s))
+        pts = prob.mapped(prob.point, len(s))
         out = pts(s[None, :], coef, th0, theta_e, cfg.ks_init, st1.psi, sig, SPRING_TORQUE_SCALE, pk)
         # motor guess by flatness: the deflection that makes the passive row hold for the guessed
         # link path with Y = Y_target * s (constant thetadd from a turning point); Bezier least squares
