@@ -60,6 +60,7 @@ class PlannerConfig:
     grid: int
     guard: float                 # acos argument kept in [-1 + guard, 1 - guard]
     alpha_min: float             # |alpha| / scale >= alpha_min
+    path_margin: tuple           # relative margins of the swing's path rows: velocities, torques, torque rates
     start_acc_min: float         # m/s^2, thetadd at a turning-point start
     secondary: str               # 'effort' | 'time'
     secondary_weight: float
@@ -196,6 +197,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         grid=_get(vh, "grid", w("vhc"), int, 40),
         guard=_get(vh, "acos_guard", w("vhc"), float, 0.02),
         alpha_min=_get(vh, "alpha_min", w("vhc"), float, 0.02),
+        path_margin=tuple(_get(vh, "path_margin", w("vhc"), list, [5e-4, 5e-4, 2e-3])),
         start_acc_min=_get(vh, "start_acceleration_min", w("vhc"), float, 0.5),
         secondary=secondary,
         secondary_weight=_get(vh, "secondary_weight", w("vhc"), float, 1e-3),
@@ -246,6 +248,10 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('output')}: verify_rounds must be >= 0")
     if not 0 <= c.velocity_margin < 0.2:
         raise PlanError(f"{w('release')}: velocity_margin must be in [0, 0.2)")
+    if len(c.path_margin) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x < 0.1
+                                          for x in c.path_margin):
+        raise PlanError(f"{w('vhc')}: path_margin must be three numbers in [0, 0.1) (velocities, torques, torque "
+                        f"rates), got {list(c.path_margin)!r}")
     return c
 
 

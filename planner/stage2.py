@@ -65,6 +65,9 @@ WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve 
 LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
 PHASE2_WARM_BUDGET = 0.2  # share of ipopt_max_iter for phase 2 warm-started from phase 1 (_solve_lexicographic)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
+CHARGING_HOLD_BUDGET = 0.2  # share of ipopt_max_iter for a charging guess's first solve, Y_0 held (solve_swing);
+                            # its last iterate starts the free solve whether it converged or not
+TAIL_INTERVALS = 2      # RK intervals before the release with check points at their quarter points too (_build)
 SQRT_EPS = 1e-9         # smoothing of sqrt(Y) at Y = 0 (relative to Y_target)
 SPRING_TORQUE_SCALE = 20.0  # N m: the motor VHC is delta_c = q_c(theta) + (20 N m / Ks) * Bezier, i.e. the Bezier
                          # describes the spring torque Ks (delta_c - q_c) in units of 20 N m (0.02 rad at Ks 1000)
@@ -248,6 +251,30 @@ class SwingProblem:
         # first interval: the rate with thetad at its end (dtau/dtheta * thetad_1), not with its mean speed:
         # after a start from rest thetad grows from 0, tau ~ t^2 there and the rate at the end is twice the mean
         rate = ca.horzcat(rate, (tau[:, 1] - tau[:, 0]) / hf * sq[1])
+        # ---- the release end, checked twice as densely: an explosive swing is fastest there, and between the
+        # fine points the 1 kHz re-check found velocities 0.02 % and torque rates (tau2, tau3 at the release)
+        # 3 % over, each excess a verify re-solve. Check points at the quarter points of the last TAIL_INTERVALS
+        # RK intervals, Y there the cubic Hermite interpolant of the integral (10) (value and slope dY/ds at the
+        # nodes); with them and [vhc] path_margin the default swing passes the re-check without a re-solve.
+        nt = TAIL_INTERVALS                  # <= K: [vhc] grid >= 4
+        quarter = []                         # (RK interval, fraction)
+        for j in range(K - nt, K):
+            quarter += [(j, 0.25), (j, 0.75)]
+        Y_tail = ca.horzcat(*[(2 * f**3 - 3 * f**2 + 1) * Y[j] + (f**3 - 2 * f**2 + f) * h * fn[j]
+                              + (3 * f**2 - 2 * f**3) * Y[j + 1] + (f**3 - f**2) * h * fn[j + 1] for j, f in quarter])
+        s_tail = np.array([(j + f) * h for j, f in quarter])
+        q_t, P1_t, _, arg_t, alpha_t, beta_t, gamma_t, tauY_t, taua_t, taug_t, arel_t, hts_t = self.point.map(len(quarter))(
+            ca.DM(s_tail).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["dscale"], P["p"])
+        thdd_t = -(beta_t * Y_tail + gamma_t) / alpha_t
+        tau_t = tauY_t * ca.repmat(Y_tail, nu, 1) + taua_t * ca.repmat(thdd_t, nu, 1) + taug_t
+        sq_t = ca.sqrt(ca.fmax(Y_tail, 0) + SQRT_EPS * Yt)
+        # the tail's points in order (fine and quarter points in turn, theta spacing hf / 2) and its rates
+        first = nfine - 1 - 2 * nt
+        tau_seq = ca.horzcat(*[c for m in range(2 * nt) for c in (tau[:, first + m], tau_t[:, m])], tau[:, -1])
+        sq_seq = ca.horzcat(*[c for m in range(2 * nt) for c in (sq[first + m], sq_t[m])], sq[-1])
+        rate_t = (tau_seq[:, 1:] - tau_seq[:, :-1]) / ca.repmat(hf / (sq_seq[:-1] + sq_seq[1:]), nu, 1)
+        # and the rate at the release itself: dtau/dtheta (second-order one-sided difference) x thetad_e
+        rate_e = (3 * tau_seq[:, -1] - 4 * tau_seq[:, -2] + tau_seq[:, -3]) / hf * sq[-1]
         # -------- constraints (named blocks for reporting) --------
         g, lb, ub, self.gnames = [], [], [], []
 
@@ -269,6 +296,17 @@ class SwingProblem:
         add(hts - P["zmin"], 0.0, np.inf, "height z_min")
         add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
         add(Yf[1:] / Yt, Y_MIN, np.inf, "thetad^2 > 0")
+        # the release end's check points (above)
+        nq = len(quarter)
+        add((q_t - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, nq)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, nq),
+            -1.0, 1.0, "position")
+        add((P1_t ** 2) * ca.repmat(Y_tail, dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, nq), -np.inf, 1.0, "velocity")
+        add(tau_t / ca.repmat(P["taumax"], 1, nq), -1.0, 1.0, "torque")
+        add(ca.horzcat(rate_t, rate_e) / ca.repmat(P["ratemax"], 1, rate_t.shape[1] + 1), -1.0, 1.0, "torque rate")
+        add(arg_t / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
+        add(hts_t - P["zmin"], 0.0, np.inf, "height z_min")
+        add(P["alpha_sign"] * arel_t / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
+        add(Y_tail / Yt, Y_MIN, np.inf, "thetad^2 > 0")
         add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
         add((thdd[0] - P["acc0_min"]) / 1.0, 0.0, np.inf, "start acceleration")
         add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
@@ -518,6 +556,13 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     theta_e = float(dyn.theta(qe_full, st1.psi, p))
     sigma = _sigma(dyn, qe_full, st1.psi, p)
     lv = limit_vectors(dyn, cfg, st1.k, margins)
+    # [vhc] path_margin: the path rows hold at the check points, the 1 kHz samples between them rose up to 0.02 %
+    # over a velocity limit and 0.1 % over a torque-rate limit near the release, and each excess cost a verify
+    # re-solve. The velocity one stays below the release target's margin, which it would otherwise contradict.
+    m_qd, m_tau, m_rate = cfg.path_margin
+    lv["vmax"] = lv["vmax"] * (1.0 - min(m_qd, cfg.velocity_margin / 2))
+    lv["taumax"] = lv["taumax"] * (1.0 - m_tau)
+    lv["ratemax"] = lv["ratemax"] * (1.0 - m_rate)
     m_idx = dyn.vhc_names.index(dyn.compliant_motor)
     v_end = ve_full[dyn.vhc_idx].copy()
     v_end[m_idx] = ve_full[dyn.i_m] - ve_full[dyn.i_c]   # deflection rate at release (scaled by Ks in the NLP)
@@ -584,6 +629,14 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         if y0_max > 0.0:
             # a charging swing: (13) as it is (with the lexicographic solve the charging test plan was 1.7746 m
             # instead of 1.8629 m; its chained re-plan with segment does not gain from it either)
+            if "w0" not in guess:
+                # a generated guess: first with Y_0 held at its bound, then free from there. From Y_0 = 0 (or
+                # halfway) IPOPT went back to the swing-from-rest optimum (Y_e/Y_target 0.07-0.12) in both
+                # charging test configs; the held solve gives the path a shape that uses the charged speed
+                lbh, ubh = lbw.copy(), ubw.copy()
+                lbh[off + 1] = ubh[off + 1] = w0[off + 1] = y0_max
+                held = prob.solver(quiet, max(1, int(cfg.ipopt_max_iter * CHARGING_HOLD_BUDGET)), charging=True)
+                w0 = np.array(held(x0=w0, p=pvec, lbx=lbh, ubx=ubh, lbg=prob.lbg, ubg=prob.ubg)["x"]).ravel()
             sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = solver.stats()
         elif guess.get("same_release"):

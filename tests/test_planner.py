@@ -214,7 +214,9 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     # eq. (14): the thetad_0 that this swing shape needs to reach the release velocity
     assert sw.E * seg[1]["thetad0_eq14"] ** 2 + sw.Q == pytest.approx(sw.Y_target, rel=1e-9)
     d = res.plan["distance"]
-    assert d["within_1_percent"] and sw.Y_e >= (1 - 1e-3) * sw.Y_target, d
+    # the swing reaches the release state; its verify re-solve (for the tick after the release) keeps >= 99.8 %
+    # of Y_e (measured 99.84 %)
+    assert d["within_1_percent"] and sw.Y_e >= (1 - 2e-3) * sw.Y_target, d
     assert thd0 == pytest.approx(seg[1]["thetad0_eq14"], rel=2e-3), d
     assert seg[0]["degree"] == res.config.charging_degree and res.onset.coeffs.shape[1] == res.config.charging_degree + 1
     v0 = check_junction(res)
@@ -391,13 +393,17 @@ def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
     assert not np.allclose(held.w, sw.w)                  # the rest of the swing moved to meet the rates
 
 
-def test_swing_checked_alone_before_its_segment(lwr_plan):
+def test_swing_checked_alone_before_its_segment(base_cfg):
     """A swing from rest is sampled alone and re-solved under tightened limits before its onset is planned
     (api._verify_swing_alone): its excesses between the NLP's checkpoints sit near the release, and a swing
-    re-solved after the onset moved its start, so the onset had to be re-solved too. In this plan the first
-    swing exceeds torque rates in its last milliseconds; once the swing passes alone, the whole plan passes
-    its first check with the onset solved once."""
-    res, _ = lwr_plan
+    re-solved after the onset moved its start, so the onset had to be re-solved too. The default swing passes
+    its first check (the release end's extra check points and `[vhc] path_margin`), so the margins are off
+    here: the first swing then exceeds the q2, q3 velocities (0.004 %, 0.02 %) and the tau1 rate in its last
+    5 ms (measured); once the swing passes alone, the whole plan passes its first check with the onset solved
+    once."""
+    c = small(base_cfg)
+    c["vhc"]["path_margin"] = [0.0, 0.0, 0.0]
+    res = plan(c)
     rounds = res.plan["verification"]["rounds"]
     alone = [r for r in rounds if r.get("segment") == "swing alone"]
     whole = [r for r in rounds if r.get("segment") != "swing alone"]
@@ -542,6 +548,10 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["charging_grid"] = 3; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*screen_grid.*got 40, charging_grid 40"):
         c = small(base_cfg); c["charging"]["screen_grid"] = 40; plan(c)
+    with pytest.raises(PlanError, match=r"\[vhc\].*path_margin must be three numbers in \[0, 0.1\).*got \[0.0005, 0.2\]"):
+        c = small(base_cfg); c["vhc"]["path_margin"] = [5e-4, 0.2]; plan(c)
+    with pytest.raises(PlanError, match=r"\[vhc\].*'path_margin' must be a list of numbers"):
+        c = small(base_cfg); c["vhc"]["path_margin"] = 0.001; plan(c)
 
 
 def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
@@ -575,27 +585,29 @@ def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
 
 
 def test_every_failed_candidate_is_named_and_more_verify_rounds_realise_one(base_cfg):
-    """Torque limits x 0.8 with k held at 1.3: two candidates are realised and both fail with 4 verify rounds
-    (the charging swing, Y_e/Y_target 0.87, still 2.3 N m/s over its tau1 rate after 4 rounds; the swing from
-    rest, 0.14, fails the fine re-integration). The error names both, not only the last one tried. With the
-    default 6 rounds the charging swing's plan passes at its 6th check (tau1 rate 149 -> 12.9 -> 2.3 -> 0 N m/s
-    over) and is written: a short plan (1.7549 m of 1.9889 m) within every limit at 1 kHz."""
+    """Torque limits x 0.8 with k held at 1.3: two candidates are realised, the charging swing (it reaches the
+    release state) and the swing from rest (Y_e/Y_target 0.12). With no verify round (`[output] verify_rounds`
+    0) both fail their first 1 kHz check, and the error names both, not only the last one tried. With the
+    default 6 rounds the charging swing's plan passes at its 4th check (measured: tau1 rate 13.2 -> 253 -> 0 N m/s
+    over in the charging segment, then tau3 2.2 -> 0) and is written, within every limit at 1 kHz and within 1 %
+    of d_opt (1.9822 of 1.9889 m; before the charging guesses held Y_0 at its bound first, the charging swing
+    reached Y_e/Y_target 0.87 only, a 1.7549 m plan)."""
     c = small(base_cfg)
     for sec, d in CHARGING.items():
         c[sec].update(d)
     c["release"].update({"k": 1.3, "k_min": 1.3})
-    four = copy.deepcopy(c)
-    four.setdefault("output", {})["verify_rounds"] = 4
+    none = copy.deepcopy(c)
+    none.setdefault("output", {})["verify_rounds"] = 0
     with pytest.raises(PlanError, match=r"no swing candidate could be realised as a plan: charging swing at "
-                                        r"k = 1.3 .*after 4 verify-and-tighten rounds.*; rest swing at k = 1.3 .*"
-                                        r"thetad\^2 reaches zero") as err:
-        plan(four)
-    assert any("tau_rate tau1" in b for b in err.value.binding) and "thetad^2 > 0" in err.value.binding
+                                        r"k = 1.3 .*after 0 verify-and-tighten rounds.*; rest swing at k = 1.3 "
+                                        r"\(Y_e/Y_target 0.1.*after 0 verify-and-tighten rounds") as err:
+        plan(none)
+    assert any("tau_rate tau1" in b and "charging segment" in b for b in err.value.binding), err.value.binding
     res = plan(c)
     assert res.config.verify_rounds == 6 and res.plan["segments"][0]["kind"] == "charging"
     rounds = [r for r in res.plan["verification"]["rounds"] if r.get("segment") != "swing alone"]
-    assert 4 < len(rounds) <= 7 and not rounds[-1]["violations"], rounds
-    assert not res.plan["distance"]["within_1_percent"] and res.distance > 0.5 * res.d_opt
+    assert 2 < len(rounds) <= 7 and rounds[0]["violations"] and not rounds[-1]["violations"], rounds
+    assert res.plan["distance"]["within_1_percent"], res.plan["distance"]
     check_limits(res)
 
 
