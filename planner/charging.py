@@ -355,7 +355,7 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     Y0 = max(sw.Y0, 0.0)
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
     qe, ve = q0[dyn.link_idx], v0[dyn.link_idx]
-    pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins)
+    pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins, kind)
     solver = op.solver(quiet, cfg.segment_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
     # guesses by y0_max, as the degree (segment_degree): a warm segment has the same y0_max, so the same degree
@@ -380,13 +380,21 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, f, q0)
 
 
-def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins):
+def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
+    """The segment NLP's parameters: the junction state, the plant parameters and the limits (with the verify
+    margins). Before a swing from rest (`kind` "onset") the torque rates ask for (1 - [charging]
+    onset_rate_margin) x their limits: between its checkpoints the 1 kHz re-check found them 0.3-2.4 % over
+    (stiff spring, second chain), a verify round each; a charging segment's excesses (up to 28 %) are beyond
+    such a margin, and with it the charging test plan ended shorter (1.9791 instead of 1.9820 m)."""
     from .stage2 import limit_vectors
+
+    rate_margin = cfg.onset_rate_margin if kind == "onset" else 0.0
 
     lv = limit_vectors(dyn, cfg, k, margins)
     L = dyn.link_idx
     return op.pack(dict(qe=q0[L], ve=v0[L], ae=a0[L], m0=[q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m]], p=p, qmin=lv["qmin"],
-                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
+                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"] * (1.0 - rate_margin),
+                        zmin=lv["zmin"]))
 
 
 def _onset_bounds(cfg, op):
@@ -499,6 +507,9 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     S["pv"]["p"] = p
     pvec_sw = prob.pack_params(S["pv"])
     lv = limit_vectors(dyn, cfg, sw.k, margins.get("onset"))
+    seg_kind = "charging" if sw.y0_max > 0.0 else "onset"
+    if seg_kind == "onset":
+        lv["ratemax"] = lv["ratemax"] * (1.0 - cfg.onset_rate_margin)     # as _onset_pvec
     p_lim = np.concatenate([np.atleast_1d(lv[k]) for k in cp.limit_keys])
     lbo, ubo = _onset_bounds(cfg, op)
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
@@ -532,7 +543,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
                            S["sigma"], st1.psi, p, wv=x[: cp.n_sw], g_slice=slice(0, cp.ng_sw))
     swing.k, swing.chained = sw.k, True
     q0, v0, a0 = swing_start_state(prob, swing)
-    pvec_on = _onset_pvec(dyn, op, cfg, sw.k, q0, v0, a0, swing.params, margins.get("onset"))
+    pvec_on = _onset_pvec(dyn, op, cfg, sw.k, q0, v0, a0, swing.params, margins.get("onset"), seg_kind)
     Y0 = max(swing.Y0, 0.0)
     kind = "charging" if Y0 > 1e-9 * swing.Y_target else "onset"
     return swing, _onset_segment(op, x[cp.n_sw:], pvec_on, swing.params, kind, Y0, st, f, q0)

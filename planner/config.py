@@ -74,6 +74,7 @@ class PlannerConfig:
     segment_max_iter: int        # IPOPT iterations per guess of the onset/charging and chained NLPs
     charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (api.py)
     onset_grid: int              # checkpoints of the segment before a swing from rest (onset)
+    onset_rate_margin: float     # the onset's torque rates within (1 - margin) x their limits
     charging_grid: int           # the same before a charging swing (eq. (14))
     charging_screen_grid: int    # checkpoints of the relaxation solved first for a charging segment (0: none)
     onset_duration_min: float
@@ -211,6 +212,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
         charging_failed_max=_get(ch, "failed_max", w("charging"), int, 1),
         onset_grid=_get(ch, "grid", w("charging"), int, 20),
+        onset_rate_margin=_get(ch, "onset_rate_margin", w("charging"), float, 0.03),
         charging_grid=_get(ch, "charging_grid", w("charging"), int, 40),
         charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, 10),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
@@ -233,6 +235,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if c.charging_screen_grid != 0 and not 4 <= c.charging_screen_grid < c.charging_grid:
         raise PlanError(f"{w('charging')}: screen_grid must be 0 (no screening) or in [4, charging_grid) "
                         f"(got {c.charging_screen_grid}, charging_grid {c.charging_grid})")
+    if not 0 <= c.onset_rate_margin < 0.5:
+        raise PlanError(f"{w('charging')}: onset_rate_margin must be in [0, 0.5) (got {c.onset_rate_margin})")
     if c.charging_failed_max < 1:
         raise PlanError(f"{w('charging')}: failed_max must be >= 1 (got {c.charging_failed_max})")
     if c.segment_max_iter < 1 or c.ipopt_max_iter < 1:
