@@ -196,8 +196,8 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     """Eq. (14): the swing starts with thetad_0 > 0 after a charging segment from the held pose, the chained
     trajectory is continuous and within every limit at 1 kHz. As measured: the charging swing alone reaches
     the release state, and with the charging segment's degree 23 (`[charging] charging_degree`) a
-    segment from the held pose reaches that swing's start (0.34 s to thetad_0 2.71 m/s, then a 26 ms swing) and
-    the plan reaches d_opt within 1 % (1.9831 of 1.9889 m). At degree 11 no segment did; segment and swing
+    segment from the held pose reaches that swing's start (0.33 s to thetad_0 2.71 m/s, then a 26 ms swing) and
+    the plan reaches d_opt within 1 % (1.9820 of 1.9889 m). At degree 11 no segment did; segment and swing
     planned as one NLP (charging.solve_chained) then ended 6 % short (1.8629 m), although the direct-collocation
     baseline reaches 1.9889 m on this target."""
     res = charging_k_fixed_plan
@@ -225,7 +225,7 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
 
 
 def test_charging_plan_co_simulates_within_1_percent(charging_k_fixed_plan, fmu_paths):
-    """The charging plan (a 0.34 s charging segment, then a 26 ms swing) on the plant FMU under the 1 kHz FRI
+    """The charging plan (a 0.33 s charging segment, then a 26 ms swing) on the plant FMU under the 1 kHz FRI
     joint-impedance controller (cosim/, nominal scenario, the plan's own limits): it lands within 1 % of the
     planned distance (measured -0.03 %) and no co-simulated sample exceeds a limit of the plan."""
     check_co_simulation(charging_k_fixed_plan, fmu_paths)
