@@ -380,21 +380,26 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, f, q0)
 
 
-def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
-    """The segment NLP's parameters: the junction state, the plant parameters and the limits (with the verify
-    margins). Before a swing from rest (`kind` "onset") the torque rates ask for (1 - [charging]
-    onset_rate_margin) x their limits: between its checkpoints the 1 kHz re-check found them 0.3-2.4 % over
-    (stiff spring, second chain), a verify round each; a charging segment's excesses (up to 28 %) are beyond
-    such a margin, and with it the charging test plan ended shorter (1.9791 instead of 1.9820 m)."""
+def _segment_limits(dyn, cfg, k, margins, kind):
+    """The segment NLP's limits (stage2.limit_vectors with the verify margins). Before a swing from rest
+    (`kind` "onset") the torque rates ask for (1 - [charging] onset_rate_margin) x their limits: between its
+    checkpoints the 1 kHz re-check found them 0.3-2.4 % over (stiff spring, second chain), a verify round each;
+    a charging segment's excesses (up to 28 %) are beyond such a margin, and with it the charging test plan
+    ended shorter (1.9791 instead of 1.9820 m)."""
     from .stage2 import limit_vectors
 
-    rate_margin = cfg.onset_rate_margin if kind == "onset" else 0.0
-
     lv = limit_vectors(dyn, cfg, k, margins)
+    if kind == "onset":
+        lv["ratemax"] = lv["ratemax"] * (1.0 - cfg.onset_rate_margin)
+    return lv
+
+
+def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
+    """The segment NLP's parameters: the junction state, the plant parameters and its limits (_segment_limits)."""
+    lv = _segment_limits(dyn, cfg, k, margins, kind)
     L = dyn.link_idx
     return op.pack(dict(qe=q0[L], ve=v0[L], ae=a0[L], m0=[q0[dyn.i_m], v0[dyn.i_m], a0[dyn.i_m]], p=p, qmin=lv["qmin"],
-                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"] * (1.0 - rate_margin),
-                        zmin=lv["zmin"]))
+                        qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
 
 
 def _onset_bounds(cfg, op):
@@ -496,7 +501,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     held pose. Returns (SwingSolution, OnsetSegment); raises PlanError naming the violated limits.
     `margins`: {'swing': ..., 'onset': ...} from the verify loop; the swing part starts from `sw`.
     """
-    from .stage2 import limit_vectors, swing_setup, swing_solution
+    from .stage2 import swing_setup, swing_solution
 
     cp = chained_problem(dyn, prob, segment_degree(cfg, sw), segment_grid(cfg, sw))
     op = cp.op
@@ -506,10 +511,8 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     S["pv"]["alpha_sign"] = sw.alpha_sign
     S["pv"]["p"] = p
     pvec_sw = prob.pack_params(S["pv"])
-    lv = limit_vectors(dyn, cfg, sw.k, margins.get("onset"))
     seg_kind = "charging" if sw.y0_max > 0.0 else "onset"
-    if seg_kind == "onset":
-        lv["ratemax"] = lv["ratemax"] * (1.0 - cfg.onset_rate_margin)     # as _onset_pvec
+    lv = _segment_limits(dyn, cfg, sw.k, margins.get("onset"), seg_kind)
     p_lim = np.concatenate([np.atleast_1d(lv[k]) for k in cp.limit_keys])
     lbo, ubo = _onset_bounds(cfg, op)
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]

@@ -286,27 +286,25 @@ class SwingProblem:
             ub.append(np.full(n, hi) if np.isscalar(hi) else hi)
             self.gnames.append((label, n))
 
-        qn = (q - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, nfine)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, nfine)
-        add(qn, -1.0, 1.0, "position")
-        vel2 = (P1[:, :-1] ** 2) * ca.repmat(Yf[:-1], dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, nfine - 1)
-        add(vel2, -np.inf, 1.0, "velocity")
-        add(tau / ca.repmat(P["taumax"], 1, nfine), -1.0, 1.0, "torque")
-        add(rate / ca.repmat(P["ratemax"], 1, nfine), -1.0, 1.0, "torque rate")
-        add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
-        add(hts - P["zmin"], 0.0, np.inf, "height z_min")
-        add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
-        add(Yf[1:] / Yt, Y_MIN, np.inf, "thetad^2 > 0")
-        # the release end's check points (above)
-        nq = len(quarter)
-        add((q_t - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, nq)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, nq),
-            -1.0, 1.0, "position")
-        add((P1_t ** 2) * ca.repmat(Y_tail, dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, nq), -np.inf, 1.0, "velocity")
-        add(tau_t / ca.repmat(P["taumax"], 1, nq), -1.0, 1.0, "torque")
-        add(ca.horzcat(rate_t, rate_e) / ca.repmat(P["ratemax"], 1, rate_t.shape[1] + 1), -1.0, 1.0, "torque rate")
-        add(arg_t / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
-        add(hts_t - P["zmin"], 0.0, np.inf, "height z_min")
-        add(P["alpha_sign"] * arel_t / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
-        add(Y_tail / Yt, Y_MIN, np.inf, "thetad^2 > 0")
+        def path_rows(q, P1, Yv, tau, rate, arg, hts, arel, Ypos):
+            """The limit rows at a set of path points (columns): positions, velocities P1^2 Y (Yv: Y at the columns
+            of P1), torques, torque rates, the acos guard, heights, |alpha|, thetad^2 > 0 (Ypos)."""
+            n = q.shape[1]
+            add((q - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, n)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, n),
+                -1.0, 1.0, "position")
+            add((P1 ** 2) * ca.repmat(Yv, dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, P1.shape[1]), -np.inf, 1.0,
+                "velocity")
+            add(tau / ca.repmat(P["taumax"], 1, n), -1.0, 1.0, "torque")
+            add(rate / ca.repmat(P["ratemax"], 1, rate.shape[1]), -1.0, 1.0, "torque rate")
+            add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
+            add(hts - P["zmin"], 0.0, np.inf, "height z_min")
+            add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
+            add(Ypos / Yt, Y_MIN, np.inf, "thetad^2 > 0")
+
+        # the fine points (the release's velocity and thetad^2 have rows of their own, below), then the release
+        # end's check points (above)
+        path_rows(q, P1[:, :-1], Yf[:-1], tau, rate, arg, hts, arel, Yf[1:])
+        path_rows(q_t, P1_t, Y_tail, tau_t, ca.horzcat(rate_t, rate_e), arg_t, hts_t, arel_t, Y_tail)
         add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
         add((thdd[0] - P["acc0_min"]) / 1.0, 0.0, np.inf, "start acceleration")
         add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
