@@ -321,11 +321,14 @@ def screened(solve, cfg, sw, *args, **kw):
     not found there is not expected on the fine grid either (both fail by IPOPT's iteration cap). Why: at psi
     45 the one charging candidate's segment, alone and with the swing, cost 45 s of a 71 s plan on the fine
     grid (its wind-up runs into z_min) and 24 s on the coarse one; where the segment exists (the charging
-    test) the coarse solve adds about 2 s and the plan is the same."""
+    test) the coarse solve adds about 2 s and the plan is the same. At most `[charging] screen_max_iter` (50)
+    IPOPT iterations per guess there: the screens that found a segment took 21-38, the failing ones at psi 45
+    ran to the cap of 100 (6 guesses, alone and with the swing: 27.7 -> 23.6 s, the same plan)."""
     g = cfg.charging_screen_grid
     if g and sw.y0_max > 0:
         try:
-            solve(*args, cfg=replace(cfg, charging_grid=g, charging_screen_grid=0), sw=sw, **kw)
+            solve(*args, cfg=replace(cfg, charging_grid=g, charging_screen_grid=0,
+                                     segment_max_iter=min(cfg.segment_max_iter, cfg.charging_screen_max_iter)), sw=sw, **kw)
         except PlanError as e:
             raise PlanError(f"{e.reason} (on the {g}-checkpoint screen, a relaxation of the {cfg.charging_grid}-"
                             "checkpoint segment: [charging] screen_grid)", binding=e.binding) from None

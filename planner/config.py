@@ -77,6 +77,7 @@ class PlannerConfig:
     onset_rate_margin: float     # the onset's torque rates within (1 - margin) x their limits
     charging_grid: int           # the same before a charging swing (eq. (14))
     charging_screen_grid: int    # checkpoints of the relaxation solved first for a charging segment (0: none)
+    charging_screen_max_iter: int  # IPOPT iterations per guess of that relaxation
     onset_duration_min: float
     onset_duration_max: float
     sample_rate: float
@@ -215,6 +216,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         onset_rate_margin=_get(ch, "onset_rate_margin", w("charging"), float, 0.03),
         charging_grid=_get(ch, "charging_grid", w("charging"), int, 40),
         charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, 10),
+        charging_screen_max_iter=_get(ch, "screen_max_iter", w("charging"), int, 50),
         onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
         onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
         sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
@@ -241,6 +243,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('charging')}: failed_max must be >= 1 (got {c.charging_failed_max})")
     if c.segment_max_iter < 1 or c.ipopt_max_iter < 1:
         raise PlanError(f"{w('charging')}/[vhc]: ipopt_max_iter must be >= 1")
+    if c.charging_screen_max_iter < 1:
+        raise PlanError(f"{w('charging')}: screen_max_iter must be >= 1 (got {c.charging_screen_max_iter})")
     if c.multistart < 1 or c.swing_starts < 1:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
     if not 0 <= c.clearance_time < 1:

@@ -554,6 +554,8 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["vhc"]["path_margin"] = 0.001; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*onset_rate_margin must be in \[0, 0.5\) \(got -0.01\)"):
         c = small(base_cfg); c["charging"]["onset_rate_margin"] = -0.01; plan(c)
+    with pytest.raises(PlanError, match=r"\[charging\].*screen_max_iter must be >= 1 \(got 0\)"):
+        c = small(base_cfg); c["charging"]["screen_max_iter"] = 0; plan(c)
 
 
 def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
