@@ -60,6 +60,9 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
             "t_e": _f(traj.t_release), "theta_e": _f(sw.theta_e), "psi": _f(sw.psi), "psi_deg": _f(np.degrees(sw.psi)),
             "state": release_state, **traj.release_xz,
             "speed": _f(np.hypot(traj.release_xz["xd"], traj.release_xz["zd"])),
+            # the release speed that stage 2 aimed at / stage 1's: 1 - [release] velocity_margin, or less where the
+            # 1 kHz verify loop tightened a velocity limit below it (stage2.release_target_scale)
+            "target_speed_fraction": _f(np.sqrt(sw.Y_target) / st1.release["speed"]),
             "stage1": {"q_e": [float(x) for x in st1.q_e], "qd_e": [float(x) for x in st1.qd_e],
                        "motor_qd_e": _f(st1.motor_qd_e), **st1.release, "k": _f(st1.k)},
             "q_e": [float(x) for x in st1.q_e], "qd_e": [float(x) for x in st1.qd_e],

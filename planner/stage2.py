@@ -538,6 +538,22 @@ def velocity_after_release(prob: SwingProblem, sw: SwingSolution, dt: float) -> 
     return qd + qdd * dt
 
 
+def release_target_scale(cfg, ve_stage1: np.ndarray, vmax: np.ndarray) -> float:
+    """The release velocity that stage 2 aims at, as a fraction of stage 1's (the same direction, eq. (4)):
+    1 - `[release] velocity_margin`, or less where a velocity limit `vmax` (after the verify loop's tightening,
+    `limit_vectors`) is below that fraction of a stage-1 release velocity. Why: stage 1 releases on the velocity
+    limits; once the 1 kHz check has tightened one below the target, no swing reaches it, and with
+    `velocity_margin = 0` the re-solve ended at Y_e/Y_target 0.992 with a stalling swing, and the plan fell back
+    to a charging plan at another k (1.6150 instead of 1.9840 m). The path margin (`[vhc] path_margin`) is not
+    taken off here: it guards the samples between checkpoints, and the swing ends within it on its own
+    (the charging test's re-solve at Y_e/Y_target 0.9993; with it taken off too, that plan lost 6 mm)."""
+    scale = 1.0 - cfg.velocity_margin
+    moving = np.abs(ve_stage1) > 0
+    if np.any(moving):
+        scale = min(scale, float(np.min(vmax[moving] / np.abs(ve_stage1[moving]))))
+    return scale
+
+
 def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     """Parameter values and variable bounds of (13) for a stage-1 release state (shared by the joint
     charging + swing problem of charging.py): pv (by name), lbw, ubw, off (index of Ks in w), the
@@ -548,12 +564,12 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     qe_full[dyn.link_idx] = st1.q_e
     ve_full[dyn.link_idx] = st1.qd_e
     ve_full[dyn.i_m] = st1.motor_qd_e
-    scale = 1.0 - cfg.velocity_margin
-    ve_full *= scale
-    thd_e = st1.release["speed"] * scale
     theta_e = float(dyn.theta(qe_full, st1.psi, p))
     sigma = _sigma(dyn, qe_full, st1.psi, p)
     lv = limit_vectors(dyn, cfg, st1.k, margins)
+    scale = release_target_scale(cfg, ve_full, lv["vmax"])
+    ve_full *= scale
+    thd_e = st1.release["speed"] * scale
     # [vhc] path_margin: the path rows hold at the check points, the 1 kHz samples between them rose up to 0.02 %
     # over a velocity limit and 0.1 % over a torque-rate limit near the release, and each excess cost a verify
     # re-solve. The velocity one stays below the release target's margin, which it would otherwise contradict.

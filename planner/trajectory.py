@@ -69,6 +69,26 @@ def integrate_swing(prob, sw, fine: int = FINE):
     return theta, Y, t
 
 
+_TABLES: dict = {}      # fine tables of the last swings: the verify loop assembles the swing alone, then the whole plan
+_TABLES_MAX = 8
+
+
+def fine_table(prob, sw):
+    """`integrate_swing(prob, sw)`, kept for the next call on the same VHC (keyed by every input of the
+    integration, not by the object, so that a re-solved swing is integrated anew): 30 of the 800 ms of a
+    warm default plan were its second integration."""
+    key = (id(prob), sw.theta0, sw.theta_e, sw.ks, sw.Y0, sw.psi, sw.sigma, np.asarray(sw.coeffs, float).tobytes(),
+           np.asarray(sw.params, float).tobytes())
+    if key not in _TABLES:
+        if len(_TABLES) >= _TABLES_MAX:
+            _TABLES.pop(next(iter(_TABLES)))
+        table = integrate_swing(prob, sw)
+        for a in table:
+            a.setflags(write=False)     # shared by the trajectories assembled from it
+        _TABLES[key] = table
+    return _TABLES[key]
+
+
 def theta_at(t, theta_f, Y_f, t_f):
     """theta(t) and Y(t) on the fine table, exact for Y piecewise linear in theta.
 
@@ -91,7 +111,7 @@ def theta_at(t, theta_f, Y_f, t_f):
 def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     """The plan (onset/charging segment, then the swing) sampled at cfg.sample_rate; `onset` None: the swing
     alone from t = 0 (api's check of the swing before a segment is planned to it)."""
-    theta_f, Y_f, t_f = integrate_swing(prob, sw)
+    theta_f, Y_f, t_f = fine_table(prob, sw)
     if np.any(Y_f[1:] <= 0) or not np.all(np.isfinite(t_f)):
         from .errors import PlanError
         raise PlanError("the swing's thetad^2 reaches zero on the fine re-integration (theta not increasing); the VHC "

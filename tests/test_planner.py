@@ -214,9 +214,10 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     # eq. (14): the thetad_0 that this swing shape needs to reach the release velocity
     assert sw.E * seg[1]["thetad0_eq14"] ** 2 + sw.Q == pytest.approx(sw.Y_target, rel=1e-9)
     d = res.plan["distance"]
-    # the swing reaches the release state; its verify re-solve (for the tick after the release) keeps >= 99.8 %
-    # of Y_e (measured 99.84 %)
-    assert d["within_1_percent"] and sw.Y_e >= (1 - 2e-3) * sw.Y_target, d
+    # the swing reaches the release state; its verify re-solve (for the tick after the release) aims at the release
+    # within the tightened q3 velocity limit (stage2.release_target_scale) and reaches 99.93 % of that Y_target
+    # (before that target followed the limits: 99.84 % of the old one, and this tolerance was 2e-3)
+    assert d["within_1_percent"] and sw.Y_e >= (1 - 1e-3) * sw.Y_target, d
     assert thd0 == pytest.approx(seg[1]["thetad0_eq14"], rel=2e-3), d
     assert seg[0]["degree"] == res.config.charging_degree and res.onset.coeffs.shape[1] == res.config.charging_degree + 1
     v0 = check_junction(res)
@@ -410,6 +411,35 @@ def test_swing_checked_alone_before_its_segment(base_cfg):
     assert alone and alone[0]["violations"] and not alone[-1]["violations"], alone
     assert len(whole) == 1 and not whole[0]["violations"], whole
     assert rounds.index(alone[-1]) < rounds.index(whole[0])
+
+
+def test_release_target_follows_tightened_velocity_limits(base_cfg):
+    """`[release] velocity_margin = 0`: stage 1 releases on the velocity limits, and the first swing's 1 kHz
+    samples just before the release are 0.007-0.03 % over them (measured: q2, q3 and the tick after the
+    release). The verify loop tightens those limits below the release target; stage 2 then aims at the
+    fastest release within them (stage2.release_target_scale) instead of a target that no swing reaches
+    (the re-solve then ended at Y_e/Y_target 0.992 with a stalling swing, and the plan at 1.6150 m, a charging
+    plan at another k). k fixed at the value the default iteration ends at, so that the test stays short."""
+    from planner.config import load_config
+    from planner.stage2 import release_target_scale
+
+    cfg = load_config(DEFAULT)
+    ve = np.array([1.0, -2.0, 0.0])
+    vmax = np.array([1.5, 2.0, 3.0])
+    assert release_target_scale(cfg, ve, vmax) == pytest.approx(1 - cfg.velocity_margin)
+    assert release_target_scale(cfg, ve, vmax - np.array([0.0, 0.01, 0.0])) == pytest.approx(1.99 / 2.0)
+
+    c = small(base_cfg)
+    c["release"].update({"velocity_margin": 0.0, "k": 1.08375, "k_min": 1.08375})
+    res = plan(c)
+    rounds = res.plan["verification"]["rounds"]
+    assert any(v.startswith("qd ") for v in rounds[0]["violations"]), rounds[0]
+    assert not rounds[-1]["violations"]
+    r = res.plan["release"]
+    assert 0.99 < r["target_speed_fraction"] < 1.0, r
+    d = res.plan["distance"]
+    assert d["within_1_percent"] and [s["kind"] for s in res.plan["segments"]] == ["onset", "swing"], d
+    check_limits(res)
 
 
 def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
