@@ -15,6 +15,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
+from contextlib import contextmanager
 from ctypes import POINTER, c_double
 from pathlib import Path
 
@@ -37,17 +38,30 @@ def best_of(fn, repeats=3) -> float:
     return min(t / n for n, t in (fn() for _ in range(repeats)))
 
 
-def python_me(n: int) -> float:
+@contextmanager
+def fmu_instance(path: Path, fmu_class, interface: str):
+    """An instantiated fmpy low-level FMU of `path` and its value references by name; freed and its unzipped
+    folder removed afterwards (`interface`: the model description's "modelExchange" or "coSimulation")."""
     from fmpy import extract, read_model_description
-    from fmpy.fmi3 import FMU3Model
 
-    md = read_model_description(str(FMU_ME))
-    unzipdir = extract(str(FMU_ME))
+    md = read_model_description(str(path))
+    unzipdir = extract(str(path))
     vr = {v.name: v.valueReference for v in md.modelVariables}
-    fmu = FMU3Model(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.modelExchange.modelIdentifier,
+    fmu = fmu_class(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=getattr(md, interface).modelIdentifier,
                     instanceName="bench")
     try:
         fmu.instantiate()
+        yield fmu, vr
+        fmu.terminate()
+    finally:
+        fmu.freeInstance()
+        shutil.rmtree(unzipdir, ignore_errors=True)
+
+
+def python_me(n: int) -> float:
+    from fmpy.fmi3 import FMU3Model
+
+    with fmu_instance(FMU_ME, FMU3Model, "modelExchange") as (fmu, vr):
         fmu.setFloat64([vr[k] for k in START], list(START.values()))
         fmu.enterInitializationMode()
         fmu.exitInitializationMode()
@@ -64,26 +78,13 @@ def python_me(n: int) -> float:
                 fmu.getContinuousStateDerivatives(pdx, nx)
             return n, time.perf_counter() - t0
 
-        per_call = best_of(loop)
-        fmu.terminate()
-    finally:
-        fmu.freeInstance()
-        shutil.rmtree(unzipdir, ignore_errors=True)
-    return per_call
+        return best_of(loop)
 
 
 def python_cs(n: int) -> float:
-    from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
-    md = read_model_description(str(FMU_CS))
-    unzipdir = extract(str(FMU_CS))
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier,
-                    instanceName="bench")
-    try:
-        fmu.instantiate()
-
+    with fmu_instance(FMU_CS, FMU2Slave, "coSimulation") as (fmu, vr):
         def loop():
             fmu.reset()
             fmu.setupExperiment(startTime=0.0)
@@ -95,12 +96,7 @@ def python_cs(n: int) -> float:
                 fmu.doStep(k * COMM_STEP, COMM_STEP)
             return n, time.perf_counter() - t0
 
-        per_call = best_of(loop)
-        fmu.terminate()
-    finally:
-        fmu.freeInstance()
-        shutil.rmtree(unzipdir, ignore_errors=True)
-    return per_call
+        return best_of(loop)
 
 
 def casadi_ode(n: int) -> float:

@@ -4,7 +4,9 @@ Every field is checked here; a bad one raises `PlanError` naming the file and th
 Angles in the file are in degrees (paper coordinates: q1 from the horizontal, the others
 relative); they are converted to radians here. Per-joint arrays follow the link order
 q1..qn of the plant; torque arrays follow the plant's inputs. See planner/configs/lwr4plus.toml
-for the documented default (every field, with its unit and the source of its value).
+for the documented default (every field, with its unit and the source of its value); a field left out of a
+config takes its value from there (`_default`), except the robot's [limits] and [plant] stiffness_parameter,
+which are required.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import copy
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 from .errors import PlanError
@@ -83,6 +86,18 @@ class PlannerConfig:
     sample_rate: float
     verify_rounds: int           # verify-and-tighten rounds at the sample rate (api.py)
     raw: dict = field(repr=False, default_factory=dict)
+
+
+@lru_cache(maxsize=1)
+def _defaults() -> dict:
+    return tomllib.loads(DEFAULT_CONFIG.read_text())
+
+
+def _default(section: str, key: str):
+    """The value of a field that a config leaves out: the default config's (DEFAULT_CONFIG, which documents
+    each field and its source), so that the numbers live in one place. [limits] and [plant]
+    stiffness_parameter describe the robot and are required instead (z_min: 0 if left out)."""
+    return copy.deepcopy(_defaults()[section][key])
 
 
 def _get(d: dict, key: str, where: str, kind, default=None, required=False):
@@ -169,58 +184,58 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         psi = float(psi_raw) * deg
     else:
         raise PlanError(f"{w('release')}: psi_deg must be \"free\" or a number in (-90, 90), got {psi_raw!r}")
-    mode = _get(rel, "compliant_mode", w("release"), str, "lwr")
+    mode = _get(rel, "compliant_mode", w("release"), str, _default("release", "compliant_mode"))
     if mode not in ("lwr", "spring"):
         raise PlanError(f"{w('release')}: compliant_mode must be 'lwr' or 'spring', got {mode!r}")
-    secondary = _get(vh, "secondary", w("vhc"), str, "effort")
+    secondary = _get(vh, "secondary", w("vhc"), str, _default("vhc", "secondary"))
     if secondary not in ("effort", "time"):
         raise PlanError(f"{w('vhc')}: secondary must be 'effort' or 'time', got {secondary!r}")
     c = PlannerConfig(
         source=src,
-        model=_get(pl, "model", w("plant"), str, "LWRPitch.LWR4PlusPitch"),
+        model=_get(pl, "model", w("plant"), str, _default("plant", "model")),
         stiffness_parameter=_get(pl, "stiffness_parameter", w("plant"), str, required=True),
-        gravity_parameter=_get(pl, "gravity_parameter", w("plant"), str, "g"),
+        gravity_parameter=_get(pl, "gravity_parameter", w("plant"), str, _default("plant", "gravity_parameter")),
         overrides={k: float(v) for k, v in overrides.items()},
         limits=limits,
         psi=psi,
         mode=mode,
-        k=_get(rel, "k", w("release"), float, 1.0),
-        k_min=_get(rel, "k_min", w("release"), float, 1.0),
-        k_factor=_get(rel, "k_factor", w("release"), float, 0.85),
-        multistart=_get(rel, "multistart", w("release"), int, 12),
-        seed=_get(rel, "seed", w("release"), int, 0),
-        velocity_margin=_get(rel, "velocity_margin", w("release"), float, 0.002),
-        limit_after_release=_get(rel, "limit_after_release", w("release"), bool, True),
-        clearance_time=_get(rel, "clearance_time", w("release"), float, 0.03),
-        ks_min=_get(st, "ks_min", w("stiffness"), float, 100.0),
-        ks_max=_get(st, "ks_max", w("stiffness"), float, 5000.0),
-        ks_init=_get(st, "ks_init", w("stiffness"), float, 1000.0),
-        degree=_get(vh, "degree", w("vhc"), int, 6),
-        grid=_get(vh, "grid", w("vhc"), int, 40),
-        guard=_get(vh, "acos_guard", w("vhc"), float, 0.02),
-        alpha_min=_get(vh, "alpha_min", w("vhc"), float, 0.02),
-        path_margin=tuple(_get(vh, "path_margin", w("vhc"), list, [5e-4, 5e-4, 2e-3])),
-        start_acc_min=_get(vh, "start_acceleration_min", w("vhc"), float, 0.5),
+        k=_get(rel, "k", w("release"), float, _default("release", "k")),
+        k_min=_get(rel, "k_min", w("release"), float, _default("release", "k_min")),
+        k_factor=_get(rel, "k_factor", w("release"), float, _default("release", "k_factor")),
+        multistart=_get(rel, "multistart", w("release"), int, _default("release", "multistart")),
+        seed=_get(rel, "seed", w("release"), int, _default("release", "seed")),
+        velocity_margin=_get(rel, "velocity_margin", w("release"), float, _default("release", "velocity_margin")),
+        limit_after_release=_get(rel, "limit_after_release", w("release"), bool, _default("release", "limit_after_release")),
+        clearance_time=_get(rel, "clearance_time", w("release"), float, _default("release", "clearance_time")),
+        ks_min=_get(st, "ks_min", w("stiffness"), float, _default("stiffness", "ks_min")),
+        ks_max=_get(st, "ks_max", w("stiffness"), float, _default("stiffness", "ks_max")),
+        ks_init=_get(st, "ks_init", w("stiffness"), float, _default("stiffness", "ks_init")),
+        degree=_get(vh, "degree", w("vhc"), int, _default("vhc", "degree")),
+        grid=_get(vh, "grid", w("vhc"), int, _default("vhc", "grid")),
+        guard=_get(vh, "acos_guard", w("vhc"), float, _default("vhc", "acos_guard")),
+        alpha_min=_get(vh, "alpha_min", w("vhc"), float, _default("vhc", "alpha_min")),
+        path_margin=tuple(_get(vh, "path_margin", w("vhc"), list, _default("vhc", "path_margin"))),
+        start_acc_min=_get(vh, "start_acceleration_min", w("vhc"), float, _default("vhc", "start_acceleration_min")),
         secondary=secondary,
-        secondary_weight=_get(vh, "secondary_weight", w("vhc"), float, 1e-3),
-        ipopt_max_iter=_get(vh, "ipopt_max_iter", w("vhc"), int, 1000),
-        swing_starts=_get(vh, "starts", w("vhc"), int, 3),
-        charging_enabled=_get(ch, "enabled", w("charging"), bool, True),
-        charging_speed_max=_get(ch, "speed_max", w("charging"), float, 2.0),
-        charging_weight=_get(ch, "weight", w("charging"), float, 0.01),
-        onset_degree=_get(ch, "degree", w("charging"), int, 11),
-        charging_degree=_get(ch, "charging_degree", w("charging"), int, 23),
-        segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, 100),
-        charging_failed_max=_get(ch, "failed_max", w("charging"), int, 1),
-        onset_grid=_get(ch, "grid", w("charging"), int, 20),
-        onset_rate_margin=_get(ch, "onset_rate_margin", w("charging"), float, 0.03),
-        charging_grid=_get(ch, "charging_grid", w("charging"), int, 40),
-        charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, 10),
-        charging_screen_max_iter=_get(ch, "screen_max_iter", w("charging"), int, 50),
-        onset_duration_min=_get(ch, "duration_min", w("charging"), float, 0.1),
-        onset_duration_max=_get(ch, "duration_max", w("charging"), float, 3.0),
-        sample_rate=_get(out, "sample_rate", w("output"), float, 1000.0),
-        verify_rounds=_get(out, "verify_rounds", w("output"), int, 6),
+        secondary_weight=_get(vh, "secondary_weight", w("vhc"), float, _default("vhc", "secondary_weight")),
+        ipopt_max_iter=_get(vh, "ipopt_max_iter", w("vhc"), int, _default("vhc", "ipopt_max_iter")),
+        swing_starts=_get(vh, "starts", w("vhc"), int, _default("vhc", "starts")),
+        charging_enabled=_get(ch, "enabled", w("charging"), bool, _default("charging", "enabled")),
+        charging_speed_max=_get(ch, "speed_max", w("charging"), float, _default("charging", "speed_max")),
+        charging_weight=_get(ch, "weight", w("charging"), float, _default("charging", "weight")),
+        onset_degree=_get(ch, "degree", w("charging"), int, _default("charging", "degree")),
+        charging_degree=_get(ch, "charging_degree", w("charging"), int, _default("charging", "charging_degree")),
+        segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, _default("charging", "ipopt_max_iter")),
+        charging_failed_max=_get(ch, "failed_max", w("charging"), int, _default("charging", "failed_max")),
+        onset_grid=_get(ch, "grid", w("charging"), int, _default("charging", "grid")),
+        onset_rate_margin=_get(ch, "onset_rate_margin", w("charging"), float, _default("charging", "onset_rate_margin")),
+        charging_grid=_get(ch, "charging_grid", w("charging"), int, _default("charging", "charging_grid")),
+        charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, _default("charging", "screen_grid")),
+        charging_screen_max_iter=_get(ch, "screen_max_iter", w("charging"), int, _default("charging", "screen_max_iter")),
+        onset_duration_min=_get(ch, "duration_min", w("charging"), float, _default("charging", "duration_min")),
+        onset_duration_max=_get(ch, "duration_max", w("charging"), float, _default("charging", "duration_max")),
+        sample_rate=_get(out, "sample_rate", w("output"), float, _default("output", "sample_rate")),
+        verify_rounds=_get(out, "verify_rounds", w("output"), int, _default("output", "verify_rounds")),
         raw=raw,
     )
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:

@@ -561,6 +561,25 @@ def too_weak_to_swing(base_cfg, swing_iterations: int = 300) -> dict:
     return c
 
 
+def test_fields_left_out_take_the_default_config_values(base_cfg):
+    """One place for the method's numbers: a config with only the robot ([limits], the compliant joint's
+    stiffness parameter) reads like the default config. Before, a field left out took a second, different
+    default written in config.py (grid 40 instead of 24, degree 6 instead of 5, multistart 12, k 1.0, ...)."""
+    import dataclasses
+
+    from planner.config import load_config
+
+    full = load_config(base_cfg)
+    minimal = load_config({"plant": {"stiffness_parameter": base_cfg["plant"]["stiffness_parameter"]},
+                           "limits": copy.deepcopy(base_cfg["limits"])})
+    differ = [f.name for f in dataclasses.fields(full)
+              if f.name not in ("source", "raw") and getattr(full, f.name) != getattr(minimal, f.name)]
+    assert not differ, differ
+    with pytest.raises(PlanError, match="missing field 'tau_max'"):
+        load_config({"plant": {"stiffness_parameter": "wrist.Ks"},
+                     "limits": {k: v for k, v in base_cfg["limits"].items() if k != "tau_max"}})
+
+
 def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
     c = small(base_cfg)
     c["limits"]["tau_max"] = [176.0, 100.0, -1.0]
