@@ -8,8 +8,10 @@ naming the file and the field.
 """
 from __future__ import annotations
 
+import copy
 import tomllib
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 
@@ -97,6 +99,21 @@ def _float_table(path, where, key, v):
     return {k: float(x) for k, x in v.items()}
 
 
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "default.toml"
+
+
+@lru_cache(maxsize=1)
+def _defaults() -> dict:
+    return tomllib.loads(DEFAULT_CONFIG.read_text())
+
+
+def _default(section: str, key: str):
+    """A [run], [controller] or [ball] field that a config leaves out takes the default config's value
+    (DEFAULT_CONFIG documents each one), so that the numbers live in one place: before, config.py had its own
+    (2 RK4 substeps instead of 3; a ball of 1 kg, and a KeyError in the metrics for a field left out)."""
+    return copy.deepcopy(_defaults()[section][key])
+
+
 def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
                 integrator: str | None = None) -> CosimConfig:
     path = Path(path)
@@ -146,18 +163,22 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     for i, c in enumerate(ctrl["compliant"]):
         if c and ctrl["stiffness"][i] != 0:
             raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper IV.A)")
-    ctrl.setdefault("feedforward", True)
-    _number(path, "controller", "delay_ticks", ctrl.get("delay_ticks", 1), 1, 100, integer=True)
-    _number(path, "controller", "lookahead_ticks", ctrl.get("lookahead_ticks", 1.5), 0.0, 100.0)
+    for key in ("feedforward", "delay_ticks", "lookahead_ticks"):
+        ctrl.setdefault(key, _default("controller", key))
+    _number(path, "controller", "delay_ticks", ctrl["delay_ticks"], 1, 100, integer=True)
+    _number(path, "controller", "lookahead_ticks", ctrl["lookahead_ticks"], 0.0, 100.0)
 
-    ball.setdefault("drag", False)
+    for key in BALL_KEYS:
+        ball.setdefault(key, _default("ball", key))
     for key in ("mass", "radius", "drag_coefficient", "air_density"):
-        _number(path, "ball", key, ball.get(key, 1.0), 0.0)
+        _number(path, "ball", key, ball[key], 0.0)
+    for key in RUN_KEYS:
+        run.setdefault(key, _default("run", key))
 
     scenarios = raw["scenarios"]
     if not isinstance(scenarios, dict) or not scenarios:
         raise ConfigError(f"{path}: [scenarios] must define at least one [scenarios.<name>] table")
-    name = scenario or run.get("scenario", "nominal")
+    name = scenario or run["scenario"]
     if name not in scenarios:
         raise ConfigError(f"{path}: scenario '{name}' is not defined; defined: {', '.join(scenarios)}")
     sc_raw = scenarios[name]
@@ -176,13 +197,13 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     if not isinstance(sc.bus_faults, dict):
         raise ConfigError(f"{path}: [{where}] bus_faults must be a table")
 
-    integ = integrator or run.get("integrator", "rk4")
+    integ = integrator or run["integrator"]
     if integ not in ("fmu", "rk4", "rk4-python", "cvode"):
         raise ConfigError(f"{path}: [run] integrator '{integ}' unknown; choose fmu, rk4, rk4-python or cvode")
-    release = run.get("release", "time")
+    release = run["release"]
     if release not in ("time", "theta"):
         raise ConfigError(f"{path}: [run] release must be \"time\" or \"theta\", got {release!r}")
-    loop = run.get("loop", "auto")
+    loop = run["loop"]
     if loop not in ("auto", "python"):
         raise ConfigError(f"{path}: [run] loop must be \"auto\" (compiled controller tick when the transport is direct) "
                           f"or \"python\" (always the Python blocks), got {loop!r}")
@@ -191,13 +212,13 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         raise ConfigError(f"{path}: [bus] must be a table")
     return CosimConfig(
         path=path, scenario=sc,
-        transport=str(transport or run.get("transport", "none")),
-        step=float(_number(path, "run", "step", run.get("step", 0.001), 1e-5, 0.1)),
+        transport=str(transport or run["transport"]),
+        step=float(_number(path, "run", "step", run["step"], 1e-5, 0.1)),
         integrator=integ,
-        substeps=_number(path, "run", "substeps", run.get("substeps", 2), 1, 1000, integer=True),
-        cvode_rtol=float(_number(path, "run", "cvode_rtol", run.get("cvode_rtol", 1e-10), 1e-14, 1e-2)),
+        substeps=_number(path, "run", "substeps", run["substeps"], 1, 1000, integer=True),
+        cvode_rtol=float(_number(path, "run", "cvode_rtol", run["cvode_rtol"], 1e-14, 1e-2)),
         release=release, loop=loop,
-        extra_time=float(_number(path, "run", "extra_time", run.get("extra_time", 0.0), 0.0, 10.0)),
-        progress=bool(run.get("progress", True)),
+        extra_time=float(_number(path, "run", "extra_time", run["extra_time"], 0.0, 10.0)),
+        progress=bool(run["progress"]),
         plant=plant, controller=ctrl, ball=ball, bus=bus, scenarios=list(scenarios),
     )

@@ -211,14 +211,14 @@ class CosimSession:
         ctrl = cfg.controller
         law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
         client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, plan.tau, n_ticks, h, ctrl["stiffness"],
-                             ctrl["damping_ratio"], ctrl["compliant"], ctrl.get("feedforward", True),
-                             ctrl.get("lookahead_ticks", 1.5))
+                             ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"],
+                             ctrl["lookahead_ticks"])
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
         transport = self.make_transport(n_ticks)
         lim = plan.limits
         q_bound = np.maximum(np.abs(lim.q_min), np.abs(lim.q_max)) + math.pi  # far outside any joint range
         dq_bound = 10.0 * lim.dq_max
-        delay = int(ctrl.get("delay_ticks", 1)) + sc.extra_delay_ticks
+        delay = int(ctrl["delay_ticks"]) + sc.extra_delay_ticks
         progress = cfg.progress and n_ticks >= 5000
         self.loop_used = "python"
         try:
@@ -228,7 +228,7 @@ class CosimSession:
                 self.loop_used = "compiled"
                 tick_fn = controller_tick_function(
                     self.robot_model.function, self.n, len(self.output_names), ctrl["stiffness"], ctrl["damping_ratio"],
-                    ctrl["compliant"], ctrl.get("feedforward", True), plan.limits.tau_max, sc.encoder_resolution)
+                    ctrl["compliant"], ctrl["feedforward"], plan.limits.tau_max, sc.encoder_resolution)
                 log = run_fast_loop(self.plant_side, tick_fn, np.hstack([client.q_ref, client.dq_ref, client.tau_ref]),
                                     np.hstack([sensors._nq, sensors._ndq]), n_ticks, h, delay, plan.tau[0], self.n,
                                     (q_bound, dq_bound), progress=progress)

@@ -128,6 +128,28 @@ def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
     assert code == 2 and "windy" in err
 
 
+def test_fields_left_out_take_the_default_config_values(tmp_path):
+    """[run], [controller] timing and [ball] fields left out read as in cosim/configs/default.toml (one place for
+    the numbers: config.py had 2 RK4 substeps instead of 3 and a ball of 1 kg, and the metrics then failed with a
+    KeyError on a ball field left out)."""
+    import re
+    import tomllib
+
+    from cosim.config import load_config
+
+    text = CONFIG.read_text()
+    full = load_config(CONFIG)
+    sections = re.split(r"(?m)^(?=\[)", text)
+    keep = [sec for sec in sections if not sec.startswith(("[run]", "[ball]"))]
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[run]\n[ball]\n" + "".join(keep).replace("\ndelay_ticks = 1 ", "\n# delay_ticks left out "))
+    assert "delay_ticks" not in tomllib.loads(cfg.read_text())["controller"]
+    short = load_config(cfg)
+    for key in ("step", "substeps", "integrator", "release", "loop", "transport", "cvode_rtol", "extra_time"):
+        assert getattr(short, key) == getattr(full, key), key
+    assert short.ball == full.ball and short.controller == full.controller and short.scenario == full.scenario
+
+
 def test_diverging_simulation_keeps_partial_log_and_earlier_results(tmp_path, synplan, fmu_paths, good_run, capsys):
     # a spring 10^6 times stiffer: the FMU's RK4 (h = 0.25 ms) is far outside its stability region
     cfg = tmp_path / "stiff.toml"
