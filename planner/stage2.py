@@ -478,7 +478,10 @@ def ipopt_options(quiet: bool, max_iter: int, expand: bool = True, print_every: 
             # a trial point with an acos argument of (16) beyond +-1 evaluates to NaN; IPOPT cuts the step
             # back by itself, and CasADi's warning per such point was noise on every plan (the final status
             # still says Invalid_Number_Detected if it never recovers)
-            "show_eval_warnings": False}
+            "show_eval_warnings": False,
+            # no gradient of the Lagrangian w.r.t. the parameters (lam_p, unused here): nlpsol built that by reverse
+            # AD of the whole graph for every solver (230 k operations for the swing, 0.11 of its 0.16 s build)
+            "no_nlp_grad": True, "calc_lam_p": False}
     if warm_start:
         opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": WARM_MU_INIT,
                      "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6,
