@@ -16,9 +16,18 @@ parameter values used, Ks the optimised one), `release` (dict: q_e, qd_e, motor_
 x, z, xd, zd, d_opt, k), `d_opt`, `distance` (planned), `ks`, `swing_time`, `trajectory`
 (pandas DataFrame at the sample rate), `plan` (the plan.json dict), `timings` (s per stage),
 `onset` (charging.OnsetSegment: the onset/charging segment) and `swing` (stage2.SwingSolution).
+
+Threads: the linear algebra under IPOPT (MUMPS on OpenBLAS) runs on one thread (OPENBLAS_NUM_THREADS = 1 unless
+the environment sets it), so that the rounding, and so the plan, does not depend on the machine's core count;
+OpenBLAS threads on these small systems also cost time (the default warm plan 0.68 -> 0.63 s on 2 cores). It
+takes effect for the BLAS loaded after this import (IPOPT's is loaded with the first solver).
 """
-from .api import PlanResult, plan
-from .config import PlannerConfig, load_config
-from .errors import PlanError
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from .api import PlanResult, plan  # noqa: E402
+from .config import PlannerConfig, load_config  # noqa: E402
+from .errors import PlanError  # noqa: E402
 
 __all__ = ["plan", "PlanResult", "PlanError", "PlannerConfig", "load_config"]
