@@ -195,6 +195,17 @@ def judge(plant, params, t, X, U, limits):
 
 
 # --- running both ------------------------------------------------------------------------------
+def import_planners():
+    """Both planners' modules imported before anything is timed. The VHC planner imports its modules (pandas,
+    scipy.linalg, ...) on its first plan: 0.65 s of the default case's end-to-end figure until 2026-12-16, which
+    the baseline, run after it in the same process, did not pay."""
+    import importlib
+
+    for name in ("model", "planner.api", "planner.stage1", "planner.stage2", "planner.charging", "planner.dynamics",
+                 "planner.trajectory", "planner.verify", "planner.outputs", "planner.baseline_collocation"):
+        importlib.import_module(name)
+
+
 def run_vhc(config):
     from planner import plan
 
@@ -352,6 +363,7 @@ def main(argv=None):
 
     from planner import load_config
 
+    import_planners()
     print("Planner benchmark: VHC planner (eq. (7)-(13)) vs full-state direct collocation (CasADi + IPOPT)")
     # default case: the baseline optimises Ks within the config's bounds, as eq. (13) does,
     # starting from the config's ks_init
