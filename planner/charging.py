@@ -413,11 +413,10 @@ def _onset_bounds(cfg, op):
 
 
 # guessed segment durations (s), in the order tried. Before a swing from rest the segment only leaves the held
-# pose for a start at rest: the default onset (0.15 s, at duration_min) took 11 IPOPT iterations from 0.25 s, 16 from
-# 0.5 s and 36 from 1 s, to the same optimum (the second chain's 22 instead of 93 from 0.5 s; 0.15 s itself: 24 for
-# the default). A charging segment builds up thetad_0: from 1 s first the charging test plan was 1.9831 m, from
-# 0.5 s first 1.9826 m
-ONSET_GUESS_T = (0.25, 0.5, 1.0)
+# pose for a start at rest: the default onset (0.15 s, at duration_min) took 16 IPOPT iterations from 0.5 s and 36
+# from 1 s, to the same optimum. A charging segment builds up thetad_0: from 1 s first the charging test plan was
+# 1.9831 m, from 0.5 s first 1.9826 m
+ONSET_GUESS_T = (0.5, 0.25, 1.0)
 CHARGING_GUESS_T = (1.0, 0.5, 0.25)
 
 
