@@ -63,7 +63,10 @@ from .errors import PlanError
 UNBOUNDED_AFTER_RELEASE = 1e6   # vmax_after / vmax when [release] limit_after_release is off
 WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (ipopt_options)
 LATER_GUESS_BUDGET = 0.5  # share of ipopt_max_iter for the guesses after a converged one (solve_swing)
-PHASE2_WARM_BUDGET = 0.2  # share of ipopt_max_iter for phase 2 warm-started from phase 1 (_solve_lexicographic)
+PHASE2_WARM_BUDGET = 0.15  # share of ipopt_max_iter for phase 2 warm-started from phase 1 (_solve_lexicographic):
+                           # on the 23 test and variant configs a converging one took 4-34 iterations, the six
+                           # others (stiff, second chain, N 7, rate limits x 0.5, k 1, spring k 2) ran to the cap
+                           # (45 since 2026-12-16, 60 before: 0.15-0.2 s per such plan)
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 CHARGING_HOLD_BUDGET = 0.2  # share of ipopt_max_iter for a charging guess's first solve, Y_0 held (solve_swing);
                             # its last iterate starts the free solve whether it converged or not
