@@ -85,7 +85,6 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     seeds = []            # solutions of earlier k: warm starts of the next swing NLP
     partial = []          # (distance, order, st1, sw): swings short of the release state, realised last
     errors_all = []
-    realise_errors = []   # (label, k, Y_e/Y_target, PlanError) of each candidate whose realisation failed
     done = None           # (st1, sw, onset, traj, chk, rounds, margins) of the plan that is kept
     short = []            # realised plans that end short of the release state (their segment, planned
                           # together with the swing, cost release speed): kept if no k reaches it
@@ -102,9 +101,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             if label == "charging":
                 failed_charging += 1
             errors_all.append(e)
-            realise_errors.append((label, sw.k, sw.Y_e / sw.Y_target, e))
-            attempts.append({"k": sw.k, "candidate": label, "realised": False, "error": str(e),
-                             "binding": list(e.binding)})
+            attempts.append({"k": sw.k, "candidate": label, "realised": False, "Y_e/Y_target": sw.Y_e / sw.Y_target,
+                             "error": str(e), "reason": e.reason, "binding": list(e.binding)})
             return None
         finally:
             t_real += time.perf_counter() - tr
@@ -276,11 +274,12 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     timings["stage2"] = t_s2
     timings["onset_and_verify"] = t_real
     if done is None:
-        if len(realise_errors) > 1:
+        failed = [a for a in attempts if a.get("realised") is False]
+        if len(failed) > 1:
             # every candidate failed in its own way: name each, not only the last one tried
             raise PlanError("no swing candidate could be realised as a plan: " + "; ".join(
-                f"{label} swing at k = {k:.4g} (Y_e/Y_target {ye:.3g}): {e.reason}" for label, k, ye, e in realise_errors),
-                binding=list(dict.fromkeys(b for *_, e in realise_errors for b in e.binding)))
+                f"{a['candidate']} swing at k = {a['k']:.4g} (Y_e/Y_target {a['Y_e/Y_target']:.3g}): {a['reason']}"
+                for a in failed), binding=list(dict.fromkeys(b for a in failed for b in a["binding"])))
         raise errors_all[-1]
     st1, sw, onset, traj, chk, rounds, margins = done
     kind = "charging" if sw.Y0 > 1e-9 * sw.Y_target else "rest"
