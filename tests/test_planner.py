@@ -122,6 +122,32 @@ def test_determinism(base_cfg, lwr_plan):
     np.testing.assert_allclose(res2.trajectory["q1"].to_numpy(), res1.trajectory["q1"].to_numpy(), rtol=1e-9, atol=1e-12)
 
 
+def test_fine_table_is_kept_per_vhc_not_per_object(lwr_plan):
+    """trajectory.fine_table keeps the swing's fine re-integration for the next assembly of the same VHC (the
+    verify loop assembles the swing alone, then the whole plan), keyed by the integration's inputs: a swing with
+    another start (a re-solve) gets its own table, equal to a fresh integration; the kept arrays are read-only."""
+    from dataclasses import replace
+
+    from planner.dynamics import build_dynamics
+    from planner.stage2 import swing_problem
+    from planner.trajectory import fine_table, integrate_swing
+
+    res = lwr_plan[0]
+    cfg = res.config
+    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    prob = swing_problem(dyn, cfg.degree, cfg.grid)
+    sw = res.swing
+    table = fine_table(prob, sw)
+    assert fine_table(prob, replace(sw)) is table            # an equal VHC in another object: the same table
+    with pytest.raises(ValueError):
+        table[1][0] = 1.0                                     # shared by the trajectories assembled from it
+    moved = replace(sw, theta0=sw.theta0 - 1e-3)
+    other = fine_table(prob, moved)
+    assert other is not table
+    for a, b in zip(other, integrate_swing(prob, moved)):
+        np.testing.assert_array_equal(a, b)
+
+
 # Low torque: the default arm with 80 % of its torque limits. At the first k (1.5) no swing from a turning
 # point reaches the release velocity; speed_max lets a charging swing start fast enough (eq. (14)).
 CHARGING = {"limits": {"tau_max": [140.8, 80.0, 30.4]}, "charging": {"speed_max": 3.0}}
