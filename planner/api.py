@@ -62,8 +62,11 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     from .stage2 import solve_swing, swing_problem
     from .verify import margins_as_dict
 
+    from .trajectory import clear_fine_tables
+
     timings = {}
     t0 = time.perf_counter()
+    clear_fine_tables()
     cfg = load_config(config)
     try:
         plant = load_plant(cfg.model)

@@ -69,16 +69,22 @@ def integrate_swing(prob, sw, fine: int = FINE):
     return theta, Y, t
 
 
-_TABLES: dict = {}      # fine tables of the last swings: the verify loop assembles the swing alone, then the whole plan
+_TABLES: dict = {}      # fine tables of this plan's swings: the verify loop assembles the swing alone, then the whole plan
 _TABLES_MAX = 8
 
 
+def clear_fine_tables() -> None:
+    """Forget the fine tables: api.plan starts each plan with none, so that a plan never reuses a result of the
+    one before (an identical config would otherwise find its swing's table ready)."""
+    _TABLES.clear()
+
+
 def fine_table(prob, sw):
-    """`integrate_swing(prob, sw)`, kept for the next call on the same VHC (keyed by every input of the
-    integration, not by the object, so that a re-solved swing is integrated anew): 30 of the 800 ms of a
-    warm default plan were its second integration."""
-    key = (id(prob), sw.theta0, sw.theta_e, sw.ks, sw.Y0, sw.psi, sw.sigma, np.asarray(sw.coeffs, float).tobytes(),
-           np.asarray(sw.params, float).tobytes())
+    """`integrate_swing(prob, sw)`, kept for the next call on the same VHC within a plan (keyed by the problem
+    and every input of the integration, not by the object, so that a re-solved swing is integrated anew): 30
+    of the 800 ms of a warm default plan were its second integration."""
+    key = (prob.dyn.plant.name, prob.dyn.stiffness_parameter, prob.N, prob.K, sw.theta0, sw.theta_e, sw.ks, sw.Y0,
+           sw.psi, sw.sigma, np.asarray(sw.coeffs, float).tobytes(), np.asarray(sw.params, float).tobytes())
     if key not in _TABLES:
         if len(_TABLES) >= _TABLES_MAX:
             _TABLES.pop(next(iter(_TABLES)))

@@ -125,18 +125,22 @@ def test_determinism(base_cfg, lwr_plan):
 def test_fine_table_is_kept_per_vhc_not_per_object(lwr_plan):
     """trajectory.fine_table keeps the swing's fine re-integration for the next assembly of the same VHC (the
     verify loop assembles the swing alone, then the whole plan), keyed by the integration's inputs: a swing with
-    another start (a re-solve) gets its own table, equal to a fresh integration; the kept arrays are read-only."""
+    another start (a re-solve) gets its own table, equal to a fresh integration; the kept arrays are read-only;
+    each plan() starts with none (a plan does not reuse a result of the plan before)."""
     from dataclasses import replace
 
     from planner.dynamics import build_dynamics
     from planner.stage2 import swing_problem
     from planner.trajectory import fine_table, integrate_swing
 
+    from planner.trajectory import clear_fine_tables
+
     res = lwr_plan[0]
     cfg = res.config
     dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     sw = res.swing
+    clear_fine_tables()                                       # as every plan() starts
     table = fine_table(prob, sw)
     assert fine_table(prob, replace(sw)) is table            # an equal VHC in another object: the same table
     with pytest.raises(ValueError):
@@ -146,6 +150,8 @@ def test_fine_table_is_kept_per_vhc_not_per_object(lwr_plan):
     assert other is not table
     for a, b in zip(other, integrate_swing(prob, moved)):
         np.testing.assert_array_equal(a, b)
+    clear_fine_tables()
+    assert fine_table(prob, sw) is not table
 
 
 # Low torque: the default arm with 80 % of its torque limits. At the first k (1.5) no swing from a turning
