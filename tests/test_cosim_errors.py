@@ -128,7 +128,7 @@ def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
     assert code == 2 and "windy" in err
 
 
-def test_fields_left_out_take_the_default_config_values(tmp_path):
+def test_cosim_fields_left_out_take_the_default_config_values(tmp_path):
     """[run], [controller] timing and [ball] fields left out read as in cosim/configs/default.toml (one place for
     the numbers: config.py had 2 RK4 substeps instead of 3 and a ball of 1 kg, and the metrics then failed with a
     KeyError on a ball field left out)."""

@@ -131,9 +131,7 @@ def test_fine_table_is_kept_per_vhc_not_per_object(lwr_plan):
 
     from planner.dynamics import build_dynamics
     from planner.stage2 import swing_problem
-    from planner.trajectory import fine_table, integrate_swing
-
-    from planner.trajectory import clear_fine_tables
+    from planner.trajectory import clear_fine_tables, fine_table, integrate_swing
 
     res = lwr_plan[0]
     cfg = res.config
