@@ -362,7 +362,8 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     solver = op.solver(quiet, cfg.segment_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
     # guesses by y0_max, as the degree (segment_degree): a warm segment has the same y0_max, so the same degree
-    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(cfg, op.D, qe, ve, sw.y0_max > 0.0)
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
+        cfg, op.D, qe, ve, sw.y0_max > 0.0, near=warm.duration if warm is not None else None)
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
@@ -420,11 +421,17 @@ ONSET_GUESS_T = (0.5, 0.25, 1.0)
 CHARGING_GUESS_T = (1.0, 0.5, 0.25)
 
 
-def _onset_guesses(cfg, D, qe, ve, charging: bool):
+def _onset_guesses(cfg, D, qe, ve, charging: bool, near: float | None = None):
     """Deterministic guesses of a degree-D segment (ONSET_GUESS_T or, for a charging segment, CHARGING_GUESS_T):
-    start a little behind the swing's start, interior on the straight line."""
+    start a little behind the swing's start, interior on the straight line. `near`: the duration of the segment
+    that a verify re-solve starts from; its guesses are then tried nearest to it first (a stable sort). Why: the
+    charging test's re-solve from its 0.44 s segment failed from the warm point (55 iterations, infeasible),
+    then ran the 1 s guess to its cap (100 iterations, 7 s) before the 0.5 s one converged in 34 (to 0.33 s)."""
+    durations = CHARGING_GUESS_T if charging else ONSET_GUESS_T
+    if near is not None:
+        durations = sorted(durations, key=lambda T: abs(T - near))
     out = []
-    for Tg in CHARGING_GUESS_T if charging else ONSET_GUESS_T:
+    for Tg in durations:
         Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
         back = qe - ve * Tg / 2
         out.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
@@ -521,7 +528,8 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
     q0, v0, _ = swing_start_state(prob, sw)
     L = dyn.link_idx
-    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(cfg, op.D, q0[L], v0[L], sw.y0_max > 0.0)
+    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(
+        cfg, op.D, q0[L], v0[L], sw.y0_max > 0.0, near=warm_onset.duration if warm_onset is not None else None)
     solver = cp.solver(quiet, cfg.segment_max_iter)
     w_sw0 = np.array(sw.w, dtype=float).copy()
     w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)
