@@ -60,9 +60,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     from .outputs import build_plan_dict, write_outputs
     from .stage1 import solve_stage1
     from .stage2 import solve_swing, swing_problem
-    from .verify import margins_as_dict
-
     from .trajectory import clear_fine_tables
+    from .verify import margins_as_dict
 
     timings = {}
     t0 = time.perf_counter()
