@@ -23,7 +23,7 @@ what stops it and by how much. In `spring` mode, the best rigid plan with the sa
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -352,8 +352,12 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
 
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
     sw, rounds = _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet)
+    # an onset (before a swing from rest) on [charging] first_grid checkpoints first: kept if the 1 kHz check
+    # passes, else solved again on its grid before any limit is tightened (below)
+    coarse = sw.y0_max == 0.0 and 0 < cfg.onset_first_grid < cfg.onset_grid
     try:
-        onset = screened(solve_onset, cfg, sw, dyn, prob=prob, quiet=quiet)
+        onset = screened(solve_onset, replace(cfg, onset_grid=cfg.onset_first_grid) if coarse else cfg, sw, dyn,
+                         prob=prob, quiet=quiet)
     except PlanError as e_onset:
         # the swing's start cannot be reached from a held pose: plan segment and swing together
         try:
@@ -375,6 +379,17 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
                 binding=[v.describe() for v in chk.violations])
         on_sw = [v for v in chk.violations if v.segment == "swing"]
         on_on = [v for v in chk.violations if v.segment != "swing"]
+        if coarse and on_on and not on_sw and not sw.chained:
+            # over a limit between the coarse checkpoints: the onset on its own grid (a round, no margin yet),
+            # warm-started from the coarse one (its variables do not depend on the grid)
+            coarse = False
+            rounds[-1]["onset_grid_refined"] = cfg.onset_grid
+            try:
+                onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+            except PlanError:
+                sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+            continue
+        coarse = False
         margins["onset"] = tighten(margins["onset"], on_on)
         # the junction is shared: an onset limit tightened past the swing's start state moves the swing's too
         margins["swing"], moved = junction_margins(dyn, cfg, sw.k, *swing_start_state(prob, sw), sw.params,

@@ -448,7 +448,8 @@ def _onset_segment(op, wv, pvec, p, kind, Y0, st, f, q_junction) -> OnsetSegment
         raise PlanError(f"the {kind} segment ends {gap:.3g} rad away from the swing's start configuration "
                         "(the passive row (8a) does not hold there)", binding=["junction angle"])
     return OnsetSegment(kind=kind, duration=Tv, coeffs=Cf, held_pose=qh, thetad_end=float(np.sqrt(Y0)),
-                        stats={"return_status": st["return_status"], "iterations": int(st["iter_count"]), "objective": f},
+                        stats={"return_status": st["return_status"], "iterations": int(st["iter_count"]), "objective": f,
+                               "grid": op.K},      # limit checkpoints: grid + 1 (Chebyshev-Lobatto)
                         fun=op.fun, params=p, w=wv)
 
 

@@ -77,6 +77,8 @@ class PlannerConfig:
     segment_max_iter: int        # IPOPT iterations per guess of the onset/charging and chained NLPs
     charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (api.py)
     onset_grid: int              # checkpoints of the segment before a swing from rest (onset)
+    onset_first_grid: int        # the onset's first solve on this many checkpoints, onset_grid if it is over
+                                 # (0, or >= onset_grid: on onset_grid at once; api._realise)
     onset_rate_margin: float     # the onset's torque rates within (1 - margin) x their limits
     charging_grid: int           # the same before a charging swing (eq. (14))
     charging_screen_grid: int    # checkpoints of the relaxation solved first for a charging segment (0: none)
@@ -228,6 +230,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, _default("charging", "ipopt_max_iter")),
         charging_failed_max=_get(ch, "failed_max", w("charging"), int, _default("charging", "failed_max")),
         onset_grid=_get(ch, "grid", w("charging"), int, _default("charging", "grid")),
+        onset_first_grid=_get(ch, "first_grid", w("charging"), int, _default("charging", "first_grid")),
         onset_rate_margin=_get(ch, "onset_rate_margin", w("charging"), float, _default("charging", "onset_rate_margin")),
         charging_grid=_get(ch, "charging_grid", w("charging"), int, _default("charging", "charging_grid")),
         charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, _default("charging", "screen_grid")),
@@ -249,6 +252,9 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
                         f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")
     if c.onset_grid < 4 or c.charging_grid < 4:
         raise PlanError(f"{w('charging')}: grid and charging_grid must be >= 4 (got {c.onset_grid}, {c.charging_grid})")
+    if c.onset_first_grid != 0 and c.onset_first_grid < 4:
+        raise PlanError(f"{w('charging')}: first_grid must be 0 (the onset on grid at once) or >= 4 "
+                        f"(got {c.onset_first_grid})")
     if c.charging_screen_grid != 0 and not 4 <= c.charging_screen_grid < c.charging_grid:
         raise PlanError(f"{w('charging')}: screen_grid must be 0 (no screening) or in [4, charging_grid) "
                         f"(got {c.charging_screen_grid}, charging_grid {c.charging_grid})")

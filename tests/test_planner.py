@@ -583,6 +583,26 @@ def test_second_chain_1khz_samples_continuous_at_the_junction(second_chain_plan)
     check_limits(second_chain_plan)
 
 
+def test_onset_is_solved_on_its_first_grid_and_refined_only_when_over_a_limit(lwr_plan, second_chain_plan):
+    """api._realise: an onset is solved on `[charging] first_grid` checkpoints first and kept if the whole plan
+    passes its 1 kHz check (the default LWR plan); the second chain's onset is over a torque rate between those
+    checkpoints, so it is solved again on `[charging] grid`, in a round of its own that tightens no limit, and
+    that plan passes on it (before the refinement it stayed over after six tightening rounds)."""
+    res, _ = lwr_plan
+    cfg = res.config
+    assert 0 < cfg.onset_first_grid < cfg.onset_grid
+    assert res.plan["solver"]["onset"]["grid"] == cfg.onset_first_grid
+    assert not any("onset_grid_refined" in r for r in res.plan["verification"]["rounds"])
+    res2 = second_chain_plan
+    rounds = [r for r in res2.plan["verification"]["rounds"] if r.get("segment") != "swing alone"]
+    assert rounds[0]["onset_grid_refined"] == cfg.onset_grid
+    assert all("onset segment" in v for v in rounds[0]["violations"]) and rounds[0]["violations"]
+    m = res2.plan["verification"]["margins"]["onset"]     # no limit tightened for the onset
+    assert m["z"] == 0 and all(v == 0 for key in ("q_min", "q_max", "qd", "tau", "tau_rate") for v in m[key].values())
+    assert res2.plan["solver"]["onset"]["grid"] == cfg.onset_grid
+    assert not rounds[-1]["violations"]
+
+
 def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     c = small(base_cfg)
     c["release"]["psi_deg"] = 89.0
@@ -644,6 +664,8 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["failed_max"] = 0; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*charging_grid.*got 20, 3"):
         c = small(base_cfg); c["charging"]["charging_grid"] = 3; plan(c)
+    with pytest.raises(PlanError, match=r"\[charging\].*first_grid must be 0.*or >= 4 \(got 3\)"):
+        c = small(base_cfg); c["charging"]["first_grid"] = 3; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*screen_grid.*got 40, charging_grid 40"):
         c = small(base_cfg); c["charging"]["screen_grid"] = 40; plan(c)
     with pytest.raises(PlanError, match=r"\[vhc\].*path_margin must be three numbers in \[0, 0.1\).*got \[0.0005, 0.2\]"):
