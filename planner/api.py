@@ -355,9 +355,17 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     # an onset (before a swing from rest) on [charging] first_grid checkpoints first: kept if the 1 kHz check
     # passes, else solved again on its grid before any limit is tightened (below)
     coarse = sw.y0_max == 0.0 and 0 < cfg.onset_first_grid < cfg.onset_grid
+    onset = None
+    if coarse:
+        try:
+            onset = solve_onset(dyn, replace(cfg, onset_grid=cfg.onset_first_grid,
+                                             segment_max_iter=min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER)),
+                                prob, sw, quiet=quiet)
+        except PlanError:
+            coarse = False      # not found there within its budget: on its own grid at once
     try:
-        onset = screened(solve_onset, replace(cfg, onset_grid=cfg.onset_first_grid) if coarse else cfg, sw, dyn,
-                         prob=prob, quiet=quiet)
+        if onset is None:
+            onset = screened(solve_onset, cfg, sw, dyn, prob=prob, quiet=quiet)
     except PlanError as e_onset:
         # the swing's start cannot be reached from a held pose: plan segment and swing together
         try:
@@ -482,6 +490,8 @@ def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
     return held if moved <= JUNCTION_HELD_TOL else None
 
 
+ONSET_FIRST_MAX_ITER = 30   # IPOPT iterations per guess of an onset on [charging] first_grid (the default's takes 13;
+                            # the stiff spring's, k fixed at 1, took 99 there, and 21 on its own grid)
 JUNCTION_HELD_TOL = 1e-9   # rad, rad/s, rad/s^2: the held start state equals the old one (fixed variables)
 
 
