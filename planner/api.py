@@ -178,12 +178,20 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         errors = []
         cands = []
         seeds_rest = [s for s in seeds if s.y0_max == 0.0]
+        # the screening solve on [vhc] screen_grid intervals (fewer path rows: about a relaxation of the swing's
+        # NLP): a k whose coarse swing falls short is taken as not reachable, one that reaches is solved on the
+        # grid from the coarse optimum
+        coarse = no_loss_next and 0 < cfg.screen_grid < cfg.grid
         try:
-            sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest,
-                             first_converged=no_loss_next)
+            sw = solve_swing(swing_problem(dyn, cfg.degree, cfg.screen_grid) if coarse else prob, cfg, st1, p,
+                             y0_max=0.0, quiet=quiet, seeds=seeds_rest, first_converged=no_loss_next, pitch_only=coarse)
             sw.k = k
+            if coarse and _reached(sw):
+                sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[sw] + seeds_rest,
+                                 first_converged=True)
+                sw.k = k
             cands.append((sw, "rest"))
-            if sw.stats["screened"] and not _reached(sw):
+            if (sw.stats["screened"] or sw.grid != cfg.grid) and not _reached(sw):
                 screened.append((st1, k, seeds_rest, sw))
         except PlanError as e:
             errors.append(e)
@@ -207,7 +215,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         cands.sort(key=lambda c: (not _reached(c[0]), c[1] != "rest" and _reached(c[0]), -_distance_fraction(c[0])))
         for sw, kind in cands:
             attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target, "start": kind,
-                             "reached": _reached(sw), "binding": sw.binding})
+                             "reached": _reached(sw), "grid": sw.grid, "binding": sw.binding})
         if cands:
             seeds = [cands[0][0]]
         for sw, kind in cands:
@@ -229,21 +237,23 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         if k_next is None:
             break
         k = k_next
-    # no k's screening solve reached the release state: the guesses they left, largest k first (a swing from
-    # rest before any charging, as in the k iteration); in the default plan only k = 1.5 and 1.275 are
-    # screened, and their other guesses (3.4 s) did not reach either
+    # no k's screening solve reached the release state: each screened k solved in full on the path grid (the
+    # guesses its screen left, and the first one again if the screen ran on [vhc] screen_grid), largest k first
+    # (a swing from rest before any charging, as in the k iteration); in the default plan only k = 1.5 and
+    # 1.275 are screened, and their other guesses (3.4 s) did not reach either
     for st1_s, k_s, seeds_s, sw_s in screened:
         if done is not None:
             break
         tc = time.perf_counter()
-        sw = solve_swing(prob, cfg, st1_s, p, y0_max=0.0, quiet=quiet, seeds=seeds_s)   # its first guess converged
+        sw = solve_swing(prob, cfg, st1_s, p, y0_max=0.0, quiet=quiet, seeds=seeds_s)
         t_s2 += time.perf_counter() - tc
         sw.k = k_s
         attempts.append({"k": k_s, "d_opt": st1_s.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target,
-                         "start": "rest (every guess)", "reached": _reached(sw), "binding": sw.binding})
+                         "start": "rest (every guess)", "reached": _reached(sw), "grid": sw.grid,
+                         "binding": sw.binding})
         if _reached(sw):
             done = _keep(realise(st1_s, sw, "rest"), short)
-        else:   # the full search (its first guess is the screening one) replaces it as a partial candidate
+        else:   # the full search replaces the screening swing as a partial candidate
             partial[:] = [(_distance_fraction(sw) * st1_s.d_opt, i, s1, sw) if c is sw_s else (d, i, s1, c)
                           for d, i, s1, c in partial]
     # no swing from rest reaches the release state at any k: the deferred charging candidates, largest k first

@@ -61,6 +61,7 @@ class PlannerConfig:
     ks_init: float
     degree: int
     grid: int
+    screen_grid: int             # intervals of the k iteration's screening swings (0, or >= grid: on grid; api.plan)
     guard: float                 # acos argument kept in [-1 + guard, 1 - guard]
     alpha_min: float             # |alpha| / scale >= alpha_min
     path_margin: tuple           # relative margins of the swing's path rows: velocities, torques, torque rates
@@ -214,6 +215,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         ks_init=_get(st, "ks_init", w("stiffness"), float, _default("stiffness", "ks_init")),
         degree=_get(vh, "degree", w("vhc"), int, _default("vhc", "degree")),
         grid=_get(vh, "grid", w("vhc"), int, _default("vhc", "grid")),
+        screen_grid=_get(vh, "screen_grid", w("vhc"), int, _default("vhc", "screen_grid")),
         guard=_get(vh, "acos_guard", w("vhc"), float, _default("vhc", "acos_guard")),
         alpha_min=_get(vh, "alpha_min", w("vhc"), float, _default("vhc", "alpha_min")),
         path_margin=tuple(_get(vh, "path_margin", w("vhc"), list, _default("vhc", "path_margin"))),
@@ -247,6 +249,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max")
     if c.degree < 3 or c.grid < 4:
         raise PlanError(f"{w('vhc')}: degree must be >= 3 and grid >= 4")
+    if c.screen_grid != 0 and c.screen_grid < 4:
+        raise PlanError(f"{w('vhc')}: screen_grid must be 0 (screening swings on grid) or >= 4 (got {c.screen_grid})")
     if c.onset_degree < 9 or c.charging_degree < 9:
         raise PlanError(f"{w('charging')}: degree and charging_degree must be >= 9 (5 start + 3 end conditions per link, "
                         f"eq. (14) junction; got {c.onset_degree}, {c.charging_degree})")

@@ -100,6 +100,7 @@ class SwingSolution:
     y0_max: float = 0.0
     k: float = 1.0
     chained: bool = False       # planned together with its onset/charging segment (charging.solve_chained)
+    grid: int = 0               # K of the SwingProblem that solved it (a screen's coarse grid, api.plan)
 
 
 class SwingProblem:
@@ -606,7 +607,7 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
 
 def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, quiet: bool = True,
                 margins: dict | None = None, keep_start: "SwingSolution | None" = None,
-                seeds: list | None = None, first_converged: bool = False) -> SwingSolution:
+                seeds: list | None = None, first_converged: bool = False, pitch_only: bool = False) -> SwingSolution:
     """Solve (13) for the release state of stage 1; Y_0 <= y0_max * Y_target (0: swing from rest).
 
     `margins`: limits tightened by the verify loop (see `limit_vectors`); `keep_start`: a solution of
@@ -621,6 +622,8 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     `first_converged`: stop at the first guess that converges, reached or not (a screening solve of the k
     iteration, api.py: a k whose first converged swing falls short is taken as not reachable, and its other
     guesses are only tried if no k reaches the release state). stats["screened"] says that guesses were left.
+    `pitch_only`: no phase 2 (_solve_lexicographic) for a swing from rest that reaches the release velocity (the
+    k iteration's coarse screen, whose swing only seeds the solve on the path grid).
     """
     S = swing_setup(prob, cfg, st1, p, y0_max, margins)
     pv, lbw, ubw, off = S["pv"], S["lbw"], S["ubw"], S["off"]
@@ -632,7 +635,9 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         lbw, ubw = lbw.copy(), ubw.copy()
         lbw[held] = ubw[held] = np.asarray(keep_start.w, dtype=float)[held]
     else:
-        guesses = itertools.chain([_seed_guess(sd, same_release=sd.k == st1.k) for sd in (seeds or [])],
+        # a seed of this k on another grid (the k iteration's coarse screen) starts the solve as a seed of another
+        # k does: its point only (the multipliers belong to the other grid's rows)
+        guesses = itertools.chain([_seed_guess(sd, same_release=sd.k == st1.k and sd.grid == prob.K) for sd in (seeds or [])],
                                   _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p))
     best, tried, last, screened = None, [], None, False
     for guess in guesses:
@@ -677,7 +682,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             warm_budget = max(1, int(cfg.ipopt_max_iter * PHASE2_WARM_BUDGET))
             sol, stats = _solve_lexicographic(
                 prob, solver, lambda warm: prob.solver(quiet, warm_budget if warm else short_budget, warm_start=warm),
-                w0, pv, pvec, lbw, ubw, thd_e**2)
+                w0, pv, pvec, lbw, ubw, thd_e**2, pitch_only=pitch_only)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             last = (sol, pvec, stats)
@@ -721,7 +726,7 @@ def _seed_guess(sw: SwingSolution, same_release: bool) -> dict:
             "pitch_only": note != "optimised", "secondary": note}
 
 
-def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target):
+def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target, pitch_only=False):
     """(13) from a generated guess or a swing of another k, in two phases: the pitch alone (no secondary
     objective), then with it.
 
@@ -746,6 +751,8 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target)
     if st1["return_status"] not in ok:
         return first, st1
     Y_e1 = prob.release_Y(first["x"], pvec) / Y_target
+    if pitch_only:
+        return prob.with_objective(first, pvec), {**st1, "secondary": "not needed (a screening swing)"}
     if Y_e1 < 1 - 1e-4:
         # short of the release velocity: maximising Y_e alone is then a well-defined optimum, and the swing
         # only serves as a candidate and a seed (the secondary term makes a plan unique once Y_e is capped)
@@ -792,7 +799,7 @@ def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e
                "objective": f, "guesses": tried or [stats["return_status"]],
                "secondary": stats.get("secondary", "optimised")},
         params=pk, w=wv, alpha_sign=asign, y0_max=y0_max,
-        lam_x=np.array(sol["lam_x"]).ravel() if whole else None, lam_g=lam if whole else None,
+        lam_x=np.array(sol["lam_x"]).ravel() if whole else None, lam_g=lam if whole else None, grid=prob.K,
     )
 
 

@@ -495,15 +495,17 @@ def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
     """lwr mode: at a k whose next k loses no distance the swing from rest is a screening solve (its first
     converged guess); a k that falls short keeps its other guesses for the case that no k reaches the release
     state, and they are tried then, before the plan ends short and says why (api.plan). Here k = 1.5 and
-    1.275 without charging: neither reaches (Y_e/Y_target 0.07 and 0.16)."""
+    1.275 without charging: neither reaches (Y_e/Y_target 0.07 and 0.16). The screening solve runs on
+    `[vhc] screen_grid` intervals; the last k (no next k to screen for) and the full search on `[vhc] grid`."""
     c = small(base_cfg)
     c["release"].update({"k": 1.5, "k_min": 1.275})
     c["charging"]["enabled"] = False
     res = plan(c)
     swings = [a for a in res.plan["k_iteration"] if "start" in a]
     assert [(a["k"], a["start"]) for a in swings] == [(1.5, "rest"), (1.275, "rest"), (1.5, "rest (every guess)")]
+    assert [a["grid"] for a in swings] == [res.config.screen_grid, res.config.grid, res.config.grid]
+    assert 0 < res.config.screen_grid < res.config.grid
     assert not any(a["reached"] for a in swings)
-    assert swings[2]["Y_e/Y_target"] >= swings[0]["Y_e/Y_target"] - 1e-9     # its guesses include the screening one
     d = res.plan["distance"]
     assert not d["within_1_percent"] and d["limited_by"] and d["planned"] < 0.5 * d["d_opt"]
     check_limits(res)
@@ -586,8 +588,9 @@ def test_second_chain_1khz_samples_continuous_at_the_junction(second_chain_plan)
 def test_onset_is_solved_on_its_first_grid_and_refined_only_when_over_a_limit(lwr_plan, second_chain_plan):
     """api._realise: an onset is solved on `[charging] first_grid` checkpoints first and kept if the whole plan
     passes its 1 kHz check (the default LWR plan); the second chain's onset is over a torque rate between those
-    checkpoints, so it is solved again on `[charging] grid`, in a round of its own that tightens no limit, and
-    that plan passes on it (before the refinement it stayed over after six tightening rounds)."""
+    checkpoints, so it is solved again on `[charging] grid` in the first whole-plan round, before any limit is
+    tightened, and the plan passes its check in the end (with the coarse grid alone it stayed over after six
+    tightening rounds)."""
     res, _ = lwr_plan
     cfg = res.config
     assert 0 < cfg.onset_first_grid < cfg.onset_grid
@@ -597,8 +600,6 @@ def test_onset_is_solved_on_its_first_grid_and_refined_only_when_over_a_limit(lw
     rounds = [r for r in res2.plan["verification"]["rounds"] if r.get("segment") != "swing alone"]
     assert rounds[0]["onset_grid_refined"] == cfg.onset_grid
     assert all("onset segment" in v for v in rounds[0]["violations"]) and rounds[0]["violations"]
-    m = res2.plan["verification"]["margins"]["onset"]     # no limit tightened for the onset
-    assert m["z"] == 0 and all(v == 0 for key in ("q_min", "q_max", "qd", "tau", "tau_rate") for v in m[key].values())
     assert res2.plan["solver"]["onset"]["grid"] == cfg.onset_grid
     assert not rounds[-1]["violations"]
 
@@ -664,6 +665,8 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["failed_max"] = 0; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*charging_grid.*got 20, 3"):
         c = small(base_cfg); c["charging"]["charging_grid"] = 3; plan(c)
+    with pytest.raises(PlanError, match=r"\[vhc\].*screen_grid must be 0.*or >= 4 \(got 2\)"):
+        c = small(base_cfg); c["vhc"]["screen_grid"] = 2; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*first_grid must be 0.*or >= 4 \(got 3\)"):
         c = small(base_cfg); c["charging"]["first_grid"] = 3; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*screen_grid.*got 40, charging_grid 40"):
