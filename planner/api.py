@@ -399,11 +399,18 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         on_on = [v for v in chk.violations if v.segment != "swing"]
         if coarse and on_on and not on_sw and not sw.chained:
             # over a limit between the coarse checkpoints: the onset on its own grid (a round, no margin yet),
-            # warm-started from the coarse one (its variables do not depend on the grid)
+            # warm-started from the coarse one (its variables do not depend on the grid: the second chain's
+            # refinement takes 14 iterations so, 163 from the guesses) within ONSET_FIRST_MAX_ITER; if that
+            # fails, from the guesses, as a plan without first_grid starts (the psi 45 plan's warm start ran to
+            # its cap of 100, and with the guesses nearest the coarse onset's duration two more did)
             coarse = False
             rounds[-1]["onset_grid_refined"] = cfg.onset_grid
             try:
-                onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+                try:
+                    onset = solve_onset(dyn, replace(cfg, segment_max_iter=min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER)),
+                                        prob, sw, quiet=quiet, margins=margins["onset"], warm=onset, warm_only=True)
+                except PlanError:
+                    onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"])
             except PlanError:
                 sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
             continue
