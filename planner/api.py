@@ -365,12 +365,11 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     # an onset (before a swing from rest) on [charging] first_grid checkpoints first: kept if the 1 kHz check
     # passes, else solved again on its grid before any limit is tightened (below)
     coarse = sw.y0_max == 0.0 and 0 < cfg.onset_first_grid < cfg.onset_grid
+    capped = replace(cfg, segment_max_iter=min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER))
     onset = None
     if coarse:
         try:
-            onset = solve_onset(dyn, replace(cfg, onset_grid=cfg.onset_first_grid,
-                                             segment_max_iter=min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER)),
-                                prob, sw, quiet=quiet)
+            onset = solve_onset(dyn, replace(capped, onset_grid=cfg.onset_first_grid), prob, sw, quiet=quiet)
         except PlanError:
             coarse = False      # not found there within its budget: on its own grid at once
     try:
@@ -407,8 +406,8 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
             rounds[-1]["onset_grid_refined"] = cfg.onset_grid
             try:
                 try:
-                    onset = solve_onset(dyn, replace(cfg, segment_max_iter=min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER)),
-                                        prob, sw, quiet=quiet, margins=margins["onset"], warm=onset, warm_only=True)
+                    onset = solve_onset(dyn, capped, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset,
+                                        warm_only=True)
                 except PlanError:
                     onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"])
             except PlanError:

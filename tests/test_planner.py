@@ -587,7 +587,7 @@ def test_second_chain_1khz_samples_continuous_at_the_junction(second_chain_plan)
 
 def test_onset_is_solved_on_its_first_grid_and_refined_only_when_over_a_limit(lwr_plan, second_chain_plan):
     """api._realise: an onset is solved on `[charging] first_grid` checkpoints first and kept if the whole plan
-    passes its 1 kHz check (the default LWR plan); the second chain's onset is over a torque rate between those
+    passes its 1 kHz check (the default LWR plan); the second chain's onset is over a limit between those
     checkpoints, so it is solved again on `[charging] grid` in the first whole-plan round, before any limit is
     tightened, and the plan passes its check in the end (with the coarse grid alone it stayed over after six
     tightening rounds)."""
