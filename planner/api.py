@@ -407,7 +407,7 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
             try:
                 try:
                     onset = solve_onset(dyn, capped, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset,
-                                        warm_only=True)
+                                        max_guesses=1)
                 except PlanError:
                     onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"])
             except PlanError:
@@ -506,8 +506,9 @@ def _resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
     return held if moved <= JUNCTION_HELD_TOL else None
 
 
-ONSET_FIRST_MAX_ITER = 30   # IPOPT iterations per guess of an onset on [charging] first_grid (the default's takes 13;
-                            # the stiff spring's, k fixed at 1, took 99 there, and 21 on its own grid)
+ONSET_FIRST_MAX_ITER = 30   # IPOPT iterations per guess of an onset on [charging] first_grid and of its warm
+                            # refinement (the default's takes 13, psi 45's 19; the stiff spring's, k fixed at 1,
+                            # took 99 there, and 21 on its own grid)
 JUNCTION_HELD_TOL = 1e-9   # rad, rad/s, rad/s^2: the held start state equals the old one (fixed variables)
 
 

@@ -346,12 +346,12 @@ def onset_problem(dyn, D: int, K: int) -> OnsetProblem:
 
 
 def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = None,
-                warm: "OnsetSegment | None" = None, warm_only: bool = False) -> OnsetSegment:
+                warm: "OnsetSegment | None" = None, max_guesses: int | None = None) -> OnsetSegment:
     """Plan the onset/charging segment ending at the swing's start state (see module doc).
 
     `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
-    first initial guess; `warm_only`: no generated guesses after it (the onset refined from a coarse
-    grid, api._realise).
+    first initial guess; `max_guesses`: try only the first ones (the onset's first solve on a coarse
+    grid and its refinement, api._realise).
     """
     op = onset_problem(dyn, segment_degree(cfg, sw), segment_grid(cfg, sw))
     p = sw.params
@@ -363,8 +363,9 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     solver = op.solver(quiet, cfg.segment_max_iter)
     lbw, ubw = _onset_bounds(cfg, op)
     # guesses by y0_max, as the degree (segment_degree): a warm segment has the same y0_max, so the same degree
-    guesses = ([warm.w] if warm is not None else []) + ([] if warm_only else _onset_guesses(
-        cfg, op.D, qe, ve, sw.y0_max > 0.0, near=warm.duration if warm is not None else None))
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
+        cfg, op.D, qe, ve, sw.y0_max > 0.0, near=warm.duration if warm is not None else None)
+    guesses = guesses[:max_guesses]
     best, statuses = None, []
     for w0 in guesses:
         sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
