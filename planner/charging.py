@@ -350,8 +350,8 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     """Plan the onset/charging segment ending at the swing's start state (see module doc).
 
     `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
-    first initial guess; `max_guesses`: try only the first ones (the onset's first solve on a coarse
-    grid and its refinement, api._realise).
+    first initial guess; `max_guesses`: try only the first ones (the warm refinement of an onset first
+    solved on a coarse grid: the warm segment alone, api._realise).
     """
     op = onset_problem(dyn, segment_degree(cfg, sw), segment_grid(cfg, sw))
     p = sw.params
