@@ -67,6 +67,10 @@ PHASE2_WARM_BUDGET = 0.15  # share of ipopt_max_iter for phase 2 warm-started fr
                            # on the 23 test and variant configs a converging one took 4-34 iterations, the six
                            # others (stiff, second chain, N 7, rate limits x 0.5, k 1, spring k 2) ran to the cap
                            # (45 since 2026-12-16, 60 before: 0.15-0.2 s per such plan)
+PHASE2_ABORT_OVER = 0.25  # a warm phase 2 stops once an iterate is over a (scaled) limit row by this much
+                          # (_LimitWatch): on the test configs a converging phase 2 stayed within 0.024 of its
+                          # limits at every iterate, the stiff one that never converges was 1.1-1.95 over from
+                          # iteration 12 to its cap of 45
 Y_MIN = 1e-4            # Y / Y_target after the start (theta strictly increasing)
 CHARGING_HOLD_BUDGET = 0.2  # share of ipopt_max_iter for a charging guess's first solve, Y_0 held (solve_swing);
                             # its last iterate starts the free solve whether it converged or not
@@ -337,15 +341,18 @@ class SwingProblem:
         # eq. (11)/(14): Y_e is affine in Y_0 -> E = dY_e/dY_0, Q = Y_e(Y_0 = 0)
         self.EQ = ca.Function("EQ", [w, pvec], [ca.jacobian(Y[K], W["y0"]) / Yt, ca.substitute(Y[K], W["y0"], 0)])
         self._solvers = {}
+        self._watches = {}
         self._sx = None         # expanded_nlp(self.nlp), built with the first solver
 
-    def solver(self, quiet: bool, max_iter: int, warm_start: bool = False, charging: bool = False):
+    def solver(self, quiet: bool, max_iter: int, warm_start: bool = False, charging: bool = False,
+               watch: bool = False):
         """IPOPT for (13); `warm_start`: IPOPT's warm start (the initial point and multipliers of a solution
         kept, a small initial barrier) for a re-solve of the same release state under tightened limits;
         `charging`: for a swing after a charging segment (y0_max > 0), whose L-BFGS update keeps IPOPT's
         Sherman-Morrison solves (ipopt_options): with the faster "extended" one the charging test's charging
-        swing stayed at the swing-from-rest optimum (Y_e/Y_target 0.07 instead of 1.0)."""
-        key = (quiet, max_iter, warm_start, charging)
+        swing stayed at the swing-from-rest optimum (Y_e/Y_target 0.07 instead of 1.0); `watch`: stopped by
+        `_LimitWatch` once an iterate leaves the limits by PHASE2_ABORT_OVER (phase 2, _solve_lexicographic)."""
+        key = (quiet, max_iter, warm_start, charging, watch)
         if key not in self._solvers:
             # expand: SX graph, faster evaluations. Quasi-Newton (L-BFGS) Hessian: with 16 decision variables
             # (default chain) it needs about as many iterations as the exact one (57 vs 51 at k = 1.084), and
@@ -360,6 +367,10 @@ class SwingProblem:
             nlp, derivatives = self._sx
             opts.update(derivatives)
             name = "swing" + ("_charging" if charging else "") + ("_warm" if warm_start else "")
+            if watch:
+                # the callback object must live as long as its solver
+                self._watches[key] = _LimitWatch(name + "_watch", nlp["x"].numel(), self.lbg, self.ubg, PHASE2_ABORT_OVER)
+                opts["iteration_callback"] = self._watches[key]
             self._solvers[key] = ca.nlpsol(name, "ipopt", nlp, opts)
         return self._solvers[key]
 
@@ -447,6 +458,48 @@ class SwingProblem:
             out += sorted(names)
             i += n
         return out
+
+
+class _LimitWatch(ca.Callback):
+    """IPOPT's iteration callback for a warm phase 2 of (13): asks IPOPT to stop (User_Requested_Stop) once an
+    iterate is more than `over` outside the bounds of its constraint rows g (the limit rows are scaled by
+    their limits). Such a phase 2 had left phase 1's optimum for good: on the test configs none that went
+    that far converged within its budget, and phase 1's swing is kept in the end either way
+    (_solve_lexicographic). Inputs: nlpsol's outputs at the iterate; output: 1 to stop, else 0."""
+
+    def __init__(self, name: str, nx: int, lbg: np.ndarray, ubg: np.ndarray, over: float):
+        ca.Callback.__init__(self)
+        self._nx, self._lbg, self._ubg, self._over = nx, np.asarray(lbg, float), np.asarray(ubg, float), over
+        self._g = ca.nlpsol_out().index("g")
+        self.construct(name, {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "stop"
+
+    def get_sparsity_in(self, i):
+        n = ca.nlpsol_out(i)
+        if n == "f":
+            return ca.Sparsity.scalar()
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self._nx)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self._lbg.size)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        g = np.asarray(arg[self._g], dtype=float).ravel()
+        with np.errstate(invalid="ignore"):      # a NaN row (acos beyond +-1) is IPOPT's to handle
+            out = np.nanmax(np.maximum(self._lbg - g, g - self._ubg), initial=0.0)
+        return [1.0 if out > self._over else 0.0]
 
 
 def expanded_nlp(nlp: dict, name: str, jac_g=None):
@@ -681,7 +734,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         else:
             warm_budget = max(1, int(cfg.ipopt_max_iter * PHASE2_WARM_BUDGET))
             sol, stats = _solve_lexicographic(
-                prob, solver, lambda warm: prob.solver(quiet, warm_budget if warm else short_budget, warm_start=warm),
+                prob, solver, lambda warm: prob.solver(quiet, warm_budget if warm else short_budget, warm_start=warm, watch=warm),
                 w0, pv, pvec, lbw, ubw, thd_e**2, pitch_only=pitch_only)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):

@@ -555,7 +555,9 @@ def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
     assert d["within_1_percent"], d
     assert res.ks == pytest.approx(2000.0)
     assert [s["kind"] for s in res.plan["segments"]] == ["onset", "swing"]
-    assert res.plan["solver"]["stage2"]["secondary"]    # the plan says whether the effort term was optimised
+    # the plan says whether the effort term was optimised: here its warm phase 2 leaves the limits (1.1-1.95
+    # over from its 12th iterate, never converging within its 45) and is stopped there (stage2._LimitWatch)
+    assert "User_Requested_Stop" in res.plan["solver"]["stage2"]["secondary"]
     check_junction(res)
     check_limits(res)
 

@@ -60,3 +60,22 @@ def test_phase_2_that_converges_warm_is_kept():
     log, stats = _run(sec_time=0, warm_status=OK, cold_status=OK)
     assert log == ["phase 1", "warm"] and stats["secondary"] == "optimised"
     assert stats["iter_count"] == 14      # both phases' iterations
+
+
+def test_limit_watch_stops_an_iterate_far_outside_the_limits_only():
+    """stage2._LimitWatch, IPOPT's iteration callback of a warm phase 2: 1 (stop) once a row of g is more than
+    `over` outside [lbg, ubg], on either side or on a one-sided row; a NaN row (acos beyond +-1) alone is not."""
+    from planner.stage2 import _LimitWatch
+
+    lbg, ubg = np.array([-1.0, 0.0, 1.0]), np.array([1.0, np.inf, np.inf])
+    watch = _LimitWatch("watch_test", 2, lbg, ubg, over=0.25)
+
+    def stop(g):
+        return float(watch(x=np.zeros(2), g=np.array(g, float))["stop"])
+
+    assert stop([0.5, 3.0, 1.0]) == 0.0
+    assert stop([1.2, 0.0, 1.0]) == 0.0          # within `over` of the bound
+    assert stop([1.3, 0.0, 1.0]) == 1.0
+    assert stop([0.0, -0.3, 1.0]) == 1.0
+    assert stop([0.0, 0.0, 0.7]) == 1.0
+    assert stop([np.nan, 0.0, 1.0]) == 0.0
