@@ -272,14 +272,21 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings;
     # realising one can cost most of its distance, so the next is tried while its estimate is longer)
     if done is None:
+        realised_est = []   # estimates of the partial swings realised here
         for d_est, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
             if short and d_est <= max(r[3].distance for r in short):
                 break      # an upper estimate (its swing alone) that cannot beat a realised plan
+            if any(d_est >= (1 - REACHED_TOL) * e for e in realised_est):
+                # as long as one realised before it, within what counts as reaching: realising it too cost
+                # 3 s at psi 45 (the swings from rest at k = 1.084 and 1, 98.14 % of Y_target each,
+                # realised to 1.48056 and 1.48067 m)
+                continue
             if sw_p.y0_max > 0 and charging_capped(sw_p.k, st1_p.d_opt):
                 continue
             r = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
             if r is not None:
                 short.append(r)
+                realised_est.append(d_est)
         if short:
             done = max(short, key=lambda r: r[3].distance)
     timings["stage1"] = t_s1

@@ -698,7 +698,11 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         pvec = prob.pack_params(pv)
         # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
         short_budget = max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET))
-        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None else short_budget, charging=y0_max > 0.0)
+        # a screening swing (pitch_only) gets the later guesses' budget for its first guess too: at psi 45 the
+        # k = 1.5 screen's first guess ran to the cap of 300 without converging (1.5 s) and its second converged
+        # in 130; the screens that converge take 24-47 in the default plan
+        solver = prob.solver(quiet, cfg.ipopt_max_iter if best is None and not pitch_only else short_budget,
+                             charging=y0_max > 0.0)
         if "w0" in guess:      # a solution of (13): of another k (seed) or of this one (warm re-solve)
             w0 = np.array(guess["w0"], dtype=float).copy()
             w0[off + 1] = min(w0[off + 1], y0_max)
