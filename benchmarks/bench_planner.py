@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import copy
 import math
+import resource
 import time
 
 import numpy as np
@@ -206,16 +207,27 @@ def import_planners():
         importlib.import_module(name)
 
 
+def cpu_time() -> float:
+    """CPU seconds of this process and of its reaped children (the planner's screening child, planner/ahead.py):
+    the VHC planner may use a second core end to end, the baseline does not."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def run_vhc(config):
     from planner import plan
 
+    c0 = cpu_time()
     t0 = time.perf_counter()
     result = plan(config, out_dir=None, quiet=True)
     wall = time.perf_counter() - t0
+    cpu = cpu_time() - c0
     tm = result.timings
-    solve = sum(tm.get(k, 0.0) for k in ("stage1", "stage2", "onset_and_verify"))
-    swing_solve = sum(tm.get(k, 0.0) for k in ("stage2", "onset_and_verify"))
-    return result, wall, solve, swing_solve
+    # the screens solved ahead in a child happen within build_while_screening (with the builds)
+    solve = sum(tm.get(k, 0.0) for k in ("stage1", "stage2", "onset_and_verify", "build_while_screening"))
+    swing_solve = sum(tm.get(k, 0.0) for k in ("stage2", "onset_and_verify", "build_while_screening"))
+    return result, wall, solve, swing_solve, cpu
 
 
 def stage1_target(config):
@@ -245,9 +257,11 @@ def run_baseline(result, mesh, ks_mode, ks_value, T_guess):
     params = plant.parameter_vector(overrides)
     opts = CollocationOptions(n_intervals=mesh, ks=ks_mode, stiffness_param=cfg.stiffness_parameter, T_guess=T_guess,
                               ipopt={"max_wall_time": 600.0})
+    c0 = cpu_time()
     t0 = time.perf_counter()
     sol = solve_baseline(plant, limits, target, opts, params)
     wall = time.perf_counter() - t0
+    sol.cpu_time = cpu_time() - c0
     return sol, wall, plant, dyn, limits
 
 
@@ -274,7 +288,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
 
     clear_problem_caches()     # each case's first run builds its NLPs (cold), whatever ran before it
     try:
-        result, vhc_wall, vhc_solve, vhc_swing = run_vhc(config)
+        result, vhc_wall, vhc_solve, vhc_swing, vhc_cpu = run_vhc(config)
     except PlanError as exc:
         # no VHC plan: the baseline still gets stage 1's release target (same config, first k)
         print(f"VHC planner failed ({time.perf_counter() - t_case:.1f} s): {exc}")
@@ -286,7 +300,9 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         tv, Xv, Uv = vhc_samples(result, plant, dyn)
         jv = judge(plant, params_vhc, tv, Xv, Uv, limits)
         print(f"VHC planner: wall {vhc_wall:.2f} s (build + solve, stages 1 and 2, 1 kHz trajectory), "
-              f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset + verify {vhc_swing:.2f} s)")
+              f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset + verify {vhc_swing:.2f} s, "
+              f"with the builds while the screens run ahead {result.timings.get('build_while_screening', 0):.2f} s), "
+              f"CPU {vhc_cpu:.2f} s (with the screening child)")
         print(f"    d_opt {result.d_opt:.4f} m, planned d {result.distance:.4f} m, Ks {result.ks:.0f} N.m/rad, "
               f"swing {result.swing_time:.3f} s, trajectory {tv[-1]:.3f} s")
         print(_fmt_judge(jv))
@@ -303,7 +319,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
             for kind in ("cold", "warm"):
                 if kind == "cold":
                     clear_problem_caches()
-                r_fixed, fixed_wall, _, fixed_swing = run_vhc(raw)
+                r_fixed, fixed_wall, _, fixed_swing, _ = run_vhc(raw)
                 fixed[kind] = (fixed_wall, r_fixed.distance)
                 print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}), {kind}: wall "
                       f"{fixed_wall:.2f} s (stage 2 + onset + 1 kHz verify {fixed_swing:.2f} s), "
@@ -329,6 +345,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         # speed-up of the VHC planner = baseline time / VHC time (target >= 20 at an equal or longer pitch)
         print(f"    VHC speed-up (baseline time / VHC time): wall {wall / vhc_wall:.3g}x, solve {sol.solve_time / vhc_solve:.3g}x "
               f"(baseline solve / VHC swing + onset solve {sol.solve_time / max(vhc_swing, 1e-9):.3g}x); "
+              f"CPU {sol.cpu_time / max(vhc_cpu, 1e-9):.3g}x; "
               f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
         if fixed is not None:
             print(f"    like for like (same release target): baseline wall / VHC wall {wall / fixed['cold'][0]:.3g}x "

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import PlannerConfig, check_against_plant, load_config
+from .ahead import Ahead
+from .ahead import available as ahead_available
 from .errors import PlanError
 
 REACHED_TOL = 1e-3   # Y_e / Y_target >= 1 - REACHED_TOL counts as reaching the release state
@@ -163,6 +165,21 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
         return None
 
+    # the k iteration's coarse screens solved ahead in a child process while this one builds the NLPs needed
+    # after them ([vhc] screen_ahead): only where those are not built yet (the first plan of a process)
+    ahead = None
+    if (cfg.screen_ahead and _screens_at(cfg, stage1_at, k) and prob.needs_build() and ahead_available()):
+        ahead = Ahead(lambda: _screen_chain(dyn, cfg, p, stage1_at, quiet))
+    screens_ahead = _ScreensAhead(None)
+    if ahead is not None:
+        ta = time.perf_counter()
+        try:
+            _build_after_screens(dyn, cfg, prob, quiet)
+            screens_ahead = _ScreensAhead(ahead.result(), ahead.error)
+        finally:
+            ahead.close()
+        # the builds and the wait for the child; the screens' IPOPT statistics come with their swings
+        timings["build_while_screening"] = time.perf_counter() - ta
     deferred = []   # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
     screened = []   # (st1, k, seeds, swing): screening solves that fell short, their other guesses left
     while True:
@@ -170,7 +187,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         k_next = _next_k(cfg, k)
         # the next k loses no distance (lwr mode: d_opt does not depend on k): a shorter swing at this k only
         # matters if no k reaches the release state, so the swing from rest is a screening solve
-        no_loss_next = k_next is not None and stage1_at(k_next).d_opt >= st1.d_opt * (1 - REACHED_TOL)
+        no_loss_next = _no_loss_next(cfg, stage1_at, k)
         tb = time.perf_counter()
         # a stage-2 failure at this k means "k not reachable": record it and try the next k.
         # Candidates in order: the swing from rest, then (if it falls short, or if its onset segment
@@ -181,10 +198,13 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         # the screening solve on [vhc] screen_grid intervals (fewer path rows: about a relaxation of the swing's
         # NLP): a k whose coarse swing falls short is taken as not reachable, one that reaches is solved on the
         # grid from the coarse optimum
-        coarse = no_loss_next and 0 < cfg.screen_grid < cfg.grid
+        coarse = _screens_at(cfg, stage1_at, k)
         try:
-            sw = solve_swing(swing_problem(dyn, cfg.degree, cfg.screen_grid) if coarse else prob, cfg, st1, p,
-                             y0_max=0.0, quiet=quiet, seeds=seeds_rest, first_converged=no_loss_next, pitch_only=coarse)
+            if coarse:
+                sw = screens_ahead.take(st1, seeds_rest) or _screen(dyn, cfg, st1, p, seeds_rest, quiet)
+            else:
+                sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest,
+                                 first_converged=no_loss_next)
             sw.k = k
             if coarse and _reached(sw):
                 sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[sw] + seeds_rest,
@@ -310,6 +330,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     plan_dict["verification"] = verification
     timings["total"] = time.perf_counter() - t0
     plan_dict["solver"]["timings_s"] = timings
+    # which screens a child process solved ahead and which of them the k loop took ([vhc] screen_ahead)
+    plan_dict["solver"]["screens_ahead"] = screens_ahead.report()
     if out_dir is not None:
         write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
     params = {n: float(v) for n, v in zip(plant.parameter_names, sw.params)}
@@ -318,6 +340,95 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
         trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw,
     )
+
+
+def _no_loss_next(cfg, stage1_at, k) -> bool:
+    """The k iteration's next k loses no distance (lwr mode: d_opt does not depend on k)."""
+    k_next = _next_k(cfg, k)
+    return k_next is not None and stage1_at(k_next).d_opt >= stage1_at(k).d_opt * (1 - REACHED_TOL)
+
+
+def _screens_at(cfg, stage1_at, k) -> bool:
+    """The swing from rest at k is a coarse screening solve ([vhc] screen_grid; plan's k loop)."""
+    return _no_loss_next(cfg, stage1_at, k) and 0 < cfg.screen_grid < cfg.grid
+
+
+def _screen(dyn, cfg, st1, p, seeds, quiet):
+    """The coarse screening swing from rest at st1.k: phase 1 only, on [vhc] screen_grid intervals, stopped at
+    the first converged guess. Raises PlanError as solve_swing does."""
+    from .stage2 import solve_swing, swing_problem
+
+    sw = solve_swing(swing_problem(dyn, cfg.degree, cfg.screen_grid), cfg, st1, p, y0_max=0.0, quiet=quiet,
+                     seeds=seeds, first_converged=True, pitch_only=True)
+    sw.k = st1.k
+    return sw
+
+
+def _stage1_key(st1) -> tuple:
+    return (st1.k, st1.psi, st1.motor_qd_e, tuple(np.asarray(st1.q_e).ravel()), tuple(np.asarray(st1.qd_e).ravel()))
+
+
+def _screen_chain(dyn, cfg, p, stage1_at, quiet) -> list:
+    """The screens of plan's k loop from `[release] k` on, each seeded by the one before as there, up to the
+    first that reaches the release state or the first k that is not screened (run ahead in a child process):
+    [(stage-1 key, the seeds' w, SwingSolution or (reason, binding) of its PlanError)]."""
+    out, seeds, k = [], [], cfg.k
+    while k is not None and _screens_at(cfg, stage1_at, k):
+        st1 = stage1_at(k)
+        key = (_stage1_key(st1), [np.asarray(s.w).copy() for s in seeds])
+        try:
+            sw = _screen(dyn, cfg, st1, p, seeds, quiet)
+        except PlanError as e:
+            out.append((*key, (e.reason, list(e.binding))))
+        else:
+            out.append((*key, sw))
+            seeds = [sw]
+            if _reached(sw):
+                break
+        k = _next_k(cfg, k)
+    return out
+
+
+class _ScreensAhead:
+    """The screens a child process solved (_screen_chain), taken by plan's k loop where its own stage-1 result
+    and seeds are the child's, bit for bit (so the swing is the one it would solve itself); else None."""
+
+    def __init__(self, chain: list | None, error: str | None = None):
+        self._chain = list(chain or [])
+        self._solved, self._taken, self._error = len(self._chain), 0, error
+
+    def report(self) -> dict:
+        return {"solved": self._solved, "taken": self._taken, **({"error": self._error} if self._error else {})}
+
+    def take(self, st1, seeds):
+        key = _stage1_key(st1)
+        for i, (k1, seed_ws, outcome) in enumerate(self._chain):
+            if k1 == key and len(seed_ws) == len(seeds) and all(
+                    np.array_equal(a, np.asarray(s.w)) for a, s in zip(seed_ws, seeds)):
+                del self._chain[i]
+                self._taken += 1
+                if isinstance(outcome, tuple):
+                    raise PlanError(outcome[0], binding=outcome[1])
+                return outcome
+        return None
+
+
+def _build_after_screens(dyn, cfg, prob, quiet) -> None:
+    """Build the NLP solvers that a plan whose screen reaches the release state needs next (its swing on the
+    path grid, its onset on the first onset grid), while a child process solves the screens."""
+    from .charging import onset_problem
+    from .stage2 import build_rest_solvers
+
+    build_rest_solvers(prob, cfg, quiet)
+    if 0 < cfg.onset_first_grid < cfg.onset_grid:
+        onset_problem(dyn, cfg.onset_degree, cfg.onset_first_grid).solver(quiet, _first_onset_max_iter(cfg))
+    else:
+        onset_problem(dyn, cfg.onset_degree, cfg.onset_grid).solver(quiet, cfg.segment_max_iter)
+
+
+def _first_onset_max_iter(cfg) -> int:
+    """IPOPT iterations per guess of an onset's solve on its first grid (ONSET_FIRST_MAX_ITER; _realise)."""
+    return min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER)
 
 
 def clear_problem_caches() -> None:
@@ -372,7 +483,7 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     # an onset (before a swing from rest) on [charging] first_grid checkpoints first: kept if the 1 kHz check
     # passes, else solved again on its grid before any limit is tightened (below)
     coarse = sw.y0_max == 0.0 and 0 < cfg.onset_first_grid < cfg.onset_grid
-    capped = replace(cfg, segment_max_iter=min(cfg.segment_max_iter, ONSET_FIRST_MAX_ITER))
+    capped = replace(cfg, segment_max_iter=_first_onset_max_iter(cfg))
     onset = None
     if coarse:
         try:

@@ -62,6 +62,7 @@ class PlannerConfig:
     degree: int
     grid: int
     screen_grid: int             # intervals of the k iteration's screening swings (0, or >= grid: on grid; api.plan)
+    screen_ahead: bool           # those screens solved in a child process while the later NLPs are built (api.plan)
     guard: float                 # acos argument kept in [-1 + guard, 1 - guard]
     alpha_min: float             # |alpha| / scale >= alpha_min
     path_margin: tuple           # relative margins of the swing's path rows: velocities, torques, torque rates
@@ -216,6 +217,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         degree=_get(vh, "degree", w("vhc"), int, _default("vhc", "degree")),
         grid=_get(vh, "grid", w("vhc"), int, _default("vhc", "grid")),
         screen_grid=_get(vh, "screen_grid", w("vhc"), int, _default("vhc", "screen_grid")),
+        screen_ahead=_get(vh, "screen_ahead", w("vhc"), bool, _default("vhc", "screen_ahead")),
         guard=_get(vh, "acos_guard", w("vhc"), float, _default("vhc", "acos_guard")),
         alpha_min=_get(vh, "alpha_min", w("vhc"), float, _default("vhc", "alpha_min")),
         path_margin=tuple(_get(vh, "path_margin", w("vhc"), list, _default("vhc", "path_margin"))),

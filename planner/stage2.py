@@ -344,6 +344,10 @@ class SwingProblem:
         self._watches = {}
         self._sx = None         # expanded_nlp(self.nlp), built with the first solver
 
+    def needs_build(self) -> bool:
+        """True until the first solver is built (the SX graph and its derivatives, shared by all solvers)."""
+        return self._sx is None
+
     def solver(self, quiet: bool, max_iter: int, warm_start: bool = False, charging: bool = False,
                watch: bool = False):
         """IPOPT for (13); `warm_start`: IPOPT's warm start (the initial point and multipliers of a solution
@@ -697,7 +701,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
         pv["alpha_sign"] = guess["alpha_sign"]
         pvec = prob.pack_params(pv)
         # built on first use (a warm re-solve has a single guess and never needs the later-guess solver)
-        short_budget = max(1, int(cfg.ipopt_max_iter * LATER_GUESS_BUDGET))
+        short_budget = budget(cfg, LATER_GUESS_BUDGET)
         # a screening swing (pitch_only) gets the later guesses' budget for its first guess too: at psi 45 the
         # k = 1.5 screen's first guess ran to the cap of 300 without converging (1.5 s) and its second converged
         # in 130; the screens that converge take 24-47 in the default plan
@@ -717,7 +721,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 # charging test configs; the held solve gives the path a shape that uses the charged speed
                 lbh, ubh = lbw.copy(), ubw.copy()
                 lbh[off + 1] = ubh[off + 1] = w0[off + 1] = y0_max
-                held = prob.solver(quiet, max(1, int(cfg.ipopt_max_iter * CHARGING_HOLD_BUDGET)), charging=True)
+                held = prob.solver(quiet, budget(cfg, CHARGING_HOLD_BUDGET), charging=True)
                 w0 = np.array(held(x0=w0, p=pvec, lbx=lbh, ubx=ubh, lbg=prob.lbg, ubg=prob.ubg)["x"]).ravel()
             sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = solver.stats()
@@ -736,7 +740,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 sol = prob.with_objective(sol, pvec)
                 stats["secondary"] = guess["secondary"]
         else:
-            warm_budget = max(1, int(cfg.ipopt_max_iter * PHASE2_WARM_BUDGET))
+            warm_budget = budget(cfg, PHASE2_WARM_BUDGET)
             sol, stats = _solve_lexicographic(
                 prob, solver, lambda warm: prob.solver(quiet, warm_budget if warm else short_budget, warm_start=warm, watch=warm),
                 w0, pv, pvec, lbw, ubw, thd_e**2, pitch_only=pitch_only)
@@ -773,6 +777,19 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                         tried=tried)
     sw.stats["screened"] = screened
     return sw
+
+
+def budget(cfg, share: float) -> int:
+    """IPOPT iterations for a share of `[vhc] ipopt_max_iter` (LATER_GUESS_BUDGET, PHASE2_WARM_BUDGET, ...)."""
+    return max(1, int(cfg.ipopt_max_iter * share))
+
+
+def build_rest_solvers(prob: SwingProblem, cfg, quiet: bool) -> None:
+    """Build into `prob` the solvers that solve_swing uses for a swing from rest whose first guess reaches the
+    release velocity: that guess's and the warm phase 2's (api.plan builds them while its screens are solved
+    in a child process)."""
+    prob.solver(quiet, cfg.ipopt_max_iter)
+    prob.solver(quiet, budget(cfg, PHASE2_WARM_BUDGET), warm_start=True, watch=True)
 
 
 def _seed_guess(sw: SwingSolution, same_release: bool) -> dict:

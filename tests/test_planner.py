@@ -766,3 +766,27 @@ def test_failed_run_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
     with pytest.raises(PlanError):
         plan(too_weak_to_swing(base_cfg, swing_iterations=100), out_dir=out)
     assert (out / "plan.json").read_text() == before
+
+
+def test_screens_solved_ahead_give_the_same_plan(base_cfg):
+    """[vhc] screen_ahead: the k iteration's coarse screens solved in a forked child process (planner/ahead.py)
+    while the plan builds its later NLPs are the swings it would solve itself: the plan is the same, sample for
+    sample, as with the screens one after the other, and the k loop took every screen the child solved."""
+    from planner import ahead
+    from planner.api import clear_problem_caches
+
+    if not ahead.available():
+        pytest.skip("no second core, no fork, or a threaded test process: screens are solved in-process")
+    clear_problem_caches()          # the child runs only while the path-grid solver is still to be built
+    res = plan(small(base_cfg))
+    report = res.plan["solver"]["screens_ahead"]
+    assert report["solved"] >= 2 and report["taken"] == report["solved"], report
+    assert "build_while_screening" in res.timings
+    c = small(base_cfg)
+    c["vhc"]["screen_ahead"] = False
+    clear_problem_caches()
+    seq = plan(c)
+    assert seq.plan["solver"]["screens_ahead"] == {"solved": 0, "taken": 0}
+    assert res.distance == seq.distance and res.ks == seq.ks
+    pd.testing.assert_frame_equal(res.trajectory, seq.trajectory, check_exact=True)
+    assert res.plan["k_iteration"] == seq.plan["k_iteration"]
