@@ -18,10 +18,11 @@ import threading
 
 
 def available() -> bool:
-    """True where a child can be forked safely and run beside the caller: Linux, fork, more than one core, and
-    a caller with a single thread (forking a threaded process can leave the child with a lock held)."""
+    """True where a child can be forked safely and run beside the caller: Linux, fork, more than one core that
+    this process may run on, and a caller with a single Python thread (forking a threaded process can leave the
+    child with a lock held)."""
     return (sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
-            and (os.cpu_count() or 1) > 1 and threading.active_count() == 1)
+            and len(os.sched_getaffinity(0)) > 1 and threading.active_count() == 1)
 
 
 def _child(fn, conn):
