@@ -19,6 +19,9 @@ Procedure (section II.B): for k = k, k*k_factor, ..., k_min (the last step clamp
 If no k reaches the release state, the longest realisable candidate is kept and the plan reports
 what stops it and by how much. In `spring` mode, the best rigid plan with the same motor limits
 (stage 1 with the compliant link capped at the motor's velocity, k = 1) is the comparison.
+In `lwr` mode step 2 is first a coarse screening swing ([vhc] screen_grid); in the first plan of a process
+those screens are solved ahead in a forked child while the later NLPs are built ([vhc] screen_ahead,
+ahead.py), and taken only where their inputs are bit for bit the k loop's own.
 """
 from __future__ import annotations
 
@@ -28,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import PlannerConfig, check_against_plant, load_config
 from .ahead import Ahead
 from .ahead import available as ahead_available
+from .config import PlannerConfig, check_against_plant, load_config
 from .errors import PlanError
 
 REACHED_TOL = 1e-3   # Y_e / Y_target >= 1 - REACHED_TOL counts as reaching the release state
