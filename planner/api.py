@@ -20,8 +20,9 @@ If no k reaches the release state, the longest realisable candidate is kept and 
 what stops it and by how much. In `spring` mode, the best rigid plan with the same motor limits
 (stage 1 with the compliant link capped at the motor's velocity, k = 1) is the comparison.
 In `lwr` mode step 2 is first a coarse screening swing ([vhc] screen_grid); in the first plan of a process
-those screens are solved ahead in a forked child while the later NLPs are built ([vhc] screen_ahead,
-ahead.py), and taken only where their inputs are bit for bit the k loop's own.
+those screens (or, without screens, the first k's swing) are solved ahead in a forked child while the later
+NLPs are built ([vhc] screen_ahead, ahead.py), and taken only where their inputs are bit for bit the k loop's
+own.
 """
 from __future__ import annotations
 
@@ -168,11 +169,12 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
         return None
 
-    # the k iteration's coarse screens solved ahead in a child process while this one builds the NLPs needed
-    # after them ([vhc] screen_ahead): only where those are not built yet (the first plan of a process)
+    # the k iteration's first swings from rest (its coarse screens, or the first k's swing where there are none)
+    # solved ahead in a child process while this one builds the NLPs needed after them ([vhc] screen_ahead):
+    # only where those are not built yet (the first plan of a process)
     ahead = None
-    if (cfg.screen_ahead and _screens_at(cfg, stage1_at, k) and prob.needs_build() and ahead_available()):
-        ahead = Ahead(lambda: _screen_chain(dyn, cfg, p, stage1_at, quiet))
+    if cfg.screen_ahead and prob.needs_build() and ahead_available():
+        ahead = Ahead(lambda: _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet))
     screens_ahead = _ScreensAhead(None)
     if ahead is not None:
         ta = time.perf_counter()
@@ -181,7 +183,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             screens_ahead = _ScreensAhead(ahead.result(), ahead.error)
         finally:
             ahead.close()
-        # the builds and the wait for the child; the screens' IPOPT statistics come with their swings
+        # the builds and the wait for the child; the swings' IPOPT statistics come with them
         timings["build_while_screening"] = time.perf_counter() - ta
     deferred = []   # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
     screened = []   # (st1, k, seeds, swing): screening solves that fell short, their other guesses left
@@ -204,10 +206,10 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         coarse = _screens_at(cfg, stage1_at, k)
         try:
             if coarse:
-                sw = screens_ahead.take(st1, seeds_rest) or _screen(dyn, cfg, st1, p, seeds_rest, quiet)
+                sw = screens_ahead.take(st1, seeds_rest, "screen") or _screen(dyn, cfg, st1, p, seeds_rest, quiet)
             else:
-                sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest,
-                                 first_converged=no_loss_next)
+                sw = screens_ahead.take(st1, seeds_rest, "rest") or solve_swing(
+                    prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest, first_converged=no_loss_next)
             sw.k = k
             if coarse and _reached(sw):
                 sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[sw] + seeds_rest,
@@ -371,14 +373,25 @@ def _stage1_key(st1) -> tuple:
     return (st1.k, st1.psi, st1.motor_qd_e, tuple(np.asarray(st1.q_e).ravel()), tuple(np.asarray(st1.qd_e).ravel()))
 
 
-def _screen_chain(dyn, cfg, p, stage1_at, quiet) -> list:
-    """The screens of plan's k loop from `[release] k` on, each seeded by the one before as there, up to the
-    first that reaches the release state or the first k that is not screened (run ahead in a child process):
-    [(stage-1 key, the seeds' w, SwingSolution or (reason, binding) of its PlanError)]."""
+def _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet) -> list:
+    """The first swings from rest of plan's k loop, as it solves them (run ahead in a child process): the
+    screens from `[release] k` on, each seeded by the one before, up to the first that reaches the release
+    state or the first k that is not screened; or, if the first k is not screened, its swing on the path grid.
+    [(stage-1 key, the seeds' w, "screen" or "rest", SwingSolution or (reason, binding) of its PlanError)]."""
+    from .stage2 import solve_swing
+
     out, seeds, k = [], [], cfg.k
+    if not _screens_at(cfg, stage1_at, k):
+        st1 = stage1_at(k)
+        try:
+            sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, first_converged=_no_loss_next(cfg, stage1_at, k))
+            sw.k = k
+        except PlanError as e:
+            return [(_stage1_key(st1), [], "rest", (e.reason, list(e.binding)))]
+        return [(_stage1_key(st1), [], "rest", sw)]
     while k is not None and _screens_at(cfg, stage1_at, k):
         st1 = stage1_at(k)
-        key = (_stage1_key(st1), [np.asarray(s.w).copy() for s in seeds])
+        key = (_stage1_key(st1), [np.asarray(s.w).copy() for s in seeds], "screen")
         try:
             sw = _screen(dyn, cfg, st1, p, seeds, quiet)
         except PlanError as e:
@@ -393,8 +406,9 @@ def _screen_chain(dyn, cfg, p, stage1_at, quiet) -> list:
 
 
 class _ScreensAhead:
-    """The screens a child process solved (_screen_chain), taken by plan's k loop where its own stage-1 result
-    and seeds are the child's, bit for bit (so the swing is the one it would solve itself); else None."""
+    """The swings a child process solved (_swings_ahead), taken by plan's k loop where its own stage-1 result,
+    seeds and kind of solve are the child's, bit for bit (so the swing is the one it would solve itself); else
+    None."""
 
     def __init__(self, chain: list | None, error: str | None = None):
         self._chain = list(chain or [])
@@ -403,10 +417,10 @@ class _ScreensAhead:
     def report(self) -> dict:
         return {"solved": self._solved, "taken": self._taken, **({"error": self._error} if self._error else {})}
 
-    def take(self, st1, seeds):
+    def take(self, st1, seeds, kind: str):
         key = _stage1_key(st1)
-        for i, (k1, seed_ws, outcome) in enumerate(self._chain):
-            if k1 == key and len(seed_ws) == len(seeds) and all(
+        for i, (k1, seed_ws, kind1, outcome) in enumerate(self._chain):
+            if k1 == key and kind1 == kind and len(seed_ws) == len(seeds) and all(
                     np.array_equal(a, np.asarray(s.w)) for a, s in zip(seed_ws, seeds)):
                 del self._chain[i]
                 self._taken += 1
@@ -417,8 +431,8 @@ class _ScreensAhead:
 
 
 def _build_after_screens(dyn, cfg, prob, quiet) -> None:
-    """Build the NLP solvers that a plan whose screen reaches the release state needs next (its swing on the
-    path grid, its onset on the first onset grid), while a child process solves the screens."""
+    """Build the NLP solvers that a plan whose swing from rest reaches the release state needs (its swing on
+    the path grid, its onset on the first onset grid), while a child process solves its first swings."""
     from .charging import onset_problem
     from .stage2 import build_rest_solvers
 

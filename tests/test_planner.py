@@ -768,21 +768,25 @@ def test_failed_run_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
     assert (out / "plan.json").read_text() == before
 
 
-def test_screens_solved_ahead_give_the_same_plan(base_cfg):
-    """[vhc] screen_ahead: the k iteration's coarse screens solved in a forked child process (planner/ahead.py)
-    while the plan builds its later NLPs are the swings it would solve itself: the plan is the same, sample for
-    sample, as with the screens one after the other, and the k loop took every screen the child solved."""
+@pytest.mark.parametrize("k_fixed", [None, 1.08375], ids=["screens", "k fixed"])
+def test_swings_solved_ahead_give_the_same_plan(base_cfg, k_fixed):
+    """[vhc] screen_ahead: the k iteration's first swings solved in a forked child process (planner/ahead.py)
+    while the plan builds its later NLPs (the coarse screens; with k fixed, that k's swing on the path grid) are
+    the swings it would solve itself: the plan is the same, sample for sample, as with them solved in-process,
+    and the k loop took every swing the child solved."""
     from planner import ahead
     from planner.api import clear_problem_caches
 
     if not ahead.available():
-        pytest.skip("no second core, no fork, or a threaded test process: screens are solved in-process")
-    clear_problem_caches()          # the child runs only while the path-grid solver is still to be built
-    res = plan(small(base_cfg))
-    report = res.plan["solver"]["screens_ahead"]
-    assert report["solved"] >= 2 and report["taken"] == report["solved"], report
-    assert "build_while_screening" in res.timings
+        pytest.skip("no second core, no fork, or a threaded test process: swings are solved in-process")
     c = small(base_cfg)
+    if k_fixed is not None:
+        c["release"].update(k=k_fixed, k_min=k_fixed)
+    clear_problem_caches()          # the child runs only while the path-grid solver is still to be built
+    res = plan(c)
+    report = res.plan["solver"]["screens_ahead"]
+    assert report["solved"] >= (1 if k_fixed else 2) and report["taken"] == report["solved"], report
+    assert "build_while_screening" in res.timings
     c["vhc"]["screen_ahead"] = False
     clear_problem_caches()
     seq = plan(c)
