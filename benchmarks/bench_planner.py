@@ -319,10 +319,10 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
             for kind in ("cold", "warm"):
                 if kind == "cold":
                     clear_problem_caches()
-                r_fixed, fixed_wall, _, fixed_swing, _ = run_vhc(raw)
-                fixed[kind] = (fixed_wall, r_fixed.distance)
+                r_fixed, fixed_wall, _, fixed_swing, fixed_cpu = run_vhc(raw)
+                fixed[kind] = (fixed_wall, r_fixed.distance, fixed_cpu)
                 print(f"VHC planner on the same target (k fixed at {result.release['k']:.4g}), {kind}: wall "
-                      f"{fixed_wall:.2f} s (stage 2 + onset + 1 kHz verify {fixed_swing:.2f} s), "
+                      f"{fixed_wall:.2f} s (stage 2 + onset + 1 kHz verify {fixed_swing:.2f} s), CPU {fixed_cpu:.2f} s, "
                       f"planned d {r_fixed.distance:.4f} m")
         except PlanError as exc:
             fixed = None
@@ -349,7 +349,8 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
               f"pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.4f} m, simulated {jv['d_sim'] - jb['d_sim']:+.4f} m")
         if fixed is not None:
             print(f"    like for like (same release target): baseline wall / VHC wall {wall / fixed['cold'][0]:.3g}x "
-                  f"cold, {wall / fixed['warm'][0]:.3g}x warm (target >= 20x), "
+                  f"cold, {wall / fixed['warm'][0]:.3g}x warm (target >= 20x); CPU {sol.cpu_time / fixed['cold'][2]:.3g}x "
+                  f"cold, {sol.cpu_time / fixed['warm'][2]:.3g}x warm; "
                   f"planned d VHC - baseline {fixed['cold'][1] - sol.distance:+.4f} m")
     if extra_first_k and hasattr(result, "trajectory"):
         # if the VHC planner lowered k (section II.B iteration), its target is shorter than
