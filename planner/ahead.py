@@ -1,10 +1,10 @@
-"""Run one function ahead, in a forked child process, while the caller goes on (api.plan's screening swings).
+"""Run one function ahead, in a forked child process, while the caller goes on (api.plan's first swings).
 
 CasADi's objects are not thread-safe (their reference counts are not atomic), so a second core can only be used
 by a second process. A forked child starts with a copy of the caller's memory (the plant, the built NLPs) and
 needs no pickling of CasADi objects; it sends back only the function's result (plain data, pickled through a
-pipe). The caller must treat that result as a prediction: api.plan checks that a child's screening swing was
-solved from the same release state and seeds as its own before taking it.
+pipe). The caller must treat that result as a prediction: api.plan checks that a child's swing was solved
+from the same release state and seeds, and as the same kind of solve, as its own before taking it.
 
 Inputs: a function of no arguments. Output (`Ahead.result`): its return value, or None if the child failed
 (an exception, a crash, a result that does not pickle); the caller then computes the value itself.

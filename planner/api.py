@@ -437,10 +437,15 @@ def _build_after_screens(dyn, cfg, prob, quiet) -> None:
     from .stage2 import build_rest_solvers
 
     build_rest_solvers(prob, cfg, quiet)
-    if 0 < cfg.onset_first_grid < cfg.onset_grid:
+    if _onset_first_grid_on(cfg):
         onset_problem(dyn, cfg.onset_degree, cfg.onset_first_grid).solver(quiet, _first_onset_max_iter(cfg))
     else:
         onset_problem(dyn, cfg.onset_degree, cfg.onset_grid).solver(quiet, cfg.segment_max_iter)
+
+
+def _onset_first_grid_on(cfg) -> bool:
+    """An onset before a swing from rest is solved on [charging] first_grid checkpoints first (_realise)."""
+    return 0 < cfg.onset_first_grid < cfg.onset_grid
 
 
 def _first_onset_max_iter(cfg) -> int:
@@ -499,7 +504,7 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     sw, rounds = _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet)
     # an onset (before a swing from rest) on [charging] first_grid checkpoints first: kept if the 1 kHz check
     # passes, else solved again on its grid before any limit is tightened (below)
-    coarse = sw.y0_max == 0.0 and 0 < cfg.onset_first_grid < cfg.onset_grid
+    coarse = sw.y0_max == 0.0 and _onset_first_grid_on(cfg)
     capped = replace(cfg, segment_max_iter=_first_onset_max_iter(cfg))
     onset = None
     if coarse:

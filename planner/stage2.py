@@ -740,10 +740,9 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 sol = prob.with_objective(sol, pvec)
                 stats["secondary"] = guess["secondary"]
         else:
-            warm_budget = budget(cfg, PHASE2_WARM_BUDGET)
             sol, stats = _solve_lexicographic(
-                prob, solver, lambda warm: prob.solver(quiet, warm_budget if warm else short_budget, warm_start=warm, watch=warm),
-                w0, pv, pvec, lbw, ubw, thd_e**2, pitch_only=pitch_only)
+                prob, solver, lambda warm: phase2_solver(prob, cfg, quiet, warm), w0, pv, pvec, lbw, ubw, thd_e**2,
+                pitch_only=pitch_only)
         tried.append(stats["return_status"])
         if stats["return_status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
             last = (sol, pvec, stats)
@@ -784,12 +783,20 @@ def budget(cfg, share: float) -> int:
     return max(1, int(cfg.ipopt_max_iter * share))
 
 
+def phase2_solver(prob: SwingProblem, cfg, quiet: bool, warm: bool):
+    """Phase 2's solver (_solve_lexicographic): warm-started from phase 1 within PHASE2_WARM_BUDGET and watched
+    (_LimitWatch), or from phase 1's point alone within LATER_GUESS_BUDGET."""
+    if warm:
+        return prob.solver(quiet, budget(cfg, PHASE2_WARM_BUDGET), warm_start=True, watch=True)
+    return prob.solver(quiet, budget(cfg, LATER_GUESS_BUDGET))
+
+
 def build_rest_solvers(prob: SwingProblem, cfg, quiet: bool) -> None:
     """Build into `prob` the solvers that solve_swing uses for a swing from rest whose first guess reaches the
-    release velocity: that guess's and the warm phase 2's (api.plan builds them while its screens are solved
-    in a child process)."""
+    release velocity: that guess's and the warm phase 2's (api.plan builds them while its first swings are
+    solved in a child process)."""
     prob.solver(quiet, cfg.ipopt_max_iter)
-    prob.solver(quiet, budget(cfg, PHASE2_WARM_BUDGET), warm_start=True, watch=True)
+    phase2_solver(prob, cfg, quiet, warm=True)
 
 
 def _seed_guess(sw: SwingSolution, same_release: bool) -> dict:
