@@ -174,7 +174,10 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     # only where those are not built yet (the first plan of a process)
     ahead = None
     if cfg.screen_ahead and prob.needs_build() and ahead_available():
-        ahead = Ahead(lambda: _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet))
+        try:
+            ahead = Ahead(lambda: _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet))
+        except OSError:     # no process to be had (fork refused): the swings are solved here, as without
+            ahead = None
     screens_ahead = _ScreensAhead(None)
     if ahead is not None:
         ta = time.perf_counter()

@@ -1,6 +1,7 @@
 """planner/ahead.py: a function run in a forked child; its result, or None with the reason when the child
 fails (an exception, a crash), so that the caller computes the value itself."""
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,3 +43,25 @@ def test_close_stops_a_child_whose_result_is_not_wanted():
     job.close()
     job.close()                    # a second close does nothing
     assert time.perf_counter() - t < 10
+
+
+def test_a_refused_fork_leaves_the_plan_to_this_process(monkeypatch):
+    """api.plan solves its first swings itself when no child process can be started (fork refused)."""
+    import copy
+    import tomllib
+
+    from planner import api, plan
+    from planner.api import clear_problem_caches
+
+    def refuse(*a, **k):
+        raise OSError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(api, "Ahead", refuse)
+    with open(Path(__file__).resolve().parents[1] / "planner" / "configs" / "lwr4plus.toml", "rb") as f:
+        cfg = tomllib.load(f)
+    c = copy.deepcopy(cfg)
+    c["release"].update(k=1.08375, k_min=1.08375)     # one k: a short plan
+    clear_problem_caches()
+    res = plan(c)
+    assert res.plan["solver"]["screens_ahead"] == {"solved": 0, "taken": 0}
+    assert res.plan["distance"]["within_1_percent"]
