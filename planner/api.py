@@ -178,12 +178,12 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
             ahead = Ahead(lambda: _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet))
         except OSError:     # no process to be had (fork refused): the swings are solved here, as without
             ahead = None
-    screens_ahead = _ScreensAhead(None)
+    ahead_swings = _SwingsAhead(None)
     if ahead is not None:
         ta = time.perf_counter()
         try:
             _build_after_screens(dyn, cfg, prob, quiet)
-            screens_ahead = _ScreensAhead(ahead.result(), ahead.error)
+            ahead_swings = _SwingsAhead(ahead.result(), ahead.error)
         finally:
             ahead.close()
         # the builds and the wait for the child; the swings' IPOPT statistics come with them
@@ -209,9 +209,9 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         coarse = _screens_at(cfg, stage1_at, k)
         try:
             if coarse:
-                sw = screens_ahead.take(st1, seeds_rest, "screen") or _screen(dyn, cfg, st1, p, seeds_rest, quiet)
+                sw = ahead_swings.take(st1, seeds_rest, "screen") or _screen(dyn, cfg, st1, p, seeds_rest, quiet)
             else:
-                sw = screens_ahead.take(st1, seeds_rest, "rest") or solve_swing(
+                sw = ahead_swings.take(st1, seeds_rest, "rest") or solve_swing(
                     prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest, first_converged=no_loss_next)
             sw.k = k
             if coarse and _reached(sw):
@@ -339,7 +339,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     timings["total"] = time.perf_counter() - t0
     plan_dict["solver"]["timings_s"] = timings
     # which screens a child process solved ahead and which of them the k loop took ([vhc] screen_ahead)
-    plan_dict["solver"]["screens_ahead"] = screens_ahead.report()
+    plan_dict["solver"]["screens_ahead"] = ahead_swings.report()
     if out_dir is not None:
         write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
     params = {n: float(v) for n, v in zip(plant.parameter_names, sw.params)}
@@ -408,7 +408,7 @@ def _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet) -> list:
     return out
 
 
-class _ScreensAhead:
+class _SwingsAhead:
     """The swings a child process solved (_swings_ahead), taken by plan's k loop where its own stage-1 result,
     seeds and kind of solve are the child's, bit for bit (so the swing is the one it would solve itself); else
     None."""
