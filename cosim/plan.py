@@ -149,7 +149,10 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
         raise PlanMismatch(f"{tc}: columns {missing} are missing (has {cols})")
     arr = df[need].to_numpy(dtype=float)
     if not np.all(np.isfinite(arr)):
-        raise PlanMismatch(f"{tc}: contains non-finite values")
+        # name the first bad cell: an empty one is a truncated or hand-edited file (its line, header = line 1)
+        r, c = map(int, np.argwhere(~np.isfinite(arr))[0])
+        raise PlanMismatch(f"{tc}: line {r + 2}, column {need[c]} is empty or not a finite number "
+                           f"({int((~np.isfinite(arr)).any(axis=1).sum())} such rows): truncated or edited?")
     t = df["t"].to_numpy(float)
     if len(t) < 3 or np.any(np.diff(t) <= 0):
         raise PlanMismatch(f"{tc}: time column t must be increasing with at least 3 samples")

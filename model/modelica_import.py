@@ -200,6 +200,15 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
         return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": True})
     except ModelicaError:
         raise
+    except KeyError as exc:
+        # pymoca's translation looks every name of an equation up in the flattened model: a KeyError is a name
+        # that no class declares, a typo or the iterator of a reduction (sum(... for i in ...)); say where it is
+        name = str(exc.args[0]) if exc.args else ""
+        raise ModelicaError(
+            f"{path}: pymoca cannot translate '{model_name}': the name '{name}' is not declared"
+            f"{_where_written(name, modelica_dir)}. Either it is misspelt, or it is the iterator of a "
+            "construct pymoca does not support, such as a reduction sum(... for i in ...)."
+        ) from None
     except Exception as exc:
         raise ModelicaError(
             f"{path}: pymoca cannot translate '{model_name}' ({type(exc).__name__}: {exc}). "
@@ -207,6 +216,18 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
             "sections; not supported: for-loops or indexed assignment in functions, reductions "
             "such as sum(... for ...)."
         ) from None
+
+
+def _where_written(name: str, modelica_dir: Path) -> str:
+    """' (written at F:L, ...)': the code lines of the package's .mo files (strings and comments left out, also
+    multi-line ones) that contain the name's last part."""
+    word = re.compile(rf"(?<![\w.]){re.escape(name.rsplit('.', 1)[-1])}\b")
+    blank = lambda m: "\n" * m.group(0).count("\n")  # noqa: E731  keeps the line numbers
+    spots = []
+    for path in source_files(modelica_dir):
+        code = re.sub(r'"(?:[^"\\]|\\.)*"|/\*.*?\*/|//[^\n]*', blank, path.read_text(encoding="utf-8"), flags=re.S)
+        spots += [f"{path}:{i}" for i, line in enumerate(code.splitlines(), 1) if word.search(line)]
+    return f" (written at {', '.join(spots[:5])})" if spots else ""
 
 
 def scalar_base(name: str) -> str:

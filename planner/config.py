@@ -248,9 +248,10 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:
         raise PlanError(f"{w('release')}: need 0 < k_min <= k and 0 < k_factor < 1 (got k={c.k}, k_min={c.k_min}, k_factor={c.k_factor})")
     if not 0 < c.ks_min <= c.ks_init <= c.ks_max:
-        raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max")
+        raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max (got ks_min={c.ks_min}, "
+                        f"ks_init={c.ks_init}, ks_max={c.ks_max})")
     if c.degree < 3 or c.grid < 4:
-        raise PlanError(f"{w('vhc')}: degree must be >= 3 and grid >= 4")
+        raise PlanError(f"{w('vhc')}: degree must be >= 3 and grid >= 4 (got degree={c.degree}, grid={c.grid})")
     if c.screen_grid != 0 and c.screen_grid < 4:
         raise PlanError(f"{w('vhc')}: screen_grid must be 0 (screening swings on grid) or >= 4 (got {c.screen_grid})")
     if c.onset_degree < 9 or c.charging_degree < 9:

@@ -13,5 +13,6 @@ class PlanError(Exception):
         self.binding = list(binding or [])
         self.reason = message        # the message without its binding list: for an error that wraps this one
         if self.binding:
-            message = f"{message} Binding constraints: {', '.join(self.binding)}."
+            sep = "" if message.endswith((".", ":")) else "."   # the message's own sentence ends before the list
+            message = f"{message}{sep} Binding constraints: {', '.join(self.binding)}."
         super().__init__(message)

@@ -100,7 +100,11 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
     lbw = np.r_[lim.q_min, -vmax]
     ubw = np.r_[lim.q_max, vmax]
     nlp = {"x": w, "f": -d, "g": ca.vertcat(*gs)}
-    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 500, "ipopt.tol": 1e-10}
+    # show_eval_warnings off: a trial point where the sqrt of (2) is of a negative number (a release below the
+    # landing height, moving down) evaluates to NaN and IPOPT cuts its step back; CasADi's warning per such
+    # point was printed even under --quiet (psi 89.5 deg: eight of them, on a plan that then succeeds)
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 500, "ipopt.tol": 1e-10,
+            "show_eval_warnings": False}
     solver = ca.nlpsol("stage1", "ipopt", nlp, opts)
     rng = np.random.default_rng(cfg.seed)
     best, optima, stats = None, [], []

@@ -103,6 +103,7 @@ def _broken_plan(tmp_path, synplan, edit_json=None, edit_csv=None):
     ("parameter", "wrist.Kx"),
     ("joints", "columns"),
     ("json", "not valid JSON"),
+    ("truncated", "line 6, column dq2 is empty"),
 ])
 def test_plan_not_matching_the_plant(tmp_path, synplan, fmu_paths, capsys, case, message):
     if case == "model":
@@ -111,6 +112,13 @@ def test_plan_not_matching_the_plant(tmp_path, synplan, fmu_paths, capsys, case,
         d = _broken_plan(tmp_path, synplan, edit_json=lambda p: p["parameters"].update({"wrist.Kx": 1.0}))
     elif case == "joints":
         d = _broken_plan(tmp_path, synplan, edit_csv=lambda df: df.drop(columns=["tau3"]))
+    elif case == "truncated":
+        # a copy cut off in the middle of a line: the last row lacks its columns from dq2 on
+        d = _broken_plan(tmp_path, synplan)
+        lines = (d / "trajectory.csv").read_text().splitlines()
+        head = lines[0].split(",")
+        cut = ",".join(lines[5].split(",")[: head.index("dq2")])
+        (d / "trajectory.csv").write_text("\n".join(lines[:5] + [cut]) + "\n")
     else:
         d = _broken_plan(tmp_path, synplan)
         (d / "plan.json").write_text("{ not json")

@@ -173,7 +173,15 @@ def test_reduction_expression_is_refused_with_the_model_file(tmp_path):
     src = _broken_copy(
         tmp_path, "tj[k] = tau_j[k];", "tj[k] = tau_j[k] + 0*sum(l[i] for i in 1:n);", file="PlanarChain.mo"
     )
-    with pytest.raises(ModelicaError, match=r"LWR4PlusPitch\.mo: pymoca cannot translate"):
+    with pytest.raises(ModelicaError, match=r"LWR4PlusPitch\.mo: pymoca cannot translate.*'i' is not declared "
+                                            r"\(written at [^,]*PlanarChain\.mo:\d+\).*reduction"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_undeclared_name_is_named_with_where_it_is_written(tmp_path):
+    src = _broken_copy(tmp_path, "J*der(ddelta) = tau_m", "J*der(ddeltaX) = tau_m")
+    with pytest.raises(ModelicaError, match=r"the name 'ddeltaX' is not declared \(written at .*ElasticJoint\.mo:16\)"
+                                            r"\. Either it is misspelt"):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 

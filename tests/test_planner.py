@@ -681,6 +681,10 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["onset_rate_margin"] = -0.01; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*screen_max_iter must be >= 1 \(got 0\)"):
         c = small(base_cfg); c["charging"]["screen_max_iter"] = 0; plan(c)
+    with pytest.raises(PlanError, match=r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"):
+        c = small(base_cfg); c["vhc"]["grid"] = 2; plan(c)
+    with pytest.raises(PlanError, match=r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"):
+        c = small(base_cfg); c["stiffness"]["ks_min"] = 6000.0; plan(c)
 
 
 def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
@@ -794,3 +798,11 @@ def test_swings_solved_ahead_give_the_same_plan(base_cfg, k_fixed):
     assert res.distance == seq.distance and res.ks == seq.ks
     pd.testing.assert_frame_equal(res.trajectory, seq.trajectory, check_exact=True)
     assert res.plan["k_iteration"] == seq.plan["k_iteration"]
+
+
+def test_plan_error_reads_as_sentences():
+    # the binding list follows the message as a sentence of its own, whether the message ends with a period or not
+    assert str(PlanError("psi cannot be met", ["release height >= 5.0 m"])) == (
+        "psi cannot be met. Binding constraints: release height >= 5.0 m.")
+    assert str(PlanError("no swing.", ["torque"])) == "no swing. Binding constraints: torque."
+    assert str(PlanError("no swing")) == "no swing"
