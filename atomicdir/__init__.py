@@ -1,10 +1,15 @@
 """Result folders written atomically: a run's outputs appear all together or not at all.
 
-`atomic_directory(target)` yields a fresh temporary sibling folder of `target` to write into. When the
+`atomic_directory(target, names)` yields a fresh temporary sibling folder of `target` to write into. When the
 block ends normally, the folder replaces `target` (an existing `target` is moved aside first and removed
 only after the new one is in place); when the block raises (a failed or interrupted run), the temporary
 folder is removed and `target`, with any earlier results, is untouched. Used by the planner
 (planner/outputs.py) and the co-simulation (cosim/run.py).
+
+Only a folder of earlier results is replaced: `names` are the files a run writes, and a `target` that is a
+file, or a folder holding anything else (`--out .` or `--out ~` by mistake), is refused with
+`NotAResultFolder` before anything is written or removed. `check_replaceable(target, names)` is the same
+check, for a command line to call before its run instead of after it.
 """
 from __future__ import annotations
 
@@ -16,15 +21,39 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
-@contextmanager
-def atomic_directory(target: str | Path):
+class NotAResultFolder(ValueError):
+    """The output path exists and is not a folder of this tool's results: replacing it would delete data."""
+
+
+def check_replaceable(target: str | Path, names) -> None:
+    """Raise NotAResultFolder unless `target` is absent, or a folder holding only entries among `names`."""
     target = Path(target)
+    if not target.exists() and not target.is_symlink():
+        return
+    if target.is_symlink() or not target.is_dir():
+        raise NotAResultFolder(
+            f"output folder {target} exists and is not a folder (a file or a link): refusing to replace it; "
+            "choose a new or empty folder, or one that holds earlier results of the same command")
+    foreign = sorted(e.name for e in target.iterdir() if e.name not in set(names))
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise NotAResultFolder(
+            f"output folder {target} holds entries that this command does not write ({shown}): refusing to "
+            f"replace it, which would delete them; choose a new or empty folder, or one that holds only "
+            f"earlier results ({', '.join(sorted(names))})")
+
+
+@contextmanager
+def atomic_directory(target: str | Path, names):
+    target = Path(target)
+    check_replaceable(target, names)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
     try:
         yield tmp
         old = None
         if target.exists():
+            check_replaceable(target, names)    # again: it may have changed while the block ran
             old = target.parent / f".{target.name}.old-{os.getpid()}-{time.time_ns()}"
             os.replace(target, old)
         os.replace(tmp, target)

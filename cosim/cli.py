@@ -32,9 +32,11 @@ def main(argv=None) -> int:
     from .plan import PlanMismatch
     from .report import summary_rows
     from .robot_model import RobotModelError
-    from .run import CosimError, CosimSession, partial_table, write_failed, write_run
+    from .run import FAILED_FILES, RUN_FILES, CosimError, CosimSession, failed_dir, partial_table, write_failed, write_run
 
-    bad_input = (ConfigError, PlanMismatch, FmuError, CosimError, RobotModelError)
+    from atomicdir import NotAResultFolder, check_replaceable
+
+    bad_input = (ConfigError, PlanMismatch, FmuError, CosimError, RobotModelError, NotAResultFolder)
     try:
         from .can_bus import TransportConfigError
         from .can_faults import FaultConfigError
@@ -45,6 +47,9 @@ def main(argv=None) -> int:
     session = None
     try:
         cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator)
+        # the run's folder and its .failed sibling are replaced as a whole: refuse foreign ones before the run
+        check_replaceable(args.out, RUN_FILES)
+        check_replaceable(failed_dir(args.out), FAILED_FILES)
         if args.quiet:
             cfg.progress = False
         if cfg.integrator != "fmu" and _is_cs(args.fmu):

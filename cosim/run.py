@@ -304,12 +304,16 @@ def cosim_table(result: RunResult) -> pd.DataFrame:
     return pd.DataFrame(cols)
 
 
+RUN_FILES = ("cosim.csv", "metrics.json", "fig4_joints.png", "fig3_flight.png", "report.md")   # write_run
+FAILED_FILES = ("FAILED", "error.txt", "cosim_partial.csv")                                   # write_failed
+
+
 def write_run(result: RunResult, out_dir: str | Path) -> Path:
     from .figures import figure_flight, figure_joints
     from .report import write_report
 
     out_dir = Path(out_dir)
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, RUN_FILES) as tmp:
         cosim_table(result).to_csv(tmp / "cosim.csv", index=False, float_format="%.10g")
         (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2, allow_nan=False))
         figure_joints(result, tmp / "fig4_joints.png")
@@ -318,11 +322,16 @@ def write_run(result: RunResult, out_dir: str | Path) -> Path:
     return out_dir
 
 
+def failed_dir(out_dir: str | Path) -> Path:
+    """<out_dir>.failed: where a failed run's partial log goes (write_failed)."""
+    out_dir = Path(out_dir)
+    return out_dir.parent / f"{out_dir.name}.failed"
+
+
 def write_failed(out_dir: str | Path, error: BaseException, partial: dict | None = None) -> Path:
     """Keep a failed run's partial log and message in <out_dir>.failed/ (FAILED marker); <out_dir> is untouched."""
-    out_dir = Path(out_dir)
-    failed = out_dir.parent / f"{out_dir.name}.failed"
-    with atomic_directory(failed) as tmp:
+    failed = failed_dir(out_dir)
+    with atomic_directory(failed, FAILED_FILES) as tmp:
         (tmp / "FAILED").write_text(f"{type(error).__name__}: {error}\n")
         (tmp / "error.txt").write_text("".join(traceback.format_exception(error)))
         if partial is not None:

@@ -57,6 +57,17 @@ class PlanResult:
     swing: object = None          # stage2.SwingSolution (the VHC swing)
 
 
+def _check_out_dir(out_dir) -> None:
+    """PlanError unless `out_dir` is new, empty or a folder of an earlier plan (it is replaced as a whole)."""
+    from atomicdir import NotAResultFolder, check_replaceable
+
+    from .outputs import PLAN_FILES
+    try:
+        check_replaceable(out_dir, PLAN_FILES)
+    except NotAResultFolder as e:
+        raise PlanError(f"--out: {e}") from None
+
+
 def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanResult:
     """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given."""
     from model import ModelicaError, load_plant
@@ -73,6 +84,8 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     t0 = time.perf_counter()
     clear_fine_tables()
     cfg = load_config(config)
+    if out_dir is not None:
+        _check_out_dir(out_dir)     # before the run, not after it
     try:
         plant = load_plant(cfg.model)
     except (ModelicaError, FileNotFoundError, KeyError) as e:
@@ -341,6 +354,7 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     # which screens a child process solved ahead and which of them the k loop took ([vhc] screen_ahead)
     plan_dict["solver"]["screens_ahead"] = ahead_swings.report()
     if out_dir is not None:
+        _check_out_dir(out_dir)     # again: the folder may have changed while the plan ran
         write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
     params = {n: float(v) for n, v in zip(plant.parameter_names, sw.params)}
     return PlanResult(

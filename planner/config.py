@@ -11,6 +11,7 @@ which are required.
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -104,6 +105,20 @@ def _default(section: str, key: str):
     return copy.deepcopy(_defaults()[section][key])
 
 
+def _check_fields(table, section: str, src) -> None:
+    """Refuse a field that the planner does not read (a misspelt one would silently take its default): the
+    fields are those of the default config, which documents each one."""
+    if not isinstance(table, dict):
+        raise PlanError(f"{src}: [{section}] must be a table of fields, got {table!r}")
+    known = _defaults()[section]
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        hints = [f"'{k}' (did you mean '{m[0]}'?)" if (m := difflib.get_close_matches(k, known, 1)) else f"'{k}'"
+                 for k in unknown]
+        raise PlanError(f"{src} [{section}]: unknown field(s) {', '.join(hints)}; the fields of [{section}] are "
+                        f"{', '.join(sorted(known))} ({DEFAULT_CONFIG.name} documents each)")
+
+
 def _get(d: dict, key: str, where: str, kind, default=None, required=False):
     if key not in d:
         if required:
@@ -142,6 +157,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     unknown = set(raw) - known
     if unknown:
         raise PlanError(f"{src}: unknown section(s) {sorted(unknown)} (known: {sorted(known)})")
+    for sec in sorted(known & set(raw)):
+        _check_fields(raw[sec], sec, src)
     pl = raw.get("plant", {})
     lim = raw.get("limits", {})
     rel = raw.get("release", {})

@@ -157,8 +157,11 @@ def plan_state(dyn, state: dict, names: dict) -> list[float]:
     return [float(state[names[n]]) for n in dyn.plant.positions]
 
 
+PLAN_FILES = ("plan.json", "trajectory.csv", "release.png")   # what a plan's folder holds (write_outputs)
+
+
 def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw) -> None:
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, PLAN_FILES) as tmp:
         with open(tmp / "plan.json", "w") as f:
             json.dump(plan, f, indent=2, default=_jsonable)
         traj.frame.to_csv(tmp / "trajectory.csv", index=False, float_format="%.9g")

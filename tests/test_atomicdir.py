@@ -1,7 +1,9 @@
 """atomicdir.atomic_directory: a result folder appears complete or not at all."""
 import pytest
 
-from atomicdir import atomic_directory
+from atomicdir import NotAResultFolder, atomic_directory
+
+NAMES = ("plan.json", "new.txt", "x")
 
 
 def _siblings(path):
@@ -11,10 +13,10 @@ def _siblings(path):
 def test_success_replaces_the_folder_and_leaves_nothing_behind(tmp_path):
     target = tmp_path / "out"
     target.mkdir()
-    (target / "old.txt").write_text("old")
-    with atomic_directory(target) as tmp:
+    (target / "plan.json").write_text("old")
+    with atomic_directory(target, NAMES) as tmp:
         (tmp / "new.txt").write_text("new")
-        assert (target / "old.txt").exists()          # nothing visible until the block ends
+        assert (target / "plan.json").exists()        # nothing visible until the block ends
     assert sorted(p.name for p in target.iterdir()) == ["new.txt"]
     assert _siblings(target) == ["out"]
 
@@ -24,7 +26,7 @@ def test_failure_keeps_the_earlier_results(tmp_path):
     target.mkdir()
     (target / "plan.json").write_text("earlier")
     with pytest.raises(KeyboardInterrupt):
-        with atomic_directory(target) as tmp:
+        with atomic_directory(target, NAMES) as tmp:
             (tmp / "plan.json").write_text("half")
             raise KeyboardInterrupt                  # an interrupted run
     assert (target / "plan.json").read_text() == "earlier"
@@ -33,6 +35,31 @@ def test_failure_keeps_the_earlier_results(tmp_path):
 
 def test_first_run_creates_parents(tmp_path):
     target = tmp_path / "a" / "b" / "out"
-    with atomic_directory(target) as tmp:
+    with atomic_directory(target, NAMES) as tmp:
         (tmp / "x").write_text("1")
     assert (target / "x").read_text() == "1" and _siblings(target) == ["out"]
+
+
+@pytest.mark.parametrize("kind", ["file", "foreign folder", "link"])
+def test_a_path_that_is_not_a_result_folder_is_refused_untouched(tmp_path, kind):
+    # `--out .` or `--out ~` by mistake must not move a user's folder aside and delete it
+    target = tmp_path / "out"
+    if kind == "file":
+        target.write_text("data")
+    elif kind == "foreign folder":
+        target.mkdir()
+        (target / "plan.json").write_text("earlier")
+        (target / "thesis.tex").write_text("mine")
+    else:
+        (tmp_path / "elsewhere").mkdir()
+        target.symlink_to(tmp_path / "elsewhere")
+    ran = []
+    with pytest.raises(NotAResultFolder, match="thesis.tex" if kind == "foreign folder" else "is not a folder"):
+        with atomic_directory(target, NAMES) as tmp:
+            ran.append(tmp)
+    assert not ran                                  # refused before the block, nothing written
+    if kind == "file":
+        assert target.read_text() == "data"
+    elif kind == "foreign folder":
+        assert (target / "thesis.tex").read_text() == "mine" and (target / "plan.json").read_text() == "earlier"
+    assert _siblings(target) == (["elsewhere", "out"] if kind == "link" else ["out"])

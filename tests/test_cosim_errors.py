@@ -52,6 +52,16 @@ def test_successful_cli_run_writes_everything(good_run):
     assert not list(good_run.parent.glob(".run.tmp-*"))  # no temp dir left behind
 
 
+def test_out_that_is_not_a_run_folder_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):
+    # `--out .` by mistake: the folder would have been replaced as a whole, its files deleted
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], mine)
+    assert code == 2 and "thesis.tex" in err and "refusing to replace it" in err
+    assert [p.name for p in mine.iterdir()] == ["thesis.tex"] and not (tmp_path / "notes.failed").exists()
+
+
 def test_missing_fmu(tmp_path, synplan, good_run, capsys):
     before = (good_run / "metrics.json").read_text()
     code, _, err = _cli(capsys, synplan, tmp_path / "nope.fmu", good_run)

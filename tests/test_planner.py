@@ -621,6 +621,22 @@ def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     assert not out.exists()
 
 
+def test_out_that_is_not_a_plan_folder_is_refused_before_planning(tmp_path):
+    # `--out .` by mistake: the folder would have been replaced as a whole, its files deleted
+    from planner.__main__ import main
+
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    (tmp_path / "afile").write_text("data")
+    for out, what in ((mine, "thesis.tex"), (tmp_path / "afile", "is not a folder")):
+        with pytest.raises(PlanError, match=f"--out: output folder .*{what}"):
+            plan(DEFAULT, out_dir=out)
+    assert main(["--out", str(mine), "--quiet"]) == 2
+    assert (mine / "thesis.tex").read_text() == "mine" and (tmp_path / "afile").read_text() == "data"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "notes"]
+
+
 def too_weak_to_swing(base_cfg, swing_iterations: int = 300) -> dict:
     """Torques of 1, 1 and 0.05 N m: the arm can be held upright (no gravity torque) but not swung. With 300
     swing iterations per guess, charging swings reach the release state at two k and their segments from the
@@ -681,6 +697,8 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["onset_rate_margin"] = -0.01; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*screen_max_iter must be >= 1 \(got 0\)"):
         c = small(base_cfg); c["charging"]["screen_max_iter"] = 0; plan(c)
+    with pytest.raises(PlanError, match=r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"):
+        c = small(base_cfg); c["vhc"]["degre"] = 7; plan(c)
     with pytest.raises(PlanError, match=r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"):
         c = small(base_cfg); c["vhc"]["grid"] = 2; plan(c)
     with pytest.raises(PlanError, match=r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"):
