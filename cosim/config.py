@@ -118,11 +118,15 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
                 integrator: str | None = None) -> CosimConfig:
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"config file {path} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path} is not UTF-8 text, as TOML must be ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:          # a folder, no permission, ...
+        raise ConfigError(f"config file {path} cannot be read: {exc.strerror or exc}") from None
     _check_keys("top level", raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, path)
     for sec in ("run", "plant", "controller", "ball", "scenarios"):
         if sec not in raw:

@@ -76,8 +76,7 @@ class PlantSide:
         self.h = float(h)
         self.input_names = list(input_names)
         self.output_names = list(output_names)
-        if not self.path.is_file():
-            raise FmuError(f"FMU {self.path} does not exist (build it with `make fmu`)")
+        _check_fmu_file(self.path)
         try:
             self.md = read_model_description(str(self.path), validate=True)
         except (zipfile.BadZipFile, ValidationError, KeyError, OSError, ValueError, Exception) as exc:
@@ -388,14 +387,21 @@ class ModelExchangePlant(PlantSide):
         super().close()
 
 
+
+def _check_fmu_file(path: Path) -> None:
+    if path.is_dir():
+        raise FmuError(f"FMU {path} is a folder, not an .fmu file (an FMU is one zip archive, e.g. fmus/LWR4PlusPitch_cs.fmu)")
+    if not path.is_file():
+        raise FmuError(f"FMU {path} does not exist (build it with `make fmu`)")
+
+
 def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
                rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None) -> PlantSide:
     """Open `path` as the right kind of plant side (CS for FMI 2.0 CS, ME + integrator for FMI 3.0 ME)."""
     from fmpy import read_model_description
 
     path = Path(path)
-    if not path.is_file():
-        raise FmuError(f"FMU {path} does not exist (build it with `make fmu`)")
+    _check_fmu_file(path)
     try:
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # noqa: BLE001

@@ -123,6 +123,9 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
     """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant."""
     directory = Path(directory)
     pj, tc = directory / "plan.json", directory / "trajectory.csv"
+    if directory.is_file():
+        raise PlanMismatch(f"plan {directory} is a file: give the planner's output folder (the one that holds "
+                           f"plan.json and trajectory.csv, e.g. {directory.parent})")
     for f in (pj, tc):
         if not f.is_file():
             raise PlanMismatch(f"plan file {f} does not exist (run `make plan`)")

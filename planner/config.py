@@ -153,6 +153,10 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
             raise PlanError(f"config file {src} does not exist") from None
         except tomllib.TOMLDecodeError as e:
             raise PlanError(f"config file {src} is not valid TOML: {e}") from None
+        except UnicodeDecodeError as e:
+            raise PlanError(f"config file {src} is not UTF-8 text, as TOML must be ({e.reason} at byte {e.start})") from None
+        except OSError as e:        # a folder, no permission, ...
+            raise PlanError(f"config file {src} cannot be read: {e.strerror or e}") from None
     known = {"plant", "limits", "release", "stiffness", "vhc", "charging", "output"}
     unknown = set(raw) - known
     if unknown:

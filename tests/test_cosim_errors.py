@@ -146,6 +146,20 @@ def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
     assert code == 2 and "windy" in err
 
 
+def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys):
+    # a folder where a file belongs and the other way round: a message, not a traceback
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\x00\x96\xff not text")
+    for config, message in ((tmp_path, "cannot be read: Is a directory"), (binary, "is not UTF-8 text")):
+        code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=config)
+        assert code == 2 and message in err, err
+    code, _, err = _cli(capsys, synplan, tmp_path, tmp_path / "run")
+    assert code == 2 and "is a folder, not an .fmu file" in err
+    code, _, err = _cli(capsys, synplan / "plan.json", fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and "is a file: give the planner's output folder" in err
+    assert not (tmp_path / "run").exists()
+
+
 def test_cosim_fields_left_out_take_the_default_config_values(tmp_path):
     """[run], [controller] timing and [ball] fields left out read as in cosim/configs/default.toml (one place for
     the numbers: config.py had 2 RK4 substeps instead of 3 and a ball of 1 kg, and the metrics then failed with a

@@ -621,6 +621,15 @@ def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     assert not out.exists()
 
 
+def test_config_that_is_not_a_toml_file_is_named(tmp_path):
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\x00\x96\xff not text")
+    with pytest.raises(PlanError, match="cannot be read: Is a directory"):
+        plan(tmp_path)
+    with pytest.raises(PlanError, match="bin.toml is not UTF-8 text"):
+        plan(binary)
+
+
 def test_out_that_is_not_a_plan_folder_is_refused_before_planning(tmp_path):
     # `--out .` by mistake: the folder would have been replaced as a whole, its files deleted
     from planner.__main__ import main
