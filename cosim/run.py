@@ -113,6 +113,12 @@ class CosimSession:
         values.update(sc.parameters)
         for k, factor in sc.mismatch.items():
             values[k] = factor * values.get(k, defaults[k])
+        bad = self.plant.out_of_range({k: v for k, v in values.items() if k in defaults})
+        if bad:
+            # a negative friction or mass (a mismatch factor below 0, a hand-edited plan) is not a plant: the FMU
+            # would simulate it without complaint
+            raise CosimError(f"{self.config.path}: [scenarios.{sc.name}] with the plan's parameters gives "
+                             f"{'; '.join(bad)} (the declarations in {self.plant.name}'s Modelica source)")
         return values
 
     def start_state(self, parameters: dict[str, float]) -> dict[str, float]:

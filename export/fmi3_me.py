@@ -13,14 +13,17 @@ standard FMI 3.0:
   (`structure.py`), with InitialUnknowns exactly as FMI 3.0 requires: outputs
   and state derivatives, never the states themselves (they are initial="exact").
 
-The CasADi-generated FMI wrapper is compiled unchanged except for a bounds
-check on value references (the generated code indexes its value array without
-one, so a wrong valueReference from an importer would read out of bounds).
+The CasADi-generated FMI wrapper is compiled unchanged except for two checks
+in fmi3SetFloat64/GetFloat64: a bounds check on value references (the generated
+code indexes its value array without one, so a wrong valueReference from an
+importer would read out of bounds), and fmi3Error for a value outside the
+variable's declared min/max (the Modelica declarations' min=, max=).
 """
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 from pathlib import Path
 
 import casadi as ca
@@ -62,7 +65,8 @@ def build_dae(plant, identifier: str) -> ca.DaeBuilder:
 
     x = [dae.add(v.name, "local", "continuous", dict(start=v.start, initial="exact", **meta(v))) for v in plant.states]
     u = [dae.add(v.name, "input", "continuous", dict(start=0.0, **meta(v))) for v in plant.inputs]
-    p = [dae.add(v.name, "parameter", "tunable", dict(start=v.value, **meta(v))) for v in plant.parameters]
+    p = [dae.add(v.name, "parameter", "tunable", dict(start=v.value, **meta(v), **v.declared_range()))
+         for v in plant.parameters]
     y = [dae.add(v.name, "output", "continuous", meta(v)) for v in plant.outputs]
     args = (ca.vertcat(*x), ca.vertcat(*u), ca.vertcat(*p))
     dae.eq(dae.der(ca.vertcat(*x)), plant.ode(*args))
@@ -77,17 +81,44 @@ def build_dae(plant, identifier: str) -> ca.DaeBuilder:
 
 _VR_GUARD = "    vr = valueReferences[i];\n"
 _VR_GUARD_NEW = "    vr = valueReferences[i];\n    if (vr >= N_VAR) return fmi3Error;\n"
+_SET_COPY = "    for (j = 0; j < var_sz; ++j) m->v[var_off + j] = values[val_ind++];\n"
+_SET_COPY_NEW = ("    for (j = 0; j < var_sz; ++j) {\n"
+                 "      if (values[val_ind] < var_min[vr] || values[val_ind] > var_max[vr]) return fmi3Error;\n"
+                 "      m->v[var_off + j] = values[val_ind++];\n"
+                 "    }\n")
+_OFFSETS = "const size_t var_offset[N_VAR + 1]"
 
 
-def _guard_value_references(wrapper: Path) -> None:
+def _patch_wrapper(wrapper: Path, model_description: Path) -> None:
+    """Two checks CasADi's generated fmi3SetFloat64/GetFloat64 lack: a value reference out of bounds (the value
+    array is indexed without one) and a value outside the variable's declared min/max (a negative mass or
+    friction, as the FMI 2.0 CS FMU refuses too). The ranges are those of CasADi's modelDescription.xml, i.e.
+    of the plant's Modelica declarations, by value reference."""
     text = wrapper.read_text()
-    n = text.count(_VR_GUARD)
-    if n != 2:  # fmi3SetFloat64 and fmi3GetFloat64
+    counts = (text.count(_VR_GUARD), text.count(_SET_COPY), text.count(_OFFSETS))
+    if counts != (2, 1, 1):  # fmi3SetFloat64 and fmi3GetFloat64; the copy in fmi3SetFloat64; the offset table
         raise ExportError(
-            f"{wrapper}: expected 2 value-reference lookups in CasADi's FMI wrapper, found {n}; "
-            "the CasADi version changed, review export/fmi3_me.py"
+            f"{wrapper}: expected 2 value-reference lookups, 1 value copy and 1 offset table in CasADi's FMI "
+            f"wrapper, found {counts}; the CasADi version changed, review export/fmi3_me.py"
         )
-    wrapper.write_text(text.replace(_VR_GUARD, _VR_GUARD_NEW))
+    bounds = {}
+    for el in etree.parse(str(model_description)).getroot().find("ModelVariables"):
+        if el.get("valueReference") is not None:
+            bounds[int(el.get("valueReference"))] = (el.get("min"), el.get("max"))
+    m = re.search(r"#define N_VAR (\d+)", text)
+    if not m:
+        raise ExportError(f"{wrapper}: no N_VAR in CasADi's FMI wrapper; the CasADi version changed, review export/fmi3_me.py")
+    n = int(m.group(1))     # the wrapper's variables; references beyond (CasADi's time) are not in its value array
+
+    def table(name, k, unbounded):
+        vals = [bounds.get(vr, (None, None))[k] for vr in range(n)]
+        return f"static const double {name}[N_VAR] = {{{', '.join(repr(float(v)) if v else unbounded for v in vals)}}};\n"
+
+    ranges = ("/* declared range by value reference (export/fmi3_me.py) */\n#include <math.h>\n"
+              + table("var_min", 0, "-INFINITY") + table("var_max", 1, "INFINITY"))
+    text = text.replace(_VR_GUARD, _VR_GUARD_NEW).replace(_SET_COPY, _SET_COPY_NEW)
+    text = text.replace(_OFFSETS, ranges + _OFFSETS)
+    wrapper.write_text(text)
 
 
 def repair_model_description(path: Path, plant) -> None:
@@ -166,7 +197,7 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
     with _cwd(work_dir):
         try:
             files = dae.export_fmu({"no_warning": True, "with_serialization": False})
-            _guard_value_references(work_dir / f"{identifier}_wrap.c")
+            _patch_wrapper(work_dir / f"{identifier}_wrap.c", work_dir / "modelDescription.xml")
             files = dae.compile_fmu(files, {
                 "include_dirs": [str(FMPY_HEADERS)],
                 "compiler_options": {"flags": ["-O2"], "linker_flags": ["-lm"]},

@@ -39,7 +39,8 @@ from .modelica_import import (
 
 @dataclass(frozen=True)
 class Variable:
-    """One scalar model variable. `value` is the default of a parameter, `start` the initial value of a state."""
+    """One scalar model variable. `value` is the default of a parameter, `start` the initial value of a state;
+    `min`, `max` the range its Modelica declaration gives (attributes min=, max=; unbounded if none)."""
 
     name: str
     kind: str  # 'state' | 'input' | 'output' | 'parameter'
@@ -47,6 +48,16 @@ class Variable:
     description: str
     value: float = 0.0
     start: float = 0.0
+    min: float = -np.inf
+    max: float = np.inf
+
+    def declared_range(self) -> dict[str, float]:
+        """{'min': ..., 'max': ...} with the finite bounds only (as FMI's min/max attributes are written)."""
+        return {k: float(b) for k, b in (("min", self.min), ("max", self.max)) if np.isfinite(b)}
+
+
+class ParameterRangeError(ValueError):
+    """A parameter value outside the range that its Modelica declaration gives (min=, max=)."""
 
 
 @dataclass
@@ -101,13 +112,29 @@ class Plant:
         return self.state_names.index(name)
 
     def parameter_vector(self, overrides: dict[str, float] | None = None) -> np.ndarray:
-        """Default parameter values, with `overrides` by name (unknown names are an error)."""
+        """Default parameter values, with `overrides` by name (unknown names are a KeyError, values outside the
+        declared min/max a ParameterRangeError naming them all: a negative mass or friction is not a plant)."""
         values = {v.name: v.value for v in self.parameters}
         for key, val in (overrides or {}).items():
             if key not in values:
                 raise KeyError(f"plant {self.name} has no parameter '{key}' (has: {', '.join(values)})")
             values[key] = float(val)
+        bad = self.out_of_range({k: values[k] for k in (overrides or {})})
+        if bad:
+            raise ParameterRangeError(f"plant {self.name}: {'; '.join(bad)}")
         return np.array([values[v.name] for v in self.parameters], dtype=float)
+
+    def out_of_range(self, values: dict[str, float]) -> list[str]:
+        """'name = v is outside [min, max] (unit)' for each of `values` (by parameter name) outside the range of
+        its Modelica declaration; NaN is outside every range."""
+        decl = {v.name: v for v in self.parameters}
+        out = []
+        for name, val in values.items():
+            v = decl[name]
+            if not v.min <= val <= v.max:
+                unit = f" {v.unit}" if v.unit else ""
+                out.append(f"{name} = {val:g}{unit} is outside its declared range [{v.min:g}, {v.max:g}]")
+        return out
 
     def start_vector(self) -> np.ndarray:
         return np.array([v.start for v in self.states], dtype=float)
@@ -224,6 +251,17 @@ def load_plant(model_name: str = "LWRPitch.LWR4PlusPitch", modelica_dir: Path = 
     return cached_plant(model_name, Path(modelica_dir), translate_plant)
 
 
+def _bound(value, unbounded: float, v, where: str) -> float:
+    """A min= or max= attribute as a float (pymoca: a number, or -inf/inf where none is given)."""
+    if value is None:
+        return unbounded
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ModelicaError(f"{where}: the min/max of parameter '{v.symbol.name()}' must be a number, "
+                            f"got {value!r}") from None
+
+
 def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant:
     """Translate `model_name` from the Modelica package in `modelica_dir` into a `Plant` (no cache)."""
     modelica_dir = Path(modelica_dir)
@@ -315,10 +353,14 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     states = [Variable(s.name(), "state", *meta(s.name()), start=start_of(v)) for s, v in zip(X, pm_states)]
     inputs = [Variable(s.name(), "input", *meta(s.name())) for s in U]
     outputs = [Variable(o, "output", *meta(o)) for o in out_names]
-    parameters = [Variable(v.symbol.name(), "parameter", *meta(v.symbol.name()), value=float(v.value)) for v in params]
+    parameters = [Variable(v.symbol.name(), "parameter", *meta(v.symbol.name()), value=float(v.value),
+                           min=_bound(v.min, -np.inf, v, where), max=_bound(v.max, np.inf, v, where)) for v in params]
     for v in parameters:
         if not np.isfinite(v.value):
             raise ModelicaError(f"{where}: parameter '{v.name}' has no default value")
+        if not v.min <= v.value <= v.max:
+            raise ModelicaError(f"{where}: parameter '{v.name}' = {v.value:g} is outside its declared range "
+                                f"[{v.min:g}, {v.max:g}] (min=, max= of its declaration)")
 
     return Plant(
         name=model_name,

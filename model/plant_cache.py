@@ -30,11 +30,12 @@ from pathlib import Path
 from typing import Callable
 
 import casadi as ca
+import numpy as np
 
 from .modelica_import import source_files
 from .plant import Plant, Variable
 
-FORMAT = 1
+FORMAT = 2     # 2: variables carry their declared min/max
 DEFAULT_DIR = Path(__file__).resolve().parent.parent / "build" / "plant-cache"
 _TRANSLATION_CODE = sorted(Path(__file__).resolve().parent.glob("*.py"))
 
@@ -76,8 +77,14 @@ def cached_plant(model_name: str, modelica_dir: Path, translate: Callable[[str, 
 
 
 def _variables(vs: list[Variable]) -> list[dict]:
-    return [dict(name=v.name, kind=v.kind, unit=v.unit, description=v.description, value=v.value, start=v.start)
-            for v in vs]
+    # an unbounded min/max is stored as null: JSON has no infinity
+    return [dict(name=v.name, kind=v.kind, unit=v.unit, description=v.description, value=v.value, start=v.start,
+                 min=v.min if np.isfinite(v.min) else None, max=v.max if np.isfinite(v.max) else None) for v in vs]
+
+
+def _variable(d: dict) -> Variable:
+    lo, hi = d.pop("min"), d.pop("max")
+    return Variable(**d, min=-np.inf if lo is None else lo, max=np.inf if hi is None else hi)
 
 
 def _write(entry: Path, key: str, plant: Plant) -> None:
@@ -114,7 +121,7 @@ def _read(entry: Path, key: str, modelica_dir: Path) -> Plant | None:
         # the same symbol names as load_plant's, so that printed expressions read the same
         x, u, p, qdd = (ca.SX.sym(n, exprs.size1_in(i)) for i, n in enumerate(("x", "u", "p", "qdd")))
         xdot, y, r = exprs(x, u, p, qdd)
-        variables = {k: [Variable(**d) for d in doc[k]] for k in ("states", "inputs", "outputs", "parameters")}
+        variables = {k: [_variable(d) for d in doc[k]] for k in ("states", "inputs", "outputs", "parameters")}
         return Plant(name=doc["name"], source_files=source_files(modelica_dir), experiment=doc["experiment"],
                      x=x, u=u, p=p, xdot=xdot, y=y, positions=doc["positions"], velocities=doc["velocities"],
                      residual_expr=r, qdd=qdd, **variables)

@@ -70,7 +70,7 @@ def _check_out_dir(out_dir) -> None:
 
 def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanResult:
     """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given."""
-    from model import ModelicaError, load_plant
+    from model import ModelicaError, ParameterRangeError, load_plant
 
     from .charging import check_held_pose
     from .dynamics import build_dynamics
@@ -92,7 +92,12 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         raise PlanError(f"{cfg.source} [plant]: cannot load model '{cfg.model}': {e}") from None
     dyn = build_dynamics(plant, cfg.stiffness_parameter)
     check_against_plant(cfg, dyn)
-    p = plant.parameter_vector(cfg.overrides)
+    try:
+        p = plant.parameter_vector(cfg.overrides)
+    except ParameterRangeError as e:
+        raise PlanError(f"{cfg.source} [plant] overrides: {e}") from None
+    if cfg.overrides:
+        dyn.check_parameters(p, f"the overrides of {cfg.source} [plant]")
     check_held_pose(dyn, cfg, p)      # the plan starts at rest: fail at once if no pose can be held
     timings["setup"] = time.perf_counter() - t0
 

@@ -195,9 +195,11 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
             raise PlanError(f"{w('limits')}: q_min_deg[{i}] >= q_max_deg[{i}] (empty position range, infeasible limits)")
     if limits.motor_q_min >= limits.motor_q_max:
         raise PlanError(f"{w('limits')}: motor_q_min_deg >= motor_q_max_deg (infeasible limits)")
-    for name in ("qd_max", "tau_max", "tau_rate_max"):
+    for name, field_name, scale in (("qd_max", "qd_max_deg_s", 180 / math.pi), ("tau_max", "tau_max", 1.0),
+                                    ("tau_rate_max", "tau_rate_max", 1.0)):
         if any(x <= 0 for x in getattr(limits, name)):
-            raise PlanError(f"{w('limits')}: every entry of '{name}' must be > 0 (infeasible limits), got {getattr(limits, name)}")
+            raise PlanError(f"{w('limits')}: every entry of '{field_name}' must be > 0 (infeasible limits), got "
+                            f"{[round(x * scale, 9) for x in getattr(limits, name)]}")
     if limits.motor_qd_max <= 0:
         raise PlanError(f"{w('limits')}: motor_qd_max_deg_s must be > 0 (infeasible limits)")
     if len(limits.tau_max) != len(limits.tau_rate_max):
@@ -301,6 +303,10 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if not 0 < c.charging_weight < 1:
         raise PlanError(f"{w('charging')}: weight must be in (0, 1): charging pays only where dY_e/dY_0 > weight "
                         f"(got {c.charging_weight})")
+    if not 10.0 <= c.sample_rate <= 1e5:
+        # the FRI's cycle is 1-100 ms; the 1 kHz check and the tick after the release use 1 / sample_rate
+        raise PlanError(f"{w('output')}: sample_rate must be in [10, 100000] Hz (FRI cycles are 1-100 ms), "
+                        f"got {c.sample_rate:g}")
     if c.verify_rounds < 0:
         raise PlanError(f"{w('output')}: verify_rounds must be >= 0")
     if not 0 <= c.velocity_margin < 0.2:

@@ -142,12 +142,23 @@ class ChainDynamics:
                 tip = np.array(self.kinematics(qq, v, p0)).ravel()[:2]
                 if abs(np.hypot(*(tip - pts[:, j])) - np.hypot(*(pts[:, -1] - pts[:, j]))) > 1e-9:
                     raise PlanError(f"plant {pl.name}: link angle {self.link_names[j]} does not rotate the distal links about a joint")
-            c1 = np.array(self.bias(q, v, p0)).ravel()
-            c2 = np.array(self.bias(q, 2 * v, p0)).ravel()
+        self.check_parameters(p0, "its default parameters")
+
+    def check_parameters(self, p, which: str) -> None:
+        """PlanError unless the velocity terms are quadratic at the parameters p, as (8a) and the torques (8c)-(8f)
+        assume (C(q, qd) qd, no friction): checked again with a config's [plant].overrides, since a friction
+        override leaves the default parameters friction-free."""
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            q = rng.uniform(-1, 1, self.npos)
+            v = rng.uniform(-1, 1, self.npos)
+            c1 = np.array(self.bias(q, v, p)).ravel()
+            c2 = np.array(self.bias(q, 2 * v, p)).ravel()
             if np.max(np.abs(c2 - 4 * c1)) > 1e-8 * (1 + np.max(np.abs(c1))):
                 raise PlanError(
-                    f"plant {pl.name}: the dynamics are not quadratic in the velocities (friction?); the reduced "
-                    "dynamics of eq. (8a) need friction-free rows: set the friction parameters to 0 in [plant].overrides"
+                    f"plant {self.plant.name} with {which}: the dynamics are not quadratic in the velocities "
+                    "(friction?); the reduced dynamics of eq. (8a) need friction-free rows: set the friction "
+                    "parameters to 0 in [plant].overrides"
                 )
 
 

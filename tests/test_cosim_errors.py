@@ -160,6 +160,14 @@ def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys)
     assert not (tmp_path / "run").exists()
 
 
+def test_scenario_giving_a_parameter_outside_its_declared_range_is_refused(tmp_path, synplan, fmu_paths, capsys):
+    cfg = tmp_path / "negative.toml"
+    cfg.write_text(CONFIG.read_text().replace('mismatch = { "m[1]" = 1.03', 'mismatch = { "m[1]" = -1.03'))
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "realistic", config=cfg)
+    assert code == 2 and "[scenarios.realistic]" in err and "m[1] = -" in err and "outside its declared range" in err
+    assert not (tmp_path / "run").exists()
+
+
 def test_cosim_fields_left_out_take_the_default_config_values(tmp_path):
     """[run], [controller] timing and [ball] fields left out read as in cosim/configs/default.toml (one place for
     the numbers: config.py had 2 RK4 substeps instead of 3 and a ball of 1 kg, and the metrics then failed with a

@@ -115,6 +115,27 @@ def test_me_unknown_value_reference_is_refused(fmu_paths, plant):
         assert np.all(np.isfinite(me_derivatives(fmu, np.array([v.start for v in plant.states]))))
 
 
+def test_parameters_outside_their_declared_range_are_refused(fmu_paths, plant):
+    """The Modelica declarations' min= (a mass, a friction >= 0) are the FMUs' min attributes, and both FMUs
+    refuse a value below it with an error instead of simulating a plant that is none."""
+    from fmpy import read_model_description
+
+    declared = {v.name: v.min for v in plant.parameters}
+    assert declared["m[1]"] == 0.0 and declared["wrist.b"] == 0.0 and declared["wrist.w_eps"] > 0
+    assert declared["z0"] == -np.inf          # no min= written: unbounded
+    for kind in ("cs", "me"):
+        md = {v.name: v for v in read_model_description(str(fmu_paths[kind])).modelVariables}
+        assert float(md["m[1]"].min) == 0.0 and md["z0"].min is None
+    with cs_instance(fmu_paths["cs"]) as (fmu, vr):
+        fmu.setReal([vr["m[1]"]], [3.0])
+        with pytest.raises(FMICallException):
+            fmu.setReal([vr["m[1]"]], [-3.0])
+    with me_instance(fmu_paths["me"]) as (fmu, vr):
+        fmu.setFloat64([vr["wrist.b"]], [0.5])
+        with pytest.raises(FMICallException):
+            fmu.setFloat64([vr["wrist.b"]], [-0.5])
+
+
 @pytest.fixture(scope="module")
 def call_timer(tmp_path_factory):
     return build_call_timer(tmp_path_factory.mktemp("call_timer"))

@@ -185,6 +185,22 @@ def test_undeclared_name_is_named_with_where_it_is_written(tmp_path):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
+def test_parameter_ranges_come_from_the_modelica_declarations(tmp_path):
+    from model import ParameterRangeError
+
+    plant = load_plant("LWRPitch.LWR4PlusPitch")
+    assert {v.name: v.min for v in plant.parameters}["I[2]"] == 0.0
+    plant.parameter_vector({"m[2]": 0.0, "wrist.fc": 1.0})          # on and inside the bound
+    with pytest.raises(ParameterRangeError, match=r"m\[2\] = -1 kg is outside its declared range \[0, inf\]; "
+                                                  r"wrist.fc = -2 N.m is outside"):
+        plant.parameter_vector({"m[2]": -1.0, "wrist.fc": -2.0})
+    # a default that its own declaration excludes is an error of the model, named with its file
+    src = _broken_copy(tmp_path, "wrist(Ks = 700.0, J = 0.39)", "wrist(Ks = 700.0, J = -0.39)", file="LWR4PlusPitch.mo")
+    with pytest.raises(ModelicaError, match=r"LWR4PlusPitch\.mo: parameter 'wrist.J' = -0.39 is outside its "
+                                            r"declared range \[0, inf\]"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
 def test_loop_in_function_is_refused_with_file_and_line(tmp_path):
     # pymoca would translate this silently wrong; we refuse it instead
     src = _broken_copy(

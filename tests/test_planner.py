@@ -706,6 +706,15 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         c = small(base_cfg); c["charging"]["onset_rate_margin"] = -0.01; plan(c)
     with pytest.raises(PlanError, match=r"\[charging\].*screen_max_iter must be >= 1 \(got 0\)"):
         c = small(base_cfg); c["charging"]["screen_max_iter"] = 0; plan(c)
+    with pytest.raises(PlanError, match=r"\[output\]: sample_rate must be in \[10, 100000\] Hz .*got 0"):
+        c = small(base_cfg); c["output"]["sample_rate"] = 0.0; plan(c)
+    with pytest.raises(PlanError, match=r"'qd_max_deg_s' must be > 0 \(infeasible limits\), got \[0.0, 128.0, 184.0\]"):
+        c = small(base_cfg); c["limits"]["qd_max_deg_s"] = [0.0, 128.0, 184.0]; plan(c)
+    with pytest.raises(PlanError, match=r"\[plant\] overrides: .*m\[1\] = -5 kg is outside its declared range"):
+        c = small(base_cfg); c["plant"]["overrides"] = {"m[1]": -5.0}; plan(c)
+    # a friction override: the defaults are friction-free, the overridden plant is not (eq. (8a) needs it)
+    with pytest.raises(PlanError, match=r"with the overrides of .*not quadratic in the velocities \(friction\?\)"):
+        c = small(base_cfg); c["plant"]["overrides"] = {"b1": 5.0}; plan(c)
     with pytest.raises(PlanError, match=r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"):
         c = small(base_cfg); c["vhc"]["degre"] = 7; plan(c)
     with pytest.raises(PlanError, match=r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"):

@@ -74,7 +74,7 @@ def test_changed_source_is_translated_anew(cache, tmp_path):
     # another default of the A2 rotor inertia in the source: another key, so another entry and the new value
     target = pkg / "LWRPitch" / "LWR4PlusPitch.mo"
     text = target.read_text()
-    target.write_text(text.replace('Jr1(unit="kg.m2") = 2.0', 'Jr1(unit="kg.m2") = 2.1', 1))
+    target.write_text(text.replace('Jr1(unit="kg.m2", min=0) = 2.0', 'Jr1(unit="kg.m2", min=0) = 2.1', 1))
     assert target.read_text() != text, "the test's edit must change the source"
     after = cached_plant(MODEL, pkg, translate)
     assert translate.calls == 2 and len(_entries(cache)) == 2

@@ -5,7 +5,8 @@
  * Inputs (compile time, from generated headers):
  *   fmu_model.h   variable tables: FMU_NVAR real variables laid out by value
  *                 reference as [x | der(x) | u | p | h | y], with names,
- *                 kinds and start values, FMU_GUID and the block offsets.
+ *                 kinds, start values and declared ranges (min/max),
+ *                 FMU_GUID and the block offsets.
  *   fmu_casadi.h  CasADi C functions
  *                   fmu_step(x, u, p, h) -> x_next   one RK4 step of size h
  *                   fmu_eval(x, u, p)    -> (y, xdot) outputs and derivatives
@@ -17,8 +18,9 @@
  *   derivatives). Outputs and derivatives are evaluated lazily: after a step or
  *   a fmi2SetReal they are recomputed on the next fmi2GetReal.
  *   fmi2SetReal is accepted for states (initial="exact"), inputs and
- *   parameters in every mode after instantiation; outputs and derivatives are
- *   calculated and cannot be set. FMU states (get/set/serialize) are the value
+ *   parameters in every mode after instantiation, within their declared
+ *   range (fmi2Error outside it); outputs and derivatives are calculated and
+ *   cannot be set. FMU states (get/set/serialize) are the value
  *   array plus time.
  */
 #include <math.h>
@@ -255,6 +257,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
             return fail(inst, "fmi2SetReal: '%s' is calculated and cannot be set (value %g)", fmu_var_name[vr[i]], value[i]);
         if (vr[i] == FMU_VR_H && !(value[i] > 0.0))
             return fail(inst, "fmi2SetReal: parameter '%s' must be > 0, got %g", fmu_var_name[vr[i]], value[i]);
+        /* outside the declared range (a negative mass or friction): not the plant the FMU describes */
+        if (value[i] < fmu_var_min[vr[i]] || value[i] > fmu_var_max[vr[i]])
+            return fail(inst, "fmi2SetReal: '%s' = %g is outside its declared range [%g, %g]", fmu_var_name[vr[i]],
+                        value[i], fmu_var_min[vr[i]], fmu_var_max[vr[i]]);
     }
     for (i = 0; i < nvr; i++) inst->v[vr[i]] = value[i];
     if (nvr > 0) inst->evaluated = 0;

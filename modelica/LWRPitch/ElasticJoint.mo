@@ -1,10 +1,10 @@
 within LWRPitch;
 model ElasticJoint "Motor of inertia J driving a link through a linear torsional spring Ks (eq. (5))"
-  parameter Real Ks(unit="N.m/rad") = 700.0 "spring stiffness";
-  parameter Real J(unit="kg.m2") = 0.39 "motor inertia reflected to the link side";
-  parameter Real b(unit="N.m.s/rad") = 0.0 "motor-side viscous friction";
-  parameter Real fc(unit="N.m") = 0.0 "motor-side Coulomb friction";
-  parameter Real w_eps(unit="rad/s") = 0.01 "velocity scale of the smooth Coulomb sign";
+  parameter Real Ks(unit="N.m/rad", min=0) = 700.0 "spring stiffness";
+  parameter Real J(unit="kg.m2", min=0) = 0.39 "motor inertia reflected to the link side";
+  parameter Real b(unit="N.m.s/rad", min=0) = 0.0 "motor-side viscous friction";
+  parameter Real fc(unit="N.m", min=0) = 0.0 "motor-side Coulomb friction";
+  parameter Real w_eps(unit="rad/s", min=1e-9) = 0.01 "velocity scale of the smooth Coulomb sign (positive: it divides)";
   Real tau_m(unit="N.m") "motor torque (connect to an input)";
   Real q_link(unit="rad") "link-side joint angle (connect to the chain)";
   Real delta(unit="rad", fixed=true) "motor angle";

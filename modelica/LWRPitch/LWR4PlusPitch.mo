@@ -11,13 +11,13 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
     m = {4.606, 3.904, 1.859},
     c = {0.2, 0.17319, 0.02378},
     I = {0.0935, 0.0756, 0.0077});
-  parameter Real Jr1(unit="kg.m2") = 2.0 "A2 rotor inertia reflected to the link side";
-  parameter Real Jr2(unit="kg.m2") = 1.9 "A3 rotor inertia reflected to the link side";
-  parameter Real b1(unit="N.m.s/rad") = 0.0 "A2 viscous friction";
-  parameter Real b2(unit="N.m.s/rad") = 0.0 "A3 viscous friction";
-  parameter Real fc1(unit="N.m") = 0.0 "A2 Coulomb friction";
-  parameter Real fc2(unit="N.m") = 0.0 "A3 Coulomb friction";
-  parameter Real w_eps(unit="rad/s") = 0.01 "velocity scale of the smooth Coulomb sign";
+  parameter Real Jr1(unit="kg.m2", min=0) = 2.0 "A2 rotor inertia reflected to the link side";
+  parameter Real Jr2(unit="kg.m2", min=0) = 1.9 "A3 rotor inertia reflected to the link side";
+  parameter Real b1(unit="N.m.s/rad", min=0) = 0.0 "A2 viscous friction";
+  parameter Real b2(unit="N.m.s/rad", min=0) = 0.0 "A3 viscous friction";
+  parameter Real fc1(unit="N.m", min=0) = 0.0 "A2 Coulomb friction";
+  parameter Real fc2(unit="N.m", min=0) = 0.0 "A3 Coulomb friction";
+  parameter Real w_eps(unit="rad/s", min=1e-9) = 0.01 "velocity scale of the smooth Coulomb sign (positive: it divides)";
   ElasticJoint wrist(Ks = 700.0, J = 0.39) "compliant A5";
   input Real tau1(unit="N.m") "A2 motor torque";
   input Real tau2(unit="N.m") "A3 motor torque";

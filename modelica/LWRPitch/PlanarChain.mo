@@ -1,12 +1,12 @@
 within LWRPitch;
 partial model PlanarChain "n-link planar chain in a vertical plane, recursive Newton-Euler"
   parameter Integer n = 2 "number of links";
-  parameter Real g(unit="m/s2") = 9.81 "gravity, acting along -z";
+  parameter Real g(unit="m/s2", min=0) = 9.81 "gravity, acting along -z";
   parameter Real z0(unit="m") = 0.0 "height of the first joint above the floor (h + l0 of eq. (15))";
-  parameter Real l[n](each unit="m") "joint-to-joint link lengths; the last one ends at the tool point";
-  parameter Real m[n](each unit="kg") "link masses";
+  parameter Real l[n](each unit="m", each min=0) "joint-to-joint link lengths; the last one ends at the tool point";
+  parameter Real m[n](each unit="kg", each min=0) "link masses";
   parameter Real c[n](each unit="m") "centre of mass of link k along the link from joint k";
-  parameter Real I[n](each unit="kg.m2") "link inertia about its centre of mass, normal to the plane";
+  parameter Real I[n](each unit="kg.m2", each min=0) "link inertia about its centre of mass, normal to the plane";
   Real q[n](each unit="rad", each fixed=true) "joint angles (q1 from the horizontal, the others relative)";
   Real dq[n](each unit="rad/s", each fixed=true) "joint velocities";
   Real tau_j[n](each unit="N.m") "torque that link k-1 applies to link k through joint k";
