@@ -7,9 +7,10 @@ Output: `<Model>_cs.fmu` with
     export/c/fmi2_cs_rk4.c  (generic FMI 2.0 CS wrapper, no model knowledge)
     fmu_casadi.c/.h         (CasADi code generator: one RK4 step, outputs+derivatives)
     fmu_model.h             (generated variable tables: names, kinds, value
-                             references, start values, GUID)
+                             references, start values, declared min/max, GUID)
 - sources/ with the same files, so other platforms can rebuild it;
-- modelDescription.xml (FMI 2.0): units, descriptions, ModelStructure
+- modelDescription.xml (FMI 2.0): units, descriptions, the parameters' min/max
+  (the Modelica declarations'; fmi2SetReal refuses a value outside), ModelStructure
   (Outputs, Derivatives, InitialUnknowns) from the Jacobian sparsity, and a
   DefaultExperiment from the model's experiment annotation.
 
