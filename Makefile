@@ -3,8 +3,9 @@
 PY      := .venv/bin/python
 STAMP   := .venv/.installed
 MODEL   ?= LWRPitch.LWR4PlusPitch
-FMU_ME  := fmus/LWR4PlusPitch_me.fmu
-FMU_CS  := fmus/LWR4PlusPitch_cs.fmu
+MODEL_ID := $(lastword $(subst ., ,$(MODEL)))
+FMU_ME  := fmus/$(MODEL_ID)_me.fmu
+FMU_CS  := fmus/$(MODEL_ID)_cs.fmu
 PLAN_CONFIG  ?= planner/configs/lwr4plus.toml
 PLAN_DIR     ?= out/plan
 COSIM_CONFIG ?= cosim/configs/default.toml

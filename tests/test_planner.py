@@ -281,13 +281,13 @@ def test_charging_plan_co_simulates_within_1_percent(charging_k_fixed_plan, fmu_
     check_co_simulation(charging_k_fixed_plan, fmu_paths)
 
 
-def check_co_simulation(res, fmu_paths):
-    """Co-simulate a written plan (`res.out_dir`) on the CS FMU, nominal scenario: it lands within 1 % of the
-    planned distance and no sample exceeds a limit that plan.json states."""
+def check_co_simulation(res, fmu_paths, config: str = "default.toml"):
+    """Co-simulate a written plan (`res.out_dir`) on the CS FMU with cosim/configs/`config`, nominal scenario: it
+    lands within 1 % of the planned distance and no sample exceeds a limit that plan.json states."""
     from cosim.config import load_config as load_cosim_config
     from cosim.run import CosimSession
 
-    cfg = load_cosim_config(ROOT / "cosim" / "configs" / "default.toml", scenario="nominal", integrator="fmu")
+    cfg = load_cosim_config(ROOT / "cosim" / "configs" / config, scenario="nominal", integrator="fmu")
     cfg.progress = False
     session = CosimSession(cfg, res.out_dir, fmu_paths["cs"])
     try:
@@ -563,14 +563,12 @@ def test_stiff_spring_swing_from_rest_reaches_d_opt(base_cfg):
 
 
 @pytest.fixture(scope="module")
-def second_chain_plan(base_cfg):
-    c = small(base_cfg)
-    c["plant"].update({"model": "LWRPitch.TwoLinkElasticElbow", "stiffness_parameter": "elbow.Ks"})
-    c["limits"].update({"q_min_deg": [-90.0, -150.0], "q_max_deg": [270.0, 150.0], "qd_max_deg_s": [300.0, 500.0],
-                        "motor_q_min_deg": -150.0, "motor_q_max_deg": 150.0, "motor_qd_max_deg_s": 500.0,
-                        "tau_max": [40.0, 15.0], "tau_rate_max": [800.0, 400.0]})
-    c["stiffness"].update({"ks_min": 20.0, "ks_max": 500.0, "ks_init": 150.0})
-    return plan(c)
+def second_chain_plan(tmp_path_factory):
+    """The shipped example config of the second chain (two links, elastic elbow), planned and written."""
+    out = tmp_path_factory.mktemp("plan") / "twolink"
+    res = plan(ROOT / "planner" / "configs" / "twolink_elbow.toml", out_dir=out)
+    res.out_dir = out
+    return res
 
 
 def test_second_chain_two_link_elastic_elbow(second_chain_plan):
@@ -580,6 +578,11 @@ def test_second_chain_two_link_elastic_elbow(second_chain_plan):
     assert d["within_1_percent"] or d["limited_by"], d
     check_junction(res, samples=False)
     check_limits(res, continuity=False)
+
+
+def test_second_chain_plan_co_simulates_within_its_limits(second_chain_plan, build_model_fmus):
+    # the whole pipeline on another chain: its FMU, the shipped cosim config, the same master and controller
+    check_co_simulation(second_chain_plan, build_model_fmus("LWRPitch.TwoLinkElasticElbow"), "twolink_elbow.toml")
 
 
 def test_second_chain_1khz_samples_continuous_at_the_junction(second_chain_plan):
