@@ -6,6 +6,9 @@ needs no pickling of CasADi objects; it sends back only the function's result (p
 pipe). The caller must treat that result as a prediction: api.plan checks that a child's swing was solved
 from the same release state and seeds, and as the same kind of solve, as its own before taking it.
 
+The child ends with its parent: a planner killed (SIGKILL, SIGTERM) while its child solves leaves no process
+behind (Linux's parent-death signal, `_die_with_parent`).
+
 Inputs: a function of no arguments. Output (`Ahead.result`): its return value, or None if the child failed
 (an exception, a crash, a result that does not pickle); the caller then computes the value itself.
 """
@@ -25,7 +28,22 @@ def available() -> bool:
             and len(os.sched_getaffinity(0)) > 1 and threading.active_count() == 1)
 
 
-def _child(fn, conn):
+def _die_with_parent(parent: int) -> None:
+    """Ask Linux to end this child when its parent dies (prctl PR_SET_PDEATHSIG): a planner killed by SIGKILL
+    or SIGTERM would otherwise leave the child solving its swings to the end, for nobody."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)   # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):   # no prctl: the child ends when it has sent, as before
+        return
+    if os.getppid() != parent:          # the parent died before the request was in place
+        os._exit(0)
+
+
+def _child(fn, conn, parent):
+    _die_with_parent(parent)
     try:
         value = fn()
         conn.send((True, value))
@@ -45,7 +63,7 @@ class Ahead:
     def __init__(self, fn):
         ctx = multiprocessing.get_context("fork")
         self._recv, send = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_child, args=(fn, send), daemon=True)
+        self._proc = ctx.Process(target=_child, args=(fn, send, os.getpid()), daemon=True)
         self._proc.start()
         send.close()
         self.error = None           # why result() is None, if it is

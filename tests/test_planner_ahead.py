@@ -45,6 +45,42 @@ def test_close_stops_a_child_whose_result_is_not_wanted():
     assert time.perf_counter() - t < 10
 
 
+def test_the_child_ends_when_its_parent_is_killed(tmp_path):
+    """A planner killed while its child solves (SIGKILL: no cleanup runs) leaves no child behind."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pidfile = tmp_path / "child.pid"
+    script = (
+        "import os, time\n"
+        "from planner import ahead\n"
+        f"job = ahead.Ahead(lambda: (open({str(pidfile)!r}, 'w').write(str(os.getpid())), time.sleep(60)))\n"
+        "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1])
+    try:
+        for _ in range(200):
+            if pidfile.exists() and pidfile.read_text():
+                break
+            time.sleep(0.05)
+        child = int(pidfile.read_text())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        for _ in range(100):
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        else:
+            os.kill(child, signal.SIGKILL)
+            pytest.fail("the child outlived its killed parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
 def test_a_refused_fork_leaves_the_plan_to_this_process(monkeypatch):
     """api.plan solves its first swings itself when no child process can be started (fork refused)."""
     import copy
