@@ -9,7 +9,8 @@ folder is removed and `target`, with any earlier results, is untouched. Used by 
 Only a folder of earlier results is replaced: `names` are the files a run writes, and a `target` that is a
 file, or a folder holding anything else (`--out .` or `--out ~` by mistake), is refused with
 `NotAResultFolder` before anything is written or removed. `check_replaceable(target, names)` is the same
-check, for a command line to call before its run instead of after it.
+check, for a command line to call before its run instead of after it. `with sigterm_as_interrupt():` makes a
+`kill` clean up as Ctrl-C does.
 """
 from __future__ import annotations
 
@@ -41,6 +42,29 @@ def check_replaceable(target: str | Path, names) -> None:
             f"output folder {target} holds entries that this command does not write ({shown}): refusing to "
             f"replace it, which would delete them; choose a new or empty folder, or one that holds only "
             f"earlier results ({', '.join(sorted(names))})")
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM (`kill`, a job scheduler's stop) ends the process as Ctrl-C does, by an
+    exception (SystemExit 143 = 128 + 15), so that `atomic_directory` removes its temporary folder (Python's
+    default action ends the process at once and leaves it behind). The previous handler is restored after
+    the block; outside the main thread, where no handler can be set, the block runs unchanged."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @contextmanager

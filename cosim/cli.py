@@ -26,7 +26,13 @@ def main(argv=None) -> int:
     ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
+    from atomicdir import sigterm_as_interrupt
 
+    with sigterm_as_interrupt():        # a `kill` cleans up as Ctrl-C does: no half-written run folder
+        return _run(args)
+
+
+def _run(args) -> int:
     from .config import ConfigError, load_config
     from .fmu_plant import FmuError
     from .plan import PlanMismatch

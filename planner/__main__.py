@@ -14,9 +14,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (plan.json, trajectory.csv, release.png)")
     ap.add_argument("--quiet", action="store_true", help="silence IPOPT's progress output")
     a = ap.parse_args(argv)
+    from atomicdir import sigterm_as_interrupt
+
     from .api import plan
     try:
-        r = plan(a.config, out_dir=a.out, quiet=a.quiet)
+        with sigterm_as_interrupt():    # a `kill` cleans up as Ctrl-C does: no half-written plan folder
+            r = plan(a.config, out_dir=a.out, quiet=a.quiet)
     except PlanError as e:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2

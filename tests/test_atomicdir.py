@@ -63,3 +63,26 @@ def test_a_path_that_is_not_a_result_folder_is_refused_untouched(tmp_path, kind)
     elif kind == "foreign folder":
         assert (target / "thesis.tex").read_text() == "mine" and (target / "plan.json").read_text() == "earlier"
     assert _siblings(target) == (["elsewhere", "out"] if kind == "link" else ["out"])
+
+
+def test_sigterm_while_writing_leaves_the_earlier_results_and_no_temporary_folder(tmp_path):
+    # `kill` during the write: by default Python ends at once and the temporary folder stays behind
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    script = (
+        "import os, signal, time\n"
+        "from atomicdir import atomic_directory, sigterm_as_interrupt\n"
+        "with sigterm_as_interrupt():\n"
+        f"    with atomic_directory({str(target)!r}, ['plan.json']) as tmp:\n"
+        "        (tmp / 'plan.json').write_text('half')\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(30)\n")
+    r = subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1], timeout=60)
+    assert r.returncode == 143
+    assert (target / "plan.json").read_text() == "earlier"
+    assert _siblings(target) == ["out"]

@@ -624,6 +624,23 @@ def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     assert not out.exists()
 
 
+def test_planner_stopped_by_sigterm_exits_143_and_keeps_earlier_results(lwr_plan, tmp_path):
+    import shutil
+    import signal
+    import time
+
+    _, earlier = lwr_plan
+    out = tmp_path / "plan"
+    shutil.copytree(earlier, out)
+    before = (out / "plan.json").read_text()
+    proc = subprocess.Popen([sys.executable, "-m", "planner", "--out", str(out), "--quiet"], cwd=ROOT)
+    time.sleep(1.0)                 # in stage 2 (the whole plan takes a few seconds)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 143
+    assert (out / "plan.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan"]
+
+
 def test_config_that_is_not_a_toml_file_is_named(tmp_path):
     binary = tmp_path / "bin.toml"
     binary.write_bytes(b"\x00\x96\xff not text")
