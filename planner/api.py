@@ -17,7 +17,8 @@ Procedure (section II.B): for k = k, k*k_factor, ..., k_min (the last step clamp
      thetad_0 is infeasible), the next candidate is tried (charging after a rest swing whose
      onset fails), then the next k. The first realised candidate ends the iteration.
 If no k reaches the release state, the longest realisable candidate is kept and the plan reports
-what stops it and by how much. In `spring` mode, the best rigid plan with the same motor limits
+what stops it and by how much. `_KSearch` runs this search, one method per step (`_iterate_k`, then
+`_search_screened_in_full`, `_deferred_charging`, `_longest_short`). In `spring` mode, the best rigid plan with the same motor limits
 (stage 1 with the compliant link capped at the motor's velocity, k = 1) is the comparison.
 In `lwr` mode step 2 is first a coarse screening swing ([vhc] screen_grid); in the first plan of a process
 those screens (or, without screens, the first k's swing) are solved ahead in a forked child while the later
@@ -69,14 +70,15 @@ def _check_out_dir(out_dir) -> None:
 
 
 def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanResult:
-    """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given."""
+    """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given. In turn: the config, the
+    plant and the checks that fail before any solve; the search of section II.B (`_KSearch`); plan.json's
+    contents, the outputs and the `PlanResult`."""
     from model import ModelicaError, ParameterRangeError, load_plant
 
     from .charging import check_held_pose
     from .dynamics import build_dynamics
     from .outputs import build_plan_dict, write_outputs
-    from .stage1 import solve_stage1
-    from .stage2 import solve_swing, swing_problem
+    from .stage2 import swing_problem
     from .trajectory import clear_fine_tables
     from .verify import margins_as_dict
 
@@ -105,259 +107,25 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     timings["build_swing_nlp"] = time.perf_counter() - t1
 
-    attempts = []
-    k = cfg.k
-    t_s1 = t_s2 = t_real = 0.0
-    seeds = []            # solutions of earlier k: warm starts of the next swing NLP
-    partial = []          # (distance, order, st1, sw): swings short of the release state, realised last
-    errors_all = []
-    done = None           # (st1, sw, onset, traj, chk, rounds, margins) of the plan that is kept
-    short = []            # realised plans that end short of the release state (their segment, planned
-                          # together with the swing, cost release speed): kept if no k reaches it
-
-    failed_charging = 0   # charging candidates whose realisation failed ([charging] failed_max caps them)
-
-    def realise(st1, sw, label):
-        """Onset/charging segment + 1 kHz verify-and-tighten for one swing candidate, or None (recorded)."""
-        nonlocal t_real, failed_charging
-        tr = time.perf_counter()
-        try:
-            return _realise(dyn, cfg, prob, p, st1, sw, quiet)
-        except PlanError as e:
-            if label == "charging":
-                failed_charging += 1
-            errors_all.append(e)
-            attempts.append({"k": sw.k, "candidate": label, "realised": False, "Y_e/Y_target": sw.Y_e / sw.Y_target,
-                             "error": str(e), "reason": e.reason, "binding": list(e.binding)})
-            return None
-        finally:
-            t_real += time.perf_counter() - tr
-
-    rigid = None
-    if cfg.mode == "spring":
-        # the best rigid plan with the same motor limits (comparison, and a start of every spring stage 1)
-        rigid = solve_stage1(dyn, cfg, p, 1.0, qd_cap_c=cfg.limits.motor_qd_max, quiet=quiet)
-    stage1_memo = {}
-
-    def stage1_at(kk):
-        """Stage 1 at gain kk (memoised: the charging decision looks one k ahead)."""
-        nonlocal t_s1
-        if kk not in stage1_memo:
-            ta = time.perf_counter()
-            stage1_memo[kk] = solve_stage1(dyn, cfg, p, kk, quiet=quiet,
-                                           extra_starts=[(rigid.q_e, rigid.qd_e)] if rigid is not None else None)
-            t_s1 += time.perf_counter() - ta
-        return stage1_memo[kk]
-
-    def charging_capped(k, d_opt):
-        """True (and recorded) once [charging] failed_max charging candidates could not be realised: each such
-        failure costs 45-60 s (the segment's guesses alone and planned with the swing), and at a release angle
-        of 45 deg all four candidates of the k iteration failed."""
-        if failed_charging < cfg.charging_failed_max:
-            return False
-        attempts.append({"k": k, "d_opt": d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
-                         "skipped": f"{failed_charging} charging candidate(s) could not be realised "
-                                    f"([charging] failed_max = {cfg.charging_failed_max})"})
-        return True
-
-    def charging_candidate(st1, k, seeds_c, errors):
-        """Stage 2 after a charging segment (eq. (14)), or None if it fails, needs no charging or is capped."""
-        if charging_capped(k, st1.d_opt):
-            return None
-        y0_max = cfg.charging_speed_max**2 / (st1.release["speed"] * (1 - cfg.velocity_margin)) ** 2
-        try:
-            sw_c = solve_swing(prob, cfg, st1, p, y0_max=y0_max, quiet=quiet, seeds=seeds_c)
-        except PlanError as e:
-            errors.append(e)
-            attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
-                             "binding": list(e.binding), "error": str(e)})
-            return None
-        sw_c.k = k
-        if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
-            return None   # the optimum needs no charging: the same as the swing from rest
-        return sw_c
-
-    def take_charging(st1, sw_c):
-        """Record a charging swing solved outside a k's candidate list; realise it if it reaches the release
-        state (the kept plan, or None), else keep it as a partial candidate."""
-        attempts.append({"k": sw_c.k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
-                         "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
-        if _reached(sw_c):
-            return _keep(realise(st1, sw_c, "charging"), short)
-        partial.append((_distance_fraction(sw_c) * st1.d_opt, len(partial), st1, sw_c))
-        return None
-
-    # the k iteration's first swings from rest (its coarse screens, or the first k's swing where there are none)
-    # solved ahead in a child process while this one builds the NLPs needed after them ([vhc] screen_ahead):
-    # only where those are not built yet (the first plan of a process)
-    ahead = None
-    if cfg.screen_ahead and prob.needs_build() and ahead_available():
-        try:
-            ahead = Ahead(lambda: _swings_ahead(dyn, cfg, prob, p, stage1_at, quiet))
-        except OSError:     # no process to be had (fork refused): the swings are solved here, as without
-            ahead = None
-    ahead_swings = _SwingsAhead(None)
-    if ahead is not None:
-        ta = time.perf_counter()
-        try:
-            _build_after_screens(dyn, cfg, prob, quiet)
-            ahead_swings = _SwingsAhead(ahead.result(), ahead.error)
-        finally:
-            ahead.close()
-        # the builds and the wait for the child; the swings' IPOPT statistics come with them
-        timings["build_while_screening"] = time.perf_counter() - ta
-    deferred = []   # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
-    screened = []   # (st1, k, seeds, swing): screening solves that fell short, their other guesses left
-    while True:
-        st1 = stage1_at(k)
-        k_next = _next_k(cfg, k)
-        # the next k loses no distance (lwr mode: d_opt does not depend on k): a shorter swing at this k only
-        # matters if no k reaches the release state, so the swing from rest is a screening solve
-        no_loss_next = _no_loss_next(cfg, stage1_at, k)
-        tb = time.perf_counter()
-        # a stage-2 failure at this k means "k not reachable": record it and try the next k.
-        # Candidates in order: the swing from rest, then (if it falls short, or if its onset segment
-        # is infeasible) the swing after a charging segment (eq. (14)).
-        errors = []
-        cands = []
-        seeds_rest = [s for s in seeds if s.y0_max == 0.0]
-        # the screening solve on [vhc] screen_grid intervals (fewer path rows: about a relaxation of the swing's
-        # NLP): a k whose coarse swing falls short is taken as not reachable, one that reaches is solved on the
-        # grid from the coarse optimum
-        coarse = _screens_at(cfg, stage1_at, k)
-        try:
-            if coarse:
-                sw = ahead_swings.take(st1, seeds_rest, "screen") or _screen(dyn, cfg, st1, p, seeds_rest, quiet)
-            else:
-                sw = ahead_swings.take(st1, seeds_rest, "rest") or solve_swing(
-                    prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest, first_converged=no_loss_next)
-            sw.k = k
-            if coarse and _reached(sw):
-                sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[sw] + seeds_rest,
-                                 first_converged=True)
-                sw.k = k
-            cands.append((sw, "rest"))
-            if (sw.stats["screened"] or sw.grid != cfg.grid) and not _reached(sw):
-                screened.append((st1, k, seeds_rest, sw))
-        except PlanError as e:
-            errors.append(e)
-        seeds_c = [c[0] for c in cands] + [s for s in seeds if s.y0_max > 0.0]
-        rest_reached = bool(cands) and _reached(cands[0][0])
-        if not rest_reached and cfg.charging_enabled:
-            if no_loss_next:
-                # the next k loses no distance (lwr mode: d_opt does not depend on k): a swing from rest
-                # there is tried first, charging at this k only if no k reaches the release state
-                deferred.append((st1, k, seeds_c))
-            else:
-                sw_c = charging_candidate(st1, k, seeds_c, errors)
-                if sw_c is not None:
-                    cands.append((sw_c, "charging"))
-        t_s2 += time.perf_counter() - tb
-        if not cands:
-            attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": None, "reached": False,
-                             "binding": [b for e in errors for b in e.binding], "error": str(errors[-1])})
-            errors_all.append(errors[-1])
-        # reached first; among reached ones the swing from rest (charging only when needed); then longer first
-        cands.sort(key=lambda c: (not _reached(c[0]), c[1] != "rest" and _reached(c[0]), -_distance_fraction(c[0])))
-        for sw, kind in cands:
-            attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target, "start": kind,
-                             "reached": _reached(sw), "grid": sw.grid, "binding": sw.binding})
-        if cands:
-            seeds = [cands[0][0]]
-        for sw, kind in cands:
-            if not _reached(sw):
-                partial.append((_distance_fraction(sw) * st1.d_opt, len(partial), st1, sw))
-                continue
-            done = _keep(realise(st1, sw, kind), short)
-            if done is not None:
-                break
-        if done is None and rest_reached and cfg.charging_enabled:
-            # the swing from rest reaches the release state but its onset is infeasible: charging instead
-            tc = time.perf_counter()
-            sw_c = charging_candidate(st1, k, seeds_c, errors)
-            t_s2 += time.perf_counter() - tc
-            if sw_c is not None:
-                done = take_charging(st1, sw_c)
-        if done is not None:
-            break
-        if k_next is None:
-            break
-        k = k_next
-    # no k's screening solve reached the release state: each screened k solved in full on the path grid (the
-    # guesses its screen left, and the first one again if the screen ran on [vhc] screen_grid), largest k first
-    # (a swing from rest before any charging, as in the k iteration); in the default plan only k = 1.5 and
-    # 1.275 are screened, and their other guesses (3.4 s) did not reach either
-    for st1_s, k_s, seeds_s, sw_s in screened:
-        if done is not None:
-            break
-        tc = time.perf_counter()
-        sw = solve_swing(prob, cfg, st1_s, p, y0_max=0.0, quiet=quiet, seeds=seeds_s)
-        t_s2 += time.perf_counter() - tc
-        sw.k = k_s
-        attempts.append({"k": k_s, "d_opt": st1_s.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target,
-                         "start": "rest (every guess)", "reached": _reached(sw), "grid": sw.grid,
-                         "binding": sw.binding})
-        if _reached(sw):
-            done = _keep(realise(st1_s, sw, "rest"), short)
-        else:   # the full search replaces the screening swing as a partial candidate
-            partial[:] = [(_distance_fraction(sw) * st1_s.d_opt, i, s1, sw) if c is sw_s else (d, i, s1, c)
-                          for d, i, s1, c in partial]
-    # no swing from rest reaches the release state at any k: the deferred charging candidates, largest k first
-    prev_c = []     # the last deferred charging swing seeds the next (as the k iteration seeds each k)
-    for st1_d, k_d, seeds_d in deferred:
-        if done is not None:
-            break
-        tc = time.perf_counter()
-        sw_c = charging_candidate(st1_d, k_d, seeds_d + prev_c, errors_all)
-        t_s2 += time.perf_counter() - tc
-        if sw_c is None:
-            continue
-        prev_c = [sw_c]
-        done = take_charging(st1_d, sw_c)
-    # no candidate reaches the release state: the longest one that can be realised, reported as short
-    # (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings;
-    # realising one can cost most of its distance, so the next is tried while its estimate is longer)
+    search = _KSearch(dyn, cfg, prob, p, quiet, timings)
+    done = search.run()
+    timings["stage1"] = search.t_s1
+    timings["stage2"] = search.t_s2
+    timings["onset_and_verify"] = search.t_real
     if done is None:
-        realised_est = []   # estimates of the partial swings realised here
-        for d_est, _, st1_p, sw_p in sorted(partial, key=lambda c: (-c[0], c[1])):
-            if short and d_est <= max(r[3].distance for r in short):
-                break      # an upper estimate (its swing alone) that cannot beat a realised plan
-            if any(d_est >= (1 - REACHED_TOL) * e for e in realised_est):
-                # as long as one realised before it, within what counts as reaching: realising it too cost
-                # 3 s at psi 45 (the swings from rest at k = 1.084 and 1, 98.14 % of Y_target each,
-                # realised to 1.48056 and 1.48067 m)
-                continue
-            if sw_p.y0_max > 0 and charging_capped(sw_p.k, st1_p.d_opt):
-                continue
-            r = realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
-            if r is not None:
-                short.append(r)
-                realised_est.append(d_est)
-        if short:
-            done = max(short, key=lambda r: r[3].distance)
-    timings["stage1"] = t_s1
-    timings["stage2"] = t_s2
-    timings["onset_and_verify"] = t_real
-    if done is None:
-        failed = [a for a in attempts if a.get("realised") is False]
-        if len(failed) > 1:
-            # every candidate failed in its own way: name each, not only the last one tried
-            raise PlanError("no swing candidate could be realised as a plan: " + "; ".join(
-                f"{a['candidate']} swing at k = {a['k']:.4g} (Y_e/Y_target {a['Y_e/Y_target']:.3g}): {a['reason']}"
-                for a in failed), binding=list(dict.fromkeys(b for a in failed for b in a["binding"])))
-        raise errors_all[-1]
+        raise search.failure()
     st1, sw, onset, traj, chk, rounds, margins = done
     kind = "charging" if sw.Y0 > 1e-9 * sw.Y_target else "rest"
     verification = {"sample_rate": cfg.sample_rate, "rounds": rounds,
                     "margins": {seg: margins_as_dict(dyn, m) for seg, m in margins.items()},
                     "worst_ratio_to_limit": chk.worst_ratio,
                     "torque_recomputed_max_diff": chk.torque_mismatch, "passive_row_residual_max": chk.passive_residual}
-    plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings)
+    plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, search.attempts, search.rigid, timings)
     plan_dict["verification"] = verification
     timings["total"] = time.perf_counter() - t0
     plan_dict["solver"]["timings_s"] = timings
     # which screens a child process solved ahead and which of them the k loop took ([vhc] screen_ahead)
-    plan_dict["solver"]["screens_ahead"] = ahead_swings.report()
+    plan_dict["solver"]["screens_ahead"] = search.ahead_swings.report()
     if out_dir is not None:
         _check_out_dir(out_dir)     # again: the folder may have changed while the plan ran
         write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
@@ -367,6 +135,296 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
         trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw,
     )
+
+
+class _KSearch:
+    """The k iteration of section II.B with its fallbacks: the search that `plan` runs between its setup and its
+    outputs (the module docstring gives the procedure).
+
+    Inputs: the chain, config, swing NLP and plant parameters of `plan`, and its timings dict (the build while
+    the first swings run ahead is recorded there). `run()` returns the kept plan, a tuple (st1, sw, onset,
+    traj, check, rounds, margins) of `_realise`, or None, and then `failure()` is the error to raise.
+    State, read by `plan` afterwards: `attempts` (every candidate tried: plan.json `k_iteration`), `rigid`
+    (spring mode: the rigid plan compared with), `ahead_swings`, and the times `t_s1` (stage 1), `t_s2`
+    (stage 2) and `t_real` (onset segments and the 1 kHz verify loop)."""
+
+    def __init__(self, dyn, cfg, prob, p, quiet: bool, timings: dict):
+        from .stage1 import solve_stage1
+
+        self.dyn, self.cfg, self.prob, self.p, self.quiet, self.timings = dyn, cfg, prob, p, quiet, timings
+        self.attempts = []
+        self.t_s1 = self.t_s2 = self.t_real = 0.0
+        self.seeds = []          # solutions of earlier k: warm starts of the next swing NLP
+        self.partial = []        # (distance, order, st1, sw): swings short of the release state, realised last
+        self.errors_all = []
+        self.short = []          # realised plans that end short of the release state (their segment, planned
+                                 # together with the swing, cost release speed): kept if no k reaches it
+        self.failed_charging = 0     # charging candidates whose realisation failed ([charging] failed_max caps them)
+        self.deferred = []       # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
+        self.screened = []       # (st1, k, seeds, swing): screening solves that fell short, their other guesses left
+        self._stage1_memo = {}
+        self.rigid = None
+        if cfg.mode == "spring":
+            # the best rigid plan with the same motor limits (comparison, and a start of every spring stage 1)
+            self.rigid = solve_stage1(dyn, cfg, p, 1.0, qd_cap_c=cfg.limits.motor_qd_max, quiet=quiet)
+        self.ahead_swings = _SwingsAhead(None)
+
+    # --- the steps -------------------------------------------------------------------------------------
+    def run(self):
+        """The kept plan (see the class doc) or None: the k iteration, then its fallbacks in turn."""
+        self._solve_first_swings_ahead()
+        done = self._iterate_k()
+        if done is None:
+            done = self._search_screened_in_full()
+        if done is None:
+            done = self._deferred_charging()
+        if done is None:
+            done = self._longest_short()
+        return done
+
+    def failure(self) -> PlanError:
+        """The error when no candidate could be realised: each failed candidate named, or the last error."""
+        failed = [a for a in self.attempts if a.get("realised") is False]
+        if len(failed) > 1:
+            # every candidate failed in its own way: name each, not only the last one tried
+            return PlanError("no swing candidate could be realised as a plan: " + "; ".join(
+                f"{a['candidate']} swing at k = {a['k']:.4g} (Y_e/Y_target {a['Y_e/Y_target']:.3g}): {a['reason']}"
+                for a in failed), binding=list(dict.fromkeys(b for a in failed for b in a["binding"])))
+        return self.errors_all[-1]
+
+    def _solve_first_swings_ahead(self) -> None:
+        """The k iteration's first swings from rest (its coarse screens, or the first k's swing where there are
+        none) solved ahead in a child process while this one builds the NLPs needed after them ([vhc]
+        screen_ahead): only where those are not built yet (the first plan of a process)."""
+        dyn, cfg, prob, p, quiet = self.dyn, self.cfg, self.prob, self.p, self.quiet
+        if not (cfg.screen_ahead and prob.needs_build() and ahead_available()):
+            return
+        try:
+            ahead = Ahead(lambda: _swings_ahead(dyn, cfg, prob, p, self.stage1_at, quiet))
+        except OSError:     # no process to be had (fork refused): the swings are solved here, as without
+            return
+        ta = time.perf_counter()
+        try:
+            _build_after_screens(dyn, cfg, prob, quiet)
+            self.ahead_swings = _SwingsAhead(ahead.result(), ahead.error)
+        finally:
+            ahead.close()
+        # the builds and the wait for the child; the swings' IPOPT statistics come with them
+        self.timings["build_while_screening"] = time.perf_counter() - ta
+
+    def _iterate_k(self):
+        """k = k, k * k_factor, ..., k_min: at each k the swing from rest (a coarse screen first where the next
+        k loses no distance), then, if it falls short, the swing after a charging segment (now, or deferred in
+        lwr mode); the first candidate that reaches the release state and can be realised ends the search."""
+        from .stage2 import solve_swing
+
+        dyn, cfg, prob, p, quiet = self.dyn, self.cfg, self.prob, self.p, self.quiet
+        k = cfg.k
+        while True:
+            st1 = self.stage1_at(k)
+            k_next = _next_k(cfg, k)
+            # the next k loses no distance (lwr mode: d_opt does not depend on k): a shorter swing at this k only
+            # matters if no k reaches the release state, so the swing from rest is a screening solve
+            no_loss_next = _no_loss_next(cfg, self.stage1_at, k)
+            tb = time.perf_counter()
+            # a stage-2 failure at this k means "k not reachable": record it and try the next k.
+            # Candidates in order: the swing from rest, then (if it falls short, or if its onset segment
+            # is infeasible) the swing after a charging segment (eq. (14)).
+            errors = []
+            cands = []
+            seeds_rest = [s for s in self.seeds if s.y0_max == 0.0]
+            # the screening solve on [vhc] screen_grid intervals (fewer path rows: about a relaxation of the
+            # swing's NLP): a k whose coarse swing falls short is taken as not reachable, one that reaches is
+            # solved on the grid from the coarse optimum
+            coarse = _screens_at(cfg, self.stage1_at, k)
+            try:
+                if coarse:
+                    sw = (self.ahead_swings.take(st1, seeds_rest, "screen")
+                          or _screen(dyn, cfg, st1, p, seeds_rest, quiet))
+                else:
+                    sw = self.ahead_swings.take(st1, seeds_rest, "rest") or solve_swing(
+                        prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=seeds_rest, first_converged=no_loss_next)
+                sw.k = k
+                if coarse and _reached(sw):
+                    sw = solve_swing(prob, cfg, st1, p, y0_max=0.0, quiet=quiet, seeds=[sw] + seeds_rest,
+                                     first_converged=True)
+                    sw.k = k
+                cands.append((sw, "rest"))
+                if (sw.stats["screened"] or sw.grid != cfg.grid) and not _reached(sw):
+                    self.screened.append((st1, k, seeds_rest, sw))
+            except PlanError as e:
+                errors.append(e)
+            seeds_c = [c[0] for c in cands] + [s for s in self.seeds if s.y0_max > 0.0]
+            rest_reached = bool(cands) and _reached(cands[0][0])
+            if not rest_reached and cfg.charging_enabled:
+                if no_loss_next:
+                    # the next k loses no distance (lwr mode: d_opt does not depend on k): a swing from rest
+                    # there is tried first, charging at this k only if no k reaches the release state
+                    self.deferred.append((st1, k, seeds_c))
+                else:
+                    sw_c = self._charging_candidate(st1, k, seeds_c, errors)
+                    if sw_c is not None:
+                        cands.append((sw_c, "charging"))
+            self.t_s2 += time.perf_counter() - tb
+            if not cands:
+                self.attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": None,
+                                      "reached": False, "binding": [b for e in errors for b in e.binding],
+                                      "error": str(errors[-1])})
+                self.errors_all.append(errors[-1])
+            # reached first; among reached ones the swing from rest (charging only when needed); then longer first
+            cands.sort(key=lambda c: (not _reached(c[0]), c[1] != "rest" and _reached(c[0]), -_distance_fraction(c[0])))
+            for sw, kind in cands:
+                self.attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target,
+                                      "start": kind, "reached": _reached(sw), "grid": sw.grid, "binding": sw.binding})
+            if cands:
+                self.seeds = [cands[0][0]]
+            done = None
+            for sw, kind in cands:
+                if not _reached(sw):
+                    self.partial.append((_distance_fraction(sw) * st1.d_opt, len(self.partial), st1, sw))
+                    continue
+                done = _keep(self._realise(st1, sw, kind), self.short)
+                if done is not None:
+                    break
+            if done is None and rest_reached and cfg.charging_enabled:
+                # the swing from rest reaches the release state but its onset is infeasible: charging instead
+                tc = time.perf_counter()
+                sw_c = self._charging_candidate(st1, k, seeds_c, errors)
+                self.t_s2 += time.perf_counter() - tc
+                if sw_c is not None:
+                    done = self._take_charging(st1, sw_c)
+            if done is not None or k_next is None:
+                return done
+            k = k_next
+
+    def _search_screened_in_full(self):
+        """No k's screening solve reached the release state: each screened k solved in full on the path grid
+        (the guesses its screen left, and the first one again if the screen ran on [vhc] screen_grid), largest
+        k first (a swing from rest before any charging, as in the k iteration); in the default plan only
+        k = 1.5 and 1.275 are screened, and their other guesses (3.4 s) did not reach either."""
+        from .stage2 import solve_swing
+
+        for st1_s, k_s, seeds_s, sw_s in self.screened:
+            tc = time.perf_counter()
+            sw = solve_swing(self.prob, self.cfg, st1_s, self.p, y0_max=0.0, quiet=self.quiet, seeds=seeds_s)
+            self.t_s2 += time.perf_counter() - tc
+            sw.k = k_s
+            self.attempts.append({"k": k_s, "d_opt": st1_s.d_opt, "Y_e/Y_target": sw.Y_e / sw.Y_target,
+                                  "start": "rest (every guess)", "reached": _reached(sw), "grid": sw.grid,
+                                  "binding": sw.binding})
+            if _reached(sw):
+                done = _keep(self._realise(st1_s, sw, "rest"), self.short)
+                if done is not None:
+                    return done
+            else:   # the full search replaces the screening swing as a partial candidate
+                self.partial[:] = [(_distance_fraction(sw) * st1_s.d_opt, i, s1, sw) if c is sw_s else (d, i, s1, c)
+                                   for d, i, s1, c in self.partial]
+        return None
+
+    def _deferred_charging(self):
+        """No swing from rest reaches the release state at any k: the deferred charging candidates, largest k
+        first; the last deferred charging swing seeds the next (as the k iteration seeds each k)."""
+        prev_c = []
+        for st1_d, k_d, seeds_d in self.deferred:
+            tc = time.perf_counter()
+            sw_c = self._charging_candidate(st1_d, k_d, seeds_d + prev_c, self.errors_all)
+            self.t_s2 += time.perf_counter() - tc
+            if sw_c is None:
+                continue
+            prev_c = [sw_c]
+            done = self._take_charging(st1_d, sw_c)
+            if done is not None:
+                return done
+        return None
+
+    def _longest_short(self):
+        """No candidate reaches the release state: the longest one that can be realised, reported as short
+        (a realised plan whose joint segment + swing re-plan fell short competes with the partial swings;
+        realising one can cost most of its distance, so the next is tried while its estimate is longer)."""
+        realised_est = []   # estimates of the partial swings realised here
+        for d_est, _, st1_p, sw_p in sorted(self.partial, key=lambda c: (-c[0], c[1])):
+            if self.short and d_est <= max(r[3].distance for r in self.short):
+                break      # an upper estimate (its swing alone) that cannot beat a realised plan
+            if any(d_est >= (1 - REACHED_TOL) * e for e in realised_est):
+                # as long as one realised before it, within what counts as reaching: realising it too cost
+                # 3 s at psi 45 (the swings from rest at k = 1.084 and 1, 98.14 % of Y_target each,
+                # realised to 1.48056 and 1.48067 m)
+                continue
+            if sw_p.y0_max > 0 and self._charging_capped(sw_p.k, st1_p.d_opt):
+                continue
+            r = self._realise(st1_p, sw_p, "charging" if sw_p.y0_max > 0 else "rest")
+            if r is not None:
+                self.short.append(r)
+                realised_est.append(d_est)
+        return max(self.short, key=lambda r: r[3].distance) if self.short else None
+
+    # --- shared by the steps ---------------------------------------------------------------------------
+    def stage1_at(self, kk):
+        """Stage 1 at gain kk (memoised: the charging decision looks one k ahead)."""
+        from .stage1 import solve_stage1
+
+        if kk not in self._stage1_memo:
+            ta = time.perf_counter()
+            extra = [(self.rigid.q_e, self.rigid.qd_e)] if self.rigid is not None else None
+            self._stage1_memo[kk] = solve_stage1(self.dyn, self.cfg, self.p, kk, quiet=self.quiet, extra_starts=extra)
+            self.t_s1 += time.perf_counter() - ta
+        return self._stage1_memo[kk]
+
+    def _realise(self, st1, sw, label):
+        """Onset/charging segment + 1 kHz verify-and-tighten for one swing candidate, or None (recorded)."""
+        tr = time.perf_counter()
+        try:
+            return _realise(self.dyn, self.cfg, self.prob, self.p, st1, sw, self.quiet)
+        except PlanError as e:
+            if label == "charging":
+                self.failed_charging += 1
+            self.errors_all.append(e)
+            self.attempts.append({"k": sw.k, "candidate": label, "realised": False, "Y_e/Y_target": sw.Y_e / sw.Y_target,
+                                  "error": str(e), "reason": e.reason, "binding": list(e.binding)})
+            return None
+        finally:
+            self.t_real += time.perf_counter() - tr
+
+    def _charging_capped(self, k, d_opt) -> bool:
+        """True (and recorded) once [charging] failed_max charging candidates could not be realised: each such
+        failure costs 45-60 s (the segment's guesses alone and planned with the swing), and at a release angle
+        of 45 deg all four candidates of the k iteration failed."""
+        if self.failed_charging < self.cfg.charging_failed_max:
+            return False
+        self.attempts.append({"k": k, "d_opt": d_opt, "Y_e/Y_target": None, "start": "charging", "reached": False,
+                              "skipped": f"{self.failed_charging} charging candidate(s) could not be realised "
+                                         f"([charging] failed_max = {self.cfg.charging_failed_max})"})
+        return True
+
+    def _charging_candidate(self, st1, k, seeds_c, errors):
+        """Stage 2 after a charging segment (eq. (14)), or None if it fails, needs no charging or is capped."""
+        from .stage2 import solve_swing
+
+        cfg = self.cfg
+        if self._charging_capped(k, st1.d_opt):
+            return None
+        y0_max = cfg.charging_speed_max**2 / (st1.release["speed"] * (1 - cfg.velocity_margin)) ** 2
+        try:
+            sw_c = solve_swing(self.prob, cfg, st1, self.p, y0_max=y0_max, quiet=self.quiet, seeds=seeds_c)
+        except PlanError as e:
+            errors.append(e)
+            self.attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": "charging",
+                                  "reached": False, "binding": list(e.binding), "error": str(e)})
+            return None
+        sw_c.k = k
+        if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
+            return None   # the optimum needs no charging: the same as the swing from rest
+        return sw_c
+
+    def _take_charging(self, st1, sw_c):
+        """Record a charging swing solved outside a k's candidate list; realise it if it reaches the release
+        state (the kept plan, or None), else keep it as a partial candidate."""
+        self.attempts.append({"k": sw_c.k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
+                              "start": "charging", "reached": _reached(sw_c), "binding": sw_c.binding})
+        if _reached(sw_c):
+            return _keep(self._realise(st1, sw_c, "charging"), self.short)
+        self.partial.append((_distance_fraction(sw_c) * st1.d_opt, len(self.partial), st1, sw_c))
+        return None
 
 
 def _no_loss_next(cfg, stage1_at, k) -> bool:
