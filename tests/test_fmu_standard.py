@@ -6,6 +6,7 @@ a session build into a temporary directory.
 from __future__ import annotations
 
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,3 +129,30 @@ def test_simulates_with_validation(fmu_paths, plant, kind):
     assert len(res) == 201
     assert all(np.all(np.isfinite(res[n])) for n in plant.output_names)
     assert res["q1"][0] == 0.5 and res["q1"][-1] != 0.5
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rebuilt_from_its_sources_simulates_the_same(fmu_paths, plant, kind, tmp_path, monkeypatch):
+    """Another platform's importer compiles the FMU from its sources/ (FMPy's CMake build, from the
+    <SourceFiles> or buildDescription.xml the FMU declares): without its shipped binary, rebuilt that way,
+    it gives the shipped binary's results."""
+    import os
+    import shutil
+    import sys
+
+    from fmpy.build import build_platform_binary
+
+    unzipped = tmp_path / kind
+    with zipfile.ZipFile(fmu_paths[kind]) as zf:
+        zf.extractall(unzipped)
+    shutil.rmtree(unzipped / "binaries")
+    # fmpy's cmake dependency sits next to this interpreter (the venv), which make test does not put on PATH
+    monkeypatch.setenv("PATH", os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
+    (tmp_path / "build").mkdir()
+    build_platform_binary(unzipped.resolve(), build_dir=tmp_path / "build")
+    assert list((unzipped / "binaries").rglob("*.so")), "no binary built"
+    run = dict(stop_time=0.2, output_interval=1e-3, start_values={"q[1]": 0.5, "tau1": 10.0, "tau3": 0.5})
+    shipped = simulate_fmu(str(fmu_paths[kind]), **run)
+    rebuilt = simulate_fmu(str(unzipped), **run)
+    for n in plant.output_names:
+        np.testing.assert_allclose(rebuilt[n], shipped[n], rtol=1e-9, atol=1e-12, err_msg=n)
