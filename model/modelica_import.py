@@ -221,6 +221,8 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
 def _where_written(name: str, modelica_dir: Path) -> str:
     """' (written at F:L, ...)': the code lines of the package's .mo files (strings and comments left out, also
     multi-line ones) that contain the name's last part."""
+    if not name:
+        return ""
     word = re.compile(rf"(?<![\w.]){re.escape(name.rsplit('.', 1)[-1])}\b")
     blank = lambda m: "\n" * m.group(0).count("\n")  # noqa: E731  keeps the line numbers
     spots = []
