@@ -125,11 +125,26 @@ class PlantSide:
         """
         self._check_settable(list(parameters), "parameter")
         self._check_settable(list(start), "start")
+        self._check_declared_ranges({**start, **parameters})
         if self._initialised:
             self.fmu.reset()
         names = list(parameters) + list(start)
         if names:
             set_values(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
+
+    def _check_declared_ranges(self, values: dict[str, float]) -> None:
+        """FmuError naming every value outside its variable's min/max in the FMU's modelDescription: the FMU
+        would refuse it mid-run (ours do) or, from another tool, simulate a plant that is none."""
+        bad = []
+        for name, val in values.items():
+            v = self.variables[name]
+            lo = float(v.min) if v.min is not None else -math.inf
+            hi = float(v.max) if v.max is not None else math.inf
+            if not lo <= float(val) <= hi:
+                bad.append(f"{name} = {float(val):g} outside [{lo:g}, {hi:g}]")
+        if bad:
+            raise FmuError(f"FMU {self.path} ({self.md.modelName}): values outside the ranges its modelDescription "
+                           f"declares: {'; '.join(bad)}")
 
     def _check_settable(self, names: list[str], role: str) -> None:
         self.require(names, role)

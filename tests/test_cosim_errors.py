@@ -168,6 +168,27 @@ def test_scenario_giving_a_parameter_outside_its_declared_range_is_refused(tmp_p
     assert not (tmp_path / "run").exists()
 
 
+def test_value_outside_the_fmus_declared_range_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):
+    # an FMU of another tool may declare narrower ranges than our Modelica source: the master reads its XML
+    import re
+    import zipfile
+
+    ks = json.loads((synplan / "plan.json").read_text())["parameters"]["wrist.Ks"]
+    narrow = tmp_path / "narrow_cs.fmu"
+    with zipfile.ZipFile(fmu_paths["cs"]) as src, zipfile.ZipFile(narrow, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename == "modelDescription.xml":
+                text = data.decode()
+                text, n = re.subn(r'(name="wrist\.Ks"[^>]*>\s*<Real [^>]*?)min="0\.0"', rf'\1min="0.0" max="{ks / 2!r}"', text)
+                assert n == 1
+                data = text.encode()
+            dst.writestr(item, data)
+    code, _, err = _cli(capsys, synplan, narrow, tmp_path / "run")
+    assert code == 2 and "wrist.Ks = " in err and "outside the ranges its modelDescription declares" in err, err
+    assert not (tmp_path / "run").exists()
+
+
 def test_cosim_fields_left_out_take_the_default_config_values(tmp_path):
     """[run], [controller] timing and [ball] fields left out read as in cosim/configs/default.toml (one place for
     the numbers: config.py had 2 RK4 substeps instead of 3 and a ball of 1 kg, and the metrics then failed with a
