@@ -704,43 +704,38 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
         plan(c)
     with pytest.raises(PlanError, match="Binding constraints"):
         plan(too_weak_to_swing(base_cfg))
-    with pytest.raises(PlanError, match="stiffness_parameter"):
-        c = small(base_cfg); c["plant"]["stiffness_parameter"] = "wrist.nothing"; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*weight"):
-        c = small(base_cfg); c["charging"]["weight"] = 1.0; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*failed_max"):
-        c = small(base_cfg); c["charging"]["failed_max"] = 0; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*charging_grid.*got 20, 3"):
-        c = small(base_cfg); c["charging"]["charging_grid"] = 3; plan(c)
-    with pytest.raises(PlanError, match=r"\[vhc\].*screen_grid must be 0.*or >= 4 \(got 2\)"):
-        c = small(base_cfg); c["vhc"]["screen_grid"] = 2; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*first_grid must be 0.*or >= 4 \(got 3\)"):
-        c = small(base_cfg); c["charging"]["first_grid"] = 3; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*screen_grid.*got 40, charging_grid 40"):
-        c = small(base_cfg); c["charging"]["screen_grid"] = 40; plan(c)
-    with pytest.raises(PlanError, match=r"\[vhc\].*path_margin must be three numbers in \[0, 0.1\).*got \[0.0005, 0.2\]"):
-        c = small(base_cfg); c["vhc"]["path_margin"] = [5e-4, 0.2]; plan(c)
-    with pytest.raises(PlanError, match=r"\[vhc\].*'path_margin' must be a list of numbers"):
-        c = small(base_cfg); c["vhc"]["path_margin"] = 0.001; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*onset_rate_margin must be in \[0, 0.5\) \(got -0.01\)"):
-        c = small(base_cfg); c["charging"]["onset_rate_margin"] = -0.01; plan(c)
-    with pytest.raises(PlanError, match=r"\[charging\].*screen_max_iter must be >= 1 \(got 0\)"):
-        c = small(base_cfg); c["charging"]["screen_max_iter"] = 0; plan(c)
-    with pytest.raises(PlanError, match=r"\[output\]: sample_rate must be in \[10, 100000\] Hz .*got 0"):
-        c = small(base_cfg); c["output"]["sample_rate"] = 0.0; plan(c)
-    with pytest.raises(PlanError, match=r"'qd_max_deg_s' must be > 0 \(infeasible limits\), got \[0.0, 128.0, 184.0\]"):
-        c = small(base_cfg); c["limits"]["qd_max_deg_s"] = [0.0, 128.0, 184.0]; plan(c)
-    with pytest.raises(PlanError, match=r"\[plant\] overrides: .*m\[1\] = -5 kg is outside its declared range"):
-        c = small(base_cfg); c["plant"]["overrides"] = {"m[1]": -5.0}; plan(c)
+
+
+# one field of the config set wrong (all else the default): the error names the section, the field and the value
+BAD_FIELDS = [
+    ("plant", "stiffness_parameter", "wrist.nothing", "stiffness_parameter"),
+    ("charging", "weight", 1.0, r"\[charging\].*weight"),
+    ("charging", "failed_max", 0, r"\[charging\].*failed_max"),
+    ("charging", "charging_grid", 3, r"\[charging\].*charging_grid.*got 20, 3"),
+    ("vhc", "screen_grid", 2, r"\[vhc\].*screen_grid must be 0.*or >= 4 \(got 2\)"),
+    ("charging", "first_grid", 3, r"\[charging\].*first_grid must be 0.*or >= 4 \(got 3\)"),
+    ("charging", "screen_grid", 40, r"\[charging\].*screen_grid.*got 40, charging_grid 40"),
+    ("vhc", "path_margin", [5e-4, 0.2], r"\[vhc\].*path_margin must be three numbers in \[0, 0.1\).*got \[0.0005, 0.2\]"),
+    ("vhc", "path_margin", 0.001, r"\[vhc\].*'path_margin' must be a list of numbers"),
+    ("charging", "onset_rate_margin", -0.01, r"\[charging\].*onset_rate_margin must be in \[0, 0.5\) \(got -0.01\)"),
+    ("charging", "screen_max_iter", 0, r"\[charging\].*screen_max_iter must be >= 1 \(got 0\)"),
+    ("output", "sample_rate", 0.0, r"\[output\]: sample_rate must be in \[10, 100000\] Hz .*got 0"),
+    ("limits", "qd_max_deg_s", [0.0, 128.0, 184.0], r"'qd_max_deg_s' must be > 0 \(infeasible limits\), got \[0.0, 128.0, 184.0\]"),
+    ("plant", "overrides", {"m[1]": -5.0}, r"\[plant\] overrides: .*m\[1\] = -5 kg is outside its declared range"),
     # a friction override: the defaults are friction-free, the overridden plant is not (eq. (8a) needs it)
-    with pytest.raises(PlanError, match=r"with the overrides of .*not quadratic in the velocities \(friction\?\)"):
-        c = small(base_cfg); c["plant"]["overrides"] = {"b1": 5.0}; plan(c)
-    with pytest.raises(PlanError, match=r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"):
-        c = small(base_cfg); c["vhc"]["degre"] = 7; plan(c)
-    with pytest.raises(PlanError, match=r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"):
-        c = small(base_cfg); c["vhc"]["grid"] = 2; plan(c)
-    with pytest.raises(PlanError, match=r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"):
-        c = small(base_cfg); c["stiffness"]["ks_min"] = 6000.0; plan(c)
+    ("plant", "overrides", {"b1": 5.0}, r"with the overrides of .*not quadratic in the velocities \(friction\?\)"),
+    ("vhc", "degre", 7, r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"),
+    ("vhc", "grid", 2, r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"),
+    ("stiffness", "ks_min", 6000.0, r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"),
+]
+
+
+@pytest.mark.parametrize("section, key, value, message", BAD_FIELDS, ids=[f"{s}.{k}" for s, k, _, _ in BAD_FIELDS])
+def test_bad_config_field_is_named(base_cfg, section, key, value, message):
+    c = small(base_cfg)
+    c[section][key] = value
+    with pytest.raises(PlanError, match=message):
+        plan(c)
 
 
 def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
