@@ -35,7 +35,8 @@ def check_replaceable(target: str | Path, names) -> None:
         raise NotAResultFolder(
             f"output folder {target} exists and is not a folder (a file or a link): refusing to replace it; "
             "choose a new or empty folder, or one that holds earlier results of the same command")
-    foreign = sorted(e.name for e in target.iterdir() if e.name not in set(names))
+    ours = set(names)
+    foreign = sorted(e.name for e in target.iterdir() if e.name not in ours)
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
         raise NotAResultFolder(
