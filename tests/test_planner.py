@@ -624,21 +624,29 @@ def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     assert not out.exists()
 
 
-def test_planner_stopped_by_sigterm_exits_143_and_keeps_earlier_results(lwr_plan, tmp_path):
+def test_planner_stopped_by_sigterm_exits_143_and_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
     import shutil
     import signal
     import time
+
+    import tomli_w
 
     _, earlier = lwr_plan
     out = tmp_path / "plan"
     shutil.copytree(earlier, out)
     before = (out / "plan.json").read_text()
-    proc = subprocess.Popen([sys.executable, "-m", "planner", "--out", str(out), "--quiet"], cwd=ROOT)
-    time.sleep(1.0)                 # in stage 2 (the whole plan takes a few seconds)
+    # a release angle of 45 deg: a plan of 20 s or more, so that the signal surely comes in the middle of it
+    c = copy.deepcopy(base_cfg)
+    c["release"]["psi_deg"] = 45.0
+    cfgfile = tmp_path / "psi45.toml"
+    cfgfile.write_text(tomli_w.dumps(c))
+    proc = subprocess.Popen([sys.executable, "-m", "planner", "--config", str(cfgfile), "--out", str(out), "--quiet"],
+                            cwd=ROOT)
+    time.sleep(2.0)                 # past the imports: in stage 1 or 2
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 143
     assert (out / "plan.json").read_text() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan", "psi45.toml"]
 
 
 def test_config_that_is_not_a_toml_file_is_named(tmp_path):
