@@ -78,7 +78,7 @@ def variable_table(plant) -> list[CsVariable]:
     for v in plant.parameters:
         add(name=v.name, kind="parameter", start=v.value, unit=v.unit, description=v.description,
             **v.declared_range())
-    add(name=STEP_PARAMETER, kind="parameter", start=DEFAULT_STEP, unit="s",
+    add(name=STEP_PARAMETER, kind="parameter", start=DEFAULT_STEP, unit="s", min=1e-9,
         description="internal fixed step of the explicit RK4 integrator; a communication step is "
                     "integrated as whole steps plus one shorter remainder step")
     for v in plant.outputs:
@@ -205,8 +205,6 @@ def model_description(plant, table: list[CsVariable], identifier: str, guid: str
             real.set("derivative", str(v.derivative_of))
         if v.start is not None:
             real.set("start", repr(float(v.start)))
-        if v.name == STEP_PARAMETER:
-            real.set("min", "1e-9")
         for bound in ("min", "max"):
             if getattr(v, bound) is not None:
                 real.set(bound, repr(float(getattr(v, bound))))
