@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from atomicdir import NotAResultFolder, check_replaceable
+
 from .ahead import Ahead
 from .ahead import available as ahead_available
 from .config import PlannerConfig, check_against_plant, load_config
@@ -60,8 +62,6 @@ class PlanResult:
 
 def _check_out_dir(out_dir) -> None:
     """PlanError unless `out_dir` is new, empty or a folder of an earlier plan (it is replaced as a whole)."""
-    from atomicdir import NotAResultFolder, check_replaceable
-
     from .outputs import PLAN_FILES
     try:
         check_replaceable(out_dir, PLAN_FILES)
@@ -127,8 +127,10 @@ def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanR
     # which screens a child process solved ahead and which of them the k loop took ([vhc] screen_ahead)
     plan_dict["solver"]["screens_ahead"] = search.ahead_swings.report()
     if out_dir is not None:
-        _check_out_dir(out_dir)     # again: the folder may have changed while the plan ran
-        write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
+        try:    # atomic_directory checks the folder again: it may have changed while the plan ran
+            write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
+        except NotAResultFolder as e:
+            raise PlanError(f"--out: {e}") from None
     params = {n: float(v) for n, v in zip(plant.parameter_names, sw.params)}
     return PlanResult(
         config=cfg, plant_name=plant.name, parameters=params, release=plan_dict["release"], d_opt=st1.d_opt,
