@@ -578,32 +578,14 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     alone is checked and re-solved the same way (_verify_swing_alone). Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
-    from .charging import screened, solve_chained, solve_onset, swing_start_state
+    from .charging import solve_chained, solve_onset, swing_start_state
     from .trajectory import assemble
     from .verify import check_samples, junction_margins, tighten, zero_margins
 
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
     sw, rounds = _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet)
-    # an onset (before a swing from rest) on [charging] first_grid checkpoints first: kept if the 1 kHz check
-    # passes, else solved again on its grid before any limit is tightened (below)
-    coarse = sw.y0_max == 0.0 and _onset_first_grid_on(cfg)
+    sw, onset, coarse = _first_segment(dyn, cfg, prob, st1, sw, quiet)
     capped = replace(cfg, segment_max_iter=_first_onset_max_iter(cfg))
-    onset = None
-    if coarse:
-        try:
-            onset = solve_onset(dyn, replace(capped, onset_grid=cfg.onset_first_grid), prob, sw, quiet=quiet)
-        except PlanError:
-            coarse = False      # not found there within its budget: on its own grid at once
-    try:
-        if onset is None:
-            onset = screened(solve_onset, cfg, sw, dyn, prob=prob, quiet=quiet)
-    except PlanError as e_onset:
-        # the swing's start cannot be reached from a held pose: plan segment and swing together
-        try:
-            sw, onset = screened(solve_chained, cfg, sw, dyn, prob=prob, st1=st1, quiet=quiet)
-        except PlanError as e_joint:
-            raise PlanError(f"{e_onset.reason}; planned together with the swing: {e_joint.reason}",
-                            binding=list(dict.fromkeys(list(e_onset.binding) + list(e_joint.binding)))) from None
     for rnd in range(cfg.verify_rounds + 1):
         traj = assemble(dyn, cfg, prob, st1, sw, onset)
         chk = check_samples(dyn, cfg, sw.k, traj, sw.params)
@@ -660,6 +642,33 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         except PlanError:
             # the tightened segment cannot reach the swing's start any more: plan both together from here on
             sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+
+
+def _first_segment(dyn, cfg, prob, st1, sw, quiet):
+    """The segment from the held pose to the swing's start, before any verify round: an onset (before a swing
+    from rest) on [charging] first_grid checkpoints first (`coarse`: kept if the 1 kHz check passes, else solved
+    again on its grid before any limit is tightened, _realise), else on its own grid; if no segment from a held
+    pose reaches the swing's start, segment and swing planned together (charging.solve_chained). Returns
+    (sw, onset, coarse)."""
+    from .charging import screened, solve_chained, solve_onset
+
+    coarse = sw.y0_max == 0.0 and _onset_first_grid_on(cfg)
+    if coarse:
+        capped = replace(cfg, segment_max_iter=_first_onset_max_iter(cfg), onset_grid=cfg.onset_first_grid)
+        try:
+            return sw, solve_onset(dyn, capped, prob, sw, quiet=quiet), True
+        except PlanError:
+            pass            # not found there within its budget: on its own grid at once
+    try:
+        return sw, screened(solve_onset, cfg, sw, dyn, prob=prob, quiet=quiet), False
+    except PlanError as e_onset:
+        # the swing's start cannot be reached from a held pose: plan segment and swing together
+        try:
+            sw, onset = screened(solve_chained, cfg, sw, dyn, prob=prob, st1=st1, quiet=quiet)
+        except PlanError as e_joint:
+            raise PlanError(f"{e_onset.reason}; planned together with the swing: {e_joint.reason}",
+                            binding=list(dict.fromkeys(list(e_onset.binding) + list(e_joint.binding)))) from None
+        return sw, onset, False
 
 
 def _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet):

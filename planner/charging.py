@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
-from .stage2 import LOCAL_INFEASIBILITY, expanded_nlp, ipopt_options, violated_blocks
+from .stage2 import LOCAL_INFEASIBILITY, ConstraintRows, expanded_nlp, ipopt_options, violated_blocks
 
 
 @dataclass
@@ -115,21 +115,20 @@ class OnsetProblem:
         sig = (1 - np.cos(np.pi * np.arange(K + 1) / K)) / 2
         point = self._point_constraints()
         G = point.map(K + 1)(ca.DM(sig).T, self.w, pvec)      # one column per checkpoint
-        g, lb, ub, names = [], [], [], []
+        rows = ConstraintRows()
         for i, (label, lo, hi) in enumerate(self.POINT_BLOCKS):
-            e = ca.vec(G[i])
-            g.append(e); lb.append(np.full(e.numel(), lo)); ub.append(np.full(e.numel(), hi)); names.append((label, e.numel()))
+            rows.add(G[i], lo, hi, label)
         # junction: motor velocity and acceleration equal to the swing's. The motor angle is not a
         # constraint: with the links' q, v, a pinned to the swing's, flatness gives the swing's motor angle
         # identically (the swing satisfies the passive row at theta_0, eq. (8a)); as an equality it has a
         # zero gradient, which broke LICQ and left IPOPT "locally infeasible" at 1e-5 (checked after the solve)
         junction = G[len(self.POINT_BLOCKS)][:, -1]
         for i, label in enumerate(("junction motor velocity", "junction motor acceleration")):
-            g.append(junction[i]); lb.append(np.zeros(1)); ub.append(np.zeros(1)); names.append((label, 1))
+            rows.add(junction[i], 0.0, 0.0, label)
         effort = ca.sum2(G[len(self.POINT_BLOCKS) + 1]) / ((K + 1) * nu)
         self.coeffs = ca.Function("C", [self.w, pvec], [C])
-        self.nlp = {"x": self.w, "p": pvec, "f": effort + ONSET_TIME_WEIGHT * T, "g": ca.vertcat(*g)}
-        self.lbg, self.ubg, self.gnames = np.concatenate(lb), np.concatenate(ub), names
+        self.nlp = {"x": self.w, "p": pvec, "f": effort + ONSET_TIME_WEIGHT * T, "g": ca.vertcat(*rows.g)}
+        self.lbg, self.ubg, self.gnames = rows.bounds() + (rows.names,)
         self.hess_lag = self._hessian_of_lagrangian(point, sig, pvec)
         self._point, self._sig, self._pvec = point, sig, pvec
         self._solvers = {}

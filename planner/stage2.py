@@ -170,87 +170,32 @@ class SwingProblem:
 
     # ------------------------------------------------------------------------
     def _build(self):
-        dyn, N, K, nv = self.dyn, self.N, self.K, self.nv
+        """The NLP (13) on the path grid: parameters, decision variables, the integral (10) of the reduced
+        dynamics, torques and rates (8c)-(8f) at the fine points and at the release end's check points, the
+        constraint rows and the objective; plus the functions that evaluate a solution (`diag`, `EQ`, ...)."""
+        dyn, K, nu = self.dyn, self.K, self.dyn.nu
         nfine = 2 * K + 1
         s_fine = np.linspace(0.0, 1.0, nfine)
         self.s_fine = s_fine
-        npar = dyn.plant.p.numel()
-        nu = dyn.nu
-        m_idx = dyn.vhc_names.index(dyn.compliant_motor)
-        # -------- parameters --------
-        P = {}
-        P["q_end"] = ca.MX.sym("q_end", nv)       # a_N of the VHC rows (motor entry unused)
-        P["v_end"] = ca.MX.sym("v_end", nv)       # release velocities of the VHC coordinates
-        P["thd_e"] = ca.MX.sym("thd_e")           # sqrt(Y_target)
-        P["theta_e"] = ca.MX.sym("theta_e")
-        P["psi"] = ca.MX.sym("psi")
-        P["sigma"] = ca.MX.sym("sigma")
-        P["dscale"] = ca.MX.sym("dscale")
-        P["alpha_sign"] = ca.MX.sym("alpha_sign")
-        P["p"] = ca.MX.sym("p", npar)
-        P["qmin"] = ca.MX.sym("qmin", dyn.npos)
-        P["qmax"] = ca.MX.sym("qmax", dyn.npos)
-        P["vmax"] = ca.MX.sym("vmax", dyn.npos)
-        P["taumax"] = ca.MX.sym("taumax", nu)
-        P["ratemax"] = ca.MX.sym("ratemax", nu)
-        P["acc0_min"] = ca.MX.sym("acc0_min")
-        P["w_sec"] = ca.MX.sym("w_sec")
-        P["w_charge"] = ca.MX.sym("w_charge")     # w_c of (13): cost of Y_0 relative to Y_e
-        P["sec_time"] = ca.MX.sym("sec_time")     # 1: secondary = time, 0: effort
-        P["guard"] = ca.MX.sym("guard")
-        P["alpha_min"] = ca.MX.sym("alpha_min")
-        P["zmin"] = ca.MX.sym("zmin")             # lowest height of the tool point and the moving joints
-        P["dt_ctrl"] = ca.MX.sym("dt_ctrl")       # control period (1 / sample rate)
-        P["vmax_after"] = ca.MX.sym("vmax_after", dyn.npos)   # velocity limits one control period after release
-        self.P = P
+        P = self._parameters()
         pvec = ca.vertcat(*P.values())
-        self.param_layout = [(k, v.numel()) for k, v in P.items()]
-        # -------- decision variables --------
-        W = {}
-        W["theta0"] = ca.MX.sym("theta0")
-        W["free"] = ca.MX.sym("free", nv, N - 1)    # a_0 .. a_{N-2}
-        W["motor_end"] = ca.MX.sym("motor_end")    # a_N of the motor row (spring torque at release / scale)
-        W["ks"] = ca.MX.sym("ks_k")                 # Ks / 1000
-        W["y0"] = ca.MX.sym("y0")                   # Y_0 / Y_target
-        self.W = W
-        w = ca.vertcat(W["theta0"], ca.vec(W["free"]), W["motor_end"], W["ks"], W["y0"])
-        self.w_layout = [(k, v.numel()) for k, v in W.items()]
+        W = self._decision_variables()
+        w = ca.vertcat(*[ca.vec(v) for v in W.values()])
         Yt = P["thd_e"] ** 2
         dth = P["theta_e"] - W["theta0"]
-        aN = ca.MX(P["q_end"])
-        aN = ca.vertcat(*[aN[j] if j != m_idx else W["motor_end"] for j in range(nv)])
         ks = W["ks"] * 1000.0
-        # release slope of the motor row: the deflection rate (v_end's motor entry) in spring-torque units
-        vscale = ca.vertcat(*[1.0 if j != m_idx else ks / P["dscale"] for j in range(nv)])
-        aN1 = aN - P["v_end"] * vscale * dth / (N * P["thd_e"])
-        coef = ca.horzcat(W["free"], aN1, aN)
+        coef = self._coefficients(W, P, ks, dth)
         self.coef_expr = ca.Function("coef", [w, pvec], [coef])
-        ptmap = self.point.map(nfine)
-        out = ptmap(ca.DM(s_fine).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["dscale"], P["p"])
-        q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel, hts = out
-        A = -2 * beta / alpha
-        Bc = -2 * gamma / alpha
+
+        def along(s):
+            """`point` at the path points s (columns), on this NLP's symbols."""
+            return self.point.map(len(s))(ca.DM(s).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"],
+                                          P["dscale"], P["p"])
+
+        q, P1, P2, arg, alpha, beta, gamma, tauY, taua, taug, arel, hts = along(s_fine)
         h = 1.0 / K
-        # RK4 on nodes (even fine indices), coefficients at nodes and midpoints
-        Y = [W["y0"] * Yt]
-        for j in range(K):
-            i0, im, i1 = 2 * j, 2 * j + 1, 2 * j + 2
-            y = Y[-1]
-            f = lambda i, yy: dth * (A[i] * yy + Bc[i])  # noqa: E731  dY/ds
-            k1 = f(i0, y)
-            k2 = f(im, y + h / 2 * k1)
-            k3 = f(im, y + h / 2 * k2)
-            k4 = f(i1, y + h * k3)
-            Y.append(y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
-        fn = [dth * (A[2 * j] * Y[j] + Bc[2 * j]) for j in range(K + 1)]
-        Yf = []
-        for j in range(K):
-            Yf.append(Y[j])
-            Yf.append((Y[j] + Y[j + 1]) / 2 + h / 8 * (fn[j] - fn[j + 1]))  # cubic Hermite midpoint
-        Yf.append(Y[K])
-        Yf = ca.horzcat(*Yf)
-        thdd = -(beta * Yf + gamma) / alpha
-        tau = tauY * ca.repmat(Yf, nu, 1) + taua * ca.repmat(thdd, nu, 1) + taug
+        Y, fn, Yf = _integrate_Y(dth, -2 * beta / alpha, -2 * gamma / alpha, W["y0"] * Yt, K)
+        thdd, tau = _torques(alpha, beta, gamma, tauY, taua, taug, Yf, nu)
         sq = ca.sqrt(ca.fmax(Yf, 0) + SQRT_EPS * Yt)
         hf = dth / (2 * K)
         dt = 2 * hf / (sq[:-1] + sq[1:])
@@ -265,16 +210,11 @@ class SwingProblem:
         # RK intervals, Y there the cubic Hermite interpolant of the integral (10) (value and slope dY/ds at the
         # nodes); with them and [vhc] path_margin the default swing passes the re-check without a re-solve.
         nt = TAIL_INTERVALS                  # <= K: [vhc] grid >= 4
-        quarter = []                         # (RK interval, fraction)
-        for j in range(K - nt, K):
-            quarter += [(j, 0.25), (j, 0.75)]
-        Y_tail = ca.horzcat(*[(2 * f**3 - 3 * f**2 + 1) * Y[j] + (f**3 - 2 * f**2 + f) * h * fn[j]
-                              + (3 * f**2 - 2 * f**3) * Y[j + 1] + (f**3 - f**2) * h * fn[j + 1] for j, f in quarter])
-        s_tail = np.array([(j + f) * h for j, f in quarter])
-        q_t, P1_t, _, arg_t, alpha_t, beta_t, gamma_t, tauY_t, taua_t, taug_t, arel_t, hts_t = self.point.map(len(quarter))(
-            ca.DM(s_tail).T, coef, W["theta0"], P["theta_e"], ks, P["psi"], P["sigma"], P["dscale"], P["p"])
-        thdd_t = -(beta_t * Y_tail + gamma_t) / alpha_t
-        tau_t = tauY_t * ca.repmat(Y_tail, nu, 1) + taua_t * ca.repmat(thdd_t, nu, 1) + taug_t
+        quarter = [(j, f) for j in range(K - nt, K) for f in (0.25, 0.75)]     # (RK interval, fraction)
+        Y_tail = ca.horzcat(*[_hermite(Y[j], fn[j], Y[j + 1], fn[j + 1], h, f) for j, f in quarter])
+        q_t, P1_t, _, arg_t, alpha_t, beta_t, gamma_t, tauY_t, taua_t, taug_t, arel_t, hts_t = along(
+            np.array([(j + f) * h for j, f in quarter]))
+        _, tau_t = _torques(alpha_t, beta_t, gamma_t, tauY_t, taua_t, taug_t, Y_tail, nu)
         sq_t = ca.sqrt(ca.fmax(Y_tail, 0) + SQRT_EPS * Yt)
         # the tail's points in order (fine and quarter points in turn, theta spacing hf / 2) and its rates
         first = nfine - 1 - 2 * nt
@@ -284,51 +224,28 @@ class SwingProblem:
         # and the rate at the release itself: dtau/dtheta (second-order one-sided difference) x thetad_e
         rate_e = (3 * tau_seq[:, -1] - 4 * tau_seq[:, -2] + tau_seq[:, -3]) / hf * sq[-1]
         # -------- constraints (named blocks for reporting) --------
-        g, lb, ub, self.gnames = [], [], [], []
-
-        def add(expr, lo, hi, label):
-            expr = ca.vec(expr)
-            n = expr.numel()
-            g.append(expr)
-            lb.append(np.full(n, lo) if np.isscalar(lo) else lo)
-            ub.append(np.full(n, hi) if np.isscalar(hi) else hi)
-            self.gnames.append((label, n))
-
-        def path_rows(q, P1, Yv, tau, rate, arg, hts, arel, Ypos):
-            """The limit rows at a set of path points (columns): positions, velocities P1^2 Y (Yv: Y at the columns
-            of P1), torques, torque rates, the acos guard, heights, |alpha|, thetad^2 > 0 (Ypos)."""
-            n = q.shape[1]
-            add((q - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, n)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, n),
-                -1.0, 1.0, "position")
-            add((P1 ** 2) * ca.repmat(Yv, dyn.npos, 1) / ca.repmat(P["vmax"] ** 2, 1, P1.shape[1]), -np.inf, 1.0,
-                "velocity")
-            add(tau / ca.repmat(P["taumax"], 1, n), -1.0, 1.0, "torque")
-            add(rate / ca.repmat(P["ratemax"], 1, rate.shape[1]), -1.0, 1.0, "torque rate")
-            add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
-            add(hts - P["zmin"], 0.0, np.inf, "height z_min")
-            add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
-            add(Ypos / Yt, Y_MIN, np.inf, "thetad^2 > 0")
-
+        rows = ConstraintRows()
         # the fine points (the release's velocity and thetad^2 have rows of their own, below), then the release
         # end's check points (above)
-        path_rows(q, P1[:, :-1], Yf[:-1], tau, rate, arg, hts, arel, Yf[1:])
-        path_rows(q_t, P1_t, Y_tail, tau_t, ca.horzcat(rate_t, rate_e), arg_t, hts_t, arel_t, Y_tail)
-        add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
-        add((thdd[0] - P["acc0_min"]) / 1.0, 0.0, np.inf, "start acceleration")
-        add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
+        _path_rows(rows, P, Yt, q, P1[:, :-1], Yf[:-1], tau, rate, arg, hts, arel, Yf[1:])
+        _path_rows(rows, P, Yt, q_t, P1_t, Y_tail, tau_t, ca.horzcat(rate_t, rate_e), arg_t, hts_t, arel_t, Y_tail)
+        rows.add(Y[K] / Yt, -np.inf, 1.0, "release velocity cap Y_e <= Y_target")
+        rows.add((thdd[0] - P["acc0_min"]) / 1.0, 0.0, np.inf, "start acceleration")
+        rows.add(dth, 1e-3, np.inf, "theta_e - theta_0 > 0")
         # the tick after the release: the controller still holds its last command, so the arm keeps its release
         # acceleration for up to one control period. `[release] limit_after_release` bounds that velocity by
         # the limits (vmax_after = vmax, with the verify margins); off, vmax_after is 1e6 x vmax and the row
         # never binds (the ratio is then only reported). The stiff-spring plan was 1.3 % over there in co-simulation.
         v_rel = P1[:, -1] * sq[-1]
         a_rel = P2[:, -1] * Yf[-1] + P1[:, -1] * thdd[-1]
-        add((v_rel + a_rel * P["dt_ctrl"]) / P["vmax_after"], -1.0, 1.0, "velocity one control period after the release")
-        self.lbg = np.concatenate(lb)
-        self.ubg = np.concatenate(ub)
+        rows.add((v_rel + a_rel * P["dt_ctrl"]) / P["vmax_after"], -1.0, 1.0,
+                 "velocity one control period after the release")
+        self.lbg, self.ubg, self.gnames = rows.bounds() + (rows.names,)
+        # -------- objective (13), with the secondary term (planner-notes: the cap makes it a feasibility problem)
         effort = ca.sumsqr(tau / ca.repmat(P["taumax"], 1, nfine)) / (nfine * nu)
         sec = P["sec_time"] * T + (1 - P["sec_time"]) * effort
         f = -Y[K] / Yt + P["w_charge"] * W["y0"] + P["w_sec"] * sec
-        self.nlp = {"x": w, "p": pvec, "f": f, "g": ca.vertcat(*g)}
+        self.nlp = {"x": w, "p": pvec, "f": f, "g": ca.vertcat(*rows.g)}
         self.objective = ca.Function("objective", [w, pvec], [f])
         # the swing's start state (eq. (7a)-(7c) at theta_0) and its plant parameters with the decision Ks,
         # symbolic in (w, p): the junction of a charging segment solved together with the swing (charging.py)
@@ -343,6 +260,62 @@ class SwingProblem:
         self._solvers = {}
         self._watches = {}
         self._sx = None         # expanded_nlp(self.nlp), built with the first solver
+
+    def _parameters(self) -> dict:
+        """The NLP's parameters (`pack_params` fills them): the release state, the plant, the limits, the weights."""
+        dyn, nv = self.dyn, self.nv
+        P = {name: ca.MX.sym(name, n) for name, n in (
+            ("q_end", nv),               # a_N of the VHC rows (motor entry unused)
+            ("v_end", nv),               # release velocities of the VHC coordinates
+            ("thd_e", 1),                # sqrt(Y_target)
+            ("theta_e", 1),
+            ("psi", 1),
+            ("sigma", 1),
+            ("dscale", 1),
+            ("alpha_sign", 1),
+            ("p", dyn.plant.p.numel()),
+            ("qmin", dyn.npos),
+            ("qmax", dyn.npos),
+            ("vmax", dyn.npos),
+            ("taumax", dyn.nu),
+            ("ratemax", dyn.nu),
+            ("acc0_min", 1),
+            ("w_sec", 1),
+            ("w_charge", 1),             # w_c of (13): cost of Y_0 relative to Y_e
+            ("sec_time", 1),             # 1: secondary = time, 0: effort
+            ("guard", 1),
+            ("alpha_min", 1),
+            ("zmin", 1),                 # lowest height of the tool point and the moving joints
+            ("dt_ctrl", 1),              # control period (1 / sample rate)
+            ("vmax_after", dyn.npos),    # velocity limits one control period after release
+        )}
+        self.P = P
+        self.param_layout = [(k, v.numel()) for k, v in P.items()]
+        return P
+
+    def _decision_variables(self) -> dict:
+        """theta_0, the free Bezier coefficients, the motor row's a_N, Ks and Y_0, scaled (`unpack_w`)."""
+        W = {}
+        W["theta0"] = ca.MX.sym("theta0")
+        W["free"] = ca.MX.sym("free", self.nv, self.N - 1)    # a_0 .. a_{N-2}
+        W["motor_end"] = ca.MX.sym("motor_end")    # a_N of the motor row (spring torque at release / scale)
+        W["ks"] = ca.MX.sym("ks_k")                 # Ks / 1000
+        W["y0"] = ca.MX.sym("y0")                   # Y_0 / Y_target
+        self.W = W
+        self.w_layout = [(k, v.numel()) for k, v in W.items()]
+        return W
+
+    def _coefficients(self, W, P, ks, dth):
+        """The Bezier coefficients (nv x N+1) of the VHC (12), (17): a_0..a_{N-2} free, a_N the release
+        configuration (the motor row's free), a_{N-1} from the release velocity direction."""
+        N, nv = self.N, self.nv
+        m_idx = self.dyn.vhc_names.index(self.dyn.compliant_motor)
+        aN = ca.MX(P["q_end"])
+        aN = ca.vertcat(*[aN[j] if j != m_idx else W["motor_end"] for j in range(nv)])
+        # release slope of the motor row: the deflection rate (v_end's motor entry) in spring-torque units
+        vscale = ca.vertcat(*[1.0 if j != m_idx else ks / P["dscale"] for j in range(nv)])
+        aN1 = aN - P["v_end"] * vscale * dth / (N * P["thd_e"])
+        return ca.horzcat(W["free"], aN1, aN)
 
     def needs_build(self) -> bool:
         """True until the first solver is built (the SX graph and its derivatives, shared by all solvers)."""
@@ -462,6 +435,80 @@ class SwingProblem:
             out += sorted(names)
             i += n
         return out
+
+
+def _integrate_Y(dth, A, Bc, Y0, K: int):
+    """Y = thetad^2 along the path, the integral (10) in its differential form dY/ds = dth (A Y + Bc) with
+    A = -2 beta/alpha, Bc = -2 gamma/alpha given at the fine points (nodes and midpoints, columns): RK4 on the K
+    intervals from Y_0, then the slopes dY/ds at the nodes and Y at the midpoints by the cubic Hermite
+    interpolant. Returns Y at the nodes and its slopes there (lists of K + 1) and Y at the fine points (a row)."""
+    h = 1.0 / K
+    Y = [Y0]
+    for j in range(K):
+        i0, im, i1 = 2 * j, 2 * j + 1, 2 * j + 2
+        y = Y[-1]
+        f = lambda i, yy: dth * (A[i] * yy + Bc[i])  # noqa: E731  dY/ds
+        k1 = f(i0, y)
+        k2 = f(im, y + h / 2 * k1)
+        k3 = f(im, y + h / 2 * k2)
+        k4 = f(i1, y + h * k3)
+        Y.append(y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+    fn = [dth * (A[2 * j] * Y[j] + Bc[2 * j]) for j in range(K + 1)]
+    Yf = []
+    for j in range(K):
+        Yf.append(Y[j])
+        Yf.append((Y[j] + Y[j + 1]) / 2 + h / 8 * (fn[j] - fn[j + 1]))  # cubic Hermite midpoint
+    Yf.append(Y[K])
+    return Y, fn, ca.horzcat(*Yf)
+
+
+def _hermite(y0, d0, y1, d1, h: float, f: float):
+    """The cubic Hermite interpolant at the fraction f of an interval of length h, from the values y and
+    slopes d at its ends."""
+    return (2 * f**3 - 3 * f**2 + 1) * y0 + (f**3 - 2 * f**2 + f) * h * d0 + (3 * f**2 - 2 * f**3) * y1 + (f**3 - f**2) * h * d1
+
+
+def _torques(alpha, beta, gamma, tauY, taua, taug, Y, nu: int):
+    """thetadd from the reduced dynamics (8a) and the torques (8c)-(8f), tau = tauY Y + taua thetadd + taug, at
+    path points (columns) where thetad^2 = Y."""
+    thdd = -(beta * Y + gamma) / alpha
+    tau = tauY * ca.repmat(Y, nu, 1) + taua * ca.repmat(thdd, nu, 1) + taug
+    return thdd, tau
+
+
+class ConstraintRows:
+    """The NLP's constraint rows in named blocks (for reporting which limits bind): g and its bounds."""
+
+    def __init__(self):
+        self.g, self.lb, self.ub, self.names = [], [], [], []
+
+    def add(self, expr, lo, hi, label: str) -> None:
+        expr = ca.vec(expr)
+        n = expr.numel()
+        self.g.append(expr)
+        self.lb.append(np.full(n, lo) if np.isscalar(lo) else lo)
+        self.ub.append(np.full(n, hi) if np.isscalar(hi) else hi)
+        self.names.append((label, n))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """lbg, ubg: the bounds of every row, in the order of g."""
+        return np.concatenate(self.lb), np.concatenate(self.ub)
+
+
+def _path_rows(rows: ConstraintRows, P: dict, Yt, q, P1, Yv, tau, rate, arg, hts, arel, Ypos) -> None:
+    """The limit rows at a set of path points (columns), scaled by their limits: positions, velocities P1^2 Y
+    (Yv: Y at the columns of P1), torques, torque rates, the acos guard, heights, |alpha|, thetad^2 > 0 (Ypos)."""
+    n = q.shape[1]
+    rows.add((q - ca.repmat((P["qmin"] + P["qmax"]) / 2, 1, n)) / ca.repmat((P["qmax"] - P["qmin"]) / 2, 1, n),
+             -1.0, 1.0, "position")
+    rows.add((P1 ** 2) * ca.repmat(Yv, P1.shape[0], 1) / ca.repmat(P["vmax"] ** 2, 1, P1.shape[1]), -np.inf, 1.0,
+             "velocity")
+    rows.add(tau / ca.repmat(P["taumax"], 1, n), -1.0, 1.0, "torque")
+    rows.add(rate / ca.repmat(P["ratemax"], 1, rate.shape[1]), -1.0, 1.0, "torque rate")
+    rows.add(arg / (1 - P["guard"]), -1.0, 1.0, "acos guard (16)")
+    rows.add(hts - P["zmin"], 0.0, np.inf, "height z_min")
+    rows.add(P["alpha_sign"] * arel / P["alpha_min"], 1.0, np.inf, "|alpha| away from 0")
+    rows.add(Ypos / Yt, Y_MIN, np.inf, "thetad^2 > 0")
 
 
 class _LimitWatch(ca.Callback):
