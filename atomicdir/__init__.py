@@ -10,7 +10,7 @@ Only a folder of earlier results is replaced: `names` are the files a run writes
 file, or a folder holding anything else (`--out .` or `--out ~` by mistake), is refused with
 `NotAResultFolder` before anything is written or removed. `check_replaceable(target, names)` is the same
 check, for a command line to call before its run instead of after it. `with sigterm_as_interrupt():` makes a
-`kill` clean up as Ctrl-C does.
+`kill` clean up as Ctrl-C does, and `raise_pending_interrupt()` raises again an interrupt that a library caught.
 """
 from __future__ import annotations
 
@@ -50,22 +50,51 @@ def sigterm_as_interrupt():
     """Within the block, SIGTERM (`kill`, a job scheduler's stop) ends the process as Ctrl-C does, by an
     exception (SystemExit 143 = 128 + 15), so that `atomic_directory` removes its temporary folder (Python's
     default action ends the process at once and leaves it behind). The previous handler is restored after
-    the block; outside the main thread, where no handler can be set, the block runs unchanged."""
+    the block; outside the main thread, where no handler can be set, the block runs unchanged.
+
+    Both signals (SIGINT only where Python's default handler has it) are also recorded, for
+    `raise_pending_interrupt`: a C library that checks for signals during a long call may catch the
+    exception and return as if the call had failed. CasADi does so inside IPOPT's iterations (the solve
+    returns NonIpopt_Exception_Thrown), and a planner that then went on to its next guess finished the plan
+    and exited 0 after a `kill`."""
     import signal
     import threading
 
+    global _pending
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def _stop(signum, frame):
-        raise SystemExit(128 + signum)
+        global _pending
+        _pending = signum
+        raise _interrupt(signum)
 
-    previous = signal.signal(signal.SIGTERM, _stop)
+    signals = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is signal.default_int_handler else [])
+    previous = {s: signal.signal(s, _stop) for s in signals}
+    outer = _pending
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        _pending = outer
+
+
+_pending = None     # the signal number of an interrupt within sigterm_as_interrupt(), until its block ends
+
+
+def _interrupt(signum: int) -> BaseException:
+    import signal
+
+    return KeyboardInterrupt() if signum == signal.SIGINT else SystemExit(128 + signum)
+
+
+def raise_pending_interrupt() -> None:
+    """Raise again the interrupt (KeyboardInterrupt, or SystemExit 128 + signal) that arrived within
+    `sigterm_as_interrupt()`, if one did: for a caller of a library that may have caught it (see there)."""
+    if _pending is not None:
+        raise _interrupt(_pending)
 
 
 @contextmanager

@@ -70,9 +70,18 @@ def _check_out_dir(out_dir) -> None:
 
 
 def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanResult:
-    """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given. In turn: the config, the
-    plant and the checks that fail before any solve; the search of section II.B (`_KSearch`); plan.json's
-    contents, the outputs and the `PlanResult`."""
+    """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given (`_plan`). Ctrl-C, and
+    SIGTERM as SystemExit 143, stop the plan even within an IPOPT solve, where CasADi would catch the
+    interrupt and the search would go on (`atomicdir.sigterm_as_interrupt`, planner/nlp.py)."""
+    from atomicdir import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        return _plan(config, out_dir, quiet)
+
+
+def _plan(config, out_dir, quiet) -> PlanResult:
+    """`plan` in turn: the config, the plant and the checks that fail before any solve; the search of section
+    II.B (`_KSearch`); plan.json's contents, the outputs and the `PlanResult`."""
     from model import ModelicaError, ParameterRangeError, load_plant
 
     from .charging import check_held_pose

@@ -36,6 +36,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
+from .nlp import solve_nlp
 from .stage2 import LOCAL_INFEASIBILITY, ConstraintRows, expanded_nlp, ipopt_options, violated_blocks
 
 
@@ -278,7 +279,7 @@ def check_held_pose(dyn, cfg, p) -> dict:
     for i in np.argsort(worst, kind="stable")[:HELD_POSE_STARTS]:   # non-convex: IPOPT from the best grid points
         if best <= 1:
             break
-        sol = solver(x0=np.r_[grid[:, i], worst[i]], lbx=np.r_[lo, 0.0], ubx=np.r_[hi, np.inf],
+        sol = solve_nlp(solver, x0=np.r_[grid[:, i], worst[i]], lbx=np.r_[lo, 0.0], ubx=np.r_[hi, np.inf],
                      lbg=np.r_[np.full(dyn.nu, -np.inf), np.zeros(dyn.nu)], ubg=np.r_[np.zeros(dyn.nu), np.full(dyn.nu, np.inf)])
         x = np.array(sol["x"]).ravel()[:n]
         r = float(np.max(np.abs(np.array(f(x)).ravel())))
@@ -367,7 +368,7 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     guesses = guesses[:max_guesses]
     best, statuses = None, []
     for w0 in guesses:
-        sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
+        sol = solve_nlp(solver, x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
         st = solver.stats()
         statuses.append(st["return_status"])
         if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
@@ -537,7 +538,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     w_sw0[S["off"] + 1] = min(w_sw0[S["off"] + 1], sw.y0_max)
     statuses, sol, best = [], None, None
     for w_on0 in guesses:
-        sol = solver(x0=np.r_[w_sw0, w_on0], p=np.r_[pvec_sw, p_lim], lbx=lbw, ubx=ubw, lbg=cp.lbg, ubg=cp.ubg)
+        sol = solve_nlp(solver, x0=np.r_[w_sw0, w_on0], p=np.r_[pvec_sw, p_lim], lbx=lbw, ubx=ubw, lbg=cp.lbg, ubg=cp.ubg)
         st = solver.stats()
         statuses.append(st["return_status"])
         if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):

@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import PlanError
+from .nlp import solve_nlp
 
 
 @dataclass
@@ -115,7 +116,7 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
         starts.append(w0)
     starts += [np.r_[np.asarray(q, float), np.clip(np.asarray(v, float), -vmax, vmax)] for q, v in (extra_starts or [])]
     for w0 in starts:
-        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+        sol = solve_nlp(solver, x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
         st = solver.stats()
         ok = st["success"]
         stats.append(st["return_status"])

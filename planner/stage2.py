@@ -59,6 +59,7 @@ import numpy as np
 
 from .bezier import basis
 from .errors import PlanError
+from .nlp import solve_nlp
 
 UNBOUNDED_AFTER_RELEASE = 1e6   # vmax_after / vmax when [release] limit_after_release is off
 WARM_MU_INIT = 1e-4      # IPOPT's initial barrier parameter in a warm re-solve (ipopt_options)
@@ -769,8 +770,8 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
                 lbh, ubh = lbw.copy(), ubw.copy()
                 lbh[off + 1] = ubh[off + 1] = w0[off + 1] = y0_max
                 held = prob.solver(quiet, budget(cfg, CHARGING_HOLD_BUDGET), charging=True)
-                w0 = np.array(held(x0=w0, p=pvec, lbx=lbh, ubx=ubh, lbg=prob.lbg, ubg=prob.ubg)["x"]).ravel()
-            sol = solver(x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+                w0 = np.array(solve_nlp(held, x0=w0, p=pvec, lbx=lbh, ubx=ubh, lbg=prob.lbg, ubg=prob.ubg)["x"]).ravel()
+            sol = solve_nlp(solver, x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = solver.stats()
         elif guess.get("same_release"):
             # the same release state under tightened limits (verify loop): re-solved as it was found (the
@@ -778,10 +779,10 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
             pv_w = {**pv, "w_sec": 0.0} if guess["pitch_only"] else pv
             if guess["lam_x"] is not None:
                 solver = prob.solver(quiet, cfg.ipopt_max_iter, warm_start=True)
-                sol = solver(x0=w0, lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=prob.pack_params(pv_w),
+                sol = solve_nlp(solver, x0=w0, lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=prob.pack_params(pv_w),
                              lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             else:
-                sol = solver(x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+                sol = solve_nlp(solver, x0=w0, p=prob.pack_params(pv_w), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
             stats = dict(solver.stats())
             if guess["pitch_only"]:
                 sol = prob.with_objective(sol, pvec)
@@ -874,7 +875,7 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target,
     stats["secondary"] says which.
     """
     ok = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-    first = solver(x0=w0, p=prob.pack_params({**pv, "w_sec": 0.0}), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
+    first = solve_nlp(solver, x0=w0, p=prob.pack_params({**pv, "w_sec": 0.0}), lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg)
     st1 = dict(solver.stats())
     if st1["return_status"] not in ok:
         return first, st1
@@ -892,7 +893,7 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target,
     for warm in (True, False) if pv["sec_time"] else (True,):
         phase2 = refine(warm)
         start = {"lam_x0": first["lam_x"], "lam_g0": first["lam_g"]} if warm else {}
-        second = phase2(x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg, **start)
+        second = solve_nlp(phase2, x0=first["x"], p=pvec, lbx=lbw, ubx=ubw, lbg=prob.lbg, ubg=prob.ubg, **start)
         st2 = dict(phase2.stats())
         Y_e2 = prob.release_Y(second["x"], pvec) / Y_target
         if st2["return_status"] in ok and Y_e2 >= Y_e1 - 1e-6:

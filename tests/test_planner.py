@@ -865,3 +865,45 @@ def test_plan_error_reads_as_sentences():
         "psi cannot be met. Binding constraints: release height >= 5.0 m.")
     assert str(PlanError("no swing.", ["torque"])) == "no swing. Binding constraints: torque."
     assert str(PlanError("no swing")) == "no swing"
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_interrupt_within_an_ipopt_solve_is_raised_again(signame):
+    """CasADi catches an interrupt that arrives during IPOPT's iterations and returns a failed solve: a `kill`
+    during a plan then let the search go on to a finished plan and exit 0. `solve_nlp` raises it again."""
+    import os
+    import signal
+    import threading
+    import time
+
+    import casadi as ca
+
+    from atomicdir import sigterm_as_interrupt
+    from planner.nlp import solve_nlp
+
+    n = 2000      # a Rosenbrock chain asked for tol 1e-30: IPOPT iterates until it is stopped
+    x = ca.SX.sym("x", n)
+    f = ca.sum1(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2)
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": 10**6, "ipopt.tol": 1e-30,
+            "ipopt.acceptable_iter": 0, "ipopt.hessian_approximation": "limited-memory"}
+    solver = ca.nlpsol("endless", "ipopt", {"x": x, "f": f}, opts)
+    sig = getattr(signal, signame)
+    expected = KeyboardInterrupt if sig == signal.SIGINT else SystemExit
+
+    def solve(call):
+        threading.Timer(0.5, os.kill, (os.getpid(), sig)).start()
+        t0 = time.perf_counter()
+        try:
+            call(x0=np.full(n, -1.0))
+        except expected as e:
+            return e, time.perf_counter() - t0
+        return None, time.perf_counter() - t0
+
+    with sigterm_as_interrupt():
+        swallowed, _ = solve(solver)                        # the bare call: CasADi keeps the interrupt
+        assert swallowed is None and solver.stats()["return_status"] == "NonIpopt_Exception_Thrown"
+    with sigterm_as_interrupt():
+        raised, seconds = solve(lambda **a: solve_nlp(solver, **a))
+    assert isinstance(raised, expected) and seconds < 30
+    if expected is SystemExit:
+        assert raised.code == 143
