@@ -247,7 +247,9 @@ def stage1_target(config):
                            release={"q_e": list(st1.q_e), "qd_e": list(st1.qd_e), "k": st1.k})
 
 
-def run_baseline(result, mesh, ks_mode, ks_value, T_guess):
+def run_baseline(result, mesh, ks_mode, ks_value, T_guess, speed_max=2.0):
+    """The baseline on the release target of `result`; `speed_max` < 1 caps its release speed (the fraction of
+    stage 1's release velocity, CollocationOptions.speed_max)."""
     from planner.baseline_collocation import CollocationOptions, solve_baseline
 
     plant, dyn, limits, target = baseline_inputs(result, ks_mode)
@@ -256,7 +258,7 @@ def run_baseline(result, mesh, ks_mode, ks_value, T_guess):
     overrides[cfg.stiffness_parameter] = ks_value
     params = plant.parameter_vector(overrides)
     opts = CollocationOptions(n_intervals=mesh, ks=ks_mode, stiffness_param=cfg.stiffness_parameter, T_guess=T_guess,
-                              ipopt={"max_wall_time": 600.0})
+                              speed_max=speed_max, ipopt={"max_wall_time": 600.0})
     c0 = cpu_time()
     t0 = time.perf_counter()
     sol = solve_baseline(plant, limits, target, opts, params)
@@ -277,8 +279,11 @@ def _fmt_judge(j):
     return s
 
 
-def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=False):
-    """Run the VHC planner once and the baseline on each mesh; print the figures."""
+def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=False, equal_speed=False):
+    """Run the VHC planner once and the baseline on each mesh; print the figures. `equal_speed`: also the
+    baseline on the first mesh released at the speed the VHC plan released at (the target's "equal or longer
+    pitch" compared at the same release speed: the VHC planner keeps [release] velocity_margin below the
+    velocity limits that bind at the release, the baseline's plan touches them)."""
     from planner import PlanError
 
     t_case = time.perf_counter()
@@ -352,6 +357,20 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
                   f"cold, {wall / fixed['warm'][0]:.3g}x warm (target >= 20x); CPU {sol.cpu_time / fixed['cold'][2]:.3g}x "
                   f"cold, {sol.cpu_time / fixed['warm'][2]:.3g}x warm; "
                   f"planned d VHC - baseline {fixed['cold'][1] - sol.distance:+.4f} m")
+    if equal_speed and jv is not None:
+        frac = float(result.release["target_speed_fraction"])
+        sol, wall, plant, dyn, limits = run_baseline(result, meshes[0], ks_mode, ks_value_of(result), T_guess,
+                                                     speed_max=frac)
+        t, X, U, _ = sol.sample(1000.0)
+        jb = judge(plant, sol.params, t, X, U, limits)
+        print(f"Baseline released at the VHC plan's release speed ({frac:.4g} of stage 1's), {meshes[0]} intervals: "
+              f"{sol.status}, {sol.iterations} iterations, wall {wall:.2f} s, d {sol.distance:.4f} m, Ks {sol.Ks:.0f} N.m/rad")
+        print(_fmt_judge(jb))
+        line = (f"    at that speed: VHC speed-up wall {wall / vhc_wall:.3g}x end to end")
+        if fixed is not None:
+            line += f", {wall / fixed['cold'][0]:.3g}x cold, {wall / fixed['warm'][0]:.3g}x warm like for like"
+        print(line + f"; pitch VHC - baseline: planned {jv['d_plan'] - jb['d_plan']:+.5f} m, "
+                     f"simulated {jv['d_sim'] - jb['d_sim']:+.5f} m")
     if extra_first_k and hasattr(result, "trajectory"):
         # if the VHC planner lowered k (section II.B iteration), its target is shorter than
         # stage 1's first one: show whether the baseline reaches that first target
@@ -387,7 +406,7 @@ def main(argv=None):
     # starting from the config's ks_init
     if "default" in args.cases:
         compare(f"default config {args.config}: Ks free", args.config, args.mesh, "free",
-                lambda r: r.config.ks_init, args.T_guess, extra_first_k=True)
+                lambda r: r.config.ks_init, args.T_guess, extra_first_k=True, equal_speed=True)
     if "stiff" in args.cases:
         raw = copy.deepcopy(load_config(args.config).raw)
         raw.setdefault("stiffness", {}).update(ks_min=args.stiff_ks, ks_max=args.stiff_ks, ks_init=args.stiff_ks)

@@ -13,7 +13,7 @@ Problem (free final time T, uniform mesh of `n_intervals` intervals h = T/N):
          qd(0) = 0, f(x(0), u(0), p) = 0            held pose: at rest, spring and motors
                                                     in static equilibrium with u(0)
          q(T) = q_e                                 stage-1 release configuration
-         qd(T) = s qd_e, s >= 0                     release velocity along stage 1's
+         qd(T) = s qd_e, 0 <= s <= s_max            release velocity along stage 1's
                                                     (target 'direction'; s = 1 is d_opt)
          position and velocity limits               at every mesh node AND collocation point
          heights(q) >= z_min (optional)             floor clearance, at the same points
@@ -108,6 +108,9 @@ class CollocationOptions:
     n_intervals: mesh intervals N (uniform in time, h = T / N).
     degree, scheme: collocation polynomial degree and points ('radau' or 'legendre').
     target: 'direction' (qd(T) = s qd_e) or 'configuration' (qd(T) free within limits).
+    speed_max: s_max, the largest release speed as a fraction of stage 1's (target 'direction'). The limits
+        stop s at 1 anyway; the benchmark's equal-speed run sets 1 - [release] velocity_margin, the release
+        speed the VHC planner aims at, so that both plans release at the same speed.
     T_guess, T_bounds: swing duration guess and bounds (s).
     ks: None keeps the plant's Ks (or the `params` override); 'free' optimises it within limits.ks_bounds.
     stiffness_param: plant parameter name of the spring (for ks='free').
@@ -122,6 +125,7 @@ class CollocationOptions:
     degree: int = 3
     scheme: str = "radau"
     target: str = "direction"
+    speed_max: float = 2.0
     T_guess: float = 0.6
     T_bounds: tuple[float, float] = (0.05, 5.0)
     ks: str | None = None
@@ -383,6 +387,9 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
         raise BaselineError(f"collocation mesh: n_intervals = {N} and degree = {d} must be >= 1")
     if options.target not in ("direction", "configuration"):
         raise BaselineError(f"collocation target '{options.target}': expected 'direction' or 'configuration'")
+    if not options.speed_max > 0.5:     # the initial guess releases at half of stage 1's speed
+        raise BaselineError(f"collocation speed_max {options.speed_max}: must be above 0.5 (a fraction of stage 1's "
+                            "release speed)")
     tau, C, D = collocation_coefficients(d, options.scheme)
 
     x_lo, x_hi = _bounds_vector(names, limits.state_bounds, "state")
@@ -531,7 +538,7 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     ubw.append([options.T_bounds[1] / T_scale])
     if options.target == "direction":
         lbw.append([0.0])
-        ubw.append([2.0])
+        ubw.append([options.speed_max])
     else:
         lbw.append([0.0])
         ubw.append([0.0])

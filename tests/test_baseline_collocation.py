@@ -14,6 +14,7 @@ OCP, not the planner's config.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -175,11 +176,22 @@ def test_second_chain(scheme):
         (LIMITS, ReleaseTarget({"nope": 0.0}, {}), OPTIONS, "nope"),
         (LIMITS, TARGET, CollocationOptions(scheme="gauss"), "scheme"),
         (LIMITS, TARGET, CollocationOptions(n_intervals=0), "n_intervals"),
+        (LIMITS, TARGET, CollocationOptions(speed_max=0.4), "speed_max 0.4"),
     ],
 )
 def test_bad_input_is_refused(plant, limits, target, options, message):
     with pytest.raises(BaselineError, match=message):
         solve_baseline(plant, limits, target, options)
+
+
+def test_speed_max_caps_the_release_speed(plant, solution):
+    """The benchmark's equal-speed run: s <= speed_max, and a slower release lands shorter than the full one."""
+    assert solution.scale_s == pytest.approx(1.0, abs=1e-6)      # the limits stop s at 1 without the cap
+    capped = solve_baseline(plant, LIMITS, TARGET, replace(OPTIONS, speed_max=0.9),
+                            plant.parameter_vector({"wrist.Ks": 700.0}))
+    assert capped.success, capped.status
+    assert capped.scale_s == pytest.approx(0.9, abs=1e-6)
+    assert capped.distance < solution.distance - 0.05
 
 
 def test_benchmark_judge_catches_violations(plant, solution):
