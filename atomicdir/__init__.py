@@ -45,6 +45,9 @@ def check_replaceable(target: str | Path, names) -> None:
             f"earlier results ({', '.join(sorted(names))})")
 
 
+_pending = None     # the signal number of an interrupt within sigterm_as_interrupt(), until its block ends
+
+
 @contextmanager
 def sigterm_as_interrupt():
     """Within the block, SIGTERM (`kill`, a job scheduler's stop) ends the process as Ctrl-C does, by an
@@ -70,7 +73,9 @@ def sigterm_as_interrupt():
         _pending = signum
         raise _interrupt(signum)
 
-    signals = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is signal.default_int_handler else [])
+    signals = [signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:      # not one that a caller set
+        signals.append(signal.SIGINT)
     previous = {s: signal.signal(s, _stop) for s in signals}
     outer = _pending
     try:
@@ -79,9 +84,6 @@ def sigterm_as_interrupt():
         for s, handler in previous.items():
             signal.signal(s, handler)
         _pending = outer
-
-
-_pending = None     # the signal number of an interrupt within sigterm_as_interrupt(), until its block ends
 
 
 def _interrupt(signum: int) -> BaseException:
