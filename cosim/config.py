@@ -25,7 +25,7 @@ PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torqu
 CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
                    "delay_ticks", "lookahead_ticks"}
 BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
-SCENARIO_KEYS = {"description", "seed", "friction", "mismatch", "encoder_resolution", "encoder_noise",
+SCENARIO_KEYS = {"description", "seed", "friction", "friction_compensation", "mismatch", "encoder_resolution", "encoder_noise",
                  "velocity_noise", "extra_delay_ticks", "command_loss_rate", "status_loss_rate", "bus_faults",
                  "parameters"}
 
@@ -36,6 +36,9 @@ class Scenario:
     description: str = ""
     seed: int = 0
     friction: dict[str, float] = field(default_factory=dict)  # plant parameters set to these values
+    # the friction the controller knows of and compensates (plant parameter names and the controller's values;
+    # robot_model.friction_compensation): the paper assumes friction "negligible or compensated by control"
+    friction_compensation: dict[str, float] = field(default_factory=dict)
     mismatch: dict[str, float] = field(default_factory=dict)  # plant parameter = factor x planned value
     parameters: dict[str, float] = field(default_factory=dict)  # other plant parameters set by name
     encoder_resolution: float = 0.0
@@ -190,7 +193,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     _check_keys(where, sc_raw, SCENARIO_KEYS, path)
     sc = Scenario(name=name, description=str(sc_raw.get("description", "")))
     sc.seed = _number(path, where, "seed", sc_raw.get("seed", 0), 0, integer=True)
-    for key in ("friction", "mismatch", "parameters"):
+    for key in ("friction", "friction_compensation", "mismatch", "parameters"):
         setattr(sc, key, _float_table(path, where, key, sc_raw.get(key, {})))
     for key in ("encoder_resolution", "encoder_noise", "velocity_noise"):
         setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0)))

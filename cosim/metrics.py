@@ -132,7 +132,11 @@ def _violations(values: np.ndarray, lo, hi, names) -> dict:
     over = excess > 1e-9
     worst = float(excess.max()) if excess.size else 0.0
     j = int(np.unravel_index(np.argmax(excess), excess.shape)[1]) if excess.size else 0
-    return {"count": int(over.sum()), "worst_excess": max(worst, 0.0), "worst_joint": names[j] if over.any() else None}
+    # the worst excess relative to the limit it exceeds (the larger bound's magnitude), comparable across joints
+    width = np.maximum(np.abs(lo), np.abs(hi))
+    rel = float((np.maximum(excess, 0.0) / np.where(width > 0, width, np.inf)).max()) if excess.size else 0.0
+    return {"count": int(over.sum()), "worst_excess": max(worst, 0.0), "worst_joint": names[j] if over.any() else None,
+            "worst_excess_of_limit": rel if over.any() else 0.0}
 
 
 def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters) -> dict:
@@ -183,6 +187,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "scenario": cfg.scenario.name,
         "scenario_description": cfg.scenario.description,
         "seed": cfg.scenario.seed,
+        "friction_compensation": dict(cfg.scenario.friction_compensation),   # what the controller compensated
         "planned_distance_m": planned_d,
         "planned_distance_same_ball_model_m": compare_d,
         "cosim_distance_m": d,

@@ -30,20 +30,29 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     return rows
 
 
+VIOLATION_UNITS = {"position": "rad", "velocity": "rad/s", "torque": "N.m", "torque_rate": "N.m/s",
+                   "motor_position": "rad", "motor_velocity": "rad/s"}
+
+
+def _violation_table(violations: dict) -> list[str]:
+    """Markdown rows: per kind of limit, the samples over it and the worst excess, in SI units and in % of the limit."""
+    rows = ["| kind | count | worst excess | worst excess, % of the limit | joint |", "|---|---|---|---|---|"]
+    for kind, v in violations.items():
+        rel = v.get("worst_excess_of_limit", 0.0)
+        rows.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} {VIOLATION_UNITS.get(kind, '')} | "
+                    f"{100 * rel:.3g} % | {v['worst_joint'] or '-'} |")
+    return rows
+
+
 def write_report(result, path) -> None:
     m = result.metrics
     lines = [f"# Co-simulation of the planned pitch: scenario `{m['scenario']}`", "",
              m.get("scenario_description", ""), "",
              "| quantity | value |", "|---|---|"]
     lines += [f"| {a} | {b} |" for a, b in summary_rows(m)]
-    lines += ["", "## Limit violations (samples over the limit, worst excess)", "", "| kind | count | worst excess | joint |",
-              "|---|---|---|---|"]
-    for kind, v in m["limit_violations"].items():
-        lines.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} | {v['worst_joint'] or '-'} |")
-    lines += ["", "The plan's own samples (1 kHz) against the same limits:", "", "| kind | count | worst excess | joint |",
-              "|---|---|---|---|"]
-    for kind, v in m.get("limit_violations_of_the_plan", {}).items():
-        lines.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} | {v['worst_joint'] or '-'} |")
+    lines += ["", "## Limit violations (samples over the limit, worst excess)", ""] + _violation_table(m["limit_violations"])
+    lines += ["", "The plan's own samples (1 kHz) against the same limits:", ""]
+    lines += _violation_table(m.get("limit_violations_of_the_plan", {}))
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
               "## Figures", "",
               "Joint angles, velocities and torques, reference against co-simulation (paper Fig. 4):", "",

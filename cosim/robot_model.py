@@ -14,6 +14,9 @@ Outputs: gravity (n,) holding torques G(q) at the motors [N.m]: the inputs u tha
                       motor inertia J at an elastic one), for the damping design
 Parameters: plant, its parameter overrides (e.g. the planner's wrist.Ks), the names of
             the link coordinates and of the motor coordinates of elastic joints.
+
+`friction_compensation`: the torques that cancel the friction the controller knows of along a planned
+motion (a scenario's `friction_compensation`, fed forward by the FRI client), also from the plant's equations.
 """
 from __future__ import annotations
 
@@ -98,3 +101,42 @@ class RobotModel:
         self._last = q_link
         self._result = (self._g_out.copy(), self._m_out.copy())
         return self._result
+
+
+def friction_compensation(plant, parameters: dict[str, float], friction: dict[str, float], link_positions: list[str],
+                          q_link: np.ndarray, dq_link: np.ndarray, motor_q: np.ndarray, motor_dq: np.ndarray) -> np.ndarray:
+    """The torques u_f (samples x inputs) that cancel the friction the controller knows of along a planned motion.
+
+    The paper assumes friction "negligible or compensated by control" (section III.A); this is that compensation,
+    added by the FRI client to its torque feed-forward (tau_FRI). `friction` gives the controller's values of the
+    plant's friction parameters (by name, e.g. {"b1": 15.3, "fc1": 11.5}); their part of the plant's equations at
+    the planned positions and velocities (links and motors, the samples of a plan) is
+        d = r(q, v, 0, 0; p with `friction`) - r(q, v, 0, 0; p with them 0),
+    and since r = r(q, v, a, 0) - S u, the inputs u + u_f with S u_f = d move the plant with that friction as u moves
+    it without. u_f = S^+ d; a parameter that acts on a coordinate no input drives (S u_f != d) cannot be
+    compensated, and is refused.
+    """
+    for name in friction:
+        if name not in plant.parameter_names:
+            raise RobotModelError(f"plant {plant.name} has no parameter '{name}' (has {plant.parameter_names})")
+    motors = [n for n in plant.positions if n not in link_positions]
+    p_with = plant.parameter_vector({**parameters, **friction})
+    p_without = plant.parameter_vector({**parameters, **{name: 0.0 for name in friction}})
+    n_pos = len(plant.positions)
+    order = [plant.positions.index(n) for n in list(link_positions) + motors]
+    Q = np.zeros((len(q_link), n_pos))
+    V = np.zeros((len(q_link), n_pos))
+    Q[:, order] = np.hstack([q_link, motor_q])
+    V[:, order] = np.hstack([dq_link, motor_dq])
+    zero_a, zero_u = np.zeros(n_pos), np.zeros(len(plant.input_names))
+    r = plant.residual.map(len(Q))
+    d = np.array(r(Q.T, V.T, zero_a, zero_u, p_with) - r(Q.T, V.T, zero_a, zero_u, p_without))      # (n_pos, samples)
+    u = ca.SX.sym("u", len(plant.input_names))
+    S = -np.array(ca.evalf(ca.jacobian(plant.residual(ca.DM(Q[0]), ca.DM(V[0]), zero_a, u, p_with), u)))
+    u_f = np.linalg.pinv(S) @ d
+    off = np.abs(S @ u_f - d).max(axis=1)
+    if off.max() > 1e-9 * (1.0 + np.abs(d).max()):
+        rows = [plant.positions[i] for i in np.flatnonzero(off > 1e-9 * (1.0 + np.abs(d).max()))]
+        raise RobotModelError(f"friction compensation {sorted(friction)}: friction on {rows}, which no input of "
+                              f"{plant.name} drives, cannot be compensated by the controller")
+    return u_f.T

@@ -27,7 +27,7 @@ from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
 from .pitch_client import PitchClient, sample
 from .plan import Plan, load_plan
-from .robot_model import RobotModel, build_robot_functions
+from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
 
 
@@ -120,6 +120,25 @@ class CosimSession:
             raise CosimError(f"{self.config.path}: [scenarios.{sc.name}] with the plan's parameters gives "
                              f"{'; '.join(bad)} (the declarations in {self.plant.name}'s Modelica source)")
         return values
+
+    def friction_feedforward(self) -> np.ndarray:
+        """The torques that compensate the scenario's `friction_compensation` along the plan (samples x inputs;
+        zero without it), added to the planned torques that the FRI client feeds forward."""
+        sc, plan = self.config.scenario, self.plan
+        if not sc.friction_compensation:
+            return np.zeros_like(plan.tau)
+        where = f"{self.config.path}: [scenarios.{sc.name}] friction_compensation"
+        unknown = [k for k in sc.friction_compensation if k not in self.plant.parameter_names]
+        if unknown:
+            raise CosimError(f"{where} names {unknown}, which are not parameters of {self.plant.name}")
+        bad = self.plant.out_of_range(sc.friction_compensation)
+        if bad:
+            raise CosimError(f"{where}: {'; '.join(bad)} (the declarations in {self.plant.name}'s Modelica source)")
+        try:
+            return friction_compensation(self.plant, plan.parameters, sc.friction_compensation, self.links, plan.q,
+                                         plan.dq, plan.motor_q, plan.motor_dq)
+        except RobotModelError as exc:
+            raise CosimError(f"{where}: {exc}") from None
 
     def start_state(self, parameters: dict[str, float]) -> dict[str, float]:
         """Plant state at t = 0: the plan's first sample; a motor starting at rest sits at the plant's static equilibrium."""
@@ -216,7 +235,8 @@ class CosimSession:
         self.plant_side.reset(self.fmu_parameters(params), self.start_state(params))
         ctrl = cfg.controller
         law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
-        client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, plan.tau, n_ticks, h, ctrl["stiffness"],
+        client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, plan.tau + self.friction_feedforward(), n_ticks, h,
+                             ctrl["stiffness"],
                              ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"],
                              ctrl["lookahead_ticks"])
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)

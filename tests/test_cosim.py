@@ -9,7 +9,8 @@ Stated tolerances:
 - virtual constraints (eq. (7a)): every joint and motor angle within VHC_TOL_DEG of the
   plan's Phi(theta) at the co-simulated path variable theta (eq. (16)), nominal scenario;
 - ME and CS FMUs: landing distances within 0.5 % of each other;
-- realistic: completes, all logged values finite, the degradation is reported;
+- realistic: completes, all logged values finite, the degradation is reported; with the friction
+  compensated (realistic_compensated), the distance error is under a third of the realistic one;
 - the same seed gives byte-identical outputs, another seed different ones.
 """
 from __future__ import annotations
@@ -91,7 +92,9 @@ def test_nominal_outputs_written(nominal_cs):
     for col in ("q1_ref", "q1", "dq3", "delta3", "ddelta3_ref", "tau3_cmd", "tau3_applied", "tau_s3", "x", "zd",
                 "command_lost"):
         assert col in df.columns
-    assert "fig4_joints.png" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "fig4_joints.png" in report and "| velocity | 0 | 0 rad/s | 0 % | - |" in report
+    assert all("worst_excess_of_limit" in v for v in m["limit_violations"].values())
 
 
 def test_me_and_cs_fmus_land_within_half_a_percent(nominal_cs, nominal_me):
@@ -118,6 +121,19 @@ def test_realistic_completes_without_nan_and_reports_degradation(realistic_runs,
     # friction, mismatch and delay must show: tracking is worse than nominal
     nom = nominal_cs[0].metrics
     assert max(m["max_tracking_error_rad"].values()) > max(nom["max_tracking_error_rad"].values())
+
+
+def test_friction_compensation_recovers_most_of_the_distance_lost_to_friction(plan_dir, fmu_paths, realistic_runs):
+    """The paper assumes friction "negligible or compensated by control": with 90 % of the identified friction fed
+    forward at the planned velocities (same friction, noise, delay, losses and mismatch), the compliant wrist no
+    longer sticks, and most of the distance the realistic scenario loses comes back."""
+    comp = _run(plan_dir, fmu_paths["cs"], scenario="realistic_compensated")
+    real = realistic_runs[0].metrics
+    m = comp.metrics
+    assert m["friction_compensation"] and not real["friction_compensation"]
+    assert abs(m["distance_error_rel"]) < abs(real["distance_error_rel"]) / 3, (m["distance_error_rel"],
+                                                                               real["distance_error_rel"])
+    assert max(m["max_tracking_error_deg"].values()) < max(real["max_tracking_error_deg"].values()) / 2
 
 
 def test_same_seed_gives_identical_outputs(realistic_runs):

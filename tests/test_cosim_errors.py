@@ -168,6 +168,24 @@ def test_scenario_giving_a_parameter_outside_its_declared_range_is_refused(tmp_p
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("old,new,message", [
+    ('"wrist.fc" = 4.248', '"wrist.fcx" = 4.248', "names ['wrist.fcx'], which are not parameters"),
+    ('friction_compensation = { "b1" = 13.77', 'friction_compensation = { "b1" = -13.77', "b1 = -13.77 N.m.s/rad is outside its declared range"),
+    # link 3's mass acts on the compliant link's row too, which no input drives
+    ('friction_compensation = { "b1" = 13.77', 'friction_compensation = { "m[3]" = 2.0, "b1" = 13.77',
+     "which no input of LWRPitch.LWR4PlusPitch drives, cannot be compensated"),
+])
+def test_friction_compensation_that_cannot_be_applied_is_refused(tmp_path, synplan, fmu_paths, capsys, old, new, message):
+    cfg = tmp_path / "compensation.toml"
+    text = CONFIG.read_text()
+    assert text.count(old) == 1
+    cfg.write_text(text.replace(old, new))
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "realistic_compensated",
+                        config=cfg)
+    assert code == 2 and "[scenarios.realistic_compensated] friction_compensation" in err and message in err, err
+    assert not (tmp_path / "run").exists()
+
+
 def test_value_outside_the_fmus_declared_range_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):
     # an FMU of another tool may declare narrower ranges than our Modelica source: the master reads its XML
     import re

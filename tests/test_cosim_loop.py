@@ -138,3 +138,32 @@ def test_damping_design_is_zero_without_stiffness():
     d = damping_coefficient(np.array([2000.0, 0.0]), np.array([0.7, 0.7]), np.array([4.0, 0.39]))
     assert d[0] == pytest.approx(2 * 0.7 * math.sqrt(2000 * 4.0))
     assert d[1] == 0.0
+
+
+def test_friction_compensation_is_the_plants_friction_at_the_planned_velocities():
+    """robot_model.friction_compensation from the plant's equations: b v + fc tanh(v / w_eps) of the Modelica
+    JointFriction, on the drive each friction belongs to (A2's on tau1, the wrist motor's on tau3), nothing
+    where no friction is named (tau2)."""
+    from model import load_plant
+    from cosim.robot_model import friction_compensation
+
+    plant = load_plant("LWRPitch.LWR4PlusPitch")
+    rng = np.random.default_rng(1)
+    q, dq = rng.uniform(-1, 1, (7, 3)), rng.uniform(-3, 3, (7, 3))
+    mq, mdq = rng.uniform(-1, 1, (7, 1)), rng.uniform(-3, 3, (7, 1))
+    dq[0, 0] = mdq[1, 0] = 1e-3          # within the smooth Coulomb's velocity scale (w_eps 0.01 rad/s)
+    u = friction_compensation(plant, {"wrist.Ks": 200.0}, {"b1": 15.3, "fc1": 11.5, "wrist.b": 2.26, "wrist.fc": 4.72},
+                              ["q[1]", "q[2]", "q[3]"], q, dq, mq, mdq)
+    w_eps = 0.01
+    np.testing.assert_allclose(u[:, 0], 15.3 * dq[:, 0] + 11.5 * np.tanh(dq[:, 0] / w_eps), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(u[:, 1], 0.0, atol=1e-12)
+    np.testing.assert_allclose(u[:, 2], 2.26 * mdq[:, 0] + 4.72 * np.tanh(mdq[:, 0] / w_eps), rtol=1e-12, atol=1e-12)
+
+
+def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_limit():
+    from cosim.metrics import _violations
+
+    v = _violations(np.array([[0.5, 4.8], [1.1, -0.1]]), [-1.0, -4.0], [1.0, 4.0], ["q1", "q2"])
+    assert v["count"] == 2 and v["worst_joint"] == "q2"
+    assert v["worst_excess"] == pytest.approx(0.8) and v["worst_excess_of_limit"] == pytest.approx(0.2)
+    assert _violations(np.zeros((3, 2)), -1.0, 1.0, ["q1", "q2"])["worst_excess_of_limit"] == 0.0
