@@ -114,11 +114,9 @@ def friction_compensation(plant, parameters: dict[str, float], friction: dict[st
         d = r(q, v, 0, 0; p with `friction`) - r(q, v, 0, 0; p with them 0),
     and since r = r(q, v, a, 0) - S u, the inputs u + u_f with S u_f = d move the plant with that friction as u moves
     it without. u_f = S^+ d; a parameter that acts on a coordinate no input drives (S u_f != d) cannot be
-    compensated, and is refused.
+    compensated: RobotModelError. An unknown name is a KeyError, a value outside its Modelica range a
+    ParameterRangeError (`plant.parameter_vector`).
     """
-    for name in friction:
-        if name not in plant.parameter_names:
-            raise RobotModelError(f"plant {plant.name} has no parameter '{name}' (has {plant.parameter_names})")
     motors = [n for n in plant.positions if n not in link_positions]
     p_with = plant.parameter_vector({**parameters, **friction})
     p_without = plant.parameter_vector({**parameters, **{name: 0.0 for name in friction}})

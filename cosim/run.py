@@ -127,18 +127,13 @@ class CosimSession:
         sc, plan = self.config.scenario, self.plan
         if not sc.friction_compensation:
             return np.zeros_like(plan.tau)
-        where = f"{self.config.path}: [scenarios.{sc.name}] friction_compensation"
-        unknown = [k for k in sc.friction_compensation if k not in self.plant.parameter_names]
-        if unknown:
-            raise CosimError(f"{where} names {unknown}, which are not parameters of {self.plant.name}")
-        bad = self.plant.out_of_range(sc.friction_compensation)
-        if bad:
-            raise CosimError(f"{where}: {'; '.join(bad)} (the declarations in {self.plant.name}'s Modelica source)")
+        from model import ParameterRangeError
+
         try:
             return friction_compensation(self.plant, plan.parameters, sc.friction_compensation, self.links, plan.q,
                                          plan.dq, plan.motor_q, plan.motor_dq)
-        except RobotModelError as exc:
-            raise CosimError(f"{where}: {exc}") from None
+        except (KeyError, ParameterRangeError, RobotModelError) as exc:      # a name, a value, an undriven row
+            raise CosimError(f"{self.config.path}: [scenarios.{sc.name}] friction_compensation: {exc.args[0]}") from None
 
     def start_state(self, parameters: dict[str, float]) -> dict[str, float]:
         """Plant state at t = 0: the plan's first sample; a motor starting at rest sits at the plant's static equilibrium."""
@@ -235,10 +230,9 @@ class CosimSession:
         self.plant_side.reset(self.fmu_parameters(params), self.start_state(params))
         ctrl = cfg.controller
         law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
-        client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, plan.tau + self.friction_feedforward(), n_ticks, h,
-                             ctrl["stiffness"],
-                             ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"],
-                             ctrl["lookahead_ticks"])
+        tau_ff = plan.tau + self.friction_feedforward()    # the planned torques, plus a scenario's friction compensation
+        client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, tau_ff, n_ticks, h, ctrl["stiffness"],
+                             ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"])
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
         transport = self.make_transport(n_ticks)
         lim = plan.limits

@@ -169,7 +169,7 @@ def test_scenario_giving_a_parameter_outside_its_declared_range_is_refused(tmp_p
 
 
 @pytest.mark.parametrize("old,new,message", [
-    ('"wrist.fc" = 4.248', '"wrist.fcx" = 4.248', "names ['wrist.fcx'], which are not parameters"),
+    ('"wrist.fc" = 4.248', '"wrist.fcx" = 4.248', "plant LWRPitch.LWR4PlusPitch has no parameter 'wrist.fcx'"),
     ('friction_compensation = { "b1" = 13.77', 'friction_compensation = { "b1" = -13.77', "b1 = -13.77 N.m.s/rad is outside its declared range"),
     # link 3's mass acts on the compliant link's row too, which no input drives
     ('friction_compensation = { "b1" = 13.77', 'friction_compensation = { "m[3]" = 2.0, "b1" = 13.77',
