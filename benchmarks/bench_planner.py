@@ -248,8 +248,9 @@ def stage1_target(config):
 
 
 def run_baseline(result, mesh, ks_mode, ks_value, T_guess, speed_max=2.0):
-    """The baseline on the release target of `result`; `speed_max` < 1 caps its release speed (the fraction of
-    stage 1's release velocity, CollocationOptions.speed_max)."""
+    """The baseline on the release target of `result`, and its plan judged at 1 kHz (`judge`): (solution, wall
+    time, judgment). `speed_max` < 1 caps its release speed (the fraction of stage 1's release velocity,
+    CollocationOptions.speed_max)."""
     from planner.baseline_collocation import CollocationOptions, solve_baseline
 
     plant, dyn, limits, target = baseline_inputs(result, ks_mode)
@@ -264,7 +265,8 @@ def run_baseline(result, mesh, ks_mode, ks_value, T_guess, speed_max=2.0):
     sol = solve_baseline(plant, limits, target, opts, params)
     wall = time.perf_counter() - t0
     sol.cpu_time = cpu_time() - c0
-    return sol, wall, plant, dyn, limits
+    t, X, U, _ = sol.sample(1000.0)
+    return sol, wall, judge(plant, sol.params, t, X, U, limits)
 
 
 def _fmt_judge(j):
@@ -335,9 +337,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
     rows = []
     for mesh in meshes:
         ks_value = ks_value_of(result)
-        sol, wall, plant, dyn, limits = run_baseline(result, mesh, ks_mode, ks_value, T_guess)
-        t, X, U, _ = sol.sample(1000.0)
-        jb = judge(plant, sol.params, t, X, U, limits)
+        sol, wall, jb = run_baseline(result, mesh, ks_mode, ks_value, T_guess)
         print(f"Baseline, {mesh} intervals x Radau-{sol.options.degree} ({sol.n_variables} variables, "
               f"{sol.n_constraints} constraints): {sol.status}, {sol.iterations} iterations")
         print(f"    wall {wall:.2f} s (build {sol.build_time:.2f} s + solve {sol.solve_time:.2f} s); "
@@ -359,10 +359,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
                   f"planned d VHC - baseline {fixed['cold'][1] - sol.distance:+.4f} m")
     if equal_speed and jv is not None:
         frac = float(result.release["target_speed_fraction"])
-        sol, wall, plant, dyn, limits = run_baseline(result, meshes[0], ks_mode, ks_value_of(result), T_guess,
-                                                     speed_max=frac)
-        t, X, U, _ = sol.sample(1000.0)
-        jb = judge(plant, sol.params, t, X, U, limits)
+        sol, wall, jb = run_baseline(result, meshes[0], ks_mode, ks_value_of(result), T_guess, speed_max=frac)
         print(f"Baseline released at the VHC plan's release speed ({frac:.4g} of stage 1's), {meshes[0]} intervals: "
               f"{sol.status}, {sol.iterations} iterations, wall {wall:.2f} s, d {sol.distance:.4f} m, Ks {sol.Ks:.0f} N.m/rad")
         print(_fmt_judge(jb))
@@ -377,9 +374,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         first = stage1_target(config)
         if abs(first.d_opt - result.d_opt) <= 1e-9 * first.d_opt:
             return result, rows
-        sol, wall, plant, dyn, limits = run_baseline(first, meshes[0], ks_mode, ks_value_of(first), T_guess)
-        t, X, U, _ = sol.sample(1000.0)
-        jb = judge(plant, sol.params, t, X, U, limits)
+        sol, wall, jb = run_baseline(first, meshes[0], ks_mode, ks_value_of(first), T_guess)
         print(f"Baseline on stage 1's first target (k = {first.release['k']:.3g}, d_opt {first.d_opt:.4f} m), "
               f"{meshes[0]} intervals: {sol.status}, wall {wall:.2f} s, d {sol.distance:.4f} m, Ks {sol.Ks:.0f} N.m/rad")
         print(_fmt_judge(jb))
