@@ -43,6 +43,11 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _child(fn, conn, parent):
+    import signal
+
+    # `close()` stops the child with SIGTERM, at once: it has nothing to clean up. The handler inherited from the
+    # parent (atomicdir.sigterm_as_interrupt) would wait for the next Python bytecode or IPOPT iteration
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _die_with_parent(parent)
     try:
         value = fn()

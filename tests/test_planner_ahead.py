@@ -45,6 +45,26 @@ def test_close_stops_a_child_whose_result_is_not_wanted():
     assert time.perf_counter() - t < 10
 
 
+def test_close_stops_a_busy_child_at_once_under_the_planners_sigterm_handler():
+    """plan() forks within atomicdir.sigterm_as_interrupt; the child does not keep that handler, which would run
+    only after the C call it is in (here a long SVD; in a plan, a NLP build or an IPOPT iteration)."""
+    import time
+
+    import numpy as np
+
+    from atomicdir import sigterm_as_interrupt
+
+    def busy():
+        np.linalg.svd(np.random.default_rng(0).random((3000, 3000)))      # several seconds in LAPACK
+
+    with sigterm_as_interrupt():
+        job = ahead.Ahead(busy)
+        time.sleep(0.5)                 # the child is in the SVD
+        t = time.perf_counter()
+        job.close()
+    assert time.perf_counter() - t < 1.0
+
+
 def test_the_child_ends_when_its_parent_is_killed(tmp_path):
     """A planner killed while its child solves (SIGKILL: no cleanup runs) leaves no child behind."""
     import signal
