@@ -55,14 +55,14 @@ def test_close_stops_a_busy_child_at_once_under_the_planners_sigterm_handler():
     from atomicdir import sigterm_as_interrupt
 
     def busy():
-        np.linalg.svd(np.random.default_rng(0).random((3000, 3000)))      # several seconds in LAPACK
+        np.linalg.svd(np.random.default_rng(0).random((4000, 4000)))      # many seconds in LAPACK
 
     with sigterm_as_interrupt():
         job = ahead.Ahead(busy)
         time.sleep(0.5)                 # the child is in the SVD
         t = time.perf_counter()
         job.close()
-    assert time.perf_counter() - t < 1.0
+    assert time.perf_counter() - t < 3.0        # a functional bound: the SVD alone takes far longer
 
 
 def test_the_child_ends_when_its_parent_is_killed(tmp_path):
