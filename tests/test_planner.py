@@ -884,8 +884,9 @@ def test_interrupt_within_an_ipopt_solve_is_raised_again(signame):
     n = 2000      # a Rosenbrock chain asked for tol 1e-30: IPOPT iterates until it is stopped
     x = ca.SX.sym("x", n)
     f = ca.sum1(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2)
+    # max_wall_time: if the signal went astray, the solve ends (and the test fails) instead of running on
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": 10**6, "ipopt.tol": 1e-30,
-            "ipopt.acceptable_iter": 0, "ipopt.hessian_approximation": "limited-memory"}
+            "ipopt.acceptable_iter": 0, "ipopt.hessian_approximation": "limited-memory", "ipopt.max_wall_time": 20.0}
     solver = ca.nlpsol("endless", "ipopt", {"x": x, "f": f}, opts)
     sig = getattr(signal, signame)
     expected = KeyboardInterrupt if sig == signal.SIGINT else SystemExit
@@ -899,11 +900,18 @@ def test_interrupt_within_an_ipopt_solve_is_raised_again(signame):
             return e, time.perf_counter() - t0
         return None, time.perf_counter() - t0
 
-    with sigterm_as_interrupt():
-        swallowed, _ = solve(solver)                        # the bare call: CasADi keeps the interrupt
-        assert swallowed is None and solver.stats()["return_status"] == "NonIpopt_Exception_Thrown"
-    with sigterm_as_interrupt():
-        raised, seconds = solve(lambda **a: solve_nlp(solver, **a))
-    assert isinstance(raised, expected) and seconds < 30
+    # Python's own SIGINT handler, whatever this process inherited: a job started in the background of a
+    # non-interactive shell (`make test &`, a CI runner) has SIGINT ignored, and sigterm_as_interrupt leaves an
+    # ignored or a caller's SIGINT as it is
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with sigterm_as_interrupt():
+            swallowed, _ = solve(solver)                        # the bare call: CasADi keeps the interrupt
+            assert swallowed is None and solver.stats()["return_status"] == "NonIpopt_Exception_Thrown"
+        with sigterm_as_interrupt():
+            raised, seconds = solve(lambda **a: solve_nlp(solver, **a))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert isinstance(raised, expected) and seconds < 15
     if expected is SystemExit:
         assert raised.code == 143
