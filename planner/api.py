@@ -424,7 +424,12 @@ class _KSearch:
             return None
         sw_c.k = k
         if sw_c.Y0 <= 1e-9 * sw_c.Y_target:
-            return None   # the optimum needs no charging: the same as the swing from rest
+            # the optimum needs no charging: the same as the swing from rest. Recorded, so that plan.json (and a
+            # failed plan's reader) can tell a charging swing that came back to rest from one never tried
+            self.attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": sw_c.Y_e / sw_c.Y_target,
+                                  "start": "charging", "reached": False, "grid": sw_c.grid,
+                                  "dropped": "its optimum needs no charging (Y_0 = 0): the swing from rest"})
+            return None
         return sw_c
 
     def _take_charging(self, st1, sw_c):

@@ -329,6 +329,10 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     assert qd_stated[ic] == pytest.approx(res.release["k"] * cfg.limits.motor_qd_max)
     assert [v for i, v in enumerate(qd_stated) if i != ic] == [v for i, v in enumerate(cfg.limits.qd_max) if i != ic]
     assert res.plan["limits"]["qd_max_compliant_rule"].endswith("(spring mode)")
+    # spring mode tries charging at each k at once (d_opt depends on k); plan.json records each charging swing,
+    # the ones whose optimum came back to rest too (at k = 1.275 here: before, it was left out, as if never tried)
+    charging = [a for a in res.plan["k_iteration"] if a.get("start") == "charging"]
+    assert charging and any("needs no charging" in a.get("dropped", "") for a in charging)
     check_junction(res)
     check_limits(res)
 
