@@ -196,9 +196,12 @@ class _KSearch:
     def failure(self) -> PlanError:
         """The error when no candidate could be realised: each failed candidate named, or the last error."""
         failed = [a for a in self.attempts if a.get("realised") is False]
-        if len(failed) > 1:
-            # every candidate failed in its own way: name each, not only the last one tried
-            return PlanError("no swing candidate could be realised as a plan: " + "; ".join(
+        if failed:
+            # every candidate failed in its own way: name each, not only the last one tried; a single one is named
+            # too, so that the message says which swing the error is about
+            lead = ("no swing candidate could be realised as a plan: " if len(failed) > 1 else
+                    "the one swing candidate to realise could not be realised as a plan: ")
+            return PlanError(lead + "; ".join(
                 f"{a['candidate']} swing at k = {a['k']:.4g} (Y_e/Y_target {a['Y_e/Y_target']:.3g}): {a['reason']}"
                 for a in failed), binding=list(dict.fromkeys(b for a in failed for b in a["binding"])))
         return self.errors_all[-1]

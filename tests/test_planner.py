@@ -919,3 +919,24 @@ def test_interrupt_within_an_ipopt_solve_is_raised_again(signame):
     assert isinstance(raised, expected) and seconds < 15
     if expected is SystemExit:
         assert raised.code == 143
+
+
+def test_a_single_failed_candidate_is_named_in_the_error():
+    """With one candidate to realise and its realisation failing, the error says which swing it was about (before,
+    only the realisation's own message: tau x 0.8 with k held at 1.3 and speed_max 2 on the default grid)."""
+    from planner.api import _KSearch
+
+    search = _KSearch.__new__(_KSearch)
+    search.errors_all = [PlanError("the swing's thetad^2 reaches zero", binding=["thetad^2 > 0"])]
+    search.attempts = [
+        {"k": 1.3, "start": "charging", "Y_e/Y_target": 0.1215, "dropped": "its optimum needs no charging"},
+        {"k": 1.3, "start": "rest", "Y_e/Y_target": 0.1215, "reached": False},
+        {"k": 1.3, "candidate": "rest", "realised": False, "Y_e/Y_target": 0.1215,
+         "reason": "the swing's thetad^2 reaches zero", "binding": ["thetad^2 > 0"]},
+    ]
+    err = search.failure()
+    assert str(err).startswith("the one swing candidate to realise could not be realised as a plan: rest swing at "
+                               "k = 1.3 (Y_e/Y_target 0.121): the swing's thetad^2 reaches zero")
+    assert err.binding == ["thetad^2 > 0"]
+    search.attempts = search.attempts[:2]          # nothing realised and failed: the last error as it is
+    assert search.failure() is search.errors_all[-1]
