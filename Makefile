@@ -10,6 +10,7 @@ PLAN_CONFIG  ?= planner/configs/lwr4plus.toml
 PLAN_DIR     ?= out/plan
 COSIM_CONFIG ?= cosim/configs/default.toml
 RUN_DIR      ?= runs/nominal
+SCENARIO     ?=
 
 MODELICA_SRC := $(shell find modelica -name '*.mo' -o -name package.order)
 MODEL_SRC    := $(wildcard model/*.py)
@@ -38,7 +39,7 @@ $(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(PL
 	$(PY) -m planner --config $(PLAN_CONFIG) --out $(PLAN_DIR)
 
 cosim: fmu plan
-	$(PY) -m cosim --config $(COSIM_CONFIG) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR)
+	$(PY) -m cosim --config $(COSIM_CONFIG) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO))
 
 test: $(STAMP)
 	$(PY) -m pytest -q
