@@ -14,12 +14,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (plan.json, trajectory.csv, release.png)")
     ap.add_argument("--quiet", action="store_true", help="silence IPOPT's progress output")
     a = ap.parse_args(argv)
-    from atomicdir import sigterm_as_interrupt
-
     from .api import plan
     try:
-        with sigterm_as_interrupt():    # a `kill` cleans up as Ctrl-C does: no half-written plan folder
-            r = plan(a.config, out_dir=a.out, quiet=a.quiet)
+        r = plan(a.config, out_dir=a.out, quiet=a.quiet)    # within sigterm_as_interrupt: a `kill` cleans up
     except PlanError as e:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2
