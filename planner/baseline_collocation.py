@@ -55,6 +55,10 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from atomicdir import sigterm_as_interrupt
+
+from .nlp import solve_nlp
+
 
 class BaselineError(RuntimeError):
     """Bad input to the baseline OCP (unknown variable name, empty bound, ...)."""
@@ -576,7 +580,9 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     build_time = time.perf_counter() - t_build
 
     t_solve = time.perf_counter()
-    res = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+    # through solve_nlp, so that a Ctrl-C or kill during its seconds of IPOPT stops `make bench` at once
+    with sigterm_as_interrupt():
+        res = solve_nlp(solver, x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
     solve_time = time.perf_counter() - t_solve
     stats = solver.stats()
 
