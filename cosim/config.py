@@ -8,15 +8,17 @@ naming the file and the field.
 """
 from __future__ import annotations
 
-import copy
-import tomllib
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
+
+from tomlconfig import DefaultConfig, check_fields, read_toml
 
 
 class ConfigError(ValueError):
     pass
+
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "default.toml"   # documents every field
 
 
 RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress"}
@@ -71,11 +73,7 @@ class CosimConfig:
 
 
 def _check_keys(where: str, table: dict, allowed: set[str], path: Path):
-    if not isinstance(table, dict):
-        raise ConfigError(f"{path}: [{where}] must be a table")
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{path}: unknown field(s) {', '.join(unknown)} in [{where}]; allowed: {', '.join(sorted(allowed))}")
+    check_fields(table, allowed, f"{path} [{where}]", ConfigError, DEFAULT_CONFIG.name)
 
 
 def _names(path, where, table, key, n=None):
@@ -102,35 +100,21 @@ def _float_table(path, where, key, v):
     return {k: float(x) for k, x in v.items()}
 
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "default.toml"
-
-
-@lru_cache(maxsize=1)
-def _defaults() -> dict:
-    return tomllib.loads(DEFAULT_CONFIG.read_text())
+_DEFAULTS = DefaultConfig(DEFAULT_CONFIG)
 
 
 def _default(section: str, key: str):
     """A [run], [controller] or [ball] field that a config leaves out takes the default config's value
     (DEFAULT_CONFIG documents each one), so that the numbers live in one place: before, config.py had its own
     (2 RK4 substeps instead of 3; a ball of 1 kg, and a KeyError in the metrics for a field left out)."""
-    return copy.deepcopy(_defaults()[section][key])
+    return _DEFAULTS.value(section, key)
 
 
 def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
                 integrator: str | None = None) -> CosimConfig:
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"config file {path} is not UTF-8 text, as TOML must be ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:          # a folder, no permission, ...
-        raise ConfigError(f"config file {path} cannot be read: {exc.strerror or exc}") from None
-    _check_keys("top level", raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, path)
+    raw = read_toml(path, ConfigError)
+    check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, str(path), ConfigError, kind="section")
     for sec in ("run", "plant", "controller", "ball", "scenarios"):
         if sec not in raw:
             raise ConfigError(f"{path}: section [{sec}] is missing")

@@ -11,12 +11,11 @@ which are required.
 from __future__ import annotations
 
 import copy
-import difflib
 import math
-import tomllib
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
+
+from tomlconfig import DefaultConfig, check_fields, read_toml
 
 from .errors import PlanError
 
@@ -93,30 +92,14 @@ class PlannerConfig:
     raw: dict = field(repr=False, default_factory=dict)
 
 
-@lru_cache(maxsize=1)
-def _defaults() -> dict:
-    return tomllib.loads(DEFAULT_CONFIG.read_text())
+_DEFAULTS = DefaultConfig(DEFAULT_CONFIG)
 
 
 def _default(section: str, key: str):
     """The value of a field that a config leaves out: the default config's (DEFAULT_CONFIG, which documents
     each field and its source), so that the numbers live in one place. [limits] and [plant]
     stiffness_parameter describe the robot and are required instead (z_min: 0 if left out)."""
-    return copy.deepcopy(_defaults()[section][key])
-
-
-def _check_fields(table, section: str, src) -> None:
-    """Refuse a field that the planner does not read (a misspelt one would silently take its default): the
-    fields are those of the default config, which documents each one."""
-    if not isinstance(table, dict):
-        raise PlanError(f"{src}: [{section}] must be a table of fields, got {table!r}")
-    known = _defaults()[section]
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        hints = [f"'{k}' (did you mean '{m[0]}'?)" if (m := difflib.get_close_matches(k, known, 1)) else f"'{k}'"
-                 for k in unknown]
-        raise PlanError(f"{src} [{section}]: unknown field(s) {', '.join(hints)}; the fields of [{section}] are "
-                        f"{', '.join(sorted(known))} ({DEFAULT_CONFIG.name} documents each)")
+    return _DEFAULTS.value(section, key)
 
 
 def _get(d: dict, key: str, where: str, kind, default=None, required=False):
@@ -146,23 +129,12 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raw, src = copy.deepcopy(cfg), "<dict config>"
     else:
         src = str(cfg)
-        try:
-            with open(cfg, "rb") as f:
-                raw = tomllib.load(f)
-        except FileNotFoundError:
-            raise PlanError(f"config file {src} does not exist") from None
-        except tomllib.TOMLDecodeError as e:
-            raise PlanError(f"config file {src} is not valid TOML: {e}") from None
-        except UnicodeDecodeError as e:
-            raise PlanError(f"config file {src} is not UTF-8 text, as TOML must be ({e.reason} at byte {e.start})") from None
-        except OSError as e:        # a folder, no permission, ...
-            raise PlanError(f"config file {src} cannot be read: {e.strerror or e}") from None
+        raw = read_toml(cfg, PlanError)
     known = {"plant", "limits", "release", "stiffness", "vhc", "charging", "output"}
-    unknown = set(raw) - known
-    if unknown:
-        raise PlanError(f"{src}: unknown section(s) {sorted(unknown)} (known: {sorted(known)})")
+    check_fields(raw, known, src, PlanError, kind="section")
     for sec in sorted(known & set(raw)):
-        _check_fields(raw[sec], sec, src)
+        # a misspelt field would silently take its default: the fields are the default config's
+        check_fields(raw[sec], _DEFAULTS.fields(sec), f"{src} [{sec}]", PlanError, DEFAULT_CONFIG.name)
     pl = raw.get("plant", {})
     lim = raw.get("limits", {})
     rel = raw.get("release", {})

@@ -144,6 +144,11 @@ def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
     assert code == 2 and "stiffness" in err and "bad.toml" in err
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "windy")
     assert code == 2 and "windy" in err
+    # a misspelt field would take its default in silence: refused, with the closest field named
+    cfg.write_text(CONFIG.read_text().replace("\ndelay_ticks =", "\ndelay_tick ="))
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=cfg)
+    assert code == 2 and "bad.toml [controller]: unknown field(s) 'delay_tick' (did you mean 'delay_ticks'?)" in err, err
+    assert not (tmp_path / "run").exists()
 
 
 def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys):
