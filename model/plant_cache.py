@@ -18,13 +18,20 @@ Location: `build/plant-cache/` of the project, or the directory in `$PLANT_CACHE
 cache). Entries are written atomically (temporary file, then rename). An entry that cannot be read (a
 truncated file, another format) is translated anew and overwritten. A cache that cannot be written is
 skipped: it only saves time.
+
+Pruning: every edit of a `.mo` file or of the translation code makes a new key, so the entries of a model
+would pile up. After writing an entry, only the `KEEP` most recently used entries of that model are kept
+(a hit marks its entry as used), and temporary files older than an hour (of a killed process) are removed.
+Another checkout sharing the cache through `$PLANT_CACHE` keeps its entry as long as it uses it.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Callable
@@ -36,6 +43,8 @@ from .modelica_import import source_files
 from .plant import Plant, Variable
 
 FORMAT = 2     # 2: variables carry their declared min/max
+KEEP = 8       # entries per model (about 60 kB each)
+STALE_TMP_S = 3600.0
 DEFAULT_DIR = Path(__file__).resolve().parent.parent / "build" / "plant-cache"
 _TRANSLATION_CODE = sorted(Path(__file__).resolve().parent.glob("*.py"))
 
@@ -72,8 +81,38 @@ def cached_plant(model_name: str, modelica_dir: Path, translate: Callable[[str, 
     plant = _read(entry, key, modelica_dir)
     if plant is None:
         plant = translate(model_name, modelica_dir)
-        _write(entry, key, plant)
+        if _write(entry, key, plant):
+            _prune(root, model_name, keep=entry)
+    else:
+        _mark_used(entry)
     return plant
+
+
+def _mark_used(entry: Path) -> None:
+    try:
+        os.utime(entry)
+    except OSError:
+        pass    # a read-only cache: pruning then keeps the newest written instead of the newest used
+
+
+def _prune(root: Path, model_name: str, keep: Path) -> None:
+    """Remove all but the KEEP most recently used entries of `model_name` (never `keep`, the one just written)
+    and stale temporary files. Races with another process are harmless: a removed entry is a miss."""
+    now = time.time()
+
+    def age(path: Path) -> float:
+        try:
+            return now - path.stat().st_mtime
+        except OSError:
+            return math.inf
+
+    entries = sorted((p for p in root.glob(f"{model_name}-*.json") if p != keep), key=age)
+    stale = entries[KEEP - 1:] + [p for p in root.glob(".*.tmp") if age(p) > STALE_TMP_S]
+    for path in stale:
+        try:
+            path.unlink()
+        except OSError:
+            pass
 
 
 def _variables(vs: list[Variable]) -> list[dict]:
@@ -87,7 +126,7 @@ def _variable(d: dict) -> Variable:
     return Variable(**d, min=-np.inf if lo is None else lo, max=np.inf if hi is None else hi)
 
 
-def _write(entry: Path, key: str, plant: Plant) -> None:
+def _write(entry: Path, key: str, plant: Plant) -> bool:
     exprs = ca.Function("plant_expressions", [plant.x, plant.u, plant.p, plant.qdd],
                         [plant.xdot, plant.y, plant.residual_expr])
     doc = {
@@ -109,7 +148,8 @@ def _write(entry: Path, key: str, plant: Plant) -> None:
             if os.path.exists(tmp):
                 os.unlink(tmp)
     except OSError:
-        pass    # read-only checkout or full disk: the plant was translated, only the time is lost
+        return False    # read-only checkout or full disk: the plant was translated, only the time is lost
+    return True
 
 
 def _read(entry: Path, key: str, modelica_dir: Path) -> Plant | None:

@@ -106,3 +106,47 @@ def test_cache_off_and_modelica_error_write_nothing(cache, tmp_path, monkeypatch
     cached_plant(MODEL, MODELICA_DIR, translate)
     cached_plant(MODEL, MODELICA_DIR, translate)
     assert translate.calls == 2 and _entries(cache) == []
+
+
+def test_old_entries_are_pruned_and_a_hit_counts_as_use(cache, tmp_path):
+    """Every source edit makes a new key: only the KEEP most recently used entries of a model stay, another
+    model's entries and a running process's temporary file are left alone, a killed process's is removed."""
+    import os
+    import time
+
+    from model import plant_cache
+
+    translate = Counting()
+    cached_plant(MODEL, MODELICA_DIR, translate)
+    (real,) = _entries(cache)
+    now = time.time()
+    old = []
+    for i in range(plant_cache.KEEP + 3):           # entries of earlier sources, the oldest first
+        p = cache / f"{MODEL}-old{i:02d}.json"
+        shutil.copy(real, p)
+        os.utime(p, (now - 1000 + i, now - 1000 + i))
+        old.append(p)
+    os.utime(real, (now - 2000, now - 2000))        # the oldest, but a hit marks it used
+    cached_plant(MODEL, MODELICA_DIR, translate)
+    assert translate.calls == 1
+    other = cache / "Other.Model-abc.json"
+    shutil.copy(real, other)
+    stale_tmp, live_tmp = cache / f".{MODEL}-x.json.1.tmp", cache / f".{MODEL}-y.json.2.tmp"
+    for p in (stale_tmp, live_tmp):
+        p.write_text("{")
+    os.utime(stale_tmp, (now - 2 * plant_cache.STALE_TMP_S,) * 2)
+
+    pkg = tmp_path / "modelica"                     # an edited source: a new entry, then the pruning
+    shutil.copytree(MODELICA_DIR, pkg)
+    target = pkg / "LWRPitch" / "LWR4PlusPitch.mo"
+    target.write_text(target.read_text().replace('Jr1(unit="kg.m2", min=0) = 2.0', 'Jr1(unit="kg.m2", min=0) = 2.1', 1))
+    cached_plant(MODEL, pkg, translate)
+    assert translate.calls == 2
+    left = {p.name for p in cache.iterdir()}
+    mine = sorted(n for n in left if n.startswith(MODEL))
+    assert len(mine) == plant_cache.KEEP
+    assert real.name in mine, "the entry used a moment ago is kept"
+    assert {p.name for p in old[-(plant_cache.KEEP - 2):]} <= left and old[0].name not in left
+    assert other.name in left and live_tmp.name in left and stale_tmp.name not in left
+    cached_plant(MODEL, MODELICA_DIR, translate)    # still a hit
+    assert translate.calls == 2
