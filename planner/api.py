@@ -595,14 +595,12 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
     alone is checked and re-solved the same way (_verify_swing_alone). Raises PlanError if a segment has no
     solution or limits remain exceeded. Returns (st1, sw, onset, traj, chk, rounds, margins).
     """
-    from .charging import solve_chained, solve_onset, swing_start_state
     from .trajectory import assemble
-    from .verify import check_samples, junction_margins, tighten, zero_margins
+    from .verify import check_samples, zero_margins
 
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
     sw, rounds = _verify_swing_alone(dyn, cfg, prob, st1, p, sw, margins, quiet)
     sw, onset, coarse = _first_segment(dyn, cfg, prob, st1, sw, quiet)
-    capped = replace(cfg, segment_max_iter=_first_onset_max_iter(cfg))
     for rnd in range(cfg.verify_rounds + 1):
         traj = assemble(dyn, cfg, prob, st1, sw, onset)
         chk = check_samples(dyn, cfg, sw.k, traj, sw.params)
@@ -618,47 +616,65 @@ def _realise(dyn, cfg, prob, p, st1, sw, quiet):
         on_sw = [v for v in chk.violations if v.segment == "swing"]
         on_on = [v for v in chk.violations if v.segment != "swing"]
         if coarse and on_on and not on_sw and not sw.chained:
-            # over a limit between the coarse checkpoints: the onset on its own grid (a round, no margin yet),
-            # warm-started from the coarse one (its variables do not depend on the grid: the second chain's
-            # refinement takes 14 iterations so, 163 from the guesses) within ONSET_FIRST_MAX_ITER; if that
-            # fails, from the guesses, as a plan without first_grid starts (the psi 45 plan's warm start ran to
-            # its cap of 100, and with the guesses nearest the coarse onset's duration two more did)
-            coarse = False
+            # over a limit between the coarse checkpoints only: the onset on its own grid, no margin yet
             rounds[-1]["onset_grid_refined"] = cfg.onset_grid
-            try:
-                try:
-                    onset = solve_onset(dyn, capped, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset,
-                                        max_guesses=1)
-                except PlanError:
-                    onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"])
-            except PlanError:
-                sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
-            continue
+            sw, onset = _refine_coarse_onset(dyn, cfg, prob, st1, sw, onset, margins, quiet)
+        else:
+            sw, onset = _tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset, margins, on_sw, on_on, rounds[-1],
+                                             quiet)
         coarse = False
-        margins["onset"] = tighten(margins["onset"], on_on)
-        # the junction is shared: an onset limit tightened past the swing's start state moves the swing's too
-        margins["swing"], moved = junction_margins(dyn, cfg, sw.k, *swing_start_state(prob, sw), sw.params,
-                                                   margins["onset"], margins["swing"])
-        rounds[-1]["junction_margins_shared"] = moved
-        if sw.chained:
-            # one NLP: both segments' margins, warm-started from both
-            margins["swing"] = tighten(margins["swing"], on_sw)
-            sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
-            continue
-        if on_sw or moved:
-            margins["swing"] = tighten(margins["swing"], on_sw)
-            held = _resolve_holding_start(prob, cfg, st1, p, sw, margins["swing"], quiet) if not (on_on or moved) else None
-            if held is not None:
-                # only the swing exceeded a limit and its re-solve kept the junction: the segment stays as it is
-                sw = held
-                rounds[-1]["segment_kept"] = True
-                continue
-            sw = _resolve_swing(prob, cfg, st1, p, sw, margins["swing"], quiet)
+
+
+def _refine_coarse_onset(dyn, cfg, prob, st1, sw, onset, margins, quiet):
+    """A verify round of `_realise` for an onset solved on [charging] first_grid checkpoints that exceeds a
+    limit between them: the onset solved on its own grid, warm-started from the coarse one (its variables do
+    not depend on the grid: the second chain's refinement takes 14 iterations so, 163 from the guesses) within
+    ONSET_FIRST_MAX_ITER; if that fails, from the guesses, as a plan without first_grid starts (the psi 45
+    plan's warm start ran to its cap of 100, and with the guesses nearest the coarse onset's duration two more
+    did); if no onset is found, segment and swing planned together. Returns (sw, onset)."""
+    from .charging import solve_chained, solve_onset
+
+    capped = replace(cfg, segment_max_iter=_first_onset_max_iter(cfg))
+    try:
         try:
-            onset = solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+            return sw, solve_onset(dyn, capped, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset,
+                                   max_guesses=1)
         except PlanError:
-            # the tightened segment cannot reach the swing's start any more: plan both together from here on
-            sw, onset = solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+            return sw, solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"])
+    except PlanError:
+        return solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+
+
+def _tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset, margins, on_sw, on_on, record, quiet):
+    """A verify round of `_realise`: each limit exceeded in a segment (`on_sw` in the swing, `on_on` in the
+    segment before it) tightened in that segment's margins (verify.tighten, `margins` updated in place), and
+    the segments re-solved warm-started. `record` is the round's entry in plan.json's verify rounds.
+    Returns (sw, onset)."""
+    from .charging import solve_chained, solve_onset, swing_start_state
+    from .verify import junction_margins, tighten
+
+    margins["onset"] = tighten(margins["onset"], on_on)
+    # the junction is shared: an onset limit tightened past the swing's start state moves the swing's too
+    margins["swing"], moved = junction_margins(dyn, cfg, sw.k, *swing_start_state(prob, sw), sw.params,
+                                               margins["onset"], margins["swing"])
+    record["junction_margins_shared"] = moved
+    if sw.chained:
+        # one NLP: both segments' margins, warm-started from both
+        margins["swing"] = tighten(margins["swing"], on_sw)
+        return solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
+    if on_sw or moved:
+        margins["swing"] = tighten(margins["swing"], on_sw)
+        held = _resolve_holding_start(prob, cfg, st1, p, sw, margins["swing"], quiet) if not (on_on or moved) else None
+        if held is not None:
+            # only the swing exceeded a limit and its re-solve kept the junction: the segment stays as it is
+            record["segment_kept"] = True
+            return held, onset
+        sw = _resolve_swing(prob, cfg, st1, p, sw, margins["swing"], quiet)
+    try:
+        return sw, solve_onset(dyn, cfg, prob, sw, quiet=quiet, margins=margins["onset"], warm=onset)
+    except PlanError:
+        # the tightened segment cannot reach the swing's start any more: plan both together from here on
+        return solve_chained(dyn, cfg, prob, st1, sw, quiet=quiet, margins=margins, warm_onset=onset)
 
 
 def _first_segment(dyn, cfg, prob, st1, sw, quiet):
