@@ -138,11 +138,12 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     pl = raw.get("plant", {})
     lim = raw.get("limits", {})
     rel = raw.get("release", {})
-    st = raw.get("stiffness", {})
-    vh = raw.get("vhc", {})
-    ch = raw.get("charging", {})
-    out = raw.get("output", {})
     w = lambda s: f"{src} [{s}]"  # noqa: E731
+
+    def _field(section: str, key: str, kind):
+        """A field that a config may leave out, which then takes the default config's value (`_default`)."""
+        return _get(raw.get(section, {}), key, w(section), kind, _default(section, key))
+
     deg = math.pi / 180
     overrides = pl.get("overrides", {})
     if not isinstance(overrides, dict) or not all(isinstance(v, (int, float)) for v in overrides.values()):
@@ -183,61 +184,61 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         psi = float(psi_raw) * deg
     else:
         raise PlanError(f"{w('release')}: psi_deg must be \"free\" or a number in (-90, 90), got {psi_raw!r}")
-    mode = _get(rel, "compliant_mode", w("release"), str, _default("release", "compliant_mode"))
+    mode = _field("release", "compliant_mode", str)
     if mode not in ("lwr", "spring"):
         raise PlanError(f"{w('release')}: compliant_mode must be 'lwr' or 'spring', got {mode!r}")
-    secondary = _get(vh, "secondary", w("vhc"), str, _default("vhc", "secondary"))
+    secondary = _field("vhc", "secondary", str)
     if secondary not in ("effort", "time"):
         raise PlanError(f"{w('vhc')}: secondary must be 'effort' or 'time', got {secondary!r}")
     c = PlannerConfig(
         source=src,
-        model=_get(pl, "model", w("plant"), str, _default("plant", "model")),
+        model=_field("plant", "model", str),
         stiffness_parameter=_get(pl, "stiffness_parameter", w("plant"), str, required=True),
-        gravity_parameter=_get(pl, "gravity_parameter", w("plant"), str, _default("plant", "gravity_parameter")),
+        gravity_parameter=_field("plant", "gravity_parameter", str),
         overrides={k: float(v) for k, v in overrides.items()},
         limits=limits,
         psi=psi,
         mode=mode,
-        k=_get(rel, "k", w("release"), float, _default("release", "k")),
-        k_min=_get(rel, "k_min", w("release"), float, _default("release", "k_min")),
-        k_factor=_get(rel, "k_factor", w("release"), float, _default("release", "k_factor")),
-        multistart=_get(rel, "multistart", w("release"), int, _default("release", "multistart")),
-        seed=_get(rel, "seed", w("release"), int, _default("release", "seed")),
-        velocity_margin=_get(rel, "velocity_margin", w("release"), float, _default("release", "velocity_margin")),
-        limit_after_release=_get(rel, "limit_after_release", w("release"), bool, _default("release", "limit_after_release")),
-        clearance_time=_get(rel, "clearance_time", w("release"), float, _default("release", "clearance_time")),
-        ks_min=_get(st, "ks_min", w("stiffness"), float, _default("stiffness", "ks_min")),
-        ks_max=_get(st, "ks_max", w("stiffness"), float, _default("stiffness", "ks_max")),
-        ks_init=_get(st, "ks_init", w("stiffness"), float, _default("stiffness", "ks_init")),
-        degree=_get(vh, "degree", w("vhc"), int, _default("vhc", "degree")),
-        grid=_get(vh, "grid", w("vhc"), int, _default("vhc", "grid")),
-        screen_grid=_get(vh, "screen_grid", w("vhc"), int, _default("vhc", "screen_grid")),
-        screen_ahead=_get(vh, "screen_ahead", w("vhc"), bool, _default("vhc", "screen_ahead")),
-        guard=_get(vh, "acos_guard", w("vhc"), float, _default("vhc", "acos_guard")),
-        alpha_min=_get(vh, "alpha_min", w("vhc"), float, _default("vhc", "alpha_min")),
-        path_margin=tuple(_get(vh, "path_margin", w("vhc"), list, _default("vhc", "path_margin"))),
-        start_acc_min=_get(vh, "start_acceleration_min", w("vhc"), float, _default("vhc", "start_acceleration_min")),
+        k=_field("release", "k", float),
+        k_min=_field("release", "k_min", float),
+        k_factor=_field("release", "k_factor", float),
+        multistart=_field("release", "multistart", int),
+        seed=_field("release", "seed", int),
+        velocity_margin=_field("release", "velocity_margin", float),
+        limit_after_release=_field("release", "limit_after_release", bool),
+        clearance_time=_field("release", "clearance_time", float),
+        ks_min=_field("stiffness", "ks_min", float),
+        ks_max=_field("stiffness", "ks_max", float),
+        ks_init=_field("stiffness", "ks_init", float),
+        degree=_field("vhc", "degree", int),
+        grid=_field("vhc", "grid", int),
+        screen_grid=_field("vhc", "screen_grid", int),
+        screen_ahead=_field("vhc", "screen_ahead", bool),
+        guard=_field("vhc", "acos_guard", float),
+        alpha_min=_field("vhc", "alpha_min", float),
+        path_margin=tuple(_field("vhc", "path_margin", list)),
+        start_acc_min=_field("vhc", "start_acceleration_min", float),
         secondary=secondary,
-        secondary_weight=_get(vh, "secondary_weight", w("vhc"), float, _default("vhc", "secondary_weight")),
-        ipopt_max_iter=_get(vh, "ipopt_max_iter", w("vhc"), int, _default("vhc", "ipopt_max_iter")),
-        swing_starts=_get(vh, "starts", w("vhc"), int, _default("vhc", "starts")),
-        charging_enabled=_get(ch, "enabled", w("charging"), bool, _default("charging", "enabled")),
-        charging_speed_max=_get(ch, "speed_max", w("charging"), float, _default("charging", "speed_max")),
-        charging_weight=_get(ch, "weight", w("charging"), float, _default("charging", "weight")),
-        onset_degree=_get(ch, "degree", w("charging"), int, _default("charging", "degree")),
-        charging_degree=_get(ch, "charging_degree", w("charging"), int, _default("charging", "charging_degree")),
-        segment_max_iter=_get(ch, "ipopt_max_iter", w("charging"), int, _default("charging", "ipopt_max_iter")),
-        charging_failed_max=_get(ch, "failed_max", w("charging"), int, _default("charging", "failed_max")),
-        onset_grid=_get(ch, "grid", w("charging"), int, _default("charging", "grid")),
-        onset_first_grid=_get(ch, "first_grid", w("charging"), int, _default("charging", "first_grid")),
-        onset_rate_margin=_get(ch, "onset_rate_margin", w("charging"), float, _default("charging", "onset_rate_margin")),
-        charging_grid=_get(ch, "charging_grid", w("charging"), int, _default("charging", "charging_grid")),
-        charging_screen_grid=_get(ch, "screen_grid", w("charging"), int, _default("charging", "screen_grid")),
-        charging_screen_max_iter=_get(ch, "screen_max_iter", w("charging"), int, _default("charging", "screen_max_iter")),
-        onset_duration_min=_get(ch, "duration_min", w("charging"), float, _default("charging", "duration_min")),
-        onset_duration_max=_get(ch, "duration_max", w("charging"), float, _default("charging", "duration_max")),
-        sample_rate=_get(out, "sample_rate", w("output"), float, _default("output", "sample_rate")),
-        verify_rounds=_get(out, "verify_rounds", w("output"), int, _default("output", "verify_rounds")),
+        secondary_weight=_field("vhc", "secondary_weight", float),
+        ipopt_max_iter=_field("vhc", "ipopt_max_iter", int),
+        swing_starts=_field("vhc", "starts", int),
+        charging_enabled=_field("charging", "enabled", bool),
+        charging_speed_max=_field("charging", "speed_max", float),
+        charging_weight=_field("charging", "weight", float),
+        onset_degree=_field("charging", "degree", int),
+        charging_degree=_field("charging", "charging_degree", int),
+        segment_max_iter=_field("charging", "ipopt_max_iter", int),
+        charging_failed_max=_field("charging", "failed_max", int),
+        onset_grid=_field("charging", "grid", int),
+        onset_first_grid=_field("charging", "first_grid", int),
+        onset_rate_margin=_field("charging", "onset_rate_margin", float),
+        charging_grid=_field("charging", "charging_grid", int),
+        charging_screen_grid=_field("charging", "screen_grid", int),
+        charging_screen_max_iter=_field("charging", "screen_max_iter", int),
+        onset_duration_min=_field("charging", "duration_min", float),
+        onset_duration_max=_field("charging", "duration_max", float),
+        sample_rate=_field("output", "sample_rate", float),
+        verify_rounds=_field("output", "verify_rounds", int),
         raw=raw,
     )
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:
