@@ -12,7 +12,8 @@ Outputs (dict, JSON-ready):
   motor angle against the plan's Phi(theta) at the co-simulated path variable theta (eq. (16));
 - limit_violations: per kind (position, velocity, motor position/velocity, torque = commanded
   torque clipped at the limit, torque_rate of the applied torque) count of samples over the limit
-  and the worst excess;
+  and the worst excess, and per joint how close it came (`closest`: the peak use of the limit and the
+  least margin to it), for the run and for the plan's own samples;
 - realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
   FMU kind and integrator.
 """
@@ -135,8 +136,16 @@ def _violations(values: np.ndarray, lo, hi, names) -> dict:
     # the worst excess relative to the limit it exceeds (the larger bound's magnitude), comparable across joints
     width = np.maximum(np.abs(lo), np.abs(hi))
     rel = float((np.maximum(excess, 0.0) / np.where(width > 0, width, np.inf)).max()) if excess.size else 0.0
+    # how close each joint came: the least distance to the nearer bound (negative: over it), and the use of the
+    # limit, |v - mid| / half-range at its peak (|v| / limit for a symmetric limit; 1 = at the limit)
+    closest = {}
+    for i, name in enumerate(names):
+        if values.shape[0] and np.isfinite(lo[i]) and np.isfinite(hi[i]) and hi[i] > lo[i]:
+            mid, half = (lo[i] + hi[i]) / 2, (hi[i] - lo[i]) / 2
+            closest[name] = {"use_of_limit": float(np.max(np.abs(values[:, i] - mid)) / half),
+                             "margin": float(np.min(np.minimum(hi[i] - values[:, i], values[:, i] - lo[i])))}
     return {"count": int(over.sum()), "worst_excess": max(worst, 0.0), "worst_joint": names[j] if over.any() else None,
-            "worst_excess_of_limit": rel if over.any() else 0.0}
+            "worst_excess_of_limit": rel if over.any() else 0.0, "closest": closest}
 
 
 def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters) -> dict:

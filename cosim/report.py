@@ -44,6 +44,21 @@ def _violation_table(violations: dict) -> list[str]:
     return rows
 
 
+def _closest_table(run: dict, plan: dict) -> list[str]:
+    """Markdown rows: per kind of limit and joint, the peak use of the limit (|v| / limit; for positions
+    |q - mid-range| / half-range) and the least margin to it, in the run and in the plan's own samples."""
+    def cell(closest: dict, kind: str) -> str:
+        unit = VIOLATION_UNITS.get(kind, "")
+        return ", ".join(f"{j} {100 * c['use_of_limit']:.1f} % ({c['margin']:.4g} {unit})"
+                         for j, c in closest.items()) or "-"
+
+    rows = ["| kind | co-simulation: use of the limit (margin) | plan, 1 kHz: use of the limit (margin) |",
+            "|---|---|---|"]
+    for kind, v in run.items():
+        rows.append(f"| {kind} | {cell(v.get('closest', {}), kind)} | {cell(plan.get(kind, {}).get('closest', {}), kind)} |")
+    return rows
+
+
 def write_report(result, path) -> None:
     m = result.metrics
     lines = [f"# Co-simulation of the planned pitch: scenario `{m['scenario']}`", "",
@@ -54,6 +69,10 @@ def write_report(result, path) -> None:
     lines += ["", "The plan's own samples (1 kHz) against the same limits:", ""]
     lines += _violation_table(m.get("limit_violations_of_the_plan", {}))
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
+              "## How close each joint came to its limits (until the release)", ""]
+    lines += _closest_table(m["limit_violations"], m.get("limit_violations_of_the_plan", {}))
+    lines += ["", "100 % is at the limit; a negative margin is over it. For positions, the use is the distance from "
+              "the middle of the range over half the range.", "",
               "## Figures", "",
               "Joint angles, velocities and torques, reference against co-simulation (paper Fig. 4):", "",
               "![joints](fig4_joints.png)", "",

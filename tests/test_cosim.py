@@ -95,6 +95,24 @@ def test_nominal_outputs_written(nominal_cs):
     report = (out / "report.md").read_text()
     assert "fig4_joints.png" in report and "| velocity | 0 | 0 rad/s | 0 % | - |" in report
     assert all("worst_excess_of_limit" in v for v in m["limit_violations"].values())
+    assert "## How close each joint came to its limits" in report
+
+
+def test_closest_approach_to_the_velocity_limits_is_the_logs(nominal_cs):
+    """metrics.json `closest`: the peak use of each velocity limit equals max |dq| / limit in cosim.csv up to
+    the release tick; the plan releases at its velocity limits (margin 0.2 %), and the tracking run with it."""
+    r, out = nominal_cs
+    m = json.loads((out / "metrics.json").read_text())
+    df = pd.read_csv(out / "cosim.csv")
+    upto = df[df["t"] <= m["release_time_s"] + 1.5e-3]          # ticks 0 .. release tick + 1, as the metrics
+    lim = r.plan.limits.dq_max
+    for i, c in enumerate(m["limit_violations"]["velocity"]["closest"].values()):
+        assert c["use_of_limit"] == pytest.approx(upto[f"dq{i + 1}"].abs().max() / lim[i], rel=1e-9)
+        assert c["margin"] == pytest.approx(lim[i] - upto[f"dq{i + 1}"].abs().max(), rel=1e-6, abs=1e-12)
+    plan_use = [c["use_of_limit"] for c in m["limit_violations_of_the_plan"]["velocity"]["closest"].values()]
+    assert 0.99 <= max(plan_use) <= 1.0, plan_use
+    run_use = [c["use_of_limit"] for c in m["limit_violations"]["velocity"]["closest"].values()]
+    assert max(run_use) == pytest.approx(max(plan_use), abs=0.01), (run_use, plan_use)
 
 
 def test_me_and_cs_fmus_land_within_half_a_percent(nominal_cs, nominal_me):

@@ -167,3 +167,8 @@ def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_lim
     assert v["count"] == 2 and v["worst_joint"] == "q2"
     assert v["worst_excess"] == pytest.approx(0.8) and v["worst_excess_of_limit"] == pytest.approx(0.2)
     assert _violations(np.zeros((3, 2)), -1.0, 1.0, ["q1", "q2"])["worst_excess_of_limit"] == 0.0
+    # how close each joint came: q1 over by 0.1 (110 % of its limit), q2 within 0.2 of it (mid-range 0)
+    assert v["closest"]["q1"] == pytest.approx({"use_of_limit": 1.1, "margin": -0.1})
+    assert v["closest"]["q2"] == pytest.approx({"use_of_limit": 1.2, "margin": -0.8})
+    pos = _violations(np.array([[0.2], [0.9]]), [0.0], [1.0], ["q1"])["closest"]["q1"]   # asymmetric range
+    assert pos == pytest.approx({"use_of_limit": 0.8, "margin": 0.1})
