@@ -373,19 +373,45 @@ def _input_matrix(plant, q, qd, qdd, params):
     return np.array(_INPUT_MATRIX[plant.name](q, qd, qdd, params))
 
 
-def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions = CollocationOptions(),
-                   params: np.ndarray | None = None) -> BaselineSolution:
-    """Build and solve the direct-collocation OCP described in the module docstring.
+@dataclass
+class _Mesh:
+    """The transcription's layout and scaling, from the checked inputs (`_mesh`): what the constraint, bound
+    and guess builders below share."""
 
-    `params` is the plant parameter vector (default: plant.parameter_vector()). Raises
-    BaselineError on malformed input; an IPOPT failure is reported in the solution
-    (success=False, status) so that a benchmark can print it.
-    """
-    t_build = time.perf_counter()
-    p_num = plant.parameter_vector() if params is None else np.asarray(params, float)
+    names: list[str]                # plant states, in plant.x order
+    unames: list[str]               # plant inputs
+    N: int                          # mesh intervals
+    d: int                          # collocation degree
+    tau: np.ndarray                 # collocation points in [0, 1], tau[0] = 0
+    C: np.ndarray                   # derivative matrix of the interval's Lagrange basis
+    D: np.ndarray                   # the basis at tau = 1 (continuity)
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    rate: np.ndarray                # |du/dt| limits, inf where none
+    pos: list[int]                  # indices of positions / velocities in the state
+    vel: list[int]
+    ks_index: int | None            # the stiffness among the plant parameters
+    free_ks: bool
+    x_scale: np.ndarray             # positions by 1 rad, velocities by their limit
+    u_scale: np.ndarray             # torques by their limit
+    T_scale: float                  # T by its guess
+
+    @property
+    def nx(self) -> int:
+        return len(self.names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.unames)
+
+
+def _mesh(plant, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions) -> _Mesh:
+    """The inputs checked (BaselineError naming the variable, bound or option at fault) and laid out."""
     names = plant.state_names
     unames = plant.input_names
-    nx, nu = len(names), len(unames)
+    nu = len(unames)
     N, d = int(options.n_intervals), int(options.degree)
     if N < 1 or d < 1:
         raise BaselineError(f"collocation mesh: n_intervals = {N} and degree = {d} must be >= 1")
@@ -421,13 +447,10 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
         if key not in names:
             raise BaselineError(f"release target '{key}': the plant has no such state (has {names})")
 
-    # scales: positions by 1 rad, velocities by their limit, torques by their limit
-    x_scale = np.ones(nx)
+    x_scale = np.ones(len(names))
     for i in vel:
         if np.isfinite(x_hi[i]):
             x_scale[i] = max(abs(x_lo[i]), abs(x_hi[i]))
-    u_scale = np.maximum(np.abs(u_lo), np.abs(u_hi))
-    T_scale = options.T_guess
 
     # Ks: fixed (from params) or a decision variable
     ks_index = plant.parameter_names.index(options.stiffness_param) if options.stiffness_param in plant.parameter_names else None
@@ -436,13 +459,22 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     free_ks = options.ks == "free"
     if free_ks and (ks_index is None or limits.ks_bounds is None):
         raise BaselineError(f"ks = 'free' needs plant parameter '{options.stiffness_param}' and limits.ks_bounds")
+    return _Mesh(names=names, unames=unames, N=N, d=d, tau=tau, C=C, D=D, x_lo=x_lo, x_hi=x_hi, u_lo=u_lo, u_hi=u_hi,
+                 rate=rate, pos=pos, vel=vel, ks_index=ks_index, free_ks=free_ks, x_scale=x_scale,
+                 u_scale=np.maximum(np.abs(u_lo), np.abs(u_hi)), T_scale=options.T_guess)
 
-    # decision variables (scaled): X[k][j] for k<N, j=0..d; X_N; U[k] k=0..N; T; s; Ks
-    # Decision vector w (scaled): the states at tau_0..tau_d of every interval as the columns
-    # of an (nx, N(d+1)) matrix, the release state x_N, the torques (nu, N+1), T, s, Ks.
-    # The collocation equations of one interval are one SX function mapped over the mesh:
-    # CasADi then differentiates one small function instead of the whole expanded graph,
-    # which keeps building the NLP (derivatives for IPOPT) cheap on fine meshes.
+
+def _transcription(plant, m: _Mesh, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions,
+                   p_num: np.ndarray):
+    """The decision vector w (scaled), the objective and the constraints g with their bounds (g_lo, g_hi
+    lists of arrays, in the order of g).
+
+    w: the states at tau_0..tau_d of every interval as the columns of an (nx, N(d+1)) matrix, the release
+    state x_N, the torques (nu, N+1), T, s, Ks. The collocation equations of one interval are one SX
+    function mapped over the mesh: CasADi then differentiates one small function instead of the whole
+    expanded graph, which keeps building the NLP (derivatives for IPOPT) cheap on fine meshes."""
+    N, d, nx, nu = m.N, m.d, m.nx, m.nu
+    C, D, tau, T_scale = m.C, m.D, m.tau, m.T_scale
     nXc = N * (d + 1) * nx
     nw = nXc + nx + (N + 1) * nu + 3
     w = ca.MX.sym("w", nw)
@@ -450,15 +482,15 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     XN = w[nXc:nXc + nx]
     Um = ca.reshape(w[nXc + nx:nXc + nx + (N + 1) * nu], nu, N + 1)
     Ts, ss, Ks_s = w[nw - 3], w[nw - 2], w[nw - 1]
-    xs_dm, us_dm = ca.DM(x_scale), ca.DM(u_scale)
+    xs_dm, us_dm = ca.DM(m.x_scale), ca.DM(m.u_scale)
 
     def with_ks(p_base, ks_scaled):
-        if not free_ks:
+        if not m.free_ks:
             return p_base
-        return ca.vertcat(p_base[:ks_index], 1000.0 * ks_scaled, p_base[ks_index + 1:])
+        return ca.vertcat(p_base[:m.ks_index], 1000.0 * ks_scaled, p_base[m.ks_index + 1:])
 
     f = plant.ode
-    fin = [i for i in range(nu) if np.isfinite(rate[i])]
+    fin = [i for i in range(nu) if np.isfinite(m.rate[i])]
     # one interval: scaled states (nx, d+1), scaled torques at both ends, T and Ks (scaled)
     xk = ca.SX.sym("xk", nx, d + 1)
     u0 = ca.SX.sym("u0", nu)
@@ -475,7 +507,7 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
         coll.append((xp - hk * f(Xk[j], U0 + tau[j] * (U1 - U0), pk)) / (xs_dm * T_scale / N))
     x_end = sum(D[r] * Xk[r] for r in range(d + 1)) / xs_dm
     du = (U1 - U0) / hk  # torque rate on the interval
-    g_rate = ca.vertcat(*[du[i] / rate[i] for i in fin]) if fin else ca.SX(0, 1)
+    g_rate = ca.vertcat(*[du[i] / m.rate[i] for i in fin]) if fin else ca.SX(0, 1)
     reg_k = ca.sumsqr(du * T_scale / us_dm) / N
     interval = ca.Function("interval", [xk, u0, u1, Tk, Kk], [ca.vertcat(*coll), x_end, g_rate, reg_k])
     G_coll, X_end_s, G_rate, R = interval.map(N)(Xc, Um[:, :N], Um[:, 1:], Ts, Ks_s)
@@ -489,84 +521,109 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     if limits.heights is not None:
         # floor clearance at every collocation point and the release (the VHC planner checks it along its path;
         # without it the baseline's swing at a release angle of 45 deg passed 35 mm below z_min)
-        Q_all = ca.horzcat(Xc, XN)[pos, :] * ca.repmat(ca.DM(x_scale[pos]), 1, N * (d + 1) + 1)
+        Q_all = ca.horzcat(Xc, XN)[m.pos, :] * ca.repmat(ca.DM(m.x_scale[m.pos]), 1, N * (d + 1) + 1)
         H = limits.heights.map(N * (d + 1) + 1)(Q_all, p_sym)
         g.append(ca.vec(H) - limits.z_min)
         g_lo.append(np.zeros(H.numel()))
         g_hi.append(np.full(H.numel(), np.inf))
     # held pose at t = 0: zero velocity (bounds below) and static equilibrium (all accelerations zero)
     acc0 = f(xs_dm * Xc[:, 0], us_dm * Um[:, 0], p_sym)
-    g.append(ca.vertcat(*[acc0[i] / x_scale[i] for i in vel]))
-    g_lo.append(np.zeros(len(vel)))
-    g_hi.append(np.zeros(len(vel)))
+    g.append(ca.vertcat(*[acc0[i] / m.x_scale[i] for i in m.vel]))
+    g_lo.append(np.zeros(len(m.vel)))
+    g_hi.append(np.zeros(len(m.vel)))
     # release target: velocity along stage 1's
     X_end = xs_dm * XN
     if options.target == "direction":
         items = list(target.qd_e.items()) + list(target.motor_velocity.items())
-        g.append(ca.vertcat(*[(X_end[names.index(key)] - ss * val) / x_scale[names.index(key)] for key, val in items]))
+        g.append(ca.vertcat(*[(X_end[m.names.index(key)] - ss * val) / m.x_scale[m.names.index(key)]
+                              for key, val in items]))
         g_lo.append(np.zeros(len(items)))
         g_hi.append(np.zeros(len(items)))
 
     if limits.after_release_dt is not None:
         # one control period after the release the arm still accelerates as at the release
         xdot_e = f(X_end, us_dm * Um[:, N], p_sym)
-        bounded = [i for i in vel if np.isfinite(x_lo[i]) and np.isfinite(x_hi[i])]
-        g.append(ca.vertcat(*[(X_end[i] + limits.after_release_dt * xdot_e[i]) / x_scale[i] for i in bounded]))
-        g_lo.append(np.array([x_lo[i] / x_scale[i] for i in bounded]))
-        g_hi.append(np.array([x_hi[i] / x_scale[i] for i in bounded]))
+        bounded = [i for i in m.vel if np.isfinite(m.x_lo[i]) and np.isfinite(m.x_hi[i])]
+        g.append(ca.vertcat(*[(X_end[i] + limits.after_release_dt * xdot_e[i]) / m.x_scale[i] for i in bounded]))
+        g_lo.append(np.array([m.x_lo[i] / m.x_scale[i] for i in bounded]))
+        g_hi.append(np.array([m.x_hi[i] / m.x_scale[i] for i in bounded]))
 
     dist = _plant_distance(plant, X_end, us_dm * Um[:, N], p_sym)
     objective = -dist + options.time_weight * Ts + options.regularisation * ca.sum2(R)
+    return w, objective, g, g_lo, g_hi
 
-    # bounds on the scaled variables: limits at every mesh node and collocation point
-    xb_lo, xb_hi = x_lo / x_scale, x_hi / x_scale
+
+def _variable_bounds(m: _Mesh, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions,
+                     p_num: np.ndarray):
+    """(lbw, ubw) of the scaled decision vector: the limits at every mesh node and collocation point, the
+    held start at rest, q(T) = q_e, T within T_bounds, 0 <= s <= s_max, Ks within its bounds or fixed."""
+    xb_lo, xb_hi = m.x_lo / m.x_scale, m.x_hi / m.x_scale
     lbw, ubw = [], []
-    for k in range(N):
-        for j in range(d + 1):
+    for k in range(m.N):
+        for j in range(m.d + 1):
             lo, hi = xb_lo.copy(), xb_hi.copy()
             if k == 0 and j == 0:
-                lo[vel] = 0.0
-                hi[vel] = 0.0
+                lo[m.vel] = 0.0
+                hi[m.vel] = 0.0
             lbw.append(lo)
             ubw.append(hi)
     lo, hi = xb_lo.copy(), xb_hi.copy()
     for key, val in target.q_e.items():
-        i = names.index(key)
-        lo[i] = hi[i] = val / x_scale[i]
+        i = m.names.index(key)
+        lo[i] = hi[i] = val / m.x_scale[i]
     lbw.append(lo)
     ubw.append(hi)
-    for _ in range(N + 1):
-        lbw.append(u_lo / u_scale)
-        ubw.append(u_hi / u_scale)
-    lbw.append([options.T_bounds[0] / T_scale])
-    ubw.append([options.T_bounds[1] / T_scale])
+    for _ in range(m.N + 1):
+        lbw.append(m.u_lo / m.u_scale)
+        ubw.append(m.u_hi / m.u_scale)
+    lbw.append([options.T_bounds[0] / m.T_scale])
+    ubw.append([options.T_bounds[1] / m.T_scale])
     if options.target == "direction":
         lbw.append([0.0])
         ubw.append([options.speed_max])
     else:
         lbw.append([0.0])
         ubw.append([0.0])
-    if free_ks:
+    if m.free_ks:
         lbw.append([limits.ks_bounds[0] / 1000.0])
         ubw.append([limits.ks_bounds[1] / 1000.0])
     else:
-        ks0 = p_num[ks_index] / 1000.0 if ks_index is not None else 0.0
+        ks0 = p_num[m.ks_index] / 1000.0 if m.ks_index is not None else 0.0
         lbw.append([ks0])
         ubw.append([ks0])
-    lbw = np.concatenate([np.ravel(a) for a in lbw])
-    ubw = np.concatenate([np.ravel(a) for a in ubw])
+    return np.concatenate([np.ravel(a) for a in lbw]), np.concatenate([np.ravel(a) for a in ubw])
 
-    # initial guess
+
+def _initial_point(plant, m: _Mesh, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions,
+                   p_num: np.ndarray, lbw: np.ndarray, ubw: np.ndarray) -> np.ndarray:
+    """The scaled initial guess (`_initial_guess` on the collocation points), clipped to the bounds."""
+    N, d, tau = m.N, m.d, m.tau
     t_all = np.array([(k + tau[j]) / N * options.T_guess for k in range(N) for j in range(d + 1)] + [options.T_guess])
-    p_guess = p_num.copy()
-    Xg, Ug_all = _initial_guess(plant, p_guess, target, x_lo, x_hi, u_lo, u_hi, t_all, options.T_guess)
+    Xg, Ug_all = _initial_guess(plant, p_num.copy(), target, m.x_lo, m.x_hi, m.u_lo, m.u_hi, t_all, options.T_guess)
     t_nodes_guess = np.linspace(0, options.T_guess, N + 1)
-    Ug = np.stack([np.interp(t_nodes_guess, t_all, Ug_all[:, i]) for i in range(nu)], 1)
-    ks_guess = (p_num[ks_index] / 1000.0) if ks_index is not None else 0.0
-    if free_ks:
+    Ug = np.stack([np.interp(t_nodes_guess, t_all, Ug_all[:, i]) for i in range(m.nu)], 1)
+    ks_guess = (p_num[m.ks_index] / 1000.0) if m.ks_index is not None else 0.0
+    if m.free_ks:
         ks_guess = float(np.clip(ks_guess, limits.ks_bounds[0] / 1000.0, limits.ks_bounds[1] / 1000.0))
-    w0 = np.concatenate([(Xg / x_scale).ravel(), (Ug / u_scale).ravel(), [1.0, 0.5 if options.target == "direction" else 0.0, ks_guess]])
-    w0 = np.clip(w0, lbw, ubw)
+    w0 = np.concatenate([(Xg / m.x_scale).ravel(), (Ug / m.u_scale).ravel(),
+                         [1.0, 0.5 if options.target == "direction" else 0.0, ks_guess]])
+    return np.clip(w0, lbw, ubw)
+
+
+def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options: CollocationOptions = CollocationOptions(),
+                   params: np.ndarray | None = None) -> BaselineSolution:
+    """Build and solve the direct-collocation OCP described in the module docstring.
+
+    `params` is the plant parameter vector (default: plant.parameter_vector()). Raises
+    BaselineError on malformed input; an IPOPT failure is reported in the solution
+    (success=False, status) so that a benchmark can print it.
+    """
+    t_build = time.perf_counter()
+    p_num = plant.parameter_vector() if params is None else np.asarray(params, float)
+    m = _mesh(plant, limits, target, options)
+    w, objective, g, g_lo, g_hi = _transcription(plant, m, limits, target, options, p_num)
+    lbw, ubw = _variable_bounds(m, limits, target, options, p_num)
+    w0 = _initial_point(plant, m, limits, target, options, p_num, lbw, ubw)
 
     nlp = {"x": w, "f": objective, "g": ca.vertcat(*g)}
     ipopt_opts = {"print_level": options.print_level, "sb": "yes", "max_iter": 3000, "tol": 1e-6,
@@ -586,21 +643,22 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     solve_time = time.perf_counter() - t_solve
     stats = solver.stats()
 
+    N, d, nx, nu = m.N, m.d, m.nx, m.nu
     wv = np.array(res["x"]).ravel()
     nX = N * (d + 1) * nx
-    Xc = wv[:nX].reshape(N, d + 1, nx) * x_scale
-    XNv = wv[nX:nX + nx] * x_scale
-    Uv = wv[nX + nx:nX + nx + (N + 1) * nu].reshape(N + 1, nu) * u_scale
-    Tv = float(wv[-3] * T_scale)
+    Xc = wv[:nX].reshape(N, d + 1, nx) * m.x_scale
+    XNv = wv[nX:nX + nx] * m.x_scale
+    Uv = wv[nX + nx:nX + nx + (N + 1) * nu].reshape(N + 1, nu) * m.u_scale
+    Tv = float(wv[-3] * m.T_scale)
     sv = float(wv[-2])
     Ksv = float(wv[-1] * 1000.0)
     params_out = p_num.copy()
-    if ks_index is not None:
-        params_out[ks_index] = Ksv
+    if m.ks_index is not None:
+        params_out[m.ks_index] = Ksv
     x_nodes = np.vstack([Xc[:, 0, :], XNv])
     dist_val = float(_plant_distance(plant, XNv, Uv[-1], params_out))
     return BaselineSolution(
-        plant=plant, params=params_out, options=options, tau=tau, T=Tv, Ks=Ksv,
+        plant=plant, params=params_out, options=options, tau=m.tau, T=Tv, Ks=Ksv,
         t_nodes=np.linspace(0.0, Tv, N + 1), x_nodes=x_nodes, x_colloc=Xc, u_nodes=Uv,
         distance=dist_val, scale_s=sv if options.target == "direction" else None,
         success=bool(stats["success"]), status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
