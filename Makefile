@@ -16,6 +16,7 @@ MODELICA_SRC := $(shell find modelica -name '*.mo' -o -name package.order)
 MODEL_SRC    := $(wildcard model/*.py)
 EXPORT_SRC   := $(shell find export -type f \( -name '*.py' -o -name '*.c' -o -name '*.h' \) 2>/dev/null)
 PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \) 2>/dev/null)
+SHARED_SRC   := $(wildcard atomicdir/*.py tomlconfig/*.py)
 COSIM_SRC    := $(shell find cosim -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' \) 2>/dev/null)
 
 .PHONY: setup fmu plan cosim test bench clean
@@ -35,7 +36,7 @@ $(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC)
 
 plan: $(PLAN_DIR)/plan.json
 
-$(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(PLAN_CONFIG)
+$(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SHARED_SRC) $(PLAN_CONFIG)
 	$(PY) -m planner --config $(PLAN_CONFIG) --out $(PLAN_DIR)
 
 cosim: fmu plan
