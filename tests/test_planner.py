@@ -447,6 +447,51 @@ def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
     assert not np.allclose(held.w, sw.w)                  # the rest of the swing moved to meet the rates
 
 
+def test_verify_round_on_a_swing_excess_keeps_the_segment(lwr_plan):
+    """api._tighten_and_resolve, a round of the verify loop: a limit exceeded in the swing only (here a
+    made-up excess of the tau2 rate, 2 % of its limit) is tightened in the swing's margins, and the swing is
+    re-solved with its start held (api._resolve_holding_start). The segment before it is kept as it is (the
+    same object, round flag `segment_kept`), the junction state does not move, and the re-solved swing keeps
+    the tightened rate on its grid. With the segment's own limit exceeded too, both are re-solved instead."""
+    from planner import api
+    from planner.charging import swing_start_state
+    from planner.stage1 import solve_stage1
+    from planner.stage2 import swing_problem, swing_setup
+    from planner.verify import MARGIN_EXTRA, Violation, zero_margins
+
+    res, _ = lwr_plan
+    cfg, sw, onset = res.config, res.swing, res.onset
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    p = plant.parameter_vector(cfg.overrides)
+    prob = swing_problem(dyn, cfg.degree, cfg.grid)
+    st1 = solve_stage1(dyn, cfg, p, sw.k, quiet=True)
+    rate2 = cfg.limits.tau_rate_max[1]
+    over = Violation("tau_rate", 1, "tau2", "swing", 0.02 * rate2, rate2, res.swing_time)
+    margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
+    record = {}
+    held, kept = api._tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset, margins, [over], [], record, True)
+    assert record == {"junction_margins_shared": [], "segment_kept": True}    # no onset limit moved the swing
+    assert kept is onset and held is not sw
+    assert margins["swing"]["tau_rate"][1] == pytest.approx((0.02 + MARGIN_EXTRA) * rate2)
+    for a, b in zip(swing_start_state(prob, held), swing_start_state(prob, sw)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=api.JUNCTION_HELD_TOL)
+    S = swing_setup(prob, cfg, st1, p, held.y0_max, margins["swing"])
+    S["pv"]["alpha_sign"] = held.alpha_sign
+    rates = np.array(prob.diag(held.w, prob.pack_params(S["pv"]))[4])
+    assert np.max(np.abs(rates[1])) <= (rate2 - margins["swing"]["tau_rate"][1]) * (1 + 1e-6)
+    assert held.Y_e >= (1 - api.REACHED_TOL) * sw.Y_e
+
+    # the segment's limit exceeded as well: no held re-solve, the segment is planned again to the new start
+    seg_over = Violation("tau_rate", 0, "tau1", onset.kind, 0.01 * cfg.limits.tau_rate_max[0],
+                         cfg.limits.tau_rate_max[0], 0.05)
+    record = {}
+    _, again = api._tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset,
+                                        {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}, [over], [seg_over],
+                                        record, True)
+    assert "segment_kept" not in record and again is not onset
+
+
 def test_swing_checked_alone_before_its_segment(base_cfg):
     """A swing from rest is sampled alone and re-solved under tightened limits before its onset is planned
     (api._verify_swing_alone): its excesses between the NLP's checkpoints sit near the release, and a swing
