@@ -56,6 +56,7 @@ def _run(args) -> int:
         # the run's folder and its .failed sibling are replaced as a whole: refuse foreign ones before the run
         check_replaceable(args.out, RUN_FILES)
         check_replaceable(failed_dir(args.out), FAILED_FILES)
+        _check_can_log_outside(args.can_log, args.out, failed_dir(args.out))
         if args.quiet:
             cfg.progress = False
         if cfg.integrator != "fmu" and _is_cs(args.fmu):
@@ -91,6 +92,20 @@ def _run(args) -> int:
     for a, b in rows:
         print(f"  {a:<{w}}  {b}")
     return 0
+
+
+def _check_can_log_outside(can_log: Path | None, *run_dirs: Path) -> None:
+    """The bus log is written during the run, the run's folders only after it, as a whole: a log inside one
+    of them would make that folder foreign (refused after the whole run, and by every later run)."""
+    from .run import CosimError
+
+    if can_log is None:
+        return
+    where = can_log.resolve()
+    for d in run_dirs:
+        if where.is_relative_to(Path(d).resolve()):
+            raise CosimError(f"--can-log {can_log} is inside the run folder {d}, which is written as a whole after the "
+                             f"run and holds only the run's files: give a path outside it (e.g. logs/can.blf)")
 
 
 def _is_cs(path: Path) -> bool:

@@ -151,6 +151,18 @@ def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
     assert not (tmp_path / "run").exists()
 
 
+def test_can_log_inside_the_run_folder_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):
+    # the log is written during the run and the folder only after it, as a whole: a log inside it made the whole
+    # run end in exit 2, leaving a folder that held only can.blf and that every later run refused
+    for out, log in ((tmp_path / "run", tmp_path / "run" / "can.blf"), (tmp_path / "run", tmp_path / "run.failed" / "c.asc")):
+        code, _, err = _cli(capsys, synplan, fmu_paths["cs"], out, "--transport", "virtual", "--can-log", str(log))
+        assert code == 2 and "--can-log" in err and "inside the run folder" in err, err
+        assert not out.exists() and not log.exists() and not log.parent.exists()
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", "virtual",
+                        "--can-log", str(tmp_path / "logs.blf"))
+    assert code == 0 and (tmp_path / "logs.blf").exists() and (tmp_path / "run" / "metrics.json").exists(), err
+
+
 def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys):
     # a folder where a file belongs and the other way round: a message, not a traceback
     binary = tmp_path / "bin.toml"
