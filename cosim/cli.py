@@ -56,7 +56,9 @@ def _run(args) -> int:
         # the run's folder and its .failed sibling are replaced as a whole: refuse foreign ones before the run
         check_replaceable(args.out, RUN_FILES)
         check_replaceable(failed_dir(args.out), FAILED_FILES)
-        _check_can_log_outside(args.can_log, args.out, failed_dir(args.out))
+        bus_log = cfg.bus.get("log") if isinstance(cfg.bus, dict) else None
+        _check_can_log_outside(args.can_log or (Path(bus_log) if isinstance(bus_log, str) else None), args.out,
+                               failed_dir(args.out))
         if args.quiet:
             cfg.progress = False
         if cfg.integrator != "fmu" and _is_cs(args.fmu):
@@ -104,7 +106,7 @@ def _check_can_log_outside(can_log: Path | None, *run_dirs: Path) -> None:
     where = can_log.resolve()
     for d in run_dirs:
         if where.is_relative_to(Path(d).resolve()):
-            raise CosimError(f"--can-log {can_log} is inside the run folder {d}, which is written as a whole after the "
+            raise CosimError(f"--can-log (or [bus] log) {can_log} is inside the run folder {d}, which is written as a whole after the "
                              f"run and holds only the run's files: give a path outside it (e.g. logs/can.blf)")
 
 

@@ -206,8 +206,9 @@ class CosimSession:
             from .transport import DirectTransport
 
             inner = DirectTransport()
+            self.transport_used = "none"
         else:
-            from .can_bus import make_transport
+            from .can_bus import make_transport, parse_spec
 
             if cfg.bus:
                 spec = dict(cfg.bus)
@@ -216,6 +217,10 @@ class CosimSession:
                     spec["kind"] = cfg.transport
             else:
                 spec = cfg.transport
+            # what the run really used (metrics.json, report): a [bus] table takes a transport of "none" onto its bus
+            used = parse_spec(spec)
+            self.transport_used = used["kind"] + (f":{used['channel']}" if used.get("channel") else "") + (
+                f":{used['replay']}" if used["kind"] == "replay" else "")
             faults = sc.bus_faults if (sc.bus_faults and (cfg.transport != "none" or cfg.bus)) else None
             inner = make_transport(spec, self.n, faults=faults, log_path=log_path)
         if sc.command_loss_rate > 0 or sc.status_loss_rate > 0:

@@ -161,6 +161,18 @@ def test_can_log_inside_the_run_folder_is_refused_before_the_run(tmp_path, synpl
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", "virtual",
                         "--can-log", str(tmp_path / "logs.blf"))
     assert code == 0 and (tmp_path / "logs.blf").exists() and (tmp_path / "run" / "metrics.json").exists(), err
+    # the same for a log in the config's [bus] table; a [bus] table runs on its bus even with --transport none,
+    # and metrics.json says so (it said "none")
+    cfg = tmp_path / "bus.toml"
+    for log, out in ((tmp_path / "busrun" / "can.blf", tmp_path / "busrun"), (tmp_path / "bus.blf", tmp_path / "busrun")):
+        cfg.write_text(CONFIG.read_text().replace("[scenarios.nominal]", f'[bus]\nkind = "virtual"\nlog = "{log}"\n\n'
+                                                  "[scenarios.nominal]", 1))
+        code, _, err = _cli(capsys, synplan, fmu_paths["cs"], out, config=cfg)
+        if log.parent == out:
+            assert code == 2 and "[bus] log" in err and not out.exists(), err
+        else:
+            assert code == 0 and log.exists(), err
+            assert json.loads((out / "metrics.json").read_text())["transport"] == "virtual"
 
 
 def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys):
