@@ -366,7 +366,7 @@ def parse_spec(spec: str | dict | None) -> dict:
             return {"kind": "none"}
         if head == "replay":
             if not tail:
-                raise TransportConfigError(f"transport '{spec}': give the log to replay, e.g. 'replay:runs/nominal/can.blf'")
+                raise TransportConfigError(f"transport '{spec}': give the log to replay, e.g. 'replay:logs/nominal.blf'")
             return {"kind": "replay", "replay": tail}
         return {"kind": head, "channel": tail or None}
     if isinstance(spec, dict):
