@@ -52,6 +52,7 @@ class PlannerConfig:
     k_min: float
     k_factor: float
     multistart: int
+    multistart_other_signs: int   # stage 1 starts after the forward ones, velocities of other signs
     seed: int
     clearance_time: float        # s, stage 1: z_e - zd_e * clearance_time >= z_min
     velocity_margin: float       # release target = (1 - margin) * stage-1 optimum
@@ -203,6 +204,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         k_min=_field("release", "k_min", float),
         k_factor=_field("release", "k_factor", float),
         multistart=_field("release", "multistart", int),
+        multistart_other_signs=_field("release", "multistart_other_signs", int),
         seed=_field("release", "seed", int),
         velocity_margin=_field("release", "velocity_margin", float),
         limit_after_release=_field("release", "limit_after_release", bool),
@@ -271,6 +273,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('charging')}: screen_max_iter must be >= 1 (got {c.charging_screen_max_iter})")
     if c.multistart < 1 or c.swing_starts < 1:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
+    if c.multistart_other_signs < 0:
+        raise PlanError(f"{w('release')}: multistart_other_signs must be >= 0 (got {c.multistart_other_signs})")
     if not 0 <= c.clearance_time < 1:
         raise PlanError(f"{w('release')}: clearance_time must be in [0, 1) s")
     if not 0 < c.charging_weight < 1:

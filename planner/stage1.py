@@ -15,10 +15,12 @@ and the acos guard of eq. (16) at the release point (stage 2 solves q_c from the
 Velocity bounds of the compliant link: mode `lwr` min(qd_max_c, k * motor_qd_max)
 (every joint capped by the LWR limit, section IV.A); mode `spring` k * motor_qd_max
 (a physical spring: the motor keeps its limit, the link may go k times faster).
-The NLP is non-convex: `multistart` deterministic starts (numpy seed `seed`), best kept.
+The NLP is non-convex: `multistart` deterministic starts with forward velocities, then `multistart_other_signs`
+with the other sign patterns (`other_velocity_signs`; numpy seed `seed`), best kept.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -55,6 +57,18 @@ def compliant_velocity_cap(cfg, dyn, k: float) -> float:
     ic = dyn.link_names.index(dyn.compliant_link)
     spring_cap = k * cfg.limits.motor_qd_max
     return min(cfg.limits.qd_max[ic], spring_cap) if cfg.mode == "lwr" else spring_cap
+
+
+def other_velocity_signs(n: int) -> list[np.ndarray]:
+    """Sign patterns of the start velocities after the forward starts, in the order the starts take them: all
+    backward first (the default plan's overhead throw has every velocity at its lower limit), then the mixed ones.
+
+    Why: with every start forward (as before 2026-12-17) the multistart missed the overhead throw at psi 25-35
+    deg (d_opt 1.12-1.14 instead of 1.92-1.74 m) and the second chain's best throw at psi 45-65 deg; with 12 of
+    these after the 6 forward starts, stage 1 found the best known optimum in all of 100 cases, and the optima
+    that the forward starts found stay the ones kept (DESIGN_NOTES.md, stage 1)."""
+    mixed = [np.array(c, dtype=float) for c in itertools.product((1.0, -1.0), repeat=n) if len(set(c)) > 1]
+    return [-np.ones(n)] + mixed
 
 
 def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = None, quiet: bool = True,
@@ -110,9 +124,12 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
     rng = np.random.default_rng(cfg.seed)
     best, optima, stats = None, [], []
     starts = []
-    for s in range(cfg.multistart):
+    signs = other_velocity_signs(n)
+    for s in range(cfg.multistart + cfg.multistart_other_signs):
         w0 = np.r_[rng.uniform(lim.q_min, lim.q_max), rng.uniform(-vmax, vmax)]
-        w0[n:] = np.abs(w0[n:]) * 0.5 + 0.5 * vmax  # forward-ish velocity guesses
+        # velocities of 0.5-1 x their caps (the optimum has them at their caps): forward, then of the other signs
+        sign = 1.0 if s < cfg.multistart else signs[(s - cfg.multistart) % len(signs)]
+        w0[n:] = (np.abs(w0[n:]) * 0.5 + 0.5 * vmax) * sign
         starts.append(w0)
     starts += [np.r_[np.asarray(q, float), np.clip(np.asarray(v, float), -vmax, vmax)] for q, v in (extra_starts or [])]
     for w0 in starts:
@@ -128,7 +145,7 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
             best = (dv, np.array(sol["x"]).ravel(), np.array(sol["g"]).ravel())
     if best is None:
         raise PlanError(
-            f"stage 1 (eq. (4)) found no feasible release state in {cfg.multistart} starts (IPOPT: {sorted(set(stats))}); "
+            f"stage 1 (eq. (4)) found no feasible release state in {len(starts)} starts (IPOPT: {sorted(set(stats))}); "
             "the limits or the release angle psi cannot be met",
             binding=[f"release angle psi = {np.degrees(cfg.psi):.1f} deg" if cfg.psi is not None else "position/velocity limits",
                      f"release height >= {lim.z_min} m"],

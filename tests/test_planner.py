@@ -580,6 +580,10 @@ def test_charging_search_stops_after_failed_max(base_cfg, monkeypatch):
     monkeypatch.setattr(api, "_realise", no_segment)
     c = small(base_cfg)
     c["limits"].update({"qd_max_deg_s": [55.0, 64.0, 92.0], "motor_qd_max_deg_s": 92.0})
+    # stage 1 from the forward starts only: its release state there (d_opt 1.1601 m) is one that no swing from
+    # rest reaches; the starts of other signs find a better one (1.1627 m) that a swing from rest reaches at
+    # k = 1.084 (1.1617 m), with no charging to test
+    c["release"]["multistart_other_signs"] = 0
     res = plan(c)
     its = res.plan["k_iteration"]
     assert len(charging_ks) == c["charging"]["failed_max"] == 1, charging_ks
@@ -656,6 +660,42 @@ def test_onset_is_solved_on_its_first_grid_and_refined_only_when_over_a_limit(lw
     assert all("onset segment" in v for v in rounds[0]["violations"]) and rounds[0]["violations"]
     assert res2.plan["solver"]["onset"]["grid"] == cfg.onset_grid
     assert not rounds[-1]["violations"]
+
+
+def test_stage1_finds_the_overhead_throw_at_every_release_angle(base_cfg):
+    """Stage 1's starts after the forward ones take the other velocity sign patterns in turn
+    (`[release] multistart_other_signs`, stage1.other_velocity_signs). With forward starts only, as before, the
+    multistart missed the overhead throw (every velocity at its lower limit) at psi 25-35 deg: d_opt 1.12-1.14 m
+    instead of 1.92-1.74 m, the physical bound that the plan is then measured against. The best known optima
+    (64 starts) at k = 1.084: 1.9166, 1.8419, 1.7380 m."""
+    from planner.stage1 import other_velocity_signs, solve_stage1
+
+    signs = other_velocity_signs(3)
+    assert list(signs[0]) == [-1, -1, -1] and len({tuple(s) for s in signs}) == 7 and [1, 1, 1] not in map(list, signs)
+    plant = load_plant(base_cfg["plant"]["model"])
+    for psi, best in ((25.0, 1.9166), (30.0, 1.8419), (35.0, 1.7380)):
+        c = copy.deepcopy(base_cfg)
+        c["release"]["psi_deg"] = psi
+        cfg = load_config(c)
+        dyn = build_dynamics(plant, cfg.stiffness_parameter)
+        st1 = solve_stage1(dyn, cfg, plant.parameter_vector(cfg.overrides), 1.084)
+        assert st1.d_opt == pytest.approx(best, abs=2e-4), (psi, st1.d_opt, st1.local_optima)
+        assert np.all(st1.qd_e < 0) and st1.psi == pytest.approx(np.radians(psi))
+
+
+def test_plan_at_a_given_release_angle(base_cfg):
+    """`[release] psi_deg` given: the plan releases at that angle (atan2(zd, xd) of its release state, and of
+    stage 1's) and reaches d_opt of that angle within 1 % (psi 20 deg: 1.9585 of 1.9639 m, measured)."""
+    c = small(base_cfg)
+    c["release"]["psi_deg"] = 20.0
+    res = plan(c)
+    rel = res.plan["release"]
+    assert rel["psi_deg"] == pytest.approx(20.0, abs=1e-9)
+    assert np.degrees(np.arctan2(rel["stage1"]["zd"], rel["stage1"]["xd"])) == pytest.approx(20.0, abs=1e-6)
+    assert np.degrees(np.arctan2(rel["zd"], rel["xd"])) == pytest.approx(20.0, abs=0.05)
+    assert res.plan["distance"]["within_1_percent"], res.plan["distance"]
+    assert res.d_opt == pytest.approx(1.9639, abs=2e-3)
+    check_limits(res)
 
 
 def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
@@ -782,6 +822,7 @@ BAD_FIELDS = [
     # a friction override: the defaults are friction-free, the overridden plant is not (eq. (8a) needs it)
     ("plant", "overrides", {"b1": 5.0}, r"with the overrides of .*not quadratic in the velocities \(friction\?\)"),
     ("vhc", "degre", 7, r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"),
+    ("release", "multistart_other_signs", -1, r"\[release\]: multistart_other_signs must be >= 0 \(got -1\)"),
     ("vhc", "grid", 2, r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"),
     ("stiffness", "ks_min", 6000.0, r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"),
 ]
