@@ -374,13 +374,24 @@ class _KSearch:
 
     # --- shared by the steps ---------------------------------------------------------------------------
     def stage1_at(self, kk):
-        """Stage 1 at gain kk (memoised: the charging decision looks one k ahead)."""
-        from .stage1 import solve_stage1
+        """Stage 1 at gain kk (memoised: the charging decision looks one k ahead). k enters problem (4) only
+        through the compliant link's velocity cap, so an NLP of the same cap is solved once: in `lwr` mode the
+        LWR limit caps every k >= 1 alike (the default plan's three k), and only k itself and the motor
+        velocity qd_c / k of the result differ."""
+        from .stage1 import compliant_velocity_cap, solve_stage1
 
         if kk not in self._stage1_memo:
             ta = time.perf_counter()
-            extra = [(self.rigid.q_e, self.rigid.qd_e)] if self.rigid is not None else None
-            self._stage1_memo[kk] = solve_stage1(self.dyn, self.cfg, self.p, kk, quiet=self.quiet, extra_starts=extra)
+            cap = compliant_velocity_cap(self.cfg, self.dyn, kk)
+            same = next((r for k0, r in self._stage1_memo.items() if compliant_velocity_cap(self.cfg, self.dyn, k0) == cap),
+                        None)
+            if same is not None:
+                ic = self.dyn.link_names.index(self.dyn.compliant_link)
+                self._stage1_memo[kk] = replace(same, k=kk, motor_qd_e=float(same.qd_e[ic] / kk))
+            else:
+                extra = [(self.rigid.q_e, self.rigid.qd_e)] if self.rigid is not None else None
+                self._stage1_memo[kk] = solve_stage1(self.dyn, self.cfg, self.p, kk, quiet=self.quiet,
+                                                     extra_starts=extra)
             self.t_s1 += time.perf_counter() - ta
         return self._stage1_memo[kk]
 
