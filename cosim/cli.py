@@ -56,7 +56,7 @@ def _run(args) -> int:
         # the run's folder and its .failed sibling are replaced as a whole: refuse foreign ones before the run
         check_replaceable(args.out, RUN_FILES)
         check_replaceable(failed_dir(args.out), FAILED_FILES)
-        bus_log = cfg.bus.get("log") if isinstance(cfg.bus, dict) else None
+        bus_log = cfg.bus.get("log")          # [bus] is a table (config.py)
         _check_can_log_outside(args.can_log or (Path(bus_log) if isinstance(bus_log, str) else None), args.out,
                                failed_dir(args.out))
         if args.quiet:
