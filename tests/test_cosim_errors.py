@@ -175,6 +175,40 @@ def test_can_log_inside_the_run_folder_is_refused_before_the_run(tmp_path, synpl
             assert json.loads((out / "metrics.json").read_text())["transport"] == "virtual"
 
 
+# one field of the config set wrong: the message names the file, the section and the field; exit 2, no run folder.
+# These are the refusals that no test reached (coverage of the suite, 2026-12-17).
+BAD_COSIM_FIELDS = [
+    ('integrator = "rk4"', 'integrator = "euler"', r"[run] integrator 'euler' unknown; choose fmu, rk4, rk4-python or cvode"),
+    ('release = "time"', 'release = "never"', "[run] release must be \"time\" or \"theta\", got 'never'"),
+    ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
+    ("substeps = 3", "substeps = 0", "[run] substeps = 0 is outside [1, 1000]"),
+    ("step = 0.001", 'step = "1 ms"', "[run] step must be a number, got '1 ms'"),
+    ("delay_ticks = 1 ", "delay_ticks = 1.5 ", "[controller] delay_ticks must be an integer, got 1.5"),
+    ("stiffness = [2000.0, 2000.0, 0.0]", "stiffness = [2000.0, 2000.0, 10.0]",
+     "[controller] joint 3 is compliant, so its stiffness must be 0"),
+    ("compliant = [false, false, true]", "compliant = [0, 0, 1]", "[controller] compliant must be a list of true/false"),
+    ('q = ["q1", "q2", "q3"]', 'q = ["q1", "q2"]', "[plant] q must have 3 entries, has 2"),
+    ('inputs = ["tau1", "tau2", "tau3"]', "inputs = [1, 2, 3]", "[plant] inputs must be a list of variable names"),
+    ('model = "LWRPitch.LWR4PlusPitch"', "model = 3", "[plant] model must be the Modelica class name of the plant"),
+    ("parameter_names = {}", 'parameter_names = { "m[1]" = 1 }', "[plant] parameter_names must be a table of name = \"FMU variable\""),
+    ("fmu_parameters = {}", 'fmu_parameters = { "rk4.h" = "fast" }', "[plant] fmu_parameters must be a table of name = number"),
+    ("[scenarios.nominal]\n", '[scenarios.nominal]\nbus_faults = "some"\n', "[scenarios.nominal] bus_faults must be a table"),
+    ("[run]\n", "bus = 3\n[run]\n", "[bus] must be a table"),
+    ("[ball]\n", "[ballx]\n", "unknown section(s) 'ballx' (did you mean 'ball'?)"),
+]
+
+
+@pytest.mark.parametrize("old,new,message", BAD_COSIM_FIELDS, ids=[m[:40] for _, _, m in BAD_COSIM_FIELDS])
+def test_bad_cosim_config_field_is_named(tmp_path, synplan, fmu_paths, capsys, old, new, message):
+    text = CONFIG.read_text()
+    assert old in text, old
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text.replace(old, new, 1))
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=cfg)
+    assert code == 2 and message in err and "bad.toml" in err, err
+    assert not (tmp_path / "run").exists()
+
+
 def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys):
     # a folder where a file belongs and the other way round: a message, not a traceback
     binary = tmp_path / "bin.toml"

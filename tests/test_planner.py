@@ -823,9 +823,47 @@ BAD_FIELDS = [
     ("plant", "overrides", {"b1": 5.0}, r"with the overrides of .*not quadratic in the velocities \(friction\?\)"),
     ("vhc", "degre", 7, r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"),
     ("release", "multistart_other_signs", -1, r"\[release\]: multistart_other_signs must be >= 0 \(got -1\)"),
+    # the refusals that no test reached (coverage of the suite, 2026-12-17)
+    ("release", "psi_deg", 95.0, r"\[release\]: psi_deg must be \"free\" or a number in \(-90, 90\), got 95.0"),
+    ("release", "psi_deg", "up", r"psi_deg must be \"free\" or a number .*got 'up'"),
+    ("release", "compliant_mode", "rigid", r"\[release\]: compliant_mode must be 'lwr' or 'spring', got 'rigid'"),
+    ("vhc", "secondary", "speed", r"\[vhc\]: secondary must be 'effort' or 'time', got 'speed'"),
+    ("release", "k_min", 2.0, r"\[release\]: need 0 < k_min <= k .*k_min=2.0"),
+    ("charging", "degree", 8, r"\[charging\]: degree and charging_degree must be >= 9 .*got 8, 23"),
+    ("vhc", "ipopt_max_iter", 0, r"ipopt_max_iter must be >= 1"),
+    ("release", "multistart", 0, r"multistart and starts must be >= 1"),
+    ("release", "clearance_time", 1.5, r"\[release\]: clearance_time must be in \[0, 1\) s"),
+    ("output", "verify_rounds", -1, r"\[output\]: verify_rounds must be >= 0"),
+    ("release", "velocity_margin", 0.3, r"\[release\]: velocity_margin must be in \[0, 0.2\)"),
+    ("release", "k", "fast", r"\[release\]: field 'k' must be float, got 'fast'"),
+    ("release", "k", float("inf"), r"\[release\]: field 'k' must be finite, got inf"),
+    ("limits", "motor_q_min_deg", 200.0, r"motor_q_min_deg >= motor_q_max_deg \(infeasible limits\)"),
+    ("limits", "motor_qd_max_deg_s", 0.0, r"motor_qd_max_deg_s must be > 0 \(infeasible limits\)"),
+    ("limits", "q_min_deg", [-30.0, 120.0, -120.0], r"q_min_deg\[1\] >= q_max_deg\[1\] \(empty position range"),
+    ("limits", "q_max_deg", [210.0, 120.0], r"'q_max' has 2 entries, q_min_deg has 3"),
+    ("limits", "tau_rate_max", [1000.0, 1000.0], r"tau_max and tau_rate_max differ in length"),
+    ("plant", "overrides", 3.0, r"\[plant\]: 'overrides' must be a table of parameter = number"),
+    ("plant", "overrides", {"m[9]": 1.0}, r"\[plant\]: override 'm\[9\]' is not a parameter of LWRPitch.LWR4PlusPitch"),
+    ("plant", "gravity_parameter", "gee", r"\[plant\]: gravity_parameter 'gee' is not a parameter"),
+    ("plant", "model", "LWRPitch.NoSuchArm", r"\[plant\]: cannot load model 'LWRPitch.NoSuchArm'"),
     ("vhc", "grid", 2, r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"),
     ("stiffness", "ks_min", 6000.0, r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"),
 ]
+
+
+def test_limits_of_another_chain_are_refused(base_cfg):
+    """Limits written for a chain of another size (arrays of consistent length, but not the plant's): the error
+    names the plant's links or inputs (config.check_against_plant)."""
+    c = small(base_cfg)
+    lim = c["limits"]
+    for key in ("q_min_deg", "q_max_deg", "qd_max_deg_s"):
+        lim[key] = lim[key][:2]
+    with pytest.raises(PlanError, match=r"q_min_deg has 2 entries but LWRPitch.LWR4PlusPitch has 3 links"):
+        plan(c)
+    c = small(base_cfg)
+    c["limits"]["tau_max"], c["limits"]["tau_rate_max"] = [176.0, 100.0], [1000.0, 1000.0]
+    with pytest.raises(PlanError, match=r"tau_max has 2 entries but LWRPitch.LWR4PlusPitch has inputs"):
+        plan(c)
 
 
 @pytest.mark.parametrize("section, key, value, message", BAD_FIELDS, ids=[f"{s}.{k}" for s, k, _, _ in BAD_FIELDS])
