@@ -70,7 +70,7 @@ def _run(args) -> int:
         session.can_log = args.can_log
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
-                  f"transport {cfg.transport}", file=sys.stderr, flush=True)
+                  f"transport {session.transport_used}", file=sys.stderr, flush=True)
         try:
             result = session.run()
         except bad_input:

@@ -228,7 +228,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "integrator": getattr(ps, "integrator", "fmu"),
         "substeps": getattr(ps, "substeps", None),
         "loop": getattr(session, "loop_used", "python"),
-        "transport": getattr(session, "transport_used", cfg.transport),
+        "transport": session.transport_used,
         "transport_stats": transport_stats,
         "commands_lost": int(log.command_lost.sum()),
         "status_lost": int(log.status_lost.sum()),

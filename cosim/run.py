@@ -194,6 +194,33 @@ class CosimSession:
             t_end = max(t_end, self.plan.release_time + 0.05)  # room to reach theta_e late
         return int(math.ceil(t_end / h - 1e-9))
 
+    def _transport_spec(self):
+        """The exchange the run uses: "none" (direct calls), or what cosim/can_bus.py's make_transport takes: the
+        [bus] table with --transport's kind over its own (cfg.transport), or the --transport string."""
+        cfg = self.config
+        if cfg.transport == "none" and not cfg.bus and getattr(self, "can_log", None) is None:
+            return "none"
+        if not cfg.bus:
+            return cfg.transport
+        spec = dict(cfg.bus)
+        if cfg.transport != "none":
+            spec.pop("interface", None)
+            spec["kind"] = cfg.transport
+        return spec
+
+    @property
+    def transport_used(self) -> str:
+        """The transport as metrics.json and the CLI name it: a [bus] table takes a transport of "none" onto its
+        bus, so this is its kind (and channel), not the --transport value."""
+        spec = self._transport_spec()
+        if spec == "none":
+            return "none"
+        from .can_bus import parse_spec
+
+        used = parse_spec(spec)
+        return used["kind"] + (f":{used['channel']}" if used.get("channel") else "") + (
+            f":{used['replay']}" if used["kind"] == "replay" else "")
+
     def make_transport(self, n_ticks: int):
         """The controller/plant exchange: direct calls, or a CAN bus (cosim/can_bus.py).
 
@@ -202,25 +229,14 @@ class CosimSession:
         """
         cfg, sc = self.config, self.config.scenario
         log_path = getattr(self, "can_log", None)
-        if cfg.transport == "none" and not cfg.bus and log_path is None:
+        spec = self._transport_spec()
+        if spec == "none":
             from .transport import DirectTransport
 
             inner = DirectTransport()
-            self.transport_used = "none"
         else:
-            from .can_bus import make_transport, parse_spec
+            from .can_bus import make_transport
 
-            if cfg.bus:
-                spec = dict(cfg.bus)
-                if cfg.transport != "none":
-                    spec.pop("interface", None)
-                    spec["kind"] = cfg.transport
-            else:
-                spec = cfg.transport
-            # what the run really used (metrics.json, report): a [bus] table takes a transport of "none" onto its bus
-            used = parse_spec(spec)
-            self.transport_used = used["kind"] + (f":{used['channel']}" if used.get("channel") else "") + (
-                f":{used['replay']}" if used["kind"] == "replay" else "")
             faults = sc.bus_faults if (sc.bus_faults and (cfg.transport != "none" or cfg.bus)) else None
             inner = make_transport(spec, self.n, faults=faults, log_path=log_path)
         if sc.command_loss_rate > 0 or sc.status_loss_rate > 0:
