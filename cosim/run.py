@@ -198,8 +198,6 @@ class CosimSession:
         """The exchange the run uses: "none" (direct calls), or what cosim/can_bus.py's make_transport takes: the
         [bus] table with --transport's kind over its own (cfg.transport), or the --transport string."""
         cfg = self.config
-        if cfg.transport == "none" and not cfg.bus and getattr(self, "can_log", None) is None:
-            return "none"
         if not cfg.bus:
             return cfg.transport
         spec = dict(cfg.bus)
@@ -230,7 +228,7 @@ class CosimSession:
         cfg, sc = self.config, self.config.scenario
         log_path = getattr(self, "can_log", None)
         spec = self._transport_spec()
-        if spec == "none":
+        if spec == "none" and log_path is None:     # a log with "none" goes to make_transport, which refuses it
             from .transport import DirectTransport
 
             inner = DirectTransport()
