@@ -133,8 +133,9 @@ def friction_compensation(plant, parameters: dict[str, float], friction: dict[st
     S = -np.array(ca.evalf(ca.jacobian(plant.residual(ca.DM(Q[0]), ca.DM(V[0]), zero_a, u, p_with), u)))
     u_f = np.linalg.pinv(S) @ d
     off = np.abs(S @ u_f - d).max(axis=1)
-    if off.max() > 1e-9 * (1.0 + np.abs(d).max()):
-        rows = [plant.positions[i] for i in np.flatnonzero(off > 1e-9 * (1.0 + np.abs(d).max()))]
+    uncompensated = np.flatnonzero(off > 1e-9 * (1.0 + np.abs(d).max()))
+    if uncompensated.size:
+        rows = [plant.positions[i] for i in uncompensated]
         raise RobotModelError(f"friction compensation {sorted(friction)}: friction on {rows}, which no input of "
                               f"{plant.name} drives, cannot be compensated by the controller")
     return u_f.T

@@ -173,7 +173,8 @@ class _KSearch:
         self.failed_charging = 0     # charging candidates whose realisation failed ([charging] failed_max caps them)
         self.deferred = []       # (st1, k, seeds): charging that waits for the swings from rest at the smaller k
         self.screened = []       # (st1, k, seeds, swing): screening solves that fell short, their other guesses left
-        self._stage1_memo = {}
+        self._stage1_memo = {}       # k -> Stage1Result
+        self._stage1_by_cap = {}     # compliant velocity cap -> the Stage1Result solved for it
         self.rigid = None
         if cfg.mode == "spring":
             # the best rigid plan with the same motor limits (comparison, and a start of every spring stage 1)
@@ -383,15 +384,14 @@ class _KSearch:
         if kk not in self._stage1_memo:
             ta = time.perf_counter()
             cap = compliant_velocity_cap(self.cfg, self.dyn, kk)
-            same = next((r for k0, r in self._stage1_memo.items() if compliant_velocity_cap(self.cfg, self.dyn, k0) == cap),
-                        None)
+            same = self._stage1_by_cap.get(cap)
             if same is not None:
                 ic = self.dyn.link_names.index(self.dyn.compliant_link)
                 self._stage1_memo[kk] = replace(same, k=kk, motor_qd_e=float(same.qd_e[ic] / kk))
             else:
                 extra = [(self.rigid.q_e, self.rigid.qd_e)] if self.rigid is not None else None
-                self._stage1_memo[kk] = solve_stage1(self.dyn, self.cfg, self.p, kk, quiet=self.quiet,
-                                                     extra_starts=extra)
+                self._stage1_memo[kk] = self._stage1_by_cap[cap] = solve_stage1(
+                    self.dyn, self.cfg, self.p, kk, quiet=self.quiet, extra_starts=extra)
             self.t_s1 += time.perf_counter() - ta
         return self._stage1_memo[kk]
 
