@@ -27,9 +27,11 @@ class NotAResultFolder(ValueError):
 
 
 def check_replaceable(target: str | Path, names) -> None:
-    """Raise NotAResultFolder unless `target` is absent, or a folder holding only entries among `names`."""
+    """Raise NotAResultFolder unless `target` is absent, or a folder holding only entries among `names`, and
+    its results can be written there (see `_check_writable`)."""
     target = Path(target)
     if not target.exists() and not target.is_symlink():
+        _check_writable(target)
         return
     if target.is_symlink() or not target.is_dir():
         raise NotAResultFolder(
@@ -43,6 +45,24 @@ def check_replaceable(target: str | Path, names) -> None:
             f"output folder {target} holds entries that this command does not write ({shown}): refusing to "
             f"replace it, which would delete them; choose a new or empty folder, or one that holds only "
             f"earlier results ({', '.join(sorted(names))})")
+    _check_writable(target)
+
+
+def _check_writable(target: Path) -> None:
+    """Raise NotAResultFolder unless a folder can be made beside `target` (where atomic_directory writes): its
+    nearest existing ancestor must be a folder in which a probe folder can be created. Tried, not judged from
+    the permission bits, which do not show a read-only mount, /proc or an immutable folder (and root passes
+    os.access); the probe is removed, and no missing parent is created before the run."""
+    ancestor = target.absolute().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise NotAResultFolder(f"output folder {target} cannot be made: {ancestor} is a file, not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=f".{target.name}.probe-", dir=ancestor))
+    except OSError as e:
+        raise NotAResultFolder(f"output folder {target} cannot be written: no folder can be made in {ancestor} "
+                               f"({e.strerror or e}); choose a folder you can write to") from None
 
 
 _pending = None     # the signal number of an interrupt within sigterm_as_interrupt(), until its block ends
@@ -105,16 +125,50 @@ def atomic_directory(target: str | Path, names):
     check_replaceable(target, names)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    old = None
     try:
         yield tmp
-        old = None
         if target.exists():
             check_replaceable(target, names)    # again: it may have changed while the block ran
             old = target.parent / f".{target.name}.old-{os.getpid()}-{time.time_ns()}"
-            os.replace(target, old)
-        os.replace(tmp, target)
+        with _signals_held():
+            _swap(target, tmp, old)
     except BaseException:
+        # an interrupt held during the swap is raised as the swap ends: the new results are then in place
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _swap(target: Path, tmp: Path, old: Path | None) -> None:
+    """`tmp` becomes `target`; an existing `target` is moved to `old` first and moved back if the second
+    rename fails, so that `target` is never left missing."""
     if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        os.replace(target, old)
+    try:
+        os.replace(tmp, target)
+    except BaseException:
+        if old is not None:
+            os.replace(old, target)
+        raise
+
+
+@contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM held back (blocked, and delivered when the block ends) in the main thread: an
+    interrupt between the two renames of `_swap` would leave `target` missing, with the earlier results only
+    in a hidden `.old-` folder."""
+    import signal
+    import threading
+
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)

@@ -1,7 +1,11 @@
 """atomicdir.atomic_directory: a result folder appears complete or not at all."""
+import os
+import signal
+from pathlib import Path
+
 import pytest
 
-from atomicdir import NotAResultFolder, atomic_directory
+from atomicdir import NotAResultFolder, atomic_directory, check_replaceable
 
 NAMES = ("plan.json", "new.txt", "x")
 
@@ -86,3 +90,61 @@ def test_sigterm_while_writing_leaves_the_earlier_results_and_no_temporary_folde
     assert r.returncode == 143
     assert (target / "plan.json").read_text() == "earlier"
     assert _siblings(target) == ["out"]
+
+
+def test_an_out_below_a_file_is_refused_before_the_block(tmp_path):
+    (tmp_path / "afile").write_text("data")
+    ran = []
+    with pytest.raises(NotAResultFolder, match="is a file, not a folder"):
+        with atomic_directory(tmp_path / "afile" / "sub" / "out", NAMES) as tmp:
+            ran.append(tmp)
+    assert not ran and (tmp_path / "afile").read_text() == "data"
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, where no folder can be made")
+def test_an_out_where_nothing_can_be_written_is_refused_by_check_replaceable(tmp_path):
+    # the permission bits do not show it (root may write everywhere they allow): the folder is tried
+    with pytest.raises(NotAResultFolder, match="cannot be written: no folder can be made in /proc"):
+        check_replaceable("/proc/longest-pitch-out", NAMES)
+    check_replaceable(tmp_path / "new" / "out", NAMES)        # a writable place with parents still to make
+    assert _siblings(tmp_path / "x") == []                     # the probe is gone, no parent was made
+
+
+def test_an_interrupt_during_the_swap_waits_until_the_new_results_are_in_place(tmp_path, monkeypatch):
+    # between moving the earlier results aside and moving the new ones in, `out` would be missing
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    real_replace = os.replace
+    calls = []
+
+    def replace_then_interrupt(src, dst):
+        real_replace(src, dst)
+        calls.append(dst)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)      # Ctrl-C right after the earlier results moved aside
+
+    monkeypatch.setattr(os, "replace", replace_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_directory(target, NAMES) as tmp:
+            (tmp / "plan.json").write_text("new")
+    assert len(calls) == 2 and (target / "plan.json").read_text() == "new"
+    assert _siblings(target) == ["out"]
+
+
+def test_a_failed_move_of_the_new_results_puts_the_earlier_ones_back(tmp_path, monkeypatch):
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    real_replace = os.replace
+
+    def second_fails(src, dst):
+        if Path(src).name.startswith(".out.tmp-"):
+            raise OSError(28, "No space left on device")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", second_fails)
+    with pytest.raises(OSError, match="No space"):
+        with atomic_directory(target, NAMES) as tmp:
+            (tmp / "plan.json").write_text("new")
+    assert (target / "plan.json").read_text() == "earlier" and _siblings(target) == ["out"]
