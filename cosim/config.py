@@ -8,6 +8,8 @@ naming the file and the field.
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,18 +87,25 @@ def _names(path, where, table, key, n=None):
     return v
 
 
-def _number(path, where, key, v, lo=None, hi=None, integer=False):
-    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+def _number(path, where, key, v, lo=None, hi=None, integer=False, above=None):
+    """`v` if it is a finite number (an integer if `integer`) within [lo, hi] and greater than `above`. TOML
+    has nan and inf literals, and a nan passes every comparison: an encoder_noise = nan was taken as no noise."""
+    ok = isinstance(v, int) if integer else isinstance(v, (int, float)) and math.isfinite(v)
     if isinstance(v, bool) or not ok:
-        raise ConfigError(f"{path}: [{where}] {key} must be {'an integer' if integer else 'a number'}, got {v!r}")
-    if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise ConfigError(f"{path}: [{where}] {key} = {v} is outside [{lo}, {hi}]")
+        raise ConfigError(f"{path}: [{where}] {key} must be {'an integer' if integer else 'a finite number'}, got {v!r}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi) or (above is not None and v <= above):
+        bounds = [f">= {lo}" if lo is not None else None, f"> {above}" if above is not None else None,
+                  f"<= {hi}" if hi is not None else None]
+        raise ConfigError(f"{path}: [{where}] {key} = {v} must be {' and '.join(b for b in bounds if b)}")
     return v
 
 
 def _float_table(path, where, key, v):
     if not isinstance(v, dict) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values()):
         raise ConfigError(f"{path}: [{where}] {key} must be a table of name = number, got {v!r}")
+    bad = [k for k, x in v.items() if not math.isfinite(x)]
+    if bad:
+        raise ConfigError(f"{path}: [{where}] {key}: {', '.join(f'{k} = {v[k]}' for k in bad)} must be finite")
     return {k: float(x) for k, x in v.items()}
 
 
@@ -115,9 +124,11 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     path = Path(path)
     raw = read_toml(path, ConfigError)
     check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, str(path), ConfigError, kind="section")
-    for sec in ("run", "plant", "controller", "ball", "scenarios"):
+    for sec in ("plant", "controller", "scenarios"):
         if sec not in raw:
             raise ConfigError(f"{path}: section [{sec}] is missing")
+    for sec in ("run", "ball"):     # every field of these has a default (DEFAULT_CONFIG)
+        raw.setdefault(sec, {})
     run, plant, ctrl, ball = raw["run"], raw["plant"], raw["controller"], raw["ball"]
     _check_keys("run", run, RUN_KEYS, path)
     _check_keys("plant", plant, PLANT_KEYS, path)
@@ -161,7 +172,8 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
 
     for key in BALL_KEYS:
         ball.setdefault(key, _default("ball", key))
-    for key in ("mass", "radius", "drag_coefficient", "air_density"):
+    _number(path, "ball", "mass", ball["mass"], above=0.0)      # the drag's deceleration divides by it
+    for key in ("radius", "drag_coefficient", "air_density"):
         _number(path, "ball", key, ball[key], 0.0)
     for key in RUN_KEYS:
         run.setdefault(key, _default("run", key))

@@ -181,8 +181,15 @@ BAD_COSIM_FIELDS = [
     ('integrator = "rk4"', 'integrator = "euler"', r"[run] integrator 'euler' unknown; choose fmu, rk4, rk4-python or cvode"),
     ('release = "time"', 'release = "never"', "[run] release must be \"time\" or \"theta\", got 'never'"),
     ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
-    ("substeps = 3", "substeps = 0", "[run] substeps = 0 is outside [1, 1000]"),
-    ("step = 0.001", 'step = "1 ms"', "[run] step must be a number, got '1 ms'"),
+    ("substeps = 3", "substeps = 0", "[run] substeps = 0 must be >= 1 and <= 1000"),
+    ("step = 0.001", 'step = "1 ms"', "[run] step must be a finite number, got '1 ms'"),
+    # TOML's nan and inf: a nan passes every range comparison (an encoder_noise = nan was run as no noise)
+    ("extra_time = 0.0", "extra_time = nan", "[run] extra_time must be a finite number, got nan"),
+    ("[scenarios.nominal]\n", "[scenarios.nominal]\nencoder_noise = nan\n",
+     "[scenarios.nominal] encoder_noise must be a finite number, got nan"),
+    ("[scenarios.nominal]\n", '[scenarios.nominal]\nmismatch = { "m[1]" = inf }\n',
+     "[scenarios.nominal] mismatch: m[1] = inf must be finite"),
+    ("mass = 0.057", "mass = 0.0", "[ball] mass = 0.0 must be > 0.0"),
     ("delay_ticks = 1 ", "delay_ticks = 1.5 ", "[controller] delay_ticks must be an integer, got 1.5"),
     ("stiffness = [2000.0, 2000.0, 0.0]", "stiffness = [2000.0, 2000.0, 10.0]",
      "[controller] joint 3 is compliant, so its stiffness must be 0"),
@@ -314,3 +321,25 @@ def test_python_dash_m_cosim_exit_code(tmp_path, synplan, fmu_paths):
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "co-simulated distance" in proc.stdout and (tmp_path / "r" / "metrics.json").is_file()
+
+
+def test_sections_whose_every_field_has_a_default_may_be_left_out(tmp_path):
+    # [run] and [ball]: each field left out takes the default config's value, so the whole section may be too
+    # (it was refused as "section [run] is missing")
+    import re
+
+    from cosim.config import load_config
+
+    text = CONFIG.read_text()
+    for section in ("run", "ball"):
+        text = re.sub(rf"^\[{section}\]\n(?:(?!\[).*\n)*", "", text, count=1, flags=re.M)
+    assert "[run]" not in text and "[ball]" not in text and "[plant]" in text
+    short = tmp_path / "short.toml"
+    short.write_text(text)
+    full, left_out = load_config(CONFIG), load_config(short)
+    for name in ("step", "integrator", "substeps", "extra_time", "release", "loop", "ball"):
+        assert getattr(left_out, name) == getattr(full, name), name
+    # the sections without defaults are still required
+    short.write_text(re.sub(r"^\[controller\]\n(?:(?!\[).*\n)*", "", text, count=1, flags=re.M))
+    with pytest.raises(Exception, match=r"section \[controller\] is missing"):
+        load_config(short)
