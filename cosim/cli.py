@@ -61,8 +61,18 @@ def _run(args) -> int:
                                failed_dir(args.out))
         if args.quiet:
             cfg.progress = False
-        if cfg.integrator != "fmu" and _is_cs(args.fmu):
-            cfg.integrator = "fmu"  # a CS FMU integrates itself; the [run] integrator is for ME FMUs
+        kind = _fmu_kind(args.fmu)
+        if kind == "cs":
+            # a CS FMU integrates itself: the config's [run] integrator is for ME FMUs, but one asked for by name
+            # on the command line would be ignored in silence
+            if args.integrator not in (None, "fmu"):
+                raise ConfigError(f"--integrator {args.integrator}: {args.fmu} is a Co-Simulation FMU, which integrates "
+                                  "itself; the integrators rk4, rk4-python and cvode are for a Model Exchange FMU")
+            cfg.integrator = "fmu"
+        elif kind == "me" and cfg.integrator == "fmu":
+            where = "--integrator fmu" if args.integrator else f"{args.config}: [run] integrator = \"fmu\""
+            raise ConfigError(f"{where} is a Co-Simulation FMU's own integration, but {args.fmu} is not one: choose "
+                              "rk4, rk4-python or cvode for a Model Exchange FMU")
         t0 = time.perf_counter()
         if cfg.progress:
             print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)
@@ -110,11 +120,15 @@ def _check_can_log_outside(can_log: Path | None, *run_dirs: Path) -> None:
                              f"run and holds only the run's files: give a path outside it (e.g. logs/can.blf)")
 
 
-def _is_cs(path: Path) -> bool:
+def _fmu_kind(path: Path) -> str | None:
+    """"cs" for an FMI 2.0 Co-Simulation FMU, "me" for an FMI 3.0 Model Exchange one (the two the master
+    runs), None otherwise (the session then reports what is wrong with it)."""
     try:
         from fmpy import read_model_description
 
         md = read_model_description(str(path), validate=False)
-        return md.fmiVersion == "2.0" and md.coSimulation is not None
     except Exception:  # noqa: BLE001 - the session reports a broken FMU properly
-        return False
+        return None
+    if md.fmiVersion == "2.0" and md.coSimulation is not None:
+        return "cs"
+    return "me" if md.fmiVersion.startswith("3.") and md.modelExchange is not None else None

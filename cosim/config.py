@@ -181,7 +181,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     scenarios = raw["scenarios"]
     if not isinstance(scenarios, dict) or not scenarios:
         raise ConfigError(f"{path}: [scenarios] must define at least one [scenarios.<name>] table")
-    name = scenario or run["scenario"]
+    name = run["scenario"] if scenario is None else scenario     # --scenario "" is a name, not the default
     if name not in scenarios:
         raise ConfigError(f"{path}: scenario '{name}' is not defined; defined: {', '.join(scenarios)}")
     sc_raw = scenarios[name]
@@ -200,7 +200,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     if not isinstance(sc.bus_faults, dict):
         raise ConfigError(f"{path}: [{where}] bus_faults must be a table")
 
-    integ = integrator or run["integrator"]
+    integ = run["integrator"] if integrator is None else integrator
     if integ not in ("fmu", "rk4", "rk4-python", "cvode"):
         raise ConfigError(f"{path}: [run] integrator '{integ}' unknown; choose fmu, rk4, rk4-python or cvode")
     release = run["release"]
@@ -215,7 +215,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         raise ConfigError(f"{path}: [bus] must be a table")
     return CosimConfig(
         path=path, scenario=sc,
-        transport=str(transport or run["transport"]),
+        transport=str(run["transport"] if transport is None else transport),
         step=float(_number(path, "run", "step", run["step"], 1e-5, 0.1)),
         integrator=integ,
         substeps=_number(path, "run", "substeps", run["substeps"], 1, 1000, integer=True),

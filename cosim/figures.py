@@ -14,7 +14,8 @@ import numpy as np  # noqa: E402
 def figure_joints(result, path):
     plan, log, L = result.plan, result.log, result.layout
     n = plan.n_joints
-    k = result.release["tick"] + 2
+    # to the release, or through the time simulated after it ([run] extra_time), which was left out
+    k = len(result.t) if result.metrics.get("after_release") else result.release["tick"] + 2
     t = result.t[:k]
     y = log.y[:k]
     lim = plan.limits
@@ -58,7 +59,11 @@ def figure_flight(result, path):
     ee = result.log.y[:k, L["ee"]]
     fig, ax = plt.subplots(figsize=(9, 5))
     pf, cf = result.release["planned_flight"], result.release["flight"]
-    ax.plot(pf.x, pf.z, "--", color="C0", label=f"planned flight, d = {result.metrics['planned_distance_m']:.3f} m")
+    # the planned release state flown with the configured ball model (with drag, not the plan's eq. (2) distance)
+    planned = f"planned flight, d = {pf.distance:.3f} m"
+    if result.config.ball.get("drag"):
+        planned += f" (the plan's eq. (2), no drag: {result.metrics['planned_distance_m']:.3f} m)"
+    ax.plot(pf.x, pf.z, "--", color="C0", label=planned)
     ax.plot(cf.x, cf.z, "-", color="C3", label=f"co-simulated flight, d = {cf.distance:.3f} m")
     ax.plot(ee[:, 0], ee[:, 1], "-", color="C2", lw=1.0, label="ball holder during the swing (co-sim)")
     arm = result.release.get("arm")

@@ -148,6 +148,33 @@ def _violations(values: np.ndarray, lo, hi, names) -> dict:
             "worst_excess_of_limit": rel if over.any() else 0.0, "closest": closest}
 
 
+def _run_violations(session, log, states: slice, ticks: slice) -> dict:
+    """Every limit of the plan against the logged states (`states`: rows of log.y) and the torques of the
+    ticks (`ticks`: commanded before saturation, and the rate between each applied torque and the one before,
+    the tick before the first included)."""
+    lim, L, step = session.plan.limits, session.layout, session.config.step
+    y = log.y[states]
+    n = session.plan.n_joints
+    joint_names = [f"q{i + 1}" for i in range(n)]
+    torque_names = [f"tau{i + 1}" for i in range(n)]
+    motor_names = [f"delta{j + 1}" for j in session.elastic_joints]
+    mq, mdq = y[:, L["motor_q"]], y[:, L["motor_dq"]]
+    viol = {
+        "position": _violations(y[:, L["q"]], lim.q_min, lim.q_max, joint_names),
+        "velocity": _violations(y[:, L["dq"]], -lim.dq_max, lim.dq_max, joint_names),
+        "torque": _violations(log.tau_raw[ticks], -lim.tau_max, lim.tau_max, torque_names),
+    }
+    if lim.tau_rate_max is not None and log.ticks > 1:
+        first = max((ticks.start or 0) - 1, 0)
+        rate = np.diff(log.tau_applied[first:ticks.stop], axis=0) / step
+        viol["torque_rate"] = _violations(rate, -lim.tau_rate_max, lim.tau_rate_max, torque_names)
+    if lim.motor_q_min is not None and mq.shape[1]:
+        viol["motor_position"] = _violations(mq, lim.motor_q_min, lim.motor_q_max, motor_names)
+    if lim.motor_dq_max is not None and mq.shape[1]:
+        viol["motor_velocity"] = _violations(mdq, -lim.motor_dq_max, lim.motor_dq_max, motor_names)
+    return viol
+
+
 def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters) -> dict:
     cfg, plan, L = session.config, session.plan, session.layout
     n = plan.n_joints
@@ -162,19 +189,11 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     joint_names = [f"q{i + 1}" for i in range(n)]
     motor_names = [f"delta{j + 1}" for j in session.elastic_joints]
     lim = plan.limits
-    sl = slice(0, k_rel + 1)
-    viol = {
-        "position": _violations(q[sl], lim.q_min, lim.q_max, joint_names),
-        "velocity": _violations(dq[sl], -lim.dq_max, lim.dq_max, joint_names),
-        "torque": _violations(log.tau_raw[: k_rel], -lim.tau_max, lim.tau_max, [f"tau{i + 1}" for i in range(n)]),
-    }
-    if lim.tau_rate_max is not None and log.ticks > 1:
-        rate = np.diff(log.tau_applied[: k_rel], axis=0) / cfg.step
-        viol["torque_rate"] = _violations(rate, -lim.tau_rate_max, lim.tau_rate_max, [f"tau{i + 1}" for i in range(n)])
-    if lim.motor_q_min is not None and mq.shape[1]:
-        viol["motor_position"] = _violations(mq[sl], lim.motor_q_min, lim.motor_q_max, motor_names)
-    if lim.motor_dq_max is not None and mq.shape[1]:
-        viol["motor_velocity"] = _violations(mdq[sl], -lim.motor_dq_max, lim.motor_dq_max, motor_names)
+    sl = slice(0, k_rel + 1)      # the states until the release
+    viol = _run_violations(session, log, sl, slice(0, k_rel))
+    # the arm after the release ([run] extra_time): the client's hold of the planned pose, not part of the plan
+    after = (_run_violations(session, log, slice(k_rel + 1, None), slice(k_rel, None))
+             if log.ticks > k_rel else None)
     # the same checks on the plan itself at 1 kHz, to tell inherited violations from co-simulation ones
     pt = plan.t
     viol_plan = {
@@ -217,6 +236,10 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "vhc_deviation_rad": vhc_deviation(session, q[sl], mq[sl]),
         "limit_violations": viol,
         "limit_violations_of_the_plan": viol_plan,
+        # None without [run] extra_time; else the hold after the release window (pitch_client.hold_reference)
+        "after_release": None if after is None else {
+            "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.release_window_end(),
+            "limit_violations": after},
         "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
         "simulated_time_s": sim_time,
@@ -226,7 +249,9 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "fmu": str(session.fmu_path),
         "fmu_kind": ps.kind,
         "integrator": getattr(ps, "integrator", "fmu"),
-        "substeps": getattr(ps, "substeps", None),
+        # each integrator's own setting only: sub-steps are RK4's, the tolerance CVODE's
+        "substeps": ps.substeps if getattr(ps, "integrator", "fmu").startswith("rk4") else None,
+        "cvode_rtol": ps.rtol if getattr(ps, "integrator", "fmu") == "cvode" else None,
         "loop": getattr(session, "loop_used", "python"),
         "transport": session.transport_used,
         "transport_stats": transport_stats,

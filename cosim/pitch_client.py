@@ -16,10 +16,16 @@ D(xi) = -d dq_msr with the same damping design as the robot (d = 2 xi sqrt(k m),
 The feed-forward torque is sampled `lookahead_ticks` ahead (default 1.5 = the known one-tick delay
 plus half a zero-order-hold step), which centres each held torque on the interval it acts on.
 
+After `hold_after` (the end of the release window; the run's `[run] extra_time`) the reference is a hold of the
+planned pose there: q_ref = q_plan(hold_after), dq_ref = 0, and the feed-forward torque the static gravity torque
+G(q_ref) of that pose. No braking is planned (planner/README.md, Known limits): this is what the client commands
+after the throw, not a planned motion. (Before, the last planned sample was held, its velocity and torque included:
+a reference moving at -1.9 rad/s that stood still.)
+
 Inputs:  tick k, JointStatus (q_msr, dq_msr, tau_msr) or None
 Output:  JointCommand (q_ref, stiffness, damping, tau_add)
 Parameters: the plan (t, q, dq, tau), stiffness, damping_ratio, compliant mask, feedforward,
-            lookahead_ticks, h, and the robot model (gravity, inertias).
+            lookahead_ticks, h, hold_after, and the robot model (gravity, inertias).
 """
 from __future__ import annotations
 
@@ -35,14 +41,32 @@ def sample(t_plan: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t, t_plan, values[:, i]) for i in range(values.shape[1])])
 
 
+def hold_reference(t_plan, q_plan, dq_plan, t: np.ndarray, hold_after: float | None):
+    """q_ref and dq_ref at the ticks t: the plan, then (t > hold_after) its pose at hold_after, at rest."""
+    q_ref, dq_ref = sample(t_plan, q_plan, t), sample(t_plan, dq_plan, t)
+    if hold_after is not None:
+        after = t > hold_after
+        q_ref[after] = sample(t_plan, q_plan, np.array([hold_after]))[0]
+        dq_ref[after] = 0.0
+    return q_ref, dq_ref
+
+
+def hold_torque(model: RobotModel, q_hold) -> np.ndarray:
+    """The feed-forward torque of the hold: G(q_hold), the static torque of each joint (the compliant joint's
+    motor holds its spring's, which is its link's gravity torque)."""
+    return model.evaluate(np.array(q_hold, dtype=float))[0]
+
+
 class PitchClient:
     def __init__(self, model: RobotModel, t_plan, q_plan, dq_plan, tau_plan, n_ticks: int, h: float,
-                 stiffness, damping_ratio, compliant, feedforward: bool = True, lookahead_ticks: float = 1.5):
+                 stiffness, damping_ratio, compliant, feedforward: bool = True, lookahead_ticks: float = 1.5,
+                 hold_after: float | None = None):
         self.model = model
         t = np.arange(n_ticks) * h
-        self.q_ref = sample(t_plan, q_plan, t)
-        self.dq_ref = sample(t_plan, dq_plan, t)
+        self.q_ref, self.dq_ref = hold_reference(t_plan, q_plan, dq_plan, t, hold_after)
         self.tau_ref = sample(t_plan, tau_plan, t + lookahead_ticks * h)
+        if hold_after is not None and t[-1] > hold_after:
+            self.tau_ref[t > hold_after] = hold_torque(model, self.q_ref[-1])
         self.stiffness = np.asarray(stiffness, dtype=float)
         self.damping = np.asarray(damping_ratio, dtype=float)
         self.compliant = np.asarray(compliant, dtype=bool)

@@ -8,7 +8,8 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     """(quantity, value) rows shared by report.md and the CLI's summary table."""
     rows = [
         ("scenario", f"{m['scenario']} (seed {m['seed']})"),
-        ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")),
+        ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")
+         + (f", relative tolerance {m['cvode_rtol']:g}" if m.get("cvode_rtol") else "")),
         ("transport", m["transport"]),
         ("planned distance", f"{m['planned_distance_m']:.4f} m"),
         *([("planned release, same ball model", f"{m['planned_distance_same_ball_model_m']:.4f} m")]
@@ -72,10 +73,18 @@ def write_report(result, path) -> None:
               "## How close each joint came to its limits (until the release)", ""]
     lines += _closest_table(m["limit_violations"], m.get("limit_violations_of_the_plan", {}))
     lines += ["", "100 % is at the limit; a negative margin is over it. For positions, the use is the distance from "
-              "the middle of the range over half the range.", "",
+              "the middle of the range over half the range.", ""]
+    after = m.get("after_release")
+    if after:
+        lines += ["## After the release (not part of the plan)", "",
+                  f"{after['simulated_s']:.3f} s simulated after the release. No braking is planned: from "
+                  f"{after['hold_after_s']:.4f} s the client holds the planned pose there (velocity reference 0, "
+                  "feed-forward its static gravity torque), and the compliant joint, at stiffness 0, is not held. "
+                  "Limits exceeded in that time:", ""] + _violation_table(after["limit_violations"]) + [""]
+    lines += [
               "## Figures", "",
               "Joint angles, velocities and torques, reference against co-simulation (paper Fig. 4):", "",
               "![joints](fig4_joints.png)", "",
               "Planned and co-simulated ball flight (paper Fig. 3):", "", "![flight](fig3_flight.png)", "",
-              "Data: `cosim.csv` (1 kHz log), `metrics.json` (all metrics).", ""]
+              f"Data: `cosim.csv` (log at every {m['step_s'] * 1e3:g} ms tick), `metrics.json` (all metrics).", ""]
     path.write_text("\n".join(lines))

@@ -25,7 +25,7 @@ from .fmu_plant import PlantSide, open_plant
 from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
-from .pitch_client import PitchClient, sample
+from .pitch_client import PitchClient, hold_reference, hold_torque, sample
 from .plan import Plan, load_plan
 from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
@@ -187,12 +187,14 @@ class CosimSession:
         return out
 
     # --- the run -------------------------------------------------------------------
+    def release_window_end(self) -> float:
+        """The latest time of the release: the plan's t_e, or with release = "theta" t_e + 0.05 s (room to
+        reach theta_e late). After it the client holds the planned pose (pitch_client.hold_reference)."""
+        return self.plan.release_time + (0.05 if self.config.release == "theta" else 0.0)
+
     def n_ticks(self) -> int:
-        h = self.config.step
-        t_end = self.plan.release_time + self.config.extra_time
-        if self.config.release == "theta":
-            t_end = max(t_end, self.plan.release_time + 0.05)  # room to reach theta_e late
-        return int(math.ceil(t_end / h - 1e-9))
+        t_end = max(self.plan.release_time + self.config.extra_time, self.release_window_end())
+        return int(math.ceil(t_end / self.config.step - 1e-9))
 
     def _transport_spec(self):
         """The exchange the run uses: "none" (direct calls), or what cosim/can_bus.py's make_transport takes: the
@@ -250,8 +252,10 @@ class CosimSession:
         ctrl = cfg.controller
         law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
         tau_ff = plan.tau + self.friction_feedforward()    # the planned torques, plus a scenario's friction compensation
+        hold_after = self.release_window_end()
         client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, tau_ff, n_ticks, h, ctrl["stiffness"],
-                             ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"])
+                             ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"],
+                             hold_after=hold_after)
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
         transport = self.make_transport(n_ticks)
         lim = plan.limits
@@ -281,11 +285,12 @@ class CosimSession:
         transport_stats = transport.stats()
         transport.close()
         t = np.arange(n_ticks + 1) * h
-        ref = {
-            "q": sample(plan.t, plan.q, t), "dq": sample(plan.t, plan.dq, t),
-            "motor_q": sample(plan.t, plan.motor_q, t), "motor_dq": sample(plan.t, plan.motor_dq, t),
-            "tau": sample(plan.t, plan.tau, t),
-        }
+        q_ref, dq_ref = hold_reference(plan.t, plan.q, plan.dq, t, hold_after)
+        motor_q_ref, motor_dq_ref = hold_reference(plan.t, plan.motor_q, plan.motor_dq, t, hold_after)
+        ref = {"q": q_ref, "dq": dq_ref, "motor_q": motor_q_ref, "motor_dq": motor_dq_ref,
+               "tau": sample(plan.t, plan.tau, t)}
+        if t[-1] > hold_after:
+            ref["tau"][t > hold_after] = hold_torque(self.robot_model, q_ref[-1])
         from .metrics import compute_metrics, release_state
 
         release = release_state(self, log, t)

@@ -343,3 +343,19 @@ def test_sections_whose_every_field_has_a_default_may_be_left_out(tmp_path):
     short.write_text(re.sub(r"^\[controller\]\n(?:(?!\[).*\n)*", "", text, count=1, flags=re.M))
     with pytest.raises(Exception, match=r"section \[controller\] is missing"):
         load_config(short)
+
+
+def test_an_integrator_that_does_not_apply_to_the_fmu_is_refused(tmp_path, synplan, fmu_paths, capsys):
+    # they were ignored in silence: a CS FMU integrates itself, an ME FMU has no integrator of its own
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--integrator", "cvode")
+    assert code == 2 and "--integrator cvode" in err and "is a Co-Simulation FMU" in err, err
+    code, _, err = _cli(capsys, synplan, fmu_paths["me"], tmp_path / "run", "--integrator", "fmu")
+    assert code == 2 and "--integrator fmu" in err and "choose rk4, rk4-python or cvode" in err, err
+    # the config's integrator (for ME FMUs) still gives way to a CS FMU's own
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
+    assert code == 0, err
+
+
+def test_an_empty_scenario_name_is_not_the_default_scenario(tmp_path, synplan, fmu_paths, capsys):
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "")
+    assert code == 2 and "scenario '' is not defined" in err and not (tmp_path / "run").exists(), err

@@ -86,6 +86,9 @@ def test_model_exchange_integrators_agree_with_the_cs_fmu(synplan, fmu_paths, cs
     cs = cs_runs["auto"][0]
     tol = 2e-6 if integrator == "cvode" else 1e-8  # RK4 h = 0.25 ms on both sides; CVode at rtol 1e-10
     assert np.max(np.abs(r.log.y[:, :8] - cs.log.y[:, :8])) < tol
+    # the run records its integrator's own setting only (a cvode run was recorded as "3 sub-steps")
+    rk4 = integrator.startswith("rk4")
+    assert (r.metrics["substeps"], r.metrics["cvode_rtol"]) == ((4, None) if rk4 else (None, s.config.cvode_rtol))
 
 
 def test_gravity_model_holds_the_arm_still(synplan, fmu_paths):
@@ -172,3 +175,35 @@ def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_lim
     assert v["closest"]["q2"] == pytest.approx({"use_of_limit": 1.2, "margin": -0.8})
     pos = _violations(np.array([[0.2], [0.9]]), [0.0], [1.0], ["q1"])["closest"]["q1"]   # asymmetric range
     assert pos == pytest.approx({"use_of_limit": 0.8, "margin": 0.1})
+
+
+def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports_it(synplan, fmu_paths, cs_runs):
+    # [run] extra_time: the last planned sample was held before, its velocity (and torque) included, and the
+    # time after the release was neither checked nor shown
+    from cosim.pitch_client import hold_torque
+
+    runs = {}
+    for loop in ("auto", "python"):
+        s = _session(synplan, fmu_paths["cs"], loop=loop, extra_time=0.05)
+        runs[loop] = s.run()
+        s.close()
+    r = runs["auto"]
+    assert np.max(np.abs(r.log.y - runs["python"].log.y)) < 1e-9          # both loops hold alike
+    hold = s.release_window_end()
+    assert hold == pytest.approx(s.plan.release_time)
+    after = r.t > hold
+    assert after.sum() >= 49
+    q_hold = np.array([np.interp(hold, s.plan.t, s.plan.q[:, i]) for i in range(s.plan.n_joints)])
+    assert np.allclose(r.ref["q"][after], q_hold, rtol=0, atol=1e-12) and not r.ref["dq"][after].any()
+    assert np.allclose(r.ref["tau"][after], hold_torque(s.robot_model, q_hold), rtol=0, atol=1e-12)
+    # up to the release the run is the run without extra time
+    nominal = cs_runs["auto"][0]
+    k = nominal.release["tick"] + 1
+    assert np.array_equal(r.log.y[: k + 1], nominal.log.y[: k + 1])
+    assert r.metrics["cosim_distance_m"] == nominal.metrics["cosim_distance_m"]
+    assert nominal.metrics["after_release"] is None
+    # the time after the release is checked on its own: its velocity count is the log's
+    a, k = r.metrics["after_release"], r.release["tick"] + 1
+    assert a["simulated_s"] == pytest.approx((r.log.ticks - k) * s.config.step)
+    dq = r.log.y[k + 1:, r.layout["dq"]]
+    assert a["limit_violations"]["velocity"]["count"] == int((np.abs(dq) > s.plan.limits.dq_max + 1e-9).sum())
