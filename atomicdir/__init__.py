@@ -29,7 +29,12 @@ class NotAResultFolder(ValueError):
 def check_replaceable(target: str | Path, names) -> None:
     """Raise NotAResultFolder unless `target` is absent, or a folder holding only entries among `names`, and
     its results can be written there (see `_check_writable`)."""
-    target = Path(target)
+    target = Path(target).absolute()
+    if Path.cwd().is_relative_to(target):
+        # `--out .` (or ""): the folder would be replaced under the caller's feet, and its temporary sibling
+        # would be made inside it (Path(".").parent is ".")
+        raise NotAResultFolder(f"output folder {target} is the current folder or holds it: give a folder "
+                               "below it (e.g. out/plan)")
     if not target.exists() and not target.is_symlink():
         _check_writable(target)
         return
@@ -53,7 +58,7 @@ def _check_writable(target: Path) -> None:
     nearest existing ancestor must be a folder in which a probe folder can be created. Tried, not judged from
     the permission bits, which do not show a read-only mount, /proc or an immutable folder (and root passes
     os.access); the probe is removed, and no missing parent is created before the run."""
-    ancestor = target.absolute().parent
+    ancestor = target.parent
     while not ancestor.exists():
         ancestor = ancestor.parent
     if not ancestor.is_dir():
@@ -121,10 +126,11 @@ def raise_pending_interrupt() -> None:
 
 @contextmanager
 def atomic_directory(target: str | Path, names):
-    target = Path(target)
+    target = Path(target).absolute()
     check_replaceable(target, names)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    os.chmod(tmp, 0o777 & ~_umask())      # mkdtemp makes it 0700: results are for other users to read too
     old = None
     try:
         yield tmp
@@ -139,7 +145,27 @@ def atomic_directory(target: str | Path, names):
         raise
     finally:
         if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+            _remove_tree(old)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _remove_tree(path: Path) -> None:
+    """Remove the earlier results moved aside, also where their folder was made read-only (a user's chmod):
+    rmtree alone failed there and left the hidden `.old-` folder behind, in silence."""
+    def writable_again(func, failed, exc_info):
+        if isinstance(exc_info[1], PermissionError):
+            os.chmod(os.path.dirname(failed), 0o700)
+            try:
+                func(failed)
+            except OSError:
+                pass
+
+    shutil.rmtree(path, onerror=writable_again)
 
 
 def _swap(target: Path, tmp: Path, old: Path | None) -> None:

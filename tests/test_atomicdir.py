@@ -148,3 +148,50 @@ def test_a_failed_move_of_the_new_results_puts_the_earlier_ones_back(tmp_path, m
         with atomic_directory(target, NAMES) as tmp:
             (tmp / "plan.json").write_text("new")
     assert (target / "plan.json").read_text() == "earlier" and _siblings(target) == ["out"]
+
+
+def test_the_current_folder_is_refused_as_an_out(tmp_path, monkeypatch):
+    # `--out .` in an empty folder passed the check, then the run's own temporary folder (made inside it, as
+    # Path(".").parent is ".") made it foreign after the whole run
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    for out in (".", "", str(tmp_path)):
+        with pytest.raises(NotAResultFolder, match="is the current folder or holds it"):
+            check_replaceable(out, NAMES)
+    with atomic_directory("sub", NAMES) as tmp:          # a relative folder below it is fine
+        (tmp / "x").write_text("1")
+    assert (work / "sub" / "x").read_text() == "1" and sorted(p.name for p in work.iterdir()) == ["sub"]
+
+
+def test_the_results_folder_has_the_umask_mode_not_mkdtemps_0700(tmp_path):
+    old = os.umask(0o022)
+    try:
+        with atomic_directory(tmp_path / "out", NAMES) as tmp:
+            (tmp / "x").write_text("1")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out").stat().st_mode & 0o777 == 0o755
+
+
+def test_earlier_results_in_a_read_only_folder_are_removed_after_the_swap(tmp_path, monkeypatch):
+    # as a user without root's override: an unlink in a folder without its write bit fails (root's passes,
+    # hence the stand-in), and rmtree(ignore_errors=True) left the hidden .old- folder behind
+    import stat
+
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    target.chmod(0o555)
+    real_unlink = os.unlink
+
+    def unlink_as_a_user(path, *, dir_fd=None):
+        parent = os.stat(dir_fd) if dir_fd is not None else os.stat(os.path.dirname(path))
+        if not parent.st_mode & stat.S_IWUSR:
+            raise PermissionError(13, "Permission denied", path)
+        return real_unlink(path, dir_fd=dir_fd)
+
+    monkeypatch.setattr(os, "unlink", unlink_as_a_user)
+    with atomic_directory(target, NAMES) as tmp:
+        (tmp / "plan.json").write_text("new")
+    assert (target / "plan.json").read_text() == "new" and _siblings(target) == ["out"]
