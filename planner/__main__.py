@@ -1,4 +1,5 @@
-"""CLI: python -m planner --config FILE --out DIR [--quiet]. Exit 0 on success, 2 on PlanError."""
+"""CLI: python -m planner --config FILE --out DIR [--quiet]. Exit 0 on success, 2 on PlanError, 130 on Ctrl-C
+(143 on SIGTERM)."""
 from __future__ import annotations
 
 import argparse
@@ -20,6 +21,10 @@ def main(argv=None) -> int:
     except PlanError as e:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:       # Ctrl-C: one line, not a traceback of wherever the plan was (SIGTERM: 143)
+        print(f"planner: interrupted; {a.out} holds its earlier results (or, if the plan was just being put in place, "
+              "the new ones, complete)", file=sys.stderr)
+        return 130
     d = r.plan["distance"]
     print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "
           f"Ks = {r.ks:.1f} N m/rad, swing {r.swing_time:.3f} s, t_e = {r.plan['release']['t_e']:.3f} s -> {a.out}")

@@ -32,7 +32,7 @@ class Limits:
     motor_qd_max: float         # rad/s, motor of the compliant joint
     tau_max: list[float]        # N m, per input (symmetric)
     tau_rate_max: list[float]   # N m / s, per input (symmetric)
-    z_min: float                # m, lowest release height of the ball
+    z_min: float                # m, floor clearance of the ball holder and the moving joints along the plan
 
     def as_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, list) else v) for k, v in self.__dict__.items()}

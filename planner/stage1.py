@@ -10,7 +10,8 @@ Problem (4): max d(q_e, qd_e) of eq. (2) s.t. q_e in [q_min, q_max], qd_e in vel
 bounds, arctan(zd_e / xd_e) = psi (written as zd cos psi - xd sin psi = 0 with the
 velocity pointing forward; dropped when psi is free), the release height z_e >= z_min and the
 clearance z_e - zd_e t_c >= z_min (an upward release comes from below z_e; the swing keeps the
-ball holder above z_min, so it needs room: t_c = [release] clearance_time),
+ball holder above z_min, so it needs room: t_c = [release] clearance_time), the heights of the moving
+joints >= z_min (stage 2's floor clearance of the arm, at the release),
 and the acos guard of eq. (16) at the release point (stage 2 solves q_c from theta there).
 Velocity bounds of the compliant link: mode `lwr` min(qd_max_c, k * motor_qd_max)
 (every joint capped by the LWR limit, section IV.A); mode `spring` k * motor_qd_max
@@ -57,6 +58,24 @@ def compliant_velocity_cap(cfg, dyn, k: float) -> float:
     ic = dyn.link_names.index(dyn.compliant_link)
     spring_cap = k * cfg.limits.motor_qd_max
     return min(cfg.limits.qd_max[ic], spring_cap) if cfg.mode == "lwr" else spring_cap
+
+
+def _below_z_min(dyn, cfg, p, qf, ql) -> str:
+    """The points (moving joints, ball holder) whose highest position within the joint ranges is below z_min,
+    as a phrase for the error, or "": each height maximised over the link angles alone (a small NLP, three
+    starts), only after stage 1 has failed."""
+    lim = cfg.limits
+    heights = dyn.heights(qf, p)
+    labels = [f"joint {pt + 1}" for pt in dyn.moving_points[:-1]] + ["the ball holder"]
+    low = []
+    for j, label in enumerate(labels):
+        solver = ca.nlpsol("highest", "ipopt", {"x": ql, "f": -heights[j]},
+                           {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+        top = max(-float(solve_nlp(solver, x0=x0, lbx=lim.q_min, ubx=lim.q_max)["f"])
+                  for x0 in np.linspace(lim.q_min, lim.q_max, 5)[1:4])
+        if top < lim.z_min:
+            low.append(f"{label} reaches at most {top:.3f} m")
+    return (f"z_min = {lim.z_min} m is out of reach: " + ", ".join(low)) if low else ""
 
 
 def other_velocity_signs(n: int) -> list[np.ndarray]:
@@ -111,6 +130,12 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
         names += ["release angle psi"]; gs += [zd * np.cos(cfg.psi) - xd * np.sin(cfg.psi)]; lbg += [0.0]; ubg += [0.0]
         names += ["release direction"]; gs += [xd * np.cos(cfg.psi) + zd * np.sin(cfg.psi)]; lbg += [1e-3]; ubg += [ca.inf]
     names += ["acos guard of eq. (16) at release"]; gs += [guard_arg]; lbg += [-1 + cfg.guard]; ubg += [1 - cfg.guard]
+    # the moving joints at or above z_min too, as stage 2 keeps them along the whole swing ("height z_min"): a
+    # release pose with a joint below it is no stage-2 release state, so its d would be no bound to reach (a
+    # z_min of 1 m, above the elbow's reach, passed stage 1 and failed the swings after 46 s)
+    joint_heights = dyn.heights(qf, p)[:-1]
+    for j, pt in enumerate(dyn.moving_points[:-1]):
+        names += [f"height of joint {pt + 1} >= z_min"]; gs += [joint_heights[j]]; lbg += [lim.z_min]; ubg += [ca.inf]
     w = ca.vertcat(ql, vl)
     lbw = np.r_[lim.q_min, -vmax]
     ubw = np.r_[lim.q_max, vmax]
@@ -144,11 +169,12 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
         if best is None or dv > best[0] + 1e-9:
             best = (dv, np.array(sol["x"]).ravel(), np.array(sol["g"]).ravel())
     if best is None:
+        low = _below_z_min(dyn, cfg, p, qf, ql)
         raise PlanError(
             f"stage 1 (eq. (4)) found no feasible release state in {len(starts)} starts (IPOPT: {sorted(set(stats))}); "
-            "the limits or the release angle psi cannot be met",
+            "the limits or the release angle psi cannot be met" + (f"; {low}" if low else ""),
             binding=[f"release angle psi = {np.degrees(cfg.psi):.1f} deg" if cfg.psi is not None else "position/velocity limits",
-                     f"release height >= {lim.z_min} m"],
+                     f"release height and joint heights >= z_min = {lim.z_min} m"],
         )
     dv, wopt, gopt = best
     q_e, qd_e = wopt[:n], wopt[n:]

@@ -713,7 +713,10 @@ def test_unreachable_release_angle_fails_cleanly(base_cfg, tmp_path):
     assert not out.exists()
 
 
-def test_planner_stopped_by_sigterm_exits_143_and_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
+@pytest.mark.parametrize("signame,code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_planner_stopped_by_a_signal_exits_with_its_code_and_keeps_earlier_results(base_cfg, lwr_plan, tmp_path,
+                                                                                   signame, code):
+    # SIGINT (Ctrl-C) printed a 33-line traceback of wherever the plan was; now one line, as SIGTERM
     import shutil
     import signal
     import time
@@ -729,11 +732,18 @@ def test_planner_stopped_by_sigterm_exits_143_and_keeps_earlier_results(base_cfg
     c["release"]["psi_deg"] = 45.0
     cfgfile = tmp_path / "psi45.toml"
     cfgfile.write_text(tomli_w.dumps(c))
+    # SIGINT at its default even where this process was started with it ignored (a background job), as a
+    # terminal's Ctrl-C finds it
     proc = subprocess.Popen([sys.executable, "-m", "planner", "--config", str(cfgfile), "--out", str(out), "--quiet"],
-                            cwd=ROOT)
+                            cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(2.0)                 # past the imports: in stage 1 or 2
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=60) == 143
+    proc.send_signal(getattr(signal, signame))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert "Traceback" not in err, err
+    if signame == "SIGINT":
+        assert "planner: interrupted" in err.strip().splitlines()[-1], err
     assert (out / "plan.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plan", "psi45.toml"]
 
@@ -792,6 +802,27 @@ def test_fields_left_out_take_the_default_config_values(base_cfg):
     with pytest.raises(PlanError, match="missing field 'tau_max'"):
         load_config({"plant": {"stiffness_parameter": "wrist.Ks"},
                      "limits": {k: v for k, v in base_cfg["limits"].items() if k != "tau_max"}})
+
+
+def test_a_z_min_above_a_joints_reach_fails_in_stage_1_naming_the_joint(base_cfg):
+    # z_min bounds every moving joint and the ball holder along the swing: stage 1 now asks it of the joints at
+    # the release too (a z_min of 1 m, above the elbow's reach, passed stage 1 and failed the swings after 46 s)
+    from planner.stage1 import solve_stage1
+
+    c = small(base_cfg)
+    c["limits"]["z_min"] = 1.0
+    with pytest.raises(PlanError, match=r"z_min = 1.0 m is out of reach: joint 2 reaches at most 0.71\d m"):
+        plan(c)
+    # where it is in reach, the release pose keeps every moving joint above it
+    c["limits"]["z_min"] = 0.6
+    cfg = load_config(c)
+    plant = load_plant(cfg.model)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    p = plant.parameter_vector(cfg.overrides)
+    st1 = solve_stage1(dyn, cfg, p, cfg.k, quiet=True)
+    qf = np.zeros(dyn.npos)
+    qf[dyn.link_idx] = st1.q_e
+    assert np.array(dyn.heights(qf, p)).min() >= 0.6 - 1e-6
 
 
 def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
