@@ -359,3 +359,14 @@ def test_an_integrator_that_does_not_apply_to_the_fmu_is_refused(tmp_path, synpl
 def test_an_empty_scenario_name_is_not_the_default_scenario(tmp_path, synplan, fmu_paths, capsys):
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "")
     assert code == 2 and "scenario '' is not defined" in err and not (tmp_path / "run").exists(), err
+
+
+def test_ctrl_c_ends_the_cli_with_one_line_and_130():
+    # it printed a full traceback of wherever the run was; the interrupt is raised in the CLI's main here
+    code = ("import runpy, cosim.cli\n"
+            "def interrupted(argv=None):\n    raise KeyboardInterrupt\n"
+            "cosim.cli.main = interrupted\n"
+            "runpy.run_module('cosim', run_name='__main__')\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip().startswith("cosim: interrupted;") and len(proc.stderr.strip().splitlines()) == 1
