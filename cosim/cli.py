@@ -42,7 +42,11 @@ def _run(args) -> int:
 
     from atomicdir import NotAResultFolder, check_replaceable
 
-    bad_input = (ConfigError, PlanMismatch, FmuError, CosimError, RobotModelError, NotAResultFolder)
+    from model import ParameterRangeError
+
+    # ParameterRangeError: a parameter value outside its Modelica declaration's range (a plan's or a scenario's) is
+    # bad input, whichever block finds it first
+    bad_input = (ConfigError, PlanMismatch, FmuError, CosimError, RobotModelError, NotAResultFolder, ParameterRangeError)
     try:
         from .can_bus import TransportConfigError
         from .can_faults import FaultConfigError

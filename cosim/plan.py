@@ -7,8 +7,16 @@ Input: a plan directory (written by `python -m planner`):
   release instant and state (eq. (2)-(4)), theta_e and psi (eq. (16)), the limits used,
   the planned distance.
 Output: a `Plan` (arrays in SI units, radians) checked against the CasADi plant:
-model name, parameter names, joint count. Any mismatch raises `PlanMismatch` naming
-the file and field.
+model name, parameter names and declared ranges, joint count. Anything the reader cannot use
+raises `PlanMismatch` naming the file and the field, column or line, before any run:
+- plan.json: a `format` other than one of SUPPORTED_FORMATS (a plan without `format`, like
+  cosim/synthetic_plan.py's, is read by its field names); every field read must have its type
+  (numbers finite, not strings or booleans; objects where objects belong); the limits must be
+  finite, of the joint (or motor) count, velocity/torque/torque-rate limits > 0, min < max;
+- trajectory.csv: every cell of the columns read a finite number; t increasing from 0 on the
+  1 kHz grid of the FRI controller (CONTROLLER_RATE_HZ: the client plays one sample per 1 ms tick),
+  the rate plan.json `timing.sample_rate` states when it states one; the trajectory must reach the
+  release instant t_e (to within one sample).
 """
 from __future__ import annotations
 
@@ -19,6 +27,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+# plan.json `format` values this reader understands (planner/outputs.py writes the first)
+SUPPORTED_FORMATS = ("longest-pitch-plan/1",)
+# the FRI controller's cycle: the co-simulation's client plays one trajectory sample per 1 ms tick, so the plan
+# must be sampled at this rate (a 500 Hz plan would be interpolated into references the planner never checked)
+CONTROLLER_RATE_HZ = 1000.0
+_GRID_TOL_S = 1e-6          # off-grid tolerance of t (0.1 % of a tick; the planner writes t to 9 digits)
 
 
 class PlanMismatch(ValueError):
@@ -62,13 +77,15 @@ class Plan:
     limits: Limits
     raw: dict = field(repr=False, default_factory=dict)
     swing: np.ndarray | None = None  # per sample: True on the VHC swing segment (trajectory.csv `segment`)
+    parameters_field: str = "parameters"  # the plan.json field the parameters were read from (for messages)
 
     @property
     def n_joints(self) -> int:
         return self.q.shape[1]
 
 
-def _first(d: dict, *keys, where: str, required=True, default=None):
+def _lookup(d: dict, *keys):
+    """(key, value) of the first dotted key of `keys` present in `d` with a value that is not null, else (None, None)."""
     for k in keys:
         cur = d
         ok = True
@@ -79,44 +96,190 @@ def _first(d: dict, *keys, where: str, required=True, default=None):
                 ok = False
                 break
         if ok and cur is not None:
-            return cur
+            return k, cur
+    return None, None
+
+
+def _first(d: dict, *keys, where: str, required=True, default=None):
+    key, value = _lookup(d, *keys)
+    if key is not None:
+        return value
     if required:
         raise PlanMismatch(f"{where}: field {' / '.join(keys)} is missing")
     return default
 
 
-def _vec(v, n, where, name, deg=False):
+def _is_number(v) -> bool:
+    """A JSON number (not a string, not a boolean) that fits a float (an integer of 400 digits does not)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
     try:
-        a = np.atleast_1d(np.asarray(v, dtype=float))
-    except (TypeError, ValueError):
-        raise PlanMismatch(f"{where}: {name} must be a number or list of numbers, got {v!r}") from None
-    if a.size == 1 and n > 1:
-        a = np.full(n, float(a[0]))
+        float(v)
+    except OverflowError:
+        return False
+    return True
+
+
+def _show(v) -> str:
+    """repr of a value for a message, cut at 80 characters."""
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _number(v, where: str, name: str, positive: bool = False) -> float:
+    """A JSON number, finite (json reads NaN and Infinity), > 0 if `positive`; not a string or a boolean."""
+    if not _is_number(v) or not math.isfinite(v):
+        raise PlanMismatch(f"{where}: {name} must be a finite number, got {_show(v)}")
+    if positive and not v > 0:
+        raise PlanMismatch(f"{where}: {name} must be > 0, got {_show(v)}")
+    return float(v)
+
+
+def _vec(v, n, where, name, deg=False, scalar_ok=True):
+    """A list of n finite numbers (or, with `scalar_ok`, one number for all n)."""
+    if _is_number(v) and scalar_ok:
+        items = [v] * n
+    elif isinstance(v, list) and all(_is_number(x) for x in v):
+        items = v
+    else:
+        what = "a number or a list of numbers" if scalar_ok else "a list of numbers"
+        raise PlanMismatch(f"{where}: {name} must be {what}, got {_show(v)}")
+    a = np.array(items, dtype=float)
     if a.size != n:
         raise PlanMismatch(f"{where}: {name} has {a.size} entries, expected {n}")
+    if not np.all(np.isfinite(a)):
+        raise PlanMismatch(f"{where}: {name} must be finite numbers, got {_show(v)}")
     return np.radians(a) if deg else a
+
+
+def _object(raw: dict, key: str, where: str) -> None:
+    """plan.json `key` (dotted) must be a JSON object when present: its fields are read below."""
+    value = raw
+    for part in key.split("."):
+        if not isinstance(value, dict) or value.get(part) is None:
+            return
+        value = value[part]
+    if not isinstance(value, dict):
+        raise PlanMismatch(f"{where}: {key} must be an object, got {_show(value)}")
 
 
 def _limits(raw: dict, n: int, m: int, where: str) -> Limits:
     lim = _first(raw, "limits", where=where)
-    w = f"{where} [limits]"
+    if not isinstance(lim, dict):
+        raise PlanMismatch(f"{where}: limits must be an object, got {_show(lim)}")
 
-    def get(names, size, required=True):
+    def get(names, size, required=True, positive=False):
         for name in names:
             if name in lim and lim[name] is not None:
-                return _vec(lim[name], size, w, name, deg=name.endswith("_deg") or name.endswith("_deg_s"))
+                a = _vec(lim[name], size, where, f"limits.{name}", deg=name.endswith("_deg") or name.endswith("_deg_s"))
+                if positive and not np.all(a > 0):
+                    # a bound |v| <= limit: a negative or zero limit leaves nothing (the controller refused it
+                    # mid-run, after the run folder's .failed sibling was made)
+                    raise PlanMismatch(f"{where}: limits.{name} must be > 0 for every joint (a bound on |value|), "
+                                       f"got {_show(lim[name])}")
+                return a
         if required:
-            raise PlanMismatch(f"{w}: none of {names} given")
+            raise PlanMismatch(f"{where}: limits: none of {names} given")
         return None
 
-    return Limits(
+    limits = Limits(
         q_min=get(["q_min", "q_min_deg"], n), q_max=get(["q_max", "q_max_deg"], n),
-        dq_max=get(["qd_max", "dq_max", "qd_max_deg_s", "dq_max_deg_s"], n),
-        tau_max=get(["tau_max"], n), tau_rate_max=get(["tau_rate_max", "dtau_max"], n, required=False),
+        dq_max=get(["qd_max", "dq_max", "qd_max_deg_s", "dq_max_deg_s"], n, positive=True),
+        tau_max=get(["tau_max"], n, positive=True),
+        tau_rate_max=get(["tau_rate_max", "dtau_max"], n, required=False, positive=True),
         motor_q_min=get(["motor_q_min", "motor_q_min_deg"], m, required=False),
         motor_q_max=get(["motor_q_max", "motor_q_max_deg"], m, required=False),
-        motor_dq_max=get(["motor_qd_max", "motor_dq_max", "motor_qd_max_deg_s"], m, required=False),
+        motor_dq_max=get(["motor_qd_max", "motor_dq_max", "motor_qd_max_deg_s"], m, required=False, positive=True),
     )
+    for lo, hi, name in ((limits.q_min, limits.q_max, "q"), (limits.motor_q_min, limits.motor_q_max, "motor_q")):
+        if (lo is None) != (hi is None):
+            raise PlanMismatch(f"{where}: limits.{name}_min and limits.{name}_max must be given together (one is missing)")
+        if lo is not None and not np.all(lo < hi):
+            k = int(np.argmin(hi - lo))
+            raise PlanMismatch(f"{where}: limits.{name}_min must be below limits.{name}_max, entry {k + 1} is "
+                               f"{lo[k]:g} >= {hi[k]:g} rad")
+    return limits
+
+
+def _check_format(raw: dict, where: str) -> None:
+    """plan.json `format`: one this reader understands, or none (a plan read by its field names)."""
+    fmt = raw.get("format")
+    if fmt is None:
+        return
+    if not isinstance(fmt, str):
+        raise PlanMismatch(f"{where}: format must be a string like {SUPPORTED_FORMATS[-1]!r}, got {_show(fmt)}")
+    if fmt not in SUPPORTED_FORMATS:
+        family = SUPPORTED_FORMATS[-1].rsplit("/", 1)[0]
+        hint = (" (a newer or unknown version of the planner's format: update the co-simulation or re-plan)"
+                if fmt.startswith(family + "/") else " (not a plan of this project's planner)")
+        raise PlanMismatch(f"{where}: format {_show(fmt)} is not supported; this reader reads "
+                           f"{', '.join(map(repr, SUPPORTED_FORMATS))}{hint}")
+
+
+def _read_json(pj: Path) -> dict:
+    try:
+        text = pj.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise PlanMismatch(f"{pj} is not UTF-8 text") from None
+    except OSError as exc:
+        raise PlanMismatch(f"{pj} cannot be read: {exc.strerror or exc}") from None
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise PlanMismatch(f"{pj} is not valid JSON: {exc}") from None
+    if not isinstance(raw, dict):
+        raise PlanMismatch(f"{pj}: expected a JSON object")
+    return raw
+
+
+def _numeric_columns(df: pd.DataFrame, cols: list[str], tc: Path) -> np.ndarray:
+    """The columns as floats; the first cell that is empty, text or not finite is named by line and column."""
+    arr = df[cols].apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)  # text -> NaN
+    bad = ~np.isfinite(arr)
+    if not bad.any():
+        return arr
+    r, c = map(int, np.argwhere(bad)[0])
+    rows = int(bad.any(axis=1).sum())
+    # the cell as written (the parsed frame reads empty, "nan" and "NA" alike)
+    try:
+        cell = pd.read_csv(tc, dtype=str, keep_default_na=False)[cols[c]].iloc[r].strip()
+    except Exception:  # noqa: BLE001 - only for the message
+        cell = ""
+    if cell == "":
+        what = "is empty"
+    else:
+        try:
+            float(cell)
+            what = f"is {_show(cell)}, not a finite number"
+        except ValueError:
+            what = f"is {_show(cell)}, not a number"
+    raise PlanMismatch(f"{tc}: line {r + 2}, column {cols[c]} {what} "
+                       f"({rows} such row{'s' if rows != 1 else ''}): truncated or edited?")
+
+
+def _check_sample_rate(t: np.ndarray, raw: dict, tc: Path, pj: Path) -> None:
+    """t on the controller's 1 kHz grid, and at the rate that plan.json states (timing.sample_rate), if any."""
+    stated = (raw.get("timing") or {}).get("sample_rate")      # timing is an object when given (_object)
+    if stated is not None:
+        stated = _number(stated, str(pj), "timing.sample_rate", positive=True)
+    dt = np.diff(t)
+    step = float(np.median(dt))
+    uniform = bool(np.all(np.abs(dt - step) <= _GRID_TOL_S))
+    rate = 1.0 / step
+    need = "the co-simulation's 1 kHz FRI controller plays one sample per 1 ms tick"
+    if uniform and stated is not None and abs(rate - stated) > 1e-3 * stated:
+        raise PlanMismatch(f"{tc} is sampled every {step * 1e3:.6g} ms ({rate:.6g} Hz), but {pj} timing.sample_rate "
+                           f"states {stated:g} Hz: resampled or edited? ({need})")
+    if uniform and abs(step - 1.0 / CONTROLLER_RATE_HZ) > _GRID_TOL_S:
+        origin = f" ({pj} timing.sample_rate = {stated:g} Hz)" if stated is not None else ""
+        raise PlanMismatch(f"{tc} is sampled every {step * 1e3:.6g} ms ({rate:.6g} Hz){origin}; {need}: "
+                           f"re-plan at 1 kHz ([output] sample_rate = {CONTROLLER_RATE_HZ:g} of the planner config)")
+    grid = np.arange(len(t)) / CONTROLLER_RATE_HZ
+    off = np.nonzero(np.abs(t - grid) > _GRID_TOL_S)[0]
+    if off.size:
+        k = int(off[0])
+        raise PlanMismatch(f"{tc}: line {k + 2}, t = {t[k]:.9g} s is off the 1 kHz grid (expected {grid[k]:.9g} s; "
+                           f"{off.size} such rows): samples missing or edited? ({need})")
 
 
 def load_plan(directory: str | Path, plant=None) -> Plan:
@@ -126,20 +289,24 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
     if directory.is_file():
         raise PlanMismatch(f"plan {directory} is a file: give the planner's output folder (the one that holds "
                            f"plan.json and trajectory.csv, e.g. {directory.parent})")
+    if not directory.exists():
+        raise PlanMismatch(f"plan folder {directory} does not exist (run `make plan`)")
     for f in (pj, tc):
-        if not f.is_file():
+        if f.is_dir():
+            raise PlanMismatch(f"plan file {f} is a folder, not a file (the planner writes {f.name} as a file)")
+        if not f.exists():
             raise PlanMismatch(f"plan file {f} does not exist (run `make plan`)")
-    try:
-        raw = json.loads(pj.read_text())
-    except json.JSONDecodeError as exc:
-        raise PlanMismatch(f"{pj} is not valid JSON: {exc}") from None
-    if not isinstance(raw, dict):
-        raise PlanMismatch(f"{pj}: expected a JSON object")
+        if not f.is_file():
+            raise PlanMismatch(f"plan file {f} is not a regular file")
+    raw = _read_json(pj)
+    where = str(pj)
+    _check_format(raw, where)          # before any field: another format's fields may mean something else
+    for key in ("release", "timing", "limits"):       # their fields are read below ("plant" may be the model name)
+        _object(raw, key, where)
     try:
         df = pd.read_csv(tc)
     except Exception as exc:  # noqa: BLE001 - any parse failure of the CSV is a broken plan
         raise PlanMismatch(f"{tc} cannot be read as CSV: {exc}") from None
-    where = str(pj)
     cols = list(df.columns)
     n = len([c for c in cols if c.startswith("q") and c[1:].isdigit()])
     motors = sorted({int(c[5:]) for c in cols if c.startswith("delta") and c[5:].isdigit()})
@@ -150,59 +317,84 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
     missing = [c for c in need if c not in cols]
     if missing:
         raise PlanMismatch(f"{tc}: columns {missing} are missing (has {cols})")
-    arr = df[need].to_numpy(dtype=float)
-    if not np.all(np.isfinite(arr)):
-        # name the first bad cell: an empty one is a truncated or hand-edited file (its line, header = line 1)
-        r, c = map(int, np.argwhere(~np.isfinite(arr))[0])
-        raise PlanMismatch(f"{tc}: line {r + 2}, column {need[c]} is empty or not a finite number "
-                           f"({int((~np.isfinite(arr)).any(axis=1).sum())} such rows): truncated or edited?")
-    t = df["t"].to_numpy(float)
-    if len(t) < 3 or np.any(np.diff(t) <= 0):
-        raise PlanMismatch(f"{tc}: time column t must be increasing with at least 3 samples")
+    ddq_cols = [f"ddq{i}" for i in range(1, n + 1)]
+    has_ddq = all(c in cols for c in ddq_cols)
+    arr = _numeric_columns(df, need + (ddq_cols if has_ddq else []), tc)
+    col = {c: arr[:, i] for i, c in enumerate(need + (ddq_cols if has_ddq else []))}
+
+    def block(names):
+        return np.column_stack([col[c] for c in names])
+
+    t = col["t"]
+    if len(t) < 3:
+        raise PlanMismatch(f"{tc}: the trajectory needs at least 3 samples, has {len(t)}")
+    back = np.nonzero(np.diff(t) <= 0)[0]
+    if back.size:
+        k = int(back[0]) + 1
+        raise PlanMismatch(f"{tc}: time column t must be increasing: line {k + 2} has t = {t[k]:.9g} s after "
+                           f"t = {t[k - 1]:.9g} s")
     if abs(t[0]) > 1e-9:
         raise PlanMismatch(f"{tc}: the trajectory must start at t = 0 (starts at {t[0]})")
-    ddq = (df[[f"ddq{i}" for i in range(1, n + 1)]].to_numpy(float) if all(f"ddq{i}" in cols for i in range(1, n + 1))
-           else np.gradient(df[[f"dq{i}" for i in range(1, n + 1)]].to_numpy(float), t, axis=0))
+    _check_sample_rate(t, raw, tc, pj)
+    q_cols, dq_cols = [f"q{i}" for i in range(1, n + 1)], [f"dq{i}" for i in range(1, n + 1)]
+    ddq = block(ddq_cols) if has_ddq else np.gradient(block(dq_cols), t, axis=0)
 
     model = _first(raw, "plant.model", "plant_name", "model", "plant", where=where)
     if isinstance(model, dict):
-        model = _first(model, "model", "name", where=where)
-    params = _first(raw, "plant.parameters_used", "parameters", "plant.parameters", "plant.parameter_overrides", where=where,
-                    required=False, default={})
+        model = _first(model, "model", "name", where=where + " plant")
+    if not isinstance(model, str) or not model:
+        raise PlanMismatch(f"{where}: the plant model must be a Modelica class name (a string), got {_show(model)}")
+    params_key, params = _lookup(raw, "plant.parameters_used", "parameters", "plant.parameters", "plant.parameter_overrides")
+    params_key = params_key or "plant.parameters_used"
+    params = {} if params is None else params
     if not isinstance(params, dict):
-        raise PlanMismatch(f"{where}: parameters must be an object name -> value")
-    params = {k: float(v) for k, v in params.items()}
+        raise PlanMismatch(f"{where}: {params_key} must be an object name -> value, got {_show(params)}")
+    params = {k: _number(v, where, f'{params_key}["{k}"]') for k, v in params.items()}
     rel = _first(raw, "release", where=where, required=False, default={}) or {}
-    release_time = float(_first(raw, "release.t_e", "release_time", "release.t", "timing.t_e", where=where,
-                                required=False, default=t[-1]))
+    t_key, release_time = _lookup(raw, "release.t_e", "release_time", "release.t", "timing.t_e")
+    if t_key is None:
+        t_key, release_time = "release.t_e", float(t[-1])
+    release_time = _number(release_time, where, t_key)
     # the 1 kHz samples may stop just short of the release instant (at most one sample)
-    if not (t[0] < release_time <= t[-1] + 1.0001 * (t[-1] - t[-2])):
-        raise PlanMismatch(f"{where}: release time {release_time} s is outside the trajectory [{t[0]}, {t[-1]}] s")
-    psi = float(_first(raw, "release.psi", "psi", where=where))
-    theta_e = _first(raw, "release.theta_e", "theta_e", where=where, required=False)
+    if not release_time > t[0]:
+        raise PlanMismatch(f"{where}: {t_key} = {release_time:g} s must be after the trajectory's start (t = 0)")
+    if release_time > t[-1] + 1.0001 * (t[-1] - t[-2]):
+        raise PlanMismatch(f"{tc} ends at t = {t[-1]:g} s ({len(t)} samples), before the release time "
+                           f"{t_key} = {release_time:g} s of {pj}: cut short? (the planner's trajectory runs to "
+                           f"the release, within one sample of it)")
+    psi = _number(_first(raw, "release.psi", "psi", where=where), where, "release.psi")
+    theta_key, theta_e = _lookup(raw, "release.theta_e", "theta_e")
+    theta_e = float("nan") if theta_key is None else _number(theta_e, where, theta_key)
     planned = _first(raw, "distance.planned", "planned_distance", "planned_distance_m", where=where)
-    if not isinstance(planned, (int, float)) or not math.isfinite(planned):
-        raise PlanMismatch(f"{where}: the planned distance must be a number, got {planned!r}")
+    if not _is_number(planned) or not math.isfinite(planned) or not planned > 0:
+        # the co-simulated distance is compared relative to it
+        raise PlanMismatch(f"{where}: the planned distance must be a positive number, got {_show(planned)}")
     planned = float(planned)
-    ee = np.array([float(_first(rel, k, f"{k}_e", where=where + " [release]")) for k in ("x", "z", "xd", "zd")])
-    q_e = _vec(_first(rel, "q_e", "q", where=where + " [release]"), n, where, "release.q_e")
-    dq_e = _vec(_first(rel, "qd_e", "dq_e", "qd", where=where + " [release]"), n, where, "release.qd_e")
+    ee = []
+    for k in ("x", "z", "xd", "zd"):
+        key, value = _lookup(rel, k, f"{k}_e")
+        if key is None:
+            raise PlanMismatch(f"{where}: field release.{k} / release.{k}_e is missing")
+        ee.append(_number(value, where, f"release.{key}"))
+    ee = np.array(ee)
+    q_e = _vec(_first(rel, "q_e", "q", where=where + " release"), n, where, "release.q_e", scalar_ok=False)
+    dq_e = _vec(_first(rel, "qd_e", "dq_e", "qd", where=where + " release"), n, where, "release.qd_e", scalar_ok=False)
     plan = Plan(
-        directory=directory, model=str(model), parameters=params, t=t,
-        q=df[[f"q{i}" for i in range(1, n + 1)]].to_numpy(float), dq=df[[f"dq{i}" for i in range(1, n + 1)]].to_numpy(float),
-        ddq=ddq, motor_q=df[[f"delta{j}" for j in motors]].to_numpy(float),
-        motor_dq=df[[f"ddelta{j}" for j in motors]].to_numpy(float),
-        tau=df[[f"tau{i}" for i in range(1, n + 1)]].to_numpy(float),
+        directory=directory, model=model, parameters=params, t=t,
+        q=block(q_cols), dq=block(dq_cols), ddq=ddq,
+        motor_q=block([f"delta{j}" for j in motors]) if motors else np.zeros((len(t), 0)),
+        motor_dq=block([f"ddelta{j}" for j in motors]) if motors else np.zeros((len(t), 0)),
+        tau=block([f"tau{i}" for i in range(1, n + 1)]),
         release_time=release_time, release_q=q_e, release_dq=dq_e, release_ee=ee, psi=psi,
-        theta_e=float(theta_e) if theta_e is not None else float("nan"), planned_distance=planned,
-        limits=_limits(raw, n, len(motors), where), raw=raw,
+        theta_e=theta_e, planned_distance=planned,
+        limits=_limits(raw, n, len(motors), where), raw=raw, parameters_field=params_key,
     )
     plan.swing = df["segment"].to_numpy() == "swing" if "segment" in cols else None
+    if plant is not None:
+        check_against_plant(plan, plant)   # before chain_geometry: an unknown parameter name is named, not a KeyError
     if math.isnan(plan.theta_e) and plant is not None:
         lengths, z0 = chain_geometry(plant, params, n)
         plan.theta_e = float(path_variable(q_e[None, :], psi, lengths, z0)[0])
-    if plant is not None:
-        check_against_plant(plan, plant)
     return plan
 
 
@@ -225,6 +417,11 @@ def check_against_plant(plan: Plan, plant) -> None:
     unknown = sorted(set(plan.parameters) - set(plant.parameter_names))
     if unknown:
         raise PlanMismatch(f"{where}: parameters {unknown} are not parameters of {plant.name}")
+    bad = plant.out_of_range(plan.parameters)
+    if bad:
+        # a negative or NaN Ks is not a plant: the FMU would take it, the controller's model refused it mid-setup
+        raise PlanMismatch(f"{where}: {plan.parameters_field}: {'; '.join(bad)} (the declarations in {plant.name}'s "
+                           f"Modelica source)")
     if plan.n_joints != len(plant.input_names):
         raise PlanMismatch(f"{where}: the plan has {plan.n_joints} joints, {plant.name} has {len(plant.input_names)} inputs")
     n_motor = len(plant.positions) - plan.n_joints

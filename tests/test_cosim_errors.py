@@ -137,6 +137,163 @@ def test_plan_not_matching_the_plant(tmp_path, synplan, fmu_paths, capsys, case,
     assert not (tmp_path / "run").exists()
 
 
+# One edit of a copy of the plan each (a user test on copies of out/plan, 2026-12): exit 2 before the run, one
+# message naming plan.json or trajectory.csv and the field, column or line; no run folder, no .failed folder.
+# Each was a traceback (exit 1), an exit 3 with a .failed folder, a misleading message or no refusal at all.
+def _set(path, value):
+    """Edit of plan.json: set the dotted `path` ("limits.tau_max.0" indexes a list) to `value`."""
+    def edit(p):
+        *parents, last = path.split(".")
+        cur = p
+        for part in parents:
+            cur = cur[int(part)] if isinstance(cur, list) else cur.setdefault(part, {})
+        if isinstance(cur, list):
+            cur[int(last)] = value
+        else:
+            cur[last] = value
+    return edit
+
+
+def _cell(line, column, text):
+    """Edit of trajectory.csv's text: the cell of `column` on file line `line` (header = line 1) set to `text`."""
+    def edit(lines):
+        head = lines[0].split(",")
+        row = lines[line - 1].split(",")
+        row[head.index(column)] = text
+        lines[line - 1] = ",".join(row)
+        return lines
+    return edit
+
+
+def _write_plan(tmp_path, synplan, json_edits=(), csv_lines=None):
+    d = tmp_path / "plan"
+    shutil.copytree(synplan, d)
+    data = json.loads((d / "plan.json").read_text())
+    for edit in json_edits:
+        edit(data)
+    (d / "plan.json").write_text(json.dumps(data))      # json writes NaN for a float nan, as json.loads reads it
+    if csv_lines:
+        lines = (d / "trajectory.csv").read_text().splitlines()
+        (d / "trajectory.csv").write_text("\n".join(csv_lines(lines)) + "\n")
+    return d
+
+
+NAN = float("nan")
+BAD_PLANS = [
+    # 1. a non-numeric cell (a pandas ValueError traceback); a non-finite one
+    ("csv-text-cell", (), _cell(11, "q3", "abc"), ["trajectory.csv: line 11, column q3 is 'abc', not a number"]),
+    ("csv-inf-cell", (), _cell(20, "tau2", "inf"), ["trajectory.csv: line 20, column tau2 is 'inf', not a finite number"]),
+    ("csv-text-in-ddq", (), _cell(7, "ddq1", "x"), ["trajectory.csv: line 7, column ddq1 is 'x', not a number"]),
+    # 2. the type of every plan.json field the reader uses (a ValueError traceback from cosim/plan.py)
+    ("t_e-text", [_set("release.t_e", "abc")], None, ["plan.json: release.t_e must be a finite number, got 'abc'"]),
+    ("psi-text", [_set("release.psi", "0.2")], None, ["plan.json: release.psi must be a finite number, got '0.2'"]),
+    ("theta_e-bool", [_set("theta_e", True)], None, ["plan.json: theta_e must be a finite number, got True"]),
+    ("x-text", [_set("release.x", "abc")], None, ["plan.json: release.x must be a finite number, got 'abc'"]),
+    ("q_e-text", [_set("release.q_e.1", "abc")], None, ["plan.json: release.q_e must be a list of numbers"]),
+    ("qd_e-scalar", [_set("release.qd_e", 1.0)], None, ["plan.json: release.qd_e must be a list of numbers, got 1.0"]),
+    ("distance-bool", [_set("planned_distance", True)], None, ["plan.json: the planned distance must be a positive number"]),
+    ("model-number", [_set("plant.model", 3)], None, ["plan.json: the plant model must be a Modelica class name"]),
+    # a parameter given as text: float("700") let it through before
+    ("parameter-text", [_set("parameters", {"wrist.Ks": "700"})], None,
+     ['plan.json: parameters["wrist.Ks"] must be a finite number, got \'700\'']),
+    ("release-not-object", [_set("release", "abc")], None, ["plan.json: release must be an object, got 'abc'"]),
+    ("limits-not-object", [_set("limits", [1, 2])], None, ["plan.json: limits must be an object, got [1, 2]"]),
+    # 3. a plant parameter NaN or outside its declared range (ParameterRangeError traceback, exit 1)
+    ("Ks-nan", [_set("plant.parameters_used", {"wrist.Ks": NAN})], None,
+     ['plan.json: plant.parameters_used["wrist.Ks"] must be a finite number, got nan']),
+    ("Ks-negative", [_set("plant.parameters_used", {"wrist.Ks": -200.0})], None,
+     ["plan.json: plant.parameters_used: wrist.Ks = -200 N.m/rad is outside its declared range"]),
+    # 4. every limit's sign, finiteness and length (a negative tau_max was exit 3 with a .failed folder)
+    ("tau_max-negative", [_set("limits.tau_max.0", -176.0)], None, ["plan.json: limits.tau_max must be > 0 for every joint"]),
+    ("qd_max-zero", [_set("limits.qd_max.2", 0.0)], None, ["plan.json: limits.qd_max must be > 0 for every joint"]),
+    ("tau_rate-nan", [_set("limits.tau_rate_max.1", NAN)], None, ["plan.json: limits.tau_rate_max must be finite numbers"]),
+    ("q_min-inf", [_set("limits.q_min.0", float("-inf"))], None, ["plan.json: limits.q_min must be finite numbers"]),
+    ("q_min-length", [_set("limits.q_min", [-0.6, -2.1])], None, ["plan.json: limits.q_min has 2 entries, expected 3"]),
+    ("tau_max-length", [_set("limits.tau_max", [176.0])], None, ["plan.json: limits.tau_max has 1 entries, expected 3"]),
+    ("q_min-above-q_max", [_set("limits.q_min.1", 2.5)], None,
+     ["plan.json: limits.q_min must be below limits.q_max, entry 2 is 2.5 >= 2.1 rad"]),
+    ("tau_max-text", [_set("limits.tau_max.2", "38")], None, ["plan.json: limits.tau_max must be a number or a list of numbers"]),
+    ("motor_dq_max-negative", [_set("limits.motor_qd_max", -3.2)], None, ["plan.json: limits.motor_qd_max must be > 0"]),
+    ("motor_q-half", [_set("limits.motor_q_min", -2.0)], None,
+     ["plan.json: limits.motor_q_min and limits.motor_q_max must be given together"]),
+    # 5. a format version this reader does not know (accepted without a word)
+    ("format-99", [_set("format", "longest-pitch-plan/99")], None,
+     ["plan.json: format 'longest-pitch-plan/99' is not supported; this reader reads 'longest-pitch-plan/1'"]),
+    ("format-other", [_set("format", "some-other-plan/1")], None, ["plan.json: format 'some-other-plan/1' is not supported"]),
+    ("format-number", [_set("format", 1)], None, ["plan.json: format must be a string"]),
+    # 6. a trajectory not at the 1 kHz the controller plays one sample per tick of (accepted, reported as 1 kHz)
+    ("500Hz-stated-1kHz", [_set("timing.sample_rate", 1000.0)], lambda L: [L[0]] + L[1::2],
+     ["trajectory.csv is sampled every 2 ms (500 Hz), but", "plan.json timing.sample_rate states 1000 Hz"]),
+    ("500Hz-unstated", (), lambda L: [L[0]] + L[1::2],
+     ["trajectory.csv is sampled every 2 ms (500 Hz)", "one sample per 1 ms tick", "[output] sample_rate = 1000"]),
+    ("500Hz-as-planned", [_set("timing.sample_rate", 500.0)], lambda L: [L[0]] + L[1::2],
+     ["trajectory.csv is sampled every 2 ms (500 Hz) (", "plan.json timing.sample_rate = 500 Hz)", "re-plan at 1 kHz"]),
+    ("row-missing", (), lambda L: L[:100] + L[101:], ["trajectory.csv: line 101, t = 0.1 s is off the 1 kHz grid (expected 0.099 s"]),
+    ("t-not-increasing", (), lambda L: L[:50] + [L[49]] + L[50:], ["trajectory.csv: time column t must be increasing: "
+                                                                  "line 51 has t = 0.048 s after t = 0.048 s"]),
+    ("sample_rate-text", [_set("timing.sample_rate", "1 kHz")], None, ["plan.json: timing.sample_rate must be a finite number"]),
+    # 7. a trajectory cut short was blamed on plan.json's release time
+    ("cut-short", (), lambda L: L[:301],
+     ["trajectory.csv ends at t = 0.299 s (300 samples), before the release time release.t = 0.6 s of", "plan.json"]),
+]
+
+
+@pytest.mark.parametrize("json_edits, csv_lines, messages", [c[1:] for c in BAD_PLANS], ids=[c[0] for c in BAD_PLANS])
+def test_bad_plan_is_refused_before_the_run_naming_file_and_field(tmp_path, synplan, fmu_paths, capsys, json_edits,
+                                                                  csv_lines, messages):
+    d = _write_plan(tmp_path, synplan, json_edits, csv_lines)
+    code, out, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
+    assert code == 2, err
+    for message in messages:
+        assert message in err, err
+    assert err.count("cosim: error:") == 1 and "Traceback" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
+def test_plan_files_that_are_folders_are_named(tmp_path, synplan, fmu_paths, capsys):
+    # 8. a plan.json that is a folder was reported as "does not exist"
+    for name in ("plan.json", "trajectory.csv"):
+        d = tmp_path / name / "plan"
+        shutil.copytree(synplan, d)
+        (d / name).unlink()
+        (d / name).mkdir()
+        code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
+        assert code == 2 and f"{d / name} is a folder, not a file" in err and "does not exist" not in err, err
+    code, _, err = _cli(capsys, tmp_path / "nowhere", fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and "plan folder" in err and "nowhere does not exist" in err, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
+def test_plan_in_the_planners_format_is_read(tmp_path, synplan):
+    # what planner/outputs.py writes: its format, its field names and its stated sample rate are accepted
+    from cosim.plan import SUPPORTED_FORMATS, load_plan
+    from model import load_plant
+
+    d = _write_plan(tmp_path, synplan, [_set("format", "longest-pitch-plan/1"), _set("timing.sample_rate", 1000.0),
+                                        _set("release.t_e", 0.6), _set("plant.parameters_used", {"wrist.Ks": 700.0}),
+                                        _set("limits.motor_q_min", -2.09), _set("limits.motor_q_max", 2.09),
+                                        _set("limits.motor_qd_max", 3.2)])
+    plan = load_plan(d, load_plant("LWRPitch.LWR4PlusPitch"))
+    assert "longest-pitch-plan/1" in SUPPORTED_FORMATS
+    assert plan.release_time == 0.6 and plan.parameters == {"wrist.Ks": 700.0}
+    assert plan.limits.motor_q_min.tolist() == [-2.09] and plan.limits.motor_dq_max.tolist() == [3.2]
+
+
+def test_parameter_range_error_is_bad_input(tmp_path, synplan, fmu_paths, capsys, monkeypatch):
+    # a value outside a Modelica range found by any block before the run (the plant's parameter_vector raises
+    # ParameterRangeError) is exit 2 with its message, not a traceback (it was exit 1)
+    import cosim.run
+    from model import ParameterRangeError
+
+    def refuse(*args, **kwargs):
+        raise ParameterRangeError("plant LWRPitch.LWR4PlusPitch: wrist.Ks = -200 N.m/rad is outside its declared range")
+
+    monkeypatch.setattr(cosim.run, "load_plan", refuse)
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and "cosim: error: plant LWRPitch.LWR4PlusPitch: wrist.Ks = -200" in err, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
 def test_malformed_config(tmp_path, synplan, fmu_paths, capsys):
     cfg = tmp_path / "bad.toml"
     cfg.write_text(CONFIG.read_text().replace("stiffness = [2000.0, 2000.0, 0.0]", "stiffness = [2000.0, 2000.0]"))
