@@ -92,8 +92,10 @@ def _run(args) -> int:
         except Exception as exc:  # noqa: BLE001 - any failure of the run itself: keep its log, exit 3
             partial = getattr(exc, "partial_log", None)
             failed = write_failed(args.out, exc, partial_table(session, partial) if partial is not None else None)
-            print(f"cosim: the co-simulation failed: {exc}\n  partial log kept in {failed}/ (marked FAILED); "
-                  f"earlier results in {args.out}/ are untouched", file=sys.stderr)
+            earlier = (f"earlier results in {args.out}/ are untouched" if Path(args.out).exists()
+                       else f"nothing was written to {args.out}/")
+            print(f"cosim: the co-simulation failed: {exc}\n  partial log kept in {failed}/ (marked FAILED); {earlier}",
+                  file=sys.stderr)
             return 3
         write_run(result, args.out)
     except bad_input as exc:

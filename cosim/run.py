@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -363,6 +364,11 @@ def write_run(result: RunResult, out_dir: str | Path) -> Path:
         figure_joints(result, tmp / "fig4_joints.png")
         figure_flight(result, tmp / "fig3_flight.png")
         write_report(result, tmp / "report.md")
+    # a failed attempt's partial log next to it is superseded by this run: left there, it read as this folder's
+    # latest state (the CLI checked before the run that it holds only a failed run's files)
+    failed = failed_dir(out_dir)
+    if failed.is_dir() and not failed.is_symlink() and {e.name for e in failed.iterdir()} <= set(FAILED_FILES):
+        shutil.rmtree(failed, ignore_errors=True)
     return out_dir
 
 

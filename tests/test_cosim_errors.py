@@ -465,7 +465,13 @@ def test_diverging_simulation_keeps_partial_log_and_earlier_results(tmp_path, sy
     assert code == 3 and "diverged" in err
     failed = good_run.parent / f"{good_run.name}.failed"
     assert (failed / "FAILED").is_file() and (failed / "cosim_partial.csv").is_file()
-    assert _unchanged(good_run, before)
+    assert _unchanged(good_run, before) and "earlier results in" in err
+    # a later run that succeeds supersedes the failed attempt: its .failed folder went on standing beside it
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], good_run)
+    assert code == 0 and not failed.exists(), err
+    # a first run that fails says that nothing was written (it said "earlier results ... are untouched")
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "new", "--scenario", "stiff", config=cfg)
+    assert code == 3 and "nothing was written to" in err and not (tmp_path / "new").exists(), err
 
 
 def test_python_dash_m_cosim_exit_code(tmp_path, synplan, fmu_paths):
