@@ -20,6 +20,7 @@ from tomlconfig import DefaultConfig, check_fields, read_toml
 from .errors import PlanError
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "lwr4plus.toml"
+SWING_GUESSES = 5       # deterministic initial guesses of the swing NLP: stage2._initial_guesses' durations
 
 
 @dataclass
@@ -114,6 +115,9 @@ def _get(d: dict, key: str, where: str, kind, default=None, required=False):
     if kind is list:
         if not isinstance(val, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in val):
             raise PlanError(f"{where}: field '{key}' must be a list of numbers, got {val!r}")
+        # TOML has inf and nan: an inf limit overflowed in the degree conversion, a nan one reached IPOPT
+        if not all(math.isfinite(x) for x in val):
+            raise PlanError(f"{where}: every entry of '{key}' must be finite, got {val!r}")
         return [float(x) for x in val]
     if not isinstance(val, kind) or (kind in (int, float) and isinstance(val, bool)):
         raise PlanError(f"{where}: field '{key}' must be {kind.__name__}, got {val!r}")
@@ -147,8 +151,18 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
 
     deg = math.pi / 180
     overrides = pl.get("overrides", {})
-    if not isinstance(overrides, dict) or not all(isinstance(v, (int, float)) for v in overrides.values()):
+    if not isinstance(overrides, dict):
         raise PlanError(f"{w('plant')}: 'overrides' must be a table of parameter = number")
+    for name, v in overrides.items():
+        # a bool is an int in Python (true read as 1.0); an inf passes the declared min= of a mass and failed
+        # later, blamed on [limits] tau_max (the held-pose check)
+        if isinstance(v, dict):
+            raise PlanError(f"{w('plant')}: override '{name}' must be a number, got the table {v!r} (a dotted "
+                            f"parameter name is quoted: \"{name}.{next(iter(v), '')}\" = ...)")
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise PlanError(f"{w('plant')}: override '{name}' must be a number, got {v!r}")
+        if not math.isfinite(v):
+            raise PlanError(f"{w('plant')}: override '{name}' must be finite, got {v!r}")
     limits = Limits(
         q_min=[x * deg for x in _get(lim, "q_min_deg", w("limits"), list, required=True)],
         q_max=[x * deg for x in _get(lim, "q_max_deg", w("limits"), list, required=True)],
@@ -248,6 +262,13 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if not 0 < c.ks_min <= c.ks_init <= c.ks_max:
         raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max (got ks_min={c.ks_min}, "
                         f"ks_init={c.ks_init}, ks_max={c.ks_max})")
+    if c.stiffness_parameter in c.overrides:
+        # stage 2 optimises Ks, so an override of it was ignored by the plan, yet written to plan.json's
+        # parameters_used, from which the co-simulation then ran another plant than the one planned
+        raise PlanError(f"{w('plant')}: override '{c.stiffness_parameter}' is the stiffness parameter "
+                        f"([plant] stiffness_parameter), which the planner optimises within [stiffness] "
+                        f"ks_min..ks_max ({c.ks_min:g}..{c.ks_max:g} N m/rad); to fix Ks, set ks_min = ks_max "
+                        f"(and ks_init) to its value instead")
     if c.degree < 3 or c.grid < 4:
         raise PlanError(f"{w('vhc')}: degree must be >= 3 and grid >= 4 (got degree={c.degree}, grid={c.grid})")
     if c.screen_grid != 0 and c.screen_grid < 4:
@@ -273,8 +294,42 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         raise PlanError(f"{w('charging')}: screen_max_iter must be >= 1 (got {c.charging_screen_max_iter})")
     if c.multistart < 1 or c.swing_starts < 1:
         raise PlanError(f"{w('release')}/[vhc]: multistart and starts must be >= 1")
+    if c.swing_starts > SWING_GUESSES:
+        # stage2._initial_guesses has that many guess durations: more starts were silently cut to them
+        raise PlanError(f"{w('vhc')}: starts must be <= {SWING_GUESSES} (the swing NLP's deterministic initial "
+                        f"guesses; got {c.swing_starts})")
     if c.multistart_other_signs < 0:
         raise PlanError(f"{w('release')}: multistart_other_signs must be >= 0 (got {c.multistart_other_signs})")
+    if c.seed < 0:
+        # numpy's default_rng refuses a negative seed (a traceback in stage 1 before)
+        raise PlanError(f"{w('release')}: seed must be >= 0 (got {c.seed})")
+    if not 0 <= c.guard < 1:
+        # stage 1 bounds the acos argument of eq. (16) by [-1 + guard, 1 - guard] and stage 2 divides it by
+        # 1 - guard: guard >= 1 is an empty range, a negative one lets the argument leave [-1, 1] (acos NaN)
+        raise PlanError(f"{w('vhc')}: acos_guard must be in [0, 1) (the acos argument of eq. (16) is kept in "
+                        f"[-1 + guard, 1 - guard]), got {c.guard:g}")
+    if not 0 < c.alpha_min < 1:
+        # |alpha| is compared relative to its scale |B^T M| |P1|, a cosine of at most 1: alpha_min >= 1 leaves no
+        # swing, 0 divides by zero, a negative one turns the row around (-1: 40 s, then stage 2 failed)
+        raise PlanError(f"{w('vhc')}: alpha_min must be in (0, 1) (|alpha| of eq. (8a) relative to its scale, "
+                        f"at most 1), got {c.alpha_min:g}")
+    if not c.start_acc_min > 0:
+        # thetadd at a swing from rest: at 0 or below the start may be an equilibrium and the swing never starts
+        raise PlanError(f"{w('vhc')}: start_acceleration_min must be > 0 m/s^2, got {c.start_acc_min:g}")
+    if not 0 <= c.secondary_weight < 1:
+        # a judgment: the secondary term (effort in [0, 1] within the limits, or the swing time in s) only orders
+        # swings of the same pitch; at weight >= 1 it weighs as much as the pitch term Y_e / Y_target itself
+        raise PlanError(f"{w('vhc')}: secondary_weight must be in [0, 1) (the pitch term Y_e/Y_target is at most "
+                        f"1), got {c.secondary_weight:g}")
+    if not c.charging_speed_max > 0:
+        # its square bounds thetad_0^2 (a negative one read as its opposite); 0 made a charging swing that
+        # the search takes for a swing from rest (enabled = false turns charging off)
+        raise PlanError(f"{w('charging')}: speed_max must be > 0 m/s, got {c.charging_speed_max:g}")
+    if not 0 < c.onset_duration_min <= c.onset_duration_max:
+        # the segment's duration is a variable bounded by them (min > max: IPOPT's "LBX > UBX" traceback);
+        # a zero duration is no segment
+        raise PlanError(f"{w('charging')}: need 0 < duration_min <= duration_max (got duration_min="
+                        f"{c.onset_duration_min:g}, duration_max={c.onset_duration_max:g})")
     if not 0 <= c.clearance_time < 1:
         raise PlanError(f"{w('release')}: clearance_time must be in [0, 1) s")
     if not 0 < c.charging_weight < 1:

@@ -38,6 +38,14 @@ def _limits_used(dyn, cfg, k: float) -> dict:
     return lim
 
 
+def parameters_used(cfg, ks: float) -> dict:
+    """plan.json's `plant.parameters_used`: the overrides and the Ks that was planned. The co-simulation runs the
+    plant of these values, so the optimised Ks wins over an override of the stiffness parameter (config.py
+    refuses one; before, the override overwrote the planned Ks here and the co-simulation ran another plant)."""
+    others = {k: float(v) for k, v in cfg.overrides.items() if k != cfg.stiffness_parameter}
+    return {cfg.stiffness_parameter: _f(ks), **others}
+
+
 def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings) -> dict:
     plant = dyn.plant
     names = column_names(dyn)
@@ -51,7 +59,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         "format": "longest-pitch-plan/1",
         "plant": {"model": plant.name, "parameter_overrides": dict(cfg.overrides),
                   "stiffness_parameter": cfg.stiffness_parameter, "Ks": _f(sw.ks),
-                  "parameters_used": {cfg.stiffness_parameter: _f(sw.ks), **dict(cfg.overrides)},
+                  "parameters_used": parameters_used(cfg, sw.ks),
                   "coordinates": plant.positions, "inputs": plant.input_names, "csv_names": names},
         "config": {"source": cfg.source, "mode": cfg.mode, "psi": "free" if cfg.psi is None else _f(cfg.psi),
                    "degree": cfg.degree, "grid": cfg.grid, "secondary": cfg.secondary},

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -848,6 +849,32 @@ BAD_FIELDS = [
     ("plant", "model", "LWRPitch.NoSuchArm", r"\[plant\]: cannot load model 'LWRPitch.NoSuchArm'"),
     ("vhc", "grid", 2, r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"),
     ("stiffness", "ks_min", 6000.0, r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"),
+    # a user test (2026-12-17): values that passed these checks, then crashed (a traceback, exit 1), failed late
+    # or were silently ignored or misread
+    ("plant", "overrides", {"wrist.Ks": 900.0},
+     r"\[plant\]: override 'wrist.Ks' is the stiffness parameter .*optimises within \[stiffness\] ks_min..ks_max "
+     r"\(200..5000 N m/rad\); to fix Ks, set ks_min = ks_max"),
+    ("plant", "overrides", {"g": True}, r"\[plant\]: override 'g' must be a number, got True"),
+    ("plant", "overrides", {"m[1]": float("inf")}, r"\[plant\]: override 'm\[1\]' must be finite, got inf"),
+    ("plant", "overrides", {"wrist": {"Ks": 900.0}},
+     r"\[plant\]: override 'wrist' must be a number, got the table .*quoted: \"wrist.Ks\" = "),
+    ("charging", "duration_min", 5.0, r"\[charging\]: need 0 < duration_min <= duration_max \(got duration_min=5, "
+                                      r"duration_max=3\)"),
+    ("charging", "duration_min", 0.0, r"\[charging\]: need 0 < duration_min <= duration_max \(got duration_min=0,"),
+    ("charging", "speed_max", -2.0, r"\[charging\]: speed_max must be > 0 m/s, got -2"),
+    ("vhc", "acos_guard", 1.5, r"\[vhc\]: acos_guard must be in \[0, 1\) .*got 1.5"),
+    ("vhc", "acos_guard", -0.5, r"\[vhc\]: acos_guard must be in \[0, 1\) .*got -0.5"),
+    ("vhc", "alpha_min", -1.0, r"\[vhc\]: alpha_min must be in \(0, 1\) .*got -1"),
+    ("vhc", "alpha_min", 1.0, r"\[vhc\]: alpha_min must be in \(0, 1\) .*got 1"),
+    ("vhc", "start_acceleration_min", 0.0, r"\[vhc\]: start_acceleration_min must be > 0 m/s\^2, got 0"),
+    ("vhc", "secondary_weight", -1e-3, r"\[vhc\]: secondary_weight must be in \[0, 1\) .*got -0.001"),
+    ("vhc", "starts", 6, r"\[vhc\]: starts must be <= 5 .*got 6"),
+    ("release", "seed", -1, r"\[release\]: seed must be >= 0 \(got -1\)"),
+    ("limits", "qd_max_deg_s", [float("inf"), 128.0, 184.0],
+     r"\[limits\]: every entry of 'qd_max_deg_s' must be finite, got \[inf, 128.0, 184.0\]"),
+    ("limits", "tau_max", [float("nan"), 100.0, 38.0],
+     r"\[limits\]: every entry of 'tau_max' must be finite, got \[nan, 100.0, 38.0\]"),
+    ("vhc", "path_margin", [5e-4, float("nan"), 2e-3], r"\[vhc\]: every entry of 'path_margin' must be finite"),
 ]
 
 
@@ -872,6 +899,55 @@ def test_bad_config_field_is_named(base_cfg, section, key, value, message):
     c[section][key] = value
     with pytest.raises(PlanError, match=message):
         plan(c)
+
+
+def test_bad_config_field_names_the_file(base_cfg, tmp_path):
+    """The refusals above name the config file, as every message of config.py does: one of the user test's
+    fields from a TOML file (the stiffness override), through the CLI (exit 2, no output folder)."""
+    from planner.__main__ import main
+
+    c = small(base_cfg)
+    c["plant"]["overrides"] = {"wrist.Ks": 900.0}
+    path = tmp_path / "ks_override.toml"
+    path.write_text("\n".join(f"[{sec}]\n" + "\n".join(f"{k} = {_toml(v)}" for k, v in d.items())
+                              for sec, d in c.items()) + "\n")
+    with pytest.raises(PlanError, match=rf"^{re.escape(str(path))} \[plant\]: override 'wrist.Ks' is the stiffness"):
+        plan(str(path))
+    assert main(["--config", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert not (tmp_path / "out").exists()
+
+
+def _toml(v) -> str:
+    """A TOML value of the default config's kinds (enough for test_bad_config_field_names_the_file)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return json.dumps(v)
+
+
+@pytest.mark.xfail(strict=True, reason="raised by planner/dynamics.build_dynamics, which api._plan calls before "
+                                       "config.check_against_plant: the fix is in api.py or dynamics.py")
+def test_bad_stiffness_parameter_names_the_file(base_cfg):
+    c = small(base_cfg)
+    c["plant"]["stiffness_parameter"] = "wrist.nothing"
+    with pytest.raises(PlanError, match=r"^<dict config> \[plant\]: .*stiffness_parameter.*'wrist.nothing'"):
+        plan(c)
+
+
+def test_parameters_used_hold_the_planned_ks():
+    """plan.json's plant.parameters_used, from which the co-simulation builds its plant: the Ks that was planned,
+    whatever the overrides say (before, an override of the stiffness parameter overwrote it there while the plan
+    had optimised Ks; config.py now refuses such an override, this is the second line)."""
+    from types import SimpleNamespace
+
+    from planner.outputs import parameters_used
+
+    cfg = SimpleNamespace(stiffness_parameter="wrist.Ks", overrides={"wrist.Ks": 900.0, "m[1]": 5.0})
+    assert parameters_used(cfg, 200.0) == {"wrist.Ks": 200.0, "m[1]": 5.0}
+    assert parameters_used(SimpleNamespace(stiffness_parameter="wrist.Ks", overrides={}), 22.5) == {"wrist.Ks": 22.5}
 
 
 def test_charging_segment_is_screened_on_a_coarse_grid_first(base_cfg):
