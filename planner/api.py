@@ -101,7 +101,7 @@ def _plan(config, out_dir, quiet) -> PlanResult:
         plant = load_plant(cfg.model)
     except (ModelicaError, FileNotFoundError, KeyError) as e:
         raise PlanError(f"{cfg.source} [plant]: cannot load model '{cfg.model}': {e}") from None
-    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    dyn = build_dynamics(plant, cfg.stiffness_parameter, where=str(cfg.source))
     check_against_plant(cfg, dyn)
     try:
         p = plant.parameter_vector(cfg.overrides)
@@ -204,7 +204,7 @@ class _KSearch:
                     "the one swing candidate to realise could not be realised as a plan: ")
             return PlanError(lead + "; ".join(
                 f"{a['candidate']} swing at k = {a['k']:.4g} (Y_e/Y_target {a['Y_e/Y_target']:.3g}): {a['reason']}"
-                for a in failed), binding=list(dict.fromkeys(b for a in failed for b in a["binding"])))
+                for a in failed), binding=[b for a in failed for b in a["binding"]])
         return self.errors_all[-1]
 
     def _solve_first_swings_ahead(self) -> None:
@@ -283,7 +283,7 @@ class _KSearch:
             self.t_s2 += time.perf_counter() - tb
             if not cands:
                 self.attempts.append({"k": k, "d_opt": st1.d_opt, "Y_e/Y_target": None, "start": None,
-                                      "reached": False, "binding": [b for e in errors for b in e.binding],
+                                      "reached": False, "binding": list(dict.fromkeys(b for e in errors for b in e.binding)),
                                       "error": str(errors[-1])})
                 self.errors_all.append(errors[-1])
             # reached first; among reached ones the swing from rest (charging only when needed); then longer first
@@ -711,7 +711,7 @@ def _first_segment(dyn, cfg, prob, st1, sw, quiet):
             sw, onset = screened(solve_chained, cfg, sw, dyn, prob=prob, st1=st1, quiet=quiet)
         except PlanError as e_joint:
             raise PlanError(f"{e_onset.reason}; planned together with the swing: {e_joint.reason}",
-                            binding=list(dict.fromkeys(list(e_onset.binding) + list(e_joint.binding)))) from None
+                            binding=e_onset.binding + e_joint.binding) from None
         return sw, onset, False
 
 

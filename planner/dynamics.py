@@ -162,11 +162,12 @@ class ChainDynamics:
                 )
 
 
-def build_dynamics(plant, stiffness_parameter: str) -> ChainDynamics:
-    """Analyse `plant` (eq. (6), (9)): find link/motor coordinates, B, S^+ and the compliant joint."""
+def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> ChainDynamics:
+    """Analyse `plant` (eq. (6), (9)): find link/motor coordinates, B, S^+ and the compliant joint. `where` names
+    the config that gave `stiffness_parameter`, for the message."""
     if stiffness_parameter not in plant.parameter_names:
         raise PlanError(
-            f"config [plant].stiffness_parameter = '{stiffness_parameter}' is not a parameter of {plant.name} "
+            f"{where} [plant]: stiffness_parameter = '{stiffness_parameter}' is not a parameter of {plant.name} "
             f"(has: {', '.join(plant.parameter_names)})"
         )
     npos, nu = len(plant.positions), len(plant.input_names)

@@ -10,7 +10,7 @@ class PlanError(Exception):
     """
 
     def __init__(self, message: str, binding: list[str] | None = None):
-        self.binding = list(binding or [])
+        self.binding = list(dict.fromkeys(binding or []))   # each constraint once, in the order first named
         self.reason = message        # the message without its binding list: for an error that wraps this one
         if self.binding:
             sep = "" if message.endswith((".", ":")) else "."   # the message's own sentence ends before the list

@@ -435,7 +435,9 @@ class SwingProblem:
                     names.add(label)
             out += sorted(names)
             i += n
-        return out
+        # a label stands once, in the order first met: the path grid's rows and the release end's name the same
+        # limits (psi 70 deg listed "torque tau1" and "torque rate tau3" twice)
+        return list(dict.fromkeys(out))
 
 
 def _integrate_Y(dth, A, Bc, Y0, K: int):

@@ -558,6 +558,7 @@ def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
     assert not any(a["reached"] for a in swings)
     d = res.plan["distance"]
     assert not d["within_1_percent"] and d["limited_by"] and d["planned"] < 0.5 * d["d_opt"]
+    assert len(set(d["limited_by"])) == len(d["limited_by"]), d["limited_by"]      # each constraint named once
     check_limits(res)
 
 
@@ -959,8 +960,6 @@ def _toml(v) -> str:
     return json.dumps(v)
 
 
-@pytest.mark.xfail(strict=True, reason="raised by planner/dynamics.build_dynamics, which api._plan calls before "
-                                       "config.check_against_plant: the fix is in api.py or dynamics.py")
 def test_bad_stiffness_parameter_names_the_file(base_cfg):
     c = small(base_cfg)
     c["plant"]["stiffness_parameter"] = "wrist.nothing"
@@ -1100,6 +1099,9 @@ def test_plan_error_reads_as_sentences():
         "psi cannot be met. Binding constraints: release height >= 5.0 m.")
     assert str(PlanError("no swing.", ["torque"])) == "no swing. Binding constraints: torque."
     assert str(PlanError("no swing")) == "no swing"
+    # each constraint once, in the order first named (psi 70 deg listed torque tau1 and torque rate tau3 twice)
+    e = PlanError("no swing", ["torque tau1", "height z_min", "torque tau1"])
+    assert e.binding == ["torque tau1", "height z_min"] and str(e).count("torque tau1") == 1
 
 
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
