@@ -30,6 +30,12 @@ def main(argv=None) -> int:
           f"Ks = {r.ks:.1f} N m/rad, swing {r.swing_time:.3f} s, t_e = {r.plan['release']['t_e']:.3f} s -> {a.out}")
     if not d["within_1_percent"]:
         print(f"planner: the pitch is {d['shortfall_m']:.3f} m short of d_opt, limited by: {', '.join(d['limited_by'])}")
+    ks = d["k_search"]
+    if ks["d_opt_there"] is not None and ks["d_opt_there"] > d["d_opt"] * (1 + 1e-6):
+        # spring mode: d_opt grows with k, and the k iteration's steps may have passed over a reachable larger k
+        print(f"planner: planned at k = {ks['k']:.4g}; k = {ks['nearest_k_without_plan']:.4g} (d_opt "
+              f"{ks['d_opt_there']:.4f} m) gave no plan: a k between may plan a longer pitch ([release] k and k_factor "
+              "set the k tried)")
     return 0
 
 

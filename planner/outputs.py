@@ -103,6 +103,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         "k_iteration": attempts,
         "solver": {"stage1": st1.solver, "stage2": sw.stats, "onset": onset.stats},
     }
+    d["distance"]["k_search"] = _k_search(st1, attempts)
     if rigid is not None:
         d["spring_vs_rigid"] = {
             "rigid_d_opt": _f(rigid.d_opt),
@@ -111,6 +112,18 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
             "gain_percent": _f(100 * (traj.distance / rigid.d_opt - 1)), "Ks_opt": _f(sw.ks),
         }
     return d
+
+
+def _k_search(st1, attempts) -> dict:
+    """Where the k iteration (section II.B) stopped: the plan's k and the nearest larger k it tried, which gave no
+    plan (its swings fell short, or could not be realised), with d_opt there. The iteration steps k by [release] k_factor, so the largest
+    reachable k lies between the two; in `spring` mode d_opt grows with k, and a k between may plan a longer pitch
+    (user test: starting at k 2.0 the steps missed 1.084 and planned 2.0018 instead of 2.0180 m)."""
+    above = [a for a in attempts if a.get("start") is not None and a.get("k", 0.0) > st1.k * (1 + 1e-12)]
+    if not above:
+        return {"k": _f(st1.k), "nearest_k_without_plan": None, "d_opt_there": None}
+    nearest = min(above, key=lambda a: a["k"])
+    return {"k": _f(st1.k), "nearest_k_without_plan": _f(nearest["k"]), "d_opt_there": _f(nearest["d_opt"])}
 
 
 def _figure(path: Path, dyn, traj, sw, plan):

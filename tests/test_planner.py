@@ -111,6 +111,9 @@ def test_lwr_plan_limits_and_outputs(lwr_plan):
     d = pj["distance"]
     assert d["within_1_percent"] or d["limited_by"], "a plan short of d_opt must say what stops it"
     assert d["planned"] <= d["d_opt"] * (1 + 1e-3)
+    # lwr mode: every k >= 1 has the same d_opt, so the k that gave no plan would plan no longer
+    if d["k_search"]["nearest_k_without_plan"] is not None:
+        assert d["k_search"]["d_opt_there"] == pytest.approx(d["d_opt"], rel=1e-9)
     # the sampled release matches plan.json
     assert abs(res.trajectory["t"].iloc[-1] - pj["release"]["t_e"]) <= 1.0 / res.config.sample_rate + 1e-9
 
@@ -334,6 +337,12 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     # the ones whose optimum came back to rest too (at k = 1.275 here: before, it was left out, as if never tried)
     charging = [a for a in res.plan["k_iteration"] if a.get("start") == "charging"]
     assert charging and any("needs no charging" in a.get("dropped", "") for a in charging)
+    # where the k iteration stopped: the next larger k tried gave no plan, and in spring mode its d_opt is larger,
+    # so a k between may plan longer (starting at k 2 the steps passed over the k = 1.084 of this plan)
+    ks = d["k_search"]
+    assert ks["k"] == pytest.approx(res.release["k"]) and ks["nearest_k_without_plan"] > ks["k"]
+    tried = {a["k"]: a["d_opt"] for a in res.plan["k_iteration"] if a.get("start")}
+    assert ks["d_opt_there"] == tried[ks["nearest_k_without_plan"]] > d["d_opt"]
     check_junction(res)
     check_limits(res)
 
@@ -582,10 +591,11 @@ def test_charging_search_stops_after_failed_max(base_cfg, monkeypatch):
     monkeypatch.setattr(api, "_realise", no_segment)
     c = small(base_cfg)
     c["limits"].update({"qd_max_deg_s": [55.0, 64.0, 92.0], "motor_qd_max_deg_s": 92.0})
-    # stage 1 from the forward starts only: its release state there (d_opt 1.1601 m) is one that no swing from
-    # rest reaches; the starts of other signs find a better one (1.1627 m) that a swing from rest reaches at
-    # k = 1.084 (1.1617 m), with no charging to test
-    c["release"]["multistart_other_signs"] = 0
+    # stage 1 from two forward starts only: its release state there (d_opt 1.1601 m) is one that no swing from
+    # rest reaches; more starts find a better one (1.1627 m; the starts of other signs, and since stage 1 bounds
+    # the joint heights too, the third forward start) that a swing from rest reaches at k = 1.084 (1.1617 m),
+    # with no charging to test
+    c["release"].update({"multistart": 2, "multistart_other_signs": 0})
     res = plan(c)
     its = res.plan["k_iteration"]
     assert len(charging_ks) == c["charging"]["failed_max"] == 1, charging_ks
