@@ -140,11 +140,13 @@ class PlantSide:
             v = self.variables[name]
             lo = float(v.min) if v.min is not None else -math.inf
             hi = float(v.max) if v.max is not None else math.inf
-            if not lo <= float(val) <= hi:
+            if not math.isfinite(float(val)):  # inside an unbounded range, but no value of a plant
+                bad.append(f"{name} = {float(val):g} is not a finite number")
+            elif not lo <= float(val) <= hi:
                 bad.append(f"{name} = {float(val):g} outside [{lo:g}, {hi:g}]")
         if bad:
-            raise FmuError(f"FMU {self.path} ({self.md.modelName}): values outside the ranges its modelDescription "
-                           f"declares: {'; '.join(bad)}")
+            raise FmuError(f"FMU {self.path} ({self.md.modelName}): values not finite or outside the ranges its "
+                           f"modelDescription declares: {'; '.join(bad)}")
 
     def _check_settable(self, names: list[str], role: str) -> None:
         self.require(names, role)

@@ -13,11 +13,14 @@ standard FMI 3.0:
   (`structure.py`), with InitialUnknowns exactly as FMI 3.0 requires: outputs
   and state derivatives, never the states themselves (they are initial="exact").
 
-The CasADi-generated FMI wrapper is compiled unchanged except for two checks
-in fmi3SetFloat64/GetFloat64: a bounds check on value references (the generated
-code indexes its value array without one, so a wrong valueReference from an
-importer would read out of bounds), and fmi3Error for a value outside the
-variable's declared min/max (the Modelica declarations' min=, max=).
+The CasADi-generated FMI wrapper is compiled unchanged except for checks it
+lacks (`_patch_wrapper`): a bounds check on value references in
+fmi3SetFloat64/GetFloat64 (the generated code indexes its value array without
+one, so a wrong valueReference from an importer would read out of bounds);
+fmi3Error for a non-finite value or one outside the variable's declared min/max
+(the Modelica declarations' min=, max=) in fmi3SetFloat64, logged with the
+variable's name through the importer's logger; and fmi3InstantiateModelExchange
+refusing an instantiationToken other than its own (CasADi ignores it).
 """
 from __future__ import annotations
 
@@ -79,45 +82,113 @@ def build_dae(plant, identifier: str) -> ca.DaeBuilder:
     return dae
 
 
-_VR_GUARD = "    vr = valueReferences[i];\n"
-_VR_GUARD_NEW = "    vr = valueReferences[i];\n    if (vr >= N_VAR) return fmi3Error;\n"
-_SET_COPY = "    for (j = 0; j < var_sz; ++j) m->v[var_off + j] = values[val_ind++];\n"
-_SET_COPY_NEW = ("    for (j = 0; j < var_sz; ++j) {\n"
-                 "      if (values[val_ind] < var_min[vr] || values[val_ind] > var_max[vr]) return fmi3Error;\n"
-                 "      m->v[var_off + j] = values[val_ind++];\n"
-                 "    }\n")
-_OFFSETS = "const size_t var_offset[N_VAR + 1]"
+# CasADi's generated FMI 3.0 wrapper is patched at these anchors; each must occur as often as given, or the
+# CasADi version changed and the patch has to be reviewed (fmi3SetFloat64 and fmi3GetFloat64 share the lookup).
+_VR_GUARD = ("    vr = valueReferences[i];\n", 2,
+             "    vr = valueReferences[i];\n"
+             "    if (vr >= N_VAR) {\n"
+             "      fmu_log_error(m, \"no variable with value reference %u\", (unsigned)vr);\n"
+             "      return fmi3Error;\n"
+             "    }\n")
+_SET_COPY = ("    for (j = 0; j < var_sz; ++j) m->v[var_off + j] = values[val_ind++];\n", 1,
+             "    for (j = 0; j < var_sz; ++j) {\n"
+             "      if (!fmu_settable(m, vr, values[val_ind])) return fmi3Error;\n"
+             "      m->v[var_off + j] = values[val_ind++];\n"
+             "    }\n")
+_MEMORY_FIELDS = ("  const char* instance_name;\n", 1,
+                  "  const char* instance_name;\n"
+                  "  // the importer's logger (export/fmi3_me.py: CasADi's wrapper logs nothing)\n"
+                  "  fmi3LogMessageCallback log_message;\n"
+                  "  fmi3InstanceEnvironment log_env;\n")
+_MEMORY_END = ("} casadi_fmi_memory;\n", 1, None)  # replaced by _HELPERS, which need the complete type
+_KEEP_LOGGER = ("    m->instance_name = instanceName;\n", 1,
+                "    m->instance_name = instanceName;\n"
+                "    m->log_message = logMessage;\n"
+                "    m->log_env = instanceEnvironment;\n")
+_TOKEN_CHECK = ("  // Allocate memory structure\n", 1,
+                "  // A modelDescription.xml of another build: its variables need not be this binary's\n"
+                "  if (!instantiationToken || strcmp(instantiationToken, FMU_INSTANTIATION_TOKEN) != 0) {\n"
+                "    if (logMessage) logMessage(instanceEnvironment, fmi3Error, \"logStatusError\", FMU_TOKEN_MISMATCH);\n"
+                "    return NULL;\n"
+                "  }\n"
+                "  // Allocate memory structure\n")
+_OFFSETS = ("const size_t var_offset[N_VAR + 1]", 1, None)  # the tables go before it
+
+_HELPERS = r"""} casadi_fmi_memory;
+/* export/fmi3_me.py: errors are logged through the importer's logger, naming the variable */
+static void fmu_log_error(casadi_fmi_memory* m, const char* fmt, ...) {
+  char buf[512];
+  va_list ap;
+  if (!m || !m->log_message) return;
+  va_start(ap, fmt);
+  vsnprintf(buf, sizeof buf, fmt, ap);
+  va_end(ap);
+  m->log_message(m->log_env, fmi3Error, "logStatusError", buf);
+}
+/* a value fmi3SetFloat64 may store: finite (NaN passes every comparison, so the range check alone
+   lets it through) and within the variable's declared min/max */
+static int fmu_settable(casadi_fmi_memory* m, fmi3ValueReference vr, double value) {
+  if (!isfinite(value)) {
+    fmu_log_error(m, "fmi3SetFloat64: '%s' = %g is not a finite number", var_name[vr], value);
+    return 0;
+  }
+  if (value < var_min[vr] || value > var_max[vr]) {
+    fmu_log_error(m, "fmi3SetFloat64: '%s' = %g is outside its declared range [%g, %g]", var_name[vr], value,
+                  var_min[vr], var_max[vr]);
+    return 0;
+  }
+  return 1;
+}
+"""
 
 
-def _patch_wrapper(wrapper: Path, model_description: Path) -> None:
-    """Two checks CasADi's generated fmi3SetFloat64/GetFloat64 lack: a value reference out of bounds (the value
-    array is indexed without one) and a value outside the variable's declared min/max (a negative mass or
-    friction, as the FMI 2.0 CS FMU refuses too). The ranges are those of CasADi's modelDescription.xml, i.e.
-    of the plant's Modelica declarations, by value reference."""
+def _c_string(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> None:
+    """Checks CasADi's generated wrapper lacks, so that the ME FMU refuses what the FMI 2.0 CS FMU refuses:
+    - fmi3SetFloat64/GetFloat64: a value reference out of bounds (the value array is indexed without a check);
+    - fmi3SetFloat64: a non-finite value, or one outside the variable's declared min/max (a negative mass or
+      friction), with fmi3Error and a log message naming the variable (ranges and names from CasADi's
+      modelDescription.xml, i.e. the plant's Modelica declarations, by value reference);
+    - fmi3InstantiateModelExchange: an instantiationToken other than the one this binary was built with."""
     text = wrapper.read_text()
-    counts = (text.count(_VR_GUARD), text.count(_SET_COPY), text.count(_OFFSETS))
-    if counts != (2, 1, 1):  # fmi3SetFloat64 and fmi3GetFloat64; the copy in fmi3SetFloat64; the offset table
-        raise ExportError(
-            f"{wrapper}: expected 2 value-reference lookups, 1 value copy and 1 offset table in CasADi's FMI "
-            f"wrapper, found {counts}; the CasADi version changed, review export/fmi3_me.py"
-        )
-    bounds = {}
-    for el in etree.parse(str(model_description)).getroot().find("ModelVariables"):
-        if el.get("valueReference") is not None:
-            bounds[int(el.get("valueReference"))] = (el.get("min"), el.get("max"))
+    anchors = (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _MEMORY_END, _KEEP_LOGGER, _TOKEN_CHECK, _OFFSETS)
+    found = [text.count(a) for a, _, _ in anchors]
     m = re.search(r"#define N_VAR (\d+)", text)
-    if not m:
-        raise ExportError(f"{wrapper}: no N_VAR in CasADi's FMI wrapper; the CasADi version changed, review export/fmi3_me.py")
+    if found != [n for _, n, _ in anchors] or not m:
+        raise ExportError(
+            f"{wrapper}: CasADi's FMI wrapper does not have the code export/fmi3_me.py patches (anchors found "
+            f"{found} times, expected {[n for _, n, _ in anchors]}; N_VAR {'found' if m else 'missing'}); "
+            "the CasADi version changed, review export/fmi3_me.py"
+        )
+    root = etree.parse(str(model_description)).getroot()
+    token = root.get("instantiationToken")
+    if not token:
+        raise ExportError(f"{model_description}: CasADi wrote no instantiationToken")
+    declared = {}
+    for el in root.find("ModelVariables"):
+        if el.get("valueReference") is not None:
+            declared[int(el.get("valueReference"))] = el
     n = int(m.group(1))     # the wrapper's variables; references beyond (CasADi's time) are not in its value array
 
-    def table(name, k, unbounded):
-        vals = [bounds.get(vr, (None, None))[k] for vr in range(n)]
-        return f"static const double {name}[N_VAR] = {{{', '.join(repr(float(v)) if v else unbounded for v in vals)}}};\n"
+    def table(ctype, name, cell):
+        return f"static const {ctype} {name}[N_VAR] = {{{', '.join(cell(declared.get(vr)) for vr in range(n))}}};\n"
 
-    ranges = ("/* declared range by value reference (export/fmi3_me.py) */\n#include <math.h>\n"
-              + table("var_min", 0, "-INFINITY") + table("var_max", 1, "INFINITY"))
-    text = text.replace(_VR_GUARD, _VR_GUARD_NEW).replace(_SET_COPY, _SET_COPY_NEW)
-    text = text.replace(_OFFSETS, ranges + _OFFSETS)
+    def bound(key, unbounded):
+        return lambda el: repr(float(el.get(key))) if el is not None and el.get(key) else unbounded
+
+    tables = ("/* export/fmi3_me.py: declared range and name by value reference, the binary's instantiationToken */\n"
+              "#include <math.h>\n#include <stdarg.h>\n#include <stdio.h>\n#include <string.h>\n"
+              f"#define FMU_INSTANTIATION_TOKEN {_c_string(token)}\n"
+              f"#define FMU_TOKEN_MISMATCH {_c_string(model_name + ': instantiationToken does not match this binary')}\n"
+              + table("double", "var_min", bound("min", "-INFINITY")) + table("double", "var_max", bound("max", "INFINITY"))
+              + table("char* const", "var_name", lambda el: _c_string(el.get("name")) if el is not None else '"?"'))
+    for anchor, _, replacement in (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _KEEP_LOGGER, _TOKEN_CHECK):
+        text = text.replace(anchor, replacement)
+    text = text.replace(_MEMORY_END[0], _HELPERS)
+    text = text.replace(_OFFSETS[0], tables + _OFFSETS[0])
     wrapper.write_text(text)
 
 
@@ -159,6 +230,11 @@ def repair_model_description(path: Path, plant) -> None:
     anchor = next(el for el in (root.find("TypeDefinitions"), root.find("LogCategories"),
                                 root.find("DefaultExperiment"), mv) if el is not None)
     anchor.addprevious(unit_definitions(units))
+    if root.find("LogCategories") is None:  # the category the patched wrapper logs its errors under
+        cats = etree.Element("LogCategories")
+        etree.SubElement(cats, "Category", name="logStatusError",
+                         description="errors: a value refused by fmi3SetFloat64, an instantiationToken of another build")
+        next(el for el in (root.find("DefaultExperiment"), mv) if el is not None).addprevious(cats)
 
     deps = dependencies(plant)
     x_vr = [vr[v.name] for v in plant.states]
@@ -197,7 +273,7 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
     with _cwd(work_dir):
         try:
             files = dae.export_fmu({"no_warning": True, "with_serialization": False})
-            _patch_wrapper(work_dir / f"{identifier}_wrap.c", work_dir / "modelDescription.xml")
+            _patch_wrapper(work_dir / f"{identifier}_wrap.c", work_dir / "modelDescription.xml", plant.name)
             files = dae.compile_fmu(files, {
                 "include_dirs": [str(FMPY_HEADERS)],
                 "compiler_options": {"flags": ["-O2"], "linker_flags": ["-lm"]},

@@ -314,3 +314,12 @@ def test_python_dash_m_cosim_exit_code(tmp_path, synplan, fmu_paths):
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "co-simulated distance" in proc.stdout and (tmp_path / "r" / "metrics.json").is_file()
+
+
+def test_non_finite_value_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):
+    # an unbounded parameter set to inf passed the range checks; the FMU refused it only in the run (exit 3)
+    cfg = tmp_path / "inf.toml"
+    cfg.write_text(CONFIG.read_text() + '\n[scenarios.inf]\ndescription = "x"\nparameters = { "z0" = inf }\n')
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "inf", config=cfg)
+    assert code == 2 and "z0 = inf is not a finite number" in err, err
+    assert not (tmp_path / "run").exists()

@@ -156,3 +156,46 @@ def test_independent_c_importer_gets_me_derivatives(fmu_paths, plant, call_timer
     u = np.array([START.get(n, 0.0) for n in plant.input_names])
     expected = np.asarray(plant.ode(x, u, plant.parameter_vector())).ravel()
     assert np.abs(np.array(res.derivatives) - expected).max() <= 1e-12 * np.abs(expected).max()
+
+
+NON_FINITE = [("wrist.Ks", float("nan")), ("m[1]", float("inf")), ("g", float("nan")), ("z0", -float("inf")),
+              ("q[1]", float("nan")), ("wrist.ddelta", float("inf")), ("tau1", float("nan"))]
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+@pytest.mark.parametrize("name, value", NON_FINITE, ids=[f"{n}={v}" for n, v in NON_FINITE])
+def test_non_finite_values_are_refused_when_set(fmu_paths, capsys, kind, name, value):
+    """NaN passed every range comparison and +-Inf lies inside an unbounded range: both FMUs took them (a
+    parameter, a state's start value, an input) and the run diverged later with a misleading message. Now
+    the set call fails with an error and the FMU logs the variable's name."""
+    function = "fmi2SetReal" if kind == "cs" else "fmi3SetFloat64"
+    instance = cs_instance if kind == "cs" else me_instance
+    with instance(fmu_paths[kind]) as (fmu, vr):
+        setter = fmu.setReal if kind == "cs" else fmu.setFloat64
+        with pytest.raises(FMICallException):
+            setter([vr[name]], [value])
+        assert f"{function}: '{name}' = {value} is not a finite number" in capsys.readouterr().out
+    with pytest.raises(FMICallException):  # the user's call
+        simulate_fmu(str(fmu_paths[kind]), start_values={name: value}, stop_time=0.01)
+    assert f"'{name}' = {value} is not a finite number" in capsys.readouterr().out
+
+
+def test_non_finite_internal_step_and_me_states_are_refused(fmu_paths, plant, capsys):
+    with cs_instance(fmu_paths["cs"]) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            fmu.setReal([vr["rk4.h"]], [float("inf")])
+        assert "'rk4.h' = inf is not a finite number" in capsys.readouterr().out
+        fmu.doStep(0.0, 1e-3)  # refused values left the instance as it was
+    with me_instance(fmu_paths["me"]) as (fmu, vr):
+        x = np.array([v.start for v in plant.states])
+        x[plant.state_index("dq[2]")] = float("nan")
+        with pytest.raises(FMICallException):
+            me_derivatives(fmu, x)  # fmi3SetContinuousStates goes through the same check
+        assert "'dq[2]' = nan is not a finite number" in capsys.readouterr().out
+
+
+def test_me_range_refusal_is_logged_with_the_variable(fmu_paths, capsys):
+    with me_instance(fmu_paths["me"]) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            fmu.setFloat64([vr["wrist.b"]], [-0.5])
+        assert "fmi3SetFloat64: 'wrist.b' = -0.5 is outside its declared range [0, inf]" in capsys.readouterr().out

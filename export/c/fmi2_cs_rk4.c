@@ -18,8 +18,8 @@
  *   derivatives). Outputs and derivatives are evaluated lazily: after a step or
  *   a fmi2SetReal they are recomputed on the next fmi2GetReal.
  *   fmi2SetReal is accepted for states (initial="exact"), inputs and
- *   parameters in every mode after instantiation, within their declared
- *   range (fmi2Error outside it); outputs and derivatives are calculated and
+ *   parameters in every mode after instantiation, finite and within their
+ *   declared range (fmi2Error otherwise); outputs and derivatives are calculated and
  *   cannot be set. FMU states (get/set/serialize) are the value
  *   array plus time.
  */
@@ -255,6 +255,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         if (vr[i] >= FMU_NVAR) return fail(inst, "fmi2SetReal: no variable with value reference %u", (unsigned)vr[i]);
         if (fmu_var_kind[vr[i]] == FMU_KIND_OUTPUT || fmu_var_kind[vr[i]] == FMU_KIND_DERIVATIVE)
             return fail(inst, "fmi2SetReal: '%s' is calculated and cannot be set (value %g)", fmu_var_name[vr[i]], value[i]);
+        /* NaN passes every comparison below, and +-Inf is inside an unbounded range: a non-finite value
+           would only surface later as a diverged step with a misleading message */
+        if (!isfinite(value[i]))
+            return fail(inst, "fmi2SetReal: '%s' = %g is not a finite number", fmu_var_name[vr[i]], value[i]);
         if (vr[i] == FMU_VR_H && !(value[i] > 0.0))
             return fail(inst, "fmi2SetReal: parameter '%s' must be > 0, got %g", fmu_var_name[vr[i]], value[i]);
         /* outside the declared range (a negative mass or friction): not the plant the FMU describes */
