@@ -15,7 +15,11 @@ Plant variables are reached through a name mapping (`[plant]` of the config),
 so an FMU of the same plant from another tool plugs in; an FMU that lacks a
 mapped variable is refused with the list of what is missing. The FMU is
 unzipped and instantiated once; `reset()` re-initialises the same instance
-for the next run (fmi2Reset / fmi3Reset). Per step the Python side does three
+for the next run (fmi2Reset / fmi3Reset). Its binary is checked before it is
+loaded (`export.binary`: a truncated ELF file would kill the process with
+SIGBUS in dlopen), and the unzipped copy is removed by `close()`, on every
+failure of the load, and at the latest when the object is collected or the
+process exits. Per step the Python side does three
 ctypes calls (set inputs, step, get outputs) with preallocated value
 references and buffers.
 
@@ -31,11 +35,15 @@ from __future__ import annotations
 import ctypes
 import math
 import shutil
+import tempfile
+import weakref
 import zipfile
 from ctypes import POINTER, c_double, c_uint32
 from pathlib import Path
 
 import numpy as np
+
+from export.binary import BinaryError, check_binary, platform_binary, restored_cwd
 
 from .native import rk4_library
 
@@ -86,7 +94,10 @@ class PlantSide:
             raise FmuError(f"FMU {self.path} contains model '{self.md.modelName}', the plan is for '{expected_model}'")
         self.expected_states = expected_states
         self.time = 0.0
+        self.fmu = None
+        self._initialised = False
         self._unzipdir = None
+        self._remove_unzipdir = None
 
     # --- variables ------------------------------------------------------------
     def require(self, names: list[str], role: str) -> None:
@@ -109,14 +120,30 @@ class PlantSide:
         self._p_vr_in, self._p_in = _pointer(self._vr_in, _P_UINT), _pointer(self.inputs, _P_DOUBLE)
         self._p_vr_out, self._p_out = _pointer(self._vr_out, _P_UINT), _pointer(self.outputs, _P_DOUBLE)
 
-    def _extract(self) -> str:
+    def _load(self, fmu_class, model_identifier: str) -> None:
+        """Unzip the FMU, check its binary, load and instantiate it (self.fmu). The caller runs close() if this
+        or anything after it in __init__ fails, which removes the unzipped copy."""
         from fmpy import extract
 
+        self._unzipdir = tempfile.mkdtemp(prefix="fmu-plant-")
+        # removes the copy on close(), or at the latest when this object is collected or the process exits
+        self._remove_unzipdir = weakref.finalize(self, shutil.rmtree, self._unzipdir, ignore_errors=True)
         try:
-            self._unzipdir = extract(str(self.path))
+            extract(str(self.path), unzipdir=self._unzipdir)
         except Exception as exc:  # noqa: BLE001 - any unzip failure is a corrupt FMU
             raise FmuError(f"FMU {self.path}: cannot extract: {exc}") from exc
-        return self._unzipdir
+        member = platform_binary(self.md.fmiVersion, model_identifier)  # the file fmpy's class loads
+        try:
+            check_binary(Path(self._unzipdir) / member, self.path, member)
+        except BinaryError as exc:
+            raise FmuError(str(exc)) from None
+        try:
+            with restored_cwd():
+                self.fmu = fmu_class(guid=self.md.guid, unzipDirectory=self._unzipdir,
+                                     modelIdentifier=model_identifier, instanceName="plant")
+            self.fmu.instantiate()
+        except Exception as exc:
+            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}") from exc
 
     def _reset_and_set(self, parameters: dict[str, float], start: dict[str, float], set_values) -> None:
         """Common start of reset(): check the names, reset a used instance, set parameters and start values.
@@ -155,8 +182,21 @@ class PlantSide:
             raise FmuError(f"FMU {self.path}: {role} variables {fixed} cannot be set (constant or calculated)")
 
     def close(self):
-        if self._unzipdir:
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
+        """Free the instance and the library, then remove the unzipped copy (safe to call more than once, and on
+        a partly loaded FMU)."""
+        fmu, self.fmu = self.fmu, None
+        if fmu is not None:
+            try:
+                if self._initialised:
+                    fmu.terminate()
+                if fmu.component:
+                    fmu.freeInstance()   # the instance, then the library
+                else:
+                    fmu.freeLibrary()    # instantiation failed: fmiFreeInstance(NULL) is not safe in every FMU
+            except Exception:  # noqa: BLE001 - closing a broken instance must not mask the real error
+                pass
+        if self._remove_unzipdir is not None:
+            self._remove_unzipdir()
             self._unzipdir = None
 
     def _check_outputs(self):
@@ -179,18 +219,15 @@ class CoSimulationPlant(PlantSide):
             raise FmuError(f"FMU {self.path} is FMI {self.md.fmiVersion} without FMI 2.0 Co-Simulation; "
                            f"use --fmu with the _cs.fmu, or the ME FMU through ModelExchangePlant")
         self._setup_buffers()
-        unzip = self._extract()
         try:
-            self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=unzip,
-                                 modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName="plant")
-            self.fmu.instantiate()
-        except Exception as exc:
-            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}") from exc
-        f = self.fmu._functions
-        self._set_real, self._do_step, self._get_real = f["fmi2SetReal"], f["fmi2DoStep"], f["fmi2GetReal"]
-        self._c = self.fmu.component
-        self._n_in, self._n_out = len(self.inputs), len(self.outputs)
-        self._initialised = False
+            self._load(FMU2Slave, self.md.coSimulation.modelIdentifier)
+            f = self.fmu._functions
+            self._set_real, self._do_step, self._get_real = f["fmi2SetReal"], f["fmi2DoStep"], f["fmi2GetReal"]
+            self._c = self.fmu.component
+            self._n_in, self._n_out = len(self.inputs), len(self.outputs)
+        except BaseException:
+            self.close()  # no unzipped copy left behind by a failed load
+            raise
 
     def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
         fmu = self.fmu
@@ -230,15 +267,6 @@ class CoSimulationPlant(PlantSide):
         vr_in, n_in, vr_out, n_out = self._vr_in.ctypes.data, self._n_in, self._vr_out.ctypes.data, self._n_out
         return ((set_real, (c, vr_in, n_in), ()), (do_step, (c,), (h, 1)), (get_real, (c, vr_out, n_out), ()))
 
-    def close(self):
-        try:
-            if self._initialised:
-                self.fmu.terminate()
-            self.fmu.freeInstance()
-        except Exception:  # noqa: BLE001 - closing a broken instance must not mask the real error
-            pass
-        super().close()
-
 
 class ModelExchangePlant(PlantSide):
     """FMI 3.0 Model Exchange FMU with a master-side integrator (module docstring)."""
@@ -265,13 +293,15 @@ class ModelExchangePlant(PlantSide):
             raise FmuError(f"FMU {self.path} has {self.md.numberOfEventIndicators} event indicators; "
                            "the master supports only event-free plants")
         self._setup_buffers()
-        unzip = self._extract()
         try:
-            self.fmu = FMU3Model(guid=self.md.guid, unzipDirectory=unzip,
-                                 modelIdentifier=self.md.modelExchange.modelIdentifier, instanceName="plant")
-            self.fmu.instantiate()
-        except Exception as exc:
-            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}") from exc
+            self._load(FMU3Model, self.md.modelExchange.modelIdentifier)
+            self._bind()
+        except BaseException:
+            self.close()  # no unzipped copy left behind by a failed load
+            raise
+
+    def _bind(self) -> None:
+        """The FMU's functions, buffers and the integrator's kernel, once the FMU is instantiated."""
         f = self.fmu._functions
         self._set_f64, self._get_f64 = f["fmi3SetFloat64"], f["fmi3GetFloat64"]
         self._set_time, self._set_x = f["fmi3SetTime"], f["fmi3SetContinuousStates"]
@@ -282,8 +312,8 @@ class ModelExchangePlant(PlantSide):
         self._p_x = _pointer(self.x, _P_DOUBLE)
         self._k = np.zeros((5, self.nx))
         self._p_k = [_pointer(self._k[i], _P_DOUBLE) for i in range(5)]
-        self._kernel = rk4_library() if integrator == "rk4" else None
-        if integrator == "rk4" and self._kernel is None:
+        self._kernel = rk4_library() if self.integrator == "rk4" else None
+        if self.integrator == "rk4" and self._kernel is None:
             self.integrator = "rk4-python"  # no C compiler: same method, slower
         if self._kernel is not None:
             addr = lambda name: ctypes.cast(getattr(self.fmu.dll, name), ctypes.c_void_p).value  # noqa: E731
@@ -291,7 +321,6 @@ class ModelExchangePlant(PlantSide):
                                  addr("fmi3GetContinuousStateDerivatives"))
             self._kernel_fn = self._kernel.fmi3_rk4_step
         self._cvode = None
-        self._initialised = False
 
     def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
         fmu = self.fmu
@@ -394,13 +423,7 @@ class ModelExchangePlant(PlantSide):
                 (get_f64, (c, self._vr_out.ctypes.data, n_out), (n_out,)))
 
     def close(self):
-        try:
-            self._cvode = None
-            if self._initialised:
-                self.fmu.terminate()
-            self.fmu.freeInstance()
-        except Exception:  # noqa: BLE001
-            pass
+        self._cvode = None
         super().close()
 
 

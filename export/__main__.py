@@ -2,8 +2,9 @@
 
 Builds <out>/<Model>_me.fmu (FMI 3.0 Model Exchange) and <out>/<Model>_cs.fmu
 (FMI 2.0 Co-Simulation); `--check FILE...` only checks existing FMUs.
-Exit status: 0 success, 2 Modelica source error (message names file and line),
-1 export or check failure. Errors are printed as one paragraph, no traceback.
+Exit status: 0 success; 2 bad input: a Modelica source error (message names file and line), an FMU given
+to --check that is not readable or not standard (each FMU's problems are listed); 1 export failure (a built
+FMU failing its checks, gcc). Errors are printed as one paragraph, no traceback.
 """
 from __future__ import annotations
 
@@ -30,12 +31,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.check:
             bad = 0
             for path in args.check:
-                problems = check_fmu(path)
+                try:
+                    problems = check_fmu(path)
+                except ExportError as exc:  # not even readable: say so and go on with the next FMU
+                    print(f"error: {exc}", file=sys.stderr)
+                    bad += 1
+                    continue
                 print(f"{path}: {'ok' if not problems else f'{len(problems)} problem(s)'}")
                 for p in problems:
                     print(f"  - {p}")
                 bad += bool(problems)
-            return 1 if bad else 0
+            return 2 if bad else 0
         kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
         unknown = [k for k in kinds if k not in KINDS]
         if unknown or not kinds:

@@ -15,8 +15,12 @@ from fmpy:
 - names and value references are unique, every unit is defined in
   <UnitDefinitions>, states are initial="exact" with a start value, every
   parameter is tunable and has a start value;
-- the binary for this platform exists in the archive and exports the FMI
-  functions of its interface type.
+- the binary for this platform exists in the archive, is not truncated
+  (`binary.truncation`: checked before it is loaded, since dlopen of a cut
+  ELF file dies of SIGBUS), exports the FMI functions of its interface type,
+  and instantiates with the guid (FMI 3.0: instantiationToken) of
+  modelDescription.xml: a binary of another build refuses it, and the
+  instance is freed again.
 Then fmpy's `validate_fmu` is run as a second opinion.
 """
 from __future__ import annotations
@@ -30,6 +34,7 @@ from pathlib import Path
 import fmpy
 from lxml import etree
 
+from .binary import platform_binary, restored_cwd, truncation
 from .errors import ExportError
 
 SCHEMA_DIR = Path(fmpy.__file__).resolve().parent / "schema"
@@ -152,24 +157,66 @@ def check_fmu(path: Path) -> list[str]:
             problems.append(f"{where}: state must have initial='exact' and a start value")
 
     if version == "2.0":
-        ident = root.find("CoSimulation").get("modelIdentifier")
-        binary, functions = f"binaries/linux64/{ident}.so", FMI2_CS_FUNCTIONS
+        ident, functions = root.find("CoSimulation").get("modelIdentifier"), FMI2_CS_FUNCTIONS
     else:
-        ident = root.find("ModelExchange").get("modelIdentifier")
-        binary, functions = f"binaries/x86_64-linux/{ident}.so", FMI3_ME_FUNCTIONS
+        ident, functions = root.find("ModelExchange").get("modelIdentifier"), FMI3_ME_FUNCTIONS
+    binary = platform_binary(version, ident)
     if binary not in zf.namelist():
         problems.append(f"binary {binary} is missing from the archive")
     else:
-        with tempfile.TemporaryDirectory() as tmp:
-            so = Path(tmp) / Path(binary).name
-            so.write_bytes(zf.read(binary))
-            try:
-                lib = ctypes.CDLL(str(so))
-                missing = [f for f in functions if not hasattr(lib, f)]
-                if missing:
-                    problems.append(f"{binary} does not export {', '.join(missing)}")
-            except OSError as exc:
-                problems.append(f"{binary} cannot be loaded: {exc}")
+        # the whole FMU, as an importer sees it (resources/ included); removed on every path
+        with tempfile.TemporaryDirectory(prefix="fmu-check-") as tmp:
+            zf.extractall(tmp)
+            so = Path(tmp) / binary
+            defect = truncation(so)
+            if defect:
+                problems.append(f"binary {binary} is truncated ({defect}); not loaded")
+            else:
+                try:
+                    lib = ctypes.CDLL(str(so))
+                    missing = [f for f in functions if not hasattr(lib, f)]
+                except OSError as exc:
+                    problems.append(f"{binary} cannot be loaded: {exc}")
+                else:
+                    if missing:
+                        problems.append(f"{binary} does not export {', '.join(missing)}")
+                    else:
+                        problems += _instantiation_problems(Path(tmp), so, root, ident)
     zf.close()
     problems += [f"fmpy: {p}" for p in validate_fmu(str(path))]
     return problems
+
+
+def _instantiation_problems(unzipdir: Path, so: Path, root: etree._Element, ident: str) -> list[str]:
+    """Instantiate the FMU with fmpy as an importer does, with the guid (FMI 3.0: instantiationToken) of its
+    modelDescription.xml, and free it again: [] if that works, else the problem with the FMU's own log
+    messages (e.g. that the guid is not the binary's)."""
+    import contextlib
+    import io
+
+    if root.get("fmiVersion") == "2.0":
+        from fmpy.fmi2 import FMU2Slave
+
+        token_name, token, call = "guid", root.get("guid"), "fmi2Instantiate"
+        with restored_cwd():
+            fmu = FMU2Slave(guid=token, unzipDirectory=str(unzipdir), modelIdentifier=ident, libraryPath=str(so),
+                            instanceName="check")
+    else:
+        from fmpy.fmi3 import FMU3Model
+
+        token_name, token, call = "instantiationToken", root.get("instantiationToken"), "fmi3InstantiateModelExchange"
+        with restored_cwd():
+            fmu = FMU3Model(guid=token, unzipDirectory=str(unzipdir), modelIdentifier=ident, instanceName="check")
+    # fmpy's default loggers print the FMU's messages (its FMI 2.0 logger proxy formats the printf-style
+    # arguments, which ctypes cannot, and is process-wide: a logger of our own must not replace it)
+    log = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(log):
+            fmu.instantiate()
+    except Exception:  # noqa: BLE001 - fmpy raises a bare Exception when the FMU returns no instance
+        fmu.freeLibrary()  # no instance to free: fmiFreeInstance(NULL) is not safe in every FMU
+        said = "; ".join(line.strip() for line in log.getvalue().splitlines() if line.strip())
+        return [f"{call} with the {token_name} {token} of modelDescription.xml returns no instance: "
+                f"{said or 'the FMU logged no reason'}"]
+    fmu.freeInstance()
+    return []

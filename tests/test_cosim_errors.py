@@ -6,6 +6,7 @@ Exit codes: 2 bad input, 3 failed simulation (partial log in <out>.failed/ marke
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -314,6 +315,78 @@ def test_python_dash_m_cosim_exit_code(tmp_path, synplan, fmu_paths):
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "co-simulated distance" in proc.stdout and (tmp_path / "r" / "metrics.json").is_file()
+
+
+# --- FMUs that cannot be loaded: a message, exit 2, and no unzipped copy left behind --------------------------------
+def _rewritten_fmu(src, dst, binary_length=None, drop_binaries=False, other_guid=False):
+    import re
+    import zipfile
+
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item)
+            if item.filename.startswith("binaries/"):
+                if drop_binaries:
+                    continue
+                if binary_length is not None and item.filename.endswith(".so"):
+                    data = data[:binary_length]
+            if other_guid and item.filename == "modelDescription.xml":
+                data = re.sub(rb'\b(guid|instantiationToken)="[^"]*"', rb'\1="{00000000-0000-0000-0000-000000000000}"',
+                              data, count=1)
+            zout.writestr(item, data)
+    return dst
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_truncated_fmu_binary_is_refused_before_it_is_loaded(tmp_path, synplan, fmu_paths, kind):
+    # in a subprocess: without the check, dlopen of the cut file kills the process with SIGBUS (exit 135)
+    bad = _rewritten_fmu(fmu_paths[kind], tmp_path / "halfso.fmu", binary_length=26036)
+    binary = "binaries/linux64/LWR4PlusPitch_cs.so" if kind == "cs" else "binaries/x86_64-linux/LWR4PlusPitch_me.so"
+    proc = subprocess.run([sys.executable, "-m", "cosim", "--config", str(CONFIG), "--plan", str(synplan),
+                           "--fmu", str(bad), "--out", str(tmp_path / "r"), "--quiet",
+                           *(("--integrator", "rk4") if kind == "me" else ())],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert f"cosim: error: FMU {bad}: its binary {binary} is truncated (the file has 26036 bytes" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "r").exists()
+
+
+def test_failed_fmu_load_leaves_no_unzipped_copy(tmp_path, fmu_paths, monkeypatch):
+    import tempfile
+
+    import cosim.fmu_plant as fmu_plant
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    names = dict(input_names=["tau1", "tau2", "tau3"], output_names=["q1", "q2", "q3"], h=1e-3)
+    cases = [
+        (_rewritten_fmu(fmu_paths["cs"], tmp_path / "guid.fmu", other_guid=True), "cannot load/instantiate"),
+        (_rewritten_fmu(fmu_paths["me"], tmp_path / "token.fmu", other_guid=True), "cannot load/instantiate"),
+        (_rewritten_fmu(fmu_paths["cs"], tmp_path / "nobin.fmu", drop_binaries=True), "has no binary"),
+        (_rewritten_fmu(fmu_paths["cs"], tmp_path / "empty.fmu", binary_length=0), "file too short"),
+        (_rewritten_fmu(fmu_paths["me"], tmp_path / "half.fmu", binary_length=3000), "is truncated"),
+    ]
+    cwd = os.getcwd()
+    for path, message in cases:
+        with pytest.raises(fmu_plant.FmuError, match=message):
+            fmu_plant.open_plant(path, **names)
+        assert list(scratch.iterdir()) == [], path
+        assert os.getcwd() == cwd  # fmpy leaves a failed load in binaries/<platform>, which is removed
+    # any exception after the unzip, here in the ME plant's set-up after instantiation
+    def broken(self):
+        raise RuntimeError("simulated failure after instantiation")
+
+    with monkeypatch.context() as m:
+        m.setattr(fmu_plant.ModelExchangePlant, "_bind", broken)
+        with pytest.raises(RuntimeError, match="simulated failure"):
+            fmu_plant.open_plant(fmu_paths["me"], **names)
+    assert list(scratch.iterdir()) == []
+    plant = fmu_plant.open_plant(fmu_paths["cs"], **names)
+    assert len(list(scratch.iterdir())) == 1
+    plant.close()
+    plant.close()  # twice is harmless
+    assert list(scratch.iterdir()) == []
 
 
 def test_non_finite_value_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):

@@ -72,7 +72,7 @@ def test_cli_check_corrupt_fmu(fmu_paths, tmp_path):
     bad = tmp_path / "corrupt.fmu"
     bad.write_bytes(b"PK\x03\x04 this is not a zip archive")
     proc = run_export("--check", bad)
-    assert proc.returncode == 1
+    assert proc.returncode == 2
     assert "corrupt.fmu: not a valid FMU" in proc.stderr
     assert "Traceback" not in proc.stderr
 
@@ -145,3 +145,80 @@ def test_failed_build_leaves_no_partial_files(tmp_path, monkeypatch):
     with pytest.raises(ExportError, match="simulated compiler failure"):
         build.build_fmus("LWRPitch.TwoLinkElasticElbow", out)
     assert list(out.iterdir()) == []
+
+
+# --- a binary cut short, a model description of another build --------------------------------------------------
+BINARY = {"cs": "binaries/linux64/LWR4PlusPitch_cs.so", "me": "binaries/x86_64-linux/LWR4PlusPitch_me.so"}
+
+
+def with_binary_cut(src: Path, dst: Path, kind: str, length: int) -> Path:
+    with zipfile.ZipFile(src) as zf:
+        data = zf.read(BINARY[kind])
+    rewrite_zip(src, dst, replace={BINARY[kind]: data[:length]})
+    return dst
+
+
+def with_other_token(src: Path, dst: Path) -> Path:
+    """The FMU with the guid (FMI 3.0: instantiationToken) of another build in its modelDescription.xml."""
+    import re
+
+    with zipfile.ZipFile(src) as zf:
+        xml = zf.read("modelDescription.xml").decode()
+    xml, n = re.subn(r'\b(guid|instantiationToken)="[^"]*"', r'\1="{00000000-0000-0000-0000-000000000000}"', xml)
+    assert n == 1
+    rewrite_zip(src, dst, replace={"modelDescription.xml": xml.encode()})
+    return dst
+
+
+def test_elf_truncation_is_measured_against_its_own_headers(fmu_paths, tmp_path):
+    from export.binary import truncation
+
+    with zipfile.ZipFile(fmu_paths["cs"]) as zf:
+        data = zf.read(BINARY["cs"])
+    so = tmp_path / "lib.so"
+    so.write_bytes(data)
+    assert truncation(so) is None
+    for length in (40, 3000, 26036, len(data) // 2, len(data) - 1):
+        so.write_bytes(data[:length])
+        assert truncation(so) and f"the file has {length} bytes" in truncation(so), length
+    for other in (b"", b"\x7fEL", b"MZ\x90\x00 a PE file, not checked"):  # left to dlopen, which refuses them
+        so.write_bytes(other)
+        assert truncation(so) is None
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+@pytest.mark.parametrize("length", [3000, 26036])
+def test_cli_check_refuses_a_truncated_binary_before_loading_it(fmu_paths, tmp_path, kind, length):
+    # dlopen maps a cut ELF file by its headers and dies of SIGBUS (exit 135, no message) on the missing pages
+    bad = with_binary_cut(fmu_paths[kind], tmp_path / "halfso.fmu", kind, length)
+    proc = run_export("--check", bad)
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    assert f"{bad}: 1 problem(s)" in proc.stdout
+    assert f"binary {BINARY[kind]} is truncated (the file has {length} bytes" in proc.stdout
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_cli_check_instantiates_and_refuses_a_guid_of_another_build(fmu_paths, tmp_path, kind):
+    bad = with_other_token(fmu_paths[kind], tmp_path / "otherguid.fmu")
+    proc = run_export("--check", bad)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    token = "guid" if kind == "cs" else "instantiationToken"
+    assert f"with the {token} {{00000000-0000-0000-0000-000000000000}} of modelDescription.xml returns no instance" \
+        in proc.stdout
+    assert f"[ERROR] LWRPitch.LWR4PlusPitch: {'GUID' if kind == 'cs' else 'instantiationToken'} does not match " \
+        "this binary" in proc.stdout
+
+
+def test_check_leaves_no_extracted_copy(fmu_paths, tmp_path, monkeypatch):
+    import tempfile
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    cases = [with_other_token(fmu_paths["cs"], tmp_path / "guid.fmu"),
+             with_binary_cut(fmu_paths["cs"], tmp_path / "half.fmu", "cs", 3000),
+             with_binary_cut(fmu_paths["me"], tmp_path / "empty.fmu", "me", 0)]
+    for path in cases:
+        assert check_fmu(path), path
+        assert list(scratch.iterdir()) == [], path
+    assert check_fmu(fmu_paths["me"]) == [] and list(scratch.iterdir()) == []
