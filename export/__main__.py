@@ -2,9 +2,10 @@
 
 Builds <out>/<Model>_me.fmu (FMI 3.0 Model Exchange) and <out>/<Model>_cs.fmu
 (FMI 2.0 Co-Simulation); `--check FILE...` only checks existing FMUs.
-Exit status: 0 success; 2 bad input: a Modelica source error (message names file and line), an FMU given
-to --check that is not readable or not standard (each FMU's problems are listed); 1 export failure (a built
-FMU failing its checks, gcc). Errors are printed as one paragraph, no traceback.
+Exit status: 0 success; 2 bad input: a Modelica source error (message names file and line), an --out or
+--modelica-dir that cannot be used (refused before any build work), an FMU given to --check that is not
+readable or not standard (each FMU's problems are listed); 1 export failure (a built FMU failing its checks,
+gcc). Errors are printed as one paragraph, no traceback.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from pathlib import Path
 from model import MODELICA_DIR, ModelicaError
 
 from .build import KINDS, build_fmus
-from .errors import ExportError
+from .errors import ExportError, InputError
 from .verify import check_fmu
 
 
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         for kind, path in build_fmus(args.model, args.out, args.modelica_dir, kinds).items():
             print(f"wrote {path} ({'FMI 3.0 Model Exchange' if kind == 'me' else 'FMI 2.0 Co-Simulation'})")
         return 0
-    except ModelicaError as exc:
+    except (ModelicaError, InputError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ExportError as exc:

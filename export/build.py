@@ -6,20 +6,30 @@ Output: <out>/<Model>_me.fmu (FMI 3.0 ME) and <out>/<Model>_cs.fmu
 (FMI 2.0 CS). Everything is built and checked (`verify.check_fmu`) in a
 staging directory inside <out>; only finished, standard FMUs are moved into
 place with os.replace, so a failure leaves the previous FMUs untouched and
-no partial file behind.
+no partial file behind (nor the output directory, if the build created it).
+
+Checked before the build: the Modelica directory exists and the output
+directory can be created and written (`InputError`); the parameters' defaults
+lie in their declared ranges (`check_parameter_defaults`, ahead of the
+translation's structural checks, which a negative inertia fails with a
+misleading message); every variable has a unit the FMUs can declare
+(`units.unit_problems`).
 """
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import tempfile
 from pathlib import Path
 
-from model import MODELICA_DIR, load_plant
+from model import MODELICA_DIR, ModelicaError, load_plant
+from model.modelica_import import model_file, transfer
 
-from .errors import ExportError
+from .errors import ExportError, InputError
 from .fmi2_cs import build_cs_fmu
 from .fmi3_me import build_me_fmu, model_identifier
+from .units import unit_problems
 from .verify import check_fmu
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
@@ -49,15 +59,78 @@ def up_to_date(model_name: str, out_dir: Path, modelica_dir: Path = MODELICA_DIR
     return min(t.stat().st_mtime for t in targets) > newest
 
 
+def check_parameter_defaults(model_name: str, modelica_dir: Path = MODELICA_DIR) -> None:
+    """ModelicaError naming every parameter whose default lies outside its declared min/max.
+
+    load_plant checks this too, but only after the translation's structural checks, and a default such as
+    a negative inertia already fails those ("not Lagrange's equations"), which hides the cause. Reads
+    pymoca's flattened model (model.modelica_import.transfer, about 0.2 s); a default that is not a number
+    here (an expression, none at all) is left to load_plant's own checks."""
+    bad = []
+    for v in transfer(model_name, Path(modelica_dir)).parameters:
+        try:
+            value = float(v.value)
+            lo = -math.inf if v.min is None else float(v.min)
+            hi = math.inf if v.max is None else float(v.max)
+        except Exception:  # noqa: BLE001 - symbolic or structural: not a number to compare
+            continue
+        if not math.isnan(value) and not lo <= value <= hi:
+            bad.append(f"parameter '{v.symbol.name()}' = {value:g} is outside its declared range [{lo:g}, {hi:g}]")
+    if bad:
+        raise ModelicaError(f"{model_file(model_name, Path(modelica_dir))}: {'; '.join(bad)} "
+                            "(the min=, max= of its declaration)")
+
+
+def _make_out_dir(out_dir: Path) -> list[Path]:
+    """Create `out_dir` and its missing parents; the directories created, deepest first. InputError (with the
+    system's reason) if it is a file, lies under a file, or cannot be created: before any build work."""
+    created = []
+    d = out_dir
+    while not d.exists():
+        created.append(d)
+        d = d.parent
+    if not d.is_dir():
+        where = "is a file" if d == out_dir else f"is under {d}, which is a file"
+        raise InputError(f"--out {out_dir} {where}: it must be a directory for the .fmu files")
+    for d in reversed(created):
+        try:
+            d.mkdir()
+        except OSError as exc:
+            _remove_empty(created)
+            raise InputError(f"--out {out_dir}: cannot create {d}: {exc.strerror}") from None
+    return created
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    for d in dirs:  # deepest first; a directory something else wrote into stays
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+
+
 def build_fmus(model_name: str, out_dir: Path, modelica_dir: Path = MODELICA_DIR,
                kinds: tuple[str, ...] = KINDS) -> dict[str, Path]:
     """Build, check and atomically install the FMUs of `model_name`; returns {kind: path}."""
     out_dir = Path(out_dir).resolve()
-    plant = load_plant(model_name, Path(modelica_dir))  # ModelicaError propagates to the caller
-    out_dir.mkdir(parents=True, exist_ok=True)
-    names = fmu_names(model_name)
-    stage = Path(tempfile.mkdtemp(prefix=".build-", dir=out_dir))
+    modelica_dir = Path(modelica_dir)
+    if not modelica_dir.is_dir():
+        what = "is not a directory" if modelica_dir.exists() else "directory does not exist"
+        raise InputError(f"--modelica-dir {modelica_dir}: {what} (the directory holding the Modelica package)")
+    created = _make_out_dir(out_dir)
     try:
+        stage = Path(tempfile.mkdtemp(prefix=".build-", dir=out_dir))
+    except OSError as exc:
+        _remove_empty(created)
+        raise InputError(f"--out {out_dir}: cannot write there: {exc.strerror}") from None
+    ok = False
+    try:
+        check_parameter_defaults(model_name, modelica_dir)
+        plant = load_plant(model_name, modelica_dir)  # ModelicaError propagates to the caller
+        problems = unit_problems(plant.states + plant.inputs + plant.outputs + plant.parameters)
+        if problems:
+            raise ModelicaError(f"{model_file(model_name, modelica_dir)}: {'; '.join(problems)}")
+        names = fmu_names(model_name)
         built = {}
         for kind in kinds:
             target = stage / names[kind]
@@ -74,6 +147,9 @@ def build_fmus(model_name: str, out_dir: Path, modelica_dir: Path = MODELICA_DIR
             final = out_dir / path.name
             os.replace(path, final)
             result[kind] = final
+        ok = True
         return result
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+        if not ok:
+            _remove_empty(created)  # a failed build leaves no output directory it made

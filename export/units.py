@@ -74,6 +74,23 @@ def base_units(unit: str) -> tuple[float, dict[str, int]]:
     return factor, {k: v for k, v in exps.items() if v}
 
 
+def unit_problems(variables) -> list[str]:
+    """Why variables (with .name, .kind, .unit) cannot be declared in the FMUs: no unit (every FMU variable
+    has one: the README promises it, and an importer cannot convert or check a value without; a dimensionless
+    one is unit="1"), or a unit string that base_units cannot express."""
+    problems = []
+    for v in variables:
+        if not v.unit:
+            problems.append(f"{v.kind} '{v.name}' has no unit: every FMU variable needs one "
+                            f"(declare unit=..., unit=\"1\" if it is dimensionless)")
+            continue
+        try:
+            base_units(v.unit)
+        except UnitError as exc:
+            problems.append(f"{v.kind} '{v.name}': {exc}")
+    return problems
+
+
 def derivative_unit(unit: str | None) -> str | None:
     """Unit of der(v) for a variable with `unit`: 'rad' -> 'rad/s', 'rad/s' -> 'rad/s2'."""
     if not unit:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -144,7 +145,7 @@ def test_failed_build_leaves_no_partial_files(tmp_path, monkeypatch):
     monkeypatch.setattr(build, "build_cs_fmu", broken_cs)
     with pytest.raises(ExportError, match="simulated compiler failure"):
         build.build_fmus("LWRPitch.TwoLinkElasticElbow", out)
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # not even the output directory the build created
 
 
 # --- a binary cut short, a model description of another build --------------------------------------------------
@@ -222,3 +223,74 @@ def test_check_leaves_no_extracted_copy(fmu_paths, tmp_path, monkeypatch):
         assert check_fmu(path), path
         assert list(scratch.iterdir()) == [], path
     assert check_fmu(fmu_paths["me"]) == [] and list(scratch.iterdir()) == []
+
+
+# --- paths and Modelica sources that cannot be used -------------------------------------------------------------
+def test_out_that_cannot_be_a_directory_is_refused_before_any_build_work(tmp_path, monkeypatch):
+    import export.build as build
+    from export.errors import InputError
+
+    def no_build(*args, **kw):
+        raise AssertionError("build work started")
+
+    monkeypatch.setattr(build, "load_plant", no_build)
+    monkeypatch.setattr(build, "check_parameter_defaults", no_build)
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    cases = [(a_file, "is a file"), (a_file / "fmus", f"is under {a_file}, which is a file")]
+    if Path("/proc/self").is_dir():  # nothing can be created in /proc, not even by root
+        cases.append((Path("/proc/fmus-test"), "cannot create /proc/fmus-test"))
+    for out, message in cases:
+        with pytest.raises(InputError, match=re.escape(message)):
+            build.build_fmus("LWRPitch.LWR4PlusPitch", out)
+    assert a_file.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_cli_out_that_is_a_file(tmp_path):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    for out in (a_file, a_file / "sub" / "fmus"):
+        proc = run_export("--out", out)
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.startswith(f"error: --out {out}") and "Traceback" not in proc.stderr
+    assert a_file.read_text() == "mine"
+
+
+def test_cli_modelica_dir_that_does_not_exist(tmp_path):
+    proc = run_export("--modelica-dir", tmp_path / "nonexistent", "--out", tmp_path / "out")
+    assert proc.returncode == 2
+    assert f"--modelica-dir {tmp_path / 'nonexistent'}: directory does not exist" in proc.stderr
+    assert "not defined in any .mo file" not in proc.stderr and not (tmp_path / "out").exists()
+
+
+def modified_modelica(tmp_path, old: str, new: str, file: str = "LWR4PlusPitch.mo") -> tuple[Path, Path]:
+    src = tmp_path / "modelica"
+    shutil.copytree(MODELICA_DIR, src)
+    path = src / "LWRPitch" / file
+    text = path.read_text()
+    assert text.count(old) == 1, old
+    path.write_text(text.replace(old, new))
+    return src, path
+
+
+def test_parameter_default_below_its_min_is_named(tmp_path):
+    # a negative rotor inertia failed the translation's structural check first: "not Lagrange's equations"
+    src, path = modified_modelica(tmp_path, 'Jr1(unit="kg.m2", min=0) = 2.0', 'Jr1(unit="kg.m2", min=0) = -2.0')
+    proc = run_export("--modelica-dir", src, "--out", tmp_path / "out")
+    assert proc.returncode == 2
+    assert f"{path}: parameter 'Jr1' = -2 is outside its declared range [0, inf]" in proc.stderr, proc.stderr
+    assert "Lagrange" not in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("unit, message", [
+    ("", "output 'zd' has no unit: every FMU variable needs one"),
+    ('(unit="furlong/s")', "output 'zd': unit 'furlong/s': unknown unit symbol 'furlong'"),
+])
+def test_variable_without_a_unit_the_fmus_can_declare_is_refused(tmp_path, unit, message):
+    # the README promises a unit for every variable; one declared without was exported without, exit 0
+    src, path = modified_modelica(tmp_path, 'output Real zd(unit="m/s")', f"output Real zd{unit}")
+    proc = run_export("--modelica-dir", src, "--out", tmp_path / "out")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert f"{path}: {message}" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
