@@ -9,22 +9,20 @@ place with os.replace, so a failure leaves the previous FMUs untouched and
 no partial file behind (nor the output directory, if the build created it).
 
 Checked before the build: the Modelica directory exists and the output
-directory can be created and written (`InputError`); the parameters' defaults
-lie in their declared ranges (`check_parameter_defaults`, ahead of the
-translation's structural checks, which a negative inertia fails with a
-misleading message); every variable has a unit the FMUs can declare
+directory can be created and written (`InputError`); after the translation
+(which checks the parameters' defaults against their declared ranges first,
+model/plant.py), every variable has a unit the FMUs can declare
 (`units.unit_problems`).
 """
 from __future__ import annotations
 
-import math
 import os
 import shutil
 import tempfile
 from pathlib import Path
 
 from model import MODELICA_DIR, ModelicaError, load_plant
-from model.modelica_import import model_file, transfer
+from model.modelica_import import model_file
 
 from .errors import ExportError, InputError
 from .fmi2_cs import build_cs_fmu
@@ -57,28 +55,6 @@ def up_to_date(model_name: str, out_dir: Path, modelica_dir: Path = MODELICA_DIR
         return False
     newest = max(p.stat().st_mtime for p in export_sources(modelica_dir))
     return min(t.stat().st_mtime for t in targets) > newest
-
-
-def check_parameter_defaults(model_name: str, modelica_dir: Path = MODELICA_DIR) -> None:
-    """ModelicaError naming every parameter whose default lies outside its declared min/max.
-
-    load_plant checks this too, but only after the translation's structural checks, and a default such as
-    a negative inertia already fails those ("not Lagrange's equations"), which hides the cause. Reads
-    pymoca's flattened model (model.modelica_import.transfer, about 0.2 s); a default that is not a number
-    here (an expression, none at all) is left to load_plant's own checks."""
-    bad = []
-    for v in transfer(model_name, Path(modelica_dir)).parameters:
-        try:
-            value = float(v.value)
-            lo = -math.inf if v.min is None else float(v.min)
-            hi = math.inf if v.max is None else float(v.max)
-        except Exception:  # noqa: BLE001 - symbolic or structural: not a number to compare
-            continue
-        if not math.isnan(value) and not lo <= value <= hi:
-            bad.append(f"parameter '{v.symbol.name()}' = {value:g} is outside its declared range [{lo:g}, {hi:g}]")
-    if bad:
-        raise ModelicaError(f"{model_file(model_name, Path(modelica_dir))}: {'; '.join(bad)} "
-                            "(the min=, max= of its declaration)")
 
 
 def _make_out_dir(out_dir: Path) -> list[Path]:
@@ -125,7 +101,6 @@ def build_fmus(model_name: str, out_dir: Path, modelica_dir: Path = MODELICA_DIR
         raise InputError(f"--out {out_dir}: cannot write there: {exc.strerror}") from None
     ok = False
     try:
-        check_parameter_defaults(model_name, modelica_dir)
         plant = load_plant(model_name, modelica_dir)  # ModelicaError propagates to the caller
         problems = unit_problems(plant.states + plant.inputs + plant.outputs + plant.parameters)
         if problems:

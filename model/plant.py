@@ -285,6 +285,16 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     structural = [v for v in pm.parameters if v not in params]
     P = [v.symbol for v in params]
     Psub = [v.symbol for v in structural]
+    # the defaults against their declared ranges before the structural checks below: a negative inertia fails
+    # those first, with a message about Lagrange's equations that hides the cause
+    parameters = [Variable(v.symbol.name(), "parameter", *meta(v.symbol.name()), value=float(v.value),
+                           min=_bound(v.min, -np.inf, v, where), max=_bound(v.max, np.inf, v, where)) for v in params]
+    for v in parameters:
+        if not np.isfinite(v.value):
+            raise ModelicaError(f"{where}: parameter '{v.name}' has no default value")
+        if not v.min <= v.value <= v.max:
+            raise ModelicaError(f"{where}: parameter '{v.name}' = {v.value:g} is outside its declared range "
+                                f"[{v.min:g}, {v.max:g}] (min=, max= of its declaration)")
 
     x = ca.SX.sym("x", len(X))
     xd = ca.SX.sym("xdot", len(X))
@@ -353,14 +363,6 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     states = [Variable(s.name(), "state", *meta(s.name()), start=start_of(v)) for s, v in zip(X, pm_states)]
     inputs = [Variable(s.name(), "input", *meta(s.name())) for s in U]
     outputs = [Variable(o, "output", *meta(o)) for o in out_names]
-    parameters = [Variable(v.symbol.name(), "parameter", *meta(v.symbol.name()), value=float(v.value),
-                           min=_bound(v.min, -np.inf, v, where), max=_bound(v.max, np.inf, v, where)) for v in params]
-    for v in parameters:
-        if not np.isfinite(v.value):
-            raise ModelicaError(f"{where}: parameter '{v.name}' has no default value")
-        if not v.min <= v.value <= v.max:
-            raise ModelicaError(f"{where}: parameter '{v.name}' = {v.value:g} is outside its declared range "
-                                f"[{v.min:g}, {v.max:g}] (min=, max= of its declaration)")
 
     return Plant(
         name=model_name,

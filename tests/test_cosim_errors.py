@@ -613,5 +613,11 @@ def test_non_finite_value_is_refused_before_the_run(tmp_path, synplan, fmu_paths
     cfg = tmp_path / "inf.toml"
     cfg.write_text(CONFIG.read_text() + '\n[scenarios.inf]\ndescription = "x"\nparameters = { "z0" = inf }\n')
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "inf", config=cfg)
-    assert code == 2 and "z0 = inf is not a finite number" in err, err
+    assert code == 2 and "[scenarios.inf] parameters: z0 = inf must be finite" in err, err
+    assert not (tmp_path / "run").exists()
+    # a value that only the FMU's boundary sees non-finite (a mismatch factor's product overflows): named by the
+    # check of the values against the FMU's declared ranges, before the run
+    cfg.write_text(CONFIG.read_text() + '\n[scenarios.inf]\ndescription = "x"\nmismatch = { "wrist.Ks" = 1e308 }\n')
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "inf", config=cfg)
+    assert code == 2 and "is not a finite number" in err, err
     assert not (tmp_path / "run").exists()
