@@ -93,6 +93,21 @@ def test_outputs_cannot_be_set_and_unknown_vr_is_refused(fmu_paths):
         fmu.doStep(0.0, 1e-3)  # the instance is still usable
 
 
+def test_a_step_from_another_time_than_the_fmus_is_refused(fmu_paths, capsys):
+    # it was integrated as asked (a doStep at 5.0 s with the FMU at 0.2 s), shifting the run in time
+    with cs_instance(fmu_paths["cs"]) as (fmu, vr):
+        for k in range(200):
+            fmu.doStep(k * 1e-3, 1e-3)
+        with pytest.raises(FMICallException):
+            fmu.doStep(5.0, 1e-3)
+        fmu.doStep(0.2, 1e-3)          # refused, the instance is still usable from its own time
+        state = fmu.getFMUstate()
+        fmu.doStep(0.201, 1e-3)
+        fmu.setFMUstate(state)         # a restored state's time is the FMU's time
+        fmu.doStep(0.201, 1e-3)
+        fmu.freeFMUstate(state)
+
+
 def test_status_queries(fmu_paths):
     with cs_instance(fmu_paths["cs"], START, start_time=1.5) as (fmu, vr):
         fmu.doStep(1.5, 0.0123)

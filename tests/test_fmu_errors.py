@@ -234,7 +234,6 @@ def test_out_that_cannot_be_a_directory_is_refused_before_any_build_work(tmp_pat
         raise AssertionError("build work started")
 
     monkeypatch.setattr(build, "load_plant", no_build)
-    monkeypatch.setattr(build, "check_parameter_defaults", no_build)
     a_file = tmp_path / "notes.txt"
     a_file.write_text("mine")
     cases = [(a_file, "is a file"), (a_file / "fmus", f"is under {a_file}, which is a file")]

@@ -11,7 +11,7 @@
  *                   fmu_step(x, u, p, h) -> x_next   one RK4 step of size h
  *                   fmu_eval(x, u, p)    -> (y, xdot) outputs and derivatives
  * Behaviour:
- *   fmi2DoStep(t, H) takes floor(H/h) internal RK4 steps of size h (h is the
+ *   fmi2DoStep(t, H), t the FMU's current time (fmi2Error otherwise), takes floor(H/h) internal RK4 steps of size h (h is the
  *   tunable parameter at FMU_VR_H) plus one shorter step for the remainder, so
  *   any communication step is integrated exactly to t + H. Inputs are held
  *   constant over the communication step (zero-order hold, no input
@@ -387,6 +387,11 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     if (!check_instance(c, "fmi2DoStep")) return fmi2Error;
     if (inst->mode != MODE_STEP) return fail(inst, "fmi2DoStep: only allowed after fmi2ExitInitializationMode and before fmi2Terminate");
     if (!(H >= 0.0)) return fail(inst, "fmi2DoStep: communication step must be >= 0, got %g", H);
+    /* a step from another time than where the last one ended (or the restored FMU state's) is a master's error:
+       integrated as asked, it would shift the whole run in time (as the Reference-FMUs refuse it) */
+    if (fabs(currentCommunicationPoint - inst->t) > 1e-9 * (1.0 + fabs(inst->t)))
+        return fail(inst, "fmi2DoStep: currentCommunicationPoint = %.17g is not the FMU's time %.17g (step from where "
+                    "the last step ended, or restore an FMU state first)", currentCommunicationPoint, inst->t);
     h = inst->v[FMU_VR_H];
     /* integer number of internal steps plus one remainder step; a remainder
        below 1e-9 internal steps is rounding of H, not a step */
