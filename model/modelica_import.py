@@ -156,6 +156,15 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
         return candidate
     for path in source_files(modelica_dir):
         if re.search(rf"\bmodel\s+{re.escape(parts[-1])}\b", path.read_text(encoding="utf-8")):
+            # the name the file's place gives the class (a package's file, or its package.mo holding it)
+            within = list(path.relative_to(modelica_dir).with_suffix("").parts)
+            if within[-1] in ("package", parts[-1]):
+                within = within[:-1]
+            qualified = ".".join(within + [parts[-1]])
+            if qualified != model_name:
+                # pymoca would fail on it with an unrelated message about unsupported constructs
+                raise ModelicaError(f"{modelica_dir}: there is no class '{model_name}'; a model {parts[-1]} is "
+                                    f"defined in {path}: its full name is '{qualified}'")
             return path
     raise ModelicaError(f"{modelica_dir}: model '{model_name}' is not defined in any .mo file")
 

@@ -201,6 +201,23 @@ def test_parameter_ranges_come_from_the_modelica_declarations(tmp_path):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
+def test_a_default_outside_its_range_is_named_before_the_structural_checks(tmp_path):
+    # a negative rotor inertia failed the check that the rows are Lagrange's equations first, whose message
+    # (a mass matrix that is not symmetric positive definite) hid the cause
+    src = _broken_copy(tmp_path, 'Jr1(unit="kg.m2", min=0) = 2.0', 'Jr1(unit="kg.m2", min=0) = -2.0',
+                       file="LWR4PlusPitch.mo")
+    with pytest.raises(ModelicaError, match=r"LWR4PlusPitch\.mo: parameter 'Jr1' = -2 is outside its declared "
+                                            r"range \[0, inf\]"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_a_model_name_without_its_package_is_given_its_full_name():
+    # pymoca failed on it with a paragraph about unsupported constructs
+    with pytest.raises(ModelicaError, match=r"there is no class 'LWR4PlusPitch'; a model LWR4PlusPitch is defined "
+                                            r"in .*LWR4PlusPitch\.mo: its full name is 'LWRPitch\.LWR4PlusPitch'"):
+        load_plant("LWR4PlusPitch")
+
+
 def test_loop_in_function_is_refused_with_file_and_line(tmp_path):
     # pymoca would translate this silently wrong; we refuse it instead
     src = _broken_copy(
