@@ -125,9 +125,15 @@ def test_an_interrupt_during_the_swap_waits_until_the_new_results_are_in_place(t
             os.kill(os.getpid(), signal.SIGINT)      # Ctrl-C right after the earlier results moved aside
 
     monkeypatch.setattr(os, "replace", replace_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        with atomic_directory(target, NAMES) as tmp:
-            (tmp / "plan.json").write_text("new")
+    # Python's own SIGINT handler, whatever this process inherited (a job started in the background of a
+    # non-interactive shell, a CI runner, has SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with atomic_directory(target, NAMES) as tmp:
+                (tmp / "plan.json").write_text("new")
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert len(calls) == 2 and (target / "plan.json").read_text() == "new"
     assert _siblings(target) == ["out"]
 
