@@ -216,14 +216,67 @@ def _solve_linear_block(eqs: ca.SX, unknowns: ca.SX, where: str, names: list[str
     return ca.vertcat(*values)
 
 
+def _unmatched(residual: ca.SX, inc: ca.Sparsity, names: list[str] | None) -> str:
+    """'; one of ... has no equation' / '; one equation too many among those of ...': the unknowns that a
+    maximum matching of the equations to their unknowns (scipy) leaves free, with every unknown that could be
+    the free one instead (alternating paths), and the same for equations left over, so that an unbalanced
+    model's message names variables, not only the counts (pymoca's equations carry no line numbers)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import maximum_bipartite_matching
+
+    rows, cols = inc.get_triplet()
+    m, n = inc.size1(), inc.size2()
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, n))
+    unknown_of = maximum_bipartite_matching(graph, perm_type="column")     # per equation, its unknown or -1
+    equation_of = {int(c): i for i, c in enumerate(unknown_of) if c >= 0}
+    eq_unknowns = [graph.indices[graph.indptr[i]:graph.indptr[i + 1]] for i in range(m)]
+    by_unknown = graph.tocsc()
+    unknown_eqs = [by_unknown.indices[by_unknown.indptr[j]:by_unknown.indptr[j + 1]] for j in range(n)]
+    label = (lambda j: names[j]) if names else (lambda j: f"unknown {j}")
+
+    # unknowns that could be left free: from a free one, through an equation it appears in, to that equation's
+    # matched unknown, and so on
+    free = [j for j in range(n) if j not in equation_of]
+    seen, todo = set(free), list(free)
+    while todo:
+        for i in unknown_eqs[todo.pop()]:
+            j = int(unknown_of[i])
+            if j >= 0 and j not in seen:
+                seen.add(j)
+                todo.append(j)
+    # equations that could be the one left over: from a leftover one, through its unknowns' matched equations
+    extra = [i for i in range(m) if unknown_of[i] < 0]
+    rows_seen, todo = set(extra), list(extra)
+    while todo:
+        for j in eq_unknowns[todo.pop()]:
+            i = equation_of.get(int(j))
+            if i is not None and i not in rows_seen:
+                rows_seen.add(i)
+                todo.append(i)
+
+    def listed(js):
+        js = sorted(js)
+        return ", ".join(label(j) for j in js[:10]) + (f" and {len(js) - 10} more" if len(js) > 10 else "")
+
+    parts = []
+    if free:
+        parts.append(f"{len(free)} unknown(s) without an equation, among {listed(seen)}")
+    if extra:
+        in_extra = {int(j) for i in rows_seen for j in eq_unknowns[i]}
+        parts.append(f"{len(extra)} equation(s) too many, among those of {listed(in_extra)}")
+    return "; " + "; ".join(parts) if parts else ""
+
+
 def explicit_ode(residual: ca.SX, unknowns: ca.SX, where: str, names: list[str] | None = None) -> ca.SX:
     """Solve residual(unknowns) = 0 (linear in unknowns) by block-triangular sorting."""
     n = unknowns.numel()
-    if residual.numel() != n:
-        raise ModelicaError(f"{where}: {residual.numel()} equations for {n} unknowns; the model is not balanced")
     inc = ca.jacobian(residual, unknowns).sparsity()
+    if residual.numel() != n:
+        raise ModelicaError(f"{where}: {residual.numel()} equations for {n} unknowns; the model is not balanced"
+                            f"{_unmatched(residual, inc, names)}")
     if ca.sprank(inc) < n:
-        raise ModelicaError(f"{where}: the equations are structurally singular (high index or missing equation)")
+        raise ModelicaError(f"{where}: the equations are structurally singular (high index or missing equation)"
+                            f"{_unmatched(residual, inc, names)}")
     nb, rowperm, colperm, rowblock, colblock, _, _ = inc.btf()
     solution = ca.SX.zeros(n)
     known_syms, known_vals = [], []

@@ -211,6 +211,19 @@ def test_a_default_outside_its_range_is_named_before_the_structural_checks(tmp_p
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
+@pytest.mark.parametrize("old,new,message", [
+    ("  tau_s = Ks*(delta - q_link);\n", "", r"71 equations for 72 unknowns; .*1 unknown\(s\) without an equation, "
+                                            r"among .*wrist\.tau_s"),
+    ("  der(delta) = ddelta;\n", "  der(delta) = ddelta;\n  tau_s = 3*ddelta;\n",
+     r"73 equations for 72 unknowns; .*1 equation\(s\) too many, among those of wrist\.q_link, wrist\.tau_s$"),
+])
+def test_an_unbalanced_model_names_the_variables(tmp_path, old, new, message):
+    # it gave the counts alone: pymoca's equations carry no line numbers, so the unknowns are what can be named
+    src = _broken_copy(tmp_path, old, new)
+    with pytest.raises(ModelicaError, match=message):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
 def test_a_model_name_without_its_package_is_given_its_full_name():
     # pymoca failed on it with a paragraph about unsupported constructs
     with pytest.raises(ModelicaError, match=r"there is no class 'LWR4PlusPitch'; a model LWR4PlusPitch is defined "
