@@ -219,6 +219,14 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
             "construct pymoca does not support, such as a reduction sum(... for i in ...)."
         ) from None
     except Exception as exc:
+        semantic = re.search(r"Unknown function (\S+)|Extends name (\S+) not found|Type (\S+) of symbol \S+ not found",
+                             str(exc))
+        if semantic or type(exc).__name__ == "ModelicaSemanticError":
+            # a name that no class declares (a misspelt function, base class or type): where it is written, not
+            # the list of unsupported constructs, which does not apply
+            name = next((g for g in semantic.groups() if g), "") if semantic else ""
+            raise ModelicaError(f"{path}: pymoca cannot translate '{model_name}': {exc}"
+                                f"{_where_written(name, modelica_dir)}") from None
         raise ModelicaError(
             f"{path}: pymoca cannot translate '{model_name}' ({type(exc).__name__}: {exc}). "
             "Supported: scalar statements in functions, for-loops and matrix equations in equation "

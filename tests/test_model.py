@@ -224,6 +224,19 @@ def test_an_unbalanced_model_names_the_variables(tmp_path, old, new, message):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
+@pytest.mark.parametrize("file,old,new,message", [
+    ("ElasticJoint.mo", "JointFriction(ddelta", "JointFrictionX(ddelta",
+     r"Unknown function JointFrictionX \(written at .*ElasticJoint\.mo:16\)$"),
+    ("LWR4PlusPitch.mo", "extends PlanarChain", "extends PlanarChainX",
+     r"Extends name PlanarChainX not found in scope LWRPitch\.LWR4PlusPitch \(written at .*LWR4PlusPitch\.mo:7\)$"),
+])
+def test_an_undeclared_function_or_base_class_is_named_where_it_is_written(tmp_path, file, old, new, message):
+    # followed before by a paragraph about unsupported for-loops and reductions, which did not apply
+    src = _broken_copy(tmp_path, old, new, file=file)
+    with pytest.raises(ModelicaError, match=message):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
 def test_a_model_name_without_its_package_is_given_its_full_name():
     # pymoca failed on it with a paragraph about unsupported constructs
     with pytest.raises(ModelicaError, match=r"there is no class 'LWR4PlusPitch'; a model LWR4PlusPitch is defined "
