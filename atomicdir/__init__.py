@@ -29,12 +29,12 @@ class NotAResultFolder(ValueError):
 def check_replaceable(target: str | Path, names) -> None:
     """Raise NotAResultFolder unless `target` is absent, or a folder holding only entries among `names`, and
     its results can be written there (see `_check_writable`)."""
-    target = Path(target).absolute()
-    if Path.cwd().is_relative_to(target):
+    target = _absolute(target)
+    if Path.cwd().resolve().is_relative_to(target):
         # `--out .` (or ""): the folder would be replaced under the caller's feet, and its temporary sibling
         # would be made inside it (Path(".").parent is ".")
         raise NotAResultFolder(f"output folder {target} is the current folder or holds it: give a folder "
-                               "below it (e.g. out/plan)")
+                               "below it")
     if not target.exists() and not target.is_symlink():
         _check_writable(target)
         return
@@ -51,6 +51,14 @@ def check_replaceable(target: str | Path, names) -> None:
             f"replace it, which would delete them; choose a new or empty folder, or one that holds only "
             f"earlier results ({', '.join(sorted(names))})")
     _check_writable(target)
+
+
+def _absolute(target: str | Path) -> Path:
+    """`target` as an absolute path with `..` and linked parent folders resolved, its last part kept as it is (a
+    link there is refused, not followed). Path.absolute() keeps `..`: `--out runs/nominal/../nominal` passed the
+    checks as another folder than runs/nominal, and the swap then lost it."""
+    path = Path(os.path.normpath(Path(target).absolute()))
+    return path.parent.resolve() / path.name if path.name else path
 
 
 def _check_writable(target: Path) -> None:
@@ -126,25 +134,26 @@ def raise_pending_interrupt() -> None:
 
 @contextmanager
 def atomic_directory(target: str | Path, names):
-    target = Path(target).absolute()
+    target = _absolute(target)
     check_replaceable(target, names)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())      # mkdtemp makes it 0700: results are for other users to read too
-    old = None
+    old, swapped = None, False
     try:
         yield tmp
         if target.exists():
             check_replaceable(target, names)    # again: it may have changed while the block ran
             old = target.parent / f".{target.name}.old-{os.getpid()}-{time.time_ns()}"
-        with _signals_held():
+        with _signals_deferred():
             _swap(target, tmp, old)
+            swapped = True
     except BaseException:
-        # an interrupt held during the swap is raised as the swap ends: the new results are then in place
+        # an interrupt deferred during the swap is raised as the swap ends: the new results are then in place
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     finally:
-        if old is not None:
+        if swapped and old is not None:     # only once the new results are in place: else `old` may be all there is
             _remove_tree(old)
 
 
@@ -175,26 +184,39 @@ def _swap(target: Path, tmp: Path, old: Path | None) -> None:
         os.replace(target, old)
     try:
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         if old is not None:
-            os.replace(old, target)
+            try:
+                os.replace(old, target)
+            except OSError:
+                raise OSError(f"{target}: the new results could not be moved in ({exc}), nor the earlier ones back: "
+                              f"they are in {old}") from exc
         raise
 
 
 @contextmanager
-def _signals_held():
-    """SIGINT and SIGTERM held back (blocked, and delivered when the block ends) in the main thread: an
-    interrupt between the two renames of `_swap` would leave `target` missing, with the earlier results only
-    in a hidden `.old-` folder."""
+def _signals_deferred():
+    """SIGINT and SIGTERM recorded, not acted on, within the block, then passed to the handlers they had (so a
+    Ctrl-C or `kill` between the two renames of `_swap` acts after them: `target` missing, with the earlier results
+    only in a hidden `.old-` folder, or both removed, was the other outcome). Python runs its signal handlers in
+    the main thread whichever thread the signal reached, so a handler defers them all; a signal mask of the main
+    thread did not, once a library (OpenBLAS) had started threads. A signal that is ignored stays ignored."""
     import signal
     import threading
 
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    got = []
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(sig)
+        if handler not in (signal.SIG_IGN, None):       # None: a handler not set from Python, left alone
+            previous[sig] = signal.signal(sig, lambda signum, frame: got.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in got:
+            signal.raise_signal(sig)

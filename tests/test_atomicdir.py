@@ -110,32 +110,69 @@ def test_an_out_where_nothing_can_be_written_is_refused_by_check_replaceable(tmp
     assert _siblings(tmp_path / "x") == []                     # the probe is gone, no parent was made
 
 
-def test_an_interrupt_during_the_swap_waits_until_the_new_results_are_in_place(tmp_path, monkeypatch):
-    # between moving the earlier results aside and moving the new ones in, `out` would be missing
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("other_thread", [False, True])
+def test_an_interrupt_during_the_swap_waits_until_the_new_results_are_in_place(tmp_path, monkeypatch, signame,
+                                                                               other_thread):
+    # between moving the earlier results aside and moving the new ones in, `out` would be missing (or, with the
+    # interrupt raised there, both removed). With another thread alive (OpenBLAS starts some), the kernel gives a
+    # process signal to a thread that does not block it: a signal mask of the main thread did not defer it
+    import threading
+    import time
+
+    from atomicdir import sigterm_as_interrupt
+
     target = tmp_path / "out"
     target.mkdir()
     (target / "plan.json").write_text("earlier")
     real_replace = os.replace
     calls = []
+    sig = getattr(signal, signame)
 
     def replace_then_interrupt(src, dst):
         real_replace(src, dst)
         calls.append(dst)
-        if len(calls) == 1:
-            os.kill(os.getpid(), signal.SIGINT)      # Ctrl-C right after the earlier results moved aside
+        if len(calls) == 1:              # Ctrl-C or kill right after the earlier results moved aside
+            if thread:
+                # to the other thread, as the kernel may give it; its handler's flag is seen by the main thread
+                # within the sleep's return
+                signal.pthread_kill(thread.ident, sig)
+                time.sleep(0.05)
+            else:
+                os.kill(os.getpid(), sig)
 
+    stop = threading.Event()
+    thread = threading.Thread(target=stop.wait) if other_thread else None
     monkeypatch.setattr(os, "replace", replace_then_interrupt)
     # Python's own SIGINT handler, whatever this process inherited (a job started in the background of a
-    # non-interactive shell, a CI runner, has SIGINT ignored)
+    # non-interactive shell, a CI runner, has SIGINT ignored); SIGTERM as the CLIs have it
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        with pytest.raises(KeyboardInterrupt):
-            with atomic_directory(target, NAMES) as tmp:
+        if thread:
+            thread.start()
+        with pytest.raises(KeyboardInterrupt if sig == signal.SIGINT else SystemExit):
+            with sigterm_as_interrupt(), atomic_directory(target, NAMES) as tmp:
                 (tmp / "plan.json").write_text("new")
     finally:
         signal.signal(signal.SIGINT, previous)
+        stop.set()
+        if thread:
+            thread.join()
     assert len(calls) == 2 and (target / "plan.json").read_text() == "new"
     assert _siblings(target) == ["out"]
+
+
+def test_an_out_with_dot_dot_is_the_folder_it_names(tmp_path, monkeypatch):
+    # Path.absolute() keeps "..": runs/nominal/../nominal passed as another folder, and the swap lost it
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    with atomic_directory(tmp_path / "out" / ".." / "out", NAMES) as tmp:
+        (tmp / "plan.json").write_text("new")
+    assert (target / "plan.json").read_text() == "new" and _siblings(target) == ["out"]
+    monkeypatch.chdir(target)
+    with pytest.raises(NotAResultFolder, match="is the current folder or holds it"):
+        check_replaceable("../out", NAMES)
 
 
 def test_a_failed_move_of_the_new_results_puts_the_earlier_ones_back(tmp_path, monkeypatch):
