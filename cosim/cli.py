@@ -4,7 +4,7 @@
 
 Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
-a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact.
+a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact --, 130 Ctrl-C.
 """
 from __future__ import annotations
 
@@ -28,8 +28,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from atomicdir import sigterm_as_interrupt
 
-    with sigterm_as_interrupt():        # a `kill` cleans up as Ctrl-C does: no half-written run folder
-        return _run(args)
+    try:
+        with sigterm_as_interrupt():        # a `kill` cleans up as Ctrl-C does: no half-written run folder
+            return _run(args)
+    except KeyboardInterrupt:   # Ctrl-C: one line, not a traceback of wherever the run was (SIGTERM: 143)
+        held = (f"{args.out} holds its earlier results (or, if the run was just being put in place, the new ones, "
+                "complete)" if args.out.exists() else f"nothing was written to {args.out}")
+        print(f"cosim: interrupted; {held}", file=sys.stderr)
+        return 130
 
 
 def _run(args) -> int:

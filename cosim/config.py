@@ -202,7 +202,8 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
 
     integ = run["integrator"] if integrator is None else integrator
     if integ not in ("fmu", "rk4", "rk4-python", "cvode"):
-        raise ConfigError(f"{path}: [run] integrator '{integ}' unknown; choose fmu, rk4, rk4-python or cvode")
+        where = f"--integrator '{integ}'" if integrator is not None else f"{path}: [run] integrator '{integ}'"
+        raise ConfigError(f"{where} unknown; choose fmu, rk4, rk4-python or cvode")
     release = run["release"]
     if release not in ("time", "theta"):
         raise ConfigError(f"{path}: [run] release must be \"time\" or \"theta\", got {release!r}")
@@ -210,12 +211,18 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     if loop not in ("auto", "python"):
         raise ConfigError(f"{path}: [run] loop must be \"auto\" (compiled controller tick when the transport is direct) "
                           f"or \"python\" (always the Python blocks), got {loop!r}")
+    transport_used = run["transport"] if transport is None else transport
+    if not isinstance(transport_used, str) or not transport_used.strip():
+        # "" went to direct calls in silence, reported as "none"
+        where = "--transport" if transport is not None else f"{path}: [run] transport"
+        raise ConfigError(f"{where} must name a transport: none, virtual or <python-can interface>:<channel>, "
+                          f"got {transport_used!r}")
     bus = raw.get("bus", {})
     if not isinstance(bus, dict):
         raise ConfigError(f"{path}: [bus] must be a table")
     return CosimConfig(
         path=path, scenario=sc,
-        transport=str(run["transport"] if transport is None else transport),
+        transport=transport_used,
         step=float(_number(path, "run", "step", run["step"], 1e-5, 0.1)),
         integrator=integ,
         substeps=_number(path, "run", "substeps", run["substeps"], 1, 1000, integer=True),

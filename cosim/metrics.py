@@ -193,8 +193,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     viol = _run_violations(session, log, sl, slice(0, k_rel))
     # the arm after the release ([run] extra_time): the client's hold of the planned pose, not part of the plan
     after = (_run_violations(session, log, slice(k_rel + 1, None), slice(k_rel, None))
-             if log.ticks > k_rel else None)
-    # the same checks on the plan itself at 1 kHz, to tell inherited violations from co-simulation ones
+             if cfg.extra_time > 0 and log.ticks > k_rel else None)
+    # the same checks on the plan's own samples, to tell inherited violations from co-simulation ones
     pt = plan.t
     viol_plan = {
         "position": _violations(plan.q, lim.q_min, lim.q_max, joint_names),
@@ -236,10 +236,11 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "vhc_deviation_rad": vhc_deviation(session, q[sl], mq[sl]),
         "limit_violations": viol,
         "limit_violations_of_the_plan": viol_plan,
-        # None without [run] extra_time; else the hold after the release window (pitch_client.hold_reference)
+        "plan_sample_rate_hz": float(1.0 / np.median(np.diff(plan.t))),
+        # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
         "after_release": None if after is None else {
             "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.release_window_end(),
-            "limit_violations": after},
+            "stopped_early": getattr(session, "after_release_stop", None), "limit_violations": after},
         "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
         "simulated_time_s": sim_time,

@@ -41,38 +41,41 @@ def sample(t_plan: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t, t_plan, values[:, i]) for i in range(values.shape[1])])
 
 
-def hold_reference(t_plan, q_plan, dq_plan, t: np.ndarray, hold_after: float | None):
-    """q_ref and dq_ref at the ticks t: the plan, then (t > hold_after) its pose at hold_after, at rest."""
-    q_ref, dq_ref = sample(t_plan, q_plan, t), sample(t_plan, dq_plan, t)
-    if hold_after is not None:
-        after = t > hold_after
-        q_ref[after] = sample(t_plan, q_plan, np.array([hold_after]))[0]
-        dq_ref[after] = 0.0
-    return q_ref, dq_ref
-
-
-def hold_torque(model: RobotModel, q_hold) -> np.ndarray:
-    """The feed-forward torque of the hold: G(q_hold), the static torque of each joint (the compliant joint's
-    motor holds its spring's, which is its link's gravity torque)."""
-    return model.evaluate(np.array(q_hold, dtype=float))[0]
-
-
 class PitchClient:
     def __init__(self, model: RobotModel, t_plan, q_plan, dq_plan, tau_plan, n_ticks: int, h: float,
                  stiffness, damping_ratio, compliant, feedforward: bool = True, lookahead_ticks: float = 1.5,
                  hold_after: float | None = None):
         self.model = model
+        self.t_plan, self.hold_after = np.asarray(t_plan, dtype=float), hold_after
+        self.q_hold = None if hold_after is None else sample(self.t_plan, q_plan, np.array([hold_after]))[0]
         t = np.arange(n_ticks) * h
-        self.q_ref, self.dq_ref = hold_reference(t_plan, q_plan, dq_plan, t, hold_after)
-        self.tau_ref = sample(t_plan, tau_plan, t + lookahead_ticks * h)
-        if hold_after is not None and t[-1] > hold_after:
-            self.tau_ref[t > hold_after] = hold_torque(model, self.q_ref[-1])
+        self.q_ref, self.dq_ref = self.reference(q_plan, dq_plan, t)
+        self.tau_ref = self.torque_reference(tau_plan, t, lookahead_ticks * h)
         self.stiffness = np.asarray(stiffness, dtype=float)
         self.damping = np.asarray(damping_ratio, dtype=float)
         self.compliant = np.asarray(compliant, dtype=bool)
         self.rigid = ~self.compliant
         self.feedforward = bool(feedforward)
         self._last_status: JointStatus | None = None
+
+    def reference(self, values: np.ndarray, rates: np.ndarray, t: np.ndarray):
+        """Planned values (positions) and their rates at the times t: the plan's, and after `hold_after` the
+        values at hold_after, at rest (the hold)."""
+        v, r = sample(self.t_plan, values, t), sample(self.t_plan, rates, t)
+        if self.hold_after is not None:
+            after = t > self.hold_after
+            v[after] = sample(self.t_plan, values, np.array([self.hold_after]))[0]
+            r[after] = 0.0
+        return v, r
+
+    def torque_reference(self, tau: np.ndarray, t: np.ndarray, lookahead: float = 0.0) -> np.ndarray:
+        """Planned torques sampled `lookahead` s after the times t; after `hold_after` the hold's feed-forward
+        G(q_hold), each joint's static torque there (the compliant joint's motor holds its spring's, which is its
+        link's gravity torque)."""
+        out = sample(self.t_plan, tau, t + lookahead)
+        if self.hold_after is not None and np.any(t > self.hold_after):
+            out[t > self.hold_after] = self.model.evaluate(self.q_hold.copy())[0]
+        return out
 
     def command(self, k: int, status: JointStatus | None) -> JointCommand:
         if status is None:

@@ -13,10 +13,11 @@ raises `PlanMismatch` naming the file and the field, column or line, before any 
   cosim/synthetic_plan.py's, is read by its field names); every field read must have its type
   (numbers finite, not strings or booleans; objects where objects belong); the limits must be
   finite, of the joint (or motor) count, velocity/torque/torque-rate limits > 0, min < max;
-- trajectory.csv: every cell of the columns read a finite number; t increasing from 0 on the
-  1 kHz grid of the FRI controller (CONTROLLER_RATE_HZ: the client plays one sample per 1 ms tick),
-  the rate plan.json `timing.sample_rate` states when it states one; the trajectory must reach the
-  release instant t_e (to within one sample).
+- trajectory.csv: every cell of the columns read a finite number; t increasing from 0 on a uniform
+  grid whose period goes a whole number of times into the controller's tick (`[run] step`, 1 ms for the
+  FRI controller: the client plays one of the plan's samples per tick), at the rate plan.json
+  `timing.sample_rate` states when it states one; the trajectory must reach the release instant t_e
+  (to within one sample).
 """
 from __future__ import annotations
 
@@ -30,8 +31,8 @@ import pandas as pd
 
 # plan.json `format` values this reader understands (planner/outputs.py writes the first)
 SUPPORTED_FORMATS = ("longest-pitch-plan/1",)
-# the FRI controller's cycle: the co-simulation's client plays one trajectory sample per 1 ms tick, so the plan
-# must be sampled at this rate (a 500 Hz plan would be interpolated into references the planner never checked)
+# the FRI controller's cycle (the default [run] step): the client plays one of the plan's samples per tick, so the
+# plan's sample period must go a whole number of times into the tick (_check_sample_rate)
 CONTROLLER_RATE_HZ = 1000.0
 _GRID_TOL_S = 1e-6          # off-grid tolerance of t (0.1 % of a tick; the planner writes t to 9 digits)
 
@@ -210,7 +211,8 @@ def _check_format(raw: dict, where: str) -> None:
         raise PlanMismatch(f"{where}: format must be a string like {SUPPORTED_FORMATS[-1]!r}, got {_show(fmt)}")
     if fmt not in SUPPORTED_FORMATS:
         family = SUPPORTED_FORMATS[-1].rsplit("/", 1)[0]
-        hint = (" (a newer or unknown version of the planner's format: update the co-simulation or re-plan)"
+        hint = (" (another version of the planner's format: re-plan with this project's planner, or update the "
+                "co-simulation)"
                 if fmt.startswith(family + "/") else " (not a plan of this project's planner)")
         raise PlanMismatch(f"{where}: format {_show(fmt)} is not supported; this reader reads "
                            f"{', '.join(map(repr, SUPPORTED_FORMATS))}{hint}")
@@ -257,33 +259,41 @@ def _numeric_columns(df: pd.DataFrame, cols: list[str], tc: Path) -> np.ndarray:
                        f"({rows} such row{'s' if rows != 1 else ''}): truncated or edited?")
 
 
-def _check_sample_rate(t: np.ndarray, raw: dict, tc: Path, pj: Path) -> None:
-    """t on the controller's 1 kHz grid, and at the rate that plan.json states (timing.sample_rate), if any."""
+def _check_sample_rate(t: np.ndarray, raw: dict, tc: Path, pj: Path, controller_step: float) -> None:
+    """t on a uniform grid whose period goes a whole number of times into the controller's tick (`[run] step`),
+    so that every tick plays one of the plan's own samples (the planner checks its limits at those: a 500 Hz plan
+    under a 1 ms tick was interpolated into references it never checked), and at the rate plan.json states
+    (timing.sample_rate), if it states one."""
     stated = (raw.get("timing") or {}).get("sample_rate")      # timing is an object when given (_object)
     if stated is not None:
         stated = _number(stated, str(pj), "timing.sample_rate", positive=True)
     dt = np.diff(t)
-    step = float(np.median(dt))
-    uniform = bool(np.all(np.abs(dt - step) <= _GRID_TOL_S))
-    rate = 1.0 / step
-    need = "the co-simulation's 1 kHz FRI controller plays one sample per 1 ms tick"
+    period = float(np.median(dt))
+    uniform = bool(np.all(np.abs(dt - period) <= _GRID_TOL_S))
+    rate = 1.0 / period
+    need = (f"the co-simulation's controller ticks every {controller_step * 1e3:g} ms ([run] step) and plays the "
+            "plan's own samples")
     if uniform and stated is not None and abs(rate - stated) > 1e-3 * stated:
-        raise PlanMismatch(f"{tc} is sampled every {step * 1e3:.6g} ms ({rate:.6g} Hz), but {pj} timing.sample_rate "
+        raise PlanMismatch(f"{tc} is sampled every {period * 1e3:.6g} ms ({rate:.6g} Hz), but {pj} timing.sample_rate "
                            f"states {stated:g} Hz: resampled or edited? ({need})")
-    if uniform and abs(step - 1.0 / CONTROLLER_RATE_HZ) > _GRID_TOL_S:
+    per_tick = controller_step / period
+    if uniform and (per_tick < 1 - 1e-6 or abs(per_tick - round(per_tick)) > 1e-6 * per_tick):
         origin = f" ({pj} timing.sample_rate = {stated:g} Hz)" if stated is not None else ""
-        raise PlanMismatch(f"{tc} is sampled every {step * 1e3:.6g} ms ({rate:.6g} Hz){origin}; {need}: "
-                           f"re-plan at 1 kHz ([output] sample_rate = {CONTROLLER_RATE_HZ:g} of the planner config)")
-    grid = np.arange(len(t)) / CONTROLLER_RATE_HZ
+        raise PlanMismatch(f"{tc} is sampled every {period * 1e3:.6g} ms ({rate:.6g} Hz){origin}; {need}: the tick "
+                           f"must be a whole number of the plan's sample periods (re-plan with [output] sample_rate = "
+                           f"{1.0 / controller_step:g} of the planner config, or a multiple of it)")
+    nominal = controller_step / max(round(per_tick), 1)
+    grid = np.arange(len(t)) * nominal
     off = np.nonzero(np.abs(t - grid) > _GRID_TOL_S)[0]
     if off.size:
         k = int(off[0])
-        raise PlanMismatch(f"{tc}: line {k + 2}, t = {t[k]:.9g} s is off the 1 kHz grid (expected {grid[k]:.9g} s; "
-                           f"{off.size} such rows): samples missing or edited? ({need})")
+        raise PlanMismatch(f"{tc}: line {k + 2}, t = {t[k]:.9g} s is off the plan's {1.0 / nominal:g} Hz grid "
+                           f"(expected {grid[k]:.9g} s; {off.size} such rows): samples missing or edited? ({need})")
 
 
-def load_plan(directory: str | Path, plant=None) -> Plan:
-    """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant."""
+def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / CONTROLLER_RATE_HZ) -> Plan:
+    """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant, and that its
+    samples suit a controller ticking every `controller_step` s (`_check_sample_rate`)."""
     directory = Path(directory)
     pj, tc = directory / "plan.json", directory / "trajectory.csv"
     if directory.is_file():
@@ -335,7 +345,7 @@ def load_plan(directory: str | Path, plant=None) -> Plan:
                            f"t = {t[k - 1]:.9g} s")
     if abs(t[0]) > 1e-9:
         raise PlanMismatch(f"{tc}: the trajectory must start at t = 0 (starts at {t[0]})")
-    _check_sample_rate(t, raw, tc, pj)
+    _check_sample_rate(t, raw, tc, pj, controller_step)
     q_cols, dq_cols = [f"q{i}" for i in range(1, n + 1)], [f"dq{i}" for i in range(1, n + 1)]
     ddq = block(ddq_cols) if has_ddq else np.gradient(block(dq_cols), t, axis=0)
 

@@ -45,7 +45,7 @@ def _violation_table(violations: dict) -> list[str]:
     return rows
 
 
-def _closest_table(run: dict, plan: dict) -> list[str]:
+def _closest_table(run: dict, plan: dict, plan_rate: float) -> list[str]:
     """Markdown rows: per kind of limit and joint, the peak use of the limit (|v| / limit; for positions
     |q - mid-range| / half-range) and the least margin to it, in the run and in the plan's own samples."""
     def cell(closest: dict, kind: str) -> str:
@@ -53,7 +53,7 @@ def _closest_table(run: dict, plan: dict) -> list[str]:
         return ", ".join(f"{j} {100 * c['use_of_limit']:.1f} % ({c['margin']:.4g} {unit})"
                          for j, c in closest.items()) or "-"
 
-    rows = ["| kind | co-simulation: use of the limit (margin) | plan, 1 kHz: use of the limit (margin) |",
+    rows = [f"| kind | co-simulation: use of the limit (margin) | plan, {plan_rate:g} Hz: use of the limit (margin) |",
             "|---|---|---|"]
     for kind, v in run.items():
         rows.append(f"| {kind} | {cell(v.get('closest', {}), kind)} | {cell(plan.get(kind, {}).get('closest', {}), kind)} |")
@@ -67,11 +67,11 @@ def write_report(result, path) -> None:
              "| quantity | value |", "|---|---|"]
     lines += [f"| {a} | {b} |" for a, b in summary_rows(m)]
     lines += ["", "## Limit violations (samples over the limit, worst excess)", ""] + _violation_table(m["limit_violations"])
-    lines += ["", "The plan's own samples (1 kHz) against the same limits:", ""]
+    lines += ["", f"The plan's own samples ({m['plan_sample_rate_hz']:g} Hz) against the same limits:", ""]
     lines += _violation_table(m.get("limit_violations_of_the_plan", {}))
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
               "## How close each joint came to its limits (until the release)", ""]
-    lines += _closest_table(m["limit_violations"], m.get("limit_violations_of_the_plan", {}))
+    lines += _closest_table(m["limit_violations"], m.get("limit_violations_of_the_plan", {}), m["plan_sample_rate_hz"])
     lines += ["", "100 % is at the limit; a negative margin is over it. For positions, the use is the distance from "
               "the middle of the range over half the range.", ""]
     after = m.get("after_release")
@@ -79,8 +79,9 @@ def write_report(result, path) -> None:
         lines += ["## After the release (not part of the plan)", "",
                   f"{after['simulated_s']:.3f} s simulated after the release. No braking is planned: from "
                   f"{after['hold_after_s']:.4f} s the client holds the planned pose there (velocity reference 0, "
-                  "feed-forward its static gravity torque), and the compliant joint, at stiffness 0, is not held. "
-                  "Limits exceeded in that time:", ""] + _violation_table(after["limit_violations"]) + [""]
+                  "feed-forward its static gravity torque), and the compliant joint, at stiffness 0, is not held."
+                  + (f" The simulation stopped early: {after['stopped_early']}." if after.get("stopped_early") else "")
+                  + " Limits exceeded in that time:", ""] + _violation_table(after["limit_violations"]) + [""]
     lines += [
               "## Figures", "",
               "Joint angles, velocities and torques, reference against co-simulation (paper Fig. 4):", "",

@@ -22,11 +22,11 @@ import pandas as pd
 from atomicdir import atomic_directory
 
 from .config import CosimConfig
-from .fmu_plant import PlantSide, open_plant
+from .fmu_plant import PlantSide, SimulationDiverged, open_plant
 from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
-from .pitch_client import PitchClient, hold_reference, hold_torque, sample
+from .pitch_client import PitchClient
 from .plan import Plan, load_plan
 from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
@@ -62,7 +62,7 @@ class CosimSession:
             self.plant = plant or load_plant(pc["model"])
         except ModelicaError as exc:
             raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
-        self.plan = load_plan(plan_dir, self.plant)
+        self.plan = load_plan(plan_dir, self.plant, controller_step=config.step)
         n = self.plan.n_joints
         self.n = n
         self.m = self.plan.motor_q.shape[1]
@@ -248,6 +248,7 @@ class CosimSession:
         cfg, sc, plan = self.config, self.config.scenario, self.plan
         h = cfg.step
         n_ticks = self.n_ticks()
+        self.after_release_stop = None      # set if the time after the release ends early (below)
         params = self.plant_parameters()
         self.plant_side.reset(self.fmu_parameters(params), self.start_state(params))
         ctrl = cfg.controller
@@ -279,19 +280,25 @@ class CosimSession:
             else:
                 log = run_loop(self.plant_side, law, client, transport, sensors, n_ticks, h, delay, plan.tau[0], self.n,
                                self.elastic_joints, self.layout["spring"], (q_bound, dq_bound), progress=progress)
+        except SimulationDiverged as exc:
+            # the arm after the release ([run] extra_time) leaving its range by far ends the simulation there, not
+            # the run: the pitch is done, and no braking is planned (a free-spinning wrist failed 1.5 s runs)
+            log = getattr(exc, "partial_log", None)
+            if log is None or cfg.extra_time <= 0 or log.ticks * h <= hold_after:
+                getattr(transport, "abort", transport.close)()
+                raise
+            self.after_release_stop = str(exc)
         except BaseException:
             # a failed run must not replace an earlier traffic log with a partial one
             getattr(transport, "abort", transport.close)()
             raise
         transport_stats = transport.stats()
         transport.close()
-        t = np.arange(n_ticks + 1) * h
-        q_ref, dq_ref = hold_reference(plan.t, plan.q, plan.dq, t, hold_after)
-        motor_q_ref, motor_dq_ref = hold_reference(plan.t, plan.motor_q, plan.motor_dq, t, hold_after)
+        t = np.arange(log.ticks + 1) * h
+        q_ref, dq_ref = client.reference(plan.q, plan.dq, t)
+        motor_q_ref, motor_dq_ref = client.reference(plan.motor_q, plan.motor_dq, t)
         ref = {"q": q_ref, "dq": dq_ref, "motor_q": motor_q_ref, "motor_dq": motor_dq_ref,
-               "tau": sample(plan.t, plan.tau, t)}
-        if t[-1] > hold_after:
-            ref["tau"][t > hold_after] = hold_torque(self.robot_model, q_ref[-1])
+               "tau": client.torque_reference(plan.tau, t)}
         from .metrics import compute_metrics, release_state
 
         release = release_state(self, log, t)

@@ -161,8 +161,9 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
             if within[-1] in ("package", parts[-1]):
                 within = within[:-1]
             qualified = ".".join(within + [parts[-1]])
-            if qualified != model_name:
-                # pymoca would fail on it with an unrelated message about unsupported constructs
+            if len(parts) == 1 and qualified != model_name:
+                # a name without its package (pymoca failed on it with a message about unsupported constructs);
+                # a dotted name may name a class nested in a file's packages, which the file's place does not show
                 raise ModelicaError(f"{modelica_dir}: there is no class '{model_name}'; a model {parts[-1]} is "
                                     f"defined in {path}: its full name is '{qualified}'")
             return path

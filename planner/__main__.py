@@ -22,8 +22,11 @@ def main(argv=None) -> int:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:       # Ctrl-C: one line, not a traceback of wherever the plan was (SIGTERM: 143)
-        print(f"planner: interrupted; {a.out} holds its earlier results (or, if the plan was just being put in place, "
-              "the new ones, complete)", file=sys.stderr)
+        from pathlib import Path
+
+        held = (f"{a.out} holds its earlier results (or, if the plan was just being put in place, the new ones, "
+                "complete)" if Path(a.out).exists() else f"nothing was written to {a.out}")
+        print(f"planner: interrupted; {held}", file=sys.stderr)
         return 130
     d = r.plan["distance"]
     print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "

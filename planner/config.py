@@ -20,7 +20,9 @@ from tomlconfig import DefaultConfig, check_fields, read_toml
 from .errors import PlanError
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "lwr4plus.toml"
-SWING_GUESSES = 5       # deterministic initial guesses of the swing NLP: stage2._initial_guesses' durations
+# the swing NLP's deterministic initial guesses: their swing durations in s, tried in this order (stage2)
+SWING_GUESS_DURATIONS = (0.5, 0.8, 0.35, 1.1, 0.25)
+SWING_GUESSES = len(SWING_GUESS_DURATIONS)
 
 
 @dataclass

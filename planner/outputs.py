@@ -119,7 +119,9 @@ def _k_search(st1, attempts) -> dict:
     plan (its swings fell short, or could not be realised), with d_opt there. The iteration steps k by [release] k_factor, so the largest
     reachable k lies between the two; in `spring` mode d_opt grows with k, and a k between may plan a longer pitch
     (user test: starting at k 2.0 the steps missed 1.084 and planned 2.0018 instead of 2.0180 m)."""
-    above = [a for a in attempts if a.get("start") is not None and a.get("k", 0.0) > st1.k * (1 + 1e-12)]
+    # every k tried above the plan's gave no plan: swings short of the release state, none solved (start None),
+    # or none realised
+    above = [a for a in attempts if a.get("k", 0.0) > st1.k * (1 + 1e-12) and a.get("d_opt") is not None]
     if not above:
         return {"k": _f(st1.k), "nearest_k_without_plan": None, "d_opt_there": None}
     nearest = min(above, key=lambda a: a["k"])

@@ -58,6 +58,7 @@ import casadi as ca
 import numpy as np
 
 from .bezier import basis
+from .config import SWING_GUESS_DURATIONS
 from .errors import PlanError
 from .nlp import solve_nlp
 
@@ -958,7 +959,7 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
     dyn, N, nv = prob.dyn, prob.N, prob.nv
     s = prob.s_fine
     lim = cfg.limits
-    durations = [0.5, 0.8, 0.35, 1.1, 0.25][: cfg.swing_starts]
+    durations = SWING_GUESS_DURATIONS[: cfg.swing_starts]
     qe_full = qe_full.copy()
     qe_full[dyn.i_m] = qe_full[dyn.i_c]    # guess: relaxed spring at release (motor = link)
     for Tb in durations:

@@ -222,14 +222,17 @@ BAD_PLANS = [
      ["plan.json: format 'longest-pitch-plan/99' is not supported; this reader reads 'longest-pitch-plan/1'"]),
     ("format-other", [_set("format", "some-other-plan/1")], None, ["plan.json: format 'some-other-plan/1' is not supported"]),
     ("format-number", [_set("format", 1)], None, ["plan.json: format must be a string"]),
-    # 6. a trajectory not at the 1 kHz the controller plays one sample per tick of (accepted, reported as 1 kHz)
+    # 6. a trajectory whose samples the controller's ticks do not land on (accepted, reported as 1 kHz)
     ("500Hz-stated-1kHz", [_set("timing.sample_rate", 1000.0)], lambda L: [L[0]] + L[1::2],
      ["trajectory.csv is sampled every 2 ms (500 Hz), but", "plan.json timing.sample_rate states 1000 Hz"]),
     ("500Hz-unstated", (), lambda L: [L[0]] + L[1::2],
-     ["trajectory.csv is sampled every 2 ms (500 Hz)", "one sample per 1 ms tick", "[output] sample_rate = 1000"]),
+     ["trajectory.csv is sampled every 2 ms (500 Hz)", "controller ticks every 1 ms ([run] step)",
+      "[output] sample_rate = 1000"]),
     ("500Hz-as-planned", [_set("timing.sample_rate", 500.0)], lambda L: [L[0]] + L[1::2],
-     ["trajectory.csv is sampled every 2 ms (500 Hz) (", "plan.json timing.sample_rate = 500 Hz)", "re-plan at 1 kHz"]),
-    ("row-missing", (), lambda L: L[:100] + L[101:], ["trajectory.csv: line 101, t = 0.1 s is off the 1 kHz grid (expected 0.099 s"]),
+     ["trajectory.csv is sampled every 2 ms (500 Hz) (", "plan.json timing.sample_rate = 500 Hz)",
+      "whole number of the plan's sample periods"]),
+    ("row-missing", (), lambda L: L[:100] + L[101:], ["trajectory.csv: line 101, t = 0.1 s is off the plan's 1000 Hz grid "
+                                                      "(expected 0.099 s"]),
     ("t-not-increasing", (), lambda L: L[:50] + [L[49]] + L[50:], ["trajectory.csv: time column t must be increasing: "
                                                                   "line 51 has t = 0.048 s after t = 0.048 s"]),
     ("sample_rate-text", [_set("timing.sample_rate", "1 kHz")], None, ["plan.json: timing.sample_rate must be a finite number"]),
@@ -523,17 +526,29 @@ def test_an_integrator_that_does_not_apply_to_the_fmu_is_refused(tmp_path, synpl
 def test_an_empty_scenario_name_is_not_the_default_scenario(tmp_path, synplan, fmu_paths, capsys):
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "")
     assert code == 2 and "scenario '' is not defined" in err and not (tmp_path / "run").exists(), err
+    # nor an empty transport the direct calls (it ran them, reported as "none"), and a command-line value is
+    # named as the command line's, not the config's
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", "")
+    assert code == 2 and err.startswith("cosim: error: --transport must name a transport") and "got ''" in err, err
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--integrator", "bogus")
+    assert code == 2 and "--integrator 'bogus' unknown" in err and "[run]" not in err, err
+    assert not (tmp_path / "run").exists()
 
 
-def test_ctrl_c_ends_the_cli_with_one_line_and_130():
-    # it printed a full traceback of wherever the run was; the interrupt is raised in the CLI's main here
-    code = ("import runpy, cosim.cli\n"
-            "def interrupted(argv=None):\n    raise KeyboardInterrupt\n"
-            "cosim.cli.main = interrupted\n"
-            "runpy.run_module('cosim', run_name='__main__')\n")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 130 and "Traceback" not in proc.stderr, proc.stderr
-    assert proc.stderr.strip().startswith("cosim: interrupted;") and len(proc.stderr.strip().splitlines()) == 1
+def test_ctrl_c_ends_the_cli_with_one_line_and_130(tmp_path, synplan, fmu_paths, capsys, monkeypatch):
+    # it printed a full traceback of wherever the run was; here the interrupt comes within the run
+    import cosim.cli
+    import cosim.run
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cosim.run.CosimSession, "run", interrupted)
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
+    assert code == 130 and err.strip() == f"cosim: interrupted; nothing was written to {tmp_path / 'run'}", err
+    (tmp_path / "run").mkdir()
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
+    assert code == 130 and "holds its earlier results" in err and len(err.strip().splitlines()) == 1, err
 
 
 # --- FMUs that cannot be loaded: a message, exit 2, and no unzipped copy left behind --------------------------------
@@ -621,3 +636,25 @@ def test_non_finite_value_is_refused_before_the_run(tmp_path, synplan, fmu_paths
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "inf", config=cfg)
     assert code == 2 and "is not a finite number" in err, err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_plan_sampled_at_the_controllers_tick_or_finer_is_read(tmp_path, synplan, fmu_paths, capsys):
+    # a 500 Hz plan under a 2 ms tick, and a 1 kHz plan under it (every other sample), are what the client plays;
+    # the reader had insisted on 1 kHz whatever [run] step was
+    import pandas as pd
+
+    from cosim.config import load_config
+    from cosim.run import CosimSession
+
+    slow = tmp_path / "slow"
+    shutil.copytree(synplan, slow)
+    df = pd.read_csv(slow / "trajectory.csv")
+    df.iloc[::2].to_csv(slow / "trajectory.csv", index=False)
+    cfg = load_config(CONFIG, integrator="fmu")
+    cfg.step = 0.002
+    for plan_dir in (slow, synplan):
+        session = CosimSession(cfg, plan_dir, fmu_paths["cs"])
+        session.close()
+    cfg.step = 0.0015           # 1.5 plan samples per tick: interpolated, refused
+    with pytest.raises(Exception, match="whole number of the plan's sample periods"):
+        CosimSession(cfg, synplan, fmu_paths["cs"])

@@ -180,8 +180,6 @@ def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_lim
 def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports_it(synplan, fmu_paths, cs_runs):
     # [run] extra_time: the last planned sample was held before, its velocity (and torque) included, and the
     # time after the release was neither checked nor shown
-    from cosim.pitch_client import hold_torque
-
     runs = {}
     for loop in ("auto", "python"):
         s = _session(synplan, fmu_paths["cs"], loop=loop, extra_time=0.05)
@@ -195,7 +193,7 @@ def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports
     assert after.sum() >= 49
     q_hold = np.array([np.interp(hold, s.plan.t, s.plan.q[:, i]) for i in range(s.plan.n_joints)])
     assert np.allclose(r.ref["q"][after], q_hold, rtol=0, atol=1e-12) and not r.ref["dq"][after].any()
-    assert np.allclose(r.ref["tau"][after], hold_torque(s.robot_model, q_hold), rtol=0, atol=1e-12)
+    assert np.allclose(r.ref["tau"][after], s.robot_model.evaluate(q_hold)[0], rtol=0, atol=1e-12)
     # up to the release the run is the run without extra time
     nominal = cs_runs["auto"][0]
     k = nominal.release["tick"] + 1
@@ -207,3 +205,16 @@ def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports
     assert a["simulated_s"] == pytest.approx((r.log.ticks - k) * s.config.step)
     dq = r.log.y[k + 1:, r.layout["dq"]]
     assert a["limit_violations"]["velocity"]["count"] == int((np.abs(dq) > s.plan.limits.dq_max + 1e-9).sum())
+
+
+def test_the_arm_leaving_its_range_after_the_release_ends_the_simulation_not_the_run(synplan, fmu_paths):
+    # with nothing braking the compliant joint (stiffness 0) the wrist spins off after the throw: a run with
+    # extra_time 1.5 s or more failed (exit 3) although its pitch was done; now it stops there and says so
+    s = _session(synplan, fmu_paths["cs"], extra_time=3.0)
+    r = s.run()
+    s.close()
+    a = r.metrics["after_release"]
+    assert r.log.ticks < s.n_ticks() and "diverged" in a["stopped_early"] and len(r.t) == r.log.ticks + 1
+    assert a["limit_violations"]["position"]["count"] > 0                # counted, in its own section
+    assert np.isfinite(r.metrics["cosim_distance_m"])
+    # the same divergence before the end of the release window is still a failed run (test_cosim_errors)

@@ -237,6 +237,19 @@ def test_an_undeclared_function_or_base_class_is_named_where_it_is_written(tmp_p
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
+def test_a_class_nested_in_a_files_packages_is_loaded(tmp_path):
+    # the full-name hint below must not refuse a dotted name that the file layout does not show (review)
+    src = tmp_path / "modelica"
+    shutil.copytree(MODELICA_DIR, src)
+    (src / "LWRPitch" / "Examples.mo").write_text(
+        "within LWRPitch;\npackage Examples \"variants\"\n  package Variants \"nested\"\n"
+        "    model StiffElbow \"the two-link arm with a stiffer elbow\"\n"
+        "      extends LWRPitch.TwoLinkElasticElbow(elbow(Ks = 300.0));\n    end StiffElbow;\n"
+        "  end Variants;\nend Examples;\n")
+    plant = load_plant("LWRPitch.Examples.Variants.StiffElbow", src)
+    assert dict(zip(plant.parameter_names, plant.parameter_vector()))["elbow.Ks"] == 300.0
+
+
 def test_a_model_name_without_its_package_is_given_its_full_name():
     # pymoca failed on it with a paragraph about unsupported constructs
     with pytest.raises(ModelicaError, match=r"there is no class 'LWR4PlusPitch'; a model LWR4PlusPitch is defined "
