@@ -13,9 +13,12 @@ Outputs (dict, JSON-ready):
 - limit_violations: per kind (position, velocity, motor position/velocity, torque = commanded
   torque clipped at the limit, torque_rate of the applied torque) count of samples over the limit
   and the worst excess, and per joint how close it came (`closest`: the peak use of the limit and the
-  least margin to it), for the run and for the plan's own samples;
+  least margin to it), for the run and for the plan's own samples (plan_sample_rate_hz);
+- after_release (with [run] extra_time > 0, else None): the same limit checks over the time simulated after
+  the release, the time the client's hold began, and `stopped_early`, why the simulation of that time ended
+  before its end (the arm far outside its range: `stopped_early` of compute_metrics);
 - realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
-  FMU kind and integrator.
+  FMU kind and integrator (with its own setting: RK4 substeps or the CVODE tolerance).
 """
 from __future__ import annotations
 
@@ -175,7 +178,7 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     return viol
 
 
-def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters) -> dict:
+def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters, stopped_early=None) -> dict:
     cfg, plan, L = session.config, session.plan, session.layout
     n = plan.n_joints
     k_rel = release["tick"] + 1
@@ -240,7 +243,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
         "after_release": None if after is None else {
             "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.release_window_end(),
-            "stopped_early": getattr(session, "after_release_stop", None), "limit_violations": after},
+            "stopped_early": stopped_early, "limit_violations": after},
         "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
         "simulated_time_s": sim_time,

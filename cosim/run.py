@@ -190,7 +190,7 @@ class CosimSession:
     # --- the run -------------------------------------------------------------------
     def release_window_end(self) -> float:
         """The latest time of the release: the plan's t_e, or with release = "theta" t_e + 0.05 s (room to
-        reach theta_e late). After it the client holds the planned pose (pitch_client.hold_reference)."""
+        reach theta_e late). After it the client holds the planned pose (PitchClient.reference)."""
         return self.plan.release_time + (0.05 if self.config.release == "theta" else 0.0)
 
     def n_ticks(self) -> int:
@@ -248,7 +248,6 @@ class CosimSession:
         cfg, sc, plan = self.config, self.config.scenario, self.plan
         h = cfg.step
         n_ticks = self.n_ticks()
-        self.after_release_stop = None      # set if the time after the release ends early (below)
         params = self.plant_parameters()
         self.plant_side.reset(self.fmu_parameters(params), self.start_state(params))
         ctrl = cfg.controller
@@ -266,6 +265,7 @@ class CosimSession:
         delay = int(ctrl["delay_ticks"]) + sc.extra_delay_ticks
         progress = cfg.progress and n_ticks >= 5000
         self.loop_used = "python"
+        stopped_early = None        # why the time after the release ended before its end, if it did
         try:
             if self._fast_loop_applies(transport):
                 from .fast_loop import controller_tick_function, run_fast_loop
@@ -287,7 +287,7 @@ class CosimSession:
             if log is None or cfg.extra_time <= 0 or log.ticks * h <= hold_after:
                 getattr(transport, "abort", transport.close)()
                 raise
-            self.after_release_stop = str(exc)
+            stopped_early = str(exc)
         except BaseException:
             # a failed run must not replace an earlier traffic log with a partial one
             getattr(transport, "abort", transport.close)()
@@ -302,7 +302,7 @@ class CosimSession:
         from .metrics import compute_metrics, release_state
 
         release = release_state(self, log, t)
-        metrics = compute_metrics(self, log, t, ref, release, transport_stats, params)
+        metrics = compute_metrics(self, log, t, ref, release, transport_stats, params, stopped_early)
         return RunResult(cfg, plan, log, t, ref, release, metrics, self.output_names, self.layout, params)
 
     def _fast_loop_applies(self, transport) -> bool:
