@@ -37,8 +37,8 @@ def main(argv=None) -> int:
     if ks["d_opt_there"] is not None and ks["d_opt_there"] > d["d_opt"] * (1 + 1e-6):
         # spring mode: d_opt grows with k, and the k iteration's steps may have passed over a reachable larger k
         print(f"planner: planned at k = {ks['k']:.4g}; k = {ks['nearest_k_without_plan']:.4g} (d_opt "
-              f"{ks['d_opt_there']:.4f} m) gave no plan: a k between may plan a longer pitch ([release] k and k_factor "
-              "set the k tried)")
+              f"{ks['d_opt_there']:.4f} m) gave no plan: a k between may plan a longer pitch ([release] k_refine "
+              "searches there; k and k_factor set the k tried)")
     return 0
 
 

@@ -118,6 +118,8 @@ def _plan(config, out_dir, quiet) -> PlanResult:
 
     search = _KSearch(dyn, cfg, prob, p, quiet, timings)
     done = search.run()
+    if done is not None:
+        done = search.refine_k(done)
     timings["stage1"] = search.t_s1
     timings["stage2"] = search.t_s2
     timings["onset_and_verify"] = search.t_real
@@ -372,6 +374,33 @@ class _KSearch:
                 self.short.append(r)
                 realised_est.append(d_est)
         return max(self.short, key=lambda r: r[3].distance) if self.short else None
+
+    def refine_k(self, done):
+        """[release] k_refine steps of a geometric bisection in k between the kept plan's k and the nearest larger k
+        tried, which gave no plan, in `spring` mode, where d_opt grows with k: the k iteration's steps of k_factor
+        can pass over a reachable k (the default spring plan: 2.0180 m at k 1.084, none at 1.275, and 2.0363 m at
+        k 1.15). Each step is the search at that k alone, warm-started from this one's swings; its plan is kept
+        if it is longer. Returns the kept plan."""
+        import math
+
+        cfg = self.cfg
+        k_lo = done[0].k
+        above = [a["k"] for a in self.attempts if a.get("k", 0.0) > k_lo * (1 + 1e-12)]
+        if cfg.mode != "spring" or cfg.k_refine == 0 or not above:
+            return done
+        k_hi = min(above)
+        for _ in range(cfg.k_refine):
+            k_mid = math.sqrt(k_lo * k_hi)
+            sub = _KSearch(self.dyn, replace(cfg, k=k_mid, k_min=k_mid), self.prob, self.p, self.quiet, self.timings)
+            sub.seeds = list(self.seeds)
+            found = sub.run()
+            self.attempts += [{**a, "k_refine": True} for a in sub.attempts]
+            self.t_s1, self.t_s2, self.t_real = self.t_s1 + sub.t_s1, self.t_s2 + sub.t_s2, self.t_real + sub.t_real
+            if found is not None and found[3].distance > done[3].distance:
+                done, k_lo = found, k_mid
+            else:
+                k_hi = k_mid
+        return done
 
     # --- shared by the steps ---------------------------------------------------------------------------
     def stage1_at(self, kk):

@@ -56,6 +56,7 @@ class PlannerConfig:
     k_factor: float
     multistart: int
     multistart_other_signs: int   # stage 1 starts after the forward ones, velocities of other signs
+    k_refine: int                 # spring mode: bisection steps between the plan's k and the next larger k tried
     seed: int
     clearance_time: float        # s, stage 1: z_e - zd_e * clearance_time >= z_min
     velocity_margin: float       # release target = (1 - margin) * stage-1 optimum
@@ -221,6 +222,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         k_factor=_field("release", "k_factor", float),
         multistart=_field("release", "multistart", int),
         multistart_other_signs=_field("release", "multistart_other_signs", int),
+        k_refine=_field("release", "k_refine", int),
         seed=_field("release", "seed", int),
         velocity_margin=_field("release", "velocity_margin", float),
         limit_after_release=_field("release", "limit_after_release", bool),
@@ -302,6 +304,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
                         f"guesses; got {c.swing_starts})")
     if c.multistart_other_signs < 0:
         raise PlanError(f"{w('release')}: multistart_other_signs must be >= 0 (got {c.multistart_other_signs})")
+    if c.k_refine < 0:
+        raise PlanError(f"{w('release')}: k_refine must be >= 0 (got {c.k_refine})")
     if c.seed < 0:
         # numpy's default_rng refuses a negative seed (a traceback in stage 1 before)
         raise PlanError(f"{w('release')}: seed must be >= 0 (got {c.seed})")

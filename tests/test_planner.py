@@ -347,6 +347,26 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     check_limits(res)
 
 
+def test_spring_k_refine_bisects_between_the_plans_k_and_the_next_k_tried(spring_plan):
+    """[release] k_refine: in spring mode d_opt grows with k, and the k iteration's steps of k_factor can pass over a
+    reachable k. Measured on this config: k 1.084 plans 2.0180 m, 1.275 gives no plan; the first bisection step,
+    k 1.1755, falls short, the second, k 1.1287, plans 2.0287 m."""
+    import math
+
+    c0, res0 = spring_plan
+    c = copy.deepcopy(c0)
+    c["release"]["k_refine"] = 2
+    res = plan(c)
+    k_lo, k_hi = res0.release["k"], res0.plan["distance"]["k_search"]["nearest_k_without_plan"]
+    refined = [a for a in res.plan["k_iteration"] if a.get("k_refine")]
+    tried = sorted({a["k"] for a in refined}, reverse=True)
+    assert tried[0] == pytest.approx(math.sqrt(k_lo * k_hi)) and len(tried) == 2
+    assert tried[1] == pytest.approx(math.sqrt(k_lo * tried[0]))         # the first step gave no longer plan
+    assert res.release["k"] == pytest.approx(tried[1]) and res.distance > res0.distance + 5e-3
+    assert res.plan["distance"]["k_search"]["nearest_k_without_plan"] == pytest.approx(tried[0])
+    check_limits(res)
+
+
 def test_spring_plan_co_simulates_within_its_limits(spring_plan, fmu_paths):
     """The spring plan on the plant FMU (nominal): within 1 % of its distance and no sample over a limit of
     plan.json. Its link A5 moves faster than the LWR's 184 deg/s (up to k x the motor's, section II.B); with the
@@ -866,6 +886,7 @@ BAD_FIELDS = [
     ("plant", "overrides", {"b1": 5.0}, r"with the overrides of .*not quadratic in the velocities \(friction\?\)"),
     ("vhc", "degre", 7, r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"),
     ("release", "multistart_other_signs", -1, r"\[release\]: multistart_other_signs must be >= 0 \(got -1\)"),
+    ("release", "k_refine", -1, r"\[release\]: k_refine must be >= 0 \(got -1\)"),
     # the refusals that no test reached (coverage of the suite, 2026-12-17)
     ("release", "psi_deg", 95.0, r"\[release\]: psi_deg must be \"free\" or a number in \(-90, 90\), got 95.0"),
     ("release", "psi_deg", "up", r"psi_deg must be \"free\" or a number .*got 'up'"),
