@@ -378,6 +378,15 @@ def parse_spec(spec: str | dict | None) -> dict:
         out.pop("interface", None)
         if not isinstance(kind, str):
             raise TransportConfigError(f"transport.kind = {kind!r}: must be a string")
+        if ":" in kind:
+            # the string form's meaning (default.toml documents kind = "virtual:<name>", "<interface>:<channel>",
+            # "replay:<log>"): they were refused as no python-can interface
+            parsed = parse_spec(kind)
+            for key in ("channel", "replay"):
+                if parsed.get(key) is not None and out.get(key) not in (None, parsed[key]):
+                    raise TransportConfigError(f"transport table: kind = '{kind}' and {key} = {out[key]!r} disagree")
+            out.update({k: v for k, v in parsed.items() if v is not None})
+            return out
         out["kind"] = kind.lower() if kind.lower() in ("none", "direct", "virtual", "replay") else kind
         if out["kind"] == "direct":
             out["kind"] = "none"
@@ -424,6 +433,7 @@ def make_transport(spec: str | dict | None, n_joints: int, *, log_path: str | Pa
     if cfg.get("replay"):
         raise TransportConfigError(f"transport '{kind}': 'replay' only applies to kind 'replay'")
     return CanTransport(n_joints, kind, cfg.get("channel"), log_path=cfg.get("log"), faults=cfg.get("faults"),
-                        heartbeat_period=cfg.get("heartbeat_period") or DEFAULT_HEARTBEAT_PERIOD,
+                        heartbeat_period=(DEFAULT_HEARTBEAT_PERIOD if cfg.get("heartbeat_period") is None
+                                          else cfg["heartbeat_period"]),      # 0 is refused, not the default
                         rx_timeout_s=cfg.get("rx_timeout_s"), bus_kwargs=cfg.get("bus_kwargs"),
                         dbc_path=cfg.get("dbc"), t0=t0)

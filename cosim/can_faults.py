@@ -47,7 +47,7 @@ class FaultInjector:
     def __post_init__(self):
         for name in ("drop_rate", "delay_rate", "corrupt_rate"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:   # true is no rate
                 raise FaultConfigError(f"bus fault '{name}' = {v!r}: must be a probability in [0, 1]")
         if self.drop_rate + self.delay_rate + self.corrupt_rate > 1.0:
             raise FaultConfigError("bus faults: drop_rate + delay_rate + corrupt_rate must not exceed 1 (one fault per frame)")

@@ -32,6 +32,8 @@ def check_log_path(path: str | Path) -> Path:
     if path.suffix.lower() not in LOG_SUFFIXES:
         raise LogPathError(f"bus log '{path}': the suffix must be one of {sorted(LOG_SUFFIXES)} (BLF or ASC), "
                            f"got '{path.suffix or '(none)'}'")
+    if path.is_dir():   # found only at the rename after the whole run, which left the complete log hidden
+        raise LogPathError(f"bus log '{path}' is a folder: give a file name")
     return path
 
 

@@ -107,6 +107,8 @@ class ReplayTransport:
             out[key] = v
         out["status_held"] = out.pop("messages_held")
         out["signals_clipped"] = self.codec.signals_clipped
+        # the first differing frames (tick, frame, logged and replayed payload): they were kept nowhere
+        out["first_mismatches"] = [list(m) for m in self.mismatches]
         return out
 
     def close(self) -> None:

@@ -4,7 +4,8 @@
 
 Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
-a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact --, 130 Ctrl-C.
+a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact --, 4 a replay
+(--transport replay:<log>) that differs from its log (the run's results are written), 130 Ctrl-C.
 """
 from __future__ import annotations
 
@@ -91,6 +92,9 @@ def _run(args) -> int:
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
                   f"transport {session.transport_used}", file=sys.stderr, flush=True)
+        if cfg.scenario.bus_faults and session.transport_used == "none":
+            print(f"cosim: warning: scenario '{cfg.scenario.name}' has bus_faults, which need a CAN transport "
+                  "(--transport virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)
         try:
             result = session.run()
         except bad_input:
@@ -115,6 +119,13 @@ def _run(args) -> int:
     print(f"co-simulation results -> {args.out}/ ({time.perf_counter() - t0:.1f} s)")
     for a, b in rows:
         print(f"  {a:<{w}}  {b}")
+    ts = result.metrics.get("transport_stats") or {}
+    if ts.get("frames_mismatched") or ts.get("ticks_without_log"):
+        # a replay checks the controller against a recorded run: a difference is its finding (exit 0 hid it)
+        print(f"cosim: the replay differs from the log: {ts['frames_mismatched']} command frames differ, "
+              f"{ts['ticks_without_log']} ticks have no logged traffic (metrics.json transport_stats."
+              "first_mismatches)", file=sys.stderr)
+        return 4
     return 0
 
 

@@ -220,6 +220,8 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     bus = raw.get("bus", {})
     if not isinstance(bus, dict):
         raise ConfigError(f"{path}: [bus] must be a table")
+    if transport is not None and transport.strip().lower() in ("none", "direct"):
+        bus = {}    # --transport none: direct calls, as its help says, over a [bus] table (it ran on the bus)
     return CosimConfig(
         path=path, scenario=sc,
         transport=transport_used,

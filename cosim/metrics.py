@@ -258,6 +258,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "cvode_rtol": ps.rtol if getattr(ps, "integrator", "fmu") == "cvode" else None,
         "loop": getattr(session, "loop_used", "python"),
         "transport": session.transport_used,
+        # a scenario's bus faults need a CAN transport: with direct calls they were dropped without a word
+        "bus_faults_applied": bool(cfg.scenario.bus_faults) and session.transport_used != "none",
         "transport_stats": transport_stats,
         "commands_lost": int(log.command_lost.sum()),
         "status_lost": int(log.status_lost.sum()),

@@ -27,6 +27,11 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     viol = m["limit_violations"]
     rows.append(("limit violations", ", ".join(f"{k} {v['count']}" for k, v in viol.items())))
     rows.append(("lost packets", f"commands {m['commands_lost']}, status {m['status_lost']}"))
+    ts = m.get("transport_stats") or {}
+    if "frames_compared" in ts:     # a replay: how the replayed controller's commands compare with the log's
+        rows.append(("replay of the log", f"{ts['frames_compared']} command frames compared, {ts['frames_mismatched']} "
+                                          f"differ, {ts['frames_uncomparable']} uncomparable, "
+                                          f"{ts['ticks_without_log']} ticks without a log"))
     rows.append(("real-time factor", f"{m['realtime_factor']:.1f} x" if m["realtime_factor"] else "n/a"))
     return rows
 

@@ -236,10 +236,18 @@ class CosimSession:
 
             inner = DirectTransport()
         else:
-            from .can_bus import make_transport
+            from .can_bus import TransportConfigError, make_transport
 
             faults = sc.bus_faults if (sc.bus_faults and (cfg.transport != "none" or cfg.bus)) else None
-            inner = make_transport(spec, self.n, faults=faults, log_path=log_path)
+            try:
+                inner = make_transport(spec, self.n, faults=faults, log_path=log_path)
+            except TransportConfigError:
+                raise
+            except Exception as exc:    # noqa: BLE001 - nothing has run yet: the bus settings are what is wrong
+                # a replay log that is missing, empty or not a log, a log where none can be written, a [bus] dbc
+                # or bus_kwargs python-can cannot use: they failed the run (exit 3, a .failed folder)
+                raise TransportConfigError(f"the CAN transport {self.transport_used} cannot be set up: "
+                                           f"{type(exc).__name__}: {exc}") from exc
         if sc.command_loss_rate > 0 or sc.status_loss_rate > 0:
             return LossyTransport(inner, n_ticks, sc.command_loss_rate, sc.status_loss_rate, seed=sc.seed)
         return inner

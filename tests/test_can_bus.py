@@ -316,6 +316,26 @@ def test_make_transport_selection_and_errors(tmp_path):
         make_transport("virtual", N, faults={"loss": 0.1})
     with pytest.raises(ValueError, match="joints 1..7"):
         make_transport("virtual", 8)
+    # a table's kind in the string form default.toml documents (it was refused as no python-can interface)
+    from cosim.can_bus import parse_spec
+
+    tr = make_transport({"kind": "virtual:table-test", "heartbeat_period": 5}, N)
+    assert tr.description == "virtual:table-test"
+    tr.close()
+    assert parse_spec({"kind": "socketcan:vcan0"}) == {"kind": "socketcan", "channel": "vcan0"}
+    assert parse_spec({"kind": "replay:logs/a.blf"}) == {"kind": "replay", "replay": "logs/a.blf"}
+    with pytest.raises(TransportConfigError, match="disagree"):
+        parse_spec({"kind": "virtual:a", "channel": "b"})
+    # taken as a 100 % drop rate, and as the default period (user test)
+    with pytest.raises(TransportConfigError, match="drop_rate' = True: must be a probability"):
+        make_transport("virtual", N, faults={"drop_rate": True})
+    with pytest.raises(TransportConfigError, match="heartbeat_period = 0"):
+        make_transport({"kind": "virtual", "heartbeat_period": 0}, N)
+    from cosim.can_log import LogPathError
+
+    (tmp_path / "d.blf").mkdir()        # found only at the rename after the whole run, the log left hidden
+    with pytest.raises(LogPathError, match="is a folder"):
+        make_transport("virtual", N, log_path=tmp_path / "d.blf")
 
 
 # -- vcan0 ----------------------------------------------------------------------------------

@@ -202,6 +202,19 @@ def test_master_cli_logs_bus_traffic_and_refuses_a_log_without_a_bus(fmu_paths, 
     # direct calls have nothing to log: a clear refusal, exit 2, no results written
     assert main(args + ["--out", str(tmp_path / "run2"), "--can-log", str(tmp_path / "x.blf")]) == 2
     assert not (tmp_path / "run2").exists() and not (tmp_path / "x.blf").exists()
+    # the log replayed: the same controller matches it; a changed one differs, and a replay says so by its exit
+    # code (it exited 0 with 627 differing frames, said nowhere but in metrics.json)
+    assert main(args + ["--out", str(tmp_path / "replay"), "--transport", f"replay:{log}"]) == 0
+    m = json.loads((tmp_path / "replay" / "metrics.json").read_text())["transport_stats"]
+    assert m["frames_compared"] > 0 and m["frames_mismatched"] == 0 and m["first_mismatches"] == []
+    changed = tmp_path / "changed.toml"
+    changed.write_text(CONFIG.read_text().replace("stiffness = [2000.0, 2000.0, 0.0]", "stiffness = [1990.0, 2000.0, 0.0]", 1))
+    assert "1990.0" in changed.read_text()
+    assert main(["--config", str(changed)] + args[2:] + ["--out", str(tmp_path / "replay2"),
+                                                         "--transport", f"replay:{log}"]) == 4
+    m = json.loads((tmp_path / "replay2" / "metrics.json").read_text())["transport_stats"]
+    assert m["frames_mismatched"] > 0 and len(m["first_mismatches"]) == min(20, m["frames_mismatched"])
+    assert "replay of the log" in (tmp_path / "replay2" / "report.md").read_text()
 
 
 @pytest.mark.parametrize("suffix", [".blf", ".asc"])

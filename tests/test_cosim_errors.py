@@ -334,6 +334,10 @@ def test_can_log_inside_the_run_folder_is_refused_before_the_run(tmp_path, synpl
         else:
             assert code == 0 and log.exists(), err
             assert json.loads((out / "metrics.json").read_text())["transport"] == "virtual"
+    # --transport none given: direct calls over the [bus] table, as its help says (it ran on the bus)
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "direct", "--transport", "none",
+                        config=_bus_config(tmp_path))
+    assert code == 0 and json.loads((tmp_path / "direct" / "metrics.json").read_text())["transport"] == "none", err
 
 
 # one field of the config set wrong: the message names the file, the section and the field; exit 2, no run folder.
@@ -658,3 +662,21 @@ def test_a_plan_sampled_at_the_controllers_tick_or_finer_is_read(tmp_path, synpl
     cfg.step = 0.0015           # 1.5 plan samples per tick: interpolated, refused
     with pytest.raises(Exception, match="whole number of the plan's sample periods"):
         CosimSession(cfg, synplan, fmu_paths["cs"])
+
+
+def _bus_config(tmp_path):
+    """The default config with a [bus] table of the virtual bus (no log)."""
+    cfg = tmp_path / "bus_nolog.toml"
+    cfg.write_text(CONFIG.read_text().replace("[scenarios.nominal]", '[bus]\nkind = "virtual"\n\n[scenarios.nominal]', 1))
+    return cfg
+
+
+def test_a_replay_log_that_is_no_log_is_bad_input(tmp_path, synplan, fmu_paths, capsys):
+    # exit 3, "the co-simulation failed", and a .failed folder "with its partial log" that had none (user test)
+    pytest.importorskip("can")
+    garbage = tmp_path / "garbage.blf"
+    garbage.write_bytes(b"not a BLF file at all")
+    for log in (garbage, tmp_path / "missing.blf"):
+        code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", f"replay:{log}")
+        assert code == 2 and "cannot be set up" in err and str(log) in err, err
+        assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
