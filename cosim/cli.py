@@ -41,7 +41,7 @@ def main(argv=None) -> int:
 
 def _run(args) -> int:
     from .config import ConfigError, load_config
-    from .fmu_plant import FmuError
+    from .fmu_plant import FmuError, fmu_kind
     from .plan import PlanMismatch
     from .report import summary_rows
     from .robot_model import RobotModelError
@@ -72,7 +72,7 @@ def _run(args) -> int:
                                failed_dir(args.out))
         if args.quiet:
             cfg.progress = False
-        kind = _fmu_kind(args.fmu)
+        kind = fmu_kind(args.fmu)
         if kind == "cs":
             # a CS FMU integrates itself: the config's [run] integrator is for ME FMUs, but one asked for by name
             # on the command line would be ignored in silence
@@ -141,17 +141,3 @@ def _check_can_log_outside(can_log: Path | None, *run_dirs: Path) -> None:
         if where.is_relative_to(Path(d).resolve()):
             raise CosimError(f"--can-log (or [bus] log) {can_log} is inside the run folder {d}, which is written as a whole after the "
                              f"run and holds only the run's files: give a path outside it (e.g. logs/can.blf)")
-
-
-def _fmu_kind(path: Path) -> str | None:
-    """"cs" for an FMI 2.0 Co-Simulation FMU, "me" for an FMI 3.0 Model Exchange one (the two the master
-    runs), None otherwise (the session then reports what is wrong with it)."""
-    try:
-        from fmpy import read_model_description
-
-        md = read_model_description(str(path), validate=False)
-    except Exception:  # noqa: BLE001 - the session reports a broken FMU properly
-        return None
-    if md.fmiVersion == "2.0" and md.coSimulation is not None:
-        return "cs"
-    return "me" if md.fmiVersion.startswith("3.") and md.modelExchange is not None else None

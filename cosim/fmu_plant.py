@@ -435,6 +435,20 @@ def _check_fmu_file(path: Path) -> None:
         raise FmuError(f"FMU {path} does not exist (build it with `make fmu`)")
 
 
+def fmu_kind(path: Path) -> str | None:
+    """"cs" for an FMI 2.0 Co-Simulation FMU, "me" for an FMI 3.0 Model Exchange one (the two the master
+    runs), None otherwise (the session then reports what is wrong with it)."""
+    try:
+        from fmpy import read_model_description
+
+        md = read_model_description(str(path), validate=False)
+    except Exception:  # noqa: BLE001 - the session reports a broken FMU properly
+        return None
+    if md.fmiVersion == "2.0" and md.coSimulation is not None:
+        return "cs"
+    return "me" if md.fmiVersion.startswith("3.") and md.modelExchange is not None else None
+
+
 def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
                rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None) -> PlantSide:
     """Open `path` as the right kind of plant side (CS for FMI 2.0 CS, ME + integrator for FMI 3.0 ME)."""

@@ -22,7 +22,7 @@ import pandas as pd
 from atomicdir import atomic_directory
 
 from .config import CosimConfig
-from .fmu_plant import PlantSide, SimulationDiverged, open_plant
+from .fmu_plant import PlantSide, SimulationDiverged, fmu_kind, open_plant
 from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
@@ -81,13 +81,14 @@ class CosimSession:
             self.layout[role] = slice(o, o + size)
             o += size
         self.output_names = names
-        integ = None if config.integrator == "fmu" else config.integrator
         self.fmu_path = Path(fmu_path)
+        # [run] integrator is for a Model Exchange FMU; a Co-Simulation FMU integrates itself (as the config says:
+        # a script's session with the default config and the CS FMU was refused; the CLI refuses a --integrator
+        # given for one)
+        integ = None if config.integrator == "fmu" or fmu_kind(self.fmu_path) == "cs" else config.integrator
         self.plant_side: PlantSide = open_plant(
             self.fmu_path, pc["inputs"], names, config.step, integrator=integ, substeps=config.substeps,
             rtol=config.cvode_rtol, expected_model=self.plant.name, expected_states=len(self.plant.state_names))
-        if integ is not None and self.plant_side.kind.startswith("FMI 2.0"):
-            raise CosimError(f"{self.fmu_path} is a Co-Simulation FMU: it integrates itself, integrator '{integ}' does not apply")
         # the controller's own model of the robot: the planner's parameters (e.g. its Ks)
         self.robot_model = RobotModel(self.plant, self.plan.parameters, links, drives)
 
@@ -253,6 +254,8 @@ class CosimSession:
         return inner
 
     def run(self) -> RunResult:
+        if getattr(self.plant_side, "fmu", None) is None:     # it failed inside fmpy ('NoneType' ... setReal)
+            raise CosimError(f"this session of {self.fmu_path} was closed: make a new CosimSession to run again")
         cfg, sc, plan = self.config, self.config.scenario, self.plan
         h = cfg.step
         n_ticks = self.n_ticks()

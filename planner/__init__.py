@@ -12,8 +12,8 @@ writes plan.json, trajectory.csv and release.png there atomically. It raises `Pl
 
 `PlanResult` fields a baseline can reuse: `config` (parsed `PlannerConfig`, with
 `config.limits` in radians and SI units), `plant_name`, `parameters` (dict of the plant
-parameter values used, Ks the optimised one), `release` (dict: q_e, qd_e, motor_qd_e, psi,
-x, z, xd, zd, d_opt, k), `d_opt`, `distance` (planned), `ks`, `swing_time`, `trajectory`
+parameter values used, Ks the optimised one), `release` (plan.json's release dict: t_e, theta_e, psi, q_e,
+qd_e, motor_qd_e, x, z, xd, zd, k, ...), `d_opt`, `distance` (planned), `ks`, `swing_time`, `trajectory`
 (pandas DataFrame at the sample rate), `plan` (the plan.json dict), `timings` (s per stage),
 `onset` (charging.OnsetSegment: the onset/charging segment) and `swing` (stage2.SwingSolution).
 

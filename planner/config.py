@@ -135,9 +135,12 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         cfg = DEFAULT_CONFIG
     if isinstance(cfg, dict):
         raw, src = copy.deepcopy(cfg), "<dict config>"
-    else:
+    elif isinstance(cfg, (str, Path)):
         src = str(cfg)
         raw = read_toml(cfg, PlanError)
+    else:       # plan([1]) raised a TypeError from deep inside
+        raise PlanError(f"a planner config is a TOML file's path or a dict of its sections, got {type(cfg).__name__} "
+                        f"{cfg!r:.60}")
     known = {"plant", "limits", "release", "stiffness", "vhc", "charging", "output"}
     check_fields(raw, known, src, PlanError, kind="section")
     for sec in sorted(known & set(raw)):

@@ -218,3 +218,16 @@ def test_the_arm_leaving_its_range_after_the_release_ends_the_simulation_not_the
     assert a["limit_violations"]["position"]["count"] > 0                # counted, in its own section
     assert np.isfinite(r.metrics["cosim_distance_m"])
     # the same divergence before the end of the release window is still a failed run (test_cosim_errors)
+
+
+def test_a_session_from_the_default_config_runs_the_cs_fmu_and_refuses_a_run_once_closed(synplan, fmu_paths):
+    # [run] integrator (rk4) is for ME FMUs: a script's session with the default config and the CS FMU was
+    # refused, where the CLI switched in silence; and run() after close() failed inside fmpy
+    from cosim.run import CosimError
+
+    s = CosimSession(load_config(CONFIG), synplan, fmu_paths["cs"])
+    r = s.run()
+    s.close()
+    assert r.metrics["integrator"] == "fmu" and np.isfinite(r.metrics["cosim_distance_m"])
+    with pytest.raises(CosimError, match="was closed"):
+        s.run()

@@ -1124,6 +1124,12 @@ def test_swings_solved_ahead_give_the_same_plan(base_cfg, k_fixed):
     assert res.plan["k_iteration"] == seq.plan["k_iteration"]
 
 
+def test_a_config_of_another_type_is_a_plan_error():
+    # plan([1]) raised a TypeError from deep inside
+    with pytest.raises(PlanError, match="a planner config is a TOML file's path or a dict of its sections, got list"):
+        plan([1])
+
+
 def test_plan_error_reads_as_sentences():
     # the binding list follows the message as a sentence of its own, whether the message ends with a period or not
     assert str(PlanError("psi cannot be met", ["release height >= 5.0 m"])) == (
