@@ -10,8 +10,11 @@ a failed run's partial log goes to <out>.failed/ and the earlier results in <out
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -95,19 +98,21 @@ def _run(args) -> int:
         if cfg.scenario.bus_faults and session.transport_used == "none":
             print(f"cosim: warning: scenario '{cfg.scenario.name}' has bus_faults, which need a CAN transport "
                   "(--transport virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)
-        try:
-            result = session.run()
-        except bad_input:
-            raise
-        except Exception as exc:  # noqa: BLE001 - any failure of the run itself: keep its log, exit 3
-            partial = getattr(exc, "partial_log", None)
-            failed = write_failed(args.out, exc, partial_table(session, partial) if partial is not None else None)
-            earlier = (f"earlier results in {args.out}/ are untouched" if Path(args.out).exists()
-                       else f"nothing was written to {args.out}/")
-            print(f"cosim: the co-simulation failed: {exc}\n  partial log kept in {failed}/ (marked FAILED); {earlier}",
-                  file=sys.stderr)
-            return 3
-        write_run(result, args.out)
+        with _earlier_bus_log_kept(args.can_log or (Path(bus_log) if isinstance(bus_log, str) else None)):
+            try:
+                result = session.run()
+            except bad_input:
+                raise
+            except Exception as exc:  # noqa: BLE001 - any failure of the run itself: keep its log, exit 3
+                partial = getattr(exc, "partial_log", None)
+                failed = write_failed(args.out, exc, partial_table(session, partial) if partial is not None else None)
+                earlier = (f"earlier results in {args.out}/ are untouched" if Path(args.out).exists()
+                           else f"nothing was written to {args.out}/")
+                kept = "partial log and error" if partial is not None else "error"
+                print(f"cosim: the co-simulation failed: {exc}\n  {kept} kept in {failed}/ (marked FAILED); {earlier}",
+                      file=sys.stderr)
+                return 3
+            write_run(result, args.out)
     except bad_input as exc:
         print(f"cosim: error: {exc}", file=sys.stderr)
         return 2
@@ -127,6 +132,24 @@ def _run(args) -> int:
               "first_mismatches)", file=sys.stderr)
         return 4
     return 0
+
+
+@contextmanager
+def _earlier_bus_log_kept(log: Path | None):
+    """The bus log as it was before the run, put back if the command ends by an exception after the run wrote it
+    (the transport writes its log when the loop ends, the run folder comes after the metrics and figures: a
+    Ctrl-C between them left a new log beside the earlier results it did not belong to)."""
+    if log is None or not log.is_file():
+        yield
+        return
+    backup = log.with_name(f".{log.name}.before-run")
+    shutil.copy2(log, backup)
+    try:
+        yield
+    except BaseException:
+        os.replace(backup, log)
+        raise
+    backup.unlink(missing_ok=True)
 
 
 def _check_can_log_outside(can_log: Path | None, *run_dirs: Path) -> None:

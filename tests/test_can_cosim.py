@@ -230,3 +230,23 @@ def test_replayed_master_log_reproduces_the_controller_commands(can_session, tmp
     assert s["frames_mismatched"] == 0, replay.mismatches
     assert s["frames_matched"] > 0.95 * 3 * recorded.log.q_msr.shape[0]
     assert s["status_held"] == recorded.metrics["transport_stats"]["status_held"]
+
+
+def test_an_interrupt_after_the_run_puts_the_earlier_bus_log_back(fmu_paths, tmp_path, monkeypatch):
+    # the transport writes its log when the loop ends, the run folder after metrics and figures: a Ctrl-C between
+    # them left the new log beside the earlier results it did not belong to (user test)
+    import cosim.run
+    from cosim.cli import main
+
+    args = ["--config", str(CONFIG), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu_paths["cs"]), "--quiet",
+            "--out", str(tmp_path / "run"), "--transport", "virtual", "--can-log", str(tmp_path / "can.blf")]
+    assert main(args) == 0
+    earlier = (tmp_path / "can.blf").read_bytes()
+
+    def interrupted(result, out):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cosim.run, "write_run", interrupted)     # the CLI imports it when it runs
+    assert main(args + ["--scenario", "realistic"]) == 130
+    assert (tmp_path / "can.blf").read_bytes() == earlier
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["can.blf", "run"]
