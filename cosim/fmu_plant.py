@@ -401,11 +401,17 @@ class ModelExchangePlant(PlantSide):
             startTime=0.0, maxStep=self.h, relativeTolerance=self.rtol, maxNumSteps=100000)
 
     def _cvode_step(self, t0) -> int:
+        from atomicdir import raise_pending_interrupt
+
         try:
             self._cvode.reset(t0)  # the input jumped at t0 (zero-order hold)
             _, _, t = self._cvode.step(t0, t0 + self.h)
         except Exception:  # noqa: BLE001 - CVode failure = diverged step
             return 3
+        finally:
+            # a Ctrl-C or kill inside CVODE's ctypes callback is printed and swallowed there ("Exception ignored on
+            # calling ctypes callback"), and the run went on to exit 0: raised again here
+            raise_pending_interrupt()
         self._get_x(self._c, self._p_x, self.nx)
         return 0 if abs(t - (t0 + self.h)) < 1e-12 else 3
 

@@ -231,3 +231,23 @@ def test_a_session_from_the_default_config_runs_the_cs_fmu_and_refuses_a_run_onc
     assert r.metrics["integrator"] == "fmu" and np.isfinite(r.metrics["cosim_distance_m"])
     with pytest.raises(CosimError, match="was closed"):
         s.run()
+
+
+def test_an_interrupt_swallowed_inside_cvodes_callback_is_raised_after_the_step(synplan, fmu_paths):
+    # fmpy's CVODE calls back into Python through ctypes, which prints and drops an exception raised there: a
+    # kill during a cvode run then ended with exit 0 (user test). The signal is recorded, and raised after the step
+    import signal
+
+    import atomicdir
+
+    s = _session(synplan, fmu_paths["me"], integrator="cvode")
+    ps = s.plant_side
+    ps.reset(s.fmu_parameters(s.plant_parameters()), s.start_state(s.plant_parameters()))
+    try:
+        with atomicdir.sigterm_as_interrupt():
+            atomicdir._pending = signal.SIGTERM          # as the handler records it, its exception dropped
+            with pytest.raises(SystemExit) as stop:
+                ps.step()
+            assert stop.value.code == 143
+    finally:
+        s.close()
