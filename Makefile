@@ -49,4 +49,4 @@ bench: $(STAMP) fmu plan
 	$(PY) -m benchmarks
 
 clean:
-	rm -rf fmus/*.fmu fmus/.build* out runs build .pytest_cache
+	rm -rf fmus/*.fmu fmus/.build* out runs logs build .pytest_cache

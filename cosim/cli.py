@@ -25,7 +25,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fmu", required=True, type=Path, help="plant FMU: FMI 2.0 CS or FMI 3.0 ME")
     ap.add_argument("--out", required=True, type=Path, help="run directory, e.g. runs/nominal")
     ap.add_argument("--scenario", help="scenario of the config (default: [run] scenario)")
-    ap.add_argument("--transport", help="none | virtual | <python-can interface>:<channel> (default: [run] transport)")
+    ap.add_argument("--transport", help="none | virtual | <python-can interface>:<channel> | replay:<log.blf|.asc> "
+                                        "(default: [run] transport)")
     ap.add_argument("--can-log", type=Path, help="log all bus traffic to this .blf or .asc file (needs a CAN transport)")
     ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
