@@ -185,11 +185,11 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     # tracking is judged where the plan has samples (it may stop one sample short of the release)
     k_trk = min(k_rel, int(np.searchsorted(t, plan.t[-1] + 1e-9)) - 1)
     y = log.y
-    q, dq = y[:, L["q"]], y[:, L["dq"]]
-    mq, mdq = y[:, L["motor_q"]], y[:, L["motor_dq"]]
+    q, mq = y[:, L["q"]], y[:, L["motor_q"]]
     err = (q - ref["q"])[: k_trk + 1]
     merr = (mq - ref["motor_q"])[: k_trk + 1]
     joint_names = [f"q{i + 1}" for i in range(n)]
+    torque_names = [f"tau{i + 1}" for i in range(n)]
     motor_names = [f"delta{j + 1}" for j in session.elastic_joints]
     lim = plan.limits
     sl = slice(0, k_rel + 1)      # the states until the release
@@ -202,11 +202,11 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     viol_plan = {
         "position": _violations(plan.q, lim.q_min, lim.q_max, joint_names),
         "velocity": _violations(plan.dq, -lim.dq_max, lim.dq_max, joint_names),
-        "torque": _violations(plan.tau, -lim.tau_max, lim.tau_max, [f"tau{i + 1}" for i in range(n)]),
+        "torque": _violations(plan.tau, -lim.tau_max, lim.tau_max, torque_names),
     }
     if lim.tau_rate_max is not None:
         viol_plan["torque_rate"] = _violations(np.diff(plan.tau, axis=0) / np.diff(pt)[:, None], -lim.tau_rate_max,
-                                               lim.tau_rate_max, [f"tau{i + 1}" for i in range(n)])
+                                               lim.tau_rate_max, torque_names)
     planned_d = plan.planned_distance
     compare_d = release["planned_flight"].distance if cfg.ball.get("drag") else planned_d
     d = release["flight"].distance
