@@ -383,12 +383,14 @@ class _KSearch:
         if it is longer. Returns the kept plan."""
         import math
 
+        from .outputs import nearest_k_without_plan
+
         cfg = self.cfg
         k_lo = done[0].k
-        above = [a["k"] for a in self.attempts if a.get("k", 0.0) > k_lo * (1 + 1e-12)]
-        if cfg.mode != "spring" or cfg.k_refine == 0 or not above:
+        nearest = nearest_k_without_plan(self.attempts, k_lo)
+        if cfg.mode != "spring" or cfg.k_refine == 0 or nearest is None:
             return done
-        k_hi = min(above)
+        k_hi = nearest["k"]
         for _ in range(cfg.k_refine):
             k_mid = math.sqrt(k_lo * k_hi)
             sub = _KSearch(self.dyn, replace(cfg, k=k_mid, k_min=k_mid), self.prob, self.p, self.quiet, self.timings)

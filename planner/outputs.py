@@ -119,13 +119,18 @@ def _k_search(st1, attempts) -> dict:
     plan (its swings fell short, or could not be realised), with d_opt there. The iteration steps k by [release] k_factor, so the largest
     reachable k lies between the two; in `spring` mode d_opt grows with k, and a k between may plan a longer pitch
     (user test: starting at k 2.0 the steps missed 1.084 and planned 2.0018 instead of 2.0180 m)."""
-    # every k tried above the plan's gave no plan: swings short of the release state, none solved (start None),
-    # or none realised
-    above = [a for a in attempts if a.get("k", 0.0) > st1.k * (1 + 1e-12) and a.get("d_opt") is not None]
-    if not above:
+    nearest = nearest_k_without_plan(attempts, st1.k)
+    if nearest is None:
         return {"k": _f(st1.k), "nearest_k_without_plan": None, "d_opt_there": None}
-    nearest = min(above, key=lambda a: a["k"])
     return {"k": _f(st1.k), "nearest_k_without_plan": _f(nearest["k"]), "d_opt_there": _f(nearest["d_opt"])}
+
+
+def nearest_k_without_plan(attempts, k: float) -> dict | None:
+    """The attempt (plan.json k_iteration entry) of the smallest k tried above `k`, or None. Every k tried above
+    the plan's gave no plan: swings short of the release state, none solved (start None), or none realised.
+    Shared by plan.json's k_search and api._KSearch.refine_k."""
+    above = [a for a in attempts if a.get("k", 0.0) > k * (1 + 1e-12) and a.get("d_opt") is not None]
+    return min(above, key=lambda a: a["k"]) if above else None
 
 
 def _figure(path: Path, dyn, traj, sw, plan):
