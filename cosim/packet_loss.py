@@ -7,7 +7,9 @@ scenario seed), so a scenario is reproducible whatever the transport.
 
 Inputs/outputs: the `Transport` interface of cosim/transport.py, wrapping `inner`.
 Parameters: command_loss_rate, status_loss_rate (probabilities per tick), seed, n_ticks.
-stats() adds commands_lost, status_lost to the inner transport's counters.
+stats() adds scenario_commands_dropped, scenario_status_dropped (the messages this wrapper dropped) to the
+inner transport's counters; metrics.json's top-level commands_lost / status_lost count every tick without a
+message, whatever lost it (this wrapper or bus faults).
 """
 from __future__ import annotations
 
@@ -40,7 +42,7 @@ class LossyTransport:
 
     def stats(self) -> dict:
         s = dict(self.inner.stats())
-        s.update(commands_lost=self.commands_lost, status_lost=self.status_lost_count)
+        s.update(scenario_commands_dropped=self.commands_lost, scenario_status_dropped=self.status_lost_count)
         return s
 
     def close(self) -> None:

@@ -303,8 +303,8 @@ class CosimSession:
             # a failed run must not replace an earlier traffic log with a partial one
             getattr(transport, "abort", transport.close)()
             raise
+        transport.close()  # before stats(): the Stopped heartbeats that close() sends are traffic it counts
         transport_stats = transport.stats()
-        transport.close()
         t = np.arange(log.ticks + 1) * h
         q_ref, dq_ref = client.reference(plan.q, plan.dq, t)
         motor_q_ref, motor_dq_ref = client.reference(plan.motor_q, plan.motor_dq, t)

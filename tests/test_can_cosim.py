@@ -199,6 +199,8 @@ def test_master_cli_logs_bus_traffic_and_refuses_a_log_without_a_bus(fmu_paths, 
     frames = list(can.LogReader(str(log)))
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert len(frames) >= m["transport_stats"]["frames_received"] > 0
+    # every frame of the log is counted, the two Stopped heartbeats of close() included (they were 2 short)
+    assert m["transport_stats"]["frames_logged"] == len(frames)
     # direct calls have nothing to log: a clear refusal, exit 2, no results written
     assert main(args + ["--out", str(tmp_path / "run2"), "--can-log", str(tmp_path / "x.blf")]) == 2
     assert not (tmp_path / "run2").exists() and not (tmp_path / "x.blf").exists()

@@ -63,6 +63,10 @@ def test_python_loop_with_losses_and_noise_matches_its_own_seed(synplan, fmu_pat
     assert s.loop_used == "python"
     assert np.array_equal(a.log.y, b.log.y) and np.array_equal(a.log.command_lost, b.log.command_lost)
     assert a.metrics["commands_lost"] == int(a.log.command_lost.sum()) > 0
+    # direct calls lose nothing themselves: every lost tick is one that the loss scenario dropped
+    ts = a.metrics["transport_stats"]
+    assert (ts["scenario_commands_dropped"], ts["scenario_status_dropped"]) == (a.metrics["commands_lost"],
+                                                                             a.metrics["status_lost"])
 
 
 def test_lossy_transport_drops_the_drawn_packets():
@@ -75,7 +79,7 @@ def test_lossy_transport_drops_the_drawn_packets():
         got = lossy.exchange_command(k, k * 1e-3, f"cmd{k}")
         cmds.append(got)
     assert [c is None for c in cmds] == list(lossy.command_lost)
-    assert lossy.stats()["commands_lost"] == int(lossy.command_lost.sum())
+    assert lossy.stats()["scenario_commands_dropped"] == int(lossy.command_lost.sum())
 
 
 @pytest.mark.parametrize("integrator", ["rk4", "rk4-python", "cvode"])
