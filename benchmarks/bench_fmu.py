@@ -145,7 +145,7 @@ def main() -> int:
     py_cs = python_cs(CS_STEPS)
     ca_ode = casadi_ode(20_000)
     print("FMU call costs (best of 3; wall time per call)")
-    print(f"  ME derivative evaluation (set states + get derivatives)")
+    print("  ME derivative evaluation (set states + get derivatives)")
     print(f"    raw C (dlopen, FMI 3.0 calls)      {fmt(c_me)}")
     print(f"    Python via fmpy (ctypes)           {fmt(py_me)}   = {py_me / c_me:6.1f} x raw C")
     print(f"    Python via plant.ode (CasADi VM)   {fmt(ca_ode)}   = {ca_ode / c_me:6.1f} x raw C")

@@ -17,7 +17,6 @@ import numpy as np
 from atomicdir import atomic_directory
 
 from .dynamics import column_names
-from .stage1 import pitch_distance
 from .stage2 import SPRING_TORQUE_SCALE, limit_vectors
 
 

@@ -114,7 +114,6 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
         vf[i] = vl[j]
     x, z, xd, zd = ca.vertsplit(dyn.kinematics(qf, vf, p))
     d = pitch_distance(x, z, xd, zd, g, sqrt=ca.sqrt)
-    speed = ca.sqrt(xd**2 + zd**2)
     psi = ca.atan2(zd, xd) if cfg.psi is None else cfg.psi
     a, R, ph = dyn.theta_sinusoid(qf, psi, p)
     theta = dyn.theta(qf, psi, p)

@@ -116,7 +116,7 @@ class SwingProblem:
         self.dyn, self.N, self.K = dyn, N, K
         nv = len(dyn.vhc_idx)
         self.nv = nv
-        npos, nu = dyn.npos, dyn.nu
+        npos = dyn.npos
         npar = dyn.plant.p.numel()
         # ---- one point of the path, symbolic in s (exact derivatives by AD) ----
         s = ca.SX.sym("s")
@@ -956,7 +956,7 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
     The coordinates start at q_e - qd_e T_b / 2 (a swing with linearly growing speed), clipped to
     the limits; the acos guard along the guess decides whether a guess is usable.
     """
-    dyn, N, nv = prob.dyn, prob.N, prob.nv
+    dyn, N = prob.dyn, prob.N
     s = prob.s_fine
     lim = cfg.limits
     durations = SWING_GUESS_DURATIONS[: cfg.swing_starts]

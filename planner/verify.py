@@ -59,7 +59,6 @@ def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
     plant = dyn.plant
     fr = traj.frame
     names = column_names(dyn)
-    mname = names[dyn.compliant_motor]
     acc_name = {n: ("dd" + names[n]) for n in plant.positions}
     Q = np.array([fr[names[n]].to_numpy() for n in plant.positions])
     V = np.array([fr["d" + names[n]].to_numpy() for n in plant.positions])

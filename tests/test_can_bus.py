@@ -18,7 +18,6 @@ from cantools.autosar import compute_profile2_crc
 
 from cosim.can_bus import CanTransport, TransportConfigError, make_transport
 from cosim.can_codec import JointFrameCodec, e2e_crc
-from cosim.can_faults import FaultInjector
 from cosim.can_log import LogPathError, read_log
 from cosim.can_replay import ReplayTransport, replay_controller
 from cosim.transport import DirectTransport, JointCommand, JointStatus

@@ -63,7 +63,7 @@ def test_cs_error_has_rk4_order(fmu_paths, plant, scenario):
     errors = {h: cs_error(fmu_paths["cs"], plant, scenario, h) for h in (1e-3, 5e-4, 2.5e-4)}
     r1 = errors[1e-3] / errors[5e-4]
     r2 = errors[5e-4] / errors[2.5e-4]
-    print(f"\nCS FMU max state error: " + ", ".join(f"h={h:g}: {e:.2e}" for h, e in errors.items())
+    print("\nCS FMU max state error: " + ", ".join(f"h={h:g}: {e:.2e}" for h, e in errors.items())
           + f"; ratios {r1:.1f}, {r2:.1f}")
     assert 12 < r1 < 20 and 12 < r2 < 20
     assert errors[2.5e-4] < 1e-3

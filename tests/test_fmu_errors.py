@@ -1,7 +1,6 @@
 """Bad input gives clear errors: corrupt FMUs, Modelica errors; failed builds leave earlier FMUs intact."""
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import subprocess
