@@ -9,4 +9,5 @@ Modules, in data-flow order:
     loop.py, fast_loop.py    the 1 kHz closed loop (Python blocks / compiled controller tick)
     ball.py, metrics.py, figures.py, report.py, run.py, cli.py   results; `python -m cosim`
     reference_plant.py, synthetic_plan.py                        references and a stand-in plan (tests, benchmarks)
+    kuka_joints.py           the plan's joint angles, velocities, torques in the KUKA axes' senses (A2, A3, A5)
 """

@@ -1,0 +1,71 @@
+"""The paper's planar coordinates against the KUKA LWR4+ axes (cosim/kuka_joints.py).
+
+Reference: the standard DH table of lwr4plus-facts.md (d, a = 0, alpha), forward kinematics written here
+with the held axes A1 = E1 = A4 = A6 = 0. The plant's own kinematics (eq. (15), the Modelica chain) at the
+paper's angles must put the elbow (A3), the wrist (A5) and the flange where the DH chain puts them at the
+KUKA angles that `kuka_from_paper` gives. The A3 sign is the point: the A3 axis is +y of the base where A2
+and A5 are -y, so q2 = -q_A3 (the docs had q2 = q_A3, which sends the forearm the other way on the arm).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cosim.kuka_joints import kuka_axis_angles, kuka_from_paper, kuka_rates, paper_from_kuka
+from model import load_plant
+
+DH_D = [0.3105, 0.0, 0.4, 0.0, 0.39, 0.0, 0.078]                                   # m (facts file)
+DH_ALPHA = [np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0]  # rad (facts file)
+
+
+def dh_origins(axes7):
+    """Origins of DH frames 1..7 in the base frame (standard DH, a = 0)."""
+    T = np.eye(4)
+    out = []
+    for th, d, al in zip(axes7, DH_D, DH_ALPHA):
+        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+        T = T @ np.array([[ct, -st * ca, st * sa, 0.0], [st, ct * ca, -ct * sa, 0.0], [0.0, sa, ca, d],
+                          [0.0, 0.0, 0.0, 1.0]])
+        out.append(T[:3, 3].copy())
+    return out
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return load_plant("LWRPitch.LWR4PlusPitch")
+
+
+def _tool(plant, q, l2, l3):
+    p = plant.parameter_vector({"l[2]": l2, "l[3]": l3})
+    x = np.zeros(len(plant.state_names))
+    for i, name in enumerate(("q[1]", "q[2]", "q[3]")):
+        x[plant.state_index(name)] = q[i]
+    y = np.array(plant.output(x, np.zeros(3), p)).ravel()
+    names = plant.output_names
+    return y[names.index("x")], y[names.index("z")]
+
+
+def test_plant_kinematics_match_the_lwr4plus_dh_chain_through_the_mapping(plant):
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.uniform([-0.5, -2.0, -2.0], [3.6, 2.0, 2.0])
+        elbow, _, wrist, _, flange = dh_origins(kuka_axis_angles(q))[2:7]
+        for point, (l2, l3) in ((elbow, (0.0, 0.0)), (wrist, (0.39, 0.0)), (flange, (0.39, 0.078))):
+            assert abs(point[1]) < 1e-12                       # the chain stays in the base's x-z plane
+            x, z = _tool(plant, q, l2, l3)
+            assert x == pytest.approx(point[0], abs=1e-12) and z == pytest.approx(point[2], abs=1e-12)
+
+
+def test_a3_turns_the_other_way_and_the_limits_map_onto_the_kuka_table():
+    # q2 = -q_A3: a positive A3 angle bends the forearm clockwise in the pitch plane
+    assert kuka_from_paper([np.pi / 2, 0.3, 0.2]) == pytest.approx([0.0, -0.3, 0.2])
+    q = np.array([1.2, -0.7, 0.4])
+    assert paper_from_kuka(kuka_from_paper(q)) == pytest.approx(q)
+    # the config's paper-coordinate limits are the facts table's +-120 deg on A2, A3, A5
+    lo, hi = np.radians([-30.0, -120.0, -120.0]), np.radians([210.0, 120.0, 120.0])
+    ends = np.sort(np.stack([kuka_from_paper(lo), kuka_from_paper(hi)]), axis=0)
+    assert np.degrees(ends) == pytest.approx(np.array([[-120.0] * 3, [120.0] * 3]))
+    # torques and velocities take the same signs, so the power tau . qd is the same in both
+    tau, qd = np.array([30.0, -12.0, 4.0]), np.array([-1.9, -2.2, -3.2])
+    assert kuka_rates(tau) @ kuka_rates(qd) == pytest.approx(tau @ qd)
+    assert kuka_rates(tau)[1] == -12.0 * -1
