@@ -215,9 +215,20 @@ def cpu_time() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+def without_braking(config) -> dict:
+    """The config with `[braking] enabled = false`: the baseline plans the pitch to the release, so the VHC
+    planner's braking segment after it (planner/braking.py, not in the paper) is left out of the comparison."""
+    from planner import load_config
+
+    raw = copy.deepcopy(config if isinstance(config, dict) else load_config(config).raw)
+    raw.setdefault("braking", {})["enabled"] = False
+    return raw
+
+
 def run_vhc(config):
     from planner import plan
 
+    config = without_braking(config)       # before the clock: reading the TOML is not planning
     c0 = cpu_time()
     t0 = time.perf_counter()
     result = plan(config, out_dir=None, quiet=True)
@@ -397,6 +408,7 @@ def main(argv=None):
 
     import_planners()
     print("Planner benchmark: VHC planner (eq. (7)-(13)) vs full-state direct collocation (CasADi + IPOPT)")
+    print("(both plan to the release: the VHC planner's [braking] segment after it is off, the baseline has none)")
     # default case: the baseline optimises Ks within the config's bounds, as eq. (13) does,
     # starting from the config's ks_init
     if "default" in args.cases:

@@ -65,7 +65,7 @@ class CosimConfig:
     cvode_rtol: float
     release: str
     loop: str
-    extra_time: float
+    extra_time: float | str     # s simulated after the release, or "braking" (CosimSession.time_after_release)
     progress: bool
     plant: dict
     controller: dict
@@ -98,6 +98,16 @@ def _number(path, where, key, v, lo=None, hi=None, integer=False, above=None):
                   f"<= {hi}" if hi is not None else None]
         raise ConfigError(f"{path}: [{where}] {key} = {v} must be {' and '.join(b for b in bounds if b)}")
     return v
+
+
+def _extra_time(path, v):
+    """[run] extra_time: seconds in [0, 10], or "braking" (through the plan's braking segment)."""
+    if isinstance(v, str):
+        if v != "braking":
+            raise ConfigError(f'{path}: [run] extra_time must be a number of seconds in [0, 10] or "braking" (through '
+                              f"the plan's braking segment), got {v!r}")
+        return v
+    return float(_number(path, "run", "extra_time", v, 0.0, 10.0))
 
 
 def _float_table(path, where, key, v):
@@ -230,7 +240,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         substeps=_number(path, "run", "substeps", run["substeps"], 1, 1000, integer=True),
         cvode_rtol=float(_number(path, "run", "cvode_rtol", run["cvode_rtol"], 1e-14, 1e-2)),
         release=release, loop=loop,
-        extra_time=float(_number(path, "run", "extra_time", run["extra_time"], 0.0, 10.0)),
+        extra_time=_extra_time(path, run["extra_time"]),
         progress=bool(run["progress"]),
         plant=plant, controller=ctrl, ball=ball, bus=bus, scenarios=list(scenarios),
     )

@@ -14,7 +14,8 @@ Outputs (dict, JSON-ready):
   torque clipped at the limit, torque_rate of the applied torque) count of samples over the limit
   and the worst excess, and per joint how close it came (`closest`: the peak use of the limit and the
   least margin to it), for the run and for the plan's own samples (plan_sample_rate_hz);
-- after_release (with [run] extra_time > 0, else None): the same limit checks over the time simulated after
+- after_release (with time simulated after the release, [run] extra_time, else None; braking_planned: the plan's
+  braking segment was played there): the same limit checks over the time simulated after
   the release, the time the client's hold began, and `stopped_early`, why the simulation of that time ended
   before its end (the arm far outside its range: `stopped_early` of compute_metrics);
 - realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
@@ -98,10 +99,11 @@ def vhc_deviation(session, y_q, y_motor) -> dict:
     """max |angle - Phi(theta)| per joint and motor along the co-simulated motion (eq. (7a), (16))."""
     plan = session.plan
     geometry = chain_geometry(session.plant, plan.parameters, plan.n_joints)
-    theta_plan = path_variable(plan.q, plan.psi, *geometry)
+    q_pitch = plan.q[: plan.pitch_samples]     # Phi is the swing's: not the braking segment after the release
+    theta_plan = path_variable(q_pitch, plan.psi, *geometry)
     # Phi(theta) is defined on the swing segment (trajectory.csv `segment`); without that column, on
     # the last part of the plan where theta increases strictly (a charging segment may revisit theta)
-    if plan.swing is not None and plan.swing.any():
+    if plan.swing is not None and plan.swing[: len(q_pitch)].any():
         start = int(np.argmax(plan.swing))
     else:
         bad = np.nonzero(np.diff(theta_plan) <= 0)[0]
@@ -121,10 +123,10 @@ def vhc_deviation(session, y_q, y_motor) -> dict:
     from scipy.interpolate import CubicSpline
 
     for i in range(plan.n_joints):
-        phi = CubicSpline(th, plan.q[start:, i])(theta_sim[inside])
+        phi = CubicSpline(th, q_pitch[start:, i])(theta_sim[inside])
         out[f"q{i + 1}"] = float(np.max(np.abs(y_q[inside, i] - phi)))
     for j in range(plan.motor_q.shape[1]):
-        phi = CubicSpline(th, plan.motor_q[start:, j])(theta_sim[inside])
+        phi = CubicSpline(th, plan.motor_q[start: len(q_pitch), j])(theta_sim[inside])
         out[f"delta{session.elastic_joints[j] + 1}"] = float(np.max(np.abs(y_motor[inside, j] - phi)))
     return out
 
@@ -196,7 +198,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     viol = _run_violations(session, log, sl, slice(0, k_rel))
     # the arm after the release ([run] extra_time): the client's hold of the planned pose, not part of the plan
     after = (_run_violations(session, log, slice(k_rel + 1, None), slice(k_rel, None))
-             if cfg.extra_time > 0 and log.ticks > k_rel else None)
+             if session.time_after_release() > 0 and log.ticks > k_rel else None)
     # the same checks on the plan's own samples, to tell inherited violations from co-simulation ones
     pt = plan.t
     viol_plan = {
@@ -242,7 +244,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "plan_sample_rate_hz": float(1.0 / np.median(np.diff(plan.t))),
         # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
         "after_release": None if after is None else {
-            "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.release_window_end(),
+            "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.hold_after(),
+            "braking_planned": session.plan.braking_end is not None,
             "stopped_early": stopped_early, "limit_violations": after},
         "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,

@@ -16,11 +16,10 @@ D(xi) = -d dq_msr with the same damping design as the robot (d = 2 xi sqrt(k m),
 The feed-forward torque is sampled `lookahead_ticks` ahead (default 1.5 = the known one-tick delay
 plus half a zero-order-hold step), which centres each held torque on the interval it acts on.
 
-After `hold_after` (the end of the release window; the run's `[run] extra_time`) the reference is a hold of the
-planned pose there: q_ref = q_plan(hold_after), dq_ref = 0, and the feed-forward torque the static gravity torque
-G(q_ref) of that pose. No braking is planned (planner/README.md, Known limits): this is what the client commands
-after the throw, not a planned motion. (Before, the last planned sample was held, its velocity and torque included:
-a reference moving at -1.9 rad/s that stood still.)
+After `hold_after` the reference is a hold of the planned pose there: q_ref = q_plan(hold_after), dq_ref = 0, and
+the feed-forward torque the static gravity torque G(q_ref) of that pose. `hold_after` is the end of the plan's
+braking segment (braking.csv: the arm at rest, planner/braking.py), or, without one, the end of the release window:
+then the hold is what the client commands after the throw, not a planned motion.
 
 Inputs:  tick k, JointStatus (q_msr, dq_msr, tau_msr) or None
 Output:  JointCommand (q_ref, stiffness, damping, tau_add)

@@ -17,7 +17,10 @@ raises `PlanMismatch` naming the file and the field, column or line, before any 
   grid whose period goes a whole number of times into the controller's tick (`[run] step`, 1 ms for the
   FRI controller: the client plays one of the plan's samples per tick), at the rate plan.json
   `timing.sample_rate` states when it states one; the trajectory must reach the release instant t_e
-  (to within one sample).
+  (to within one sample);
+- braking.csv (when plan.json `braking.planned` is true; planner/braking.py): the segment after the release
+  that brings the arm to rest, with trajectory.csv's columns, continuing its time grid from the sample after
+  its last one. Its samples are appended to the plan's (`Plan.braking_end` is the time the arm is at rest).
 """
 from __future__ import annotations
 
@@ -78,6 +81,8 @@ class Plan:
     limits: Limits
     raw: dict = field(repr=False, default_factory=dict)
     swing: np.ndarray | None = None  # per sample: True on the VHC swing segment (trajectory.csv `segment`)
+    braking_end: float | None = None  # the time at rest after the braking segment (braking.csv); None: none planned
+    pitch_samples: int | None = None  # the samples up to the release (trajectory.csv's); the rest are braking.csv's
     parameters_field: str = "parameters"  # the plan.json field the parameters were read from (for messages)
 
     @property
@@ -291,6 +296,43 @@ def _check_sample_rate(t: np.ndarray, raw: dict, tc: Path, pj: Path, controller_
                            f"(expected {grid[k]:.9g} s; {off.size} such rows): samples missing or edited? ({need})")
 
 
+def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str], t_plan: np.ndarray):
+    """braking.csv's `columns` (trajectory.csv's, t first) as an array when plan.json `braking.planned` is true,
+    else None. Its t must continue trajectory.csv's grid: a cut-short or foreign file is refused."""
+    brk = raw.get("braking")
+    if brk is None:
+        return None
+    if not isinstance(brk, dict):
+        raise PlanMismatch(f"{where}: field braking must be an object, got {_show(brk)}")
+    planned = brk.get("planned")
+    if not isinstance(planned, bool):
+        raise PlanMismatch(f"{where}: field braking.planned must be true or false, got {_show(planned)}")
+    if not planned:     # [braking] enabled = false, or no braking found (plan.json braking.reason says why)
+        return None
+    name = brk.get("file", "braking.csv")
+    if not isinstance(name, str) or not name or Path(name).name != name:
+        raise PlanMismatch(f"{where}: field braking.file must be a file name in the plan folder, got {_show(name)}")
+    bc = directory / name
+    if not bc.is_file():
+        raise PlanMismatch(f"plan file {bc} does not exist or is not a file, but {where} has braking.planned = true "
+                           "(copy the whole plan folder, or plan again)")
+    try:
+        df = pd.read_csv(bc)
+    except Exception as exc:  # noqa: BLE001 - any parse failure of the CSV is a broken plan
+        raise PlanMismatch(f"{bc} cannot be read as CSV: {exc}") from None
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise PlanMismatch(f"{bc}: columns {missing} are missing (has {list(df.columns)})")
+    arr = _numeric_columns(df, columns, bc)
+    dt = t_plan[1] - t_plan[0] if len(t_plan) > 1 else 0.0
+    t = arr[:, 0]
+    if not len(t) or abs(t[0] - (t_plan[-1] + dt)) > _GRID_TOL_S or np.any(np.abs(np.diff(t) - dt) > _GRID_TOL_S):
+        first = f"{t[0]:.9g} s" if len(t) else "no samples"
+        raise PlanMismatch(f"{bc}: t must continue trajectory.csv's grid, from {t_plan[-1] + dt:.9g} s every "
+                           f"{dt:.9g} s (has {first}, {len(t)} samples): not this plan's braking segment?")
+    return arr
+
+
 def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / CONTROLLER_RATE_HZ) -> Plan:
     """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant, and that its
     samples suit a controller ticking every `controller_step` s (`_check_sample_rate`)."""
@@ -330,6 +372,10 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     ddq_cols = [f"ddq{i}" for i in range(1, n + 1)]
     has_ddq = all(c in cols for c in ddq_cols)
     arr = _numeric_columns(df, need + (ddq_cols if has_ddq else []), tc)
+    n_trajectory = len(arr)
+    braking = _braking_samples(directory, raw, where, need + (ddq_cols if has_ddq else []), arr[:, 0])
+    if braking is not None:
+        arr = np.vstack([arr, braking])
     col = {c: arr[:, i] for i, c in enumerate(need + (ddq_cols if has_ddq else []))}
 
     def block(names):
@@ -368,8 +414,9 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     # the 1 kHz samples may stop just short of the release instant (at most one sample)
     if not release_time > t[0]:
         raise PlanMismatch(f"{where}: {t_key} = {release_time:g} s must be after the trajectory's start (t = 0)")
-    if release_time > t[-1] + 1.0001 * (t[-1] - t[-2]):
-        raise PlanMismatch(f"{tc} ends at t = {t[-1]:g} s ({len(t)} samples), before the release time "
+    t_traj = t[:n_trajectory]
+    if release_time > t_traj[-1] + 1.0001 * (t_traj[-1] - t_traj[-2]):
+        raise PlanMismatch(f"{tc} ends at t = {t_traj[-1]:g} s ({len(t_traj)} samples), before the release time "
                            f"{t_key} = {release_time:g} s of {pj}: cut short? (the planner's trajectory runs to "
                            f"the release, within one sample of it)")
     psi = _number(_first(raw, "release.psi", "psi", where=where), where, "release.psi")
@@ -399,7 +446,11 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
         theta_e=theta_e, planned_distance=planned,
         limits=_limits(raw, n, len(motors), where), raw=raw, parameters_field=params_key,
     )
-    plan.swing = df["segment"].to_numpy() == "swing" if "segment" in cols else None
+    if "segment" in cols:
+        plan.swing = np.r_[df["segment"].to_numpy() == "swing", np.zeros(len(t) - n_trajectory, bool)]
+    plan.pitch_samples = n_trajectory
+    if braking is not None:
+        plan.braking_end = float(t[-1])
     if plant is not None:
         check_against_plant(plan, plant)   # before chain_geometry: an unknown parameter name is named, not a KeyError
     if math.isnan(plan.theta_e) and plant is not None:

@@ -26,6 +26,11 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         rows.append(("max distance from the VHC", ", ".join(f"{k} {math.degrees(v):.3f} deg" for k, v in vhc.items())))
     viol = m["limit_violations"]
     rows.append(("limit violations", ", ".join(f"{k} {v['count']}" for k, v in viol.items())))
+    after = m.get("after_release")
+    if after:   # [run] extra_time: the braking segment (or the hold) after the throw
+        how = "planned braking to rest" if after.get("braking_planned") else "hold, no braking planned"
+        rows.append(("after the release", f"{after['simulated_s']:.3f} s ({how}): " + ", ".join(
+            f"{k} {v['count']}" for k, v in after["limit_violations"].items())))
     rows.append(("lost packets", f"commands {m['commands_lost']}, status {m['status_lost']}"))
     ts = m.get("transport_stats") or {}
     if "frames_compared" in ts:     # a replay: how the replayed controller's commands compare with the log's
@@ -81,10 +86,16 @@ def write_report(result, path) -> None:
               "the middle of the range over half the range.", ""]
     after = m.get("after_release")
     if after:
-        lines += ["## After the release (not part of the plan)", "",
-                  f"{after['simulated_s']:.3f} s simulated after the release. No braking is planned: from "
-                  f"{after['hold_after_s']:.4f} s the client holds the planned pose there (velocity reference 0, "
-                  "feed-forward its static gravity torque), and the compliant joint, at stiffness 0, is not held."
+        if after.get("braking_planned"):
+            what = (f"The plan's braking segment (braking.csv) brings the arm to rest at {after['hold_after_s']:.4f} s; "
+                    "from then the client holds that pose (velocity reference 0, feed-forward its static gravity "
+                    "torque).")
+        else:
+            what = (f"No braking is planned: from {after['hold_after_s']:.4f} s the client holds the planned pose there "
+                    "(velocity reference 0, feed-forward its static gravity torque), and the compliant joint, at "
+                    "stiffness 0, is not held.")
+        lines += ["## After the release" + ("" if after.get("braking_planned") else " (not part of the plan)"), "",
+                  f"{after['simulated_s']:.3f} s simulated after the release. " + what
                   + (f" The simulation stopped early: {after['stopped_early']}." if after.get("stopped_early") else "")
                   + " Limits exceeded in that time:", ""] + _violation_table(after["limit_violations"]) + [""]
     lines += [

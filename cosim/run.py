@@ -32,6 +32,11 @@ from .robot_model import RobotModel, RobotModelError, build_robot_functions, fri
 from .sensors import JointSensors
 
 
+# [run] extra_time = "braking": the hold simulated after the plan's braking segment, long enough to see the arm
+# stay at rest (the default braking ends 0.37 s after the release)
+HOLD_AFTER_BRAKING_S = 0.1
+
+
 class CosimError(RuntimeError):
     pass
 
@@ -194,8 +199,21 @@ class CosimSession:
         reach theta_e late). After it the client holds the planned pose (PitchClient.reference)."""
         return self.plan.release_time + (0.05 if self.config.release == "theta" else 0.0)
 
+    def hold_after(self) -> float:
+        """From when the client holds a pose at rest (PitchClient.reference): the end of the plan's braking
+        segment (braking.csv, at rest there), or without one the end of the release window."""
+        return self.plan.braking_end if self.plan.braking_end is not None else self.release_window_end()
+
+    def time_after_release(self) -> float:
+        """[run] extra_time in s; "braking": through the plan's braking segment and HOLD_AFTER_BRAKING_S of the
+        hold after it (0 for a plan without one)."""
+        extra, plan = self.config.extra_time, self.plan
+        if extra != "braking":
+            return extra
+        return plan.braking_end - plan.release_time + HOLD_AFTER_BRAKING_S if plan.braking_end is not None else 0.0
+
     def n_ticks(self) -> int:
-        t_end = max(self.plan.release_time + self.config.extra_time, self.release_window_end())
+        t_end = max(self.plan.release_time + self.time_after_release(), self.release_window_end())
         return int(math.ceil(t_end / self.config.step - 1e-9))
 
     def _transport_spec(self):
@@ -264,7 +282,7 @@ class CosimSession:
         ctrl = cfg.controller
         law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
         tau_ff = plan.tau + self.friction_feedforward()    # the planned torques, plus a scenario's friction compensation
-        hold_after = self.release_window_end()
+        hold_after = self.hold_after()
         client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, tau_ff, n_ticks, h, ctrl["stiffness"],
                              ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"],
                              hold_after=hold_after)
@@ -295,7 +313,7 @@ class CosimSession:
             # the arm after the release ([run] extra_time) leaving its range by far ends the simulation there, not
             # the run: the pitch is done, and no braking is planned (a free-spinning wrist failed 1.5 s runs)
             log = getattr(exc, "partial_log", None)
-            if log is None or cfg.extra_time <= 0 or log.ticks * h <= hold_after:
+            if log is None or self.time_after_release() <= 0 or log.ticks * h <= hold_after:
                 getattr(transport, "abort", transport.close)()
                 raise
             stopped_early = str(exc)

@@ -31,6 +31,10 @@ def main(argv=None) -> int:
     d = r.plan["distance"]
     print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "
           f"Ks = {r.ks:.1f} N m/rad, swing {r.swing_time:.3f} s, t_e = {r.plan['release']['t_e']:.3f} s -> {a.out}")
+    b = r.plan["braking"]
+    if b["enabled"] and not b["planned"]:
+        print(f"planner: warning: no braking after the release: {b['reason']}"
+              + (f" Binding constraints: {', '.join(b['binding'])}." if b["binding"] else ""), file=sys.stderr)
     if not d["within_1_percent"]:
         print(f"planner: the pitch is {d['shortfall_m']:.3f} m short of d_opt, limited by: {', '.join(d['limited_by'])}")
     ks = d["k_search"]

@@ -58,6 +58,7 @@ class PlanResult:
     timings: dict = field(default_factory=dict)
     onset: object = None          # charging.OnsetSegment (the onset/charging segment from the held pose)
     swing: object = None          # stage2.SwingSolution (the VHC swing)
+    braking: object = None        # braking.BrakingSegment (after the release, to rest); None: [braking] enabled false
 
 
 def _check_out_dir(out_dir) -> None:
@@ -126,12 +127,25 @@ def _plan(config, out_dir, quiet) -> PlanResult:
     if done is None:
         raise search.failure()
     st1, sw, onset, traj, chk, rounds, margins = done
+    braking, no_braking = None, None
+    if cfg.braking_enabled:     # the arm brought to rest after the release (planner/braking.py)
+        from .braking import plan_braking
+
+        t2 = time.perf_counter()
+        try:
+            braking = plan_braking(dyn, cfg, prob, sw, traj, quiet)
+        except PlanError as e:
+            if cfg.braking_required:
+                raise
+            no_braking = e          # the pitch is planned; plan.json and the CLI say that its stop is not
+        timings["braking"] = time.perf_counter() - t2
     kind = "charging" if sw.Y0 > 1e-9 * sw.Y_target else "rest"
     verification = {"sample_rate": cfg.sample_rate, "rounds": rounds,
                     "margins": {seg: margins_as_dict(dyn, m) for seg, m in margins.items()},
                     "worst_ratio_to_limit": chk.worst_ratio,
                     "torque_recomputed_max_diff": chk.torque_mismatch, "passive_row_residual_max": chk.passive_residual}
-    plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, search.attempts, search.rigid, timings)
+    plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, search.attempts, search.rigid, timings,
+                                braking, no_braking)
     plan_dict["verification"] = verification
     timings["total"] = time.perf_counter() - t0
     plan_dict["solver"]["timings_s"] = timings
@@ -139,14 +153,14 @@ def _plan(config, out_dir, quiet) -> PlanResult:
     plan_dict["solver"]["screens_ahead"] = search.ahead_swings.report()
     if out_dir is not None:
         try:    # atomic_directory checks the folder again: it may have changed while the plan ran
-            write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw)
+            write_outputs(Path(out_dir), plan_dict, traj, dyn, cfg, st1, sw, braking)
         except NotAResultFolder as e:
             raise PlanError(f"--out: {e}") from None
     params = {n: float(v) for n, v in zip(plant.parameter_names, sw.params)}
     return PlanResult(
         config=cfg, plant_name=plant.name, parameters=params, release=plan_dict["release"], d_opt=st1.d_opt,
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
-        trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw,
+        trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw, braking=braking,
     )
 
 

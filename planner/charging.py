@@ -365,25 +365,29 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     # guesses by y0_max, as the degree (segment_degree): a warm segment has the same y0_max, so the same degree
     guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
         cfg, op.D, qe, ve, sw.y0_max > 0.0, near=warm.duration if warm is not None else None)
-    guesses = guesses[:max_guesses]
-    best, statuses = None, []
-    for w0 in guesses:
-        sol = solve_nlp(solver, x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
-        st = solver.stats()
-        statuses.append(st["return_status"])
-        if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-            if best is None or float(sol["f"]) < best[0]:
-                best = (float(sol["f"]), sol, st)
-            break      # first success in the fixed guess order (deterministic; later guesses cost more)
-    if best is None:
+    sol, st, statuses, ok = first_converged(op, solver, guesses[:max_guesses], pvec, lbw, ubw)
+    if not ok:
         viol = violated_blocks(op, np.array(sol["g"]).ravel())
         raise PlanError(
             f"the {kind} segment from the held pose to the swing start (theta_0 = {sw.theta0:.3f} m, "
             f"thetad_0 = {np.sqrt(Y0):.3f} m/s) has no solution within the limits (IPOPT: {sorted(set(statuses))})",
             binding=viol or ["duration bounds [charging] duration_min/duration_max"],
         )
-    f, sol, st = best
-    return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, f, q0)
+    return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, float(sol["f"]), q0)
+
+
+def first_converged(op, solver, guesses, pvec, lbw, ubw):
+    """IPOPT on segment NLP `op` from each guess in turn until one converges: the first success in the fixed
+    guess order (deterministic; later guesses cost more). Returns (solution, stats, statuses, converged); if
+    none converged, the last try's solution and stats (its constraint values name the binding limits)."""
+    statuses = []
+    for w0 in guesses:
+        sol = solve_nlp(solver, x0=w0, p=pvec, lbx=lbw, ubx=ubw, lbg=op.lbg, ubg=op.ubg)
+        st = solver.stats()
+        statuses.append(st["return_status"])
+        if st["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            return sol, st, statuses, True
+    return sol, st, statuses, False
 
 
 def _segment_limits(dyn, cfg, k, margins, kind):
@@ -408,10 +412,12 @@ def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
                         qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
 
 
-def _onset_bounds(cfg, op):
+def _onset_bounds(cfg, op, t_range=None):
+    """Variable bounds: coefficients free, T within `t_range` (default [charging] duration_min/max)."""
     n, D = len(op.dyn.link_idx), op.D
-    lbw = np.r_[np.full(n + n * (D - 7), -np.inf), cfg.onset_duration_min]
-    ubw = np.r_[np.full(n + n * (D - 7), np.inf), cfg.onset_duration_max]
+    t_min, t_max = t_range or (cfg.onset_duration_min, cfg.onset_duration_max)
+    lbw = np.r_[np.full(n + n * (D - 7), -np.inf), t_min]
+    ubw = np.r_[np.full(n + n * (D - 7), np.inf), t_max]
     return lbw, ubw
 
 
@@ -423,18 +429,20 @@ ONSET_GUESS_T = (0.5, 0.25, 1.0)
 CHARGING_GUESS_T = (1.0, 0.5, 0.25)
 
 
-def _onset_guesses(cfg, D, qe, ve, charging: bool, near: float | None = None):
+def _onset_guesses(cfg, D, qe, ve, charging: bool, near: float | None = None, t_range=None):
     """Deterministic guesses of a degree-D segment (ONSET_GUESS_T or, for a charging segment, CHARGING_GUESS_T):
     start a little behind the swing's start, interior on the straight line. `near`: the duration of the segment
     that a verify re-solve starts from; its guesses are then tried nearest to it first (a stable sort). Why: the
     charging test's re-solve from its 0.44 s segment failed from the warm point (55 iterations, infeasible),
-    then ran the 1 s guess to its cap (100 iterations, 7 s) before the 0.5 s one converged in 34 (to 0.33 s)."""
+    then ran the 1 s guess to its cap (100 iterations, 7 s) before the 0.5 s one converged in 34 (to 0.33 s).
+    `t_range`: the duration bounds the guesses are clipped to (default [charging] duration_min/max)."""
     durations = CHARGING_GUESS_T if charging else ONSET_GUESS_T
+    t_min, t_max = t_range or (cfg.onset_duration_min, cfg.onset_duration_max)
     if near is not None:
         durations = sorted(durations, key=lambda T: abs(T - near))
     out = []
-    for Tg in durations:
-        Tg = float(np.clip(Tg, cfg.onset_duration_min, cfg.onset_duration_max))
+    # durations clipped to the same bound give the same guess, and IPOPT the same result from it: tried once
+    for Tg in dict.fromkeys(float(np.clip(T, t_min, t_max)) for T in durations):
         back = qe - ve * Tg / 2
         out.append(np.r_[back, np.linspace(back, qe, D - 7 + 2)[1:-1].T.ravel(order="F"), Tg])
     return out
@@ -447,7 +455,7 @@ def _onset_segment(op, wv, pvec, p, kind, Y0, st, f, q_junction) -> OnsetSegment
     q_end = np.array(op.fun(1.0, Cf, Tv, p)[0]).ravel()
     gap = float(np.max(np.abs(q_end - q_junction)))
     if gap > 1e-6:   # the motor angle follows from flatness (not a constraint): make sure it did
-        raise PlanError(f"the {kind} segment ends {gap:.3g} rad away from the swing's start configuration "
+        raise PlanError(f"the {kind} segment ends {gap:.3g} rad away from the swing's configuration at their junction "
                         "(the passive row (8a) does not hold there)", binding=["junction angle"])
     return OnsetSegment(kind=kind, duration=Tv, coeffs=Cf, held_pose=qh, thetad_end=float(np.sqrt(Y0)),
                         stats={"return_status": st["return_status"], "iterations": int(st["iter_count"]), "objective": f,

@@ -92,6 +92,12 @@ class PlannerConfig:
     charging_screen_max_iter: int  # IPOPT iterations per guess of that relaxation
     onset_duration_min: float
     onset_duration_max: float
+    braking_enabled: bool        # plan the segment after the release, to rest (planner/braking.py)
+    braking_required: bool       # no braking found: the plan fails (true) or is written, saying so (false)
+    braking_degree: int
+    braking_grid: int
+    braking_duration_min: float
+    braking_duration_max: float
     sample_rate: float
     verify_rounds: int           # verify-and-tighten rounds at the sample rate (api.py)
     raw: dict = field(repr=False, default_factory=dict)
@@ -141,7 +147,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     else:       # plan([1]) raised a TypeError from deep inside
         raise PlanError(f"a planner config is a TOML file's path or a dict of its sections, got {type(cfg).__name__} "
                         f"{cfg!r:.60}")
-    known = {"plant", "limits", "release", "stiffness", "vhc", "charging", "output"}
+    known = {"plant", "limits", "release", "stiffness", "vhc", "charging", "braking", "output"}
     check_fields(raw, known, src, PlanError, kind="section")
     for sec in sorted(known & set(raw)):
         # a misspelt field would silently take its default: the fields are the default config's
@@ -260,6 +266,12 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         charging_screen_max_iter=_field("charging", "screen_max_iter", int),
         onset_duration_min=_field("charging", "duration_min", float),
         onset_duration_max=_field("charging", "duration_max", float),
+        braking_enabled=_field("braking", "enabled", bool),
+        braking_required=_field("braking", "required", bool),
+        braking_degree=_field("braking", "degree", int),
+        braking_grid=_field("braking", "grid", int),
+        braking_duration_min=_field("braking", "duration_min", float),
+        braking_duration_max=_field("braking", "duration_max", float),
         sample_rate=_field("output", "sample_rate", float),
         verify_rounds=_field("output", "verify_rounds", int),
         raw=raw,
@@ -339,6 +351,13 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         # a zero duration is no segment
         raise PlanError(f"{w('charging')}: need 0 < duration_min <= duration_max (got duration_min="
                         f"{c.onset_duration_min:g}, duration_max={c.onset_duration_max:g})")
+    if c.braking_degree < 9 or c.braking_grid < 4:
+        # the same segment NLP as the onset's, run backwards (planner/braking.py)
+        raise PlanError(f"{w('braking')}: degree must be >= 9 (5 end + 3 release conditions per link) and grid >= 4 "
+                        f"(got degree={c.braking_degree}, grid={c.braking_grid})")
+    if not 0 < c.braking_duration_min <= c.braking_duration_max:
+        raise PlanError(f"{w('braking')}: need 0 < duration_min <= duration_max (got duration_min="
+                        f"{c.braking_duration_min:g}, duration_max={c.braking_duration_max:g})")
     if not 0 <= c.clearance_time < 1:
         raise PlanError(f"{w('release')}: clearance_time must be in [0, 1) s")
     if not 0 < c.charging_weight < 1:

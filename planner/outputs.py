@@ -1,9 +1,11 @@
-"""plan.json, trajectory.csv and release.png, written atomically.
+"""plan.json, trajectory.csv, braking.csv and release.png, written atomically.
 
 Inputs: the stage results, the trajectory, the config. `build_plan_dict` gathers everything
 the co-simulation needs (plant name and parameter overrides, limits used, release time t_e,
 theta_e, psi, release state) and the report (d_opt, planned distance and what limits it,
-Ks, Bezier coefficients, segments, active constraints, solver statistics).
+Ks, Bezier coefficients, segments, active constraints, solver statistics, the braking segment after the
+release). braking.csv (with `[braking] enabled`) has trajectory.csv's columns, from the first sample after t_e
+to rest.
 `write_outputs(out_dir, ...)` writes into a temporary sibling folder and renames it over
 `out_dir` only when every file is complete, so a failed run leaves earlier results intact.
 """
@@ -45,7 +47,8 @@ def parameters_used(cfg, ks: float) -> dict:
     return {cfg.stiffness_parameter: _f(ks), **others}
 
 
-def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings) -> dict:
+def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings, braking=None,
+                    no_braking=None) -> dict:
     plant = dyn.plant
     names = column_names(dyn)
     vhc_rows = {names.get(n, n): [float(c) for c in row] for n, row in zip(dyn.vhc_names, sw.coeffs)}
@@ -103,6 +106,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         "solver": {"stage1": st1.solver, "stage2": sw.stats, "onset": onset.stats},
     }
     d["distance"]["k_search"] = _k_search(st1, attempts)
+    d["braking"] = _braking(dyn, cfg, braking, no_braking)
     if rigid is not None:
         d["spring_vs_rigid"] = {
             "rigid_d_opt": _f(rigid.d_opt),
@@ -184,14 +188,41 @@ def plan_state(dyn, state: dict, names: dict) -> list[float]:
     return [float(state[names[n]]) for n in dyn.plant.positions]
 
 
-PLAN_FILES = ("plan.json", "trajectory.csv", "release.png")   # what a plan's folder holds (write_outputs)
+PLAN_FILES = ("plan.json", "trajectory.csv", "braking.csv", "release.png")   # what a plan's folder holds (write_outputs)
 
 
-def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw) -> None:
+def _braking(dyn, cfg, braking, no_braking=None) -> dict:
+    """plan.json's `braking`: the segment after the release (planner/braking.py), or why there is none
+    (`no_braking`: the PlanError of a search that found none, [braking] required = false)."""
+    if not cfg.braking_enabled:
+        return {"enabled": False, "planned": False,
+                "reason": f"{cfg.source} [braking] enabled = false: the plan ends at the release"}
+    if braking is None:
+        return {"enabled": True, "planned": False, "reason": no_braking.reason, "binding": no_braking.binding}
+    names, plant = column_names(dyn), dyn.plant
+    chk = braking.check
+    return {
+        "enabled": True, "planned": True, "file": "braking.csv", "t_start": _f(braking.t_release),
+        "t_end": _f(braking.t_release + braking.duration), "duration": _f(braking.duration),
+        "samples": int(len(braking.frame)),
+        "form": "the onset NLP in reversed time (time-domain Bezier of the links, motor by flatness)",
+        "degree": cfg.braking_degree, "grid": cfg.braking_grid,
+        "held_pose": {names[n]: _f(braking.held_pose[dyn.pos_index[n]]) for n in plant.positions},
+        "held_torques": dict(zip(plant.input_names, map(_f, braking.held_torques))),
+        "solver": braking.reversed_onset.stats,
+        "verification": {"rounds": braking.rounds, "worst_ratio_to_limit": chk.worst_ratio,
+                         "torque_recomputed_max_diff": chk.torque_mismatch,
+                         "passive_row_residual_max": chk.passive_residual},
+    }
+
+
+def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw, braking=None) -> None:
     with atomic_directory(out_dir, PLAN_FILES) as tmp:
         with open(tmp / "plan.json", "w") as f:
             json.dump(plan, f, indent=2, default=_jsonable)
         traj.frame.to_csv(tmp / "trajectory.csv", index=False, float_format="%.9g")
+        if braking is not None:
+            braking.frame.to_csv(tmp / "braking.csv", index=False, float_format="%.9g")
         _figure(tmp / "release.png", dyn, traj, sw, plan)
 
 

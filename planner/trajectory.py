@@ -114,6 +114,32 @@ def theta_at(t, theta_f, Y_f, t_f):
     return th, thd**2
 
 
+def sample_frame(dyn, ts, Q, V, A, TAU, TH, SEG) -> pd.DataFrame:
+    """The columns of trajectory.csv (module doc) from full-coordinate samples Q, V, A (npos x n), the torques
+    TAU (nu x n), theta and the segment labels at times ts; torque rates by np.gradient. Used for the plan up
+    to the release and for the braking segment after it (planner/braking.py)."""
+    names = column_names(dyn)
+    cols = {"t": ts}
+    for n in dyn.link_names:
+        cols[names[n]] = Q[dyn.pos_index[n]]
+    for n in dyn.link_names:
+        cols["d" + names[n]] = V[dyn.pos_index[n]]
+    for n in dyn.link_names:
+        cols["dd" + names[n]] = A[dyn.pos_index[n]]
+    mname = names[dyn.compliant_motor]
+    cols[mname] = Q[dyn.i_m]
+    cols["d" + mname] = V[dyn.i_m]
+    for k, u in enumerate(dyn.plant.input_names):
+        cols[u] = TAU[k]
+    cols["dd" + mname] = A[dyn.i_m]
+    dtau = np.gradient(TAU, ts, axis=1) if len(ts) > 2 else np.zeros_like(TAU)
+    for k, u in enumerate(dyn.plant.input_names):
+        cols["d" + u] = dtau[k]
+    cols["theta"] = TH
+    cols["segment"] = SEG
+    return pd.DataFrame(cols)
+
+
 def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     """The plan (onset/charging segment, then the swing) sampled at cfg.sample_rate; `onset` None: the swing
     alone from t = 0 (api's check of the swing before a segment is planned to it)."""
@@ -150,26 +176,7 @@ def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
         Q[:, m_sw], V[:, m_sw], A[:, m_sw], TAU[:, m_sw] = q, v, a, tau
         TH[m_sw] = th
         SEG[m_sw] = "swing"
-    names = column_names(dyn)
-    cols = {"t": ts}
-    for n in dyn.link_names:
-        cols[names[n]] = Q[dyn.pos_index[n]]
-    for n in dyn.link_names:
-        cols["d" + names[n]] = V[dyn.pos_index[n]]
-    for n in dyn.link_names:
-        cols["dd" + names[n]] = A[dyn.pos_index[n]]
-    mname = names[dyn.compliant_motor]
-    cols[mname] = Q[dyn.i_m]
-    cols["d" + mname] = V[dyn.i_m]
-    for k, u in enumerate(dyn.plant.input_names):
-        cols[u] = TAU[k]
-    cols["dd" + mname] = A[dyn.i_m]
-    dtau = np.gradient(TAU, ts, axis=1) if len(ts) > 2 else np.zeros_like(TAU)
-    for k, u in enumerate(dyn.plant.input_names):
-        cols["d" + u] = dtau[k]
-    cols["theta"] = TH
-    cols["segment"] = SEG
-    frame = pd.DataFrame(cols)
+    frame = sample_frame(dyn, ts, Q, V, A, TAU, TH, SEG)
     # release state at theta_e (exact end of the table)
     out = prob.along(sw, 1.0)
     qe = np.array(out[0]).ravel()

@@ -53,7 +53,9 @@ def zero_margins(dyn) -> dict:
             "tau": np.zeros(dyn.nu), "tau_rate": np.zeros(dyn.nu), "z": 0.0}
 
 
-def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
+def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True) -> SampleCheck:
+    """Every limit at every sample of `traj.frame` (module doc). `tick_after_end`: the last sample is the
+    release, and the tick after it is checked too (not for the braking segment, which ends at rest)."""
     from .stage2 import limit_vectors
 
     plant = dyn.plant
@@ -99,7 +101,7 @@ def check_samples(dyn, cfg, k: float, traj, params) -> SampleCheck:
         scan("q_max", i, n, Q[i] - lv["qmax"][i], lv["qmax"][i], seg)
         scan("qd", i, n, np.abs(V[i]) - lv["vmax"][i], lv["vmax"][i], seg)
         ratios[f"velocity {n}"] = float(np.max(np.abs(V[i])) / lv["vmax"][i])
-        if ns:     # a violation if [release] limit_after_release (stage 2 bounds it), else only reported
+        if ns and tick_after_end:     # a violation if [release] limit_after_release (stage 2 bounds it), else reported
             ratios[f"velocity {n} one tick after the release"] = float(abs(v_next[i]) / lv["vmax"][i])
             ex = abs(v_next[i]) - lv["vmax"][i]
             if cfg.limit_after_release and ex > TOL * max(1.0, lv["vmax"][i]):

@@ -98,6 +98,25 @@ def test_nominal_outputs_written(nominal_cs):
     assert "## How close each joint came to its limits" in report
 
 
+def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(nominal_cs):
+    """The default config simulates the plan's braking segment (braking.csv, `[run] extra_time = "braking"`) and
+    0.1 s of the hold after it. Held at the release pose instead, the arm exceeded its torque limits 2.4 x and
+    its torque rates 90 x there; with the planned braking no limit is exceeded and the arm is at rest."""
+    r, out = nominal_cs
+    a = r.metrics["after_release"]
+    assert r.plan.braking_end is not None and a["braking_planned"] and a["stopped_early"] is None
+    assert a["hold_after_s"] == r.plan.braking_end
+    assert r.t[-1] >= r.plan.braking_end + 0.1 - 1e-9
+    assert {k: v["count"] for k, v in a["limit_violations"].items()} == dict.fromkeys(a["limit_violations"], 0)
+    df = pd.read_csv(out / "cosim.csv")
+    end = df[df["t"] >= r.plan.braking_end]
+    for i in range(r.plan.n_joints):
+        # the reference is the plan's, braking included, and the arm follows it to rest
+        assert np.max(np.abs(end[f"dq{i + 1}_ref"])) == 0.0 and np.max(np.abs(end[f"dq{i + 1}"])) < 0.01
+        assert np.max(np.abs(df[f"q{i + 1}"] - df[f"q{i + 1}_ref"])) < np.radians(0.5)
+    assert "The plan's braking segment (braking.csv) brings the arm to rest" in (out / "report.md").read_text()
+
+
 def test_closest_approach_to_the_velocity_limits_is_the_logs(nominal_cs):
     """metrics.json `closest`: the peak use of each velocity limit equals max |dq| / limit in cosim.csv up to
     the release tick; the plan releases at its velocity limits (margin 0.2 %), and the tracking run with it."""

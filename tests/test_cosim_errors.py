@@ -236,6 +236,13 @@ BAD_PLANS = [
     ("t-not-increasing", (), lambda L: L[:50] + [L[49]] + L[50:], ["trajectory.csv: time column t must be increasing: "
                                                                   "line 51 has t = 0.048 s after t = 0.048 s"]),
     ("sample_rate-text", [_set("timing.sample_rate", "1 kHz")], None, ["plan.json: timing.sample_rate must be a finite number"]),
+    # 8. the braking segment after the release (planner/braking.py): plan.json says there is one, but its file is not
+    ("braking-file-missing", [_set("braking", {"planned": True, "file": "braking.csv"})], None,
+     ["braking.csv does not exist or is not a file, but", "plan.json has braking.planned = true"]),
+    ("braking-planned-text", [_set("braking", {"planned": "yes"})], None,
+     ["plan.json: field braking.planned must be true or false, got 'yes'"]),
+    ("braking-file-path", [_set("braking", {"planned": True, "file": "../braking.csv"})], None,
+     ["plan.json: field braking.file must be a file name in the plan folder, got '../braking.csv'"]),
     # 7. a trajectory cut short was blamed on plan.json's release time
     ("cut-short", (), lambda L: L[:301],
      ["trajectory.csv ends at t = 0.299 s (300 samples), before the release time release.t = 0.6 s of", "plan.json"]),
@@ -251,6 +258,17 @@ def test_bad_plan_is_refused_before_the_run_naming_file_and_field(tmp_path, synp
     for message in messages:
         assert message in err, err
     assert err.count("cosim: error:") == 1 and "Traceback" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
+def test_a_braking_file_of_another_plan_is_refused(tmp_path, synplan, fmu_paths, capsys):
+    """braking.csv must continue trajectory.csv's grid from the sample after its last one: rows of another plan
+    (here trajectory.csv's own last rows) would be played after the release."""
+    d = _write_plan(tmp_path, synplan, [_set("braking", {"planned": True, "file": "braking.csv"})])
+    lines = (d / "trajectory.csv").read_text().splitlines()
+    (d / "braking.csv").write_text("\n".join([lines[0]] + lines[-5:]) + "\n")
+    code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and f"{d / 'braking.csv'}: t must continue trajectory.csv's grid" in err, err
     assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
 
 

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import tomllib
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -116,6 +117,62 @@ def test_lwr_plan_limits_and_outputs(lwr_plan):
         assert d["k_search"]["d_opt_there"] == pytest.approx(d["d_opt"], rel=1e-9)
     # the sampled release matches plan.json
     assert abs(res.trajectory["t"].iloc[-1] - pj["release"]["t_e"]) <= 1.0 / res.config.sample_rate + 1e-9
+
+
+def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
+    """The segment after the release (planner/braking.py): braking.csv continues trajectory.csv's 1 kHz grid, and
+    the two together are one motion of the plant (check_limits: torques by the plant's inverse dynamics, every
+    limit, no jump in position or velocity across the release), which ends at rest in a static equilibrium."""
+    res, out = lwr_plan
+    b = res.plan["braking"]
+    assert b["enabled"] and b["planned"] and b["file"] == "braking.csv"
+    assert not b["verification"]["rounds"][-1]["violations"]
+    brk = pd.read_csv(out / "braking.csv")
+    assert list(brk.columns) == list(pd.read_csv(out / "trajectory.csv", nrows=1).columns)
+    assert (brk["segment"] == "braking").all() and len(brk) == b["samples"]
+    t_e, dt = res.release["t_e"], 1.0 / res.config.sample_rate
+    assert brk["t"].iloc[0] == pytest.approx(res.trajectory["t"].iloc[-1] + dt, abs=1e-9) and brk["t"].iloc[0] > t_e
+    assert brk["t"].iloc[-1] >= b["t_end"] > t_e and b["t_end"] == pytest.approx(t_e + b["duration"], rel=1e-12)
+    assert np.allclose(np.diff(brk["t"]), dt, atol=1e-9)
+    joined = SimpleNamespace(**{**vars(res), "trajectory": pd.concat([res.trajectory, brk], ignore_index=True)})
+    check_limits(joined)
+    # at rest at the end, holding the pose plan.json names with its static torques
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    names = column_names(dyn)
+    last = brk.iloc[-1]
+    q_end = np.array([last[names[n]] for n in plant.positions])
+    assert np.allclose(q_end, [b["held_pose"][names[n]] for n in plant.positions], atol=1e-9)
+    assert max(abs(last["d" + names[n]]) for n in plant.positions) < 1e-9
+    u = np.array([last[u] for u in plant.input_names])
+    r = np.array(plant.residual(q_end, np.zeros(dyn.npos), np.zeros(dyn.npos), u, plant.parameter_vector(res.parameters)))
+    assert np.max(np.abs(r)) < 1e-6 and np.allclose(u, list(b["held_torques"].values()), atol=1e-6)
+    # the segment moves: from the release speed to rest
+    assert np.max(np.abs(brk["dq1"])) > 0.9 * abs(res.trajectory["dq1"].iloc[-1]) > 0
+
+
+def test_no_braking_found_is_said_or_fails_the_plan_as_configured(base_cfg, tmp_path, capsys):
+    """From the default release (1.9-3.2 rad/s) the arm cannot stop within the torque limits in 50 ms: with
+    `[braking] required = false` the pitch is still written, without braking.csv, and plan.json and the CLI say
+    why; with `required = true` the plan fails and writes nothing. `enabled = false` plans no braking at all."""
+    from planner.__main__ import main
+
+    c = small(base_cfg)
+    c["braking"].update({"duration_min": 0.05, "duration_max": 0.05, "required": False})
+    path = tmp_path / "short_braking.toml"
+    path.write_text("\n".join(f"[{sec}]\n" + "\n".join(f"{k} = {_toml(v)}" for k, v in d.items())
+                              for sec, d in c.items()) + "\n")
+    capsys.readouterr()
+    assert main(["--config", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    b = json.loads((tmp_path / "out" / "plan.json").read_text())["braking"]
+    assert b["enabled"] and not b["planned"] and "[braking]: no braking segment brings the arm" in b["reason"]
+    assert "planner: warning: no braking after the release: " in err and b["binding"], err
+    assert not (tmp_path / "out" / "braking.csv").exists() and (tmp_path / "out" / "trajectory.csv").exists()
+    c["braking"]["required"] = True
+    with pytest.raises(PlanError, match=r"\[braking\]: no braking segment brings the arm from its release state"):
+        plan(c, out_dir=tmp_path / "required")
+    assert not (tmp_path / "required").exists()
 
 
 def test_determinism(base_cfg, lwr_plan):
@@ -382,7 +439,6 @@ def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
     last onset sample and the first swing sample is made by both: charged to the swing alone (which starts from
     rest at rate 0), the re-solves never removed it and a stiff-spring plan failed after 4 rounds."""
     import dataclasses
-    from types import SimpleNamespace
 
     from planner.verify import check_samples
 
@@ -869,6 +925,11 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
 # one field of the config set wrong (all else the default): the error names the section, the field and the value
 BAD_FIELDS = [
     ("plant", "stiffness_parameter", "wrist.nothing", "stiffness_parameter"),
+    ("braking", "degree", 8, r"\[braking\]: degree must be >= 9 .*\(got degree=8, grid=30\)"),
+    ("braking", "grid", 3, r"\[braking\]: .*grid >= 4 \(got degree=15, grid=3\)"),
+    ("braking", "duration_min", 4.0, r"\[braking\]: need 0 < duration_min <= duration_max \(got duration_min=4, "
+                                     r"duration_max=3\)"),
+    ("braking", "enabled", 1, r"\[braking\]: field 'enabled' must be bool, got 1"),
     ("charging", "weight", 1.0, r"\[charging\].*weight"),
     ("charging", "failed_max", 0, r"\[charging\].*failed_max"),
     ("charging", "charging_grid", 3, r"\[charging\].*charging_grid.*got 20, 3"),

@@ -1,0 +1,119 @@
+"""The segment after the release: from the release state to rest, within every limit (`[braking]`).
+
+Why: the pitch, as the paper plans it, ends at the release with the joints at their velocity limits (the
+default plan: 1.9-3.2 rad/s). Held at its release pose instead, the co-simulated arm exceeded its torque
+limits 2.4 x and its torque rates 90 x in the 0.5 s after the release (cosim `[run] extra_time`,
+2026-12-17): no plan to send to a real arm. The paper plans no stop; this module plans one.
+
+Formulation: the onset segment's NLP run backwards in time (charging.OnsetProblem, the same NLP, built once
+per (chain, degree, grid)). The plant has no friction (dynamics.build_dynamics checks that r is quadratic in
+the velocities), so its equations M(q) qdd + C(q, qd) qd + G(q) + K(q) = S u are even in the velocities:
+q(t) is a motion under the torques u(t) exactly when q(T - t) is one under u(T - t). A braking segment from
+the release state (q_e, qd_e, qdd_e) to a held pose is therefore an onset from a held pose to
+(q_e, -qd_e, qdd_e), played backwards; velocities and torque rates change sign, and their limits are
+symmetric. The release state is the swing's at theta_e (eq. (7a)-(7c), thetadd from (8a)) with thetad^2 from
+the fine re-integration, as in trajectory.csv. Link and motor q, qd, qdd match there, so the torques are
+continuous at the release; the end is a static equilibrium (the held pose: the first four derivatives
+zero), whose gravity torques the robot then holds. The ball's mass stays in the last link's (the plant has
+no release event), in the plan and in the co-simulation alike.
+
+Limits (positions, link and motor velocities, torques, torque rates, heights >= z_min): at the checkpoints
+in the NLP, then at every sample (`[output] sample_rate`) on the plant (verify.check_samples), the pair of
+samples across the release included; exceeded ones are tightened (verify.tighten) and the segment
+re-solved from the one before, at most `[output] verify_rounds` times.
+
+Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`, `Trajectory` (the plan up to
+the release). Output: `BrakingSegment`: the duration, the held pose, the samples after the release
+(braking.csv: trajectory.csv's columns, t continuing the plan's clock), solver statistics, verify rounds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+
+from .charging import (OnsetSegment, _onset_bounds, _onset_guesses, _onset_pvec, _onset_segment, first_converged,
+                       onset_problem)
+from .errors import PlanError
+from .stage2 import violated_blocks
+from .trajectory import sample_frame
+from .verify import SampleCheck, check_samples, tighten, zero_margins
+
+SEGMENT = "braking"     # the label of its samples (trajectory.csv's `segment` column)
+
+
+@dataclass
+class BrakingSegment:
+    duration: float
+    t_release: float
+    held_pose: np.ndarray           # full coordinates at rest, where the braking ends
+    held_torques: np.ndarray        # the inputs that hold it (static equilibrium)
+    reversed_onset: OnsetSegment    # the NLP's solution, whose time runs backwards
+    frame: pd.DataFrame             # the samples after the release (braking.csv)
+    check: SampleCheck
+    rounds: list
+
+    def sample(self, t):
+        """q, qd, qdd, tau, taudot (full coordinates) at times t in [0, duration] after the release."""
+        q, v, a, tau, taud = self.reversed_onset.sample(self.duration - np.asarray(t, dtype=float))
+        return q, -v, a, tau, -taud
+
+
+def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True) -> BrakingSegment:
+    """The braking segment after the release of swing `sw` (module doc), checked at the sample rate on the
+    plant; PlanError, naming the binding limits, if no segment is found or its samples stay over a limit."""
+    margins, rounds, seg = zero_margins(dyn), [], None
+    for rnd in range(cfg.verify_rounds + 1):
+        seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg)
+        frame = _samples(dyn, cfg, seg, traj.t_release)
+        # the last sample before the release first: the torque rate across the release is the braking's too
+        joined = pd.concat([traj.frame.iloc[-1:], frame], ignore_index=True)
+        chk = check_samples(dyn, cfg, sw.k, SimpleNamespace(frame=joined), sw.params, tick_after_end=False)
+        over = [v for v in chk.violations if v.segment == SEGMENT]
+        rounds.append({"round": rnd, "violations": [v.describe() for v in over], "duration": seg.duration,
+                       "iterations": seg.stats["iterations"]})
+        if not over:
+            held = np.array(dyn.inverse_dynamics(seg.held_pose, np.zeros(dyn.npos), np.zeros(dyn.npos),
+                                                 sw.params)).ravel()
+            return BrakingSegment(duration=seg.duration, t_release=traj.t_release, held_pose=seg.held_pose,
+                                  held_torques=held, reversed_onset=seg, frame=frame, check=chk, rounds=rounds)
+        margins = tighten(margins, over)
+    raise PlanError(
+        f"{cfg.source} [braking]: the braking segment after the release still exceeds limits at "
+        f"{cfg.sample_rate:g} Hz after {cfg.verify_rounds} verify-and-tighten rounds (raise [braking] grid or "
+        "[output] verify_rounds; [braking] enabled = false plans the pitch without a stop)",
+        binding=rounds[-1]["violations"])
+
+
+def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm) -> OnsetSegment:
+    """The reversed segment: the onset NLP from a held pose to the release state with negated velocities."""
+    op = onset_problem(dyn, cfg.braking_degree, cfg.braking_grid)
+    q, v, a = prob.motion(sw, 1.0, traj.release_Y)
+    v = -v
+    L = dyn.link_idx
+    pvec = _onset_pvec(dyn, op, cfg, sw.k, q, v, a, sw.params, margins, SEGMENT)
+    t_range = (cfg.braking_duration_min, cfg.braking_duration_max)
+    lbw, ubw = _onset_bounds(cfg, op, t_range)
+    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
+        cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None, t_range=t_range)
+    sol, st, statuses, ok = first_converged(op, op.solver(quiet, cfg.segment_max_iter), guesses, pvec, lbw, ubw)
+    if not ok:
+        raise PlanError(
+            f"{cfg.source} [braking]: no braking segment brings the arm from its release state to rest within the "
+            f"limits (IPOPT: {sorted(set(statuses))}; [braking] enabled = false plans the pitch without a stop)",
+            binding=violated_blocks(op, np.array(sol["g"]).ravel()) or
+            ["duration bounds [braking] duration_min/duration_max"])
+    return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, sw.params, SEGMENT, 0.0, st, float(sol["f"]), q)
+
+
+def _samples(dyn, cfg, seg: OnsetSegment, t_release: float) -> pd.DataFrame:
+    """The samples of the plan's clock after t_release, to the first at or after the end (at rest there)."""
+    rate, T = cfg.sample_rate, seg.duration
+    first = int(np.floor(t_release * rate + 1e-9)) + 1       # trajectory.assemble's last sample is the one before
+    last = int(np.ceil((t_release + T) * rate - 1e-9))
+    ts = np.arange(first, last + 1) / rate
+    tl = np.clip(ts - t_release, 0.0, T)
+    q, v, a, tau, _ = seg.sample(T - tl)
+    return sample_frame(dyn, ts, q, -v, a, tau, np.full(len(ts), np.nan), np.full(len(ts), SEGMENT, dtype=object))
