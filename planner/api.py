@@ -58,7 +58,7 @@ class PlanResult:
     timings: dict = field(default_factory=dict)
     onset: object = None          # charging.OnsetSegment (the onset/charging segment from the held pose)
     swing: object = None          # stage2.SwingSolution (the VHC swing)
-    braking: object = None        # braking.BrakingSegment (after the release, to rest); None: [braking] enabled false
+    braking: object = None        # braking.BrakingSegment (after the release, to rest); None: off or none found
 
 
 def _check_out_dir(out_dir) -> None:
@@ -129,15 +129,10 @@ def _plan(config, out_dir, quiet) -> PlanResult:
     st1, sw, onset, traj, chk, rounds, margins = done
     braking, no_braking = None, None
     if cfg.braking_enabled:     # the arm brought to rest after the release (planner/braking.py)
-        from .braking import plan_braking
+        from .braking import braking_after_release
 
         t2 = time.perf_counter()
-        try:
-            braking = plan_braking(dyn, cfg, prob, sw, traj, quiet)
-        except PlanError as e:
-            if cfg.braking_required:
-                raise
-            no_braking = e          # the pitch is planned; plan.json and the CLI say that its stop is not
+        braking, no_braking = braking_after_release(dyn, cfg, prob, sw, traj, quiet)
         timings["braking"] = time.perf_counter() - t2
     kind = "charging" if sw.Y0 > 1e-9 * sw.Y_target else "rest"
     verification = {"sample_rate": cfg.sample_rate, "rounds": rounds,

@@ -25,6 +25,9 @@ re-solved from the one before, at most `[output] verify_rounds` times.
 Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`, `Trajectory` (the plan up to
 the release). Output: `BrakingSegment`: the duration, the held pose, the samples after the release
 (braking.csv: trajectory.csv's columns, t continuing the plan's clock), solver statistics, verify rounds.
+`braking_after_release` (api.plan) applies `[braking] required`: where no braking within the limits is found
+(a release at the velocity limits with joints still speeding up can leave no room), the plan fails, or is
+written without braking.csv, saying why.
 """
 from __future__ import annotations
 
@@ -42,6 +45,9 @@ from .trajectory import sample_frame
 from .verify import SampleCheck, check_samples, tighten, zero_margins
 
 SEGMENT = "braking"     # the label of its samples (trajectory.csv's `segment` column)
+# IPOPT iterations per guess: the braking solves that converged took 8-43 (default plan, degrees 13-23; psi 30 with
+# velocity_margin 0.005), and one that finds none costs 3 guesses x this
+BRAKING_MAX_ITER = 60
 
 
 @dataclass
@@ -59,6 +65,17 @@ class BrakingSegment:
         """q, qd, qdd, tau, taudot (full coordinates) at times t in [0, duration] after the release."""
         q, v, a, tau, taud = self.reversed_onset.sample(self.duration - np.asarray(t, dtype=float))
         return q, -v, a, tau, -taud
+
+
+def braking_after_release(dyn, cfg, prob, sw, traj, quiet: bool = True):
+    """(BrakingSegment, None), or (None, the PlanError) where none is found and `[braking] required` is false:
+    the pitch is still a plan, and plan.json and the CLI say that it has no stop. With required, it raises."""
+    try:
+        return plan_braking(dyn, cfg, prob, sw, traj, quiet), None
+    except PlanError as e:
+        if cfg.braking_required:
+            raise
+        return None, e
 
 
 def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True) -> BrakingSegment:
@@ -98,11 +115,13 @@ def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm) -> OnsetSegment:
     lbw, ubw = _onset_bounds(cfg, op, t_range)
     guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
         cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None, t_range=t_range)
-    sol, st, statuses, ok = first_converged(op, op.solver(quiet, cfg.segment_max_iter), guesses, pvec, lbw, ubw)
+    solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_MAX_ITER))
+    sol, st, statuses, ok = first_converged(op, solver, guesses, pvec, lbw, ubw)
     if not ok:
         raise PlanError(
             f"{cfg.source} [braking]: no braking segment brings the arm from its release state to rest within the "
-            f"limits (IPOPT: {sorted(set(statuses))}; [braking] enabled = false plans the pitch without a stop)",
+            f"limits (IPOPT: {sorted(set(statuses))}). A release further below the velocity limits leaves room to stop: "
+            f"[release] velocity_margin (0.005 did at psi 30 deg); [braking] enabled = false plans no stop",
             binding=violated_blocks(op, np.array(sol["g"]).ravel()) or
             ["duration bounds [braking] duration_min/duration_max"])
     return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, sw.params, SEGMENT, 0.0, st, float(sol["f"]), q)

@@ -367,7 +367,9 @@ BAD_COSIM_FIELDS = [
     ("substeps = 3", "substeps = 0", "[run] substeps = 0 must be >= 1 and <= 1000"),
     ("step = 0.001", 'step = "1 ms"', "[run] step must be a finite number, got '1 ms'"),
     # TOML's nan and inf: a nan passes every range comparison (an encoder_noise = nan was run as no noise)
-    ("extra_time = 0.0", "extra_time = nan", "[run] extra_time must be a finite number, got nan"),
+    ('extra_time = "braking"', "extra_time = nan", "[run] extra_time must be a finite number, got nan"),
+    ('extra_time = "braking"', 'extra_time = "brake"', '[run] extra_time must be a number of seconds in [0, 10] or '
+                                                       '"braking"'),
     ("[scenarios.nominal]\n", "[scenarios.nominal]\nencoder_noise = nan\n",
      "[scenarios.nominal] encoder_noise must be a finite number, got nan"),
     ("[scenarios.nominal]\n", '[scenarios.nominal]\nmismatch = { "m[1]" = inf }\n',
