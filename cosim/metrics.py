@@ -243,6 +243,9 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "limit_violations_of_the_plan": viol_plan,
         "plan_sample_rate_hz": float(1.0 / np.median(np.diff(plan.t))),
         # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
+        # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
+        "braking": {"planned": plan.braking_end is not None, "end_s": plan.braking_end,
+                    "reason": (plan.raw.get("braking") or {}).get("reason") if plan.braking_end is None else None},
         "after_release": None if after is None else {
             "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.hold_after(),
             "braking_planned": session.plan.braking_end is not None,

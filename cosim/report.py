@@ -31,6 +31,8 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         how = "planned braking to rest" if after.get("braking_planned") else "hold, no braking planned"
         rows.append(("after the release", f"{after['simulated_s']:.3f} s ({how}): " + ", ".join(
             f"{k} {v['count']}" for k, v in after["limit_violations"].items())))
+    elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release: say so
+        rows.append(("after the release", "not simulated: the plan has no braking (plan.json braking.reason)"))
     rows.append(("lost packets", f"commands {m['commands_lost']}, status {m['status_lost']}"))
     ts = m.get("transport_stats") or {}
     if "frames_compared" in ts:     # a replay: how the replayed controller's commands compare with the log's
