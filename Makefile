@@ -3,6 +3,8 @@
 PY      := .venv/bin/python
 STAMP   := .venv/.installed
 MODEL   ?= LWRPitch.LWR4PlusPitch
+# the folder holding MODEL's Modelica package (a package of your own: MODELICA_DIR=path/to/its/parent)
+MODELICA_DIR ?= modelica
 MODEL_ID := $(lastword $(subst ., ,$(MODEL)))
 FMU_ME  := fmus/$(MODEL_ID)_me.fmu
 FMU_CS  := fmus/$(MODEL_ID)_cs.fmu
@@ -12,7 +14,7 @@ COSIM_CONFIG ?= cosim/configs/default.toml
 RUN_DIR      ?= runs/nominal
 SCENARIO     ?=
 
-MODELICA_SRC := $(shell find modelica -name '*.mo' -o -name package.order)
+MODELICA_SRC := $(shell find $(MODELICA_DIR) -name '*.mo' -o -name package.order)
 MODEL_SRC    := $(wildcard model/*.py)
 EXPORT_SRC   := $(shell find export -type f \( -name '*.py' -o -name '*.c' -o -name '*.h' \) 2>/dev/null)
 PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \) 2>/dev/null)
@@ -32,15 +34,15 @@ $(STAMP): pyproject.toml
 fmu: $(FMU_ME) $(FMU_CS)
 
 $(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC)
-	$(PY) -m export --model $(MODEL) --out fmus
+	$(PY) -m export --model $(MODEL) --modelica-dir $(MODELICA_DIR) --out fmus
 
 plan: $(PLAN_DIR)/plan.json
 
 $(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SHARED_SRC) $(PLAN_CONFIG)
-	$(PY) -m planner --config $(PLAN_CONFIG) --out $(PLAN_DIR)
+	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --out $(PLAN_DIR)
 
 cosim: fmu plan
-	$(PY) -m cosim --config $(COSIM_CONFIG) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO))
+	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO))
 
 test: $(STAMP)
 	$(PY) -m pytest -q

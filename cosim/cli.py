@@ -1,6 +1,6 @@
 """Command line: python -m cosim --config cosim/configs/default.toml --plan out/plan --fmu fmus/LWR4PlusPitch_cs.fmu
 --out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--can-log FILE.blf|.asc]
-[--integrator rk4|rk4-python|cvode]
+[--integrator rk4|rk4-python|cvode] [--modelica-dir DIR]
 
 Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
@@ -29,6 +29,8 @@ def main(argv=None) -> int:
                                         "(default: [run] transport)")
     ap.add_argument("--can-log", type=Path, help="log all bus traffic to this .blf or .asc file (needs a CAN transport)")
     ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
+    ap.add_argument("--modelica-dir", type=Path, help="directory holding the Modelica package of [plant] model (default: "
+                                                      "the project's modelica/), as for python -m export")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
     from atomicdir import sigterm_as_interrupt
@@ -91,7 +93,7 @@ def _run(args) -> int:
         t0 = time.perf_counter()
         if cfg.progress:
             print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)
-        session = CosimSession(cfg, args.plan, args.fmu)
+        session = CosimSession(cfg, args.plan, args.fmu, modelica_dir=args.modelica_dir)
         session.can_log = args.can_log
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "

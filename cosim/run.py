@@ -53,13 +53,19 @@ class RunResult:
 class CosimSession:
     """Plant model + plan + FMU, loaded once; `run()` as often as needed (module docstring)."""
 
-    def __init__(self, config: CosimConfig, plan_dir: str | Path, fmu_path: str | Path, plant=None):
-        from model import ModelicaError, load_plant
+    def __init__(self, config: CosimConfig, plan_dir: str | Path, fmu_path: str | Path, plant=None,
+                 modelica_dir: str | Path | None = None):
+        from model import MODELICA_DIR, ModelicaError, load_plant
 
         self.config = config
         pc = config.plant
+        # the controller's robot model from the same Modelica package as the FMU (export's --modelica-dir)
+        modelica_dir = Path(modelica_dir) if modelica_dir is not None else MODELICA_DIR
+        if plant is None and not modelica_dir.is_dir():
+            raise CosimError(f"--modelica-dir {modelica_dir}: not a directory (the directory holding the Modelica "
+                             "package)")
         try:
-            self.plant = plant or load_plant(pc["model"])
+            self.plant = plant or load_plant(pc["model"], modelica_dir)
         except ModelicaError as exc:
             raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
         self.plan = load_plan(plan_dir, self.plant, controller_step=config.step)

@@ -1,7 +1,8 @@
-"""`plan(config, out_dir=None, quiet=True) -> PlanResult`: the whole planner as one call.
+"""`plan(config, out_dir=None, quiet=True, modelica_dir=None) -> PlanResult`: the whole planner as one call.
 
 Inputs: a config (TOML path or dict, see config.py), an optional output folder, quiet flag
-(False prints IPOPT's progress). Output: `PlanResult` (see planner/__init__.py); with
+(False prints IPOPT's progress), the directory holding the Modelica package of the config's model (default: the
+project's modelica/). Output: `PlanResult` (see planner/__init__.py); with
 `out_dir`, plan.json, trajectory.csv and release.png are written atomically (outputs.py).
 
 Procedure (section II.B): for k = k, k*k_factor, ..., k_min (the last step clamped to k_min):
@@ -69,20 +70,21 @@ def _check_out_dir(out_dir) -> None:
         raise PlanError(f"--out: {e}") from None
 
 
-def plan(config, out_dir: str | Path | None = None, quiet: bool = True) -> PlanResult:
+def plan(config, out_dir: str | Path | None = None, quiet: bool = True,
+         modelica_dir: str | Path | None = None) -> PlanResult:
     """Run stage 1 and stage 2 for `config`; write the outputs to `out_dir` if given (`_plan`). Ctrl-C, and
     SIGTERM as SystemExit 143, stop the plan even within an IPOPT solve, where CasADi would catch the
     interrupt and the search would go on (`atomicdir.sigterm_as_interrupt`, planner/nlp.py)."""
     from atomicdir import sigterm_as_interrupt
 
     with sigterm_as_interrupt():
-        return _plan(config, out_dir, quiet)
+        return _plan(config, out_dir, quiet, modelica_dir)
 
 
-def _plan(config, out_dir, quiet) -> PlanResult:
+def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
     """`plan` in turn: the config, the plant and the checks that fail before any solve; the search of section
     II.B (`_KSearch`); plan.json's contents, the outputs and the `PlanResult`."""
-    from model import ModelicaError, ParameterRangeError, load_plant
+    from model import MODELICA_DIR, ModelicaError, ParameterRangeError, load_plant
 
     from .charging import check_held_pose
     from .dynamics import build_dynamics
@@ -97,8 +99,13 @@ def _plan(config, out_dir, quiet) -> PlanResult:
     cfg = load_config(config)
     if out_dir is not None:
         _check_out_dir(out_dir)     # before the run, not after it
+    # a model of the user's own package: the same --modelica-dir as the export's, so that the plan and the FMUs
+    # come from the same source
+    modelica_dir = Path(modelica_dir) if modelica_dir is not None else MODELICA_DIR
+    if not modelica_dir.is_dir():
+        raise PlanError(f"--modelica-dir {modelica_dir}: not a directory (the directory holding the Modelica package)")
     try:
-        plant = load_plant(cfg.model)
+        plant = load_plant(cfg.model, modelica_dir)
     except (ModelicaError, FileNotFoundError, KeyError) as e:
         raise PlanError(f"{cfg.source} [plant]: cannot load model '{cfg.model}': {e}") from None
     dyn = build_dynamics(plant, cfg.stiffness_parameter, where=str(cfg.source))

@@ -1,0 +1,129 @@
+"""A robot of the user's own Modelica package, in a folder of its own (not the project's modelica/): the export,
+the planner, the co-simulation and the Makefile all take the folder (`--modelica-dir`, `MODELICA_DIR=`), so
+that the FMUs, the plan and the controller's robot model come from the same source.
+
+The package is a self-contained copy of the shipped building blocks with a two-link arm whose compliant joint
+is the first one (the shoulder), the case that no shipped chain has.
+"""
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+PROJECT_DIR = Path(__file__).resolve().parent.parent
+SHIPPED = PROJECT_DIR / "modelica" / "LWRPitch"
+MODEL = "MyArms.TwoLinkElasticShoulder"
+
+SHOULDER_ARM = """within MyArms;
+model TwoLinkElasticShoulder "Two-link arm with an elastic shoulder and a rigid elbow"
+  extends PlanarChain(n = 2, z0 = 1.0, l = {0.35, 0.40}, m = {2.0, 1.0}, c = {0.175, 0.25}, I = {0.02, 0.015});
+  parameter Real Jr2(unit="kg.m2", min=0) = 0.05 "elbow rotor inertia";
+  ElasticJoint shoulder(Ks = 150.0, J = 0.2) "elastic shoulder";
+  input Real tau1(unit="N.m") "shoulder motor torque";
+  input Real tau2(unit="N.m") "elbow torque";
+  output Real q1(unit="rad") "shoulder link-side angle";
+  output Real q2(unit="rad") "elbow angle";
+  output Real dq1(unit="rad/s") "shoulder velocity";
+  output Real dq2(unit="rad/s") "elbow velocity";
+  output Real delta1(unit="rad") "shoulder motor angle";
+  output Real ddelta1(unit="rad/s") "shoulder motor velocity";
+  output Real tau_s1(unit="N.m") "shoulder spring torque";
+  output Real x(unit="m") "hand position, horizontal";
+  output Real z(unit="m") "hand height";
+  output Real xd(unit="m/s") "hand velocity, horizontal";
+  output Real zd(unit="m/s") "hand velocity, vertical";
+equation
+  shoulder.tau_m = tau1;
+  shoulder.q_link = q[1];
+  tau_j[1] = shoulder.tau_s;
+  tau_j[2] = tau2 - Jr2*der(dq[2]);
+  q1 = q[1];
+  q2 = q[2];
+  dq1 = dq[1];
+  dq2 = dq[2];
+  delta1 = shoulder.delta;
+  ddelta1 = shoulder.ddelta;
+  tau_s1 = shoulder.tau_s;
+  x = ox[n+1];
+  z = oz[n+1];
+  xd = vx[n+1];
+  zd = vz[n+1];
+end TwoLinkElasticShoulder;
+"""
+
+
+def write_own_package(root: Path) -> Path:
+    """`root`/MyArms: the shipped PlanarChain, ElasticJoint and JointFriction re-homed, plus the shoulder arm."""
+    pkg = root / "MyArms"
+    pkg.mkdir(parents=True)
+    (pkg / "package.mo").write_text('within;\npackage MyArms "my arms"\nend MyArms;\n')
+    for name in ("PlanarChain", "ElasticJoint", "JointFriction"):
+        text = (SHIPPED / f"{name}.mo").read_text().replace("within LWRPitch;", "within MyArms;")
+        (pkg / f"{name}.mo").write_text(text)
+    (pkg / "TwoLinkElasticShoulder.mo").write_text(SHOULDER_ARM)
+    return root
+
+
+@pytest.fixture(scope="module")
+def own_dir(tmp_path_factory) -> Path:
+    return write_own_package(tmp_path_factory.mktemp("own_modelica"))
+
+
+def shoulder_config(n_limits: int = 2) -> dict:
+    return {"plant": {"model": MODEL, "stiffness_parameter": "shoulder.Ks"},
+            "limits": {"q_min_deg": [-90.0] * n_limits, "q_max_deg": [270.0] * n_limits,
+                       "qd_max_deg_s": [300.0] * n_limits, "motor_q_min_deg": -90.0, "motor_q_max_deg": 270.0,
+                       "motor_qd_max_deg_s": 300.0, "tau_max": [40.0, 15.0], "tau_rate_max": [800.0, 400.0],
+                       "z_min": 0.05},
+            "stiffness": {"ks_min": 20.0, "ks_max": 500.0, "ks_init": 150.0}}
+
+
+def test_planner_loads_the_model_from_the_modelica_dir(own_dir, tmp_path):
+    """The plant comes from --modelica-dir: the config's three-joint limits are checked against its two links
+    (before the fix the planner had no such option and looked only in modelica/)."""
+    from planner import plan
+    from planner.__main__ import main
+    from planner.errors import PlanError
+
+    with pytest.raises(PlanError, match=r"q_min_deg has 3 entries but MyArms.TwoLinkElasticShoulder has 2 links"):
+        plan(shoulder_config(n_limits=3), modelica_dir=own_dir)
+    with pytest.raises(PlanError, match="cannot load model 'MyArms.TwoLinkElasticShoulder'"):
+        plan(shoulder_config(n_limits=3))          # not in the project's modelica/
+    with pytest.raises(PlanError, match="--modelica-dir .*nowhere: not a directory"):
+        plan(shoulder_config(), modelica_dir=tmp_path / "nowhere")
+    import tomli_w
+
+    cfg = tmp_path / "shoulder.toml"
+    cfg.write_bytes(tomli_w.dumps(shoulder_config(n_limits=3)).encode())
+    assert main(["--config", str(cfg), "--modelica-dir", str(own_dir), "--out", str(tmp_path / "plan")]) == 2
+    assert not (tmp_path / "plan").exists()
+
+
+def test_cosim_loads_the_controllers_model_from_the_modelica_dir(own_dir, tmp_path, capsys):
+    """cosim --modelica-dir: the robot model is read from the user's package, so the run gets as far as the
+    plan (here a missing one) instead of failing on the model."""
+    from cosim.cli import main
+
+    cosim_cfg = (PROJECT_DIR / "cosim" / "configs" / "twolink_elbow.toml").read_text()
+    cosim_cfg = cosim_cfg.replace("LWRPitch.TwoLinkElasticElbow", MODEL).replace("elbow.", "shoulder.")
+    cfg = tmp_path / "cosim.toml"
+    cfg.write_text(cosim_cfg)
+    fmu = tmp_path / "TwoLinkElasticShoulder_cs.fmu"
+    fmu.write_bytes(b"")         # never opened: the plan is checked against the plant first
+    args = ["--config", str(cfg), "--plan", str(tmp_path / "no_plan"), "--fmu", str(fmu),
+            "--out", str(tmp_path / "run"), "--quiet"]
+    assert main(args + ["--modelica-dir", str(own_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "no_plan does not exist" in err and "cannot be loaded" not in err
+    assert main(args) == 2
+    assert f"[plant] model '{MODEL}' cannot be loaded" in capsys.readouterr().err
+
+
+def test_make_passes_modelica_dir_to_export_planner_and_cosim(own_dir):
+    out = subprocess.run(["make", "-n", "-B", "cosim", f"MODELICA_DIR={own_dir}", f"MODEL={MODEL}"],
+                         cwd=PROJECT_DIR, capture_output=True, text=True, check=True).stdout
+    lines = [ln for ln in out.splitlines() if any(f"-m {m} " in ln for m in ("export", "planner", "cosim"))]
+    assert len(lines) == 3, out
+    assert all(f"--modelica-dir {own_dir}" in ln for ln in lines), lines
