@@ -114,8 +114,7 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
         p = plant.parameter_vector(cfg.overrides)
     except ParameterRangeError as e:
         raise PlanError(f"{cfg.source} [plant] overrides: {e}") from None
-    if cfg.overrides:
-        dyn.check_parameters(p, f"the overrides of {cfg.source} [plant]")
+    dyn.check_parameters(p, f"the overrides of {cfg.source} [plant]" if cfg.overrides else "its default parameters")
     check_held_pose(dyn, cfg, p)      # the plan starts at rest: fail at once if no pose can be held
     timings["setup"] = time.perf_counter() - t0
 

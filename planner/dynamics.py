@@ -142,12 +142,11 @@ class ChainDynamics:
                 tip = np.array(self.kinematics(qq, v, p0)).ravel()[:2]
                 if abs(np.hypot(*(tip - pts[:, j])) - np.hypot(*(pts[:, -1] - pts[:, j]))) > 1e-9:
                     raise PlanError(f"plant {pl.name}: link angle {self.link_names[j]} does not rotate the distal links about a joint")
-        self.check_parameters(p0, "its default parameters")
+        # friction (velocity terms that are not quadratic) is checked by `check_parameters` on the parameters the
+        # plan uses, the defaults with the config's overrides: an override to 0 is the cure for a model's friction
 
-    def check_parameters(self, p, which: str) -> None:
-        """PlanError unless the velocity terms are quadratic at the parameters p, as (8a) and the torques (8c)-(8f)
-        assume (C(q, qd) qd, no friction): checked again with a config's [plant].overrides, since a friction
-        override leaves the default parameters friction-free."""
+    def _quadratic_in_velocities(self, p) -> bool:
+        """The velocity terms are C(q, qd) qd at the parameters p: doubling qd quadruples them (3 random states)."""
         rng = np.random.default_rng(0)
         for _ in range(3):
             q = rng.uniform(-1, 1, self.npos)
@@ -155,11 +154,29 @@ class ChainDynamics:
             c1 = np.array(self.bias(q, v, p)).ravel()
             c2 = np.array(self.bias(q, 2 * v, p)).ravel()
             if np.max(np.abs(c2 - 4 * c1)) > 1e-8 * (1 + np.max(np.abs(c1))):
-                raise PlanError(
-                    f"plant {self.plant.name} with {which}: the dynamics are not quadratic in the velocities "
-                    "(friction?); the reduced dynamics of eq. (8a) need friction-free rows: set the friction "
-                    "parameters to 0 in [plant].overrides"
-                )
+                return False
+        return True
+
+    def check_parameters(self, p, which: str) -> None:
+        """PlanError unless the velocity terms are quadratic at the parameters p, as (8a) and the torques (8c)-(8f)
+        assume (C(q, qd) qd, no friction). The message names the parameters that, set to 0 one at a time, make the
+        plant friction-free (e.g. a model's `elbow.b = 0.1`), so the user knows what to override."""
+        if self._quadratic_in_velocities(p):
+            return
+        p = np.array(p, dtype=float).ravel()
+        culprits = []
+        for i, name in enumerate(self.plant.parameter_names):
+            if p[i] != 0.0:
+                p_zero = p.copy()
+                p_zero[i] = 0.0
+                if self._quadratic_in_velocities(p_zero):
+                    culprits.append(f"{name} = {p[i]:g}")
+        cure = (f"set {', '.join(culprits)} to 0 (in the model or in [plant] overrides)" if culprits
+                else "set the friction parameters to 0 (in the model or in [plant] overrides)")
+        raise PlanError(
+            f"plant {self.plant.name} with {which}: the dynamics are not quadratic in the velocities "
+            f"(friction?); the reduced dynamics of eq. (8a) need friction-free rows: {cure}"
+        )
 
 
 def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> ChainDynamics:

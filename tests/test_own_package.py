@@ -127,3 +127,23 @@ def test_make_passes_modelica_dir_to_export_planner_and_cosim(own_dir):
     lines = [ln for ln in out.splitlines() if any(f"-m {m} " in ln for m in ("export", "planner", "cosim"))]
     assert len(lines) == 3, out
     assert all(f"--modelica-dir {own_dir}" in ln for ln in lines), lines
+
+
+def test_friction_of_a_model_is_named_and_cured_by_an_override_to_zero(tmp_path):
+    """A model with motor friction (`ElasticJoint shoulder(..., b = 0.1)`): the planner names the parameter, and
+    the override to 0 that its message asks for is taken (before the fix the check ran on the model's defaults
+    before the overrides, so the advised override failed with the same message)."""
+    from planner import plan
+    from planner.errors import PlanError
+
+    root = write_own_package(tmp_path / "modelica")
+    arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
+    arm.write_text(arm.read_text().replace("shoulder(Ks = 150.0, J = 0.2)", "shoulder(Ks = 150.0, J = 0.2, b = 0.1)"))
+    with pytest.raises(PlanError, match=r"not quadratic in the velocities .*set shoulder.b = 0.1 to 0"):
+        plan(shoulder_config(), modelica_dir=root)
+    cfg = shoulder_config()
+    cfg["plant"]["overrides"] = {"shoulder.b": 0.0}
+    cfg["limits"]["z_min"] = 5.0       # above the arm's reach: the plan ends in stage 1, past the friction check
+    with pytest.raises(PlanError) as err:
+        plan(cfg, modelica_dir=root)
+    assert "quadratic" not in str(err.value) and "z_min" in str(err.value)
