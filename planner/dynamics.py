@@ -179,6 +179,37 @@ class ChainDynamics:
         )
 
 
+# the units that the ballistic flight (eq. (1)), the ball holder's kinematics (eq. (15)) and the config's limits
+# (degrees and N m converted to rad and N.m) assume of the plant's variables
+SI_UNITS = {"x": "m", "z": "m", "xd": "m/s", "zd": "m/s"}
+
+
+def _check_si_units(plant) -> None:
+    """PlanError naming every ball-holder output, coordinate and input whose declared unit is not the SI one the
+    planner computes in (a model's `x(unit="mm")` would be planned as metres without a word)."""
+    from export.units import UnitError, base_units
+
+    expected = {o.name: SI_UNITS[o.name] for o in plant.outputs if o.name in SI_UNITS}
+    for st in plant.states:
+        if st.name in plant.positions:
+            expected[st.name] = "rad"
+        elif st.name in plant.velocities:
+            expected[st.name] = "rad/s"
+    expected.update({u.name: "N.m" for u in plant.inputs})
+    declared = {v.name: v.unit for v in plant.outputs + plant.states + plant.inputs}
+    wrong = []
+    for name, unit in expected.items():
+        try:
+            same = declared[name] is not None and base_units(declared[name]) == base_units(unit)
+        except UnitError:
+            same = False
+        if not same:
+            wrong.append(f"{name} has unit {declared[name]!r}, not {unit!r}")
+    if wrong:
+        raise PlanError(f"plant {plant.name}: {'; '.join(wrong)} (the planner computes in SI units: eq. (1), (15) "
+                        "and the config's limits); declare the unit the equations compute in")
+
+
 def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> ChainDynamics:
     """Analyse `plant` (eq. (6), (9)): find link/motor coordinates, B, S^+ and the compliant joint. `where` names
     the config that gave `stiffness_parameter`, for the message."""
@@ -200,7 +231,9 @@ def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> Ch
     null = scipy.linalg.null_space(S.T)
     m = null.shape[1]
     if m != 1:
-        raise PlanError(f"plant {plant.name}: {m} passive rows (npos {npos} - inputs {nu}); the planner handles m = 1 (eq. (9))")
+        raise PlanError(f"plant {plant.name}: {m} passive rows (npos {npos} - inputs {nu}: coordinates "
+                        f"{', '.join(plant.positions)}; inputs {', '.join(plant.input_names)}); the planner handles one "
+                        "compliant joint, m = 1 (eq. (9))")
     B = null[:, 0]
     B = B / B[np.argmax(np.abs(B))]  # unit entry on the dominant row: B = [1, 0...] up to row order (eq. (9))
     B[np.abs(B) < 1e-12] = 0.0
@@ -210,6 +243,7 @@ def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> Ch
     kin = ca.vertcat(*[y[names.index(o)] for o in ("x", "z") if o in names])
     if kin.numel() != 2:
         raise PlanError(f"plant {plant.name} lacks outputs 'x' and 'z' of the ball holder (eq. (15))")
+    _check_si_units(plant)
     links, motors = [], []
     for n in plant.positions:
         (links if ca.depends_on(kin, plant.x[plant.state_index(n)]) else motors).append(n)

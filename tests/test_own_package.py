@@ -147,3 +147,37 @@ def test_friction_of_a_model_is_named_and_cured_by_an_override_to_zero(tmp_path)
     with pytest.raises(PlanError) as err:
         plan(cfg, modelica_dir=root)
     assert "quadratic" not in str(err.value) and "z_min" in str(err.value)
+
+
+@pytest.mark.parametrize("edit, message", [
+    # a wrong unit: the equations compute metres, the declaration says mm (the plan would be read as metres)
+    (('output Real x(unit="m")', 'output Real x(unit="mm")'), r"x has unit 'mm', not 'm'"),
+    (('input Real tau2(unit="N.m")', 'input Real tau2(unit="N.mm")'), r"tau2 has unit 'N.mm', not 'N.m'"),
+    # two compliant joints: the planner's eq. (9) has one passive row
+    (("  tau_j[2] = tau2 - Jr2*der(dq[2]);",
+      '  tau_j[2] = elbow.tau_s;\n  elbow.tau_m = tau2;\n  elbow.q_link = q[2];'),
+     r"2 passive rows .*coordinates q\[1\], q\[2\], (shoulder|elbow).delta, (shoulder|elbow).delta; inputs tau1, tau2\)"
+     r"; the planner handles one compliant joint"),
+])
+def test_a_users_modelling_mistake_is_one_message_before_planning(tmp_path, edit, message):
+    from planner import plan
+    from planner.errors import PlanError
+
+    root = write_own_package(tmp_path / "modelica")
+    arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
+    text = arm.read_text().replace(*edit)
+    if "elbow.tau_m" in text:
+        text = text.replace('  input Real tau1', '  ElasticJoint elbow(Ks = 150.0, J = 0.05) "elastic elbow";\n'
+                            '  input Real tau1')
+    arm.write_text(text)
+    with pytest.raises(PlanError, match=message):
+        plan(shoulder_config(), modelica_dir=root, out_dir=tmp_path / "plan")
+    assert not (tmp_path / "plan").exists()
+
+
+@pytest.mark.parametrize("model, ks", [("LWRPitch.LWR4PlusPitch", "wrist.Ks"), ("LWRPitch.TwoLinkElasticElbow", "elbow.Ks")])
+def test_the_shipped_chains_declare_si_units(model, ks):
+    from model import load_plant
+    from planner.dynamics import build_dynamics
+
+    build_dynamics(load_plant(model), ks)
