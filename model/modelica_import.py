@@ -207,7 +207,9 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
     path = model_file(model_name, modelica_dir)
     _parse_all(modelica_dir)  # syntax errors with file and line before pymoca sees them
     try:
-        return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": True})
+        # no check_balanced: pymoca's check is a bare log line ("System is not balanced") before our own message,
+        # which translate_plant gives with the file and the unknowns or equations in excess
+        return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": False})
     except ModelicaError:
         raise
     except KeyError as exc:

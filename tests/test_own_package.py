@@ -181,3 +181,23 @@ def test_the_shipped_chains_declare_si_units(model, ks):
     from planner.dynamics import build_dynamics
 
     build_dynamics(load_plant(model), ks)
+
+
+def test_an_equation_left_out_is_one_error_paragraph_from_the_export(tmp_path):
+    """The export names the file and the unknown without an equation, and nothing else is printed (pymoca's own
+    'System is not balanced' warning came first, on a line of its own, without file or variable). A process of
+    its own: pytest's log capture would hide the warning."""
+    import os
+    import sys
+
+    root = write_own_package(tmp_path / "modelica")
+    arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
+    arm.write_text(arm.read_text().replace("  tau_s1 = shoulder.tau_s;\n", ""))
+    out = tmp_path / "fmus"
+    r = subprocess.run([sys.executable, "-m", "export", "--model", MODEL, "--modelica-dir", str(root), "--out", str(out)],
+                       cwd=PROJECT_DIR, capture_output=True, text=True, env={**os.environ, "PLANT_CACHE": "off"})
+    assert r.returncode == 2
+    err = r.stderr.strip()
+    assert err.startswith(f"error: {arm}:") and "tau_s1" in err and "not balanced" in err, err
+    assert len(err.splitlines()) == 1, err
+    assert not out.exists()
