@@ -36,6 +36,11 @@ class CosimError(RuntimeError):
     pass
 
 
+def _toml_list(values) -> str:
+    """[1, true, "q[1]"] as written in a TOML config (for a message that shows the line to write)."""
+    return "[" + ", ".join(("true" if v else "false") if isinstance(v, bool) else f'"{v}"' for v in values) + "]"
+
+
 @dataclass
 class RunResult:
     config: CosimConfig
@@ -80,6 +85,7 @@ class CosimSession:
             raise CosimError(f"{config.path}: [plant] motor_q names {len(pc['motor_q'])} motor angles, "
                              f"the plan has {self.m} elastic joints")
         self.elastic_joints = [links.index(self._link_of_motor(mc)) for mc in self.motors]
+        self._check_controller_joints()
         names = pc["q"] + pc["dq"] + pc["motor_q"] + pc["motor_dq"] + pc["spring_torque"] + pc["end_effector"]
         o = 0
         self.layout = {}
@@ -105,6 +111,33 @@ class CosimSession:
             raise CosimError(f"{self.config.path}: [controller] drive_coordinates must replace each elastic joint's link "
                              f"coordinate by its motor coordinate ({self.motors})")
         return undriven[self.motors.index(motor)]
+
+    def _check_controller_joints(self) -> None:
+        """CosimError unless [controller] describes the plant's joints: joint j of an elastic joint (the link its
+        motor's spring acts on, eq. (5): the link angle that the motor's acceleration depends on) is driven by that
+        motor and compliant, every other joint drives its own link and is not. A mismatch ran the controller on
+        another robot: a NaN torque command that the saturation turned into a finite one, and a metrics.json that
+        could not be written."""
+        import casadi as ca
+
+        pl, ctrl = self.plant, self.config.controller
+        link_set = [c for c in self.links if c in pl.positions]
+        if len(link_set) != len(self.links) or any(d not in pl.positions for d in self.drives):
+            raise CosimError(f"{self.config.path}: [controller] link_coordinates {self.links} and drive_coordinates "
+                             f"{self.drives} must name coordinates of {pl.name} ({', '.join(pl.positions)})")
+        expected_drives = list(self.links)
+        for motor in self.motors:
+            acc = pl.xdot[pl.state_index(pl.velocities[pl.positions.index(motor)])]
+            sprung = [c for c in self.links if ca.depends_on(acc, pl.x[pl.state_index(c)])]
+            if len(sprung) == 1:
+                expected_drives[self.links.index(sprung[0])] = motor
+        expected_compliant = [d not in self.links for d in expected_drives]
+        if list(self.drives) != expected_drives or list(ctrl["compliant"]) != expected_compliant:
+            raise CosimError(
+                f"{self.config.path}: [controller] does not match the joints of {pl.name}: with link_coordinates "
+                f"{self.links}, its springs ask for drive_coordinates = {_toml_list(expected_drives)} and compliant = "
+                f"{_toml_list(expected_compliant)} (the motor of an elastic joint drives it, eq. (5)), the config has "
+                f"{_toml_list(self.drives)} and {_toml_list(ctrl['compliant'])}")
 
     # --- parameters and start state of the plant side ------------------------------
     def plant_parameters(self) -> dict[str, float]:

@@ -201,3 +201,36 @@ def test_an_equation_left_out_is_one_error_paragraph_from_the_export(tmp_path):
     assert err.startswith(f"error: {arm}:") and "tau_s1" in err and "not balanced" in err, err
     assert len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("drives, compliant, stiffness", [
+    (["q[1]", "wrist.delta", "q[3]"], [False, True, False], [2000.0, 0.0, 2000.0]),   # the motor on the wrong joint
+    (["q[1]", "q[2]", "wrist.delta"], [True, False, False], [0.0, 2000.0, 2000.0]),   # the wrong joint compliant
+])
+def test_cosim_controller_joints_that_do_not_match_the_plant_are_refused(tmp_path, drives, compliant, stiffness):
+    """[controller] written for another chain (a user's copy of a shipped config with the compliant joint moved):
+    refused naming the lines the plant asks for (before the fix the first ran with a NaN torque command turned
+    into a finite one by the saturation, and ended in a traceback writing metrics.json; exit 1)."""
+    from test_cosim_support import synthetic_plan_dir
+
+    from cosim.config import load_config
+    from cosim.run import CosimError, CosimSession
+
+    cfg = load_config(PROJECT_DIR / "cosim" / "configs" / "default.toml")
+    cfg.controller.update(drive_coordinates=drives, compliant=compliant, stiffness=stiffness)
+    with pytest.raises(CosimError, match=r'drive_coordinates = \["q\[1\]", "q\[2\]", "wrist.delta"\] and '
+                                         r'compliant = \[false, false, true\]'):
+        CosimSession(cfg, synthetic_plan_dir(), tmp_path / "never_opened.fmu")
+
+
+def test_cosim_controller_joints_of_the_shipped_configs_match_their_plants(tmp_path):
+    """The check passes the shipped default config: the session goes on to the FMU (here a missing one)."""
+    from test_cosim_support import synthetic_plan_dir
+
+    from cosim.config import load_config
+    from cosim.fmu_plant import FmuError
+    from cosim.run import CosimSession
+
+    cfg = load_config(PROJECT_DIR / "cosim" / "configs" / "default.toml")
+    with pytest.raises(FmuError):
+        CosimSession(cfg, synthetic_plan_dir(), tmp_path / "never_opened.fmu")
