@@ -14,7 +14,7 @@ COSIM_CONFIG ?= cosim/configs/default.toml
 RUN_DIR      ?= runs/nominal
 SCENARIO     ?=
 
-MODELICA_SRC := $(shell find $(MODELICA_DIR) -name '*.mo' -o -name package.order)
+MODELICA_SRC := $(shell find $(sort $(MODELICA_DIR) modelica) -name '*.mo' -o -name package.order)
 MODEL_SRC    := $(wildcard model/*.py)
 EXPORT_SRC   := $(shell find export -type f \( -name '*.py' -o -name '*.c' -o -name '*.h' \) 2>/dev/null)
 PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \) 2>/dev/null)

@@ -22,6 +22,7 @@ import tempfile
 from pathlib import Path
 
 from model import MODELICA_DIR, ModelicaError, load_plant
+from model.modelica_import import library_dirs
 from model.modelica_import import model_file
 
 from .errors import ExportError, InputError
@@ -42,7 +43,8 @@ def fmu_names(model_name: str) -> dict[str, str]:
 
 def export_sources(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
     """Files the FMUs are built from (the same set as the Makefile's fmu rule)."""
-    files = [p for p in Path(modelica_dir).rglob("*") if p.suffix == ".mo" or p.name == "package.order"]
+    files = [p for d in library_dirs(modelica_dir) for p in Path(d).rglob("*")
+             if p.suffix == ".mo" or p.name == "package.order"]
     files += sorted((PROJECT_DIR / "model").glob("*.py"))
     files += [p for p in (PROJECT_DIR / "export").rglob("*") if p.suffix in (".py", ".c", ".h")]
     return files

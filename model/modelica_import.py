@@ -61,8 +61,22 @@ class SymbolInfo:
     prefixes: tuple[str, ...]
 
 
+SHIPPED_PACKAGE = "LWRPitch"
+
+
+def library_dirs(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
+    """The folders read for a model of `modelica_dir`: that folder, then the project's modelica/ as a library (as a
+    Modelica tool's MODELICAPATH), so that a package of the user's own can use the shipped building blocks
+    (`extends LWRPitch.PlanarChain`, `LWRPitch.ElasticJoint wrist`); not when the folder is modelica/ or holds an
+    LWRPitch of its own (a copy), which would define its classes twice."""
+    d = Path(modelica_dir)
+    own = d.resolve() == MODELICA_DIR.resolve() or (d / SHIPPED_PACKAGE).exists() or (d / f"{SHIPPED_PACKAGE}.mo").exists()
+    return [d] if own else [d, MODELICA_DIR]
+
+
 def source_files(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
-    return sorted(Path(modelica_dir).rglob("*.mo"))
+    """Every .mo file of `modelica_dir` and of its libraries (`library_dirs`), folder by folder."""
+    return [p for d in library_dirs(modelica_dir) for p in sorted(Path(d).rglob("*.mo"))]
 
 
 def _parse_all(modelica_dir: Path):
@@ -157,7 +171,8 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
     for path in source_files(modelica_dir):
         if re.search(rf"\bmodel\s+{re.escape(parts[-1])}\b", path.read_text(encoding="utf-8")):
             # the name the file's place gives the class (a package's file, or its package.mo holding it)
-            within = list(path.relative_to(modelica_dir).with_suffix("").parts)
+            folder = next(d for d in library_dirs(modelica_dir) if path.is_relative_to(d))
+            within = list(path.relative_to(folder).with_suffix("").parts)
             if within[-1] in ("package", parts[-1]):
                 within = within[:-1]
             qualified = ".".join(within + [parts[-1]])
@@ -209,7 +224,9 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
     try:
         # no check_balanced: pymoca's check is a bare log line ("System is not balanced") before our own message,
         # which translate_plant gives with the file and the unknowns or equations in excess
-        return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": False})
+        return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": False,
+                                                              "library_folders": [str(d) for d in
+                                                                                  library_dirs(modelica_dir)[1:]]})
     except ModelicaError:
         raise
     except KeyError as exc:

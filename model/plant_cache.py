@@ -39,7 +39,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from .modelica_import import source_files
+from .modelica_import import library_dirs, source_files
 from .plant import Plant, Variable
 
 FORMAT = 2     # 2: variables carry their declared min/max
@@ -61,8 +61,9 @@ def cache_key(model_name: str, modelica_dir: Path) -> str:
     h = hashlib.sha256()
     h.update(f"format {FORMAT}\nmodel {model_name}\n".encode())
     h.update(f"casadi {ca.__version__}\npymoca {metadata.version('pymoca')}\n".encode())
-    for path in source_files(modelica_dir):
-        h.update(f"mo {path.relative_to(modelica_dir).as_posix()}\n".encode())
+    for path in source_files(modelica_dir):      # the user's folder and the shipped library it may use
+        folder = next(d for d in library_dirs(modelica_dir) if path.is_relative_to(d))
+        h.update(f"mo {path.relative_to(folder).as_posix()}\n".encode())
         h.update(path.read_bytes())
     for path in _TRANSLATION_CODE:
         h.update(f"py {path.name}\n".encode())

@@ -234,3 +234,29 @@ def test_cosim_controller_joints_of_the_shipped_configs_match_their_plants(tmp_p
     cfg = load_config(PROJECT_DIR / "cosim" / "configs" / "default.toml")
     with pytest.raises(FmuError):
         CosimSession(cfg, synthetic_plan_dir(), tmp_path / "never_opened.fmu")
+
+
+def test_a_package_of_its_own_may_use_the_shipped_building_blocks(own_dir, tmp_path):
+    """`extends LWRPitch.PlanarChain` and `LWRPitch.ElasticJoint shoulder` in a package outside modelica/: the
+    shipped package is read as a library (before the fix pymoca answered 'Extends name LWRPitch.PlanarChain not
+    found'); the plant is the same as that of the self-contained copy."""
+    import numpy as np
+
+    from model import MODELICA_DIR, load_plant
+
+    pkg = tmp_path / "lib_user" / "MyRobots"
+    pkg.mkdir(parents=True)
+    (pkg / "package.mo").write_text('within;\npackage MyRobots "uses LWRPitch"\nend MyRobots;\n')
+    text = SHOULDER_ARM.replace("within MyArms;", "within MyRobots;").replace("extends PlanarChain(",
+                                                                            "extends LWRPitch.PlanarChain(")
+    (pkg / "TwoLinkElasticShoulder.mo").write_text(text.replace("  ElasticJoint shoulder", "  LWRPitch.ElasticJoint shoulder"))
+    using = load_plant("MyRobots.TwoLinkElasticShoulder", tmp_path / "lib_user")
+    from model.modelica_import import library_dirs
+
+    assert library_dirs(MODELICA_DIR) == [MODELICA_DIR] and library_dirs(own_dir) == [own_dir, MODELICA_DIR]
+    copied = load_plant(MODEL, own_dir)
+    assert using.state_names == copied.state_names and using.parameter_names == copied.parameter_names
+    x = np.random.default_rng(3).uniform(-1, 1, len(using.state_names))
+    u = [1.5, -0.5]
+    assert np.allclose(np.array(using.ode(x, u, using.parameter_vector())),
+                       np.array(copied.ode(x, u, copied.parameter_vector())), rtol=1e-12, atol=1e-12)
