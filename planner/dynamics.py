@@ -142,12 +142,11 @@ class ChainDynamics:
                 tip = np.array(self.kinematics(qq, v, p0)).ravel()[:2]
                 if abs(np.hypot(*(tip - pts[:, j])) - np.hypot(*(pts[:, -1] - pts[:, j]))) > 1e-9:
                     raise PlanError(f"plant {pl.name}: link angle {self.link_names[j]} does not rotate the distal links about a joint")
-        self.check_parameters(p0, "its default parameters")
+        # friction (velocity terms that are not quadratic) is checked by `check_parameters` on the parameters the
+        # plan uses, the defaults with the config's overrides: an override to 0 is the cure for a model's friction
 
-    def check_parameters(self, p, which: str) -> None:
-        """PlanError unless the velocity terms are quadratic at the parameters p, as (8a) and the torques (8c)-(8f)
-        assume (C(q, qd) qd, no friction): checked again with a config's [plant].overrides, since a friction
-        override leaves the default parameters friction-free."""
+    def _quadratic_in_velocities(self, p) -> bool:
+        """The velocity terms are C(q, qd) qd at the parameters p: doubling qd quadruples them (3 random states)."""
         rng = np.random.default_rng(0)
         for _ in range(3):
             q = rng.uniform(-1, 1, self.npos)
@@ -155,11 +154,60 @@ class ChainDynamics:
             c1 = np.array(self.bias(q, v, p)).ravel()
             c2 = np.array(self.bias(q, 2 * v, p)).ravel()
             if np.max(np.abs(c2 - 4 * c1)) > 1e-8 * (1 + np.max(np.abs(c1))):
-                raise PlanError(
-                    f"plant {self.plant.name} with {which}: the dynamics are not quadratic in the velocities "
-                    "(friction?); the reduced dynamics of eq. (8a) need friction-free rows: set the friction "
-                    "parameters to 0 in [plant].overrides"
-                )
+                return False
+        return True
+
+    def check_parameters(self, p, which: str) -> None:
+        """PlanError unless the velocity terms are quadratic at the parameters p, as (8a) and the torques (8c)-(8f)
+        assume (C(q, qd) qd, no friction). The message names the parameters that, set to 0 one at a time, make the
+        plant friction-free (e.g. a model's `elbow.b = 0.1`), so the user knows what to override."""
+        if self._quadratic_in_velocities(p):
+            return
+        p = np.array(p, dtype=float).ravel()
+        culprits = []
+        for i, name in enumerate(self.plant.parameter_names):
+            if p[i] != 0.0:
+                p_zero = p.copy()
+                p_zero[i] = 0.0
+                if self._quadratic_in_velocities(p_zero):
+                    culprits.append(f"{name} = {p[i]:g}")
+        cure = (f"set {', '.join(culprits)} to 0 (in the model or in [plant] overrides)" if culprits
+                else "set the friction parameters to 0 (in the model or in [plant] overrides)")
+        raise PlanError(
+            f"plant {self.plant.name} with {which}: the dynamics are not quadratic in the velocities "
+            f"(friction?); the reduced dynamics of eq. (8a) need friction-free rows: {cure}"
+        )
+
+
+# the units that the ballistic flight (eq. (1)), the ball holder's kinematics (eq. (15)) and the config's limits
+# (degrees and N m converted to rad and N.m) assume of the plant's variables
+SI_UNITS = {"x": "m", "z": "m", "xd": "m/s", "zd": "m/s"}
+
+
+def _check_si_units(plant) -> None:
+    """PlanError naming every ball-holder output, coordinate and input whose declared unit is not the SI one the
+    planner computes in (a model's `x(unit="mm")` would be planned as metres without a word)."""
+    from export.units import UnitError, base_units
+
+    expected = {o.name: SI_UNITS[o.name] for o in plant.outputs if o.name in SI_UNITS}
+    for st in plant.states:
+        if st.name in plant.positions:
+            expected[st.name] = "rad"
+        elif st.name in plant.velocities:
+            expected[st.name] = "rad/s"
+    expected.update({u.name: "N.m" for u in plant.inputs})
+    declared = {v.name: v.unit for v in plant.outputs + plant.states + plant.inputs}
+    wrong = []
+    for name, unit in expected.items():
+        try:
+            same = declared[name] is not None and base_units(declared[name]) == base_units(unit)
+        except UnitError:
+            same = False
+        if not same:
+            wrong.append(f"{name} has unit {declared[name]!r}, not {unit!r}")
+    if wrong:
+        raise PlanError(f"plant {plant.name}: {'; '.join(wrong)} (the planner computes in SI units: eq. (1), (15) "
+                        "and the config's limits); declare the unit the equations compute in")
 
 
 def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> ChainDynamics:
@@ -183,7 +231,9 @@ def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> Ch
     null = scipy.linalg.null_space(S.T)
     m = null.shape[1]
     if m != 1:
-        raise PlanError(f"plant {plant.name}: {m} passive rows (npos {npos} - inputs {nu}); the planner handles m = 1 (eq. (9))")
+        raise PlanError(f"plant {plant.name}: {m} passive rows (npos {npos} - inputs {nu}: coordinates "
+                        f"{', '.join(plant.positions)}; inputs {', '.join(plant.input_names)}); the planner handles one "
+                        "compliant joint, m = 1 (eq. (9))")
     B = null[:, 0]
     B = B / B[np.argmax(np.abs(B))]  # unit entry on the dominant row: B = [1, 0...] up to row order (eq. (9))
     B[np.abs(B) < 1e-12] = 0.0
@@ -193,6 +243,7 @@ def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> Ch
     kin = ca.vertcat(*[y[names.index(o)] for o in ("x", "z") if o in names])
     if kin.numel() != 2:
         raise PlanError(f"plant {plant.name} lacks outputs 'x' and 'z' of the ball holder (eq. (15))")
+    _check_si_units(plant)
     links, motors = [], []
     for n in plant.positions:
         (links if ca.depends_on(kin, plant.x[plant.state_index(n)]) else motors).append(n)

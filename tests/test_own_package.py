@@ -1,0 +1,262 @@
+"""A robot of the user's own Modelica package, in a folder of its own (not the project's modelica/): the export,
+the planner, the co-simulation and the Makefile all take the folder (`--modelica-dir`, `MODELICA_DIR=`), so
+that the FMUs, the plan and the controller's robot model come from the same source.
+
+The package is a self-contained copy of the shipped building blocks with a two-link arm whose compliant joint
+is the first one (the shoulder), the case that no shipped chain has.
+"""
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+PROJECT_DIR = Path(__file__).resolve().parent.parent
+SHIPPED = PROJECT_DIR / "modelica" / "LWRPitch"
+MODEL = "MyArms.TwoLinkElasticShoulder"
+
+SHOULDER_ARM = """within MyArms;
+model TwoLinkElasticShoulder "Two-link arm with an elastic shoulder and a rigid elbow"
+  extends PlanarChain(n = 2, z0 = 1.0, l = {0.35, 0.40}, m = {2.0, 1.0}, c = {0.175, 0.25}, I = {0.02, 0.015});
+  parameter Real Jr2(unit="kg.m2", min=0) = 0.05 "elbow rotor inertia";
+  ElasticJoint shoulder(Ks = 150.0, J = 0.2) "elastic shoulder";
+  input Real tau1(unit="N.m") "shoulder motor torque";
+  input Real tau2(unit="N.m") "elbow torque";
+  output Real q1(unit="rad") "shoulder link-side angle";
+  output Real q2(unit="rad") "elbow angle";
+  output Real dq1(unit="rad/s") "shoulder velocity";
+  output Real dq2(unit="rad/s") "elbow velocity";
+  output Real delta1(unit="rad") "shoulder motor angle";
+  output Real ddelta1(unit="rad/s") "shoulder motor velocity";
+  output Real tau_s1(unit="N.m") "shoulder spring torque";
+  output Real x(unit="m") "hand position, horizontal";
+  output Real z(unit="m") "hand height";
+  output Real xd(unit="m/s") "hand velocity, horizontal";
+  output Real zd(unit="m/s") "hand velocity, vertical";
+equation
+  shoulder.tau_m = tau1;
+  shoulder.q_link = q[1];
+  tau_j[1] = shoulder.tau_s;
+  tau_j[2] = tau2 - Jr2*der(dq[2]);
+  q1 = q[1];
+  q2 = q[2];
+  dq1 = dq[1];
+  dq2 = dq[2];
+  delta1 = shoulder.delta;
+  ddelta1 = shoulder.ddelta;
+  tau_s1 = shoulder.tau_s;
+  x = ox[n+1];
+  z = oz[n+1];
+  xd = vx[n+1];
+  zd = vz[n+1];
+end TwoLinkElasticShoulder;
+"""
+
+
+def write_own_package(root: Path) -> Path:
+    """`root`/MyArms: the shipped PlanarChain, ElasticJoint and JointFriction re-homed, plus the shoulder arm."""
+    pkg = root / "MyArms"
+    pkg.mkdir(parents=True)
+    (pkg / "package.mo").write_text('within;\npackage MyArms "my arms"\nend MyArms;\n')
+    for name in ("PlanarChain", "ElasticJoint", "JointFriction"):
+        text = (SHIPPED / f"{name}.mo").read_text().replace("within LWRPitch;", "within MyArms;")
+        (pkg / f"{name}.mo").write_text(text)
+    (pkg / "TwoLinkElasticShoulder.mo").write_text(SHOULDER_ARM)
+    return root
+
+
+@pytest.fixture(scope="module")
+def own_dir(tmp_path_factory) -> Path:
+    return write_own_package(tmp_path_factory.mktemp("own_modelica"))
+
+
+def shoulder_config(n_limits: int = 2) -> dict:
+    return {"plant": {"model": MODEL, "stiffness_parameter": "shoulder.Ks"},
+            "limits": {"q_min_deg": [-90.0] * n_limits, "q_max_deg": [270.0] * n_limits,
+                       "qd_max_deg_s": [300.0] * n_limits, "motor_q_min_deg": -90.0, "motor_q_max_deg": 270.0,
+                       "motor_qd_max_deg_s": 300.0, "tau_max": [40.0, 15.0], "tau_rate_max": [800.0, 400.0],
+                       "z_min": 0.05},
+            "stiffness": {"ks_min": 20.0, "ks_max": 500.0, "ks_init": 150.0}}
+
+
+def test_planner_loads_the_model_from_the_modelica_dir(own_dir, tmp_path):
+    """The plant comes from --modelica-dir: the config's three-joint limits are checked against its two links
+    (before the fix the planner had no such option and looked only in modelica/)."""
+    from planner import plan
+    from planner.__main__ import main
+    from planner.errors import PlanError
+
+    with pytest.raises(PlanError, match=r"q_min_deg has 3 entries but MyArms.TwoLinkElasticShoulder has 2 links"):
+        plan(shoulder_config(n_limits=3), modelica_dir=own_dir)
+    with pytest.raises(PlanError, match="cannot load model 'MyArms.TwoLinkElasticShoulder'"):
+        plan(shoulder_config(n_limits=3))          # not in the project's modelica/
+    with pytest.raises(PlanError, match="--modelica-dir .*nowhere: not a directory"):
+        plan(shoulder_config(), modelica_dir=tmp_path / "nowhere")
+    import tomli_w
+
+    cfg = tmp_path / "shoulder.toml"
+    cfg.write_bytes(tomli_w.dumps(shoulder_config(n_limits=3)).encode())
+    assert main(["--config", str(cfg), "--modelica-dir", str(own_dir), "--out", str(tmp_path / "plan")]) == 2
+    assert not (tmp_path / "plan").exists()
+
+
+def test_cosim_loads_the_controllers_model_from_the_modelica_dir(own_dir, tmp_path, capsys):
+    """cosim --modelica-dir: the robot model is read from the user's package, so the run gets as far as the
+    plan (here a missing one) instead of failing on the model."""
+    from cosim.cli import main
+
+    cosim_cfg = (PROJECT_DIR / "cosim" / "configs" / "twolink_elbow.toml").read_text()
+    cosim_cfg = cosim_cfg.replace("LWRPitch.TwoLinkElasticElbow", MODEL).replace("elbow.", "shoulder.")
+    cfg = tmp_path / "cosim.toml"
+    cfg.write_text(cosim_cfg)
+    fmu = tmp_path / "TwoLinkElasticShoulder_cs.fmu"
+    fmu.write_bytes(b"")         # never opened: the plan is checked against the plant first
+    args = ["--config", str(cfg), "--plan", str(tmp_path / "no_plan"), "--fmu", str(fmu),
+            "--out", str(tmp_path / "run"), "--quiet"]
+    assert main(args + ["--modelica-dir", str(own_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "no_plan does not exist" in err and "cannot be loaded" not in err
+    assert main(args) == 2
+    assert f"[plant] model '{MODEL}' cannot be loaded" in capsys.readouterr().err
+
+
+def test_make_passes_modelica_dir_to_export_planner_and_cosim(own_dir):
+    out = subprocess.run(["make", "-n", "-B", "cosim", f"MODELICA_DIR={own_dir}", f"MODEL={MODEL}"],
+                         cwd=PROJECT_DIR, capture_output=True, text=True, check=True).stdout
+    lines = [ln for ln in out.splitlines() if any(f"-m {m} " in ln for m in ("export", "planner", "cosim"))]
+    assert len(lines) == 3, out
+    assert all(f"--modelica-dir {own_dir}" in ln for ln in lines), lines
+
+
+def test_friction_of_a_model_is_named_and_cured_by_an_override_to_zero(tmp_path):
+    """A model with motor friction (`ElasticJoint shoulder(..., b = 0.1)`): the planner names the parameter, and
+    the override to 0 that its message asks for is taken (before the fix the check ran on the model's defaults
+    before the overrides, so the advised override failed with the same message)."""
+    from planner import plan
+    from planner.errors import PlanError
+
+    root = write_own_package(tmp_path / "modelica")
+    arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
+    arm.write_text(arm.read_text().replace("shoulder(Ks = 150.0, J = 0.2)", "shoulder(Ks = 150.0, J = 0.2, b = 0.1)"))
+    with pytest.raises(PlanError, match=r"not quadratic in the velocities .*set shoulder.b = 0.1 to 0"):
+        plan(shoulder_config(), modelica_dir=root)
+    cfg = shoulder_config()
+    cfg["plant"]["overrides"] = {"shoulder.b": 0.0}
+    cfg["limits"]["z_min"] = 5.0       # above the arm's reach: the plan ends in stage 1, past the friction check
+    with pytest.raises(PlanError) as err:
+        plan(cfg, modelica_dir=root)
+    assert "quadratic" not in str(err.value) and "z_min" in str(err.value)
+
+
+@pytest.mark.parametrize("edit, message", [
+    # a wrong unit: the equations compute metres, the declaration says mm (the plan would be read as metres)
+    (('output Real x(unit="m")', 'output Real x(unit="mm")'), r"x has unit 'mm', not 'm'"),
+    (('input Real tau2(unit="N.m")', 'input Real tau2(unit="N.mm")'), r"tau2 has unit 'N.mm', not 'N.m'"),
+    # two compliant joints: the planner's eq. (9) has one passive row
+    (("  tau_j[2] = tau2 - Jr2*der(dq[2]);",
+      '  tau_j[2] = elbow.tau_s;\n  elbow.tau_m = tau2;\n  elbow.q_link = q[2];'),
+     r"2 passive rows .*coordinates q\[1\], q\[2\], (shoulder|elbow).delta, (shoulder|elbow).delta; inputs tau1, tau2\)"
+     r"; the planner handles one compliant joint"),
+])
+def test_a_users_modelling_mistake_is_one_message_before_planning(tmp_path, edit, message):
+    from planner import plan
+    from planner.errors import PlanError
+
+    root = write_own_package(tmp_path / "modelica")
+    arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
+    text = arm.read_text().replace(*edit)
+    if "elbow.tau_m" in text:
+        text = text.replace('  input Real tau1', '  ElasticJoint elbow(Ks = 150.0, J = 0.05) "elastic elbow";\n'
+                            '  input Real tau1')
+    arm.write_text(text)
+    with pytest.raises(PlanError, match=message):
+        plan(shoulder_config(), modelica_dir=root, out_dir=tmp_path / "plan")
+    assert not (tmp_path / "plan").exists()
+
+
+@pytest.mark.parametrize("model, ks", [("LWRPitch.LWR4PlusPitch", "wrist.Ks"), ("LWRPitch.TwoLinkElasticElbow", "elbow.Ks")])
+def test_the_shipped_chains_declare_si_units(model, ks):
+    from model import load_plant
+    from planner.dynamics import build_dynamics
+
+    build_dynamics(load_plant(model), ks)
+
+
+def test_an_equation_left_out_is_one_error_paragraph_from_the_export(tmp_path):
+    """The export names the file and the unknown without an equation, and nothing else is printed (pymoca's own
+    'System is not balanced' warning came first, on a line of its own, without file or variable). A process of
+    its own: pytest's log capture would hide the warning."""
+    import os
+    import sys
+
+    root = write_own_package(tmp_path / "modelica")
+    arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
+    arm.write_text(arm.read_text().replace("  tau_s1 = shoulder.tau_s;\n", ""))
+    out = tmp_path / "fmus"
+    r = subprocess.run([sys.executable, "-m", "export", "--model", MODEL, "--modelica-dir", str(root), "--out", str(out)],
+                       cwd=PROJECT_DIR, capture_output=True, text=True, env={**os.environ, "PLANT_CACHE": "off"})
+    assert r.returncode == 2
+    err = r.stderr.strip()
+    assert err.startswith(f"error: {arm}:") and "tau_s1" in err and "not balanced" in err, err
+    assert len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("drives, compliant, stiffness", [
+    (["q[1]", "wrist.delta", "q[3]"], [False, True, False], [2000.0, 0.0, 2000.0]),   # the motor on the wrong joint
+    (["q[1]", "q[2]", "wrist.delta"], [True, False, False], [0.0, 2000.0, 2000.0]),   # the wrong joint compliant
+])
+def test_cosim_controller_joints_that_do_not_match_the_plant_are_refused(tmp_path, drives, compliant, stiffness):
+    """[controller] written for another chain (a user's copy of a shipped config with the compliant joint moved):
+    refused naming the lines the plant asks for (before the fix the first ran with a NaN torque command turned
+    into a finite one by the saturation, and ended in a traceback writing metrics.json; exit 1)."""
+    from test_cosim_support import synthetic_plan_dir
+
+    from cosim.config import load_config
+    from cosim.run import CosimError, CosimSession
+
+    cfg = load_config(PROJECT_DIR / "cosim" / "configs" / "default.toml")
+    cfg.controller.update(drive_coordinates=drives, compliant=compliant, stiffness=stiffness)
+    with pytest.raises(CosimError, match=r'drive_coordinates = \["q\[1\]", "q\[2\]", "wrist.delta"\] and '
+                                         r'compliant = \[false, false, true\]'):
+        CosimSession(cfg, synthetic_plan_dir(), tmp_path / "never_opened.fmu")
+
+
+def test_cosim_controller_joints_of_the_shipped_configs_match_their_plants(tmp_path):
+    """The check passes the shipped default config: the session goes on to the FMU (here a missing one)."""
+    from test_cosim_support import synthetic_plan_dir
+
+    from cosim.config import load_config
+    from cosim.fmu_plant import FmuError
+    from cosim.run import CosimSession
+
+    cfg = load_config(PROJECT_DIR / "cosim" / "configs" / "default.toml")
+    with pytest.raises(FmuError):
+        CosimSession(cfg, synthetic_plan_dir(), tmp_path / "never_opened.fmu")
+
+
+def test_a_package_of_its_own_may_use_the_shipped_building_blocks(own_dir, tmp_path):
+    """`extends LWRPitch.PlanarChain` and `LWRPitch.ElasticJoint shoulder` in a package outside modelica/: the
+    shipped package is read as a library (before the fix pymoca answered 'Extends name LWRPitch.PlanarChain not
+    found'); the plant is the same as that of the self-contained copy."""
+    import numpy as np
+
+    from model import MODELICA_DIR, load_plant
+
+    pkg = tmp_path / "lib_user" / "MyRobots"
+    pkg.mkdir(parents=True)
+    (pkg / "package.mo").write_text('within;\npackage MyRobots "uses LWRPitch"\nend MyRobots;\n')
+    text = SHOULDER_ARM.replace("within MyArms;", "within MyRobots;").replace("extends PlanarChain(",
+                                                                            "extends LWRPitch.PlanarChain(")
+    (pkg / "TwoLinkElasticShoulder.mo").write_text(text.replace("  ElasticJoint shoulder", "  LWRPitch.ElasticJoint shoulder"))
+    using = load_plant("MyRobots.TwoLinkElasticShoulder", tmp_path / "lib_user")
+    from model.modelica_import import library_dirs
+
+    assert library_dirs(MODELICA_DIR) == [MODELICA_DIR] and library_dirs(own_dir) == [own_dir, MODELICA_DIR]
+    copied = load_plant(MODEL, own_dir)
+    assert using.state_names == copied.state_names and using.parameter_names == copied.parameter_names
+    x = np.random.default_rng(3).uniform(-1, 1, len(using.state_names))
+    u = [1.5, -0.5]
+    assert np.allclose(np.array(using.ode(x, u, using.parameter_vector())),
+                       np.array(copied.ode(x, u, copied.parameter_vector())), rtol=1e-12, atol=1e-12)
