@@ -19,8 +19,17 @@ fmi3SetFloat64/GetFloat64 (the generated code indexes its value array without
 one, so a wrong valueReference from an importer would read out of bounds);
 fmi3Error for a non-finite value or one outside the variable's declared min/max
 (the Modelica declarations' min=, max=) in fmi3SetFloat64, logged with the
-variable's name through the importer's logger; and fmi3InstantiateModelExchange
-refusing an instantiationToken other than its own (CasADi ignores it).
+variable's name through the importer's logger; fmi3InstantiateModelExchange
+refusing an instantiationToken other than its own (CasADi ignores it); and
+around its functions (`_GUARDS`) what a generic importer relies on and CasADi
+does not check: the FMI 3.0 state machine (each call in the states the
+standard allows, a state only settable before initialisation ends, a tunable
+parameter outside Continuous-Time Mode), value references that
+modelDescription.xml declares (an output or a derivative cannot be set), the
+array lengths the importer passes (state vectors, values, seeds and
+sensitivities of the directional and adjoint derivatives), both flags of
+fmi3CompletedIntegratorStep set, and fmi3GetEventIndicators without event
+indicators returning fmi3OK (CasADi: fmi3Fatal, which stops fmpy's Euler).
 """
 from __future__ import annotations
 
@@ -99,7 +108,9 @@ _MEMORY_FIELDS = ("  const char* instance_name;\n", 1,
                   "  const char* instance_name;\n"
                   "  // the importer's logger (export/fmi3_me.py: CasADi's wrapper logs nothing)\n"
                   "  fmi3LogMessageCallback log_message;\n"
-                  "  fmi3InstanceEnvironment log_env;\n")
+                  "  fmi3InstanceEnvironment log_env;\n"
+                  "  // the FMI 3.0 state the instance is in (export/fmi3_me.py: CasADi's wrapper keeps none)\n"
+                  "  int mode;\n")
 _MEMORY_END = ("} casadi_fmi_memory;\n", 1, None)  # replaced by _HELPERS, which need the complete type
 _KEEP_LOGGER = ("    m->instance_name = instanceName;\n", 1,
                 "    m->instance_name = instanceName;\n"
@@ -142,8 +153,250 @@ static int fmu_settable(casadi_fmi_memory* m, fmi3ValueReference vr, double valu
 """
 
 
+# CasADi's definitions of these functions are renamed to static casadi_<name> and called from _GUARDS, which check
+# what CasADi's wrapper does not: the FMI 3.0 state machine, the value references (declared, settable in the
+# current state) and the array lengths an importer passes.
+_GUARDED = ("fmi3Reset", "fmi3EnterInitializationMode", "fmi3ExitInitializationMode", "fmi3EnterEventMode",
+            "fmi3EnterContinuousTimeMode", "fmi3UpdateDiscreteStates", "fmi3Terminate", "fmi3SetTime",
+            "fmi3SetFloat64", "fmi3GetFloat64", "fmi3SetContinuousStates", "fmi3GetContinuousStates",
+            "fmi3GetContinuousStateDerivatives", "fmi3GetNominalsOfContinuousStates", "fmi3GetEventIndicators",
+            "fmi3CompletedIntegratorStep", "fmi3GetDirectionalDerivative", "fmi3GetAdjointDerivative")
+_END = ('#ifdef __cplusplus\n} /* extern "C" */', 1, None)  # _GUARDS go before it
+
+_GUARDS = r"""
+/* ---- export/fmi3_me.py: the FMI 3.0 state machine and argument checks around CasADi's functions ---- */
+#define FMU_INSTANTIATED 1
+#define FMU_INITIALIZATION 2
+#define FMU_EVENT 4
+#define FMU_CONTINUOUS_TIME 8
+#define FMU_TERMINATED 16
+/* the states in which each call is allowed (as the FMI 3.0 Reference FMUs allow them) */
+#define FMU_EVALUATED (FMU_INITIALIZATION | FMU_EVENT | FMU_CONTINUOUS_TIME | FMU_TERMINATED)
+static const char* fmu_mode_name(int mode) {
+  switch (mode) {
+    case FMU_INSTANTIATED: return "Instantiated";
+    case FMU_INITIALIZATION: return "Initialization Mode";
+    case FMU_EVENT: return "Event Mode";
+    case FMU_CONTINUOUS_TIME: return "Continuous-Time Mode";
+    default: return "Terminated";
+  }
+}
+static int fmu_allowed(casadi_fmi_memory* m, int modes, const char* fn) {
+  if (!m) return 0;
+  if (m->mode & modes) return 1;
+  fmu_log_error(m, "%s: not allowed in %s (FMI 3.0 state machine)", fn, fmu_mode_name(m->mode));
+  return 0;
+}
+/* every value reference declared in modelDescription.xml; the number of values they take (all scalars here) */
+static int fmu_declared(casadi_fmi_memory* m, const char* fn, const fmi3ValueReference vrs[], size_t n, size_t* nvalues) {
+  size_t i;
+  *nvalues = 0;
+  if (n > 0 && !vrs) return 0;
+  for (i = 0; i < n; ++i) {
+    if (vrs[i] >= N_VAR || var_kind[vrs[i]] == FMU_UNDECLARED) {
+      fmu_log_error(m, "%s: no variable with value reference %u", fn, (unsigned)vrs[i]);
+      return 0;
+    }
+    *nvalues += var_offset[vrs[i] + 1] - var_offset[vrs[i]];
+  }
+  return 1;
+}
+static int fmu_count(casadi_fmi_memory* m, const char* fn, const char* what, size_t given, size_t expected) {
+  if (given == expected) return 1;
+  fmu_log_error(m, "%s: %s is %u, expected %u", fn, what, (unsigned)given, (unsigned)expected);
+  return 0;
+}
+/* who may set what when: states before initialization ends (then fmi3SetContinuousStates), tunable parameters
+   outside Continuous-Time Mode, inputs until termination; calculated variables never */
+static int fmu_may_set(casadi_fmi_memory* m, fmi3ValueReference vr) {
+  int modes;
+  switch (var_kind[vr]) {
+    case FMU_STATE: modes = FMU_INSTANTIATED | FMU_INITIALIZATION; break;
+    case FMU_PARAMETER: modes = FMU_INSTANTIATED | FMU_INITIALIZATION | FMU_EVENT; break;
+    case FMU_INPUT: modes = FMU_INSTANTIATED | FMU_INITIALIZATION | FMU_EVENT | FMU_CONTINUOUS_TIME; break;
+    default:
+      fmu_log_error(m, "fmi3SetFloat64: '%s' is calculated and cannot be set", var_name[vr]);
+      return 0;
+  }
+  if (m->mode & modes) return 1;
+  fmu_log_error(m, "fmi3SetFloat64: '%s' cannot be set in %s%s", var_name[vr], fmu_mode_name(m->mode),
+                var_kind[vr] == FMU_STATE && m->mode == FMU_CONTINUOUS_TIME ? " (use fmi3SetContinuousStates)" : "");
+  return 0;
+}
+FMI3_Export fmi3Status fmi3Reset(fmi3Instance instance) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!m) return fmi3Error;
+  m->mode = FMU_INSTANTIATED;
+  return casadi_fmi3Reset(instance);
+}
+FMI3_Export fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean toleranceDefined,
+    fmi3Float64 tolerance, fmi3Float64 startTime, fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_INSTANTIATED, "fmi3EnterInitializationMode")) return fmi3Error;
+  m->mode = FMU_INITIALIZATION;
+  return casadi_fmi3EnterInitializationMode(instance, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime);
+}
+FMI3_Export fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_INITIALIZATION, "fmi3ExitInitializationMode")) return fmi3Error;
+  m->mode = FMU_EVENT;
+  return casadi_fmi3ExitInitializationMode(instance);
+}
+FMI3_Export fmi3Status fmi3EnterEventMode(fmi3Instance instance) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_CONTINUOUS_TIME, "fmi3EnterEventMode")) return fmi3Error;
+  m->mode = FMU_EVENT;
+  return casadi_fmi3EnterEventMode(instance);
+}
+FMI3_Export fmi3Status fmi3EnterContinuousTimeMode(fmi3Instance instance) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVENT, "fmi3EnterContinuousTimeMode")) return fmi3Error;
+  m->mode = FMU_CONTINUOUS_TIME;
+  return casadi_fmi3EnterContinuousTimeMode(instance);
+}
+FMI3_Export fmi3Status fmi3UpdateDiscreteStates(fmi3Instance instance, fmi3Boolean* discreteStatesNeedUpdate,
+    fmi3Boolean* terminateSimulation, fmi3Boolean* nominalsOfContinuousStatesChanged,
+    fmi3Boolean* valuesOfContinuousStatesChanged, fmi3Boolean* nextEventTimeDefined, fmi3Float64* nextEventTime) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVENT, "fmi3UpdateDiscreteStates")) return fmi3Error;
+  if (!discreteStatesNeedUpdate || !terminateSimulation || !nominalsOfContinuousStatesChanged
+      || !valuesOfContinuousStatesChanged || !nextEventTimeDefined || !nextEventTime) return fmi3Error;
+  *nextEventTime = 0.0;  /* CasADi leaves it unset; defined or not, an importer may read it */
+  return casadi_fmi3UpdateDiscreteStates(instance, discreteStatesNeedUpdate, terminateSimulation,
+      nominalsOfContinuousStatesChanged, valuesOfContinuousStatesChanged, nextEventTimeDefined, nextEventTime);
+}
+FMI3_Export fmi3Status fmi3Terminate(fmi3Instance instance) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVENT | FMU_CONTINUOUS_TIME, "fmi3Terminate")) return fmi3Error;
+  m->mode = FMU_TERMINATED;
+  return casadi_fmi3Terminate(instance);
+}
+FMI3_Export fmi3Status fmi3SetTime(fmi3Instance instance, fmi3Float64 time) {
+  if (!fmu_allowed((casadi_fmi_memory*)instance, FMU_EVENT | FMU_CONTINUOUS_TIME, "fmi3SetTime")) return fmi3Error;
+  return casadi_fmi3SetTime(instance, time);
+}
+FMI3_Export fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+    size_t nValueReferences, const fmi3Float64 values[], size_t nValues) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  size_t i, k, n;
+  if (!m || !fmu_declared(m, "fmi3SetFloat64", valueReferences, nValueReferences, &n)) return fmi3Error;
+  if (!fmu_count(m, "fmi3SetFloat64", "nValues", nValues, n) || (n > 0 && !values)) return fmi3Error;
+  /* the value first (its message names what is wrong with it), then whether it may be set now */
+  for (i = 0, k = 0; i < nValueReferences; k += var_offset[valueReferences[i] + 1] - var_offset[valueReferences[i]], ++i)
+    if (!fmu_settable(m, valueReferences[i], values[k]) || !fmu_may_set(m, valueReferences[i])) return fmi3Error;
+  return casadi_fmi3SetFloat64(instance, valueReferences, nValueReferences, values, nValues);
+}
+FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+    size_t nValueReferences, fmi3Float64 values[], size_t nValues) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  size_t n;
+  if (!m || !fmu_declared(m, "fmi3GetFloat64", valueReferences, nValueReferences, &n)) return fmi3Error;
+  if (!fmu_count(m, "fmi3GetFloat64", "nValues", nValues, n) || (n > 0 && !values)) return fmi3Error;
+  return casadi_fmi3GetFloat64(instance, valueReferences, nValueReferences, values, nValues);
+}
+/* CasADi's state vector functions copy N_X values whatever length the importer passes */
+FMI3_Export fmi3Status fmi3SetContinuousStates(fmi3Instance instance, const fmi3Float64 continuousStates[],
+    size_t nContinuousStates) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  size_t i;
+  if (!fmu_allowed(m, FMU_CONTINUOUS_TIME, "fmi3SetContinuousStates")) return fmi3Error;
+  if (!fmu_count(m, "fmi3SetContinuousStates", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
+  for (i = 0; i < N_X; ++i) if (!fmu_settable(m, x_vr[i], continuousStates[i])) return fmi3Error;
+  /* not CasADi's: it goes through fmi3SetFloat64, where a state cannot be set in Continuous-Time Mode */
+  (void)casadi_fmi3SetContinuousStates;
+  return casadi_fmi3SetFloat64(instance, x_vr, N_X, continuousStates, N_X);
+}
+FMI3_Export fmi3Status fmi3GetContinuousStates(fmi3Instance instance, fmi3Float64 continuousStates[],
+    size_t nContinuousStates) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetContinuousStates")) return fmi3Error;
+  if (!fmu_count(m, "fmi3GetContinuousStates", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
+  return casadi_fmi3GetContinuousStates(instance, continuousStates, N_X);
+}
+FMI3_Export fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, fmi3Float64 derivatives[],
+    size_t nContinuousStates) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetContinuousStateDerivatives")) return fmi3Error;
+  if (!fmu_count(m, "fmi3GetContinuousStateDerivatives", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
+  return casadi_fmi3GetContinuousStateDerivatives(instance, derivatives, N_X);
+}
+FMI3_Export fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 nominals[],
+    size_t nContinuousStates) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetNominalsOfContinuousStates")) return fmi3Error;
+  if (!fmu_count(m, "fmi3GetNominalsOfContinuousStates", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
+  return casadi_fmi3GetNominalsOfContinuousStates(instance, nominals, nContinuousStates);
+}
+/* CasADi returns fmi3Fatal for a model without event indicators, which fails fmpy's Euler and any importer
+   that asks for the (zero) indicators */
+FMI3_Export fmi3Status fmi3GetEventIndicators(fmi3Instance instance, fmi3Float64 eventIndicators[],
+    size_t nEventIndicators) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetEventIndicators")) return fmi3Error;
+  if (!fmu_count(m, "fmi3GetEventIndicators", "nEventIndicators", nEventIndicators, N_ZERO)) return fmi3Error;
+#if N_ZERO > 0
+  return casadi_fmi3GetEventIndicators(instance, eventIndicators, nEventIndicators);
+#else
+  (void)casadi_fmi3GetEventIndicators;
+  (void)eventIndicators;
+  return fmi3OK;
+#endif
+}
+/* CasADi leaves both flags unset: an importer's uninitialised variables decided whether to stop */
+FMI3_Export fmi3Status fmi3CompletedIntegratorStep(fmi3Instance instance, fmi3Boolean noSetFMUStatePriorToCurrentPoint,
+    fmi3Boolean* enterEventMode, fmi3Boolean* terminateSimulation) {
+  casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  if (!fmu_allowed(m, FMU_CONTINUOUS_TIME, "fmi3CompletedIntegratorStep")) return fmi3Error;
+  if (!enterEventMode || !terminateSimulation) return fmi3Error;
+  *enterEventMode = fmi3False;
+  *terminateSimulation = fmi3False;
+  return casadi_fmi3CompletedIntegratorStep(instance, noSetFMUStatePriorToCurrentPoint, enterEventMode, terminateSimulation);
+}
+/* CasADi indexes its arrays by these value references and lengths unchecked */
+static int fmu_derivative_call(casadi_fmi_memory* m, const char* fn, const fmi3ValueReference unknowns[],
+    size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns, size_t nSeed, size_t nSensitivity,
+    int adjoint) {
+  size_t nu, nk;
+  if (!fmu_allowed(m, FMU_EVALUATED, fn)) return 0;
+  if (!fmu_declared(m, fn, unknowns, nUnknowns, &nu) || !fmu_declared(m, fn, knowns, nKnowns, &nk)) return 0;
+  return fmu_count(m, fn, "nSeed", nSeed, adjoint ? nu : nk) && fmu_count(m, fn, "nSensitivity", nSensitivity, adjoint ? nk : nu);
+}
+FMI3_Export fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
+    size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns, const fmi3Float64 seed[], size_t nSeed,
+    fmi3Float64 sensitivity[], size_t nSensitivity) {
+  if (!fmu_derivative_call((casadi_fmi_memory*)instance, "fmi3GetDirectionalDerivative", unknowns, nUnknowns,
+                           knowns, nKnowns, nSeed, nSensitivity, 0)) return fmi3Error;
+  return casadi_fmi3GetDirectionalDerivative(instance, unknowns, nUnknowns, knowns, nKnowns, seed, nSeed,
+                                             sensitivity, nSensitivity);
+}
+FMI3_Export fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
+    size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns, const fmi3Float64 seed[], size_t nSeed,
+    fmi3Float64 sensitivity[], size_t nSensitivity) {
+  if (!fmu_derivative_call((casadi_fmi_memory*)instance, "fmi3GetAdjointDerivative", unknowns, nUnknowns,
+                           knowns, nKnowns, nSeed, nSensitivity, 1)) return fmi3Error;
+  return casadi_fmi3GetAdjointDerivative(instance, unknowns, nUnknowns, knowns, nKnowns, seed, nSeed,
+                                         sensitivity, nSensitivity);
+}
+"""
+
+
 def _c_string(text: str) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _internal(name: str) -> bool:
+    """CasADi's own `__assign__<name>__` variables: not declared in the FMU's modelDescription.xml."""
+    return name.startswith("__assign__")
+
+
+def _variable_kind(el) -> str:
+    """What fmi3SetFloat64 may do with the variable of CasADi's modelDescription element `el` (None: no variable)."""
+    if el is None or _internal(el.get("name", "")):
+        return "FMU_UNDECLARED"
+    causality = el.get("causality", "local")
+    if causality in ("parameter", "input"):
+        return f"FMU_{causality.upper()}"
+    return "FMU_STATE" if causality == "local" and el.get("initial") == "exact" else "FMU_CALCULATED"
 
 
 def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> None:
@@ -152,15 +405,20 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
     - fmi3SetFloat64: a non-finite value, or one outside the variable's declared min/max (a negative mass or
       friction), with fmi3Error and a log message naming the variable (ranges and names from CasADi's
       modelDescription.xml, i.e. the plant's Modelica declarations, by value reference);
-    - fmi3InstantiateModelExchange: an instantiationToken other than the one this binary was built with."""
+    - fmi3InstantiateModelExchange: an instantiationToken other than the one this binary was built with;
+    - the functions of _GUARDED: CasADi's definitions become static casadi_<name>, called by _GUARDS after their
+      checks (state machine, declared value references by kind, lengths)."""
     text = wrapper.read_text()
-    anchors = (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _MEMORY_END, _KEEP_LOGGER, _TOKEN_CHECK, _OFFSETS)
+    anchors = (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _MEMORY_END, _KEEP_LOGGER, _TOKEN_CHECK, _OFFSETS, _END)
     found = [text.count(a) for a, _, _ in anchors]
+    definitions = {name: re.compile(rf"^(?:FMI3_Export )?fmi3Status {name}\(", re.M) for name in _GUARDED}
+    found += [len(d.findall(text)) for d in definitions.values()]
+    expected = [n for _, n, _ in anchors] + [1] * len(definitions)
     m = re.search(r"#define N_VAR (\d+)", text)
-    if found != [n for _, n, _ in anchors] or not m:
+    if found != expected or not m:
         raise ExportError(
             f"{wrapper}: CasADi's FMI wrapper does not have the code export/fmi3_me.py patches (anchors found "
-            f"{found} times, expected {[n for _, n, _ in anchors]}; N_VAR {'found' if m else 'missing'}); "
+            f"{found} times, expected {expected}; N_VAR {'found' if m else 'missing'}); "
             "the CasADi version changed, review export/fmi3_me.py"
         )
     root = etree.parse(str(model_description)).getroot()
@@ -184,11 +442,16 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
               f"#define FMU_INSTANTIATION_TOKEN {_c_string(token)}\n"
               f"#define FMU_TOKEN_MISMATCH {_c_string(model_name + ': instantiationToken does not match this binary')}\n"
               + table("double", "var_min", bound("min", "-INFINITY")) + table("double", "var_max", bound("max", "INFINITY"))
-              + table("char* const", "var_name", lambda el: _c_string(el.get("name")) if el is not None else '"?"'))
+              + table("char* const", "var_name", lambda el: _c_string(el.get("name")) if el is not None else '"?"')
+              + "enum { FMU_UNDECLARED, FMU_STATE, FMU_INPUT, FMU_PARAMETER, FMU_CALCULATED };\n"
+              + table("unsigned char", "var_kind", _variable_kind))
     for anchor, _, replacement in (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _KEEP_LOGGER, _TOKEN_CHECK):
         text = text.replace(anchor, replacement)
     text = text.replace(_MEMORY_END[0], _HELPERS)
     text = text.replace(_OFFSETS[0], tables + _OFFSETS[0])
+    for name, definition in definitions.items():
+        text = definition.sub(f"static fmi3Status casadi_{name}(", text)
+    text = text.replace(_END[0], _GUARDS + _END[0])
     wrapper.write_text(text)
 
 
@@ -200,7 +463,7 @@ def repair_model_description(path: Path, plant) -> None:
     root.set("description", f"{plant.name}: elastic-joint plant exported from Modelica via pymoca and CasADi")
     mv = root.find("ModelVariables")
     for el in list(mv):
-        if el.get("name", "").startswith("__assign__"):
+        if _internal(el.get("name", "")):
             mv.remove(el)
     by_name = {el.get("name"): el for el in mv}
     vr = {name: el.get("valueReference") for name, el in by_name.items()}
@@ -233,7 +496,8 @@ def repair_model_description(path: Path, plant) -> None:
     if root.find("LogCategories") is None:  # the category the patched wrapper logs its errors under
         cats = etree.Element("LogCategories")
         etree.SubElement(cats, "Category", name="logStatusError",
-                         description="errors: a value refused by fmi3SetFloat64, an instantiationToken of another build")
+                         description="errors: a value refused by fmi3SetFloat64, a call not allowed in the "
+                                     "instance's state or with wrong arguments, an instantiationToken of another build")
         next(el for el in (root.find("DefaultExperiment"), mv) if el is not None).addprevious(cats)
 
     deps = dependencies(plant)

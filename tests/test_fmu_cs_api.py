@@ -145,8 +145,7 @@ def test_parameters_outside_their_declared_range_are_refused(fmu_paths, plant):
         fmu.setReal([vr["m[1]"]], [3.0])
         with pytest.raises(FMICallException):
             fmu.setReal([vr["m[1]"]], [-3.0])
-    with me_instance(fmu_paths["me"]) as (fmu, vr):
-        fmu.setFloat64([vr["wrist.b"]], [0.5])
+    with me_instance(fmu_paths["me"], {"wrist.b": 0.5}) as (fmu, vr):  # a parameter is set before Continuous-Time Mode
         with pytest.raises(FMICallException):
             fmu.setFloat64([vr["wrist.b"]], [-0.5])
 
