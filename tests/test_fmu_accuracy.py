@@ -171,9 +171,14 @@ def test_cs_derivatives_and_outputs_equal_planner_model(fmu_paths, plant):
         d_vrs = [vr[f"der({n})"] for n in plant.state_names]
         y_vrs = [vr[n] for n in plant.output_names]
         for i in range(len(x)):
+            # a state is set in initialisation mode (the FMI 2.0 state machine refuses it after)
+            fmu.reset()
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
             fmu.setReal(x_vrs + u_vrs, list(x[i]) + list(u[i]))
             dx = np.array(fmu.getReal(d_vrs))
             y = np.array(fmu.getReal(y_vrs))
+            fmu.exitInitializationMode()
             ex_dx = np.asarray(plant.ode(x[i], u[i], p)).ravel()
             ex_y = np.asarray(plant.output(x[i], u[i], p)).ravel()
             assert np.abs(dx - ex_dx).max() <= 1e-12 * np.abs(ex_dx).max()

@@ -121,6 +121,8 @@ def test_divergence_is_reported(fmu_paths):
         with pytest.raises(FMICallException):
             for k in range(400):
                 fmu.doStep(k * 0.05, 0.05)
+        # fmi2LastSuccessfulTime is where the last good step ended (it was the end of the diverged one)
+        assert fmu.getRealStatus(2) == pytest.approx(k * 0.05)
 
 
 def test_me_unknown_value_reference_is_refused(fmu_paths, plant):
@@ -213,3 +215,33 @@ def test_me_range_refusal_is_logged_with_the_variable(fmu_paths, capsys):
         with pytest.raises(FMICallException):
             fmu.setFloat64([vr["wrist.b"]], [-0.5])
         assert "fmi3SetFloat64: 'wrist.b' = -0.5 is outside its declared range [0, inf]" in capsys.readouterr().out
+
+
+def test_cs_calls_follow_the_fmi2_state_machine(fmu_paths, plant, capsys):
+    # a state was set mid-run (the integration jumped without the master knowing), a parameter after
+    # fmi2Terminate, and fmi2Terminate was accepted before initialisation and twice
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        fmu.doStep(0.0, 1e-3)
+        before = states(fmu, vr, plant)
+        with pytest.raises(FMICallException):
+            fmu.setReal([vr["q[1]"]], [0.0])
+        assert "'q[1]' is a state (initial=\"exact\"): settable only before fmi2ExitInitializationMode" \
+            in capsys.readouterr().out
+        assert np.array_equal(states(fmu, vr, plant), before)
+        fmu.setReal([vr["tau1"], vr["wrist.Ks"]], [10.0, 600.0])  # inputs and tunable parameters mid-run
+        fmu.doStep(1e-3, 1e-3)
+        fmu.terminate()
+        with pytest.raises(FMICallException):
+            fmu.setReal([vr["wrist.Ks"]], [700.0])
+        with pytest.raises(FMICallException):
+            fmu.terminate()
+        assert "fmi2Terminate: only allowed after fmi2ExitInitializationMode, once" in capsys.readouterr().out
+        assert fmu.getReal([vr["wrist.Ks"]]) == [600.0]  # results can still be read
+        fmu.reset()
+        fmu.setupExperiment(startTime=0.0)
+        with pytest.raises(FMICallException):
+            fmu.terminate()  # before initialisation
+        fmu.setReal([vr["q[1]"]], [0.2])  # a start value, before initialisation
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        assert fmu.getReal([vr["q[1]"]]) == [0.2]

@@ -17,10 +17,11 @@
  *   constant over the communication step (zero-order hold, no input
  *   derivatives). Outputs and derivatives are evaluated lazily: after a step or
  *   a fmi2SetReal they are recomputed on the next fmi2GetReal.
- *   fmi2SetReal is accepted for states (initial="exact"), inputs and
- *   parameters in every mode after instantiation, finite and within their
- *   declared range (fmi2Error otherwise); outputs and derivatives are calculated and
- *   cannot be set. FMU states (get/set/serialize) are the value
+ *   fmi2SetReal is accepted for states (initial="exact") until
+ *   fmi2ExitInitializationMode, for inputs and parameters until fmi2Terminate,
+ *   finite and within their declared range (fmi2Error otherwise); outputs and
+ *   derivatives are calculated and cannot be set. fmi2Terminate only after
+ *   initialisation (the FMI 2.0 state machine). FMU states (get/set/serialize) are the value
  *   array plus time.
  */
 #include <math.h>
@@ -217,8 +218,13 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
 }
 
 fmi2Status fmi2Terminate(fmi2Component c) {
+    Instance *inst = (Instance *)c;
     if (!check_instance(c, "fmi2Terminate")) return fmi2Error;
-    ((Instance *)c)->mode = MODE_TERMINATED;
+    /* FMI 2.0 state machine: after initialisation, not before it or twice; after a failed step too, since
+       importers terminate before they free an instance whatever happened */
+    if (inst->mode != MODE_STEP && inst->mode != MODE_ERROR)
+        return fail(inst, "fmi2Terminate: only allowed after fmi2ExitInitializationMode, once");
+    inst->mode = MODE_TERMINATED;
     return fmi2OK;
 }
 
@@ -265,6 +271,15 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         if (value[i] < fmu_var_min[vr[i]] || value[i] > fmu_var_max[vr[i]])
             return fail(inst, "fmi2SetReal: '%s' = %g is outside its declared range [%g, %g]", fmu_var_name[vr[i]],
                         value[i], fmu_var_min[vr[i]], fmu_var_max[vr[i]]);
+        /* the value first (its message names what is wrong with it), then the FMI 2.0 state machine: after
+           initialisation only inputs and tunable parameters, after fmi2Terminate or an error nothing (a state
+           set mid-run would jump the integration without the master knowing) */
+        if (inst->mode == MODE_TERMINATED || inst->mode == MODE_ERROR)
+            return fail(inst, "fmi2SetReal: not allowed after %s (only fmi2Reset)",
+                        inst->mode == MODE_ERROR ? "an error" : "fmi2Terminate");
+        if (fmu_var_kind[vr[i]] == FMU_KIND_STATE && inst->mode == MODE_STEP)
+            return fail(inst, "fmi2SetReal: '%s' is a state (initial=\"exact\"): settable only before "
+                        "fmi2ExitInitializationMode", fmu_var_name[vr[i]]);
     }
     for (i = 0; i < nvr; i++) inst->v[vr[i]] = value[i];
     if (nvr > 0) inst->evaluated = 0;
@@ -401,15 +416,16 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     for (k = 0; k < n; k++)
         if (rk4_step(inst, h)) return fail(inst, "model evaluation failed at t=%g", currentCommunicationPoint + k * h);
     if (rest > 0.0 && rk4_step(inst, rest)) return fail(inst, "model evaluation failed at t=%g", currentCommunicationPoint + n * h);
-    inst->t = currentCommunicationPoint + H;
     inst->evaluated = 0;
     for (i = 0; i < FMU_NX; i++) {
         if (!isfinite(inst->v[FMU_VR_X + i])) {
+            /* the FMU's time stays where the last successful step ended (fmi2LastSuccessfulTime) */
             inst->mode = MODE_ERROR;
             return fail(inst, "state '%s' is not finite at t=%g (integrator diverged: reduce the internal step or the inputs)",
-                        fmu_var_name[FMU_VR_X + i], inst->t);
+                        fmu_var_name[FMU_VR_X + i], currentCommunicationPoint + H);
         }
     }
+    inst->t = currentCommunicationPoint + H;
     return fmi2OK;
 }
 
