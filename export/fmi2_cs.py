@@ -244,8 +244,10 @@ def _compile(work: Path, sources: list[Path], out: Path) -> None:
     if gcc is None:
         raise ExportError("gcc not found on PATH; it is needed to compile the Co-Simulation FMU")
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [gcc, "-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wno-unused-function",
-           f"-I{FMPY_HEADERS}", f"-I{work}", *map(str, sources), "-o", str(out), "-lm"]
+    # only the FMI functions exported, and the wrapper's own calls (fmi2FreeInstance in fmi2Instantiate) bound to
+    # its own definitions, as for the ME FMU (export/fmi3_me.py): another FMU loaded with RTLD_GLOBAL takes none
+    cmd = [gcc, "-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wl,-Bsymbolic", "-Wall",
+           "-Wno-unused-function", f"-I{FMPY_HEADERS}", f"-I{work}", *map(str, sources), "-o", str(out), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise ExportError(f"{sources[0]}: gcc failed to build {out.name}:\n{proc.stderr.strip()}")

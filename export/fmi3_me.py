@@ -540,7 +540,12 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
             _patch_wrapper(work_dir / f"{identifier}_wrap.c", work_dir / "modelDescription.xml", plant.name)
             files = dae.compile_fmu(files, {
                 "include_dirs": [str(FMPY_HEADERS)],
-                "compiler_options": {"flags": ["-O2"], "linker_flags": ["-lm"]},
+                # only the FMI functions are exported (fmi3Functions.h gives them default visibility), and the
+                # binary's own calls bind to its own definitions (-Bsymbolic, e.g. fmi3Reset inside
+                # fmi3InstantiateModelExchange): loaded with RTLD_GLOBAL after another CasADi FMU, CasADi's global
+                # names (evaluate, start, x_vr, ...) and the fmi3 functions it calls bound to the other FMU's, which
+                # computed its own equations on this one's memory
+                "compiler_options": {"flags": ["-O2", "-fvisibility=hidden"], "linker_flags": ["-lm", "-Wl,-Bsymbolic"]},
             })
             repair_model_description(work_dir / "modelDescription.xml", plant)
             packed = dae.pack_fmu(files, {"path": str(Path(fmu_path).resolve())})

@@ -208,3 +208,21 @@ def test_directional_and_adjoint_derivatives_match_finite_differences(fmu_paths,
     scale = np.abs(fd).max()
     assert np.abs(forward - fd).max() < 1e-7 * scale
     assert np.abs(adjoint - fd).max() < 1e-7 * scale
+
+
+def test_binary_exports_only_the_fmi_functions(fmu_paths, tmp_path):
+    # CasADi's global names (evaluate, start, x_vr, var_offset, ...) were exported: loaded with RTLD_GLOBAL (as
+    # some importers load), a second CasADi FMU bound to the first one's and computed its equations on its own
+    # memory (the two-link chain's derivatives came out as the LWR4+ ones), silently
+    import ctypes
+    import zipfile
+
+    from export.verify import FMI3_ME_FUNCTIONS
+
+    with zipfile.ZipFile(fmu_paths["me"]) as zf:
+        so = zf.extract("binaries/x86_64-linux/LWR4PlusPitch_me.so", tmp_path)
+    lib = ctypes.CDLL(so)
+    assert all(hasattr(lib, f) for f in FMI3_ME_FUNCTIONS + ["fmi3GetDirectionalDerivative", "fmi3GetAdjointDerivative"])
+    internal = ["evaluate", "evaluate_forward", "start", "x_vr", "var_offset", "LWR4PlusPitch_me",
+                "LWR4PlusPitch_me_checkout", "casadi_fmi3SetFloat64", "fmu_settable"]
+    assert [name for name in internal if hasattr(lib, name)] == []
