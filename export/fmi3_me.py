@@ -30,6 +30,9 @@ array lengths the importer passes (state vectors, values, seeds and
 sensitivities of the directional and adjoint derivatives), both flags of
 fmi3CompletedIntegratorStep set, and fmi3GetEventIndicators without event
 indicators returning fmi3OK (CasADi: fmi3Fatal, which stops fmpy's Euler).
+What CasADi does not implement answers fmi3Error with a log message instead of
+fmi3Fatal, and a getter or setter of a type the FMU has no variable of answers
+fmi3OK for no value references (`_NOT_PROVIDED`).
 """
 from __future__ import annotations
 
@@ -380,6 +383,26 @@ FMI3_Export fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi
 """
 
 
+# CasADi's functions without an implementation answer fmi3Fatal ("every instance is corrupted"), also a getter or
+# setter of a type the FMU has no variable of called with no value references, which is a valid call (the CS
+# FMU answers fmi2OK): those answer fmi3OK for no value reference, the others fmi3Error with a log message.
+_NOT_PROVIDED = re.compile(r"^FMI3_Export fmi3Status (fmi3\w+)\(([^)]*)\) \{\n(?:[ \t]*//[^\n]*\n)*[ \t]*return fmi3Fatal;\n[ \t]*\}",
+                           re.M)
+_OTHER_TYPES = ("Float32", "Int8", "UInt8", "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64", "Boolean",
+                "String", "Binary", "Clock")
+
+
+def _not_provided(match: re.Match) -> str:
+    name, params = match.group(1), match.group(2)
+    body = f"  fmu_log_error((casadi_fmi_memory*)instance, \"{name}: not provided by this FMU\");\n  return fmi3Error;\n"
+    if re.fullmatch(rf"fmi3(?:Get|Set)(?:{'|'.join(_OTHER_TYPES)})", name):
+        body = ("  /* export/fmi3_me.py: the FMU has no variable of this type */\n"
+                "  if (nValueReferences == 0) return fmi3OK;\n"
+                f"  fmu_log_error((casadi_fmi_memory*)instance, \"{name}: the FMU has no variable of this type\");\n"
+                "  return fmi3Error;\n")
+    return f"FMI3_Export fmi3Status {name}({params}) {{\n{body}}}"
+
+
 def _c_string(text: str) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
@@ -414,6 +437,10 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
     definitions = {name: re.compile(rf"^(?:FMI3_Export )?fmi3Status {name}\(", re.M) for name in _GUARDED}
     found += [len(d.findall(text)) for d in definitions.values()]
     expected = [n for _, n, _ in anchors] + [1] * len(definitions)
+    not_provided = {mt.group(1) for mt in _NOT_PROVIDED.finditer(text)}
+    accessors = {f"fmi3{op}{t}" for op in ("Get", "Set") for t in _OTHER_TYPES}
+    found.append(len(accessors & not_provided))
+    expected.append(len(accessors))
     m = re.search(r"#define N_VAR (\d+)", text)
     if found != expected or not m:
         raise ExportError(
@@ -452,6 +479,7 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
     for name, definition in definitions.items():
         text = definition.sub(f"static fmi3Status casadi_{name}(", text)
     text = text.replace(_END[0], _GUARDS + _END[0])
+    text = _NOT_PROVIDED.sub(_not_provided, text)
     wrapper.write_text(text)
 
 

@@ -226,3 +226,24 @@ def test_binary_exports_only_the_fmi_functions(fmu_paths, tmp_path):
     internal = ["evaluate", "evaluate_forward", "start", "x_vr", "var_offset", "LWR4PlusPitch_me",
                 "LWR4PlusPitch_me_checkout", "casadi_fmi3SetFloat64", "fmu_settable"]
     assert [name for name in internal if hasattr(lib, name)] == []
+
+
+def test_what_the_fmu_does_not_provide_is_an_error_not_fatal(fmu_paths, capsys):
+    # CasADi answered fmi3Fatal ("every instance is corrupted, stop"), even for fmi3GetBoolean with no value
+    # references, a valid call an importer makes for each type (the CS FMU answers it fmi2OK)
+    with me_instance(fmu_paths["me"]) as (fmu, vr):
+        lib, c = fmu.dll, fmu.component
+        for name in ("fmi3GetBoolean", "fmi3GetInt32", "fmi3SetString", "fmi3GetClock"):
+            f = getattr(lib, name)
+            f.restype = int
+            args = [c, None, c_size_t(0), None] + ([] if name.endswith("Clock") else [c_size_t(0)])
+            assert f(*args) == 0, name
+            one, values = (f.argtypes[1]._type_ * 1)(vr["x"]), (f.argtypes[3]._type_ * 4)()
+            args = [c, one, c_size_t(1), values] + ([] if name.endswith("Clock") else [c_size_t(1)])
+            assert f(*args) == 3, name
+        assert "fmi3GetBoolean: the FMU has no variable of this type" in capsys.readouterr().out
+        state = c_void_p()
+        lib.fmi3GetFMUState.restype = int
+        assert lib.fmi3GetFMUState(c, byref(state)) == 3  # canGetAndSetFMUState is not declared
+        assert "fmi3GetFMUState: not provided by this FMU" in capsys.readouterr().out
+        assert np.isfinite(fmu.getFloat64([vr["x"]])[0])  # the instance goes on
