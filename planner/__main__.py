@@ -1,5 +1,5 @@
-"""CLI: python -m planner --config FILE --out DIR [--modelica-dir DIR] [--quiet]. Exit 0 on success, 2 on PlanError, 130 on Ctrl-C
-(143 on SIGTERM)."""
+"""CLI: python -m planner --config FILE --out DIR [--modelica-dir DIR] [--quiet]. Exit 0 on success, 2 on
+PlanError, 130 on Ctrl-C (143 on SIGTERM)."""
 from __future__ import annotations
 
 import argparse
@@ -12,14 +12,15 @@ from .errors import PlanError
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m planner", description="Longest-pitch planner (Kolyubin and Shiriaev)")
     ap.add_argument("--config", default=str(DEFAULT_CONFIG), help="planner TOML (default: %(default)s)")
-    ap.add_argument("--out", required=True, help="output folder (plan.json, trajectory.csv, release.png)")
+    ap.add_argument("--out", required=True, help="output folder (plan.json, trajectory.csv, braking.csv, release.png)")
     ap.add_argument("--modelica-dir", help="directory holding the Modelica package of [plant] model (default: the "
                                            "project's modelica/), as for python -m export")
     ap.add_argument("--quiet", action="store_true", help="silence IPOPT's progress output")
     a = ap.parse_args(argv)
     from .api import plan
     try:
-        r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)    # within sigterm_as_interrupt: a `kill` cleans up
+        # within sigterm_as_interrupt: a `kill` cleans up
+        r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)
     except PlanError as e:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2

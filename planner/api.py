@@ -3,7 +3,7 @@
 Inputs: a config (TOML path or dict, see config.py), an optional output folder, quiet flag
 (False prints IPOPT's progress), the directory holding the Modelica package of the config's model (default: the
 project's modelica/). Output: `PlanResult` (see planner/__init__.py); with
-`out_dir`, plan.json, trajectory.csv and release.png are written atomically (outputs.py).
+`out_dir`, plan.json, trajectory.csv, braking.csv and release.png are written atomically (outputs.py).
 
 Procedure (section II.B): for k = k, k*k_factor, ..., k_min (the last step clamped to k_min):
   1. stage 1 (eq. (4)) with gain k -> release state, d_opt;
