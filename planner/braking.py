@@ -37,8 +37,8 @@ from types import SimpleNamespace
 import numpy as np
 import pandas as pd
 
-from .charging import (OnsetSegment, _onset_bounds, _onset_guesses, _onset_pvec, _onset_segment, first_converged,
-                       onset_problem)
+from .charging import (OnsetSegment, first_converged, onset_problem, segment_bounds, segment_from_solution,
+                       segment_guesses, segment_parameters)
 from .errors import PlanError
 from .stage2 import violated_blocks
 from .trajectory import sample_frame
@@ -110,21 +110,22 @@ def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm) -> OnsetSegment:
     q, v, a = prob.motion(sw, 1.0, traj.release_Y)
     v = -v
     L = dyn.link_idx
-    pvec = _onset_pvec(dyn, op, cfg, sw.k, q, v, a, sw.params, margins, SEGMENT)
+    pvec = segment_parameters(dyn, op, cfg, sw.k, q, v, a, sw.params, margins, SEGMENT)
     t_range = (cfg.braking_duration_min, cfg.braking_duration_max)
-    lbw, ubw = _onset_bounds(cfg, op, t_range)
-    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
+    lbw, ubw = segment_bounds(cfg, op, t_range)
+    guesses = ([warm.w] if warm is not None else []) + segment_guesses(
         cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None, t_range=t_range)
     solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_MAX_ITER))
     sol, st, statuses, ok = first_converged(op, solver, guesses, pvec, lbw, ubw)
     if not ok:
         raise PlanError(
             f"{cfg.source} [braking]: no braking segment brings the arm from its release state to rest within the "
-            f"limits (IPOPT: {sorted(set(statuses))}). A release further below the velocity limits leaves room to stop: "
-            f"[release] velocity_margin (0.005 did at psi 30 deg); [braking] enabled = false plans no stop",
+            f"limits (IPOPT: {sorted(set(statuses))}). A release further below the velocity limits leaves room to "
+            f"stop: [release] velocity_margin (0.005 did at psi 30 deg); [braking] enabled = false plans no stop",
             binding=violated_blocks(op, np.array(sol["g"]).ravel()) or
             ["duration bounds [braking] duration_min/duration_max"])
-    return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, sw.params, SEGMENT, 0.0, st, float(sol["f"]), q)
+    return segment_from_solution(op, np.array(sol["x"]).ravel(), pvec, sw.params, SEGMENT, 0.0, st, float(sol["f"]),
+                                 q)
 
 
 def _samples(dyn, cfg, seg: OnsetSegment, t_release: float) -> pd.DataFrame:

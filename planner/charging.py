@@ -359,11 +359,11 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
     Y0 = max(sw.Y0, 0.0)
     kind = "charging" if Y0 > 1e-9 * sw.Y_target else "onset"
     qe, ve = q0[dyn.link_idx], v0[dyn.link_idx]
-    pvec = _onset_pvec(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins, kind)
+    pvec = segment_parameters(dyn, op, cfg, getattr(sw, "k", cfg.k), q0, v0, a0, p, margins, kind)
     solver = op.solver(quiet, cfg.segment_max_iter)
-    lbw, ubw = _onset_bounds(cfg, op)
+    lbw, ubw = segment_bounds(cfg, op)
     # guesses by y0_max, as the degree (segment_degree): a warm segment has the same y0_max, so the same degree
-    guesses = ([warm.w] if warm is not None else []) + _onset_guesses(
+    guesses = ([warm.w] if warm is not None else []) + segment_guesses(
         cfg, op.D, qe, ve, sw.y0_max > 0.0, near=warm.duration if warm is not None else None)
     sol, st, statuses, ok = first_converged(op, solver, guesses[:max_guesses], pvec, lbw, ubw)
     if not ok:
@@ -373,7 +373,7 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
             f"thetad_0 = {np.sqrt(Y0):.3f} m/s) has no solution within the limits (IPOPT: {sorted(set(statuses))})",
             binding=viol or ["duration bounds [charging] duration_min/duration_max"],
         )
-    return _onset_segment(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, float(sol["f"]), q0)
+    return segment_from_solution(op, np.array(sol["x"]).ravel(), pvec, p, kind, Y0, st, float(sol["f"]), q0)
 
 
 def first_converged(op, solver, guesses, pvec, lbw, ubw):
@@ -404,7 +404,7 @@ def _segment_limits(dyn, cfg, k, margins, kind):
     return lv
 
 
-def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
+def segment_parameters(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
     """The segment NLP's parameters: the junction state, the plant parameters and its limits (_segment_limits)."""
     lv = _segment_limits(dyn, cfg, k, margins, kind)
     L = dyn.link_idx
@@ -412,7 +412,7 @@ def _onset_pvec(dyn, op, cfg, k, q0, v0, a0, p, margins, kind):
                         qmax=lv["qmax"], vmax=lv["vmax"], taumax=lv["taumax"], ratemax=lv["ratemax"], zmin=lv["zmin"]))
 
 
-def _onset_bounds(cfg, op, t_range=None):
+def segment_bounds(cfg, op, t_range=None):
     """Variable bounds: coefficients free, T within `t_range` (default [charging] duration_min/max)."""
     n, D = len(op.dyn.link_idx), op.D
     t_min, t_max = t_range or (cfg.onset_duration_min, cfg.onset_duration_max)
@@ -429,7 +429,7 @@ ONSET_GUESS_T = (0.5, 0.25, 1.0)
 CHARGING_GUESS_T = (1.0, 0.5, 0.25)
 
 
-def _onset_guesses(cfg, D, qe, ve, charging: bool, near: float | None = None, t_range=None):
+def segment_guesses(cfg, D, qe, ve, charging: bool, near: float | None = None, t_range=None):
     """Deterministic guesses of a degree-D segment (ONSET_GUESS_T or, for a charging segment, CHARGING_GUESS_T):
     start a little behind the swing's start, interior on the straight line. `near`: the duration of the segment
     that a verify re-solve starts from; its guesses are then tried nearest to it first (a stable sort). Why: the
@@ -448,7 +448,7 @@ def _onset_guesses(cfg, D, qe, ve, charging: bool, near: float | None = None, t_
     return out
 
 
-def _onset_segment(op, wv, pvec, p, kind, Y0, st, f, q_junction) -> OnsetSegment:
+def segment_from_solution(op, wv, pvec, p, kind, Y0, st, f, q_junction) -> OnsetSegment:
     Cf = np.array(op.coeffs(wv, pvec))
     Tv = float(wv[-1])
     qh = np.array(op.fun(0.0, Cf, Tv, p)[0]).ravel()
@@ -535,11 +535,11 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
     seg_kind = "charging" if sw.y0_max > 0.0 else "onset"
     lv = _segment_limits(dyn, cfg, sw.k, margins.get("onset"), seg_kind)
     p_lim = np.concatenate([np.atleast_1d(lv[k]) for k in cp.limit_keys])
-    lbo, ubo = _onset_bounds(cfg, op)
+    lbo, ubo = segment_bounds(cfg, op)
     lbw, ubw = np.r_[S["lbw"], lbo], np.r_[S["ubw"], ubo]
     q0, v0, _ = swing_start_state(prob, sw)
     L = dyn.link_idx
-    guesses = ([warm_onset.w] if warm_onset is not None else []) + _onset_guesses(
+    guesses = ([warm_onset.w] if warm_onset is not None else []) + segment_guesses(
         cfg, op.D, q0[L], v0[L], sw.y0_max > 0.0, near=warm_onset.duration if warm_onset is not None else None)
     solver = cp.solver(quiet, cfg.segment_max_iter)
     w_sw0 = np.array(sw.w, dtype=float).copy()
@@ -568,7 +568,7 @@ def solve_chained(dyn, cfg, prob, st1, sw, quiet: bool = True, margins: dict | N
                            S["sigma"], st1.psi, p, wv=x[: cp.n_sw], g_slice=slice(0, cp.ng_sw))
     swing.k, swing.chained = sw.k, True
     q0, v0, a0 = swing_start_state(prob, swing)
-    pvec_on = _onset_pvec(dyn, op, cfg, sw.k, q0, v0, a0, swing.params, margins.get("onset"), seg_kind)
+    pvec_on = segment_parameters(dyn, op, cfg, sw.k, q0, v0, a0, swing.params, margins.get("onset"), seg_kind)
     Y0 = max(swing.Y0, 0.0)
     kind = "charging" if Y0 > 1e-9 * swing.Y_target else "onset"
-    return swing, _onset_segment(op, x[cp.n_sw:], pvec_on, swing.params, kind, Y0, st, f, q0)
+    return swing, segment_from_solution(op, x[cp.n_sw:], pvec_on, swing.params, kind, Y0, st, f, q0)

@@ -318,21 +318,21 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
 
 def test_segment_resolve_tries_the_guess_nearest_its_warm_duration_first():
     """A verify re-solve of a segment starts from the segment before it; if that fails, the generated duration
-    guesses follow nearest to its duration first (charging._onset_guesses `near`). The charging test's re-solve
+    guesses follow nearest to its duration first (charging.segment_guesses `near`). The charging test's re-solve
     from its 0.44 s segment had run the 1 s guess to its cap (100 iterations, 7 s of the 30 s plan) before the
     0.5 s one converged; now 0.5 s comes first there (that plan 1112 -> 1012 IPOPT iterations, the same
     distance)."""
-    from planner.charging import CHARGING_GUESS_T, ONSET_GUESS_T, _onset_guesses
+    from planner.charging import CHARGING_GUESS_T, ONSET_GUESS_T, segment_guesses
     from planner.config import load_config
 
     cfg = load_config(DEFAULT)
     qe, ve = np.zeros(3), np.ones(3)
     durations = lambda gs: [float(g[-1]) for g in gs]          # noqa: E731  (T is the last variable)
-    assert durations(_onset_guesses(cfg, cfg.charging_degree, qe, ve, True)) == list(CHARGING_GUESS_T)
-    assert durations(_onset_guesses(cfg, cfg.onset_degree, qe, ve, False)) == list(ONSET_GUESS_T)
-    assert durations(_onset_guesses(cfg, cfg.charging_degree, qe, ve, True, near=0.3)) == [0.25, 0.5, 1.0]
-    assert durations(_onset_guesses(cfg, cfg.charging_degree, qe, ve, True, near=0.44)) == [0.5, 0.25, 1.0]
-    assert durations(_onset_guesses(cfg, cfg.onset_degree, qe, ve, False, near=0.9)) == [1.0, 0.5, 0.25]
+    assert durations(segment_guesses(cfg, cfg.charging_degree, qe, ve, True)) == list(CHARGING_GUESS_T)
+    assert durations(segment_guesses(cfg, cfg.onset_degree, qe, ve, False)) == list(ONSET_GUESS_T)
+    assert durations(segment_guesses(cfg, cfg.charging_degree, qe, ve, True, near=0.3)) == [0.25, 0.5, 1.0]
+    assert durations(segment_guesses(cfg, cfg.charging_degree, qe, ve, True, near=0.44)) == [0.5, 0.25, 1.0]
+    assert durations(segment_guesses(cfg, cfg.onset_degree, qe, ve, False, near=0.9)) == [1.0, 0.5, 0.25]
 
 
 def test_charging_plan_co_simulates_within_1_percent(charging_k_fixed_plan, fmu_paths):
