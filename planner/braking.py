@@ -63,8 +63,14 @@ class BrakingSegment:
 
     def sample(self, t):
         """q, qd, qdd, tau, taudot (full coordinates) at times t in [0, duration] after the release."""
-        q, v, a, tau, taud = self.reversed_onset.sample(self.duration - np.asarray(t, dtype=float))
-        return q, -v, a, tau, -taud
+        return after_release(self.reversed_onset, t)
+
+
+def after_release(reversed_onset: OnsetSegment, t):
+    """The braking's q, qd, qdd, tau, taudot at times t in [0, T] after the release, from the NLP's solution
+    (module doc: played backwards, so velocities and torque rates change sign)."""
+    q, v, a, tau, taud = reversed_onset.sample(reversed_onset.duration - np.asarray(t, dtype=float))
+    return q, -v, a, tau, -taud
 
 
 def braking_after_release(dyn, cfg, prob, sw, traj, quiet: bool = True):
@@ -135,5 +141,5 @@ def _samples(dyn, cfg, seg: OnsetSegment, t_release: float) -> pd.DataFrame:
     last = int(np.ceil((t_release + T) * rate - 1e-9))
     ts = np.arange(first, last + 1) / rate
     tl = np.clip(ts - t_release, 0.0, T)
-    q, v, a, tau, _ = seg.sample(T - tl)
-    return sample_frame(dyn, ts, q, -v, a, tau, np.full(len(ts), np.nan), np.full(len(ts), SEGMENT, dtype=object))
+    q, v, a, tau, _ = after_release(seg, tl)
+    return sample_frame(dyn, ts, q, v, a, tau, np.full(len(ts), np.nan), np.full(len(ts), SEGMENT, dtype=object))
