@@ -38,6 +38,12 @@ def main(argv=None) -> int:
     if b["enabled"] and not b["planned"]:
         print(f"planner: warning: no braking after the release: {b['reason']}"
               + (f" Binding constraints: {', '.join(b['binding'])}." if b["binding"] else ""), file=sys.stderr)
+    shaped = b.get("release_reshaped")
+    if b["planned"] and shaped is not None and shaped["horizon_s"] is not None:
+        print(f"planner: no braking from the first swing's release, whose joints at their velocity limits were "
+              f"still speeding up: the swing to the same release was re-planned without that ([braking] "
+              f"release_horizons, {shaped['horizon_s']:g} s), {shaped['distance_before']:.4f} m before, "
+              f"{d['planned']:.4f} m now")
     if not d["within_1_percent"]:
         print(f"planner: the pitch is {d['shortfall_m']:.3f} m short of d_opt, limited by: {', '.join(d['limited_by'])}")
     ks = d["k_search"]

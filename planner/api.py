@@ -132,21 +132,19 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
     timings["onset_and_verify"] = search.t_real
     if done is None:
         raise search.failure()
-    st1, sw, onset, traj, chk, rounds, margins = done
-    braking, no_braking = None, None
+    braking, no_braking, reshaped = None, None, None
     if cfg.braking_enabled:     # the arm brought to rest after the release (planner/braking.py)
-        from .braking import braking_after_release
-
         t2 = time.perf_counter()
-        braking, no_braking = braking_after_release(dyn, cfg, prob, sw, traj, quiet)
+        done, cfg, braking, no_braking, reshaped = _brakeable_release(dyn, cfg, prob, p, done, quiet)
         timings["braking"] = time.perf_counter() - t2
+    st1, sw, onset, traj, chk, rounds, margins = done
     kind = "charging" if sw.Y0 > 1e-9 * sw.Y_target else "rest"
     verification = {"sample_rate": cfg.sample_rate, "rounds": rounds,
                     "margins": {seg: margins_as_dict(dyn, m) for seg, m in margins.items()},
                     "worst_ratio_to_limit": chk.worst_ratio,
                     "torque_recomputed_max_diff": chk.torque_mismatch, "passive_row_residual_max": chk.passive_residual}
     plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, search.attempts, search.rigid, timings,
-                                braking, no_braking)
+                                braking, no_braking, reshaped)
     plan_dict["verification"] = verification
     timings["total"] = time.perf_counter() - t0
     plan_dict["solver"]["timings_s"] = timings
@@ -637,6 +635,64 @@ def _keep(realised, short):
 
 def _reached(sw) -> bool:
     return bool(sw.Y_e >= (1 - REACHED_TOL) * sw.Y_target)
+
+
+def _brakeable_release(dyn, cfg, prob, p, done, quiet):
+    """The braking after the release of plan `done` (a `_realise` tuple; planner/braking.py). Where none is
+    found, the swing is solved again for each `[braking] release_horizons` T in turn: the same release state
+    (so the same distance), with stage 2's velocity limits holding T after the release at the release
+    acceleration (stage2.after_release_horizon), which leaves the joints at their velocity limits no longer
+    speeding up there; that swing is realised and verified as any other (`_realise`), and its braking planned.
+    Why: a release at the velocity limits with joints still speeding up leaves no braking within the limits
+    (psi 30 deg, the default spring plan and the second chain were 0.2-2 % over), and the release state
+    fixes the pitch, not the acceleration there. The first T whose plan reaches the release state and has a
+    braking is kept. Returns (done, cfg, braking, no_braking, reshaped): the plan kept, the config it was
+    planned with (`release_horizon` set), its BrakingSegment or None with the first PlanError, and the
+    horizons tried for plan.json (None if none was). With `[braking] required` no braking is a PlanError."""
+    from .braking import plan_braking
+
+    sw, traj = done[1], done[3]
+    # with horizons to try, this release first from its first guess only (the default plan's braking converges
+    # from it): a release that has no braking ran every guess to its iteration cap (15 s at psi 30 deg); the
+    # other guesses are tried last, after every re-planned release failed
+    first_only = slice(1) if cfg.braking_release_horizons else slice(None)
+    try:
+        return done, cfg, plan_braking(dyn, cfg, prob, sw, traj, quiet, guesses=first_only), None, None
+    except PlanError as e:
+        first = e
+    tried = []
+    for horizon in cfg.braking_release_horizons:
+        cfg_h = replace(cfg, release_horizon=horizon)
+        entry = {"horizon_s": horizon, "braking": False}
+        tried.append(entry)
+        try:
+            st1 = done[0]
+            resolved = _resolve_swing(prob, cfg_h, st1, p, sw, done[6]["swing"], quiet)
+            if not _reached(resolved):
+                raise PlanError(f"its swing ends at Y_e/Y_target {resolved.Y_e / resolved.Y_target:.4f}, short "
+                                "of the release state")
+            realised = _realise(dyn, cfg_h, prob, p, st1, resolved, quiet)
+            if not _reached(realised[1]):
+                raise PlanError("its verified swing ends short of the release state")
+            braking = plan_braking(dyn, cfg_h, prob, realised[1], realised[3], quiet)
+        except PlanError as e:
+            entry["reason"] = e.reason
+            continue
+        entry.update(braking=True, distance=realised[3].distance)
+        return realised, cfg_h, braking, None, {"tried": tried, "distance_before": traj.distance}
+    reshaped = {"tried": tried, "distance_before": traj.distance} if tried else None
+    if tried:
+        try:    # the guesses of this release not tried yet, before it is planned without a braking
+            return done, cfg, plan_braking(dyn, cfg, prob, sw, traj, quiet, guesses=slice(1, None)), None, reshaped
+        except PlanError:
+            pass
+    if tried:
+        first = PlanError(f"{first.reason}; nor after the swing to the same release was re-planned with the joints "
+                          f"at their velocity limits no longer speeding up there ([braking] release_horizons "
+                          f"{list(cfg.braking_release_horizons)} s)", binding=first.binding)
+    if cfg.braking_required:
+        raise first
+    return done, cfg, None, first, reshaped
 
 
 def _realise(dyn, cfg, prob, p, st1, sw, quiet):

@@ -25,9 +25,10 @@ re-solved from the one before, at most `[output] verify_rounds` times.
 Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`, `Trajectory` (the plan up to
 the release). Output: `BrakingSegment`: the duration, the held pose, the samples after the release
 (braking.csv: trajectory.csv's columns, t continuing the plan's clock), solver statistics, verify rounds.
-`braking_after_release` (api.plan) applies `[braking] required`: where no braking within the limits is found
-(a release at the velocity limits with joints still speeding up can leave no room), the plan fails, or is
-written without braking.csv, saying why.
+`plan_braking` raises a PlanError where no braking within the limits is found (a release at the velocity
+limits with joints still speeding up can leave no room); api._brakeable_release then re-plans the swing to
+the same release state with those joints no longer speeding up (`[braking] release_horizons`), and applies
+`[braking] required`: the plan fails, or is written without braking.csv, saying why.
 """
 from __future__ import annotations
 
@@ -73,23 +74,14 @@ def after_release(reversed_onset: OnsetSegment, t):
     return q, -v, a, tau, -taud
 
 
-def braking_after_release(dyn, cfg, prob, sw, traj, quiet: bool = True):
-    """(BrakingSegment, None), or (None, the PlanError) where none is found and `[braking] required` is false:
-    the pitch is still a plan, and plan.json and the CLI say that it has no stop. With required, it raises."""
-    try:
-        return plan_braking(dyn, cfg, prob, sw, traj, quiet), None
-    except PlanError as e:
-        if cfg.braking_required:
-            raise
-        return None, e
-
-
-def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True) -> BrakingSegment:
+def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = slice(None)) -> BrakingSegment:
     """The braking segment after the release of swing `sw` (module doc), checked at the sample rate on the
-    plant; PlanError, naming the binding limits, if no segment is found or its samples stay over a limit."""
+    plant; PlanError, naming the binding limits, if no segment is found or its samples stay over a limit.
+    `guesses`: which of the generated guesses the first solve tries (all; api._brakeable_release tries the
+    first, then re-plans the release, and the others only if no re-planned release has a braking)."""
     margins, rounds, seg = zero_margins(dyn), [], None
     for rnd in range(cfg.verify_rounds + 1):
-        seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg)
+        seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg, which=guesses)
         frame = _samples(dyn, cfg, seg, traj.t_release)
         # the last sample before the release first: the torque rate across the release is the braking's too
         joined = pd.concat([traj.frame.iloc[-1:], frame], ignore_index=True)
@@ -110,8 +102,9 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True) -> BrakingSegment
         binding=rounds[-1]["violations"])
 
 
-def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm) -> OnsetSegment:
-    """The reversed segment: the onset NLP from a held pose to the release state with negated velocities."""
+def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice) -> OnsetSegment:
+    """The reversed segment: the onset NLP from a held pose to the release state with negated velocities;
+    from `warm` (a verify round's re-solve) first, else from the generated guesses `which`."""
     op = onset_problem(dyn, cfg.braking_degree, cfg.braking_grid)
     q, v, a = prob.motion(sw, 1.0, traj.release_Y)
     v = -v
@@ -119,8 +112,11 @@ def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm) -> OnsetSegment:
     pvec = segment_parameters(dyn, op, cfg, sw.k, q, v, a, sw.params, margins, SEGMENT)
     t_range = (cfg.braking_duration_min, cfg.braking_duration_max)
     lbw, ubw = segment_bounds(cfg, op, t_range)
-    guesses = ([warm.w] if warm is not None else []) + segment_guesses(
-        cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None, t_range=t_range)
+    generated = segment_guesses(cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None,
+                                t_range=t_range)
+    guesses = [warm.w] + generated if warm is not None else generated[which]
+    if not guesses:     # `which` past the guesses (identical clipped ones are tried once)
+        raise PlanError(f"{cfg.source} [braking]: no braking guesses left to try", binding=[])
     solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_MAX_ITER))
     sol, st, statuses, ok = first_converged(op, solver, guesses, pvec, lbw, ubw)
     if not ok:

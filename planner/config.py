@@ -100,6 +100,10 @@ class PlannerConfig:
     braking_duration_max: float
     sample_rate: float
     verify_rounds: int           # verify-and-tighten rounds at the sample rate (api.py)
+    braking_release_horizons: tuple = ()   # s, tried in turn when no braking is found (api._brakeable_release)
+    # not a TOML field: the horizon of stage 2's after-release velocity row for the plan being made (0: one
+    # control period; stage2.after_release_horizon), set by api._brakeable_release from the one above
+    release_horizon: float = 0.0
     raw: dict = field(repr=False, default_factory=dict)
 
 
@@ -272,6 +276,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         braking_grid=_field("braking", "grid", int),
         braking_duration_min=_field("braking", "duration_min", float),
         braking_duration_max=_field("braking", "duration_max", float),
+        braking_release_horizons=tuple(_field("braking", "release_horizons", list)),
         sample_rate=_field("output", "sample_rate", float),
         verify_rounds=_field("output", "verify_rounds", int),
         raw=raw,
@@ -358,6 +363,10 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     if not 0 < c.braking_duration_min <= c.braking_duration_max:
         raise PlanError(f"{w('braking')}: need 0 < duration_min <= duration_max (got duration_min="
                         f"{c.braking_duration_min:g}, duration_max={c.braking_duration_max:g})")
+    if not all(0 < h <= 1 for h in c.braking_release_horizons):
+        # a horizon of 1 s at the release asks the release acceleration of every joint to be ~0 already
+        raise PlanError(f"{w('braking')}: every entry of release_horizons must be in (0, 1] s, got "
+                        f"{list(c.braking_release_horizons)}")
     if not 0 <= c.clearance_time < 1:
         raise PlanError(f"{w('release')}: clearance_time must be in [0, 1) s")
     if not 0 < c.charging_weight < 1:

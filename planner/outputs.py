@@ -48,7 +48,7 @@ def parameters_used(cfg, ks: float) -> dict:
 
 
 def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings, braking=None,
-                    no_braking=None) -> dict:
+                    no_braking=None, reshaped=None) -> dict:
     plant = dyn.plant
     names = column_names(dyn)
     vhc_rows = {names.get(n, n): [float(c) for c in row] for n, row in zip(dyn.vhc_names, sw.coeffs)}
@@ -106,7 +106,7 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         "solver": {"stage1": st1.solver, "stage2": sw.stats, "onset": onset.stats},
     }
     d["distance"]["k_search"] = _k_search(st1, attempts)
-    d["braking"] = _braking(dyn, cfg, braking, no_braking)
+    d["braking"] = _braking(dyn, cfg, braking, no_braking, reshaped)
     if rigid is not None:
         d["spring_vs_rigid"] = {
             "rigid_d_opt": _f(rigid.d_opt),
@@ -191,17 +191,25 @@ def plan_state(dyn, state: dict, names: dict) -> list[float]:
 PLAN_FILES = ("plan.json", "trajectory.csv", "braking.csv", "release.png")   # what a plan's folder holds (write_outputs)
 
 
-def _braking(dyn, cfg, braking, no_braking=None) -> dict:
+def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
     """plan.json's `braking`: the segment after the release (planner/braking.py), or why there is none
-    (`no_braking`: the PlanError of a search that found none, [braking] required = false)."""
+    (`no_braking`: the PlanError of a search that found none, [braking] required = false); `release_reshaped`:
+    the swings re-planned for a brakeable release (api._brakeable_release: each horizon tried, and the
+    distance of the plan before), absent where the first release had a braking."""
     if not cfg.braking_enabled:
         return {"enabled": False, "planned": False,
                 "reason": f"{cfg.source} [braking] enabled = false: the plan ends at the release"}
+    extra = {} if reshaped is None else {"release_reshaped": {
+        # the horizon of the release kept, None if the plan kept is the first (with or without its braking)
+        "horizon_s": _f(cfg.release_horizon) if cfg.release_horizon > 0 else None,
+        "distance_before": _f(reshaped["distance_before"]),
+        "tried": [{k: (_f(v) if isinstance(v, float) else v) for k, v in t.items()} for t in reshaped["tried"]]}}
     if braking is None:
-        return {"enabled": True, "planned": False, "reason": no_braking.reason, "binding": no_braking.binding}
+        return {"enabled": True, "planned": False, "reason": no_braking.reason, "binding": no_braking.binding,
+                **extra}
     names, plant = column_names(dyn), dyn.plant
     chk = braking.check
-    return {
+    return {**extra,
         "enabled": True, "planned": True, "file": "braking.csv", "t_start": _f(braking.t_release),
         "t_end": _f(braking.t_release + braking.duration), "duration": _f(braking.duration),
         "samples": int(len(braking.frame)),

@@ -669,6 +669,17 @@ def release_target_scale(cfg, ve_stage1: np.ndarray, vmax: np.ndarray) -> float:
     return scale
 
 
+def after_release_horizon(cfg) -> float:
+    """s: how long after the release the row "velocity one control period after the release" of (13) holds
+    the velocity limits, were the release acceleration kept: one control period (the tick after the release,
+    `[release] limit_after_release`), or `cfg.release_horizon` where that is longer. Why longer: a joint at
+    its velocity limit that is still speeding up at the release leaves no braking within the limits
+    (braking.py); over a horizon T the row asks qdd_e <= (vmax - qd_e) / T of it, i.e. a velocity at its peak
+    at the release. api._brakeable_release sets the horizon ([braking] release_horizons) when no braking of
+    the plan's release is found."""
+    return max(1.0 / cfg.sample_rate, cfg.release_horizon)
+
+
 def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
     """Parameter values and variable bounds of (13) for a stage-1 release state (shared by the joint
     charging + swing problem of charging.py): pv (by name), lbw, ubw, off (index of Ks in w), the
@@ -700,8 +711,9 @@ def swing_setup(prob, cfg, st1, p, y0_max, margins=None) -> dict:
         sigma=sigma, dscale=SPRING_TORQUE_SCALE, alpha_sign=1.0, p=p, qmin=lv["qmin"], qmax=lv["qmax"], vmax=lv["vmax"],
         taumax=lv["taumax"], ratemax=lv["ratemax"], acc0_min=cfg.start_acc_min if y0_max == 0 else -1e6,
         w_sec=cfg.secondary_weight, w_charge=cfg.charging_weight, sec_time=1.0 if cfg.secondary == "time" else 0.0,
-        guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"], dt_ctrl=1.0 / cfg.sample_rate,
-        vmax_after=lv["vmax"] * (1.0 if cfg.limit_after_release else UNBOUNDED_AFTER_RELEASE),
+        guard=cfg.guard, alpha_min=cfg.alpha_min, zmin=lv["zmin"], dt_ctrl=after_release_horizon(cfg),
+        vmax_after=lv["vmax"] * (1.0 if cfg.limit_after_release or cfg.release_horizon > 0
+                                 else UNBOUNDED_AFTER_RELEASE),
     )
     nw = prob.nlp["x"].numel()
     # bounds on the decision variables

@@ -124,6 +124,43 @@ def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
     the two together are one motion of the plant (check_limits: torques by the plant's inverse dynamics, every
     limit, no jump in position or velocity across the release), which ends at rest in a static equilibrium."""
     res, out = lwr_plan
+    check_braking(res, out)
+    assert "release_reshaped" not in res.plan["braking"]     # the default release has a braking as it is
+
+
+def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, tmp_path):
+    """At psi = 30 deg the first swing releases with every link at its velocity limit and still speeding up
+    (2.7-4.2 rad/s^2), and no braking within the limits follows. api._brakeable_release then solves the swing
+    again to the same release state with the velocity limits holding [braking] release_horizons after the
+    release at the release acceleration: the distance stays, the links at their limits no longer speed up
+    there, and the braking is found (check_braking: one motion within every limit, to rest)."""
+    c = small(base_cfg)
+    c["release"]["psi_deg"] = 30.0
+    out = tmp_path / "psi30"
+    res = plan(c, out_dir=out)
+    b = res.plan["braking"]
+    shaped = b["release_reshaped"]
+    assert shaped["horizon_s"] == c["braking"]["release_horizons"][0] and shaped["tried"][-1]["braking"]
+    assert res.distance == pytest.approx(shaped["distance_before"], rel=1e-4)
+    check_braking(res, out)
+    # the release as re-planned: a link within 1 % of its velocity limit accelerates outwards by at most
+    # (limit - velocity) / horizon (stage 2's row), instead of the first swing's 2.7-4.2 rad/s^2. The release
+    # acceleration from the two samples around t_e (continuous there), to 0.02 rad/s^2 for their jerk
+    before, after = res.trajectory.iloc[-1], pd.read_csv(out / "braking.csv", nrows=1).iloc[0]
+    f = (res.release["t_e"] - before["t"]) / (after["t"] - before["t"])
+    horizon, outwards = shaped["horizon_s"], 0
+    for i, vmax in enumerate(res.config.limits.qd_max, start=1):
+        v = res.release["state"][f"dq{i}"]
+        a = (1 - f) * before[f"ddq{i}"] + f * after[f"ddq{i}"]
+        if abs(v) > 0.99 * vmax:
+            assert np.sign(v) * a <= (vmax - abs(v)) / horizon + 0.02, (i, v, a)
+            outwards += 1
+    assert outwards >= 2
+
+
+def check_braking(res, out):
+    """The plan's braking (plan.json, braking.csv) continues its trajectory as one motion within every limit and
+    ends at rest holding plan.json's pose with its static torques."""
     b = res.plan["braking"]
     assert b["enabled"] and b["planned"] and b["file"] == "braking.csv"
     assert not b["verification"]["rounds"][-1]["violations"]
@@ -158,7 +195,7 @@ def test_no_braking_found_is_said_or_fails_the_plan_as_configured(base_cfg, tmp_
     from planner.__main__ import main
 
     c = small(base_cfg)
-    c["braking"].update({"duration_min": 0.05, "duration_max": 0.05, "required": False})
+    c["braking"].update({"duration_min": 0.05, "duration_max": 0.05, "required": False, "release_horizons": [0.01]})
     path = tmp_path / "short_braking.toml"
     path.write_text("\n".join(f"[{sec}]\n" + "\n".join(f"{k} = {_toml(v)}" for k, v in d.items())
                               for sec, d in c.items()) + "\n")
@@ -169,7 +206,11 @@ def test_no_braking_found_is_said_or_fails_the_plan_as_configured(base_cfg, tmp_
     assert b["enabled"] and not b["planned"] and "[braking]: no braking segment brings the arm" in b["reason"]
     assert "planner: warning: no braking after the release: " in err and b["binding"], err
     assert not (tmp_path / "out" / "braking.csv").exists() and (tmp_path / "out" / "trajectory.csv").exists()
-    c["braking"]["required"] = True
+    # the swing re-planned for a brakeable release did not help either (no stop fits in 50 ms): said, and the
+    # plan kept is the first
+    assert "nor after the swing to the same release was re-planned" in b["reason"]
+    assert b["release_reshaped"]["horizon_s"] is None and not b["release_reshaped"]["tried"][0]["braking"]
+    c["braking"].update({"required": True, "release_horizons": []})
     with pytest.raises(PlanError, match=r"\[braking\]: no braking segment brings the arm from its release state"):
         plan(c, out_dir=tmp_path / "required")
     assert not (tmp_path / "required").exists()
@@ -930,6 +971,9 @@ BAD_FIELDS = [
     ("braking", "duration_min", 4.0, r"\[braking\]: need 0 < duration_min <= duration_max \(got duration_min=4, "
                                      r"duration_max=3\)"),
     ("braking", "enabled", 1, r"\[braking\]: field 'enabled' must be bool, got 1"),
+    ("braking", "release_horizons", [0.01, 0.0], r"\[braking\]: every entry of release_horizons must be in \(0, 1\] s, "
+                                                 r"got \[0.01, 0.0\]"),
+    ("braking", "release_horizons", 0.01, r"\[braking\]: field 'release_horizons' must be a list of numbers"),
     ("charging", "weight", 1.0, r"\[charging\].*weight"),
     ("charging", "failed_max", 0, r"\[charging\].*failed_max"),
     ("charging", "charging_grid", 3, r"\[charging\].*charging_grid.*got 20, 3"),
