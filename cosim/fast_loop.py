@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from .fmu_plant import SimulationDiverged
+from .impedance_controller import non_finite_command
 from .loop import LoopLog, _diverged
 from .native import FastFunction
 
@@ -54,7 +55,10 @@ def controller_tick_function(robot_fn: ca.Function, n: int, n_out: int, stiffnes
     tau_add = ca.vertcat(*tau_add)
     raw = k * (q_ref - q_msr) - d * dq_msr + gravity + tau_add
     tmax = ca.DM(np.asarray(tau_max, float))
-    sat = ca.fmin(ca.fmax(raw, -tmax), tmax)
+    # a command that is not finite stays NaN (C's fmin/fmax would make a NaN -tau_max): the FMU refuses it, and
+    # the loop stops there (impedance_controller.TorqueCommandNotFinite)
+    finite = ca.fabs(raw) <= np.finfo(float).max
+    sat = ca.if_else(finite, ca.fmin(ca.fmax(raw, -tmax), tmax), np.nan)
     return ca.Function("controller_tick", [y, r, noise], [ca.vertcat(sat, raw, q_msr, dq_msr)])
 
 
@@ -93,7 +97,12 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
             arg[2] = z0 + k * zs
             res[0] = o0 + (k + delay_ticks) * os_
             cfun(*cargs)
-            set_in(*set_head, o0 + k * os_, *set_tail)
+            if set_in(*set_head, o0 + k * os_, *set_tail) > 1:    # fmi2/fmi3 Error: a non-finite command
+                raw = OUT[k, n:2 * n]
+                if not np.isfinite(raw).all():
+                    raise non_finite_command(raw, (k - delay_ticks) * h)
+                raise SimulationDiverged(f"the FMU refused the torque command applied from t = {k * h:.4f} s: "
+                                         f"{OUT[k, :n].tolist()} N m")
             status = step(*step_head, k * h, *step_tail)
             if status > 1:
                 raise SimulationDiverged(f"the simulation diverged: the FMU's step from t = {k * h:.4f} s failed "

@@ -16,6 +16,7 @@ Inputs (per tick):  JointCommand (q_ref, stiffness k, normalized damping xi, tau
 Output:             tau_cmd [N.m] per joint, after saturation, plus the unsaturated value
 Parameters:         tau_max (per joint, from plan.json), the robot model, h
 Timing (who applies tau_cmd when) is the master's business: see cosim/loop.py.
+A command that is not finite is not saturated but stops the run (`TorqueCommandNotFinite`, raised by the loops).
 """
 from __future__ import annotations
 
@@ -28,6 +29,21 @@ from .transport import JointCommand
 def damping_coefficient(stiffness: np.ndarray, xi: np.ndarray, inertia: np.ndarray) -> np.ndarray:
     """DLR single-joint damping design d = 2 xi sqrt(k m) [N.m.s/rad]."""
     return 2.0 * xi * np.sqrt(np.maximum(stiffness, 0.0) * inertia)
+
+
+class TorqueCommandNotFinite(RuntimeError):
+    """The law's torque command is NaN or infinite (a robot model or a plan gone wrong): the run stops at that
+    tick, before the command is applied. Why: saturating it would not help; C's fmin/fmax (the compiled tick)
+    turn a NaN into -tau_max, a full torque on a real arm, and the FMUs refuse a NaN input and keep the last."""
+
+
+def non_finite_command(raw: np.ndarray, t: float) -> TorqueCommandNotFinite:
+    """The error for torque command `raw` computed at time t, naming its joints."""
+    joints = [int(i) + 1 for i in np.flatnonzero(~np.isfinite(raw))]
+    return TorqueCommandNotFinite(
+        f"the controller's torque command of joint {', '.join(map(str, joints))} is not finite at t = {t:.4f} s "
+        f"(tau_raw = {np.asarray(raw).tolist()} N m), so the run stops before applying it: check the controller's "
+        "robot model (cosim [controller] and the plant's parameters) and the plan's torques (trajectory.csv)")
 
 
 class JointImpedanceLaw:

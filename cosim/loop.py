@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fmu_plant import SimulationDiverged
+from .impedance_controller import non_finite_command
 from .transport import JointStatus
 
 
@@ -94,6 +95,8 @@ def run_loop(plant, law, client, transport, sensors, n_ticks: int, h: float, del
             else:
                 last_cmd = rc
             tau, raw = torque(rc, q_msr, dq_msr)
+            if not np.isfinite(raw).all():
+                raise non_finite_command(raw, t)
             QM[k] = q_msr
             DQM[k] = dq_msr
             RAW[k] = raw

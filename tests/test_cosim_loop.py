@@ -255,3 +255,24 @@ def test_an_interrupt_swallowed_inside_cvodes_callback_is_raised_after_the_step(
             assert stop.value.code == 143
     finally:
         s.close()
+
+
+@pytest.mark.parametrize("loop", ["auto", "python"])
+def test_a_torque_command_that_is_not_finite_stops_the_run_before_it_is_applied(synplan, fmu_paths, loop):
+    """A NaN in the torques the client feeds forward (a plan or robot model gone wrong) makes the law's command NaN.
+    Saturated, the compiled tick's fmin/fmax made it -tau_max (a full torque), and the FMU refused a NaN input
+    and kept the last torque; now both loops stop at that tick with an error naming the joint and the time, and
+    every torque applied before it is finite."""
+    from cosim.impedance_controller import TorqueCommandNotFinite
+
+    s = _session(synplan, fmu_paths["cs"], loop=loop)
+    try:
+        s.plan.tau[40, 0] = np.nan
+        with pytest.raises(TorqueCommandNotFinite, match=r"torque command of joint 1 is not finite at t = 0\.03\d{2} s"
+                                                         r" .*the run stops before applying it") as e:
+            s.run()
+        assert s.loop_used == ("compiled" if loop == "auto" else "python")
+    finally:
+        s.close()
+    log = e.value.partial_log
+    assert 30 < log.ticks < 41 and np.isfinite(log.tau_applied).all() and np.isfinite(log.y).all()

@@ -128,12 +128,13 @@ def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
     assert "release_reshaped" not in res.plan["braking"]     # the default release has a braking as it is
 
 
-def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, tmp_path):
+def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, tmp_path, fmu_paths):
     """At psi = 30 deg the first swing releases with every link at its velocity limit and still speeding up
     (2.7-4.2 rad/s^2), and no braking within the limits follows. api._brakeable_release then solves the swing
     again to the same release state with the velocity limits holding [braking] release_horizons after the
     release at the release acceleration: the distance stays, the links at their limits no longer speed up
-    there, and the braking is found (check_braking: one motion within every limit, to rest)."""
+    there, and the braking is found (check_braking: one motion within every limit, to rest), and co-simulated
+    within every limit before and after the release."""
     c = small(base_cfg)
     c["release"]["psi_deg"] = 30.0
     out = tmp_path / "psi30"
@@ -156,6 +157,8 @@ def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, 
             assert np.sign(v) * a <= (vmax - abs(v)) / horizon + 0.02, (i, v, a)
             outwards += 1
     assert outwards >= 2
+    res.out_dir = out
+    check_co_simulation(res, fmu_paths)     # braking included: within every limit after the release too
 
 
 def check_braking(res, out):
@@ -400,6 +403,12 @@ def check_co_simulation(res, fmu_paths, config: str = "default.toml"):
     assert abs(m["distance_error_rel"]) <= 0.01, m["distance_error_rel"]
     assert {k: v["count"] for k, v in m["limit_violations"].items()} == dict.fromkeys(m["limit_violations"], 0), \
         m["limit_violations"]
+    # and after the release, where the plan has a braking (cosim [run] extra_time = "braking": it and 0.1 s of hold)
+    after = m["after_release"]
+    if res.plan["braking"]["planned"]:
+        assert after["braking_planned"]
+        assert {k: v["count"] for k, v in after["limit_violations"].items()} == \
+            dict.fromkeys(after["limit_violations"], 0), after["limit_violations"]
 
 
 @pytest.fixture(scope="module")
