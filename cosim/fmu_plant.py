@@ -32,9 +32,12 @@ Interface (`PlantSide`):
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import io
 import math
 import shutil
+import sys
 import tempfile
 import weakref
 import zipfile
@@ -137,13 +140,22 @@ class PlantSide:
             check_binary(Path(self._unzipdir) / member, self.path, member)
         except BinaryError as exc:
             raise FmuError(str(exc)) from None
+        logged = io.StringIO()
         try:
             with restored_cwd():
                 self.fmu = fmu_class(guid=self.md.guid, unzipDirectory=self._unzipdir,
                                      modelIdentifier=model_identifier, instanceName="plant")
-            self.fmu.instantiate()
+            # fmpy's logger prints the FMU's messages: kept here, so that a refused instantiation (a GUID of
+            # another build) says why in its own paragraph, not only in a line above fmpy's generic "Failed to
+            # instantiate model". Not our own callbacks: fmpy's message formatting keeps one logger per process
+            with contextlib.redirect_stdout(logged):
+                self.fmu.instantiate()
         except Exception as exc:
-            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}") from exc
+            said = [line.strip() for line in logged.getvalue().splitlines() if line.strip()]
+            raise FmuError(f"FMU {self.path}: cannot load/instantiate: {exc}"
+                           + (f" (the FMU logged: {'; '.join(said[-4:])})" if said else "")) from exc
+        finally:
+            sys.stdout.write(logged.getvalue())     # printed, as before
 
     def _reset_and_set(self, parameters: dict[str, float], start: dict[str, float], set_values) -> None:
         """Common start of reset(): check the names, reset a used instance, set parameters and start values.

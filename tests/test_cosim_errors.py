@@ -619,8 +619,12 @@ def test_failed_fmu_load_leaves_no_unzipped_copy(tmp_path, fmu_paths, monkeypatc
     monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     names = dict(input_names=["tau1", "tau2", "tau3"], output_names=["q1", "q2", "q3"], h=1e-3)
     cases = [
-        (_rewritten_fmu(fmu_paths["cs"], tmp_path / "guid.fmu", other_guid=True), "cannot load/instantiate"),
-        (_rewritten_fmu(fmu_paths["me"], tmp_path / "token.fmu", other_guid=True), "cannot load/instantiate"),
+        # the FMU's own log line in the error's paragraph, not only above fmpy's generic message
+        (_rewritten_fmu(fmu_paths["cs"], tmp_path / "guid.fmu", other_guid=True),
+         r"cannot load/instantiate: .*\(the FMU logged: \[ERROR\] LWRPitch\.LWR4PlusPitch: GUID does not match this "
+         r"binary\)"),
+        (_rewritten_fmu(fmu_paths["me"], tmp_path / "token.fmu", other_guid=True),
+         r"cannot load/instantiate: .*\(the FMU logged: \[ERROR\] .*instantiationToken does not match"),
         (_rewritten_fmu(fmu_paths["cs"], tmp_path / "nobin.fmu", drop_binaries=True), "has no binary"),
         (_rewritten_fmu(fmu_paths["cs"], tmp_path / "empty.fmu", binary_length=0), "file too short"),
         (_rewritten_fmu(fmu_paths["me"], tmp_path / "half.fmu", binary_length=3000), "is truncated"),
