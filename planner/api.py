@@ -651,7 +651,7 @@ def _brakeable_release(dyn, cfg, prob, p, done, quiet):
     horizons tried for plan.json (None if none was). With `[braking] required` no braking is a PlanError."""
     from .braking import plan_braking
 
-    sw, traj = done[1], done[3]
+    st1, sw, traj = done[0], done[1], done[3]
     # with horizons to try, this release first from its first guess only (the default plan's braking converges
     # from it): a release that has no braking ran every guess to its iteration cap (15 s at psi 30 deg); the
     # other guesses are tried last, after every re-planned release failed
@@ -666,7 +666,6 @@ def _brakeable_release(dyn, cfg, prob, p, done, quiet):
         entry = {"horizon_s": horizon, "braking": False}
         tried.append(entry)
         try:
-            st1 = done[0]
             resolved = _resolve_swing(prob, cfg_h, st1, p, sw, done[6]["swing"], quiet)
             if not _reached(resolved):
                 raise PlanError(f"its swing ends at Y_e/Y_target {resolved.Y_e / resolved.Y_target:.4f}, short "
@@ -686,7 +685,6 @@ def _brakeable_release(dyn, cfg, prob, p, done, quiet):
             return done, cfg, plan_braking(dyn, cfg, prob, sw, traj, quiet, guesses=slice(1, None)), None, reshaped
         except PlanError:
             pass
-    if tried:
         first = PlanError(f"{first.reason}; nor after the swing to the same release was re-planned with the joints "
                           f"at their velocity limits no longer speeding up there ([braking] release_horizons "
                           f"{list(cfg.braking_release_horizons)} s)", binding=first.binding)

@@ -288,7 +288,8 @@ class SwingProblem:
             ("guard", 1),
             ("alpha_min", 1),
             ("zmin", 1),                 # lowest height of the tool point and the moving joints
-            ("dt_ctrl", 1),              # control period (1 / sample rate)
+            ("dt_ctrl", 1),              # control period (1 / sample rate), or a longer horizon for a brakeable
+                                         # release (after_release_horizon)
             ("vmax_after", dyn.npos),    # velocity limits one control period after release
         )}
         self.P = P
