@@ -311,7 +311,7 @@ class CosimSession:
         return inner
 
     def run(self) -> RunResult:
-        if getattr(self.plant_side, "fmu", None) is None:     # it failed inside fmpy ('NoneType' ... setReal)
+        if self.closed:     # the FMU's instance is gone: it failed inside fmpy ('NoneType' ... setReal)
             raise CosimError(f"this session of {self.fmu_path} was closed: make a new CosimSession to run again")
         cfg, sc, plan = self.config, self.config.scenario, self.plan
         h = cfg.step
@@ -382,7 +382,10 @@ class CosimSession:
             return False
         return self.plant_side.raw_calls() is not None
 
+    closed = False      # set by close(); a plant side of another kind (benchmarks' ReferencePlant) has no `fmu`
+
     def close(self):
+        self.closed = True
         self.plant_side.close()
 
 

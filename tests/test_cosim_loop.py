@@ -237,6 +237,24 @@ def test_a_session_from_the_default_config_runs_the_cs_fmu_and_refuses_a_run_onc
         s.run()
 
 
+def test_a_session_runs_on_a_plant_side_of_another_kind(synplan, fmu_paths):
+    """benchmarks/bench_cosim.py runs the session on its CasADi reference plant (ReferencePlant, no FMU
+    instance): the check of a closed session looked for an FMU there and refused it, so `make bench` failed."""
+    from cosim.reference_plant import ReferencePlant
+
+    cfg = load_config(CONFIG, scenario="nominal", integrator="fmu")
+    cfg.progress = False
+    s = CosimSession(cfg, synplan, fmu_paths["cs"])
+    fmu_side = s.plant_side
+    s.plant_side = ReferencePlant(s.plant, cfg.plant["inputs"], s.output_names, cfg.step, tol=1e-9)
+    try:
+        ref = s.run()
+    finally:
+        s.plant_side = fmu_side
+        s.close()
+    assert abs(ref.metrics["distance_error_rel"]) < 1e-3
+
+
 def test_an_interrupt_swallowed_inside_cvodes_callback_is_raised_after_the_step(synplan, fmu_paths):
     # fmpy's CVODE calls back into Python through ctypes, which prints and drops an exception raised there: a
     # kill during a cvode run then ended with exit 0 (user test). The signal is recorded, and raised after the step
