@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .dynamics import column_names
+from .errors import PlanError
 
 MARGIN_EXTRA = 2e-3      # added to each excess when tightening, relative to the limit
 TOL = 1e-9               # relative tolerance of the check (round-off only)
@@ -66,6 +67,8 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
     V = np.array([fr["d" + names[n]].to_numpy() for n in plant.positions])
     A = np.array([fr[acc_name[n]].to_numpy() for n in plant.positions])
     ns = Q.shape[1]
+    _require_finite(fr, [names[n] for n in plant.positions] + ["d" + names[n] for n in plant.positions]
+                    + list(acc_name.values()) + list(plant.input_names) + ["t"])
     r0 = np.array(plant.residual.map(ns)(Q, V, A, np.zeros((dyn.nu, ns)), params))   # = S u at the samples
     tau = dyn.S_pinv @ r0
     passive = float(np.max(np.abs(dyn.B @ r0))) if ns else 0.0
@@ -120,6 +123,20 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
     ratios["lowest height [m]"] = float(H.min()) if H.size else float("nan")
     return SampleCheck(tau=tau, tau_rate=rate, passive_residual=passive, torque_mismatch=mismatch,
                        violations=out, worst_ratio=ratios)
+
+
+def _require_finite(frame, columns: list[str]) -> None:
+    """PlanError naming the first sample that is not finite. Why: every limit test below is a comparison, and a
+    NaN passes each one (NaN > limit is false), so a numerically broken sample would pass as within the limits."""
+    vals = frame[columns].to_numpy(dtype=float)
+    bad = ~np.isfinite(vals)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        t = frame["t"].iloc[row]
+        raise PlanError(f"the plan's samples are not finite: {columns[col]} = {vals[row, col]} at sample {row} "
+                        f"(t = {t:.4f} s, segment {frame['segment'].iloc[row]}), so no limit check can pass them; "
+                        "a numerically broken solution (time parametrisation or segment) is not a plan",
+                        binding=[f"{columns[col]} not finite"])
 
 
 def tighten(margins: dict, violations: list[Violation]) -> dict:

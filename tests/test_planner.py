@@ -128,6 +128,22 @@ def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
     assert "release_reshaped" not in res.plan["braking"]     # the default release has a braking as it is
 
 
+def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
+    """A NaN passes every limit comparison (NaN > limit is false): the 1 kHz check of the plan's own samples let
+    one through as within the limits; it is a PlanError naming the sample."""
+    from planner.verify import check_samples
+
+    res, _ = lwr_plan
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    params = plant.parameter_vector(res.parameters)
+    frame = res.trajectory.copy()
+    assert not check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params).violations
+    frame.loc[100, "dq2"] = np.nan
+    with pytest.raises(PlanError, match=r"samples are not finite: dq2 = nan at sample 100 \(t = 0\.1000 s"):
+        check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
+
+
 def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, tmp_path, fmu_paths):
     """At psi = 30 deg the first swing releases with every link at its velocity limit and still speeding up
     (2.7-4.2 rad/s^2), and no braking within the limits follows. api._brakeable_release then solves the swing
