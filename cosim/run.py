@@ -63,6 +63,9 @@ class RunResult:
 class CosimSession:
     """Plant model + plan + FMU, loaded once; `run()` as often as needed (module docstring)."""
 
+    closed = False      # set by close(), after which run() is refused (the plant side may be another kind than
+                        # an FMU's: benchmarks/bench_cosim.py runs its CasADi reference plant)
+
     def __init__(self, config: CosimConfig, plan_dir: str | Path, fmu_path: str | Path, plant=None,
                  modelica_dir: str | Path | None = None):
         from model import MODELICA_DIR, ModelicaError, load_plant
@@ -311,7 +314,7 @@ class CosimSession:
         return inner
 
     def run(self) -> RunResult:
-        if self.closed:     # the FMU's instance is gone: it failed inside fmpy ('NoneType' ... setReal)
+        if self.closed:     # the FMU's instance is gone: run() failed inside fmpy ('NoneType' ... setReal)
             raise CosimError(f"this session of {self.fmu_path} was closed: make a new CosimSession to run again")
         cfg, sc, plan = self.config, self.config.scenario, self.plan
         h = cfg.step
@@ -381,8 +384,6 @@ class CosimSession:
         if self.config.loop == "python" or type(transport) is not DirectTransport or compiler() is None:
             return False
         return self.plant_side.raw_calls() is not None
-
-    closed = False      # set by close(); a plant side of another kind (benchmarks' ReferencePlant) has no `fmu`
 
     def close(self):
         self.closed = True
