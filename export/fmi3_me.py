@@ -7,6 +7,7 @@ standard FMI 3.0:
 
 - CasADi's internal `__assign__<name>__` variables (not legal under the
   'structured' naming convention, and not meant for importers) are removed;
+- start values are written to full precision (CasADi's have 6 significant digits);
 - derivatives get units and descriptions, <UnitDefinitions> lists every unit
   used, and <DefaultExperiment> comes from the model's experiment annotation;
 - <ModelStructure> is rewritten from the plant's Jacobian sparsity
@@ -498,6 +499,13 @@ def repair_model_description(path: Path, plant) -> None:
     missing = [v.name for v in plant.states + plant.inputs + plant.parameters + plant.outputs if v.name not in vr]
     if missing:
         raise ExportError(f"{path}: CasADi did not export the variables {missing}")
+
+    # CasADi writes start values with 6 significant digits (0.0189018 for 0.01890178690344062): an importer that
+    # applies them, as FMI tools do, would simulate another plant than the binary's own start values
+    for v in plant.parameters:
+        by_name[v.name].set("start", repr(float(v.value)))
+    for v in plant.states:
+        by_name[v.name].set("start", repr(float(v.start)))
 
     independent = next((el for el in mv if el.get("causality") == "independent"), None)
     if independent is not None:
