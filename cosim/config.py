@@ -23,7 +23,8 @@ class ConfigError(ValueError):
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "default.toml"   # documents every field
 
 
-RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress"}
+RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress",
+            "release_payload"}
 PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
               "parameter_names", "fmu_parameters"}
 CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
@@ -67,6 +68,7 @@ class CosimConfig:
     loop: str
     extra_time: float | str     # s simulated after the release, or "braking" (CosimSession.time_after_release)
     progress: bool
+    release_payload: bool       # the plan's payload (plan.json release.payload) leaves the plant at the release
     plant: dict
     controller: dict
     ball: dict
@@ -217,6 +219,8 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     release = run["release"]
     if release not in ("time", "theta"):
         raise ConfigError(f"{path}: [run] release must be \"time\" or \"theta\", got {release!r}")
+    if not isinstance(run["release_payload"], bool):
+        raise ConfigError(f"{path}: [run] release_payload must be true or false, got {run['release_payload']!r}")
     loop = run["loop"]
     if loop not in ("auto", "python"):
         raise ConfigError(f"{path}: [run] loop must be \"auto\" (compiled controller tick when the transport is direct) "
@@ -241,6 +245,6 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         cvode_rtol=float(_number(path, "run", "cvode_rtol", run["cvode_rtol"], 1e-14, 1e-2)),
         release=release, loop=loop,
         extra_time=_extra_time(path, run["extra_time"]),
-        progress=bool(run["progress"]),
+        progress=bool(run["progress"]), release_payload=run["release_payload"],
         plant=plant, controller=ctrl, ball=ball, bus=bus, scenarios=list(scenarios),
     )

@@ -64,7 +64,7 @@ def controller_tick_function(robot_fn: ca.Function, n: int, n_out: int, stiffnes
 
 def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows: np.ndarray, n_ticks: int,
                   h: float, delay_ticks: int, initial_torque: np.ndarray, n: int,
-                  divergence_bound: tuple[np.ndarray, np.ndarray], progress: bool = False) -> LoopLog:
+                  divergence_bound: tuple[np.ndarray, np.ndarray], progress: bool = False, release=None) -> LoopLog:
     calls = plant.raw_calls()
     if calls is None:
         raise ValueError("this plant side has no raw calls (use cosim/loop.py)")
@@ -88,6 +88,7 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
     o0, os_ = OUT.ctypes.data, OUT.strides[0]
     q_bound, dq_bound = divergence_bound
     report_every = max(n_ticks // 10, 1) if progress else 0
+    release_due = release.due if release is not None else None     # the payload's release (payload_release.py)
     wall = time.perf_counter()
     k = 0
     try:
@@ -108,6 +109,9 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
                 raise SimulationDiverged(f"the simulation diverged: the FMU's step from t = {k * h:.4f} s failed "
                                          f"(FMI status {status}; non-finite state or integrator failure)")
             get_out(*get_head, y0 + (k + 1) * ys, *get_tail)
+            if release_due is not None and release_due(k + 1, Y[k + 1]):
+                release.apply(plant, k + 1)
+                release_due = None
             if k % 16 == 15:
                 row = Y[k + 1]
                 if not (np.all(np.abs(row[:n]) < q_bound) and np.all(np.abs(row[n:2 * n]) < dq_bound)):

@@ -171,6 +171,16 @@ class PlantSide:
         if names:
             set_values(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
 
+    def check_tunable(self, names: list[str]) -> None:
+        """FmuError unless every name is a parameter that may be set during the run (variability="tunable"):
+        a payload released mid-run (cosim/payload_release.py)."""
+        self.require(names, "parameter")
+        fixed = [f"{n} (causality {self.variables[n].causality}, variability {self.variables[n].variability})"
+                 for n in names if self.variables[n].causality != "parameter"
+                 or self.variables[n].variability != "tunable"]
+        if fixed:
+            raise FmuError(f"FMU {self.path}: {fixed} cannot be set during the run (a tunable parameter is needed)")
+
     def _check_declared_ranges(self, values: dict[str, float]) -> None:
         """FmuError naming every value outside its variable's min/max in the FMU's modelDescription: the FMU
         would refuse it mid-run (ours do) or, from another tool, simulate a plant that is none."""
@@ -250,6 +260,15 @@ class CoSimulationPlant(PlantSide):
         self._initialised = True
         self.time = 0.0
         self._read_outputs()
+
+    def set_parameters(self, values: dict[str, float]) -> None:
+        """Tunable parameters (check_tunable), set between two communication steps (FMI 2.0 CS)."""
+        self._check_declared_ranges(values)
+        try:
+            self.fmu.setReal(list(self.value_references(list(values))), [float(v) for v in values.values()])
+        except Exception as exc:    # noqa: BLE001 - fmpy raises on an error status
+            raise FmuError(f"FMU {self.path}: fmi2SetReal of the parameters {values} refused at t = {self.time:g} s "
+                           f"({exc})") from exc
 
     def _read_outputs(self):
         if self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out) > 1:
@@ -352,6 +371,22 @@ class ModelExchangePlant(PlantSide):
         self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
         if self.integrator == "cvode":
             self._make_cvode()
+
+    def set_parameters(self, values: dict[str, float]) -> None:
+        """Tunable parameters (check_tunable), set in Event Mode (FMI 3.0 ME: not in Continuous-Time Mode), then
+        back to Continuous-Time Mode; the master's state x is unchanged (it sets it at every derivative)."""
+        self._check_declared_ranges(values)
+        fmu = self.fmu
+        fmu.enterEventMode()
+        fmu.setFloat64(list(self.value_references(list(values))), [float(v) for v in values.values()])
+        while True:
+            need_update, terminate, *_ = fmu.updateDiscreteStates()
+            if terminate:
+                raise FmuError(f"FMU {self.path} asked to terminate after its parameters {values} were set at "
+                               f"t = {self.time:g} s")
+            if not need_update:
+                break
+        fmu.enterContinuousTimeMode()
 
     def set_inputs(self, u: np.ndarray) -> None:
         self.inputs[:] = u

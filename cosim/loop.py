@@ -14,7 +14,8 @@ Timing of tick k (t_k = k h):
   6. the plant FMU advances one communication step h.
 
 Inputs: a PlantSide (cosim/fmu_plant.py), a JointImpedanceLaw, a PitchClient, a Transport,
-JointSensors, the number of ticks, d, the initial torque. Output: `LoopLog` arrays
+JointSensors, the number of ticks, d, the initial torque, and the payload's release (cosim/payload_release.py,
+checked after every step; None: the plant keeps its payload). Output: `LoopLog` arrays
 (1 kHz): plant outputs at every tick (n_ticks + 1 rows), measured values, commanded
 (raw and saturated) and applied torques, lost-packet flags, wall time.
 A non-finite output or a state far outside the limits stops the loop with `SimulationDiverged`.
@@ -48,7 +49,7 @@ class LoopLog:
 
 def run_loop(plant, law, client, transport, sensors, n_ticks: int, h: float, delay_ticks: int,
              initial_torque: np.ndarray, n_joints: int, elastic_joints: list[int], spring_slice: slice,
-             divergence_bound: tuple[np.ndarray, np.ndarray], progress: bool = False) -> LoopLog:
+             divergence_bound: tuple[np.ndarray, np.ndarray], progress: bool = False, release=None) -> LoopLog:
     n = n_joints
     n_out = len(plant.outputs)
     Y = np.empty((n_ticks + 1, n_out))
@@ -68,6 +69,7 @@ def run_loop(plant, law, client, transport, sensors, n_ticks: int, h: float, del
     exchange_status, exchange_command = transport.exchange_status, transport.exchange_command
     command, torque = client.command, law.torque
     set_inputs, step = plant.set_inputs, plant.step
+    release_due = release.due if release is not None else None     # the payload's release (payload_release.py)
 
     # the command the robot holds before the first one arrives: the plan's start pose
     q0, dq0 = measure(0, out[q_sl], out[dq_sl])
@@ -104,6 +106,9 @@ def run_loop(plant, law, client, transport, sensors, n_ticks: int, h: float, del
             U[k + delay_ticks] = tau
             set_inputs(U[k])
             step()
+            if release_due is not None and release_due(k + 1, out):
+                release.apply(plant, k + 1)
+                release_due = None
             if k % 16 == 0:
                 if not (np.all(np.abs(out[q_sl]) < q_bound) and np.all(np.abs(out[dq_sl]) < dq_bound)):
                     _diverged(out, n, q_bound, dq_bound, (k + 1) * h)

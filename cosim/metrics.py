@@ -18,6 +18,8 @@ Outputs (dict, JSON-ready):
   braking segment was played there): the same limit checks over the time simulated after
   the release, the time the client's hold began, and `stopped_early`, why the simulation of that time ended
   before its end (the arm far outside its range: `stopped_early` of compute_metrics);
+- payload: the ball's mass that left the plant at the release (cosim/payload_release.py: its parameter, mass,
+  the release rule and the time it was set to 0), None where the plant keeps it;
 - realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
   FMU kind and integrator (with its own setting: RK4 substeps or the CVODE tolerance).
 """
@@ -180,7 +182,8 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     return viol
 
 
-def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters, stopped_early=None) -> dict:
+def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters, stopped_early=None,
+                    payload=None) -> dict:
     cfg, plan, L = session.config, session.plan, session.layout
     n = plan.n_joints
     k_rel = release["tick"] + 1
@@ -244,6 +247,9 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "plan_sample_rate_hz": float(1.0 / np.median(np.diff(plan.t))),
         # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
         # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
+        # the ball's mass in the plant, set to 0 at the release (cosim/payload_release.py); None: the plan names no
+        # payload, or [run] release_payload = false (the plant keeps it)
+        "payload": payload,
         "braking": {"planned": plan.braking_end is not None, "end_s": plan.braking_end,
                     "reason": (plan.raw.get("braking") or {}).get("reason") if plan.braking_end is None else None},
         "after_release": None if after is None else {

@@ -17,14 +17,15 @@ The feed-forward torque is sampled `lookahead_ticks` ahead (default 1.5 = the kn
 plus half a zero-order-hold step), which centres each held torque on the interval it acts on.
 
 After `hold_after` the reference is a hold of the planned pose there: q_ref = q_plan(hold_after), dq_ref = 0, and
-the feed-forward torque the static gravity torque G(q_ref) of that pose. `hold_after` is the end of the plan's
+the feed-forward torque the static gravity torque G(q_ref) of that pose, by `hold_model` (the robot model after
+the release: without the ball where it left the plant, cosim/payload_release.py). `hold_after` is the end of the plan's
 braking segment (braking.csv: the arm at rest, planner/braking.py), or, without one, the end of the release window:
 then the hold is what the client commands after the throw, not a planned motion.
 
 Inputs:  tick k, JointStatus (q_msr, dq_msr, tau_msr) or None
 Output:  JointCommand (q_ref, stiffness, damping, tau_add)
 Parameters: the plan (t, q, dq, tau), stiffness, damping_ratio, compliant mask, feedforward,
-            lookahead_ticks, h, hold_after, and the robot model (gravity, inertias).
+            lookahead_ticks, h, hold_after, the robot model (gravity, inertias) and the one of the hold.
 """
 from __future__ import annotations
 
@@ -43,8 +44,9 @@ def sample(t_plan: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
 class PitchClient:
     def __init__(self, model: RobotModel, t_plan, q_plan, dq_plan, tau_plan, n_ticks: int, h: float,
                  stiffness, damping_ratio, compliant, feedforward: bool = True, lookahead_ticks: float = 1.5,
-                 hold_after: float | None = None):
+                 hold_after: float | None = None, hold_model: RobotModel | None = None):
         self.model = model
+        self.hold_model = hold_model if hold_model is not None else model
         self.t_plan, self.hold_after = np.asarray(t_plan, dtype=float), hold_after
         self.q_hold = None if hold_after is None else sample(self.t_plan, q_plan, np.array([hold_after]))[0]
         t = np.arange(n_ticks) * h
@@ -73,7 +75,7 @@ class PitchClient:
         link's gravity torque)."""
         out = sample(self.t_plan, tau, t + lookahead)
         if self.hold_after is not None and np.any(t > self.hold_after):
-            out[t > self.hold_after] = self.model.evaluate(self.q_hold.copy())[0]
+            out[t > self.hold_after] = self.hold_model.evaluate(self.q_hold.copy())[0]
         return out
 
     def command(self, k: int, status: JointStatus | None) -> JointCommand:

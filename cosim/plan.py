@@ -5,7 +5,8 @@ Input: a plan directory (written by `python -m planner`):
   (motor angle/velocity of each elastic joint j), tau1..taun (planned motor torques);
 - plan.json: plant model name, plant parameter values used (e.g. the optimised wrist.Ks),
   release instant and state (eq. (2)-(4)), theta_e and psi (eq. (16)), the limits used,
-  the planned distance.
+  the planned distance, and the payload that leaves the arm at the release (release.payload: the plant
+  parameter of the ball's mass, cosim/payload_release.py; null or absent: none).
 Output: a `Plan` (arrays in SI units, radians) checked against the CasADi plant:
 model name, parameter names and declared ranges, joint count. Anything the reader cannot use
 raises `PlanMismatch` naming the file and the field, column or line, before any run:
@@ -84,6 +85,7 @@ class Plan:
     braking_end: float | None = None  # the time at rest after the braking segment (braking.csv); None: none planned
     pitch_samples: int | None = None  # the samples up to the release (trajectory.csv's); the rest are braking.csv's
     parameters_field: str = "parameters"  # the plan.json field the parameters were read from (for messages)
+    payload: dict | None = None  # {"parameter", "mass"}: what leaves the arm at the release (plan.json release.payload)
 
     @property
     def n_joints(self) -> int:
@@ -446,6 +448,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
         theta_e=theta_e, planned_distance=planned,
         limits=_limits(raw, n, len(motors), where), raw=raw, parameters_field=params_key,
     )
+    plan.payload = _payload(rel.get("payload"), where)
     if "segment" in cols:
         plan.swing = np.r_[df["segment"].to_numpy() == "swing", np.zeros(len(t) - n_trajectory, bool)]
     plan.pitch_samples = n_trajectory
@@ -470,6 +473,20 @@ def chain_geometry(plant, params: dict, n: int) -> tuple[np.ndarray, float]:
     return lengths, float(p[names.index("z0")]) if "z0" in names else 0.0
 
 
+def _payload(raw, where: str) -> dict | None:
+    """plan.json release.payload: null/absent (nothing leaves the arm; plans before it), or the plant parameter of
+    the mass that leaves at the release and its value before (the planner's [plant] payload_parameter)."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict) or not isinstance(raw.get("parameter"), str) or not raw["parameter"]:
+        raise PlanMismatch(f"{where}: release.payload must be null or an object {{\"parameter\": name of a plant "
+                           f"parameter, \"mass\": kg}}, got {_show(raw)}")
+    mass = _number(raw.get("mass"), where, "release.payload.mass")
+    if mass < 0:
+        raise PlanMismatch(f"{where}: release.payload.mass must be >= 0 kg, got {mass:g}")
+    return {"parameter": raw["parameter"], "mass": mass}
+
+
 def check_against_plant(plan: Plan, plant) -> None:
     """The plan must be for this plant: same model, known parameter names, same number of joints and motors."""
     where = str(plan.directory / "plan.json")
@@ -478,6 +495,9 @@ def check_against_plant(plan: Plan, plant) -> None:
     unknown = sorted(set(plan.parameters) - set(plant.parameter_names))
     if unknown:
         raise PlanMismatch(f"{where}: parameters {unknown} are not parameters of {plant.name}")
+    if plan.payload is not None and plan.payload["parameter"] not in plant.parameter_names:
+        raise PlanMismatch(f"{where}: release.payload.parameter '{plan.payload['parameter']}' is not a parameter of "
+                           f"{plant.name}")
     bad = plant.out_of_range(plan.parameters)
     if bad:
         # a negative or NaN Ks is not a plant: the FMU would take it, the controller's model refused it mid-setup

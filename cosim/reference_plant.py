@@ -44,6 +44,18 @@ class ReferencePlant:
         self.time = 0.0
         self._update_outputs()
 
+    def check_tunable(self, names: list[str]) -> None:
+        """Every plant parameter may be set during the run here (FmuPlant.check_tunable's counterpart)."""
+        missing = [n for n in names if n not in self.plant.parameter_names]
+        if missing:
+            raise ValueError(f"plant {self.plant.name} has no parameters {missing}")
+
+    def set_parameters(self, values: dict[str, float]) -> None:
+        """Parameters changed during the run (a payload's release, cosim/payload_release.py)."""
+        self.check_tunable(list(values))
+        for name, v in values.items():
+            self.p[self.plant.parameter_names.index(name)] = float(v)
+
     def _update_outputs(self):
         y = np.array(self.plant.output(self.x, self.u, self.p)).ravel()
         self.outputs[:] = y[self._y_idx]

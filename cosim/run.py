@@ -27,7 +27,7 @@ from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
 from .pitch_client import PitchClient
-from .plan import Plan, load_plan
+from .plan import Plan, chain_geometry, load_plan, path_variable
 from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
 
@@ -109,8 +109,37 @@ class CosimSession:
         self.plant_side: PlantSide = open_plant(
             self.fmu_path, pc["inputs"], names, config.step, integrator=integ, substeps=config.substeps,
             rtol=config.cvode_rtol, expected_model=self.plant.name, expected_states=len(self.plant.state_names))
-        # the controller's own model of the robot: the planner's parameters (e.g. its Ks)
+        # the controller's own model of the robot: the planner's parameters (e.g. its Ks). The robot's impedance law
+        # adds its gravity torques G(q_msr) and the client subtracts the same, so the ball's share cancels; the
+        # hold after the release feeds forward G(q_hold) of the arm without the ball where it left the plant
         self.robot_model = RobotModel(self.plant, self.plan.parameters, links, drives)
+        pay = self.plan.payload
+        self.hold_model = (RobotModel(self.plant, {**self.plan.parameters, pay["parameter"]: 0.0}, links, drives)
+                           if pay is not None and config.release_payload else self.robot_model)
+        release = self.payload_release()
+        if release is not None:
+            try:    # before any run: an FMU whose payload parameter cannot be set mid-run is refused here
+                release.check(self.plant_side)
+            except BaseException:
+                self.plant_side.close()
+                raise
+
+    def payload_release(self):
+        """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at
+        the release; None if the plan names none or [run] release_payload = false."""
+        from .payload_release import PayloadRelease
+
+        plan, cfg = self.plan, self.config
+        if plan.payload is None or not cfg.release_payload:
+            return None
+        name = cfg.plant.get("parameter_names", {}).get(plan.payload["parameter"], plan.payload["parameter"])
+        lengths, z0 = chain_geometry(self.plant, plan.parameters, plan.n_joints)
+        q_slice = self.layout["q"]
+
+        def theta_of(y):    # for [run] release = "theta": the rule of metrics.release_state
+            return float(path_variable(y[None, q_slice], plan.psi, lengths, z0)[0])
+        return PayloadRelease(name, plan.payload["mass"], cfg.release, plan.release_time, cfg.step, plan.theta_e,
+                              theta_of)
 
     def _link_of_motor(self, motor: str) -> str:
         """The link coordinate whose spring the motor drives: the link coordinate with no drive of its own."""
@@ -327,7 +356,7 @@ class CosimSession:
         hold_after = self.hold_after()
         client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, tau_ff, n_ticks, h, ctrl["stiffness"],
                              ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"],
-                             hold_after=hold_after)
+                             hold_after=hold_after, hold_model=self.hold_model)
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
         transport = self.make_transport(n_ticks)
         lim = plan.limits
@@ -337,6 +366,7 @@ class CosimSession:
         progress = cfg.progress and n_ticks >= 5000
         self.loop_used = "python"
         stopped_early = None        # why the time after the release ended before its end, if it did
+        release = self.payload_release()
         try:
             if self._fast_loop_applies(transport):
                 from .fast_loop import controller_tick_function, run_fast_loop
@@ -347,10 +377,11 @@ class CosimSession:
                     ctrl["compliant"], ctrl["feedforward"], plan.limits.tau_max, sc.encoder_resolution)
                 log = run_fast_loop(self.plant_side, tick_fn, np.hstack([client.q_ref, client.dq_ref, client.tau_ref]),
                                     np.hstack([sensors._nq, sensors._ndq]), n_ticks, h, delay, plan.tau[0], self.n,
-                                    (q_bound, dq_bound), progress=progress)
+                                    (q_bound, dq_bound), progress=progress, release=release)
             else:
                 log = run_loop(self.plant_side, law, client, transport, sensors, n_ticks, h, delay, plan.tau[0], self.n,
-                               self.elastic_joints, self.layout["spring"], (q_bound, dq_bound), progress=progress)
+                               self.elastic_joints, self.layout["spring"], (q_bound, dq_bound), progress=progress,
+                               release=release)
         except SimulationDiverged as exc:
             # the arm after the release ([run] extra_time) leaving its range by far ends the simulation there, not
             # the run: the pitch is done, and no braking is planned (a free-spinning wrist failed 1.5 s runs)
@@ -372,8 +403,9 @@ class CosimSession:
                "tau": client.torque_reference(plan.tau, t)}
         from .metrics import compute_metrics, release_state
 
+        payload = release.summary() if release is not None else None
         release = release_state(self, log, t)
-        metrics = compute_metrics(self, log, t, ref, release, transport_stats, params, stopped_early)
+        metrics = compute_metrics(self, log, t, ref, release, transport_stats, params, stopped_early, payload)
         return RunResult(cfg, plan, log, t, ref, release, metrics, self.output_names, self.layout, params)
 
     def _fast_loop_applies(self, transport) -> bool:

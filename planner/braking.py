@@ -12,10 +12,16 @@ q(t) is a motion under the torques u(t) exactly when q(T - t) is one under u(T -
 the release state (q_e, qd_e, qdd_e) to a held pose is therefore an onset from a held pose to
 (q_e, -qd_e, qdd_e), played backwards; velocities and torque rates change sign, and their limits are
 symmetric. The release state is the swing's at theta_e (eq. (7a)-(7c), thetadd from (8a)) with thetad^2 from
-the fine re-integration, as in trajectory.csv. Link and motor q, qd, qdd match there, so the torques are
-continuous at the release; the end is a static equilibrium (the held pose: the first four derivatives
-zero), whose gravity torques the robot then holds. The ball's mass stays in the last link's (the plant has
-no release event), in the plan and in the co-simulation alike.
+the fine re-integration, as in trajectory.csv. The end is a static equilibrium (the held pose: the first
+four derivatives zero), whose gravity torques the robot then holds.
+
+The ball leaves at the release (`[plant] payload_parameter`, the plant's m_tip: a point mass at the tool
+point): the segment is planned on the plant with that parameter 0 (`after_release_parameters`). Positions,
+velocities and the motor's state are continuous across the release, and so are the torques, which the
+drives cannot step: the torques that accelerated the arm with the ball, u_e, accelerate it without the ball
+from the release on, M(q_e, p') qdd_e' = S u_e - C(q_e, qd_e, p') qd_e - G(q_e, p') - K (`released_acceleration`).
+The segment starts from that qdd_e', and its torques at the release are u_e. Without a payload parameter
+qdd_e' = qdd_e (the arm keeps its load).
 
 Limits (positions, link and motor velocities, torques, torque rates, heights >= z_min): at the checkpoints
 in the NLP, then at every sample (`[output] sample_rate`) on the plant (verify.check_samples), the pair of
@@ -58,6 +64,7 @@ class BrakingSegment:
     held_pose: np.ndarray           # full coordinates at rest, where the braking ends
     held_torques: np.ndarray        # the inputs that hold it (static equilibrium)
     reversed_onset: OnsetSegment    # the NLP's solution, whose time runs backwards
+    parameters: np.ndarray          # the plant parameters it was planned with (the payload gone: after_release_parameters)
     frame: pd.DataFrame             # the samples after the release (braking.csv)
     check: SampleCheck
     rounds: list
@@ -74,26 +81,50 @@ def after_release(reversed_onset: OnsetSegment, t):
     return q, -v, a, tau, -taud
 
 
+def after_release_parameters(dyn, cfg, p) -> np.ndarray:
+    """The plant parameters after the release: `p` with `[plant] payload_parameter` (the thrown ball's mass) 0."""
+    out = np.array(p, dtype=float).ravel()
+    if cfg.payload_parameter:
+        out[dyn.plant.parameter_names.index(cfg.payload_parameter)] = 0.0
+    return out
+
+
+def released_acceleration(dyn, q, v, a, p_before, p_after) -> np.ndarray:
+    """qdd just after the release (module doc): the torques u_e that give `a` with the payload (p_before) are
+    continuous across the release, so M(q, p_after) qdd = S u_e - C(q, v, p_after) v - G(q, p_after) - K, with
+    S u_e the residual's value with the payload (the passive row holds there, B^T S = 0)."""
+    if np.array_equal(p_before, p_after):
+        return np.asarray(a, dtype=float)
+    s_u = (np.array(dyn.mass(q, p_before)) @ a + np.array(dyn.bias(q, v, p_before)).ravel()
+           + np.array(dyn.gravity_spring(q, p_before)).ravel())
+    rhs = s_u - np.array(dyn.bias(q, v, p_after)).ravel() - np.array(dyn.gravity_spring(q, p_after)).ravel()
+    return np.linalg.solve(np.array(dyn.mass(q, p_after)), rhs)
+
+
 def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = slice(None)) -> BrakingSegment:
     """The braking segment after the release of swing `sw` (module doc), checked at the sample rate on the
     plant; PlanError, naming the binding limits, if no segment is found or its samples stay over a limit.
     `guesses`: which of the generated guesses the first solve tries (all; api._brakeable_release tries the
     first, then re-plans the release, and the others only if no re-planned release has a braking)."""
     margins, rounds, seg = zero_margins(dyn), [], None
+    p_after = after_release_parameters(dyn, cfg, sw.params)
     for rnd in range(cfg.verify_rounds + 1):
-        seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg, which=guesses)
+        seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg, which=guesses, p_after=p_after)
         frame = _samples(dyn, cfg, seg, traj.t_release)
-        # the last sample before the release first: the torque rate across the release is the braking's too
+        # the last sample before the release first: the torque rate across the release is the braking's too;
+        # that sample is the swing's, with the payload
         joined = pd.concat([traj.frame.iloc[-1:], frame], ignore_index=True)
-        chk = check_samples(dyn, cfg, sw.k, SimpleNamespace(frame=joined), sw.params, tick_after_end=False)
+        params = np.column_stack([sw.params] + [p_after] * len(frame))
+        chk = check_samples(dyn, cfg, sw.k, SimpleNamespace(frame=joined), params, tick_after_end=False)
         over = [v for v in chk.violations if v.segment == SEGMENT]
         rounds.append({"round": rnd, "violations": [v.describe() for v in over], "duration": seg.duration,
                        "iterations": seg.stats["iterations"]})
         if not over:
             held = np.array(dyn.inverse_dynamics(seg.held_pose, np.zeros(dyn.npos), np.zeros(dyn.npos),
-                                                 sw.params)).ravel()
+                                                 p_after)).ravel()
             return BrakingSegment(duration=seg.duration, t_release=traj.t_release, held_pose=seg.held_pose,
-                                  held_torques=held, reversed_onset=seg, frame=frame, check=chk, rounds=rounds)
+                                  held_torques=held, reversed_onset=seg, parameters=p_after, frame=frame, check=chk,
+                                  rounds=rounds)
         margins = tighten(margins, over)
     raise PlanError(
         f"{cfg.source} [braking]: the braking segment after the release still exceeds limits at "
@@ -102,14 +133,16 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
         binding=rounds[-1]["violations"])
 
 
-def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice) -> OnsetSegment:
-    """The reversed segment: the onset NLP from a held pose to the release state with negated velocities;
-    from `warm` (a verify round's re-solve) first, else from the generated guesses `which`."""
+def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice, p_after) -> OnsetSegment:
+    """The reversed segment on the plant of `p_after`: the onset NLP from a held pose to the release state with
+    negated velocities and the acceleration after the release; from `warm` (a verify round's re-solve) first,
+    else from the generated guesses `which`."""
     op = onset_problem(dyn, cfg.braking_degree, cfg.braking_grid)
     q, v, a = prob.motion(sw, 1.0, traj.release_Y)
+    a = released_acceleration(dyn, q, v, a, sw.params, p_after)
     v = -v
     L = dyn.link_idx
-    pvec = segment_parameters(dyn, op, cfg, sw.k, q, v, a, sw.params, margins, SEGMENT)
+    pvec = segment_parameters(dyn, op, cfg, sw.k, q, v, a, p_after, margins, SEGMENT)
     t_range = (cfg.braking_duration_min, cfg.braking_duration_max)
     lbw, ubw = segment_bounds(cfg, op, t_range)
     generated = segment_guesses(cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None,
@@ -126,8 +159,7 @@ def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice) -> Onse
             f"stop: [release] velocity_margin (0.005 did at psi 30 deg); [braking] enabled = false plans no stop",
             binding=violated_blocks(op, np.array(sol["g"]).ravel()) or
             ["duration bounds [braking] duration_min/duration_max"])
-    return segment_from_solution(op, np.array(sol["x"]).ravel(), pvec, sw.params, SEGMENT, 0.0, st, float(sol["f"]),
-                                 q)
+    return segment_from_solution(op, np.array(sol["x"]).ravel(), pvec, p_after, SEGMENT, 0.0, st, float(sol["f"]), q)
 
 
 def _samples(dyn, cfg, seg: OnsetSegment, t_release: float) -> pd.DataFrame:

@@ -47,6 +47,8 @@ class PlannerConfig:
     model: str
     stiffness_parameter: str
     gravity_parameter: str
+    payload_parameter: str       # the plant parameter of the mass that leaves at the release ("" none): the braking
+                                 # after the release is planned with it 0 (planner/braking.py)
     overrides: dict[str, float]
     limits: Limits
     psi: float | None            # rad, None = free
@@ -226,6 +228,8 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         model=_field("plant", "model", str),
         stiffness_parameter=_get(pl, "stiffness_parameter", w("plant"), str, required=True),
         gravity_parameter=_field("plant", "gravity_parameter", str),
+        # not from the default config: another plant need not have its payload parameter
+        payload_parameter=_get(pl, "payload_parameter", w("plant"), str, default=""),
         overrides={k: float(v) for k, v in overrides.items()},
         limits=limits,
         psi=psi,
@@ -396,6 +400,10 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
         raise PlanError(f"{cfg.source} [limits]: tau_max has {len(cfg.limits.tau_max)} entries but {cfg.model} has inputs {dyn.plant.input_names}")
     if cfg.gravity_parameter not in dyn.plant.parameter_names:
         raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of {cfg.model}")
+    if cfg.payload_parameter and cfg.payload_parameter not in dyn.plant.parameter_names:
+        raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' is not a parameter of "
+                        f"{cfg.model} (its parameters: {dyn.plant.parameter_names}); \"\" if nothing leaves the arm "
+                        "at the release")
     for k in cfg.overrides:
         if k not in dyn.plant.parameter_names:
             raise PlanError(f"{cfg.source} [plant]: override '{k}' is not a parameter of {cfg.model}")

@@ -78,6 +78,10 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
             "q_e": [float(x) for x in st1.q_e], "qd_e": [float(x) for x in st1.qd_e],
             "motor_qd_e": _f(st1.motor_qd_e), "k": _f(st1.k), "x_e": _f(traj.release_xz["x"]), "z_e": _f(traj.release_xz["z"]),
             "g": g,
+            # the mass that leaves the arm here (the ball; [plant] payload_parameter), None if nothing does
+            "payload": {"parameter": cfg.payload_parameter,
+                        "mass": _f(p[plant.parameter_names.index(cfg.payload_parameter)])}
+            if cfg.payload_parameter else None,
         },
         "distance": {
             "d_opt": _f(st1.d_opt), "planned": _f(traj.distance), "fraction_of_d_opt": _f(frac),
@@ -217,6 +221,8 @@ def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
         "degree": cfg.braking_degree, "grid": cfg.braking_grid,
         "held_pose": {names[n]: _f(braking.held_pose[dyn.pos_index[n]]) for n in plant.positions},
         "held_torques": dict(zip(plant.input_names, map(_f, braking.held_torques))),
+        # the plant parameters along braking.csv that differ from the swing's: the payload gone (release.payload)
+        "parameters_after_release": {cfg.payload_parameter: 0.0} if cfg.payload_parameter else {},
         "solver": braking.reversed_onset.stats,
         "verification": {"rounds": braking.rounds, "worst_ratio_to_limit": chk.worst_ratio,
                          "torque_recomputed_max_diff": chk.torque_mismatch,

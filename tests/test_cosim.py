@@ -117,6 +117,39 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
     assert "The plan's braking segment (braking.csv) brings the arm to rest" in (out / "report.md").read_text()
 
 
+def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nominal_cs, nominal_me, plan_dir,
+                                                                             fmu_paths):
+    """The plan's braking is planned without the ball (plan.json release.payload, planner/braking.py). The
+    co-simulation sets its mass (the plant's m_tip) to 0 from the first tick at or after t_e, in the CS FMU
+    between two steps and in the ME FMU in Event Mode, and the wrist then follows the planned braking. With
+    `[run] release_payload = false` the arm keeps the ball, and the wrist, driven by the ball-less torques
+    without stiffness (FRI k = 0 on the compliant joint), leaves the planned braking by far more."""
+    r, out = nominal_cs
+    t_e, h = r.plan.release_time, r.config.step
+    assert r.plan.payload == {"parameter": "m_tip", "mass": pytest.approx(0.057)}
+    for run in (r, nominal_me):
+        pay = run.metrics["payload"]
+        assert pay["parameter"] == "m_tip" and pay["rule"] == "time" and 0 <= pay["released_at_s"] - t_e < h
+    assert json.loads((out / "metrics.json").read_text())["payload"]["released_at_s"] == r.metrics["payload"]["released_at_s"]
+
+    def braking_deviation(run):     # the wrist's largest distance from the planned braking [rad]
+        after = run.t > t_e
+        return np.max(np.abs(run.log.y[after, run.layout["q"]][:, 2] - run.ref["q"][after, 2]))
+
+    released, me = braking_deviation(r), braking_deviation(nominal_me)
+    assert released < np.radians(0.2) and me < np.radians(0.2)
+    cfg = load_config(CONFIG, scenario="nominal", integrator="fmu")
+    cfg.progress, cfg.release_payload = False, False
+    s = CosimSession(cfg, plan_dir, fmu_paths["cs"])
+    try:
+        kept = s.run()
+    finally:
+        s.close()
+    assert kept.metrics["payload"] is None
+    assert kept.metrics["cosim_distance_m"] == pytest.approx(r.metrics["cosim_distance_m"], abs=1e-6)    # thrown before
+    assert braking_deviation(kept) > 10 * released, (braking_deviation(kept), released)
+
+
 def test_closest_approach_to_the_velocity_limits_is_the_logs(nominal_cs):
     """metrics.json `closest`: the peak use of each velocity limit equals max |dq| / limit in cosim.csv up to
     the release tick; the plan releases at its velocity limits (margin 0.2 %), and the tracking run with it."""
@@ -191,5 +224,7 @@ def test_release_at_theta_e_and_with_drag(plan_dir, fmu_paths, nominal_cs):
         s.close()
     m = r.metrics
     assert abs(m["release_time_s"] - r.plan.release_time) < 2e-3
+    # the ball left the plant at the first tick at or after that release
+    assert m["payload"]["rule"] == "theta" and 0 <= m["payload"]["released_at_s"] - m["release_time_s"] < cfg.step
     assert abs(m["distance_error_rel"]) <= 0.01  # against the planned release flown with the same drag
     assert m["planned_distance_same_ball_model_m"] < m["planned_distance_m"]

@@ -243,6 +243,13 @@ BAD_PLANS = [
      ["plan.json: field braking.planned must be true or false, got 'yes'"]),
     ("braking-file-path", [_set("braking", {"planned": True, "file": "../braking.csv"})], None,
      ["plan.json: field braking.file must be a file name in the plan folder, got '../braking.csv'"]),
+    # 9. the payload that leaves at the release (cosim/payload_release.py): of the plant, a mass
+    ("payload-unknown", [_set("release.payload", {"parameter": "m_ball", "mass": 0.057})], None,
+     ["plan.json: release.payload.parameter 'm_ball' is not a parameter of LWRPitch.LWR4PlusPitch"]),
+    ("payload-negative", [_set("release.payload", {"parameter": "m_tip", "mass": -0.057})], None,
+     ["plan.json: release.payload.mass must be >= 0 kg, got -0.057"]),
+    ("payload-text", [_set("release.payload", "ball")], None,
+     ["plan.json: release.payload must be null or an object {\"parameter\": name of a plant parameter"]),
     # 7. a trajectory cut short was blamed on plan.json's release time
     ("cut-short", (), lambda L: L[:301],
      ["trajectory.csv ends at t = 0.299 s (300 samples), before the release time release.t = 0.6 s of", "plan.json"]),
@@ -364,6 +371,7 @@ BAD_COSIM_FIELDS = [
     ('integrator = "rk4"', 'integrator = "euler"', r"[run] integrator 'euler' unknown; choose fmu, rk4, rk4-python or cvode"),
     ('release = "time"', 'release = "never"', "[run] release must be \"time\" or \"theta\", got 'never'"),
     ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
+    ("release_payload = true ", "release_payload = 1 ", "[run] release_payload must be true or false, got 1"),
     ("substeps = 3", "substeps = 0", "[run] substeps = 0 must be >= 1 and <= 1000"),
     ("step = 0.001", 'step = "1 ms"', "[run] step must be a finite number, got '1 ms'"),
     # TOML's nan and inf: a nan passes every range comparison (an encoder_noise = nan was run as no noise)

@@ -43,6 +43,11 @@ def lagrange_qdd(plant, joint, elastic, rotor):
         T += 0.5 * m * ca.dot(vel, vel) + 0.5 * inertia * w**2
         V += m * par["g"] * pz
         ox, oz = ox + l * ca.cos(ph), oz + l * ca.sin(ph)
+    # the payload: a point mass at the tool point (PlanarChain's m_tip, the ball until its release)
+    tip = ca.vertcat(ox, oz)
+    tip_vel = ca.jtimes(tip, q, qd)
+    T += 0.5 * par["m_tip"] * ca.dot(tip_vel, tip_vel)
+    V += par["m_tip"] * par["g"] * oz
     for i, name in rotor.items():
         T += 0.5 * par[name] * qd[i - 1] ** 2
     Ks, J = par[f"{joint}.Ks"], par[f"{joint}.J"]

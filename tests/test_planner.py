@@ -47,14 +47,15 @@ def lwr_plan(base_cfg, tmp_path_factory):
     return plan(small(base_cfg), out_dir=out), out
 
 
-def check_limits(res, rtol=RTOL, continuity=True):
-    """Re-evaluate the plant at every sample: torques by inverse dynamics from plant.residual, limits."""
+def check_limits(res, rtol=RTOL, continuity=True, params=None):
+    """Re-evaluate the plant at every sample: torques by inverse dynamics from plant.residual, limits. `params`:
+    the plant parameters per sample (columns; default plan.json's at every sample)."""
     cfg = res.config
     plant = load_plant(res.plant_name)
     dyn = build_dynamics(plant, cfg.stiffness_parameter)
     names = column_names(dyn)
     fr = res.trajectory
-    p = plant.parameter_vector(res.parameters)
+    p = plant.parameter_vector(res.parameters) if params is None else params
     mname = names[dyn.compliant_motor]
     Q = np.array([fr[names[n]] for n in plant.positions])
     V = np.array([fr["d" + names[n]] for n in plant.positions])
@@ -177,6 +178,62 @@ def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, 
     check_co_simulation(res, fmu_paths)     # braking included: within every limit after the release too
 
 
+def test_the_ball_leaves_at_the_release_and_the_braking_is_planned_without_it(lwr_plan, base_cfg, tmp_path):
+    """The ball (the plant's m_tip, [plant] payload_parameter) leaves the arm at the release: braking.csv's
+    torques are the inverse dynamics of the plant without it, and the torques are continuous across the release
+    (the drives cannot step them): the braking starts with the swing's torques at t_e, which the lighter arm
+    turns into other accelerations. With payload_parameter = "" the ball stays (the braking's torques are
+    then the plant's with the ball)."""
+    res, out = lwr_plan
+    assert res.plan["release"]["payload"] == {"parameter": "m_tip", "mass": pytest.approx(0.057)}
+    assert res.plan["braking"]["parameters_after_release"] == {"m_tip": 0.0}
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    names = column_names(dyn)
+    brk = pd.read_csv(out / "braking.csv")
+
+    def residual(frame, overrides):
+        cols = [names[n] for n in plant.positions]
+        Q = frame[cols].to_numpy().T
+        V = frame[["d" + c for c in cols]].to_numpy().T
+        A = frame[["dd" + c for c in cols]].to_numpy().T
+        U = frame[plant.input_names].to_numpy().T
+        return np.abs(np.array(plant.residual.map(Q.shape[1])(Q, V, A, U, plant.parameter_vector(
+            {**res.parameters, **overrides})))).max()
+
+    assert residual(brk, {"m_tip": 0.0}) < 1e-5
+    assert residual(brk, {}) > 0.1       # with the ball, braking.csv is not a motion of the plant: it matters
+    # at the release itself: the braking starts with the swing's torques there, and the lighter arm's
+    # accelerations. The swing's values at t_e: extrapolated linearly from its last two samples (t_e is less
+    # than a sample period after the last)
+    q, v, a, tau_after, _ = res.braking.sample(np.array([0.0]))
+    tr, t_e = res.trajectory, res.release["t_e"]
+    assert 0 <= t_e - tr["t"].iloc[-1] < 1.0 / res.config.sample_rate
+
+    def at_release(col):
+        y0, y1, t0, t1 = tr[col].iloc[-2], tr[col].iloc[-1], tr["t"].iloc[-2], tr["t"].iloc[-1]
+        return y1 + (y1 - y0) / (t1 - t0) * (t_e - t1)
+
+    tau_before = np.array([at_release(u) for u in plant.input_names])
+    assert np.max(np.abs(tau_after[:, 0] - tau_before)) < 0.05      # N m: continuous
+    acc_before = np.array([at_release("dd" + names[n]) for n in plant.positions])
+    jump = np.abs(a[:, 0] - acc_before)[dyn.link_idx]
+    # the ball kept: the braking is planned on the plant with the ball, from the same swing
+    c = small(base_cfg)
+    c["plant"]["payload_parameter"] = ""
+    kept = plan(c, out_dir=tmp_path / "kept")
+    assert kept.plan["release"]["payload"] is None and kept.plan["braking"]["parameters_after_release"] == {}
+    assert residual(pd.read_csv(tmp_path / "kept" / "braking.csv"), {}) < 1e-5
+    assert kept.trajectory.equals(res.trajectory)        # the same swing (NaN equal to NaN)
+    # its accelerations are continuous at the release, to the extrapolation's error; without the ball they jump:
+    # the ball's share of the torques now accelerates the arm
+    _, _, a_kept, tau_kept, _ = kept.braking.sample(np.array([0.0]))
+    assert np.max(np.abs(tau_kept[:, 0] - tau_before)) < 0.05
+    error = np.abs(a_kept[:, 0] - acc_before)[dyn.link_idx]
+    print("acceleration jump at the release without / with the ball [rad/s^2]:", jump, error)
+    assert jump.max() > 10 * error.max() and jump.max() > 0.2
+
+
 def check_braking(res, out):
     """The plan's braking (plan.json, braking.csv) continues its trajectory as one motion within every limit and
     ends at rest holding plan.json's pose with its static torques."""
@@ -190,10 +247,13 @@ def check_braking(res, out):
     assert brk["t"].iloc[0] == pytest.approx(res.trajectory["t"].iloc[-1] + dt, abs=1e-9) and brk["t"].iloc[0] > t_e
     assert brk["t"].iloc[-1] >= b["t_end"] > t_e and b["t_end"] == pytest.approx(t_e + b["duration"], rel=1e-12)
     assert np.allclose(np.diff(brk["t"]), dt, atol=1e-9)
-    joined = SimpleNamespace(**{**vars(res), "trajectory": pd.concat([res.trajectory, brk], ignore_index=True)})
-    check_limits(joined)
-    # at rest at the end, holding the pose plan.json names with its static torques
+    # the plant after the release: without the payload (plan.json release.payload) along braking.csv
     plant = load_plant(res.plant_name)
+    p_after = plant.parameter_vector({**res.parameters, **b["parameters_after_release"]})
+    params = np.column_stack([plant.parameter_vector(res.parameters)] * len(res.trajectory) + [p_after] * len(brk))
+    joined = SimpleNamespace(**{**vars(res), "trajectory": pd.concat([res.trajectory, brk], ignore_index=True)})
+    check_limits(joined, params=params)
+    # at rest at the end, holding the pose plan.json names with its static torques
     dyn = build_dynamics(plant, res.config.stiffness_parameter)
     names = column_names(dyn)
     last = brk.iloc[-1]
@@ -201,7 +261,7 @@ def check_braking(res, out):
     assert np.allclose(q_end, [b["held_pose"][names[n]] for n in plant.positions], atol=1e-9)
     assert max(abs(last["d" + names[n]]) for n in plant.positions) < 1e-9
     u = np.array([last[u] for u in plant.input_names])
-    r = np.array(plant.residual(q_end, np.zeros(dyn.npos), np.zeros(dyn.npos), u, plant.parameter_vector(res.parameters)))
+    r = np.array(plant.residual(q_end, np.zeros(dyn.npos), np.zeros(dyn.npos), u, p_after))
     assert np.max(np.abs(r)) < 1e-6 and np.allclose(u, list(b["held_torques"].values()), atol=1e-6)
     # the segment moves: from the release speed to rest
     assert np.max(np.abs(brk["dq1"])) > 0.9 * abs(res.trajectory["dq1"].iloc[-1]) > 0
@@ -991,6 +1051,9 @@ def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
 # one field of the config set wrong (all else the default): the error names the section, the field and the value
 BAD_FIELDS = [
     ("plant", "stiffness_parameter", "wrist.nothing", "stiffness_parameter"),
+    ("plant", "payload_parameter", "m_ball", r"\[plant\]: payload_parameter 'm_ball' is not a parameter of "
+                                            r"LWRPitch.LWR4PlusPitch .*\"\" if nothing leaves the arm"),
+    ("plant", "payload_parameter", 0.057, r"\[plant\]: field 'payload_parameter' must be str, got 0.057"),
     ("braking", "degree", 8, r"\[braking\]: degree must be >= 9 .*\(got degree=8, grid=30\)"),
     ("braking", "grid", 3, r"\[braking\]: .*grid >= 4 \(got degree=15, grid=3\)"),
     ("braking", "duration_min", 4.0, r"\[braking\]: need 0 < duration_min <= duration_max \(got duration_min=4, "

@@ -8,9 +8,11 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
     n = 3,
     z0 = 0.3105,
     l = {0.40, 0.39, 0.178},
-    m = {4.606, 3.904, 1.859},
-    c = {0.2, 0.17319, 0.02378},
-    I = {0.0935, 0.0756, 0.0077});
+    m = {4.606, 3.904, 1.859 - 0.057},
+    c = {0.2, 0.17319, (1.859*0.02378 - 0.057*0.178)/(1.859 - 0.057)},
+    I = {0.0935, 0.0756, 0.0077 + 1.859*0.02378^2 - 0.057*0.178^2
+      - (1.859*0.02378 - 0.057*0.178)^2/(1.859 - 0.057)},
+    m_tip = 0.057);
   parameter Real Jr1(unit="kg.m2", min=0) = 2.0 "A2 rotor inertia reflected to the link side";
   parameter Real Jr2(unit="kg.m2", min=0) = 1.9 "A3 rotor inertia reflected to the link side";
   parameter Real b1(unit="N.m.s/rad", min=0) = 0.0 "A2 viscous friction";

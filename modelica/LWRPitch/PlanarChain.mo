@@ -7,6 +7,7 @@ partial model PlanarChain "n-link planar chain in a vertical plane, recursive Ne
   parameter Real m[n](each unit="kg", each min=0) "link masses";
   parameter Real c[n](each unit="m") "centre of mass of link k along the link from joint k";
   parameter Real I[n](each unit="kg.m2", each min=0) "link inertia about its centre of mass, normal to the plane";
+  parameter Real m_tip(unit="kg", min=0) = 0.0 "point mass carried at the tool point, a payload that may leave (a thrown ball): tunable, set 0 at its release";
   Real q[n](each unit="rad", each fixed=true) "joint angles (q1 from the horizontal, the others relative)";
   Real dq[n](each unit="rad/s", each fixed=true) "joint velocities";
   Real tau_j[n](each unit="N.m") "torque that link k-1 applies to link k through joint k";
@@ -20,7 +21,7 @@ protected
   Real vz[n+1](each unit="m/s");
   Real ax[n+1](each unit="m/s2") "joint accelerations";
   Real az[n+1](each unit="m/s2");
-  Real fx[n+1](each unit="N") "force that link k-1 applies to link k at joint k (fx[n+1] = 0)";
+  Real fx[n+1](each unit="N") "force that link k-1 applies to link k at joint k (fx[n+1]: link n to the payload m_tip)";
   Real fz[n+1](each unit="N");
   Real tj[n+1](each unit="N.m") "joint torques padded with tj[n+1] = 0";
 equation
@@ -50,8 +51,9 @@ equation
   end for;
   // backward recursion: Newton's law of link k at its centre of mass, and
   // Euler's law about joint k (moments of gravity-compensated inertia forces)
-  fx[n+1] = 0;
-  fz[n+1] = 0;
+  // the payload: a point mass at the tool point, moved by the last link (no torque on a point)
+  fx[n+1] = m_tip*ax[n+1];
+  fz[n+1] = m_tip*(az[n+1] + g);
   tj[n+1] = 0;
   for k in 1:n loop
     fx[k] = fx[k+1] + m[k]*(ax[k] - c[k]*(sin(ph[k])*dw[k] + cos(ph[k])*w[k]^2));
