@@ -184,7 +184,11 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
 
     for key in BALL_KEYS:
         ball.setdefault(key, _default("ball", key))
-    _number(path, "ball", "mass", ball["mass"], above=0.0)      # the drag's deceleration divides by it
+    if ball["mass"] != "plan":     # "plan": the plan's payload mass (CosimSession.ball_mass)
+        if isinstance(ball["mass"], str):
+            raise ConfigError(f"{path}: [ball] mass must be \"plan\" (the mass of the payload the plan releases) "
+                              f"or a number of kg > 0, got {ball['mass']!r}")
+        _number(path, "ball", "mass", ball["mass"], above=0.0)      # the drag's deceleration divides by it
     for key in ("radius", "drag_coefficient", "air_density"):
         _number(path, "ball", key, ball[key], 0.0)
     for key in RUN_KEYS:

@@ -65,7 +65,7 @@ def release_state(session, log, t) -> dict:
     xd = (1 - s) * ee[k0, 2] + s * ee[k1, 2]
     zd = (1 - s) * ee[k0, 3] + s * ee[k1, 3]
     g = gravity(session)
-    drag = _drag(cfg)
+    drag = _drag(cfg, session.ball_mass)
     cosim = np.array([x, z, xd, zd])
     flight = fly(*cosim, g=g, drag=drag)
     planned_flight = fly(*plan.release_ee, g=g, drag=drag)
@@ -90,11 +90,12 @@ def gravity(session) -> float:
     return float(session.plant.parameter_vector()[names.index("g")]) if "g" in names else 9.81
 
 
-def _drag(cfg):
+def _drag(cfg, mass: float):
+    """The drag model's constants ([ball]; the mass resolved by CosimSession.ball_mass), None without drag."""
     b = cfg.ball
     if not b.get("drag"):
         return None
-    return {k: float(b[k]) for k in ("mass", "radius", "drag_coefficient", "air_density")}
+    return {"mass": float(mass), **{k: float(b[k]) for k in ("radius", "drag_coefficient", "air_density")}}
 
 
 def vhc_deviation(session, y_q, y_motor) -> dict:

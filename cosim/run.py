@@ -82,6 +82,7 @@ class CosimSession:
         except ModelicaError as exc:
             raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
         self.plan = load_plan(plan_dir, self.plant, controller_step=config.step)
+        self.ball_mass = self._ball_mass()
         n = self.plan.n_joints
         self.n = n
         self.m = self.plan.motor_q.shape[1]
@@ -140,6 +141,18 @@ class CosimSession:
             return float(path_variable(y[None, q_slice], plan.psi, lengths, z0)[0])
         return PayloadRelease(name, plan.payload["mass"], cfg.release, plan.release_time, cfg.step, plan.theta_e,
                               theta_of)
+
+    def _ball_mass(self) -> float:
+        """[ball] mass in kg (the drag's): a number, or "plan": the payload's mass in the plan (the plant's m_tip),
+        so that the ball that flies is the one that left the arm."""
+        mass, pay = self.config.ball["mass"], self.plan.payload
+        if mass != "plan":
+            return float(mass)
+        if pay is None or not pay["mass"] > 0:
+            raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
+                             f"{self.plan.directory / 'plan.json'} release.payload "
+                             f"{'names none' if pay is None else 'is 0 kg'}: give the mass in kg")
+        return pay["mass"]
 
     def _link_of_motor(self, motor: str) -> str:
         """The link coordinate whose spring the motor drives: the link coordinate with no drive of its own."""

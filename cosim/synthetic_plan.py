@@ -99,7 +99,10 @@ def write_synthetic_plan(out_dir: str | Path, plant=None, duration: float = 0.6,
     plan = {
         "plant": {"model": plant.name}, "parameters": params,
         "release": {"t": float(tgrid[-1]), "q_e": q_e.tolist(), "qd_e": df[["dq1", "dq2", "dq3"]].to_numpy()[-1].tolist(),
-                    "x": ee[0], "z": ee[1], "xd": ee[2], "zd": ee[3], "psi": psi},
+                    "x": ee[0], "z": ee[1], "xd": ee[2], "zd": ee[3], "psi": psi,
+                    # the ball in the holder leaves at the release, as in the planner's plans
+                    "payload": {"parameter": "m_tip", "mass": float(p[plant.parameter_names.index("m_tip")])}
+                    if "m_tip" in plant.parameter_names else None},
         "psi": psi, "theta_e": float(path_variable(q_e[None, :], psi, lengths, z0)[0]),
         "planned_distance": vacuum_distance(*ee, g=g),
         "limits": {"q_min": [-0.6, -2.1, -2.1], "q_max": [3.7, 2.1, 2.1], "qd_max": [6.0, 6.0, 10.0],

@@ -248,6 +248,9 @@ BAD_PLANS = [
      ["plan.json: release.payload.parameter 'm_ball' is not a parameter of LWRPitch.LWR4PlusPitch"]),
     ("payload-negative", [_set("release.payload", {"parameter": "m_tip", "mass": -0.057})], None,
      ["plan.json: release.payload.mass must be >= 0 kg, got -0.057"]),
+    ("payload-none-ball-mass-from-plan", [_set("release.payload", None)], None,
+     ['[ball] mass = "plan" takes the ball\'s mass from the plan, but', "release.payload names none: give the mass "
+                                                                        "in kg"]),
     ("payload-text", [_set("release.payload", "ball")], None,
      ["plan.json: release.payload must be null or an object {\"parameter\": name of a plant parameter"]),
     # 7. a trajectory cut short was blamed on plan.json's release time
@@ -382,7 +385,9 @@ BAD_COSIM_FIELDS = [
      "[scenarios.nominal] encoder_noise must be a finite number, got nan"),
     ("[scenarios.nominal]\n", '[scenarios.nominal]\nmismatch = { "m[1]" = inf }\n',
      "[scenarios.nominal] mismatch: m[1] = inf must be finite"),
-    ("mass = 0.057", "mass = 0.0", "[ball] mass = 0.0 must be > 0.0"),
+    ('mass = "plan"', "mass = 0.0", "[ball] mass = 0.0 must be > 0.0"),
+    ('mass = "plan"', 'mass = "ball"', "[ball] mass must be \"plan\" (the mass of the payload the plan releases) or a "
+                                       "number of kg > 0, got 'ball'"),
     ("delay_ticks = 1 ", "delay_ticks = 1.5 ", "[controller] delay_ticks must be an integer, got 1.5"),
     ("stiffness = [2000.0, 2000.0, 0.0]", "stiffness = [2000.0, 2000.0, 10.0]",
      "[controller] joint 3 is compliant, so its stiffness must be 0"),

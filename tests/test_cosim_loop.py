@@ -197,7 +197,10 @@ def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports
     assert after.sum() >= 49
     q_hold = np.array([np.interp(hold, s.plan.t, s.plan.q[:, i]) for i in range(s.plan.n_joints)])
     assert np.allclose(r.ref["q"][after], q_hold, rtol=0, atol=1e-12) and not r.ref["dq"][after].any()
-    assert np.allclose(r.ref["tau"][after], s.robot_model.evaluate(q_hold)[0], rtol=0, atol=1e-12)
+    # the hold's gravity torques are the arm's without the ball, which has left the plant at the release
+    assert s.plan.payload is not None and r.metrics["payload"]["released_at_s"] is not None
+    assert np.allclose(r.ref["tau"][after], s.hold_model.evaluate(q_hold)[0], rtol=0, atol=1e-12)
+    assert not np.allclose(r.ref["tau"][after], s.robot_model.evaluate(q_hold)[0], rtol=0, atol=1e-3)
     # up to the release the run is the run without extra time
     nominal = cs_runs["auto"][0]
     k = nominal.release["tick"] + 1

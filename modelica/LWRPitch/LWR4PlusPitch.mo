@@ -4,6 +4,7 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
   // d7 = 0.078 m, shoulder 0.3105 m above the base); masses from the CAD-style
   // kuka-isir/rtt_lwr description, lumped per moving segment; rotor inertias
   // from Jubien, Gautier, Janot 2014; see the documentation annotation.
+  // Segment 3 without the ball, which is the payload m_tip at the tool point (see the documentation).
   extends PlanarChain(
     n = 3,
     z0 = 0.3105,
@@ -69,10 +70,15 @@ segment is 0.078 m (A5 to flange, d7) plus a 0.10 m ball holder = 0.178 m.
 Shoulder height z0 = 0.3105 m (d1).</li>
 <li>Masses from the CAD-style kuka-isir/rtt_lwr description, lumped per moving
 segment: segment 1 = link2 + link3 (2 x 2.303 kg), segment 2 = link4 + link5
-(2.303 + 1.601 kg), segment 3 = link6 + link7 + holder (0.2 kg, estimate) +
-ball (0.057 kg tennis ball) = 1.859 kg. Centres of mass from the links'
-published CoM offset 0.0737 m along the arm axis; inertias by the parallel-axis
-theorem plus an estimated own inertia (0.01 kg m2 per link).</li>
+(2.303 + 1.601 kg), segment 3 with the ball = link6 + link7 + holder (0.2 kg,
+estimate) + ball (0.057 kg tennis ball) = 1.859 kg. Centres of mass from the
+links' published CoM offset 0.0737 m along the arm axis; inertias by the
+parallel-axis theorem plus an estimated own inertia (0.01 kg m2 per link).</li>
+<li>The ball is the payload m_tip = 0.057 kg, a point mass at the tool point
+(0.178 m from A5), which leaves at the release (the planner's braking and the
+co-simulation set it to 0 there). Segment 3 without it: 1.802 kg, its centre of
+mass and inertia split exactly from those of the segment with the ball
+(1.859 kg, 0.02378 m, 0.0077 kg m2), so that the two together are that segment.</li>
 <li>Rotor inertias reflected to the link side: Jubien, Gautier, Janot 2014
 (A3: 1.9, A5: 0.39 kg m2; A2 taken equal to the neighbouring E1 value 2.0).</li>
 <li>Friction: zero by default (the paper assumes it compensated); the
