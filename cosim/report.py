@@ -19,6 +19,10 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         ("release time", f"{m['release_time_s']:.4f} s ({m['release_mode']})"),
         ("release speed error", f"{100 * m['release_speed_error_rel']:+.3f} %"),
     ]
+    pay = m.get("payload")
+    if pay and pay.get("released_at_s") is not None:    # the ball left the plant (cosim/payload_release.py)
+        rows.append(("ball left the plant", f"at {pay['released_at_s']:.4f} s ({pay['parameter']} "
+                                            f"{pay['mass']:g} kg -> 0)"))
     for j, v in m["max_tracking_error_deg"].items():
         rows.append((f"max tracking error {j}", f"{v:.4f} deg (rms {math.degrees(m['rms_tracking_error_rad'][j]):.4f} deg)"))
     vhc = {k: v for k, v in m["vhc_deviation_rad"].items() if k[0] in "qd" and k != "samples"}

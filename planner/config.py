@@ -6,7 +6,7 @@ relative); they are converted to radians here. Per-joint arrays follow the link 
 q1..qn of the plant; torque arrays follow the plant's inputs. See planner/configs/lwr4plus.toml
 for the documented default (every field, with its unit and the source of its value); a field left out of a
 config takes its value from there (`_default`), except the robot's [limits] and [plant] stiffness_parameter,
-which are required.
+which are required, and its [plant] payload_parameter ("" if left out: nothing leaves the arm).
 """
 from __future__ import annotations
 
@@ -115,7 +115,8 @@ _DEFAULTS = DefaultConfig(DEFAULT_CONFIG)
 def _default(section: str, key: str):
     """The value of a field that a config leaves out: the default config's (DEFAULT_CONFIG, which documents
     each field and its source), so that the numbers live in one place. [limits] and [plant]
-    stiffness_parameter describe the robot and are required instead (z_min: 0 if left out)."""
+    stiffness_parameter describe the robot and are required instead (z_min: 0 if left out), and so does
+    [plant] payload_parameter ("" if left out: nothing leaves the arm)."""
     return _DEFAULTS.value(section, key)
 
 
@@ -400,10 +401,16 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
         raise PlanError(f"{cfg.source} [limits]: tau_max has {len(cfg.limits.tau_max)} entries but {cfg.model} has inputs {dyn.plant.input_names}")
     if cfg.gravity_parameter not in dyn.plant.parameter_names:
         raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of {cfg.model}")
-    if cfg.payload_parameter and cfg.payload_parameter not in dyn.plant.parameter_names:
-        raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' is not a parameter of "
-                        f"{cfg.model} (its parameters: {dyn.plant.parameter_names}); \"\" if nothing leaves the arm "
-                        "at the release")
+    if cfg.payload_parameter:
+        payload = next((v for v in dyn.plant.parameters if v.name == cfg.payload_parameter), None)
+        if payload is None:
+            raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' is not a parameter of "
+                            f"{cfg.model} (its parameters: {dyn.plant.parameter_names}); \"\" if nothing leaves the "
+                            "arm at the release")
+        if payload.unit != "kg":    # it is set to 0 after the release: a length or g there is no plant
+            raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' must be a mass (unit "
+                            f"kg) of {cfg.model}, the mass that leaves the arm at the release; its unit is "
+                            f"{payload.unit!r}")
     for k in cfg.overrides:
         if k not in dyn.plant.parameter_names:
             raise PlanError(f"{cfg.source} [plant]: override '{k}' is not a parameter of {cfg.model}")

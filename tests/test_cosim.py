@@ -23,6 +23,7 @@ import pandas as pd
 import pytest
 
 from cosim.config import load_config
+from cosim.report import summary_rows
 from cosim.run import CosimSession, write_run
 from test_cosim_support import ROOT, planner_plan_dir
 
@@ -131,6 +132,8 @@ def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nom
         pay = run.metrics["payload"]
         assert pay["parameter"] == "m_tip" and pay["rule"] == "time" and 0 <= pay["released_at_s"] - t_e < h
     assert json.loads((out / "metrics.json").read_text())["payload"]["released_at_s"] == r.metrics["payload"]["released_at_s"]
+    assert f"| ball left the plant | at {r.metrics['payload']['released_at_s']:.4f} s (m_tip 0.057 kg -> 0) |" in \
+        (out / "report.md").read_text()
 
     def braking_deviation(run):     # the wrist's largest distance from the planned braking [rad]
         after = run.t > t_e
@@ -146,6 +149,7 @@ def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nom
     finally:
         s.close()
     assert kept.metrics["payload"] is None
+    assert "ball left the plant" not in dict(summary_rows(kept.metrics))
     assert kept.metrics["cosim_distance_m"] == pytest.approx(r.metrics["cosim_distance_m"], abs=1e-6)    # thrown before
     assert braking_deviation(kept) > 10 * released, (braking_deviation(kept), released)
 

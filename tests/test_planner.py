@@ -145,37 +145,35 @@ def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
         check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
 
 
-def test_a_release_without_braking_is_replanned_to_one_with_a_braking(base_cfg, tmp_path, fmu_paths):
-    """At psi = 30 deg the first swing releases with every link at its velocity limit and still speeding up
-    (2.7-4.2 rad/s^2), and no braking within the limits follows. api._brakeable_release then solves the swing
-    again to the same release state with the velocity limits holding [braking] release_horizons after the
-    release at the release acceleration: the distance stays, the links at their limits no longer speed up
-    there, and the braking is found (check_braking: one motion within every limit, to rest), and co-simulated
-    within every limit before and after the release."""
-    c = small(base_cfg)
-    c["release"]["psi_deg"] = 30.0
-    out = tmp_path / "psi30"
-    res = plan(c, out_dir=out)
+def test_a_release_without_braking_is_replanned_to_one_with_a_braking(spring_plan):
+    """The spring plan's first swing releases with its links at their velocity limits and still speeding up, and
+    no braking within the limits follows (so did psi = 30 deg while the ball stayed in the arm).
+    api._brakeable_release then solves the swing again to the same release state with the velocity limits
+    holding [braking] release_horizons after the release at the release acceleration: the distance stays, the
+    links at their limits no longer speed up there, and the braking is found (check_braking: one motion within
+    every limit, to rest). test_spring_plan_co_simulates_within_its_limits co-simulates it, after the release
+    too."""
+    c, res = spring_plan
+    out = res.out_dir
     b = res.plan["braking"]
     shaped = b["release_reshaped"]
     assert shaped["horizon_s"] == c["braking"]["release_horizons"][0] and shaped["tried"][-1]["braking"]
     assert res.distance == pytest.approx(shaped["distance_before"], rel=1e-4)
     check_braking(res, out)
-    # the release as re-planned: a link within 1 % of its velocity limit accelerates outwards by at most
-    # (limit - velocity) / horizon (stage 2's row), instead of the first swing's 2.7-4.2 rad/s^2. The release
-    # acceleration from the two samples around t_e (continuous there), to 0.02 rad/s^2 for their jerk
-    before, after = res.trajectory.iloc[-1], pd.read_csv(out / "braking.csv", nrows=1).iloc[0]
-    f = (res.release["t_e"] - before["t"]) / (after["t"] - before["t"])
+    # the release as re-planned: a link within 1 % of its velocity limit (plan.json's: k x the motor's for the
+    # compliant link) accelerates outwards by at most (limit - velocity) / horizon (stage 2's row). The swing's
+    # acceleration at t_e extrapolated from its last two samples (the ball's leaving steps it after t_e), to
+    # 0.02 rad/s^2 for their jerk
+    tr, t_e = res.trajectory, res.release["t_e"]
     horizon, outwards = shaped["horizon_s"], 0
-    for i, vmax in enumerate(res.config.limits.qd_max, start=1):
+    for i, vmax in enumerate(res.plan["limits"]["qd_max"], start=1):
         v = res.release["state"][f"dq{i}"]
-        a = (1 - f) * before[f"ddq{i}"] + f * after[f"ddq{i}"]
+        a0, a1, t0, t1 = tr[f"ddq{i}"].iloc[-2], tr[f"ddq{i}"].iloc[-1], tr["t"].iloc[-2], tr["t"].iloc[-1]
+        a = a1 + (a1 - a0) / (t1 - t0) * (t_e - t1)
         if abs(v) > 0.99 * vmax:
             assert np.sign(v) * a <= (vmax - abs(v)) / horizon + 0.02, (i, v, a)
             outwards += 1
     assert outwards >= 2
-    res.out_dir = out
-    check_co_simulation(res, fmu_paths)     # braking included: within every limit after the release too
 
 
 def test_the_ball_leaves_at_the_release_and_the_braking_is_planned_without_it(lwr_plan, base_cfg, tmp_path):
@@ -479,6 +477,11 @@ def check_co_simulation(res, fmu_paths, config: str = "default.toml"):
     assert abs(m["distance_error_rel"]) <= 0.01, m["distance_error_rel"]
     assert {k: v["count"] for k, v in m["limit_violations"].items()} == dict.fromkeys(m["limit_violations"], 0), \
         m["limit_violations"]
+    # the ball the plan releases left the plant at the release, as its braking assumes
+    if res.plan["release"]["payload"] is None:
+        assert m["payload"] is None
+    else:
+        assert 0 <= m["payload"]["released_at_s"] - res.release["t_e"] < cfg.step
     # and after the release, where the plan has a braking (cosim [run] extra_time = "braking": it and 0.1 s of hold)
     after = m["after_release"]
     if res.plan["braking"]["planned"]:
@@ -516,10 +519,11 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     assert qd_stated[ic] == pytest.approx(res.release["k"] * cfg.limits.motor_qd_max)
     assert [v for i, v in enumerate(qd_stated) if i != ic] == [v for i, v in enumerate(cfg.limits.qd_max) if i != ic]
     assert res.plan["limits"]["qd_max_compliant_rule"].endswith("(spring mode)")
-    # spring mode tries charging at each k at once (d_opt depends on k); plan.json records each charging swing,
-    # the ones whose optimum came back to rest too (at k = 1.275 here: before, it was left out, as if never tried)
-    charging = [a for a in res.plan["k_iteration"] if a.get("start") == "charging"]
-    assert charging and any("needs no charging" in a.get("dropped", "") for a in charging)
+    # spring mode tries charging at each k at once (d_opt depends on k); plan.json records each charging swing
+    # (one that came back to rest too: test_a_charging_swing_that_comes_back_to_rest_is_recorded)
+    charging = {a["k"] for a in res.plan["k_iteration"] if a.get("start") == "charging"}
+    short = {a["k"] for a in res.plan["k_iteration"] if a.get("start") == "rest" and not a["reached"]}
+    assert charging and short <= charging, (short, charging)
     # where the k iteration stopped: the next larger k tried gave no plan, and in spring mode its d_opt is larger,
     # so a k between may plan longer (starting at k 2 the steps passed over the k = 1.084 of this plan)
     ks = d["k_search"]
@@ -528,6 +532,29 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     assert ks["d_opt_there"] == tried[ks["nearest_k_without_plan"]] > d["d_opt"]
     check_junction(res)
     check_limits(res)
+
+
+def test_a_charging_swing_that_comes_back_to_rest_is_recorded(base_cfg, monkeypatch):
+    """A charging swing whose optimum needs no charging (Y_0 = 0: the swing from rest) is recorded in plan.json's
+    k_iteration as dropped, not left out as if never tried (the default spring plan had one at k = 1.275 until
+    the ball was split out of segment 3 moved its stage 2 by round-off). The swing NLP is stubbed: this is the
+    record, not the solve."""
+    from types import SimpleNamespace
+
+    import planner.stage2
+    from planner.api import _KSearch
+    from planner.config import load_config
+
+    search = object.__new__(_KSearch)       # no stage 1 or NLP: only what _charging_candidate reads
+    search.cfg, search.prob, search.p, search.quiet = load_config(small(base_cfg)), None, None, True
+    search.attempts, search.failed_charging = [], 0
+    monkeypatch.setattr(planner.stage2, "solve_swing", lambda *a, **k: SimpleNamespace(
+        Y0=0.0, Y_target=4.0, Y_e=3.0, grid=24))
+    st1 = SimpleNamespace(d_opt=2.1, release={"speed": 6.0})
+    assert search._charging_candidate(st1, 1.275, [], []) is None
+    (rec,) = search.attempts
+    assert rec["k"] == 1.275 and rec["start"] == "charging" and not rec["reached"]
+    assert rec["Y_e/Y_target"] == 0.75 and "needs no charging" in rec["dropped"]
 
 
 def test_spring_k_refine_bisects_between_the_plans_k_and_the_next_k_tried(spring_plan):
@@ -1001,18 +1028,21 @@ def too_weak_to_swing(base_cfg, swing_iterations: int = 300) -> dict:
 
 def test_fields_left_out_take_the_default_config_values(base_cfg):
     """One place for the method's numbers: a config with only the robot ([limits], the compliant joint's
-    stiffness parameter) reads like the default config. Before, a field left out took a second, different
-    default written in config.py (grid 40 instead of 24, degree 6 instead of 5, multistart 12, k 1.0, ...)."""
+    stiffness parameter, the payload it throws) reads like the default config. Before, a field left out took a
+    second, different default written in config.py (grid 40 instead of 24, degree 6 instead of 5, multistart 12,
+    k 1.0, ...). The payload is the robot's: left out, nothing leaves the arm."""
     import dataclasses
 
     from planner.config import load_config
 
     full = load_config(base_cfg)
-    minimal = load_config({"plant": {"stiffness_parameter": base_cfg["plant"]["stiffness_parameter"]},
-                           "limits": copy.deepcopy(base_cfg["limits"])})
+    robot = {k: base_cfg["plant"][k] for k in ("stiffness_parameter", "payload_parameter")}
+    minimal = load_config({"plant": robot, "limits": copy.deepcopy(base_cfg["limits"])})
     differ = [f.name for f in dataclasses.fields(full)
               if f.name not in ("source", "raw") and getattr(full, f.name) != getattr(minimal, f.name)]
     assert not differ, differ
+    del robot["payload_parameter"]
+    assert load_config({"plant": robot, "limits": copy.deepcopy(base_cfg["limits"])}).payload_parameter == ""
     with pytest.raises(PlanError, match="missing field 'tau_max'"):
         load_config({"plant": {"stiffness_parameter": "wrist.Ks"},
                      "limits": {k: v for k, v in base_cfg["limits"].items() if k != "tau_max"}})
@@ -1054,6 +1084,8 @@ BAD_FIELDS = [
     ("plant", "payload_parameter", "m_ball", r"\[plant\]: payload_parameter 'm_ball' is not a parameter of "
                                             r"LWRPitch.LWR4PlusPitch .*\"\" if nothing leaves the arm"),
     ("plant", "payload_parameter", 0.057, r"\[plant\]: field 'payload_parameter' must be str, got 0.057"),
+    ("plant", "payload_parameter", "l[3]", r"\[plant\]: payload_parameter 'l\[3\]' must be a mass \(unit kg\) .*its "
+                                          r"unit is 'm'"),
     ("braking", "degree", 8, r"\[braking\]: degree must be >= 9 .*\(got degree=8, grid=30\)"),
     ("braking", "grid", 3, r"\[braking\]: .*grid >= 4 \(got degree=15, grid=3\)"),
     ("braking", "duration_min", 4.0, r"\[braking\]: need 0 < duration_min <= duration_max \(got duration_min=4, "

@@ -3,8 +3,7 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
   // Numbers: kinematics from the LWR4+ DH table (d3 = 0.40 m, d5 = 0.39 m,
   // d7 = 0.078 m, shoulder 0.3105 m above the base); masses from the CAD-style
   // kuka-isir/rtt_lwr description, lumped per moving segment; rotor inertias
-  // from Jubien, Gautier, Janot 2014; see the documentation annotation.
-  // Segment 3 without the ball, which is the payload m_tip at the tool point (see the documentation).
+  // from Jubien, Gautier, Janot 2014; segment 3 without the ball, the payload m_tip; see the documentation.
   extends PlanarChain(
     n = 3,
     z0 = 0.3105,
