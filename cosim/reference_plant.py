@@ -45,7 +45,7 @@ class ReferencePlant:
         self._update_outputs()
 
     def check_tunable(self, names: list[str]) -> None:
-        """Every plant parameter may be set during the run here (FmuPlant.check_tunable's counterpart)."""
+        """Every plant parameter may be set during the run here (PlantSide.check_tunable's counterpart)."""
         missing = [n for n in names if n not in self.plant.parameter_names]
         if missing:
             raise ValueError(f"plant {self.plant.name} has no parameters {missing}")
