@@ -16,7 +16,8 @@ Outputs (dict, JSON-ready):
   least margin to it), for the run and for the plan's own samples (plan_sample_rate_hz);
 - after_release (with time simulated after the release, [run] extra_time, else None; braking_planned: the plan's
   braking segment was played there): the same limit checks over the time simulated after
-  the release, the time the client's hold began, and `stopped_early`, why the simulation of that time ended
+  the release, the largest distance of each joint and motor from its reference there (the braking, then the
+  hold), the time the client's hold began, and `stopped_early`, why the simulation of that time ended
   before its end (the arm far outside its range: `stopped_early` of compute_metrics);
 - payload: the ball's mass that left the plant at the release (cosim/payload_release.py: its parameter, mass,
   the release rule and the time it was set to 0), None where the plant keeps it;
@@ -246,16 +247,19 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "limit_violations": viol,
         "limit_violations_of_the_plan": viol_plan,
         "plan_sample_rate_hz": float(1.0 / np.median(np.diff(plan.t))),
-        # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
-        # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
         # the ball's mass in the plant, set to 0 at the release (cosim/payload_release.py); None: the plan names no
         # payload, or [run] release_payload = false (the plant keeps it)
         "payload": payload,
+        # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
+        # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
         "braking": {"planned": plan.braking_end is not None, "end_s": plan.braking_end,
                     "reason": (plan.raw.get("braking") or {}).get("reason") if plan.braking_end is None else None},
         "after_release": None if after is None else {
             "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.hold_after(),
             "braking_planned": session.plan.braking_end is not None,
+            # how far the arm left its reference there: the planned braking and the hold after it
+            "max_tracking_error_deg": dict(zip(joint_names + motor_names, map(float, np.degrees(np.max(np.abs(
+                np.hstack([q, mq])[k_rel + 1:] - np.hstack([ref["q"], ref["motor_q"]])[k_rel + 1:]), axis=0))))),
             "stopped_early": stopped_early, "limit_violations": after},
         "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,

@@ -35,6 +35,9 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         how = "planned braking to rest" if after.get("braking_planned") else "hold, no braking planned"
         rows.append(("after the release", f"{after['simulated_s']:.3f} s ({how}): " + ", ".join(
             f"{k} {v['count']}" for k, v in after["limit_violations"].items())))
+        if after.get("max_tracking_error_deg"):
+            rows.append(("tracking after the release", ", ".join(
+                f"{k} {v:.3f} deg" for k, v in after["max_tracking_error_deg"].items())))
     elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release: say so
         rows.append(("after the release", "not simulated: the plan has no braking (plan.json braking.reason)"))
     rows.append(("lost packets", f"commands {m['commands_lost']}, status {m['status_lost']}"))

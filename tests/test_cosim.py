@@ -136,8 +136,10 @@ def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nom
         (out / "report.md").read_text()
 
     def braking_deviation(run):     # the wrist's largest distance from the planned braking [rad]
-        after = run.t > t_e
-        return np.max(np.abs(run.log.y[after, run.layout["q"]][:, 2] - run.ref["q"][after, 2]))
+        after = run.t > t_e + h     # from the second tick after the release on, as metrics.json after_release
+        dev = np.max(np.abs(run.log.y[after, run.layout["q"]][:, 2] - run.ref["q"][after, 2]))
+        assert run.metrics["after_release"]["max_tracking_error_deg"]["q3"] == pytest.approx(np.degrees(dev))
+        return dev
 
     released, me = braking_deviation(r), braking_deviation(nominal_me)
     assert released < np.radians(0.2) and me < np.radians(0.2)
