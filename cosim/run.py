@@ -22,7 +22,7 @@ import pandas as pd
 from atomicdir import atomic_directory
 
 from .config import CosimConfig
-from .fmu_plant import PlantSide, SimulationDiverged, fmu_kind, open_plant
+from .fmu_plant import FmuError, PlantSide, SimulationDiverged, fmu_kind, open_plant
 from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
@@ -121,6 +121,11 @@ class CosimSession:
         if release is not None:
             try:    # before any run: an FMU whose payload parameter cannot be set mid-run is refused here
                 release.check(self.plant_side)
+            except (FmuError, ValueError) as exc:
+                self.plant_side.close()
+                raise CosimError(f"{config.path}: the ball's mass {pay['parameter']} (plan.json release.payload), FMU "
+                                 f"variable '{release.fmu_name}' ([plant] parameter_names), cannot be set to 0 at the "
+                                 f"release: {exc}; [run] release_payload = false keeps the ball in the plant") from exc
             except BaseException:
                 self.plant_side.close()
                 raise

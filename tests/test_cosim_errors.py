@@ -375,6 +375,10 @@ BAD_COSIM_FIELDS = [
     ('release = "time"', 'release = "never"', "[run] release must be \"time\" or \"theta\", got 'never'"),
     ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
     ("release_payload = true ", "release_payload = 1 ", "[run] release_payload must be true or false, got 1"),
+    # the ball's mass mapped to an FMU variable that cannot be set during the run
+    ("parameter_names = {}", 'parameter_names = { "m_tip" = "q1" }',
+     "the ball's mass m_tip (plan.json release.payload), FMU variable 'q1' ([plant] parameter_names), cannot be set "
+     "to 0 at the release: FMU"),
     ("substeps = 3", "substeps = 0", "[run] substeps = 0 must be >= 1 and <= 1000"),
     ("step = 0.001", 'step = "1 ms"', "[run] step must be a finite number, got '1 ms'"),
     # TOML's nan and inf: a nan passes every range comparison (an encoder_noise = nan was run as no noise)
