@@ -33,7 +33,7 @@ from .sensors import JointSensors
 
 
 # [run] extra_time = "braking": the hold simulated after the plan's braking segment, long enough to see the arm
-# stay at rest (the default braking ends 0.37 s after the release)
+# stay at rest (the default braking ends 0.36 s after the release)
 HOLD_AFTER_BRAKING_S = 0.1
 
 
