@@ -358,12 +358,7 @@ class ModelExchangePlant(PlantSide):
         self._reset_and_set(parameters, start, fmu.setFloat64)
         fmu.enterInitializationMode(startTime=0.0)
         fmu.exitInitializationMode()
-        while True:  # event iteration at initialisation (none expected for this plant)
-            need_update, terminate, *_ = fmu.updateDiscreteStates()
-            if terminate:
-                raise FmuError(f"FMU {self.path} asked to terminate at initialisation")
-            if not need_update:
-                break
+        self._event_iteration("at initialisation")     # none expected for this plant
         fmu.enterContinuousTimeMode()
         self._initialised = True
         self.time = 0.0
@@ -379,14 +374,17 @@ class ModelExchangePlant(PlantSide):
         fmu = self.fmu
         fmu.enterEventMode()
         fmu.setFloat64(list(self.value_references(list(values))), [float(v) for v in values.values()])
+        self._event_iteration(f"after its parameters {values} were set at t = {self.time:g} s")
+        fmu.enterContinuousTimeMode()
+
+    def _event_iteration(self, when: str) -> None:
+        """fmi3UpdateDiscreteStates until the FMU needs no more (Event Mode); FmuError if it asks to terminate."""
         while True:
-            need_update, terminate, *_ = fmu.updateDiscreteStates()
+            need_update, terminate, *_ = self.fmu.updateDiscreteStates()
             if terminate:
-                raise FmuError(f"FMU {self.path} asked to terminate after its parameters {values} were set at "
-                               f"t = {self.time:g} s")
+                raise FmuError(f"FMU {self.path} asked to terminate {when}")
             if not need_update:
                 break
-        fmu.enterContinuousTimeMode()
 
     def set_inputs(self, u: np.ndarray) -> None:
         self.inputs[:] = u
