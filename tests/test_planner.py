@@ -145,6 +145,15 @@ def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
         check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
 
 
+def swing_at_release(res, col: str) -> float:
+    """trajectory.csv's column `col` at the release t_e, extrapolated linearly from its last two samples (t_e is
+    less than a sample period after the last; across t_e the ball's leaving steps the accelerations)."""
+    tr, t_e = res.trajectory, res.release["t_e"]
+    y0, y1, t0, t1 = tr[col].iloc[-2], tr[col].iloc[-1], tr["t"].iloc[-2], tr["t"].iloc[-1]
+    assert 0 <= t_e - t1 < 1.0 / res.config.sample_rate
+    return y1 + (y1 - y0) / (t1 - t0) * (t_e - t1)
+
+
 def test_a_release_without_braking_is_replanned_to_one_with_a_braking(spring_plan):
     """The spring plan's first swing releases with its links at their velocity limits and still speeding up, and
     no braking within the limits follows (so did psi = 30 deg while the ball stayed in the arm).
@@ -164,12 +173,10 @@ def test_a_release_without_braking_is_replanned_to_one_with_a_braking(spring_pla
     # compliant link) accelerates outwards by at most (limit - velocity) / horizon (stage 2's row). The swing's
     # acceleration at t_e extrapolated from its last two samples (the ball's leaving steps it after t_e), to
     # 0.02 rad/s^2 for their jerk
-    tr, t_e = res.trajectory, res.release["t_e"]
     horizon, outwards = shaped["horizon_s"], 0
     for i, vmax in enumerate(res.plan["limits"]["qd_max"], start=1):
         v = res.release["state"][f"dq{i}"]
-        a0, a1, t0, t1 = tr[f"ddq{i}"].iloc[-2], tr[f"ddq{i}"].iloc[-1], tr["t"].iloc[-2], tr["t"].iloc[-1]
-        a = a1 + (a1 - a0) / (t1 - t0) * (t_e - t1)
+        a = swing_at_release(res, f"ddq{i}")
         if abs(v) > 0.99 * vmax:
             assert np.sign(v) * a <= (vmax - abs(v)) / horizon + 0.02, (i, v, a)
             outwards += 1
@@ -202,19 +209,11 @@ def test_the_ball_leaves_at_the_release_and_the_braking_is_planned_without_it(lw
     assert residual(brk, {"m_tip": 0.0}) < 1e-5
     assert residual(brk, {}) > 0.1       # with the ball, braking.csv is not a motion of the plant: it matters
     # at the release itself: the braking starts with the swing's torques there, and the lighter arm's
-    # accelerations. The swing's values at t_e: extrapolated linearly from its last two samples (t_e is less
-    # than a sample period after the last)
+    # accelerations. The swing's values at t_e: swing_at_release.
     q, v, a, tau_after, _ = res.braking.sample(np.array([0.0]))
-    tr, t_e = res.trajectory, res.release["t_e"]
-    assert 0 <= t_e - tr["t"].iloc[-1] < 1.0 / res.config.sample_rate
-
-    def at_release(col):
-        y0, y1, t0, t1 = tr[col].iloc[-2], tr[col].iloc[-1], tr["t"].iloc[-2], tr["t"].iloc[-1]
-        return y1 + (y1 - y0) / (t1 - t0) * (t_e - t1)
-
-    tau_before = np.array([at_release(u) for u in plant.input_names])
+    tau_before = np.array([swing_at_release(res, u) for u in plant.input_names])
     assert np.max(np.abs(tau_after[:, 0] - tau_before)) < 0.05      # N m: continuous
-    acc_before = np.array([at_release("dd" + names[n]) for n in plant.positions])
+    acc_before = np.array([swing_at_release(res, "dd" + names[n]) for n in plant.positions])
     jump = np.abs(a[:, 0] - acc_before)[dyn.link_idx]
     # the ball kept: the braking is planned on the plant with the ball, from the same swing
     c = small(base_cfg)
