@@ -184,7 +184,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
 
     for key in BALL_KEYS:
         ball.setdefault(key, _default("ball", key))
-    if ball["mass"] != "plan":     # "plan": the plan's payload mass (CosimSession.ball_mass)
+    if ball["mass"] != "plan":     # "plan": the plan's payload, its mass in the run's plant (CosimSession.ball_mass)
         if isinstance(ball["mass"], str):
             raise ConfigError(f"{path}: [ball] mass must be \"plan\" (the mass of the payload the plan releases) "
                               f"or a number of kg > 0, got {ball['mass']!r}")

@@ -144,20 +144,37 @@ class CosimSession:
 
         def theta_of(y):    # for [run] release = "theta": the rule of metrics.release_state
             return float(path_variable(y[None, q_slice], plan.psi, lengths, z0)[0])
-        return PayloadRelease(name, plan.payload["mass"], cfg.release, plan.release_time, cfg.step, plan.theta_e,
+        return PayloadRelease(name, self.payload_mass(), cfg.release, plan.release_time, cfg.step, plan.theta_e,
                               theta_of)
 
     def _ball_mass(self) -> float:
-        """[ball] mass in kg (the drag's): a number, or "plan": the payload's mass in the plan (the plant's m_tip),
-        so that the ball that flies is the one that left the arm."""
+        """[ball] mass in kg (the drag's): a number, or "plan": the mass of the payload that leaves the plant at the
+        release, so that the ball that flies is the one that left the arm: the plan's payload parameter (the
+        plant's m_tip) with the run's value, the plan's or the one a scenario sets or scales (`plant_parameters`)."""
         mass, pay = self.config.ball["mass"], self.plan.payload
         if mass != "plan":
             return float(mass)
-        if pay is None or not pay["mass"] > 0:
+        if pay is None:
             raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
-                             f"{self.plan.directory / 'plan.json'} release.payload "
-                             f"{'names none' if pay is None else 'is 0 kg'}: give the mass in kg")
-        return pay["mass"]
+                             f"{self.plan.directory / 'plan.json'} release.payload names none: give the mass in kg")
+        run_mass = self.payload_mass()
+        if not run_mass > 0:
+            where = (f"{self.plan.directory / 'plan.json'} release.payload" if pay["mass"] == run_mass else
+                     f"[scenarios.{self.config.scenario.name}] ({pay['parameter']} = {run_mass:g})")
+            raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
+                             f"{where} is 0 kg: give the mass in kg")
+        return run_mass
+
+    def payload_mass(self) -> float | None:
+        """The mass of the plan's payload in this run's plant (kg): the plan's, or the scenario's where it sets or
+        scales that parameter; None if the plan names no payload."""
+        pay = self.plan.payload
+        if pay is None:
+            return None
+        name = pay["parameter"]
+        # a plan.json whose parameters leave it out (a synthetic plan) runs the FMU with its declared default
+        defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
+        return float(self.plant_parameters().get(name, defaults[name]))
 
     def _link_of_motor(self, motor: str) -> str:
         """The link coordinate whose spring the motor drives: the link coordinate with no drive of its own."""

@@ -111,6 +111,32 @@ def test_gravity_model_holds_the_arm_still(synplan, fmu_paths):
     assert np.all(inertia > 0)
 
 
+def test_the_ball_that_flies_is_the_one_that_the_plant_carried(synplan, fmu_paths, tmp_path):
+    """[ball] mass = "plan": the payload's mass in this run's plant, a scenario's too (it used to be the plan's)."""
+    from cosim.run import CosimError
+
+    planned = 0.057
+    text = CONFIG.read_text().replace("drag = false", "drag = true")
+    for name, table, expected in (("heavy", 'parameters = { "m_tip" = 0.1 }', 0.1),
+                                  ("scaled", 'mismatch = { "m_tip" = 2.0 }', 2 * planned),
+                                  ("nominal_ball", "", planned)):
+        text += f'\n[scenarios.{name}]\ndescription = "the ball"\n{table}\n'
+    text += '\n[scenarios.no_ball]\ndescription = "no ball"\nparameters = { "m_tip" = 0.0 }\n'
+    cfg_path = tmp_path / "balls.toml"
+    cfg_path.write_text(text)
+    for name, expected in (("heavy", 0.1), ("scaled", 2 * planned), ("nominal_ball", planned)):
+        s = CosimSession(load_config(cfg_path, scenario=name), synplan, fmu_paths["cs"])
+        try:
+            assert s.plan.payload["mass"] == pytest.approx(planned)
+            assert s.ball_mass == pytest.approx(expected) and s.payload_mass() == pytest.approx(expected)
+            assert s.plant_parameters().get("m_tip", planned) == pytest.approx(expected)   # the FMU's m_tip
+            assert s.payload_release().mass == pytest.approx(expected)      # metrics.json payload.mass
+        finally:
+            s.close()
+    with pytest.raises(CosimError, match=r"\[scenarios.no_ball\] \(m_tip = 0\) is 0 kg: give the mass in kg"):
+        CosimSession(load_config(cfg_path, scenario="no_ball"), synplan, fmu_paths["cs"])
+
+
 def test_ball_flight_vacuum_and_drag():
     x, z, xd, zd = 0.5, 1.2, 6.0, 4.0
     f = fly(x, z, xd, zd)
