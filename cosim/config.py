@@ -198,6 +198,9 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     if not isinstance(scenarios, dict) or not scenarios:
         raise ConfigError(f"{path}: [scenarios] must define at least one [scenarios.<name>] table")
     name = run["scenario"] if scenario is None else scenario     # --scenario "" is a name, not the default
+    if not isinstance(name, str):   # a list or table was a TypeError (unhashable) here
+        raise ConfigError(f"{path}: [run] scenario must be the name of a [scenarios.<name>] table, got {name!r}; "
+                          f"defined: {', '.join(scenarios)}")
     if name not in scenarios:
         raise ConfigError(f"{path}: scenario '{name}' is not defined; defined: {', '.join(scenarios)}")
     sc_raw = scenarios[name]

@@ -25,6 +25,17 @@ SWING_GUESS_DURATIONS = (0.5, 0.8, 0.35, 1.1, 0.25)
 SWING_GUESSES = len(SWING_GUESS_DURATIONS)
 
 
+# the most gains the k iteration of section II.B may try (k, k k_factor, ..., k_min; planner.api._next_k)
+MAX_K_GAINS = 40
+
+
+def k_iteration_length(k: float, k_min: float, k_factor: float) -> float:
+    """How many gains the k iteration tries from k down to k_min (its last step clamped to k_min)."""
+    if k <= k_min * (1 + 1e-12):
+        return 1
+    return 1 + math.ceil(math.log(k / k_min) / math.log(1 / k_factor) - 1e-9)
+
+
 @dataclass
 class Limits:
     q_min: list[float]          # rad, per link
@@ -288,6 +299,12 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     )
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:
         raise PlanError(f"{w('release')}: need 0 < k_min <= k and 0 < k_factor < 1 (got k={c.k}, k_min={c.k_min}, k_factor={c.k_factor})")
+    gains = k_iteration_length(c.k, c.k_min, c.k_factor)
+    if gains > MAX_K_GAINS:
+        # each gain costs a stage 1 and a stage 2 (seconds to a minute): k = 1e300 ran for hours
+        raise PlanError(f"{w('release')}: the k iteration from k = {c.k:g} down to k_min = {c.k_min:g} by k_factor = "
+                        f"{c.k_factor:g} would try {gains:.3g} gains, more than {MAX_K_GAINS} (the default tries 4: "
+                        f"k = 1.5, 1.275, 1.084, 1); a smaller k, a larger k_min or a smaller k_factor")
     if not 0 < c.ks_min <= c.ks_init <= c.ks_max:
         raise PlanError(f"{w('stiffness')}: need 0 < ks_min <= ks_init <= ks_max (got ks_min={c.ks_min}, "
                         f"ks_init={c.ks_init}, ks_max={c.ks_max})")

@@ -403,6 +403,9 @@ BAD_COSIM_FIELDS = [
     ("fmu_parameters = {}", 'fmu_parameters = { "rk4.h" = "fast" }', "[plant] fmu_parameters must be a table of name = number"),
     ("[scenarios.nominal]\n", '[scenarios.nominal]\nbus_faults = "some"\n', "[scenarios.nominal] bus_faults must be a table"),
     ("[run]\n", "bus = 3\n[run]\n", "[bus] must be a table"),
+    # a list was a TypeError (unhashable type) in the lookup of the scenario
+    ('scenario = "nominal"', 'scenario = ["nominal"]', "[run] scenario must be the name of a [scenarios.<name>] "
+                                                     "table, got ['nominal']; defined: nominal, realistic"),
     ("[ball]\n", "[ballx]\n", "unknown section(s) 'ballx' (did you mean 'ball'?)"),
 ]
 

@@ -1117,6 +1117,10 @@ BAD_FIELDS = [
     ("release", "compliant_mode", "rigid", r"\[release\]: compliant_mode must be 'lwr' or 'spring', got 'rigid'"),
     ("vhc", "secondary", "speed", r"\[vhc\]: secondary must be 'effort' or 'time', got 'speed'"),
     ("release", "k_min", 2.0, r"\[release\]: need 0 < k_min <= k .*k_min=2.0"),
+    # a k iteration of thousands of gains ran for hours (k = 1e300: 4252 gains)
+    ("release", "k", 1e300, r"\[release\]: the k iteration from k = 1e\+300 down to k_min = 1 by k_factor = 0.85 "
+                            r"would try 4.25e\+03 gains, more than 40"),
+    ("release", "k_factor", 0.999, r"k_factor = 0.999 would try 407 gains"),
     ("charging", "degree", 8, r"\[charging\]: degree and charging_degree must be >= 9 .*got 8, 23"),
     ("vhc", "ipopt_max_iter", 0, r"ipopt_max_iter must be >= 1"),
     ("release", "multistart", 0, r"multistart and starts must be >= 1"),
