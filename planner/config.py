@@ -27,6 +27,9 @@ SWING_GUESSES = len(SWING_GUESS_DURATIONS)
 
 # the most gains the k iteration of section II.B may try (k, k k_factor, ..., k_min; planner.api._next_k)
 MAX_K_GAINS = 40
+MAX_K_REFINE = 10      # [release] k_refine: bisection steps, each a k of the search
+MAX_DEGREE = 60        # every Bezier degree ([vhc], [charging], [braking]): the NLPs grow with it
+MAX_GRID = 1000        # every grid of check points ([vhc], [charging], [braking])
 
 
 def k_iteration_length(k: float, k_min: float, k_factor: float) -> float:
@@ -346,8 +349,9 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
                         f"guesses; got {c.swing_starts})")
     if c.multistart_other_signs < 0:
         raise PlanError(f"{w('release')}: multistart_other_signs must be >= 0 (got {c.multistart_other_signs})")
-    if c.k_refine < 0:
-        raise PlanError(f"{w('release')}: k_refine must be >= 0 (got {c.k_refine})")
+    if not 0 <= c.k_refine <= MAX_K_REFINE:
+        # each step costs a k of the search (30-45 s on the spring plan); 10 steps narrow the k interval 1000-fold
+        raise PlanError(f"{w('release')}: k_refine must be >= 0 and <= {MAX_K_REFINE} (got {c.k_refine})")
     if c.seed < 0:
         # numpy's default_rng refuses a negative seed (a traceback in stage 1 before)
         raise PlanError(f"{w('release')}: seed must be >= 0 (got {c.seed})")
@@ -382,6 +386,18 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         # the same segment NLP as the onset's, run backwards (planner/braking.py)
         raise PlanError(f"{w('braking')}: degree must be >= 9 (5 end + 3 release conditions per link) and grid >= 4 "
                         f"(got degree={c.braking_degree}, grid={c.braking_grid})")
+    sizes = {"[vhc] degree": c.degree, "[charging] degree": c.onset_degree,
+             "[charging] charging_degree": c.charging_degree, "[braking] degree": c.braking_degree}
+    grids = {"[vhc] grid": c.grid, "[vhc] screen_grid": c.screen_grid, "[charging] grid": c.onset_grid,
+             "[charging] first_grid": c.onset_first_grid, "[charging] charging_grid": c.charging_grid,
+             "[charging] screen_grid": c.charging_screen_grid, "[braking] grid": c.braking_grid}
+    too_large = [f"{name} = {v}" for name, v in sizes.items() if v > MAX_DEGREE]
+    too_large += [f"{name} = {v}" for name, v in grids.items() if v > MAX_GRID]
+    if too_large:
+        # the NLPs grow linearly with both (measured 2026-12-17: the swing's at grid 200 builds in 17 s and 0.7 GB,
+        # a degree-60 segment in 24 s): grid = 1000000 would not fit in memory
+        raise PlanError(f"{c.source}: {', '.join(too_large)} too large: every Bezier degree must be <= {MAX_DEGREE} "
+                        f"and every grid <= {MAX_GRID} (the defaults: degrees 5 to 23, grids 20 to 40)")
     if not 0 < c.braking_duration_min <= c.braking_duration_max:
         raise PlanError(f"{w('braking')}: need 0 < duration_min <= duration_max (got duration_min="
                         f"{c.braking_duration_min:g}, duration_max={c.braking_duration_max:g})")

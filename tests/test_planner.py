@@ -1110,7 +1110,7 @@ BAD_FIELDS = [
     ("plant", "overrides", {"b1": 5.0}, r"with the overrides of .*not quadratic in the velocities \(friction\?\)"),
     ("vhc", "degre", 7, r"\[vhc\]: unknown field\(s\) 'degre' \(did you mean 'degree'\?\)"),
     ("release", "multistart_other_signs", -1, r"\[release\]: multistart_other_signs must be >= 0 \(got -1\)"),
-    ("release", "k_refine", -1, r"\[release\]: k_refine must be >= 0 \(got -1\)"),
+    ("release", "k_refine", -1, r"\[release\]: k_refine must be >= 0 and <= 10 \(got -1\)"),
     # the refusals that no test reached (coverage of the suite, 2026-12-17)
     ("release", "psi_deg", 95.0, r"\[release\]: psi_deg must be \"free\" or a number in \(-90, 90\), got 95.0"),
     ("release", "psi_deg", "up", r"psi_deg must be \"free\" or a number .*got 'up'"),
@@ -1121,6 +1121,11 @@ BAD_FIELDS = [
     ("release", "k", 1e300, r"\[release\]: the k iteration from k = 1e\+300 down to k_min = 1 by k_factor = 0.85 "
                             r"would try 4.25e\+03 gains, more than 40"),
     ("release", "k_factor", 0.999, r"k_factor = 0.999 would try 407 gains"),
+    # NLPs too large to build (grid = 1000000 would not fit in memory)
+    ("vhc", "grid", 1000000, r"\[vhc\] grid = 1000000 too large: every Bezier degree must be <= 60 "
+                             r"and every grid <= 1000"),
+    ("braking", "degree", 61, r"\[braking\] degree = 61 too large"),
+    ("release", "k_refine", 11, r"\[release\]: k_refine must be >= 0 and <= 10 \(got 11\)"),
     ("charging", "degree", 8, r"\[charging\]: degree and charging_degree must be >= 9 .*got 8, 23"),
     ("vhc", "ipopt_max_iter", 0, r"ipopt_max_iter must be >= 1"),
     ("release", "multistart", 0, r"multistart and starts must be >= 1"),
