@@ -131,6 +131,27 @@ def _default(section: str, key: str):
     return _DEFAULTS.value(section, key)
 
 
+def _scenario(path: Path, name: str, sc_raw) -> "Scenario":
+    """One [scenarios.<name>] table, every field checked."""
+    where = f"scenarios.{name}"
+    if not isinstance(sc_raw, dict):
+        raise ConfigError(f"{path}: [{where}] must be a table")
+    _check_keys(where, sc_raw, SCENARIO_KEYS, path)
+    sc = Scenario(name=name, description=str(sc_raw.get("description", "")))
+    sc.seed = _number(path, where, "seed", sc_raw.get("seed", 0), 0, integer=True)
+    for key in ("friction", "friction_compensation", "mismatch", "parameters"):
+        setattr(sc, key, _float_table(path, where, key, sc_raw.get(key, {})))
+    for key in ("encoder_resolution", "encoder_noise", "velocity_noise"):
+        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0)))
+    sc.extra_delay_ticks = _number(path, where, "extra_delay_ticks", sc_raw.get("extra_delay_ticks", 0), 0, 100, integer=True)
+    for key in ("command_loss_rate", "status_loss_rate"):
+        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0, 0.9)))
+    sc.bus_faults = sc_raw.get("bus_faults", {})
+    if not isinstance(sc.bus_faults, dict):
+        raise ConfigError(f"{path}: [{where}] bus_faults must be a table")
+    return sc
+
+
 def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
                 integrator: str | None = None) -> CosimConfig:
     path = Path(path)
@@ -203,21 +224,9 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
                           f"defined: {', '.join(scenarios)}")
     if name not in scenarios:
         raise ConfigError(f"{path}: scenario '{name}' is not defined; defined: {', '.join(scenarios)}")
-    sc_raw = scenarios[name]
-    where = f"scenarios.{name}"
-    _check_keys(where, sc_raw, SCENARIO_KEYS, path)
-    sc = Scenario(name=name, description=str(sc_raw.get("description", "")))
-    sc.seed = _number(path, where, "seed", sc_raw.get("seed", 0), 0, integer=True)
-    for key in ("friction", "friction_compensation", "mismatch", "parameters"):
-        setattr(sc, key, _float_table(path, where, key, sc_raw.get(key, {})))
-    for key in ("encoder_resolution", "encoder_noise", "velocity_noise"):
-        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0)))
-    sc.extra_delay_ticks = _number(path, where, "extra_delay_ticks", sc_raw.get("extra_delay_ticks", 0), 0, 100, integer=True)
-    for key in ("command_loss_rate", "status_loss_rate"):
-        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0, 0.9)))
-    sc.bus_faults = sc_raw.get("bus_faults", {})
-    if not isinstance(sc.bus_faults, dict):
-        raise ConfigError(f"{path}: [{where}] bus_faults must be a table")
+    # every scenario is checked, not only the one run: a bad field in another surfaced only when that one was run
+    parsed = {n: _scenario(path, n, table) for n, table in scenarios.items()}
+    sc = parsed[name]
 
     integ = run["integrator"] if integrator is None else integrator
     if integ not in ("fmu", "rk4", "rk4-python", "cvode"):

@@ -403,6 +403,8 @@ BAD_COSIM_FIELDS = [
     ("fmu_parameters = {}", 'fmu_parameters = { "rk4.h" = "fast" }', "[plant] fmu_parameters must be a table of name = number"),
     ("[scenarios.nominal]\n", '[scenarios.nominal]\nbus_faults = "some"\n', "[scenarios.nominal] bus_faults must be a table"),
     ("[run]\n", "bus = 3\n[run]\n", "[bus] must be a table"),
+    # a bad field in a scenario that is not run (the test runs nominal) surfaced only when that one was run
+    ("command_loss_rate = 0.01 ", "command_loss_rate = 1.5 ", "[scenarios.realistic] command_loss_rate = 1.5 must be"),
     # a list was a TypeError (unhashable type) in the lookup of the scenario
     ('scenario = "nominal"', 'scenario = ["nominal"]', "[run] scenario must be the name of a [scenarios.<name>] "
                                                      "table, got ['nominal']; defined: nominal, realistic"),
