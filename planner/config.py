@@ -27,6 +27,7 @@ SWING_GUESSES = len(SWING_GUESS_DURATIONS)
 
 # the most gains the k iteration of section II.B may try (k, k k_factor, ..., k_min; planner.api._next_k)
 MAX_K_GAINS = 40
+MAX_JOINT_SPEED = 200 * math.pi     # rad/s (100 turns/s): the largest velocity limit taken
 MAX_K_REFINE = 10      # [release] k_refine: bisection steps, each a k of the search
 MAX_DEGREE = 60        # every Bezier degree ([vhc], [charging], [braking]): the NLPs grow with it
 MAX_GRID = 1000        # every grid of check points ([vhc], [charging], [braking])
@@ -223,6 +224,13 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
                             f"{[round(x * scale, 9) for x in getattr(limits, name)]}")
     if limits.motor_qd_max <= 0:
         raise PlanError(f"{w('limits')}: motor_qd_max_deg_s must be > 0 (infeasible limits)")
+    fast = [f"qd_max_deg_s[{i}] = {x / deg:g}" for i, x in enumerate(limits.qd_max) if x > MAX_JOINT_SPEED]
+    fast += [f"motor_qd_max_deg_s = {limits.motor_qd_max / deg:g}"] if limits.motor_qd_max > MAX_JOINT_SPEED else []
+    if fast:
+        # no joint's (the LWR4+'s are 110-184 deg/s); 1e300 deg/s is no bound for IPOPT, whose iterates then
+        # diverged in stage 1, reported as "no feasible release state"
+        raise PlanError(f"{w('limits')}: {', '.join(fast)} deg/s: a velocity limit must be <= "
+                        f"{MAX_JOINT_SPEED / deg:g} deg/s (100 turns per second)")
     if len(limits.tau_max) != len(limits.tau_rate_max):
         raise PlanError(f"{w('limits')}: tau_max and tau_rate_max differ in length")
     psi_raw = rel.get("psi_deg", "free")

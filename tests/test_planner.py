@@ -1121,6 +1121,9 @@ BAD_FIELDS = [
     ("release", "k", 1e300, r"\[release\]: the k iteration from k = 1e\+300 down to k_min = 1 by k_factor = 0.85 "
                             r"would try 4.25e\+03 gains, more than 40"),
     ("release", "k_factor", 0.999, r"k_factor = 0.999 would try 407 gains"),
+    # a velocity limit of 1e300 deg/s: stage 1 diverged and said "no feasible release state"
+    ("limits", "motor_qd_max_deg_s", 1e300, r"\[limits\]: motor_qd_max_deg_s = 1e\+300 deg/s: a velocity limit "
+                                           r"must be <= 36000 deg/s"),
     # NLPs too large to build (grid = 1000000 would not fit in memory)
     ("vhc", "grid", 1000000, r"\[vhc\] grid = 1000000 too large: every Bezier degree must be <= 60 "
                              r"and every grid <= 1000"),
