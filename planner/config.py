@@ -33,7 +33,7 @@ MAX_DEGREE = 60        # every Bezier degree ([vhc], [charging], [braking]): the
 MAX_GRID = 1000        # every grid of check points ([vhc], [charging], [braking])
 
 
-def k_iteration_length(k: float, k_min: float, k_factor: float) -> float:
+def k_iteration_length(k: float, k_min: float, k_factor: float) -> int:
     """How many gains the k iteration tries from k down to k_min (its last step clamped to k_min)."""
     if k <= k_min * (1 + 1e-12):
         return 1
@@ -405,7 +405,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         # the NLPs grow linearly with both (measured 2026-12-17: the swing's at grid 200 builds in 17 s and 0.7 GB,
         # a degree-60 segment in 24 s): grid = 1000000 would not fit in memory
         raise PlanError(f"{c.source}: {', '.join(too_large)} too large: every Bezier degree must be <= {MAX_DEGREE} "
-                        f"and every grid <= {MAX_GRID} (the defaults: degrees 5 to 23, grids 20 to 40)")
+                        f"and every grid <= {MAX_GRID} (the defaults: degrees 5 to 23, grids 8 to 40)")
     if not 0 < c.braking_duration_min <= c.braking_duration_max:
         raise PlanError(f"{w('braking')}: need 0 < duration_min <= duration_max (got duration_min="
                         f"{c.braking_duration_min:g}, duration_max={c.braking_duration_max:g})")
