@@ -116,15 +116,14 @@ def test_the_ball_that_flies_is_the_one_that_the_plant_carried(synplan, fmu_path
     from cosim.run import CosimError
 
     planned = 0.057
+    balls = (("heavy", 'parameters = { "m_tip" = 0.1 }', 0.1), ("scaled", 'mismatch = { "m_tip" = 2.0 }', 2 * planned),
+             ("nominal_ball", "", planned))
     text = CONFIG.read_text().replace("drag = false", "drag = true")
-    for name, table, expected in (("heavy", 'parameters = { "m_tip" = 0.1 }', 0.1),
-                                  ("scaled", 'mismatch = { "m_tip" = 2.0 }', 2 * planned),
-                                  ("nominal_ball", "", planned)):
+    for name, table, _ in balls + (("no_ball", 'parameters = { "m_tip" = 0.0 }', 0.0),):
         text += f'\n[scenarios.{name}]\ndescription = "the ball"\n{table}\n'
-    text += '\n[scenarios.no_ball]\ndescription = "no ball"\nparameters = { "m_tip" = 0.0 }\n'
     cfg_path = tmp_path / "balls.toml"
     cfg_path.write_text(text)
-    for name, expected in (("heavy", 0.1), ("scaled", 2 * planned), ("nominal_ball", planned)):
+    for name, _, expected in balls:
         s = CosimSession(load_config(cfg_path, scenario=name), synplan, fmu_paths["cs"])
         try:
             assert s.plan.payload["mass"] == pytest.approx(planned)
