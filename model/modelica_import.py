@@ -101,11 +101,56 @@ def _parse_all(modelica_dir: Path):
             where = f"{path}:{m.group(1)}:{m.group(2)}" if m else str(path)
             detail = m.group(3) if m else loc
             raise ModelicaError(f"{where}: Modelica syntax error: {detail}")
+        _check_class_structure(parsed, path, text)
         _check_functions(parsed, path, text)
         root = parsed if root is None else (root.extend(parsed) or root)
     if root is None:
         raise ModelicaError(f"{modelica_dir}: no .mo files found")
     return root
+
+
+def _code_only(text: str) -> str:
+    """`text` with its strings and comments (multi-line ones too) blanked, its line numbers kept."""
+    blank = lambda m: "\n" * m.group(0).count("\n")  # noqa: E731
+    return re.sub(r'"(?:[^"\\]|\\.)*"|/\*.*?\*/|//[^\n]*', blank, text, flags=re.S)
+
+
+_CLASS_OPEN = re.compile(r"\b(model|package|block|function|record|class|connector|type)\s+(extends\s+)?([A-Za-z_]\w*)"
+                         r"(\s*=)?")
+_CLASS_END = re.compile(r"\bend\s+([A-Za-z_]\w*)\s*;")
+
+
+def _check_class_structure(tree, path: Path, text: str) -> None:
+    """Refuse what pymoca 0.12's parser accepts without a word: a class closed by another name (`model M ...
+    end N;`, an error in Modelica and in every other tool), an `end N;` after the last class, and a file whose
+    classes it did not read at all (a first line `withinQ;` made it drop the whole file). A class never closed
+    is the parser's own syntax error. Checked on the code alone (strings and comments blanked)."""
+    code = _code_only(text)
+    line = lambda pos: code.count("\n", 0, pos) + 1  # noqa: E731
+    events = sorted([(m.start(), "open", m) for m in _CLASS_OPEN.finditer(code) if not m.group(4)]
+                    + [(m.start(), "end", m) for m in _CLASS_END.finditer(code)
+                       if m.group(1) not in ("if", "for", "when", "while")])
+    stack, top = [], []
+    for pos, kind, m in events:
+        if kind == "open":
+            if m.group(1) == "function" and code[max(0, m.start() - 80):m.start()].rstrip().endswith(("(", ",")):
+                continue        # a function argument (`function f(x = 1)`), not a definition
+            stack.append((m.group(3), m.group(1), line(pos)))
+            if len(stack) == 1:
+                top.append(stack[0])
+            continue
+        if not stack:
+            raise ModelicaError(f"{path}:{line(pos)}: 'end {m.group(1)};' closes no class")
+        name, what, opened = stack.pop()
+        if m.group(1) != name:
+            raise ModelicaError(f"{path}:{line(pos)}: 'end {m.group(1)};' closes {what} {name} (opened at line "
+                                f"{opened}): a class must end with its own name")
+    read = {c.name for c in _iter_classes(tree)}     # a `within P;` file's classes are nested in P's
+    for name, what, opened in top:
+        if name not in read:
+            first = next((i for i, ln in enumerate(code.splitlines(), 1) if ln.strip()), 1)
+            raise ModelicaError(f"{path}:{first}: Modelica syntax error: the parser read no {what} {name} (line "
+                                f"{opened}) from this file: a syntax error before it, from line {first} on")
 
 
 def _iter_classes(cls):
@@ -261,10 +306,9 @@ def _where_written(name: str, modelica_dir: Path) -> str:
     if not name:
         return ""
     word = re.compile(rf"(?<![\w.]){re.escape(name.rsplit('.', 1)[-1])}\b")
-    blank = lambda m: "\n" * m.group(0).count("\n")  # noqa: E731  keeps the line numbers
     spots = []
     for path in source_files(modelica_dir):
-        code = re.sub(r'"(?:[^"\\]|\\.)*"|/\*.*?\*/|//[^\n]*', blank, path.read_text(encoding="utf-8"), flags=re.S)
+        code = _code_only(path.read_text(encoding="utf-8"))
         spots += [f"{path}:{i}" for i, line in enumerate(code.splitlines(), 1) if word.search(line)]
     return f" (written at {', '.join(spots[:5])})" if spots else ""
 

@@ -174,6 +174,23 @@ def test_syntax_error_names_file_and_line(tmp_path):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
+@pytest.mark.parametrize("file,old,new,message", [
+    # pymoca's parser accepted each of these without a word (found by mutating the sources, 2026-12-17)
+    ("PlanarChain.mo", "end PlanarChain;", "end PlanarChainX;",
+     r"PlanarChain\.mo:\d+: 'end PlanarChainX;' closes model PlanarChain \(opened at line 2\): a class must end "
+     r"with its own name"),
+    ("ElasticJoint.mo", "end ElasticJoint;", "end ElasticJoint;\nend Spring;",
+     r"ElasticJoint\.mo:18: 'end Spring;' closes no class"),
+    # the first line a typo: pymoca read nothing of the file, and the package was gone
+    ("package.mo", "within;", "withinX;",
+     r"package\.mo:1: Modelica syntax error: the parser read no package LWRPitch \(line 2\) from this file"),
+])
+def test_a_class_structure_that_pymoca_accepts_is_refused(tmp_path, file, old, new, message):
+    src = _broken_copy(tmp_path, old, new, file=file)
+    with pytest.raises(ModelicaError, match=message):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
 def test_reduction_expression_is_refused_with_the_model_file(tmp_path):
     src = _broken_copy(
         tmp_path, "tj[k] = tau_j[k];", "tj[k] = tau_j[k] + 0*sum(l[i] for i in 1:n);", file="PlanarChain.mo"
