@@ -82,6 +82,8 @@ class CosimSession:
         except ModelicaError as exc:
             raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
         self.plan = load_plan(plan_dir, self.plant, controller_step=config.step)
+        # the plant's declared defaults, by name: the values of the parameters that a plan.json leaves out
+        self.parameter_defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
         self.ball_mass = self._ball_mass()
         n = self.plan.n_joints
         self.n = n
@@ -173,8 +175,7 @@ class CosimSession:
             return None
         name = pay["parameter"]
         # a plan.json whose parameters leave it out (a synthetic plan) runs the FMU with its declared default
-        defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
-        return float(self.plant_parameters().get(name, defaults[name]))
+        return float(self.plant_parameters().get(name, self.parameter_defaults[name]))
 
     def _link_of_motor(self, motor: str) -> str:
         """The link coordinate whose spring the motor drives: the link coordinate with no drive of its own."""
@@ -216,7 +217,7 @@ class CosimSession:
         """Plant-side parameter values by plant name: plan's values, then scenario friction/parameters/mismatch."""
         sc = self.config.scenario
         values = dict(self.plan.parameters)
-        defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
+        defaults = self.parameter_defaults
         for table, what in ((sc.friction, "friction"), (sc.parameters, "parameters"), (sc.mismatch, "mismatch")):
             unknown = [k for k in table if k not in defaults]
             if unknown:
