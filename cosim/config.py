@@ -76,6 +76,17 @@ class CosimConfig:
     scenarios: list[str]
 
 
+# Upper bounds of the sensor and ball fields: far beyond any encoder or ball, but an absurd value was run as if it
+# were one (encoder_noise = 1e300 ran to "1254 torque-limit violations", air_density = 1e300 to scipy's overflow
+# warnings and "the ball did not reach the floor") instead of being named as the typo it is.
+SENSOR_BOUNDS = {"encoder_resolution": 0.1,     # rad per count: 63 counts per turn
+                 "encoder_noise": 0.1,          # rad, standard deviation (the LWR4+'s is about 2e-5)
+                 "velocity_noise": 10.0}        # rad/s, standard deviation (the LWR4+'s joints are capped at 1.7-3.1)
+BALL_BOUNDS = {"radius": 1.0,                   # m
+               "drag_coefficient": 10.0,        # a sphere's is 0.1-0.5, a flat plate's about 2
+               "air_density": 1000.0}           # kg/m^3: water
+
+
 def _check_keys(where: str, table: dict, allowed: set[str], path: Path):
     check_fields(table, allowed, f"{path} [{where}]", ConfigError, DEFAULT_CONFIG.name)
 
@@ -141,8 +152,8 @@ def _scenario(path: Path, name: str, sc_raw) -> "Scenario":
     sc.seed = _number(path, where, "seed", sc_raw.get("seed", 0), 0, integer=True)
     for key in ("friction", "friction_compensation", "mismatch", "parameters"):
         setattr(sc, key, _float_table(path, where, key, sc_raw.get(key, {})))
-    for key in ("encoder_resolution", "encoder_noise", "velocity_noise"):
-        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0)))
+    for key, hi in SENSOR_BOUNDS.items():
+        setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0, hi)))
     sc.extra_delay_ticks = _number(path, where, "extra_delay_ticks", sc_raw.get("extra_delay_ticks", 0), 0, 100, integer=True)
     for key in ("command_loss_rate", "status_loss_rate"):
         setattr(sc, key, float(_number(path, where, key, sc_raw.get(key, 0.0), 0.0, 0.9)))
@@ -210,8 +221,8 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
             raise ConfigError(f"{path}: [ball] mass must be \"plan\" (the mass of the payload the plan releases) "
                               f"or a number of kg > 0, got {ball['mass']!r}")
         _number(path, "ball", "mass", ball["mass"], above=0.0)      # the drag's deceleration divides by it
-    for key in ("radius", "drag_coefficient", "air_density"):
-        _number(path, "ball", key, ball[key], 0.0)
+    for key, hi in BALL_BOUNDS.items():
+        _number(path, "ball", key, ball[key], 0.0, hi)
     for key in RUN_KEYS:
         run.setdefault(key, _default("run", key))
 

@@ -290,8 +290,17 @@ class CosimSession:
         f = ca.Function("f", [d], [rr])
         r0 = np.array(f(0.0)).ravel()
         r1 = np.array(f(1.0)).ravel()
-        slope = r1 - r0
+        with np.errstate(invalid="ignore"):
+            slope = r1 - r0
         k = int(np.argmax(np.abs(slope)))
+        if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(slope)) or abs(slope[k]) < 1e-9:
+            # a spring of stiffness 0 (or none) holds no torque: no motor angle keeps the link at rest, and the
+            # division below gave a NaN start that the FMU then refused as "wrist.delta = nan"
+            sc = self.config.scenario
+            raise CosimError(f"{self.config.path}: [scenarios.{sc.name}]: the plan starts at rest, but in this "
+                             f"scenario's plant no angle of the motor {self.motors[j]} holds the link at the plan's "
+                             f"first pose (its equations do not depend on that angle: a spring stiffness of 0?); "
+                             f"parameters given: {', '.join(f'{n} = {v:g}' for n, v in sorted(parameters.items())) or 'none'}")
         return float(-r0[k] / slope[k])
 
     def fmu_parameters(self, values: dict[str, float]) -> dict[str, float]:

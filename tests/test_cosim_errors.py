@@ -409,6 +409,10 @@ BAD_COSIM_FIELDS = [
     ('scenario = "nominal"', 'scenario = ["nominal"]', "[run] scenario must be the name of a [scenarios.<name>] "
                                                      "table, got ['nominal']; defined: nominal, realistic"),
     ("[ball]\n", "[ballx]\n", "unknown section(s) 'ballx' (did you mean 'ball'?)"),
+    # absurd sensor and ball values were run as if real (1254 torque-limit violations; scipy overflow warnings)
+    ("[scenarios.nominal]\n", "[scenarios.nominal]\nencoder_noise = 1e300\n",
+     "[scenarios.nominal] encoder_noise = 1e+300 must be >= 0.0 and <= 0.1"),
+    ("air_density = 1.2 ", "air_density = 1e300 ", "[ball] air_density = 1e+300 must be >= 0.0 and <= 1000.0"),
 ]
 
 

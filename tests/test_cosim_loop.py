@@ -111,6 +111,24 @@ def test_gravity_model_holds_the_arm_still(synplan, fmu_paths):
     assert np.all(inertia > 0)
 
 
+def test_a_spring_that_holds_no_torque_at_the_start_is_named(synplan, fmu_paths, tmp_path):
+    """A scenario with the compliant joint's Ks = 0 (in its declared range [0, inf]) has no motor angle that holds
+    the link at the plan's first pose at rest: a message naming scenario and motor, not the FMU's 'wrist.delta =
+    nan' that the division gave."""
+    from cosim.run import CosimError
+
+    cfg_path = tmp_path / "slack.toml"
+    cfg_path.write_text(CONFIG.read_text() + '\n[scenarios.slack]\ndescription = "no spring"\n'
+                        'parameters = { "wrist.Ks" = 0.0 }\n')
+    s = CosimSession(load_config(cfg_path, scenario="slack"), synplan, fmu_paths["cs"])
+    try:
+        with pytest.raises(CosimError, match=r"\[scenarios.slack\]: the plan starts at rest, but .* no angle of the "
+                                             r"motor wrist.delta holds the link .* wrist.Ks = 0"):
+            s.start_state(s.plant_parameters())
+    finally:
+        s.close()
+
+
 def test_the_ball_that_flies_is_the_one_that_the_plant_carried(synplan, fmu_paths, tmp_path):
     """[ball] mass = "plan": the payload's mass in this run's plant, a scenario's too (it used to be the plan's)."""
     from cosim.run import CosimError
