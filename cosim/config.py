@@ -28,7 +28,7 @@ RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "
 PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
               "parameter_names", "fmu_parameters"}
 CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
-                   "delay_ticks", "lookahead_ticks"}
+                   "delay_ticks", "lookahead_ticks", "compliant_hold"}
 BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
 SCENARIO_KEYS = {"description", "seed", "friction", "friction_compensation", "mismatch", "encoder_resolution", "encoder_noise",
                  "velocity_noise", "extra_delay_ticks", "command_loss_rate", "status_loss_rate", "bus_faults",
@@ -209,8 +209,11 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     for i, c in enumerate(ctrl["compliant"]):
         if c and ctrl["stiffness"][i] != 0:
             raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper IV.A)")
-    for key in ("feedforward", "delay_ticks", "lookahead_ticks"):
+    for key in ("feedforward", "delay_ticks", "lookahead_ticks", "compliant_hold"):
         ctrl.setdefault(key, _default("controller", key))
+    for key in ("feedforward", "compliant_hold"):
+        if not isinstance(ctrl[key], bool):
+            raise ConfigError(f"{path}: [controller] {key} must be true or false, got {ctrl[key]!r}")
     _number(path, "controller", "delay_ticks", ctrl["delay_ticks"], 1, 100, integer=True)
     _number(path, "controller", "lookahead_ticks", ctrl["lookahead_ticks"], 0.0, 100.0)
 

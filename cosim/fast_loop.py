@@ -12,7 +12,10 @@ fmi3GetFloat64), passing addresses into preallocated log arrays so that nothing 
 copied in Python. `tests/test_cosim_loop.py` checks that both loops give the same run.
 
 Controller tick function (one per run, constants baked in):
-    inputs:  y (plant outputs at t_k), r = [q_ref, dq_ref, tau_ref](t_k), noise = [n_q, n_dq](t_k)
+    inputs:  y (plant outputs at t_k), r = [q_ref, dq_ref, tau_ref, holding](t_k), noise = [n_q, n_dq](t_k),
+             y_prev (plant outputs at t_k-1, for the rate of the measured spring torques in the compliant
+             joints' hold, pitch_client.py), y_hold and noise_hold (the plant outputs and the sensor noise at the
+             hold's first tick, where the hold takes its motor angle)
     output:  [tau_cmd (saturated), tau_raw, q_msr, dq_msr]
 """
 from __future__ import annotations
@@ -30,17 +33,24 @@ from .native import FastFunction
 
 
 def controller_tick_function(robot_fn: ca.Function, n: int, n_out: int, stiffness, damping_ratio, compliant,
-                             feedforward: bool, tau_max, resolution: float) -> ca.Function:
+                             feedforward: bool, tau_max, resolution: float, hold_gains=None,
+                             spring_outputs: dict[int, int] | None = None, h: float = 1e-3) -> ca.Function:
+    """`hold_gains`: PitchClient.hold_gains (None: no compliant joint is held); `spring_outputs`: joint -> index in
+    y of its measured spring torque (the tau_msr of an elastic joint)."""
     y = ca.SX.sym("y", n_out)
-    r = ca.SX.sym("r", 3 * n)
-    noise = ca.SX.sym("noise", 2 * n)
-    q, dq = y[0:n], y[n:2 * n]
-    q_ref, dq_ref, tau_ref = r[0:n], r[n:2 * n], r[2 * n:3 * n]
-    q_msr = q + noise[0:n]
-    if resolution > 0:
-        q_msr = ca.floor(q_msr / resolution + 0.5) * resolution
+    y_prev, y_hold = ca.SX.sym("y_prev", n_out), ca.SX.sym("y_hold", n_out)
+    r = ca.SX.sym("r", 3 * n + 1)
+    noise, noise_hold = ca.SX.sym("noise", 2 * n), ca.SX.sym("noise_hold", 2 * n)
+    dq = y[n:2 * n]
+    q_ref, dq_ref, tau_ref, holding = r[0:n], r[n:2 * n], r[2 * n:3 * n], r[3 * n]
+
+    def measured(y_k, noise_k):     # cosim/sensors.py
+        q_k = y_k[0:n] + noise_k[0:n]
+        return ca.floor(q_k / resolution + 0.5) * resolution if resolution > 0 else q_k
+
+    q_msr, q_msr_hold = measured(y, noise), measured(y_hold, noise_hold)
     dq_msr = dq + noise[n:2 * n]
-    gravity, inertia = robot_fn(q_msr)
+    gravity, inertia, _ = robot_fn(q_msr)
     k = ca.DM(np.asarray(stiffness, float))
     xi = ca.DM(np.asarray(damping_ratio, float))
     d = 2.0 * xi * ca.sqrt(k * inertia)  # impedance_controller.damping_coefficient
@@ -52,6 +62,13 @@ def controller_tick_function(robot_fn: ca.Function, n: int, n_out: int, stiffnes
             tau_add.append(tau_ref[i] - gravity[i] + d[i] * dq_ref[i])
         else:
             tau_add.append(ca.SX(0))
+    if hold_gains is not None:      # PitchClient.motor_hold, the same law
+        mask, ks, dh = hold_gains
+        for i in np.flatnonzero(mask):
+            s = spring_outputs[int(i)]
+            delta, delta_hold = q_msr[i] + y[s] / ks[i], q_msr_hold[i] + y_hold[s] / ks[i]
+            u = ks[i] * (delta_hold - delta) - dh[i] * (dq_msr[i] + (y[s] - y_prev[s]) / h / ks[i])
+            tau_add[i] = tau_add[i] + holding * u
     tau_add = ca.vertcat(*tau_add)
     raw = k * (q_ref - q_msr) - d * dq_msr + gravity + tau_add
     tmax = ca.DM(np.asarray(tau_max, float))
@@ -59,7 +76,8 @@ def controller_tick_function(robot_fn: ca.Function, n: int, n_out: int, stiffnes
     # the loop stops there (impedance_controller.TorqueCommandNotFinite)
     finite = ca.fabs(raw) <= np.finfo(float).max
     sat = ca.if_else(finite, ca.fmin(ca.fmax(raw, -tmax), tmax), np.nan)
-    return ca.Function("controller_tick", [y, r, noise], [ca.vertcat(sat, raw, q_msr, dq_msr)])
+    return ca.Function("controller_tick", [y, r, noise, y_prev, y_hold, noise_hold],
+                       [ca.vertcat(sat, raw, q_msr, dq_msr)])
 
 
 def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows: np.ndarray, n_ticks: int,
@@ -89,6 +107,8 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
     q_bound, dq_bound = divergence_bound
     report_every = max(n_ticks // 10, 1) if progress else 0
     release_due = release.due if release is not None else None     # the payload's release (payload_release.py)
+    holding = ref_rows[:, 3 * n] > 0
+    hold_tick = int(np.argmax(holding)) if holding.any() else n_ticks     # the hold's first tick
     wall = time.perf_counter()
     k = 0
     try:
@@ -96,6 +116,9 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
             arg[0] = y0 + k * ys
             arg[1] = r0 + k * rs
             arg[2] = z0 + k * zs
+            arg[3] = y0 + max(k - 1, 0) * ys
+            k_h = min(k, hold_tick)     # before the hold its rows are unused (holding = 0)
+            arg[4], arg[5] = y0 + k_h * ys, z0 + k_h * zs
             res[0] = o0 + (k + delay_ticks) * os_
             cfun(*cargs)
             if set_in(*set_head, o0 + k * os_, *set_tail) > 1:    # fmi2/fmi3 Error: a non-finite command

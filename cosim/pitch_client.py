@@ -22,10 +22,25 @@ the release: without the ball where it left the plant, cosim/payload_release.py)
 braking segment (braking.csv: the arm at rest, planner/braking.py), or, without one, the end of the release window:
 then the hold is what the client commands after the throw, not a planned motion.
 
+The compliant joint in the hold after a planned braking (`hold_compliant`): with stiffness 0 and the static torque
+fed forward, its motor was under a constant torque, and the wrist drifted away from the hold (0.13 deg after 3 s,
+35 deg after 10 s on the default plan): a PD on the link angle alone cannot hold it either (through the spring
+the closed loop J I/Ks s^4 + (J + I) s^2 + d s + k has no s^3 term). So the client holds the motor angle instead,
+told from the measured link angle and spring torque (FRI's measured joint torque), delta = q_msr + tau_msr / Ks:
+                      tau_add += Ks (delta_hold - delta) - d (dq_msr + dtau_msr/dt / Ks),
+with delta_hold the motor angle so measured at the hold's first tick (where the wrist is: pulling a wrist that
+friction left 51 deg behind the plan back to it, in the realistic scenario, exceeded the torque limits 98
+times), Ks the controller's model of the spring (RobotModel.spring_stiffness), d = 2 xi sqrt(Ks J) with the
+motor's inertia J and the joint's damping ratio, and dtau_msr/dt the difference of the last two measurements (0
+when a status is lost). A PD on the motor with the static torque fed forward holds an elastic joint (Tomei
+1991). Without a planned braking the arm reaches the hold at speed, and the compliant joint stays in pure torque
+mode there: catching it is a braking, not a hold.
+
 Inputs:  tick k, JointStatus (q_msr, dq_msr, tau_msr) or None
 Output:  JointCommand (q_ref, stiffness, damping, tau_add)
 Parameters: the plan (t, q, dq, tau), stiffness, damping_ratio, compliant mask, feedforward,
-            lookahead_ticks, h, hold_after, the robot model (gravity, inertias) and the one of the hold.
+            lookahead_ticks, h, hold_after, the robot model (gravity, inertias) and the one of the hold,
+            hold_compliant (the compliant joints' hold above).
 """
 from __future__ import annotations
 
@@ -44,10 +59,10 @@ def sample(t_plan: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
 class PitchClient:
     def __init__(self, model: RobotModel, t_plan, q_plan, dq_plan, tau_plan, n_ticks: int, h: float,
                  stiffness, damping_ratio, compliant, feedforward: bool = True, lookahead_ticks: float = 1.5,
-                 hold_after: float | None = None, hold_model: RobotModel | None = None):
+                 hold_after: float | None = None, hold_model: RobotModel | None = None, hold_compliant: bool = False):
         self.model = model
         self.hold_model = hold_model if hold_model is not None else model
-        self.t_plan, self.hold_after = np.asarray(t_plan, dtype=float), hold_after
+        self.t_plan, self.hold_after, self.h = np.asarray(t_plan, dtype=float), hold_after, float(h)
         self.q_hold = None if hold_after is None else sample(self.t_plan, q_plan, np.array([hold_after]))[0]
         t = np.arange(n_ticks) * h
         self.q_ref, self.dq_ref = self.reference(q_plan, dq_plan, t)
@@ -57,7 +72,30 @@ class PitchClient:
         self.compliant = np.asarray(compliant, dtype=bool)
         self.rigid = ~self.compliant
         self.feedforward = bool(feedforward)
+        self.holding = t > hold_after if hold_after is not None else np.zeros(n_ticks, dtype=bool)
+        self.hold_gains = self._hold_gains() if hold_compliant and hold_after is not None else None
         self._last_status: JointStatus | None = None
+        self._motor_hold_angle = None       # delta_hold, from the hold's first tick on
+
+    def _hold_gains(self):
+        """(mask, Ks, d) of the compliant joints' motor hold (module doc): the joints that are compliant and
+        elastic in the hold model, its spring Ks and the damping 2 xi sqrt(Ks J) with the motor's inertia J."""
+        q = self.q_hold.copy()
+        ks = self.hold_model.spring_stiffness(q)
+        inertia = self.hold_model.evaluate(q)[1]
+        mask = self.compliant & (ks > 0)
+        return mask, np.where(mask, ks, 1.0), np.where(mask, damping_coefficient(ks, self.damping, inertia), 0.0)
+
+    def motor_hold(self, k: int, status: JointStatus, tau_rate: np.ndarray) -> np.ndarray:
+        """The compliant joints' hold torque at tick k (module doc), 0 at the other joints and before the hold."""
+        if self.hold_gains is None or not self.holding[k]:
+            return np.zeros(len(self.compliant))
+        mask, ks, d = self.hold_gains
+        delta = status.q_msr + status.tau_msr / ks
+        if self._motor_hold_angle is None:
+            self._motor_hold_angle = delta
+        u = ks * (self._motor_hold_angle - delta) - d * (status.dq_msr + tau_rate / ks)
+        return np.where(mask, u, 0.0)
 
     def reference(self, values: np.ndarray, rates: np.ndarray, t: np.ndarray):
         """Planned values (positions) and their rates at the times t: the plan's, and after `hold_after` the
@@ -79,9 +117,11 @@ class PitchClient:
         return out
 
     def command(self, k: int, status: JointStatus | None) -> JointCommand:
-        if status is None:
-            status = self._last_status
+        if status is None:      # lost: the last one again, and no change of the measured torques
+            status, tau_rate = self._last_status, np.zeros(len(self.compliant))
         else:
+            last = self._last_status
+            tau_rate = (status.tau_msr - last.tau_msr) / self.h if last is not None else np.zeros(len(self.compliant))
             self._last_status = status
         gravity, inertia = self.model.evaluate(status.q_msr)
         d = damping_coefficient(self.stiffness, self.damping, inertia)
@@ -92,5 +132,5 @@ class PitchClient:
             rigid_add = tau_c - gravity + d * self.dq_ref[k]
         else:
             rigid_add = np.zeros_like(tau_c)
-        tau_add = np.where(self.rigid, rigid_add, tau_add)
+        tau_add = np.where(self.rigid, rigid_add, tau_add) + self.motor_hold(k, status, tau_rate)
         return JointCommand(seq=k, q_ref=self.q_ref[k], stiffness=self.stiffness, damping=self.damping, tau_add=tau_add)

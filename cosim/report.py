@@ -98,7 +98,9 @@ def write_report(result, path) -> None:
         if after.get("braking_planned"):
             what = (f"The plan's braking segment (braking.csv) brings the arm to rest at {after['hold_after_s']:.4f} s; "
                     "from then the client holds that pose (velocity reference 0, feed-forward its static gravity "
-                    "torque).")
+                    "torque)" + (", the compliant joint by its motor, where it came to rest." if after.get("compliant_hold")
+                                 else "; the compliant joint stays in pure torque mode ([controller] compliant_hold "
+                                      "= false), not held."))
         else:
             what = (f"No braking is planned: from {after['hold_after_s']:.4f} s the client holds the planned pose there "
                     "(velocity reference 0, feed-forward its static gravity torque), and the compliant joint, at "

@@ -12,6 +12,8 @@ Outputs: gravity (n,) holding torques G(q) at the motors [N.m]: the inputs u tha
          inertia (n,) apparent inertia 1/(M^-1)_jj of the coordinate each input drives
                       [kg.m^2] (link plus reflected rotor inertia at a rigid joint, the
                       motor inertia J at an elastic one), for the damping design
+         spring_stiffness (n,) the spring Ks of an elastic joint as its motor feels it
+                      [N.m/rad], 0 at a rigid one (`RobotModel.spring_stiffness`)
 Parameters: plant, its parameter overrides (e.g. the planner's wrist.Ks), the names of
             the link coordinates and of the motor coordinates of elastic joints.
 
@@ -67,13 +69,20 @@ def build_robot_functions(plant, parameters: dict[str, float], link_positions: l
     # Apparent inertia of each drive, 1 / (M^-1)_jj = 1 / (d qdd_j / d u_j), from the explicit ODE,
     # which is independent of the residual's row order (the residual is not in canonical form).
     x = ca.SX.zeros(len(plant.state_names))
-    for name, val in zip(plant.positions, ca.vertsplit(ca.substitute(q, delta, w_static[u.numel():]))):
+    for name, val in zip(plant.positions, ca.vertsplit(q)):
         x[plant.state_index(name)] = val
     xdot = plant.ode(x, u, p)
     acc = [xdot[plant.state_index(plant.velocities[plant.positions.index(name)])] for name in drive_positions]
     inertia = ca.vertcat(*[1.0 / ca.jacobian(acc[j], u[j]) for j in range(u.numel())])
-    inertia = ca.substitute(inertia, u, gravity)
-    return ca.Function("robot_model", [q_link], [gravity, inertia], ["q_link"], ["gravity", "inertia"])
+    # The spring of an elastic joint as its motor feels it, K_j = -(d ddelta_j / d delta_j) / (d ddelta_j / d u_j)
+    # (the motor's row J ddelta = u - K (delta - q)); 0 where input j drives a link. The hold after the throw
+    # (pitch_client.py) needs it to tell the motor angle from the measured spring torque.
+    spring = ca.vertcat(*[-ca.jacobian(acc[j], delta[motors.index(name)]) / ca.jacobian(acc[j], u[j])
+                          if name in motors else ca.SX(0.0) for j, name in enumerate(drive_positions)])
+    static = ca.vertcat(u, delta)
+    inertia, spring = (ca.substitute(e, static, ca.vertcat(gravity, w_static[u.numel():])) for e in (inertia, spring))
+    return ca.Function("robot_model", [q_link], [gravity, inertia, spring], ["q_link"],
+                       ["gravity", "inertia", "spring_stiffness"])
 
 
 class RobotModel:
@@ -89,7 +98,7 @@ class RobotModel:
         self.function = build_robot_functions(plant, parameters, link_positions, drive_positions)
         self._fast = FastFunction(self.function, compiled=compiled)
         self._q_in = self._fast.inputs[0]
-        self._g_out, self._m_out = self._fast.outputs
+        self._g_out, self._m_out, self._k_out = self._fast.outputs
         self._last = None
         self._result = None
 
@@ -101,6 +110,10 @@ class RobotModel:
         self._last = q_link
         self._result = (self._g_out.copy(), self._m_out.copy())
         return self._result
+
+    def spring_stiffness(self, q_link: np.ndarray) -> np.ndarray:
+        """Ks of each input's elastic joint at q_link (0 at a rigid joint; constant for a linear spring)."""
+        return np.array(self.function(q_link)[2]).ravel()
 
 
 def friction_compensation(plant, parameters: dict[str, float], friction: dict[str, float], link_positions: list[str],

@@ -293,9 +293,12 @@ class CosimSession:
         with np.errstate(invalid="ignore"):
             slope = r1 - r0
         k = int(np.argmax(np.abs(slope)))
-        if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(slope)) or abs(slope[k]) < 1e-9:
-            # a spring of stiffness 0 (or none) holds no torque: no motor angle keeps the link at rest, and the
-            # division below gave a NaN start that the FMU then refused as "wrist.delta = nan"
+        given_finite = all(np.isfinite(v) for v in parameters.values())
+        if given_finite and (not np.all(np.isfinite(np.r_[r0, slope])) or abs(slope[k]) < 1e-9):
+            # a spring of stiffness 0 (or none) holds no torque: no motor angle keeps the link at rest (the static
+            # solve for the gravity torques is singular), and the division below gave a NaN start that the FMU
+            # then refused as "wrist.delta = nan". A parameter that is not finite (a mismatch factor's product
+            # overflowing) is left to the check of the FMU's values, which names it.
             sc = self.config.scenario
             raise CosimError(f"{self.config.path}: [scenarios.{sc.name}]: the plan starts at rest, but in this "
                              f"scenario's plant no angle of the motor {self.motors[j]} holds the link at the plan's "
@@ -401,7 +404,9 @@ class CosimSession:
         hold_after = self.hold_after()
         client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, tau_ff, n_ticks, h, ctrl["stiffness"],
                              ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"],
-                             hold_after=hold_after, hold_model=self.hold_model)
+                             hold_after=hold_after, hold_model=self.hold_model,
+                             # the compliant joints are held by their motors where a planned braking ends at rest
+                             hold_compliant=ctrl["compliant_hold"] and plan.braking_end is not None)
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
         transport = self.make_transport(n_ticks)
         lim = plan.limits
@@ -417,10 +422,13 @@ class CosimSession:
                 from .fast_loop import controller_tick_function, run_fast_loop
 
                 self.loop_used = "compiled"
+                spring = self.layout["spring"]
                 tick_fn = controller_tick_function(
                     self.robot_model.function, self.n, len(self.output_names), ctrl["stiffness"], ctrl["damping_ratio"],
-                    ctrl["compliant"], ctrl["feedforward"], plan.limits.tau_max, sc.encoder_resolution)
-                log = run_fast_loop(self.plant_side, tick_fn, np.hstack([client.q_ref, client.dq_ref, client.tau_ref]),
+                    ctrl["compliant"], ctrl["feedforward"], plan.limits.tau_max, sc.encoder_resolution,
+                    client.hold_gains, {j: spring.start + i for i, j in enumerate(self.elastic_joints)}, h)
+                log = run_fast_loop(self.plant_side, tick_fn,
+                                    np.hstack([client.q_ref, client.dq_ref, client.tau_ref, client.holding[:, None]]),
                                     np.hstack([sensors._nq, sensors._ndq]), n_ticks, h, delay, plan.tau[0], self.n,
                                     (q_bound, dq_bound), progress=progress, release=release)
             else:

@@ -115,7 +115,37 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
         # the reference is the plan's, braking included, and the arm follows it to rest
         assert np.max(np.abs(end[f"dq{i + 1}_ref"])) == 0.0 and np.max(np.abs(end[f"dq{i + 1}"])) < 0.01
         assert np.max(np.abs(df[f"q{i + 1}"] - df[f"q{i + 1}_ref"])) < np.radians(0.5)
-    assert "The plan's braking segment (braking.csv) brings the arm to rest" in (out / "report.md").read_text()
+    assert a["compliant_hold"] is True
+    assert ("The plan's braking segment (braking.csv) brings the arm to rest" in (out / "report.md").read_text()
+            and "the compliant joint by its motor, where it came to rest" in (out / "report.md").read_text())
+
+
+def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fmu_paths):
+    """PitchClient's motor hold: after the planned braking the compliant joint's motor is held where it came to
+    rest (its angle told from the measured link angle and spring torque). In pure torque mode, as during the
+    pitch, the wrist drifted off the hold: 0.13 deg after 3 s and 35 deg after 10 s on the default plan. Both
+    loops (the compiled tick and the Python blocks) run the same law."""
+    runs = {}
+    for loop, hold in (("auto", True), ("python", True), ("auto", False)):
+        cfg = load_config(CONFIG)
+        cfg.progress, cfg.loop, cfg.extra_time = False, loop, 4.0
+        cfg.controller["compliant_hold"] = hold     # false: the pure torque mode kept after the braking
+        s = CosimSession(cfg, plan_dir, fmu_paths["cs"])
+        try:
+            runs[loop, hold] = r = s.run()
+        finally:
+            s.close()
+        assert r.metrics["after_release"]["stopped_early"] is None
+    r = runs["auto", True]
+    assert np.max(np.abs(r.log.y - runs["python", True].log.y)) < 1e-9
+    end = r.t >= r.plan.braking_end
+    q3 = r.log.y[end, r.layout["q"]][:, 2]
+    drift = {hold: np.degrees(np.max(np.abs(runs["auto", hold].log.y[end, r.layout["q"]][:, 2] - q3[0])))
+             for hold in (True, False)}
+    assert drift[True] < 0.01 and drift[False] > 10 * drift[True], drift
+    assert np.max(np.abs(r.log.y[r.t >= r.plan.braking_end + 3.0, r.layout["dq"]])) < 2e-3     # at rest
+    assert {k: v["count"] for k, v in r.metrics["after_release"]["limit_violations"].items()} == \
+        dict.fromkeys(r.metrics["after_release"]["limit_violations"], 0)
 
 
 def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nominal_cs, nominal_me, plan_dir,

@@ -375,6 +375,7 @@ BAD_COSIM_FIELDS = [
     ('release = "time"', 'release = "never"', "[run] release must be \"time\" or \"theta\", got 'never'"),
     ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
     ("release_payload = true ", "release_payload = 1 ", "[run] release_payload must be true or false, got 1"),
+    ("compliant_hold = true ", 'compliant_hold = "yes" ', "[controller] compliant_hold must be true or false, got 'yes'"),
     # the ball's mass mapped to an FMU variable that cannot be set during the run
     ("parameter_names = {}", 'parameter_names = { "m_tip" = "q1" }',
      "the ball's mass m_tip (plan.json release.payload), FMU variable 'q1' ([plant] parameter_names), cannot be set "
