@@ -376,6 +376,8 @@ BAD_COSIM_FIELDS = [
     ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
     ("release_payload = true ", "release_payload = 1 ", "[run] release_payload must be true or false, got 1"),
     ("compliant_hold = true ", 'compliant_hold = "yes" ', "[controller] compliant_hold must be true or false, got 'yes'"),
+    # a string was taken as true (any non-empty string is)
+    ("feedforward = true ", 'feedforward = "false" ', "[controller] feedforward must be true or false, got 'false'"),
     # the ball's mass mapped to an FMU variable that cannot be set during the run
     ("parameter_names = {}", 'parameter_names = { "m_tip" = "q1" }',
      "the ball's mass m_tip (plan.json release.payload), FMU variable 'q1' ([plant] parameter_names), cannot be set "
