@@ -258,7 +258,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
             "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.hold_after(),
             "braking_planned": session.plan.braking_end is not None,
             # the compliant joints held by their motors after the braking ([controller] compliant_hold, PitchClient)
-            "compliant_hold": bool(cfg.controller["compliant_hold"] and session.plan.braking_end is not None),
+            "compliant_hold": session.compliant_hold(),
             # how far the arm left its reference there: the planned braking and the hold after it
             "max_tracking_error_deg": dict(zip(joint_names + motor_names, map(float, np.degrees(np.max(np.abs(
                 np.hstack([q, mq])[k_rel + 1:] - np.hstack([ref["q"], ref["motor_q"]])[k_rel + 1:]), axis=0))))),

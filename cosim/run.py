@@ -323,6 +323,11 @@ class CosimSession:
         segment (braking.csv, at rest there), or without one the end of the release window."""
         return self.plan.braking_end if self.plan.braking_end is not None else self.release_window_end()
 
+    def compliant_hold(self) -> bool:
+        """Whether the client holds the compliant joints by their motors after the braking (PitchClient.motor_hold):
+        [controller] compliant_hold, where a planned braking ends at rest."""
+        return bool(self.config.controller["compliant_hold"] and self.plan.braking_end is not None)
+
     def time_after_release(self) -> float:
         """[run] extra_time in s; "braking": through the plan's braking segment and HOLD_AFTER_BRAKING_S of the
         hold after it (0 for a plan without one)."""
@@ -404,9 +409,7 @@ class CosimSession:
         hold_after = self.hold_after()
         client = PitchClient(self.robot_model, plan.t, plan.q, plan.dq, tau_ff, n_ticks, h, ctrl["stiffness"],
                              ctrl["damping_ratio"], ctrl["compliant"], ctrl["feedforward"], ctrl["lookahead_ticks"],
-                             hold_after=hold_after, hold_model=self.hold_model,
-                             # the compliant joints are held by their motors where a planned braking ends at rest
-                             hold_compliant=ctrl["compliant_hold"] and plan.braking_end is not None)
+                             hold_after=hold_after, hold_model=self.hold_model, hold_compliant=self.compliant_hold())
         sensors = JointSensors(self.n, n_ticks, sc.encoder_resolution, sc.encoder_noise, sc.velocity_noise, sc.seed)
         transport = self.make_transport(n_ticks)
         lim = plan.limits
