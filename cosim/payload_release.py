@@ -8,7 +8,9 @@ When: at the first tick at or after the release, by the same rule as the release
 report (metrics.release_state): `[run] release = "time"`, the first tick at or after the plan's t_e;
 "theta", the first tick after the start where the path variable theta (eq. (16)) of the plant's outputs
 reaches theta_e. The ball leaves within the step that ends at that tick: the plant carries it to the
-step's end (at most one step, 1 ms, too long) and runs without it from then on.
+step's end and runs without it from then on. Our planner puts t_e on a sample of its 1 kHz clock
+(planner/trajectory.py, plan.json `timing.hold_duration`), so with the 1 ms step of the FRI loop the ball
+leaves at t_e itself; a plan whose t_e falls between ticks (another tool's) releases it up to one step late.
 
 How: the parameter is a tunable one (FMI 2.0 CS: set between two steps; FMI 3.0 ME: in Event Mode,
 fmu_plant.ModelExchangePlant.set_parameters), checked to be one before the run starts (`check`).

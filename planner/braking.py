@@ -111,8 +111,8 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
     for rnd in range(cfg.verify_rounds + 1):
         seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg, which=guesses, p_after=p_after)
         frame = _samples(dyn, cfg, seg, traj.t_release)
-        # the last sample before the release first: the torque rate across the release is the braking's too;
-        # that sample is the swing's, with the payload
+        # the release sample first (trajectory.csv's last): the torque rate across the release is the braking's
+        # too; that sample is the swing's, with the payload
         joined = pd.concat([traj.frame.iloc[-1:], frame], ignore_index=True)
         params = np.column_stack([sw.params] + [p_after] * len(frame))
         chk = check_samples(dyn, cfg, sw.k, SimpleNamespace(frame=joined), params, tick_after_end=False)
@@ -165,7 +165,7 @@ def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice, p_after
 def _samples(dyn, cfg, seg: OnsetSegment, t_release: float) -> pd.DataFrame:
     """The samples of the plan's clock after t_release, to the first at or after the end (at rest there)."""
     rate, T = cfg.sample_rate, seg.duration
-    first = int(np.floor(t_release * rate + 1e-9)) + 1       # trajectory.assemble's last sample is the one before
+    first = int(np.floor(t_release * rate + 1e-9)) + 1       # trajectory.assemble's last sample is at the release
     last = int(np.ceil((t_release + T) * rate - 1e-9))
     ts = np.arange(first, last + 1) / rate
     tl = np.clip(ts - t_release, 0.0, T)

@@ -93,13 +93,16 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         "Ks": _f(sw.ks),
         "bezier": {"degree": cfg.degree, "theta0": _f(sw.theta0), "theta_e": _f(sw.theta_e), "sigma_acos_branch": _f(sw.sigma),
                    "motor_form": f"delta = q_c(theta) + ({SPRING_TORQUE_SCALE:g} N m / Ks) * Bezier (spring torque)", "coefficients": vhc_rows},
-        "timing": {"onset_duration": _f(traj.onset_duration), "swing_duration": _f(traj.swing_duration),
+        # hold_duration: the held pose kept before the onset (< 1 sample period) so that t_e is a sample's time
+        "timing": {"hold_duration": _f(traj.hold_duration), "onset_duration": _f(traj.onset_duration),
+                   "swing_duration": _f(traj.swing_duration),
                    "t_e": _f(traj.t_release), "sample_rate": _f(cfg.sample_rate), "samples": int(len(traj.frame))},
         "segments": [
-            {"kind": onset.kind, "t_start": 0.0, "t_end": _f(onset.duration), "held_pose": {names[n]: _f(onset.held_pose[dyn.pos_index[n]]) for n in plant.positions},
+            {"kind": onset.kind, "t_start": _f(traj.hold_duration), "t_end": _f(traj.hold_duration + onset.duration),
+             "held_pose": {names[n]: _f(onset.held_pose[dyn.pos_index[n]]) for n in plant.positions},
              "form": "time-domain Bezier of the links, motor by flatness", "degree": int(onset.coeffs.shape[1] - 1),
              "thetad_end": _f(onset.thetad_end)},
-            {"kind": "swing", "t_start": _f(onset.duration), "t_end": _f(traj.t_release), "theta0": _f(sw.theta0),
+            {"kind": "swing", "t_start": _f(traj.hold_duration + onset.duration), "t_end": _f(traj.t_release), "theta0": _f(sw.theta0),
              "theta_e": _f(sw.theta_e), "thetad0": _f(np.sqrt(max(sw.Y0, 0))), "start": kind,
              "form": "VHC (eq. (7), (17))", "E": _f(sw.E), "Q": _f(sw.Q),
              "planned_with_segment": bool(getattr(sw, "chained", False)),   # charging.solve_chained

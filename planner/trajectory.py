@@ -15,6 +15,12 @@ Y_0 = 0). At each sample time theta and Y are found on that table by `theta_at` 
 thetadd within a fine interval, the same piecewise-linear Y), and q, qd = Phi' thetad,
 qdd = Phi'' Y + Phi' thetadd with thetadd = -(beta Y + gamma)/alpha, and the torques are
 the inverse dynamics (8c)-(8f) of the plant at that state.
+
+The release on a sample: a plan that starts with a segment from its held pose first holds that pose for
+T_hold = ceil(T_e rate) / rate - T_e (less than one sample period, T_e = onset + swing), so that the
+release time t_e is a sample's and the last sample is the release state. A controller that commands at the
+sample rate then opens the gripper at t_e, not up to a period after it. The hold is exact: the held pose is
+a static equilibrium with the onset's start torques.
 """
 from __future__ import annotations
 
@@ -32,7 +38,8 @@ FINE = 4000
 @dataclass
 class Trajectory:
     frame: pd.DataFrame
-    t_release: float
+    t_release: float            # on a sample when the plan starts with a segment (hold_duration)
+    hold_duration: float        # the held pose before the onset, < 1 sample period: puts t_release on a sample
     onset_duration: float
     swing_duration: float
     release_q: np.ndarray       # full coordinates at theta_e
@@ -141,8 +148,9 @@ def sample_frame(dyn, ts, Q, V, A, TAU, TH, SEG) -> pd.DataFrame:
 
 
 def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
-    """The plan (onset/charging segment, then the swing) sampled at cfg.sample_rate; `onset` None: the swing
-    alone from t = 0 (api's check of the swing before a segment is planned to it)."""
+    """The plan (the held pose for less than a sample period, the onset/charging segment, then the swing, the
+    release on a sample: module doc) sampled at cfg.sample_rate; `onset` None: the swing alone from t = 0 (api's
+    check of the swing before a segment is planned to it)."""
     theta_f, Y_f, t_f = fine_table(prob, sw)
     if np.any(Y_f[1:] <= 0) or not np.all(np.isfinite(t_f)):
         from .errors import PlanError
@@ -150,20 +158,23 @@ def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
                         "solution is not a valid swing (refine [vhc] grid)", binding=["thetad^2 > 0"])
     T_sw = float(t_f[-1])
     T_on = onset.duration if onset is not None else 0.0
-    T_tot = T_on + T_sw
     rate = cfg.sample_rate
+    # the release on a sample (module doc): the held pose kept for T_hold before the onset
+    T_tot = int(np.ceil((T_on + T_sw) * rate - 1e-9)) / rate if onset is not None else T_sw
+    T_hold = max(T_tot - T_on - T_sw, 0.0)
     ts = np.arange(0, int(np.floor(T_tot * rate + 1e-9)) + 1) / rate
     npos = dyn.npos
     Q = np.zeros((npos, len(ts))); V = np.zeros_like(Q); A = np.zeros_like(Q)
     TAU = np.zeros((dyn.nu, len(ts))); TH = np.full(len(ts), np.nan); SEG = np.empty(len(ts), dtype=object)
-    m_on = ts < T_on
+    m_on = ts < T_hold + T_on
     if m_on.any():
-        q, v, a, tau, _ = onset.sample(ts[m_on])
+        # before the onset (t < T_hold) its start: the held pose at rest (OnsetSegment.sample clips to it)
+        q, v, a, tau, _ = onset.sample(ts[m_on] - T_hold)
         Q[:, m_on], V[:, m_on], A[:, m_on], TAU[:, m_on] = q, v, a, tau
         SEG[m_on] = onset.kind
     m_sw = ~m_on
     if m_sw.any():
-        tt = ts[m_sw] - T_on
+        tt = np.minimum(ts[m_sw] - T_hold - T_on, T_sw)
         th, Yv = theta_at(tt, theta_f, Y_f, t_f)
         s = (th - sw.theta0) / (sw.theta_e - sw.theta0)
         out = prob.along(sw, s)
@@ -185,7 +196,8 @@ def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     g = float(sw.params[dyn.plant.parameter_names.index(cfg.gravity_parameter)])
     dist = float(pitch_distance(x, z, xd, zd, g))
     return Trajectory(
-        frame=frame, t_release=T_tot, onset_duration=T_on, swing_duration=T_sw, release_q=qe, release_qd=qde,
+        frame=frame, t_release=T_tot, hold_duration=T_hold, onset_duration=T_on, swing_duration=T_sw,
+        release_q=qe, release_qd=qde,
         release_Y=float(Y_f[-1]), release_xz={"x": float(x), "z": float(z), "xd": float(xd), "zd": float(zd)},
         distance=dist, swing_table={"theta": theta_f, "Y": Y_f, "t": t_f},
     )

@@ -151,7 +151,7 @@ def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fm
 def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nominal_cs, nominal_me, plan_dir,
                                                                              fmu_paths):
     """The plan's braking is planned without the ball (plan.json release.payload, planner/braking.py). The
-    co-simulation sets its mass (the plant's m_tip) to 0 from the first tick at or after t_e, in the CS FMU
+    co-simulation sets its mass (the plant's m_tip) to 0 from the first tick at or after t_e (t_e's own), in the CS FMU
     between two steps and in the ME FMU in Event Mode, and the wrist then follows the planned braking. With
     `[run] release_payload = false` the arm keeps the ball, and the wrist, driven by the ball-less torques
     without stiffness (FRI k = 0 on the compliant joint), leaves the planned braking by far more."""
@@ -160,7 +160,8 @@ def test_the_ball_leaves_the_plant_at_the_release_as_the_braking_was_planned(nom
     assert r.plan.payload == {"parameter": "m_tip", "mass": pytest.approx(0.057)}
     for run in (r, nominal_me):
         pay = run.metrics["payload"]
-        assert pay["parameter"] == "m_tip" and pay["rule"] == "time" and 0 <= pay["released_at_s"] - t_e < h
+        # at t_e itself: the planner puts t_e on a tick of the 1 kHz loop (plan.json timing.hold_duration)
+        assert pay["parameter"] == "m_tip" and pay["rule"] == "time" and abs(pay["released_at_s"] - t_e) < 1e-9
     assert json.loads((out / "metrics.json").read_text())["payload"]["released_at_s"] == r.metrics["payload"]["released_at_s"]
     assert f"| ball left the plant | at {r.metrics['payload']['released_at_s']:.4f} s (m_tip 0.057 kg -> 0) |" in \
         (out / "report.md").read_text()

@@ -116,8 +116,38 @@ def test_lwr_plan_limits_and_outputs(lwr_plan):
     # lwr mode: every k >= 1 has the same d_opt, so the k that gave no plan would plan no longer
     if d["k_search"]["nearest_k_without_plan"] is not None:
         assert d["k_search"]["d_opt_there"] == pytest.approx(d["d_opt"], rel=1e-9)
-    # the sampled release matches plan.json
-    assert abs(res.trajectory["t"].iloc[-1] - pj["release"]["t_e"]) <= 1.0 / res.config.sample_rate + 1e-9
+    # the sampled release matches plan.json (test_the_release_is_on_a_sample: the last sample is at t_e)
+    assert abs(res.trajectory["t"].iloc[-1] - pj["release"]["t_e"]) < 1e-12
+
+
+def test_the_release_is_on_a_sample_after_a_hold_at_the_held_pose(lwr_plan):
+    """The plan holds its held pose for less than one sample period before the onset (plan.json
+    `timing.hold_duration`), so that t_e is a sample's time and trajectory.csv's last row is plan.json's release
+    state: a controller commanding at the sample rate opens the gripper at t_e, not up to a period after it
+    (before, t_e fell between two samples: 0.86 ms before the next in the default plan)."""
+    res, _ = lwr_plan
+    tr, pj, rate = res.trajectory, res.plan, res.config.sample_rate
+    timing, segments = pj["timing"], pj["segments"]
+    hold, t_e = timing["hold_duration"], pj["release"]["t_e"]
+    assert 0 <= hold < 1.0 / rate
+    assert t_e == pytest.approx(hold + timing["onset_duration"] + timing["swing_duration"], abs=1e-12)
+    n_e = round(t_e * rate)
+    assert abs(t_e * rate - n_e) < 1e-9 and len(tr) == n_e + 1 == timing["samples"]
+    for col, value in pj["release"]["state"].items():
+        assert tr[col].iloc[-1] == pytest.approx(value, abs=1e-9), col
+    assert segments[0]["t_start"] == hold and segments[1]["t_start"] == pytest.approx(hold + timing["onset_duration"])
+    # t = 0 is the held pose at rest; every later sample is the onset's, shifted by the hold
+    q0, v0, _, tau0, _ = res.onset.sample(np.array([0.0]))
+    q1, v1, _, tau1, _ = res.onset.sample(np.array([1.0 / rate - hold]))
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    names = column_names(dyn)
+    for n in plant.positions:
+        i = dyn.pos_index[n]
+        assert tr[names[n]].iloc[0] == segments[0]["held_pose"][names[n]] == q0[i, 0]
+        assert abs(tr["d" + names[n]].iloc[0]) < 1e-12
+        assert tr["d" + names[n]].iloc[1] == pytest.approx(v1[i, 0], abs=1e-12)
+    assert np.allclose(tr[plant.input_names].iloc[0], tau0[:, 0]) and np.allclose(tr[plant.input_names].iloc[1], tau1[:, 0])
 
 
 def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
@@ -146,12 +176,11 @@ def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
 
 
 def swing_at_release(res, col: str) -> float:
-    """trajectory.csv's column `col` at the release t_e, extrapolated linearly from its last two samples (t_e is
-    less than a sample period after the last; across t_e the ball's leaving steps the accelerations)."""
+    """trajectory.csv's column `col` at the release t_e: its last sample, which is at t_e (the plan's hold before
+    the onset puts t_e on a sample; across t_e the ball's leaving steps the accelerations)."""
     tr, t_e = res.trajectory, res.release["t_e"]
-    y0, y1, t0, t1 = tr[col].iloc[-2], tr[col].iloc[-1], tr["t"].iloc[-2], tr["t"].iloc[-1]
-    assert 0 <= t_e - t1 < 1.0 / res.config.sample_rate
-    return y1 + (y1 - y0) / (t1 - t0) * (t_e - t1)
+    assert abs(tr["t"].iloc[-1] - t_e) < 1e-12
+    return tr[col].iloc[-1]
 
 
 def test_a_release_without_braking_is_replanned_to_one_with_a_braking(spring_plan):
@@ -171,14 +200,13 @@ def test_a_release_without_braking_is_replanned_to_one_with_a_braking(spring_pla
     check_braking(res, out)
     # the release as re-planned: a link within 1 % of its velocity limit (plan.json's: k x the motor's for the
     # compliant link) accelerates outwards by at most (limit - velocity) / horizon (stage 2's row). The swing's
-    # acceleration at t_e extrapolated from its last two samples (the ball's leaving steps it after t_e), to
-    # 0.02 rad/s^2 for their jerk
+    # acceleration at t_e: trajectory.csv's last sample (the ball's leaving steps it after t_e)
     horizon, outwards = shaped["horizon_s"], 0
     for i, vmax in enumerate(res.plan["limits"]["qd_max"], start=1):
         v = res.release["state"][f"dq{i}"]
         a = swing_at_release(res, f"ddq{i}")
         if abs(v) > 0.99 * vmax:
-            assert np.sign(v) * a <= (vmax - abs(v)) / horizon + 0.02, (i, v, a)
+            assert np.sign(v) * a <= (vmax - abs(v)) / horizon + 1e-3, (i, v, a)
             outwards += 1
     assert outwards >= 2
 
@@ -212,7 +240,7 @@ def test_the_ball_leaves_at_the_release_and_the_braking_is_planned_without_it(lw
     # accelerations. The swing's values at t_e: swing_at_release.
     q, v, a, tau_after, _ = res.braking.sample(np.array([0.0]))
     tau_before = np.array([swing_at_release(res, u) for u in plant.input_names])
-    assert np.max(np.abs(tau_after[:, 0] - tau_before)) < 0.05      # N m: continuous
+    assert np.max(np.abs(tau_after[:, 0] - tau_before)) < 1e-6      # N m: continuous
     acc_before = np.array([swing_at_release(res, "dd" + names[n]) for n in plant.positions])
     jump = np.abs(a[:, 0] - acc_before)[dyn.link_idx]
     # the ball kept: the braking is planned on the plant with the ball, from the same swing
@@ -222,13 +250,13 @@ def test_the_ball_leaves_at_the_release_and_the_braking_is_planned_without_it(lw
     assert kept.plan["release"]["payload"] is None and kept.plan["braking"]["parameters_after_release"] == {}
     assert residual(pd.read_csv(tmp_path / "kept" / "braking.csv"), {}) < 1e-5
     assert kept.trajectory.equals(res.trajectory)        # the same swing (NaN equal to NaN)
-    # its accelerations are continuous at the release, to the extrapolation's error; without the ball they jump:
-    # the ball's share of the torques now accelerates the arm
+    # its accelerations are continuous at the release; without the ball they jump: the ball's share of the torques
+    # now accelerates the arm
     _, _, a_kept, tau_kept, _ = kept.braking.sample(np.array([0.0]))
-    assert np.max(np.abs(tau_kept[:, 0] - tau_before)) < 0.05
+    assert np.max(np.abs(tau_kept[:, 0] - tau_before)) < 1e-6
     error = np.abs(a_kept[:, 0] - acc_before)[dyn.link_idx]
     print("acceleration jump at the release without / with the ball [rad/s^2]:", jump, error)
-    assert jump.max() > 10 * error.max() and jump.max() > 0.2
+    assert error.max() < 1e-6 and jump.max() > 0.2
 
 
 def check_braking(res, out):
