@@ -47,7 +47,7 @@ import pandas as pd
 from .charging import (OnsetSegment, first_converged, onset_problem, segment_bounds, segment_from_solution,
                        segment_guesses, segment_parameters)
 from .errors import PlanError
-from .stage2 import violated_blocks
+from .stage2 import limit_vectors, violated_blocks
 from .trajectory import sample_frame
 from .verify import SampleCheck, check_samples, tighten, zero_margins
 
@@ -108,7 +108,16 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
     first, then re-plans the release, and the others only if no re-planned release has a braking)."""
     margins, rounds, seg = zero_margins(dyn), [], None
     p_after = after_release_parameters(dyn, cfg, sw.params)
+    q_rel, v_rel, _ = prob.motion(sw, 1.0, traj.release_Y)
     for rnd in range(cfg.verify_rounds + 1):
+        beyond = release_outside_limits(dyn, cfg, sw.k, q_rel, v_rel, margins) if rnd else []
+        if beyond:
+            raise PlanError(
+                f"{cfg.source} [braking]: the braking segment after the release exceeds limits at {cfg.sample_rate:g} Hz, "
+                f"and those limits, tightened by the excesses, lie below the release state that the braking starts "
+                f"from ({'; '.join(beyond)}): no re-solve can hold them. A release further below the velocity limits "
+                "leaves room to stop: [release] velocity_margin (0.01 gave the second chain a 0.39 s braking); "
+                "[braking] enabled = false plans no stop", binding=rounds[-1]["violations"])
         seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg, which=guesses, p_after=p_after)
         frame = _samples(dyn, cfg, seg, traj.t_release)
         # the release sample first (trajectory.csv's last): the torque rate across the release is the braking's
@@ -131,6 +140,24 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
         f"{cfg.sample_rate:g} Hz after {cfg.verify_rounds} verify-and-tighten rounds (raise [braking] grid or "
         "[output] verify_rounds; [braking] enabled = false plans the pitch without a stop)",
         binding=rounds[-1]["violations"])
+
+
+def release_outside_limits(dyn, cfg, k: float, q, v, margins) -> list[str]:
+    """The release positions and velocities (full coordinates) outside the limits tightened by the verify loop's
+    `margins`, described. The braking NLP starts at the release state: its rows there are constants (the motor's
+    velocity pinned by its junction row), so a re-solve with a coordinate beyond its tightened limit cannot
+    converge. Found on the second chain: each such re-solve ran its four guesses to the iteration cap (16-20 s)
+    before failing. The tolerance (1e-5 of the limit) is above what IPOPT accepts as converged."""
+    lv, lv0 = limit_vectors(dyn, cfg, k, margins), limit_vectors(dyn, cfg, k)
+    out = []
+    for i, n in enumerate(dyn.plant.positions):
+        tol = 1e-5 * lv0["vmax"][i]
+        if abs(v[i]) > lv["vmax"][i] + tol:
+            out.append(f"{n} velocity {abs(v[i]):.6g} above {lv['vmax'][i]:.6g} (limit {lv0['vmax'][i]:.6g})")
+        span = 1e-5 * (lv0["qmax"][i] - lv0["qmin"][i])
+        if not lv["qmin"][i] - span <= q[i] <= lv["qmax"][i] + span:
+            out.append(f"{n} position {q[i]:.6g} outside [{lv['qmin'][i]:.6g}, {lv['qmax'][i]:.6g}]")
+    return out
 
 
 def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice, p_after) -> OnsetSegment:

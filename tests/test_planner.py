@@ -901,6 +901,36 @@ def test_second_chain_two_link_elastic_elbow(second_chain_plan):
     check_limits(res, continuity=False)
 
 
+def test_a_braking_whose_tightened_limits_exclude_the_release_is_not_solved_again(second_chain_plan):
+    """The second chain's braking converges, but its 1 kHz samples exceed both link velocity limits 0.1 s after
+    the release (the elastic elbow overshoots). Tightened by those excesses, the limits lie below the release
+    velocities (99.8 % of them) that the braking starts from, so no re-solve can hold them: the plan says so at
+    once (braking.release_outside_limits). Before, each such re-solve ran its four guesses to IPOPT's cap
+    (16-20 s each, three times: the plan took 70-90 s instead of about 25 s) and then named the NLP's rows."""
+    from planner.braking import release_outside_limits
+    from planner.verify import zero_margins
+
+    b = second_chain_plan.plan["braking"]
+    assert not b["planned"] and "lie below the release state that the braking starts from" in b["reason"], b
+    assert "q[1] velocity" in b["reason"] and any("in the braking segment" in v for v in b["binding"]), b
+    # the check itself, at the release of the plan: inside untightened limits; outside once a velocity margin
+    # takes the limit below the release velocity, or a position margin moves a bound past the release pose
+    res = second_chain_plan
+    plant = load_plant(res.plant_name)
+    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    names = column_names(dyn)
+    state = res.plan["release"]["state"]
+    q = np.array([state[names[n]] for n in plant.positions])
+    v = np.array([state["d" + names[n]] for n in plant.positions])
+    margins = zero_margins(dyn)
+    assert release_outside_limits(dyn, res.config, res.swing.k, q, v, margins) == []
+    vmax = res.config.limits.qd_max[0]
+    margins["qd"][dyn.pos_index["q[1]"]] = vmax - abs(v[dyn.pos_index["q[1]"]]) + 1e-3
+    margins["q_max"][dyn.pos_index["q[2]"]] = res.config.limits.q_max[1] - q[dyn.pos_index["q[2]"]] + 1e-3
+    out = release_outside_limits(dyn, res.config, res.swing.k, q, v, margins)
+    assert len(out) == 2 and out[0].startswith("q[1] velocity") and out[1].startswith("q[2] position"), out
+
+
 def test_second_chain_plan_co_simulates_within_its_limits(second_chain_plan, build_model_fmus):
     # the whole pipeline on another chain: its FMU, the shipped cosim config, the same master and controller
     check_co_simulation(second_chain_plan, build_model_fmus("LWRPitch.TwoLinkElasticElbow"), "twolink_elbow.toml")
