@@ -1339,10 +1339,11 @@ def test_every_failed_candidate_is_named_and_more_verify_rounds_realise_one(base
     """Torque limits x 0.8 with k held at 1.3: two candidates are realised, the charging swing (it reaches the
     release state) and the swing from rest (Y_e/Y_target 0.12). With no verify round (`[output] verify_rounds`
     0) both fail their first 1 kHz check, and the error names both, not only the last one tried. With the
-    default 6 rounds the charging swing's plan passes at its 4th check (measured: tau1 rate 13.2 -> 253 -> 0 N m/s
-    over in the charging segment, then tau3 2.2 -> 0) and is written, within every limit at 1 kHz and within 1 %
-    of d_opt (1.9822 of 1.9889 m; before the charging guesses held Y_0 at its bound first, the charging swing
-    reached Y_e/Y_target 0.87 only, a 1.7549 m plan)."""
+    default 6 rounds the charging swing's plan passes at its 5th check (measured since the release is on a sample,
+    6c0ded5: the charging segment's tau1 rate 13.5 -> 116 -> 62 -> 47 -> 0 N m/s over, tau2 215 -> 0, tau3
+    17.3 -> 1.2 -> 0 -> 0.6 -> 0; before it, at its 4th check) and is written, within every limit at 1 kHz and within
+    1 % of d_opt (1.9840 of 1.9889 m, 1.9822 m before 6c0ded5; before the charging guesses held Y_0 at its bound
+    first, the charging swing reached Y_e/Y_target 0.87 only, a 1.7549 m plan)."""
     c = small(base_cfg)
     for sec, d in CHARGING.items():
         c[sec].update(d)
