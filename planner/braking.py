@@ -134,12 +134,33 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
             return BrakingSegment(duration=seg.duration, t_release=traj.t_release, held_pose=seg.held_pose,
                                   held_torques=held, reversed_onset=seg, parameters=p_after, frame=frame, check=chk,
                                   rounds=rounds)
-        margins = tighten(margins, over)
+        margins = keep_release_inside(dyn, cfg, sw.k, v_rel, margins, tighten(margins, over), over)
     raise PlanError(
         f"{cfg.source} [braking]: the braking segment after the release still exceeds limits at "
         f"{cfg.sample_rate:g} Hz after {cfg.verify_rounds} verify-and-tighten rounds (raise [braking] grid or "
         "[output] verify_rounds; [braking] enabled = false plans the pitch without a stop)",
         binding=rounds[-1]["violations"])
+
+
+def keep_release_inside(dyn, cfg, k: float, v, before: dict, after: dict, violations: list) -> dict:
+    """The velocity margins of a braking re-solve (`after`: verify.tighten of `before` by the 1 kHz
+    `violations`), each capped halfway between the excess and the release velocity `v` where tighten's extra
+    (MARGIN_EXTRA of the limit) would take the limit below the release velocity but the excess itself would
+    not. Why: the release is 0.2 % below the velocity limits ([release] velocity_margin), and the extra is
+    0.2 % of the limit, so any velocity excess of a joint released at its limit excluded the release (see
+    release_outside_limits). The stiff spring's braking was 0.003 % over one: capped, it passes at its second
+    check; tightened past the release, the plan had none."""
+    lv0 = limit_vectors(dyn, cfg, k)
+    room = lv0["vmax"] - np.abs(np.asarray(v, dtype=float))
+    out = {key: (val.copy() if isinstance(val, np.ndarray) else val) for key, val in after.items()}
+    for viol in violations:
+        if viol.limit != "qd":
+            continue
+        i = viol.index
+        need = before["qd"][i] + viol.excess
+        if out["qd"][i] >= room[i] > need:
+            out["qd"][i] = need + 0.5 * (room[i] - need)
+    return out
 
 
 def release_outside_limits(dyn, cfg, k: float, q, v, margins) -> list[str]:

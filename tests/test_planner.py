@@ -931,6 +931,40 @@ def test_a_braking_whose_tightened_limits_exclude_the_release_is_not_solved_agai
     assert len(out) == 2 and out[0].startswith("q[1] velocity") and out[1].startswith("q[2] position"), out
 
 
+def test_a_stiff_springs_braking_keeps_its_release_inside_the_tightened_velocity_limit(base_cfg):
+    """Ks fixed at 2000: the braking after the re-planned release exceeds the wrist's velocity limit by 0.003 %
+    at 1 kHz. verify.tighten's extra (0.2 % of the limit) would take the limit below the release velocity (99.8 %
+    of it), which no re-solve can hold; braking.keep_release_inside caps the margin halfway between the excess
+    and the release velocity, and the braking passes its second check (before: no braking). The cap itself:
+    only where the excess alone leaves room."""
+    from planner.braking import keep_release_inside
+    from planner.verify import Violation, tighten, zero_margins
+
+    c = small(base_cfg)
+    c["stiffness"].update(ks_min=2000.0, ks_max=2000.0, ks_init=2000.0)
+    res = plan(c)
+    b = res.plan["braking"]
+    assert b["planned"], b
+    rounds = b["verification"]["rounds"]
+    assert any(v.startswith("qd q[3]") for v in rounds[0]["violations"]) and not rounds[-1]["violations"], rounds
+    check_limits(res)
+    dyn = build_dynamics(load_plant(res.plant_name), c["plant"]["stiffness_parameter"])
+    vmax = res.config.limits.qd_max[2]
+    v = np.zeros(dyn.npos)
+    v[dyn.pos_index["q[3]"]] = 0.998 * vmax
+    i = dyn.pos_index["q[3]"]
+    for excess, capped in ((1e-4, True), (0.0019 * vmax, True), (0.003 * vmax, False)):
+        over = [Violation("qd", i, "q[3]", "braking", excess, vmax, 0.5)]
+        before = zero_margins(dyn)
+        after = tighten(before, over)
+        kept = keep_release_inside(dyn, res.config, res.swing.k, v, before, after, over)
+        room = 0.002 * vmax
+        if capped:
+            assert kept["qd"][i] == pytest.approx(excess + 0.5 * (room - excess)) and kept["qd"][i] < room
+        else:       # the excess alone excludes the release: left to release_outside_limits
+            assert kept["qd"][i] == after["qd"][i] > room
+
+
 def test_second_chain_plan_co_simulates_within_its_limits(second_chain_plan, build_model_fmus):
     # the whole pipeline on another chain: its FMU, the shipped cosim config, the same master and controller
     check_co_simulation(second_chain_plan, build_model_fmus("LWRPitch.TwoLinkElasticElbow"), "twolink_elbow.toml")
