@@ -147,7 +147,8 @@ def test_the_release_is_on_a_sample_after_a_hold_at_the_held_pose(lwr_plan):
         assert tr[names[n]].iloc[0] == segments[0]["held_pose"][names[n]] == q0[i, 0]
         assert abs(tr["d" + names[n]].iloc[0]) < 1e-12
         assert tr["d" + names[n]].iloc[1] == pytest.approx(v1[i, 0], abs=1e-12)
-    assert np.allclose(tr[plant.input_names].iloc[0], tau0[:, 0]) and np.allclose(tr[plant.input_names].iloc[1], tau1[:, 0])
+    assert np.allclose(tr[plant.input_names].iloc[0], tau0[:, 0])
+    assert np.allclose(tr[plant.input_names].iloc[1], tau1[:, 0])
 
 
 def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
@@ -432,10 +433,10 @@ def test_charging_segment_when_no_swing_from_rest_suffices(charging_k_fixed_plan
     """Eq. (14): the swing starts with thetad_0 > 0 after a charging segment from the held pose, the chained
     trajectory is continuous and within every limit at 1 kHz. As measured: the charging swing alone reaches
     the release state, and with the charging segment's degree 23 (`[charging] charging_degree`) a
-    segment from the held pose reaches that swing's start (0.33 s to thetad_0 2.71 m/s, then a 26 ms swing) and
-    the plan reaches d_opt within 1 % (1.9820 of 1.9889 m). At degree 11 no segment did; segment and swing
-    planned as one NLP (charging.solve_chained) then ended 6 % short (1.8629 m), although the direct-collocation
-    baseline reaches 1.9889 m on this target."""
+    segment from the held pose reaches that swing's start (0.33 s to thetad_0 2.77 m/s, then a 26 ms swing) and
+    the plan reaches d_opt within 1 % (1.9840 of 1.9889 m; 1.9820 m before the release was on a sample). At
+    degree 11 no segment did; segment and swing planned as one NLP (charging.solve_chained) then ended 6 % short
+    (1.8629 m), although the direct-collocation baseline reaches 1.9889 m on this target."""
     res = charging_k_fixed_plan
     seg = res.plan["segments"]
     assert seg[0]["kind"] == "charging" and seg[1]["start"] == "charging", seg
