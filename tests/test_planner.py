@@ -902,18 +902,45 @@ def test_second_chain_two_link_elastic_elbow(second_chain_plan):
     check_limits(res, continuity=False)
 
 
-def test_a_braking_whose_tightened_limits_exclude_the_release_is_not_solved_again(second_chain_plan):
-    """The second chain's braking converges, but its 1 kHz samples exceed both link velocity limits 0.1 s after
-    the release (the elastic elbow overshoots). Tightened by those excesses, the limits lie below the release
-    velocities (99.8 % of them) that the braking starts from, so no re-solve can hold them: the plan says so at
-    once (braking.release_outside_limits). Before, each such re-solve ran its four guesses to IPOPT's cap
-    (16-20 s each, three times: the plan took 70-90 s instead of about 25 s) and then named the NLP's rows."""
+def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_plan, monkeypatch):
+    """The braking NLP starts at the release state, so its rows there are constants: a verify round whose
+    tightened limits exclude the release velocity cannot converge, and the braking fails at once, naming the
+    coordinate and the 1 kHz excesses (braking.release_outside_limits). Found on the second chain, where each
+    such re-solve ran its four guesses to IPOPT's cap (16-20 s), three times per plan. Here on the default plan,
+    with the verify loop's tightening made to take A3's velocity limit 1 % below the release: one braking solve,
+    then the message."""
+    import planner.braking as braking
+    from planner.stage2 import swing_problem
+    from planner.trajectory import assemble
+
+    res, _ = lwr_plan
+    cfg = res.config
+    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    prob = swing_problem(dyn, cfg.degree, cfg.grid)
+    traj = assemble(dyn, cfg, prob, None, res.swing, res.onset)
+    i = dyn.pos_index["q[2]"]
+    monkeypatch.setattr(braking, "tighten", lambda m, over: {**m, "qd": m["qd"] + 0.01 * cfg.limits.qd_max[1]
+                                                              * (np.arange(dyn.npos) == i)})
+    solves = []
+    solve = braking._solve
+    monkeypatch.setattr(braking, "_solve", lambda *a, **k: solves.append(1) or solve(*a, **k))
+    with pytest.raises(PlanError, match=r"lie below the release state that the braking starts from \(q\[2\] "
+                                        r"velocity [0-9.]+ above [0-9.]+ \(limit 2.23402\)\)") as err:
+        braking.plan_braking(dyn, cfg, prob, res.swing, traj)
+    assert len(solves) == 1 and any("in the braking segment" in b for b in err.value.binding), err.value.binding
+
+
+def test_release_outside_limits_names_what_the_tightened_limits_exclude(second_chain_plan):
+    """braking.release_outside_limits at the second chain's release (both links at 99.8 % of their velocity
+    limits): nothing with the untightened limits; a velocity margin past the release velocity and a position
+    margin past the release pose are each named. The second chain has no braking: its braking's 1 kHz samples
+    exceed both link velocity limits 0.1 s after the release, and the one re-solve with the margins kept
+    inside the release (braking.keep_release_inside) does not converge."""
     from planner.braking import release_outside_limits
     from planner.verify import zero_margins
 
     b = second_chain_plan.plan["braking"]
-    assert not b["planned"] and "lie below the release state that the braking starts from" in b["reason"], b
-    assert "q[1] velocity" in b["reason"] and any("in the braking segment" in v for v in b["binding"]), b
+    assert not b["planned"] and "[braking]: no braking segment brings the arm" in b["reason"] and b["binding"], b
     # the check itself, at the release of the plan: inside untightened limits; outside once a velocity margin
     # takes the limit below the release velocity, or a position margin moves a bound past the release pose
     res = second_chain_plan
