@@ -108,7 +108,8 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
     first, then re-plans the release, and the others only if no re-planned release has a braking)."""
     margins, rounds, seg = zero_margins(dyn), [], None
     p_after = after_release_parameters(dyn, cfg, sw.params)
-    q_rel, v_rel, _ = prob.motion(sw, 1.0, traj.release_Y)
+    release = prob.motion(sw, 1.0, traj.release_Y)      # q, qd, qdd at theta_e (the swing's, with the payload)
+    q_rel, v_rel, _ = release
     for rnd in range(cfg.verify_rounds + 1):
         beyond = release_outside_limits(dyn, cfg, sw.k, q_rel, v_rel, margins) if rnd else []
         if beyond:
@@ -118,7 +119,7 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
                 f"from ({'; '.join(beyond)}): no re-solve can hold them. A release further below the velocity limits "
                 "leaves room to stop: [release] velocity_margin (0.01 gave the second chain a 0.39 s braking); "
                 "[braking] enabled = false plans no stop", binding=rounds[-1]["violations"])
-        seg = _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm=seg, which=guesses, p_after=p_after)
+        seg = _solve(dyn, cfg, sw, release, margins, quiet, warm=seg, which=guesses, p_after=p_after)
         frame = _samples(dyn, cfg, seg, traj.t_release)
         # the release sample first (trajectory.csv's last): the torque rate across the release is the braking's
         # too; that sample is the swing's, with the payload
@@ -181,12 +182,12 @@ def release_outside_limits(dyn, cfg, k: float, q, v, margins) -> list[str]:
     return out
 
 
-def _solve(dyn, cfg, prob, sw, traj, margins, quiet, warm, which: slice, p_after) -> OnsetSegment:
-    """The reversed segment on the plant of `p_after`: the onset NLP from a held pose to the release state with
-    negated velocities and the acceleration after the release; from `warm` (a verify round's re-solve) first,
-    else from the generated guesses `which`."""
+def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after) -> OnsetSegment:
+    """The reversed segment on the plant of `p_after`: the onset NLP from a held pose to the release state
+    (`release`: q, qd, qdd of the swing at theta_e) with negated velocities and the acceleration after the
+    release; from `warm` (a verify round's re-solve) first, else from the generated guesses `which`."""
     op = onset_problem(dyn, cfg.braking_degree, cfg.braking_grid)
-    q, v, a = prob.motion(sw, 1.0, traj.release_Y)
+    q, v, a = release
     a = released_acceleration(dyn, q, v, a, sw.params, p_after)
     v = -v
     L = dyn.link_idx
