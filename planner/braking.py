@@ -26,7 +26,8 @@ qdd_e' = qdd_e (the arm keeps its load).
 Limits (positions, link and motor velocities, torques, torque rates, heights >= z_min): at the checkpoints
 in the NLP, then at every sample (`[output] sample_rate`) on the plant (verify.check_samples), the pair of
 samples across the release included; exceeded ones are tightened (verify.tighten) and the segment
-re-solved from the one before, at most `[output] verify_rounds` times.
+re-solved from the one before, at most `[output] verify_rounds` times. Where that loop fails on `[braking] grid`
+checkpoints, it runs once more on REFINE_FACTOR times as many (plan_braking).
 
 Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`, `Trajectory` (the plan up to
 the release). Output: `BrakingSegment`: the duration, the held pose, the samples after the release
@@ -44,6 +45,7 @@ from types import SimpleNamespace
 import numpy as np
 import pandas as pd
 
+from .config import MAX_GRID
 from .charging import (OnsetSegment, first_converged, onset_problem, segment_bounds, segment_from_solution,
                        segment_guesses, segment_parameters)
 from .errors import PlanError
@@ -55,6 +57,8 @@ SEGMENT = "braking"     # the label of its samples (trajectory.csv's `segment` c
 # IPOPT iterations per guess: the braking solves that converged took 8-43 (default plan, degrees 13-23; psi 30 with
 # velocity_margin 0.005), and one that finds none costs 3 guesses x this
 BRAKING_MAX_ITER = 60
+# a braking whose verify loop fails on [braking] grid is solved again on this many times its checkpoints
+REFINE_FACTOR = 2
 
 
 @dataclass
@@ -68,6 +72,7 @@ class BrakingSegment:
     frame: pd.DataFrame             # the samples after the release (braking.csv)
     check: SampleCheck
     rounds: list
+    grid: int                       # its checkpoints: [braking] grid, or REFINE_FACTOR x that (plan_braking)
 
     def sample(self, t):
         """q, qd, qdd, tau, taudot (full coordinates) at times t in [0, duration] after the release."""
@@ -105,21 +110,65 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
     """The braking segment after the release of swing `sw` (module doc), checked at the sample rate on the
     plant; PlanError, naming the binding limits, if no segment is found or its samples stay over a limit.
     `guesses`: which of the generated guesses the first solve tries (all; api._brakeable_release tries the
-    first, then re-plans the release, and the others only if no re-planned release has a braking)."""
-    margins, rounds, seg = zero_margins(dyn), [], None
+    first, then re-plans the release, and the others only if no re-planned release has a braking).
+
+    Where a braking converges on `[braking] grid` but its verify loop cannot hold the samples there (a
+    re-solve that does not converge, tightened limits that exclude the release, or the rounds used up), it is
+    solved again on REFINE_FACTOR times as many checkpoints, from the last braking that converged (its
+    variables do not depend on the grid) with the margins reset, and verified as before. Why: the second
+    chain's 1 kHz velocity excesses (0.1 %, 0.1 s after a release 0.2 % below the limits) fell between the 30
+    checkpoints; tightened, they excluded its release and it had no braking; on 60 it has one."""
     p_after = after_release_parameters(dyn, cfg, sw.params)
     release = prob.motion(sw, 1.0, traj.release_Y)      # q, qd, qdd at theta_e (the swing's, with the payload)
+    coarse, rounds = cfg.braking_grid, []
+    try:
+        return _verified(dyn, cfg, sw, traj, release, p_after, coarse, None, guesses, rounds, quiet)
+    except _GridTooCoarse as e:
+        failed = e
+    finer = min(REFINE_FACTOR * coarse, MAX_GRID)
+    if finer <= coarse:
+        raise failed.error
+    try:
+        return _verified(dyn, cfg, sw, traj, release, p_after, finer, failed.segment, guesses, rounds, quiet)
+    except (_GridTooCoarse, PlanError) as e:
+        err = e.error if isinstance(e, _GridTooCoarse) else e
+        raise PlanError(f"{err.reason} (on [braking] grid {finer}, from the braking of grid {coarse}, whose verify "
+                        f"loop had failed: {failed.error.reason})", binding=err.binding) from None
+
+
+class _GridTooCoarse(Exception):
+    """A braking converged on this grid but its verify loop cannot go on: why (`error`, a PlanError) and the
+    last braking that converged (`segment`, the warm start of the same loop on a finer grid)."""
+
+    def __init__(self, error: PlanError, segment: OnsetSegment):
+        super().__init__(error.reason)
+        self.error, self.segment = error, segment
+
+
+def _verified(dyn, cfg, sw, traj, release, p_after, grid, warm, guesses, rounds, quiet) -> BrakingSegment:
+    """The verify loop of plan_braking on `grid` checkpoints: solved from `warm` (a braking of a coarser grid)
+    or the generated guesses, checked at 1 kHz, tightened and re-solved from the round before. `rounds`
+    (plan.json's verify rounds, each with its grid) is appended to. Raises _GridTooCoarse once a braking has
+    converged, else PlanError."""
+    margins, seg = zero_margins(dyn), None
     q_rel, v_rel, _ = release
-    for rnd in range(cfg.verify_rounds + 1):
-        beyond = release_outside_limits(dyn, cfg, sw.k, q_rel, v_rel, margins) if rnd else []
+    for _ in range(cfg.verify_rounds + 1):
+        beyond = release_outside_limits(dyn, cfg, sw.k, q_rel, v_rel, margins) if seg is not None else []
         if beyond:
-            raise PlanError(
+            raise _GridTooCoarse(PlanError(
                 f"{cfg.source} [braking]: the braking segment after the release exceeds limits at {cfg.sample_rate:g} Hz, "
                 f"and those limits, tightened by the excesses, lie below the release state that the braking starts "
                 f"from ({'; '.join(beyond)}): no re-solve can hold them. A release further below the velocity limits "
-                "leaves room to stop: [release] velocity_margin (0.01 gave the second chain a 0.39 s braking); "
-                "[braking] enabled = false plans no stop", binding=rounds[-1]["violations"])
-        seg = _solve(dyn, cfg, sw, release, margins, quiet, warm=seg, which=guesses, p_after=p_after)
+                "leaves room to stop: [release] velocity_margin (0.01 gave the second chain a 0.39 s braking at "
+                "grid 30); [braking] enabled = false plans no stop", binding=rounds[-1]["violations"]), seg)
+        try:
+            new = _solve(dyn, cfg, sw, release, margins, quiet, warm=warm if seg is None else seg, which=guesses,
+                         p_after=p_after, grid=grid)
+        except PlanError as e:
+            if seg is None:
+                raise
+            raise _GridTooCoarse(e, seg) from None
+        seg = new
         frame = _samples(dyn, cfg, seg, traj.t_release)
         # the release sample first (trajectory.csv's last): the torque rate across the release is the braking's
         # too; that sample is the swing's, with the payload
@@ -127,20 +176,20 @@ def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = 
         params = np.column_stack([sw.params] + [p_after] * len(frame))
         chk = check_samples(dyn, cfg, sw.k, SimpleNamespace(frame=joined), params, tick_after_end=False)
         over = [v for v in chk.violations if v.segment == SEGMENT]
-        rounds.append({"round": rnd, "violations": [v.describe() for v in over], "duration": seg.duration,
-                       "iterations": seg.stats["iterations"]})
+        rounds.append({"round": len(rounds), "grid": grid, "violations": [v.describe() for v in over],
+                       "duration": seg.duration, "iterations": seg.stats["iterations"]})
         if not over:
             held = np.array(dyn.inverse_dynamics(seg.held_pose, np.zeros(dyn.npos), np.zeros(dyn.npos),
                                                  p_after)).ravel()
             return BrakingSegment(duration=seg.duration, t_release=traj.t_release, held_pose=seg.held_pose,
                                   held_torques=held, reversed_onset=seg, parameters=p_after, frame=frame, check=chk,
-                                  rounds=rounds)
+                                  rounds=rounds, grid=grid)
         margins = keep_release_inside(dyn, cfg, sw.k, v_rel, margins, tighten(margins, over), over)
-    raise PlanError(
+    raise _GridTooCoarse(PlanError(
         f"{cfg.source} [braking]: the braking segment after the release still exceeds limits at "
         f"{cfg.sample_rate:g} Hz after {cfg.verify_rounds} verify-and-tighten rounds (raise [braking] grid or "
         "[output] verify_rounds; [braking] enabled = false plans the pitch without a stop)",
-        binding=rounds[-1]["violations"])
+        binding=rounds[-1]["violations"]), seg)
 
 
 def keep_release_inside(dyn, cfg, k: float, v, before: dict, after: dict, violations: list) -> dict:
@@ -182,11 +231,14 @@ def release_outside_limits(dyn, cfg, k: float, q, v, margins) -> list[str]:
     return out
 
 
-def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after) -> OnsetSegment:
-    """The reversed segment on the plant of `p_after`: the onset NLP from a held pose to the release state
-    (`release`: q, qd, qdd of the swing at theta_e) with negated velocities and the acceleration after the
-    release; from `warm` (a verify round's re-solve) first, else from the generated guesses `which`."""
-    op = onset_problem(dyn, cfg.braking_degree, cfg.braking_grid)
+def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, grid: int) -> OnsetSegment:
+    """The reversed segment on the plant of `p_after`, on `grid` checkpoints: the onset NLP from a held pose to
+    the release state (`release`: q, qd, qdd of the swing at theta_e) with negated velocities and the
+    acceleration after the release; from `warm` alone (a verify round's re-solve, or a coarser grid's braking),
+    else from the generated guesses `which`. Why warm alone: every braking re-solve that converged (default,
+    stiff, spring, psi 20 and 30, second chain) did so from it, and the generated guesses after a warm start
+    that failed ran to their iteration cap (the second chain: 3 x BRAKING_MAX_ITER iterations, 11-18 s)."""
+    op = onset_problem(dyn, cfg.braking_degree, grid)
     q, v, a = release
     a = released_acceleration(dyn, q, v, a, sw.params, p_after)
     v = -v
@@ -196,7 +248,7 @@ def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after) -
     lbw, ubw = segment_bounds(cfg, op, t_range)
     generated = segment_guesses(cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None,
                                 t_range=t_range)
-    guesses = [warm.w] + generated if warm is not None else generated[which]
+    guesses = [warm.w] if warm is not None else generated[which]
     if not guesses:     # `which` past the guesses (identical clipped ones are tried once)
         raise PlanError(f"{cfg.source} [braking]: no braking guesses left to try", binding=[])
     solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_MAX_ITER))

@@ -221,7 +221,8 @@ def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
         "t_end": _f(braking.t_release + braking.duration), "duration": _f(braking.duration),
         "samples": int(len(braking.frame)),
         "form": "the onset NLP in reversed time (time-domain Bezier of the links, motor by flatness)",
-        "degree": cfg.braking_degree, "grid": cfg.braking_grid,
+        # the checkpoints it was solved on: [braking] grid, or twice that where its verify loop failed there
+        "degree": cfg.braking_degree, "grid": braking.grid, "grid_refined": braking.grid != cfg.braking_grid,
         "held_pose": {names[n]: _f(braking.held_pose[dyn.pos_index[n]]) for n in plant.positions},
         "held_torques": dict(zip(plant.input_names, map(_f, braking.held_torques))),
         # the plant parameters along braking.csv that differ from the swing's: the payload gone (release.payload)

@@ -904,11 +904,12 @@ def test_second_chain_two_link_elastic_elbow(second_chain_plan):
 
 def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_plan, monkeypatch):
     """The braking NLP starts at the release state, so its rows there are constants: a verify round whose
-    tightened limits exclude the release velocity cannot converge, and the braking fails at once, naming the
-    coordinate and the 1 kHz excesses (braking.release_outside_limits). Found on the second chain, where each
-    such re-solve ran its four guesses to IPOPT's cap (16-20 s), three times per plan. Here on the default plan,
-    with the verify loop's tightening made to take A3's velocity limit 1 % below the release: one braking solve,
-    then the message."""
+    tightened limits exclude the release velocity cannot converge, and that grid's verify loop stops at once,
+    naming the coordinate and the 1 kHz excesses (braking.release_outside_limits). Found on the second chain,
+    where each such re-solve ran its four guesses to IPOPT's cap (16-20 s), three times per plan. Here on the
+    default plan, with the verify loop's tightening made to take A3's velocity limit 1 % below the release: one
+    braking solve on [braking] grid, one on twice that from it (plan_braking's refinement), then the message,
+    which names both grids."""
     import planner.braking as braking
     from planner.stage2 import swing_problem
     from planner.trajectory import assemble
@@ -921,26 +922,35 @@ def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_pla
     i = dyn.pos_index["q[2]"]
     monkeypatch.setattr(braking, "tighten", lambda m, over: {**m, "qd": m["qd"] + 0.01 * cfg.limits.qd_max[1]
                                                               * (np.arange(dyn.npos) == i)})
-    solves = []
+    grids = []
     solve = braking._solve
-    monkeypatch.setattr(braking, "_solve", lambda *a, **k: solves.append(1) or solve(*a, **k))
+    monkeypatch.setattr(braking, "_solve", lambda *a, **k: grids.append((k["grid"], k["warm"] is None)) or solve(*a, **k))
     with pytest.raises(PlanError, match=r"lie below the release state that the braking starts from \(q\[2\] "
                                         r"velocity [0-9.]+ above [0-9.]+ \(limit 2.23402\)\)") as err:
         braking.plan_braking(dyn, cfg, prob, res.swing, traj)
-    assert len(solves) == 1 and any("in the braking segment" in b for b in err.value.binding), err.value.binding
+    # from the guesses on the config's grid, then warm on the refined one
+    assert grids == [(cfg.braking_grid, True), (2 * cfg.braking_grid, False)], grids
+    assert f"(on [braking] grid {2 * cfg.braking_grid}, from the braking of grid {cfg.braking_grid}" in str(err.value)
+    assert any("in the braking segment" in b for b in err.value.binding), err.value.binding
 
 
-def test_release_outside_limits_names_what_the_tightened_limits_exclude(second_chain_plan):
-    """braking.release_outside_limits at the second chain's release (both links at 99.8 % of their velocity
-    limits): nothing with the untightened limits; a velocity margin past the release velocity and a position
-    margin past the release pose are each named. The second chain has no braking: its braking's 1 kHz samples
-    exceed both link velocity limits 0.1 s after the release, and the one re-solve with the margins kept
-    inside the release (braking.keep_release_inside) does not converge."""
+def test_a_braking_whose_verify_loop_fails_on_its_grid_is_solved_on_a_finer_one(second_chain_plan):
+    """The second chain: its braking's 1 kHz samples exceed both link velocity limits 0.1 s after a release at
+    99.8 % of them, between the 30 checkpoints, and tightened they leave no room at the release, so that grid's
+    verify loop fails. braking.plan_braking then solves it again on 60 checkpoints from the braking of 30, and
+    there it holds every limit (after the release re-planned for it, api._brakeable_release; before the
+    refinement the chain had no braking). braking.release_outside_limits at the release: nothing with the
+    untightened limits; a velocity margin past the release velocity and a position margin past the release
+    pose are each named."""
     from planner.braking import release_outside_limits
     from planner.verify import zero_margins
 
     b = second_chain_plan.plan["braking"]
-    assert not b["planned"] and "[braking]: no braking segment brings the arm" in b["reason"] and b["binding"], b
+    assert b["planned"] and b["grid"] == 2 * second_chain_plan.config.braking_grid and b["grid_refined"], b
+    rounds = b["verification"]["rounds"]
+    assert rounds[0]["grid"] == second_chain_plan.config.braking_grid and rounds[0]["violations"], rounds
+    assert rounds[-1]["grid"] == b["grid"] and not rounds[-1]["violations"], rounds
+    check_braking(second_chain_plan, second_chain_plan.out_dir)     # one motion within every limit, to rest
     # the check itself, at the release of the plan: inside untightened limits; outside once a velocity margin
     # takes the limit below the release velocity, or a position margin moves a bound past the release pose
     res = second_chain_plan
