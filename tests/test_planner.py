@@ -47,12 +47,17 @@ def lwr_plan(base_cfg, tmp_path_factory):
     return plan(small(base_cfg), out_dir=out), out
 
 
+def plant_and_dynamics(res):
+    """The plan's plant (its Modelica model through pymoca) and the ChainDynamics the planner built on it."""
+    plant = load_plant(res.plant_name)
+    return plant, build_dynamics(plant, res.config.stiffness_parameter)
+
+
 def check_limits(res, rtol=RTOL, continuity=True, params=None):
     """Re-evaluate the plant at every sample: torques by inverse dynamics from plant.residual, limits. `params`:
     the plant parameters per sample (columns; default plan.json's at every sample)."""
     cfg = res.config
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     names = column_names(dyn)
     fr = res.trajectory
     p = plant.parameter_vector(res.parameters) if params is None else params
@@ -139,8 +144,7 @@ def test_the_release_is_on_a_sample_after_a_hold_at_the_held_pose(lwr_plan):
     # t = 0 is the held pose at rest; every later sample is the onset's, shifted by the hold
     q0, v0, _, tau0, _ = res.onset.sample(np.array([0.0]))
     q1, v1, _, tau1, _ = res.onset.sample(np.array([1.0 / rate - hold]))
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     names = column_names(dyn)
     for n in plant.positions:
         i = dyn.pos_index[n]
@@ -166,8 +170,7 @@ def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
     from planner.verify import check_samples
 
     res, _ = lwr_plan
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     params = plant.parameter_vector(res.parameters)
     frame = res.trajectory.copy()
     assert not check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params).violations
@@ -221,8 +224,7 @@ def test_the_ball_leaves_at_the_release_and_the_braking_is_planned_without_it(lw
     res, out = lwr_plan
     assert res.plan["release"]["payload"] == {"parameter": "m_tip", "mass": pytest.approx(0.057)}
     assert res.plan["braking"]["parameters_after_release"] == {"m_tip": 0.0}
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     names = column_names(dyn)
     brk = pd.read_csv(out / "braking.csv")
 
@@ -274,13 +276,12 @@ def check_braking(res, out):
     assert brk["t"].iloc[-1] >= b["t_end"] > t_e and b["t_end"] == pytest.approx(t_e + b["duration"], rel=1e-12)
     assert np.allclose(np.diff(brk["t"]), dt, atol=1e-9)
     # the plant after the release: without the payload (plan.json release.payload) along braking.csv
-    plant = load_plant(res.plant_name)
+    plant, dyn = plant_and_dynamics(res)
     p_after = plant.parameter_vector({**res.parameters, **b["parameters_after_release"]})
     params = np.column_stack([plant.parameter_vector(res.parameters)] * len(res.trajectory) + [p_after] * len(brk))
     joined = SimpleNamespace(**{**vars(res), "trajectory": pd.concat([res.trajectory, brk], ignore_index=True)})
     check_limits(joined, params=params)
     # at rest at the end, holding the pose plan.json names with its static torques
-    dyn = build_dynamics(plant, res.config.stiffness_parameter)
     names = column_names(dyn)
     last = brk.iloc[-1]
     q_end = np.array([last[names[n]] for n in plant.positions])
@@ -336,13 +337,12 @@ def test_fine_table_is_kept_per_vhc_not_per_object(lwr_plan):
     each plan() starts with none (a plan does not reuse a result of the plan before)."""
     from dataclasses import replace
 
-    from planner.dynamics import build_dynamics
     from planner.stage2 import swing_problem
     from planner.trajectory import clear_fine_tables, fine_table, integrate_swing
 
     res = lwr_plan[0]
     cfg = res.config
-    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    _, dyn = plant_and_dynamics(res)
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     sw = res.swing
     clear_fine_tables()                                       # as every plan() starts
@@ -380,7 +380,7 @@ def check_junction(res, samples=True):
     from planner.stage2 import swing_problem
 
     cfg = res.config
-    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    _, dyn = plant_and_dynamics(res)
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     q0, v0, a0 = swing_start_state(prob, res.swing)
     q, v, a, _, _ = res.onset.sample(np.array([res.onset.duration]))
@@ -541,7 +541,7 @@ def test_spring_mode_reports_ks_and_gain(spring_plan):
     # plan.json states the limits the plan holds, which the co-simulation checks: the compliant link's velocity
     # limit is k x the motor's in spring mode, not the LWR figure of the config (a false violation before)
     cfg = res.config
-    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    _, dyn = plant_and_dynamics(res)
     ic = dyn.link_names.index(dyn.compliant_link)
     qd_stated = res.plan["limits"]["qd_max"]
     assert qd_stated[ic] == pytest.approx(res.release["k"] * cfg.limits.motor_qd_max)
@@ -625,8 +625,7 @@ def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
 
     res, _ = lwr_plan
     cfg, fr = res.config, res.trajectory
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     j = int(np.flatnonzero(fr["segment"].to_numpy()[1:] != fr["segment"].to_numpy()[:-1])[0])
     pair = fr.iloc[j: j + 2].reset_index(drop=True)          # one onset sample, one swing sample
     assert list(pair["segment"]) == ["onset", "swing"]
@@ -654,8 +653,7 @@ def test_velocity_one_tick_after_the_release(lwr_plan):
     res, _ = lwr_plan
     cfg, fr = res.config, res.trajectory
     assert cfg.limit_after_release
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     names = column_names(dyn)
     ratios = res.plan["verification"]["worst_ratio_to_limit"]
     lim = cfg.limits
@@ -692,8 +690,7 @@ def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
 
     res, _ = lwr_plan
     cfg, sw = res.config, res.swing
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     p = plant.parameter_vector(cfg.overrides)
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     st1 = solve_stage1(dyn, cfg, p, sw.k, quiet=True)
@@ -728,8 +725,7 @@ def test_verify_round_on_a_swing_excess_keeps_the_segment(lwr_plan):
 
     res, _ = lwr_plan
     cfg, sw, onset = res.config, res.swing, res.onset
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, cfg.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     p = plant.parameter_vector(cfg.overrides)
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     st1 = solve_stage1(dyn, cfg, p, sw.k, quiet=True)
@@ -916,7 +912,7 @@ def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_pla
 
     res, _ = lwr_plan
     cfg = res.config
-    dyn = build_dynamics(load_plant(res.plant_name), cfg.stiffness_parameter)
+    _, dyn = plant_and_dynamics(res)
     prob = swing_problem(dyn, cfg.degree, cfg.grid)
     traj = assemble(dyn, cfg, prob, None, res.swing, res.onset)
     i = dyn.pos_index["q[2]"]
@@ -954,8 +950,7 @@ def test_a_braking_whose_verify_loop_fails_on_its_grid_is_solved_on_a_finer_one(
     # the check itself, at the release of the plan: inside untightened limits; outside once a velocity margin
     # takes the limit below the release velocity, or a position margin moves a bound past the release pose
     res = second_chain_plan
-    plant = load_plant(res.plant_name)
-    dyn = build_dynamics(plant, res.config.stiffness_parameter)
+    plant, dyn = plant_and_dynamics(res)
     names = column_names(dyn)
     state = res.plan["release"]["state"]
     q = np.array([state[names[n]] for n in plant.positions])
@@ -986,7 +981,7 @@ def test_a_stiff_springs_braking_keeps_its_release_inside_the_tightened_velocity
     rounds = b["verification"]["rounds"]
     assert any(v.startswith("qd q[3]") for v in rounds[0]["violations"]) and not rounds[-1]["violations"], rounds
     check_limits(res)
-    dyn = build_dynamics(load_plant(res.plant_name), c["plant"]["stiffness_parameter"])
+    _, dyn = plant_and_dynamics(res)
     vmax = res.config.limits.qd_max[2]
     v = np.zeros(dyn.npos)
     v[dyn.pos_index["q[3]"]] = 0.998 * vmax
