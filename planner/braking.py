@@ -246,9 +246,10 @@ def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, g
     pvec = segment_parameters(dyn, op, cfg, sw.k, q, v, a, p_after, margins, SEGMENT)
     t_range = (cfg.braking_duration_min, cfg.braking_duration_max)
     lbw, ubw = segment_bounds(cfg, op, t_range)
-    generated = segment_guesses(cfg, op.D, q[L], v[L], False, near=warm.duration if warm is not None else None,
-                                t_range=t_range)
-    guesses = [warm.w] if warm is not None else generated[which]
+    if warm is not None:
+        guesses = [warm.w]
+    else:
+        guesses = segment_guesses(cfg, op.D, q[L], v[L], False, t_range=t_range)[which]
     if not guesses:     # `which` past the guesses (identical clipped ones are tried once)
         raise PlanError(f"{cfg.source} [braking]: no braking guesses left to try", binding=[])
     solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_MAX_ITER))
