@@ -918,9 +918,10 @@ def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_pla
     i = dyn.pos_index["q[2]"]
     monkeypatch.setattr(braking, "tighten", lambda m, over: {**m, "qd": m["qd"] + 0.01 * cfg.limits.qd_max[1]
                                                               * (np.arange(dyn.npos) == i)})
-    grids = []
+    grids = []      # (grid, from the generated guesses) of each braking solve
     solve = braking._solve
-    monkeypatch.setattr(braking, "_solve", lambda *a, **k: grids.append((k["grid"], k["warm"] is None)) or solve(*a, **k))
+    monkeypatch.setattr(braking, "_solve",
+                        lambda *a, **k: grids.append((k["grid"], k["warm"] is None)) or solve(*a, **k))
     with pytest.raises(PlanError, match=r"lie below the release state that the braking starts from \(q\[2\] "
                                         r"velocity [0-9.]+ above [0-9.]+ \(limit 2.23402\)\)") as err:
         braking.plan_braking(dyn, cfg, prob, res.swing, traj)
