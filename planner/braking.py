@@ -57,6 +57,10 @@ SEGMENT = "braking"     # the label of its samples (trajectory.csv's `segment` c
 # IPOPT iterations per guess: the braking solves that converged took 8-43 (default plan, degrees 13-23; psi 30 with
 # velocity_margin 0.005), and one that finds none costs 3 guesses x this
 BRAKING_MAX_ITER = 60
+# IPOPT iterations of a verify re-solve (warm from the round before, on its grid): those that converged took 6-12
+# (default, stiff, spring, charging test, psi 20 and 30, halved velocity limits, the second chain; 2026-12-17),
+# those that did not ran to BRAKING_MAX_ITER with the infeasibility stalled at 0.1-0.6 (the second chain: 3.8 and 7 s)
+BRAKING_RESOLVE_MAX_ITER = 25
 # a braking whose verify loop fails on [braking] grid is solved again on this many times its checkpoints
 REFINE_FACTOR = 2
 
@@ -163,7 +167,7 @@ def _verified(dyn, cfg, sw, traj, release, p_after, grid, warm, guesses, rounds,
                 "grid 30); [braking] enabled = false plans no stop", binding=rounds[-1]["violations"]), seg)
         try:
             new = _solve(dyn, cfg, sw, release, margins, quiet, warm=warm if seg is None else seg, which=guesses,
-                         p_after=p_after, grid=grid)
+                         p_after=p_after, grid=grid, resolve=seg is not None)
         except PlanError as e:
             if seg is None:
                 raise
@@ -231,13 +235,15 @@ def release_outside_limits(dyn, cfg, k: float, q, v, margins) -> list[str]:
     return out
 
 
-def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, grid: int) -> OnsetSegment:
+def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, grid: int,
+           resolve: bool = False) -> OnsetSegment:
     """The reversed segment on the plant of `p_after`, on `grid` checkpoints: the onset NLP from a held pose to
     the release state (`release`: q, qd, qdd of the swing at theta_e) with negated velocities and the
     acceleration after the release; from `warm` alone (a verify round's re-solve, or a coarser grid's braking),
     else from the generated guesses `which`. Why warm alone: every braking re-solve that converged (default,
     stiff, spring, psi 20 and 30, second chain) did so from it, and the generated guesses after a warm start
-    that failed ran to their iteration cap (the second chain: 3 x BRAKING_MAX_ITER iterations, 11-18 s)."""
+    that failed ran to their iteration cap (the second chain: 3 x BRAKING_MAX_ITER iterations, 11-18 s).
+    `resolve`: a verify round's re-solve, capped at BRAKING_RESOLVE_MAX_ITER iterations."""
     op = onset_problem(dyn, cfg.braking_degree, grid)
     q, v, a = release
     a = released_acceleration(dyn, q, v, a, sw.params, p_after)
@@ -252,7 +258,7 @@ def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, g
         guesses = segment_guesses(cfg, op.D, q[L], v[L], False, t_range=t_range)[which]
     if not guesses:     # `which` past the guesses (identical clipped ones are tried once)
         raise PlanError(f"{cfg.source} [braking]: no braking guesses left to try", binding=[])
-    solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_MAX_ITER))
+    solver = op.solver(quiet, min(cfg.segment_max_iter, BRAKING_RESOLVE_MAX_ITER if resolve else BRAKING_MAX_ITER))
     sol, st, statuses, ok = first_converged(op, solver, guesses, pvec, lbw, ubw)
     if not ok:
         raise PlanError(

@@ -918,15 +918,16 @@ def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_pla
     i = dyn.pos_index["q[2]"]
     monkeypatch.setattr(braking, "tighten", lambda m, over: {**m, "qd": m["qd"] + 0.01 * cfg.limits.qd_max[1]
                                                               * (np.arange(dyn.npos) == i)})
-    grids = []      # (grid, from the generated guesses) of each braking solve
+    grids = []      # (grid, from the generated guesses, a verify re-solve) of each braking solve
     solve = braking._solve
-    monkeypatch.setattr(braking, "_solve",
-                        lambda *a, **k: grids.append((k["grid"], k["warm"] is None)) or solve(*a, **k))
+    monkeypatch.setattr(braking, "_solve", lambda *a, **k: grids.append((k["grid"], k["warm"] is None,
+                                                                         k.get("resolve", False))) or solve(*a, **k))
     with pytest.raises(PlanError, match=r"lie below the release state that the braking starts from \(q\[2\] "
                                         r"velocity [0-9.]+ above [0-9.]+ \(limit 2.23402\)\)") as err:
         braking.plan_braking(dyn, cfg, prob, res.swing, traj)
-    # from the guesses on the config's grid, then warm on the refined one
-    assert grids == [(cfg.braking_grid, True), (2 * cfg.braking_grid, False)], grids
+    # from the guesses on the config's grid, then warm on the refined one, with the full iteration cap (not a
+    # verify re-solve's: the second chain's refined braking took 34 iterations from the braking of 30)
+    assert grids == [(cfg.braking_grid, True, False), (2 * cfg.braking_grid, False, False)], grids
     assert f"(on [braking] grid {2 * cfg.braking_grid}, from the braking of grid {cfg.braking_grid}" in str(err.value)
     assert any("in the braking segment" in b for b in err.value.binding), err.value.binding
 
