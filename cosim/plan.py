@@ -21,7 +21,8 @@ raises `PlanMismatch` naming the file and the field, column or line, before any 
   (to within one sample);
 - braking.csv (when plan.json `braking.planned` is true; planner/braking.py): the segment after the release
   that brings the arm to rest, with trajectory.csv's columns, continuing its time grid from the sample after
-  its last one. Its samples are appended to the plan's (`Plan.braking_end` is the time the arm is at rest).
+  its last one, to plan.json `braking.t_end` (within one sample) when it states one. Its samples are appended to
+  the plan's (`Plan.braking_end` is the time the arm is at rest).
 """
 from __future__ import annotations
 
@@ -332,6 +333,14 @@ def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str],
         first = f"{t[0]:.9g} s" if len(t) else "no samples"
         raise PlanMismatch(f"{bc}: t must continue trajectory.csv's grid, from {t_plan[-1] + dt:.9g} s every "
                            f"{dt:.9g} s (has {first}, {len(t)} samples): not this plan's braking segment?")
+    if brk.get("t_end") is not None:
+        # a file cut at a line end passes the grid check, and the hold would start with the arm still moving (found:
+        # 99 of the default plan's 360 samples co-simulated with 46 torque and 28 torque-rate samples over)
+        t_end = _number(brk["t_end"], where, "braking.t_end")
+        if t[-1] < t_end - _GRID_TOL_S:
+            raise PlanMismatch(f"{bc} ends at t = {t[-1]:.9g} s ({len(t)} samples), before the braking's end "
+                               f"braking.t_end = {t_end:.9g} s of {where}: cut short? (the planner's braking.csv runs "
+                               "to the first sample at or after its end, where the arm is at rest)")
     return arr
 
 

@@ -282,6 +282,32 @@ def test_a_braking_file_of_another_plan_is_refused(tmp_path, synplan, fmu_paths,
     assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
 
 
+def test_a_braking_file_cut_short_is_refused(tmp_path, synplan, fmu_paths, capsys):
+    """braking.csv must run to plan.json braking.t_end: a file cut at a line end continues the grid, and the hold
+    would then start with the arm still moving (the default plan's braking.csv cut to 99 of its 360 samples was
+    co-simulated with 46 torque and 28 torque-rate samples over). Whole, it is read, to its t_end."""
+    from cosim.plan import load_plan
+
+    lines = (synplan / "trajectory.csv").read_text().splitlines()
+    header, last = lines[0].split(","), lines[-1].split(",")
+    t_last, dt = float(last[0]), float(lines[-1].split(",")[0]) - float(lines[-2].split(",")[0])
+    ts = [t_last + i * dt for i in range(1, 51)]     # 50 samples after the release, at its state (no physics read)
+    rows = [",".join([f"{t:.9g}"] + last[1:]) for t in ts]
+    for t_end, ok in ((ts[-1], True), (ts[-1] + 30 * dt, False), ("soon", False)):
+        d = _write_plan(tmp_path / str(ok) / str(t_end), synplan,
+                        [_set("braking", {"planned": True, "file": "braking.csv", "t_end": t_end})])
+        (d / "braking.csv").write_text("\n".join([",".join(header)] + rows) + "\n")
+        if ok:
+            assert load_plan(d).braking_end == pytest.approx(t_end, abs=1e-9)
+            continue
+        code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
+        expected = (f"{d / 'braking.csv'} ends at t = {ts[-1]:.9g} s (50 samples), before the braking's end "
+                    f"braking.t_end = {t_end:.9g} s of" if t_end != "soon" else
+                    "plan.json: braking.t_end must be a finite number, got 'soon'")
+        assert code == 2 and expected in err and err.count("\n") == 1, err
+        assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
 def test_plan_files_that_are_folders_are_named(tmp_path, synplan, fmu_paths, capsys):
     # 8. a plan.json that is a folder was reported as "does not exist"
     for name in ("plan.json", "trajectory.csv"):
