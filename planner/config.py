@@ -197,42 +197,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
             raise PlanError(f"{w('plant')}: override '{name}' must be a number, got {v!r}")
         if not math.isfinite(v):
             raise PlanError(f"{w('plant')}: override '{name}' must be finite, got {v!r}")
-    limits = Limits(
-        q_min=[x * deg for x in _get(lim, "q_min_deg", w("limits"), list, required=True)],
-        q_max=[x * deg for x in _get(lim, "q_max_deg", w("limits"), list, required=True)],
-        qd_max=[x * deg for x in _get(lim, "qd_max_deg_s", w("limits"), list, required=True)],
-        motor_q_min=_get(lim, "motor_q_min_deg", w("limits"), float, required=True) * deg,
-        motor_q_max=_get(lim, "motor_q_max_deg", w("limits"), float, required=True) * deg,
-        motor_qd_max=_get(lim, "motor_qd_max_deg_s", w("limits"), float, required=True) * deg,
-        tau_max=_get(lim, "tau_max", w("limits"), list, required=True),
-        tau_rate_max=_get(lim, "tau_rate_max", w("limits"), list, required=True),
-        z_min=_get(lim, "z_min", w("limits"), float, 0.0),
-    )
-    n = len(limits.q_min)
-    for name in ("q_max", "qd_max"):
-        if len(getattr(limits, name)) != n:
-            raise PlanError(f"{w('limits')}: '{name}' has {len(getattr(limits, name))} entries, q_min_deg has {n}")
-    for i in range(n):
-        if not limits.q_min[i] < limits.q_max[i]:
-            raise PlanError(f"{w('limits')}: q_min_deg[{i}] >= q_max_deg[{i}] (empty position range, infeasible limits)")
-    if limits.motor_q_min >= limits.motor_q_max:
-        raise PlanError(f"{w('limits')}: motor_q_min_deg >= motor_q_max_deg (infeasible limits)")
-    for name, field_name, scale in (("qd_max", "qd_max_deg_s", 180 / math.pi), ("tau_max", "tau_max", 1.0),
-                                    ("tau_rate_max", "tau_rate_max", 1.0)):
-        if any(x <= 0 for x in getattr(limits, name)):
-            raise PlanError(f"{w('limits')}: every entry of '{field_name}' must be > 0 (infeasible limits), got "
-                            f"{[round(x * scale, 9) for x in getattr(limits, name)]}")
-    if limits.motor_qd_max <= 0:
-        raise PlanError(f"{w('limits')}: motor_qd_max_deg_s must be > 0 (infeasible limits)")
-    fast = [f"qd_max_deg_s[{i}] = {x / deg:g}" for i, x in enumerate(limits.qd_max) if x > MAX_JOINT_SPEED]
-    fast += [f"motor_qd_max_deg_s = {limits.motor_qd_max / deg:g}"] if limits.motor_qd_max > MAX_JOINT_SPEED else []
-    if fast:
-        # no joint's (the LWR4+'s are 110-184 deg/s); 1e300 deg/s is no bound for IPOPT, whose iterates then
-        # diverged in stage 1, reported as "no feasible release state"
-        raise PlanError(f"{w('limits')}: {', '.join(fast)} deg/s: a velocity limit must be <= "
-                        f"{MAX_JOINT_SPEED / deg:g} deg/s (100 turns per second)")
-    if len(limits.tau_max) != len(limits.tau_rate_max):
-        raise PlanError(f"{w('limits')}: tau_max and tau_rate_max differ in length")
+    limits = _limits(lim, w("limits"))
     psi_raw = rel.get("psi_deg", "free")
     if psi_raw == "free":
         psi = None
@@ -308,6 +273,56 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
         verify_rounds=_field("output", "verify_rounds", int),
         raw=raw,
     )
+    _check_ranges(c, w)
+    return c
+
+
+def _limits(lim: dict, where: str) -> Limits:
+    """[limits] (degrees in the file, radians here), with its lengths, ranges and signs checked: an empty range or
+    a limit <= 0 is an infeasible limit, named."""
+    deg = math.pi / 180
+    limits = Limits(
+        q_min=[x * deg for x in _get(lim, "q_min_deg", where, list, required=True)],
+        q_max=[x * deg for x in _get(lim, "q_max_deg", where, list, required=True)],
+        qd_max=[x * deg for x in _get(lim, "qd_max_deg_s", where, list, required=True)],
+        motor_q_min=_get(lim, "motor_q_min_deg", where, float, required=True) * deg,
+        motor_q_max=_get(lim, "motor_q_max_deg", where, float, required=True) * deg,
+        motor_qd_max=_get(lim, "motor_qd_max_deg_s", where, float, required=True) * deg,
+        tau_max=_get(lim, "tau_max", where, list, required=True),
+        tau_rate_max=_get(lim, "tau_rate_max", where, list, required=True),
+        z_min=_get(lim, "z_min", where, float, 0.0),
+    )
+    n = len(limits.q_min)
+    for name in ("q_max", "qd_max"):
+        if len(getattr(limits, name)) != n:
+            raise PlanError(f"{where}: '{name}' has {len(getattr(limits, name))} entries, q_min_deg has {n}")
+    for i in range(n):
+        if not limits.q_min[i] < limits.q_max[i]:
+            raise PlanError(f"{where}: q_min_deg[{i}] >= q_max_deg[{i}] (empty position range, infeasible limits)")
+    if limits.motor_q_min >= limits.motor_q_max:
+        raise PlanError(f"{where}: motor_q_min_deg >= motor_q_max_deg (infeasible limits)")
+    for name, field_name, scale in (("qd_max", "qd_max_deg_s", 180 / math.pi), ("tau_max", "tau_max", 1.0),
+                                    ("tau_rate_max", "tau_rate_max", 1.0)):
+        if any(x <= 0 for x in getattr(limits, name)):
+            raise PlanError(f"{where}: every entry of '{field_name}' must be > 0 (infeasible limits), got "
+                            f"{[round(x * scale, 9) for x in getattr(limits, name)]}")
+    if limits.motor_qd_max <= 0:
+        raise PlanError(f"{where}: motor_qd_max_deg_s must be > 0 (infeasible limits)")
+    fast = [f"qd_max_deg_s[{i}] = {x / deg:g}" for i, x in enumerate(limits.qd_max) if x > MAX_JOINT_SPEED]
+    fast += [f"motor_qd_max_deg_s = {limits.motor_qd_max / deg:g}"] if limits.motor_qd_max > MAX_JOINT_SPEED else []
+    if fast:
+        # no joint's (the LWR4+'s are 110-184 deg/s); 1e300 deg/s is no bound for IPOPT, whose iterates then
+        # diverged in stage 1, reported as "no feasible release state"
+        raise PlanError(f"{where}: {', '.join(fast)} deg/s: a velocity limit must be <= "
+                        f"{MAX_JOINT_SPEED / deg:g} deg/s (100 turns per second)")
+    if len(limits.tau_max) != len(limits.tau_rate_max):
+        raise PlanError(f"{where}: tau_max and tau_rate_max differ in length")
+    return limits
+
+
+def _check_ranges(c: PlannerConfig, w) -> None:
+    """The ranges of the fields of `c` and their relations (k_min <= k, ks_min <= ks_init <= ks_max, sizes of
+    the NLPs, ...): a PlanError naming the section and field. `w(section)` is the section's name in the file."""
     if c.k <= 0 or c.k_min <= 0 or c.k_min > c.k or not 0 < c.k_factor < 1:
         raise PlanError(f"{w('release')}: need 0 < k_min <= k and 0 < k_factor < 1 (got k={c.k}, k_min={c.k_min}, k_factor={c.k_factor})")
     gains = k_iteration_length(c.k, c.k_min, c.k_factor)
@@ -430,7 +445,6 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
                                           for x in c.path_margin):
         raise PlanError(f"{w('vhc')}: path_margin must be three numbers in [0, 0.1) (velocities, torques, torque "
                         f"rates), got {list(c.path_margin)!r}")
-    return c
 
 
 def check_against_plant(cfg: PlannerConfig, dyn) -> None:
