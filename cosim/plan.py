@@ -337,7 +337,8 @@ def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str],
         # a file cut at a line end passes the grid check, and the hold would start with the arm still moving (found:
         # 99 of the default plan's 360 samples co-simulated with 46 torque and 28 torque-rate samples over)
         t_end = _number(brk["t_end"], where, "braking.t_end")
-        if t[-1] < t_end - _GRID_TOL_S:
+        # within one sample, as trajectory.csv of the release: another tool may stop at the sample before the end
+        if t[-1] + dt < t_end - _GRID_TOL_S:
             raise PlanMismatch(f"{bc} ends at t = {t[-1]:.9g} s ({len(t)} samples), before the braking's end "
                                f"braking.t_end = {t_end:.9g} s of {where}: cut short? (the planner's braking.csv runs "
                                "to the first sample at or after its end, where the arm is at rest)")

@@ -293,12 +293,13 @@ def test_a_braking_file_cut_short_is_refused(tmp_path, synplan, fmu_paths, capsy
     t_last, dt = float(last[0]), float(lines[-1].split(",")[0]) - float(lines[-2].split(",")[0])
     ts = [t_last + i * dt for i in range(1, 51)]     # 50 samples after the release, at its state (no physics read)
     rows = [",".join([f"{t:.9g}"] + last[1:]) for t in ts]
-    for t_end, ok in ((ts[-1], True), (ts[-1] + 30 * dt, False), ("soon", False)):
+    # to within one sample, as the release of trajectory.csv (another tool may stop at the sample before the end)
+    for t_end, ok in ((ts[-1], True), (ts[-1] + 0.9 * dt, True), (ts[-1] + 30 * dt, False), ("soon", False)):
         d = _write_plan(tmp_path / str(ok) / str(t_end), synplan,
                         [_set("braking", {"planned": True, "file": "braking.csv", "t_end": t_end})])
         (d / "braking.csv").write_text("\n".join([",".join(header)] + rows) + "\n")
         if ok:
-            assert load_plan(d).braking_end == pytest.approx(t_end, abs=1e-9)
+            assert load_plan(d).braking_end == pytest.approx(ts[-1], abs=1e-9)
             continue
         code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
         expected = (f"{d / 'braking.csv'} ends at t = {ts[-1]:.9g} s (50 samples), before the braking's end "
