@@ -121,7 +121,9 @@ def test_divergence_is_reported(fmu_paths):
         with pytest.raises(FMICallException):
             for k in range(400):
                 fmu.doStep(k * 0.05, 0.05)
-        # fmi2LastSuccessfulTime is where the last good step ended (it was the end of the diverged one)
+        # it diverged after good steps (not an FMU that refuses every step), and fmi2LastSuccessfulTime is where
+        # the last good step ended (it was the end of the diverged one)
+        assert k > 0
         assert fmu.getRealStatus(2) == pytest.approx(k * 0.05)
 
 
@@ -162,6 +164,8 @@ def test_independent_c_importer_runs_cs_fmu_like_fmpy(fmu_paths, plant, call_tim
                          get=plant.state_names + ["x", "z"])
     ref = simulate_fmu(str(fmu_paths["cs"]), start_values=START, stop_time=0.3, output_interval=1e-3,
                        output=plant.state_names + ["x", "z"])
+    # every value asked for was printed (the loop below checks only what the importer printed)
+    assert set(res.values) == set(plant.state_names + ["x", "z"]), res.values
     for name, value in res.values.items():
         assert value == pytest.approx(ref[name][-1], rel=1e-12, abs=1e-12), name
 
@@ -171,6 +175,7 @@ def test_independent_c_importer_gets_me_derivatives(fmu_paths, plant, call_timer
     x = np.array([START.get(v.name, v.start) for v in plant.states])
     u = np.array([START.get(n, 0.0) for n in plant.input_names])
     expected = np.asarray(plant.ode(x, u, plant.parameter_vector())).ravel()
+    assert len(res.derivatives) == len(expected), res.derivatives     # one per state, not broadcast
     assert np.abs(np.array(res.derivatives) - expected).max() <= 1e-12 * np.abs(expected).max()
 
 

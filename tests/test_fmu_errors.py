@@ -129,6 +129,8 @@ def test_unsupported_construct_is_a_clear_error(tmp_path):
     proc = run_export("--model", "LWRPitch.TwoLinkElasticElbow", "--modelica-dir", src, "--out", tmp_path / "out")
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert str(path) in proc.stderr and "Traceback" not in proc.stderr
+    # the refusal of that equation, not another error of the edited file (model/plant.py _solve_linear_block)
+    assert re.search(r"determine der\(bad_state\) are nonlinear in them", proc.stderr), proc.stderr
 
 
 def test_failed_build_leaves_no_partial_files(tmp_path, monkeypatch):

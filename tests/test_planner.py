@@ -287,6 +287,12 @@ def check_braking(res, out):
     q_end = np.array([last[names[n]] for n in plant.positions])
     assert np.allclose(q_end, [b["held_pose"][names[n]] for n in plant.positions], atol=1e-9)
     assert max(abs(last["d" + names[n]]) for n in plant.positions) < 1e-9
+    # one motion across the release: the braking starts at plan.json's release state (links and motor; the
+    # 1 kHz continuity of check_limits is global, this is the seam itself)
+    q0, v0 = (x[:, 0] for x in res.braking.sample(np.array([0.0]))[:2])
+    state = res.plan["release"]["state"]
+    assert np.allclose(q0, [state[names[n]] for n in plant.positions], rtol=0, atol=1e-9), (q0, state)
+    assert np.allclose(v0, [state["d" + names[n]] for n in plant.positions], rtol=0, atol=1e-6), (v0, state)
     u = np.array([last[u] for u in plant.input_names])
     r = np.array(plant.residual(q_end, np.zeros(dyn.npos), np.zeros(dyn.npos), u, p_after))
     assert np.max(np.abs(r)) < 1e-6 and np.allclose(u, list(b["held_torques"].values()), atol=1e-6)
@@ -327,7 +333,10 @@ def test_determinism(base_cfg, lwr_plan):
     res1 = lwr_plan[0]
     assert res2.distance == pytest.approx(res1.distance, rel=1e-9)
     assert res2.ks == pytest.approx(res1.ks, rel=1e-9)
-    np.testing.assert_allclose(res2.trajectory["q1"].to_numpy(), res1.trajectory["q1"].to_numpy(), rtol=1e-9, atol=1e-12)
+    # every column of the trajectory and of the braking, not q1 alone
+    pd.testing.assert_frame_equal(res2.trajectory, res1.trajectory, rtol=1e-9, atol=1e-12)
+    assert res1.braking is not None and res2.braking is not None      # the small config's plan has one
+    pd.testing.assert_frame_equal(res2.braking.frame, res1.braking.frame, rtol=1e-9, atol=1e-12)
 
 
 def test_fine_table_is_kept_per_vhc_not_per_object(lwr_plan):
@@ -1198,9 +1207,12 @@ def test_a_z_min_above_a_joints_reach_fails_in_stage_1_naming_the_joint(base_cfg
 def test_infeasible_limits_and_bad_config(base_cfg, tmp_path):
     c = small(base_cfg)
     c["limits"]["tau_max"] = [176.0, 100.0, -1.0]
-    with pytest.raises(PlanError, match="tau_max"):
+    # the config's refusal (later failures of a plan name tau_max too)
+    with pytest.raises(PlanError, match=r"\[limits\]: every entry of 'tau_max' must be > 0 \(infeasible limits\), "
+                                        r"got \[176.0, 100.0, -1.0\]"):
         plan(c)
-    with pytest.raises(PlanError, match="Binding constraints"):
+    with pytest.raises(PlanError, match=r"could not be realised as a plan: .*has no solution within the limits.*"
+                                        r"Binding constraints: "):
         plan(too_weak_to_swing(base_cfg))
 
 
@@ -1455,7 +1467,9 @@ def test_no_held_pose_within_the_torque_limits_fails_before_planning(base_cfg):
 def test_failed_run_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
     res, out = lwr_plan
     before = (out / "plan.json").read_text()
-    with pytest.raises(PlanError):
+    # a failure of stage 2 itself, after the out folder was accepted
+    with pytest.raises(PlanError, match=r"stage 2 \(problem \(13\)\) failed for every initial guess.*Binding constraints: "
+                                        r"torque"):
         plan(too_weak_to_swing(base_cfg, swing_iterations=100), out_dir=out)
     assert (out / "plan.json").read_text() == before
 
