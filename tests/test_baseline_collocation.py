@@ -132,7 +132,15 @@ def test_sampled_polynomial_follows_the_simulation(plant, solution):
     vel = [names.index(n) for n in plant.velocities]
     assert np.abs(x[:, pos] - xs[:, pos]).max() < 1e-3
     assert np.abs(x[:, vel] - xs[:, vel]).max() < 5e-2
-    assert np.allclose(u, solution.torque(t)) and du.shape == u.shape
+    # the torques piecewise linear between the nodes, and du/dt their slope: the finite difference of two samples
+    # in the same mesh interval
+    nodes = np.stack([np.interp(t, solution.t_nodes, solution.u_nodes[:, i]) for i in range(u.shape[1])], 1)
+    assert np.allclose(u, nodes, rtol=0, atol=1e-12) and du.shape == u.shape
+    k = np.minimum((t / (solution.T / solution.options.n_intervals)).astype(int), solution.options.n_intervals - 1)
+    same = np.flatnonzero(k[1:] == k[:-1])
+    assert len(same) > len(t) // 2
+    slope = (u[same + 1] - u[same]) / np.diff(t)[same][:, None]
+    assert np.allclose(du[same], slope, rtol=1e-6, atol=1e-6 * np.abs(du).max())
 
 
 def test_free_stiffness(plant):

@@ -493,13 +493,18 @@ def test_segment_resolve_tries_the_guess_nearest_its_warm_duration_first():
 def test_charging_plan_co_simulates_within_1_percent(charging_k_fixed_plan, fmu_paths):
     """The charging plan (a 0.33 s charging segment, then a 26 ms swing) on the plant FMU under the 1 kHz FRI
     joint-impedance controller (cosim/, nominal scenario, the plan's own limits): it lands within 1 % of the
-    planned distance (measured -0.03 %) and no co-simulated sample exceeds a limit of the plan."""
-    check_co_simulation(charging_k_fixed_plan, fmu_paths)
+    planned distance (measured -0.03 %) and no co-simulated sample exceeds a limit of the plan. It has no braking
+    (none found from its release, k held at 1.5 with tau x 0.8; plan.json says why), so nothing after the
+    release is checked."""
+    assert "[braking]: no braking segment brings the arm" in charging_k_fixed_plan.plan["braking"].get("reason", "")
+    check_co_simulation(charging_k_fixed_plan, fmu_paths, braking=False)
 
 
-def check_co_simulation(res, fmu_paths, config: str = "default.toml"):
+def check_co_simulation(res, fmu_paths, config: str = "default.toml", braking: bool = True):
     """Co-simulate a written plan (`res.out_dir`) on the CS FMU with cosim/configs/`config`, nominal scenario: it
-    lands within 1 % of the planned distance and no sample exceeds a limit that plan.json states."""
+    lands within 1 % of the planned distance and no sample exceeds a limit that plan.json states, nor after the
+    release where the plan has a braking, as `braking` says it has (a plan that lost its braking is a failure
+    here, not a check skipped)."""
     from cosim.config import load_config as load_cosim_config
     from cosim.run import CosimSession
 
@@ -521,10 +526,13 @@ def check_co_simulation(res, fmu_paths, config: str = "default.toml"):
         assert 0 <= m["payload"]["released_at_s"] - res.release["t_e"] < cfg.step
     # and after the release, where the plan has a braking (cosim [run] extra_time = "braking": it and 0.1 s of hold)
     after = m["after_release"]
-    if res.plan["braking"]["planned"]:
+    assert res.plan["braking"]["planned"] == braking, res.plan["braking"]
+    if braking:
         assert after["braking_planned"]
         assert {k: v["count"] for k, v in after["limit_violations"].items()} == \
             dict.fromkeys(after["limit_violations"], 0), after["limit_violations"]
+    else:   # extra_time "braking" without one: the run ends at the release window
+        assert after is None, after
 
 
 @pytest.fixture(scope="module")
