@@ -916,8 +916,10 @@ def _solve_lexicographic(prob, solver, refine, w0, pv, pvec, lbw, ubw, Y_target,
             st2["iter_count"] += st1["iter_count"]
             return second, {**st2, "secondary": "optimised"}
     first = prob.with_objective(first, pvec)
-    return first, {**st1, "secondary": f"not converged ({st2['return_status']}, Y_e/Y_target {Y_e2:.4g}): "
-                                       "phase-1 optimum of the pitch alone kept"}
+    # plan.json solver.stage2.secondary: a phase 2 that converged to a shorter pitch is said so, not "not converged"
+    why = "converged to a shorter pitch" if st2["return_status"] in ok else "not converged"
+    return first, {**st1, "secondary": f"{why} ({st2['return_status']}, Y_e/Y_target {Y_e2:.4g}, phase 1 "
+                                       f"{Y_e1:.4g}): phase-1 optimum of the pitch alone kept"}
 
 
 def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e, sigma, psi, p,

@@ -34,32 +34,47 @@ class StandInSolver:
         return {"return_status": self.status, "iter_count": 7}
 
 
-def _run(sec_time, warm_status, cold_status):
+# each stand-in's point, told apart by which one _solve_lexicographic returns (Y_e / Y_target = x[0])
+X_PHASE1, X_WARM, X_COLD = 1.0, 1.0 + 1e-7, 1.0 + 2e-7
+
+
+def _run(sec_time, warm_status, cold_status, x_warm=X_WARM):
     log = []
-    phase1 = StandInSolver(OK, [1.0], log, "phase 1")
-    phase2 = {True: StandInSolver(warm_status, [1.0], log, "warm"), False: StandInSolver(cold_status, [1.0], log, "cold")}
+    phase1 = StandInSolver(OK, [X_PHASE1], log, "phase 1")
+    phase2 = {True: StandInSolver(warm_status, [x_warm], log, "warm"),
+              False: StandInSolver(cold_status, [X_COLD], log, "cold")}
     pv = {"w_sec": 1e-3, "sec_time": float(sec_time)}
     sol, stats = _solve_lexicographic(StandInProblem(), phase1, lambda warm: phase2[warm], np.zeros(1), pv, pv,
                                       None, None, 1.0)
-    return log, stats
+    return log, stats, float(np.asarray(sol["x"]).ravel()[0])
 
 
 def test_effort_phase_2_is_tried_warm_only_and_phase_1_kept_when_it_fails():
-    log, stats = _run(sec_time=0, warm_status=CAP, cold_status=OK)
+    log, stats, x = _run(sec_time=0, warm_status=CAP, cold_status=OK)
     assert log == ["phase 1", "warm"], "with the effort term the attempt from phase 1's point alone is not made"
     assert stats["secondary"].startswith("not converged") and "phase-1 optimum" in stats["secondary"]
+    assert x == X_PHASE1
 
 
 def test_time_phase_2_falls_back_to_the_point_alone():
-    log, stats = _run(sec_time=1, warm_status=CAP, cold_status=OK)
+    log, stats, x = _run(sec_time=1, warm_status=CAP, cold_status=OK)
     assert log == ["phase 1", "warm", "cold"]
-    assert stats["secondary"] == "optimised"
+    assert stats["secondary"] == "optimised" and x == X_COLD
 
 
 def test_phase_2_that_converges_warm_is_kept():
-    log, stats = _run(sec_time=0, warm_status=OK, cold_status=OK)
-    assert log == ["phase 1", "warm"] and stats["secondary"] == "optimised"
+    log, stats, x = _run(sec_time=0, warm_status=OK, cold_status=OK)
+    assert log == ["phase 1", "warm"] and stats["secondary"] == "optimised" and x == X_WARM
     assert stats["iter_count"] == 14      # both phases' iterations
+
+
+def test_phase_2_that_converges_but_loses_pitch_keeps_phase_1():
+    """Converged, but with Y_e more than 1e-6 below phase 1's: phase 1's swing is kept (the pitch is the
+    primary objective)."""
+    log, stats, x = _run(sec_time=0, warm_status=OK, cold_status=OK, x_warm=X_PHASE1 - 1e-3)
+    assert log == ["phase 1", "warm"] and x == X_PHASE1
+    assert stats["secondary"].startswith(f"converged to a shorter pitch ({OK}, Y_e/Y_target 0.999, phase 1 1)"), \
+        stats["secondary"]
 
 
 def test_limit_watch_stops_an_iterate_far_outside_the_limits_only():
