@@ -724,7 +724,9 @@ def test_non_finite_value_is_refused_before_the_run(tmp_path, synplan, fmu_paths
 
 def test_a_plan_sampled_at_the_controllers_tick_or_finer_is_read(tmp_path, synplan, fmu_paths, capsys):
     # a 500 Hz plan under a 2 ms tick, and a 1 kHz plan under it (every other sample), are what the client plays;
-    # the reader had insisted on 1 kHz whatever [run] step was
+    # the reader had insisted on 1 kHz whatever [run] step was. Both are read at their own rate and co-simulate
+    # to their planned distance (measured -0.004 % and -0.002 %) within every limit
+    import numpy as np
     import pandas as pd
 
     from cosim.config import load_config
@@ -735,10 +737,16 @@ def test_a_plan_sampled_at_the_controllers_tick_or_finer_is_read(tmp_path, synpl
     df = pd.read_csv(slow / "trajectory.csv")
     df.iloc[::2].to_csv(slow / "trajectory.csv", index=False)
     cfg = load_config(CONFIG, integrator="fmu")
-    cfg.step = 0.002
-    for plan_dir in (slow, synplan):
+    cfg.step, cfg.progress = 0.002, False
+    for plan_dir, period in ((slow, 0.002), (synplan, 0.001)):
         session = CosimSession(cfg, plan_dir, fmu_paths["cs"])
-        session.close()
+        try:
+            assert np.allclose(np.diff(session.plan.t), period, rtol=0, atol=1e-9)
+            m = session.run().metrics
+        finally:
+            session.close()
+        assert abs(m["distance_error_rel"]) < 1e-3, m["distance_error_rel"]
+        assert not any(v["count"] for v in m["limit_violations"].values()), m["limit_violations"]
     cfg.step = 0.0015           # 1.5 plan samples per tick: interpolated, refused
     with pytest.raises(Exception, match="whole number of the plan's sample periods"):
         CosimSession(cfg, synplan, fmu_paths["cs"])
