@@ -150,9 +150,11 @@ def test_an_interrupt_during_the_swap_waits_until_the_new_results_are_in_place(t
     try:
         if thread:
             thread.start()
-        with pytest.raises(KeyboardInterrupt if sig == signal.SIGINT else SystemExit):
+        with pytest.raises(KeyboardInterrupt if sig == signal.SIGINT else SystemExit) as stopped:
             with sigterm_as_interrupt(), atomic_directory(target, NAMES) as tmp:
                 (tmp / "plan.json").write_text("new")
+        if sig == signal.SIGTERM:
+            assert stopped.value.code == 143        # 128 + 15, as a process killed by SIGTERM reports
     finally:
         signal.signal(signal.SIGINT, previous)
         stop.set()

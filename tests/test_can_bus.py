@@ -197,7 +197,7 @@ def test_out_of_sequence_and_foreign_frames_are_rejected():
         tr.close()
     assert got is not None and got.seq == 1     # the stray frame is dropped, the message still complete
     assert got2 is not None                      # the first of two identical frames is accepted
-    assert s["frames_out_of_sequence"] == 2 and s["frames_foreign"] >= 1
+    assert s["frames_out_of_sequence"] == 2 and s["frames_foreign"] == 1      # the 0x321 frame
 
 
 def test_lost_status_means_the_controller_holds():

@@ -59,6 +59,7 @@ def test_golden_result(fmu_paths, plant, kind):
     if os.environ.get("UPDATE_GOLDEN"):
         GOLDEN_DIR.mkdir(exist_ok=True)
         result.to_csv(golden_file, index=False, float_format="%.17g")
+        pytest.skip(f"{golden_file.name} regenerated (UPDATE_GOLDEN): compared with itself, nothing checked")
     golden = pd.read_csv(golden_file)
     bad = differences(result, golden, **TOLERANCE[kind])
     assert not bad, f"{kind} FMU differs from {golden_file.name}: " + "; ".join(bad)

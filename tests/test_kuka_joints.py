@@ -8,11 +8,14 @@ and A5 are -y, so q2 = -q_A3 (the docs had q2 = q_A3, which sends the forearm th
 """
 from __future__ import annotations
 
+import tomllib
+
 import numpy as np
 import pytest
 
 from cosim.kuka_joints import kuka_axis_angles, kuka_from_paper, kuka_rates, paper_from_kuka
 from model import load_plant
+from test_cosim_support import ROOT
 
 DH_D = [0.3105, 0.0, 0.4, 0.0, 0.39, 0.0, 0.078]                                   # m (facts file)
 DH_ALPHA = [np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0]  # rad (facts file)
@@ -62,10 +65,15 @@ def test_a3_turns_the_other_way_and_the_limits_map_onto_the_kuka_table():
     q = np.array([1.2, -0.7, 0.4])
     assert paper_from_kuka(kuka_from_paper(q)) == pytest.approx(q)
     # the config's paper-coordinate limits are the facts table's +-120 deg on A2, A3, A5
-    lo, hi = np.radians([-30.0, -120.0, -120.0]), np.radians([210.0, 120.0, 120.0])
+    limits = tomllib.loads((ROOT / "planner" / "configs" / "lwr4plus.toml").read_text())["limits"]
+    lo, hi = np.radians(limits["q_min_deg"]), np.radians(limits["q_max_deg"])
     ends = np.sort(np.stack([kuka_from_paper(lo), kuka_from_paper(hi)]), axis=0)
     assert np.degrees(ends) == pytest.approx(np.array([[-120.0] * 3, [120.0] * 3]))
-    # torques and velocities take the same signs, so the power tau . qd is the same in both
+    # velocities are the angles' rates in the KUKA senses (a finite difference of kuka_from_paper), and torques
+    # take the same signs, so the power tau . qd is the same in both
     tau, qd = np.array([30.0, -12.0, 4.0]), np.array([-1.9, -2.2, -3.2])
-    assert kuka_rates(tau) @ kuka_rates(qd) == pytest.approx(tau @ qd)
+    h = 1e-7
+    v = (kuka_from_paper(q + h * qd) - kuka_from_paper(q)) / h
+    assert kuka_rates(qd) == pytest.approx(v, rel=1e-6)
+    assert kuka_rates(tau) @ v == pytest.approx(tau @ qd, rel=1e-6)
     assert kuka_rates(tau)[1] == -12.0 * -1

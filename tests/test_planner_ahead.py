@@ -109,7 +109,12 @@ def test_a_refused_fork_leaves_the_plan_to_this_process(monkeypatch):
     from planner import api, plan
     from planner.api import clear_problem_caches
 
+    if not ahead.available():   # now, not at collection: a thread another test left alive turns the child off
+        pytest.skip("no child would be started here (ahead.available() is false): nothing to refuse")
+    refused = []
+
     def refuse(*a, **k):
+        refused.append(1)
         raise OSError(11, "Resource temporarily unavailable")
 
     monkeypatch.setattr(api, "Ahead", refuse)
@@ -119,5 +124,6 @@ def test_a_refused_fork_leaves_the_plan_to_this_process(monkeypatch):
     c["release"].update(k=1.08375, k_min=1.08375)     # one k: a short plan
     clear_problem_caches()
     res = plan(c)
+    assert refused == [1], "the plan did not try to start its child: the refused fork was not exercised"
     assert res.plan["solver"]["screens_ahead"] == {"solved": 0, "taken": 0}
     assert res.plan["distance"]["within_1_percent"]

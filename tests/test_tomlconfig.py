@@ -47,6 +47,7 @@ def test_default_config_gives_copies_of_its_values(tmp_path):
     margins.append(9.0)                                   # a caller's change does not reach the default
     assert defaults.value("vhc", "margins") == [0.1, 0.2]
     path.write_text("[vhc\n")                           # read once: later edits do not matter, and a broken
-    assert DefaultConfig(path).path == path             # default is the project's bug, raised as such
+    assert defaults.fields("vhc") == {"degree", "margins"}              # default is the project's bug, raised
+    assert defaults.value("vhc", "margins") == [0.1, 0.2]               # as such (below)
     with pytest.raises(RuntimeError, match="default config .*default.toml is not valid TOML"):
         DefaultConfig(path).fields("vhc")
