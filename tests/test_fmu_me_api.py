@@ -208,6 +208,12 @@ def test_directional_and_adjoint_derivatives_match_finite_differences(fmu_paths,
     scale = np.abs(fd).max()
     assert np.abs(forward - fd).max() < 1e-7 * scale
     assert np.abs(adjoint - fd).max() < 1e-7 * scale
+    # column by column too: the spring's entries (Ks / J, thousands) set the scale above, under which an error in
+    # an O(1) entry (dx/dq, dx/dl[2]) would pass (measured: 3.8e-7 of the column's largest entry at most, the
+    # central differences' own error)
+    col = np.abs(fd).max(axis=0) + 1e-12
+    assert (np.abs(forward - fd).max(axis=0) / col).max() < 2e-6
+    assert (np.abs(adjoint - fd).max(axis=0) / col).max() < 2e-6
 
 
 def test_binary_exports_only_the_fmi_functions(fmu_paths, tmp_path):
