@@ -7,7 +7,9 @@ CasADi's generated wrapper checked none of these; export/fmi3_me.py wraps its fu
 from __future__ import annotations
 
 import contextlib
+import re
 import shutil
+import zipfile
 from ctypes import POINTER, byref, c_bool, c_double, c_size_t, c_void_p
 
 import numpy as np
@@ -50,6 +52,12 @@ def undeclared_value_references(vr: dict[str, int]) -> list[int]:
     ('time' is 0xFFFFFFFF)."""
     numbered = [r for r in vr.values() if r < 2**31]
     return [r for r in range(max(numbered) + 25) if r not in vr.values()]
+
+
+def _me_source(fmu) -> str:
+    """The C sources of the ME FMU, CasADi's and its wrapper's (which defines N_VAR, CasADi's variable count)."""
+    with zipfile.ZipFile(fmu) as z:
+        return "\n".join(z.read(n).decode() for n in z.namelist() if n.startswith("sources/") and n.endswith(".c"))
 
 
 def refused(call) -> bool:
@@ -112,7 +120,10 @@ def test_calculated_and_undeclared_value_references_are_refused(fmu_paths, plant
     # modelDescription.xml does not declare (CasADi's removed internal variables, vr 0) were read and written
     with me_instance(fmu_paths["me"]) as (fmu, vr):
         undeclared = undeclared_value_references(vr)
-        assert 0 in undeclared and len(undeclared) > 20  # vr 0 and CasADi's internal ones after the declared
+        # vr 0 and every one of CasADi's internal variables (N_VAR of the FMU's C source) that is not declared
+        n_var = int(re.search(r"#define N_VAR (\d+)", _me_source(fmu_paths["me"])).group(1))
+        internal = set(range(n_var)) - set(vr.values())
+        assert 0 in undeclared and internal and internal <= set(undeclared), (n_var, sorted(internal - set(undeclared)))
         for name in ["x", "tau_s3", f"der({plant.state_names[0]})"]:
             fmu.enterEventMode()
             assert refused(lambda: fmu.setFloat64([vr[name]], [1.0])), name
