@@ -224,7 +224,9 @@ def test_cosim_controller_joints_that_do_not_match_the_plant_are_refused(tmp_pat
 
 
 def test_cosim_controller_joints_of_the_shipped_configs_match_their_plants(tmp_path):
-    """The check passes the shipped default config: the session goes on to the FMU (here a missing one)."""
+    """The check passes the shipped default config: the session goes on to the FMU (here a missing one). The
+    other shipped config, twolink_elbow.toml, passes it on its own plant in
+    test_planner.py::test_second_chain_plan_co_simulates_within_its_limits, which co-simulates with it."""
     from test_cosim_support import synthetic_plan_dir
 
     from cosim.config import load_config
