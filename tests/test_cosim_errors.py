@@ -290,7 +290,8 @@ def test_a_braking_file_cut_short_is_refused(tmp_path, synplan, fmu_paths, capsy
 
     lines = (synplan / "trajectory.csv").read_text().splitlines()
     header, last = lines[0].split(","), lines[-1].split(",")
-    t_last, dt = float(last[0]), float(lines[-1].split(",")[0]) - float(lines[-2].split(",")[0])
+    t_last = float(last[0])
+    dt = t_last - float(lines[-2].split(",")[0])
     ts = [t_last + i * dt for i in range(1, 51)]     # 50 samples after the release, at its state (no physics read)
     rows = [",".join([f"{t:.9g}"] + last[1:]) for t in ts]
     # to within one sample, as the release of trajectory.csv (another tool may stop at the sample before the end)

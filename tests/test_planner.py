@@ -1476,8 +1476,8 @@ def test_failed_run_keeps_earlier_results(base_cfg, lwr_plan, tmp_path):
     res, out = lwr_plan
     before = (out / "plan.json").read_text()
     # a failure of stage 2 itself, after the out folder was accepted
-    with pytest.raises(PlanError, match=r"stage 2 \(problem \(13\)\) failed for every initial guess.*Binding constraints: "
-                                        r"torque"):
+    with pytest.raises(PlanError, match=r"stage 2 \(problem \(13\)\) failed for every initial guess.*"
+                                        r"Binding constraints: torque"):
         plan(too_weak_to_swing(base_cfg, swing_iterations=100), out_dir=out)
     assert (out / "plan.json").read_text() == before
 
