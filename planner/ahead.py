@@ -1,10 +1,11 @@
-"""Run one function ahead, in a forked child process, while the caller goes on (api.plan's first swings).
+"""Run one function ahead, in a forked child process, while the caller goes on (the k iteration's first
+swings, k_search.py).
 
 CasADi's objects are not thread-safe (their reference counts are not atomic), so a second core can only be used
 by a second process. A forked child starts with a copy of the caller's memory (the plant, the built NLPs) and
 needs no pickling of CasADi objects; it sends back only the function's result (plain data, pickled through a
-pipe). The caller must treat that result as a prediction: api.plan checks that a child's swing was solved
-from the same release state and seeds, and as the same kind of solve, as its own before taking it.
+pipe). The caller must treat that result as a prediction: k_search._SwingsAhead checks that a child's swing
+was solved from the same release state and seeds, and as the same kind of solve, as its own before taking it.
 
 The child ends with its parent: a planner killed (SIGKILL, SIGTERM) while its child solves leaves no process
 behind (Linux's parent-death signal, `_die_with_parent`).

@@ -33,7 +33,7 @@ Inputs: `ChainDynamics`, `PlannerConfig`, `SwingProblem`, `SwingSolution`, `Traj
 the release). Output: `BrakingSegment`: the duration, the held pose, the samples after the release
 (braking.csv: trajectory.csv's columns, t continuing the plan's clock), solver statistics, verify rounds.
 `plan_braking` raises a PlanError where no braking within the limits is found (a release at the velocity
-limits with joints still speeding up can leave no room); api._brakeable_release then re-plans the swing to
+limits with joints still speeding up can leave no room); realise.brakeable_release then re-plans the swing to
 the same release state with those joints no longer speeding up (`[braking] release_horizons`), and applies
 `[braking] required`: the plan fails, or is written without braking.csv, saying why.
 """
@@ -113,7 +113,7 @@ def released_acceleration(dyn, q, v, a, p_before, p_after) -> np.ndarray:
 def plan_braking(dyn, cfg, prob, sw, traj, quiet: bool = True, guesses: slice = slice(None)) -> BrakingSegment:
     """The braking segment after the release of swing `sw` (module doc), checked at the sample rate on the
     plant; PlanError, naming the binding limits, if no segment is found or its samples stay over a limit.
-    `guesses`: which of the generated guesses the first solve tries (all; api._brakeable_release tries the
+    `guesses`: which of the generated guesses the first solve tries (all; realise.brakeable_release tries the
     first, then re-plans the release, and the others only if no re-planned release has a braking).
 
     Where a braking converges on `[braking] grid` but its verify loop cannot hold the samples there (a

@@ -349,9 +349,9 @@ def solve_onset(dyn, cfg, prob, sw, quiet: bool = True, margins: dict | None = N
                 warm: "OnsetSegment | None" = None, max_guesses: int | None = None) -> OnsetSegment:
     """Plan the onset/charging segment ending at the swing's start state (see module doc).
 
-    `margins` tighten the limits (verify loop, api.py); `warm` is a previous segment used as the
+    `margins` tighten the limits (verify loop, realise.py); `warm` is a previous segment used as the
     first initial guess; `max_guesses`: try only the first ones (the warm refinement of an onset first
-    solved on a coarse grid: the warm segment alone, api._realise).
+    solved on a coarse grid: the warm segment alone, realise.realise).
     """
     op = onset_problem(dyn, segment_degree(cfg, sw), segment_grid(cfg, sw))
     p = sw.params

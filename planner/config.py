@@ -25,7 +25,7 @@ SWING_GUESS_DURATIONS = (0.5, 0.8, 0.35, 1.1, 0.25)
 SWING_GUESSES = len(SWING_GUESS_DURATIONS)
 
 
-# the most gains the k iteration of section II.B may try (k, k k_factor, ..., k_min; planner.api._next_k)
+# the most gains the k iteration of section II.B may try (k, k k_factor, ..., k_min; planner.k_search._next_k)
 MAX_K_GAINS = 40
 MAX_JOINT_SPEED = 200 * math.pi     # rad/s (100 turns/s): the largest velocity limit taken
 MAX_K_REFINE = 10      # [release] k_refine: bisection steps, each a k of the search
@@ -83,8 +83,8 @@ class PlannerConfig:
     ks_init: float
     degree: int
     grid: int
-    screen_grid: int             # intervals of the k iteration's screening swings (0, or >= grid: on grid; api.plan)
-    screen_ahead: bool           # those screens solved in a child process while the later NLPs are built (api.plan)
+    screen_grid: int             # intervals of the k iteration's screening swings (0, or >= grid: on grid; k_search.py)
+    screen_ahead: bool           # those screens solved in a child process while the later NLPs are built (k_search.py)
     guard: float                 # acos argument kept in [-1 + guard, 1 - guard]
     alpha_min: float             # |alpha| / scale >= alpha_min
     path_margin: tuple           # relative margins of the swing's path rows: velocities, torques, torque rates
@@ -99,10 +99,10 @@ class PlannerConfig:
     onset_degree: int
     charging_degree: int
     segment_max_iter: int        # IPOPT iterations per guess of the onset/charging and chained NLPs
-    charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (api.py)
+    charging_failed_max: int     # charging candidates whose realisation failed before no more are tried (k_search.py)
     onset_grid: int              # checkpoints of the segment before a swing from rest (onset)
     onset_first_grid: int        # the onset's first solve on this many checkpoints, onset_grid if it is over
-                                 # (0, or >= onset_grid: on onset_grid at once; api._realise)
+                                 # (0, or >= onset_grid: on onset_grid at once; realise.realise)
     onset_rate_margin: float     # the onset's torque rates within (1 - margin) x their limits
     charging_grid: int           # the same before a charging swing (eq. (14))
     charging_screen_grid: int    # checkpoints of the relaxation solved first for a charging segment (0: none)
@@ -116,10 +116,10 @@ class PlannerConfig:
     braking_duration_min: float
     braking_duration_max: float
     sample_rate: float
-    verify_rounds: int           # verify-and-tighten rounds at the sample rate (api.py)
-    braking_release_horizons: tuple = ()   # s, tried in turn when no braking is found (api._brakeable_release)
+    verify_rounds: int           # verify-and-tighten rounds at the sample rate (realise.py)
+    braking_release_horizons: tuple = ()   # s, tried in turn when no braking is found (realise.brakeable_release)
     # not a TOML field: the horizon of stage 2's after-release velocity row for the plan being made (0: one
-    # control period; stage2.after_release_horizon), set by api._brakeable_release from the one above
+    # control period; stage2.after_release_horizon), set by realise.brakeable_release from the one above
     release_horizon: float = 0.0
     raw: dict = field(repr=False, default_factory=dict)
 

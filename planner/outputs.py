@@ -138,7 +138,7 @@ def _k_search(st1, attempts) -> dict:
 def nearest_k_without_plan(attempts, k: float) -> dict | None:
     """The attempt (plan.json k_iteration entry) of the smallest k tried above `k`, or None. Every k tried above
     the plan's gave no plan: swings short of the release state, none solved (start None), or none realised.
-    Shared by plan.json's k_search and api._KSearch.refine_k."""
+    Shared by plan.json's k_search and k_search.KSearch.refine_k."""
     above = [a for a in attempts if a.get("k", 0.0) > k * (1 + 1e-12) and a.get("d_opt") is not None]
     return min(above, key=lambda a: a["k"]) if above else None
 
@@ -201,7 +201,7 @@ PLAN_FILES = ("plan.json", "trajectory.csv", "braking.csv", "release.png")   # w
 def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
     """plan.json's `braking`: the segment after the release (planner/braking.py), or why there is none
     (`no_braking`: the PlanError of a search that found none, [braking] required = false); `release_reshaped`:
-    the swings re-planned for a brakeable release (api._brakeable_release: each horizon tried, and the
+    the swings re-planned for a brakeable release (realise.brakeable_release: each horizon tried, and the
     distance of the plan before), absent where the first release had a braking."""
     if not cfg.braking_enabled:
         return {"enabled": False, "planned": False,

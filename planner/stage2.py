@@ -106,7 +106,7 @@ class SwingSolution:
     y0_max: float = 0.0
     k: float = 1.0
     chained: bool = False       # planned together with its onset/charging segment (charging.solve_chained)
-    grid: int = 0               # K of the SwingProblem that solved it (a screen's coarse grid, api.plan)
+    grid: int = 0               # K of the SwingProblem that solved it (a screen's coarse grid, k_search._screen)
 
 
 class SwingProblem:
@@ -624,7 +624,7 @@ def _wrap(a):
 def limit_vectors(dyn, cfg, k: float, margins: dict | None = None):
     """Limits of the full coordinate vector (links and motor), in the plant's position order.
 
-    `margins` (from the 1 kHz verify-and-tighten loop, api.py) holds absolute amounts taken off
+    `margins` (from the 1 kHz verify-and-tighten loop, realise.py) holds absolute amounts taken off
     each limit: 'q_min'/'q_max'/'qd' (npos), 'tau'/'tau_rate' (nu), 'z' (scalar).
     Returns dict qmin, qmax, vmax, taumax, ratemax, zmin.
     """
@@ -676,7 +676,7 @@ def after_release_horizon(cfg) -> float:
     `[release] limit_after_release`), or `cfg.release_horizon` where that is longer. Why longer: a joint at
     its velocity limit that is still speeding up at the release leaves no braking within the limits
     (braking.py); over a horizon T the row asks qdd_e <= (vmax - qd_e) / T of it, i.e. a velocity at its peak
-    at the release. api._brakeable_release sets the horizon ([braking] release_horizons) when no braking of
+    at the release. realise.brakeable_release sets the horizon ([braking] release_horizons) when no braking of
     the plan's release is found."""
     return max(1.0 / cfg.sample_rate, cfg.release_horizon)
 
@@ -741,7 +741,7 @@ def solve_swing(prob: SwingProblem, cfg, st1, p: np.ndarray, *, y0_max: float, q
     IPOPT's iteration budget (LATER_GUESS_BUDGET): in the default plan they either converge within it
     or run to the cap without converging (3 s each at 300 iterations).
     `first_converged`: stop at the first guess that converges, reached or not (a screening solve of the k
-    iteration, api.py: a k whose first converged swing falls short is taken as not reachable, and its other
+    iteration, k_search.py: a k whose first converged swing falls short is taken as not reachable, and its other
     guesses are only tried if no k reaches the release state). stats["screened"] says that guesses were left.
     `pitch_only`: no phase 2 (_solve_lexicographic) for a swing from rest that reaches the release velocity (the
     k iteration's coarse screen, whose swing only seeds the solve on the path grid).
@@ -857,8 +857,8 @@ def phase2_solver(prob: SwingProblem, cfg, quiet: bool, warm: bool):
 
 def build_rest_solvers(prob: SwingProblem, cfg, quiet: bool) -> None:
     """Build into `prob` the solvers that solve_swing uses for a swing from rest whose first guess reaches the
-    release velocity: that guess's and the warm phase 2's (api.plan builds them while its first swings are
-    solved in a child process)."""
+    release velocity: that guess's and the warm phase 2's (k_search._build_after_screens builds them while
+    the first swings are solved in a child process)."""
     prob.solver(quiet, cfg.ipopt_max_iter)
     phase2_solver(prob, cfg, quiet, warm=True)
 

@@ -149,7 +149,7 @@ def sample_frame(dyn, ts, Q, V, A, TAU, TH, SEG) -> pd.DataFrame:
 
 def assemble(dyn, cfg, prob, st1, sw, onset) -> Trajectory:
     """The plan (the held pose for less than a sample period, the onset/charging segment, then the swing, the
-    release on a sample: module doc) sampled at cfg.sample_rate; `onset` None: the swing alone from t = 0 (api's
+    release on a sample: module doc) sampled at cfg.sample_rate; `onset` None: the swing alone from t = 0 (realise.py's
     check of the swing before a segment is planned to it)."""
     theta_f, Y_f, t_f = fine_table(prob, sw)
     if np.any(Y_f[1:] <= 0) or not np.all(np.isfinite(t_f)):

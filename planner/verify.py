@@ -10,7 +10,7 @@ segment, worst excess and where. Torque rates are finite differences of consecut
 (what a controller sampling at 1 kHz sees); heights are the tool point and the moving joints.
 
 `tighten(margins, violations, limits)` turns violations into larger margins for the NLPs of the
-segment where they occur: margin += excess + MARGIN_EXTRA x limit (api.py's verify-and-tighten loop).
+segment where they occur: margin += excess + MARGIN_EXTRA x limit (realise.py's verify-and-tighten loop).
 """
 from __future__ import annotations
 

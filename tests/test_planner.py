@@ -190,7 +190,7 @@ def swing_at_release(res, col: str) -> float:
 def test_a_release_without_braking_is_replanned_to_one_with_a_braking(spring_plan):
     """The spring plan's first swing releases with its links at their velocity limits and still speeding up, and
     no braking within the limits follows (so did psi = 30 deg while the ball stayed in the arm).
-    api._brakeable_release then solves the swing again to the same release state with the velocity limits
+    realise.brakeable_release then solves the swing again to the same release state with the velocity limits
     holding [braking] release_horizons after the release at the release acceleration: the distance stays, the
     links at their limits no longer speed up there, and the braking is found (check_braking: one motion within
     every limit, to rest). test_spring_plan_co_simulates_within_its_limits co-simulates it, after the release
@@ -587,10 +587,10 @@ def test_a_charging_swing_that_comes_back_to_rest_is_recorded(base_cfg, monkeypa
     from types import SimpleNamespace
 
     import planner.stage2
-    from planner.api import _KSearch
     from planner.config import load_config
+    from planner.k_search import KSearch
 
-    search = object.__new__(_KSearch)       # no stage 1 or NLP: only what _charging_candidate reads
+    search = object.__new__(KSearch)       # no stage 1 or NLP: only what _charging_candidate reads
     search.cfg, search.prob, search.p, search.quiet = load_config(small(base_cfg)), None, None, True
     search.attempts, search.failed_charging = [], 0
     monkeypatch.setattr(planner.stage2, "solve_swing", lambda *a, **k: SimpleNamespace(
@@ -698,7 +698,7 @@ def test_velocity_one_tick_after_the_release(lwr_plan):
 def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
     """A verify re-solve of the swing alone (stage2.solve_swing keep_start) holds theta_0, Ks, Y_0 and the
     Bezier columns that set q, qd, qdd at theta_0: the segment planned to that start stays valid, so the
-    verify loop need not re-solve it (api._resolve_holding_start). Torque rates tightened by 2 % must hold
+    verify loop need not re-solve it (realise.resolve_holding_start). Torque rates tightened by 2 % must hold
     on the NLP grid while the start state stays exactly where it was and the release velocity is still reached."""
     from planner.charging import swing_start_state
     from planner.stage1 import solve_stage1
@@ -729,12 +729,12 @@ def test_swing_resolve_with_held_start_keeps_the_junction(lwr_plan):
 
 
 def test_verify_round_on_a_swing_excess_keeps_the_segment(lwr_plan):
-    """api._tighten_and_resolve, a round of the verify loop: a limit exceeded in the swing only (here a
+    """realise.tighten_and_resolve, a round of the verify loop: a limit exceeded in the swing only (here a
     made-up excess of the tau2 rate, 2 % of its limit) is tightened in the swing's margins, and the swing is
-    re-solved with its start held (api._resolve_holding_start). The segment before it is kept as it is (the
+    re-solved with its start held (realise.resolve_holding_start). The segment before it is kept as it is (the
     same object, round flag `segment_kept`), the junction state does not move, and the re-solved swing keeps
     the tightened rate on its grid. With the segment's own limit exceeded too, both are re-solved instead."""
-    from planner import api
+    from planner import realise
     from planner.charging import swing_start_state
     from planner.stage1 import solve_stage1
     from planner.stage2 import swing_problem, swing_setup
@@ -750,31 +750,31 @@ def test_verify_round_on_a_swing_excess_keeps_the_segment(lwr_plan):
     over = Violation("tau_rate", 1, "tau2", "swing", 0.02 * rate2, rate2, res.swing_time)
     margins = {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}
     record = {}
-    held, kept = api._tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset, margins, [over], [], record, True)
+    held, kept = realise.tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset, margins, [over], [], record, True)
     assert record == {"junction_margins_shared": [], "segment_kept": True}    # no onset limit moved the swing
     assert kept is onset and held is not sw
     assert margins["swing"]["tau_rate"][1] == pytest.approx((0.02 + MARGIN_EXTRA) * rate2)
     for a, b in zip(swing_start_state(prob, held), swing_start_state(prob, sw)):
-        np.testing.assert_allclose(a, b, rtol=0, atol=api.JUNCTION_HELD_TOL)
+        np.testing.assert_allclose(a, b, rtol=0, atol=realise.JUNCTION_HELD_TOL)
     S = swing_setup(prob, cfg, st1, p, held.y0_max, margins["swing"])
     S["pv"]["alpha_sign"] = held.alpha_sign
     rates = np.array(prob.diag(held.w, prob.pack_params(S["pv"]))[4])
     assert np.max(np.abs(rates[1])) <= (rate2 - margins["swing"]["tau_rate"][1]) * (1 + 1e-6)
-    assert held.Y_e >= (1 - api.REACHED_TOL) * sw.Y_e
+    assert held.Y_e >= (1 - realise.REACHED_TOL) * sw.Y_e
 
     # the segment's limit exceeded as well: no held re-solve, the segment is planned again to the new start
     seg_over = Violation("tau_rate", 0, "tau1", onset.kind, 0.01 * cfg.limits.tau_rate_max[0],
                          cfg.limits.tau_rate_max[0], 0.05)
     record = {}
-    _, again = api._tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset,
-                                        {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}, [over], [seg_over],
-                                        record, True)
+    _, again = realise.tighten_and_resolve(dyn, cfg, prob, st1, p, sw, onset,
+                                           {"swing": zero_margins(dyn), "onset": zero_margins(dyn)}, [over],
+                                           [seg_over], record, True)
     assert "segment_kept" not in record and again is not onset
 
 
 def test_swing_checked_alone_before_its_segment(base_cfg):
     """A swing from rest is sampled alone and re-solved under tightened limits before its onset is planned
-    (api._verify_swing_alone): its excesses between the NLP's checkpoints sit near the release, and a swing
+    (realise.verify_swing_alone): its excesses between the NLP's checkpoints sit near the release, and a swing
     re-solved after the onset moved its start, so the onset had to be re-solved too. The default swing passes
     its first check (the release end's extra check points and `[vhc] path_margin`), so the margins are off
     here: the first swing then exceeds the q2, q3 velocities (0.004 %, 0.02 %) and the tau1 rate in its last
@@ -848,9 +848,9 @@ def test_charging_search_stops_after_failed_max(base_cfg, monkeypatch):
     recorded as skipped, and the plan is the longest swing from rest. Here the velocity limits are halved (where
     that happened: 207 s before the cap, 90 s with it): no swing from rest reaches the release state at any k,
     charging swings do, and every charging realisation is made to fail at once."""
-    from planner import api
+    from planner import k_search
 
-    realise, charging_ks = api._realise, []
+    realise, charging_ks = k_search.realise, []
 
     def no_segment(dyn, cfg, prob, p, st1, sw, quiet):
         if sw.y0_max > 0:
@@ -858,7 +858,7 @@ def test_charging_search_stops_after_failed_max(base_cfg, monkeypatch):
             raise PlanError("no charging segment (test)", binding=["charging segment (test)"])
         return realise(dyn, cfg, prob, p, st1, sw, quiet)
 
-    monkeypatch.setattr(api, "_realise", no_segment)
+    monkeypatch.setattr(k_search, "realise", no_segment)    # where KSearch looks it up
     c = small(base_cfg)
     c["limits"].update({"qd_max_deg_s": [55.0, 64.0, 92.0], "motor_qd_max_deg_s": 92.0})
     # stage 1 from two forward starts only: its release state there (d_opt 1.1601 m) is one that no swing from
@@ -953,7 +953,7 @@ def test_a_braking_whose_verify_loop_fails_on_its_grid_is_solved_on_a_finer_one(
     """The second chain: its braking's 1 kHz samples exceed both link velocity limits 0.1 s after a release at
     99.8 % of them, between the 30 checkpoints, and tightened they leave no room at the release, so that grid's
     verify loop fails. braking.plan_braking then solves it again on 60 checkpoints from the braking of 30, and
-    there it holds every limit (after the release re-planned for it, api._brakeable_release; before the
+    there it holds every limit (after the release re-planned for it, realise.brakeable_release; before the
     refinement the chain had no braking). braking.release_outside_limits at the release: nothing with the
     untightened limits; a velocity margin past the release velocity and a position margin past the release
     pose are each named."""
@@ -1028,7 +1028,7 @@ def test_second_chain_1khz_samples_continuous_at_the_junction(second_chain_plan)
 
 
 def test_onset_is_solved_on_its_first_grid_and_refined_only_when_over_a_limit(lwr_plan, second_chain_plan):
-    """api._realise: an onset is solved on `[charging] first_grid` checkpoints first and kept if the whole plan
+    """realise.realise: an onset is solved on `[charging] first_grid` checkpoints first and kept if the whole plan
     passes its 1 kHz check (the default LWR plan); the second chain's onset is over a limit between those
     checkpoints, so it is solved again on `[charging] grid` in the first whole-plan round, before any limit is
     tightened, and the plan passes its check in the end (with the coarse grid alone it stayed over after six
@@ -1580,9 +1580,9 @@ def test_interrupt_within_an_ipopt_solve_is_raised_again(signame):
 def test_a_single_failed_candidate_is_named_in_the_error():
     """With one candidate to realise and its realisation failing, the error says which swing it was about (before,
     only the realisation's own message: tau x 0.8 with k held at 1.3 and speed_max 2 on the default grid)."""
-    from planner.api import _KSearch
+    from planner.k_search import KSearch
 
-    search = _KSearch.__new__(_KSearch)
+    search = KSearch.__new__(KSearch)
     search.errors_all = [PlanError("the swing's thetad^2 reaches zero", binding=["thetad^2 > 0"])]
     search.attempts = [
         {"k": 1.3, "start": "charging", "Y_e/Y_target": 0.1215, "dropped": "its optimum needs no charging"},

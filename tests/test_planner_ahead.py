@@ -106,7 +106,7 @@ def test_a_refused_fork_leaves_the_plan_to_this_process(monkeypatch):
     import copy
     import tomllib
 
-    from planner import api, plan
+    from planner import k_search, plan
     from planner.api import clear_problem_caches
 
     if not ahead.available():   # now, not at collection: a thread another test left alive turns the child off
@@ -117,7 +117,7 @@ def test_a_refused_fork_leaves_the_plan_to_this_process(monkeypatch):
         refused.append(1)
         raise OSError(11, "Resource temporarily unavailable")
 
-    monkeypatch.setattr(api, "Ahead", refuse)
+    monkeypatch.setattr(k_search, "Ahead", refuse)
     with open(Path(__file__).resolve().parents[1] / "planner" / "configs" / "lwr4plus.toml", "rb") as f:
         cfg = tomllib.load(f)
     c = copy.deepcopy(cfg)
