@@ -59,6 +59,42 @@ class SimulationDiverged(RuntimeError):
     pass
 
 
+def description_error(path: Path, exc: BaseException) -> FmuError:
+    """The error for an FMU whose modelDescription.xml fmpy cannot read, in one line: what is wrong with the file
+    where that can be told (not XML, an FMI version the master does not run, a <ModelStructure> index that
+    <ModelVariables> does not have, the schema's problems), else fmpy's own exception. Why: fmpy's bare
+    "IndexError: list index out of range" or "int() argument must be ... not 'NoneType'" name nothing, and its
+    ValidationError lists one problem per line."""
+    from xml.etree import ElementTree
+
+    from fmpy.model_description import ValidationError
+
+    lead = f"FMU {path} is corrupt or not an FMU"
+    try:
+        with zipfile.ZipFile(path) as z:
+            root = ElementTree.fromstring(z.read("modelDescription.xml"))
+    except ElementTree.ParseError as e:
+        return FmuError(f"{lead}: its modelDescription.xml is not well-formed XML ({e})")
+    except Exception:  # noqa: BLE001 - not a zip, or no modelDescription.xml: fmpy's message says which
+        root = None
+    if root is not None:
+        version = root.get("fmiVersion")
+        if version is None or not (version == "2.0" or version.startswith("3.")):
+            return FmuError(f"FMU {path} declares fmiVersion {version!r} in its modelDescription.xml; the master "
+                            "runs FMI 2.0 Co-Simulation and FMI 3.0 Model Exchange FMUs")
+    if isinstance(exc, ValidationError):
+        problems = [str(p).strip().rstrip(".") for p in exc.problems]
+        shown = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
+        return FmuError(f"{lead}: its modelDescription.xml does not validate ({len(problems)} problem"
+                        f"{'s' if len(problems) != 1 else ''}): {shown}")
+    if isinstance(exc, IndexError) and root is not None:
+        declared = root.find("ModelVariables")
+        n = len(declared) if declared is not None else 0
+        return FmuError(f"{lead}: its modelDescription.xml's <ModelStructure> refers to a variable index that "
+                        f"<ModelVariables> does not have ({n} variables declared: one removed by hand?)")
+    return FmuError(f"{lead}: {type(exc).__name__}: {exc}")
+
+
 _P_DOUBLE = POINTER(c_double)
 _P_UINT = POINTER(c_uint32)
 
@@ -81,7 +117,6 @@ class PlantSide:
     def __init__(self, path: Path, input_names: list[str], output_names: list[str], h: float,
                  expected_model: str | None = None, expected_states: int | None = None):
         from fmpy import read_model_description
-        from fmpy.model_description import ValidationError
 
         self.path = Path(path)
         self.h = float(h)
@@ -90,8 +125,8 @@ class PlantSide:
         _check_fmu_file(self.path)
         try:
             self.md = read_model_description(str(self.path), validate=True)
-        except (zipfile.BadZipFile, ValidationError, KeyError, OSError, ValueError, Exception) as exc:
-            raise FmuError(f"FMU {self.path} is corrupt or not an FMU: {type(exc).__name__}: {exc}") from exc
+        except Exception as exc:  # noqa: BLE001 - whatever fmpy raises on a file it cannot read
+            raise description_error(self.path, exc) from exc
         self.variables = {v.name: v for v in self.md.modelVariables}
         if expected_model and self.md.modelName != expected_model:
             raise FmuError(f"FMU {self.path} contains model '{self.md.modelName}', the plan is for '{expected_model}'")
@@ -510,7 +545,7 @@ def open_plant(path: Path, input_names, output_names, h, integrator: str | None 
     try:
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # noqa: BLE001
-        raise FmuError(f"FMU {path} is corrupt or not an FMU: {type(exc).__name__}: {exc}") from exc
+        raise description_error(path, exc) from exc
     kw = dict(expected_model=expected_model, expected_states=expected_states)
     if md.fmiVersion == "2.0" and md.coSimulation is not None and integrator in (None, "fmu"):
         return CoSimulationPlant(path, input_names, output_names, h, **kw)

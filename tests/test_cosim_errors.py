@@ -666,6 +666,53 @@ def test_truncated_fmu_binary_is_refused_before_it_is_loaded(tmp_path, synplan, 
     assert "Traceback" not in proc.stderr and not (tmp_path / "r").exists()
 
 
+def _edited_description(src, dst, edit):
+    """A copy of FMU `src` at `dst` with its modelDescription.xml text passed through `edit`."""
+    import zipfile
+
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item)
+            if item.filename == "modelDescription.xml":
+                data = edit(data.decode()).encode()
+            zout.writestr(item, data)
+    return dst
+
+
+def _without_first_output(md: str) -> str:
+    import re
+
+    m = re.search(r"<ScalarVariable[^>]*causality=\"output\".*?</ScalarVariable>", md, re.S)
+    return md.replace(m.group(0), "", 1)
+
+
+@pytest.mark.parametrize("kind, edit, message", [
+    # one variable removed by hand: the <ModelStructure> indices after it point one too far (fmpy: a bare
+    # "IndexError: list index out of range")
+    ("cs", _without_first_output, r"its modelDescription.xml's <ModelStructure> refers to a variable index that "
+                                  r"<ModelVariables> does not have \(59 variables declared"),
+    # another FMI version (fmpy: "int() argument must be ... not 'NoneType'", an FMI 1.0 attribute missing)
+    ("cs", lambda md: md.replace('fmiVersion="2.0"', 'fmiVersion="1.0"'),
+     r"declares fmiVersion '1.0' in its modelDescription.xml; the master runs FMI 2.0 Co-Simulation and FMI 3.0 "
+     r"Model Exchange FMUs"),
+    ("me", lambda md: md.replace('fmiVersion="3.0"', 'fmiVersion="4.0"'), r"declares fmiVersion '4.0'"),
+    ("cs", lambda md: md[: len(md) // 2], r"its modelDescription.xml is not well-formed XML \(unclosed token"),
+    # the schema's problems, one line (fmpy lists one per line), the first three of them shown
+    ("cs", lambda md: md.replace('unit="rad"', 'unit="deg"'),
+     r'its modelDescription.xml does not validate \(8 problems\): The unit "deg" of variable "q\[1\]" \(line 53\) is '
+     r'not defined; The unit "deg" of variable "q\[2\]" .*; and 5 more$'),
+], ids=["variable_removed", "fmi_1", "fmi_4_me", "not_xml", "schema"])
+def test_an_fmu_whose_model_description_is_broken_is_refused_saying_how(tmp_path, fmu_paths, kind, edit, message):
+    """An FMU whose modelDescription.xml fmpy cannot read, refused in one line that says what is wrong with it
+    (cosim.fmu_plant.description_error), not with fmpy's bare exception."""
+    from cosim.fmu_plant import FmuError, open_plant
+
+    bad = _edited_description(fmu_paths[kind], tmp_path / f"edited_{kind}.fmu", edit)
+    with pytest.raises(FmuError, match=message) as err:
+        open_plant(bad, input_names=["tau1", "tau2", "tau3"], output_names=["q1", "q2", "q3"], h=1e-3)
+    assert str(err.value).startswith(f"FMU {bad} ") and "\n" not in str(err.value)
+
+
 def test_failed_fmu_load_leaves_no_unzipped_copy(tmp_path, fmu_paths, monkeypatch):
     import tempfile
 
