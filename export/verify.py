@@ -15,6 +15,10 @@ from fmpy:
 - names and value references are unique, every unit is defined in
   <UnitDefinitions>, states are initial="exact" with a start value, every
   parameter is tunable and has a start value;
+- <ModelStructure> refers only to declared variables (FMI 2.0: 1-based
+  ModelVariables indices, FMI 3.0: value references), its dependencies too,
+  lists every output and only outputs, and its derivatives are derivatives
+  (FMI 2.0 section 2.2.8, FMI 3.0 section 2.4.8);
 - the binary for this platform exists in the archive, is not truncated
   (`binary.truncation`: checked before it is loaded, since dlopen of a cut
   ELF file dies of SIGBUS), exports the FMI functions of its interface type,
@@ -111,6 +115,47 @@ def _variables(root: etree._Element, version: str) -> list[dict]:
     return out
 
 
+def _structure_problems(root: etree._Element, version: str, variables: list[dict]) -> list[str]:
+    """What <ModelStructure> gets wrong about the variables (module doc). Why: fmpy reads its references as
+    indices into the variable list, so a variable removed by hand made it fail with a bare IndexError."""
+    if version == "2.0":
+        groups = {"Outputs": "ModelStructure/Outputs/Unknown", "Derivatives": "ModelStructure/Derivatives/Unknown",
+                  "InitialUnknowns": "ModelStructure/InitialUnknowns/Unknown"}
+        ref = "index"
+        by_ref = {str(i): v for i, v in enumerate(variables, start=1)}
+    else:
+        groups = {"Output": "ModelStructure/Output", "ContinuousStateDerivative": "ModelStructure/ContinuousStateDerivative",
+                  "InitialUnknown": "ModelStructure/InitialUnknown", "EventIndicator": "ModelStructure/EventIndicator"}
+        ref = "valueReference"
+        by_ref = {v["vr"]: v for v in variables}
+    what = "ModelVariables index" if version == "2.0" else "valueReference"
+    problems, listed_outputs = [], []
+    for group, xpath in groups.items():
+        for el in root.iterfind(xpath):
+            where = f"<ModelStructure> {group} (modelDescription.xml line {el.sourceline})"
+            key = el.get(ref)
+            var = by_ref.get(key)
+            if var is None:
+                problems.append(f"{where}: {what} {key} is not a declared variable ({len(variables)} declared)")
+                continue
+            undeclared = [d for d in (el.get("dependencies") or "").split() if d not in by_ref]
+            if undeclared:
+                problems.append(f"{where} of '{var['name']}': dependencies {' '.join(undeclared)} are not declared "
+                                f"variables ({what})")
+            if group.startswith("Output"):
+                listed_outputs.append(var["name"])
+                if var["causality"] != "output":
+                    problems.append(f"{where}: '{var['name']}' is listed as an output but has causality "
+                                    f"'{var['causality']}'")
+            if group in ("Derivatives", "ContinuousStateDerivative") and var["derivative"] is None:
+                problems.append(f"{where}: '{var['name']}' is listed as a derivative but declares no state "
+                                "(no derivative attribute)")
+    unlisted = [v["name"] for v in variables if v["causality"] == "output" and v["name"] not in listed_outputs]
+    if unlisted:
+        problems.append(f"<ModelStructure> does not list the outputs {', '.join(unlisted)}")
+    return problems
+
+
 def check_fmu(path: Path) -> list[str]:
     """All standardness problems of the FMU at `path` (empty list = none)."""
     from fmpy.validation import validate_fmu
@@ -126,6 +171,7 @@ def check_fmu(path: Path) -> list[str]:
         problems += _schema_problems(build, SCHEMA_DIR / "fmi3" / "fmi3BuildDescription.xsd", "buildDescription.xml")
 
     variables = _variables(root, version)
+    problems += _structure_problems(root, version, variables)
     if root.get("variableNamingConvention") != "structured":
         problems.append("variableNamingConvention is not 'structured'")
     units = {u.get("name") for u in root.iterfind("UnitDefinitions/Unit")}

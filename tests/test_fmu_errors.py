@@ -68,6 +68,46 @@ def test_nonstandard_variable_name_is_a_problem(fmu_paths, tmp_path):
     assert any("__tau1__(x)" in p and "naming convention" in p for p in problems)
 
 
+
+def _first_output_removed(xml: str) -> str:
+    m = re.search(r"<ScalarVariable[^>]*causality=\"output\".*?</ScalarVariable>", xml, re.S)
+    return xml.replace(m.group(0), "", 1)
+
+
+@pytest.mark.parametrize("kind, edit, expected", [
+    # one variable removed by hand: the 1-based indices after it point one too far (fmpy: "list index out of range")
+    ("cs", _first_output_removed,
+     [r"<ModelStructure> Outputs \(modelDescription.xml line \d+\): ModelVariables index 60 is not a declared "
+      r"variable \(59 declared\)", r"<ModelStructure> InitialUnknowns .*index 60 is not a declared variable"]),
+    ("me", lambda xml: xml.replace('<Output valueReference="39" dependencies="1"/>',
+                                   '<Output valueReference="999" dependencies="1 998"/>'),
+     [r"<ModelStructure> Output .*: valueReference 999 is not a declared variable",
+      r"<ModelStructure> does not list the outputs q1$"]),
+    ("me", lambda xml: xml.replace('<Output valueReference="40" dependencies="2"/>',
+                                   '<Output valueReference="40" dependencies="2 998"/>'),
+     [r"<ModelStructure> Output .* of 'q2': dependencies 998 are not declared variables \(valueReference\)"]),
+    ("me", lambda xml: re.sub(r'<Float64 causality="output"([^>]* name="q1" )', r'<Float64 causality="local"\1', xml),
+     [r"<ModelStructure> Output .*: 'q1' is listed as an output but has causality 'local'"]),
+    ("me", lambda xml: xml.replace('<ContinuousStateDerivative valueReference="52"',
+                                   '<ContinuousStateDerivative valueReference="39"'),
+     [r"<ModelStructure> ContinuousStateDerivative .*: 'q1' is listed as a derivative but declares no state"]),
+], ids=["cs_variable_removed", "me_output_undeclared", "me_dependency_undeclared", "me_output_not_output",
+        "me_derivative_not_derivative"])
+def test_model_structure_that_contradicts_the_variables_is_a_problem(fmu_paths, tmp_path, kind, edit, expected):
+    """check_fmu reads <ModelStructure> against <ModelVariables> itself (FMI 2.0 section 2.2.8, FMI 3.0 section
+    2.4.8): each edit is named, with its line, among the problems (before, only fmpy's second opinion caught the
+    first, as "fmpy: list index out of range", and none of the others)."""
+    with zipfile.ZipFile(fmu_paths[kind]) as zf:
+        xml = zf.read("modelDescription.xml").decode()
+    edited = edit(xml)
+    assert edited != xml, "the edit did not apply: the FMU's modelDescription.xml has changed"
+    bad = tmp_path / f"structure_{kind}.fmu"
+    rewrite_zip(fmu_paths[kind], bad, replace={"modelDescription.xml": edited.encode()})
+    problems = [p for p in check_fmu(bad) if p.startswith("<ModelStructure>")]
+    for pattern in expected:
+        assert any(re.search(pattern, p) for p in problems), (pattern, problems)
+
+
 def test_cli_check_corrupt_fmu(fmu_paths, tmp_path):
     bad = tmp_path / "corrupt.fmu"
     bad.write_bytes(b"PK\x03\x04 this is not a zip archive")
