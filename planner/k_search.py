@@ -44,10 +44,10 @@ class KSearch:
     """The k iteration of section II.B with its fallbacks: the search that api.plan runs between its setup and
     its outputs (the module docstring gives the procedure).
 
-    Inputs: the chain, config, swing NLP and plant parameters of `plan`, and its timings dict (the build while
+    Inputs: the chain, config, swing NLP and plant parameters of api.plan, and its timings dict (the build while
     the first swings run ahead is recorded there). `run()` returns the kept plan, a tuple (st1, sw, onset,
     traj, check, rounds, margins) of `realise`, or None, and then `failure()` is the error to raise.
-    State, read by `plan` afterwards: `attempts` (every candidate tried: plan.json `k_iteration`), `rigid`
+    State, read by api.plan afterwards: `attempts` (every candidate tried: plan.json `k_iteration`), `rigid`
     (spring mode: the rigid plan compared with), `ahead_swings`, and the times `t_s1` (stage 1), `t_s2`
     (stage 2) and `t_real` (onset segments and the 1 kHz verify loop)."""
 
@@ -473,7 +473,6 @@ def _build_after_screens(dyn, cfg, prob, quiet) -> None:
         onset_problem(dyn, cfg.onset_degree, cfg.onset_first_grid).solver(quiet, first_onset_max_iter(cfg))
     else:
         onset_problem(dyn, cfg.onset_degree, cfg.onset_grid).solver(quiet, cfg.segment_max_iter)
-
 
 
 def _next_k(cfg, k):

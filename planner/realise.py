@@ -240,7 +240,6 @@ def resolve_holding_start(prob, cfg, st1, p, sw, margins, quiet):
     return held if moved <= JUNCTION_HELD_TOL else None
 
 
-
 def brakeable_release(dyn, cfg, prob, p, done, quiet):
     """The braking after the release of plan `done` (a `realise` tuple; planner/braking.py). Where none is
     found, the swing is solved again for each `[braking] release_horizons` T in turn: the same release state

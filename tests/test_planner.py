@@ -823,9 +823,9 @@ def test_release_target_follows_tightened_velocity_limits(base_cfg):
 def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
     """lwr mode: at a k whose next k loses no distance the swing from rest is a screening solve (its first
     converged guess); a k that falls short keeps its other guesses for the case that no k reaches the release
-    state, and they are tried then, before the plan ends short and says why (api.plan). Here k = 1.5 and
-    1.275 without charging: neither reaches (Y_e/Y_target 0.07 and 0.16). The screening solve runs on
-    `[vhc] screen_grid` intervals; the last k (no next k to screen for) and the full search on `[vhc] grid`."""
+    state, and they are tried then, before the plan ends short and says why
+    (k_search.KSearch._search_screened_in_full). Here k = 1.5 and 1.275 without charging: neither reaches
+    (Y_e/Y_target 0.07 and 0.16). The screening solve runs on `[vhc] screen_grid` intervals; the last k (no next k to screen for) and the full search on `[vhc] grid`."""
     c = small(base_cfg)
     c["release"].update({"k": 1.5, "k_min": 1.275})
     c["charging"]["enabled"] = False
