@@ -825,7 +825,8 @@ def test_screened_k_is_searched_in_full_when_no_k_reaches(base_cfg):
     converged guess); a k that falls short keeps its other guesses for the case that no k reaches the release
     state, and they are tried then, before the plan ends short and says why
     (k_search.KSearch._search_screened_in_full). Here k = 1.5 and 1.275 without charging: neither reaches
-    (Y_e/Y_target 0.07 and 0.16). The screening solve runs on `[vhc] screen_grid` intervals; the last k (no next k to screen for) and the full search on `[vhc] grid`."""
+    (Y_e/Y_target 0.07 and 0.16). The screening solve runs on `[vhc] screen_grid` intervals; the last k (no next
+    k to screen for) and the full search on `[vhc] grid`."""
     c = small(base_cfg)
     c["release"].update({"k": 1.5, "k_min": 1.275})
     c["charging"]["enabled"] = False
