@@ -41,7 +41,7 @@ DEFAULT_CONFIG = "planner/configs/lwr4plus.toml"
 
 
 # --- inputs of the baseline, from the VHC planner's parsed config and stage-1 result -------
-def baseline_inputs(result, mode_ks: str | None):
+def baseline_inputs(result):
     """BaselineLimits, ReleaseTarget and the plant for a `PlanResult` (limits of its config, its release state)."""
     from model import load_plant
     from planner.baseline_collocation import BaselineLimits, ReleaseTarget
@@ -264,7 +264,7 @@ def run_baseline(result, mesh, ks_mode, ks_value, T_guess, speed_max=2.0):
     CollocationOptions.speed_max)."""
     from planner.baseline_collocation import CollocationOptions, solve_baseline
 
-    plant, dyn, limits, target = baseline_inputs(result, ks_mode)
+    plant, dyn, limits, target = baseline_inputs(result)
     cfg = result.config
     overrides = dict(cfg.overrides)
     overrides[cfg.stiffness_parameter] = ks_value
@@ -313,7 +313,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         result = stage1_target(config)
         print(f"    baseline alone, on stage 1's release target (k = {result.release['k']:.3g}, d_opt {result.d_opt:.4f} m)")
     if hasattr(result, "trajectory"):
-        plant, dyn, limits, _ = baseline_inputs(result, ks_mode)
+        plant, dyn, limits, _ = baseline_inputs(result)
         params_vhc = plant.parameter_vector(result.parameters)
         tv, Xv, Uv = vhc_samples(result, plant, dyn)
         jv = judge(plant, params_vhc, tv, Xv, Uv, limits)

@@ -256,11 +256,6 @@ class PlantSide:
             self._remove_unzipdir()
             self._unzipdir = None
 
-    def _check_outputs(self):
-        if not np.all(np.isfinite(self.outputs)):
-            bad = [n for n, v in zip(self.output_names, self.outputs) if not math.isfinite(v)]
-            raise SimulationDiverged(f"plant outputs {bad} are not finite at t = {self.time:.4f} s")
-
 
 class CoSimulationPlant(PlantSide):
     """FMI 2.0 Co-Simulation FMU (the FMU's own solver)."""

@@ -24,13 +24,6 @@ from .plan import chain_geometry, path_variable
 from .robot_model import build_robot_functions
 
 
-def _quintic(t, T, a, b):
-    s = np.clip(t / T, 0.0, 1.0)
-    pos = a + (b - a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
-    vel = (b - a) * (30 * s**2 - 60 * s**3 + 30 * s**4) / T
-    return pos, vel
-
-
 def write_synthetic_plan(out_dir: str | Path, plant=None, duration: float = 0.6, ks: float = 700.0,
                          rate: float = 1000.0) -> Path:
     from model import load_plant

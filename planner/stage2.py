@@ -416,7 +416,7 @@ class SwingProblem:
         out["free"] = out["free"].reshape((self.nv, self.N - 1), order="F")
         return out
 
-    def binding(self, gval: np.ndarray, lam: np.ndarray | None, s_theta: np.ndarray, tol=1e-4) -> list[str]:
+    def binding(self, gval: np.ndarray, lam: np.ndarray | None, tol=1e-4) -> list[str]:
         """Names of constraints at their bounds (the ones that stop a longer pitch)."""
         out, i = [], 0
         coord = self.dyn.plant.positions
@@ -936,7 +936,7 @@ def swing_solution(prob, cfg, sol, pvec, stats, f, asign, y0_max, thd_e, theta_e
     pk = p.copy(); pk[dyn.ks_index] = ks
     gv = np.array(sol["g"]).ravel()[g_slice]
     lam = np.array(sol["lam_g"]).ravel()[g_slice]
-    binding = prob.binding(gv, lam, prob.s_fine)
+    binding = prob.binding(gv, lam)
     if ks <= cfg.ks_min * (1 + 1e-6) or ks >= cfg.ks_max * (1 - 1e-6):
         binding.append(f"Ks bound ({ks:.1f} N m/rad)")
     return SwingSolution(
