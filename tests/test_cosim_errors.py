@@ -690,7 +690,7 @@ def _without_first_output(md: str) -> str:
     # one variable removed by hand: the <ModelStructure> indices after it point one too far (fmpy: a bare
     # "IndexError: list index out of range")
     ("cs", _without_first_output, r"its modelDescription.xml's <ModelStructure> refers to a variable index that "
-                                  r"<ModelVariables> does not have \(59 variables declared"),
+                                  r"<ModelVariables> does not have \({declared} variables declared"),
     # another FMI version (fmpy: "int() argument must be ... not 'NoneType'", an FMI 1.0 attribute missing)
     ("cs", lambda md: md.replace('fmiVersion="2.0"', 'fmiVersion="1.0"'),
      r"declares fmiVersion '1.0' in its modelDescription.xml; the master runs FMI 2.0 Co-Simulation and FMI 3.0 "
@@ -707,8 +707,12 @@ def test_an_fmu_whose_model_description_is_broken_is_refused_saying_how(tmp_path
     (cosim.fmu_plant.description_error), not with fmpy's bare exception."""
     from cosim.fmu_plant import FmuError, open_plant
 
+    import zipfile
+
+    with zipfile.ZipFile(fmu_paths[kind]) as z:     # the FMU's variables, less the one an edit may remove
+        declared = z.read("modelDescription.xml").decode().count("<ScalarVariable ") - 1
     bad = _edited_description(fmu_paths[kind], tmp_path / f"edited_{kind}.fmu", edit)
-    with pytest.raises(FmuError, match=message) as err:
+    with pytest.raises(FmuError, match=message.replace("{declared}", str(declared))) as err:
         open_plant(bad, input_names=["tau1", "tau2", "tau3"], output_names=["q1", "q2", "q3"], h=1e-3)
     assert str(err.value).startswith(f"FMU {bad} ") and "\n" not in str(err.value)
 

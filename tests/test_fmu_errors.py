@@ -77,8 +77,8 @@ def _first_output_removed(xml: str) -> str:
 @pytest.mark.parametrize("kind, edit, expected", [
     # one variable removed by hand: the 1-based indices after it point one too far (fmpy: "list index out of range")
     ("cs", _first_output_removed,
-     [r"<ModelStructure> Outputs \(modelDescription.xml line \d+\): ModelVariables index 60 is not a declared "
-      r"variable \(59 declared\)", r"<ModelStructure> InitialUnknowns .*index 60 is not a declared variable"]),
+     [r"<ModelStructure> Outputs \(modelDescription.xml line \d+\): ModelVariables index {n} is not a declared "
+      r"variable \({n-1} declared\)", r"<ModelStructure> InitialUnknowns .*index {n} is not a declared variable"]),
     ("me", lambda xml: xml.replace('<Output valueReference="39" dependencies="1"/>',
                                    '<Output valueReference="999" dependencies="1 998"/>'),
      [r"<ModelStructure> Output .*: valueReference 999 is not a declared variable",
@@ -104,7 +104,8 @@ def test_model_structure_that_contradicts_the_variables_is_a_problem(fmu_paths, 
     bad = tmp_path / f"structure_{kind}.fmu"
     rewrite_zip(fmu_paths[kind], bad, replace={"modelDescription.xml": edited.encode()})
     problems = [p for p in check_fmu(bad) if p.startswith("<ModelStructure>")]
-    for pattern in expected:
+    n = xml.count("<ScalarVariable ")       # FMI 2.0: the last index, which points past the list after a removal
+    for pattern in (e.replace("{n-1}", str(n - 1)).replace("{n}", str(n)) for e in expected):
         assert any(re.search(pattern, p) for p in problems), (pattern, problems)
 
 
