@@ -40,7 +40,6 @@ import shutil
 import sys
 import tempfile
 import weakref
-import zipfile
 from ctypes import POINTER, c_double, c_uint32
 from pathlib import Path
 
@@ -60,39 +59,31 @@ class SimulationDiverged(RuntimeError):
 
 
 def description_error(path: Path, exc: BaseException) -> FmuError:
-    """The error for an FMU whose modelDescription.xml fmpy cannot read, in one line: what is wrong with the file
-    where that can be told (not XML, an FMI version the master does not run, a <ModelStructure> index that
-    <ModelVariables> does not have, the schema's problems), else fmpy's own exception. Why: fmpy's bare
-    "IndexError: list index out of range" or "int() argument must be ... not 'NoneType'" name nothing, and its
-    ValidationError lists one problem per line."""
-    from xml.etree import ElementTree
-
+    """The error for an FMU whose modelDescription.xml fmpy cannot read (`exc`), in one line: what is wrong with the
+    file where the export's own reader can tell (export.verify: not a zip, not XML, not FMI 2.0 or 3.0, a
+    <ModelStructure> that contradicts the variables), the schema's problems joined, else fmpy's own exception.
+    Why: fmpy's bare "IndexError: list index out of range" or "int() argument must be ... not 'NoneType'" name
+    nothing, and its ValidationError lists one problem per line."""
     from fmpy.model_description import ValidationError
+
+    from export.errors import ExportError
+    from export.verify import open_fmu, structure_problems
 
     lead = f"FMU {path} is corrupt or not an FMU"
     try:
-        with zipfile.ZipFile(path) as z:
-            root = ElementTree.fromstring(z.read("modelDescription.xml"))
-    except ElementTree.ParseError as e:
-        return FmuError(f"{lead}: its modelDescription.xml is not well-formed XML ({e})")
-    except Exception:  # noqa: BLE001 - not a zip, or no modelDescription.xml: fmpy's message says which
-        root = None
-    if root is not None:
-        version = root.get("fmiVersion")
-        if version is None or not (version == "2.0" or version.startswith("3.")):
-            return FmuError(f"FMU {path} declares fmiVersion {version!r} in its modelDescription.xml; the master "
-                            "runs FMI 2.0 Co-Simulation and FMI 3.0 Model Exchange FMUs")
+        zf, root = open_fmu(path)
+    except ExportError as e:
+        return FmuError(f"FMU {e}")
+    zf.close()
     if isinstance(exc, ValidationError):
         problems = [str(p).strip().rstrip(".") for p in exc.problems]
-        shown = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
-        return FmuError(f"{lead}: its modelDescription.xml does not validate ({len(problems)} problem"
-                        f"{'s' if len(problems) != 1 else ''}): {shown}")
-    if isinstance(exc, IndexError) and root is not None:
-        declared = root.find("ModelVariables")
-        n = len(declared) if declared is not None else 0
-        return FmuError(f"{lead}: its modelDescription.xml's <ModelStructure> refers to a variable index that "
-                        f"<ModelVariables> does not have ({n} variables declared: one removed by hand?)")
-    return FmuError(f"{lead}: {type(exc).__name__}: {exc}")
+    else:
+        problems = structure_problems(root)
+    if not problems:
+        return FmuError(f"{lead}: {type(exc).__name__}: {exc}")
+    shown = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
+    return FmuError(f"{lead}: its modelDescription.xml has {len(problems)} problem{'s' if len(problems) != 1 else ''}"
+                    f": {shown}")
 
 
 _P_DOUBLE = POINTER(c_double)

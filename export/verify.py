@@ -87,7 +87,10 @@ def open_fmu(path: Path) -> tuple[zipfile.ZipFile, etree._Element]:
     except etree.XMLSyntaxError as exc:
         raise ExportError(f"{path}: not a valid FMU: modelDescription.xml is not well-formed XML ({exc})") from None
     if root.tag != "fmiModelDescription" or root.get("fmiVersion") not in ("2.0", "3.0"):
-        raise ExportError(f"{path}: not a valid FMU: modelDescription.xml is not an FMI 2.0 or 3.0 model description")
+        declared = (f"declares fmiVersion {root.get('fmiVersion')!r}" if root.tag == "fmiModelDescription"
+                    else f"has the root element <{root.tag}>")
+        raise ExportError(f"{path}: not a valid FMU: its modelDescription.xml {declared}, not an FMI 2.0 or 3.0 "
+                          "model description")
     return zf, root
 
 
@@ -115,9 +118,12 @@ def _variables(root: etree._Element, version: str) -> list[dict]:
     return out
 
 
-def _structure_problems(root: etree._Element, version: str, variables: list[dict]) -> list[str]:
-    """What <ModelStructure> gets wrong about the variables (module doc). Why: fmpy reads its references as
-    indices into the variable list, so a variable removed by hand made it fail with a bare IndexError."""
+def structure_problems(root: etree._Element) -> list[str]:
+    """What <ModelStructure> of the model description `root` (open_fmu's) gets wrong about its variables (module
+    doc). Why: fmpy reads its references as indices into the variable list, so a variable removed by hand made it
+    fail with a bare IndexError; the co-simulation names the first of these when fmpy cannot read an FMU."""
+    version = root.get("fmiVersion")
+    variables = _variables(root, version)
     if version == "2.0":
         groups = {"Outputs": "ModelStructure/Outputs/Unknown", "Derivatives": "ModelStructure/Derivatives/Unknown",
                   "InitialUnknowns": "ModelStructure/InitialUnknowns/Unknown"}
@@ -171,7 +177,7 @@ def check_fmu(path: Path) -> list[str]:
         problems += _schema_problems(build, SCHEMA_DIR / "fmi3" / "fmi3BuildDescription.xsd", "buildDescription.xml")
 
     variables = _variables(root, version)
-    problems += _structure_problems(root, version, variables)
+    problems += structure_problems(root)
     if root.get("variableNamingConvention") != "structured":
         problems.append("variableNamingConvention is not 'structured'")
     units = {u.get("name") for u in root.iterfind("UnitDefinitions/Unit")}

@@ -688,33 +688,33 @@ def _without_first_output(md: str) -> str:
 
 @pytest.mark.parametrize("kind, edit, message", [
     # one variable removed by hand: the <ModelStructure> indices after it point one too far (fmpy: a bare
-    # "IndexError: list index out of range")
-    ("cs", _without_first_output, r"its modelDescription.xml's <ModelStructure> refers to a variable index that "
-                                  r"<ModelVariables> does not have \({declared} variables declared"),
+    # "IndexError: list index out of range"); named by the export's own reader (export.verify.structure_problems)
+    ("cs", _without_first_output, r"is corrupt or not an FMU: its modelDescription.xml has 2 problems: <ModelStructure> "
+                                  r"Outputs \(modelDescription.xml line \d+\): ModelVariables index {last} is not a "
+                                  r"declared variable \({declared} declared\); <ModelStructure> InitialUnknowns"),
     # another FMI version (fmpy: "int() argument must be ... not 'NoneType'", an FMI 1.0 attribute missing)
     ("cs", lambda md: md.replace('fmiVersion="2.0"', 'fmiVersion="1.0"'),
-     r"declares fmiVersion '1.0' in its modelDescription.xml; the master runs FMI 2.0 Co-Simulation and FMI 3.0 "
-     r"Model Exchange FMUs"),
+     r"not a valid FMU: its modelDescription.xml declares fmiVersion '1.0', not an FMI 2.0 or 3.0 model description"),
     ("me", lambda md: md.replace('fmiVersion="3.0"', 'fmiVersion="4.0"'), r"declares fmiVersion '4.0'"),
-    ("cs", lambda md: md[: len(md) // 2], r"its modelDescription.xml is not well-formed XML \(unclosed token"),
+    ("cs", lambda md: md[: len(md) // 2], r"not a valid FMU: modelDescription.xml is not well-formed XML"),
     # the schema's problems, one line (fmpy lists one per line), the first three of them shown
     ("cs", lambda md: md.replace('unit="rad"', 'unit="deg"'),
-     r'its modelDescription.xml does not validate \(8 problems\): The unit "deg" of variable "q\[1\]" \(line 53\) is '
-     r'not defined; The unit "deg" of variable "q\[2\]" .*; and 5 more$'),
+     r'its modelDescription.xml has 8 problems: The unit "deg" of variable "q\[1\]" \(line 53\) is not defined; '
+     r'The unit "deg" of variable "q\[2\]" .*; and 5 more$'),
 ], ids=["variable_removed", "fmi_1", "fmi_4_me", "not_xml", "schema"])
 def test_an_fmu_whose_model_description_is_broken_is_refused_saying_how(tmp_path, fmu_paths, kind, edit, message):
     """An FMU whose modelDescription.xml fmpy cannot read, refused in one line that says what is wrong with it
     (cosim.fmu_plant.description_error), not with fmpy's bare exception."""
-    from cosim.fmu_plant import FmuError, open_plant
-
     import zipfile
 
-    with zipfile.ZipFile(fmu_paths[kind]) as z:     # the FMU's variables, less the one an edit may remove
-        declared = z.read("modelDescription.xml").decode().count("<ScalarVariable ") - 1
+    from cosim.fmu_plant import FmuError, open_plant
+
+    with zipfile.ZipFile(fmu_paths[kind]) as z:     # the FMU's variables: the last index, and one fewer declared
+        last = z.read("modelDescription.xml").decode().count("<ScalarVariable ")
     bad = _edited_description(fmu_paths[kind], tmp_path / f"edited_{kind}.fmu", edit)
-    with pytest.raises(FmuError, match=message.replace("{declared}", str(declared))) as err:
+    with pytest.raises(FmuError, match=message.replace("{last}", str(last)).replace("{declared}", str(last - 1))) as err:
         open_plant(bad, input_names=["tau1", "tau2", "tau3"], output_names=["q1", "q2", "q3"], h=1e-3)
-    assert str(err.value).startswith(f"FMU {bad} ") and "\n" not in str(err.value)
+    assert str(err.value).startswith(f"FMU {bad}") and "\n" not in str(err.value)
 
 
 def test_failed_fmu_load_leaves_no_unzipped_copy(tmp_path, fmu_paths, monkeypatch):
