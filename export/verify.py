@@ -118,12 +118,14 @@ def _variables(root: etree._Element, version: str) -> list[dict]:
     return out
 
 
-def structure_problems(root: etree._Element) -> list[str]:
+def structure_problems(root: etree._Element, variables: list[dict] | None = None) -> list[str]:
     """What <ModelStructure> of the model description `root` (open_fmu's) gets wrong about its variables (module
-    doc). Why: fmpy reads its references as indices into the variable list, so a variable removed by hand made it
-    fail with a bare IndexError; the co-simulation names the first of these when fmpy cannot read an FMU."""
+    doc; `variables` as _variables reads them, read here if not given). Why: fmpy reads its references as indices
+    into the variable list, so a variable removed by hand made it fail with a bare IndexError; the co-simulation
+    names these when fmpy cannot read an FMU."""
     version = root.get("fmiVersion")
-    variables = _variables(root, version)
+    if variables is None:
+        variables = _variables(root, version)
     if version == "2.0":
         groups = {"Outputs": "ModelStructure/Outputs/Unknown", "Derivatives": "ModelStructure/Derivatives/Unknown",
                   "InitialUnknowns": "ModelStructure/InitialUnknowns/Unknown"}
@@ -177,7 +179,7 @@ def check_fmu(path: Path) -> list[str]:
         problems += _schema_problems(build, SCHEMA_DIR / "fmi3" / "fmi3BuildDescription.xsd", "buildDescription.xml")
 
     variables = _variables(root, version)
-    problems += structure_problems(root)
+    problems += structure_problems(root, variables)
     if root.get("variableNamingConvention") != "structured":
         problems.append("variableNamingConvention is not 'structured'")
     units = {u.get("name") for u in root.iterfind("UnitDefinitions/Unit")}

@@ -15,6 +15,7 @@ import pytest
 
 from cosim.cli import main
 from test_cosim_support import ROOT, synthetic_plan_dir
+from test_fmu_support import without_first_output
 
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"
 
@@ -633,7 +634,9 @@ def test_ctrl_c_ends_the_cli_with_one_line_and_130(tmp_path, synplan, fmu_paths,
 
 
 # --- FMUs that cannot be loaded: a message, exit 2, and no unzipped copy left behind --------------------------------
-def _rewritten_fmu(src, dst, binary_length=None, drop_binaries=False, other_guid=False):
+def _rewritten_fmu(src, dst, binary_length=None, drop_binaries=False, other_guid=False, edit_description=None):
+    """A copy of FMU `src` at `dst`: its binary cut to `binary_length` bytes or dropped, another guid, or its
+    modelDescription.xml text passed through `edit_description`."""
     import re
     import zipfile
 
@@ -648,6 +651,8 @@ def _rewritten_fmu(src, dst, binary_length=None, drop_binaries=False, other_guid
             if other_guid and item.filename == "modelDescription.xml":
                 data = re.sub(rb'\b(guid|instantiationToken)="[^"]*"', rb'\1="{00000000-0000-0000-0000-000000000000}"',
                               data, count=1)
+            if edit_description is not None and item.filename == "modelDescription.xml":
+                data = edit_description(data.decode()).encode()
             zout.writestr(item, data)
     return dst
 
@@ -666,30 +671,10 @@ def test_truncated_fmu_binary_is_refused_before_it_is_loaded(tmp_path, synplan, 
     assert "Traceback" not in proc.stderr and not (tmp_path / "r").exists()
 
 
-def _edited_description(src, dst, edit):
-    """A copy of FMU `src` at `dst` with its modelDescription.xml text passed through `edit`."""
-    import zipfile
-
-    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
-        for item in zin.infolist():
-            data = zin.read(item)
-            if item.filename == "modelDescription.xml":
-                data = edit(data.decode()).encode()
-            zout.writestr(item, data)
-    return dst
-
-
-def _without_first_output(md: str) -> str:
-    import re
-
-    m = re.search(r"<ScalarVariable[^>]*causality=\"output\".*?</ScalarVariable>", md, re.S)
-    return md.replace(m.group(0), "", 1)
-
-
 @pytest.mark.parametrize("kind, edit, message", [
     # one variable removed by hand: the <ModelStructure> indices after it point one too far (fmpy: a bare
     # "IndexError: list index out of range"); named by the export's own reader (export.verify.structure_problems)
-    ("cs", _without_first_output, r"is corrupt or not an FMU: its modelDescription.xml has 2 problems: <ModelStructure> "
+    ("cs", without_first_output, r"is corrupt or not an FMU: its modelDescription.xml has 2 problems: <ModelStructure> "
                                   r"Outputs \(modelDescription.xml line \d+\): ModelVariables index {last} is not a "
                                   r"declared variable \({declared} declared\); <ModelStructure> InitialUnknowns"),
     # another FMI version (fmpy: "int() argument must be ... not 'NoneType'", an FMI 1.0 attribute missing)
@@ -711,7 +696,7 @@ def test_an_fmu_whose_model_description_is_broken_is_refused_saying_how(tmp_path
 
     with zipfile.ZipFile(fmu_paths[kind]) as z:     # the FMU's variables: the last index, and one fewer declared
         last = z.read("modelDescription.xml").decode().count("<ScalarVariable ")
-    bad = _edited_description(fmu_paths[kind], tmp_path / f"edited_{kind}.fmu", edit)
+    bad = _rewritten_fmu(fmu_paths[kind], tmp_path / f"edited_{kind}.fmu", edit_description=edit)
     with pytest.raises(FmuError, match=message.replace("{last}", str(last)).replace("{declared}", str(last - 1))) as err:
         open_plant(bad, input_names=["tau1", "tau2", "tau3"], output_names=["q1", "q2", "q3"], h=1e-3)
     assert str(err.value).startswith(f"FMU {bad}") and "\n" not in str(err.value)

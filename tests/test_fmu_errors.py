@@ -13,6 +13,7 @@ import pytest
 from export.errors import ExportError
 from export.verify import check_fmu, open_fmu
 from model import MODELICA_DIR
+from test_fmu_support import without_first_output
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
 
@@ -69,14 +70,9 @@ def test_nonstandard_variable_name_is_a_problem(fmu_paths, tmp_path):
 
 
 
-def _first_output_removed(xml: str) -> str:
-    m = re.search(r"<ScalarVariable[^>]*causality=\"output\".*?</ScalarVariable>", xml, re.S)
-    return xml.replace(m.group(0), "", 1)
-
-
 @pytest.mark.parametrize("kind, edit, expected", [
     # one variable removed by hand: the 1-based indices after it point one too far (fmpy: "list index out of range")
-    ("cs", _first_output_removed,
+    ("cs", without_first_output,
      [r"<ModelStructure> Outputs \(modelDescription.xml line \d+\): ModelVariables index {n} is not a declared "
       r"variable \({n-1} declared\)", r"<ModelStructure> InitialUnknowns .*index {n} is not a declared variable"]),
     ("me", lambda xml: xml.replace('<Output valueReference="39" dependencies="1"/>',

@@ -225,3 +225,12 @@ def simulate_states(path, plant, sv: dict[str, float], stop_time: float, interva
     res = simulate_fmu(str(path), validate=True, start_values=sv, stop_time=stop_time, output_interval=interval,
                        output=plant.state_names + plant.output_names, **kw)
     return res["time"], np.column_stack([res[n] for n in plant.state_names])
+
+
+def without_first_output(model_description: str) -> str:
+    """The FMI 2.0 modelDescription.xml text with its first output variable removed, as a hand edit would: the
+    1-based <ModelStructure> indices after it then point one too far."""
+    import re
+
+    m = re.search(r"<ScalarVariable[^>]*causality=\"output\".*?</ScalarVariable>", model_description, re.S)
+    return model_description.replace(m.group(0), "", 1)
