@@ -75,8 +75,30 @@ def library_dirs(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
 
 
 def source_files(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
-    """Every .mo file of `modelica_dir` and of its libraries (`library_dirs`), folder by folder."""
-    return [p for d in library_dirs(modelica_dir) for p in sorted(Path(d).rglob("*.mo"))]
+    """The .mo files of the classes in `modelica_dir` and in its libraries (`library_dirs`), folder by folder, as a
+    Modelica tool reads a MODELICAPATH entry: its own .mo files and its package folders (those with a package.mo),
+    each with its sub-packages. Why not every .mo below it: a folder that holds other things (`--modelica-dir
+    /tmp`) had every stray .mo file under it read, and the first broken one, in another project's folder, failed
+    the model."""
+    return [p for d in library_dirs(modelica_dir) for p in sorted(_package_files(Path(d)))]
+
+
+def _package_files(folder: Path) -> list[Path]:
+    """The .mo files directly in `folder`, and those of its sub-folders that are packages (hold a package.mo)."""
+    out = list(folder.glob("*.mo"))
+    for sub in folder.iterdir():
+        if sub.is_dir() and (sub / "package.mo").is_file():
+            out += _package_files(sub)
+    return out
+
+
+def _folders_without_package(modelica_dir: Path) -> list[Path]:
+    """Sub-folders of `modelica_dir` that hold .mo files but no package.mo (not read: `source_files`)."""
+    d = Path(modelica_dir)
+    if not d.is_dir():
+        return []
+    return sorted(sub for sub in d.iterdir() if sub.is_dir() and not (sub / "package.mo").is_file()
+                  and any(sub.glob("*.mo")))
 
 
 def _parse_all(modelica_dir: Path):
@@ -211,9 +233,10 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
     """File that defines `model_name` (package directory layout, one class per file)."""
     parts = model_name.split(".")
     candidate = Path(modelica_dir).joinpath(*parts[:-1], parts[-1] + ".mo")
-    if candidate.exists():
+    files = source_files(modelica_dir)
+    if candidate in files:      # not one in a folder without a package.mo, which is not read
         return candidate
-    for path in source_files(modelica_dir):
+    for path in files:
         if re.search(rf"\bmodel\s+{re.escape(parts[-1])}\b", path.read_text(encoding="utf-8")):
             # the name the file's place gives the class (a package's file, or its package.mo holding it)
             folder = next(d for d in library_dirs(modelica_dir) if path.is_relative_to(d))
@@ -227,7 +250,10 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
                 raise ModelicaError(f"{modelica_dir}: there is no class '{model_name}'; a model {parts[-1]} is "
                                     f"defined in {path}: its full name is '{qualified}'")
             return path
-    raise ModelicaError(f"{modelica_dir}: model '{model_name}' is not defined in any .mo file")
+    unread = _folders_without_package(modelica_dir)
+    hint = (f" ({', '.join(f'{u.name}/' for u in unread[:3])} hold{'s' if len(unread) == 1 else ''} .mo files but no "
+            "package.mo, so they were not read: a Modelica package folder needs one)") if unread else ""
+    raise ModelicaError(f"{modelica_dir}: model '{model_name}' is not defined in any .mo file{hint}")
 
 
 def read_symbols(model_name: str, modelica_dir: Path = MODELICA_DIR) -> dict[str, SymbolInfo]:
@@ -260,18 +286,19 @@ def read_experiment(model_name: str, modelica_dir: Path = MODELICA_DIR) -> dict[
 
 
 def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
-    """pymoca's CasADi model of `model_name` (arrays expanded to scalars)."""
-    from pymoca.backends.casadi.api import transfer_model
+    """pymoca's CasADi model of `model_name` (arrays expanded to scalars), generated from the files of
+    `source_files`, parsed once by `_parse_all` (syntax errors with file and line). Why not pymoca's
+    transfer_model: it parses every .mo file below the folder again (os.walk), so a stray broken copy beside the
+    package failed the model, and every file was parsed twice."""
+    from pymoca.backends.casadi.api import generate_model
 
     _install_pymoca_shims()
     path = model_file(model_name, modelica_dir)
-    _parse_all(modelica_dir)  # syntax errors with file and line before pymoca sees them
+    root = _parse_all(modelica_dir)
     try:
         # no check_balanced: pymoca's check is a bare log line ("System is not balanced") before our own message,
         # which translate_plant gives with the file and the unknowns or equations in excess
-        return transfer_model(str(modelica_dir), model_name, {"expand_vectors": True, "check_balanced": False,
-                                                              "library_folders": [str(d) for d in
-                                                                                  library_dirs(modelica_dir)[1:]]})
+        return generate_model(root, model_name, {"expand_vectors": True, "check_balanced": False})
     except ModelicaError:
         raise
     except KeyError as exc:

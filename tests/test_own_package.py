@@ -101,6 +101,39 @@ def test_planner_loads_the_model_from_the_modelica_dir(own_dir, tmp_path):
     assert not (tmp_path / "plan").exists()
 
 
+
+def test_only_the_packages_of_the_modelica_dir_are_read(own_dir, tmp_path):
+    """The folder given is read as a Modelica tool reads a MODELICAPATH entry: its .mo files and its package
+    folders (with a package.mo), not every .mo file below it. Before, a broken copy in a folder beside the package
+    (here old/, an editor's backup) failed the model with that file's syntax error, and `--modelica-dir /tmp`
+    failed on a test's broken file four folders down. A package folder without its package.mo is not read, and
+    the error says so."""
+    import shutil
+
+    from model import ModelicaError, load_plant
+    from model.modelica_import import source_files
+
+    root = tmp_path / "mixed"
+    shutil.copytree(own_dir / "MyArms", root / "MyArms")
+    (root / "old").mkdir()
+    (root / "old" / "TwoLinkElasticShoulder.mo").write_text("model TwoLinkElasticShoulder\n  Real x\nend;\n")
+    (root / "notes").mkdir()
+    (root / "notes" / "readme.txt").write_text("not Modelica")
+    files = source_files(root)
+    assert root / "old" / "TwoLinkElasticShoulder.mo" not in files
+    assert (root / "MyArms" / "package.mo") in files and (root / "MyArms" / "TwoLinkElasticShoulder.mo") in files
+    plant = load_plant(MODEL, root)
+    assert plant.parameter_names == load_plant(MODEL, own_dir).parameter_names
+
+    # a copy whose package folder is no package (its package.mo left out); load_plant keeps a plant per folder
+    bare = tmp_path / "bare"
+    shutil.copytree(root, bare, ignore=shutil.ignore_patterns("package.mo"))
+    with pytest.raises(ModelicaError, match=r"model 'MyArms.TwoLinkElasticShoulder' is not defined in any .mo file "
+                                            r"\(MyArms/, old/ hold .mo files but no package.mo, so they were not "
+                                            r"read: a Modelica package folder needs one\)"):
+        load_plant(MODEL, bare)
+
+
 def test_cosim_loads_the_controllers_model_from_the_modelica_dir(own_dir, tmp_path, capsys):
     """cosim --modelica-dir: the robot model is read from the user's package, so the run gets as far as the
     plan (here a missing one) instead of failing on the model."""
