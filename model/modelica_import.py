@@ -87,9 +87,18 @@ def _package_files(folder: Path) -> list[Path]:
     """The .mo files directly in `folder`, and those of its sub-folders that are packages (hold a package.mo)."""
     out = list(folder.glob("*.mo"))
     for sub in folder.iterdir():
-        if sub.is_dir() and (sub / "package.mo").is_file():
+        if _is_package(sub):
             out += _package_files(sub)
     return out
+
+
+def _is_package(path: Path) -> bool:
+    """Whether `path` is a package folder (holds a package.mo); a folder this process may not read is not one (a
+    --modelica-dir such as /tmp holds other users' folders)."""
+    try:
+        return path.is_dir() and (path / "package.mo").is_file()
+    except OSError:
+        return False
 
 
 def _folders_without_package(modelica_dir: Path) -> list[Path]:
@@ -97,8 +106,7 @@ def _folders_without_package(modelica_dir: Path) -> list[Path]:
     d = Path(modelica_dir)
     if not d.is_dir():
         return []
-    return sorted(sub for sub in d.iterdir() if sub.is_dir() and not (sub / "package.mo").is_file()
-                  and any(sub.glob("*.mo")))
+    return sorted(sub for sub in d.iterdir() if sub.is_dir() and not _is_package(sub) and any(sub.glob("*.mo")))
 
 
 def _parse_all(modelica_dir: Path):

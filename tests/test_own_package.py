@@ -134,6 +134,30 @@ def test_only_the_packages_of_the_modelica_dir_are_read(own_dir, tmp_path):
         load_plant(MODEL, bare)
 
 
+
+def test_a_folder_that_cannot_be_read_beside_the_package_is_skipped(own_dir, tmp_path, monkeypatch):
+    """A --modelica-dir such as /tmp holds other users' folders: one this process may not read is no package, not
+    a PermissionError (stat raises it for a file in such a folder; simulated here, the tests run as root)."""
+    import shutil
+    from pathlib import Path
+
+    from model.modelica_import import source_files
+
+    root = tmp_path / "shared"
+    shutil.copytree(own_dir / "MyArms", root / "MyArms")
+    (root / "locked").mkdir()
+    is_file = Path.is_file
+
+    def denied(self):
+        if "locked" in self.parts:
+            raise PermissionError(13, "Permission denied", str(self))
+        return is_file(self)
+
+    monkeypatch.setattr(Path, "is_file", denied)
+    files = source_files(root)
+    assert root / "MyArms" / "TwoLinkElasticShoulder.mo" in files and not any("locked" in f.parts for f in files)
+
+
 def test_cosim_loads_the_controllers_model_from_the_modelica_dir(own_dir, tmp_path, capsys):
     """cosim --modelica-dir: the robot model is read from the user's package, so the run gets as far as the
     plan (here a missing one) instead of failing on the model."""
