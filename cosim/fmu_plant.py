@@ -197,6 +197,33 @@ class PlantSide:
         if names:
             set_values(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
 
+    def parameter_start(self, name: str) -> float | None:
+        """The start value that the FMU's modelDescription declares for parameter `name`, None if it declares none
+        (or has no such parameter)."""
+        v = self.variables.get(name)
+        if v is None or v.causality != "parameter" or v.start in (None, ""):
+            return None
+        try:
+            return float(v.start)
+        except (TypeError, ValueError):
+            return None
+
+    def plant_record(self) -> dict | None:
+        """The record of the plant this FMU was exported from (export/plant_record.py, model/provenance.py), None
+        for an FMU without one (another tool's); FmuError if it is there but unreadable."""
+        import zipfile
+
+        from lxml import etree
+
+        from export.plant_record import read_record
+
+        try:
+            with zipfile.ZipFile(self.path) as zf:
+                root = etree.fromstring(zf.read("modelDescription.xml"))
+            return read_record(root)
+        except (OSError, KeyError, zipfile.BadZipFile, etree.XMLSyntaxError, ValueError) as exc:
+            raise FmuError(f"FMU {self.path}: its plant record cannot be read: {exc}") from None
+
     def check_tunable(self, names: list[str]) -> None:
         """FmuError unless every name is a parameter that may be set during the run (variability="tunable"):
         a payload released mid-run (cosim/payload_release.py)."""

@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from model.provenance import record_differences, source_folder
+
 # plan.json `format` values this reader understands (planner/outputs.py writes the first)
 SUPPORTED_FORMATS = ("longest-pitch-plan/1",)
 # the FRI controller's cycle (the default [run] step): the client plays one of the plan's samples per tick, so the
@@ -518,6 +520,26 @@ def check_against_plant(plan: Plan, plant) -> None:
     n_motor = len(plant.positions) - plan.n_joints
     if plan.motor_q.shape[1] != n_motor:
         raise PlanMismatch(f"{where}: the plan has {plan.motor_q.shape[1]} motor columns, {plant.name} has {n_motor} elastic joints")
+    _check_planned_plant(plan, plant, where)
+
+
+def _check_planned_plant(plan: Plan, plant, where: str) -> None:
+    """plan.json's `plant.record` (model/provenance.py) against the plant loaded now: a plan made before the
+    Modelica source changed (a mass edited, an equation rewritten) is refused, not co-simulated against another
+    robot. A plan without the record (another tool's, cosim/synthetic_plan.py's) is not checked."""
+    section = plan.raw.get("plant")
+    record = section.get("record") if isinstance(section, dict) else None
+    if record is None:
+        return
+    try:
+        problems = record_differences(plant, record, plan.parameters)
+    except ValueError as exc:
+        raise PlanMismatch(f"{where}: plant.record {exc}") from None
+    if problems:
+        raise PlanMismatch(
+            f"{where}: the plan was made for another plant than model {plant.name} as {source_folder(plant)} declares it now: "
+            f"{'; '.join(problems)}. Plan again for this model (make plan, or python -m planner with its "
+            f"--modelica-dir), or co-simulate with the Modelica source that the plan was made from (--modelica-dir)")
 
 
 def path_variable(q: np.ndarray, psi: float, lengths: np.ndarray, z0: float = 0.0) -> np.ndarray:

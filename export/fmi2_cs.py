@@ -11,8 +11,9 @@ Output: `<Model>_cs.fmu` with
 - sources/ with the same files, so other platforms can rebuild it;
 - modelDescription.xml (FMI 2.0): units, descriptions, the parameters' min/max
   (the Modelica declarations'; fmi2SetReal refuses a value outside), ModelStructure
-  (Outputs, Derivatives, InitialUnknowns) from the Jacobian sparsity, and a
-  DefaultExperiment from the model's experiment annotation.
+  (Outputs, Derivatives, InitialUnknowns) from the Jacobian sparsity, a
+  DefaultExperiment from the model's experiment annotation, and the plant record
+  (export/plant_record.py: what the FMU was exported from).
 
 Integrator: classical RK4 with fixed internal step `rk4.h` (a tunable
 parameter, default DEFAULT_STEP); inputs are held over a communication step.
@@ -35,6 +36,7 @@ import fmpy
 from lxml import etree
 
 from .errors import ExportError
+from .plant_record import record_annotation
 from .structure import dependencies
 from .units import derivative_unit, unit_definitions
 
@@ -186,6 +188,7 @@ def model_description(plant, table: list[CsVariable], identifier: str, guid: str
     exp = plant.experiment
     etree.SubElement(root, "DefaultExperiment", startTime=repr(exp["StartTime"]), stopTime=repr(exp["StopTime"]),
                      tolerance=repr(exp["Tolerance"]), stepSize=repr(exp["Interval"]))
+    root.append(record_annotation(plant, "2.0"))    # what the FMU was exported from (export/plant_record.py)
 
     mv = etree.SubElement(root, "ModelVariables")
     attrs = {

@@ -12,7 +12,8 @@ standard FMI 3.0:
   used, and <DefaultExperiment> comes from the model's experiment annotation;
 - <ModelStructure> is rewritten from the plant's Jacobian sparsity
   (`structure.py`), with InitialUnknowns exactly as FMI 3.0 requires: outputs
-  and state derivatives, never the states themselves (they are initial="exact").
+  and state derivatives, never the states themselves (they are initial="exact");
+- <Annotations> holds the plant record (export/plant_record.py: what the FMU was exported from).
 
 The CasADi-generated FMI wrapper is compiled unchanged except for checks it
 lacks (`_patch_wrapper`): a bounds check on value references in
@@ -47,6 +48,7 @@ import fmpy
 from lxml import etree
 
 from .errors import ExportError
+from .plant_record import record_annotation
 from .structure import dependencies
 from .units import derivative_unit, unit_definitions
 
@@ -560,6 +562,10 @@ def repair_model_description(path: Path, plant) -> None:
     for i, v in enumerate(plant.states):
         etree.SubElement(ms, "InitialUnknown", valueReference=vr[f"der({v.name})"],
                          dependencies=dep_list(deps.xdot_x[i], deps.xdot_u[i], deps.xdot_p[i]))
+    old = root.find("Annotations")
+    if old is not None:
+        root.remove(old)
+    root.append(record_annotation(plant, "3.0"))    # after <ModelStructure>: what the FMU was exported from
     etree.indent(tree, space="    ")
     tree.write(str(path), xml_declaration=True, encoding="UTF-8", pretty_print=True)
 

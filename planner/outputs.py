@@ -1,7 +1,8 @@
 """plan.json, trajectory.csv, braking.csv and release.png, written atomically.
 
 Inputs: the stage results, the trajectory, the config. `build_plan_dict` gathers everything
-the co-simulation needs (plant name and parameter overrides, limits used, release time t_e,
+the co-simulation needs (plant name and parameter overrides, the record of the plant planned on
+(model/provenance.py, by which a plan made before the Modelica source changed is refused), limits used, release time t_e,
 theta_e, psi, release state) and the report (d_opt, planned distance and what limits it,
 Ks, Bezier coefficients, segments, active constraints, solver statistics, the braking segment after the
 release). braking.csv (with `[braking] enabled`) has trajectory.csv's columns, from the first sample after t_e
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from atomicdir import atomic_directory
+from model.provenance import plant_record
 
 from .dynamics import column_names
 from .stage2 import SPRING_TORQUE_SCALE, limit_vectors
@@ -47,6 +49,15 @@ def parameters_used(cfg, ks: float) -> dict:
     return {cfg.stiffness_parameter: _f(ks), **others}
 
 
+def planned_plant(plant, cfg, p, ks: float) -> dict:
+    """plan.json's `plant.record` (model/provenance.py): every parameter's value as planned, `p` with the planned
+    Ks, and the plant's equations at its probe points, by which the co-simulation tells a plan made for another
+    version of the model."""
+    p = np.array(p, dtype=float)
+    p[plant.parameter_names.index(cfg.stiffness_parameter)] = ks
+    return plant_record(plant, p)
+
+
 def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, timings, braking=None,
                     no_braking=None, reshaped=None) -> dict:
     plant = dyn.plant
@@ -62,7 +73,8 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
         "plant": {"model": plant.name, "parameter_overrides": dict(cfg.overrides),
                   "stiffness_parameter": cfg.stiffness_parameter, "Ks": _f(sw.ks),
                   "parameters_used": parameters_used(cfg, sw.ks),
-                  "coordinates": plant.positions, "inputs": plant.input_names, "csv_names": names},
+                  "coordinates": plant.positions, "inputs": plant.input_names, "csv_names": names,
+                  "record": planned_plant(plant, cfg, p, sw.ks)},
         "config": {"source": cfg.source, "mode": cfg.mode, "psi": "free" if cfg.psi is None else _f(cfg.psi),
                    "degree": cfg.degree, "grid": cfg.grid, "secondary": cfg.secondary},
         "limits": _limits_used(dyn, cfg, sw.k),

@@ -684,7 +684,7 @@ def test_truncated_fmu_binary_is_refused_before_it_is_loaded(tmp_path, synplan, 
     ("cs", lambda md: md[: len(md) // 2], r"not a valid FMU: modelDescription.xml is not well-formed XML"),
     # the schema's problems, one line (fmpy lists one per line), the first three of them shown
     ("cs", lambda md: md.replace('unit="rad"', 'unit="deg"'),
-     r'its modelDescription.xml has 8 problems: The unit "deg" of variable "q\[1\]" \(line 53\) is not defined; '
+     r'its modelDescription.xml has 8 problems: The unit "deg" of variable "q\[1\]" \(line \d+\) is not defined; '
      r'The unit "deg" of variable "q\[2\]" .*; and 5 more$'),
 ], ids=["variable_removed", "fmi_1", "fmi_4_me", "not_xml", "schema"])
 def test_an_fmu_whose_model_description_is_broken_is_refused_saying_how(tmp_path, fmu_paths, kind, edit, message):

@@ -1,0 +1,183 @@
+"""A plan is co-simulated only against the plant it was made for (model/provenance.py).
+
+plan.json records every parameter's value and the plant's equations at fixed probe states (`plant.record`); the
+co-simulation refuses a plan made before the Modelica source changed, and an FMU whose parameters' start values
+are not the source's declarations (exported from another version of the model). Before, both ran: a plan for a
+rotor inertia Jr1 of 2 kg m^2 co-simulated against 2.6 reported tracking errors and limit violations as the plan's.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import re
+import shutil
+
+import pytest
+
+from cosim.cli import main
+from model import load_plant
+from model.provenance import plant_record, record_differences
+from test_cosim_errors import _rewritten_fmu
+from test_cosim_support import ROOT, planner_plan_dir, synthetic_plan_dir
+
+CONFIG = ROOT / "cosim" / "configs" / "default.toml"
+MODEL = "LWRPitch.LWR4PlusPitch"
+JR1 = 'Jr1(unit="kg.m2", min=0) = 2.0'
+
+
+@pytest.fixture(scope="module")
+def plan_dir():
+    return planner_plan_dir()
+
+
+def _edited_source(root, file, old, new):
+    """A copy of the project's modelica/ in `root` with `old` replaced by `new` in LWRPitch/`file`."""
+    shutil.copytree(ROOT / "modelica", root)
+    path = root / "LWRPitch" / file
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+    return root
+
+
+def _cli(capsys, plan, fmu, out, *extra):
+    code = main(["--config", str(CONFIG), "--plan", str(plan), "--fmu", str(fmu), "--out", str(out), "--quiet", *extra])
+    cap = capsys.readouterr()
+    return code, cap.out + cap.err
+
+
+def test_the_plan_records_the_plant_it_was_made_for(plan_dir):
+    """Every parameter's planned value (the declared defaults with the planned Ks) and the probe of the equations;
+    the plant it was made from agrees with it."""
+    doc = json.loads((plan_dir / "plan.json").read_text())
+    plant = load_plant(MODEL, ROOT / "modelica")
+    record, used = doc["plant"]["record"], doc["plant"]["parameters_used"]
+    assert list(record["parameters"]) == plant.parameter_names
+    assert record["parameters"]["wrist.Ks"] == doc["Ks"] == used["wrist.Ks"]
+    assert record["parameters"]["Jr1"] == 2.0
+    assert len(record["probe"]["x"]) == 3 and len(record["probe"]["xdot"][0]) == len(plant.state_names)
+    assert record_differences(plant, record, used) == []
+
+
+@pytest.mark.parametrize("file, old, new, message", [
+    ("LWR4PlusPitch.mo", JR1, JR1.replace("2.0", "2.6"), r"Jr1 = 2.6 kg.m2 in the model, 2 kg.m2 in the plan\."),
+    # an equation rewritten, no parameter changed: the spring torque 1 % stiffer than Ks
+    ("ElasticJoint.mo", "tau_s = Ks*(delta - q_link);", "tau_s = 1.01*Ks*(delta - q_link);",
+     r"its equations differ: der\(\S+\) at probe point \d is \S+ in the model, \S+ in the plan \(\d+ of 24 probe "
+     r"values of the state derivatives differ\); tau_s3 at probe point \d"),
+], ids=["parameter", "equation"])
+def test_a_plan_made_before_the_model_changed_is_refused(tmp_path, plan_dir, fmu_paths, capsys, file, old, new,
+                                                        message):
+    src = _edited_source(tmp_path / "modelica", file, old, new)
+    code, said = _cli(capsys, plan_dir, fmu_paths["cs"], tmp_path / "run", "--modelica-dir", str(src))
+    assert code == 2, said
+    assert re.search(r"cosim: error: \S+plan.json: the plan was made for another plant than model "
+                     rf"{MODEL} as {re.escape(str(src / 'LWRPitch'))} declares it now: " + message, said), said
+    assert "Plan again for this model" in said and "Traceback" not in said
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_edit_that_changes_no_equation_keeps_the_plan(tmp_path, plan_dir):
+    """A description, a comment: the same plant; the record does not depend on how the source is written."""
+    src = _edited_source(tmp_path / "modelica", "LWR4PlusPitch.mo", '"A2 rotor inertia reflected to the link side";',
+                         '"A2 rotor inertia (edited)";  // a comment')
+    doc = json.loads((plan_dir / "plan.json").read_text())
+    plant = load_plant(MODEL, src)
+    assert record_differences(plant, doc["plant"]["record"], doc["plant"]["parameters_used"]) == []
+
+
+def test_the_record_is_compared_by_name_and_a_malformed_one_is_named():
+    plant = load_plant(MODEL, ROOT / "modelica")
+    p = plant.parameter_vector({"wrist.Ks": 321.0})
+    record = plant_record(plant, p)
+    assert record_differences(plant, record, {"wrist.Ks": 321.0}) == []
+    # Ks set from the plan, so the declared 700 is not compared; every other parameter is
+    assert record_differences(plant, record, {}) == ["wrist.Ks = 700 N.m/rad in the model, 321 N.m/rad in the plan"]
+    # the states, inputs and outputs in another order: the same plant
+    shuffled = copy.deepcopy(record)
+    pr = shuffled["probe"]
+    for names, tables in (("states", ("x", "xdot")), ("outputs", ("y",))):
+        pr[names] = pr[names][::-1]
+        for t in tables:
+            pr[t] = [row[::-1] for row in pr[t]]
+    assert record_differences(plant, shuffled, {"wrist.Ks": 321.0}) == []
+    # a parameter the plan did not know: another model
+    fewer = copy.deepcopy(record)
+    del fewer["parameters"]["m_tip"]
+    assert record_differences(plant, fewer, {}) == ["the model's parameters m_tip are not the plan's"]
+    renamed = copy.deepcopy(record)
+    renamed["probe"]["states"][0] = "q_old"
+    assert record_differences(plant, renamed, {"wrist.Ks": 321.0}) == [
+        f"the plan's states q_old are not the model's; the model's states {plant.state_names[0]} are not the plan's"]
+    broken = copy.deepcopy(record)
+    broken["probe"]["xdot"][1] = broken["probe"]["xdot"][1][:-1]
+    with pytest.raises(ValueError, match=r"probe.xdot must be 3 x \d+ finite numbers"):
+        record_differences(plant, broken, {})
+    with pytest.raises(ValueError, match=r'parameters\["g"\] must be a finite number, got \'9.81\''):
+        record_differences(plant, {**record, "parameters": {**record["parameters"], "g": "9.81"}}, {})
+
+
+def test_a_malformed_record_is_refused_naming_the_field(tmp_path, plan_dir, fmu_paths, capsys):
+    bad = tmp_path / "plan"
+    shutil.copytree(plan_dir, bad)
+    doc = json.loads((bad / "plan.json").read_text())
+    doc["plant"]["record"]["probe"]["x"] = "none"
+    (bad / "plan.json").write_text(json.dumps(doc))
+    code, said = _cli(capsys, bad, fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and f"cosim: error: {bad / 'plan.json'}: plant.record probe.x must be" in said, said
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_an_fmu_of_another_version_of_the_model_is_refused(tmp_path, fmu_paths, capsys, kind):
+    """The FMU's declared start of Jr1 is not the source's: exported before the source changed (or by another
+    tool from other numbers). The parameters the session does not set would run another robot."""
+    stale = _rewritten_fmu(fmu_paths[kind], tmp_path / f"stale_{kind}.fmu",
+                           edit_description=lambda md: re.sub(r'(name="Jr1"[^>]*>\s*<Real[^>]*start=")2.0"|'
+                                                              r'(name="Jr1"[^>]*start=")2.0"',
+                                                              lambda m: (m.group(1) or m.group(2)) + '2.6"', md))
+    code, said = _cli(capsys, synthetic_plan_dir(), stale, tmp_path / "run",
+                      *(("--integrator", "rk4") if kind == "me" else ()))
+    assert code == 2, said
+    assert (f"cosim: error: FMU {stale}: its parameters' start values are not the declarations of model {MODEL} in "
+            f"{ROOT / 'modelica' / 'LWRPitch'}: Jr1 = 2.6 kg.m2 in the FMU, 2 kg.m2 in the source. The FMU was "
+            "exported from another version of the model: export it again") in said, said
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_fmus_carry_the_record_of_the_plant_they_were_exported_from(fmu_paths):
+    """Both FMUs' modelDescription.xml hold the record at the declared parameter values (export/plant_record.py),
+    and it is the plant's."""
+    import zipfile
+
+    from lxml import etree
+
+    from export.plant_record import read_record
+
+    plant = load_plant(MODEL, ROOT / "modelica")
+    for kind in ("cs", "me"):
+        with zipfile.ZipFile(fmu_paths[kind]) as z:
+            record = read_record(etree.fromstring(z.read("modelDescription.xml")))
+        assert record["parameters"]["wrist.Ks"] == 700.0 and record["parameters"]["Jr1"] == 2.0, kind
+        assert record_differences(plant, record, {}, of="the FMU") == [], kind
+
+
+def test_an_fmu_exported_from_other_equations_is_refused(tmp_path, fmu_paths, capsys):
+    """The same parameters, another equation (the spring 1 % stiffer than Ks): only the record tells."""
+    from export.build import build_fmus
+
+    src = _edited_source(tmp_path / "modelica", "ElasticJoint.mo", "tau_s = Ks*(delta - q_link);",
+                         "tau_s = 1.01*Ks*(delta - q_link);")
+    stale = build_fmus(MODEL, tmp_path / "fmus", src, kinds=("cs",))["cs"]
+    code, said = _cli(capsys, synthetic_plan_dir(), stale, tmp_path / "run")
+    assert code == 2, said
+    assert re.search(rf"cosim: error: FMU {re.escape(str(stale))} was exported from another plant than model {MODEL} "
+                     rf"as {re.escape(str(ROOT / 'modelica' / 'LWRPitch'))} declares it now: its equations differ: "
+                     r"der\(\S+\) at probe point \d is \S+ in the model, \S+ in the FMU .*; export it again from this "
+                     r"source \(make fmu", said), said
+    assert not (tmp_path / "run").exists()
+    broken = _rewritten_fmu(fmu_paths["cs"], tmp_path / "broken.fmu",
+                            edit_description=lambda md: md.replace('<PlantRecord>{"parameters"', "<PlantRecord>{{", 1))
+    code, said = _cli(capsys, synthetic_plan_dir(), broken, tmp_path / "run")
+    assert code == 2 and re.search(r"cosim: error: FMU \S+broken.fmu: its plant record cannot be read: <PlantRecord> "
+                                   r"\(modelDescription.xml line \d+\) is not JSON", said), said
