@@ -286,5 +286,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "controller": {k: v for k, v in cfg.controller.items()},
         "elastic_joints": [j + 1 for j in session.elastic_joints],
         "plan_model": plan.model,
+        # the Modelica source read, and how the plan and the FMU were found to be made from it (model/provenance.py)
+        "plant_source": getattr(session, "plant_source", None),
         "python": platform.python_version(),
     }

@@ -523,12 +523,17 @@ def check_against_plant(plan: Plan, plant) -> None:
     _check_planned_plant(plan, plant, where)
 
 
+def plant_record_of(plan: Plan):
+    """plan.json's `plant.record` (model/provenance.py), None when the plan has none."""
+    section = plan.raw.get("plant")
+    return section.get("record") if isinstance(section, dict) else None
+
+
 def _check_planned_plant(plan: Plan, plant, where: str) -> None:
     """plan.json's `plant.record` (model/provenance.py) against the plant loaded now: a plan made before the
     Modelica source changed (a mass edited, an equation rewritten) is refused, not co-simulated against another
     robot. A plan without the record (another tool's, cosim/synthetic_plan.py's) is not checked."""
-    section = plan.raw.get("plant")
-    record = section.get("record") if isinstance(section, dict) else None
+    record = plant_record_of(plan)
     if record is None:
         return
     try:

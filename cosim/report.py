@@ -11,6 +11,9 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")
          + (f", relative tolerance {m['cvode_rtol']:g}" if m.get("cvode_rtol") else "")),
         ("transport", m["transport"]),
+        # the Modelica source read, and whether the plan and the FMU were made from it (cosim/run.py)
+        *([("plant source", f"{m['plant_source']['modelica']} (plan: {m['plant_source']['plan']}; FMU: "
+                            f"{m['plant_source']['fmu']})")] if m.get("plant_source") else []),
         ("planned distance", f"{m['planned_distance_m']:.4f} m"),
         *([("planned release, same ball model", f"{m['planned_distance_same_ball_model_m']:.4f} m")]
           if m['planned_distance_same_ball_model_m'] != m['planned_distance_m'] else []),

@@ -28,7 +28,7 @@ from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
 from .pitch_client import PitchClient
-from .plan import Plan, chain_geometry, load_plan, path_variable
+from .plan import Plan, chain_geometry, load_plan, path_variable, plant_record_of
 from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
 
@@ -154,6 +154,11 @@ class CosimSession:
         any FMU, the parameters' declared start values must be the source's declarations (the parameters the
         session does not set run at them); [plant] fmu_parameters are set in any case and not compared."""
         record = self.plant_side.plant_record()
+        # what was checked, for metrics.json `plant_source` and the report
+        self.plant_source = {
+            "modelica": source_folder(self.plant),
+            "plan": "record matches" if plant_record_of(self.plan) is not None else "no record, not checked",
+            "fmu": "record matches" if record is not None else "no record, its parameters' start values match"}
         if record is not None:      # the project's FMUs: parameters and equations, by name (FMU names are ours)
             try:
                 problems = record_differences(self.plant, record, {}, of="the FMU")

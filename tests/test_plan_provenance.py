@@ -181,3 +181,21 @@ def test_an_fmu_exported_from_other_equations_is_refused(tmp_path, fmu_paths, ca
     code, said = _cli(capsys, synthetic_plan_dir(), broken, tmp_path / "run")
     assert code == 2 and re.search(r"cosim: error: FMU \S+broken.fmu: its plant record cannot be read: <PlantRecord> "
                                    r"\(modelDescription.xml line \d+\) is not JSON", said), said
+
+
+def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
+    """metrics.json `plant_source` and the report's row: the source read, and how the plan and the FMU were found
+    to be made from it; a plan and an FMU without a record say so."""
+    code, said = _cli(capsys, plan_dir, fmu_paths["cs"], tmp_path / "run")
+    assert code == 0, said
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    source = str(ROOT / "modelica" / "LWRPitch")
+    assert m["plant_source"] == {"modelica": source, "plan": "record matches", "fmu": "record matches"}
+    assert f"| plant source | {source} (plan: record matches; FMU: record matches) |" in \
+        (tmp_path / "run" / "report.md").read_text()
+    bare = _rewritten_fmu(fmu_paths["cs"], tmp_path / "bare.fmu", edit_description=lambda md: re.sub(
+        r"\s*<VendorAnnotations>.*?</VendorAnnotations>", "", md, flags=re.S))
+    code, said = _cli(capsys, synthetic_plan_dir(), bare, tmp_path / "run2")
+    assert code == 0, said
+    assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
+        "modelica": source, "plan": "no record, not checked", "fmu": "no record, its parameters' start values match"}
