@@ -56,6 +56,10 @@ def plant_record(plant, p) -> dict:
     p = np.asarray(p, dtype=float).ravel()
     x, u = probe_points(plant)
     xdot, y = _evaluate(plant, x, u, p)
+    # a point outside the equations' domain (a plant of its own with a sqrt or a log) is left out: a record holds
+    # finite numbers only
+    keep = np.all(np.isfinite(xdot), axis=1) & np.all(np.isfinite(y), axis=1)
+    x, u, xdot, y = x[keep], u[keep], xdot[keep], y[keep]
     return {
         "parameters": {name: float(v) for name, v in zip(plant.parameter_names, p)},
         "probe": {"states": plant.state_names, "inputs": plant.input_names, "outputs": plant.output_names,
@@ -128,6 +132,8 @@ def record_differences(plant, record: dict, parameters_set: dict[str, float], of
     if not isinstance(probe.get("x"), list):
         raise ValueError(f"probe.x must be a table of states (one row per probe point), got {probe.get('x')!r}")
     rows = len(probe["x"])
+    if rows == 0:       # no probe point inside the equations' domain (plant_record): nothing to compare
+        return problems
     x = _table(probe, "x", rows, len(probe["states"]))
     u = _table(probe, "u", rows, len(probe["inputs"]))
     xdot_rec = _table(probe, "xdot", rows, len(probe["states"]))

@@ -199,3 +199,31 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     assert code == 0, said
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
         "modelica": source, "plan": "no record, not checked", "fmu": "no record, its parameters' start values match"}
+
+
+def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
+    """A plant of one's own may have a sqrt or a log: a probe point where its equations are not finite is not
+    recorded (a record holds finite numbers), and a record without probe points compares the parameters only."""
+    import numpy as np
+
+    import model.provenance as provenance
+
+    plant = load_plant(MODEL, ROOT / "modelica")
+    evaluate = provenance._evaluate
+
+    def nan_in_row_2(plant_, x, u, p):
+        xdot, y = evaluate(plant_, x, u, p)
+        xdot[1, 0] = np.nan
+        return xdot, y
+
+    monkeypatch.setattr(provenance, "_evaluate", nan_in_row_2)
+    record = plant_record(plant, plant.parameter_vector())
+    monkeypatch.undo()
+    assert len(record["probe"]["x"]) == len(record["probe"]["xdot"]) == 2
+    assert json.loads(json.dumps(record, allow_nan=False)) == record
+    assert record_differences(plant, record, {}) == []
+    for key in ("x", "u", "xdot", "y"):
+        record["probe"][key] = []
+    assert record_differences(plant, record, {}) == []
+    record["parameters"]["g"] = 9.7
+    assert record_differences(plant, record, {}) == ["g = 9.81 m/s2 in the model, 9.7 m/s2 in the plan"]
