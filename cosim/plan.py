@@ -7,6 +7,10 @@ Input: a plan directory (written by `python -m planner`):
   release instant and state (eq. (2)-(4)), theta_e and psi (eq. (16)), the limits used,
   the planned distance, and the payload that leaves the arm at the release (release.payload: the plant
   parameter of the ball's mass, cosim/payload_release.py; null or absent: none).
+- plan.json `files` (when present): the SHA-256 of trajectory.csv and braking.csv as the planner wrote them; an
+  edited file, or one copied in from another plan, is refused;
+- plan.json `plant.record` (when present): the plant the plan was made for (model/provenance.py), compared with
+  the plant loaded now, so that a plan made before the Modelica source changed is refused.
 Output: a `Plan` (arrays in SI units, radians) checked against the CasADi plant:
 model name, parameter names and declared ranges, joint count. Anything the reader cannot use
 raises `PlanMismatch` naming the file and the field, column or line, before any run:
@@ -26,6 +30,7 @@ raises `PlanMismatch` naming the file and the field, column or line, before any 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -301,6 +306,32 @@ def _check_sample_rate(t: np.ndarray, raw: dict, tc: Path, pj: Path, controller_
                            f"(expected {grid[k]:.9g} s; {off.size} such rows): samples missing or edited? ({need})")
 
 
+def _check_file_digests(directory: Path, raw: dict, where: str) -> None:
+    """plan.json `files` (planner/outputs.py): each CSV listed must be the file the planner wrote and verified, byte
+    for byte (SHA-256). One edited, or copied in from another plan, would be played with this plan.json's release
+    time, planned distance and limits. A plan without `files` (another tool's, the synthetic plan) is not checked."""
+    files = raw.get("files")
+    if files is None:
+        return
+    if not isinstance(files, dict):
+        raise PlanMismatch(f"{where}: field files must be an object file name -> {{\"sha256\", \"bytes\"}}, got {_show(files)}")
+    for name, entry in files.items():
+        if Path(name).name != name or not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str):
+            raise PlanMismatch(f"{where}: files[\"{name}\"] must be a file name in the plan folder with an object "
+                               f"{{\"sha256\": hex digest, \"bytes\": size}}, got {_show(entry)}")
+        path = directory / name
+        if not path.is_file():
+            continue        # a braking.csv that plan.json does not use is not read; one it uses is named as missing
+        data = path.read_bytes()
+        if hashlib.sha256(data).hexdigest() != entry["sha256"].lower():
+            raise PlanMismatch(
+                f"{path} is not the file that the planner wrote beside {where} ({len(data)} bytes, SHA-256 "
+                f"{hashlib.sha256(data).hexdigest()[:12]}..., plan.json files[\"{name}\"] {entry['sha256'][:12]}...): "
+                f"edited, or copied from another plan, it would be played with this plan's release time, distance "
+                f"and limits. Plan again (make plan); to co-simulate an edited trajectory all the same, delete the "
+                f"`files` entry of plan.json")
+
+
 def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str], t_plan: np.ndarray):
     """braking.csv's `columns` (trajectory.csv's, t first) as an array when plan.json `braking.planned` is true,
     else None. Its t must continue trajectory.csv's grid: a cut-short or foreign file is refused."""
@@ -369,6 +400,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     _check_format(raw, where)          # before any field: another format's fields may mean something else
     for key in ("release", "timing", "limits"):       # their fields are read below ("plant" may be the model name)
         _object(raw, key, where)
+    _check_file_digests(directory, raw, where)
     try:
         df = pd.read_csv(tc)
     except Exception as exc:  # noqa: BLE001 - any parse failure of the CSV is a broken plan

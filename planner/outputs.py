@@ -12,6 +12,7 @@ to rest.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -246,13 +247,23 @@ def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
     }
 
 
+def file_digest(path: Path) -> dict:
+    """plan.json `files` entry of one written file: its SHA-256 and size, by which the co-simulation tells a
+    trajectory edited, or copied from another plan, from the one verified here (cosim/plan.py)."""
+    data = Path(path).read_bytes()
+    return {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+
 def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw, braking=None) -> None:
+    """The plan's folder, atomically; `plan` gains `files`, the digests of the CSVs written beside it."""
     with atomic_directory(out_dir, PLAN_FILES) as tmp:
-        with open(tmp / "plan.json", "w") as f:
-            json.dump(plan, f, indent=2, default=_jsonable)
         traj.frame.to_csv(tmp / "trajectory.csv", index=False, float_format="%.9g")
         if braking is not None:
             braking.frame.to_csv(tmp / "braking.csv", index=False, float_format="%.9g")
+        plan["files"] = {name: file_digest(tmp / name) for name in ("trajectory.csv", "braking.csv")
+                         if (tmp / name).is_file()}
+        with open(tmp / "plan.json", "w") as f:
+            json.dump(plan, f, indent=2, default=_jsonable)
         _figure(tmp / "release.png", dyn, traj, sw, plan)
 
 

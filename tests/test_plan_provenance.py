@@ -227,3 +227,53 @@ def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
     assert record_differences(plant, record, {}) == []
     record["parameters"]["g"] = 9.7
     assert record_differences(plant, record, {}) == ["g = 9.81 m/s2 in the model, 9.7 m/s2 in the plan"]
+
+
+def test_the_plan_lists_the_digests_of_its_files(plan_dir):
+    import hashlib
+
+    doc = json.loads((plan_dir / "plan.json").read_text())
+    assert set(doc["files"]) == {"trajectory.csv", "braking.csv"}
+    for name, entry in doc["files"].items():
+        data = (plan_dir / name).read_bytes()
+        assert entry == {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+
+@pytest.mark.parametrize("name", ["trajectory.csv", "braking.csv"])
+def test_a_plan_file_edited_or_of_another_plan_is_refused(tmp_path, plan_dir, name):
+    """One torque cell 10 % higher: played with this plan.json's release time, distance and limits. Without the
+    `files` entry (deleted by hand, or a plan of another tool) the same files are read."""
+    from cosim.plan import PlanMismatch, load_plan
+
+    d = tmp_path / "plan"
+    shutil.copytree(plan_dir, d)
+    lines = (d / name).read_text().splitlines()
+    header = lines[0].split(",")
+    row = lines[10].split(",")
+    row[header.index("tau1")] = f"{1.1 * float(row[header.index('tau1')]):.9g}"
+    lines[10] = ",".join(row)
+    (d / name).write_text("\n".join(lines) + "\n")
+    with pytest.raises(PlanMismatch, match=rf"^{re.escape(str(d / name))} is not the file that the planner wrote "
+                                           rf"beside {re.escape(str(d / 'plan.json'))} \(\d+ bytes, SHA-256 "
+                                           r"[0-9a-f]{12}\.\.\., plan.json files\[\"" + re.escape(name) +
+                                           r"\"\] [0-9a-f]{12}\.\.\.\): edited, or copied from another plan"):
+        load_plan(d)
+    doc = json.loads((d / "plan.json").read_text())
+    del doc["files"]
+    (d / "plan.json").write_text(json.dumps(doc))
+    assert load_plan(d).braking_end is not None
+
+
+def test_a_malformed_files_entry_is_named(tmp_path, plan_dir):
+    from cosim.plan import PlanMismatch, load_plan
+
+    d = tmp_path / "plan"
+    shutil.copytree(plan_dir, d)
+    doc = json.loads((d / "plan.json").read_text())
+    for bad, message in (([1, 2], r"field files must be an object"),
+                         ({"trajectory.csv": "abc"}, r'files\["trajectory.csv"\] must be a file name in the plan '
+                                                     r"folder with an object"),
+                         ({"../trajectory.csv": {"sha256": "00"}}, r'files\["../trajectory.csv"\] must be a file name')):
+        (d / "plan.json").write_text(json.dumps({**doc, "files": bad}))
+        with pytest.raises(PlanMismatch, match=message):
+            load_plan(d)
