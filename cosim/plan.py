@@ -323,10 +323,12 @@ def _check_file_digests(directory: Path, raw: dict, where: str) -> None:
         if not path.is_file():
             continue        # a braking.csv that plan.json does not use is not read; one it uses is named as missing
         data = path.read_bytes()
-        if hashlib.sha256(data).hexdigest() != entry["sha256"].lower():
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != entry["sha256"].lower():
             raise PlanMismatch(
-                f"{path} is not the file that the planner wrote beside {where} ({len(data)} bytes, SHA-256 "
-                f"{hashlib.sha256(data).hexdigest()[:12]}..., plan.json files[\"{name}\"] {entry['sha256'][:12]}...): "
+                f"{path} is not the file that the planner wrote beside {where} (it has {len(data)} bytes, SHA-256 "
+                f"{digest[:12]}...; plan.json files[\"{name}\"]: {entry.get('bytes', '?')} bytes, "
+                f"{entry['sha256'][:12]}...): "
                 f"edited, or copied from another plan, it would be played with this plan's release time, distance "
                 f"and limits. Plan again (make plan); to co-simulate an edited trajectory all the same, delete the "
                 f"`files` entry of plan.json")

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from atomicdir import atomic_directory
-from model.provenance import record_differences, source_folder
+from model.provenance import parameter_differences, record_differences, source_folder
 
 from .config import CosimConfig
 from .fmu_plant import FmuError, PlantSide, SimulationDiverged, fmu_kind, open_plant
@@ -36,11 +36,6 @@ from .sensors import JointSensors
 # [run] extra_time = "braking": the hold simulated after the plan's braking segment, long enough to see the arm
 # stay at rest (the default braking ends 0.36 s after the release)
 HOLD_AFTER_BRAKING_S = 0.1
-
-
-# relative tolerance of an FMU parameter's declared start value against the Modelica declaration (the FMU writes it
-# with repr's 17 digits, another tool may round to 15 or fewer)
-PARAMETER_RTOL = 1e-9
 
 
 _EXPORT_AGAIN = ("export it again from this source (make fmu, or python -m export --modelica-dir), or give "
@@ -150,18 +145,19 @@ class CosimSession:
     def _check_fmu_declarations(self) -> None:
         """The FMU must be exported from the Modelica source that the controller's model and the plan's check
         (cosim/plan.py) read: else it runs another robot. The project's FMUs carry the record of their plant
-        (export/plant_record.py), compared parameter by parameter and at the probe states of its equations. Of
-        any FMU, the parameters' declared start values must be the source's declarations (the parameters the
-        session does not set run at them); [plant] fmu_parameters are set in any case and not compared."""
+        (export/plant_record.py), compared parameter by parameter and at the probe points of its equations. Of
+        any FMU, the parameters' declared start values must be the source's declarations. Both skip the
+        parameters that the session sets itself (the plan's, the scenario's; [plant] fmu_parameters), which do
+        not run at the FMU's defaults."""
+        sc = self.config.scenario
+        fixed = self.config.plant.get("fmu_parameters", {})
+        names = self.config.plant.get("parameter_names", {})
+        set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch) \
+            | {n for n in self.plant.parameter_names if names.get(n, n) in fixed}
         record = self.plant_side.plant_record()
-        # what was checked, for metrics.json `plant_source` and the report
-        self.plant_source = {
-            "modelica": source_folder(self.plant),
-            "plan": "record matches" if plant_record_of(self.plan) is not None else "no record, not checked",
-            "fmu": "record matches" if record is not None else "no record, its parameters' start values match"}
         if record is not None:      # the project's FMUs: parameters and equations, by name (FMU names are ours)
             try:
-                problems = record_differences(self.plant, record, {}, of="the FMU")
+                problems = record_differences(self.plant, record, set_here, of="the FMU")
             except ValueError as exc:
                 raise CosimError(f"FMU {self.fmu_path}: its plant record (modelDescription.xml <PlantRecord>) "
                                  f"{exc}") from None
@@ -169,20 +165,22 @@ class CosimSession:
                 raise CosimError(
                     f"FMU {self.fmu_path} was exported from another plant than model {self.plant.name} as "
                     f"{source_folder(self.plant)} declares it now: {'; '.join(problems)}; {_EXPORT_AGAIN}")
-        names = self.config.plant.get("parameter_names", {})
-        fixed = self.config.plant.get("fmu_parameters", {})
-        units = {v.name: f" {v.unit}" if v.unit else "" for v in self.plant.parameters}
-        stale = []
-        for name, value in self.parameter_defaults.items():
-            fmu_name = names.get(name, name)
-            start = None if fmu_name in fixed else self.plant_side.parameter_start(fmu_name)
-            if start is not None and abs(start - value) > PARAMETER_RTOL * max(1.0, abs(value)):
-                stale.append(f"{fmu_name} = {start:g}{units[name]} in the FMU, {value:g}{units[name]} in the source")
+        starts = {n: self.plant_side.parameter_start(names.get(n, n)) for n in self.plant.parameter_names
+                  if n not in set_here}
+        starts = {n: v for n, v in starts.items() if v is not None}
+        stale = parameter_differences(self.plant, starts, of="the FMU")
         if stale:
             raise CosimError(
                 f"FMU {self.fmu_path}: its parameters' start values are not the declarations of model {self.plant.name} "
                 f"in {source_folder(self.plant)}: {'; '.join(stale[:5])}{f'; and {len(stale) - 5} more' if len(stale) > 5 else ''}. The "
                 f"FMU was exported from another version of the model: {_EXPORT_AGAIN}")
+        # what was checked, for metrics.json `plant_source` and the report
+        self.plant_source = {
+            "modelica": source_folder(self.plant),
+            "plan": "record matches" if plant_record_of(self.plan) is not None else "no record, not checked",
+            "fmu": "record matches" if record is not None else
+            f"no record, the start values of {len(starts)} parameters match" if starts else
+            "no record, no parameter start value to compare"}
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at

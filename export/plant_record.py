@@ -1,7 +1,7 @@
 """The plant record (model/provenance.py) in the FMU's modelDescription.xml: what the FMU was exported from.
 
 Both FMUs carry the record of the plant at its declared parameter values, every parameter's value and the
-equations at the probe states, as JSON in a tool annotation, so that the co-simulation (cosim/run.py) tells an
+equations at the probe points, as JSON in a tool annotation, so that the co-simulation (cosim/run.py) tells an
 FMU exported from another version of the Modelica source, whose equations may differ where its parameters'
 start values do not:
 - FMI 2.0: `<VendorAnnotations><Tool name="longest-pitch"><PlantRecord>JSON</PlantRecord></Tool>`, after

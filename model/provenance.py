@@ -1,38 +1,50 @@
-"""The plant a plan was made for: every parameter's value and the plant's equations at fixed probe states.
+"""The plant a plan was made for: every parameter's value and the plant's equations at fixed probe points.
 
 A plan holds for the plant it was planned on only. plan.json records `plant_record(plant, p)` (planner/outputs.py,
-field `plant.record`); the co-simulation compares it with the plant it loads from the Modelica source
-(`record_differences`, cosim/plan.py) and refuses a plan made before that source changed, a mass edited or an
-equation rewritten, instead of co-simulating it against another robot and reporting the difference as the plan's
-tracking error and limit violations.
+field `plant.record`), and both FMUs the record of their plant (export/plant_record.py); the co-simulation compares
+them with the plant it loads from the Modelica source (`record_differences`, cosim/plan.py and cosim/run.py) and
+refuses a plan or an FMU made before that source changed, a mass edited or an equation rewritten, instead of
+co-simulating it against another robot and reporting the difference as the plan's tracking error and limit
+violations.
 
-Data (`plant.record` in plan.json):
+Data (`plant.record`):
 - `parameters`: the value of every parameter of the plant, by name, as the planner's dynamics used it (the
-  declared defaults with the plan's overrides and its Ks);
+  declared defaults with the plan's overrides and its Ks; an FMU's: its declared defaults);
 - `probe`: the ODE xdot = f(x, u, p) and the outputs y = h(x, u, p) (model/plant.py) at PROBE_POINTS fixed
-  states and inputs, with those parameter values, by variable name: `states`, `inputs`, `outputs` name the
-  columns of `x`, `u`, `xdot`, `y`. An edited equation changes them; a cosmetic edit (a comment, a
-  description, the order of the declarations) does not.
+  states and inputs and at the probe's own parameter values `parameters`, all by name: `states`, `inputs`,
+  `outputs` name the columns of `x`, `u`, `xdot`, `y`. An edited equation changes them; a cosmetic edit (a
+  comment, a description, the order of the declarations) does not.
 
-The probe states are the states' start values shifted by up to 0.3 (rad, rad/s for the chains here) and the
-inputs up to 5 (N m), on a fixed pattern: points where every term of the equations is non-zero, not the rest
-pose where gravity alone acts. They are written into the record, so a reader needs no copy of this rule.
+The probe points are the states' start values shifted by up to 0.3 (rad, rad/s for the chains here), the inputs
+up to 5 (N m), and every parameter moved off its value, 0 included (`probe_parameters`): where every term of the
+equations is non-zero. At the planned values the friction terms are 0 (the planner plans on a friction-free
+plant), so an edited friction law, which the realistic scenarios turn on, would pass unseen. The points are
+written into the record, so a reader needs no copy of this rule.
 """
 from __future__ import annotations
 
 import math
 import os
+from collections import Counter
 
 import numpy as np
 
 PROBE_POINTS = 3
-# the relative tolerance of the probe's comparison: the same equations agree to round-off (1e-15 relative); an
-# edited coefficient moves them by far more
+# the relative tolerance of the comparisons: the same equations agree to round-off (1e-15 relative) and a
+# parameter written with repr's 17 digits exactly; another tool may round to 15 digits; an edit moves them by far more
 PROBE_RTOL = 1e-9
 
 
 def source_folder(plant) -> str:
-    """The folder of the Modelica files the plant was translated from (for messages)."""
+    """The folder of the Modelica package that declares the plant's model (for messages): the package folder (or
+    file) of the model name's top-level package, among the files it was translated from."""
+    top = plant.name.split(".")[0]
+    for f in plant.source_files:
+        if f.stem == top and f.suffix == ".mo":     # a package in one file
+            return str(f)
+        folders = [d for d in f.parents if d.name == top]
+        if folders:                                 # the outermost folder of that name holds the package
+            return str(folders[-1])
     return os.path.commonpath([str(f.parent) for f in plant.source_files]) if plant.source_files else "?"
 
 
@@ -45,6 +57,16 @@ def probe_points(plant) -> tuple[np.ndarray, np.ndarray]:
     return x, u
 
 
+def probe_parameters(plant, p) -> np.ndarray:
+    """`p` with every parameter moved off its value, by 10 % of it plus 0.05 (in its own unit), and kept inside its
+    declared range: no term of the equations is 0 at the probe points."""
+    p = np.asarray(p, dtype=float).ravel()
+    lo = np.array([v.min for v in plant.parameters])
+    hi = np.array([v.max for v in plant.parameters])
+    moved = p + 0.1 * np.abs(p) + 0.05
+    return np.where(moved <= hi, moved, np.maximum(lo, p - 0.1 * np.abs(p) - 0.05))
+
+
 def _evaluate(plant, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     xdot = np.array([np.asarray(plant.ode(xi, ui, p)).ravel() for xi, ui in zip(x, u)])
     y = np.array([np.asarray(plant.output(xi, ui, p)).ravel() for xi, ui in zip(x, u)])
@@ -52,10 +74,11 @@ def _evaluate(plant, x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[np.nd
 
 
 def plant_record(plant, p) -> dict:
-    """plan.json's `plant.record` for the parameter vector `p` (in `plant.parameter_names` order)."""
+    """The record (module docstring) of `plant` at the parameter vector `p` (in `plant.parameter_names` order)."""
     p = np.asarray(p, dtype=float).ravel()
     x, u = probe_points(plant)
-    xdot, y = _evaluate(plant, x, u, p)
+    p_probe = probe_parameters(plant, p)
+    xdot, y = _evaluate(plant, x, u, p_probe)
     # a point outside the equations' domain (a plant of its own with a sqrt or a log) is left out: a record holds
     # finite numbers only
     keep = np.all(np.isfinite(xdot), axis=1) & np.all(np.isfinite(y), axis=1)
@@ -63,14 +86,15 @@ def plant_record(plant, p) -> dict:
     return {
         "parameters": {name: float(v) for name, v in zip(plant.parameter_names, p)},
         "probe": {"states": plant.state_names, "inputs": plant.input_names, "outputs": plant.output_names,
+                  "parameters": {name: float(v) for name, v in zip(plant.parameter_names, p_probe)},
                   "x": x.tolist(), "u": u.tolist(), "xdot": xdot.tolist(), "y": y.tolist()},
     }
 
 
 def _names(plant_names: list[str], recorded, what: str, of: str) -> list[str]:
+    """[] if `recorded` names the same variables as `plant_names` (in any order), else one problem saying how not."""
     recorded = list(recorded)
-    if sorted(recorded) == sorted(plant_names):
-        return []
+    twice = sorted(n for n, k in Counter(recorded).items() if k > 1)
     gone = [n for n in recorded if n not in plant_names]
     new = [n for n in plant_names if n not in recorded]
     said = []
@@ -78,7 +102,35 @@ def _names(plant_names: list[str], recorded, what: str, of: str) -> list[str]:
         said.append(f"{of}'s {what} {', '.join(gone)} are not the model's")
     if new:
         said.append(f"the model's {what} {', '.join(new)} are not {of}'s")
-    return ["; ".join(said)]
+    if twice:
+        said.append(f"{of} names the {what} {', '.join(twice)} more than once")
+    return ["; ".join(said)] if said else []
+
+
+def parameter_differences(plant, values: dict[str, float], skip=(), of: str = "the plan") -> list[str]:
+    """'name = declared in the model, value in `of`' for each of `values` (by parameter name; names the plant does not
+    declare are left out) that is not the plant's declared default, except those in `skip`."""
+    declared = dict(zip(plant.parameter_names, plant.parameter_vector()))
+    units = {v.name: f" {v.unit}" if v.unit else "" for v in plant.parameters}
+    out = []
+    for name, value in values.items():
+        if name in skip or name not in declared:
+            continue
+        now = declared[name]
+        if abs(value - now) > PROBE_RTOL * max(1.0, abs(value)):
+            out.append(f"{name} = {now:g}{units[name]} in the model, {value:g}{units[name]} in {of}")
+    return out
+
+
+def _numbers(table, field: str) -> dict[str, float]:
+    if not isinstance(table, dict):
+        raise ValueError(f"{field} must be an object parameter name -> value")
+    out = {}
+    for name, v in table.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f'{field}["{name}"] must be a finite number, got {v!r}')
+        out[name] = float(v)
+    return out
 
 
 def _table(probe: dict, key: str, rows: int, cols: int) -> np.ndarray:
@@ -92,35 +144,22 @@ def _table(probe: dict, key: str, rows: int, cols: int) -> np.ndarray:
     return a
 
 
-def record_differences(plant, record: dict, parameters_set: dict[str, float], of: str = "the plan") -> list[str]:
-    """What differs between the plant a plan was made for (`record`, plan.json `plant.record`) and `plant`.
+def record_differences(plant, record: dict, parameters_set=(), of: str = "the plan") -> list[str]:
+    """What differs between the plant of `record` (plan.json `plant.record`, or an FMU's) and `plant`.
 
-    `of` names the record's side in the messages ("the plan"; "the FMU" for an FMU's record, export/plant_record.py).
-
-    `parameters_set` are the values the co-simulation sets from the plan (its overrides and Ks): the other
-    parameters take the plant's declared defaults, which must be the planned values. The equations are
-    compared with the plan's own values of every parameter. [] when the plant is the planned one. A malformed
-    record is a ValueError naming the field.
+    `parameters_set` names the parameters that the co-simulation sets itself (the plan's overrides and Ks, a
+    scenario's friction and mismatch): the others take the plant's declared defaults, which must be the recorded
+    values. The equations are compared at the record's probe points. `of` names the record's side in the
+    messages ("the plan", "the FMU"). [] when the plant is the recorded one. A malformed record is a ValueError
+    naming the field.
     """
-    if not isinstance(record, dict) or not isinstance(record.get("parameters"), dict) \
-            or not isinstance(record.get("probe"), dict):
+    if not isinstance(record, dict) or not isinstance(record.get("probe"), dict):
         raise ValueError("must be an object with the objects `parameters` and `probe`")
-    values = {}
-    for name, v in record["parameters"].items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f'parameters["{name}"] must be a finite number, got {v!r}')
-        values[name] = float(v)
+    values = _numbers(record.get("parameters"), "parameters")
     problems = _names(plant.parameter_names, values, "parameters", of)
     if problems:
         return problems
-    declared = dict(zip(plant.parameter_names, plant.parameter_vector()))
-    units = {v.name: f" {v.unit}" if v.unit else "" for v in plant.parameters}
-    for name in plant.parameter_names:
-        if name in parameters_set:
-            continue
-        planned, now = values[name], declared[name]
-        if abs(planned - now) > PROBE_RTOL * max(1.0, abs(planned)):
-            problems.append(f"{name} = {now:g}{units[name]} in the model, {planned:g}{units[name]} in {of}")
+    problems = parameter_differences(plant, values, skip=set(parameters_set), of=of)
     probe = record["probe"]
     for key, names, what in (("states", plant.state_names, "states"), ("inputs", plant.input_names, "inputs"),
                              ("outputs", plant.output_names, "outputs")):
@@ -129,6 +168,9 @@ def record_differences(plant, record: dict, parameters_set: dict[str, float], of
         renamed = _names(names, probe[key], what, of)
         if renamed:     # another model's variables: nothing to compare the equations by
             return problems + renamed
+    p_probe = _numbers(probe.get("parameters"), "probe.parameters")
+    if sorted(p_probe) != sorted(plant.parameter_names):
+        raise ValueError("probe.parameters must name every parameter of the record once")
     if not isinstance(probe.get("x"), list):
         raise ValueError(f"probe.x must be a table of states (one row per probe point), got {probe.get('x')!r}")
     rows = len(probe["x"])
@@ -142,14 +184,14 @@ def record_differences(plant, record: dict, parameters_set: dict[str, float], of
     si = [probe["states"].index(n) for n in plant.state_names]
     ui = [probe["inputs"].index(n) for n in plant.input_names]
     yi = [probe["outputs"].index(n) for n in plant.output_names]
-    p = np.array([values[n] for n in plant.parameter_names])
-    xdot, y = _evaluate(plant, x[:, si], u[:, ui], p)
+    xdot, y = _evaluate(plant, x[:, si], u[:, ui], np.array([p_probe[n] for n in plant.parameter_names]))
     differ = []
     for got, rec, names, what in ((xdot, xdot_rec[:, si], plant.state_names, "state derivatives"),
                                   (y, y_rec[:, yi], plant.output_names, "outputs")):
         scale = np.maximum(1.0, np.abs(rec).max(axis=1, keepdims=True))
         off = np.abs(got - rec) / scale
-        if off.max() > PROBE_RTOL:
+        if not off.max() <= PROBE_RTOL:     # NaN where the model is not finite there: differs too
+            off = np.where(np.isfinite(off), off, np.inf)
             r, c = np.unravel_index(int(np.argmax(off)), off.shape)
             label = f"der({names[c]})" if what == "state derivatives" else names[c]
             differ.append(f"{label} at probe point {r + 1} is {got[r, c]:.9g} in the model, {rec[r, c]:.9g} in "

@@ -129,9 +129,9 @@ def test_a_malformed_record_is_refused_naming_the_field(tmp_path, plan_dir, fmu_
 
 
 @pytest.mark.parametrize("kind", ["cs", "me"])
-def test_an_fmu_of_another_version_of_the_model_is_refused(tmp_path, fmu_paths, capsys, kind):
-    """The FMU's declared start of Jr1 is not the source's: exported before the source changed (or by another
-    tool from other numbers). The parameters the session does not set would run another robot."""
+def test_an_fmu_whose_start_values_are_not_the_sources_is_refused(tmp_path, fmu_paths, capsys, kind):
+    """The FMU's declared start of Jr1 is not the source's, its record is (as in an FMU of another tool, which has
+    no record, exported from other numbers): the parameters the session does not set would run another robot."""
     stale = _rewritten_fmu(fmu_paths[kind], tmp_path / f"stale_{kind}.fmu",
                            edit_description=lambda md: re.sub(r'(name="Jr1"[^>]*>\s*<Real[^>]*start=")2.0"|'
                                                               r'(name="Jr1"[^>]*start=")2.0"',
@@ -140,7 +140,7 @@ def test_an_fmu_of_another_version_of_the_model_is_refused(tmp_path, fmu_paths, 
                       *(("--integrator", "rk4") if kind == "me" else ()))
     assert code == 2, said
     assert (f"cosim: error: FMU {stale}: its parameters' start values are not the declarations of model {MODEL} in "
-            f"{ROOT / 'modelica' / 'LWRPitch'}: Jr1 = 2.6 kg.m2 in the FMU, 2 kg.m2 in the source. The FMU was "
+            f"{ROOT / 'modelica' / 'LWRPitch'}: Jr1 = 2 kg.m2 in the model, 2.6 kg.m2 in the FMU. The FMU was "
             "exported from another version of the model: export it again") in said, said
     assert not (tmp_path / "run").exists()
 
@@ -197,8 +197,13 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
         r"\s*<VendorAnnotations>.*?</VendorAnnotations>", "", md, flags=re.S))
     code, said = _cli(capsys, synthetic_plan_dir(), bare, tmp_path / "run2")
     assert code == 0, said
+    # the parameters the run does not set itself (the synthetic plan sets its Ks, the nominal scenario none)
+    from cosim.plan import load_plan
+
+    n_unset = len(load_plant(MODEL, ROOT / "modelica").parameter_names) - len(load_plan(synthetic_plan_dir()).parameters)
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
-        "modelica": source, "plan": "no record, not checked", "fmu": "no record, its parameters' start values match"}
+        "modelica": source, "plan": "no record, not checked",
+        "fmu": f"no record, the start values of {n_unset} parameters match"}
 
 
 def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
@@ -254,9 +259,10 @@ def test_a_plan_file_edited_or_of_another_plan_is_refused(tmp_path, plan_dir, na
     lines[10] = ",".join(row)
     (d / name).write_text("\n".join(lines) + "\n")
     with pytest.raises(PlanMismatch, match=rf"^{re.escape(str(d / name))} is not the file that the planner wrote "
-                                           rf"beside {re.escape(str(d / 'plan.json'))} \(\d+ bytes, SHA-256 "
-                                           r"[0-9a-f]{12}\.\.\., plan.json files\[\"" + re.escape(name) +
-                                           r"\"\] [0-9a-f]{12}\.\.\.\): edited, or copied from another plan"):
+                                           rf"beside {re.escape(str(d / 'plan.json'))} \(it has \d+ bytes, "
+                                           r"SHA-256 [0-9a-f]{12}\.\.\.; plan.json files\[\"" + re.escape(name) +
+                                           r"\"\]: \d+ bytes, [0-9a-f]{12}\.\.\.\): edited, or copied from "
+                                           r"another plan"):
         load_plan(d)
     doc = json.loads((d / "plan.json").read_text())
     del doc["files"]
@@ -277,3 +283,66 @@ def test_a_malformed_files_entry_is_named(tmp_path, plan_dir):
         (d / "plan.json").write_text(json.dumps({**doc, "files": bad}))
         with pytest.raises(PlanMismatch, match=message):
             load_plan(d)
+
+
+def test_an_edited_friction_law_is_told_although_the_plan_has_no_friction(tmp_path):
+    """The planned friction is 0, so at the planned values the friction terms vanish: the probe moves every
+    parameter off its value (model.provenance.probe_parameters), and the law the realistic scenarios run is
+    compared too."""
+    plant = load_plant(MODEL, ROOT / "modelica")
+    record = plant_record(plant, plant.parameter_vector())
+    src = _edited_source(tmp_path / "modelica", "JointFriction.mo", "tau := b*w + fc*tanh(w/w_eps);",
+                         "tau := b*w + 1.5*fc*tanh(w/w_eps);")
+    problems = record_differences(load_plant(MODEL, src), record)
+    assert len(problems) == 1 and problems[0].startswith("its equations differ: der("), problems
+
+
+def test_parameters_the_run_sets_are_not_compared_and_names_must_be_unique():
+    """A plan with overrides (g here) sets them in the run: the source's declared g need not be the plan's.
+    A record that names a variable twice is named as such."""
+    plant = load_plant(MODEL, ROOT / "modelica")
+    record = plant_record(plant, plant.parameter_vector({"g": 9.7}))
+    assert record_differences(plant, record, {"g"}) == []
+    assert record_differences(plant, record) == ["g = 9.81 m/s2 in the model, 9.7 m/s2 in the plan"]
+    twice = copy.deepcopy(record)
+    twice["probe"]["states"][1] = twice["probe"]["states"][0]
+    s0, s1 = plant.state_names[:2]
+    assert record_differences(plant, twice, {"g"}) == [
+        f"the model's states {s1} are not the plan's; the plan names the states {s0} more than once"]
+
+
+def _edited_record(edit):
+    """A modelDescription.xml edit: the plant record's JSON passed through `edit` (a function of the dict)."""
+    def edit_description(md):
+        start = md.index("<PlantRecord>") + len("<PlantRecord>")
+        end = md.index("</PlantRecord>")
+        record = json.loads(md[start:end])
+        edit(record)
+        return md[:start] + json.dumps(record) + md[end:]
+    return edit_description
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_an_fmu_whose_record_is_of_other_numbers_is_refused_unless_the_run_sets_them(tmp_path, fmu_paths, capsys,
+                                                                                       kind):
+    """Jr1 of the FMU's record not the source's: refused by the record; Ks not the source's: the plan sets Ks, so
+    the run is the planned one and goes ahead. Without its record (the annotation removed) an FMU is checked by
+    its start values only, and the run says so."""
+    integrator = ("--integrator", "rk4") if kind == "me" else ()
+    stale = _rewritten_fmu(fmu_paths[kind], tmp_path / "jr1.fmu",
+                           edit_description=_edited_record(lambda r: r["parameters"].update({"Jr1": 2.6})))
+    code, said = _cli(capsys, synthetic_plan_dir(), stale, tmp_path / "run", *integrator)
+    assert code == 2, said
+    assert (f"cosim: error: FMU {stale} was exported from another plant than model {MODEL} as "
+            f"{ROOT / 'modelica' / 'LWRPitch'} declares it now: Jr1 = 2 kg.m2 in the model, 2.6 kg.m2 in the FMU; "
+            "export it again") in said, said
+    ks = _rewritten_fmu(fmu_paths[kind], tmp_path / "ks.fmu",
+                        edit_description=_edited_record(lambda r: r["parameters"].update({"wrist.Ks": 900.0})))
+    code, said = _cli(capsys, synthetic_plan_dir(), ks, tmp_path / "run", *integrator)
+    assert code == 0, said
+    bare = _rewritten_fmu(fmu_paths[kind], tmp_path / "bare.fmu", edit_description=lambda md: re.sub(
+        r"\s*<(VendorAnnotations|Annotations)>.*?</\1>", "", md, flags=re.S))
+    code, said = _cli(capsys, synthetic_plan_dir(), bare, tmp_path / "run3", *integrator)
+    assert code == 0, said
+    assert json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"].startswith(
+        "no record, the start values of ")
