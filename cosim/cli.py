@@ -56,6 +56,7 @@ def _run(args) -> int:
     from atomicdir import NotAResultFolder, check_replaceable
 
     from model import ParameterRangeError
+    from model.modelica_import import library_model_note
 
     # ParameterRangeError: a parameter value outside its Modelica declaration's range (a plan's or a scenario's) is
     # bad input, whichever block finds it first
@@ -98,6 +99,10 @@ def _run(args) -> int:
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
                   f"transport {session.transport_used}", file=sys.stderr, flush=True)
+        if args.modelica_dir is not None:
+            note = library_model_note(cfg.plant["model"], args.modelica_dir)
+            if note:
+                print(f"cosim: warning: {note}", file=sys.stderr)
         if cfg.scenario.bus_faults and session.transport_used == "none":
             print(f"cosim: warning: scenario '{cfg.scenario.name}' has bus_faults, which need a CAN transport "
                   "(--transport virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)

@@ -280,8 +280,11 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         # a scenario's bus faults need a CAN transport: with direct calls they were dropped without a word
         "bus_faults_applied": bool(cfg.scenario.bus_faults) and session.transport_used != "none",
         "transport_stats": transport_stats,
-        "commands_lost": int(log.command_lost.sum()),
+        "commands_lost": int(log.command_lost.sum()),     # over the whole run
         "status_lost": int(log.status_lost.sum()),
+        # the ticks up to the release (the span of `limit_violations`)
+        "commands_lost_before_release": int(log.command_lost[:k_rel].sum()),
+        "status_lost_before_release": int(log.status_lost[:k_rel].sum()),
         "plant_parameters": plant_parameters,
         "controller": {k: v for k, v in cfg.controller.items()},
         "elastic_joints": [j + 1 for j in session.elastic_joints],

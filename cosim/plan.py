@@ -573,12 +573,18 @@ def _check_planned_plant(plan: Plan, plant, where: str) -> None:
     try:
         problems = record_differences(plant, record, plan.parameters)
     except ValueError as exc:
-        raise PlanMismatch(f"{where}: plant.record {exc}") from None
+        raise PlanMismatch(f"{where}: plant.record {exc} (written by another version of the planner, or edited? "
+                           f"Plan again: make plan)") from None
     if problems:
+        from model import MODELICA_DIR
+
+        folder = Path(source_folder(plant)).parent      # the --modelica-dir that holds the package
+        given = "" if folder.resolve() == MODELICA_DIR.resolve() else f" MODELICA_DIR={folder}"
         raise PlanMismatch(
             f"{where}: the plan was made for another plant than model {plant.name} as {source_folder(plant)} declares it now: "
-            f"{'; '.join(problems)}. Plan again for this model (make plan, or python -m planner with its "
-            f"--modelica-dir), or co-simulate with the Modelica source that the plan was made from (--modelica-dir)")
+            f"{'; '.join(problems)}. Plan again for this model (make plan{given}, or make cosim{given}, which "
+            f"exports the FMUs from it too; python -m planner --modelica-dir {folder}), or co-simulate with the "
+            f"Modelica source that the plan was made from (--modelica-dir)")
 
 
 def path_variable(q: np.ndarray, psi: float, lengths: np.ndarray, z0: float = 0.0) -> np.ndarray:

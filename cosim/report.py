@@ -43,7 +43,12 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
                 f"{k} {v:.3f} deg" for k, v in after["max_tracking_error_deg"].items())))
     elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release: say so
         rows.append(("after the release", "not simulated: the plan has no braking (plan.json braking.reason)"))
-    rows.append(("lost packets", f"commands {m['commands_lost']}, status {m['status_lost']}"))
+    # over the whole run; with time after the release, how many of them before it (the span of "limit violations")
+    split = m.get("after_release") and "commands_lost_before_release" in m
+    rows.append(("lost packets", f"commands {m['commands_lost']}"
+                 + (f" ({m['commands_lost_before_release']} before the release)" if split else "")
+                 + f", status {m['status_lost']}"
+                 + (f" ({m['status_lost_before_release']} before the release)" if split else "")))
     ts = m.get("transport_stats") or {}
     if "frames_compared" in ts:     # a replay: how the replayed controller's commands compare with the log's
         rows.append(("replay of the log", f"{ts['frames_compared']} command frames compared, {ts['frames_mismatched']} "

@@ -160,7 +160,8 @@ class CosimSession:
                 problems = record_differences(self.plant, record, set_here, of="the FMU")
             except ValueError as exc:
                 raise CosimError(f"FMU {self.fmu_path}: its plant record (modelDescription.xml <PlantRecord>) "
-                                 f"{exc}") from None
+                                 f"{exc} (written by another version of the export, or edited? Export it again: "
+                                 f"make fmu)") from None
             if problems:
                 raise CosimError(
                     f"FMU {self.fmu_path} was exported from another plant than model {self.plant.name} as "

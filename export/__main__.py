@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from model import MODELICA_DIR, ModelicaError
+from model.modelica_import import library_model_note
 
 from .build import KINDS, build_fmus
 from .errors import ExportError, InputError
@@ -47,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [k for k in kinds if k not in KINDS]
         if unknown or not kinds:
             ap.error(f"--kinds: unknown kind(s) {unknown}; choose from {', '.join(KINDS)}")
+        note = library_model_note(args.model, args.modelica_dir)
+        if note:
+            print(f"warning: {note}", file=sys.stderr)
         for kind, path in build_fmus(args.model, args.out, args.modelica_dir, kinds).items():
             print(f"wrote {path} ({'FMI 3.0 Model Exchange' if kind == 'me' else 'FMI 2.0 Co-Simulation'})")
         return 0

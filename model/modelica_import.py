@@ -237,6 +237,36 @@ def _check_functions(tree, path: Path, text: str) -> None:
                 )
 
 
+def library_model_note(model_name: str, modelica_dir: Path) -> str | None:
+    """A warning when `model_name` is not defined in `modelica_dir` but in the project's modelica/, the library read
+    after it (`library_dirs`): a --modelica-dir one level too high or too low, or without the package, would otherwise
+    plan, export or co-simulate the shipped model without a word. None when the folder is modelica/ itself, defines
+    the model, or defines no model of that name at all (then loading the model fails and says so)."""
+    d = Path(modelica_dir)
+    try:
+        if not d.is_dir() or d.resolve() == MODELICA_DIR.resolve():
+            return None
+        path = model_file(model_name, d)
+        if not path.resolve().is_relative_to(MODELICA_DIR.resolve()):
+            return None
+        below = sorted(f"{sub.name}/{pkg.name}" for sub in d.iterdir() if sub.is_dir() and not _is_package(sub)
+                       for pkg in _subfolders(sub) if _is_package(pkg))
+    except (OSError, ModelicaError):
+        return None
+    top = model_name.split(".")[0]
+    hint = (f"; one folder down there is {', '.join(below[:3])}: give --modelica-dir the folder that holds the "
+            "package") if below else f"; a package of your own is a folder {top}/ with a package.mo in it"
+    return (f"--modelica-dir {d} defines no {model_name}, so the project's is used ({path}, the library read after "
+            f"that folder){hint}")
+
+
+def _subfolders(folder: Path) -> list[Path]:
+    try:
+        return [p for p in folder.iterdir() if p.is_dir()]
+    except OSError:
+        return []
+
+
 def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
     """File that defines `model_name` (package directory layout, one class per file)."""
     parts = model_name.split(".")

@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     d = r.plan["distance"]
     print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "
           f"Ks = {r.ks:.1f} N m/rad, swing {r.swing_time:.3f} s, t_e = {r.plan['release']['t_e']:.3f} s -> {a.out}")
+    for note in r.notes:
+        print(f"planner: warning: {note}", file=sys.stderr)
     b = r.plan["braking"]
     if b["enabled"] and not b["planned"]:
         print(f"planner: warning: no braking after the release: {b['reason']}"

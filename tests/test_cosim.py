@@ -225,6 +225,11 @@ def test_realistic_completes_without_nan_and_reports_degradation(realistic_runs,
     for key in ("cosim_distance_m", "distance_error_rel", "release_speed_error_rel"):
         assert math.isfinite(m[key])
     assert a.config.scenario.command_loss_rate > 0 and m["commands_lost"] == int(a.log.command_lost.sum())
+    # the summary's lost packets: the whole run's, and how many before the release (the span of its violations)
+    t_before = np.arange(a.log.ticks) * a.config.step <= m["release_time_s"] + 1e-9     # tick k at k x step
+    assert 0 < m["commands_lost_before_release"] == int(a.log.command_lost[t_before].sum()) < m["commands_lost"]
+    assert (f"commands {m['commands_lost']} ({m['commands_lost_before_release']} before the release)"
+            in dict(summary_rows(m))["lost packets"])
     # friction, mismatch and delay must show: tracking is worse than nominal
     nom = nominal_cs[0].metrics
     assert max(m["max_tracking_error_rad"].values()) > max(nom["max_tracking_error_rad"].values())

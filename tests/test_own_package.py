@@ -7,6 +7,7 @@ is the first one (the shoulder), the case that no shipped chain has.
 """
 from __future__ import annotations
 
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -319,3 +320,30 @@ def test_a_package_of_its_own_may_use_the_shipped_building_blocks(own_dir, tmp_p
     u = [1.5, -0.5]
     assert np.allclose(np.array(using.ode(x, u, using.parameter_vector())),
                        np.array(copied.ode(x, u, copied.parameter_vector())), rtol=1e-12, atol=1e-12)
+
+
+def test_a_modelica_dir_that_does_not_define_the_model_is_warned_about(own_dir, tmp_path, capsys):
+    """A --modelica-dir one folder too high, or without the package: the model comes from the project's modelica/
+    (the library read after it), which is right for `--modelica-dir /tmp` but is said, with the package found one
+    folder down; the folder that holds the package, and modelica/ itself, say nothing."""
+    from export.__main__ import main as export_main
+    from model.modelica_import import MODELICA_DIR, library_model_note
+
+    above = own_dir.parent
+    assert library_model_note(MODEL, above) is None      # not defined anywhere: loading fails and says so
+    copy_root = tmp_path / "work"
+    shutil.copytree(PROJECT_DIR / "modelica", copy_root / "mymo")
+    note = library_model_note("LWRPitch.LWR4PlusPitch", copy_root)
+    assert note == (f"--modelica-dir {copy_root} defines no LWRPitch.LWR4PlusPitch, so the project's is used "
+                    f"({MODELICA_DIR / 'LWRPitch' / 'LWR4PlusPitch.mo'}, the library read after that folder); one "
+                    "folder down there is mymo/LWRPitch: give --modelica-dir the folder that holds the package")
+    (tmp_path / "empty").mkdir()
+    assert library_model_note("LWRPitch.LWR4PlusPitch", tmp_path / "empty").endswith(
+        "; a package of your own is a folder LWRPitch/ with a package.mo in it")
+    for folder in (copy_root / "mymo", MODELICA_DIR, Path("modelica")):
+        assert library_model_note("LWRPitch.LWR4PlusPitch", folder) is None, folder
+    assert library_model_note(MODEL, own_dir) is None
+    # the export's CLI prints it and builds (the planner's and the co-simulation's print it the same way)
+    assert export_main(["--model", "LWRPitch.LWR4PlusPitch", "--modelica-dir", str(copy_root), "--out",
+                        str(tmp_path / "fmus"), "--kinds", "cs"]) == 0
+    assert capsys.readouterr().err == f"warning: {note}\n"
