@@ -17,6 +17,9 @@ from pathlib import Path
 def main(argv: list[str]) -> int:
     here = Path(__file__).resolve().parent
     names = sorted(p.stem for p in here.glob("bench_*.py"))
+    if any(a in ("-h", "--help") for a in argv):
+        print(f"{__doc__.strip()}\n\nnames: {', '.join(n[len('bench_'):] for n in names)} (default: all)")
+        return 0
     if argv:
         wanted = [a if a.startswith("bench_") else f"bench_{a}" for a in argv]
         unknown = [w for w in wanted if w not in names]

@@ -94,6 +94,7 @@ class Plan:
     pitch_samples: int | None = None  # the samples up to the release (trajectory.csv's); the rest are braking.csv's
     parameters_field: str = "parameters"  # the plan.json field the parameters were read from (for messages)
     payload: dict | None = None  # {"parameter", "mass"}: what leaves the arm at the release (plan.json release.payload)
+    files_checked: list[str] | None = None  # the CSVs found to be the planner's (plan.json files); None: no digests
 
     @property
     def n_joints(self) -> int:
@@ -306,13 +307,15 @@ def _check_sample_rate(t: np.ndarray, raw: dict, tc: Path, pj: Path, controller_
                            f"(expected {grid[k]:.9g} s; {off.size} such rows): samples missing or edited? ({need})")
 
 
-def _check_file_digests(directory: Path, raw: dict, where: str) -> None:
+def _check_file_digests(directory: Path, raw: dict, where: str) -> list[str] | None:
     """plan.json `files` (planner/outputs.py): each CSV listed must be the file the planner wrote and verified, byte
     for byte (SHA-256). One edited, or copied in from another plan, would be played with this plan.json's release
-    time, planned distance and limits. A plan without `files` (another tool's, the synthetic plan) is not checked."""
+    time, planned distance and limits. A plan without `files` (another tool's, the synthetic plan) is not checked.
+    Returns the names checked, None without `files`."""
     files = raw.get("files")
     if files is None:
-        return
+        return None
+    checked = []
     if not isinstance(files, dict):
         raise PlanMismatch(f"{where}: field files must be an object file name -> {{\"sha256\", \"bytes\"}}, got {_show(files)}")
     for name, entry in files.items():
@@ -322,6 +325,7 @@ def _check_file_digests(directory: Path, raw: dict, where: str) -> None:
         path = directory / name
         if not path.is_file():
             continue        # a braking.csv that plan.json does not use is not read; one it uses is named as missing
+        checked.append(name)
         data = path.read_bytes()
         digest = hashlib.sha256(data).hexdigest()
         if digest != entry["sha256"].lower():
@@ -332,6 +336,7 @@ def _check_file_digests(directory: Path, raw: dict, where: str) -> None:
                 f"edited, or copied from another plan, it would be played with this plan's release time, distance "
                 f"and limits. Plan again (make plan); to co-simulate an edited trajectory all the same, delete the "
                 f"`files` entry of plan.json")
+    return checked
 
 
 def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str], t_plan: np.ndarray):
@@ -402,7 +407,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     _check_format(raw, where)          # before any field: another format's fields may mean something else
     for key in ("release", "timing", "limits"):       # their fields are read below ("plant" may be the model name)
         _object(raw, key, where)
-    _check_file_digests(directory, raw, where)
+    files_checked = _check_file_digests(directory, raw, where)
     try:
         df = pd.read_csv(tc)
     except Exception as exc:  # noqa: BLE001 - any parse failure of the CSV is a broken plan
@@ -495,6 +500,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
         limits=_limits(raw, n, len(motors), where), raw=raw, parameters_field=params_key,
     )
     plan.payload = _payload(rel.get("payload"), where)
+    plan.files_checked = files_checked
     if "segment" in cols:
         plan.swing = np.r_[df["segment"].to_numpy() == "swing", np.zeros(len(t) - n_trajectory, bool)]
     plan.pitch_samples = n_trajectory

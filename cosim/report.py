@@ -13,13 +13,17 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         ("transport", m["transport"]),
         # the Modelica source read, and whether the plan and the FMU were made from it (cosim/run.py)
         *([("plant source", f"{m['plant_source']['modelica']} (plan: {m['plant_source']['plan']}; FMU: "
-                            f"{m['plant_source']['fmu']})")] if m.get("plant_source") else []),
+                            f"{m['plant_source']['fmu']})"),
+           ("plan files", m["plant_source"].get("plan_files", "-"))] if m.get("plant_source") else []),
         ("planned distance", f"{m['planned_distance_m']:.4f} m"),
         *([("planned release, same ball model", f"{m['planned_distance_same_ball_model_m']:.4f} m")]
           if m['planned_distance_same_ball_model_m'] != m['planned_distance_m'] else []),
         ("co-simulated distance", f"{m['cosim_distance_m']:.4f} m"),
         ("distance error", f"{100 * m['distance_error_rel']:+.3f} %"),
-        ("release time", f"{m['release_time_s']:.4f} s ({m['release_mode']})"),
+        # [run] release: at the plan's t_e, or when theta reaches the plan's theta_e
+        ("release time", f"{m['release_time_s']:.4f} s ("
+                         + ("at the planned t_e" if m["release_mode"] == "time" else
+                            "when theta reached theta_e" if m["release_mode"] == "theta" else m["release_mode"]) + ")"),
         ("release speed error", f"{100 * m['release_speed_error_rel']:+.3f} %"),
     ]
     pay = m.get("payload")

@@ -179,6 +179,8 @@ class CosimSession:
         self.plant_source = {
             "modelica": source_folder(self.plant),
             "plan": "record matches" if plant_record_of(self.plan) is not None else "no record, not checked",
+            "plan_files": (f"{' and '.join(self.plan.files_checked)}, as the planner wrote them" if self.plan.files_checked
+                           else "no digests, not checked"),
             "fmu": "record matches" if record is not None else
             f"no record, the start values of {len(starts)} parameters match" if starts else
             "no record, no parameter start value to compare"}

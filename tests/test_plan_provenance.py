@@ -190,9 +190,11 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     assert code == 0, said
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     source = str(ROOT / "modelica" / "LWRPitch")
-    assert m["plant_source"] == {"modelica": source, "plan": "record matches", "fmu": "record matches"}
-    assert f"| plant source | {source} (plan: record matches; FMU: record matches) |" in \
-        (tmp_path / "run" / "report.md").read_text()
+    assert m["plant_source"] == {"modelica": source, "plan": "record matches", "fmu": "record matches",
+                                 "plan_files": "trajectory.csv and braking.csv, as the planner wrote them"}
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert f"| plant source | {source} (plan: record matches; FMU: record matches) |" in report
+    assert "| plan files | trajectory.csv and braking.csv, as the planner wrote them |" in report
     bare = _rewritten_fmu(fmu_paths["cs"], tmp_path / "bare.fmu", edit_description=lambda md: re.sub(
         r"\s*<VendorAnnotations>.*?</VendorAnnotations>", "", md, flags=re.S))
     code, said = _cli(capsys, synthetic_plan_dir(), bare, tmp_path / "run2")
@@ -203,7 +205,7 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     n_unset = len(load_plant(MODEL, ROOT / "modelica").parameter_names) - len(load_plan(synthetic_plan_dir()).parameters)
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
         "modelica": source, "plan": "no record, not checked",
-        "fmu": f"no record, the start values of {n_unset} parameters match"}
+        "fmu": f"no record, the start values of {n_unset} parameters match", "plan_files": "no digests, not checked"}
 
 
 def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
