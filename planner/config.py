@@ -135,6 +135,24 @@ def _default(section: str, key: str):
     return _DEFAULTS.value(section, key)
 
 
+# the fields that describe the robot, which no default fills (`_default`)
+REQUIRED_FIELDS = (("plant", "stiffness_parameter"), ("limits", "q_min_deg"), ("limits", "q_max_deg"),
+                   ("limits", "qd_max_deg_s"), ("limits", "motor_q_min_deg"), ("limits", "motor_q_max_deg"),
+                   ("limits", "motor_qd_max_deg_s"), ("limits", "tau_max"), ("limits", "tau_rate_max"))
+
+
+def _check_required(raw: dict, src: str) -> None:
+    """Every required field left out, named in one message (one at a time, a config of a few lines took a run
+    per field)."""
+    missing = [(s, k) for s, k in REQUIRED_FIELDS if not isinstance(raw.get(s), dict) or k not in raw[s]]
+    if not missing:
+        return
+    said = " and ".join(f"{', '.join(repr(k) for s2, k in missing if s2 == s)} of [{s}]"
+                        for s in dict.fromkeys(s for s, _ in missing))
+    raise PlanError(f"{src}: missing field{'s' if len(missing) > 1 else ''} {said}: they describe the robot, so no "
+                    f"default fills them; {DEFAULT_CONFIG} has the LWR4+'s, to copy and edit")
+
+
 def _get(d: dict, key: str, where: str, kind, default=None, required=False):
     if key not in d:
         if required:
@@ -174,6 +192,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     for sec in sorted(known & set(raw)):
         # a misspelt field would silently take its default: the fields are the default config's
         check_fields(raw[sec], _DEFAULTS.fields(sec), f"{src} [{sec}]", PlanError, DEFAULT_CONFIG.name)
+    _check_required(raw, src)
     pl = raw.get("plant", {})
     lim = raw.get("limits", {})
     rel = raw.get("release", {})

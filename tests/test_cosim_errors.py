@@ -592,6 +592,11 @@ def test_sections_whose_every_field_has_a_default_may_be_left_out(tmp_path):
     short.write_text(re.sub(r"^\[controller\]\n(?:(?!\[).*\n)*", "", text, count=1, flags=re.M))
     with pytest.raises(Exception, match=r"section \[controller\] is missing"):
         load_config(short)
+    # all of them at once
+    short.write_text("[run]\nstep = 0.001\n")
+    with pytest.raises(Exception, match=r"sections \[plant\], \[controller\], \[scenarios\] are missing: they "
+                                        r"describe the robot, its FMU and the scenarios, so no default fills them"):
+        load_config(short)
 
 
 def test_an_integrator_that_does_not_apply_to_the_fmu_is_refused(tmp_path, synplan, fmu_paths, capsys):

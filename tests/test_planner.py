@@ -1190,6 +1190,11 @@ def test_fields_left_out_take_the_default_config_values(base_cfg):
     with pytest.raises(PlanError, match="missing field 'tau_max'"):
         load_config({"plant": {"stiffness_parameter": "wrist.Ks"},
                      "limits": {k: v for k, v in base_cfg["limits"].items() if k != "tau_max"}})
+    # every one left out is named at once (a config of a few lines took a run per field)
+    with pytest.raises(PlanError, match=r"<dict config>: missing fields 'stiffness_parameter' of \[plant\] and "
+                                        r"'q_min_deg', 'q_max_deg', .*'tau_rate_max' of \[limits\]: they describe "
+                                        r"the robot, so no default fills them; \S+lwr4plus.toml has the LWR4\+'s"):
+        load_config({"release": {"psi_deg": 30.0}})
 
 
 def test_a_z_min_above_a_joints_reach_fails_in_stage_1_naming_the_joint(base_cfg):
