@@ -206,8 +206,10 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     if not all(isinstance(b, bool) for b in ctrl["compliant"]):
         raise ConfigError(f"{path}: [controller] compliant must be a list of true/false")
     for i, (k, xi) in enumerate(zip(ctrl["stiffness"], ctrl["damping_ratio"])):
-        _number(path, "controller", f"stiffness[{i}]", k, 0.0, 5000.0)  # public descriptions: 0..5000 N.m/rad
-        _number(path, "controller", f"damping_ratio[{i}]", xi, 0.0, 1.0)
+        # the index counts from 0 and the joints from 1: the link coordinate named with it
+        of = f" (of {ctrl['link_coordinates'][i]})"
+        _number(path, "controller", f"stiffness[{i}]{of}", k, 0.0, 5000.0)  # public descriptions: 0..5000 N.m/rad
+        _number(path, "controller", f"damping_ratio[{i}]{of}", xi, 0.0, 1.0)
     for i, c in enumerate(ctrl["compliant"]):
         if c and ctrl["stiffness"][i] != 0:
             raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper IV.A)")

@@ -317,7 +317,8 @@ def _limits(lim: dict, where: str) -> Limits:
             raise PlanError(f"{where}: '{name}' has {len(getattr(limits, name))} entries, q_min_deg has {n}")
     for i in range(n):
         if not limits.q_min[i] < limits.q_max[i]:
-            raise PlanError(f"{where}: q_min_deg[{i}] >= q_max_deg[{i}] (empty position range, infeasible limits)")
+            raise PlanError(f"{where}: q_min_deg[{i}] >= q_max_deg[{i}] (joint {i + 1}: empty position range, infeasible "
+                            "limits)")
     if limits.motor_q_min >= limits.motor_q_max:
         raise PlanError(f"{where}: motor_q_min_deg >= motor_q_max_deg (infeasible limits)")
     for name, field_name, scale in (("qd_max", "qd_max_deg_s", 180 / math.pi), ("tau_max", "tau_max", 1.0),
@@ -327,7 +328,8 @@ def _limits(lim: dict, where: str) -> Limits:
                             f"{[round(x * scale, 9) for x in getattr(limits, name)]}")
     if limits.motor_qd_max <= 0:
         raise PlanError(f"{where}: motor_qd_max_deg_s must be > 0 (infeasible limits)")
-    fast = [f"qd_max_deg_s[{i}] = {x / deg:g}" for i, x in enumerate(limits.qd_max) if x > MAX_JOINT_SPEED]
+    fast = [f"qd_max_deg_s[{i}] (joint {i + 1}) = {x / deg:g}" for i, x in enumerate(limits.qd_max)
+            if x > MAX_JOINT_SPEED]
     fast += [f"motor_qd_max_deg_s = {limits.motor_qd_max / deg:g}"] if limits.motor_qd_max > MAX_JOINT_SPEED else []
     if fast:
         # no joint's (the LWR4+'s are 110-184 deg/s); 1e300 deg/s is no bound for IPOPT, whose iterates then
