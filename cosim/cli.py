@@ -92,6 +92,10 @@ def _run(args) -> int:
             raise ConfigError(f"{where} is a Co-Simulation FMU's own integration, but {args.fmu} is not one: choose "
                               "rk4, rk4-python or cvode for a Model Exchange FMU")
         t0 = time.perf_counter()
+        # before the session: a plan made for the folder's model is then refused as made for another plant
+        note = library_model_note(cfg.plant["model"], args.modelica_dir) if args.modelica_dir is not None else None
+        if note:
+            print(f"cosim: warning: {note}", file=sys.stderr)
         if cfg.progress:
             print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)
         session = CosimSession(cfg, args.plan, args.fmu, modelica_dir=args.modelica_dir)
@@ -99,10 +103,6 @@ def _run(args) -> int:
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
                   f"transport {session.transport_used}", file=sys.stderr, flush=True)
-        if args.modelica_dir is not None:
-            note = library_model_note(cfg.plant["model"], args.modelica_dir)
-            if note:
-                print(f"cosim: warning: {note}", file=sys.stderr)
         if cfg.scenario.bus_faults and session.transport_used == "none":
             print(f"cosim: warning: scenario '{cfg.scenario.name}' has bus_faults, which need a CAN transport "
                   "(--transport virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)

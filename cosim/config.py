@@ -170,9 +170,11 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, str(path), ConfigError, kind="section")
     missing = [sec for sec in ("plant", "controller", "scenarios") if sec not in raw]
     if missing:     # all of them in one message: one at a time, a config of a few lines took a run per section
-        raise ConfigError(f"{path}: section{'s' if len(missing) > 1 else ''} {', '.join(f'[{s}]' for s in missing)} "
-                          f"{'are' if len(missing) > 1 else 'is'} missing: they describe the robot, its FMU and the "
-                          f"scenarios, so no default fills them; {DEFAULT_CONFIG} has the LWR4+'s, to copy and edit")
+        one = len(missing) == 1
+        raise ConfigError(f"{path}: section{'' if one else 's'} {', '.join(f'[{s}]' for s in missing)} "
+                          f"{'is' if one else 'are'} missing: the sections [plant], [controller] and [scenarios] "
+                          f"describe the robot, its FMU and the scenarios, so no default fills them; {DEFAULT_CONFIG} "
+                          "has the LWR4+'s, to copy and edit")
     for sec in ("run", "ball"):     # every field of these has a default (DEFAULT_CONFIG)
         raw.setdefault(sec, {})
     run, plant, ctrl, ball = raw["run"], raw["plant"], raw["controller"], raw["ball"]

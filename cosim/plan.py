@@ -582,15 +582,29 @@ def _check_planned_plant(plan: Plan, plant, where: str) -> None:
         raise PlanMismatch(f"{where}: plant.record {exc} (written by another version of the planner, or edited? "
                            f"Plan again: make plan)") from None
     if problems:
-        from model import MODELICA_DIR
-
-        folder = Path(source_folder(plant)).parent      # the --modelica-dir that holds the package
-        given = "" if folder.resolve() == MODELICA_DIR.resolve() else f" MODELICA_DIR={folder}"
         raise PlanMismatch(
             f"{where}: the plan was made for another plant than model {plant.name} as {source_folder(plant)} declares it now: "
-            f"{'; '.join(problems)}. Plan again for this model (make plan{given}, or make cosim{given}, which "
-            f"exports the FMUs from it too; python -m planner --modelica-dir {folder}), or co-simulate with the "
+            f"{'; '.join(problems)}. Plan again for this model: {_plan_again(plan, plant)}; or co-simulate with the "
             f"Modelica source that the plan was made from (--modelica-dir)")
+
+
+def _plan_again(plan: Plan, plant) -> str:
+    """The commands that plan `plan` again from the Modelica source `plant` was read from, into its own folder."""
+    import shlex
+
+    from model import MODELICA_DIR
+
+    folder = Path(source_folder(plant)).parent      # the --modelica-dir that holds the package
+    section = plan.raw.get("config")
+    src = section.get("source") if isinstance(section, dict) else None
+    config = shlex.quote(src) if isinstance(src, str) and src and not src.startswith("<") else "CONFIG"
+    out = shlex.quote(str(plan.directory))
+    make = ["make cosim"] + ([] if folder.resolve() == MODELICA_DIR.resolve() else [f"MODELICA_DIR={shlex.quote(str(folder))}"])
+    make += [] if plant.name == "LWRPitch.LWR4PlusPitch" else [f"MODEL={plant.name}"]    # the Makefile's default
+    make += [f"PLAN_CONFIG={config}", f"PLAN_DIR={out}"]
+    said = (f"python -m planner --config {config} --modelica-dir {shlex.quote(str(folder))} --out {out} (or "
+            f"{' '.join(make)}, which exports the FMUs from that source too)")
+    return said + ("; CONFIG: the planner config it was made with" if config == "CONFIG" else "")
 
 
 def path_variable(q: np.ndarray, psi: float, lengths: np.ndarray, z0: float = 0.0) -> np.ndarray:

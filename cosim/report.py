@@ -48,7 +48,8 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release: say so
         rows.append(("after the release", "not simulated: the plan has no braking (plan.json braking.reason)"))
     # over the whole run; with time after the release, how many of them before it (the span of "limit violations")
-    split = m.get("after_release") and "commands_lost_before_release" in m
+    split = "commands_lost_before_release" in m and (m["commands_lost_before_release"], m["status_lost_before_release"]) \
+        != (m["commands_lost"], m["status_lost"])
     rows.append(("lost packets", f"commands {m['commands_lost']}"
                  + (f" ({m['commands_lost_before_release']} before the release)" if split else "")
                  + f", status {m['status_lost']}"

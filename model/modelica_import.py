@@ -243,17 +243,20 @@ def library_model_note(model_name: str, modelica_dir: Path) -> str | None:
     plan, export or co-simulate the shipped model without a word. None when the folder is modelica/ itself, defines
     the model, or defines no model of that name at all (then loading the model fails and says so)."""
     d = Path(modelica_dir)
+    parts = model_name.split(".")
+    top = parts[0]
     try:
         if not d.is_dir() or d.resolve() == MODELICA_DIR.resolve():
             return None
         path = model_file(model_name, d)
-        if not path.resolve().is_relative_to(MODELICA_DIR.resolve()):
+        # the library's file of exactly this name (model_file also finds a class of that last name elsewhere), and
+        # not one reached through the given folder (a link to the library's package there is the folder's own)
+        if path.is_relative_to(d) or path.resolve() != MODELICA_DIR.resolve().joinpath(*parts[:-1], parts[-1] + ".mo"):
             return None
         below = sorted(f"{sub.name}/{pkg.name}" for sub in d.iterdir() if sub.is_dir() and not _is_package(sub)
-                       for pkg in _subfolders(sub) if _is_package(pkg))
+                       for pkg in _subfolders(sub) if pkg.name == top and _is_package(pkg))
     except (OSError, ModelicaError):
         return None
-    top = model_name.split(".")[0]
     hint = (f"; one folder down there is {', '.join(below[:3])}: give --modelica-dir the folder that holds the "
             "package") if below else f"; a package of your own is a folder {top}/ with a package.mo in it"
     return (f"--modelica-dir {d} defines no {model_name}, so the project's is used ({path}, the library read after "

@@ -42,9 +42,11 @@ def source_folder(plant) -> str:
     for f in plant.source_files:
         if f.stem == top and f.suffix == ".mo":     # a package in one file
             return str(f)
-        folders = [d for d in f.parents if d.name == top]
-        if folders:                                 # the outermost folder of that name holds the package
-            return str(folders[-1])
+        root = f.parent     # up through the folders that are packages (hold a package.mo): the package's own root,
+        while (root.parent / "package.mo").is_file():   # not an outer folder of the same name (.../LWRPitch/modelica/)
+            root = root.parent
+        if root.name == top and (root / "package.mo").is_file():
+            return str(root)
     return os.path.commonpath([str(f.parent) for f in plant.source_files]) if plant.source_files else "?"
 
 

@@ -9,6 +9,22 @@ from .config import DEFAULT_CONFIG
 from .errors import PlanError
 
 
+def _warn_if_library_model(config: str, modelica_dir: str) -> None:
+    """Before planning (minutes): a --modelica-dir that does not define the config's model
+    (model.modelica_import.library_model_note). A config that cannot be read is left to plan(), which says why."""
+    from model.modelica_import import library_model_note
+
+    from .config import load_config
+
+    try:
+        model = load_config(config).model
+    except PlanError:
+        return
+    note = library_model_note(model, modelica_dir)
+    if note:
+        print(f"planner: warning: {note}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m planner", description="Longest-pitch planner (Kolyubin and Shiriaev)")
     ap.add_argument("--config", default=str(DEFAULT_CONFIG), help="planner TOML (default: %(default)s)")
@@ -18,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true", help="silence IPOPT's progress output")
     a = ap.parse_args(argv)
     from .api import plan
+    if a.modelica_dir is not None:
+        _warn_if_library_model(a.config, a.modelica_dir)
     try:
         # within sigterm_as_interrupt: a `kill` cleans up
         r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)
@@ -34,8 +52,6 @@ def main(argv=None) -> int:
     d = r.plan["distance"]
     print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "
           f"Ks = {r.ks:.1f} N m/rad, swing {r.swing_time:.3f} s, t_e = {r.plan['release']['t_e']:.3f} s -> {a.out}")
-    for note in r.notes:
-        print(f"planner: warning: {note}", file=sys.stderr)
     b = r.plan["braking"]
     if b["enabled"] and not b["planned"]:
         print(f"planner: warning: no braking after the release: {b['reason']}"

@@ -40,7 +40,6 @@ class PlanResult:
     onset: object = None          # charging.OnsetSegment (the onset/charging segment from the held pose)
     swing: object = None          # stage2.SwingSolution (the VHC swing)
     braking: object = None        # braking.BrakingSegment (after the release, to rest); None: off or none found
-    notes: list = field(default_factory=list)   # warnings for the CLI (model.modelica_import.library_model_note)
 
 
 def _check_out_dir(out_dir) -> None:
@@ -67,7 +66,6 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
     """`plan` in turn: the config, the plant and the checks that fail before any solve; the search of section
     II.B (`k_search.KSearch`); plan.json's contents, the outputs and the `PlanResult`."""
     from model import MODELICA_DIR, ModelicaError, ParameterRangeError, load_plant
-    from model.modelica_import import library_model_note
 
     from .charging import check_held_pose
     from .dynamics import build_dynamics
@@ -142,7 +140,6 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
         config=cfg, plant_name=plant.name, parameters=params, release=plan_dict["release"], d_opt=st1.d_opt,
         distance=plan_dict["distance"]["planned"], ks=sw.ks, swing_time=plan_dict["timing"]["swing_duration"],
         trajectory=traj.frame, plan=plan_dict, timings=timings, onset=onset, swing=sw, braking=braking,
-        notes=[n for n in (library_model_note(cfg.model, modelica_dir),) if n],
     )
 
 

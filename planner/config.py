@@ -149,8 +149,10 @@ def _check_required(raw: dict, src: str) -> None:
         return
     said = " and ".join(f"{', '.join(repr(k) for s2, k in missing if s2 == s)} of [{s}]"
                         for s in dict.fromkeys(s for s, _ in missing))
-    raise PlanError(f"{src}: missing field{'s' if len(missing) > 1 else ''} {said}: they describe the robot, so no "
-                    f"default fills them; {DEFAULT_CONFIG} has the LWR4+'s, to copy and edit")
+    one = len(missing) == 1
+    raise PlanError(f"{src}: missing field{'' if one else 's'} {said}: {'it describes' if one else 'they describe'} the "
+                    f"robot, so no default fills {'it' if one else 'them'}; {DEFAULT_CONFIG} has the LWR4+'s, to copy "
+                    "and edit")
 
 
 def _get(d: dict, key: str, where: str, kind, default=None, required=False):

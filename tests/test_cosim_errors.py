@@ -594,8 +594,9 @@ def test_sections_whose_every_field_has_a_default_may_be_left_out(tmp_path):
         load_config(short)
     # all of them at once
     short.write_text("[run]\nstep = 0.001\n")
-    with pytest.raises(Exception, match=r"sections \[plant\], \[controller\], \[scenarios\] are missing: they "
-                                        r"describe the robot, its FMU and the scenarios, so no default fills them"):
+    with pytest.raises(Exception, match=r"sections \[plant\], \[controller\], \[scenarios\] are missing: the "
+                                        r"sections \[plant\], \[controller\] and \[scenarios\] describe the robot, "
+                                        r"its FMU and the scenarios, so no default fills them"):
         load_config(short)
 
 

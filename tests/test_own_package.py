@@ -322,7 +322,7 @@ def test_a_package_of_its_own_may_use_the_shipped_building_blocks(own_dir, tmp_p
                        np.array(copied.ode(x, u, copied.parameter_vector())), rtol=1e-12, atol=1e-12)
 
 
-def test_a_modelica_dir_that_does_not_define_the_model_is_warned_about(own_dir, tmp_path, capsys):
+def test_a_modelica_dir_that_does_not_define_the_model_is_warned_about(own_dir, tmp_path, capsys, monkeypatch):
     """A --modelica-dir one folder too high, or without the package: the model comes from the project's modelica/
     (the library read after it), which is right for `--modelica-dir /tmp` but is said, with the package found one
     folder down; the folder that holds the package, and modelica/ itself, say nothing."""
@@ -340,10 +340,40 @@ def test_a_modelica_dir_that_does_not_define_the_model_is_warned_about(own_dir, 
     (tmp_path / "empty").mkdir()
     assert library_model_note("LWRPitch.LWR4PlusPitch", tmp_path / "empty").endswith(
         "; a package of your own is a folder LWRPitch/ with a package.mo in it")
+    monkeypatch.chdir(PROJECT_DIR)      # "modelica", as the Makefile passes it
     for folder in (copy_root / "mymo", MODELICA_DIR, Path("modelica")):
         assert library_model_note("LWRPitch.LWR4PlusPitch", folder) is None, folder
     assert library_model_note(MODEL, own_dir) is None
+    # a name that the library does not define either (the export then fails saying so), a link to the library's
+    # package (the folder's own), another package one folder down (not named as the model's)
+    assert library_model_note("Nope.LWR4PlusPitch", tmp_path / "empty") is None
+    (tmp_path / "linked").mkdir()
+    (tmp_path / "linked" / "LWRPitch").symlink_to(MODELICA_DIR / "LWRPitch")
+    assert library_model_note("LWRPitch.LWR4PlusPitch", tmp_path / "linked") is None
+    shutil.copytree(own_dir / "MyArms", copy_root / "other" / "MyArms")
+    assert "other/MyArms" not in library_model_note("LWRPitch.LWR4PlusPitch", copy_root)
     # the export's CLI prints it and builds (the planner's and the co-simulation's print it the same way)
     assert export_main(["--model", "LWRPitch.LWR4PlusPitch", "--modelica-dir", str(copy_root), "--out",
                         str(tmp_path / "fmus"), "--kinds", "cs"]) == 0
     assert capsys.readouterr().err == f"warning: {note}\n"
+
+
+def test_the_planner_and_the_cosim_cli_warn_before_they_work(tmp_path, capsys):
+    """The warning comes first: the planner's before it plans (minutes), the co-simulation's before the plan is
+    read (a plan of the folder's model is then refused as made for another plant, which alone would mislead)."""
+    from cosim.cli import main as cosim_main
+    from planner.__main__ import main as planner_main
+
+    (tmp_path / "empty").mkdir()
+    out = tmp_path / "out_is_a_file"
+    out.write_text("not a plan folder")      # plan() refuses it at once, after the warning
+    assert planner_main(["--config", str(PROJECT_DIR / "planner" / "configs" / "lwr4plus.toml"), "--modelica-dir",
+                         str(tmp_path / "empty"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"planner: warning: --modelica-dir {tmp_path / 'empty'} defines no LWRPitch.LWR4PlusPitch"), err
+    assert "planner: error: --out" in err
+    assert cosim_main(["--config", str(PROJECT_DIR / "cosim" / "configs" / "default.toml"), "--plan",
+                       str(tmp_path / "no_plan"), "--fmu", str(tmp_path / "no.fmu"), "--out", str(tmp_path / "run"),
+                       "--modelica-dir", str(tmp_path / "empty"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"cosim: warning: --modelica-dir {tmp_path / 'empty'} defines no LWRPitch.LWR4PlusPitch"), err

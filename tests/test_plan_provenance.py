@@ -73,8 +73,13 @@ def test_a_plan_made_before_the_model_changed_is_refused(tmp_path, plan_dir, fmu
     assert code == 2, said
     assert re.search(r"cosim: error: \S+plan.json: the plan was made for another plant than model "
                      rf"{MODEL} as {re.escape(str(src / 'LWRPitch'))} declares it now: " + message, said), said
-    assert "Plan again for this model" in said and "Traceback" not in said
-    assert not (tmp_path / "run").exists()
+    # the commands that plan it again from that source, into the plan's folder, with its config
+    source = json.loads((plan_dir / "plan.json").read_text())["config"]["source"]
+    config = "CONFIG" if source.startswith("<") else source
+    assert (f"Plan again for this model: python -m planner --config {config} --modelica-dir {src} --out {plan_dir} "
+            f"(or make cosim MODELICA_DIR={src} PLAN_CONFIG={config} PLAN_DIR={plan_dir}, which exports the FMUs from "
+            "that source too)") in said, said
+    assert "Traceback" not in said and not (tmp_path / "run").exists()
 
 
 def test_an_edit_that_changes_no_equation_keeps_the_plan(tmp_path, plan_dir):
