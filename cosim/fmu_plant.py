@@ -211,17 +211,15 @@ class PlantSide:
     def plant_record(self) -> dict | None:
         """The record of the plant this FMU was exported from (export/plant_record.py, model/provenance.py), None
         for an FMU without one (another tool's); FmuError if it is there but unreadable."""
-        import zipfile
-
-        from lxml import etree
-
+        from export.errors import ExportError
         from export.plant_record import read_record
+        from export.verify import open_fmu
 
-        try:
-            with zipfile.ZipFile(self.path) as zf:
-                root = etree.fromstring(zf.read("modelDescription.xml"))
+        try:    # the export's own reader, as description_error's
+            zf, root = open_fmu(self.path)
+            zf.close()
             return read_record(root)
-        except (OSError, KeyError, zipfile.BadZipFile, etree.XMLSyntaxError, ValueError) as exc:
+        except (ExportError, ValueError) as exc:
             raise FmuError(f"FMU {self.path}: its plant record cannot be read: {exc}") from None
 
     def check_tunable(self, names: list[str]) -> None:

@@ -152,6 +152,7 @@ class CosimSession:
         sc = self.config.scenario
         fixed = self.config.plant.get("fmu_parameters", {})
         names = self.config.plant.get("parameter_names", {})
+        # the names plant_parameters() sets (its values are checked there, at the run), and the FMU-fixed ones
         set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch) \
             | {n for n in self.plant.parameter_names if names.get(n, n) in fixed}
         record = self.plant_side.plant_record()
