@@ -155,10 +155,10 @@ def _check_required(raw: dict, src: str) -> None:
                     "and edit")
 
 
-def _get(d: dict, key: str, where: str, kind, default=None, required=False):
+def _get(d: dict, key: str, where: str, kind, default=None):
+    """`d[key]` checked to be of `kind`, or `default` if it is left out (the REQUIRED_FIELDS are there:
+    _check_required)."""
     if key not in d:
-        if required:
-            raise PlanError(f"{where}: missing field '{key}'")
         return default
     val = d[key]
     if kind is float and isinstance(val, int) and not isinstance(val, bool):
@@ -235,7 +235,7 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     c = PlannerConfig(
         source=src,
         model=_field("plant", "model", str),
-        stiffness_parameter=_get(pl, "stiffness_parameter", w("plant"), str, required=True),
+        stiffness_parameter=_get(pl, "stiffness_parameter", w("plant"), str),
         gravity_parameter=_field("plant", "gravity_parameter", str),
         # not from the default config: another plant need not have its payload parameter
         payload_parameter=_get(pl, "payload_parameter", w("plant"), str, default=""),
@@ -303,14 +303,14 @@ def _limits(lim: dict, where: str) -> Limits:
     a limit <= 0 is an infeasible limit, named."""
     deg = math.pi / 180
     limits = Limits(
-        q_min=[x * deg for x in _get(lim, "q_min_deg", where, list, required=True)],
-        q_max=[x * deg for x in _get(lim, "q_max_deg", where, list, required=True)],
-        qd_max=[x * deg for x in _get(lim, "qd_max_deg_s", where, list, required=True)],
-        motor_q_min=_get(lim, "motor_q_min_deg", where, float, required=True) * deg,
-        motor_q_max=_get(lim, "motor_q_max_deg", where, float, required=True) * deg,
-        motor_qd_max=_get(lim, "motor_qd_max_deg_s", where, float, required=True) * deg,
-        tau_max=_get(lim, "tau_max", where, list, required=True),
-        tau_rate_max=_get(lim, "tau_rate_max", where, list, required=True),
+        q_min=[x * deg for x in _get(lim, "q_min_deg", where, list)],
+        q_max=[x * deg for x in _get(lim, "q_max_deg", where, list)],
+        qd_max=[x * deg for x in _get(lim, "qd_max_deg_s", where, list)],
+        motor_q_min=_get(lim, "motor_q_min_deg", where, float) * deg,
+        motor_q_max=_get(lim, "motor_q_max_deg", where, float) * deg,
+        motor_qd_max=_get(lim, "motor_qd_max_deg_s", where, float) * deg,
+        tau_max=_get(lim, "tau_max", where, list),
+        tau_rate_max=_get(lim, "tau_rate_max", where, list),
         z_min=_get(lim, "z_min", where, float, 0.0),
     )
     n = len(limits.q_min)
