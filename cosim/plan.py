@@ -385,9 +385,11 @@ def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str],
     return arr
 
 
-def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / CONTROLLER_RATE_HZ) -> Plan:
-    """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant, and that its
-    samples suit a controller ticking every `controller_step` s (`_check_sample_rate`)."""
+def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / CONTROLLER_RATE_HZ,
+              parameters_set=()) -> Plan:
+    """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant
+    (`check_against_plant`, which leaves out the plant parameters in `parameters_set`: those a run sets to values
+    of its own), and that its samples suit a controller ticking every `controller_step` s (`_check_sample_rate`)."""
     directory = Path(directory)
     pj, tc = directory / "plan.json", directory / "trajectory.csv"
     if directory.is_file():
@@ -507,7 +509,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     if braking is not None:
         plan.braking_end = float(t[-1])
     if plant is not None:
-        check_against_plant(plan, plant)   # before chain_geometry: an unknown parameter name is named, not a KeyError
+        check_against_plant(plan, plant, parameters_set)   # before chain_geometry: an unknown parameter name is named, not a KeyError
     if math.isnan(plan.theta_e) and plant is not None:
         lengths, z0 = chain_geometry(plant, params, n)
         plan.theta_e = float(path_variable(q_e[None, :], psi, lengths, z0)[0])
@@ -539,8 +541,9 @@ def _payload(raw, where: str) -> dict | None:
     return {"parameter": raw["parameter"], "mass": mass}
 
 
-def check_against_plant(plan: Plan, plant) -> None:
-    """The plan must be for this plant: same model, known parameter names, same number of joints and motors."""
+def check_against_plant(plan: Plan, plant, parameters_set=()) -> None:
+    """The plan must be for this plant: same model, known parameter names, same number of joints and motors, and
+    (`_check_planned_plant`) the plant it was planned for, but for the parameters in `parameters_set`."""
     where = str(plan.directory / "plan.json")
     if plan.model != plant.name:
         raise PlanMismatch(f"{where}: the plan is for model '{plan.model}', the plant is '{plant.name}'")
@@ -560,7 +563,7 @@ def check_against_plant(plan: Plan, plant) -> None:
     n_motor = len(plant.positions) - plan.n_joints
     if plan.motor_q.shape[1] != n_motor:
         raise PlanMismatch(f"{where}: the plan has {plan.motor_q.shape[1]} motor columns, {plant.name} has {n_motor} elastic joints")
-    _check_planned_plant(plan, plant, where)
+    _check_planned_plant(plan, plant, where, parameters_set)
 
 
 def plant_record_of(plan: Plan):
@@ -569,15 +572,16 @@ def plant_record_of(plan: Plan):
     return section.get("record") if isinstance(section, dict) else None
 
 
-def _check_planned_plant(plan: Plan, plant, where: str) -> None:
+def _check_planned_plant(plan: Plan, plant, where: str, parameters_set=()) -> None:
     """plan.json's `plant.record` (model/provenance.py) against the plant loaded now: a plan made before the
     Modelica source changed (a mass edited, an equation rewritten) is refused, not co-simulated against another
-    robot. A plan without the record (another tool's, cosim/synthetic_plan.py's) is not checked."""
+    robot. Left out: the plan's own parameters and `parameters_set`, which the run sets whatever the source
+    declares. A plan without the record (another tool's, cosim/synthetic_plan.py's) is not checked."""
     record = plant_record_of(plan)
     if record is None:
         return
     try:
-        problems = record_differences(plant, record, plan.parameters)
+        problems = record_differences(plant, record, set(plan.parameters) | set(parameters_set))
     except ValueError as exc:
         raise PlanMismatch(f"{where}: plant.record {exc} (written by another version of the planner, or edited? "
                            f"Plan again: make plan)") from None

@@ -86,7 +86,8 @@ class CosimSession:
             self.plant = plant or load_plant(pc["model"], modelica_dir)
         except ModelicaError as exc:
             raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
-        self.plan = load_plan(plan_dir, self.plant, controller_step=config.step)
+        self.plan = load_plan(plan_dir, self.plant, controller_step=config.step,
+                              parameters_set=self._parameters_set_absolutely())
         # the plant's declared defaults, by name: the values of the parameters that a plan.json leaves out
         self.parameter_defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
         self.ball_mass = self._ball_mass()
@@ -142,6 +143,16 @@ class CosimSession:
                 self.plant_side.close()
                 raise
 
+    def _parameters_set_absolutely(self) -> set[str]:
+        """The plant parameters that a run sets to values of its own, whatever the Modelica source declares: the
+        scenario's friction and parameters, and those [plant] fmu_parameters fixes (by FMU name). Not the
+        scenario's mismatch: it scales the plan's value or the declared one (plant_parameters), so a declaration
+        that moved since the plan moves the plant it runs too."""
+        sc = self.config.scenario
+        fixed = self.config.plant.get("fmu_parameters", {})
+        names = self.config.plant.get("parameter_names", {})
+        return set(sc.friction) | set(sc.parameters) | {n for n in self.plant.parameter_names if names.get(n, n) in fixed}
+
     def _check_fmu_declarations(self) -> None:
         """The FMU must be exported from the Modelica source that the controller's model and the plan's check
         (cosim/plan.py) read: else it runs another robot. The project's FMUs carry the record of their plant
@@ -149,12 +160,9 @@ class CosimSession:
         any FMU, the parameters' declared start values must be the source's declarations. Both skip the
         parameters that the session sets itself (the plan's, the scenario's; [plant] fmu_parameters), which do
         not run at the FMU's defaults."""
-        sc = self.config.scenario
-        fixed = self.config.plant.get("fmu_parameters", {})
         names = self.config.plant.get("parameter_names", {})
         # the names plant_parameters() sets (its values are checked there, at the run), and the FMU-fixed ones
-        set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch) \
-            | {n for n in self.plant.parameter_names if names.get(n, n) in fixed}
+        set_here = set(self.plan.parameters) | self._parameters_set_absolutely() | set(self.config.scenario.mismatch)
         record = self.plant_side.plant_record()
         if record is not None:      # the project's FMUs: parameters and equations, by name (FMU names are ours)
             try:

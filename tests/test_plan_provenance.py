@@ -353,3 +353,32 @@ def test_an_fmu_whose_record_is_of_other_numbers_is_refused_unless_the_run_sets_
     assert code == 0, said
     assert json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"].startswith(
         "no record, the start values of ")
+
+
+@pytest.mark.parametrize("file, old, new, scenario, refused", [
+    # the declared viscous friction of A2 moved since the plan: the realistic scenario sets its own b1
+    ("LWR4PlusPitch.mo", 'b1(unit="N.m.s/rad", min=0) = 0.0', 'b1(unit="N.m.s/rad", min=0) = 15.3', "realistic", None),
+    ("LWR4PlusPitch.mo", 'b1(unit="N.m.s/rad", min=0) = 0.0', 'b1(unit="N.m.s/rad", min=0) = 15.3', "nominal",
+     "b1 = 15.3 N.m.s/rad in the model, 0 N.m.s/rad in the plan"),
+    # a mismatch scales the declared value: a moved m[1] moves the plant that the realistic scenario runs
+    ("LWR4PlusPitch.mo", "m = {4.606,", "m = {4.8,", "realistic", "m[1] = 4.8 kg in the model, 4.606 kg in the plan"),
+], ids=["friction-set-by-the-scenario", "friction-nominal", "mismatch-scaled"])
+def test_the_plan_check_leaves_out_what_the_scenario_sets(tmp_path, plan_dir, fmu_paths, file, old, new, scenario,
+                                                          refused):
+    """A declaration that the run overrides with an absolute value of its own (a scenario's friction or parameters)
+    is not the plant the plan runs against, so it may have moved since the plan; one that a mismatch factor scales,
+    or that nothing sets, may not."""
+    from cosim.config import load_config
+    from cosim.plan import PlanMismatch
+    from cosim.run import CosimSession
+
+    src = _edited_source(tmp_path / "modelica", file, old, new)
+    config = load_config(CONFIG, scenario=scenario)
+    if refused is None:
+        session = CosimSession(config, plan_dir, fmu_paths["cs"], modelica_dir=src)
+        session.close()
+        assert session.plant_source["plan"] == "record matches"
+    else:
+        with pytest.raises(PlanMismatch, match="the plan was made for another plant") as err:
+            CosimSession(config, plan_dir, fmu_paths["cs"], modelica_dir=src)
+        assert refused in str(err.value)
