@@ -413,6 +413,39 @@ class ModelExchangePlant(PlantSide):
         if self.integrator == "cvode":
             self._make_cvode()
 
+    def state_names(self) -> list[str]:
+        """The FMU's continuous states in the order of its state vector: the variables of which the
+        <ContinuousStateDerivative> elements of <ModelStructure> are the derivatives, in their order (FMI 3.0
+        section 2.4.8)."""
+        return [d.variable.derivative.name for d in self.md.derivatives]
+
+    def state_derivatives(self, parameters: dict[str, float], states: list[dict[str, float]],
+                          inputs: np.ndarray) -> list[dict[str, float]]:
+        """The FMU's own equations evaluated: der(x) = f(x, u, p) at each row of `states` (FMU state name ->
+        value; every state of `state_names`) and of `inputs` (rows in the order of the mapped inputs), with the
+        `parameters` (FMU name -> value) set before the initialisation; one {state name: derivative} per row.
+        The instance is left initialised, so the next reset() resets it (FMI 3.0 fmi3Reset: every variable back
+        to its start). FmuError if the FMU refuses a value or a call."""
+        names = self.state_names()
+        fmu = self.fmu
+        self._reset_and_set(parameters, {}, fmu.setFloat64)
+        self._initialised = True    # from here on the instance needs a reset before it is used again
+        fmu.enterInitializationMode(startTime=0.0)
+        fmu.exitInitializationMode()
+        self._event_iteration("at the initialisation of the probe")
+        fmu.enterContinuousTimeMode()
+        out = []
+        for row, u in zip(states, np.asarray(inputs, dtype=float)):
+            self.x[:] = [row[n] for n in names]
+            self.inputs[:] = u
+            status = max(self._set_f64(self._c, self._p_vr_in, self._n_in, self._p_in, self._n_in),
+                         self._deriv(0.0, self._p_x, self._p_k[0]))
+            if status > 1:
+                raise FmuError(f"FMU {self.path}: its derivatives cannot be evaluated at the probe point "
+                               f"{dict(zip(names, self.x.tolist()))} (FMI status {status})")
+            out.append(dict(zip(names, self._k[0].tolist())))
+        return out
+
     def set_parameters(self, values: dict[str, float]) -> None:
         """Tunable parameters (check_tunable), set in Event Mode (FMI 3.0 ME: not in Continuous-Time Mode), then
         back to Continuous-Time Mode; the master's state x is unchanged (it sets it at every derivative)."""

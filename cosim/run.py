@@ -20,7 +20,8 @@ import numpy as np
 import pandas as pd
 
 from atomicdir import atomic_directory
-from model.provenance import parameter_differences, record_differences, source_folder
+from model.provenance import (parameter_differences, plant_record, probe_value_differences, record_differences,
+                              source_folder)
 
 from .config import CosimConfig
 from .fmu_plant import FmuError, PlantSide, SimulationDiverged, fmu_kind, open_plant
@@ -157,7 +158,8 @@ class CosimSession:
         """The FMU must be exported from the Modelica source that the controller's model and the plan's check
         (cosim/plan.py) read: else it runs another robot. The project's FMUs carry the record of their plant
         (export/plant_record.py), compared parameter by parameter and at the probe points of its equations. Of
-        any FMU, the parameters' declared start values must be the source's declarations. Both skip the
+        any FMU, the parameters' declared start values must be the source's declarations; one without the record
+        has its own equations probed where it can be (`_probe_fmu_equations`). Both skip the
         parameters that the session sets itself (the plan's, the scenario's; [plant] fmu_parameters), which do
         not run at the FMU's defaults."""
         names = self.config.plant.get("parameter_names", {})
@@ -184,6 +186,7 @@ class CosimSession:
                 f"FMU {self.fmu_path}: its parameters' start values are not the declarations of model {self.plant.name} "
                 f"in {source_folder(self.plant)}: {'; '.join(stale[:5])}{f'; and {len(stale) - 5} more' if len(stale) > 5 else ''}. The "
                 f"FMU was exported from another version of the model: {_EXPORT_AGAIN}")
+        probed = self._probe_fmu_equations() if record is None else ""
         # what was checked, for metrics.json `plant_source` and the report
         self.plant_source = {
             "modelica": source_folder(self.plant),
@@ -191,8 +194,46 @@ class CosimSession:
             "plan_files": (f"{' and '.join(self.plan.files_checked)}, as the planner wrote them" if self.plan.files_checked
                            else "no digests, not checked"),
             "fmu": "record matches" if record is not None else
-            f"no record, the start values of {len(starts)} parameters match" if starts else
-            "no record, no parameter start value to compare"}
+            (f"no record, the start values of {len(starts)} parameters match" if starts else
+             "no record, no parameter start value to compare") + f", {probed}"}
+
+    def _probe_fmu_equations(self) -> str:
+        """An FMU without the project's record (another tool's): its own equations evaluated at the probe points
+        of the source's (model/provenance.py: every parameter moved off its value, states and inputs off rest)
+        and compared with the source's, through the [plant] name mapping. A Model Exchange FMU only: a
+        Co-Simulation FMU gives no derivatives at a state of one's choosing. CosimError where they differ; else
+        what was done, for `plant_source` (where the FMU cannot be probed, why)."""
+        ps, pc, plant = self.plant_side, self.config.plant, self.plant
+        if not hasattr(ps, "state_derivatives"):
+            return f"equations not probed ({ps.kind}: no derivatives at a state of one's choosing)"
+        probe = plant_record(plant, plant.parameter_vector())["probe"]
+        if not probe["x"]:
+            return "equations not probed (no probe point inside the model's domain)"
+        names = pc.get("parameter_names", {})
+        start_map = pc.get("start", {})
+        to_plant = {fmu: s for s, fmu in start_map.items() if s in plant.state_names}
+        unmapped = [n for n in ps.state_names() if n not in to_plant]
+        if unmapped:
+            return (f"equations not probed (its states {', '.join(unmapped)} are not among the FMU variables that "
+                    f"[plant] start maps the model's states to)")
+        params = {names.get(n, n): v for n, v in probe["parameters"].items()}
+        absent = [f for f in params if f not in ps.variables or ps.variables[f].causality != "parameter"]
+        if absent:
+            return f"equations not probed (it has no parameters {', '.join(absent[:5])} to set the probe's values)"
+        rows = [{start_map[s]: v for s, v in zip(probe["states"], x)} for x in probe["x"]]
+        try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
+            got = ps.state_derivatives(params, rows, np.asarray(probe["u"]))
+        except Exception as exc:  # noqa: BLE001 - FmuError or fmpy's call error: the probe's values, not the FMU
+            return f"equations not probed (the FMU refused the probe: {exc})"
+        fmu_xdot = np.array([[row[start_map[s]] for s in plant.state_names] for row in got])
+        model_xdot = np.array(probe["xdot"])
+        differ = probe_value_differences(model_xdot, fmu_xdot, plant.state_names, "state derivatives", "the FMU")
+        if differ:
+            raise CosimError(
+                f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
+                f"it: {differ}, at the probe points of model/provenance.py (the parameters set to the probe's "
+                f"values through [plant] parameter_names). It was exported from another plant; {_EXPORT_AGAIN}")
+        return f"and its equations match the model's at {len(rows)} probe points"
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at

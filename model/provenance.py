@@ -5,7 +5,8 @@ field `plant.record`), and both FMUs the record of their plant (export/plant_rec
 them with the plant it loads from the Modelica source (`record_differences`, cosim/plan.py and cosim/run.py) and
 refuses a plan or an FMU made before that source changed, a mass edited or an equation rewritten, instead of
 co-simulating it against another robot and reporting the difference as the plan's tracking error and limit
-violations.
+violations. An FMU without a record (another tool's) is evaluated at the source's probe points itself, where it can
+be (a Model Exchange FMU: cosim/run.py, `probe_value_differences`).
 
 Data (`plant.record`):
 - `parameters`: the value of every parameter of the plant, by name, as the planner's dynamics used it (the
@@ -187,17 +188,23 @@ def record_differences(plant, record: dict, parameters_set=(), of: str = "the pl
     ui = [probe["inputs"].index(n) for n in plant.input_names]
     yi = [probe["outputs"].index(n) for n in plant.output_names]
     xdot, y = _evaluate(plant, x[:, si], u[:, ui], np.array([p_probe[n] for n in plant.parameter_names]))
-    differ = []
-    for got, rec, names, what in ((xdot, xdot_rec[:, si], plant.state_names, "state derivatives"),
-                                  (y, y_rec[:, yi], plant.output_names, "outputs")):
-        scale = np.maximum(1.0, np.abs(rec).max(axis=1, keepdims=True))
-        off = np.abs(got - rec) / scale
-        if not off.max() <= PROBE_RTOL:     # NaN where the model is not finite there: differs too
-            off = np.where(np.isfinite(off), off, np.inf)
-            r, c = np.unravel_index(int(np.argmax(off)), off.shape)
-            label = f"der({names[c]})" if what == "state derivatives" else names[c]
-            differ.append(f"{label} at probe point {r + 1} is {got[r, c]:.9g} in the model, {rec[r, c]:.9g} in "
-                          f"{of} ({int((off > PROBE_RTOL).sum())} of {off.size} probe values of the {what} differ)")
+    differ = [d for d in (probe_value_differences(xdot, xdot_rec[:, si], plant.state_names, "state derivatives", of),
+                          probe_value_differences(y, y_rec[:, yi], plant.output_names, "outputs", of)) if d]
     if differ:
         problems.append("its equations differ: " + "; ".join(differ))
     return problems
+
+
+def probe_value_differences(model: np.ndarray, other: np.ndarray, names: list[str], what: str, of: str) -> str | None:
+    """None if the model's values at the probe points (rows; columns `names`) agree with `of`'s to PROBE_RTOL
+    (relative to each point's largest value), else one sentence naming the worst and counting the others. `what`
+    is "state derivatives" (named der(x)) or "outputs"."""
+    scale = np.maximum(1.0, np.abs(other).max(axis=1, keepdims=True))
+    off = np.abs(model - other) / scale
+    if off.max() <= PROBE_RTOL:     # NaN where either is not finite there: differs too
+        return None
+    off = np.where(np.isfinite(off), off, np.inf)
+    r, c = np.unravel_index(int(np.argmax(off)), off.shape)
+    label = f"der({names[c]})" if what == "state derivatives" else names[c]
+    return (f"{label} at probe point {r + 1} is {model[r, c]:.9g} in the model, {other[r, c]:.9g} in {of} "
+            f"({int((off > PROBE_RTOL).sum())} of {off.size} probe values of the {what} differ)")

@@ -210,7 +210,8 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     n_unset = len(load_plant(MODEL, ROOT / "modelica").parameter_names) - len(load_plan(synthetic_plan_dir()).parameters)
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
         "modelica": source, "plan": "no record, not checked",
-        "fmu": f"no record, the start values of {n_unset} parameters match", "plan_files": "no digests, not checked"}
+        "fmu": f"no record, the start values of {n_unset} parameters match, equations not probed (FMI 2.0 "
+               "Co-Simulation: no derivatives at a state of one's choosing)", "plan_files": "no digests, not checked"}
 
 
 def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
@@ -382,3 +383,40 @@ def test_the_plan_check_leaves_out_what_the_scenario_sets(tmp_path, plan_dir, fm
         with pytest.raises(PlanMismatch, match="the plan was made for another plant") as err:
             CosimSession(config, plan_dir, fmu_paths["cs"], modelica_dir=src)
         assert refused in str(err.value)
+
+
+def _without_record(fmu, dst, edit=lambda md: md):
+    """A copy of one of our FMUs as another tool would export it: no plant record (FMI 2.0 VendorAnnotations, FMI
+    3.0 Annotations), its modelDescription.xml further passed through `edit`."""
+    return _rewritten_fmu(fmu, dst, edit_description=lambda md: edit(re.sub(
+        r"\s*<(VendorAnnotations|Annotations)>.*?</\1>", "", md, flags=re.S)))
+
+
+def test_an_me_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_paths, capsys):
+    """An FMI 3.0 Model Exchange FMU of another tool: its derivatives at the probe points are the model's, so it
+    runs, saying so; exported from the spring 1 % stiffer (the same parameters and start values), it is refused
+    naming a derivative; where it refuses the probe's values (a narrower declared range), it runs unprobed."""
+    from export.build import build_fmus
+
+    bare = _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
+    code, said = _cli(capsys, synthetic_plan_dir(), bare, tmp_path / "run", "--integrator", "rk4")
+    assert code == 0, said
+    fmu = json.loads((tmp_path / "run" / "metrics.json").read_text())["plant_source"]["fmu"]
+    assert re.fullmatch(r"no record, the start values of \d+ parameters match, and its equations match the model's at 3 "
+                        r"probe points", fmu), fmu
+    src = _edited_source(tmp_path / "modelica", "ElasticJoint.mo", "tau_s = Ks*(delta - q_link);",
+                         "tau_s = 1.01*Ks*(delta - q_link);")
+    other = _without_record(build_fmus(MODEL, tmp_path / "fmus", src, kinds=("me",))["me"], tmp_path / "other_me.fmu")
+    code, said = _cli(capsys, synthetic_plan_dir(), other, tmp_path / "run2", "--integrator", "rk4")
+    assert code == 2, said
+    assert re.search(rf"cosim: error: FMU {re.escape(str(other))} has other equations than model {MODEL} as "
+                     rf"{re.escape(str(ROOT / 'modelica' / 'LWRPitch'))} declares it: der\(\S+\) at probe point \d is "
+                     r"\S+ in the model, \S+ in the FMU \(\d+ of 24 probe values of the state derivatives differ\), at "
+                     r"the probe points of model/provenance.py .*; export it again from this source", said), said
+    assert not (tmp_path / "run2").exists()
+    narrow = _without_record(fmu_paths["me"], tmp_path / "narrow_me.fmu", edit=lambda md: re.sub(
+        r'(<Float64 [^>]*name="Jr1"[^>]*?)(\s*/>)', r'\1 max="2.05"\2', md, count=1))
+    code, said = _cli(capsys, synthetic_plan_dir(), narrow, tmp_path / "run3", "--integrator", "rk4")
+    assert code == 0, said
+    fmu = json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"]
+    assert re.search(r", equations not probed \(the FMU refused the probe: .*Jr1 = 2.25 outside \[0, 2.05\]", fmu), fmu
