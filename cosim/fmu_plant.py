@@ -389,6 +389,10 @@ class ModelExchangePlant(PlantSide):
         self._p_x = _pointer(self.x, _P_DOUBLE)
         self._k = np.zeros((5, self.nx))
         self._p_k = [_pointer(self._k[i], _P_DOUBLE) for i in range(5)]
+        # an FMU that declares needsCompletedIntegratorStep is told of every completed integrator step (FMI 3.0
+        # section 3.2.3): after each RK4 sub-step, after each CVode step of 1 ms; the C kernel then steps one
+        # sub-step per call, and the compiled-tick loop, which cannot call it, is not used (raw_calls)
+        self.needs_completed_step = bool(self.md.modelExchange.needsCompletedIntegratorStep)
         self._kernel = rk4_library() if self.integrator == "rk4" else None
         if self.integrator == "rk4" and self._kernel is None:
             self.integrator = "rk4-python"  # no C compiler: same method, slower
@@ -472,18 +476,44 @@ class ModelExchangePlant(PlantSide):
 
     def step(self) -> None:
         t0 = self.time
+        if self.integrator == "cvode":
+            self._checked(self._cvode_step(t0), t0)
+            if self.needs_completed_step:
+                self._completed_integrator_step(t0 + self.h)
+        elif not self.needs_completed_step:
+            self._checked(self._rk4(t0, self.h, self.substeps), t0)
+        else:   # one sub-step at a time, each reported to the FMU
+            dt = self.h / self.substeps
+            for j in range(self.substeps):
+                self._checked(self._rk4(t0 + j * dt, dt, 1), t0 + j * dt)
+                self._completed_integrator_step(t0 + (j + 1) * dt)
+        self.time = t0 + self.h
+        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
+
+    def _rk4(self, t0: float, h: float, n_sub: int) -> int:
+        """`n_sub` RK4 steps over [t0, t0 + h] (the C kernel, or rk4-python); the FMI status."""
         if self._kernel is not None:
-            status = self._kernel_fn(self._c, *self._kernel_args, t0, self.h, self.substeps,
-                                     self.x.ctypes.data, self.nx, self._k.ctypes.data)
-        elif self.integrator == "rk4-python":
-            status = self._rk4_python(t0)
-        else:
-            status = self._cvode_step(t0)
+            return self._kernel_fn(self._c, *self._kernel_args, t0, h, n_sub, self.x.ctypes.data, self.nx,
+                                   self._k.ctypes.data)
+        return self._rk4_python(t0, h, n_sub)
+
+    def _checked(self, status: int, t0: float) -> None:
         if status > 1:
             raise SimulationDiverged(f"the simulation diverged: FMU {self.path}: integration step from t = {t0:.4f} s "
                                      f"failed (FMI status {status})")
-        self.time = t0 + self.h
-        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
+
+    def _completed_integrator_step(self, t: float) -> None:
+        """fmi3CompletedIntegratorStep at `t` (the FMU holds that time and state): an FMU that asks to terminate is an
+        error; one that asks for Event Mode gets its event iteration there, and its states are read back (an event
+        may re-initialise them)."""
+        enter_event_mode, terminate = self.fmu.completedIntegratorStep(noSetFMUStatePriorToCurrentPoint=True)
+        if terminate:
+            raise FmuError(f"FMU {self.path} asked to terminate the simulation after its integrator step to t = {t:.4f} s")
+        if enter_event_mode:
+            self.fmu.enterEventMode()
+            self._event_iteration(f"at the step event it asked for at t = {t:.4f} s")
+            self.fmu.enterContinuousTimeMode()
+            self._get_x(self._c, self._p_x, self.nx)
 
     # --- integrators without the C kernel ---------------------------------------
     def _deriv(self, t, x_ptr, k_ptr) -> int:
@@ -491,12 +521,12 @@ class ModelExchangePlant(PlantSide):
         s = max(s, self._set_x(self._c, x_ptr, self.nx))
         return max(s, self._get_dx(self._c, k_ptr, self.nx))
 
-    def _rk4_python(self, t0) -> int:
+    def _rk4_python(self, t0: float, h: float, n_sub: int) -> int:
         x, k, pk = self.x, self._k, self._p_k
-        dt = self.h / self.substeps
+        dt = h / n_sub
         xs, pxs = k[4], pk[4]
         status = 0
-        for j in range(self.substeps):
+        for j in range(n_sub):
             t = t0 + j * dt
             status = max(status, self._deriv(t, self._p_x, pk[0]))
             np.multiply(k[0], 0.5 * dt, out=xs); xs += x
@@ -506,7 +536,7 @@ class ModelExchangePlant(PlantSide):
             np.multiply(k[2], dt, out=xs); xs += x
             status = max(status, self._deriv(t + dt, pxs, pk[3]))
             x += dt / 6.0 * (k[0] + 2.0 * k[1] + 2.0 * k[2] + k[3])
-        status = max(status, self._set_time(self._c, t0 + self.h), self._set_x(self._c, self._p_x, self.nx))
+        status = max(status, self._set_time(self._c, t0 + h), self._set_x(self._c, self._p_x, self.nx))
         return status
 
     def _make_cvode(self):
@@ -540,8 +570,9 @@ class ModelExchangePlant(PlantSide):
         return 0 if abs(t - (t0 + self.h)) < 1e-12 else 3
 
     def raw_calls(self):
-        """As CoSimulationPlant.raw_calls, for the `rk4` integrator (C kernel); None for the others."""
-        if self._kernel is None:
+        """As CoSimulationPlant.raw_calls, for the `rk4` integrator (C kernel); None for the others, and for an FMU
+        that needs fmi3CompletedIntegratorStep after each sub-step (the compiled-tick loop does not call it)."""
+        if self._kernel is None or self.needs_completed_step:
             return None
         dll, c = self.fmu.dll, self._c
         set_f64 = _bare(dll.fmi3SetFloat64, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p, ctypes.c_size_t])

@@ -340,3 +340,49 @@ def test_a_torque_command_that_is_not_finite_stops_the_run_before_it_is_applied(
         s.close()
     log = e.value.partial_log
     assert 30 < log.ticks < 41 and np.isfinite(log.tau_applied).all() and np.isfinite(log.y).all()
+
+
+@pytest.mark.parametrize("integrator, per_tick", [("rk4", 4), ("rk4-python", 4), ("cvode", 1)])
+def test_an_fmu_that_needs_completed_integrator_step_is_told_of_each_step(synplan, fmu_paths, tmp_path, integrator,
+                                                                          per_tick):
+    """FMI 3.0 needsCompletedIntegratorStep="true" (an FMU of another tool may declare it): fmi3CompletedIntegratorStep
+    after every RK4 sub-step and every CVode step, the same run as without, and not the compiled-tick loop, which
+    cannot call it; a step event it asks for gets Event Mode, a termination it asks for stops the run."""
+    from cosim.fmu_plant import FmuError
+    from test_cosim_errors import _rewritten_fmu
+
+    needs = _rewritten_fmu(fmu_paths["me"], tmp_path / "needs.fmu", edit_description=lambda md: md.replace(
+        "<ModelExchange ", '<ModelExchange needsCompletedIntegratorStep="true" ', 1))
+    runs = {}
+    # the plain FMU on the Python blocks too, so that the two runs differ in the FMU's flag alone
+    for name, fmu, loop in (("plain", fmu_paths["me"], "python"), ("needs", needs, "auto")):
+        s = _session(synplan, fmu, integrator=integrator, substeps=4, loop=loop)
+        ps = s.plant_side
+        assert ps.needs_completed_step is (name == "needs")
+        assert (ps.raw_calls() is not None) is (name == "plain" and integrator == "rk4")
+        calls = []
+        real = ps.fmu.completedIntegratorStep
+        ps.fmu.completedIntegratorStep = lambda **kw: calls.append(ps.time) or real(**kw)
+        runs[name] = (s.run(), calls, s.loop_used)
+        s.close()
+    (plain, none, _), (told, calls, told_loop) = runs["plain"], runs["needs"]
+    assert none == [] and len(calls) == per_tick * (len(told.log.y) - 1) and told_loop == "python"
+    assert np.max(np.abs(told.log.y - plain.log.y)) < 1e-12
+    s = _session(synplan, needs, integrator=integrator, substeps=4)
+    ps = s.plant_side
+    try:
+        params = s.plant_parameters()
+        ps.reset(s.fmu_parameters(params), s.start_state(params))
+        events = []
+        real_enter = ps.fmu.enterEventMode
+        ps.fmu.enterEventMode = lambda: events.append(ps.time) or real_enter()
+        ps.fmu.completedIntegratorStep = lambda **kw: (True, False)     # a step event at every step
+        x0 = ps.x.copy()
+        ps.step()
+        assert len(events) == per_tick and not np.array_equal(ps.x, x0)
+        ps.fmu.completedIntegratorStep = lambda **kw: (False, True)
+        with pytest.raises(FmuError, match=r"needs.fmu asked to terminate the simulation after its integrator step to "
+                                           r"t = 0.00\d+ s"):
+            ps.step()
+    finally:
+        s.close()
