@@ -125,6 +125,7 @@ class PlantSide:
         self.time = 0.0
         self.fmu = None
         self._initialised = False
+        self._touched = False   # a value was set since the instance was made or reset: reset it before the next use
         self._unzipdir = None
         self._remove_unzipdir = None
 
@@ -191,8 +192,11 @@ class PlantSide:
         self._check_settable(list(parameters), "parameter")
         self._check_settable(list(start), "start")
         self._check_declared_ranges({**start, **parameters})
-        if self._initialised:
+        if self._touched:
             self.fmu.reset()
+        # from here on the instance needs a reset before it is used again, even if this fails: an FMU that took
+        # some values and refused one (an error status) still holds them
+        self._touched = True
         names = list(parameters) + list(start)
         if names:
             set_values(list(self.value_references(names)), [float(parameters.get(n, start.get(n))) for n in names])
@@ -423,22 +427,17 @@ class ModelExchangePlant(PlantSide):
         section 2.4.8)."""
         return [d.variable.derivative.name for d in self.md.derivatives]
 
-    def state_derivatives(self, parameters: dict[str, float], states: list[dict[str, float]],
-                          inputs: np.ndarray) -> list[dict[str, float]]:
-        """The FMU's own equations evaluated: der(x) = f(x, u, p) at each row of `states` (FMU state name ->
-        value; every state of `state_names`) and of `inputs` (rows in the order of the mapped inputs), with the
-        `parameters` (FMU name -> value) set before the initialisation; one {state name: derivative} per row.
-        The instance is left initialised, so the next reset() resets it (FMI 3.0 fmi3Reset: every variable back
-        to its start). FmuError if the FMU refuses a value or a call."""
+    def evaluate_at(self, parameters: dict[str, float], states: list[dict[str, float]], inputs: np.ndarray,
+                    outputs: list[str]) -> tuple[list[dict[str, float]], np.ndarray]:
+        """The FMU's own equations evaluated at chosen points: with the `parameters` (FMU name -> value) set by
+        reset(), at each row of `states` (FMU state name -> value, every state of `state_names`) and of `inputs`
+        (rows in the order of the mapped inputs), der(x) = f(x, u, p) as {state name: derivative} and the FMU
+        variables `outputs` (a row each). The next reset() resets the instance (FMI 3.0 fmi3Reset: every variable
+        back to its start). FmuError or fmpy's FMICallException if the FMU refuses a value or a call."""
         names = self.state_names()
-        fmu = self.fmu
-        self._reset_and_set(parameters, {}, fmu.setFloat64)
-        self._initialised = True    # from here on the instance needs a reset before it is used again
-        fmu.enterInitializationMode(startTime=0.0)
-        fmu.exitInitializationMode()
-        self._event_iteration("at the initialisation of the probe")
-        fmu.enterContinuousTimeMode()
-        out = []
+        self.reset(parameters, {})
+        vr_y = list(self.value_references(outputs))
+        derivatives, y = [], []
         for row, u in zip(states, np.asarray(inputs, dtype=float)):
             self.x[:] = [row[n] for n in names]
             self.inputs[:] = u
@@ -447,8 +446,9 @@ class ModelExchangePlant(PlantSide):
             if status > 1:
                 raise FmuError(f"FMU {self.path}: its derivatives cannot be evaluated at the probe point "
                                f"{dict(zip(names, self.x.tolist()))} (FMI status {status})")
-            out.append(dict(zip(names, self._k[0].tolist())))
-        return out
+            derivatives.append(dict(zip(names, self._k[0].tolist())))
+            y.append(self.fmu.getFloat64(vr_y) if vr_y else [])
+        return derivatives, np.array(y, dtype=float).reshape(len(y), len(vr_y))
 
     def set_parameters(self, values: dict[str, float]) -> None:
         """Tunable parameters (check_tunable), set in Event Mode (FMI 3.0 ME: not in Continuous-Time Mode), then

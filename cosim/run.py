@@ -198,13 +198,17 @@ class CosimSession:
              "no record, no parameter start value to compare") + f", {probed}"}
 
     def _probe_fmu_equations(self) -> str:
-        """An FMU without the project's record (another tool's): its own equations evaluated at the probe points
-        of the source's (model/provenance.py: every parameter moved off its value, states and inputs off rest)
-        and compared with the source's, through the [plant] name mapping. A Model Exchange FMU only: a
-        Co-Simulation FMU gives no derivatives at a state of one's choosing. CosimError where they differ; else
-        what was done, for `plant_source` (where the FMU cannot be probed, why)."""
+        """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
+        points (model/provenance.py: every parameter moved off its value, states and inputs off rest) and
+        compared with the source's there: the state derivatives through the [plant] name mapping (start,
+        parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), and the outputs that the
+        FMU has under the model's own names. A Model Exchange FMU only: a Co-Simulation FMU gives no derivatives at
+        a state of one's choosing. CosimError where they differ; else what was done, for `plant_source` (where
+        the FMU cannot be probed, why)."""
+        from fmpy.fmi1 import FMICallException
+
         ps, pc, plant = self.plant_side, self.config.plant, self.plant
-        if not hasattr(ps, "state_derivatives"):
+        if not hasattr(ps, "evaluate_at"):
             return f"equations not probed ({ps.kind}: no derivatives at a state of one's choosing)"
         probe = plant_record(plant, plant.parameter_vector())["probe"]
         if not probe["x"]:
@@ -219,21 +223,33 @@ class CosimSession:
         params = {names.get(n, n): v for n, v in probe["parameters"].items()}
         absent = [f for f in params if f not in ps.variables or ps.variables[f].causality != "parameter"]
         if absent:
-            return f"equations not probed (it has no parameters {', '.join(absent[:5])} to set the probe's values)"
+            return (f"equations not probed (it has no settable parameter {', '.join(absent[:5])} to set the probe's "
+                    f"values)")
+        # the FMU-only settings of the run too (a switch or a scale of another tool's FMU); the probe's values win
+        params = {**pc.get("fmu_parameters", {}), **params}
+        outputs = [n for n in plant.output_names if n in ps.variables and ps.variables[n].causality == "output"]
         rows = [{start_map[s]: v for s, v in zip(probe["states"], x)} for x in probe["x"]]
         try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
-            got = ps.state_derivatives(params, rows, np.asarray(probe["u"]))
-        except Exception as exc:  # noqa: BLE001 - FmuError or fmpy's call error: the probe's values, not the FMU
-            return f"equations not probed (the FMU refused the probe: {exc})"
-        fmu_xdot = np.array([[row[start_map[s]] for s in plant.state_names] for row in got])
-        model_xdot = np.array(probe["xdot"])
-        differ = probe_value_differences(model_xdot, fmu_xdot, plant.state_names, "state derivatives", "the FMU")
+            got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs)
+        except (FmuError, FMICallException) as exc:
+            if getattr(exc, "status", 0) >= 4:      # fmi3Fatal: the instance is gone, no run on it
+                raise CosimError(f"FMU {self.fmu_path} failed fatally when its equations were probed: {exc}") from exc
+            return f"equations not probed (the probe's values could not be set or evaluated: {exc})"
+        label = lambda n, fmu: n if fmu == n else f"{n} (FMU {fmu})"  # noqa: E731
+        differ = [d for d in (
+            probe_value_differences(np.array(probe["xdot"]), np.array([[r[start_map[s]] for s in plant.state_names]
+                                                                       for r in got]),
+                                    [label(s, start_map[s]) for s in plant.state_names], "state derivatives", "the FMU"),
+            probe_value_differences(np.array(probe["y"])[:, [plant.output_names.index(n) for n in outputs]], y,
+                                    outputs, "outputs", "the FMU") if outputs else None) if d]
         if differ:
             raise CosimError(
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
-                f"it: {differ}, at the probe points of model/provenance.py (the parameters set to the probe's "
-                f"values through [plant] parameter_names). It was exported from another plant; {_EXPORT_AGAIN}")
-        return f"and its equations match the model's at {len(rows)} probe points"
+                f"it: {'; '.join(differ)}, at the probe points of model/provenance.py. Either the [plant] mapping "
+                f"of {self.config.path} does not fit this FMU (start: the states, parameter_names, the order of "
+                f"inputs), or it was exported from another plant: {_EXPORT_AGAIN}")
+        return (f"and its equations match the model's at {len(rows)} probe points (the state derivatives and "
+                f"{len(outputs)} of the {len(plant.output_names)} outputs, by the model's names)")
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at

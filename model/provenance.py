@@ -151,8 +151,9 @@ def record_differences(plant, record: dict, parameters_set=(), of: str = "the pl
     """What differs between the plant of `record` (plan.json `plant.record`, or an FMU's) and `plant`.
 
     `parameters_set` names the parameters that the co-simulation sets itself (the plan's overrides and Ks, a
-    scenario's friction and mismatch): the others take the plant's declared defaults, which must be the recorded
-    values. The equations are compared at the record's probe points. `of` names the record's side in the
+    scenario's friction and parameters, [plant] fmu_parameters; for an FMU's record also a scenario's mismatch,
+    which scales the declared value and so is compared for a plan's): the others take the plant's declared
+    defaults, which must be the recorded values. The equations are compared at the record's probe points. `of` names the record's side in the
     messages ("the plan", "the FMU"). [] when the plant is the recorded one. A malformed record is a ValueError
     naming the field.
     """

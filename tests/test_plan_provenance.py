@@ -363,7 +363,11 @@ def test_an_fmu_whose_record_is_of_other_numbers_is_refused_unless_the_run_sets_
      "b1 = 15.3 N.m.s/rad in the model, 0 N.m.s/rad in the plan"),
     # a mismatch scales the declared value: a moved m[1] moves the plant that the realistic scenario runs
     ("LWR4PlusPitch.mo", "m = {4.606,", "m = {4.8,", "realistic", "m[1] = 4.8 kg in the model, 4.606 kg in the plan"),
-], ids=["friction-set-by-the-scenario", "friction-nominal", "mismatch-scaled"])
+    # a scenario's parameters, and [plant] fmu_parameters (by FMU name), set a value of their own too
+    ("LWR4PlusPitch.mo", JR1, JR1.replace("2.0", "2.6"), "inertia", None),
+    ("LWR4PlusPitch.mo", JR1, JR1.replace("2.0", "2.6"), "fmu-fixed", None),
+], ids=["friction-set-by-the-scenario", "friction-nominal", "mismatch-scaled", "scenario-parameters",
+        "fmu-parameters"])
 def test_the_plan_check_leaves_out_what_the_scenario_sets(tmp_path, plan_dir, fmu_paths, file, old, new, scenario,
                                                           refused):
     """A declaration that the run overrides with an absolute value of its own (a scenario's friction or parameters)
@@ -374,7 +378,11 @@ def test_the_plan_check_leaves_out_what_the_scenario_sets(tmp_path, plan_dir, fm
     from cosim.run import CosimSession
 
     src = _edited_source(tmp_path / "modelica", file, old, new)
-    config = load_config(CONFIG, scenario=scenario)
+    path = tmp_path / "cosim.toml"
+    text = CONFIG.read_text()
+    path.write_text(text.replace("fmu_parameters = {}", 'fmu_parameters = { "Jr1" = 2.0 }') if scenario == "fmu-fixed"
+                    else text + '\n[scenarios.inertia]\ndescription = "Jr1 set"\nparameters = { "Jr1" = 2.0 }\n')
+    config = load_config(path, scenario="nominal" if scenario == "fmu-fixed" else scenario)
     if refused is None:
         session = CosimSession(config, plan_dir, fmu_paths["cs"], modelica_dir=src)
         session.close()
@@ -392,31 +400,95 @@ def _without_record(fmu, dst, edit=lambda md: md):
         r"\s*<(VendorAnnotations|Annotations)>.*?</\1>", "", md, flags=re.S)))
 
 
-def test_an_me_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_paths, capsys):
-    """An FMI 3.0 Model Exchange FMU of another tool: its derivatives at the probe points are the model's, so it
-    runs, saying so; exported from the spring 1 % stiffer (the same parameters and start values), it is refused
-    naming a derivative; where it refuses the probe's values (a narrower declared range), it runs unprobed."""
+def _probe_said(capsys, fmu, run, *extra):
+    code, said = _cli(capsys, synthetic_plan_dir(), fmu, run, "--integrator", "rk4", *extra)
+    return code, said, (json.loads((run / "metrics.json").read_text())["plant_source"]["fmu"] if code == 0 else None)
+
+
+@pytest.mark.parametrize("file, old, new, what", [
+    # the spring 1 % stiffer: the same parameters and start values, other state derivatives
+    ("ElasticJoint.mo", "tau_s = Ks*(delta - q_link);", "tau_s = 1.01*Ks*(delta - q_link);",
+     r"der\(\S+\) at probe point \d is \S+ in the model, \S+ in the FMU \(\d+ of 24 probe values of the state "
+     r"derivatives differ\); tau_s3 at probe point \d is \S+ in the model, \S+ in the FMU \(3 of 39 probe values of the "
+     r"outputs differ\)"),
+    # the ball holder 5 cm further out: the same dynamics, another release point and flight
+    ("LWR4PlusPitch.mo", "x = ox[n+1];", "x = ox[n+1] + 0.05;",
+     r"x at probe point \d is \S+ in the model, \S+ in the FMU \(3 of 39 probe values of the outputs differ\)"),
+], ids=["derivative", "output"])
+def test_an_me_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_paths, capsys, file, old, new,
+                                                                     what):
+    """An FMI 3.0 Model Exchange FMU of another tool: its derivatives and outputs at the probe points are the
+    model's, so it runs, saying so, and the same run as with the record; exported from an edited equation (the same
+    parameters and start values), it is refused naming the derivative or the output."""
+    bare = _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
+    code, said, fmu = _probe_said(capsys, bare, tmp_path / "run")
+    assert code == 0, said
+    assert re.fullmatch(r"no record, the start values of \d+ parameters match, and its equations match the model's at 3 "
+                        r"probe points \(the state derivatives and 13 of the 13 outputs, by the model's names\)", fmu), fmu
     from export.build import build_fmus
 
-    bare = _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
-    code, said = _cli(capsys, synthetic_plan_dir(), bare, tmp_path / "run", "--integrator", "rk4")
-    assert code == 0, said
-    fmu = json.loads((tmp_path / "run" / "metrics.json").read_text())["plant_source"]["fmu"]
-    assert re.fullmatch(r"no record, the start values of \d+ parameters match, and its equations match the model's at 3 "
-                        r"probe points", fmu), fmu
-    src = _edited_source(tmp_path / "modelica", "ElasticJoint.mo", "tau_s = Ks*(delta - q_link);",
-                         "tau_s = 1.01*Ks*(delta - q_link);")
+    src = _edited_source(tmp_path / "modelica", file, old, new)
     other = _without_record(build_fmus(MODEL, tmp_path / "fmus", src, kinds=("me",))["me"], tmp_path / "other_me.fmu")
-    code, said = _cli(capsys, synthetic_plan_dir(), other, tmp_path / "run2", "--integrator", "rk4")
+    code, said, _ = _probe_said(capsys, other, tmp_path / "run2")
     assert code == 2, said
     assert re.search(rf"cosim: error: FMU {re.escape(str(other))} has other equations than model {MODEL} as "
-                     rf"{re.escape(str(ROOT / 'modelica' / 'LWRPitch'))} declares it: der\(\S+\) at probe point \d is "
-                     r"\S+ in the model, \S+ in the FMU \(\d+ of 24 probe values of the state derivatives differ\), at "
-                     r"the probe points of model/provenance.py .*; export it again from this source", said), said
+                     rf"{re.escape(str(ROOT / 'modelica' / 'LWRPitch'))} declares it: {what}, at the probe points of "
+                     r"model/provenance.py. Either the \[plant\] mapping of \S+default.toml does not fit this FMU "
+                     r"\(start: the states, parameter_names, the order of inputs\), or it was exported from another "
+                     r"plant: export it again from this source", said), said
     assert not (tmp_path / "run2").exists()
+
+
+def test_the_probe_goes_through_the_name_mapping_and_leaves_nothing_in_the_run(tmp_path, fmu_paths, capsys,
+                                                                              monkeypatch):
+    """An FMU whose names are not the model's (a parameter and a state renamed, the config mapping them) is probed
+    through the mapping; one that refuses the probe's values (a narrower declared range, or an error status after it
+    took some of them) runs unprobed, saying so, and the same run as an FMU never probed: the instance is reset."""
+    from cosim.fmu_plant import ModelExchangePlant
+    from fmpy.fmi1 import FMICallException
+
+    def renamed(md):
+        md = md.replace('name="Jr1"', 'name="rotor.Jr1"').replace('name="wrist.delta"', 'name="wrist.phi"')
+        return md.replace('name="der(wrist.delta)"', 'name="der(wrist.phi)"')
+    other = _without_record(fmu_paths["me"], tmp_path / "renamed_me.fmu", edit=renamed)
+    text = CONFIG.read_text()
+    assert 'parameter_names = {}' in text and '"wrist.delta" = "wrist.delta"' in text
+    config = tmp_path / "renamed.toml"
+    config.write_text(text.replace('parameter_names = {}', 'parameter_names = { "Jr1" = "rotor.Jr1" }')
+                      .replace('"wrist.delta" = "wrist.delta"', '"wrist.delta" = "wrist.phi"'))
+    code = main(["--config", str(config), "--plan", str(synthetic_plan_dir()), "--fmu", str(other), "--out",
+                 str(tmp_path / "run"), "--quiet", "--integrator", "rk4"])
+    said = capsys.readouterr()
+    assert code == 0, said
+    fmu = json.loads((tmp_path / "run" / "metrics.json").read_text())["plant_source"]["fmu"]
+    assert "and its equations match the model's at 3 probe points" in fmu, fmu
+    # the reference: the FMU with its record, never probed
+    code, said, fmu = _probe_said(capsys, fmu_paths["me"], tmp_path / "recorded")
+    assert code == 0 and fmu == "record matches", said
+    reference = (tmp_path / "recorded" / "cosim.csv").read_text()
     narrow = _without_record(fmu_paths["me"], tmp_path / "narrow_me.fmu", edit=lambda md: re.sub(
         r'(<Float64 [^>]*name="Jr1"[^>]*?)(\s*/>)', r'\1 max="2.05"\2', md, count=1))
-    code, said = _cli(capsys, synthetic_plan_dir(), narrow, tmp_path / "run3", "--integrator", "rk4")
+    code, said, fmu = _probe_said(capsys, narrow, tmp_path / "run3")
     assert code == 0, said
-    fmu = json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"]
-    assert re.search(r", equations not probed \(the FMU refused the probe: .*Jr1 = 2.25 outside \[0, 2.05\]", fmu), fmu
+    assert re.search(r", equations not probed \(the probe's values could not be set or evaluated: .*Jr1 = 2.25 outside "
+                     r"\[0, 2.05\]", fmu), fmu
+    # an FMU that stores the probe's values and then returns an error: the run resets it before it runs
+    real = ModelExchangePlant.evaluate_at
+
+    def refusing(self, *args):
+        set_values = self.fmu.setFloat64
+
+        def store_then_fail(vrs, values):
+            set_values(vrs, values)
+            raise FMICallException("fmi3SetFloat64", 3)
+        self.fmu.setFloat64 = store_then_fail
+        try:
+            return real(self, *args)
+        finally:
+            del self.fmu.setFloat64
+    monkeypatch.setattr(ModelExchangePlant, "evaluate_at", refusing)
+    code, said, fmu = _probe_said(capsys, _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu"), tmp_path / "run4")
+    assert code == 0, said
+    assert fmu.endswith("equations not probed (the probe's values could not be set or evaluated: fmi3SetFloat64 failed "
+                        "with status 3 (error).)"), fmu
+    assert (tmp_path / "run4" / "cosim.csv").read_text() == reference
