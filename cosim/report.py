@@ -32,9 +32,14 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
                                             f"{pay['mass']:g} kg -> 0)"))
     for j, v in m["max_tracking_error_deg"].items():
         rows.append((f"max tracking error {j}", f"{v:.4f} deg (rms {math.degrees(m['rms_tracking_error_rad'][j]):.4f} deg)"))
-    vhc = {k: v for k, v in m["vhc_deviation_rad"].items() if k[0] in "qd" and k != "samples"}
-    if vhc:
-        rows.append(("max distance from the VHC", ", ".join(f"{k} {math.degrees(v):.3f} deg" for k, v in vhc.items())))
+    dev = m["vhc_deviation_rad"]
+    vhc = {k: v for k, v in dev.items() if k[0] in "qd" and k != "samples"}
+    # said also when it is not measured (a hand-edited plan), rather than a row that is silently missing
+    rows.append(("max distance from the VHC",
+                 ", ".join(f"{k} {math.degrees(v):.3f} deg" for k, v in vhc.items()) if vhc else
+                 "not measured: theta does not increase strictly along the plan's swing, so it defines no VHC "
+                 "(eq. (7a))" if dev.get("theta_range_m") is None else
+                 "not measured: no co-simulated sample within the theta range of the plan's swing"))
     viol = m["limit_violations"]
     rows.append(("limit violations", ", ".join(f"{k} {v['count']}" for k, v in viol.items())))
     after = m.get("after_release")

@@ -15,6 +15,7 @@ Stated tolerances:
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 
@@ -270,3 +271,15 @@ def test_release_at_theta_e_and_with_drag(plan_dir, fmu_paths, nominal_cs):
     assert m["payload"]["rule"] == "theta" and 0 <= m["payload"]["released_at_s"] - m["release_time_s"] < cfg.step
     assert abs(m["distance_error_rel"]) <= 0.01  # against the planned release flown with the same drag
     assert m["planned_distance_same_ball_model_m"] < m["planned_distance_m"]
+
+
+def test_the_summary_says_why_the_distance_from_the_vhc_was_not_measured(nominal_cs):
+    """A plan whose swing does not increase theta strictly (hand-edited) defines no VHC, and a run that never
+    enters the swing's theta range has no sample to measure: the row says which, instead of disappearing."""
+    m = copy.deepcopy(nominal_cs[0].metrics)
+    assert dict(summary_rows(m))["max distance from the VHC"].startswith("q1 ")
+    m["vhc_deviation_rad"] = {"theta_range_m": None, "samples": 0, "plan_samples": 40}
+    assert dict(summary_rows(m))["max distance from the VHC"].startswith("not measured: theta does not increase")
+    m["vhc_deviation_rad"] = {"theta_range_m": [0.1, 0.9], "samples": 0, "plan_samples": 400}
+    assert dict(summary_rows(m))["max distance from the VHC"] == ("not measured: no co-simulated sample within the "
+                                                                  "theta range of the plan's swing")
