@@ -73,9 +73,12 @@ def main() -> int:
         session = CosimSession(cfg, plan_dir, FMU_CS)
         fmu_side = session.plant_side
         session.plant_side = ReferencePlant(session.plant, cfg.plant["inputs"], session.output_names, cfg.step, tol=1e-12)
+        checked = session.plant_source
+        # the reference run's metrics describe its own plant side, not the FMU the session checked
+        session.plant_source = {**checked, "fmu": "none: the CasADi plant of the Modelica source, by CVODES"}
         ref = session.run()
         ref_state = _state(ref)
-        session.plant_side = fmu_side
+        session.plant_side, session.plant_source = fmu_side, checked
         session.close()
         sim_time = ref.log.ticks * cfg.step
         print(f"co-simulation benchmark: plan = {plan_label}, {ref.log.ticks} ticks of 1 ms ({sim_time:.3f} s simulated)")
