@@ -21,7 +21,20 @@ PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \
 SHARED_SRC   := $(wildcard atomicdir/*.py tomlconfig/*.py)
 COSIM_SRC    := $(shell find cosim -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' \) 2>/dev/null)
 
-.PHONY: setup fmu plan cosim test bench clean
+.PHONY: setup fmu plan cosim test bench clean FORCE
+
+# What the FMUs and the plan were made from: the model, its folder (and the plan's config). File times alone miss
+# a switch of MODELICA_DIR back to an older source, or to a model of the same last name (fmus/ holds one FMU pair
+# per last name); a stamp rewritten only when this text changes rebuilds them then.
+FMU_SOURCE  := .make/fmu-$(MODEL_ID).source
+PLAN_SOURCE := .make/plan-$(subst /,_,$(abspath $(PLAN_DIR))).source
+FMU_MADE_FROM  := $(MODEL) $(abspath $(MODELICA_DIR))
+PLAN_MADE_FROM := $(MODEL) $(abspath $(MODELICA_DIR)) $(abspath $(PLAN_CONFIG))
+$(FMU_SOURCE) $(PLAN_SOURCE): FORCE
+	@mkdir -p .make
+	@echo '$(if $(findstring /fmu-,$@),$(FMU_MADE_FROM),$(PLAN_MADE_FROM))' | cmp -s - $@ || \
+		echo '$(if $(findstring /fmu-,$@),$(FMU_MADE_FROM),$(PLAN_MADE_FROM))' > $@
+FORCE:
 
 setup: $(STAMP)
 
@@ -33,16 +46,16 @@ $(STAMP): pyproject.toml
 
 fmu: $(FMU_ME) $(FMU_CS)
 
-$(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC)
+$(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC) $(FMU_SOURCE)
 	$(PY) -m export --model $(MODEL) --modelica-dir $(MODELICA_DIR) --out fmus
 
 plan: $(PLAN_DIR)/plan.json
 
-$(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SHARED_SRC) $(PLAN_CONFIG)
-	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --out $(PLAN_DIR)
+$(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SHARED_SRC) $(PLAN_CONFIG) $(PLAN_SOURCE)
+	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --out $(PLAN_DIR)
 
 cosim: fmu plan
-	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO))
+	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO))
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -51,4 +64,4 @@ bench: $(STAMP) fmu plan
 	$(PY) -m benchmarks
 
 clean:
-	rm -rf fmus/*.fmu fmus/.build* out runs logs build .pytest_cache
+	rm -rf fmus/*.fmu fmus/.build* out runs logs build .pytest_cache .make

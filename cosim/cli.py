@@ -1,6 +1,6 @@
 """Command line: python -m cosim --config cosim/configs/default.toml --plan out/plan --fmu fmus/LWR4PlusPitch_cs.fmu
 --out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--can-log FILE.blf|.asc]
-[--integrator rk4|rk4-python|cvode] [--modelica-dir DIR]
+[--integrator rk4|rk4-python|cvode] [--modelica-dir DIR] [--model NAME]
 
 Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
     ap.add_argument("--modelica-dir", type=Path, help="directory holding the Modelica package of [plant] model (default: "
                                                       "the project's modelica/), as for python -m export")
+    ap.add_argument("--model", help="the model that the config's [plant] model must name (the Makefile passes its "
+                                    "MODEL); refused if it names another")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)
     from atomicdir import sigterm_as_interrupt
@@ -93,7 +95,12 @@ def _run(args) -> int:
                               "rk4, rk4-python or cvode for a Model Exchange FMU")
         t0 = time.perf_counter()
         # before the session: a plan made for the folder's model is then refused as made for another plant
-        note = library_model_note(cfg.plant["model"], args.modelica_dir) if args.modelica_dir is not None else None
+        if args.model is not None and cfg.plant["model"] != args.model:
+            raise ConfigError(f"{args.config}: [plant] model = \"{cfg.plant['model']}\", but --model (the Makefile's "
+                              f"MODEL, which the FMUs are exported for) is {args.model}: set [plant] model = "
+                              f"\"{args.model}\" in {args.config}, and in the planner's config too")
+        note = (library_model_note(cfg.plant["model"], args.modelica_dir, f"{args.config} [plant] model")
+                if args.modelica_dir is not None else None)
         if note:
             print(f"cosim: warning: {note}", file=sys.stderr)
         if cfg.progress:

@@ -592,20 +592,29 @@ def _check_planned_plant(plan: Plan, plant, where: str, parameters_set=()) -> No
             f"Modelica source that the plan was made from (--modelica-dir)")
 
 
-def _plan_again(plan: Plan, plant) -> str:
-    """The commands that plan `plan` again from the Modelica source `plant` was read from, into its own folder."""
+def source_make_variables(plant) -> tuple[Path, list[str]]:
+    """The --modelica-dir that holds the package `plant` was read from, and the make variables that name it and
+    the model (MODELICA_DIR=, MODEL=; left out where they are the Makefile's defaults), for messages that say how
+    to make a plan or an FMU again."""
     import shlex
 
     from model import MODELICA_DIR
 
-    folder = Path(source_folder(plant)).parent      # the --modelica-dir that holds the package
+    folder = Path(source_folder(plant)).parent
+    made = [] if folder.resolve() == MODELICA_DIR.resolve() else [f"MODELICA_DIR={shlex.quote(str(folder))}"]
+    return folder, made + ([] if plant.name == "LWRPitch.LWR4PlusPitch" else [f"MODEL={plant.name}"])
+
+
+def _plan_again(plan: Plan, plant) -> str:
+    """The commands that plan `plan` again from the Modelica source `plant` was read from, into its own folder."""
+    import shlex
+
+    folder, variables = source_make_variables(plant)
     section = plan.raw.get("config")
     src = section.get("source") if isinstance(section, dict) else None
     config = shlex.quote(src) if isinstance(src, str) and src and not src.startswith("<") else "CONFIG"
     out = shlex.quote(str(plan.directory))
-    make = ["make cosim"] + ([] if folder.resolve() == MODELICA_DIR.resolve() else [f"MODELICA_DIR={shlex.quote(str(folder))}"])
-    make += [] if plant.name == "LWRPitch.LWR4PlusPitch" else [f"MODEL={plant.name}"]    # the Makefile's default
-    make += [f"PLAN_CONFIG={config}", f"PLAN_DIR={out}"]
+    make = ["make cosim", *variables, f"PLAN_CONFIG={config}", f"PLAN_DIR={out}"]
     said = (f"python -m planner --config {config} --modelica-dir {shlex.quote(str(folder))} --out {out} (or "
             f"{' '.join(make)}, which exports the FMUs from that source too)")
     return said + ("; CONFIG: the planner config it was made with" if config == "CONFIG" else "")

@@ -29,7 +29,7 @@ from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
 from .pitch_client import PitchClient
-from .plan import Plan, chain_geometry, load_plan, path_variable, plant_record_of
+from .plan import Plan, chain_geometry, load_plan, path_variable, plant_record_of, source_make_variables
 from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
 
@@ -39,8 +39,15 @@ from .sensors import JointSensors
 HOLD_AFTER_BRAKING_S = 0.1
 
 
-_EXPORT_AGAIN = ("export it again from this source (make fmu, or python -m export --modelica-dir), or give "
-                 "--modelica-dir the source it was exported from")
+def _export_again(plant, fmu_path: Path) -> str:
+    """How to export the FMU again from the source `plant` was read from, into the FMU's folder (make fmu
+    rebuilds fmus/ for the Makefile's MODEL and MODELICA_DIR)."""
+    import shlex
+
+    folder, variables = source_make_variables(plant)
+    return (f"export it again from this source: python -m export --model {plant.name} --modelica-dir "
+            f"{shlex.quote(str(folder))} --out {shlex.quote(str(Path(fmu_path).parent))} (or "
+            f"{' '.join(['make fmu', *variables])}, into fmus/), or give --modelica-dir the source it was exported from")
 
 
 class CosimError(RuntimeError):
@@ -176,7 +183,7 @@ class CosimSession:
             if problems:
                 raise CosimError(
                     f"FMU {self.fmu_path} was exported from another plant than model {self.plant.name} as "
-                    f"{source_folder(self.plant)} declares it now: {'; '.join(problems)}; {_EXPORT_AGAIN}")
+                    f"{source_folder(self.plant)} declares it now: {'; '.join(problems)}; {_export_again(self.plant, self.fmu_path)}")
         starts = {n: self.plant_side.parameter_start(names.get(n, n)) for n in self.plant.parameter_names
                   if n not in set_here}
         starts = {n: v for n, v in starts.items() if v is not None}
@@ -185,7 +192,7 @@ class CosimSession:
             raise CosimError(
                 f"FMU {self.fmu_path}: its parameters' start values are not the declarations of model {self.plant.name} "
                 f"in {source_folder(self.plant)}: {'; '.join(stale[:5])}{f'; and {len(stale) - 5} more' if len(stale) > 5 else ''}. The "
-                f"FMU was exported from another version of the model: {_EXPORT_AGAIN}")
+                f"FMU was exported from another version of the model: {_export_again(self.plant, self.fmu_path)}")
         probed = self._probe_fmu_equations() if record is None else ""
         # what was checked, for metrics.json `plant_source` and the report
         self.plant_source = {
@@ -247,7 +254,7 @@ class CosimSession:
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
                 f"it: {'; '.join(differ)}, at the probe points of model/provenance.py. Either the [plant] mapping "
                 f"of {self.config.path} does not fit this FMU (start: the states, parameter_names, the order of "
-                f"inputs), or it was exported from another plant: {_EXPORT_AGAIN}")
+                f"inputs), or it was exported from another plant: {_export_again(plant, self.fmu_path)}")
         return (f"and its equations match the model's at {len(rows)} probe points (the state derivatives and "
                 f"{len(outputs)} of the {len(plant.output_names)} outputs, by the model's names)")
 

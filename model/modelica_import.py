@@ -237,11 +237,13 @@ def _check_functions(tree, path: Path, text: str) -> None:
                 )
 
 
-def library_model_note(model_name: str, modelica_dir: Path) -> str | None:
+def library_model_note(model_name: str, modelica_dir: Path, named_by: str | None = None) -> str | None:
     """A warning when `model_name` is not defined in `modelica_dir` but in the project's modelica/, the library read
     after it (`library_dirs`): a --modelica-dir one level too high or too low, or without the package, would otherwise
     plan, export or co-simulate the shipped model without a word. None when the folder is modelica/ itself, defines
-    the model, or defines no model of that name at all (then loading the model fails and says so)."""
+    the model, or defines no model of that name at all (then loading the model fails and says so). `named_by` says
+    where the model's name came from (a config's [plant] model): the folder may hold another model that the user
+    meant, which is named there."""
     d = Path(modelica_dir)
     parts = model_name.split(".")
     top = parts[0]
@@ -258,7 +260,8 @@ def library_model_note(model_name: str, modelica_dir: Path) -> str | None:
     except (OSError, ModelicaError):
         return None
     hint = (f"; one folder down there is {', '.join(below[:3])}: give --modelica-dir the folder that holds the "
-            "package") if below else f"; a package of your own is a folder {top}/ with a package.mo in it"
+            "package") if below else f"; a package of your own is a folder {top}/ with a package.mo in it" + (
+        f", and a model of yours of another name is named in {named_by}" if named_by else "")
     return (f"--modelica-dir {d} defines no {model_name}, so the project's is used ({path}, the library read after "
             f"that folder){hint}")
 

@@ -1,4 +1,4 @@
-"""CLI: python -m planner --config FILE --out DIR [--modelica-dir DIR] [--quiet]. Exit 0 on success, 2 on
+"""CLI: python -m planner --config FILE --out DIR [--modelica-dir DIR] [--model NAME] [--quiet]. Exit 0 on success, 2 on
 PlanError, 130 on Ctrl-C (143 on SIGTERM)."""
 from __future__ import annotations
 
@@ -9,20 +9,30 @@ from .config import DEFAULT_CONFIG
 from .errors import PlanError
 
 
-def _warn_if_library_model(config: str, modelica_dir: str) -> None:
-    """Before planning (minutes): a --modelica-dir that does not define the config's model
-    (model.modelica_import.library_model_note). A config that cannot be read is left to plan(), which says why."""
+def _check_model(config: str, modelica_dir: str | None, model: str | None) -> str | None:
+    """Before planning (minutes): the config's [plant] model must be `model` when one is given (--model, the
+    Makefile's MODEL, which names the FMUs: a config left naming another model planned it in silence, and only
+    the co-simulation found out); a --modelica-dir that does not define the config's model is warned about
+    (model.modelica_import.library_model_note). The error, or None. A config that cannot be read is left to
+    plan(), which says why."""
     from model.modelica_import import library_model_note
 
     from .config import load_config
 
+    if model is None and modelica_dir is None:
+        return None
     try:
-        model = load_config(config).model
+        named = load_config(config).model
     except PlanError:
-        return
-    note = library_model_note(model, modelica_dir)
+        return None
+    if model is not None and named != model:
+        return (f"{config}: [plant] model = \"{named}\", but --model (the Makefile's MODEL, which the FMUs are "
+                f"exported for) is {model}: set [plant] model = \"{model}\" in {config}, and in the co-simulation's "
+                "config too")
+    note = library_model_note(named, modelica_dir, f"{config} [plant] model") if modelica_dir is not None else None
     if note:
         print(f"planner: warning: {note}", file=sys.stderr)
+    return None
 
 
 def main(argv=None) -> int:
@@ -31,11 +41,15 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (plan.json, trajectory.csv, braking.csv, release.png)")
     ap.add_argument("--modelica-dir", help="directory holding the Modelica package of [plant] model (default: the "
                                            "project's modelica/), as for python -m export")
+    ap.add_argument("--model", help="the model that the config's [plant] model must name (the Makefile passes its "
+                                    "MODEL); refused before planning if it names another")
     ap.add_argument("--quiet", action="store_true", help="silence IPOPT's progress output")
     a = ap.parse_args(argv)
     from .api import plan
-    if a.modelica_dir is not None:
-        _warn_if_library_model(a.config, a.modelica_dir)
+    wrong = _check_model(a.config, a.modelica_dir, a.model)
+    if wrong:
+        print(f"planner: error: {wrong}", file=sys.stderr)
+        return 2
     try:
         # within sigterm_as_interrupt: a `kill` cleans up
         r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)

@@ -377,3 +377,36 @@ def test_the_planner_and_the_cosim_cli_warn_before_they_work(tmp_path, capsys):
                        "--modelica-dir", str(tmp_path / "empty"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"cosim: warning: --modelica-dir {tmp_path / 'empty'} defines no LWRPitch.LWR4PlusPitch"), err
+
+
+def test_a_config_that_names_another_model_than_make_is_refused_before_any_work(tmp_path, capsys, own_dir):
+    """`make cosim MODEL=...` with a config still naming the shipped model: the FMUs are exported for MODEL, and the
+    planner planned the config's model for minutes before the co-simulation refused the pair. The Makefile passes
+    --model, which both CLIs check first; the warning about a folder without the config's model names the config."""
+    from cosim.cli import main as cosim_main
+    from planner.__main__ import main as planner_main
+
+    plan_config = PROJECT_DIR / "planner" / "configs" / "twolink_elbow.toml"
+    out = tmp_path / "plan"
+    assert planner_main(["--config", str(plan_config), "--modelica-dir", str(own_dir), "--model", MODEL, "--out",
+                         str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == (f'planner: error: {plan_config}: [plant] model = "LWRPitch.TwoLinkElasticElbow", but --model (the '
+                   f"Makefile's MODEL, which the FMUs are exported for) is {MODEL}: set [plant] model = \"{MODEL}\" in "
+                   f"{plan_config}, and in the co-simulation's config too\n")
+    assert not out.exists()
+    cosim_config = PROJECT_DIR / "cosim" / "configs" / "twolink_elbow.toml"
+    assert cosim_main(["--config", str(cosim_config), "--plan", str(out), "--fmu", str(tmp_path / "no.fmu"), "--out",
+                       str(tmp_path / "run"), "--model", MODEL, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert (f'{cosim_config}: [plant] model = "LWRPitch.TwoLinkElasticElbow", but --model (the Makefile\'s MODEL, '
+            f"which the FMUs are exported for) is {MODEL}") in err, err
+    assert not (tmp_path / "run").exists()
+    # the warning names where the model's name came from: the user's model may be another
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "out_is_a_file").write_text("not a plan folder")     # plan() refuses it at once, after the warning
+    assert planner_main(["--config", str(plan_config), "--modelica-dir", str(tmp_path / "empty"), "--out",
+                         str(tmp_path / "out_is_a_file")]) == 2
+    err = capsys.readouterr().err
+    assert (f"a package of your own is a folder LWRPitch/ with a package.mo in it, and a model of yours of another "
+            f"name is named in {plan_config} [plant] model") in err, err
