@@ -26,7 +26,7 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "default.toml"   
 RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress",
             "release_payload"}
 PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
-              "parameter_names", "fmu_parameters"}
+              "parameter_names", "fmu_parameters", "fmu_model_name"}
 CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
                    "delay_ticks", "lookahead_ticks", "compliant_hold"}
 BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
@@ -192,6 +192,9 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     _names(path, "plant", plant, "end_effector", 4)
     if not isinstance(plant.get("model"), str):
         raise ConfigError(f"{path}: [plant] model must be the Modelica class name of the plant")
+    if not isinstance(plant.get("fmu_model_name", plant["model"]), str) or not plant.get("fmu_model_name", "-"):
+        raise ConfigError(f"{path}: [plant] fmu_model_name must be the modelName of the FMU's modelDescription.xml "
+                          f"(a string; default: [plant] model), got {plant.get('fmu_model_name')!r}")
     for key in ("start", "parameter_names"):
         v = plant.get(key, {})
         if not isinstance(v, dict) or not all(isinstance(s, str) for s in v.values()):

@@ -106,7 +106,8 @@ class PlantSide:
     kind = "abstract"
 
     def __init__(self, path: Path, input_names: list[str], output_names: list[str], h: float,
-                 expected_model: str | None = None, expected_states: int | None = None):
+                 expected_model: str | None = None, expected_states: int | None = None,
+                 mapped: dict[str, tuple[str, list[str]]] | None = None):
         from fmpy import read_model_description
 
         self.path = Path(path)
@@ -120,8 +121,16 @@ class PlantSide:
             raise description_error(self.path, exc) from exc
         self.variables = {v.name: v for v in self.md.modelVariables}
         if expected_model and self.md.modelName != expected_model:
-            raise FmuError(f"FMU {self.path} contains model '{self.md.modelName}', the plan is for '{expected_model}'")
+            # another tool may name the model otherwise (its own name, no package): the config accepts it by name,
+            # and the checks of the FMU against the Modelica source (cosim/run.py) still run
+            raise FmuError(f"FMU {self.path} contains model '{self.md.modelName}', the co-simulation expects "
+                           f"'{expected_model}' ([plant] fmu_model_name, by default [plant] model). If it is that "
+                           f"plant exported by another tool under another name, set [plant] fmu_model_name = "
+                           f"\"{self.md.modelName}\" in the co-simulation config (its parameters' start values, and a "
+                           "Model Exchange FMU's equations, are still compared with the model's)")
         self.expected_states = expected_states
+        if mapped:
+            self.require_mapped(mapped)
         self.time = 0.0
         self.fmu = None
         self._initialised = False
@@ -136,6 +145,33 @@ class PlantSide:
             raise FmuError(
                 f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks the {role} variables "
                 f"{', '.join(missing)}; fix the name mapping in the [plant] section of the config")
+
+    def require_mapped(self, mapped: dict[str, tuple[str, list[str]]]) -> None:
+        """Every FMU variable that the config's name mapping names, by its field ({"[plant] q": ("output", [...]),
+        ...}: the causality it must have, "state" for a continuous state), checked at once: FmuError listing every
+        missing one under its field (one at a time, a second run named the next), with the FMU's likeliest names
+        for it: its variables of that kind that the mapping does not name yet, closest first (`_likeness`)."""
+        states = {d.variable.derivative.name for d in self.md.derivatives if d.variable.derivative is not None}
+        named = {n for _, wanted in mapped.values() for n in wanted}
+        said = []
+        for where, (kind, wanted) in mapped.items():
+            missing = list(dict.fromkeys(n for n in wanted if n not in self.variables))
+            if not missing:
+                continue
+            free = [v for v, var in self.variables.items() if v not in named
+                    and (v in states if kind == "state" else var.causality == kind)]
+            def likeliest(n):
+                ranked = sorted(free, key=lambda v: -_likeness(n, v))
+                close = [v for v in ranked[:2] if _likeness(n, v) >= 0.5]
+                # no name alike, but only a few left of that kind: one of them is likely it (q1 exported as theta1)
+                return (f" (the FMU has {', '.join(close)})" if close else
+                        f" (the FMU's {kind}s that the mapping does not name: {', '.join(free)})" if 0 < len(free) <= 3
+                        else "")
+            said.append(f"{where}: " + ", ".join(n + likeliest(n) for n in missing))
+        if said:
+            raise FmuError(f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks variables that the config's "
+                           f"[plant] name mapping names: {'; '.join(said)}. Fix the mapping in the [plant] section of "
+                           "the config")
 
     def value_references(self, names: list[str]) -> np.ndarray:
         return np.array([self.variables[n].valueReference for n in names], dtype=np.uint32)
@@ -589,6 +625,16 @@ class ModelExchangePlant(PlantSide):
 
 
 
+def _likeness(a: str, b: str) -> float:
+    """How alike two variable names are, 0..1: as strings, or as their sorted words (wrist.Ks and Ks_wrist are 1)."""
+    import difflib
+    import re
+
+    def words(n):
+        return " ".join(sorted(w.lower() for w in re.split(r"[^A-Za-z0-9]+|(?<=[A-Za-z])(?=[0-9])", n) if w))
+    return max(difflib.SequenceMatcher(None, a, b).ratio(), difflib.SequenceMatcher(None, words(a), words(b)).ratio())
+
+
 def _check_fmu_file(path: Path) -> None:
     if path.is_dir():
         raise FmuError(f"FMU {path} is a folder, not an .fmu file (an FMU is one zip archive, e.g. fmus/LWR4PlusPitch_cs.fmu)")
@@ -611,7 +657,8 @@ def fmu_kind(path: Path) -> str | None:
 
 
 def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
-               rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None) -> PlantSide:
+               rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None,
+               mapped: dict[str, tuple[str, list[str]]] | None = None) -> PlantSide:
     """Open `path` as the right kind of plant side (CS for FMI 2.0 CS, ME + integrator for FMI 3.0 ME)."""
     from fmpy import read_model_description
 
@@ -621,7 +668,7 @@ def open_plant(path: Path, input_names, output_names, h, integrator: str | None 
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # noqa: BLE001
         raise description_error(path, exc) from exc
-    kw = dict(expected_model=expected_model, expected_states=expected_states)
+    kw = dict(expected_model=expected_model, expected_states=expected_states, mapped=mapped)
     if md.fmiVersion == "2.0" and md.coSimulation is not None and integrator in (None, "fmu"):
         return CoSimulationPlant(path, input_names, output_names, h, **kw)
     if md.fmiVersion.startswith("3.") and md.modelExchange is not None:

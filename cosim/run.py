@@ -125,7 +125,8 @@ class CosimSession:
         integ = None if config.integrator == "fmu" or fmu_kind(self.fmu_path) == "cs" else config.integrator
         self.plant_side: PlantSide = open_plant(
             self.fmu_path, pc["inputs"], names, config.step, integrator=integ, substeps=config.substeps,
-            rtol=config.cvode_rtol, expected_model=self.plant.name, expected_states=len(self.plant.state_names))
+            rtol=config.cvode_rtol, expected_model=pc.get("fmu_model_name", self.plant.name),
+            expected_states=len(self.plant.state_names), mapped=self._mapped_variables())
         try:
             self._check_fmu_declarations()
         except BaseException:
@@ -150,6 +151,42 @@ class CosimSession:
             except BaseException:
                 self.plant_side.close()
                 raise
+
+    def _mapped_variables(self) -> dict[str, list[str]]:
+        """The FMU variables that a run reaches, by the [plant] field that names them, for the plant side to check
+        all at once (PlantSide.require_mapped). First, a [plant] start or parameter_names whose keys are not the
+        model's states or parameters (the mapping is model name = FMU name, and easily written backwards), or a
+        start that leaves a state out, is refused naming them."""
+        import difflib
+
+        pc, plant, sc = self.config.plant, self.plant, self.config.scenario
+        names, start = pc.get("parameter_names", {}), pc.get("start", {})
+        for key, table, known, what in (("start", start, plant.state_names, "states"),
+                                        ("parameter_names", names, plant.parameter_names, "parameters")):
+            unknown = [k for k in table if k not in known]
+            if unknown:
+                hint = "; ".join(f"{k}: did you mean {', '.join(c)}?" for k in unknown
+                                 if (c := difflib.get_close_matches(k, known, 2, 0.6)))
+                raise CosimError(f"{self.config.path}: [plant] {key} maps {', '.join(unknown)}, which are not {what} of "
+                                 f"{plant.name}: its keys are the model's names and its values the FMU's ("
+                                 f"{key} = {{ \"model name\" = \"FMU name\" }}){'; ' + hint if hint else ''}")
+        left_out = [s for s in plant.state_names if s not in start]
+        if left_out:
+            raise CosimError(f"{self.config.path}: [plant] start has no FMU variable for the states {left_out}")
+        set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch)
+        mapped = {"[plant] inputs": ("input", list(pc["inputs"]))}
+        mapped.update({f"[plant] {k}": ("output", list(pc[k])) for k in ("q", "dq", "motor_q", "motor_dq",
+                                                                         "spring_torque", "end_effector")})
+        mapped["[plant] start"] = ("state", [start[s] for s in plant.state_names])
+        # the parameters this run sets (a scenario's that the model lacks are named by plant_parameters())
+        mapped["[plant] parameter_names (the parameters this run sets)"] = ("parameter", [
+            names.get(n, n) for n in sorted(set_here) if n in plant.parameter_names])
+        if self.plan.payload and self.config.release_payload:
+            pay = self.plan.payload["parameter"]
+            mapped["[plant] parameter_names (the ball's mass, set to 0 at the release; [run] release_payload = false "
+                   "keeps the ball in the plant)"] = ("parameter", [names.get(pay, pay)])
+        mapped["[plant] fmu_parameters"] = ("parameter", list(pc.get("fmu_parameters", {})))
+        return mapped
 
     def _parameters_set_absolutely(self) -> set[str]:
         """The plant parameters that a run sets to values of its own, whatever the Modelica source declares: the

@@ -85,7 +85,8 @@ def test_fmu_lacking_mapped_variables_is_refused_with_the_list(tmp_path, synplan
     cfg = tmp_path / "renamed.toml"
     cfg.write_text(text)
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=cfg)
-    assert code == 2 and "motor2, motor3" in err and "lacks" in err
+    assert code == 2 and "lacks variables that the config's [plant] name mapping names: [plant] inputs: motor2 (the FMU " \
+        "has tau2), motor3 (the FMU has tau3). Fix the mapping" in err, err
     assert not (tmp_path / "run").exists()
 
 
@@ -811,3 +812,29 @@ def test_a_replay_log_that_is_no_log_is_bad_input(tmp_path, synplan, fmu_paths, 
         code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", f"replay:{log}")
         assert code == 2 and "cannot be set up" in err and str(log) in err, err
         assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
+def test_every_missing_variable_of_the_mapping_is_named_at_once_and_a_backwards_mapping_is_told(
+        tmp_path, synplan, fmu_paths, capsys):
+    """An FMU of another tool with an output and a parameter named otherwise: both named in one message, each under
+    its [plant] field with the FMU's closest name (the parameter surfaced only in a second run, after the first
+    fix, when the run set it); a parameter_names written the other way round, FMU name = model name, is said so."""
+    renamed = _rewritten_fmu(fmu_paths["cs"], tmp_path / "renamed.fmu", edit_description=lambda md: md.replace(
+        'name="q1"', 'name="theta1"').replace('name="wrist.Ks"', 'name="Ks_wrist"'))
+    code, _, err = _cli(capsys, synplan, renamed, tmp_path / "run")
+    assert code == 2, err
+    assert ("lacks variables that the config's [plant] name mapping names: [plant] q: q1 (the FMU's outputs that the "
+            "mapping does not name: theta1)" in err
+            and "[plant] parameter_names (the parameters this run sets): wrist.Ks (the FMU has Ks_wrist" in err), err
+    assert not (tmp_path / "run").exists()
+    backwards = tmp_path / "backwards.toml"
+    backwards.write_text(CONFIG.read_text().replace("parameter_names = {}", 'parameter_names = { "Ks_wrist" = "wrist.Ks" }'))
+    code, _, err = _cli(capsys, synplan, renamed, tmp_path / "run", config=backwards)
+    assert code == 2 and ("[plant] parameter_names maps Ks_wrist, which are not parameters of LWRPitch.LWR4PlusPitch: "
+                          'its keys are the model\'s names and its values the FMU\'s (parameter_names = { "model name" = '
+                          '"FMU name" })') in err, err
+    fixed = tmp_path / "fixed.toml"
+    fixed.write_text(CONFIG.read_text().replace("parameter_names = {}", 'parameter_names = { "wrist.Ks" = "Ks_wrist" }')
+                     .replace('q = ["q1", "q2", "q3"]', 'q = ["theta1", "q2", "q3"]'))
+    code, out, err = _cli(capsys, synplan, renamed, tmp_path / "run", config=fixed)
+    assert code == 0, err

@@ -494,3 +494,27 @@ def test_the_probe_goes_through_the_name_mapping_and_leaves_nothing_in_the_run(t
     assert fmu.endswith("equations not probed (the probe's values could not be set or evaluated: fmi3SetFloat64 failed "
                         "with status 3 (error).)"), fmu
     assert (tmp_path / "run4" / "cosim.csv").read_text() == reference
+
+
+def test_an_fmu_of_another_tool_may_name_the_model_otherwise(tmp_path, fmu_paths, capsys):
+    """Another tool's modelName (its own, without the package) was refused with no way around it; [plant]
+    fmu_model_name accepts it, and the FMU's equations are still probed against the model's."""
+    named = _without_record(fmu_paths["me"], tmp_path / "named_me.fmu", edit=lambda md: md.replace(
+        'modelName="LWRPitch.LWR4PlusPitch"', 'modelName="LWR4Plus_FromDymola"', 1))
+    code, said, _ = _probe_said(capsys, named, tmp_path / "run")
+    assert code == 2 and (f"FMU {named} contains model 'LWR4Plus_FromDymola', the co-simulation expects '{MODEL}' "
+                          "([plant] fmu_model_name, by default [plant] model). If it is that plant exported by another "
+                          'tool under another name, set [plant] fmu_model_name = "LWR4Plus_FromDymola"') in said, said
+    config = tmp_path / "named.toml"
+    text = CONFIG.read_text()
+    config.write_text(text.replace("parameter_names = {}", 'parameter_names = {}\nfmu_model_name = "LWR4Plus_FromDymola"'))
+    code = main(["--config", str(config), "--plan", str(synthetic_plan_dir()), "--fmu", str(named), "--out",
+                 str(tmp_path / "run"), "--quiet", "--integrator", "rk4"])
+    said = capsys.readouterr()
+    assert code == 0, said
+    assert "its equations match" in json.loads((tmp_path / "run" / "metrics.json").read_text())["plant_source"]["fmu"]
+    config.write_text(text.replace("parameter_names = {}", "parameter_names = {}\nfmu_model_name = 3"))
+    code = main(["--config", str(config), "--plan", str(synthetic_plan_dir()), "--fmu", str(named), "--out",
+                 str(tmp_path / "run2"), "--quiet"])
+    assert code == 2 and "[plant] fmu_model_name must be the modelName of the FMU's modelDescription.xml" in \
+        capsys.readouterr().err
