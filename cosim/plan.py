@@ -546,7 +546,9 @@ def check_against_plant(plan: Plan, plant, parameters_set=()) -> None:
     (`_check_planned_plant`) the plant it was planned for, but for the parameters in `parameters_set`."""
     where = str(plan.directory / "plan.json")
     if plan.model != plant.name:
-        raise PlanMismatch(f"{where}: the plan is for model '{plan.model}', the plant is '{plant.name}'")
+        raise PlanMismatch(f"{where}: the plan is for model '{plan.model}', the plant is '{plant.name}' (the "
+                           f"co-simulation config's [plant] model): co-simulate it with a config whose [plant] model "
+                           f"is {plan.model}, or plan again for {plant.name}")
     unknown = sorted(set(plan.parameters) - set(plant.parameter_names))
     if unknown:
         raise PlanMismatch(f"{where}: parameters {unknown} are not parameters of {plant.name}")

@@ -297,6 +297,15 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
     unread = _folders_without_package(modelica_dir)
     hint = (f" ({', '.join(f'{u.name}/' for u in unread[:3])} hold{'s' if len(unread) == 1 else ''} .mo files but no "
             "package.mo, so they were not read: a Modelica package folder needs one)") if unread else ""
+    import difflib
+
+    defined = sorted({m for path in files for m in re.findall(r"\bmodel\s+(\w+)", path.read_text(encoding="utf-8"))})
+    close = difflib.get_close_matches(parts[-1], defined, 3, 0.7)
+    if close:   # a typo of a model that is there
+        hint += f"; models of a close name there: {', '.join(close)}"
+    elif Path(modelica_dir).resolve() == MODELICA_DIR.resolve():
+        hint += ("; a model of a package of your own is read from the folder that holds the package: give it as "
+                 "--modelica-dir (make: MODELICA_DIR=)")
     raise ModelicaError(f"{modelica_dir}: model '{model_name}' is not defined in any .mo file{hint}")
 
 

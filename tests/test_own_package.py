@@ -410,3 +410,18 @@ def test_a_config_that_names_another_model_than_make_is_refused_before_any_work(
     err = capsys.readouterr().err
     assert (f"a package of your own is a folder LWRPitch/ with a package.mo in it, and a model of yours of another "
             f"name is named in {plan_config} [plant] model") in err, err
+
+
+def test_a_model_not_found_names_close_names_or_the_modelica_dir():
+    """A typo of a model that is there names it; a model of one's own package looked for in the project's modelica/
+    (--modelica-dir forgotten) says which option gives its folder."""
+    from model import ModelicaError
+    from model.modelica_import import model_file
+
+    with pytest.raises(ModelicaError, match=r"model 'LWRPitch.LWR4PlusPitc' is not defined in any .mo file; models "
+                                            r"of a close name there: LWR4PlusPitch$"):
+        model_file("LWRPitch.LWR4PlusPitc")
+    with pytest.raises(ModelicaError, match=r"model 'MyArms.LongElbow' is not defined in any .mo file; a model of a "
+                                            r"package of your own is read from the folder that holds the package: give "
+                                            r"it as --modelica-dir \(make: MODELICA_DIR=\)$"):
+        model_file("MyArms.LongElbow")

@@ -518,3 +518,13 @@ def test_an_fmu_of_another_tool_may_name_the_model_otherwise(tmp_path, fmu_paths
                  str(tmp_path / "run2"), "--quiet"])
     assert code == 2 and "[plant] fmu_model_name must be the modelName of the FMU's modelDescription.xml" in \
         capsys.readouterr().err
+
+
+def test_a_plan_of_another_model_says_where_the_plants_model_comes_from():
+    from cosim.plan import PlanMismatch, check_against_plant, load_plan
+
+    with pytest.raises(PlanMismatch, match=r"the plan is for model 'LWRPitch.LWR4PlusPitch', the plant is "
+                                           r"'LWRPitch.TwoLinkElasticElbow' \(the co-simulation config's \[plant\] "
+                                           r"model\): co-simulate it with a config whose \[plant\] model is "
+                                           r"LWRPitch.LWR4PlusPitch, or plan again for LWRPitch.TwoLinkElasticElbow"):
+        check_against_plant(load_plan(synthetic_plan_dir()), load_plant("LWRPitch.TwoLinkElasticElbow"))
