@@ -263,9 +263,10 @@ def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, g
     if not ok:
         raise PlanError(
             f"{cfg.source} [braking]: no braking segment brings the arm from its release state to rest within the "
-            f"limits (IPOPT: {sorted(set(statuses))}). A release further below the velocity limits may leave room to "
-            f"stop: [release] velocity_margin (0.005 did at psi 30 deg; at a fixed psi of 45 deg not even 0.1 did); "
-            f"[braking] enabled = false plans no stop",
+            f"limits (IPOPT: {sorted(set(statuses))}). What may leave room to stop: a release further below the "
+            f"velocity limits ([release] velocity_margin), or looser [limits] tau_rate_max (to brake, the torques "
+            f"must reverse); [braking] enabled = false plans no stop. (On the LWR4+ pitch a margin of 0.005 was "
+            f"enough at a psi of 30 deg, and not even 0.1 at 45 deg: planner/DESIGN_NOTES.md.)",
             binding=violated_blocks(op, np.array(sol["g"]).ravel()) or
             ["duration bounds [braking] duration_min/duration_max"])
     return segment_from_solution(op, np.array(sol["x"]).ravel(), pvec, p_after, SEGMENT, 0.0, st, float(sol["f"]), q)

@@ -314,9 +314,10 @@ def _limits(lim: dict, where: str) -> Limits:
         z_min=_get(lim, "z_min", where, float, 0.0),
     )
     n = len(limits.q_min)
-    for name in ("q_max", "qd_max"):
+    for name, field in (("q_max", "q_max_deg"), ("qd_max", "qd_max_deg_s")):
         if len(getattr(limits, name)) != n:
-            raise PlanError(f"{where}: '{name}' has {len(getattr(limits, name))} entries, q_min_deg has {n}")
+            raise PlanError(f"{where}: {field} has {len(getattr(limits, name))} entries and q_min_deg {n}: each has one "
+                            "entry per joint of the model")
     for i in range(n):
         if not limits.q_min[i] < limits.q_max[i]:
             raise PlanError(f"{where}: q_min_deg[{i}] >= q_max_deg[{i}] (joint {i + 1}: empty position range, infeasible "
@@ -339,7 +340,8 @@ def _limits(lim: dict, where: str) -> Limits:
         raise PlanError(f"{where}: {', '.join(fast)} deg/s: a velocity limit must be <= "
                         f"{MAX_JOINT_SPEED / deg:g} deg/s (100 turns per second)")
     if len(limits.tau_max) != len(limits.tau_rate_max):
-        raise PlanError(f"{where}: tau_max and tau_rate_max differ in length")
+        raise PlanError(f"{where}: tau_max has {len(limits.tau_max)} entries and tau_rate_max {len(limits.tau_rate_max)}: "
+                        "each has one entry per input (torque) of the model")
     return limits
 
 

@@ -1293,8 +1293,9 @@ BAD_FIELDS = [
     ("limits", "motor_q_min_deg", 200.0, r"motor_q_min_deg >= motor_q_max_deg \(infeasible limits\)"),
     ("limits", "motor_qd_max_deg_s", 0.0, r"motor_qd_max_deg_s must be > 0 \(infeasible limits\)"),
     ("limits", "q_min_deg", [-30.0, 120.0, -120.0], r"q_min_deg\[1\] >= q_max_deg\[1\] \(joint 2: empty position range"),
-    ("limits", "q_max_deg", [210.0, 120.0], r"'q_max' has 2 entries, q_min_deg has 3"),
-    ("limits", "tau_rate_max", [1000.0, 1000.0], r"tau_max and tau_rate_max differ in length"),
+    ("limits", "q_max_deg", [210.0, 120.0], r"q_max_deg has 2 entries and q_min_deg 3: each has one entry per joint of the model"),
+    ("limits", "tau_rate_max", [1000.0, 1000.0], r"tau_max has 3 entries and tau_rate_max 2: each has one entry per "
+                                                 r"input \(torque\) of the model"),
     ("plant", "overrides", 3.0, r"\[plant\]: 'overrides' must be a table of parameter = number"),
     ("plant", "overrides", {"m[9]": 1.0}, r"\[plant\]: override 'm\[9\]' is not a parameter of LWRPitch.LWR4PlusPitch"),
     ("plant", "gravity_parameter", "gee", r"\[plant\]: gravity_parameter 'gee' is not a parameter"),
