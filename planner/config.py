@@ -314,9 +314,9 @@ def _limits(lim: dict, where: str) -> Limits:
         z_min=_get(lim, "z_min", where, float, 0.0),
     )
     n = len(limits.q_min)
-    for name, field in (("q_max", "q_max_deg"), ("qd_max", "qd_max_deg_s")):
+    for name, key in (("q_max", "q_max_deg"), ("qd_max", "qd_max_deg_s")):
         if len(getattr(limits, name)) != n:
-            raise PlanError(f"{where}: {field} has {len(getattr(limits, name))} entries and q_min_deg {n}: each has one "
+            raise PlanError(f"{where}: {key} has {len(getattr(limits, name))} entries and q_min_deg {n}: each has one "
                             "entry per joint of the model")
     for i in range(n):
         if not limits.q_min[i] < limits.q_max[i]:
