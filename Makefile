@@ -13,6 +13,7 @@ PLAN_DIR     ?= out/plan
 COSIM_CONFIG ?= cosim/configs/default.toml
 RUN_DIR      ?= runs/nominal
 SCENARIO     ?=
+QUIET        ?=
 
 MODELICA_SRC := $(shell find $(sort $(MODELICA_DIR) modelica) -name '*.mo' -o -name package.order)
 MODEL_SRC    := $(wildcard model/*.py)
@@ -52,10 +53,10 @@ $(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC) $(FMU
 plan: $(PLAN_DIR)/plan.json
 
 $(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SHARED_SRC) $(PLAN_CONFIG) $(PLAN_SOURCE)
-	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --out $(PLAN_DIR)
+	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --out $(PLAN_DIR) $(if $(QUIET),--quiet)
 
 cosim: fmu plan
-	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO))
+	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(QUIET),--quiet)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

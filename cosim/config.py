@@ -246,7 +246,11 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         raise ConfigError(f"{path}: [run] scenario must be the name of a [scenarios.<name>] table, got {name!r}; "
                           f"defined: {', '.join(scenarios)}")
     if name not in scenarios:
-        raise ConfigError(f"{path}: scenario '{name}' is not defined; defined: {', '.join(scenarios)}")
+        import difflib
+
+        close = difflib.get_close_matches(name, list(scenarios), 1, 0.6) if isinstance(name, str) else []
+        raise ConfigError(f"{path}: scenario '{name}' is not defined"
+                          f"{f' (did you mean {close[0]}?)' if close else ''}; defined: {', '.join(scenarios)}")
     # every scenario is checked, not only the one run: a bad field in another surfaced only when that one was run
     parsed = {n: _scenario(path, n, table) for n, table in scenarios.items()}
     sc = parsed[name]

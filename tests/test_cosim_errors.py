@@ -615,6 +615,8 @@ def test_an_integrator_that_does_not_apply_to_the_fmu_is_refused(tmp_path, synpl
 def test_an_empty_scenario_name_is_not_the_default_scenario(tmp_path, synplan, fmu_paths, capsys):
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "")
     assert code == 2 and "scenario '' is not defined" in err and not (tmp_path / "run").exists(), err
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "realistc")
+    assert code == 2 and "scenario 'realistc' is not defined (did you mean realistic?); defined: nominal" in err, err
     # nor an empty transport the direct calls (it ran them, reported as "none"), and a command-line value is
     # named as the command line's, not the config's
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", "")
