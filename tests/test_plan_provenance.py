@@ -528,3 +528,17 @@ def test_a_plan_of_another_model_says_where_the_plants_model_comes_from():
                                            r"model\): co-simulate it with a config whose \[plant\] model is "
                                            r"LWRPitch.LWR4PlusPitch, or plan again for LWRPitch.TwoLinkElasticElbow"):
         check_against_plant(load_plan(synthetic_plan_dir()), load_plant("LWRPitch.TwoLinkElasticElbow"))
+
+
+def test_an_fmu_that_fails_fatally_in_the_probe_is_not_run(tmp_path, fmu_paths, capsys, monkeypatch):
+    """fmi3Fatal: the instance is gone (FMI 3.0 section 2.2.3), so the session stops rather than run on it."""
+    from cosim.fmu_plant import ModelExchangePlant
+    from fmpy.fmi1 import FMICallException
+
+    def fatal(self, *args):
+        raise FMICallException("fmi3GetContinuousStateDerivatives", 4)
+    monkeypatch.setattr(ModelExchangePlant, "evaluate_at", fatal)
+    code, said, _ = _probe_said(capsys, _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu"), tmp_path / "run")
+    assert code == 2 and "failed fatally when its equations were probed: fmi3GetContinuousStateDerivatives failed with " \
+                         "status 4 (fatal)" in said, said
+    assert not (tmp_path / "run").exists()
