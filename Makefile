@@ -14,6 +14,7 @@ COSIM_CONFIG ?= cosim/configs/default.toml
 RUN_DIR      ?= runs/nominal
 SCENARIO     ?=
 QUIET        ?=
+QUIET_FLAG   := $(if $(filter-out 0 no false,$(QUIET)),--quiet)
 
 MODELICA_SRC := $(shell find $(sort $(MODELICA_DIR) modelica) -name '*.mo' -o -name package.order)
 MODEL_SRC    := $(wildcard model/*.py)
@@ -22,20 +23,19 @@ PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \
 SHARED_SRC   := $(wildcard atomicdir/*.py tomlconfig/*.py)
 COSIM_SRC    := $(shell find cosim -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' \) 2>/dev/null)
 
-.PHONY: setup fmu plan cosim test bench clean FORCE
+.PHONY: setup fmu plan cosim test bench clean
 
 # What the FMUs and the plan were made from: the model, its folder (and the plan's config). File times alone miss
 # a switch of MODELICA_DIR back to an older source, or to a model of the same last name (fmus/ holds one FMU pair
-# per last name); a stamp rewritten only when this text changes rebuilds them then.
+# per last name). Each stamp is rewritten, when make reads this file, only if its text changed: the FMUs and the
+# plan depend on it, so they are rebuilt then (and `make -n` / `make -q` still tell an up-to-date build; one with
+# other variables rewrites it too, which costs one rebuild more later, never a stale one).
 FMU_SOURCE  := .make/fmu-$(MODEL_ID).source
-PLAN_SOURCE := .make/plan-$(subst /,_,$(abspath $(PLAN_DIR))).source
+PLAN_SOURCE := .make/plan-$(firstword $(shell echo '$(abspath $(PLAN_DIR))' | cksum)).source
 FMU_MADE_FROM  := $(MODEL) $(abspath $(MODELICA_DIR))
-PLAN_MADE_FROM := $(MODEL) $(abspath $(MODELICA_DIR)) $(abspath $(PLAN_CONFIG))
-$(FMU_SOURCE) $(PLAN_SOURCE): FORCE
-	@mkdir -p .make
-	@echo '$(if $(findstring /fmu-,$@),$(FMU_MADE_FROM),$(PLAN_MADE_FROM))' | cmp -s - $@ || \
-		echo '$(if $(findstring /fmu-,$@),$(FMU_MADE_FROM),$(PLAN_MADE_FROM))' > $@
-FORCE:
+PLAN_MADE_FROM := $(MODEL) $(abspath $(MODELICA_DIR)) $(abspath $(PLAN_CONFIG)) -> $(abspath $(PLAN_DIR))
+stamp = mkdir -p .make; echo '$(2)' | cmp -s - $(1) || echo '$(2)' > $(1)
+_ := $(shell $(call stamp,$(FMU_SOURCE),$(FMU_MADE_FROM)); $(call stamp,$(PLAN_SOURCE),$(PLAN_MADE_FROM)))
 
 setup: $(STAMP)
 
@@ -53,10 +53,10 @@ $(FMU_ME) $(FMU_CS) &: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(EXPORT_SRC) $(FMU
 plan: $(PLAN_DIR)/plan.json
 
 $(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SHARED_SRC) $(PLAN_CONFIG) $(PLAN_SOURCE)
-	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --out $(PLAN_DIR) $(if $(QUIET),--quiet)
+	$(PY) -m planner --config $(PLAN_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --out $(PLAN_DIR) $(QUIET_FLAG)
 
 cosim: fmu plan
-	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(QUIET),--quiet)
+	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO)) $(QUIET_FLAG)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

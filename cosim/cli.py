@@ -95,10 +95,11 @@ def _run(args) -> int:
                               "rk4, rk4-python or cvode for a Model Exchange FMU")
         t0 = time.perf_counter()
         # before the session: a plan made for the folder's model is then refused as made for another plant
-        if args.model is not None and cfg.plant["model"] != args.model:
-            raise ConfigError(f"{args.config}: [plant] model = \"{cfg.plant['model']}\", but --model (the Makefile's "
-                              f"MODEL, which the FMUs are exported for) is {args.model}: set [plant] model = "
-                              f"\"{args.model}\" in {args.config}, and in the planner's config too")
+        from tomlconfig import model_mismatch
+
+        wrong = model_mismatch(args.config, cfg.plant["model"], args.model, "the planner's config")
+        if wrong:
+            raise ConfigError(wrong)
         note = (library_model_note(cfg.plant["model"], args.modelica_dir, f"{args.config} [plant] model")
                 if args.modelica_dir is not None else None)
         if note:

@@ -107,7 +107,7 @@ class PlantSide:
 
     def __init__(self, path: Path, input_names: list[str], output_names: list[str], h: float,
                  expected_model: str | None = None, expected_states: int | None = None,
-                 mapped: dict[str, tuple[str, list[str]]] | None = None):
+                 mapped: dict[str, tuple[str, list[str]]] | None = None, reserved=()):
         from fmpy import read_model_description
 
         self.path = Path(path)
@@ -129,8 +129,7 @@ class PlantSide:
                            f"\"{self.md.modelName}\" in the co-simulation config (its parameters' start values, and a "
                            "Model Exchange FMU's equations, are still compared with the model's)")
         self.expected_states = expected_states
-        if mapped:
-            self.require_mapped(mapped)
+        self._mapped, self._reserved = mapped, frozenset(reserved)   # checked by _setup_buffers (require_mapped)
         self.time = 0.0
         self.fmu = None
         self._initialised = False
@@ -146,13 +145,15 @@ class PlantSide:
                 f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks the {role} variables "
                 f"{', '.join(missing)}; fix the name mapping in the [plant] section of the config")
 
-    def require_mapped(self, mapped: dict[str, tuple[str, list[str]]]) -> None:
+    def require_mapped(self, mapped: dict[str, tuple[str, list[str]]], reserved=frozenset()) -> None:
         """Every FMU variable that the config's name mapping names, by its field ({"[plant] q": ("output", [...]),
-        ...}: the causality it must have, "state" for a continuous state), checked at once: FmuError listing every
-        missing one under its field (one at a time, a second run named the next), with the FMU's likeliest names
-        for it: its variables of that kind that the mapping does not name yet, closest first (`_likeness`)."""
+        ...}), checked at once: FmuError listing every missing one under its field (one at a time, a second run
+        named the next), with the FMU's likeliest names for it. The kind ("input", "output", "parameter", or
+        "state" for a continuous state) only picks the candidates: the FMU's variables of that kind that neither
+        the mapping names nor `reserved` holds (the parameters that map to themselves, by default), closest first
+        (`_likeness`), a second one only if about as close."""
         states = {d.variable.derivative.name for d in self.md.derivatives if d.variable.derivative is not None}
-        named = {n for _, wanted in mapped.values() for n in wanted}
+        named = {n for _, wanted in mapped.values() for n in wanted} | set(reserved)
         said = []
         for where, (kind, wanted) in mapped.items():
             missing = list(dict.fromkeys(n for n in wanted if n not in self.variables))
@@ -162,7 +163,7 @@ class PlantSide:
                     and (v in states if kind == "state" else var.causality == kind)]
             def likeliest(n):
                 ranked = sorted(free, key=lambda v: -_likeness(n, v))
-                close = [v for v in ranked[:2] if _likeness(n, v) >= 0.5]
+                close = [v for v in ranked[:2] if _likeness(n, v) >= max(0.5, _likeness(n, ranked[0]) - 0.1)]
                 # no name alike, but only a few left of that kind: one of them is likely it (q1 exported as theta1)
                 return (f" (the FMU has {', '.join(close)})" if close else
                         f" (the FMU's {kind}s that the mapping does not name: {', '.join(free)})" if 0 < len(free) <= 3
@@ -177,6 +178,8 @@ class PlantSide:
         return np.array([self.variables[n].valueReference for n in names], dtype=np.uint32)
 
     def _setup_buffers(self):
+        if self._mapped:    # after the FMU's kind and structure were found fitting (each subclass's checks)
+            self.require_mapped(self._mapped, self._reserved)
         self.require(self.input_names, "input")
         self.require(self.output_names, "output")
         self._vr_in = self.value_references(self.input_names)
@@ -658,7 +661,7 @@ def fmu_kind(path: Path) -> str | None:
 
 def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
                rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None,
-               mapped: dict[str, tuple[str, list[str]]] | None = None) -> PlantSide:
+               mapped: dict[str, tuple[str, list[str]]] | None = None, reserved=()) -> PlantSide:
     """Open `path` as the right kind of plant side (CS for FMI 2.0 CS, ME + integrator for FMI 3.0 ME)."""
     from fmpy import read_model_description
 
@@ -668,7 +671,7 @@ def open_plant(path: Path, input_names, output_names, h, integrator: str | None 
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # noqa: BLE001
         raise description_error(path, exc) from exc
-    kw = dict(expected_model=expected_model, expected_states=expected_states, mapped=mapped)
+    kw = dict(expected_model=expected_model, expected_states=expected_states, mapped=mapped, reserved=reserved)
     if md.fmiVersion == "2.0" and md.coSimulation is not None and integrator in (None, "fmu"):
         return CoSimulationPlant(path, input_names, output_names, h, **kw)
     if md.fmiVersion.startswith("3.") and md.modelExchange is not None:

@@ -40,14 +40,20 @@ HOLD_AFTER_BRAKING_S = 0.1
 
 
 def _export_again(plant, fmu_path: Path) -> str:
-    """How to export the FMU again from the source `plant` was read from, into the FMU's folder (make fmu
-    rebuilds fmus/ for the Makefile's MODEL and MODELICA_DIR)."""
+    """How to export the FMU again from the source `plant` was read from, into the FMU's folder, with the files that
+    writes (their names follow the model, whatever the stale FMU is called); make fmu rebuilds fmus/ for the
+    Makefile's MODEL and MODELICA_DIR."""
     import shlex
 
+    from export.build import fmu_names
+
     folder, variables = source_make_variables(plant)
+    out = Path(fmu_path).parent
+    written = " and ".join(str(out / name) for name in fmu_names(plant.name).values())
     return (f"export it again from this source: python -m export --model {plant.name} --modelica-dir "
-            f"{shlex.quote(str(folder))} --out {shlex.quote(str(Path(fmu_path).parent))} (or "
-            f"{' '.join(['make fmu', *variables])}, into fmus/), or give --modelica-dir the source it was exported from")
+            f"{shlex.quote(str(folder))} --out {shlex.quote(str(out))}, which writes {written} (give one as --fmu; "
+            f"{' '.join(['make fmu', *variables])} does the same into fmus/), or give --modelica-dir the source it "
+            "was exported from")
 
 
 class CosimError(RuntimeError):
@@ -126,7 +132,9 @@ class CosimSession:
         self.plant_side: PlantSide = open_plant(
             self.fmu_path, pc["inputs"], names, config.step, integrator=integ, substeps=config.substeps,
             rtol=config.cvode_rtol, expected_model=pc.get("fmu_model_name", self.plant.name),
-            expected_states=len(self.plant.state_names), mapped=self._mapped_variables())
+            expected_states=len(self.plant.state_names), mapped=self._mapped_variables(),
+            # the parameters that keep their model name in the FMU: taken, so no suggestion for another's
+            reserved={n for n in self.plant.parameter_names if n not in pc.get("parameter_names", {})})
         try:
             self._check_fmu_declarations()
         except BaseException:
@@ -152,7 +160,7 @@ class CosimSession:
                 self.plant_side.close()
                 raise
 
-    def _mapped_variables(self) -> dict[str, list[str]]:
+    def _mapped_variables(self) -> dict[str, tuple[str, list[str]]]:
         """The FMU variables that a run reaches, by the [plant] field that names them, for the plant side to check
         all at once (PlantSide.require_mapped). First, a [plant] start or parameter_names whose keys are not the
         model's states or parameters (the mapping is model name = FMU name, and easily written backwards), or a
@@ -170,17 +178,17 @@ class CosimSession:
                 raise CosimError(f"{self.config.path}: [plant] {key} maps {', '.join(unknown)}, which are not {what} of "
                                  f"{plant.name}: its keys are the model's names and its values the FMU's ("
                                  f"{key} = {{ \"model name\" = \"FMU name\" }}){'; ' + hint if hint else ''}")
-        left_out = [s for s in plant.state_names if s not in start]
-        if left_out:
-            raise CosimError(f"{self.config.path}: [plant] start has no FMU variable for the states {left_out}")
+        start = self._start_map()
         set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch)
         mapped = {"[plant] inputs": ("input", list(pc["inputs"]))}
         mapped.update({f"[plant] {k}": ("output", list(pc[k])) for k in ("q", "dq", "motor_q", "motor_dq",
                                                                          "spring_torque", "end_effector")})
         mapped["[plant] start"] = ("state", [start[s] for s in plant.state_names])
-        # the parameters this run sets (a scenario's that the model lacks are named by plant_parameters())
+        # every name the mapping gives (a typo there had turned off the probe and a start-value check), and the
+        # parameters this run sets (a scenario's that the model lacks are named by plant_parameters())
+        mapped["[plant] parameter_names"] = ("parameter", list(names.values()))
         mapped["[plant] parameter_names (the parameters this run sets)"] = ("parameter", [
-            names.get(n, n) for n in sorted(set_here) if n in plant.parameter_names])
+            names.get(n, n) for n in sorted(set_here) if n in plant.parameter_names and n not in names])
         if self.plan.payload and self.config.release_payload:
             pay = self.plan.payload["parameter"]
             mapped["[plant] parameter_names (the ball's mass, set to 0 at the release; [run] release_payload = false "
@@ -429,11 +437,16 @@ class CosimSession:
                 # equilibrium of this plant (Ks may differ from the plan's): spring holds G at the link
                 x[c] = self._motor_equilibrium(parameters, j, gravity)
             x[self.plant.velocities[self.plant.positions.index(c)]] = plan.motor_dq[0, j]
+        start_map = self._start_map()
+        return {start_map[s]: float(v) for s, v in x.items()}
+
+    def _start_map(self) -> dict[str, str]:
+        """[plant] start: model state -> the FMU variable that sets its start; every state must have one."""
         start_map = self.config.plant.get("start", {})
         missing = [s for s in self.plant.state_names if s not in start_map]
         if missing:
             raise CosimError(f"{self.config.path}: [plant] start has no FMU variable for the states {missing}")
-        return {start_map[s]: float(v) for s, v in x.items()}
+        return start_map
 
     def _motor_equilibrium(self, parameters, j, gravity) -> float:
         import casadi as ca

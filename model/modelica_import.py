@@ -299,13 +299,16 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
             "package.mo, so they were not read: a Modelica package folder needs one)") if unread else ""
     import difflib
 
-    defined = sorted({m for path in files for m in re.findall(r"\bmodel\s+(\w+)", path.read_text(encoding="utf-8"))})
-    close = difflib.get_close_matches(parts[-1], defined, 3, 0.7)
-    if close:   # a typo of a model that is there
-        hint += f"; models of a close name there: {', '.join(close)}"
-    elif Path(modelica_dir).resolve() == MODELICA_DIR.resolve():
-        hint += ("; a model of a package of your own is read from the folder that holds the package: give it as "
-                 "--modelica-dir (make: MODELICA_DIR=)")
+    package = Path(modelica_dir) / parts[0]
+    if (package / "package.mo").is_file():      # the package is there: a typo of one of its classes?
+        names = sorted(".".join((parts[0], *f.relative_to(package).with_suffix("").parts)) for f in files
+                       if f.is_relative_to(package) and f.name != "package.mo")
+        close = difflib.get_close_matches(model_name, names, 3, 0.8)
+        if close:
+            hint += f"; classes of a close name there: {', '.join(close)}"
+    elif Path(modelica_dir).resolve() == MODELICA_DIR.resolve():    # --modelica-dir forgotten, most likely
+        hint += (f"; a model of a package of your own ({parts[0]}) is read from the folder that holds the package: "
+                 "give it as --modelica-dir (make: MODELICA_DIR=)")
     raise ModelicaError(f"{modelica_dir}: model '{model_name}' is not defined in any .mo file{hint}")
 
 

@@ -25,10 +25,11 @@ def _check_model(config: str, modelica_dir: str | None, model: str | None) -> st
         named = load_config(config).model
     except PlanError:
         return None
-    if model is not None and named != model:
-        return (f"{config}: [plant] model = \"{named}\", but --model (the Makefile's MODEL, which the FMUs are "
-                f"exported for) is {model}: set [plant] model = \"{model}\" in {config}, and in the co-simulation's "
-                "config too")
+    from tomlconfig import model_mismatch
+
+    wrong = model_mismatch(config, named, model, "the co-simulation's config")
+    if wrong:
+        return wrong
     note = library_model_note(named, modelica_dir, f"{config} [plant] model") if modelica_dir is not None else None
     if note:
         print(f"planner: warning: {note}", file=sys.stderr)

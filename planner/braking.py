@@ -266,7 +266,7 @@ def _solve(dyn, cfg, sw, release, margins, quiet, warm, which: slice, p_after, g
             f"limits (IPOPT: {sorted(set(statuses))}). What may leave room to stop: a release further below the "
             f"velocity limits ([release] velocity_margin), or looser [limits] tau_rate_max (to brake, the torques "
             f"must reverse); [braking] enabled = false plans no stop. (On the LWR4+ pitch a margin of 0.005 was "
-            f"enough at a psi of 30 deg, and not even 0.1 at 45 deg: planner/DESIGN_NOTES.md.)",
+            f"enough at a psi of 30 deg, and not even 0.1 at 45 deg: planner/README.md and DESIGN_NOTES.md on the braking.)",
             binding=violated_blocks(op, np.array(sol["g"]).ravel()) or
             ["duration bounds [braking] duration_min/duration_max"])
     return segment_from_solution(op, np.array(sol["x"]).ravel(), pvec, p_after, SEGMENT, 0.0, st, float(sol["f"]), q)

@@ -825,9 +825,10 @@ def test_every_missing_variable_of_the_mapping_is_named_at_once_and_a_backwards_
         'name="q1"', 'name="theta1"').replace('name="wrist.Ks"', 'name="Ks_wrist"'))
     code, _, err = _cli(capsys, synplan, renamed, tmp_path / "run")
     assert code == 2, err
-    assert ("lacks variables that the config's [plant] name mapping names: [plant] q: q1 (the FMU's outputs that the "
-            "mapping does not name: theta1)" in err
-            and "[plant] parameter_names (the parameters this run sets): wrist.Ks (the FMU has Ks_wrist" in err), err
+    assert (f"cosim: error: FMU {renamed} (LWRPitch.LWR4PlusPitch, FMI 2.0 Co-Simulation) lacks variables that the "
+            "config's [plant] name mapping names: [plant] q: q1 (the FMU's outputs that the mapping does not name: "
+            "theta1); [plant] parameter_names (the parameters this run sets): wrist.Ks (the FMU has Ks_wrist). Fix the "
+            "mapping in the [plant] section of the config\n") == err, err
     assert not (tmp_path / "run").exists()
     backwards = tmp_path / "backwards.toml"
     backwards.write_text(CONFIG.read_text().replace("parameter_names = {}", 'parameter_names = { "Ks_wrist" = "wrist.Ks" }'))
@@ -835,6 +836,12 @@ def test_every_missing_variable_of_the_mapping_is_named_at_once_and_a_backwards_
     assert code == 2 and ("[plant] parameter_names maps Ks_wrist, which are not parameters of LWRPitch.LWR4PlusPitch: "
                           'its keys are the model\'s names and its values the FMU\'s (parameter_names = { "model name" = '
                           '"FMU name" })') in err, err
+    # a typo in a name the run would not set had passed, and turned the FMU's checks off for that parameter
+    typo = tmp_path / "typo.toml"
+    typo.write_text(CONFIG.read_text().replace("parameter_names = {}", 'parameter_names = { "m[1]" = "mass_1_typo" }'))
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=typo)
+    assert code == 2 and ("[plant] parameter_names: mass_1_typo (the FMU's parameters that the mapping does not name: "
+                          "m[1], rk4.h)") in err, err
     fixed = tmp_path / "fixed.toml"
     fixed.write_text(CONFIG.read_text().replace("parameter_names = {}", 'parameter_names = { "wrist.Ks" = "Ks_wrist" }')
                      .replace('q = ["q1", "q2", "q3"]', 'q = ["theta1", "q2", "q3"]'))

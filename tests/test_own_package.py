@@ -418,10 +418,12 @@ def test_a_model_not_found_names_close_names_or_the_modelica_dir():
     from model import ModelicaError
     from model.modelica_import import model_file
 
-    with pytest.raises(ModelicaError, match=r"model 'LWRPitch.LWR4PlusPitc' is not defined in any .mo file; models "
-                                            r"of a close name there: LWR4PlusPitch$"):
+    with pytest.raises(ModelicaError, match=r"model 'LWRPitch.LWR4PlusPitc' is not defined in any .mo file; classes "
+                                            r"of a close name there: LWRPitch.LWR4PlusPitch$"):
         model_file("LWRPitch.LWR4PlusPitc")
-    with pytest.raises(ModelicaError, match=r"model 'MyArms.LongElbow' is not defined in any .mo file; a model of a "
-                                            r"package of your own is read from the folder that holds the package: give "
-                                            r"it as --modelica-dir \(make: MODELICA_DIR=\)$"):
-        model_file("MyArms.LongElbow")
+    # the README's own example, its folder forgotten: not a "close name" of the shipped package's
+    for name in ("MyArms.LongElbow", MODEL):
+        with pytest.raises(ModelicaError, match=rf"model '{name}' is not defined in any .mo file; a model of a "
+                                                r"package of your own \(MyArms\) is read from the folder that holds "
+                                                r"the package: give it as --modelica-dir \(make: MODELICA_DIR=\)$"):
+            model_file(name)

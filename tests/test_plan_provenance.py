@@ -180,8 +180,9 @@ def test_an_fmu_exported_from_other_equations_is_refused(tmp_path, fmu_paths, ca
                      rf"as {re.escape(str(ROOT / 'modelica' / 'LWRPitch'))} declares it now: its equations differ: "
                      r"der\(\S+\) at probe point \d is \S+ in the model, \S+ in the FMU .*; export it again from this "
                      rf"source: python -m export --model {MODEL} --modelica-dir {re.escape(str(ROOT / 'modelica'))} --out "
-                     rf"{re.escape(str(stale.parent))} \(or make fmu, into fmus/\), or give --modelica-dir the source it "
-                     r"was exported from", said), said
+                     rf"{re.escape(str(stale.parent))}, which writes {re.escape(str(stale.parent / 'LWR4PlusPitch_me.fmu'))} "
+                     rf"and {re.escape(str(stale.parent / 'LWR4PlusPitch_cs.fmu'))} \(give one as --fmu; make fmu does the "
+                     r"same into fmus/\), or give --modelica-dir the source it was exported from", said), said
     assert not (tmp_path / "run").exists()
     broken = _rewritten_fmu(fmu_paths["cs"], tmp_path / "broken.fmu",
                             edit_description=lambda md: md.replace('<PlantRecord>{"parameters"', "<PlantRecord>{{", 1))

@@ -7,7 +7,9 @@ fields and raise their own error class; this module holds what the two did alike
 - `DefaultConfig(path)`: the documented default config, whose values fill the fields a config leaves out
   (so that every number lives in one place, with its source) and whose fields are the known ones;
 - `check_fields(table, known, where, error, ...)`: a table's unknown field refused, with the closest known
-  name as a hint (a misspelt field would otherwise take its default in silence).
+  name as a hint (a misspelt field would otherwise take its default in silence);
+- `model_mismatch(config, named, model, other)`: the message for a config whose [plant] model is not the one the
+  command line names (--model, the Makefile's MODEL), or None.
 
 Inputs: a path, a table (dict), an exception class. Outputs: dicts; nothing is written.
 """
@@ -75,3 +77,13 @@ def check_fields(table, known, where: str, error: type[Exception], documented_by
                  for k in unknown]
         doc = f" ({documented_by} documents each)" if documented_by else ""
         raise error(f"{where}: unknown {kind}(s) {', '.join(hints)}; the {kind}s are {', '.join(known)}{doc}")
+
+
+def model_mismatch(config, named: str, model: str | None, other: str) -> str | None:
+    """None if `model` (--model: the Makefile's MODEL, which the FMUs are exported for) is None or the config's
+    [plant] model `named`; else the message that says where to set it (`other`: the config of the other stage,
+    which names the model too)."""
+    if model is None or named == model:
+        return None
+    return (f"{config}: [plant] model = \"{named}\", but --model (the Makefile's MODEL, which the FMUs are exported "
+            f"for) is {model}: set [plant] model = \"{model}\" in {config}, and in {other} too")
