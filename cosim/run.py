@@ -225,6 +225,8 @@ class CosimSession:
                 raise CosimError(f"FMU {self.fmu_path}: its plant record (modelDescription.xml <PlantRecord>) "
                                  f"{exc} (written by another version of the export, or edited? Export it again: "
                                  f"make fmu)") from None
+            if not problems:
+                self._check_mapping_against_record(record)
             if problems:
                 raise CosimError(
                     f"FMU {self.fmu_path} was exported from another plant than model {self.plant.name} as "
@@ -248,6 +250,32 @@ class CosimSession:
             "fmu": "record matches" if record is not None else
             (f"no record, the start values of {len(starts)} parameters match" if starts else
              "no record, no parameter start value to compare") + f", {probed}"}
+
+    def _mapped_state_outputs(self) -> list[tuple[str, str]]:
+        """(FMU output, model state) pairs: the outputs the run reads as the joint and motor angles and velocities
+        ([plant] q, dq, motor_q, motor_dq, by FMU name) are those states of the model ([controller]
+        link_coordinates, the motors), so a mapping that names another joint's output is found by comparing them
+        at the probe points."""
+        pc, plant = self.config.plant, self.plant
+        vel = lambda c: plant.velocities[plant.positions.index(c)]  # noqa: E731
+        return list(zip(pc["q"] + pc["dq"] + pc["motor_q"] + pc["motor_dq"],
+                        self.links + [vel(c) for c in self.links] + self.motors + [vel(c) for c in self.motors]))
+
+    def _check_mapping_against_record(self, record: dict) -> None:
+        """The project's FMU (its record's outputs are its variables): each output the mapping reads as a joint or
+        motor angle or velocity must be that state at the record's probe points (`_mapped_state_outputs`), else
+        the [plant] mapping names another's (a swapped q) and the controller would get the wrong joint."""
+        probe = record["probe"]
+        pairs = [(f, c) for f, c in self._mapped_state_outputs() if f in probe["outputs"]]
+        if not pairs or not probe["x"]:
+            return
+        x = np.array(probe["x"])[:, [probe["states"].index(c) for _, c in pairs]]
+        y = np.array(probe["y"])[:, [probe["outputs"].index(f) for f, _ in pairs]]
+        differ = probe_value_differences(x, y, [f"{f} (the state {c})" for f, c in pairs], "mapped outputs", "the FMU")
+        if differ:
+            raise CosimError(f"{self.config.path}: the [plant] mapping reads FMU outputs as other joints' or motors' "
+                             f"angles or velocities than they are ([plant] q, dq, motor_q, motor_dq, in the order of "
+                             f"[controller] link_coordinates): {differ}")
 
     def _probe_fmu_equations(self) -> str:
         """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
@@ -280,9 +308,10 @@ class CosimSession:
         # the FMU-only settings of the run too (a switch or a scale of another tool's FMU); the probe's values win
         params = {**pc.get("fmu_parameters", {}), **params}
         outputs = [n for n in plant.output_names if n in ps.variables and ps.variables[n].causality == "output"]
+        by_role = self._mapped_state_outputs()
         rows = [{start_map[s]: v for s, v in zip(probe["states"], x)} for x in probe["x"]]
         try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
-            got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs)
+            got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs + [f for f, _ in by_role])
         except (FmuError, FMICallException) as exc:
             if getattr(exc, "status", 0) >= 4:      # fmi3Fatal: the instance is gone, no run on it
                 raise CosimError(f"FMU {self.fmu_path} failed fatally when its equations were probed: {exc}") from exc
@@ -292,16 +321,20 @@ class CosimSession:
             probe_value_differences(np.array(probe["xdot"]), np.array([[r[start_map[s]] for s in plant.state_names]
                                                                        for r in got]),
                                     [label(s, start_map[s]) for s in plant.state_names], "state derivatives", "the FMU"),
-            probe_value_differences(np.array(probe["y"])[:, [plant.output_names.index(n) for n in outputs]], y,
-                                    outputs, "outputs", "the FMU") if outputs else None) if d]
+            probe_value_differences(np.array(probe["y"])[:, [plant.output_names.index(n) for n in outputs]],
+                                    y[:, :len(outputs)], outputs, "outputs", "the FMU") if outputs else None,
+            probe_value_differences(np.array(probe["x"])[:, [probe["states"].index(c) for _, c in by_role]],
+                                    y[:, len(outputs):], [f"{f} (the state {c})" for f, c in by_role],
+                                    "mapped outputs", "the FMU")) if d]
         if differ:
             raise CosimError(
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
                 f"it: {'; '.join(differ)}, at the probe points of model/provenance.py. Either the [plant] mapping "
                 f"of {self.config.path} does not fit this FMU (start: the states, parameter_names, the order of "
                 f"inputs), or it was exported from another plant: {_export_again(plant, self.fmu_path)}")
-        return (f"and its equations match the model's at {len(rows)} probe points (the state derivatives and "
-                f"{len(outputs)} of the {len(plant.output_names)} outputs, by the model's names)")
+        return (f"and its equations match the model's at {len(rows)} probe points (the state derivatives, "
+                f"{len(outputs)} of the {len(plant.output_names)} outputs by the model's names, and the "
+                f"{len(by_role)} mapped joint and motor outputs)")
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at

@@ -427,7 +427,8 @@ def test_an_me_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, f
     code, said, fmu = _probe_said(capsys, bare, tmp_path / "run")
     assert code == 0, said
     assert re.fullmatch(r"no record, the start values of \d+ parameters match, and its equations match the model's at 3 "
-                        r"probe points \(the state derivatives and 13 of the 13 outputs, by the model's names\)", fmu), fmu
+                        r"probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 8 "
+                        r"mapped joint and motor outputs\)", fmu), fmu
     from export.build import build_fmus
 
     src = _edited_source(tmp_path / "modelica", file, old, new)
@@ -543,3 +544,26 @@ def test_an_fmu_that_fails_fatally_in_the_probe_is_not_run(tmp_path, fmu_paths, 
     assert code == 2 and "failed fatally when its equations were probed: fmi3GetContinuousStateDerivatives failed with " \
                          "status 4 (fatal)" in said, said
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_a_mapping_that_swaps_two_joints_is_refused(tmp_path, fmu_paths, capsys, kind):
+    """[plant] q naming q2 for the first joint and q1 for the second: the controller would track each joint with
+    the other's angle. The outputs the run reads as joint angles must be those states of the model at the probe
+    points: from the record (the project's FMUs), or from the FMU itself (one of another tool, probed)."""
+    fmu = fmu_paths[kind] if kind == "cs" else _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
+    config = tmp_path / "swapped.toml"
+    text = CONFIG.read_text()
+    assert 'q = ["q1", "q2", "q3"]' in text
+    config.write_text(text.replace('q = ["q1", "q2", "q3"]', 'q = ["q2", "q1", "q3"]'))
+    code = main(["--config", str(config), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu), "--out",
+                 str(tmp_path / "run"), "--quiet", *(("--integrator", "rk4") if kind == "me" else ())])
+    said = capsys.readouterr().err
+    assert code == 2, said
+    expected = (r"q2 \(the state q\[1\]\) at probe point \d is \S+ in the model, \S+ in the FMU \(6 of 24 probe values "
+                r"of the mapped outputs differ\)")
+    assert re.search((rf"{re.escape(str(config))}: the \[plant\] mapping reads FMU outputs as other joints' or motors' "
+                      r"angles or velocities than they are .*: " if kind == "cs" else
+                      rf"FMU {re.escape(str(fmu))} has other equations than model .*") + expected, said), said
+    assert not (tmp_path / "run").exists()
+
