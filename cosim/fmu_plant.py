@@ -152,7 +152,7 @@ class PlantSide:
         "state" for a continuous state) only picks the candidates: the FMU's variables of that kind that neither
         the mapping names nor `reserved` holds (the parameters that map to themselves, by default), closest first
         (`_likeness`), a second one only if about as close."""
-        states = {d.variable.derivative.name for d in self.md.derivatives if d.variable.derivative is not None}
+        states = set(self.state_names())
         named = {n for _, wanted in mapped.values() for n in wanted} | set(reserved)
         said = []
         for where, (kind, wanted) in mapped.items():
@@ -173,6 +173,11 @@ class PlantSide:
             raise FmuError(f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks variables that the config's "
                            f"[plant] name mapping names: {'; '.join(said)}. Fix the mapping in the [plant] section of "
                            "the config")
+
+    def state_names(self) -> list[str]:
+        """The FMU's continuous states in the order of its state vector: the variables of which the derivatives
+        of <ModelStructure> are the derivatives, in their order (FMI 2.0 section 2.2.8, FMI 3.0 section 2.4.8)."""
+        return [d.variable.derivative.name for d in self.md.derivatives]
 
     def value_references(self, names: list[str]) -> np.ndarray:
         return np.array([self.variables[n].valueReference for n in names], dtype=np.uint32)
@@ -459,12 +464,6 @@ class ModelExchangePlant(PlantSide):
         self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
         if self.integrator == "cvode":
             self._make_cvode()
-
-    def state_names(self) -> list[str]:
-        """The FMU's continuous states in the order of its state vector: the variables of which the
-        <ContinuousStateDerivative> elements of <ModelStructure> are the derivatives, in their order (FMI 3.0
-        section 2.4.8)."""
-        return [d.variable.derivative.name for d in self.md.derivatives]
 
     def evaluate_at(self, parameters: dict[str, float], states: list[dict[str, float]], inputs: np.ndarray,
                     outputs: list[str]) -> tuple[list[dict[str, float]], np.ndarray]:

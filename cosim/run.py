@@ -252,30 +252,47 @@ class CosimSession:
              "no record, no parameter start value to compare") + f", {probed}"}
 
     def _mapped_state_outputs(self) -> list[tuple[str, str]]:
-        """(FMU output, model state) pairs: the outputs the run reads as the joint and motor angles and velocities
-        ([plant] q, dq, motor_q, motor_dq, by FMU name) are those states of the model ([controller]
-        link_coordinates, the motors), so a mapping that names another joint's output is found by comparing them
-        at the probe points."""
+        """(FMU variable, model state) pairs: the variables the run reads as the joint and motor angles and
+        velocities ([plant] q and dq in the order of [controller] link_coordinates, which is the model's,
+        motor_q and motor_dq in the model's order of its motors) are those states of the model, so a mapping that
+        names another joint's is found by comparing them at the probe points."""
         pc, plant = self.config.plant, self.plant
         vel = lambda c: plant.velocities[plant.positions.index(c)]  # noqa: E731
         return list(zip(pc["q"] + pc["dq"] + pc["motor_q"] + pc["motor_dq"],
                         self.links + [vel(c) for c in self.links] + self.motors + [vel(c) for c in self.motors]))
 
+    def _mapping_differences(self, pairs, x: np.ndarray, states: list[str], y: np.ndarray) -> str | None:
+        """`pairs` (`_mapped_state_outputs`) compared at the probe points: the model's states `x` (columns
+        `states`) with the FMU's values `y` of the pairs' variables (one column each); the sentence of
+        probe_value_differences, or None."""
+        return probe_value_differences(x[:, [states.index(c) for _, c in pairs]], y,
+                                       [f"{f} (the state {c})" for f, c in pairs], "mapped outputs", "the FMU")
+
+    def _mapping_error(self, differ: str) -> CosimError:
+        return CosimError(f"{self.config.path}: the [plant] mapping reads FMU variables as other joints' or motors' "
+                          f"angles or velocities than they are ([plant] q and dq in the order of [controller] "
+                          f"link_coordinates, motor_q and motor_dq in the model's order of its motors): {differ}")
+
     def _check_mapping_against_record(self, record: dict) -> None:
-        """The project's FMU (its record's outputs are its variables): each output the mapping reads as a joint or
-        motor angle or velocity must be that state at the record's probe points (`_mapped_state_outputs`), else
-        the [plant] mapping names another's (a swapped q) and the controller would get the wrong joint."""
-        probe = record["probe"]
-        pairs = [(f, c) for f, c in self._mapped_state_outputs() if f in probe["outputs"]]
-        if not pairs or not probe["x"]:
-            return
-        x = np.array(probe["x"])[:, [probe["states"].index(c) for _, c in pairs]]
-        y = np.array(probe["y"])[:, [probe["outputs"].index(f) for f, _ in pairs]]
-        differ = probe_value_differences(x, y, [f"{f} (the state {c})" for f, c in pairs], "mapped outputs", "the FMU")
-        if differ:
-            raise CosimError(f"{self.config.path}: the [plant] mapping reads FMU outputs as other joints' or motors' "
-                             f"angles or velocities than they are ([plant] q, dq, motor_q, motor_dq, in the order of "
-                             f"[controller] link_coordinates): {differ}")
+        """The project's FMU (its variables are the model's): each variable the mapping reads as a joint or motor
+        angle or velocity (`_mapped_state_outputs`) must be that state, at the record's probe points for an
+        output, or by name for a state (the FMU's states carry the model's names); else the [plant] mapping
+        names another's (a swapped q) and the controller would get the wrong joint."""
+        probe, ps = record["probe"], self.plant_side
+        pairs = self._mapped_state_outputs()
+        states = ps.state_names()
+        wrong = [f"{f} (a state of the FMU, the model's {f}, not {c})" for f, c in pairs
+                 if f in states and f in probe["states"] and f != c]
+        wrong += [f"{f} (neither an output nor a state of the FMU)" for f, _ in pairs
+                  if f not in states and ps.variables[f].causality != "output"]
+        if wrong:
+            raise self._mapping_error("; ".join(wrong))
+        pairs = [(f, c) for f, c in pairs if f in probe["outputs"]]
+        if pairs and probe["x"]:
+            y = np.array(probe["y"])[:, [probe["outputs"].index(f) for f, _ in pairs]]
+            differ = self._mapping_differences(pairs, np.array(probe["x"]), probe["states"], y)
+            if differ:
+                raise self._mapping_error(differ)
 
     def _probe_fmu_equations(self) -> str:
         """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
@@ -322,10 +339,11 @@ class CosimSession:
                                                                        for r in got]),
                                     [label(s, start_map[s]) for s in plant.state_names], "state derivatives", "the FMU"),
             probe_value_differences(np.array(probe["y"])[:, [plant.output_names.index(n) for n in outputs]],
-                                    y[:, :len(outputs)], outputs, "outputs", "the FMU") if outputs else None,
-            probe_value_differences(np.array(probe["x"])[:, [probe["states"].index(c) for _, c in by_role]],
-                                    y[:, len(outputs):], [f"{f} (the state {c})" for f, c in by_role],
-                                    "mapped outputs", "the FMU")) if d]
+                                    y[:, :len(outputs)], outputs, "outputs", "the FMU") if outputs else None) if d]
+        mapped = self._mapping_differences(by_role, np.array(probe["x"]), probe["states"], y[:, len(outputs):])
+        if mapped and not differ:   # its equations are the model's: the mapping names another joint's variable
+            raise self._mapping_error(mapped)
+        differ += [mapped] if mapped else []
         if differ:
             raise CosimError(
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
@@ -402,6 +420,12 @@ class CosimSession:
         if len(link_set) != len(self.links) or any(d not in pl.positions for d in self.drives):
             raise CosimError(f"{self.config.path}: [controller] link_coordinates {self.links} and drive_coordinates "
                              f"{self.drives} must name coordinates of {pl.name} ({', '.join(pl.positions)})")
+        in_model_order = [c for c in pl.positions if c in self.links]
+        if self.links != in_model_order:
+            # the plan's q1..qn (and the FMU outputs [plant] q) are the links in the model's order (the planner's)
+            raise CosimError(f"{self.config.path}: [controller] link_coordinates must list {pl.name}'s links in the "
+                             f"model's order, which is the plan's (q1, q2, ...): {_toml_list(in_model_order)}, the "
+                             f"config has {_toml_list(self.links)}")
         expected_drives = list(self.links)
         for motor in self.motors:
             acc = pl.xdot[pl.state_index(pl.velocities[pl.positions.index(motor)])]

@@ -17,42 +17,11 @@ PROJECT_DIR = Path(__file__).resolve().parent.parent
 SHIPPED = PROJECT_DIR / "modelica" / "LWRPitch"
 MODEL = "MyArms.TwoLinkElasticShoulder"
 
-SHOULDER_ARM = """within MyArms;
-model TwoLinkElasticShoulder "Two-link arm with an elastic shoulder and a rigid elbow"
-  extends PlanarChain(n = 2, z0 = 1.0, l = {0.35, 0.40}, m = {2.0, 1.0}, c = {0.175, 0.25}, I = {0.02, 0.015});
-  parameter Real Jr2(unit="kg.m2", min=0) = 0.05 "elbow rotor inertia";
-  ElasticJoint shoulder(Ks = 150.0, J = 0.2) "elastic shoulder";
-  input Real tau1(unit="N.m") "shoulder motor torque";
-  input Real tau2(unit="N.m") "elbow torque";
-  output Real q1(unit="rad") "shoulder link-side angle";
-  output Real q2(unit="rad") "elbow angle";
-  output Real dq1(unit="rad/s") "shoulder velocity";
-  output Real dq2(unit="rad/s") "elbow velocity";
-  output Real delta1(unit="rad") "shoulder motor angle";
-  output Real ddelta1(unit="rad/s") "shoulder motor velocity";
-  output Real tau_s1(unit="N.m") "shoulder spring torque";
-  output Real x(unit="m") "hand position, horizontal";
-  output Real z(unit="m") "hand height";
-  output Real xd(unit="m/s") "hand velocity, horizontal";
-  output Real zd(unit="m/s") "hand velocity, vertical";
-equation
-  shoulder.tau_m = tau1;
-  shoulder.q_link = q[1];
-  tau_j[1] = shoulder.tau_s;
-  tau_j[2] = tau2 - Jr2*der(dq[2]);
-  q1 = q[1];
-  q2 = q[2];
-  dq1 = dq[1];
-  dq2 = dq[2];
-  delta1 = shoulder.delta;
-  ddelta1 = shoulder.ddelta;
-  tau_s1 = shoulder.tau_s;
-  x = ox[n+1];
-  z = oz[n+1];
-  xd = vx[n+1];
-  zd = vz[n+1];
-end TwoLinkElasticShoulder;
-"""
+# the shipped example of a package of one's own (examples/my_arms), made self-contained here: its uses of the shipped
+# building blocks point at the copies that write_own_package puts beside it
+EXAMPLE = PROJECT_DIR / "examples" / "my_arms" / "modelica"
+SHOULDER_ARM = ((EXAMPLE / "MyArms" / "TwoLinkElasticShoulder.mo").read_text()
+                .replace("LWRPitch.PlanarChain", "PlanarChain").replace("LWRPitch.ElasticJoint", "ElasticJoint"))
 
 
 def write_own_package(root: Path) -> Path:
@@ -304,16 +273,11 @@ def test_a_package_of_its_own_may_use_the_shipped_building_blocks(own_dir, tmp_p
 
     from model import MODELICA_DIR, load_plant
 
-    pkg = tmp_path / "lib_user" / "MyRobots"
-    pkg.mkdir(parents=True)
-    (pkg / "package.mo").write_text('within;\npackage MyRobots "uses LWRPitch"\nend MyRobots;\n')
-    text = SHOULDER_ARM.replace("within MyArms;", "within MyRobots;").replace("extends PlanarChain(",
-                                                                            "extends LWRPitch.PlanarChain(")
-    (pkg / "TwoLinkElasticShoulder.mo").write_text(text.replace("  ElasticJoint shoulder", "  LWRPitch.ElasticJoint shoulder"))
-    using = load_plant("MyRobots.TwoLinkElasticShoulder", tmp_path / "lib_user")
+    using = load_plant(MODEL, EXAMPLE)     # examples/my_arms: extends LWRPitch.PlanarChain, LWRPitch.ElasticJoint
     from model.modelica_import import library_dirs
 
     assert library_dirs(MODELICA_DIR) == [MODELICA_DIR] and library_dirs(own_dir) == [own_dir, MODELICA_DIR]
+    assert "LWRPitch.PlanarChain" in (EXAMPLE / "MyArms" / "TwoLinkElasticShoulder.mo").read_text()
     copied = load_plant(MODEL, own_dir)
     assert using.state_names == copied.state_names and using.parameter_names == copied.parameter_names
     x = np.random.default_rng(3).uniform(-1, 1, len(using.state_names))

@@ -546,24 +546,50 @@ def test_an_fmu_that_fails_fatally_in_the_probe_is_not_run(tmp_path, fmu_paths, 
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("kind", ["cs", "me"])
-def test_a_mapping_that_swaps_two_joints_is_refused(tmp_path, fmu_paths, capsys, kind):
-    """[plant] q naming q2 for the first joint and q1 for the second: the controller would track each joint with
-    the other's angle. The outputs the run reads as joint angles must be those states of the model at the probe
-    points: from the record (the project's FMUs), or from the FMU itself (one of another tool, probed)."""
+@pytest.mark.parametrize("kind, q, expected", [
+    # by the outputs' names: their values at the probe points are the other joint's
+    ("cs", '["q2", "q1", "q3"]', r"q2 \(the state q\[1\]\) at probe point \d is \S+ in the model, \S+ in the FMU \(6 of 24 "
+                                r"probe values of the mapped outputs differ\)"),
+    ("me", '["q2", "q1", "q3"]', r"q2 \(the state q\[1\]\) at probe point \d is \S+ in the model, \S+ in the FMU \(6 of 24 "
+                                r"probe values of the mapped outputs differ\)"),
+    # by the FMU's state names (the project's FMUs expose them under the model's names)
+    ("cs", '["q[2]", "q[1]", "q[3]"]', r"q\[2\] \(a state of the FMU, the model's q\[2\], not q\[1\]\); q\[1\] \(a state "
+                                      r"of the FMU, the model's q\[1\], not q\[2\]\)"),
+    ("me", '["q[2]", "q[1]", "q[3]"]', r"q\[2\] \(the state q\[1\]\) at probe point \d is \S+ in the model"),
+    # a variable that is no angle at all
+    ("cs", '["der(q[1])", "q2", "q3"]', r"der\(q\[1\]\) \(neither an output nor a state of the FMU\)"),
+], ids=["cs-outputs", "me-outputs", "cs-states", "me-states", "cs-derivative"])
+def test_a_mapping_that_swaps_two_joints_is_refused(tmp_path, fmu_paths, capsys, kind, q, expected):
+    """[plant] q naming the second joint's angle for the first and the first's for the second: the controller would
+    track each joint with the other's angle (the run diverged). The variables the run reads as joint angles must be
+    those states of the model: from the record (the project's FMUs: at its probe points, or by the state's name), or
+    from the FMU itself (one of another tool, probed)."""
     fmu = fmu_paths[kind] if kind == "cs" else _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
     config = tmp_path / "swapped.toml"
     text = CONFIG.read_text()
     assert 'q = ["q1", "q2", "q3"]' in text
-    config.write_text(text.replace('q = ["q1", "q2", "q3"]', 'q = ["q2", "q1", "q3"]'))
+    config.write_text(text.replace('q = ["q1", "q2", "q3"]', f"q = {q}"))
     code = main(["--config", str(config), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu), "--out",
                  str(tmp_path / "run"), "--quiet", *(("--integrator", "rk4") if kind == "me" else ())])
     said = capsys.readouterr().err
     assert code == 2, said
-    expected = (r"q2 \(the state q\[1\]\) at probe point \d is \S+ in the model, \S+ in the FMU \(6 of 24 probe values "
-                r"of the mapped outputs differ\)")
-    assert re.search((rf"{re.escape(str(config))}: the \[plant\] mapping reads FMU outputs as other joints' or motors' "
-                      r"angles or velocities than they are .*: " if kind == "cs" else
-                      rf"FMU {re.escape(str(fmu))} has other equations than model .*") + expected, said), said
+    assert re.search(rf"{re.escape(str(config))}: the \[plant\] mapping reads FMU variables as other joints' or motors' "
+                     r"angles or velocities than they are \(\[plant\] q and dq in the order of \[controller\] "
+                     r"link_coordinates, motor_q and motor_dq in the model's order of its motors\): " + expected, said), said
     assert not (tmp_path / "run").exists()
 
+
+def test_link_coordinates_out_of_the_models_order_are_refused(tmp_path, fmu_paths):
+    """The plan's q1..qn are the links in the model's order: link_coordinates in another order paired the plan's
+    angles with the wrong joints (with q and dq reordered to match, a NaN torque at t = 0)."""
+    from cosim.config import load_config
+    from cosim.run import CosimError, CosimSession
+
+    path = tmp_path / "reordered.toml"
+    text = CONFIG.read_text()
+    assert 'link_coordinates = ["q[1]", "q[2]", "q[3]"]' in text
+    path.write_text(text.replace('link_coordinates = ["q[1]", "q[2]", "q[3]"]', 'link_coordinates = ["q[2]", "q[1]", "q[3]"]'))
+    with pytest.raises(CosimError, match=r"\[controller\] link_coordinates must list LWRPitch.LWR4PlusPitch's links "
+                                         r"in the model's order, which is the plan's \(q1, q2, ...\): "
+                                         r'\["q\[1\]", "q\[2\]", "q\[3\]"\], the config has \["q\[2\]", "q\[1\]", "q\[3\]"\]'):
+        CosimSession(load_config(path), synthetic_plan_dir(), fmu_paths["cs"])
