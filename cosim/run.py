@@ -298,10 +298,11 @@ class CosimSession:
         """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
         points (model/provenance.py: every parameter moved off its value, states and inputs off rest) and
         compared with the source's there: the state derivatives through the [plant] name mapping (start,
-        parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), and the outputs that the
-        FMU has under the model's own names. A Model Exchange FMU only: a Co-Simulation FMU gives no derivatives at
-        a state of one's choosing. CosimError where they differ; else what was done, for `plant_source` (where
-        the FMU cannot be probed, why)."""
+        parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), the outputs that the FMU
+        has under the model's own names, and the variables the run reads as joint and motor angles and velocities
+        (`_mapped_state_outputs`). A Model Exchange FMU only: a Co-Simulation FMU gives no derivatives at a state of
+        one's choosing. CosimError where they differ (a mapping error where only the last differ); else what was
+        done, for `plant_source` (where the FMU cannot be probed, why)."""
         from fmpy.fmi1 import FMICallException
 
         ps, pc, plant = self.plant_side, self.config.plant, self.plant
@@ -311,7 +312,7 @@ class CosimSession:
         if not probe["x"]:
             return "equations not probed (no probe point inside the model's domain)"
         names = pc.get("parameter_names", {})
-        start_map = pc.get("start", {})
+        start_map = self._start_map()
         to_plant = {fmu: s for s, fmu in start_map.items() if s in plant.state_names}
         unmapped = [n for n in ps.state_names() if n not in to_plant]
         if unmapped:
