@@ -478,9 +478,8 @@ class ModelExchangePlant(PlantSide):
         derivatives, y = [], []
         for row, u in zip(states, np.asarray(inputs, dtype=float)):
             self.x[:] = [row[n] for n in names]
-            self.inputs[:] = u
-            status = max(self._set_f64(self._c, self._p_vr_in, self._n_in, self._p_in, self._n_in),
-                         self._deriv(0.0, self._p_x, self._p_k[0]))
+            self.set_inputs(u)
+            status = self._deriv(0.0, self._p_x, self._p_k[0])
             if status > 1:
                 raise FmuError(f"FMU {self.path}: its derivatives cannot be evaluated at the probe point "
                                f"{dict(zip(names, self.x.tolist()))} (FMI status {status})")
