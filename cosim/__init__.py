@@ -2,7 +2,7 @@
 
 Modules, in data-flow order:
     config.py                TOML config and scenarios          plan.py        planner output (plan.json, trajectory.csv)
-    fmu_plant.py             plant side: FMI 2.0 CS / FMI 3.0 ME with master integrators (rk4_kernel.c, native.py)
+    fmu_plant.py             plant side: FMI 2.0 CS / FMI 3.0 or 2.0 ME with master integrators (rk4_kernel.c, native.py)
     robot_model.py           controller's own model: gravity vector, joint inertias (CasADi)
     impedance_controller.py  FRI joint-impedance law (robot side)   pitch_client.py  FRI client playing the plan
     sensors.py, packet_loss.py, transport.py (+ can_*.py)       what lies between the two sides

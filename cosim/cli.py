@@ -1,6 +1,6 @@
 """Command line: python -m cosim --config cosim/configs/default.toml --plan out/plan --fmu fmus/LWR4PlusPitch_cs.fmu
 --out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--can-log FILE.blf|.asc]
-[--integrator rk4|rk4-python|cvode] [--modelica-dir DIR] [--model NAME]
+[--interface auto|cs|me] [--integrator rk4|rk4-python|cvode] [--modelica-dir DIR] [--model NAME]
 
 Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
@@ -22,12 +22,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cosim", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", required=True, type=Path)
     ap.add_argument("--plan", required=True, type=Path, help="planner output directory (plan.json, trajectory.csv)")
-    ap.add_argument("--fmu", required=True, type=Path, help="plant FMU: FMI 2.0 CS or FMI 3.0 ME")
+    ap.add_argument("--fmu", required=True, type=Path, help="plant FMU: FMI 2.0 CS, FMI 3.0 or 2.0 ME")
     ap.add_argument("--out", required=True, type=Path, help="run directory, e.g. runs/nominal")
     ap.add_argument("--scenario", help="scenario of the config (default: [run] scenario)")
     ap.add_argument("--transport", help="none | virtual | <python-can interface>:<channel> | replay:<log.blf|.asc> "
                                         "(default: [run] transport)")
     ap.add_argument("--can-log", type=Path, help="log all bus traffic to this .blf or .asc file (needs a CAN transport)")
+    ap.add_argument("--interface", help="auto | cs | me: which interface of an FMU that has both (default: [run] "
+                                        "interface; auto: its Co-Simulation)")
     ap.add_argument("--integrator", help="ME FMU: rk4 | rk4-python | cvode (default: [run] integrator)")
     ap.add_argument("--modelica-dir", type=Path, help="directory holding the Modelica package of [plant] model (default: "
                                                       "the project's modelica/), as for python -m export")
@@ -72,7 +74,8 @@ def _run(args) -> int:
         pass
     session = None
     try:
-        cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator)
+        cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator,
+                          interface=args.interface)
         # the run's folder and its .failed sibling are replaced as a whole: refuse foreign ones before the run
         check_replaceable(args.out, RUN_FILES)
         check_replaceable(failed_dir(args.out), FAILED_FILES)
@@ -81,13 +84,16 @@ def _run(args) -> int:
                                failed_dir(args.out))
         if args.quiet:
             cfg.progress = False
-        kind = fmu_kind(args.fmu)
+        kind = fmu_kind(args.fmu, cfg.interface)
         if kind == "cs":
             # a CS FMU integrates itself: the config's [run] integrator is for ME FMUs, but one asked for by name
             # on the command line would be ignored in silence
             if args.integrator not in (None, "fmu"):
-                raise ConfigError(f"--integrator {args.integrator}: {args.fmu} is a Co-Simulation FMU, which integrates "
-                                  "itself; the integrators rk4, rk4-python and cvode are for a Model Exchange FMU")
+                also = (f"; it has a Model Exchange interface too: --interface me runs that with --integrator "
+                        f"{args.integrator}" if fmu_kind(args.fmu, "me") == "me" else "")
+                raise ConfigError(f"--integrator {args.integrator}: {args.fmu} is run as a Co-Simulation FMU, which "
+                                  "integrates itself; the integrators rk4, rk4-python and cvode are for a Model "
+                                  f"Exchange FMU{also}")
             cfg.integrator = "fmu"
         elif kind == "me" and cfg.integrator == "fmu":
             where = "--integrator fmu" if args.integrator else f"{args.config}: [run] integrator = \"fmu\""

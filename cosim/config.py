@@ -23,7 +23,7 @@ class ConfigError(ValueError):
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "default.toml"   # documents every field
 
 
-RUN_KEYS = {"loop", "scenario", "transport", "step", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress",
+RUN_KEYS = {"loop", "scenario", "transport", "step", "interface", "integrator", "substeps", "cvode_rtol", "release", "extra_time", "progress",
             "release_payload"}
 PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
               "parameter_names", "fmu_parameters", "fmu_model_name"}
@@ -74,6 +74,7 @@ class CosimConfig:
     ball: dict
     bus: dict
     scenarios: list[str]
+    interface: str = "auto"     # which interface of an FMU with both (fmu_plant.open_plant): auto | cs | me
 
 
 # Upper bounds of the sensor and ball fields: far beyond any encoder or ball, but an absurd value was run as if it
@@ -164,7 +165,7 @@ def _scenario(path: Path, name: str, sc_raw) -> "Scenario":
 
 
 def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
-                integrator: str | None = None) -> CosimConfig:
+                integrator: str | None = None, interface: str | None = None) -> CosimConfig:
     path = Path(path)
     raw = read_toml(path, ConfigError)
     check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, str(path), ConfigError, kind="section")
@@ -259,6 +260,15 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     if integ not in ("fmu", "rk4", "rk4-python", "cvode"):
         where = f"--integrator '{integ}'" if integrator is not None else f"{path}: [run] integrator '{integ}'"
         raise ConfigError(f"{where} unknown; choose fmu, rk4, rk4-python or cvode")
+    iface = run["interface"] if interface is None else interface
+    if iface not in ("auto", "cs", "me"):
+        where = f"--interface '{iface}'" if interface is not None else f"{path}: [run] interface {iface!r}"
+        raise ConfigError(f"{where} unknown; choose auto (an FMI 2.0 FMU's Co-Simulation where it has one, else its "
+                          "Model Exchange), cs (Co-Simulation) or me (Model Exchange)")
+    if iface == "me" and integ == "fmu":
+        where = "--integrator fmu" if integrator is not None else f"{path}: [run] integrator = \"fmu\""
+        raise ConfigError(f"{where} is a Co-Simulation FMU's own integration, but the interface asked for is Model "
+                          "Exchange (interface 'me'): choose rk4, rk4-python or cvode")
     release = run["release"]
     if release not in ("time", "theta"):
         raise ConfigError(f"{path}: [run] release must be \"time\" or \"theta\", got {release!r}")
@@ -283,7 +293,7 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         path=path, scenario=sc,
         transport=transport_used,
         step=float(_number(path, "run", "step", run["step"], 1e-5, 0.1)),
-        integrator=integ,
+        integrator=integ, interface=iface,
         substeps=_number(path, "run", "substeps", run["substeps"], 1, 1000, integer=True),
         cvode_rtol=float(_number(path, "run", "cvode_rtol", run["cvode_rtol"], 1e-14, 1e-2)),
         release=release, loop=loop,

@@ -4,12 +4,15 @@ Two FMU kinds are supported, behind one interface (`PlantSide`):
 
 - FMI 2.0 Co-Simulation (`CoSimulationPlant`): the FMU integrates itself
   (`fmi2DoStep`, RK4 inside for the project's own export).
-- FMI 3.0 Model Exchange (`ModelExchangePlant`): the master integrates, with
+- FMI 3.0 or FMI 2.0 Model Exchange (`ModelExchangePlant`): the master integrates, with
     * `rk4`        fixed-step RK4, `substeps` per 1 ms, the loop in C (`rk4_kernel.c`)
                    over the FMU's own functions: one Python call per step;
     * `rk4-python` the same RK4 with one fmpy call per derivative (slow; for comparison);
     * `cvode`      fmpy's SUNDIALS CVode (BDF), re-initialised at every step because the
                    zero-order-held input jumps there; `rtol` sets the tolerance.
+
+An FMI 2.0 FMU with both interfaces (the project's `_cs.fmu`, a Modelica tool's "me_cs" export) runs
+as Co-Simulation unless the Model Exchange is asked for (`open_plant`'s `interface`; `[run] interface`).
 
 Plant variables are reached through a name mapping (`[plant]` of the config),
 so an FMU of the same plant from another tool plugs in; an FMU that lacks a
@@ -394,18 +397,30 @@ class CoSimulationPlant(PlantSide):
 
 
 class ModelExchangePlant(PlantSide):
-    """FMI 3.0 Model Exchange FMU with a master-side integrator (module docstring)."""
+    """FMI 3.0 or FMI 2.0 Model Exchange FMU with a master-side integrator (module docstring). The two versions
+    differ here only in names (`_API`) and in their set and get calls (FMI 3.0 passes the number of values too):
+    the same integrators, the same C kernel (the functions it calls have the same signatures in both)."""
 
     kind = "FMI 3.0 Model Exchange"
     INTEGRATORS = ("rk4", "rk4-python", "cvode")
+    # the C functions this class calls directly, by FMI version; the rest goes through fmpy's methods
+    _API = {"2": dict(set="fmi2SetReal", get="fmi2GetReal", set_time="fmi2SetTime", set_x="fmi2SetContinuousStates",
+                      get_x="fmi2GetContinuousStates", get_dx="fmi2GetDerivatives"),
+            "3": dict(set="fmi3SetFloat64", get="fmi3GetFloat64", set_time="fmi3SetTime",
+                      set_x="fmi3SetContinuousStates", get_x="fmi3GetContinuousStates",
+                      get_dx="fmi3GetContinuousStateDerivatives")}
 
     def __init__(self, path, input_names, output_names, h, integrator: str = "rk4", substeps: int = 2,
                  rtol: float = 1e-8, **kw):
         super().__init__(path, input_names, output_names, h, **kw)
-        from fmpy.fmi3 import FMU3Model
-
-        if not self.md.fmiVersion.startswith("3.") or self.md.modelExchange is None:
-            raise FmuError(f"FMU {self.path} is FMI {self.md.fmiVersion} without FMI 3.0 Model Exchange")
+        self.fmi = self.md.fmiVersion.split(".")[0]
+        if self.fmi not in self._API or self.md.modelExchange is None:
+            raise FmuError(f"FMU {self.path} is FMI {self.md.fmiVersion} without FMI 3.0 or 2.0 Model Exchange")
+        self.kind = f"FMI {self.fmi}.0 Model Exchange"
+        if self.fmi == "2":
+            from fmpy.fmi2 import FMU2Model as fmu_class
+        else:
+            from fmpy.fmi3 import FMU3Model as fmu_class
         if integrator not in self.INTEGRATORS:
             raise ValueError(f"integrator '{integrator}' unknown for a Model-Exchange FMU; choose one of {self.INTEGRATORS}")
         if int(substeps) < 1:
@@ -419,7 +434,7 @@ class ModelExchangePlant(PlantSide):
                            "the master supports only event-free plants")
         self._setup_buffers()
         try:
-            self._load(FMU3Model, self.md.modelExchange.modelIdentifier)
+            self._load(fmu_class, self.md.modelExchange.modelIdentifier)
             self._bind()
         except BaseException:
             self.close()  # no unzipped copy left behind by a failed load
@@ -427,18 +442,22 @@ class ModelExchangePlant(PlantSide):
 
     def _bind(self) -> None:
         """The FMU's functions, buffers and the integrator's kernel, once the FMU is instantiated."""
-        f = self.fmu._functions
-        self._set_f64, self._get_f64 = f["fmi3SetFloat64"], f["fmi3GetFloat64"]
-        self._set_time, self._set_x = f["fmi3SetTime"], f["fmi3SetContinuousStates"]
-        self._get_x, self._get_dx = f["fmi3GetContinuousStates"], f["fmi3GetContinuousStateDerivatives"]
+        f, api = self.fmu._functions, self._API[self.fmi]
+        self._set_f64, self._get_f64 = f[api["set"]], f[api["get"]]
+        self._set_time, self._set_x = f[api["set_time"]], f[api["set_x"]]
+        self._get_x, self._get_dx = f[api["get_x"]], f[api["get_dx"]]
         self._c = self.fmu.component
         self._n_in, self._n_out = len(self.inputs), len(self.outputs)
+        # FMI 3.0's fmi3SetFloat64 and fmi3GetFloat64 take the number of values after the values, FMI 2.0's not
+        self._in_tail, self._out_tail = ((self._n_in,), (self._n_out,)) if self.fmi == "3" else ((), ())
+
         self.x = np.zeros(self.nx)
         self._p_x = _pointer(self.x, _P_DOUBLE)
         self._k = np.zeros((5, self.nx))
         self._p_k = [_pointer(self._k[i], _P_DOUBLE) for i in range(5)]
-        # an FMU that declares needsCompletedIntegratorStep is told of every completed integrator step (FMI 3.0
-        # section 3.2.3): after each RK4 sub-step, after each CVode step of 1 ms; the C kernel then steps one
+        # an FMU that declares needsCompletedIntegratorStep (FMI 2.0: not completedIntegratorStepNotNeeded) is told
+        # of every completed integrator step (FMI 3.0 section 3.2.3, FMI 2.0 section 3.2.2): after each RK4 sub-step,
+        # after each CVode step of 1 ms; the C kernel then steps one
         # sub-step per call, and the compiled-tick loop, which cannot call it, is not used (raw_calls)
         self.needs_completed_step = bool(self.md.modelExchange.needsCompletedIntegratorStep)
         self._kernel = rk4_library() if self.integrator == "rk4" else None
@@ -446,22 +465,32 @@ class ModelExchangePlant(PlantSide):
             self.integrator = "rk4-python"  # no C compiler: same method, slower
         if self._kernel is not None:
             addr = lambda name: ctypes.cast(getattr(self.fmu.dll, name), ctypes.c_void_p).value  # noqa: E731
-            self._kernel_args = (addr("fmi3SetTime"), addr("fmi3SetContinuousStates"),
-                                 addr("fmi3GetContinuousStateDerivatives"))
-            self._kernel_fn = self._kernel.fmi3_rk4_step
+            self._kernel_args = (addr(api["set_time"]), addr(api["set_x"]), addr(api["get_dx"]))
+            self._kernel_fn = self._kernel.me_rk4_step
         self._cvode = None
+
+    def _set_values(self, vrs: list[int], values: list[float]) -> None:
+        """fmpy's setter of real values by value references (lists), for what is not per tick."""
+        (self.fmu.setFloat64 if self.fmi == "3" else self.fmu.setReal)(vrs, values)
+
+    def _get_values(self, vrs: list[int]) -> list[float]:
+        return (self.fmu.getFloat64 if self.fmi == "3" else self.fmu.getReal)(vrs)
 
     def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
         fmu = self.fmu
-        self._reset_and_set(parameters, start, fmu.setFloat64)
-        fmu.enterInitializationMode(startTime=0.0)
+        self._reset_and_set(parameters, start, self._set_values)
+        if self.fmi == "2":
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+        else:
+            fmu.enterInitializationMode(startTime=0.0)
         fmu.exitInitializationMode()
         self._event_iteration("at initialisation")     # none expected for this plant
         fmu.enterContinuousTimeMode()
         self._initialised = True
         self.time = 0.0
         self._get_x(self._c, self._p_x, self.nx)
-        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
+        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail)
         if self.integrator == "cvode":
             self._make_cvode()
 
@@ -471,7 +500,8 @@ class ModelExchangePlant(PlantSide):
         reset(), at each row of `states` (FMU state name -> value, every state of `state_names`) and of `inputs`
         (rows in the order of the mapped inputs), der(x) = f(x, u, p) as {state name: derivative} and the FMU
         variables `outputs` (a row each). The next reset() resets the instance (FMI 3.0 fmi3Reset: every variable
-        back to its start). FmuError or fmpy's FMICallException if the FMU refuses a value or a call."""
+        back to its start; FMI 2.0: fmi2Reset). FmuError or fmpy's FMICallException if the FMU refuses a value or a
+        call."""
         names = self.state_names()
         self.reset(parameters, {})
         vr_y = list(self.value_references(outputs))
@@ -484,23 +514,25 @@ class ModelExchangePlant(PlantSide):
                 raise FmuError(f"FMU {self.path}: its derivatives cannot be evaluated at the probe point "
                                f"{dict(zip(names, self.x.tolist()))} (FMI status {status})")
             derivatives.append(dict(zip(names, self._k[0].tolist())))
-            y.append(self.fmu.getFloat64(vr_y) if vr_y else [])
+            y.append(self._get_values(vr_y) if vr_y else [])
         return derivatives, np.array(y, dtype=float).reshape(len(y), len(vr_y))
 
     def set_parameters(self, values: dict[str, float]) -> None:
-        """Tunable parameters (check_tunable), set in Event Mode (FMI 3.0 ME: not in Continuous-Time Mode), then
-        back to Continuous-Time Mode; the master's state x is unchanged (it sets it at every derivative)."""
+        """Tunable parameters (check_tunable), set in Event Mode (FMI 3.0 and 2.0 ME: not in Continuous-Time Mode),
+        then back to Continuous-Time Mode; the master's state x is unchanged (it sets it at every derivative)."""
         self._check_declared_ranges(values)
         fmu = self.fmu
         fmu.enterEventMode()
-        fmu.setFloat64(list(self.value_references(list(values))), [float(v) for v in values.values()])
+        self._set_values(list(self.value_references(list(values))), [float(v) for v in values.values()])
         self._event_iteration(f"after its parameters {values} were set at t = {self.time:g} s")
         fmu.enterContinuousTimeMode()
 
     def _event_iteration(self, when: str) -> None:
-        """fmi3UpdateDiscreteStates until the FMU needs no more (Event Mode); FmuError if it asks to terminate."""
+        """fmi3UpdateDiscreteStates (FMI 2.0: fmi2NewDiscreteStates) until the FMU needs no more (Event Mode);
+        FmuError if it asks to terminate."""
+        update = self.fmu.updateDiscreteStates if self.fmi == "3" else self.fmu.newDiscreteStates
         while True:
-            need_update, terminate, *_ = self.fmu.updateDiscreteStates()
+            need_update, terminate, *_ = update()
             if terminate:
                 raise FmuError(f"FMU {self.path} asked to terminate {when}")
             if not need_update:
@@ -508,8 +540,8 @@ class ModelExchangePlant(PlantSide):
 
     def set_inputs(self, u: np.ndarray) -> None:
         self.inputs[:] = u
-        if self._set_f64(self._c, self._p_vr_in, self._n_in, self._p_in, self._n_in) > 1:
-            raise FmuError(f"FMU {self.path}: fmi3SetFloat64 failed at t = {self.time}")
+        if self._set_f64(self._c, self._p_vr_in, self._n_in, self._p_in, *self._in_tail) > 1:
+            raise FmuError(f"FMU {self.path}: {self._API[self.fmi]['set']} failed at t = {self.time}")
 
     def step(self) -> None:
         t0 = self.time
@@ -525,7 +557,7 @@ class ModelExchangePlant(PlantSide):
                 self._checked(self._rk4(t0 + j * dt, dt, 1), t0 + j * dt)
                 self._completed_integrator_step(t0 + (j + 1) * dt)
         self.time = t0 + self.h
-        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, self._n_out)
+        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail)
 
     def _rk4(self, t0: float, h: float, n_sub: int) -> int:
         """`n_sub` RK4 steps over [t0, t0 + h] (the C kernel, or rk4-python); the FMI status."""
@@ -540,7 +572,8 @@ class ModelExchangePlant(PlantSide):
                                      f"failed (FMI status {status})")
 
     def _completed_integrator_step(self, t: float) -> None:
-        """fmi3CompletedIntegratorStep at `t` (the FMU holds that time and state): an FMU that asks to terminate is an
+        """fmi3CompletedIntegratorStep (fmi2CompletedIntegratorStep) at `t` (the FMU holds that time and state): an
+        FMU that asks to terminate is an
         error; one that asks for Event Mode gets its event iteration there, and its states are read back (an event
         may re-initialise them)."""
         enter_event_mode, terminate = self.fmu.completedIntegratorStep(noSetFMUStatePriorToCurrentPoint=True)
@@ -587,7 +620,8 @@ class ModelExchangePlant(PlantSide):
 
         self._cvode = CVodeSolver(
             nx=self.nx, nz=0, get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates,
-            get_dx=fmu.getContinuousStateDerivatives, get_z=fmu.getEventIndicators,
+            get_dx=fmu.getContinuousStateDerivatives if self.fmi == "3" else fmu.getDerivatives,
+            get_z=fmu.getEventIndicators,
             get_nominals=fmu.getNominalsOfContinuousStates, set_time=fmu.setTime, input=_NoInput(),
             startTime=0.0, maxStep=self.h, relativeTolerance=self.rtol, maxNumSteps=100000)
 
@@ -611,14 +645,15 @@ class ModelExchangePlant(PlantSide):
         that needs fmi3CompletedIntegratorStep after each sub-step (the compiled-tick loop does not call it)."""
         if self._kernel is None or self.needs_completed_step:
             return None
-        dll, c = self.fmu.dll, self._c
-        set_f64 = _bare(dll.fmi3SetFloat64, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p, ctypes.c_size_t])
-        get_f64 = _bare(dll.fmi3GetFloat64, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p, ctypes.c_size_t])
+        dll, c, api = self.fmu.dll, self._c, self._API[self.fmi]
+        io = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p] + [ctypes.c_size_t] * len(self._in_tail)
+        set_f64 = _bare(getattr(dll, api["set"]), io)
+        get_f64 = _bare(getattr(dll, api["get"]), io)
         n_in, n_out = self._n_in, self._n_out
         step_tail = (self.h, self.substeps, self.x.ctypes.data, self.nx, self._k.ctypes.data)
-        return ((set_f64, (c, self._vr_in.ctypes.data, n_in), (n_in,)),
+        return ((set_f64, (c, self._vr_in.ctypes.data, n_in), self._in_tail),
                 (self._kernel_fn, (c, *self._kernel_args), step_tail),
-                (get_f64, (c, self._vr_out.ctypes.data, n_out), (n_out,)))
+                (get_f64, (c, self._vr_out.ctypes.data, n_out), self._out_tail))
 
     def close(self):
         self._cvode = None
@@ -643,24 +678,48 @@ def _check_fmu_file(path: Path) -> None:
         raise FmuError(f"FMU {path} does not exist (build it with `make fmu`)")
 
 
-def fmu_kind(path: Path) -> str | None:
-    """"cs" for an FMI 2.0 Co-Simulation FMU, "me" for an FMI 3.0 Model Exchange one (the two the master
-    runs), None otherwise (the session then reports what is wrong with it)."""
+INTERFACES = ("auto", "cs", "me")
+
+
+def _interface_of(md, interface: str = "auto", integrator: str | None = None) -> str | None:
+    """Which interface of the FMU (fmpy's model description `md`) the master runs: "cs" (FMI 2.0 Co-Simulation) or
+    "me" (FMI 3.0 or FMI 2.0 Model Exchange), or None if it has not the one asked for. `interface` "auto": the
+    Co-Simulation where the FMU has one and no master integrator is asked for (`integrator` None or "fmu"), else
+    its Model Exchange."""
+    cs = md.fmiVersion == "2.0" and md.coSimulation is not None
+    me = md.modelExchange is not None and (md.fmiVersion == "2.0" or md.fmiVersion.startswith("3."))
+    if interface not in INTERFACES:
+        raise ValueError(f"interface '{interface}' unknown; choose one of {', '.join(INTERFACES)}")
+    if cs and (interface == "cs" or interface == "auto" and (integrator in (None, "fmu") or not me)):
+        return "cs"
+    return "me" if me and interface in ("auto", "me") else None
+
+
+def interfaces_of(md) -> str:
+    """What the FMU offers, in words: 'FMI 2.0 (Model Exchange and Co-Simulation)'."""
+    kinds = [k for k, v in (("Model Exchange", md.modelExchange), ("Co-Simulation", md.coSimulation)) if v is not None]
+    return f"FMI {md.fmiVersion} ({' and '.join(kinds) or 'no interface'})"
+
+
+def fmu_kind(path: Path, interface: str = "auto") -> str | None:
+    """"cs" if the master runs the FMU as FMI 2.0 Co-Simulation, "me" if as FMI 3.0 or 2.0 Model Exchange
+    (`interface`: "auto" takes the Co-Simulation of an FMU that has both; `_interface_of`), None if it cannot (the
+    session then reports what is wrong with it)."""
     try:
         from fmpy import read_model_description
 
         md = read_model_description(str(path), validate=False)
     except Exception:  # noqa: BLE001 - the session reports a broken FMU properly
         return None
-    if md.fmiVersion == "2.0" and md.coSimulation is not None:
-        return "cs"
-    return "me" if md.fmiVersion.startswith("3.") and md.modelExchange is not None else None
+    return _interface_of(md, interface)
 
 
 def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
                rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None,
-               mapped: dict[str, tuple[str, list[str]]] | None = None, reserved=()) -> PlantSide:
-    """Open `path` as the right kind of plant side (CS for FMI 2.0 CS, ME + integrator for FMI 3.0 ME)."""
+               mapped: dict[str, tuple[str, list[str]]] | None = None, reserved=(), interface: str = "auto") -> PlantSide:
+    """Open `path` as the right kind of plant side: CS for FMI 2.0 Co-Simulation, ME + integrator for FMI 3.0 or 2.0
+    Model Exchange (`interface`, `_interface_of`: by default an FMU with both runs as CS unless a master integrator
+    is asked for)."""
     from fmpy import read_model_description
 
     path = Path(path)
@@ -670,12 +729,13 @@ def open_plant(path: Path, input_names, output_names, h, integrator: str | None 
     except Exception as exc:  # noqa: BLE001
         raise description_error(path, exc) from exc
     kw = dict(expected_model=expected_model, expected_states=expected_states, mapped=mapped, reserved=reserved)
-    if md.fmiVersion == "2.0" and md.coSimulation is not None and integrator in (None, "fmu"):
+    kind = _interface_of(md, interface, integrator)
+    if kind == "cs" and integrator in (None, "fmu"):
         return CoSimulationPlant(path, input_names, output_names, h, **kw)
-    if md.fmiVersion.startswith("3.") and md.modelExchange is not None:
+    if kind == "me" and integrator != "fmu":
         return ModelExchangePlant(path, input_names, output_names, h, integrator=integrator or "rk4",
                                   substeps=substeps, rtol=rtol, **kw)
-    kinds = [k for k, v in (("CS", md.coSimulation), ("ME", md.modelExchange)) if v is not None]
-    raise FmuError(f"FMU {path} is FMI {md.fmiVersion} ({'/'.join(kinds) or 'no interface'}); the master runs "
-                   f"FMI 2.0 Co-Simulation (integrator 'fmu') or FMI 3.0 Model Exchange (integrators "
-                   f"{', '.join(ModelExchangePlant.INTEGRATORS)}), asked for integrator '{integrator}'")
+    asked = {"auto": "", "cs": " as Co-Simulation (interface 'cs')", "me": " as Model Exchange (interface 'me')"}
+    raise FmuError(f"FMU {path} is {interfaces_of(md)}, asked for{asked[interface]} with integrator '{integrator}'; "
+                   f"the master runs FMI 2.0 Co-Simulation (integrator 'fmu') or FMI 3.0 or 2.0 Model Exchange "
+                   f"(integrators {', '.join(ModelExchangePlant.INTEGRATORS)})")

@@ -131,8 +131,8 @@ def rk4_library():
             lib = ctypes.CDLL(str(build_shared_library((_HERE / "rk4_kernel.c").read_text(), "rk4_kernel")))
         except NativeBuildError:
             return None
-        lib.fmi3_rk4_step.restype = ctypes.c_int
-        lib.fmi3_rk4_step.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_double, ctypes.c_double, ctypes.c_int,
+        lib.me_rk4_step.restype = ctypes.c_int
+        lib.me_rk4_step.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_double, ctypes.c_double, ctypes.c_int,
                                                               ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
         _RK4 = lib
     return _RK4

@@ -12,7 +12,7 @@ step's end and runs without it from then on. Our planner puts t_e on a sample of
 (planner/trajectory.py, plan.json `timing.hold_duration`), so with the 1 ms step of the FRI loop the ball
 leaves at t_e itself; a plan whose t_e falls between ticks (another tool's) releases it up to one step late.
 
-How: the parameter is a tunable one (FMI 2.0 CS: set between two steps; FMI 3.0 ME: in Event Mode,
+How: the parameter is a tunable one (FMI 2.0 CS: set between two steps; FMI 3.0 or 2.0 ME: in Event Mode,
 fmu_plant.ModelExchangePlant.set_parameters), checked to be one before the run starts (`check`).
 
 Inputs: the plan's payload (cosim/plan.py `Plan.payload`), the FMU name of its parameter (the config's

@@ -1,4 +1,6 @@
-/* Fixed-step classical RK4 over an FMI 3.0 Model-Exchange FMU, one communication step per call.
+/* Fixed-step classical RK4 over an FMI 3.0 or FMI 2.0 Model-Exchange FMU, one communication step per call
+ * (fmi3SetTime / fmi2SetTime, ...SetContinuousStates, fmi3GetContinuousStateDerivatives / fmi2GetDerivatives
+ * have the same signatures and status codes in both versions).
  *
  * The co-simulation master (cosim/fmu_plant.py) loads and instantiates the FMU
  * with fmpy and passes the FMU's own function pointers here, so that the
@@ -7,7 +9,7 @@
  *
  * x (n_x) is the state at t0 on entry and at t0 + h on exit; work holds 5 * n_x
  * doubles. On exit the FMU holds time t0 + h and state x, so its outputs can be
- * read directly. Returns the first FMI status > fmi3Warning, or 0.
+ * read directly. Returns the first FMI status > Warning, or 0.
  */
 #include <stddef.h>
 
@@ -25,7 +27,7 @@ static int eval(void *inst, set_time_t set_time, set_states_t set_states, get_de
     return s > 1 ? s : 0;
 }
 
-int fmi3_rk4_step(void *inst, void *set_time_p, void *set_states_p, void *get_der_p,
+int me_rk4_step(void *inst, void *set_time_p, void *set_states_p, void *get_der_p,
                   double t0, double h, int n_sub, double *x, size_t n, double *work) {
     set_time_t set_time = (set_time_t)set_time_p;
     set_states_t set_states = (set_states_t)set_states_p;

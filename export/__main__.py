@@ -1,7 +1,7 @@
 """Command line: `python -m export --model LWRPitch.LWR4PlusPitch --out fmus`.
 
 Builds <out>/<Model>_me.fmu (FMI 3.0 Model Exchange) and <out>/<Model>_cs.fmu
-(FMI 2.0 Co-Simulation); `--check FILE...` only checks existing FMUs.
+(FMI 2.0 Co-Simulation and Model Exchange); `--check FILE...` only checks existing FMUs.
 Exit status: 0 success; 2 bad input: a Modelica source error (message names file and line), an --out or
 --modelica-dir that cannot be used (refused before any build work), an FMU given to --check that is not
 readable or not standard (each FMU's problems are listed); 1 export failure (a built FMU failing its checks,
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         if note:
             print(f"warning: {note}", file=sys.stderr)
         for kind, path in build_fmus(args.model, args.out, args.modelica_dir, kinds).items():
-            print(f"wrote {path} ({'FMI 3.0 Model Exchange' if kind == 'me' else 'FMI 2.0 Co-Simulation'})")
+            print(f"wrote {path} ({'FMI 3.0 Model Exchange' if kind == 'me' else 'FMI 2.0 Co-Simulation and Model Exchange'})")
         return 0
     except (ModelicaError, InputError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -1,21 +1,24 @@
-"""FMI 2.0 Co-Simulation FMU of a `model.Plant`: CasADi C code + a generic RK4 wrapper.
+"""FMI 2.0 FMU of a `model.Plant`, Co-Simulation and Model Exchange: CasADi C code + a generic wrapper.
 
 Input: a Plant (xdot = f(x, u, p), y = h(x, u, p), names/units/defaults),
 a work directory, the target .fmu path.
-Output: `<Model>_cs.fmu` with
+Output: `<Model>_cs.fmu` (named for its Co-Simulation, which the master runs by default) with
 - binaries/linux64/<id>.so  compiled by gcc from
-    export/c/fmi2_cs_rk4.c  (generic FMI 2.0 CS wrapper, no model knowledge)
+    export/c/fmi2_wrapper.c  (generic FMI 2.0 wrapper for both interfaces, no model knowledge)
     fmu_casadi.c/.h         (CasADi code generator: one RK4 step, outputs+derivatives)
     fmu_model.h             (generated variable tables: names, kinds, value
                              references, start values, declared min/max, GUID)
 - sources/ with the same files, so other platforms can rebuild it;
-- modelDescription.xml (FMI 2.0): units, descriptions, the parameters' min/max
+- modelDescription.xml (FMI 2.0): <ModelExchange> and <CoSimulation> with the same modelIdentifier (one
+  binary), units, descriptions, the parameters' min/max
   (the Modelica declarations'; fmi2SetReal refuses a value outside), ModelStructure
   (Outputs, Derivatives, InitialUnknowns) from the Jacobian sparsity, a
   DefaultExperiment from the model's experiment annotation, and the plant record
   (export/plant_record.py: what the FMU was exported from).
 
-Integrator: classical RK4 with fixed internal step `rk4.h` (a tunable
+Model Exchange is for importers that integrate themselves (FMPy's CVode, Simulink, OMSimulator, Dymola), and
+FMI 2.0 tools without FMI 3.0; its equations are the same fmu_eval as the co-simulation's.
+Co-Simulation integrator: classical RK4 with fixed internal step `rk4.h` (a tunable
 parameter, default DEFAULT_STEP); inputs are held over a communication step.
 Value-reference layout: [x | der(x) | u | p | rk4.h | y], in that order, so
 the wrapper addresses each block by its offset.
@@ -40,7 +43,7 @@ from .plant_record import record_annotation
 from .structure import dependencies
 from .units import derivative_unit, unit_definitions
 
-WRAPPER_C = Path(__file__).resolve().parent / "c" / "fmi2_cs_rk4.c"
+WRAPPER_C = Path(__file__).resolve().parent / "c" / "fmi2_wrapper.c"
 FMPY_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
 STEP_PARAMETER = "rk4.h"
 DEFAULT_STEP = 2.5e-4  # s; the wrist's elastic mode is ~45 Hz, RK4 is stable for omega*h < 2.8
@@ -81,8 +84,8 @@ def variable_table(plant) -> list[CsVariable]:
         add(name=v.name, kind="parameter", start=v.value, unit=v.unit, description=v.description,
             **v.declared_range())
     add(name=STEP_PARAMETER, kind="parameter", start=DEFAULT_STEP, unit="s", min=1e-9,
-        description="internal fixed step of the explicit RK4 integrator; a communication step is "
-                    "integrated as whole steps plus one shorter remainder step")
+        description="Co-Simulation: internal fixed step of the explicit RK4 integrator; a communication step is "
+                    "integrated as whole steps plus one shorter remainder step (no effect in Model Exchange)")
     for v in plant.outputs:
         add(name=v.name, kind="output", start=None, unit=v.unit, description=v.description)
     return table
@@ -167,20 +170,22 @@ def model_description(plant, table: list[CsVariable], identifier: str, guid: str
     """FMI 2.0 modelDescription.xml for the CS FMU."""
     root = etree.Element("fmiModelDescription", fmiVersion="2.0", modelName=plant.name, guid=guid,
                          description=f"{plant.name}: elastic-joint plant exported from Modelica via pymoca "
-                                     "and CasADi; fixed-step RK4 co-simulation",
+                                     "and CasADi; Model Exchange, and Co-Simulation with a fixed-step RK4 inside",
                          generationTool="longest-pitch export (CasADi code generation, generic FMI 2.0 wrapper)",
                          generationDateAndTime=datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
                          variableNamingConvention="structured", numberOfEventIndicators="0")
-    cs = etree.SubElement(root, "CoSimulation", modelIdentifier=identifier, needsExecutionTool="false",
-                          canHandleVariableCommunicationStepSize="true", canInterpolateInputs="false",
-                          maxOutputDerivativeOrder="0", canRunAsynchronuously="false",
-                          canBeInstantiatedOnlyOncePerProcess="false", canNotUseMemoryManagementFunctions="true",
-                          canGetAndSetFMUstate="true", canSerializeFMUstate="true",
-                          providesDirectionalDerivative="false")
-    files = etree.SubElement(cs, "SourceFiles")
-    for name in sources:
-        if name.endswith(".c"):
-            etree.SubElement(files, "File", name=name)
+    common = dict(modelIdentifier=identifier, needsExecutionTool="false", canBeInstantiatedOnlyOncePerProcess="false",
+                  canNotUseMemoryManagementFunctions="true", canGetAndSetFMUstate="true", canSerializeFMUstate="true",
+                  providesDirectionalDerivative="false")
+    # both interfaces in one binary (FMI 2.0 allows the same modelIdentifier): ModelExchange first, as the schema orders
+    me = etree.SubElement(root, "ModelExchange", **common, completedIntegratorStepNotNeeded="true")
+    cs = etree.SubElement(root, "CoSimulation", **common, canHandleVariableCommunicationStepSize="true",
+                          canInterpolateInputs="false", maxOutputDerivativeOrder="0", canRunAsynchronuously="false")
+    for interface in (me, cs):
+        files = etree.SubElement(interface, "SourceFiles")
+        for name in sources:
+            if name.endswith(".c"):
+                etree.SubElement(files, "File", name=name)
     root.append(unit_definitions([v.unit for v in table if v.unit]))
     cats = etree.SubElement(root, "LogCategories")
     etree.SubElement(cats, "Category", name="logStatusError", description="errors: wrong calls, failed evaluation, divergence")
@@ -260,7 +265,7 @@ def _compile(work: Path, sources: list[Path], out: Path) -> None:
 
 
 def build_cs_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
-    """Generate, compile and zip the FMI 2.0 CS FMU of `plant` to `fmu_path` (built inside `work_dir`)."""
+    """Generate, compile and zip the FMI 2.0 (CS + ME) FMU of `plant` to `fmu_path` (built inside `work_dir`)."""
     identifier = fmu_path.stem
     work = Path(work_dir).resolve()
     work.mkdir(parents=True, exist_ok=True)

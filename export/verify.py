@@ -48,15 +48,23 @@ _INDEX = r"\[\d+(?:,\d+)*\]"
 _IDENT = rf"{_BNAME}(?:{_INDEX})?(?:\.{_BNAME}(?:{_INDEX})?)*"
 STRUCTURED_NAME = re.compile(rf"^(?:{_IDENT}|der\({_IDENT}(?:,\d+)?\))$")
 
-FMI2_CS_FUNCTIONS = [
+FMI2_COMMON_FUNCTIONS = [
     "fmi2GetTypesPlatform", "fmi2GetVersion", "fmi2SetDebugLogging", "fmi2Instantiate", "fmi2FreeInstance",
     "fmi2SetupExperiment", "fmi2EnterInitializationMode", "fmi2ExitInitializationMode", "fmi2Terminate",
     "fmi2Reset", "fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2GetString", "fmi2SetReal",
     "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString", "fmi2GetFMUstate", "fmi2SetFMUstate",
     "fmi2FreeFMUstate", "fmi2SerializedFMUstateSize", "fmi2SerializeFMUstate", "fmi2DeSerializeFMUstate",
-    "fmi2GetDirectionalDerivative", "fmi2SetRealInputDerivatives", "fmi2GetRealOutputDerivatives",
+    "fmi2GetDirectionalDerivative",
+]
+FMI2_CS_FUNCTIONS = FMI2_COMMON_FUNCTIONS + [
+    "fmi2SetRealInputDerivatives", "fmi2GetRealOutputDerivatives",
     "fmi2DoStep", "fmi2CancelStep", "fmi2GetStatus", "fmi2GetRealStatus", "fmi2GetIntegerStatus",
     "fmi2GetBooleanStatus", "fmi2GetStringStatus",
+]
+FMI2_ME_FUNCTIONS = FMI2_COMMON_FUNCTIONS + [
+    "fmi2EnterEventMode", "fmi2NewDiscreteStates", "fmi2EnterContinuousTimeMode", "fmi2CompletedIntegratorStep",
+    "fmi2SetTime", "fmi2SetContinuousStates", "fmi2GetDerivatives", "fmi2GetEventIndicators",
+    "fmi2GetContinuousStates", "fmi2GetNominalsOfContinuousStates",
 ]
 FMI3_ME_FUNCTIONS = [
     "fmi3GetVersion", "fmi3SetDebugLogging", "fmi3InstantiateModelExchange", "fmi3FreeInstance",
@@ -210,51 +218,69 @@ def check_fmu(path: Path) -> list[str]:
         if key in states and (v["initial"] != "exact" or v["start"] is None):
             problems.append(f"{where}: state must have initial='exact' and a start value")
 
-    if version == "2.0":
-        ident, functions = root.find("CoSimulation").get("modelIdentifier"), FMI2_CS_FUNCTIONS
-    else:
-        ident, functions = root.find("ModelExchange").get("modelIdentifier"), FMI3_ME_FUNCTIONS
-    binary = platform_binary(version, ident)
-    if binary not in zf.namelist():
-        problems.append(f"binary {binary} is missing from the archive")
-    else:
-        # the whole FMU, as an importer sees it (resources/ included); removed on every path
-        with tempfile.TemporaryDirectory(prefix="fmu-check-") as tmp:
-            zf.extractall(tmp)
-            so = Path(tmp) / binary
-            defect = truncation(so)
-            if defect:
-                problems.append(f"binary {binary} is truncated ({defect}); not loaded")
-            else:
-                try:
-                    lib = ctypes.CDLL(str(so))
-                    missing = [f for f in functions if not hasattr(lib, f)]
-                except OSError as exc:
-                    problems.append(f"{binary} cannot be loaded: {exc}")
-                else:
-                    if missing:
-                        problems.append(f"{binary} does not export {', '.join(missing)}")
-                    else:
-                        problems += _instantiation_problems(Path(tmp), so, root, ident)
+    # each interface the FMU declares: its binary, its functions, one instance of it (FMI 2.0 may declare both,
+    # in one binary when they share the modelIdentifier)
+    tables = ({"ModelExchange": FMI2_ME_FUNCTIONS, "CoSimulation": FMI2_CS_FUNCTIONS} if version == "2.0"
+              else {"ModelExchange": FMI3_ME_FUNCTIONS})
+    interfaces: dict[str, list[tuple[str, list[str]]]] = {}
+    for tag, functions in tables.items():
+        el = root.find(tag)
+        if el is not None:
+            interfaces.setdefault(el.get("modelIdentifier"), []).append((tag, functions))
+    if not interfaces:
+        problems.append(f"declares none of {' or '.join(f'<{t}>' for t in tables)}, the interfaces checked here")
+    for ident, kinds in interfaces.items():
+        problems += _binary_problems(zf, root, version, ident, kinds)
     zf.close()
     problems += [f"fmpy: {p}" for p in validate_fmu(str(path))]
     return problems
 
 
-def _instantiation_problems(unzipdir: Path, so: Path, root: etree._Element, ident: str) -> list[str]:
-    """Instantiate the FMU with fmpy as an importer does, with the guid (FMI 3.0: instantiationToken) of its
-    modelDescription.xml, and free it again: [] if that works, else the problem with the FMU's own log
-    messages (e.g. that the guid is not the binary's)."""
+def _binary_problems(zf: zipfile.ZipFile, root: etree._Element, version: str, ident: str,
+                     kinds: list[tuple[str, list[str]]]) -> list[str]:
+    """The binary of `ident` for this platform: in the archive, not truncated, loadable, exporting the functions of
+    each interface in `kinds` ((tag, function names)), and instantiable as each."""
+    binary = platform_binary(version, ident)
+    if binary not in zf.namelist():
+        return [f"binary {binary} is missing from the archive"]
+    # the whole FMU, as an importer sees it (resources/ included); removed on every path
+    with tempfile.TemporaryDirectory(prefix="fmu-check-") as tmp:
+        zf.extractall(tmp)
+        so = Path(tmp) / binary
+        defect = truncation(so)
+        if defect:
+            return [f"binary {binary} is truncated ({defect}); not loaded"]
+        try:
+            lib = ctypes.CDLL(str(so))
+        except OSError as exc:
+            return [f"{binary} cannot be loaded: {exc}"]
+        problems = []
+        for tag, functions in kinds:
+            missing = [f for f in functions if not hasattr(lib, f)]
+            if missing:
+                problems.append(f"{binary} does not export {', '.join(missing)} (<{tag}>)")
+            else:
+                problems += _instantiation_problems(Path(tmp), so, root, ident, tag)
+        return problems
+
+
+def _instantiation_problems(unzipdir: Path, so: Path, root: etree._Element, ident: str,
+                            tag: str = "ModelExchange") -> list[str]:
+    """Instantiate the FMU with fmpy as an importer does, as the interface `tag` (FMI 2.0: "ModelExchange" or
+    "CoSimulation"), with the guid (FMI 3.0: instantiationToken) of its modelDescription.xml, and free it again:
+    [] if that works, else the problem with the FMU's own log messages (e.g. that the guid is not the binary's)."""
     import contextlib
     import io
 
     if root.get("fmiVersion") == "2.0":
-        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi2 import FMU2Model, FMU2Slave
 
-        token_name, token, call = "guid", root.get("guid"), "fmi2Instantiate"
+        token_name, token = "guid", root.get("guid")
+        call = f"fmi2Instantiate ({'fmi2ModelExchange' if tag == 'ModelExchange' else 'fmi2CoSimulation'})"
         with restored_cwd():
-            fmu = FMU2Slave(guid=token, unzipDirectory=str(unzipdir), modelIdentifier=ident, libraryPath=str(so),
-                            instanceName="check")
+            fmu = (FMU2Model if tag == "ModelExchange" else FMU2Slave)(
+                guid=token, unzipDirectory=str(unzipdir), modelIdentifier=ident, libraryPath=str(so),
+                instanceName="check")
     else:
         from fmpy.fmi3 import FMU3Model
 

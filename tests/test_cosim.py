@@ -210,6 +210,25 @@ def test_me_and_cs_fmus_land_within_half_a_percent(nominal_cs, nominal_me):
     assert abs(d_me / d_cs - 1.0) <= 0.005, (d_cs, d_me)
 
 
+def test_the_fmi2_fmus_model_exchange_runs_as_the_fmi3_fmu(plan_dir, fmu_paths, nominal_me, nominal_cs):
+    """The FMI 2.0 FMU runs as Co-Simulation by default ([run] interface "auto"); with interface "me" its Model
+    Exchange is integrated by the master's RK4, sample for sample the FMI 3.0 ME FMU's run (the same equations, the
+    same integrator and inputs)."""
+    from cosim.run import cosim_table
+
+    assert nominal_cs[0].metrics["fmu_kind"] == "FMI 2.0 Co-Simulation"
+    cfg = load_config(CONFIG, scenario="nominal", integrator="rk4", interface="me")
+    cfg.progress = False
+    s = CosimSession(cfg, plan_dir, fmu_paths["cs"])
+    try:
+        r = s.run()
+    finally:
+        s.close()
+    assert (r.metrics["fmu_kind"], nominal_me.metrics["fmu_kind"]) == ("FMI 2.0 Model Exchange", "FMI 3.0 Model Exchange")
+    pd.testing.assert_frame_equal(cosim_table(r), cosim_table(nominal_me), check_exact=True)
+    assert r.metrics["cosim_distance_m"] == nominal_me.metrics["cosim_distance_m"]
+
+
 @pytest.fixture(scope="session")
 def realistic_runs(plan_dir, fmu_paths, tmp_path_factory):
     base = tmp_path_factory.mktemp("realistic")

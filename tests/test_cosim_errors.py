@@ -402,6 +402,7 @@ def test_can_log_inside_the_run_folder_is_refused_before_the_run(tmp_path, synpl
 # These are the refusals that no test reached (coverage of the suite, 2026-12-17).
 BAD_COSIM_FIELDS = [
     ('integrator = "rk4"', 'integrator = "euler"', r"[run] integrator 'euler' unknown; choose fmu, rk4, rk4-python or cvode"),
+    ('interface = "auto"', 'interface = "ME"', "[run] interface 'ME' unknown; choose auto"),
     ('release = "time"', 'release = "never"', "[run] release must be \"time\" or \"theta\", got 'never'"),
     ('loop = "auto"', 'loop = "fast"', "[run] loop must be \"auto\""),
     ("release_payload = true ", "release_payload = 1 ", "[run] release_payload must be true or false, got 1"),
@@ -604,12 +605,33 @@ def test_sections_whose_every_field_has_a_default_may_be_left_out(tmp_path):
 def test_an_integrator_that_does_not_apply_to_the_fmu_is_refused(tmp_path, synplan, fmu_paths, capsys):
     # they were ignored in silence: a CS FMU integrates itself, an ME FMU has no integrator of its own
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--integrator", "cvode")
-    assert code == 2 and "--integrator cvode" in err and "is a Co-Simulation FMU" in err, err
+    assert code == 2 and "--integrator cvode" in err and "is run as a Co-Simulation FMU" in err, err
+    # the FMI 2.0 FMU has a Model Exchange too: the message says how to run that
+    assert "it has a Model Exchange interface too: --interface me runs that with --integrator cvode" in err, err
     code, _, err = _cli(capsys, synplan, fmu_paths["me"], tmp_path / "run", "--integrator", "fmu")
     assert code == 2 and "--integrator fmu" in err and "choose rk4, rk4-python or cvode" in err, err
     # the config's integrator (for ME FMUs) still gives way to a CS FMU's own
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
     assert code == 0, err
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["fmu_kind"] == "FMI 2.0 Co-Simulation"
+
+
+def test_the_interface_of_an_fmu_with_both_is_chosen_by_name(tmp_path, synplan, fmu_paths, capsys):
+    """--interface / [run] interface: me runs the FMI 2.0 FMU's Model Exchange with the master's integrator; an
+    interface the FMU lacks, or an unknown one, is refused before any run, naming what the FMU has."""
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--interface", "me", "--integrator", "cvode")
+    assert code == 0, err
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert (m["fmu_kind"], m["integrator"]) == ("FMI 2.0 Model Exchange", "cvode"), m
+    code, _, err = _cli(capsys, synplan, fmu_paths["me"], tmp_path / "run2", "--interface", "cs")
+    assert code == 2 and (f"FMU {fmu_paths['me']} is FMI 3.0 (Model Exchange), asked for as Co-Simulation (interface "
+                          "'cs')") in err, err
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run2", "--interface", "both")
+    assert code == 2 and "--interface 'both' unknown; choose auto" in err, err
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run2", "--interface", "me", "--integrator", "fmu")
+    assert code == 2 and "--integrator fmu is a Co-Simulation FMU's own integration, but the interface asked for is " \
+                         "Model Exchange" in err, err
+    assert not (tmp_path / "run2").exists()
 
 
 def test_an_empty_scenario_name_is_not_the_default_scenario(tmp_path, synplan, fmu_paths, capsys):

@@ -185,11 +185,13 @@ def me_instance(path, start: dict[str, float] | None = None):
 
 
 def me_derivatives(fmu, x: np.ndarray) -> np.ndarray:
-    """fmi3SetContinuousStates(x) then fmi3GetContinuousStateDerivatives."""
+    """fmi3SetContinuousStates(x) then fmi3GetContinuousStateDerivatives (FMI 2.0: fmi2SetContinuousStates, then
+    fmi2GetDerivatives)."""
     x = np.ascontiguousarray(x, dtype=float)
     dx = np.zeros_like(x)
     fmu.setContinuousStates(x.ctypes.data_as(POINTER(c_double)), len(x))
-    fmu.getContinuousStateDerivatives(dx.ctypes.data_as(POINTER(c_double)), len(x))
+    get = getattr(fmu, "getContinuousStateDerivatives", None) or fmu.getDerivatives
+    get(dx.ctypes.data_as(POINTER(c_double)), len(x))
     return dx
 
 

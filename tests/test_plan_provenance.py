@@ -211,10 +211,22 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     from cosim.plan import load_plan
 
     n_unset = len(load_plant(MODEL, ROOT / "modelica").parameter_names) - len(load_plan(synthetic_plan_dir()).parameters)
+    # an FMI 2.0 FMU with both interfaces (as a Modelica tool's "me_cs" export) runs as Co-Simulation and is probed
+    # through a second instance of its Model Exchange
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
         "modelica": source, "plan": "no record, not checked",
-        "fmu": f"no record, the start values of {n_unset} parameters match, equations not probed (FMI 2.0 "
-               "Co-Simulation: no derivatives at a state of one's choosing)", "plan_files": "no digests, not checked"}
+        "fmu": f"no record, the start values of {n_unset} parameters match, and its equations match the model's "
+               "through its Model Exchange interface at 3 probe points (the state derivatives, 13 of the 13 outputs by "
+               "the model's names, and the 8 mapped joint and motor outputs)", "plan_files": "no digests, not checked"}
+    assert "FMI 2.0 Co-Simulation" in (tmp_path / "run2" / "report.md").read_text()
+    # Co-Simulation alone: nothing to probe with
+    cs_only = _rewritten_fmu(bare, tmp_path / "cs_only.fmu", edit_description=lambda md: re.sub(
+        r"\s*<ModelExchange .*?</ModelExchange>", "", md, flags=re.S))
+    code, said = _cli(capsys, synthetic_plan_dir(), cs_only, tmp_path / "run3")
+    assert code == 0, said
+    assert json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"] == (
+        f"no record, the start values of {n_unset} parameters match, equations not probed (FMI 2.0 "
+        "Co-Simulation: no derivatives at a state of one's choosing)")
 
 
 def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
@@ -403,8 +415,8 @@ def _without_record(fmu, dst, edit=lambda md: md):
         r"\s*<(VendorAnnotations|Annotations)>.*?</\1>", "", md, flags=re.S)))
 
 
-def _probe_said(capsys, fmu, run, *extra):
-    code, said = _cli(capsys, synthetic_plan_dir(), fmu, run, "--integrator", "rk4", *extra)
+def _probe_said(capsys, fmu, run, *extra, integrator=("--integrator", "rk4")):
+    code, said = _cli(capsys, synthetic_plan_dir(), fmu, run, *integrator, *extra)
     return code, said, (json.loads((run / "metrics.json").read_text())["plant_source"]["fmu"] if code == 0 else None)
 
 
@@ -418,22 +430,27 @@ def _probe_said(capsys, fmu, run, *extra):
     ("LWR4PlusPitch.mo", "x = ox[n+1];", "x = ox[n+1] + 0.05;",
      r"x at probe point \d is \S+ in the model, \S+ in the FMU \(3 of 39 probe values of the outputs differ\)"),
 ], ids=["derivative", "output"])
-def test_an_me_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_paths, capsys, file, old, new,
-                                                                     what):
-    """An FMI 3.0 Model Exchange FMU of another tool: its derivatives and outputs at the probe points are the
-    model's, so it runs, saying so, and the same run as with the record; exported from an edited equation (the same
-    parameters and start values), it is refused naming the derivative or the output."""
-    bare = _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
-    code, said, fmu = _probe_said(capsys, bare, tmp_path / "run")
+@pytest.mark.parametrize("kind", ["me", "cs"])
+def test_an_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_paths, capsys, file, old, new, what,
+                                                                  kind):
+    """An FMU of another tool with a Model Exchange interface: an FMI 3.0 ME FMU, or an FMI 2.0 FMU with both (run as
+    Co-Simulation, probed through a second instance of its Model Exchange). Its derivatives and outputs at the
+    probe points are the model's, so it runs, saying so; exported from an edited equation (the same parameters and
+    start values), it is refused naming the derivative or the output."""
+    integrator = ("--integrator", "rk4") if kind == "me" else ()
+    bare = _without_record(fmu_paths[kind], tmp_path / f"bare_{kind}.fmu")
+    code, said, fmu = _probe_said(capsys, bare, tmp_path / "run", integrator=integrator)
     assert code == 0, said
-    assert re.fullmatch(r"no record, the start values of \d+ parameters match, and its equations match the model's at 3 "
-                        r"probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 8 "
+    via = "" if kind == "me" else " through its Model Exchange interface"
+    assert re.fullmatch(rf"no record, the start values of \d+ parameters match, and its equations match the model's{via} "
+                        r"at 3 probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 8 "
                         r"mapped joint and motor outputs\)", fmu), fmu
     from export.build import build_fmus
 
     src = _edited_source(tmp_path / "modelica", file, old, new)
-    other = _without_record(build_fmus(MODEL, tmp_path / "fmus", src, kinds=("me",))["me"], tmp_path / "other_me.fmu")
-    code, said, _ = _probe_said(capsys, other, tmp_path / "run2")
+    other = _without_record(build_fmus(MODEL, tmp_path / "fmus", src, kinds=(kind,))[kind],
+                            tmp_path / f"other_{kind}.fmu")
+    code, said, _ = _probe_said(capsys, other, tmp_path / "run2", integrator=integrator)
     assert code == 2, said
     assert re.search(rf"cosim: error: FMU {re.escape(str(other))} has other equations than model {MODEL} as "
                      rf"{re.escape(str(ROOT / 'modelica' / 'LWRPitch'))} declares it: {what}, at the probe points of "

@@ -1,6 +1,8 @@
 /*
- * Generic FMI 2.0 Co-Simulation wrapper: explicit fixed-step RK4 around
- * CasADi-generated model functions. It knows nothing about the robot.
+ * Generic FMI 2.0 wrapper around CasADi-generated model functions, for both
+ * interfaces of one FMU: Co-Simulation (explicit fixed-step RK4 inside) and
+ * Model Exchange (the importer's solver integrates). It knows nothing about
+ * the robot.
  *
  * Inputs (compile time, from generated headers):
  *   fmu_model.h   variable tables: FMU_NVAR real variables laid out by value
@@ -10,13 +12,22 @@
  *   fmu_casadi.h  CasADi C functions
  *                   fmu_step(x, u, p, h) -> x_next   one RK4 step of size h
  *                   fmu_eval(x, u, p)    -> (y, xdot) outputs and derivatives
- * Behaviour:
+ * Behaviour, Co-Simulation (fmi2Instantiate with fmi2CoSimulation):
  *   fmi2DoStep(t, H), t the FMU's current time (fmi2Error otherwise), takes floor(H/h) internal RK4 steps of size h (h is the
  *   tunable parameter at FMU_VR_H) plus one shorter step for the remainder, so
  *   any communication step is integrated exactly to t + H. Inputs are held
  *   constant over the communication step (zero-order hold, no input
- *   derivatives). Outputs and derivatives are evaluated lazily: after a step or
- *   a fmi2SetReal they are recomputed on the next fmi2GetReal.
+ *   derivatives).
+ * Behaviour, Model Exchange (fmi2ModelExchange): the FMI 2.0 ME state machine
+ *   (Initialization -> Event Mode -> Continuous-Time Mode); fmi2SetTime,
+ *   fmi2SetContinuousStates and fmi2GetDerivatives evaluate the same fmu_eval
+ *   as the co-simulation; the plant has no events (no event indicators, no
+ *   discrete states; fmi2NewDiscreteStates asks for nothing) and needs no
+ *   fmi2CompletedIntegratorStep (completedIntegratorStepNotNeeded). Tunable
+ *   parameters are set in Event Mode, as FMI 2.0 ME requires; rk4.h has no
+ *   effect there.
+ * Both: outputs and derivatives are evaluated lazily: after a step, a new state
+ *   or a fmi2SetReal they are recomputed on the next fmi2GetReal.
  *   fmi2SetReal is accepted for states (initial="exact") until
  *   fmi2ExitInitializationMode, for inputs and parameters until fmi2Terminate,
  *   finite and within their declared range (fmi2Error otherwise); outputs and
@@ -34,13 +45,17 @@
 #include "fmu_casadi.h"
 #include "fmu_model.h"
 
-typedef enum { MODE_INSTANTIATED, MODE_INITIALIZATION, MODE_STEP, MODE_TERMINATED, MODE_ERROR } Mode;
+/* MODE_STEP: Co-Simulation after initialisation; MODE_EVENT and MODE_CONTINUOUS: Model Exchange's Event and
+   Continuous-Time Modes */
+typedef enum { MODE_INSTANTIATED, MODE_INITIALIZATION, MODE_STEP, MODE_EVENT, MODE_CONTINUOUS, MODE_TERMINATED,
+               MODE_ERROR } Mode;
 
 typedef struct {
     char *name;
     fmi2CallbackLogger logger;
     fmi2ComponentEnvironment env;
     int logging;
+    fmi2Type type;        /* fmi2ModelExchange or fmi2CoSimulation, as instantiated */
     Mode mode;
     double v[FMU_NVAR];   /* all real variables, indexed by value reference */
     double t;             /* current time */
@@ -113,6 +128,11 @@ static int rk4_step(Instance *c, double h) {
     return 0;
 }
 
+/* after fmi2ExitInitializationMode and before fmi2Terminate or an error, in either interface */
+static int initialised(const Instance *c) {
+    return c->mode == MODE_STEP || c->mode == MODE_EVENT || c->mode == MODE_CONTINUOUS;
+}
+
 static void reset_values(Instance *c) {
     memcpy(c->v, fmu_var_start, sizeof c->v);
     c->t = 0.0;
@@ -140,11 +160,12 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     casadi_int sz_arg, sz_res, sz_iw, sz_w, a2, r2, i2, w2;
     (void)fmuResourceLocation;
     (void)visible;
-    if (fmuType != fmi2CoSimulation || !fmuGUID || strcmp(fmuGUID, FMU_GUID) != 0) {
+    int known_type = fmuType == fmi2CoSimulation || fmuType == fmi2ModelExchange;
+    if (!known_type || !fmuGUID || strcmp(fmuGUID, FMU_GUID) != 0) {
         if (functions && functions->logger)
             functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError",
-                              fmuType != fmi2CoSimulation ? "%s supports Co-Simulation only"
-                                                          : "%s: GUID does not match this binary",
+                              !known_type ? "%s: fmuType is neither fmi2ModelExchange nor fmi2CoSimulation"
+                                          : "%s: GUID does not match this binary",
                               FMU_MODEL_NAME);
         return NULL;
     }
@@ -169,8 +190,10 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         fmi2FreeInstance(c);
         return NULL;
     }
+    c->type = fmuType;
     reset_values(c);
-    log_msg(c, fmi2OK, "logCalls", "fmi2Instantiate: %s, %d variables", FMU_MODEL_NAME, FMU_NVAR);
+    log_msg(c, fmi2OK, "logCalls", "fmi2Instantiate: %s, %s, %d variables", FMU_MODEL_NAME,
+            fmuType == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation", FMU_NVAR);
     return c;
 }
 
@@ -211,9 +234,11 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     Instance *inst = (Instance *)c;
     if (!check_instance(c, "fmi2ExitInitializationMode")) return fmi2Error;
     if (inst->mode != MODE_INITIALIZATION) return fail(inst, "fmi2ExitInitializationMode: not in initialization mode");
-    if (!(inst->v[FMU_VR_H] > 0.0)) return fail(inst, "parameter %s must be > 0, is %g", fmu_var_name[FMU_VR_H], inst->v[FMU_VR_H]);
+    if (inst->type == fmi2CoSimulation && !(inst->v[FMU_VR_H] > 0.0))
+        return fail(inst, "parameter %s must be > 0, is %g", fmu_var_name[FMU_VR_H], inst->v[FMU_VR_H]);
     if (eval_outputs(inst)) return fail(inst, "model evaluation failed at initialization (t=%g)", inst->t);
-    inst->mode = MODE_STEP;
+    /* FMI 2.0 ME: Event Mode follows the initialisation; CS: stepping */
+    inst->mode = inst->type == fmi2ModelExchange ? MODE_EVENT : MODE_STEP;
     return fmi2OK;
 }
 
@@ -222,7 +247,7 @@ fmi2Status fmi2Terminate(fmi2Component c) {
     if (!check_instance(c, "fmi2Terminate")) return fmi2Error;
     /* FMI 2.0 state machine: after initialisation, not before it or twice; after a failed step too, since
        importers terminate before they free an instance whatever happened */
-    if (inst->mode != MODE_STEP && inst->mode != MODE_ERROR)
+    if (!initialised(inst) && inst->mode != MODE_ERROR)
         return fail(inst, "fmi2Terminate: only allowed after fmi2ExitInitializationMode, once");
     inst->mode = MODE_TERMINATED;
     return fmi2OK;
@@ -277,9 +302,14 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         if (inst->mode == MODE_TERMINATED || inst->mode == MODE_ERROR)
             return fail(inst, "fmi2SetReal: not allowed after %s (only fmi2Reset)",
                         inst->mode == MODE_ERROR ? "an error" : "fmi2Terminate");
-        if (fmu_var_kind[vr[i]] == FMU_KIND_STATE && inst->mode == MODE_STEP)
+        if (fmu_var_kind[vr[i]] == FMU_KIND_STATE && initialised(inst))
             return fail(inst, "fmi2SetReal: '%s' is a state (initial=\"exact\"): settable only before "
-                        "fmi2ExitInitializationMode", fmu_var_name[vr[i]]);
+                        "fmi2ExitInitializationMode%s", fmu_var_name[vr[i]],
+                        inst->type == fmi2ModelExchange ? " (then by fmi2SetContinuousStates)" : "");
+        /* FMI 2.0 ME: in Continuous-Time Mode only continuous inputs; a parameter changes in Event Mode */
+        if (fmu_var_kind[vr[i]] == FMU_KIND_PARAMETER && inst->mode == MODE_CONTINUOUS)
+            return fail(inst, "fmi2SetReal: parameter '%s' is settable in Event Mode, not in Continuous-Time Mode "
+                        "(fmi2EnterEventMode first)", fmu_var_name[vr[i]]);
     }
     for (i = 0; i < nvr; i++) inst->v[vr[i]] = value[i];
     if (nvr > 0) inst->evaluated = 0;
@@ -400,6 +430,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     int i;
     (void)noSetFMUStatePriorToCurrentPoint;
     if (!check_instance(c, "fmi2DoStep")) return fmi2Error;
+    if (inst->type != fmi2CoSimulation) return fail(inst, "fmi2DoStep: a Model Exchange instance is not stepped");
     if (inst->mode != MODE_STEP) return fail(inst, "fmi2DoStep: only allowed after fmi2ExitInitializationMode and before fmi2Terminate");
     if (!(H >= 0.0)) return fail(inst, "fmi2DoStep: communication step must be >= 0, got %g", H);
     /* a step from another time than where the last one ended (or the restored FMU state's) is a master's error:
@@ -463,5 +494,120 @@ fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2Stri
     if (!check_instance(c, "fmi2GetStringStatus") || !value) return fmi2Error;
     if (s != fmi2PendingStatus) return fmi2Discard;
     *value = "";
+    return fmi2OK;
+}
+
+/* ---- model exchange ------------------------------------------------------ */
+static int is_me(Instance *c, const char *fn, int modes_ok) {
+    if (c->type != fmi2ModelExchange) {
+        fail(c, "%s: a Co-Simulation instance has no Model Exchange functions", fn);
+        return 0;
+    }
+    if (!modes_ok) {
+        fail(c, "%s: not allowed in this state of the FMI 2.0 Model Exchange state machine", fn);
+        return 0;
+    }
+    return 1;
+}
+
+fmi2Status fmi2EnterEventMode(fmi2Component c) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2EnterEventMode")) return fmi2Error;
+    if (!is_me(inst, "fmi2EnterEventMode", inst->mode == MODE_EVENT || inst->mode == MODE_CONTINUOUS)) return fmi2Error;
+    inst->mode = MODE_EVENT;
+    return fmi2OK;
+}
+
+fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2NewDiscreteStates") || !eventInfo) return fmi2Error;
+    if (!is_me(inst, "fmi2NewDiscreteStates", inst->mode == MODE_EVENT)) return fmi2Error;
+    /* no discrete states, no time events: nothing to iterate */
+    eventInfo->newDiscreteStatesNeeded = fmi2False;
+    eventInfo->terminateSimulation = fmi2False;
+    eventInfo->nominalsOfContinuousStatesChanged = fmi2False;
+    eventInfo->valuesOfContinuousStatesChanged = fmi2False;
+    eventInfo->nextEventTimeDefined = fmi2False;
+    eventInfo->nextEventTime = 0.0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2EnterContinuousTimeMode")) return fmi2Error;
+    if (!is_me(inst, "fmi2EnterContinuousTimeMode", inst->mode == MODE_EVENT)) return fmi2Error;
+    inst->mode = MODE_CONTINUOUS;
+    return fmi2OK;
+}
+
+fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
+                                       fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
+    Instance *inst = (Instance *)c;
+    (void)noSetFMUStatePriorToCurrentPoint;
+    if (!check_instance(c, "fmi2CompletedIntegratorStep") || !enterEventMode || !terminateSimulation) return fmi2Error;
+    if (!is_me(inst, "fmi2CompletedIntegratorStep", inst->mode == MODE_CONTINUOUS)) return fmi2Error;
+    *enterEventMode = fmi2False;
+    *terminateSimulation = fmi2False;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2SetTime")) return fmi2Error;
+    if (!is_me(inst, "fmi2SetTime", inst->mode == MODE_EVENT || inst->mode == MODE_CONTINUOUS)) return fmi2Error;
+    if (!isfinite(time)) return fail(inst, "fmi2SetTime: time %g is not a finite number", time);
+    inst->t = time;   /* the plant is time-invariant: the derivatives do not change */
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
+    Instance *inst = (Instance *)c;
+    size_t i;
+    if (!check_instance(c, "fmi2SetContinuousStates")) return fmi2Error;
+    if (!is_me(inst, "fmi2SetContinuousStates", inst->mode == MODE_CONTINUOUS)) return fmi2Error;
+    if (nx != FMU_NX || !x) return fail(inst, "fmi2SetContinuousStates: %u states given, the FMU has %d", (unsigned)nx, FMU_NX);
+    for (i = 0; i < nx; i++)
+        if (!isfinite(x[i]))
+            return fail(inst, "fmi2SetContinuousStates: state '%s' = %g is not a finite number (the importer's "
+                        "integrator diverged?)", fmu_var_name[FMU_VR_X + i], x[i]);
+    memcpy(inst->v + FMU_VR_X, x, sizeof(double) * FMU_NX);
+    inst->evaluated = 0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2GetDerivatives")) return fmi2Error;
+    if (!is_me(inst, "fmi2GetDerivatives", initialised(inst) || inst->mode == MODE_TERMINATED)) return fmi2Error;
+    if (nx != FMU_NX || !derivatives) return fail(inst, "fmi2GetDerivatives: %u derivatives asked for, the FMU has %d", (unsigned)nx, FMU_NX);
+    if (eval_outputs(inst)) return fail(inst, "model evaluation failed at t=%g", inst->t);
+    memcpy(derivatives, inst->v + FMU_VR_DX, sizeof(double) * FMU_NX);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
+    Instance *inst = (Instance *)c;
+    (void)eventIndicators;
+    if (!check_instance(c, "fmi2GetEventIndicators")) return fmi2Error;
+    if (!is_me(inst, "fmi2GetEventIndicators", 1)) return fmi2Error;
+    return ni == 0 ? fmi2OK : fail(inst, "fmi2GetEventIndicators: %u asked for, the FMU has none", (unsigned)ni);
+}
+
+fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
+    Instance *inst = (Instance *)c;
+    if (!check_instance(c, "fmi2GetContinuousStates")) return fmi2Error;
+    if (!is_me(inst, "fmi2GetContinuousStates", initialised(inst) || inst->mode == MODE_TERMINATED)) return fmi2Error;
+    if (nx != FMU_NX || !x) return fail(inst, "fmi2GetContinuousStates: %u states asked for, the FMU has %d", (unsigned)nx, FMU_NX);
+    memcpy(x, inst->v + FMU_VR_X, sizeof(double) * FMU_NX);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
+    Instance *inst = (Instance *)c;
+    size_t i;
+    if (!check_instance(c, "fmi2GetNominalsOfContinuousStates")) return fmi2Error;
+    if (!is_me(inst, "fmi2GetNominalsOfContinuousStates", 1)) return fmi2Error;
+    if (nx != FMU_NX || !x_nominal) return fail(inst, "fmi2GetNominalsOfContinuousStates: %u asked for, the FMU has %d", (unsigned)nx, FMU_NX);
+    for (i = 0; i < nx; i++) x_nominal[i] = 1.0;   /* no nominal declared: 1, as FMI 2.0 defaults */
     return fmi2OK;
 }
