@@ -23,18 +23,20 @@ FMU_ME = ROOT / "fmus" / "LWR4PlusPitch_me.fmu"
 CONFIG = ROOT / "cosim" / "configs" / "default.toml"
 TARGET_RTF, TARGET_ERR = 100.0, 1e-6
 
-# (label, fmu, integrator, substeps, loop, fmu_parameters)
+# (label, fmu, integrator, substeps, loop, fmu_parameters, interface)
 VARIANTS = [
-    ("CS, FMU's RK4 h=0.25 ms (default)", FMU_CS, "fmu", None, "auto", {}),
-    ("CS, FMU's RK4 h=0.5 ms", FMU_CS, "fmu", None, "auto", {"rk4.h": 5e-4}),
-    ("CS, FMU's RK4 h=0.25 ms (default), Python blocks", FMU_CS, "fmu", None, "python", {}),
-    ("ME, master RK4 (C) 1 sub-step", FMU_ME, "rk4", 1, "auto", {}),
-    ("ME, master RK4 (C) 2 sub-steps", FMU_ME, "rk4", 2, "auto", {}),
-    ("ME, master RK4 (C) 3 sub-steps (default)", FMU_ME, "rk4", 3, "auto", {}),
-    ("ME, master RK4 (C) 4 sub-steps", FMU_ME, "rk4", 4, "auto", {}),
-    ("ME, master RK4 (C) 2 sub-steps, Python blocks", FMU_ME, "rk4", 2, "python", {}),
-    ("ME, master RK4 in Python 2 sub-steps", FMU_ME, "rk4-python", 2, "auto", {}),
-    ("ME, fmpy CVode rtol 1e-10", FMU_ME, "cvode", None, "auto", {}),
+    ("CS, FMU's RK4 h=0.25 ms (default)", FMU_CS, "fmu", None, "auto", {}, "auto"),
+    ("CS, FMU's RK4 h=0.5 ms", FMU_CS, "fmu", None, "auto", {"rk4.h": 5e-4}, "auto"),
+    ("CS, FMU's RK4 h=0.25 ms (default), Python blocks", FMU_CS, "fmu", None, "python", {}, "auto"),
+    ("ME, master RK4 (C) 1 sub-step", FMU_ME, "rk4", 1, "auto", {}, "auto"),
+    ("ME, master RK4 (C) 2 sub-steps", FMU_ME, "rk4", 2, "auto", {}, "auto"),
+    ("ME, master RK4 (C) 3 sub-steps (default)", FMU_ME, "rk4", 3, "auto", {}, "auto"),
+    ("ME, master RK4 (C) 4 sub-steps", FMU_ME, "rk4", 4, "auto", {}, "auto"),
+    ("ME, master RK4 (C) 2 sub-steps, Python blocks", FMU_ME, "rk4", 2, "python", {}, "auto"),
+    ("ME, master RK4 in Python 2 sub-steps", FMU_ME, "rk4-python", 2, "auto", {}, "auto"),
+    ("ME, fmpy CVode rtol 1e-10", FMU_ME, "cvode", None, "auto", {}, "auto"),
+    # the FMI 2.0 FMU's Model Exchange ([run] interface = "me"): the same equations as the FMI 3.0 ME FMU
+    ("FMI 2.0 ME, master RK4 (C) 3 sub-steps", FMU_CS, "rk4", 3, "auto", {}, "me"),
 ]
 
 
@@ -88,8 +90,8 @@ def main() -> int:
         print(header)
         print("-" * len(header))
         rows = []
-        for label, fmu, integ, sub, loop, fmu_params in VARIANTS:
-            c = load_config(CONFIG, scenario="nominal", integrator=integ)
+        for label, fmu, integ, sub, loop, fmu_params, interface in VARIANTS:
+            c = load_config(CONFIG, scenario="nominal", integrator=integ, interface=interface)
             c.progress, c.loop = False, loop
             if sub:
                 c.substeps = sub

@@ -165,8 +165,9 @@ class PlantSide:
             free = [v for v, var in self.variables.items() if v not in named
                     and (v in states if kind == "state" else var.causality == kind)]
             def likeliest(n):
-                ranked = sorted(free, key=lambda v: -_likeness(n, v))
-                close = [v for v in ranked[:2] if _likeness(n, v) >= max(0.5, _likeness(n, ranked[0]) - 0.1)]
+                score = {v: _likeness(n, v) for v in free}
+                ranked = sorted(free, key=lambda v: -score[v])
+                close = [v for v in ranked[:2] if score[v] >= max(0.5, score[ranked[0]] - 0.1)]
                 # no name alike, but only a few left of that kind: one of them is likely it (q1 exported as theta1)
                 return (f" (the FMU has {', '.join(close)})" if close else
                         f" (the FMU's {kind}s that the mapping does not name: {', '.join(free)})" if 0 < len(free) <= 3
