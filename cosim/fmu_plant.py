@@ -359,6 +359,32 @@ class CoSimulationPlant(PlantSide):
         self.time = 0.0
         self._read_outputs()
 
+    probe_how = " (read after an initialisation at each point)"    # how evaluate_at evaluates, for plant_source
+
+    def evaluate_at(self, parameters: dict[str, float], states: list[dict[str, float]], inputs: np.ndarray,
+                    outputs: list[str]) -> tuple[list[dict[str, float]], np.ndarray]:
+        """As ModelExchangePlant.evaluate_at, for a Co-Simulation FMU, which has no state setter after its
+        initialisation: at each point a reset, the `parameters`, the point's states and inputs set as start values,
+        an initialisation, then fmi2GetReal of its state derivatives (the variables of <ModelStructure>
+        <Derivatives>) and of the FMU variables `outputs`; no step. FmuError if the initialisation moved a state
+        off the value set (an FMU that computes its initial state: its derivatives would be of another point), or
+        fmpy's FMICallException if the FMU refuses a value or a call. The next reset() resets the instance."""
+        names = self.state_names()
+        vr = [d.variable.valueReference for d in self.md.derivatives] + list(self.value_references(names))
+        vr_y = list(self.value_references(outputs))
+        derivatives, y = [], []
+        for row, u in zip(states, np.asarray(inputs, dtype=float)):
+            self.reset(parameters, {**{n: row[n] for n in names}, **dict(zip(self.input_names, u.tolist()))})
+            values = self.fmu.getReal(vr + vr_y)
+            moved = [f"{n} = {v:.17g} set, {got:.17g} after the initialisation" for n, v, got
+                     in zip(names, (row[n] for n in names), values[len(names):2 * len(names)])
+                     if abs(got - v) > 1e-12 * (1.0 + abs(v))]
+            if moved:
+                raise FmuError(f"FMU {self.path}: its initialisation moves the states it was given: {'; '.join(moved)}")
+            derivatives.append(dict(zip(names, values[:len(names)])))
+            y.append(values[2 * len(names):])
+        return derivatives, np.array(y, dtype=float).reshape(len(y), len(vr_y))
+
     def set_parameters(self, values: dict[str, float]) -> None:
         """Tunable parameters (check_tunable), set between two communication steps (FMI 2.0 CS)."""
         self._check_declared_ranges(values)
@@ -494,6 +520,8 @@ class ModelExchangePlant(PlantSide):
         self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail)
         if self.integrator == "cvode":
             self._make_cvode()
+
+    probe_how = ""      # evaluate_at sets the states in Continuous-Time Mode, as an integrator does
 
     def evaluate_at(self, parameters: dict[str, float], states: list[dict[str, float]], inputs: np.ndarray,
                     outputs: list[str]) -> tuple[list[dict[str, float]], np.ndarray]:

@@ -302,37 +302,18 @@ class CosimSession:
         compared with the source's there: the state derivatives through the [plant] name mapping (start,
         parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), the outputs that the FMU
         has under the model's own names, and the variables the run reads as joint and motor angles and velocities
-        (`_mapped_state_outputs`). A Model Exchange FMU only: a Co-Simulation FMU gives no derivatives at a state of
-        one's choosing, so one that has a Model Exchange interface too (a Modelica tool's FMI 2.0 "me_cs" FMU) is
-        probed through a second instance of that (`_model_exchange_side`). CosimError where they differ (a mapping
-        error where only the last differ); else what was done, for `plant_source` (where the FMU cannot be probed,
-        why)."""
-        ps = self.plant_side
-        if hasattr(ps, "evaluate_at"):
-            return self._probe_equations_of(ps)
-        if fmu_kind(self.fmu_path, "me") != "me":
-            return f"equations not probed ({ps.kind}: no derivatives at a state of one's choosing)"
-        try:
-            me = self._model_exchange_side()
-        except FmuError as exc:
-            return f"equations not probed (its Model Exchange interface cannot be opened: {exc})"
-        try:
-            return self._probe_equations_of(me, via=" through its Model Exchange interface")
-        finally:
-            me.close()
-
-    def _model_exchange_side(self) -> PlantSide:
-        """A Model Exchange instance of the FMU that the run steps as Co-Simulation, for the probe alone: the same
-        variables, so the same mapping (already checked on the run's instance)."""
-        return open_plant(self.fmu_path, self.config.plant["inputs"], self.output_names, self.config.step,
-                          integrator="rk4-python", interface="me", expected_states=len(self.plant.state_names))
-
-    def _probe_equations_of(self, ps: PlantSide, via: str = "") -> str:
-        """`_probe_fmu_equations` on the plant side `ps`, which evaluates the FMU's equations (`evaluate_at`);
-        `via` says how, in what it returns."""
+        (`_mapped_state_outputs`). Both kinds of FMU: a Model Exchange FMU at states set in Continuous-Time Mode, a
+        Co-Simulation FMU right after an initialisation from each probe point (PlantSide.evaluate_at). CosimError
+        where they differ (a mapping error where only the last differ); else what was done, for `plant_source`
+        (where the FMU cannot be probed, why)."""
         from fmpy.fmi1 import FMICallException
 
-        pc, plant = self.config.plant, self.plant
+        ps, pc, plant = self.plant_side, self.config.plant, self.plant
+        if not hasattr(ps, "evaluate_at"):
+            return f"equations not probed ({ps.kind}: its equations cannot be evaluated at a state of one's choosing)"
+        if not ps.state_names():
+            return ("equations not probed (its modelDescription.xml declares no state derivatives, <ModelStructure> "
+                    "<Derivatives>)")
         probe = plant_record(plant, plant.parameter_vector())["probe"]
         if not probe["x"]:
             return "equations not probed (no probe point inside the model's domain)"
@@ -376,7 +357,7 @@ class CosimSession:
                 f"it: {'; '.join(differ)}, at the probe points of model/provenance.py. Either the [plant] mapping "
                 f"of {self.config.path} does not fit this FMU (start: the states, parameter_names, the order of "
                 f"inputs), or it was exported from another plant: {_export_again(plant, self.fmu_path)}")
-        return (f"and its equations match the model's{via} at {len(rows)} probe points (the state derivatives, "
+        return (f"and its equations{ps.probe_how} match the model's at {len(rows)} probe points (the state derivatives, "
                 f"{len(outputs)} of the {len(plant.output_names)} outputs by the model's names, and the "
                 f"{len(by_role)} mapped joint and motor outputs)")
 

@@ -211,22 +211,23 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     from cosim.plan import load_plan
 
     n_unset = len(load_plant(MODEL, ROOT / "modelica").parameter_names) - len(load_plan(synthetic_plan_dir()).parameters)
-    # an FMI 2.0 FMU with both interfaces (as a Modelica tool's "me_cs" export) runs as Co-Simulation and is probed
-    # through a second instance of its Model Exchange
+    # a Co-Simulation FMU is probed from an initialisation at each probe point
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
         "modelica": source, "plan": "no record, not checked",
-        "fmu": f"no record, the start values of {n_unset} parameters match, and its equations match the model's "
-               "through its Model Exchange interface at 3 probe points (the state derivatives, 13 of the 13 outputs by "
-               "the model's names, and the 8 mapped joint and motor outputs)", "plan_files": "no digests, not checked"}
+        "fmu": f"no record, the start values of {n_unset} parameters match, and its equations (read after an "
+               "initialisation at each point) match the model's at 3 probe points (the state derivatives, 13 of the 13 "
+               "outputs by the model's names, and the 8 mapped joint and motor outputs)",
+        "plan_files": "no digests, not checked"}
     assert "FMI 2.0 Co-Simulation" in (tmp_path / "run2" / "report.md").read_text()
-    # Co-Simulation alone: nothing to probe with
+    # one that declares no state derivatives cannot be probed (FMI 2.0 makes <Derivatives> optional for CS alone)
     cs_only = _rewritten_fmu(bare, tmp_path / "cs_only.fmu", edit_description=lambda md: re.sub(
-        r"\s*<ModelExchange .*?</ModelExchange>", "", md, flags=re.S))
+        r"\s*<Derivatives>.*?</Derivatives>", "", re.sub(r"\s*<ModelExchange .*?</ModelExchange>", "", md, flags=re.S),
+        flags=re.S))
     code, said = _cli(capsys, synthetic_plan_dir(), cs_only, tmp_path / "run3")
     assert code == 0, said
     assert json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"] == (
-        f"no record, the start values of {n_unset} parameters match, equations not probed (FMI 2.0 "
-        "Co-Simulation: no derivatives at a state of one's choosing)")
+        f"no record, the start values of {n_unset} parameters match, equations not probed (its modelDescription.xml "
+        "declares no state derivatives, <ModelStructure> <Derivatives>)")
 
 
 def test_a_probe_point_outside_the_equations_domain_is_left_out(monkeypatch):
@@ -433,16 +434,16 @@ def _probe_said(capsys, fmu, run, *extra, integrator=("--integrator", "rk4")):
 @pytest.mark.parametrize("kind", ["me", "cs"])
 def test_an_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_paths, capsys, file, old, new, what,
                                                                   kind):
-    """An FMU of another tool with a Model Exchange interface: an FMI 3.0 ME FMU, or an FMI 2.0 FMU with both (run as
-    Co-Simulation, probed through a second instance of its Model Exchange). Its derivatives and outputs at the
-    probe points are the model's, so it runs, saying so; exported from an edited equation (the same parameters and
-    start values), it is refused naming the derivative or the output."""
+    """An FMU of another tool: an FMI 3.0 ME FMU (its states set in Continuous-Time Mode), or an FMI 2.0 FMU run as
+    Co-Simulation (initialised from each probe point). Its derivatives and outputs at the probe points are the
+    model's, so it runs, saying so; exported from an edited equation (the same parameters and start values), it is
+    refused naming the derivative or the output."""
     integrator = ("--integrator", "rk4") if kind == "me" else ()
     bare = _without_record(fmu_paths[kind], tmp_path / f"bare_{kind}.fmu")
     code, said, fmu = _probe_said(capsys, bare, tmp_path / "run", integrator=integrator)
     assert code == 0, said
-    via = "" if kind == "me" else " through its Model Exchange interface"
-    assert re.fullmatch(rf"no record, the start values of \d+ parameters match, and its equations match the model's{via} "
+    how = "" if kind == "me" else r" \(read after an initialisation at each point\)"
+    assert re.fullmatch(rf"no record, the start values of \d+ parameters match, and its equations{how} match the model's "
                         r"at 3 probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 8 "
                         r"mapped joint and motor outputs\)", fmu), fmu
     from export.build import build_fmus
@@ -513,6 +514,36 @@ def test_the_probe_goes_through_the_name_mapping_and_leaves_nothing_in_the_run(t
     assert fmu.endswith("equations not probed (the probe's values could not be set or evaluated: fmi3SetFloat64 failed "
                         "with status 3 (error).)"), fmu
     assert (tmp_path / "run4" / "cosim.csv").read_text() == reference
+
+
+def test_a_co_simulation_fmu_whose_initialisation_moves_its_states_runs_unprobed(tmp_path, fmu_paths, capsys,
+                                                                                 monkeypatch):
+    """A Co-Simulation FMU that computes its own initial state (another tool's, from initial equations): its
+    derivatives after the initialisation are of another point than the probe's, so it is not compared there; the
+    run says why, and is the same run as an FMU never probed (the instance is reset before it)."""
+    from cosim.fmu_plant import CoSimulationPlant
+
+    code, said, fmu = _probe_said(capsys, fmu_paths["cs"], tmp_path / "recorded", integrator=())
+    assert code == 0 and fmu == "record matches", said
+    reference = (tmp_path / "recorded" / "cosim.csv").read_text()
+    real = CoSimulationPlant.evaluate_at
+
+    def moving(self, parameters, states, inputs, outputs):
+        reset = self.reset
+        # its initialisation puts wrist.delta 1 mrad off the value it was given
+        self.reset = lambda p, start: reset(p, {**start, "wrist.delta": start["wrist.delta"] + 1e-3})
+        try:
+            return real(self, parameters, states, inputs, outputs)
+        finally:
+            del self.reset
+    monkeypatch.setattr(CoSimulationPlant, "evaluate_at", moving)
+    bare = _without_record(fmu_paths["cs"], tmp_path / "bare_cs.fmu")
+    code, said, fmu = _probe_said(capsys, bare, tmp_path / "run", integrator=())
+    assert code == 0, said
+    assert re.search(r"equations not probed \(the probe's values could not be set or evaluated: FMU \S+bare_cs.fmu: its "
+                     r"initialisation moves the states it was given: wrist.delta = \S+ set, \S+ after the "
+                     r"initialisation\)$", fmu), fmu
+    assert (tmp_path / "run" / "cosim.csv").read_text() == reference
 
 
 def test_an_fmu_of_another_tool_may_name_the_model_otherwise(tmp_path, fmu_paths, capsys):
