@@ -428,7 +428,7 @@ class ModelExchangePlant(PlantSide):
     differ here only in names (`_API`) and in their set and get calls (FMI 3.0 passes the number of values too):
     the same integrators, the same C kernel (the functions it calls have the same signatures in both)."""
 
-    kind = "FMI 3.0 Model Exchange"
+    kind = "Model Exchange"     # with its FMI version, once the FMU is read ("FMI 2.0 Model Exchange")
     INTEGRATORS = ("rk4", "rk4-python", "cvode")
     # the C functions this class calls directly, by FMI version; the rest goes through fmpy's methods
     _API = {"2": dict(set="fmi2SetReal", get="fmi2GetReal", set_time="fmi2SetTime", set_x="fmi2SetContinuousStates",
@@ -671,7 +671,8 @@ class ModelExchangePlant(PlantSide):
 
     def raw_calls(self):
         """As CoSimulationPlant.raw_calls, for the `rk4` integrator (C kernel); None for the others, and for an FMU
-        that needs fmi3CompletedIntegratorStep after each sub-step (the compiled-tick loop does not call it)."""
+        that needs fmi3CompletedIntegratorStep / fmi2CompletedIntegratorStep after each sub-step (the compiled-tick
+        loop does not call it)."""
         if self._kernel is None or self.needs_completed_step:
             return None
         dll, c, api = self.fmu.dll, self._c, self._API[self.fmi]
@@ -710,16 +711,15 @@ def _check_fmu_file(path: Path) -> None:
 INTERFACES = ("auto", "cs", "me")
 
 
-def _interface_of(md, interface: str = "auto", integrator: str | None = None) -> str | None:
+def _interface_of(md, interface: str = "auto") -> str | None:
     """Which interface of the FMU (fmpy's model description `md`) the master runs: "cs" (FMI 2.0 Co-Simulation) or
     "me" (FMI 3.0 or FMI 2.0 Model Exchange), or None if it has not the one asked for. `interface` "auto": the
-    Co-Simulation where the FMU has one and no master integrator is asked for (`integrator` None or "fmu"), else
-    its Model Exchange."""
+    Co-Simulation where the FMU has one, else its Model Exchange (as the config and the CLI say)."""
     cs = md.fmiVersion == "2.0" and md.coSimulation is not None
     me = md.modelExchange is not None and (md.fmiVersion == "2.0" or md.fmiVersion.startswith("3."))
     if interface not in INTERFACES:
         raise ValueError(f"interface '{interface}' unknown; choose one of {', '.join(INTERFACES)}")
-    if cs and (interface == "cs" or interface == "auto" and (integrator in (None, "fmu") or not me)):
+    if cs and interface in ("cs", "auto"):
         return "cs"
     return "me" if me and interface in ("auto", "me") else None
 
@@ -746,9 +746,9 @@ def fmu_kind(path: Path, interface: str = "auto") -> str | None:
 def open_plant(path: Path, input_names, output_names, h, integrator: str | None = None, substeps: int = 2,
                rtol: float = 1e-8, expected_model: str | None = None, expected_states: int | None = None,
                mapped: dict[str, tuple[str, list[str]]] | None = None, reserved=(), interface: str = "auto") -> PlantSide:
-    """Open `path` as the right kind of plant side: CS for FMI 2.0 Co-Simulation, ME + integrator for FMI 3.0 or 2.0
-    Model Exchange (`interface`, `_interface_of`: by default an FMU with both runs as CS unless a master integrator
-    is asked for)."""
+    """Open `path` as the right kind of plant side: CS for FMI 2.0 Co-Simulation (`integrator` None or "fmu"), ME +
+    integrator for FMI 3.0 or 2.0 Model Exchange (`interface`, `_interface_of`: "auto" runs an FMU with both as
+    CS)."""
     from fmpy import read_model_description
 
     path = Path(path)
@@ -758,13 +758,17 @@ def open_plant(path: Path, input_names, output_names, h, integrator: str | None 
     except Exception as exc:  # noqa: BLE001
         raise description_error(path, exc) from exc
     kw = dict(expected_model=expected_model, expected_states=expected_states, mapped=mapped, reserved=reserved)
-    kind = _interface_of(md, interface, integrator)
+    kind = _interface_of(md, interface)
     if kind == "cs" and integrator in (None, "fmu"):
         return CoSimulationPlant(path, input_names, output_names, h, **kw)
     if kind == "me" and integrator != "fmu":
         return ModelExchangePlant(path, input_names, output_names, h, integrator=integrator or "rk4",
                                   substeps=substeps, rtol=rtol, **kw)
     asked = {"auto": "", "cs": " as Co-Simulation (interface 'cs')", "me": " as Model Exchange (interface 'me')"}
-    raise FmuError(f"FMU {path} is {interfaces_of(md)}, asked for{asked[interface]} with integrator '{integrator}'; "
-                   f"the master runs FMI 2.0 Co-Simulation (integrator 'fmu') or FMI 3.0 or 2.0 Model Exchange "
-                   f"(integrators {', '.join(ModelExchangePlant.INTEGRATORS)})")
+    how = ("" if interface == "cs" or integrator is None else " with its own integration (integrator 'fmu')"
+           if integrator == "fmu" else f" with integrator '{integrator}'")
+    also = ("; it has a Model Exchange interface too: interface 'me' runs that with a master integrator"
+            if kind == "cs" and _interface_of(md, "me") == "me" else "")
+    raise FmuError(f"FMU {path} is {interfaces_of(md)}, asked for{asked[interface]}{how}; the master runs "
+                   f"FMI 2.0 Co-Simulation (its own integration, integrator 'fmu') or FMI 3.0 or 2.0 Model Exchange "
+                   f"(integrators {', '.join(ModelExchangePlant.INTEGRATORS)}){also}")

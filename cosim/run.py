@@ -337,7 +337,7 @@ class CosimSession:
         try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
             got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs + [f for f, _ in by_role])
         except (FmuError, FMICallException) as exc:
-            if getattr(exc, "status", 0) >= 4:      # fmi3Fatal: the instance is gone, no run on it
+            if getattr(exc, "status", 0) >= 4:      # fmi2Fatal / fmi3Fatal: the instance is gone, no run on it
                 raise CosimError(f"FMU {self.fmu_path} failed fatally when its equations were probed: {exc}") from exc
             return f"equations not probed (the probe's values could not be set or evaluated: {exc})"
         label = lambda n, fmu: n if fmu == n else f"{n} (FMU {fmu})"  # noqa: E731

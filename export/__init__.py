@@ -1,1 +1,1 @@
-"""Export of the plant to standard FMUs (FMI 3.0 ME and FMI 2.0 CS)."""
+"""Export of the plant to standard FMUs (FMI 3.0 ME, and FMI 2.0 CS + ME)."""

@@ -3,7 +3,7 @@
 Input: a Modelica model name (e.g. 'LWRPitch.LWR4PlusPitch'), the output
 directory, optionally another Modelica package directory.
 Output: <out>/<Model>_me.fmu (FMI 3.0 ME) and <out>/<Model>_cs.fmu
-(FMI 2.0 CS). Everything is built and checked (`verify.check_fmu`) in a
+(FMI 2.0 CS and ME). Everything is built and checked (`verify.check_fmu`) in a
 staging directory inside <out>; only finished, standard FMUs are moved into
 place with os.replace, so a failure leaves the previous FMUs untouched and
 no partial file behind (nor the output directory, if the build created it).

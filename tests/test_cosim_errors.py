@@ -625,7 +625,14 @@ def test_the_interface_of_an_fmu_with_both_is_chosen_by_name(tmp_path, synplan, 
     assert (m["fmu_kind"], m["integrator"]) == ("FMI 2.0 Model Exchange", "cvode"), m
     code, _, err = _cli(capsys, synplan, fmu_paths["me"], tmp_path / "run2", "--interface", "cs")
     assert code == 2 and (f"FMU {fmu_paths['me']} is FMI 3.0 (Model Exchange), asked for as Co-Simulation (interface "
-                          "'cs')") in err, err
+                          "'cs'); the master runs FMI 2.0 Co-Simulation") in err, err
+    # the API's rule is the CLI's: "auto" runs an FMU with both interfaces as Co-Simulation, which no master
+    # integrator drives (it had run the Model Exchange when an integrator was given)
+    from cosim.fmu_plant import FmuError, open_plant
+
+    with pytest.raises(FmuError, match=r"is FMI 2.0 \(Model Exchange and Co-Simulation\), asked for with integrator "
+                                       r"'rk4'; .* it has a Model Exchange interface too: interface 'me' runs that"):
+        open_plant(fmu_paths["cs"], ["tau1", "tau2", "tau3"], ["q1"], 1e-3, integrator="rk4")
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run2", "--interface", "both")
     assert code == 2 and "--interface 'both' unknown; choose auto" in err, err
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run2", "--interface", "me", "--integrator", "fmu")

@@ -60,6 +60,28 @@ def test_missing_binary_is_a_problem(fmu_paths, tmp_path):
     assert any("binaries/linux64/LWR4PlusPitch_cs.so is missing" in p for p in check_fmu(bad))
 
 
+def test_each_interface_of_an_fmi2_fmu_is_checked(fmu_paths, tmp_path):
+    """Both interfaces of the FMI 2.0 FMU: one whose <ModelExchange> names another binary, or whose binary lacks a
+    Model Exchange function, is a problem of that interface (the Co-Simulation's checks pass on)."""
+    with zipfile.ZipFile(fmu_paths["cs"]) as zf:
+        xml = zf.read("modelDescription.xml").decode()
+        so = zf.read("binaries/linux64/LWR4PlusPitch_cs.so")
+    assert check_fmu(fmu_paths["cs"]) == []
+    bad = tmp_path / "other_id.fmu"
+    rewrite_zip(fmu_paths["cs"], bad, replace={"modelDescription.xml": re.sub(
+        r'(<ModelExchange[^>]*modelIdentifier=)"LWR4PlusPitch_cs"', r'\1"LWR4PlusPitch_me2"', xml).encode()})
+    problems = check_fmu(bad)
+    assert "binary binaries/linux64/LWR4PlusPitch_me2.so is missing from the archive" in problems, problems
+    # the symbol renamed in the binary (same length): fmi2GetDerivatives is gone
+    assert so.count(b"fmi2GetDerivatives") >= 1
+    bad = tmp_path / "no_derivatives.fmu"
+    rewrite_zip(fmu_paths["cs"], bad, replace={"binaries/linux64/LWR4PlusPitch_cs.so":
+                                                so.replace(b"fmi2GetDerivatives", b"fmi2GetDerivativeZ")})
+    problems = check_fmu(bad)
+    assert any("does not export fmi2GetDerivatives (<ModelExchange>)" in p for p in problems), problems
+    assert not any("<CoSimulation>" in p for p in problems), problems
+
+
 def test_nonstandard_variable_name_is_a_problem(fmu_paths, tmp_path):
     with zipfile.ZipFile(fmu_paths["me"]) as zf:
         xml = zf.read("modelDescription.xml").decode()

@@ -113,6 +113,10 @@ def test_the_fmi2_model_exchange_state_machine(fmu_paths, capsys):
         fmu.setupExperiment(startTime=0.0)
         fmu.setReal([vr["q[1]"], vr["wrist.Ks"]], [0.3, 500.0])     # a start value, a parameter
         fmu.enterInitializationMode()
+        nx = read_model_description(str(fmu_paths["cs"])).numberOfContinuousStates
+        x = np.zeros(nx)
+        fmu.getContinuousStates(x.ctypes.data_as(POINTER(c_double)), nx)    # the initial states, before they are final
+        assert x[0] == 0.3
         fmu.exitInitializationMode()                                 # -> Event Mode
         assert refused(lambda: fmu.setReal([vr["q[1]"]], [0.0]))     # a state, after initialisation
         assert "then by fmi2SetContinuousStates" in capsys.readouterr().out
@@ -128,8 +132,6 @@ def test_the_fmi2_model_exchange_state_machine(fmu_paths, capsys):
         fmu.setTime(0.1)
         assert fmu.completedIntegratorStep() == (False, False)
         assert fmu.getReal([vr["q[1]"], vr["wrist.Ks"], vr["tau1"]]) == [0.3, 600.0, 3.0]
-        nx = read_model_description(str(fmu_paths["cs"])).numberOfContinuousStates
-        x = np.zeros(nx)
         assert refused(lambda: fmu.getContinuousStates(x.ctypes.data_as(POINTER(c_double)), nx - 1))
         assert f"{nx - 1} states asked for, the FMU has {nx}" in capsys.readouterr().out
         assert refused(lambda: me_derivatives(fmu, np.full(nx, np.nan)))
@@ -160,3 +162,22 @@ def test_model_exchange_calls_are_refused_on_a_co_simulation_instance(fmu_paths,
             assert f(fmu.component) == 3
         assert "a Co-Simulation instance has no Model Exchange functions" in capsys.readouterr().out
         fmu.doStep(0.0, 1e-3)           # still usable
+
+
+def test_an_fmu_state_of_one_interface_is_refused_by_the_other(fmu_paths, capsys):
+    """fmi2SetFMUstate of a Co-Simulation instance's state on a Model Exchange instance (deserialized there) left it
+    in a mode of the other interface, where every Model Exchange call was refused."""
+    from test_fmu_support import cs_instance
+
+    with cs_instance(fmu_paths["cs"], START) as (cs, _):
+        blob = cs.serializeFMUstate(cs.getFMUstate())
+    with fmi2_model(fmu_paths["cs"], START) as (fmu, vr):
+        state = fmu.deSerializeFMUstate(blob)
+        assert refused(lambda: fmu.setFMUstate(state))
+        assert "fmi2SetFMUstate: a state of a Co-Simulation instance, this is a Model Exchange one" in \
+            capsys.readouterr().out
+        own = fmu.getFMUstate()
+        fmu.setFMUstate(own)                    # its own is taken
+        fmu.enterEventMode()
+        fmu.freeFMUstate(state)
+        fmu.freeFMUstate(own)

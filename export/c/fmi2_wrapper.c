@@ -29,7 +29,8 @@
  * Both: outputs and derivatives are evaluated lazily: after a step, a new state
  *   or a fmi2SetReal they are recomputed on the next fmi2GetReal.
  *   fmi2SetReal is accepted for states (initial="exact") until
- *   fmi2ExitInitializationMode, for inputs and parameters until fmi2Terminate,
+ *   fmi2ExitInitializationMode, for inputs and parameters until fmi2Terminate
+ *   (Model Exchange: parameters not in Continuous-Time Mode),
  *   finite and within their declared range (fmi2Error otherwise); outputs and
  *   derivatives are calculated and cannot be set. fmi2Terminate only after
  *   initialisation (the FMI 2.0 state machine). FMU states (get/set/serialize) are the value
@@ -71,6 +72,7 @@ typedef struct {
 
 typedef struct {
     unsigned magic;
+    fmi2Type type;        /* a state of a Co-Simulation instance is no state of a Model Exchange one */
     double t;
     Mode mode;
     double v[FMU_NVAR];
@@ -350,6 +352,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     s = (SavedState *)(*FMUstate ? *FMUstate : malloc(sizeof(SavedState)));
     if (!s) return fmi2Error;
     s->magic = STATE_MAGIC;
+    s->type = inst->type;
     s->t = inst->t;
     s->mode = inst->mode;
     memcpy(s->v, inst->v, sizeof s->v);
@@ -361,6 +364,10 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     Instance *inst = (Instance *)c;
     const SavedState *s = (const SavedState *)FMUstate;
     if (!check_instance(c, "fmi2SetFMUstate") || !s || s->magic != STATE_MAGIC) return fmi2Error;
+    if (s->type != inst->type)
+        return fail(inst, "fmi2SetFMUstate: a state of a %s instance, this is a %s one",
+                    s->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation",
+                    inst->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
     inst->t = s->t;
     inst->mode = s->mode;
     memcpy(inst->v, s->v, sizeof inst->v);
@@ -596,7 +603,9 @@ fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], s
 fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
     Instance *inst = (Instance *)c;
     if (!check_instance(c, "fmi2GetContinuousStates")) return fmi2Error;
-    if (!is_me(inst, "fmi2GetContinuousStates", initialised(inst) || inst->mode == MODE_TERMINATED)) return fmi2Error;
+    /* FMI 2.0 section 3.2.3: from Initialization Mode on (an importer reads the initial states there) */
+    if (!is_me(inst, "fmi2GetContinuousStates", initialised(inst) || inst->mode == MODE_INITIALIZATION ||
+               inst->mode == MODE_TERMINATED || inst->mode == MODE_ERROR)) return fmi2Error;
     if (nx != FMU_NX || !x) return fail(inst, "fmi2GetContinuousStates: %u states asked for, the FMU has %d", (unsigned)nx, FMU_NX);
     memcpy(x, inst->v + FMU_VR_X, sizeof(double) * FMU_NX);
     return fmi2OK;
