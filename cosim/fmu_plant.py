@@ -61,6 +61,11 @@ class SimulationDiverged(RuntimeError):
     pass
 
 
+class ProbeNotApplicable(FmuError):
+    """The FMU's equations cannot be probed at a point of one's choosing the way its kind allows (a Co-Simulation
+    FMU whose initialisation moves the states it is given): a reason to run it unprobed, not a fault."""
+
+
 def description_error(path: Path, exc: BaseException) -> FmuError:
     """The error for an FMU whose modelDescription.xml fmpy cannot read (`exc`), in one line: what is wrong with the
     file where the export's own reader can tell (export.verify: not a zip, not XML, not FMI 2.0 or 3.0, a
@@ -177,6 +182,13 @@ class PlantSide:
             raise FmuError(f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks variables that the config's "
                            f"[plant] name mapping names: {'; '.join(said)}. Fix the mapping in the [plant] section of "
                            "the config")
+
+    @property
+    def instantiated_once_only(self) -> bool:
+        """The FMU declares canBeInstantiatedOnlyOncePerProcess for the interface this side runs: no second instance
+        of it (the probe's) in this process."""
+        interface = self.md.coSimulation if isinstance(self, CoSimulationPlant) else self.md.modelExchange
+        return bool(interface.canBeInstantiatedOnlyOncePerProcess)
 
     def state_names(self) -> list[str]:
         """The FMU's continuous states in the order of its state vector: the variables of which the derivatives
@@ -349,11 +361,18 @@ class CoSimulationPlant(PlantSide):
             self.close()  # no unzipped copy left behind by a failed load
             raise
 
-    def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
+    def reset(self, parameters: dict[str, float], start: dict[str, float],
+              inputs: dict[str, float] | None = None) -> None:
+        """Reset, set the parameters and start values, initialise; `inputs` (FMU name -> value) are set in
+        Initialization Mode, where FMI 2.0 CS allows them (section 4.2.4), not before it."""
         fmu = self.fmu
+        if inputs:
+            self._check_declared_ranges(inputs)
         self._reset_and_set(parameters, start, fmu.setReal)
         fmu.setupExperiment(startTime=0.0)
         fmu.enterInitializationMode()
+        if inputs:
+            fmu.setReal(list(self.value_references(list(inputs))), [float(v) for v in inputs.values()])
         fmu.exitInitializationMode()
         self._initialised = True
         self.time = 0.0
@@ -364,23 +383,24 @@ class CoSimulationPlant(PlantSide):
     def evaluate_at(self, parameters: dict[str, float], states: list[dict[str, float]], inputs: np.ndarray,
                     outputs: list[str]) -> tuple[list[dict[str, float]], np.ndarray]:
         """As ModelExchangePlant.evaluate_at, for a Co-Simulation FMU, which has no state setter after its
-        initialisation: at each point a reset, the `parameters`, the point's states and inputs set as start values,
-        an initialisation, then fmi2GetReal of its state derivatives (the variables of <ModelStructure>
-        <Derivatives>) and of the FMU variables `outputs`; no step. FmuError if the initialisation moved a state
-        off the value set (an FMU that computes its initial state: its derivatives would be of another point), or
-        fmpy's FMICallException if the FMU refuses a value or a call. The next reset() resets the instance."""
+        initialisation: at each point a reset, the `parameters` and the point's states set as start values, its
+        inputs in Initialization Mode, then after the initialisation fmi2GetReal of its state derivatives (the
+        variables of <ModelStructure> <Derivatives>) and of the FMU variables `outputs`; no step.
+        ProbeNotApplicable if the initialisation moved a state off the value set (an FMU that computes its initial
+        state: its derivatives would be of another point), fmpy's FMICallException or FmuError if the FMU refuses
+        a value or a call. The next reset() resets the instance."""
         names = self.state_names()
         vr = [d.variable.valueReference for d in self.md.derivatives] + list(self.value_references(names))
         vr_y = list(self.value_references(outputs))
         derivatives, y = [], []
         for row, u in zip(states, np.asarray(inputs, dtype=float)):
-            self.reset(parameters, {**{n: row[n] for n in names}, **dict(zip(self.input_names, u.tolist()))})
+            self.reset(parameters, {n: row[n] for n in names}, dict(zip(self.input_names, u.tolist())))
             values = self.fmu.getReal(vr + vr_y)
             moved = [f"{n} = {v:.17g} set, {got:.17g} after the initialisation" for n, v, got
                      in zip(names, (row[n] for n in names), values[len(names):2 * len(names)])
                      if abs(got - v) > 1e-12 * (1.0 + abs(v))]
             if moved:
-                raise FmuError(f"FMU {self.path}: its initialisation moves the states it was given: {'; '.join(moved)}")
+                raise ProbeNotApplicable(f"its initialisation moves the states it was given: {'; '.join(moved)}")
             derivatives.append(dict(zip(names, values[:len(names)])))
             y.append(values[2 * len(names):])
         return derivatives, np.array(y, dtype=float).reshape(len(y), len(vr_y))
@@ -765,8 +785,9 @@ def open_plant(path: Path, input_names, output_names, h, integrator: str | None 
         return ModelExchangePlant(path, input_names, output_names, h, integrator=integrator or "rk4",
                                   substeps=substeps, rtol=rtol, **kw)
     asked = {"auto": "", "cs": " as Co-Simulation (interface 'cs')", "me": " as Model Exchange (interface 'me')"}
-    how = ("" if interface == "cs" or integrator is None else " with its own integration (integrator 'fmu')"
-           if integrator == "fmu" else f" with integrator '{integrator}'")
+    # the integrator only where it is what is wrong (a Co-Simulation FMU that has no Co-Simulation is wrong alone)
+    how = ("" if interface == "cs" and kind != "cs" or integrator is None
+           else " with its own integration (integrator 'fmu')" if integrator == "fmu" else f" with integrator '{integrator}'")
     also = ("; it has a Model Exchange interface too: interface 'me' runs that with a master integrator"
             if kind == "cs" and _interface_of(md, "me") == "me" else "")
     raise FmuError(f"FMU {path} is {interfaces_of(md)}, asked for{asked[interface]}{how}; the master runs "

@@ -24,7 +24,7 @@ from model.provenance import (parameter_differences, plant_record, probe_value_d
                               source_folder)
 
 from .config import CosimConfig
-from .fmu_plant import FmuError, PlantSide, SimulationDiverged, fmu_kind, open_plant
+from .fmu_plant import FmuError, PlantSide, ProbeNotApplicable, SimulationDiverged, fmu_kind, open_plant
 from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
@@ -130,13 +130,15 @@ class CosimSession:
         # given for one). [run] interface picks one of an FMU that has both
         integ = (None if config.integrator == "fmu" or fmu_kind(self.fmu_path, config.interface) == "cs"
                  else config.integrator)
-        self.plant_side: PlantSide = open_plant(
-            self.fmu_path, pc["inputs"], names, config.step, integrator=integ, interface=config.interface,
-            substeps=config.substeps,
-            rtol=config.cvode_rtol, expected_model=pc.get("fmu_model_name", self.plant.name),
-            expected_states=len(self.plant.state_names), mapped=self._mapped_variables(),
+        # kept for the probe's own instance (_probe_fmu_equations)
+        self._plant_side_args = dict(
+            path=self.fmu_path, input_names=pc["inputs"], output_names=names, h=config.step, integrator=integ,
+            interface=config.interface, substeps=config.substeps, rtol=config.cvode_rtol,
+            expected_model=pc.get("fmu_model_name", self.plant.name), expected_states=len(self.plant.state_names),
+            mapped=self._mapped_variables(),
             # the parameters that keep their model name in the FMU: taken, so no suggestion for another's
             reserved={n for n in self.plant.parameter_names if n not in pc.get("parameter_names", {})})
+        self.plant_side: PlantSide = open_plant(**self._plant_side_args)
         try:
             self._check_fmu_declarations()
         except BaseException:
@@ -303,14 +305,28 @@ class CosimSession:
         parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), the outputs that the FMU
         has under the model's own names, and the variables the run reads as joint and motor angles and velocities
         (`_mapped_state_outputs`). Both kinds of FMU: a Model Exchange FMU at states set in Continuous-Time Mode, a
-        Co-Simulation FMU right after an initialisation from each probe point (PlantSide.evaluate_at). CosimError
-        where they differ (a mapping error where only the last differ); else what was done, for `plant_source`
-        (where the FMU cannot be probed, why)."""
+        Co-Simulation FMU right after an initialisation from each probe point (ModelExchangePlant.evaluate_at,
+        CoSimulationPlant.evaluate_at). On an instance of its own where the FMU allows a second one, so that the
+        run's instance is never probed (an FMU whose fmi2Reset fails would not run after it); else on the run's,
+        which is then reset before the run. CosimError where they differ (a mapping error where only the last
+        differ); else what was done, for `plant_source` (where the FMU cannot be probed, why)."""
+        ps = self.plant_side
+        if not ps.state_names():
+            return ("equations not probed (its modelDescription.xml declares no state derivatives, <ModelStructure> "
+                    "<Derivatives>)")
+        if ps.instantiated_once_only:
+            return self._probe_with(ps)
+        own = open_plant(**self._plant_side_args)
+        try:
+            return self._probe_with(own)
+        finally:
+            own.close()
+
+    def _probe_with(self, ps: PlantSide) -> str:
+        """The probe of `_probe_fmu_equations` on the plant side `ps` (the FMU's)."""
         from fmpy.fmi1 import FMICallException
 
-        ps, pc, plant = self.plant_side, self.config.plant, self.plant
-        if not hasattr(ps, "evaluate_at"):
-            return f"equations not probed ({ps.kind}: its equations cannot be evaluated at a state of one's choosing)"
+        pc, plant = self.config.plant, self.plant
         if not ps.state_names():
             return ("equations not probed (its modelDescription.xml declares no state derivatives, <ModelStructure> "
                     "<Derivatives>)")
@@ -324,6 +340,10 @@ class CosimSession:
         if unmapped:
             return (f"equations not probed (its states {', '.join(unmapped)} are not among the FMU variables that "
                     f"[plant] start maps the model's states to)")
+        missing = [f"{s} ({start_map[s]})" for s in plant.state_names if start_map[s] not in ps.state_names()]
+        if missing:     # another tool may have chosen other states: no derivative to compare for these
+            return (f"equations not probed (the model's states {', '.join(missing)} are no states of the FMU: its "
+                    f"<ModelStructure> <Derivatives> has {len(ps.state_names())}, the model {len(plant.state_names)})")
         params = {names.get(n, n): v for n, v in probe["parameters"].items()}
         absent = [f for f in params if f not in ps.variables or ps.variables[f].causality != "parameter"]
         if absent:
@@ -336,6 +356,8 @@ class CosimSession:
         rows = [{start_map[s]: v for s, v in zip(probe["states"], x)} for x in probe["x"]]
         try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
             got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs + [f for f, _ in by_role])
+        except ProbeNotApplicable as exc:
+            return f"equations not probed ({exc})"
         except (FmuError, FMICallException) as exc:
             if getattr(exc, "status", 0) >= 4:      # fmi2Fatal / fmi3Fatal: the instance is gone, no run on it
                 raise CosimError(f"FMU {self.fmu_path} failed fatally when its equations were probed: {exc}") from exc

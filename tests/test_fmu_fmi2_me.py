@@ -179,5 +179,14 @@ def test_an_fmu_state_of_one_interface_is_refused_by_the_other(fmu_paths, capsys
         own = fmu.getFMUstate()
         fmu.setFMUstate(own)                    # its own is taken
         fmu.enterEventMode()
+        me_blob = fmu.serializeFMUstate(own)
         fmu.freeFMUstate(state)
         fmu.freeFMUstate(own)
+        assert refused(lambda: fmu.deSerializeFMUstate(me_blob[:-8]))
+        assert "fmi2DeSerializeFMUstate: " in capsys.readouterr().out
+    with cs_instance(fmu_paths["cs"], START) as (cs, _):     # and the other way round
+        state = cs.deSerializeFMUstate(me_blob)
+        assert refused(lambda: cs.setFMUstate(state))
+        assert "a state of a Model Exchange instance, this is a Co-Simulation one" in capsys.readouterr().out
+        cs.freeFMUstate(state)
+        cs.doStep(0.0, 1e-3)

@@ -516,34 +516,58 @@ def test_the_probe_goes_through_the_name_mapping_and_leaves_nothing_in_the_run(t
     assert (tmp_path / "run4" / "cosim.csv").read_text() == reference
 
 
-def test_a_co_simulation_fmu_whose_initialisation_moves_its_states_runs_unprobed(tmp_path, fmu_paths, capsys,
-                                                                                 monkeypatch):
-    """A Co-Simulation FMU that computes its own initial state (another tool's, from initial equations): its
-    derivatives after the initialisation are of another point than the probe's, so it is not compared there; the
-    run says why, and is the same run as an FMU never probed (the instance is reset before it)."""
+def test_a_probed_co_simulation_fmu_runs_as_one_never_probed(tmp_path, fmu_paths, capsys, monkeypatch):
+    """The probe of a Co-Simulation FMU (on an instance of its own) leaves nothing in the run: probed and found
+    right, refused a value at its second probe point, its fmi2Reset failing, its initialisation moving a state (an FMU
+    that computes its own initial state), or declaring fewer states than the model: each gives the run of the FMU
+    with its record, byte for byte, and says what the probe found."""
+    from fmpy.fmi1 import FMICallException
+    from fmpy.fmi2 import FMU2Slave
+
     from cosim.fmu_plant import CoSimulationPlant
 
     code, said, fmu = _probe_said(capsys, fmu_paths["cs"], tmp_path / "recorded", integrator=())
     assert code == 0 and fmu == "record matches", said
     reference = (tmp_path / "recorded" / "cosim.csv").read_text()
-    real = CoSimulationPlant.evaluate_at
-
-    def moving(self, parameters, states, inputs, outputs):
-        reset = self.reset
-        # its initialisation puts wrist.delta 1 mrad off the value it was given
-        self.reset = lambda p, start: reset(p, {**start, "wrist.delta": start["wrist.delta"] + 1e-3})
-        try:
-            return real(self, parameters, states, inputs, outputs)
-        finally:
-            del self.reset
-    monkeypatch.setattr(CoSimulationPlant, "evaluate_at", moving)
     bare = _without_record(fmu_paths["cs"], tmp_path / "bare_cs.fmu")
-    code, said, fmu = _probe_said(capsys, bare, tmp_path / "run", integrator=())
-    assert code == 0, said
-    assert re.search(r"equations not probed \(the probe's values could not be set or evaluated: FMU \S+bare_cs.fmu: its "
-                     r"initialisation moves the states it was given: wrist.delta = \S+ set, \S+ after the "
-                     r"initialisation\)$", fmu), fmu
-    assert (tmp_path / "run" / "cosim.csv").read_text() == reference
+
+    def run(name):
+        code, said, fmu = _probe_said(capsys, bare, tmp_path / name, integrator=())
+        assert code == 0, said
+        assert (tmp_path / name / "cosim.csv").read_text() == reference, name
+        return fmu
+    assert "and its equations (read after an initialisation at each point) match the model's" in run("probed")
+    real_reset = CoSimulationPlant.reset
+    calls = []
+
+    def second_point_refused(self, parameters, start, inputs=None):
+        calls.append(inputs)
+        real_reset(self, parameters, start, inputs)
+        if inputs and len(calls) == 2:
+            raise FMICallException("fmi2SetReal", 3)
+    with monkeypatch.context() as m:
+        m.setattr(CoSimulationPlant, "reset", second_point_refused)
+        assert run("refused").endswith("equations not probed (the probe's values could not be set or evaluated: "
+                                       "fmi2SetReal failed with status 3 (error).)")
+    with monkeypatch.context() as m:
+        def failing(self):
+            raise FMICallException("fmi2Reset", 3)
+        m.setattr(FMU2Slave, "reset", failing)
+        assert run("no_reset").endswith("(the probe's values could not be set or evaluated: fmi2Reset failed with "
+                                        "status 3 (error).)")
+
+    def moving(self, parameters, start, inputs=None):
+        # its initialisation puts wrist.delta 1 mrad off the value it was given
+        real_reset(self, parameters, {**start, "wrist.delta": start["wrist.delta"] + 1e-3} if inputs else start, inputs)
+    with monkeypatch.context() as m:
+        m.setattr(CoSimulationPlant, "reset", moving)
+        assert re.search(r", equations not probed \(its initialisation moves the states it was given: wrist.delta = \S+ "
+                         r"set, \S+ after the initialisation\)$", run("moving"))
+    # another tool's choice of states: one fewer than the model's (a KeyError had ended the run)
+    bare = _rewritten_fmu(bare, tmp_path / "fewer.fmu", edit_description=lambda md: re.sub(
+        r'(<Derivatives>.*?)\s*<Unknown index="16"[^>]*/>', r"\1", md, count=1, flags=re.S))
+    assert run("fewer").endswith("equations not probed (the model's states wrist.ddelta (wrist.ddelta) are no states "
+                                 "of the FMU: its <ModelStructure> <Derivatives> has 7, the model 8)")
 
 
 def test_an_fmu_of_another_tool_may_name_the_model_otherwise(tmp_path, fmu_paths, capsys):

@@ -397,7 +397,10 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byt
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size, fmi2FMUstate *FMUstate) {
     SavedState *s;
-    if (!check_instance(c, "fmi2DeSerializeFMUstate") || !FMUstate || size != sizeof(SavedState)) return fmi2Error;
+    if (!check_instance(c, "fmi2DeSerializeFMUstate") || !FMUstate) return fmi2Error;
+    if (size != sizeof(SavedState))
+        return fail((Instance *)c, "fmi2DeSerializeFMUstate: %u bytes, a state of this FMU has %u (another build's?)",
+                    (unsigned)size, (unsigned)sizeof(SavedState));
     s = (SavedState *)malloc(sizeof(SavedState));
     if (!s) return fmi2Error;
     memcpy(s, serializedState, sizeof(SavedState));
