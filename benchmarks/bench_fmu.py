@@ -4,7 +4,8 @@ Measured four ways, so later work can see where time goes:
 - raw C: export/c/fmi_call_timer.c dlopens the FMU binary and times the FMI
   calls in a loop (fmi3SetContinuousStates + fmi3GetContinuousStateDerivatives;
   fmi2DoStep of 1 ms = 4 internal RK4 steps at the default rk4.h = 0.25 ms);
-- Python through fmpy's low-level FMU classes (ctypes, one call per evaluation);
+- Python through fmpy's low-level FMU classes (ctypes, one call per evaluation), the ME derivative of both the
+  FMI 3.0 ME FMU and the FMI 2.0 FMU's Model Exchange;
 - for comparison, the same derivative from Python via plant.ode (CasADi VM),
   the model the planner evaluates.
 Inputs: fmus/LWR4PlusPitch_me.fmu and _cs.fmu (`make fmu`). Output: printed
@@ -58,15 +59,25 @@ def fmu_instance(path: Path, fmu_class, interface: str):
         shutil.rmtree(unzipdir, ignore_errors=True)
 
 
-def python_me(n: int) -> float:
+def python_me(n: int, fmi2: bool = False) -> float:
+    """One derivative evaluation through fmpy: of the FMI 3.0 ME FMU, or (`fmi2`) of the FMI 2.0 FMU's Model
+    Exchange (the same equations; fmi2SetContinuousStates + fmi2GetDerivatives)."""
+    from fmpy import read_model_description
+    from fmpy.fmi2 import FMU2Model
     from fmpy.fmi3 import FMU3Model
 
-    with fmu_instance(FMU_ME, FMU3Model, "modelExchange") as (fmu, vr):
-        fmu.setFloat64([vr[k] for k in START], list(START.values()))
+    path = FMU_CS if fmi2 else FMU_ME
+    nx = read_model_description(str(path)).numberOfContinuousStates
+    with fmu_instance(path, FMU2Model if fmi2 else FMU3Model, "modelExchange") as (fmu, vr):
+        if fmi2:
+            fmu.setupExperiment(startTime=0.0)
+            fmu.setReal([vr[k] for k in START], list(START.values()))
+        else:
+            fmu.setFloat64([vr[k] for k in START], list(START.values()))
         fmu.enterInitializationMode()
         fmu.exitInitializationMode()
         fmu.enterContinuousTimeMode()
-        nx = fmu.getNumberOfContinuousStates()
+        get_dx = fmu.getDerivatives if fmi2 else fmu.getContinuousStateDerivatives
         x, dx = np.zeros(nx), np.zeros(nx)
         px, pdx = x.ctypes.data_as(POINTER(c_double)), dx.ctypes.data_as(POINTER(c_double))
         fmu.getContinuousStates(px, nx)
@@ -75,7 +86,7 @@ def python_me(n: int) -> float:
             t0 = time.perf_counter()
             for _ in range(n):
                 fmu.setContinuousStates(px, nx)
-                fmu.getContinuousStateDerivatives(pdx, nx)
+                get_dx(pdx, nx)
             return n, time.perf_counter() - t0
 
         return best_of(loop)
@@ -142,12 +153,14 @@ def main() -> int:
         c_me = raw_c(exe, FMU_ME, 200_000)
         c_cs = raw_c(exe, FMU_CS, CS_STEPS, step=COMM_STEP)
     py_me = python_me(20_000)
+    py_me2 = python_me(20_000, fmi2=True)
     py_cs = python_cs(CS_STEPS)
     ca_ode = casadi_ode(20_000)
     print("FMU call costs (best of 3; wall time per call)")
     print("  ME derivative evaluation (set states + get derivatives)")
     print(f"    raw C (dlopen, FMI 3.0 calls)      {fmt(c_me)}")
     print(f"    Python via fmpy (ctypes)           {fmt(py_me)}   = {py_me / c_me:6.1f} x raw C")
+    print(f"    the same, FMI 2.0 FMU's ME         {fmt(py_me2)}   = {py_me2 / py_me:6.2f} x the FMI 3.0 FMU's")
     print(f"    Python via plant.ode (CasADi VM)   {fmt(ca_ode)}   = {ca_ode / c_me:6.1f} x raw C")
     print(f"  CS step of {COMM_STEP * 1e3:g} ms (4 RK4 steps of 0.25 ms, 16 derivative evaluations)")
     print(f"    raw C (dlopen, fmi2DoStep)         {fmt(c_cs)}")
