@@ -134,8 +134,8 @@ class PlantSide:
             raise FmuError(f"FMU {self.path} contains model '{self.md.modelName}', the co-simulation expects "
                            f"'{expected_model}' ([plant] fmu_model_name, by default [plant] model). If it is that "
                            f"plant exported by another tool under another name, set [plant] fmu_model_name = "
-                           f"\"{self.md.modelName}\" in the co-simulation config (its parameters' start values, and a "
-                           "Model Exchange FMU's equations, are still compared with the model's)")
+                           f"\"{self.md.modelName}\" in the co-simulation config (its parameters' start values and its equations are "
+                           "still compared with the model's)")
         self.expected_states = expected_states
         self._mapped, self._reserved = mapped, frozenset(reserved)   # checked by _setup_buffers (require_mapped)
         self.time = 0.0

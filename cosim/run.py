@@ -39,15 +39,21 @@ from .sensors import JointSensors
 HOLD_AFTER_BRAKING_S = 0.1
 
 
-def _export_again(plant, fmu_path: Path) -> str:
+def _export_again(plant, fmu_path: Path, foreign: bool = False) -> str:
     """How to export the FMU again from the source `plant` was read from, into the FMU's folder, with the files that
     writes (their names follow the model, whatever the stale FMU is called); make fmu rebuilds fmus/ for the
-    Makefile's MODEL and MODELICA_DIR."""
+    Makefile's MODEL and MODELICA_DIR. An FMU of another tool (`foreign`: no record) is exported again with that
+    tool: the project's export would put its own FMUs in its place."""
     import shlex
 
     from export.build import fmu_names
 
     folder, variables = source_make_variables(plant)
+    if foreign:
+        return (f"export it again from this source ({shlex.quote(str(folder))}) with the tool that made it, or give "
+                f"--modelica-dir the source it was exported from (python -m export --model {plant.name} --modelica-dir "
+                f"{shlex.quote(str(folder))} --out DIR writes the project's own FMUs of this source, which need no "
+                "mapping)")
     out = Path(fmu_path).parent
     written = " and ".join(str(out / name) for name in fmu_names(plant.name).values())
     return (f"export it again from this source: python -m export --model {plant.name} --modelica-dir "
@@ -58,6 +64,11 @@ def _export_again(plant, fmu_path: Path) -> str:
 
 class CosimError(RuntimeError):
     pass
+
+
+def _same_at_probe_points(model: np.ndarray, other: np.ndarray) -> bool:
+    """One quantity's values at the probe points agree, to model/provenance.py's tolerance."""
+    return probe_value_differences(model[:, None], other[:, None], ["-"], "outputs", "-") is None
 
 
 def _toml_list(values) -> str:
@@ -243,7 +254,8 @@ class CosimSession:
             raise CosimError(
                 f"FMU {self.fmu_path}: its parameters' start values are not the declarations of model {self.plant.name} "
                 f"in {source_folder(self.plant)}: {'; '.join(stale[:5])}{f'; and {len(stale) - 5} more' if len(stale) > 5 else ''}. The "
-                f"FMU was exported from another version of the model: {_export_again(self.plant, self.fmu_path)}")
+                f"FMU was exported from another version of the model: "
+                f"{_export_again(self.plant, self.fmu_path, foreign=record is None)}")
         probed = self._probe_fmu_equations() if record is None else ""
         # what was checked, for metrics.json `plant_source` and the report
         self.plant_source = {
@@ -255,48 +267,85 @@ class CosimSession:
             (f"no record, the start values of {len(starts)} parameters match" if starts else
              "no record, no parameter start value to compare") + f", {probed}"}
 
-    def _mapped_state_outputs(self) -> list[tuple[str, str]]:
-        """(FMU variable, model state) pairs: the variables the run reads as the joint and motor angles and
-        velocities ([plant] q and dq in the order of [controller] link_coordinates, which is the model's,
-        motor_q and motor_dq in the model's order of its motors) are those states of the model, so a mapping that
-        names another joint's is found by comparing them at the probe points."""
+    def _mapped_state_outputs(self) -> list[tuple[str, str, str]]:
+        """([plant] where and position, FMU variable, model state): the variables the run reads as the joint and
+        motor angles and velocities ([plant] q and dq in the order of [controller] link_coordinates, which is the
+        model's, motor_q and motor_dq in the model's order of its motors) are those states of the model."""
         pc, plant = self.config.plant, self.plant
         vel = lambda c: plant.velocities[plant.positions.index(c)]  # noqa: E731
-        return list(zip(pc["q"] + pc["dq"] + pc["motor_q"] + pc["motor_dq"],
-                        self.links + [vel(c) for c in self.links] + self.motors + [vel(c) for c in self.motors]))
+        roles = (("q", self.links), ("dq", [vel(c) for c in self.links]), ("motor_q", self.motors),
+                 ("motor_dq", [vel(c) for c in self.motors]))
+        return [(f"{key}[{k + 1}]", f, c) for key, states in roles for k, (f, c) in enumerate(zip(pc[key], states))]
 
-    def _mapping_differences(self, pairs, x: np.ndarray, states: list[str], y: np.ndarray) -> str | None:
-        """`pairs` (`_mapped_state_outputs`) compared at the probe points: the model's states `x` (columns
-        `states`) with the FMU's values `y` of the pairs' variables (one column each); the sentence of
-        probe_value_differences, or None."""
-        return probe_value_differences(x[:, [states.index(c) for _, c in pairs]], y,
-                                       [f"{f} (the state {c})" for f, c in pairs], "mapped outputs", "the FMU")
+    def _mapped_references(self, probe: dict) -> list[tuple[str, str, str, np.ndarray]]:
+        """What the run reads each mapped FMU variable as, with the model's values of that at the points of `probe`
+        (a plant record's probe, model/provenance.py): ([plant] where and position, FMU variable, what it is read
+        as, values). The joint and motor angles and velocities (`_mapped_state_outputs`); [plant] end_effector the
+        ball holder's x, z, xd, zd, the outputs the planner reads (eq. (15)); spring_torque, which the controller
+        reads as an elastic joint's measured torque, the model's output that is K (delta - q) of that joint at every
+        probe point (K as its motor feels it, cosim/robot_model.py), where exactly one is (else it is not compared:
+        a spring with a damper of one's own)."""
+        from .robot_model import build_robot_functions
 
-    def _mapping_error(self, differ: str) -> CosimError:
-        return CosimError(f"{self.config.path}: the [plant] mapping reads FMU variables as other joints' or motors' "
-                          f"angles or velocities than they are ([plant] q and dq in the order of [controller] "
-                          f"link_coordinates, motor_q and motor_dq in the model's order of its motors): {differ}")
+        pc, plant = self.config.plant, self.plant
+        x, y, states, outs = np.array(probe["x"]), np.array(probe["y"]), probe["states"], probe["outputs"]
+        refs = [(where, f, f"the state {c}", x[:, states.index(c)]) for where, f, c in self._mapped_state_outputs()]
+        refs += [(f"end_effector[{k + 1}]", f, f"the ball holder's {o}", y[:, outs.index(o)])
+                 for k, (f, o) in enumerate(zip(pc["end_effector"], ("x", "z", "xd", "zd"))) if o in outs]
+        stiffness = build_robot_functions(plant, probe["parameters"], self.links, self.drives)
+        for k, (f, m) in enumerate(zip(pc["spring_torque"], self.motors)):
+            j, link = self.drives.index(m), self._link_of_motor(m)
+            spring = np.array([float(stiffness([r[states.index(c)] for c in self.links])[2][j])
+                               * (r[states.index(m)] - r[states.index(link)]) for r in x])
+            same = [o for i, o in enumerate(outs) if _same_at_probe_points(spring, y[:, i])]
+            if len(same) == 1:
+                refs.append((f"spring_torque[{k + 1}]", f, f"the spring torque of {m} (the model's {same[0]})",
+                             y[:, outs.index(same[0])]))
+        return refs
+
+    def _mapping_problems(self, probe: dict, values: dict[str, np.ndarray]) -> list[str]:
+        """Each mapped FMU variable (`_mapped_references` at `probe`) whose values at the probe points (`values`, by
+        FMU variable; one left out is not compared) are not the model's values of what the run reads it as, in one
+        sentence each, with the model state or output whose values they are, where one is."""
+        x, y = np.array(probe["x"]), np.array(probe["y"])
+        candidates = {**{n: x[:, i] for i, n in enumerate(probe["states"])},
+                      **{n: y[:, i] for i, n in enumerate(probe["outputs"])}}
+        said = []
+        for where, f, what, model in self._mapped_references(probe):
+            if f not in values or _same_at_probe_points(model, values[f]):
+                continue
+            of = [n for n, v in candidates.items() if _same_at_probe_points(v, values[f])]
+            said.append(f"[plant] {where} = \"{f}\" is read as {what}, but " + (
+                f"its values at the probe points are the model's {' or '.join(of[:2])}" if of else
+                probe_value_differences(model[:, None], values[f][:, None], [f], "mapped outputs", "the FMU")))
+        return said
+
+    def _mapping_error(self, problems: list[str]) -> CosimError:
+        return CosimError(f"{self.config.path}: the [plant] mapping reads FMU variables as other quantities than they "
+                          f"are ([plant] q and dq in the order of [controller] link_coordinates, motor_q, motor_dq and "
+                          f"spring_torque in the model's order of its motors, end_effector as x, z, xd, zd): "
+                          f"{'; '.join(problems)}")
 
     def _check_mapping_against_record(self, record: dict) -> None:
         """The project's FMU (its variables are the model's): each variable the mapping reads as a joint or motor
-        angle or velocity (`_mapped_state_outputs`) must be that state, at the record's probe points for an
-        output, or by name for a state (the FMU's states carry the model's names); else the [plant] mapping
-        names another's (a swapped q) and the controller would get the wrong joint."""
+        angle or velocity, the ball holder's position or velocity or a spring torque (`_mapped_references`) must be
+        that, at the record's probe points (an output by its values there, a state by its name: the FMU's states
+        carry the model's names); else the [plant] mapping names another's (a swapped q) and the controller would
+        get the wrong joint, or the flight the wrong release."""
         probe, ps = record["probe"], self.plant_side
-        pairs = self._mapped_state_outputs()
         states = ps.state_names()
-        wrong = [f"{f} (a state of the FMU, the model's {f}, not {c})" for f, c in pairs
-                 if f in states and f in probe["states"] and f != c]
-        wrong += [f"{f} (neither an output nor a state of the FMU)" for f, _ in pairs
-                  if f not in states and ps.variables[f].causality != "output"]
+        wrong = [f"[plant] {where} = \"{f}\" (neither an output nor a state of the FMU)"
+                 for where, f, _ in self._mapped_state_outputs() if f not in states and ps.variables[f].causality != "output"]
         if wrong:
-            raise self._mapping_error("; ".join(wrong))
-        pairs = [(f, c) for f, c in pairs if f in probe["outputs"]]
-        if pairs and probe["x"]:
-            y = np.array(probe["y"])[:, [probe["outputs"].index(f) for f, _ in pairs]]
-            differ = self._mapping_differences(pairs, np.array(probe["x"]), probe["states"], y)
-            if differ:
-                raise self._mapping_error(differ)
+            raise self._mapping_error(wrong)
+        x, y = np.array(probe["x"]), np.array(probe["y"])
+        if not len(x):
+            return
+        values = {**{n: x[:, i] for i, n in enumerate(probe["states"]) if n in states},
+                  **{n: y[:, i] for i, n in enumerate(probe["outputs"])}}
+        problems = self._mapping_problems(probe, values)
+        if problems:
+            raise self._mapping_error(problems)
 
     def _probe_fmu_equations(self) -> str:
         """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
@@ -352,10 +401,10 @@ class CosimSession:
         # the FMU-only settings of the run too (a switch or a scale of another tool's FMU); the probe's values win
         params = {**pc.get("fmu_parameters", {}), **params}
         outputs = [n for n in plant.output_names if n in ps.variables and ps.variables[n].causality == "output"]
-        by_role = self._mapped_state_outputs()
+        by_role = list(dict.fromkeys(f for _, f, _, _ in self._mapped_references(probe)))
         rows = [{start_map[s]: v for s, v in zip(probe["states"], x)} for x in probe["x"]]
         try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
-            got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs + [f for f, _ in by_role])
+            got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs + by_role)
         except ProbeNotApplicable as exc:
             return f"equations not probed ({exc})"
         except (FmuError, FMICallException) as exc:
@@ -369,19 +418,24 @@ class CosimSession:
                                     [label(s, start_map[s]) for s in plant.state_names], "state derivatives", "the FMU"),
             probe_value_differences(np.array(probe["y"])[:, [plant.output_names.index(n) for n in outputs]],
                                     y[:, :len(outputs)], outputs, "outputs", "the FMU") if outputs else None) if d]
-        mapped = self._mapping_differences(by_role, np.array(probe["x"]), probe["states"], y[:, len(outputs):])
-        if mapped and not differ:   # its equations are the model's: the mapping names another joint's variable
-            raise self._mapping_error(mapped)
-        differ += [mapped] if mapped else []
+        values = {f: y[:, len(outputs) + i] for i, f in enumerate(by_role)}
+        if not differ:
+            mapped = self._mapping_problems(probe, values)
+            if mapped:      # its equations are the model's: the mapping names another quantity's variable
+                raise self._mapping_error(mapped)
+        else:               # besides the outputs named above (a stiffer spring's tau_s3 is not a mapping error too)
+            differ += self._mapping_problems(probe, {f: v for f, v in values.items() if f not in outputs})
         if differ:
             raise CosimError(
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
                 f"it: {'; '.join(differ)}, at the probe points of model/provenance.py. Either the [plant] mapping "
                 f"of {self.config.path} does not fit this FMU (start: the states, parameter_names, the order of "
-                f"inputs), or it was exported from another plant: {_export_again(plant, self.fmu_path)}")
+                f"inputs), or it was exported from another plant: {_export_again(plant, self.fmu_path, foreign=True)}")
         return (f"and its equations{ps.probe_how} match the model's at {len(rows)} probe points (the state derivatives, "
                 f"{len(outputs)} of the {len(plant.output_names)} outputs by the model's names, and the "
-                f"{len(by_role)} mapped joint and motor outputs)")
+                f"{len(by_role)} mapped joint, motor, ball holder and spring torque variables"
+                + (f"; not the spring torques {', '.join(unchecked)}: no output of the model is K (delta - q) there"
+                   if (unchecked := [f for f in pc["spring_torque"] if f not in by_role]) else "") + ")")
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at

@@ -216,7 +216,8 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
         "modelica": source, "plan": "no record, not checked",
         "fmu": f"no record, the start values of {n_unset} parameters match, and its equations (read after an "
                "initialisation at each point) match the model's at 3 probe points (the state derivatives, 13 of the 13 "
-               "outputs by the model's names, and the 8 mapped joint and motor outputs)",
+               "outputs by the model's names, and the 13 mapped joint, motor, ball holder and spring torque "
+               "variables)",
         "plan_files": "no digests, not checked"}
     assert "FMI 2.0 Co-Simulation" in (tmp_path / "run2" / "report.md").read_text()
     # one that declares no state derivatives cannot be probed (FMI 2.0 makes <Derivatives> optional for CS alone)
@@ -444,8 +445,8 @@ def test_an_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_
     assert code == 0, said
     how = "" if kind == "me" else r" \(read after an initialisation at each point\)"
     assert re.fullmatch(rf"no record, the start values of \d+ parameters match, and its equations{how} match the model's "
-                        r"at 3 probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 8 "
-                        r"mapped joint and motor outputs\)", fmu), fmu
+                        r"at 3 probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 13 "
+                        r"mapped joint, motor, ball holder and spring torque variables\)", fmu), fmu
     from export.build import build_fmus
 
     src = _edited_source(tmp_path / "modelica", file, old, new)
@@ -618,37 +619,75 @@ def test_an_fmu_that_fails_fatally_in_the_probe_is_not_run(tmp_path, fmu_paths, 
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("kind, q, expected", [
-    # by the outputs' names: their values at the probe points are the other joint's
-    ("cs", '["q2", "q1", "q3"]', r"q2 \(the state q\[1\]\) at probe point \d is \S+ in the model, \S+ in the FMU \(6 of 24 "
-                                r"probe values of the mapped outputs differ\)"),
-    ("me", '["q2", "q1", "q3"]', r"q2 \(the state q\[1\]\) at probe point \d is \S+ in the model, \S+ in the FMU \(6 of 24 "
-                                r"probe values of the mapped outputs differ\)"),
-    # by the FMU's state names (the project's FMUs expose them under the model's names)
-    ("cs", '["q[2]", "q[1]", "q[3]"]', r"q\[2\] \(a state of the FMU, the model's q\[2\], not q\[1\]\); q\[1\] \(a state "
-                                      r"of the FMU, the model's q\[1\], not q\[2\]\)"),
-    ("me", '["q[2]", "q[1]", "q[3]"]', r"q\[2\] \(the state q\[1\]\) at probe point \d is \S+ in the model"),
+SWAPPED_Q = (r'\[plant\] q\[1\] = "{a}" is read as the state q\[1\], but its values at the probe points are the '
+             r"model's q\[2\] or q2; \[plant\] q\[2\] = \"{b}\" is read as the state q\[2\], but its values at the probe "
+             r"points are the model's q\[1\] or q1$")
+SWAPPED_EE = (r'\[plant\] end_effector\[1\] = "z" is read as the ball holder\'s x, but its values at the probe points are '
+              r"the model's z; \[plant\] end_effector\[2\] = \"x\" is read as the ball holder's z, but its values at the "
+              r"probe points are the model's x$")
+SPRING = (r'\[plant\] spring_torque\[1\] = "ddelta3" is read as the spring torque of wrist.delta \(the model\'s '
+          r"tau_s3\), but its values at the probe points are the model's wrist.ddelta or ddelta3$")
+
+
+@pytest.mark.parametrize("kind, old, new, expected", [
+    # by the outputs' values at the probe points: the other joint's, in every message that names what they are
+    ("cs", 'q = ["q1", "q2", "q3"]', 'q = ["q2", "q1", "q3"]', SWAPPED_Q.format(a="q2", b="q1")),
+    ("me", 'q = ["q1", "q2", "q3"]', 'q = ["q2", "q1", "q3"]', SWAPPED_Q.format(a="q2", b="q1")),
+    # by the FMU's states (the project's FMUs expose them under the model's names)
+    ("cs", 'q = ["q1", "q2", "q3"]', 'q = ["q[2]", "q[1]", "q[3]"]', SWAPPED_Q.format(a=r"q\[2\]", b=r"q\[1\]")),
+    ("me", 'q = ["q1", "q2", "q3"]', 'q = ["q[2]", "q[1]", "q[3]"]', SWAPPED_Q.format(a=r"q\[2\]", b=r"q\[1\]")),
     # a variable that is no angle at all
-    ("cs", '["der(q[1])", "q2", "q3"]', r"der\(q\[1\]\) \(neither an output nor a state of the FMU\)"),
-], ids=["cs-outputs", "me-outputs", "cs-states", "me-states", "cs-derivative"])
-def test_a_mapping_that_swaps_two_joints_is_refused(tmp_path, fmu_paths, capsys, kind, q, expected):
+    ("cs", 'q = ["q1", "q2", "q3"]', 'q = ["der(q[1])", "q2", "q3"]',
+     r'\[plant\] q\[1\] = "der\(q\[1\]\)" \(neither an output nor a state of the FMU\)$'),
+    # the ball holder's outputs (the flight from the release: -37 % had run, "record matches"), and the spring torque
+    # the controller reads (the motor velocity had been logged and fed back as it)
+    ("cs", 'end_effector = ["x", "z", "xd", "zd"]', 'end_effector = ["z", "x", "xd", "zd"]', SWAPPED_EE),
+    ("me", 'end_effector = ["x", "z", "xd", "zd"]', 'end_effector = ["z", "x", "xd", "zd"]', SWAPPED_EE),
+    ("cs", 'spring_torque = ["tau_s3"]', 'spring_torque = ["ddelta3"]', SPRING),
+    ("me", 'spring_torque = ["tau_s3"]', 'spring_torque = ["ddelta3"]', SPRING),
+], ids=["cs-outputs", "me-outputs", "cs-states", "me-states", "cs-derivative", "cs-ball-holder", "me-ball-holder",
+        "cs-spring", "me-spring"])
+def test_a_mapping_that_swaps_two_joints_is_refused(tmp_path, fmu_paths, capsys, kind, old, new, expected):
     """[plant] q naming the second joint's angle for the first and the first's for the second: the controller would
-    track each joint with the other's angle (the run diverged). The variables the run reads as joint angles must be
-    those states of the model: from the record (the project's FMUs: at its probe points, or by the state's name), or
-    from the FMU itself (one of another tool, probed)."""
+    track each joint with the other's angle (the run diverged). The variables the run reads as joint angles, the
+    ball holder's position and velocity and the spring torques must be those of the model: from the record (the
+    project's FMUs: at its probe points, a state by its name), or from the FMU itself (one of another tool, probed).
+    Each wrong entry is named with its field and position, and what its values are of."""
     fmu = fmu_paths[kind] if kind == "cs" else _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu")
     config = tmp_path / "swapped.toml"
     text = CONFIG.read_text()
-    assert 'q = ["q1", "q2", "q3"]' in text
-    config.write_text(text.replace('q = ["q1", "q2", "q3"]', f"q = {q}"))
+    assert old in text
+    config.write_text(text.replace(old, new))
     code = main(["--config", str(config), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu), "--out",
                  str(tmp_path / "run"), "--quiet", *(("--integrator", "rk4") if kind == "me" else ())])
-    said = capsys.readouterr().err
+    said = capsys.readouterr().err.strip()
     assert code == 2, said
-    assert re.search(rf"{re.escape(str(config))}: the \[plant\] mapping reads FMU variables as other joints' or motors' "
-                     r"angles or velocities than they are \(\[plant\] q and dq in the order of \[controller\] "
-                     r"link_coordinates, motor_q and motor_dq in the model's order of its motors\): " + expected, said), said
+    assert re.search(rf"{re.escape(str(config))}: the \[plant\] mapping reads FMU variables as other quantities than "
+                     r"they are \(\[plant\] q and dq in the order of \[controller\] link_coordinates, motor_q, motor_dq "
+                     r"and spring_torque in the model's order of its motors, end_effector as x, z, xd, zd\): " + expected,
+                     said), said
     assert not (tmp_path / "run").exists()
+
+
+def test_a_spring_torque_that_no_output_of_the_model_is_is_not_compared(tmp_path, fmu_paths, capsys, monkeypatch):
+    """A model of one's own whose spring torque output is not K (delta - q) (a damper beside the spring): the
+    mapped spring torque cannot be told from the model, so it is not compared, and the run says so."""
+    import casadi as ca
+
+    import cosim.robot_model as robot_model
+
+    real = robot_model.build_robot_functions
+
+    def damped(*args):      # as if the model's spring torque were another quantity than K (delta - q)
+        f = real(*args)
+        q = ca.SX.sym("q", f.size1_in(0))
+        g, m, k = f(q)
+        return ca.Function("robot_model", [q], [g, m, 1.5 * k])
+    monkeypatch.setattr(robot_model, "build_robot_functions", damped)
+    code, said, fmu = _probe_said(capsys, _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu"), tmp_path / "run")
+    assert code == 0, said
+    assert fmu.endswith("and the 12 mapped joint, motor, ball holder and spring torque variables; not the spring "
+                        "torques tau_s3: no output of the model is K (delta - q) there)"), fmu
 
 
 def test_link_coordinates_out_of_the_models_order_are_refused(tmp_path, fmu_paths):
