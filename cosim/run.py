@@ -52,8 +52,8 @@ def _export_again(plant, fmu_path: Path, foreign: bool = False) -> str:
     if foreign:
         return (f"export it again from this source ({shlex.quote(str(folder))}) with the tool that made it, or give "
                 f"--modelica-dir the source it was exported from (python -m export --model {plant.name} --modelica-dir "
-                f"{shlex.quote(str(folder))} --out DIR writes the project's own FMUs of this source, which need no "
-                "mapping)")
+                f"{shlex.quote(str(folder))} --out DIR writes the project's own FMUs of this source, whose [plant] "
+                "mapping is the model's own names)")
     out = Path(fmu_path).parent
     written = " and ".join(str(out / name) for name in fmu_names(plant.name).values())
     return (f"export it again from this source: python -m export --model {plant.name} --modelica-dir "
@@ -263,7 +263,7 @@ class CosimSession:
             "plan": "record matches" if plant_record_of(self.plan) is not None else "no record, not checked",
             "plan_files": (f"{' and '.join(self.plan.files_checked)}, as the planner wrote them" if self.plan.files_checked
                            else "no digests, not checked"),
-            "fmu": "record matches" if record is not None else
+            "fmu": "record matches" + self._springs_not_compared(record["probe"]) if record is not None else
             (f"no record, the start values of {len(starts)} parameters match" if starts else
              "no record, no parameter start value to compare") + f", {probed}"}
 
@@ -282,12 +282,12 @@ class CosimSession:
         (a plant record's probe, model/provenance.py): ([plant] where and position, FMU variable, what it is read
         as, values). The joint and motor angles and velocities (`_mapped_state_outputs`); [plant] end_effector the
         ball holder's x, z, xd, zd, the outputs the planner reads (eq. (15)); spring_torque, which the controller
-        reads as an elastic joint's measured torque, the model's output that is K (delta - q) of that joint at every
-        probe point (K as its motor feels it, cosim/robot_model.py), where exactly one is (else it is not compared:
-        a spring with a damper of one's own)."""
-        from .robot_model import build_robot_functions
-
+        reads as an elastic joint's measured torque, K (delta - q) of that joint (K as its motor feels it,
+        cosim/robot_model.py), where an output of the model is that at every probe point (else it is not compared,
+        `_springs_not_compared`: a spring with a damper of one's own)."""
         pc, plant = self.config.plant, self.plant
+        if not probe["x"]:      # a record without probe points (a model's domain missed them all): nothing to compare
+            return []
         x, y, states, outs = np.array(probe["x"]), np.array(probe["y"]), probe["states"], probe["outputs"]
         refs = [(where, f, f"the state {c}", x[:, states.index(c)]) for where, f, c in self._mapped_state_outputs()]
         refs += [(f"end_effector[{k + 1}]", f, f"the ball holder's {o}", y[:, outs.index(o)])
@@ -298,10 +298,19 @@ class CosimSession:
             spring = np.array([float(stiffness([r[states.index(c)] for c in self.links])[2][j])
                                * (r[states.index(m)] - r[states.index(link)]) for r in x])
             same = [o for i, o in enumerate(outs) if _same_at_probe_points(spring, y[:, i])]
-            if len(same) == 1:
-                refs.append((f"spring_torque[{k + 1}]", f, f"the spring torque of {m} (the model's {same[0]})",
-                             y[:, outs.index(same[0])]))
+            if same:
+                refs.append((f"spring_torque[{k + 1}]", f, f"the spring torque of {m} (the model's "
+                             f"{' or '.join(same[:2])})", spring))
         return refs
+
+    def _springs_not_compared(self, probe: dict) -> str:
+        """For `plant_source`: the [plant] spring_torque entries that `_mapped_references` cannot compare ("" if
+        none)."""
+        if not probe["x"]:
+            return ""
+        compared = {where for where, *_ in self._mapped_references(probe)}
+        left = [f for k, f in enumerate(self.config.plant["spring_torque"]) if f"spring_torque[{k + 1}]" not in compared]
+        return f"; not the spring torques {', '.join(left)}: no output of the model is K (delta - q) there" if left else ""
 
     def _mapping_problems(self, probe: dict, values: dict[str, np.ndarray]) -> list[str]:
         """Each mapped FMU variable (`_mapped_references` at `probe`) whose values at the probe points (`values`, by
@@ -317,7 +326,7 @@ class CosimSession:
             of = [n for n, v in candidates.items() if _same_at_probe_points(v, values[f])]
             said.append(f"[plant] {where} = \"{f}\" is read as {what}, but " + (
                 f"its values at the probe points are the model's {' or '.join(of[:2])}" if of else
-                probe_value_differences(model[:, None], values[f][:, None], [f], "mapped outputs", "the FMU")))
+                probe_value_differences(model[:, None], values[f][:, None], [what], "mapped outputs", "the FMU")))
         return said
 
     def _mapping_error(self, problems: list[str]) -> CosimError:
@@ -332,10 +341,13 @@ class CosimSession:
         that, at the record's probe points (an output by its values there, a state by its name: the FMU's states
         carry the model's names); else the [plant] mapping names another's (a swapped q) and the controller would
         get the wrong joint, or the flight the wrong release."""
-        probe, ps = record["probe"], self.plant_side
+        probe, ps, pc = record["probe"], self.plant_side, self.config.plant
         states = ps.state_names()
-        wrong = [f"[plant] {where} = \"{f}\" (neither an output nor a state of the FMU)"
-                 for where, f, _ in self._mapped_state_outputs() if f not in states and ps.variables[f].causality != "output"]
+        # every entry of the fields the run reads as outputs: one that is neither (a derivative, an input, a
+        # parameter: the record has no values of it to compare) had run, flying 0.18 m instead of 1.98 m
+        wrong = [f"[plant] {key}[{k + 1}] = \"{f}\" (neither an output nor a state of the FMU)"
+                 for key in ("q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector")
+                 for k, f in enumerate(pc[key]) if f not in states and ps.variables[f].causality != "output"]
         if wrong:
             raise self._mapping_error(wrong)
         x, y = np.array(probe["x"]), np.array(probe["y"])
@@ -434,8 +446,7 @@ class CosimSession:
         return (f"and its equations{ps.probe_how} match the model's at {len(rows)} probe points (the state derivatives, "
                 f"{len(outputs)} of the {len(plant.output_names)} outputs by the model's names, and the "
                 f"{len(by_role)} mapped joint, motor, ball holder and spring torque variables"
-                + (f"; not the spring torques {', '.join(unchecked)}: no output of the model is K (delta - q) there"
-                   if (unchecked := [f for f in pc["spring_torque"] if f not in by_role]) else "") + ")")
+                f"{self._springs_not_compared(probe)})")
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at

@@ -639,14 +639,24 @@ SPRING = (r'\[plant\] spring_torque\[1\] = "ddelta3" is read as the spring torqu
     # a variable that is no angle at all
     ("cs", 'q = ["q1", "q2", "q3"]', 'q = ["der(q[1])", "q2", "q3"]',
      r'\[plant\] q\[1\] = "der\(q\[1\]\)" \(neither an output nor a state of the FMU\)$'),
+    # nor as the ball holder or a spring torque: a parameter (g) had flown 7.4 m, a derivative 0.18 m
+    ("cs", 'end_effector = ["x", "z", "xd", "zd"]', 'end_effector = ["der(q[1])", "z", "xd", "g"]',
+     r'\[plant\] end_effector\[1\] = "der\(q\[1\]\)" \(neither an output nor a state of the FMU\); '
+     r'\[plant\] end_effector\[4\] = "g" \(neither an output nor a state of the FMU\)$'),
+    ("cs", 'spring_torque = ["tau_s3"]', 'spring_torque = ["tau3"]',
+     r'\[plant\] spring_torque\[1\] = "tau3" \(neither an output nor a state of the FMU\)$'),
+    ("me", 'spring_torque = ["tau_s3"]', 'spring_torque = ["der(wrist.ddelta)"]',
+     r'\[plant\] spring_torque\[1\] = "der\(wrist.ddelta\)" is read as the spring torque of wrist.delta \(the '
+     r"model's tau_s3\), but the spring torque of wrist.delta \(the model's tau_s3\) at probe point \d is \S+ in the "
+     r"model, \S+ in the FMU \(3 of 3 probe values of the mapped outputs differ\)$"),
     # the ball holder's outputs (the flight from the release: -37 % had run, "record matches"), and the spring torque
     # the controller reads (the motor velocity had been logged and fed back as it)
     ("cs", 'end_effector = ["x", "z", "xd", "zd"]', 'end_effector = ["z", "x", "xd", "zd"]', SWAPPED_EE),
     ("me", 'end_effector = ["x", "z", "xd", "zd"]', 'end_effector = ["z", "x", "xd", "zd"]', SWAPPED_EE),
     ("cs", 'spring_torque = ["tau_s3"]', 'spring_torque = ["ddelta3"]', SPRING),
     ("me", 'spring_torque = ["tau_s3"]', 'spring_torque = ["ddelta3"]', SPRING),
-], ids=["cs-outputs", "me-outputs", "cs-states", "me-states", "cs-derivative", "cs-ball-holder", "me-ball-holder",
-        "cs-spring", "me-spring"])
+], ids=["cs-outputs", "me-outputs", "cs-states", "me-states", "cs-derivative", "cs-no-outputs", "cs-spring-input",
+        "me-spring-derivative", "cs-ball-holder", "me-ball-holder", "cs-spring", "me-spring"])
 def test_a_mapping_that_swaps_two_joints_is_refused(tmp_path, fmu_paths, capsys, kind, old, new, expected):
     """[plant] q naming the second joint's angle for the first and the first's for the second: the controller would
     track each joint with the other's angle (the run diverged). The variables the run reads as joint angles, the
@@ -674,20 +684,24 @@ def test_a_spring_torque_that_no_output_of_the_model_is_is_not_compared(tmp_path
     mapped spring torque cannot be told from the model, so it is not compared, and the run says so."""
     import casadi as ca
 
-    import cosim.robot_model as robot_model
+    import cosim.run
 
-    real = robot_model.build_robot_functions
+    real = cosim.run.build_robot_functions
 
-    def damped(*args):      # as if the model's spring torque were another quantity than K (delta - q)
+    def damped(*args):      # the check's K (delta - q) is no output of the model (the controller's model is left)
         f = real(*args)
         q = ca.SX.sym("q", f.size1_in(0))
         g, m, k = f(q)
         return ca.Function("robot_model", [q], [g, m, 1.5 * k])
-    monkeypatch.setattr(robot_model, "build_robot_functions", damped)
+    monkeypatch.setattr(cosim.run, "build_robot_functions", damped)
     code, said, fmu = _probe_said(capsys, _without_record(fmu_paths["me"], tmp_path / "bare_me.fmu"), tmp_path / "run")
     assert code == 0, said
     assert fmu.endswith("and the 12 mapped joint, motor, ball holder and spring torque variables; not the spring "
                         "torques tau_s3: no output of the model is K (delta - q) there)"), fmu
+    # the project's FMU: its record compared, the spring torque not, said so too
+    code, said, fmu = _probe_said(capsys, fmu_paths["cs"], tmp_path / "recorded", integrator=())
+    assert code == 0, said
+    assert fmu == "record matches; not the spring torques tau_s3: no output of the model is K (delta - q) there", fmu
 
 
 def test_link_coordinates_out_of_the_models_order_are_refused(tmp_path, fmu_paths):
