@@ -138,9 +138,9 @@ class CosimSession:
         self.fmu_path = Path(fmu_path)
         # [run] integrator is for a Model Exchange FMU; a Co-Simulation FMU integrates itself (as the config says:
         # a script's session with the default config and the CS FMU was refused; the CLI refuses a --integrator
-        # given for one). [run] interface picks one of an FMU that has both
-        integ = (None if config.integrator == "fmu" or fmu_kind(self.fmu_path, config.interface) == "cs"
-                 else config.integrator)
+        # given for one). [run] interface picks one of an FMU that has both. An integrator "fmu" for a Model Exchange
+        # FMU is refused by open_plant (it had run the master's RK4 in silence)
+        integ = None if fmu_kind(self.fmu_path, config.interface) == "cs" else config.integrator
         # kept for the probe's own instance (_probe_fmu_equations)
         self._plant_side_args = dict(
             path=self.fmu_path, input_names=pc["inputs"], output_names=names, h=config.step, integrator=integ,

@@ -633,6 +633,13 @@ def test_the_interface_of_an_fmu_with_both_is_chosen_by_name(tmp_path, synplan, 
     with pytest.raises(FmuError, match=r"is FMI 2.0 \(Model Exchange and Co-Simulation\), asked for with integrator "
                                        r"'rk4'; .* it has a Model Exchange interface too: interface 'me' runs that"):
         open_plant(fmu_paths["cs"], ["tau1", "tau2", "tau3"], ["q1"], 1e-3, integrator="rk4")
+    # and a script's session with integrator "fmu" on a Model Exchange FMU (it ran the master's RK4 in silence)
+    from cosim.config import load_config
+    from cosim.run import CosimSession
+
+    with pytest.raises(FmuError, match=r"is FMI 3.0 \(Model Exchange\), asked for with its own integration \(integrator "
+                                       r"'fmu'\)"):
+        CosimSession(load_config(CONFIG, integrator="fmu"), synplan, fmu_paths["me"])
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run2", "--interface", "both")
     assert code == 2 and "--interface 'both' unknown; choose auto" in err, err
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run2", "--interface", "me", "--integrator", "fmu")
