@@ -264,7 +264,9 @@ class CosimSession:
             "plan_files": (f"{' and '.join(self.plan.files_checked)}, as the planner wrote them" if self.plan.files_checked
                            else "no digests, not checked"),
             "fmu": "record matches" + self._springs_not_compared(record["probe"]) if record is not None else
-            (f"no record, the start values of {len(starts)} parameters match" if starts else
+            (f"no record, the start values of {len(starts)} parameters match" + (
+                f" (not of those the run sets: {', '.join(sorted(skipped))})"
+                if (skipped := set_here & set(self.plant.parameter_names)) else "") if starts else
              "no record, no parameter start value to compare") + f", {probed}"}
 
     def _mapped_state_outputs(self) -> list[tuple[str, str, str]]:

@@ -214,7 +214,8 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     # a Co-Simulation FMU is probed from an initialisation at each probe point
     assert json.loads((tmp_path / "run2" / "metrics.json").read_text())["plant_source"] == {
         "modelica": source, "plan": "no record, not checked",
-        "fmu": f"no record, the start values of {n_unset} parameters match, and its equations (read after an "
+        "fmu": f"no record, the start values of {n_unset} parameters match (not of those the run sets: wrist.Ks), "
+               "and its equations (read after an "
                "initialisation at each point) match the model's at 3 probe points (the state derivatives, 13 of the 13 "
                "outputs by the model's names, and the 13 mapped joint, motor, ball holder and spring torque "
                "variables)",
@@ -227,7 +228,8 @@ def test_a_run_says_what_it_checked(tmp_path, plan_dir, fmu_paths, capsys):
     code, said = _cli(capsys, synthetic_plan_dir(), cs_only, tmp_path / "run3")
     assert code == 0, said
     assert json.loads((tmp_path / "run3" / "metrics.json").read_text())["plant_source"]["fmu"] == (
-        f"no record, the start values of {n_unset} parameters match, equations not probed (its modelDescription.xml "
+        f"no record, the start values of {n_unset} parameters match (not of those the run sets: wrist.Ks), equations "
+        "not probed (its modelDescription.xml "
         "declares no state derivatives, <ModelStructure> <Derivatives>)")
 
 
@@ -444,7 +446,8 @@ def test_an_fmu_without_a_record_is_probed_with_its_own_equations(tmp_path, fmu_
     code, said, fmu = _probe_said(capsys, bare, tmp_path / "run", integrator=integrator)
     assert code == 0, said
     how = "" if kind == "me" else r" \(read after an initialisation at each point\)"
-    assert re.fullmatch(rf"no record, the start values of \d+ parameters match, and its equations{how} match the model's "
+    assert re.fullmatch(rf"no record, the start values of \d+ parameters match \(not of those the run sets: wrist.Ks\), "
+                        rf"and its equations{how} match the model's "
                         r"at 3 probe points \(the state derivatives, 13 of the 13 outputs by the model's names, and the 13 "
                         r"mapped joint, motor, ball holder and spring torque variables\)", fmu), fmu
     from export.build import build_fmus
