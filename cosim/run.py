@@ -37,6 +37,8 @@ from .sensors import JointSensors
 # [run] extra_time = "braking": the hold simulated after the plan's braking segment, long enough to see the arm
 # stay at rest (the default braking ends 0.36 s after the release)
 HOLD_AFTER_BRAKING_S = 0.1
+# the [plant] fields that name the FMU variables the run reads (its outputs), in the order of the plant side's buffer
+OUTPUT_FIELDS = ("q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector")
 
 
 def _export_again(plant, fmu_path: Path, foreign: bool = False) -> str:
@@ -196,8 +198,7 @@ class CosimSession:
         start = self._start_map()
         set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch)
         mapped = {"[plant] inputs": ("input", list(pc["inputs"]))}
-        mapped.update({f"[plant] {k}": ("output", list(pc[k])) for k in ("q", "dq", "motor_q", "motor_dq",
-                                                                         "spring_torque", "end_effector")})
+        mapped.update({f"[plant] {k}": ("output", list(pc[k])) for k in OUTPUT_FIELDS})
         mapped["[plant] start"] = ("state", [start[s] for s in plant.state_names])
         # every name the mapping gives (a typo there had turned off the probe and a start-value check), and the
         # parameters this run sets (a scenario's that the model lacks are named by plant_parameters())
@@ -233,6 +234,7 @@ class CosimSession:
         # the names plant_parameters() sets (its values are checked there, at the run), and the FMU-fixed ones
         set_here = set(self.plan.parameters) | self._parameters_set_absolutely() | set(self.config.scenario.mismatch)
         record = self.plant_side.plant_record()
+        not_compared = ""           # what the record's mapping check left out, for plant_source
         if record is not None:      # the project's FMUs: parameters and equations, by name (FMU names are ours)
             try:
                 problems = record_differences(self.plant, record, set_here, of="the FMU")
@@ -241,7 +243,7 @@ class CosimSession:
                                  f"{exc} (written by another version of the export, or edited? Export it again: "
                                  f"make fmu)") from None
             if not problems:
-                self._check_mapping_against_record(record)
+                not_compared = self._check_mapping_against_record(record)
             if problems:
                 raise CosimError(
                     f"FMU {self.fmu_path} was exported from another plant than model {self.plant.name} as "
@@ -263,14 +265,14 @@ class CosimSession:
             "plan": "record matches" if plant_record_of(self.plan) is not None else "no record, not checked",
             "plan_files": (f"{' and '.join(self.plan.files_checked)}, as the planner wrote them" if self.plan.files_checked
                            else "no digests, not checked"),
-            "fmu": "record matches" + self._springs_not_compared(record["probe"]) if record is not None else
+            "fmu": "record matches" + not_compared if record is not None else
             (f"no record, the start values of {len(starts)} parameters match" + (
                 f" (not of those the run sets: {', '.join(sorted(skipped))})"
                 if (skipped := set_here & set(self.plant.parameter_names)) else "") if starts else
              "no record, no parameter start value to compare") + f", {probed}"}
 
     def _mapped_state_outputs(self) -> list[tuple[str, str, str]]:
-        """([plant] where and position, FMU variable, model state): the variables the run reads as the joint and
+        """([plant] field and position, FMU variable, model state): the variables the run reads as the joint and
         motor angles and velocities ([plant] q and dq in the order of [controller] link_coordinates, which is the
         model's, motor_q and motor_dq in the model's order of its motors) are those states of the model."""
         pc, plant = self.config.plant, self.plant
@@ -281,7 +283,7 @@ class CosimSession:
 
     def _mapped_references(self, probe: dict) -> list[tuple[str, str, str, np.ndarray]]:
         """What the run reads each mapped FMU variable as, with the model's values of that at the points of `probe`
-        (a plant record's probe, model/provenance.py): ([plant] where and position, FMU variable, what it is read
+        (a plant record's probe, model/provenance.py): ([plant] field and position, FMU variable, what it is read
         as, values). The joint and motor angles and velocities (`_mapped_state_outputs`); [plant] end_effector the
         ball holder's x, z, xd, zd, the outputs the planner reads (eq. (15)); spring_torque, which the controller
         reads as an elastic joint's measured torque, K (delta - q) of that joint (K as its motor feels it,
@@ -305,24 +307,24 @@ class CosimSession:
                              f"{' or '.join(same[:2])})", spring))
         return refs
 
-    def _springs_not_compared(self, probe: dict) -> str:
-        """For `plant_source`: the [plant] spring_torque entries that `_mapped_references` cannot compare ("" if
-        none)."""
-        if not probe["x"]:
+    def _springs_not_compared(self, refs: list) -> str:
+        """For `plant_source`: the [plant] spring_torque entries that `_mapped_references` (`refs`) could not
+        compare ("" if none, or if there were no probe points to compare at)."""
+        if not refs:
             return ""
-        compared = {where for where, *_ in self._mapped_references(probe)}
+        compared = {where for where, *_ in refs}
         left = [f for k, f in enumerate(self.config.plant["spring_torque"]) if f"spring_torque[{k + 1}]" not in compared]
         return f"; not the spring torques {', '.join(left)}: no output of the model is K (delta - q) there" if left else ""
 
-    def _mapping_problems(self, probe: dict, values: dict[str, np.ndarray]) -> list[str]:
-        """Each mapped FMU variable (`_mapped_references` at `probe`) whose values at the probe points (`values`, by
-        FMU variable; one left out is not compared) are not the model's values of what the run reads it as, in one
-        sentence each, with the model state or output whose values they are, where one is."""
+    def _mapping_problems(self, probe: dict, refs: list, values: dict[str, np.ndarray]) -> list[str]:
+        """Each mapped FMU variable (`refs`: `_mapped_references` at `probe`) whose values at the probe points
+        (`values`, by FMU variable; one left out is not compared) are not the model's values of what the run reads
+        it as, in one sentence each, with the model state or output whose values they are, where one is."""
         x, y = np.array(probe["x"]), np.array(probe["y"])
         candidates = {**{n: x[:, i] for i, n in enumerate(probe["states"])},
                       **{n: y[:, i] for i, n in enumerate(probe["outputs"])}}
         said = []
-        for where, f, what, model in self._mapped_references(probe):
+        for where, f, what, model in refs:
             if f not in values or _same_at_probe_points(model, values[f]):
                 continue
             of = [n for n, v in candidates.items() if _same_at_probe_points(v, values[f])]
@@ -337,29 +339,32 @@ class CosimSession:
                           f"spring_torque in the model's order of its motors, end_effector as x, z, xd, zd): "
                           f"{'; '.join(problems)}")
 
-    def _check_mapping_against_record(self, record: dict) -> None:
+    def _check_mapping_against_record(self, record: dict) -> str:
         """The project's FMU (its variables are the model's): each variable the mapping reads as a joint or motor
         angle or velocity, the ball holder's position or velocity or a spring torque (`_mapped_references`) must be
         that, at the record's probe points (an output by its values there, a state by its name: the FMU's states
         carry the model's names); else the [plant] mapping names another's (a swapped q) and the controller would
-        get the wrong joint, or the flight the wrong release."""
+        get the wrong joint, or the flight the wrong release. What it could not compare, for `plant_source`
+        (`_springs_not_compared`)."""
         probe, ps, pc = record["probe"], self.plant_side, self.config.plant
         states = ps.state_names()
         # every entry of the fields the run reads as outputs: one that is neither (a derivative, an input, a
         # parameter: the record has no values of it to compare) had run, flying 0.18 m instead of 1.98 m
         wrong = [f"[plant] {key}[{k + 1}] = \"{f}\" (neither an output nor a state of the FMU)"
-                 for key in ("q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector")
+                 for key in OUTPUT_FIELDS
                  for k, f in enumerate(pc[key]) if f not in states and ps.variables[f].causality != "output"]
         if wrong:
             raise self._mapping_error(wrong)
+        refs = self._mapped_references(probe)
+        if not refs:
+            return ""
         x, y = np.array(probe["x"]), np.array(probe["y"])
-        if not len(x):
-            return
         values = {**{n: x[:, i] for i, n in enumerate(probe["states"]) if n in states},
                   **{n: y[:, i] for i, n in enumerate(probe["outputs"])}}
-        problems = self._mapping_problems(probe, values)
+        problems = self._mapping_problems(probe, refs, values)
         if problems:
             raise self._mapping_error(problems)
+        return self._springs_not_compared(refs)
 
     def _probe_fmu_equations(self) -> str:
         """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
@@ -386,13 +391,10 @@ class CosimSession:
             own.close()
 
     def _probe_with(self, ps: PlantSide) -> str:
-        """The probe of `_probe_fmu_equations` on the plant side `ps` (the FMU's)."""
+        """The probe of `_probe_fmu_equations` on the plant side `ps` (the FMU's, with state derivatives)."""
         from fmpy.fmi1 import FMICallException
 
         pc, plant = self.config.plant, self.plant
-        if not ps.state_names():
-            return ("equations not probed (its modelDescription.xml declares no state derivatives, <ModelStructure> "
-                    "<Derivatives>)")
         probe = plant_record(plant, plant.parameter_vector())["probe"]
         if not probe["x"]:
             return "equations not probed (no probe point inside the model's domain)"
@@ -415,7 +417,8 @@ class CosimSession:
         # the FMU-only settings of the run too (a switch or a scale of another tool's FMU); the probe's values win
         params = {**pc.get("fmu_parameters", {}), **params}
         outputs = [n for n in plant.output_names if n in ps.variables and ps.variables[n].causality == "output"]
-        by_role = list(dict.fromkeys(f for _, f, _, _ in self._mapped_references(probe)))
+        refs = self._mapped_references(probe)
+        by_role = list(dict.fromkeys(f for _, f, _, _ in refs))
         rows = [{start_map[s]: v for s, v in zip(probe["states"], x)} for x in probe["x"]]
         try:    # the inputs in the plant's order, as the run feeds them (tau1..n -> [plant] inputs)
             got, y = ps.evaluate_at(params, rows, np.asarray(probe["u"]), outputs + by_role)
@@ -434,11 +437,11 @@ class CosimSession:
                                     y[:, :len(outputs)], outputs, "outputs", "the FMU") if outputs else None) if d]
         values = {f: y[:, len(outputs) + i] for i, f in enumerate(by_role)}
         if not differ:
-            mapped = self._mapping_problems(probe, values)
+            mapped = self._mapping_problems(probe, refs, values)
             if mapped:      # its equations are the model's: the mapping names another quantity's variable
                 raise self._mapping_error(mapped)
         else:               # besides the outputs named above (a stiffer spring's tau_s3 is not a mapping error too)
-            differ += self._mapping_problems(probe, {f: v for f, v in values.items() if f not in outputs})
+            differ += self._mapping_problems(probe, refs, {f: v for f, v in values.items() if f not in outputs})
         if differ:
             raise CosimError(
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "
@@ -448,7 +451,7 @@ class CosimSession:
         return (f"and its equations{ps.probe_how} match the model's at {len(rows)} probe points (the state derivatives, "
                 f"{len(outputs)} of the {len(plant.output_names)} outputs by the model's names, and the "
                 f"{len(by_role)} mapped joint, motor, ball holder and spring torque variables"
-                f"{self._springs_not_compared(probe)})")
+                f"{self._springs_not_compared(refs)})")
 
     def payload_release(self):
         """A new `PayloadRelease` for one run (cosim/payload_release.py): the plan's payload leaves the plant at
