@@ -450,12 +450,17 @@ class ModelExchangePlant(PlantSide):
 
     kind = "Model Exchange"     # with its FMI version, once the FMU is read ("FMI 2.0 Model Exchange")
     INTEGRATORS = ("rk4", "rk4-python", "cvode")
-    # the C functions this class calls directly, by FMI version; the rest goes through fmpy's methods
+    # by FMI version: the C functions this class calls directly, and the names of fmpy's methods it calls that
+    # differ between the versions (the others have the same names)
     _API = {"2": dict(set="fmi2SetReal", get="fmi2GetReal", set_time="fmi2SetTime", set_x="fmi2SetContinuousStates",
-                      get_x="fmi2GetContinuousStates", get_dx="fmi2GetDerivatives"),
+                      get_x="fmi2GetContinuousStates", get_dx="fmi2GetDerivatives",
+                      set_values="setReal", get_values="getReal", derivatives="getDerivatives",
+                      update_discrete_states="newDiscreteStates"),
             "3": dict(set="fmi3SetFloat64", get="fmi3GetFloat64", set_time="fmi3SetTime",
                       set_x="fmi3SetContinuousStates", get_x="fmi3GetContinuousStates",
-                      get_dx="fmi3GetContinuousStateDerivatives")}
+                      get_dx="fmi3GetContinuousStateDerivatives",
+                      set_values="setFloat64", get_values="getFloat64", derivatives="getContinuousStateDerivatives",
+                      update_discrete_states="updateDiscreteStates")}
 
     def __init__(self, path, input_names, output_names, h, integrator: str = "rk4", substeps: int = 2,
                  rtol: float = 1e-8, **kw):
@@ -497,7 +502,6 @@ class ModelExchangePlant(PlantSide):
         self._n_in, self._n_out = len(self.inputs), len(self.outputs)
         # FMI 3.0's fmi3SetFloat64 and fmi3GetFloat64 take the number of values after the values, FMI 2.0's not
         self._in_tail, self._out_tail = ((self._n_in,), (self._n_out,)) if self.fmi == "3" else ((), ())
-
         self.x = np.zeros(self.nx)
         self._p_x = _pointer(self.x, _P_DOUBLE)
         self._k = np.zeros((5, self.nx))
@@ -516,12 +520,16 @@ class ModelExchangePlant(PlantSide):
             self._kernel_fn = self._kernel.me_rk4_step
         self._cvode = None
 
+    def _fmpy(self, method: str):
+        """fmpy's method of this FMI version, by its `_API` key (looked up at each call)."""
+        return getattr(self.fmu, self._API[self.fmi][method])
+
     def _set_values(self, vrs: list[int], values: list[float]) -> None:
         """fmpy's setter of real values by value references (lists), for what is not per tick."""
-        (self.fmu.setFloat64 if self.fmi == "3" else self.fmu.setReal)(vrs, values)
+        self._fmpy("set_values")(vrs, values)
 
     def _get_values(self, vrs: list[int]) -> list[float]:
-        return (self.fmu.getFloat64 if self.fmi == "3" else self.fmu.getReal)(vrs)
+        return self._fmpy("get_values")(vrs)
 
     def reset(self, parameters: dict[str, float], start: dict[str, float]) -> None:
         fmu = self.fmu
@@ -579,9 +587,8 @@ class ModelExchangePlant(PlantSide):
     def _event_iteration(self, when: str) -> None:
         """fmi3UpdateDiscreteStates (FMI 2.0: fmi2NewDiscreteStates) until the FMU needs no more (Event Mode);
         FmuError if it asks to terminate."""
-        update = self.fmu.updateDiscreteStates if self.fmi == "3" else self.fmu.newDiscreteStates
         while True:
-            need_update, terminate, *_ = update()
+            need_update, terminate, *_ = self._fmpy("update_discrete_states")()
             if terminate:
                 raise FmuError(f"FMU {self.path} asked to terminate {when}")
             if not need_update:
@@ -669,7 +676,7 @@ class ModelExchangePlant(PlantSide):
 
         self._cvode = CVodeSolver(
             nx=self.nx, nz=0, get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates,
-            get_dx=fmu.getContinuousStateDerivatives if self.fmi == "3" else fmu.getDerivatives,
+            get_dx=self._fmpy("derivatives"),
             get_z=fmu.getEventIndicators,
             get_nominals=fmu.getNominalsOfContinuousStates, set_time=fmu.setTime, input=_NoInput(),
             startTime=0.0, maxStep=self.h, relativeTolerance=self.rtol, maxNumSteps=100000)
