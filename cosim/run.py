@@ -199,7 +199,9 @@ class CosimSession:
         set_here = set(self.plan.parameters) | set(sc.friction) | set(sc.parameters) | set(sc.mismatch)
         mapped = {"[plant] inputs": ("input", list(pc["inputs"]))}
         mapped.update({f"[plant] {k}": ("output", list(pc[k])) for k in OUTPUT_FIELDS})
-        mapped["[plant] start"] = ("state", [start[s] for s in plant.state_names])
+        # its values are what the FMU must have (its keys are the model's): said, as a newcomer read them as keys
+        mapped["[plant] start (its values: the FMU's variables of the model's states)"] = (
+            "state", [start[s] for s in plant.state_names])
         # every name the mapping gives (a typo there had turned off the probe and a start-value check), and the
         # parameters this run sets (a scenario's that the model lacks are named by plant_parameters())
         mapped["[plant] parameter_names"] = ("parameter", list(names.values()))

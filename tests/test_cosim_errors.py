@@ -866,6 +866,12 @@ def test_every_missing_variable_of_the_mapping_is_named_at_once_and_a_backwards_
             "theta1); [plant] parameter_names (the parameters this run sets): wrist.Ks (the FMU has Ks_wrist). Fix the "
             "mapping in the [plant] section of the config\n") == err, err
     assert not (tmp_path / "run").exists()
+    # a state named otherwise: the message says that the [plant] start values are the FMU's names
+    phi = _rewritten_fmu(fmu_paths["cs"], tmp_path / "phi.fmu", edit_description=lambda md: md.replace(
+        'name="wrist.delta"', 'name="wristMotor.phi"').replace('name="der(wrist.delta)"', 'name="der(wristMotor.phi)"'))
+    code, _, err = _cli(capsys, synplan, phi, tmp_path / "run")
+    assert code == 2 and ("[plant] start (its values: the FMU's variables of the model's states): wrist.delta (the FMU's "
+                          "states that the mapping does not name: wristMotor.phi)") in err, err
     backwards = tmp_path / "backwards.toml"
     backwards.write_text(CONFIG.read_text().replace("parameter_names = {}", 'parameter_names = { "Ks_wrist" = "wrist.Ks" }'))
     code, _, err = _cli(capsys, synplan, renamed, tmp_path / "run", config=backwards)
