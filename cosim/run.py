@@ -378,14 +378,20 @@ class CosimSession:
         Co-Simulation FMU right after an initialisation from each probe point (ModelExchangePlant.evaluate_at,
         CoSimulationPlant.evaluate_at). On an instance of its own where the FMU allows a second one, so that the
         run's instance is never probed (an FMU whose fmi2Reset fails would not run after it); else on the run's,
-        which is then reset before the run. CosimError where they differ (a mapping error where only the last
+        which is then freed and instantiated again for the run. CosimError where they differ (a mapping error where only the last
         differ); else what was done, for `plant_source` (where the FMU cannot be probed, why)."""
         ps = self.plant_side
         if not ps.state_names():
             return ("equations not probed (its modelDescription.xml declares no state derivatives, <ModelStructure> "
                     "<Derivatives>)")
         if ps.instantiated_once_only:
-            return self._probe_with(ps)
+            # no second instance: the probe on the run's, which is then freed and made again for the run (a reset
+            # would do, but an FMU whose fmi2Reset fails would not run after its probe)
+            try:
+                return self._probe_with(ps)
+            finally:
+                ps.close()
+                self.plant_side = open_plant(**self._plant_side_args)
         own = open_plant(**self._plant_side_args)
         try:
             return self._probe_with(own)

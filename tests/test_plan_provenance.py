@@ -524,7 +524,8 @@ def test_a_probed_co_simulation_fmu_runs_as_one_never_probed(tmp_path, fmu_paths
     """The probe of a Co-Simulation FMU (on an instance of its own) leaves nothing in the run: probed and found
     right, refused a value at its second probe point, its fmi2Reset failing, its initialisation moving a state (an FMU
     that computes its own initial state), or declaring fewer states than the model: each gives the run of the FMU
-    with its record, byte for byte, and says what the probe found."""
+    with its record, byte for byte, and says what the probe found. So does one that allows a single instance, probed
+    on the run's (made anew for the run), its fmi2Reset failing too."""
     from fmpy.fmi1 import FMICallException
     from fmpy.fmi2 import FMU2Slave
 
@@ -553,12 +554,20 @@ def test_a_probed_co_simulation_fmu_runs_as_one_never_probed(tmp_path, fmu_paths
         m.setattr(CoSimulationPlant, "reset", second_point_refused)
         assert run("refused").endswith("equations not probed (the probe's values could not be set or evaluated: "
                                        "fmi2SetReal failed with status 3 (error).)")
+    def failing(self):
+        raise FMICallException("fmi2Reset", 3)
     with monkeypatch.context() as m:
-        def failing(self):
-            raise FMICallException("fmi2Reset", 3)
         m.setattr(FMU2Slave, "reset", failing)
         assert run("no_reset").endswith("(the probe's values could not be set or evaluated: fmi2Reset failed with "
                                         "status 3 (error).)")
+    # an FMU that allows one instance per process: probed on the run's, which is made anew for the run
+    from cosim.fmu_plant import PlantSide
+
+    with monkeypatch.context() as m:
+        m.setattr(PlantSide, "instantiated_once_only", property(lambda self: True))
+        assert "and its equations (read after an initialisation at each point) match" in run("once_only")
+        m.setattr(FMU2Slave, "reset", failing)
+        assert run("once_only_no_reset").endswith("fmi2Reset failed with status 3 (error).)")
 
     def moving(self, parameters, start, inputs=None):
         # its initialisation puts wrist.delta 1 mrad off the value it was given
