@@ -373,13 +373,14 @@ class CosimSession:
         points (model/provenance.py: every parameter moved off its value, states and inputs off rest) and
         compared with the source's there: the state derivatives through the [plant] name mapping (start,
         parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), the outputs that the FMU
-        has under the model's own names, and the variables the run reads as joint and motor angles and velocities
-        (`_mapped_state_outputs`). Both kinds of FMU: a Model Exchange FMU at states set in Continuous-Time Mode, a
-        Co-Simulation FMU right after an initialisation from each probe point (ModelExchangePlant.evaluate_at,
-        CoSimulationPlant.evaluate_at). On an instance of its own where the FMU allows a second one, so that the
-        run's instance is never probed (an FMU whose fmi2Reset fails would not run after it); else on the run's,
-        which is then freed and instantiated again for the run. CosimError where they differ (a mapping error where only the last
-        differ); else what was done, for `plant_source` (where the FMU cannot be probed, why)."""
+        has under the model's own names, and every variable the mapping names as a quantity of the model (joint and
+        motor angles and velocities, the ball holder, the spring torques: `_mapped_references`). Both kinds of FMU:
+        a Model Exchange FMU at states set in Continuous-Time Mode, a Co-Simulation FMU right after an
+        initialisation from each probe point (ModelExchangePlant.evaluate_at, CoSimulationPlant.evaluate_at). On an
+        instance of its own where the FMU allows a second one, so that the run's instance is never probed (an FMU
+        whose fmi2Reset fails would not run after it); else on the run's, which is then freed and instantiated
+        again for the run. CosimError where they differ (a mapping error where only the last differ); else what was
+        done, for `plant_source` (where the FMU cannot be probed, why)."""
         ps = self.plant_side
         if not ps.state_names():
             return ("equations not probed (its modelDescription.xml declares no state derivatives, <ModelStructure> "
