@@ -7,7 +7,8 @@ Outputs (dict, JSON-ready):
   planned release state is flown with the same drag model for the comparison);
 - release_time_s, release state planned vs co-simulated, release_speed_error_rel;
 - max_tracking_error_rad / rms_tracking_error_rad per joint (q_cosim - q_plan at the ticks up to
-  the release) and the motor angles' errors;
+  the release and the tick after it, the span of `limit_violations`; `after_release` starts at the
+  second tick after it) and the motor angles' errors;
 - vhc_deviation_rad: distance from the virtual holonomic constraints (eq. (7a)): each joint and
   motor angle against the plan's Phi(theta) at the co-simulated path variable theta (eq. (16));
 - limit_violations: per kind (position, velocity, motor position/velocity, torque = commanded
@@ -199,7 +200,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     torque_names = [f"tau{i + 1}" for i in range(n)]
     motor_names = [f"delta{j + 1}" for j in session.elastic_joints]
     lim = plan.limits
-    sl = slice(0, k_rel + 1)      # the states until the release
+    sl = slice(0, k_rel + 1)      # the states until the release and the tick after it (the release may fall between)
     viol = _run_violations(session, log, sl, slice(0, k_rel))
     # the arm after the release ([run] extra_time): the client's hold of the planned pose, not part of the plan
     after = (_run_violations(session, log, slice(k_rel + 1, None), slice(k_rel, None))

@@ -107,7 +107,7 @@ def write_report(result, path) -> None:
     lines += ["", f"The plan's own samples ({m['plan_sample_rate_hz']:g} Hz) against the same limits:", ""]
     lines += _violation_table(m.get("limit_violations_of_the_plan", {}))
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
-              "## How close each joint came to its limits (until the release)", ""]
+              "## How close each joint came to its limits (until the release, the tick after it included)", ""]
     lines += _closest_table(m["limit_violations"], m.get("limit_violations_of_the_plan", {}), m["plan_sample_rate_hz"])
     lines += ["", "100 % is at the limit; a negative margin is over it. For positions, the use is the distance from "
               "the middle of the range over half the range.", ""]

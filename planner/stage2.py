@@ -9,7 +9,9 @@ anywhere (used by trajectory.py for the fine re-integration and the 1 kHz sample
 Formulation
 - Path variable theta of eq. (16): projection of the ball position on the release
   direction, theta = x cos psi + z sin psi (plant outputs x, z); s = (theta - theta_0) /
-  (theta_e - theta_0).
+  (theta_e - theta_0). The plant's z is the height above the floor, the paper's is from the
+  shoulder: theta (plan.json `theta0`, `theta_e`) is eq. (16)'s + z0 sin psi (0.067 m in the
+  default plan). Only the origin moves: s, the VHC and the dynamics are the same.
 - VHC (7a), (12), (17): every coordinate except the compliant link angle q_c (the rigid
   links and the motor angle delta_c) is a Bezier polynomial of degree N in s; the motor's is written
   in spring-torque form, delta_c = q_c + (SPRING_TORQUE_SCALE / Ks) x Bezier, so that the passive row

@@ -70,9 +70,14 @@ Shoulder height z0 = 0.3105 m (d1).</li>
 <li>Masses from the CAD-style kuka-isir/rtt_lwr description, lumped per moving
 segment: segment 1 = link2 + link3 (2 x 2.303 kg), segment 2 = link4 + link5
 (2.303 + 1.601 kg), segment 3 with the ball = link6 + link7 + holder (0.2 kg,
-estimate) + ball (0.057 kg tennis ball) = 1.859 kg. Centres of mass from the
-links' published CoM offset 0.0737 m along the arm axis; inertias by the
-parallel-axis theorem plus an estimated own inertia (0.01 kg m2 per link).</li>
+estimate) + ball (0.057 kg tennis ball) = 1.859 kg. Segments 1 and 2: centres
+of mass from the links' published CoM offset 0.0737 m along the arm axis,
+inertias by the parallel-axis theorem plus an estimated own inertia (0.01 kg m2
+per link). Segment 3 (0.02378 m, 0.0077 kg m2 with the ball) is a smaller
+estimate whose derivation the first version did not record: it agrees with
+point masses at A5 (link6), 0.078 m (link7), 0.128 m (holder) and 0.178 m
+(ball), to 0.1 % for the centre of mass, plus about 0.003 kg m2 own inertia of
+link6.</li>
 <li>The ball is the payload m_tip = 0.057 kg, a point mass at the tool point
 (0.178 m from A5), which leaves at the release (the planner's braking and the
 co-simulation set it to 0 there). Segment 3 without it: 1.802 kg, its centre of
