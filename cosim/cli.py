@@ -146,6 +146,9 @@ def _run(args) -> int:
     print(f"co-simulation results -> {args.out}/ ({time.perf_counter() - t0:.1f} s)")
     for a, b in rows:
         print(f"  {a:<{w}}  {b}")
+    warning = unplanned_stop_warning(result.metrics)
+    if warning:
+        print(f"cosim: warning: {warning}", file=sys.stderr)
     ts = result.metrics.get("transport_stats") or {}
     if ts.get("frames_mismatched") or ts.get("ticks_without_log"):
         # a replay checks the controller against a recorded run: a difference is its finding (exit 0 hid it)
@@ -154,6 +157,22 @@ def _run(args) -> int:
               "first_mismatches)", file=sys.stderr)
         return 4
     return 0
+
+
+def unplanned_stop_warning(metrics: dict) -> str | None:
+    """What the stop after the release of a plan without a braking exceeded (None if nothing, or planned): that
+    stop is the client's hold of the release pose, which no plan checked, and a real arm would make it."""
+    after = metrics.get("after_release")
+    if not after or after.get("braking_planned"):
+        return None
+    over = {k: v["count"] for k, v in after["limit_violations"].items() if v["count"]}
+    if not over:
+        return None
+    return (f"the plan has no braking, and the client's stop after the release (its hold of the release pose, "
+            f"{after['simulated_s']:.3f} s simulated) exceeds the limits: "
+            + ", ".join(f"{k} at {n} samples" for k, n in over.items())
+            + " (report.md \"After the release\"). A real arm would make this stop: give it a plan with a braking "
+            "(plan.json braking.reason says why this one has none)")
 
 
 @contextmanager

@@ -14,7 +14,7 @@ Outputs (dict, JSON-ready):
 - limit_violations: per kind (position, velocity, motor position/velocity, torque = commanded
   torque clipped at the limit, torque_rate of the applied torque) count of samples over the limit
   and the worst excess, and per joint how close it came (`closest`: the peak use of the limit and the
-  least margin to it), for the run and for the plan's own samples (plan_sample_rate_hz);
+  least margin to it), for the run and for the plan's own samples (plan_sample_rate_hz) over the same span;
 - after_release (with time simulated after the release, [run] extra_time, else None; braking_planned: the plan's
   braking segment was played there): the same limit checks over the time simulated after
   the release, the largest distance of each joint and motor from its reference there (the braking, then the
@@ -205,15 +205,18 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     # the arm after the release ([run] extra_time): the client's hold of the planned pose, not part of the plan
     after = (_run_violations(session, log, slice(k_rel + 1, None), slice(k_rel, None))
              if session.time_after_release() > 0 and log.ticks > k_rel else None)
-    # the same checks on the plan's own samples, to tell inherited violations from co-simulation ones
-    pt = plan.t
+    # the same checks on the plan's own samples, to tell inherited violations from co-simulation ones, over the
+    # run's span (until the release and the tick after it): the braking's samples after it (braking.csv, part of
+    # plan.t) had been counted here, so a margin or an excess of the braking showed as one before the release
+    n_plan = int(np.searchsorted(plan.t, k_rel * cfg.step + 1e-9))
+    pt, pq, pdq, ptau = plan.t[:n_plan], plan.q[:n_plan], plan.dq[:n_plan], plan.tau[:n_plan]
     viol_plan = {
-        "position": _violations(plan.q, lim.q_min, lim.q_max, joint_names),
-        "velocity": _violations(plan.dq, -lim.dq_max, lim.dq_max, joint_names),
-        "torque": _violations(plan.tau, -lim.tau_max, lim.tau_max, torque_names),
+        "position": _violations(pq, lim.q_min, lim.q_max, joint_names),
+        "velocity": _violations(pdq, -lim.dq_max, lim.dq_max, joint_names),
+        "torque": _violations(ptau, -lim.tau_max, lim.tau_max, torque_names),
     }
     if lim.tau_rate_max is not None:
-        viol_plan["torque_rate"] = _violations(np.diff(plan.tau, axis=0) / np.diff(pt)[:, None], -lim.tau_rate_max,
+        viol_plan["torque_rate"] = _violations(np.diff(ptau, axis=0) / np.diff(pt)[:, None], -lim.tau_rate_max,
                                                lim.tau_rate_max, torque_names)
     planned_d = plan.planned_distance
     compare_d = release["planned_flight"].distance if cfg.ball.get("drag") else planned_d

@@ -50,8 +50,9 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         if after.get("max_tracking_error_deg"):
             rows.append(("tracking after the release", ", ".join(
                 f"{k} {v:.3f} deg" for k, v in after["max_tracking_error_deg"].items())))
-    elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release: say so
-        rows.append(("after the release", "not simulated: the plan has no braking (plan.json braking.reason)"))
+    elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release, run to it alone
+        rows.append(("after the release", "not simulated ([run] extra_time = 0), and the plan has no braking "
+                                          "(plan.json braking.reason)"))
     # over the whole run; with time after the release, how many of them before it (the span of "limit violations")
     split = "commands_lost_before_release" in m and (m["commands_lost_before_release"], m["status_lost_before_release"]) \
         != (m["commands_lost"], m["status_lost"])
@@ -104,7 +105,7 @@ def write_report(result, path) -> None:
              "| quantity | value |", "|---|---|"]
     lines += [f"| {a} | {b} |" for a, b in summary_rows(m)]
     lines += ["", "## Limit violations (samples over the limit, worst excess)", ""] + _violation_table(m["limit_violations"])
-    lines += ["", f"The plan's own samples ({m['plan_sample_rate_hz']:g} Hz) against the same limits:", ""]
+    lines += ["", f"The plan's own samples ({m['plan_sample_rate_hz']:g} Hz) against the same limits, over the same span:", ""]
     lines += _violation_table(m.get("limit_violations_of_the_plan", {}))
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
               "## How close each joint came to its limits (until the release, the tick after it included)", ""]

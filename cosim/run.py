@@ -37,6 +37,10 @@ from .sensors import JointSensors
 # [run] extra_time = "braking": the hold simulated after the plan's braking segment, long enough to see the arm
 # stay at rest (the default braking ends 0.36 s after the release)
 HOLD_AFTER_BRAKING_S = 0.1
+# [run] extra_time = "braking" on a plan without one: the client's hold of the release pose (PitchClient.reference),
+# simulated for this long. It is the stop this client would make a real arm do, not a planned one, so its limit
+# violations are counted and reported (before, such a run ended at the release and its report was clean)
+STOP_WITHOUT_BRAKING_S = 0.5
 # the [plant] fields that name the FMU variables the run reads (its outputs), in the order of the plant side's buffer
 OUTPUT_FIELDS = ("q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector")
 
@@ -671,11 +675,13 @@ class CosimSession:
 
     def time_after_release(self) -> float:
         """[run] extra_time in s; "braking": through the plan's braking segment and HOLD_AFTER_BRAKING_S of the
-        hold after it (0 for a plan without one)."""
+        hold after it, or for a plan without one STOP_WITHOUT_BRAKING_S of the hold of its release pose."""
         extra, plan = self.config.extra_time, self.plan
         if extra != "braking":
             return extra
-        return plan.braking_end - plan.release_time + HOLD_AFTER_BRAKING_S if plan.braking_end is not None else 0.0
+        if plan.braking_end is None:
+            return STOP_WITHOUT_BRAKING_S
+        return plan.braking_end - plan.release_time + HOLD_AFTER_BRAKING_S
 
     def n_ticks(self) -> int:
         t_end = max(self.plan.release_time + self.time_after_release(), self.release_window_end())

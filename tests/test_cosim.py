@@ -203,6 +203,16 @@ def test_closest_approach_to_the_velocity_limits_is_the_logs(nominal_cs):
     assert 0.99 <= max(plan_use) <= 1.0, plan_use
     run_use = [c["use_of_limit"] for c in m["limit_violations"]["velocity"]["closest"].values()]
     assert max(run_use) == pytest.approx(max(plan_use), abs=0.01), (run_use, plan_use)
+    # the plan's figures are of its samples over the run's span, trajectory.csv's (and the tick after the release,
+    # which is braking.csv's first): the braking's q1 goes down to 1.19 rad, 18 % of its range where the swing's
+    # 11 % is, and had been counted here
+    samples = pd.concat([pd.read_csv(r.plan.directory / "trajectory.csv"), pd.read_csv(r.plan.directory / "braking.csv")])
+    span = samples[samples["t"] <= m["release_time_s"] + 1.5e-3]
+    assert samples["t"].max() > m["release_time_s"] + 0.1          # the plan has a braking, and it is left out
+    lo, hi = r.plan.limits.q_min, r.plan.limits.q_max
+    for i, c in enumerate(m["limit_violations_of_the_plan"]["position"]["closest"].values()):
+        mid, half = (lo[i] + hi[i]) / 2, (hi[i] - lo[i]) / 2
+        assert c["use_of_limit"] == pytest.approx((span[f"q{i + 1}"] - mid).abs().max() / half, rel=1e-9), i
 
 
 def test_me_and_cs_fmus_land_within_half_a_percent(nominal_cs, nominal_me):

@@ -39,6 +39,24 @@ def good_run(tmp_path, synplan, fmu_paths, capsys):
     return out
 
 
+def test_the_cli_warns_of_an_unplanned_stop_that_exceeds_limits(tmp_path, synplan, fmu_paths, capsys):
+    # the synthetic plan has no braking: the default extra_time simulates the client's stop after its release, and
+    # what it exceeds is said on stderr besides the summary (exit 0: the pitch was co-simulated), naming the counts
+    code, stdout, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
+    assert code == 0, err
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    over = {k: v["count"] for k, v in m["after_release"]["limit_violations"].items() if v["count"]}
+    assert over and not m["after_release"]["braking_planned"]
+    warning = [line for line in err.splitlines() if line.startswith("cosim: warning: the plan has no braking")]
+    assert len(warning) == 1 and all(f"{k} at {n} samples" in warning[0] for k, n in over.items()), err
+    assert "after the release" in stdout and "hold, no braking planned" in stdout
+    # with extra_time 0 nothing after the release is simulated, and nothing is claimed of it
+    cfg = tmp_path / "zero.toml"
+    cfg.write_text(CONFIG.read_text().replace('extra_time = "braking"', "extra_time = 0.0", 1))
+    code, stdout, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run0", config=cfg)
+    assert code == 0 and "the plan has no braking" not in err and "not simulated ([run] extra_time = 0)" in stdout
+
+
 def _unchanged(out, before):
     return (out / "metrics.json").read_text() == before
 

@@ -24,8 +24,11 @@ def synplan():
 
 
 def _session(plan, fmu, integrator="fmu", scenario="nominal", loop="auto", **changes):
+    """A session of the default config on `plan`. The synthetic plan has no braking, so the default extra_time
+    ("braking") would simulate the client's stop after its release (run.STOP_WITHOUT_BRAKING_S); these tests are of
+    the loops to the release, and a test of the time after it sets extra_time itself."""
     cfg = load_config(CONFIG, scenario=scenario, integrator=integrator)
-    cfg.loop, cfg.progress = loop, False
+    cfg.loop, cfg.progress, cfg.extra_time = loop, False, 0.0
     for k, v in changes.items():
         setattr(cfg, k, v)
     return CosimSession(cfg, plan, fmu)
@@ -255,6 +258,32 @@ def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports
     assert a["simulated_s"] == pytest.approx((r.log.ticks - k) * s.config.step)
     dq = r.log.y[k + 1:, r.layout["dq"]]
     assert a["limit_violations"]["velocity"]["count"] == int((np.abs(dq) > s.plan.limits.dq_max + 1e-9).sum())
+
+
+def test_a_plan_without_a_braking_has_the_stop_after_its_release_simulated_and_reported(synplan, fmu_paths, cs_runs):
+    # the default extra_time "braking" simulated nothing after the release of a plan without one: a plan of low
+    # torque limits whose braking was not found got a clean report, and the stop it would make a real arm do
+    # exceeded the torque limits at 777 samples. Now that stop (the hold of the release pose) is simulated
+    from cosim.report import summary_rows
+    from cosim.run import STOP_WITHOUT_BRAKING_S
+
+    cfg = load_config(CONFIG, scenario="nominal")
+    assert cfg.extra_time == "braking"
+    s = _session(synplan, fmu_paths["cs"], extra_time="braking")
+    assert s.plan.braking_end is None and s.time_after_release() == STOP_WITHOUT_BRAKING_S
+    r = s.run()
+    s.close()
+    a = r.metrics["after_release"]
+    assert a is not None and not a["braking_planned"] and not r.metrics["braking"]["planned"]
+    assert a["stopped_early"] or a["simulated_s"] == pytest.approx(STOP_WITHOUT_BRAKING_S, abs=2 * s.config.step)
+    assert sum(v["count"] for v in a["limit_violations"].values()) > 0      # the synthetic plan's stop is abrupt
+    row = dict(summary_rows(r.metrics))["after the release"]
+    assert "hold, no braking planned" in row and "not simulated" not in row
+    # up to the release it is the run without the time after it
+    nominal = cs_runs["auto"][0]
+    k = nominal.release["tick"] + 1
+    assert np.array_equal(r.log.y[: k + 1], nominal.log.y[: k + 1])
+    assert dict(summary_rows(nominal.metrics))["after the release"].startswith("not simulated ([run] extra_time = 0)")
 
 
 def test_the_arm_leaving_its_range_after_the_release_ends_the_simulation_not_the_run(synplan, fmu_paths):

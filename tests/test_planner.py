@@ -531,8 +531,11 @@ def check_co_simulation(res, fmu_paths, config: str = "default.toml", braking: b
         assert after["braking_planned"]
         assert {k: v["count"] for k, v in after["limit_violations"].items()} == \
             dict.fromkeys(after["limit_violations"], 0), after["limit_violations"]
-    else:   # extra_time "braking" without one: the run ends at the release window
-        assert after is None, after
+    else:   # extra_time "braking" without one: the client's hold of the release pose, simulated and reported
+        from cosim.run import STOP_WITHOUT_BRAKING_S
+
+        assert after is not None and not after["braking_planned"], after
+        assert after["stopped_early"] or after["simulated_s"] == pytest.approx(STOP_WITHOUT_BRAKING_S, abs=2 * cfg.step)
 
 
 @pytest.fixture(scope="module")
