@@ -251,6 +251,10 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "limit_violations": viol,
         "limit_violations_of_the_plan": viol_plan,
         "plan_sample_rate_hz": float(1.0 / np.median(np.diff(plan.t))),
+        # the velocity limits checked are the plan's (plan.json limits): in spring mode the compliant link's is k x
+        # its motor's, above the LWR4+ figure of the planner's config (a variable-stiffness joint, not the LWR's)
+        "velocity_limits_checked": {"qd_max_rad_s": dict(zip(joint_names, map(float, lim.dq_max))),
+                                    "compliant_rule": (plan.raw.get("limits") or {}).get("qd_max_compliant_rule")},
         # the ball's mass in the plant, set to 0 at the release (cosim/payload_release.py); None: the plan names no
         # payload, or [run] release_payload = false (the plant keeps it)
         "payload": payload,

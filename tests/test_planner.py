@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import re
 import subprocess
 import sys
@@ -536,6 +537,15 @@ def check_co_simulation(res, fmu_paths, config: str = "default.toml", braking: b
 
         assert after is not None and not after["braking_planned"], after
         assert after["stopped_early"] or after["simulated_s"] == pytest.approx(STOP_WITHOUT_BRAKING_S, abs=2 * cfg.step)
+    # the velocity limits checked are plan.json's, and the summary says so where they are not the config's (spring)
+    from cosim.report import summary_rows
+
+    checked = m["velocity_limits_checked"]
+    assert list(checked["qd_max_rad_s"].values()) == pytest.approx(res.plan["limits"]["qd_max"], rel=1e-12)
+    assert checked["compliant_rule"] == res.plan["limits"]["qd_max_compliant_rule"]
+    row = dict(summary_rows(m)).get("velocity limits checked")
+    assert (row is not None) == ("spring" in checked["compliant_rule"]), row
+    return m
 
 
 @pytest.fixture(scope="module")
@@ -609,7 +619,6 @@ def test_spring_k_refine_bisects_between_the_plans_k_and_the_next_k_tried(spring
     """[release] k_refine: in spring mode d_opt grows with k, and the k iteration's steps of k_factor can pass over a
     reachable k. Measured on this config: k 1.084 plans 2.0180 m, 1.275 gives no plan; the first bisection step,
     k 1.1755, falls short, the second, k 1.1287, plans 2.0287 m."""
-    import math
 
     c0, res0 = spring_plan
     c = copy.deepcopy(c0)
@@ -632,7 +641,11 @@ def test_spring_plan_co_simulates_within_its_limits(spring_plan, fmu_paths):
     _, res = spring_plan
     dq_c = res.trajectory["dq3"].abs().max()
     assert dq_c > res.config.limits.qd_max[2], "the test needs a plan whose link outruns the LWR figure"
-    check_co_simulation(res, fmu_paths)
+    from cosim.report import summary_rows
+
+    m = check_co_simulation(res, fmu_paths)
+    row = dict(summary_rows(m))["velocity limits checked"]
+    assert f"q3 {math.degrees(res.plan['limits']['qd_max'][2]):.1f} deg/s" in row and "spring mode" in row, row
 
 
 def test_torque_rate_across_the_junction_counts_for_both_segments(lwr_plan):
