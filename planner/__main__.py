@@ -13,18 +13,21 @@ def _check_model(config: str, modelica_dir: str | None, model: str | None) -> st
     """Before planning (minutes): the config's [plant] model must be `model` when one is given (--model, the
     Makefile's MODEL, which names the FMUs: a config left naming another model planned it in silence, and only
     the co-simulation found out); a --modelica-dir that does not define the config's model is warned about
-    (model.modelica_import.library_model_note). The error, or None. A config that cannot be read is left to
-    plan(), which says why."""
+    (model.modelica_import.library_model_note), and so are limits that look like radians in fields of degrees
+    (config.unit_warnings). The error, or None. A config that cannot be read is left to plan(), which says why."""
     from model.modelica_import import library_model_note
 
-    from .config import load_config
+    from .config import load_config, unit_warnings
 
-    if model is None and modelica_dir is None:
-        return None
     try:
-        named = load_config(config).model
+        cfg = load_config(config)
     except PlanError:
         return None
+    for note in unit_warnings(cfg):
+        print(f"planner: warning: {note}", file=sys.stderr)
+    if model is None and modelica_dir is None:
+        return None
+    named = cfg.model
     from tomlconfig import model_mismatch
 
     wrong = model_mismatch(config, named, model, "the co-simulation's config")

@@ -301,6 +301,34 @@ def check_braking(res, out):
     assert np.max(np.abs(brk["dq1"])) > 0.9 * abs(res.trajectory["dq1"].iloc[-1]) > 0
 
 
+def test_limits_that_look_like_radians_are_warned_of_before_planning(tmp_path, capsys):
+    """Fields of degrees given in radians: positions gave an error of eq. (16)'s acos guard, velocities (1.9-3.2
+    "deg/s") a plan of 0.968 m "at 100 % of d_opt" and exit 0. Every entry of a field within 2 pi is warned of, by
+    the CLI before it plans; the default config is not."""
+    from planner.__main__ import main
+    from planner.config import unit_warnings
+
+    text = DEFAULT.read_text()
+    for old, new in (("q_min_deg = [-30.0, -120.0, -120.0]", "q_min_deg = [-0.52, -2.09, -2.09]"),
+                     ("q_max_deg = [210.0, 120.0, 120.0]", "q_max_deg = [3.66, 2.09, 2.09]"),
+                     ("qd_max_deg_s = [110.0, 128.0, 184.0]", "qd_max_deg_s = [1.92, 2.23, 3.21]")):
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path / "radians.toml"
+    path.write_text(text)
+    notes = unit_warnings(load_config(path))
+    assert [n.split(" [limits] ")[1].split(" [")[0] for n in notes] == ["q_min_deg and q_max_deg", "qd_max_deg_s"]
+    assert "[-0.52, -2.09, -2.09, 3.66, 2.09, 2.09]" in notes[0] and notes[0].endswith("these fields are in deg")
+    assert "[1.92, 2.23, 3.21]" in notes[1] and notes[1].endswith("in deg/s") and str(path) in notes[1]
+    assert unit_warnings(load_config(DEFAULT)) == []
+    capsys.readouterr()
+    # refused before planning (another model named), after the warnings
+    assert main(["--config", str(path), "--out", str(tmp_path / "out"), "--model", "LWRPitch.TwoLinkElasticElbow"]) == 2
+    err = capsys.readouterr().err
+    assert [line for line in err.splitlines() if "planner: warning:" in line] == [f"planner: warning: {n}" for n in notes]
+    assert "planner: error:" in err and not (tmp_path / "out").exists()
+
+
 def test_no_braking_found_is_said_or_fails_the_plan_as_configured(base_cfg, tmp_path, capsys):
     """From the default release (1.9-3.2 rad/s) the arm cannot stop within the torque limits in 50 ms: with
     `[braking] required = false` the pitch is still written, without braking.csv, and plan.json and the CLI say
