@@ -393,8 +393,12 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     directory = Path(directory)
     pj, tc = directory / "plan.json", directory / "trajectory.csv"
     if directory.is_file():
+        # the folder of a plan.json given as the plan is the plan; the folder of another file (a planner config)
+        # is not, and had been suggested all the same
+        hint = (directory.parent if (directory.parent / "plan.json").is_file() else
+                "out/plan, where `make plan` writes it, or the --out of `python -m planner`")
         raise PlanMismatch(f"plan {directory} is a file: give the planner's output folder (the one that holds "
-                           f"plan.json and trajectory.csv, e.g. {directory.parent})")
+                           f"plan.json and trajectory.csv, e.g. {hint})")
     if not directory.exists():
         raise PlanMismatch(f"plan folder {directory} does not exist (run `make plan`)")
     for f in (pj, tc):

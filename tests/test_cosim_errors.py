@@ -489,7 +489,11 @@ def test_paths_of_the_wrong_kind_are_named(tmp_path, synplan, fmu_paths, capsys)
     code, _, err = _cli(capsys, synplan, tmp_path, tmp_path / "run")
     assert code == 2 and "is a folder, not an .fmu file" in err
     code, _, err = _cli(capsys, synplan / "plan.json", fmu_paths["cs"], tmp_path / "run")
-    assert code == 2 and "is a file: give the planner's output folder" in err
+    assert code == 2 and f"is a file: give the planner's output folder (the one that holds plan.json and " \
+        f"trajectory.csv, e.g. {synplan})" in err, err
+    # a planner config given as the plan: its folder holds no plan, and is not suggested
+    code, _, err = _cli(capsys, binary, fmu_paths["cs"], tmp_path / "run")
+    assert code == 2 and "is a file" in err and f"e.g. {tmp_path})" not in err and "e.g. out/plan" in err, err
     assert not (tmp_path / "run").exists()
 
 
