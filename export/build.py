@@ -24,11 +24,11 @@ from pathlib import Path
 from model import MODELICA_DIR, ModelicaError, load_plant
 from model.modelica_import import library_dirs
 from model.modelica_import import model_file
+from model.units import unit_problems
 
 from .errors import ExportError, InputError
 from .fmi2_cs import build_cs_fmu
 from .fmi3_me import build_me_fmu, model_identifier
-from .units import unit_problems
 from .verify import check_fmu
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent

@@ -47,10 +47,12 @@ import casadi as ca
 import fmpy
 from lxml import etree
 
+from model.units import derivative_unit
+
 from .errors import ExportError
 from .plant_record import record_annotation
 from .structure import dependencies
-from .units import derivative_unit, unit_definitions
+from .units import unit_definitions
 
 FMPY_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
 

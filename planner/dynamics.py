@@ -21,7 +21,9 @@ the input-matrix annihilator B of eq. (9), and CasADi functions
 Assumptions, checked at construction (violations raise `PlanError`): exactly one
 passive row (m = 1, as in eq. (9)); a constant input matrix; r quadratic in the
 velocities (friction zero, as the paper assumes); the passive row affine in the
-motor angle and free of motor velocity/acceleration (a linear spring, eq. (5)).
+motor angle and free of motor velocity/acceleration (a linear spring, eq. (5)); and
+the SI units the planner computes in, declared by the ball-holder outputs, the
+coordinates and the inputs (`_check_si_units`, with model/units.py).
 """
 from __future__ import annotations
 
@@ -187,7 +189,7 @@ SI_UNITS = {"x": "m", "z": "m", "xd": "m/s", "zd": "m/s"}
 def _check_si_units(plant) -> None:
     """PlanError naming every ball-holder output, coordinate and input whose declared unit is not the SI one the
     planner computes in (a model's `x(unit="mm")` would be planned as metres without a word)."""
-    from export.units import UnitError, base_units
+    from model.units import UnitError, base_units
 
     expected = {o.name: SI_UNITS[o.name] for o in plant.outputs if o.name in SI_UNITS}
     for st in plant.states:
