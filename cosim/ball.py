@@ -15,7 +15,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 
-def vacuum_distance(x, z, xd, zd, g=9.81) -> float:
+def vacuum_distance(x, z, xd, zd, g) -> float:
     """Eq. (2): d = x_e + xd_e zd_e / g + xd_e sqrt(zd_e^2 / g^2 + 2 z_e / g)."""
     if z < 0:
         raise ValueError(f"release height z_e = {z} m is below the floor")
@@ -31,7 +31,7 @@ class Flight:
     below_floor: bool = False  # released under the floor plane: no flight, d = x_e
 
 
-def fly(x, z, xd, zd, g=9.81, drag: dict | None = None, samples: int = 200) -> Flight:
+def fly(x, z, xd, zd, g, drag: dict | None = None, samples: int = 200) -> Flight:
     """Flight to z = 0. `drag` = {mass, radius, drag_coefficient, air_density} or None for eq. (1).
 
     A release below the floor (a degraded swing that ends too low) gives no flight: d = x_e, flagged.

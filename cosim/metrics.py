@@ -33,7 +33,6 @@ import platform
 import numpy as np
 
 from .ball import fly
-from .plan import chain_geometry, path_variable
 
 
 def _hermite(t0, t1, p0, p1, v0, v1, t):
@@ -49,7 +48,7 @@ def release_state(session, log, t) -> dict:
     y = log.y
     ee = y[:, L["ee"]]
     if cfg.release == "theta":
-        theta = path_variable(y[:, L["q"]], plan.psi, *chain_geometry(session.plant, plan.parameters, plan.n_joints))
+        theta = session.kinematics.theta(y[:, L["q"]], plan.psi)
         above = np.nonzero(theta >= plan.theta_e)[0]
         above = above[above > 0]
         if above.size == 0:
@@ -77,19 +76,16 @@ def release_state(session, log, t) -> dict:
 
 
 def arm_points(session, q) -> np.ndarray:
-    """Joint positions of the planar chain at q (eq. (15)): shoulder at (0, z0), then each link end."""
-    lengths, z0 = chain_geometry(session.plant, session.plan.parameters, session.n)
-    phi = np.cumsum(q)
-    x = np.concatenate([[0.0], np.cumsum(lengths * np.cos(phi))])
-    z = z0 + np.concatenate([[0.0], np.cumsum(lengths * np.sin(phi))])
-    return np.column_stack([x, z])
+    """Joint positions of the planar chain at q (eq. (15), of the plant's outputs: ChainKinematics): the first
+    joint (the shoulder), each link's end, the tool point last."""
+    return session.kinematics.points(q)
 
 
 def gravity(session) -> float:
-    names = session.plant.parameter_names
-    if "g" in session.plan.parameters:
-        return float(session.plan.parameters["g"])
-    return float(session.plant.parameter_vector()[names.index("g")]) if "g" in names else 9.81
+    """The gravity of the ball's flight: the one the planned distance was computed with (cosim/plan.py `Plan.g`:
+    plan.json release.g, the planner's [plant] gravity_parameter). It had been the plant's parameter named g, or a
+    typed 9.81 where the plant had none (a model whose gravity has another name flew at 9.81 without a word)."""
+    return session.plan.g
 
 
 def _drag(cfg, mass: float):
@@ -103,9 +99,8 @@ def _drag(cfg, mass: float):
 def vhc_deviation(session, y_q, y_motor) -> dict:
     """max |angle - Phi(theta)| per joint and motor along the co-simulated motion (eq. (7a), (16))."""
     plan = session.plan
-    geometry = chain_geometry(session.plant, plan.parameters, plan.n_joints)
     q_pitch = plan.q[: plan.pitch_samples]     # Phi is the swing's: not the braking segment after the release
-    theta_plan = path_variable(q_pitch, plan.psi, *geometry)
+    theta_plan = session.kinematics.theta(q_pitch, plan.psi)
     # Phi(theta) is defined on the swing segment (trajectory.csv `segment`); without that column, on
     # the last part of the plan where theta increases strictly (a charging segment may revisit theta)
     if plan.swing is not None and plan.swing[: len(q_pitch)].any():
@@ -116,7 +111,7 @@ def vhc_deviation(session, y_q, y_motor) -> dict:
     th = theta_plan[start:]
     if th.size < 3 or np.any(np.diff(th) <= 0):
         return {"theta_range_m": None, "samples": 0, "plan_samples": int(th.size)}
-    theta_sim = path_variable(y_q, plan.psi, *geometry)
+    theta_sim = session.kinematics.theta(y_q, plan.psi)
     inside = (theta_sim >= th[0]) & (theta_sim <= th[-1])
     t_swing = plan.t[start]
     inside[: int(np.ceil(t_swing / session.config.step - 1e-9))] = False  # only once the swing has begun

@@ -95,6 +95,7 @@ class Plan:
     parameters_field: str = "parameters"  # the plan.json field the parameters were read from (for messages)
     payload: dict | None = None  # {"parameter", "mass"}: what leaves the arm at the release (plan.json release.payload)
     files_checked: list[str] | None = None  # the CSVs found to be the planner's (plan.json files); None: no digests
+    g: float | None = None  # m/s^2, the gravity of eq. (2) that the planned distance used (plan.json release.g)
 
     @property
     def n_joints(self) -> int:
@@ -506,6 +507,8 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
         limits=_limits(raw, n, len(motors), where), raw=raw, parameters_field=params_key,
     )
     plan.payload = _payload(rel.get("payload"), where)
+    g_key, g = _lookup(rel, "g")
+    plan.g = None if g_key is None else _number(g, where, f"release.{g_key}", positive=True)
     plan.files_checked = files_checked
     if "segment" in cols:
         plan.swing = np.r_[df["segment"].to_numpy() == "swing", np.zeros(len(t) - n_trajectory, bool)]
@@ -513,22 +516,48 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     if braking is not None:
         plan.braking_end = float(t[-1])
     if plant is not None:
-        check_against_plant(plan, plant, parameters_set)   # before chain_geometry: an unknown parameter name is named, not a KeyError
+        check_against_plant(plan, plant, parameters_set)   # before the kinematics: an unknown parameter is named
     if math.isnan(plan.theta_e) and plant is not None:
-        lengths, z0 = chain_geometry(plant, params, n)
-        plan.theta_e = float(path_variable(q_e[None, :], psi, lengths, z0)[0])
+        plan.theta_e = float(ChainKinematics(plant, params).theta(q_e[None, :], psi)[0])
+    if plan.g is None and plant is not None:
+        # a plan not written by the planner (which writes release.g, its [plant] gravity_parameter's value): the
+        # plant's parameter g, if it has one; the ball had flown at a typed 9.81 where it had none
+        if "g" not in plant.parameter_names:
+            raise PlanMismatch(f"{where}: release.g, the gravity of the ball's flight (eq. (2)), is missing, and plant "
+                               f"{plant.name} has no parameter g to take it from")
+        plan.g = float(plant.parameter_vector(params)[plant.parameter_names.index("g")])
     return plan
 
 
-def chain_geometry(plant, params: dict, n: int) -> tuple[np.ndarray, float]:
-    """Link lengths l[1..n] and shoulder height z0 of the planar chain (plant parameters, eq. (15))."""
-    p = plant.parameter_vector(params)
-    names = plant.parameter_names
-    try:
-        lengths = np.array([p[names.index(f"l[{i}]")] for i in range(1, n + 1)])
-    except ValueError:
-        raise PlanMismatch(f"plant {plant.name} has no link lengths l[1..{n}]") from None
-    return lengths, float(p[names.index("z0")]) if "z0" in names else 0.0
+class ChainKinematics:
+    """The chain's tool point and joints at a plan's parameter values, from the plant's own outputs x, z
+    (model/kinematics.py, as the planner's): no link length or name is read here. q: link angles q1..qn, one row
+    per sample (the plan's and the FMU's order, the plant's)."""
+
+    def __init__(self, plant, params: dict):
+        from model.kinematics import KinematicsError, chain_points, link_positions, tool_point
+
+        try:
+            self.links = link_positions(plant)
+            self._tool, self._points = tool_point(plant), chain_points(plant)
+        except KinematicsError as exc:
+            raise PlanMismatch(str(exc)) from None
+        self._p = plant.parameter_vector(params)
+
+    def tool(self, q: np.ndarray) -> np.ndarray:
+        """(N, 2): x, z of the ball holder at each row of q (eq. (15))."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        return np.array(self._tool.map(q.shape[0])(q.T, self._p)).T
+
+    def theta(self, q: np.ndarray, psi: float) -> np.ndarray:
+        """(N,): theta = x cos(psi) + z sin(psi), the ball position projected on the release direction: eq. (16)
+        with z measured from the floor, as the planner's theta (plan.json theta_e; planner/stage2.py)."""
+        xz = self.tool(q)
+        return xz[:, 0] * math.cos(psi) + xz[:, 1] * math.sin(psi)
+
+    def points(self, q: np.ndarray) -> np.ndarray:
+        """(n + 1, 2): the joints 1..n and the tool point at one configuration q (Fig. 3)."""
+        return np.array(self._points(np.asarray(q, dtype=float), self._p)).T
 
 
 def _payload(raw, where: str) -> dict | None:
@@ -624,13 +653,3 @@ def _plan_again(plan: Plan, plant) -> str:
     said = (f"python -m planner --config {config} --modelica-dir {shlex.quote(str(folder))} --out {out} (or "
             f"{' '.join(make)}, which exports the FMUs from that source too)")
     return said + ("; CONFIG: the planner config it was made with" if config == "CONFIG" else "")
-
-
-def path_variable(q: np.ndarray, psi: float, lengths: np.ndarray, z0: float = 0.0) -> np.ndarray:
-    """theta = x cos(psi) + z sin(psi): the ball position projected on the release direction (Fig. 1).
-
-    With x, z of eq. (15) this is eq. (16), sum_k l_k cos(q_1 + ... + q_k - psi), plus the constant
-    z0 sin(psi) of the shoulder height z0 = h + l0 (the planner's theta, measured from the floor origin).
-    """
-    phi = np.cumsum(q, axis=1)
-    return np.sum(lengths[None, :] * np.cos(phi - psi), axis=1) + z0 * math.sin(psi)

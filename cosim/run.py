@@ -29,7 +29,7 @@ from .impedance_controller import JointImpedanceLaw
 from .loop import LoopLog, run_loop
 from .packet_loss import LossyTransport
 from .pitch_client import PitchClient
-from .plan import Plan, chain_geometry, load_plan, path_variable, plant_record_of, source_make_variables
+from .plan import ChainKinematics, Plan, load_plan, plant_record_of, source_make_variables
 from .robot_model import RobotModel, RobotModelError, build_robot_functions, friction_compensation
 from .sensors import JointSensors
 
@@ -134,6 +134,12 @@ class CosimSession:
                              f"the plan has {self.m} elastic joints")
         self.elastic_joints = [links.index(self._link_of_motor(mc)) for mc in self.motors]
         self._check_controller_joints()
+        # the tool point and joints of the plant's outputs (the path variable theta, the figures' arm)
+        self.kinematics = ChainKinematics(self.plant, self.plan.parameters)
+        if self.kinematics.links != list(links):
+            raise CosimError(f"{config.path}: [controller] link_coordinates {_toml_list(links)} are not the link "
+                             f"angles of {self.plant.name}'s ball holder x, z, {_toml_list(self.kinematics.links)}: "
+                             "the plan's q1..qn are those")
         names = pc["q"] + pc["dq"] + pc["motor_q"] + pc["motor_dq"] + pc["spring_torque"] + pc["end_effector"]
         o = 0
         self.layout = {}
@@ -475,11 +481,10 @@ class CosimSession:
         if plan.payload is None or not cfg.release_payload:
             return None
         name = cfg.plant.get("parameter_names", {}).get(plan.payload["parameter"], plan.payload["parameter"])
-        lengths, z0 = chain_geometry(self.plant, plan.parameters, plan.n_joints)
         q_slice = self.layout["q"]
 
         def theta_of(y):    # for [run] release = "theta": the rule of metrics.release_state
-            return float(path_variable(y[None, q_slice], plan.psi, lengths, z0)[0])
+            return float(self.kinematics.theta(y[None, q_slice], plan.psi)[0])
         return PayloadRelease(name, self.payload_mass(), cfg.release, plan.release_time, cfg.step, plan.theta_e,
                               theta_of)
 

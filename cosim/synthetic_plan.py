@@ -20,7 +20,7 @@ import pandas as pd
 from scipy.integrate import solve_ivp
 
 from .ball import vacuum_distance
-from .plan import chain_geometry, path_variable
+from .plan import ChainKinematics
 from .robot_model import build_robot_functions
 
 
@@ -86,17 +86,16 @@ def write_synthetic_plan(out_dir: str | Path, plant=None, duration: float = 0.6,
         df[f"tau{k + 1}"] = U[:, k]
     ee = [float(Y[-1, yi[n]]) for n in ("x", "z", "xd", "zd")]
     psi = math.atan2(ee[3], ee[2])
-    lengths, z0 = chain_geometry(plant, params, 3)
     q_e = df[["q1", "q2", "q3"]].to_numpy()[-1]
     g = float(p[plant.parameter_names.index("g")])
     plan = {
         "plant": {"model": plant.name}, "parameters": params,
         "release": {"t": float(tgrid[-1]), "q_e": q_e.tolist(), "qd_e": df[["dq1", "dq2", "dq3"]].to_numpy()[-1].tolist(),
-                    "x": ee[0], "z": ee[1], "xd": ee[2], "zd": ee[3], "psi": psi,
+                    "x": ee[0], "z": ee[1], "xd": ee[2], "zd": ee[3], "psi": psi, "g": g,
                     # the ball in the holder leaves at the release, as in the planner's plans
                     "payload": {"parameter": "m_tip", "mass": float(p[plant.parameter_names.index("m_tip")])}
                     if "m_tip" in plant.parameter_names else None},
-        "psi": psi, "theta_e": float(path_variable(q_e[None, :], psi, lengths, z0)[0]),
+        "psi": psi, "theta_e": float(ChainKinematics(plant, params).theta(q_e[None, :], psi)[0]),
         "planned_distance": vacuum_distance(*ee, g=g),
         "limits": {"q_min": [-0.6, -2.1, -2.1], "q_max": [3.7, 2.1, 2.1], "qd_max": [6.0, 6.0, 10.0],
                    "tau_max": [176.0, 100.0, 38.0], "tau_rate_max": [20000.0, 20000.0, 8000.0]},

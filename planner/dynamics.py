@@ -33,6 +33,8 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from model.kinematics import link_positions
+
 from .errors import PlanError
 
 
@@ -106,9 +108,10 @@ class ChainDynamics:
             raise PlanError(f"plant {pl.name}: the passive row is not a linear spring in {self.compliant_motor} (eq. (5))")
         q0 = ca.vertcat(*[q[i] if i != self.i_m else 0.0 for i in range(self.npos)])
         self.motor_from_links = ca.Function("delta_c", [q, v, a, p], [-ca.substitute(br, q, q0) / s1])
-        # Joint positions (Fig. 3 and the height path constraint): joint j is the centre of the
-        # circle the tool point traces when link angle q_j turns (q_j rotates the distal links about
-        # joint j), i.e. the mean of the tool points at q_j and q_j + pi. Columns: joints 1..n, tool.
+        # Joint positions (Fig. 3 and the height path constraint): model.kinematics.chain_points' rule (joint j
+        # the mean of the tool points at q_j and q_j + pi), built here on the planner's own symbols. Through that
+        # Function the graph simplifies otherwise, and the default plan's Bezier coefficients moved by 1e-7 (the
+        # swing NLP amplifies round-off: DESIGN_NOTES, stage 1). Columns: joints 1..n, tool.
         tool = kin[:2]
         pts = []
         for i in self.link_idx:
@@ -246,9 +249,8 @@ def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> Ch
     if kin.numel() != 2:
         raise PlanError(f"plant {plant.name} lacks outputs 'x' and 'z' of the ball holder (eq. (15))")
     _check_si_units(plant)
-    links, motors = [], []
-    for n in plant.positions:
-        (links if ca.depends_on(kin, plant.x[plant.state_index(n)]) else motors).append(n)
+    links = link_positions(plant)
+    motors = [n for n in plant.positions if n not in links]
     # compliant joint: in eq. (5) the motor row J ddelta = tau + Ks (q_c - delta) couples the motor
     # to exactly one link angle, so the motor's acceleration in the explicit ODE sees only q_c.
     if len(motors) != 1:

@@ -158,16 +158,52 @@ def test_the_ball_that_flies_is_the_one_that_the_plant_carried(synplan, fmu_path
 
 
 def test_ball_flight_vacuum_and_drag():
-    x, z, xd, zd = 0.5, 1.2, 6.0, 4.0
-    f = fly(x, z, xd, zd)
-    assert f.distance == pytest.approx(vacuum_distance(x, z, xd, zd))
+    x, z, xd, zd, g = 0.5, 1.2, 6.0, 4.0, 9.81
+    f = fly(x, z, xd, zd, g)
+    assert f.distance == pytest.approx(vacuum_distance(x, z, xd, zd, g))
     t_land = f.t[-1]
-    assert z + zd * t_land - 0.5 * 9.81 * t_land**2 == pytest.approx(0.0, abs=1e-9)
-    drag = fly(x, z, xd, zd, drag={"mass": 0.057, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
+    assert z + zd * t_land - 0.5 * g * t_land**2 == pytest.approx(0.0, abs=1e-9)
+    drag = fly(x, z, xd, zd, g, drag={"mass": 0.057, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
     assert x < drag.distance < f.distance
     # negligible drag -> the vacuum result
-    tiny = fly(x, z, xd, zd, drag={"mass": 1e6, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
+    tiny = fly(x, z, xd, zd, g, drag={"mass": 1e6, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
     assert tiny.distance == pytest.approx(f.distance, rel=1e-6)
+    # on the moon the ball flies farther: g is the caller's (the plan's release.g), no default
+    assert fly(x, z, xd, zd, 1.62).distance > f.distance
+
+
+def test_the_ball_flies_at_the_gravity_of_the_plan(synplan, fmu_paths, tmp_path):
+    # the flight's gravity is plan.json release.g (the planner's [plant] gravity_parameter), not the plant's
+    # parameter named g or a typed 9.81; a plan without release.g takes the plant's g (one of a plant without a g
+    # is refused, naming release.g: cosim/plan.py)
+    import json
+    import shutil
+
+    from cosim.plan import PlanMismatch, load_plan
+    from model import load_plant
+
+    plant = load_plant("LWRPitch.LWR4PlusPitch")
+    assert load_plan(synplan, plant).g == pytest.approx(9.81)
+    moved = tmp_path / "plan"
+    shutil.copytree(synplan, moved)
+    raw = json.loads((moved / "plan.json").read_text())
+    del raw["release"]["g"]
+    (moved / "plan.json").write_text(json.dumps(raw))
+    assert load_plan(moved, plant).g == pytest.approx(float(plant.parameter_vector({})[plant.parameter_names.index("g")]))
+    raw["release"]["g"] = -9.81
+    (moved / "plan.json").write_text(json.dumps(raw))
+    with pytest.raises(PlanMismatch, match=r"release.g must be > 0, got -9.81"):
+        load_plan(moved, plant)
+    # a plan's own gravity is the flight's: the co-simulated release state flown at 9.0
+    raw["release"]["g"] = 9.0
+    (moved / "plan.json").write_text(json.dumps(raw))
+    s = _session(moved, fmu_paths["cs"])
+    m = s.run().metrics
+    s.close()
+    rel = m["release_state_cosim"]
+    assert m["cosim_distance_m"] == pytest.approx(vacuum_distance(rel["x"], rel["z"], rel["xd"], rel["zd"], 9.0),
+                                                  rel=1e-12)
+    assert abs(m["cosim_distance_m"] - vacuum_distance(rel["x"], rel["z"], rel["xd"], rel["zd"], 9.81)) > 1e-3
 
 
 def test_sensor_quantisation_and_noise_are_seeded():
