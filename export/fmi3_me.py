@@ -214,12 +214,13 @@ static int fmu_count(casadi_fmi_memory* m, const char* fn, const char* what, siz
   fmu_log_error(m, "%s: %s is %u, expected %u", fn, what, (unsigned)given, (unsigned)expected);
   return 0;
 }
-/* who may set what when: states before initialization ends (then fmi3SetContinuousStates), tunable parameters
-   outside Continuous-Time Mode, inputs until termination; calculated variables never */
+/* who may set what when: states until termination (FMI 3.0.2: in Continuous-Time Mode, and in Event Mode where
+   reinit = false, as here; 3.0.1 had them set only by fmi3SetContinuousStates there), tunable parameters outside
+   Continuous-Time Mode, inputs until termination; calculated variables never */
 static int fmu_may_set(casadi_fmi_memory* m, fmi3ValueReference vr) {
   int modes;
   switch (var_kind[vr]) {
-    case FMU_STATE: modes = FMU_INSTANTIATED | FMU_INITIALIZATION; break;
+    case FMU_STATE: modes = FMU_INSTANTIATED | FMU_INITIALIZATION | FMU_EVENT | FMU_CONTINUOUS_TIME; break;
     case FMU_PARAMETER: modes = FMU_INSTANTIATED | FMU_INITIALIZATION | FMU_EVENT; break;
     case FMU_INPUT: modes = FMU_INSTANTIATED | FMU_INITIALIZATION | FMU_EVENT | FMU_CONTINUOUS_TIME; break;
     default:
@@ -227,8 +228,7 @@ static int fmu_may_set(casadi_fmi_memory* m, fmi3ValueReference vr) {
       return 0;
   }
   if (m->mode & modes) return 1;
-  fmu_log_error(m, "fmi3SetFloat64: '%s' cannot be set in %s%s", var_name[vr], fmu_mode_name(m->mode),
-                var_kind[vr] == FMU_STATE && m->mode == FMU_CONTINUOUS_TIME ? " (use fmi3SetContinuousStates)" : "");
+  fmu_log_error(m, "fmi3SetFloat64: '%s' cannot be set in %s", var_name[vr], fmu_mode_name(m->mode));
   return 0;
 }
 FMI3_Export fmi3Status fmi3Reset(fmi3Instance instance) {
@@ -241,6 +241,10 @@ FMI3_Export fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Bo
     fmi3Float64 tolerance, fmi3Float64 startTime, fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
   if (!fmu_allowed(m, FMU_INSTANTIATED, "fmi3EnterInitializationMode")) return fmi3Error;
+  if (!isfinite(startTime)) {
+    fmu_log_error(m, "fmi3EnterInitializationMode: startTime %g is not a finite number", startTime);
+    return fmi3Error;
+  }
   m->mode = FMU_INITIALIZATION;
   return casadi_fmi3EnterInitializationMode(instance, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime);
 }
@@ -281,6 +285,10 @@ FMI3_Export fmi3Status fmi3Terminate(fmi3Instance instance) {
 }
 FMI3_Export fmi3Status fmi3SetTime(fmi3Instance instance, fmi3Float64 time) {
   if (!fmu_allowed((casadi_fmi_memory*)instance, FMU_EVENT | FMU_CONTINUOUS_TIME, "fmi3SetTime")) return fmi3Error;
+  if (!isfinite(time)) {
+    fmu_log_error((casadi_fmi_memory*)instance, "fmi3SetTime: time %g is not a finite number", time);
+    return fmi3Error;
+  }
   return casadi_fmi3SetTime(instance, time);
 }
 FMI3_Export fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
@@ -310,7 +318,7 @@ FMI3_Export fmi3Status fmi3SetContinuousStates(fmi3Instance instance, const fmi3
   if (!fmu_allowed(m, FMU_CONTINUOUS_TIME, "fmi3SetContinuousStates")) return fmi3Error;
   if (!fmu_count(m, "fmi3SetContinuousStates", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
   for (i = 0; i < N_X; ++i) if (!fmu_settable(m, x_vr[i], continuousStates[i])) return fmi3Error;
-  /* not CasADi's: it goes through fmi3SetFloat64, where a state cannot be set in Continuous-Time Mode */
+  /* not CasADi's: its own checks none of these */
   (void)casadi_fmi3SetContinuousStates;
   return casadi_fmi3SetFloat64(instance, x_vr, N_X, continuousStates, N_X);
 }
@@ -364,10 +372,15 @@ FMI3_Export fmi3Status fmi3CompletedIntegratorStep(fmi3Instance instance, fmi3Bo
 static int fmu_derivative_call(casadi_fmi_memory* m, const char* fn, const fmi3ValueReference unknowns[],
     size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns, size_t nSeed, size_t nSensitivity,
     int adjoint) {
-  size_t nu, nk;
+  size_t nu, nk, i;
   if (!fmu_allowed(m, FMU_EVALUATED, fn)) return 0;
   if (!fmu_declared(m, fn, unknowns, nUnknowns, &nu) || !fmu_declared(m, fn, knowns, nKnowns, &nk)) return 0;
-  return fmu_count(m, fn, "nSeed", nSeed, adjoint ? nu : nk) && fmu_count(m, fn, "nSensitivity", nSensitivity, adjoint ? nk : nu);
+  if (!fmu_count(m, fn, "nSeed", nSeed, adjoint ? nu : nk) || !fmu_count(m, fn, "nSensitivity", nSensitivity, adjoint ? nk : nu))
+    return 0;
+  /* CasADi's evaluation writes the sensitivities of every variable into m->d and clears only those asked for; the
+     next call read the rest as seeds (a directional derivative after an adjoint one was off by thousands) */
+  for (i = 0; i < SZ_MEM; ++i) m->d[i] = 0;
+  return 1;
 }
 FMI3_Export fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
     size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns, const fmi3Float64 seed[], size_t nSeed,

@@ -106,6 +106,26 @@ def test_a_step_from_another_time_than_the_fmus_is_refused(fmu_paths, capsys):
         fmu.setFMUstate(state)         # a restored state's time is the FMU's time
         fmu.doStep(0.201, 1e-3)
         fmu.freeFMUstate(state)
+        # a NaN time or step is an illegal argument (FMI 2.0 section 2.1.3): NaN had passed the time check and
+        # become the FMU's time, after which a step from 0.202 went through
+        for t, h in ((float("nan"), 1e-3), (0.202, float("nan")), (0.202, float("inf"))):
+            with pytest.raises(FMICallException):
+                fmu.doStep(t, h)
+        fmu.doStep(0.202, 1e-3)
+        assert fmu.getRealStatus(2) == pytest.approx(0.203)       # fmi2LastSuccessfulTime: a number
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    md = read_model_description(str(fmu_paths["cs"]))
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu_paths["cs"])),
+                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="nan-start")
+    fmu.instantiate()
+    try:
+        with pytest.raises(FMICallException):
+            fmu.setupExperiment(startTime=float("nan"))
+        fmu.setupExperiment(startTime=0.0)
+    finally:
+        fmu.freeInstance()
 
 
 def test_status_queries(fmu_paths):

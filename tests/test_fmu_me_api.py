@@ -146,22 +146,27 @@ def test_state_machine(fmu_paths, capsys):
         assert refused(fmu.terminate)
         assert "fmi3EnterContinuousTimeMode: not allowed in Instantiated" in capsys.readouterr().out
         fmu.setFloat64([vr["q[1]"], vr["wrist.Ks"], vr["tau1"]], [0.3, 500.0, 2.0])  # start values, parameters
+        assert refused(lambda: fmu.enterInitializationMode(startTime=float("nan")))
         fmu.enterInitializationMode()
         assert refused(lambda: fmu.enterInitializationMode())
         fmu.setFloat64([vr["dq[1]"]], [0.1])
         fmu.exitInitializationMode()                         # -> Event Mode
-        assert refused(lambda: fmu.setFloat64([vr["q[1]"]], [0.0]))   # a state, after initialisation
+        # a state in Event Mode (reinit = false) and in Continuous-Time Mode: FMI 3.0.2 (3.0.1 allowed only
+        # fmi3SetContinuousStates there, and the FMU had refused these)
+        fmu.setFloat64([vr["q[1]"]], [0.25])
         fmu.setFloat64([vr["wrist.Ks"]], [600.0])            # a tunable parameter, in Event Mode
         fmu.updateDiscreteStates()
         fmu.enterContinuousTimeMode()
         assert refused(lambda: fmu.setFloat64([vr["wrist.Ks"]], [700.0]))
         assert "'wrist.Ks' cannot be set in Continuous-Time Mode" in capsys.readouterr().out
-        assert refused(lambda: fmu.setFloat64([vr["q[2]"]], [0.0]))
-        assert "use fmi3SetContinuousStates" in capsys.readouterr().out
+        fmu.setFloat64([vr["q[2]"]], [0.2])
+        assert fmu.getFloat64([vr["q[1]"], vr["q[2]"]]) == [0.25, 0.2]
+        assert refused(lambda: fmu.setFloat64([vr["x"]], [0.0]))     # an output: never
         assert refused(fmu.updateDiscreteStates)
         fmu.setFloat64([vr["tau1"]], [3.0])                  # inputs, in Continuous-Time Mode
+        assert refused(lambda: fmu.setTime(float("nan")))   # an illegal argument: refused, not the FMU's time
         fmu.setTime(0.1)
-        assert fmu.getFloat64([vr["q[1]"], vr["dq[1]"], vr["wrist.Ks"], vr["tau1"]]) == [0.3, 0.1, 600.0, 3.0]
+        assert fmu.getFloat64([vr["q[1]"], vr["dq[1]"], vr["wrist.Ks"], vr["tau1"]]) == [0.25, 0.1, 600.0, 3.0]
         fmu.enterEventMode()
         fmu.enterContinuousTimeMode()
         fmu.terminate()
@@ -225,6 +230,16 @@ def test_directional_and_adjoint_derivatives_match_finite_differences(fmu_paths,
     col = np.abs(fd).max(axis=0) + 1e-12
     assert (np.abs(forward - fd).max(axis=0) / col).max() < 2e-6
     assert (np.abs(adjoint - fd).max(axis=0) / col).max() < 2e-6
+    # a call for some unknowns and knowns after calls of the other kind: the same as on a fresh instance. CasADi
+    # left the sensitivities of the variables not asked for in its buffer, and the next call took them as seeds:
+    # d x / d dq[1] (0) came out as -4243.7 after one adjoint call, d x / d q[1] by the adjoint 10.8 for -0.286
+    i_x, j_q1, j_dq1 = unknowns.index("x"), knowns.index(plant.state_names[0]), knowns.index(plant.state_names[3])
+    with me_instance(fmu_paths["me"], START) as (fmu, vr):
+        for _ in range(2):
+            fmu.getAdjointDerivative(u_vr, k_vr, list(np.ones(len(unknowns))), len(knowns))
+            assert fmu.getDirectionalDerivative([vr["x"]], [vr[knowns[j_dq1]]], [1.0]) == [forward[i_x, j_dq1]]
+            fmu.getDirectionalDerivative(u_vr, k_vr, list(np.ones(len(knowns))))
+            assert fmu.getAdjointDerivative([vr["x"]], [vr[knowns[j_q1]]], [1.0], 1) == [adjoint[i_x, j_q1]]
 
 
 def test_binary_exports_only_the_fmi_functions(fmu_paths, tmp_path):

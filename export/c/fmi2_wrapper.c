@@ -219,6 +219,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     (void)stopTime;
     if (!check_instance(c, "fmi2SetupExperiment")) return fmi2Error;
     if (inst->mode != MODE_INSTANTIATED) return fail(inst, "fmi2SetupExperiment: only allowed after instantiation");
+    if (!isfinite(startTime)) return fail(inst, "fmi2SetupExperiment: startTime %g is not a finite number", startTime);
     inst->t_start = startTime;
     inst->t = startTime;
     return fmi2OK;
@@ -442,7 +443,10 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     if (!check_instance(c, "fmi2DoStep")) return fmi2Error;
     if (inst->type != fmi2CoSimulation) return fail(inst, "fmi2DoStep: a Model Exchange instance is not stepped");
     if (inst->mode != MODE_STEP) return fail(inst, "fmi2DoStep: only allowed after fmi2ExitInitializationMode and before fmi2Terminate");
-    if (!(H >= 0.0)) return fail(inst, "fmi2DoStep: communication step must be >= 0, got %g", H);
+    if (!(H >= 0.0) || !isfinite(H)) return fail(inst, "fmi2DoStep: communication step must be a finite number >= 0, got %g", H);
+    /* NaN passed the time check below (a comparison with NaN is false), and the FMU's time became NaN */
+    if (!isfinite(currentCommunicationPoint))
+        return fail(inst, "fmi2DoStep: currentCommunicationPoint %g is not a finite number", currentCommunicationPoint);
     /* a step from another time than where the last one ended (or the restored FMU state's) is a master's error:
        integrated as asked, it would shift the whole run in time (as the Reference-FMUs refuse it) */
     if (fabs(currentCommunicationPoint - inst->t) > 1e-9 * (1.0 + fabs(inst->t)))
