@@ -585,6 +585,17 @@ def repair_model_description(path: Path, plant) -> None:
     tree.write(str(path), xml_declaration=True, encoding="UTF-8", pretty_print=True)
 
 
+def repair_build_description(path: Path) -> None:
+    """sources/buildDescription.xml lists the source files an importer compiles (FMI 3.0 section 2.5.1): CasADi lists
+    its header among them, and a build that compiles each listed file (as the standard reads) failed at the link
+    ("LWR4PlusPitch_me.h.o: file not recognized"). The header stays in sources/, found beside the .c files."""
+    tree = etree.parse(str(path))
+    for el in tree.iter("SourceFile"):
+        if el.get("name", "").endswith(".h"):
+            el.getparent().remove(el)
+    tree.write(str(path), xml_declaration=True, encoding="UTF-8", pretty_print=True)
+
+
 def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
     """Export, compile and pack the FMI 3.0 ME FMU of `plant` to `fmu_path` (built inside `work_dir`)."""
     identifier = fmu_path.stem
@@ -605,6 +616,7 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
                 "compiler_options": {"flags": ["-O2", "-fvisibility=hidden"], "linker_flags": ["-lm", "-Wl,-Bsymbolic"]},
             })
             repair_model_description(work_dir / "modelDescription.xml", plant)
+            repair_build_description(work_dir / "buildDescription.xml")
             packed = dae.pack_fmu(files, {"path": str(Path(fmu_path).resolve())})
         except RuntimeError as exc:
             if isinstance(exc, ExportError):

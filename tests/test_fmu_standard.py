@@ -156,3 +156,29 @@ def test_rebuilt_from_its_sources_simulates_the_same(fmu_paths, plant, kind, tmp
     rebuilt = simulate_fmu(str(unzipped), **run)
     for n in plant.output_names:
         np.testing.assert_allclose(rebuilt[n], shipped[n], rtol=1e-9, atol=1e-12, err_msg=n)
+
+
+def test_the_source_files_its_build_description_lists_build_the_fmu(fmu_paths, tmp_path):
+    """FMI 3.0 section 2.5.1: buildDescription.xml lists the source files an importer compiles. CasADi listed its
+    header among them, and a build that compiles each listed file and links them failed ("LWR4PlusPitch_me.h.o:
+    file not recognized"). Built so, with fmpy's headers, the binary exports the FMI functions."""
+    import ctypes
+    import subprocess
+
+    import fmpy
+
+    with zipfile.ZipFile(fmu_paths["me"]) as zf:
+        zf.extractall(tmp_path)
+    sources = tmp_path / "sources"
+    listed = [el.get("name") for el in etree.parse(str(sources / "buildDescription.xml")).iter("SourceFile")]
+    assert listed and all(name.endswith(".c") for name in listed), listed
+    headers = Path(fmpy.__file__).parent / "c-code"
+    objects = []
+    for name in listed:
+        obj = tmp_path / f"{name}.o"
+        subprocess.run(["gcc", "-c", "-fPIC", "-O0", f"-I{sources}", f"-I{headers}", str(sources / name), "-o", str(obj)],
+                       check=True, capture_output=True)
+        objects.append(str(obj))
+    so = tmp_path / "rebuilt.so"
+    subprocess.run(["gcc", "-shared", *objects, "-o", str(so), "-lm"], check=True, capture_output=True)
+    assert hasattr(ctypes.CDLL(str(so)), "fmi3InstantiateModelExchange")
