@@ -7,6 +7,10 @@ resulting states and torques satisfy the plant's dynamics exactly (up to the
 integrator tolerance), so the co-simulation must reproduce them; the release is
 the last sample. Written in the planner's format (cosim/plan.py): plan.json +
 trajectory.csv at 1 kHz.
+
+Its limits (plan.json `limits`) are its own, not the LWR4+'s of planner/configs/lwr4plus.toml: velocities of 6, 6
+and 10 rad/s and torque rates ten times the config's, so that a swing that no planner shaped stays within them
+(the torque limits are the config's figures). A co-simulation checks a plan against the limits it states.
 """
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
   parameter Real b2(unit="N.m.s/rad", min=0) = 0.0 "A3 viscous friction";
   parameter Real fc1(unit="N.m", min=0) = 0.0 "A2 Coulomb friction";
   parameter Real fc2(unit="N.m", min=0) = 0.0 "A3 Coulomb friction";
-  parameter Real w_eps(unit="rad/s", min=1e-9) = 0.01 "velocity scale of the smooth Coulomb sign (positive: it divides)";
+  parameter Real w_eps(unit="rad/s", min=1e-9) = 0.01 "velocity scale of A2's and A3's smooth Coulomb sign (positive: it divides; A5's is wrist.w_eps)";
   ElasticJoint wrist(Ks = 700.0, J = 0.39) "compliant A5";
   input Real tau1(unit="N.m") "A2 motor torque";
   input Real tau2(unit="N.m") "A3 motor torque";
