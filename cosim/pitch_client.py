@@ -4,7 +4,7 @@ Discrete block, sample time h = 1 ms. Each tick it receives the robot's JointSta
 nothing, then it reuses the last one) and sends a JointCommand for the robot's
 joint-impedance law (cosim/impedance_controller.py):
 
-- rigid joint i:      q_ref = q_plan(t_k), k_i = 2000 N.m/rad, xi_i, and the feed-forward
+- rigid joint i:      q_ref = q_plan(t_k), k_i ([controller] stiffness, 2000 N.m/rad), xi_i, and the feed-forward
                       tau_add = tau_plan(t_k + lookahead) - G_i(q_msr) + d_i dq_plan(t_k),
                       so that the robot applies tau_plan + k (q_ref - q) + d (dq_ref - dq):
                       PD on the tracking error plus the planned torque. Without it (feedforward
