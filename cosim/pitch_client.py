@@ -23,8 +23,8 @@ braking segment (braking.csv: the arm at rest, planner/braking.py), or, without 
 then the hold is what the client commands after the throw, not a planned motion.
 
 The compliant joint in the hold after a planned braking (`hold_compliant`): with stiffness 0 and the static torque
-fed forward, its motor was under a constant torque, and the wrist drifted away from the hold (0.13 deg after 3 s,
-35 deg after 10 s on the default plan): a PD on the link angle alone cannot hold it either (through the spring
+fed forward, its motor was under a constant torque, and the wrist drifted away from the hold (0.20 deg after 3 s
+of hold, 39 deg 10 s after the release on the default plan): a PD on the link angle alone cannot hold it either (through the spring
 the closed loop J I/Ks s^4 + (J + I) s^2 + d s + k has no s^3 term). So the client holds the motor angle instead,
 told from the measured link angle and spring torque (FRI's measured joint torque), delta = q_msr + tau_msr / Ks:
                       tau_add += Ks (delta_hold - delta) - d (dq_msr + dtau_msr/dt / Ks),

@@ -124,8 +124,8 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
 def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fmu_paths):
     """PitchClient's motor hold: after the planned braking the compliant joint's motor is held where it came to
     rest (its angle told from the measured link angle and spring torque). In pure torque mode, as during the
-    pitch, the wrist drifted off the hold: 0.13 deg after 3 s and 35 deg after 10 s on the default plan. Both
-    loops (the compiled tick and the Python blocks) run the same law."""
+    pitch, the wrist drifted off the hold: 0.20 deg after 3 s of hold and 39 deg 10 s after the release on the
+    default plan. Both loops (the compiled tick and the Python blocks) run the same law."""
     runs = {}
     for loop, hold in (("auto", True), ("python", True), ("auto", False)):
         cfg = load_config(CONFIG)
