@@ -440,6 +440,15 @@ def _variable_kind(el) -> str:
     return "FMU_STATE" if causality == "local" and el.get("initial") == "exact" else "FMU_CALCULATED"
 
 
+# CasADi's wrapper defines its tables and evaluation functions with external linkage under the same names in every
+# FMU (evaluate, start, x_vr, var_offset, ...): two FMUs built from their sources into one program (the static
+# linking that FMI3_FUNCTION_PREFIX is for) collided at the link. The shipped binary hides them
+# (-fvisibility=hidden); made static, they are each FMU's own in any build.
+_FILE_LOCAL = re.compile(r"^(const size_t var_offset\[|casadi_real start\[|fmi3ValueReference \w+_vr\[|"
+                         r"int evaluate\w*\(casadi_fmi_memory\* m\) \{)", re.M)
+_FILE_LOCAL_COUNT = 14      # var_offset, start, 8 value-reference tables, evaluate{,_forward,_adjoint,_transition}
+
+
 def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> None:
     """Checks CasADi's generated wrapper lacks, so that the ME FMU refuses what the FMI 2.0 CS FMU refuses:
     - fmi3SetFloat64/GetFloat64: a value reference out of bounds (the value array is indexed without a check);
@@ -448,13 +457,14 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
       modelDescription.xml, i.e. the plant's Modelica declarations, by value reference);
     - fmi3InstantiateModelExchange: an instantiationToken other than the one this binary was built with;
     - the functions of _GUARDED: CasADi's definitions become static casadi_<name>, called by _GUARDS after their
-      checks (state machine, declared value references by kind, lengths)."""
+      checks (state machine, declared value references by kind, lengths);
+    - CasADi's tables and evaluation functions become static (_FILE_LOCAL)."""
     text = wrapper.read_text()
     anchors = (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _MEMORY_END, _KEEP_LOGGER, _TOKEN_CHECK, _OFFSETS, _END)
     found = [text.count(a) for a, _, _ in anchors]
     definitions = {name: re.compile(rf"^(?:FMI3_Export )?fmi3Status {name}\(", re.M) for name in _GUARDED}
-    found += [len(d.findall(text)) for d in definitions.values()]
-    expected = [n for _, n, _ in anchors] + [1] * len(definitions)
+    found += [len(d.findall(text)) for d in definitions.values()] + [len(_FILE_LOCAL.findall(text))]
+    expected = [n for _, n, _ in anchors] + [1] * len(definitions) + [_FILE_LOCAL_COUNT]
     not_provided = {mt.group(1) for mt in _NOT_PROVIDED.finditer(text)}
     accessors = {f"fmi3{op}{t}" for op in ("Get", "Set") for t in _OTHER_TYPES}
     found.append(len(accessors & not_provided))
@@ -494,6 +504,7 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
         text = text.replace(anchor, replacement)
     text = text.replace(_MEMORY_END[0], _HELPERS)
     text = text.replace(_OFFSETS[0], tables + _OFFSETS[0])
+    text = _FILE_LOCAL.sub(r"static \1", text)
     for name, definition in definitions.items():
         text = definition.sub(f"static fmi3Status casadi_{name}(", text)
     text = text.replace(_END[0], _GUARDS + _END[0])

@@ -182,3 +182,34 @@ def test_the_source_files_its_build_description_lists_build_the_fmu(fmu_paths, t
     so = tmp_path / "rebuilt.so"
     subprocess.run(["gcc", "-shared", *objects, "-o", str(so), "-lm"], check=True, capture_output=True)
     assert hasattr(ctypes.CDLL(str(so)), "fmi3InstantiateModelExchange")
+
+
+def test_two_fmus_built_from_their_sources_link_into_one_program(fmu_paths, build_model_fmus, tmp_path):
+    """Static linking, what FMI3_FUNCTION_PREFIX is for: the FMI 3.0 FMUs of two models, each compiled from its
+    sources/ with its own prefix, link into one shared object. CasADi's wrapper defined evaluate, start, x_vr,
+    var_offset, ... with external linkage in both ("multiple definition of `evaluate'")."""
+    import ctypes
+    import subprocess
+
+    import fmpy
+
+    headers = Path(fmpy.__file__).parent / "c-code"
+    objects, prefixes = [], []
+    for path in (fmu_paths["me"], build_model_fmus("LWRPitch.TwoLinkElasticElbow")["me"]):
+        unzipped = tmp_path / path.stem
+        with zipfile.ZipFile(path) as zf:
+            zf.extractall(unzipped)
+        sources = unzipped / "sources"
+        prefix = f"{path.stem}_"
+        prefixes.append(prefix)
+        for el in etree.parse(str(sources / "buildDescription.xml")).iter("SourceFile"):
+            obj = tmp_path / f"{path.stem}-{el.get('name')}.o"
+            subprocess.run(["gcc", "-c", "-fPIC", "-O0", f"-DFMI3_FUNCTION_PREFIX={prefix}", f"-I{sources}",
+                            f"-I{headers}", str(sources / el.get("name")), "-o", str(obj)], check=True,
+                           capture_output=True)
+            objects.append(str(obj))
+    so = tmp_path / "both.so"
+    link = subprocess.run(["gcc", "-shared", *objects, "-o", str(so), "-lm"], capture_output=True, text=True)
+    assert link.returncode == 0, link.stderr[-2000:]
+    lib = ctypes.CDLL(str(so))
+    assert all(hasattr(lib, f"{p}fmi3InstantiateModelExchange") for p in prefixes)
