@@ -305,8 +305,29 @@ FMI3_Export fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueRefe
 FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
     size_t nValueReferences, fmi3Float64 values[], size_t nValues) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
-  size_t n;
-  if (!m || !fmu_declared(m, "fmi3GetFloat64", valueReferences, nValueReferences, &n)) return fmi3Error;
+  size_t n, i;
+  fmi3Status status;
+  if (!m) return fmi3Error;
+  /* the independent variable time can always be read (FMI 3.0 section 2.4.7.4: set by startTime, fmi3SetTime);
+     CasADi's wrapper does not answer its value reference. One value reference at a time where it is asked for */
+  for (i = 0; i < nValueReferences && valueReferences && valueReferences[i] != FMU_TIME_VR; ++i) {}
+  if (i < nValueReferences) {
+    if (!fmu_count(m, "fmi3GetFloat64", "nValues", nValues, nValueReferences) || !values) return fmi3Error;
+    if (m->mode == FMU_INSTANTIATED) {
+      fmu_log_error(m, "fmi3GetFloat64: time is not set before fmi3EnterInitializationMode (its startTime)");
+      return fmi3Error;
+    }
+    for (i = 0; i < nValueReferences; ++i) {
+      if (valueReferences[i] == FMU_TIME_VR) {
+        values[i] = m->t;
+        continue;
+      }
+      status = fmi3GetFloat64(instance, &valueReferences[i], 1, &values[i], 1);
+      if (status != fmi3OK) return status;
+    }
+    return fmi3OK;
+  }
+  if (!fmu_declared(m, "fmi3GetFloat64", valueReferences, nValueReferences, &n)) return fmi3Error;
   if (!fmu_count(m, "fmi3GetFloat64", "nValues", nValues, n) || (n > 0 && !values)) return fmi3Error;
   return casadi_fmi3GetFloat64(instance, valueReferences, nValueReferences, values, nValues);
 }
@@ -449,7 +470,7 @@ _FILE_LOCAL = re.compile(r"^(const size_t var_offset\[|casadi_real start\[|fmi3V
 _FILE_LOCAL_COUNT = 14      # var_offset, start, 8 value-reference tables, evaluate{,_forward,_adjoint,_transition}
 
 
-def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> None:
+def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> int:
     """Checks CasADi's generated wrapper lacks, so that the ME FMU refuses what the FMI 2.0 CS FMU refuses:
     - fmi3SetFloat64/GetFloat64: a value reference out of bounds (the value array is indexed without a check);
     - fmi3SetFloat64: a non-finite value, or one outside the variable's declared min/max (a negative mass or
@@ -458,7 +479,9 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
     - fmi3InstantiateModelExchange: an instantiationToken other than the one this binary was built with;
     - the functions of _GUARDED: CasADi's definitions become static casadi_<name>, called by _GUARDS after their
       checks (state machine, declared value references by kind, lengths);
-    - CasADi's tables and evaluation functions become static (_FILE_LOCAL)."""
+    - CasADi's tables and evaluation functions become static (_FILE_LOCAL);
+    - fmi3GetFloat64 answers the independent variable time, under the value reference returned (CasADi declares it
+      with 4294967295 and refuses to read it)."""
     text = wrapper.read_text()
     anchors = (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _MEMORY_END, _KEEP_LOGGER, _TOKEN_CHECK, _OFFSETS, _END)
     found = [text.count(a) for a, _, _ in anchors]
@@ -495,6 +518,7 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
     tables = ("/* export/fmi3_me.py: declared range and name by value reference, the binary's instantiationToken */\n"
               "#include <math.h>\n#include <stdarg.h>\n#include <stdio.h>\n#include <string.h>\n"
               f"#define FMU_INSTANTIATION_TOKEN {_c_string(token)}\n"
+              f"#define FMU_TIME_VR {n}u\n"
               f"#define FMU_TOKEN_MISMATCH {_c_string(model_name + ': instantiationToken does not match this binary')}\n"
               + table("double", "var_min", bound("min", "-INFINITY")) + table("double", "var_max", bound("max", "INFINITY"))
               + table("char* const", "var_name", lambda el: _c_string(el.get("name")) if el is not None else '"?"')
@@ -510,9 +534,10 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> N
     text = text.replace(_END[0], _GUARDS + _END[0])
     text = _NOT_PROVIDED.sub(_not_provided, text)
     wrapper.write_text(text)
+    return n       # the value reference of the independent variable time (FMU_TIME_VR): the first past the table
 
 
-def repair_model_description(path: Path, plant) -> None:
+def repair_model_description(path: Path, plant, time_vr: int | None = None) -> None:
     """Make CasADi's modelDescription.xml standard FMI 3.0 (see module docstring)."""
     tree = etree.parse(str(path))
     root = tree.getroot()
@@ -539,6 +564,8 @@ def repair_model_description(path: Path, plant) -> None:
     if independent is not None:
         independent.set("unit", "s")
         independent.set("description", "simulation time")
+        if time_vr is not None:     # the one the patched fmi3GetFloat64 answers (_patch_wrapper)
+            independent.set("valueReference", str(time_vr))
     for v in plant.states:
         der = by_name.get(f"der({v.name})")
         if der is None:
@@ -616,7 +643,7 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
     with _cwd(work_dir):
         try:
             files = dae.export_fmu({"no_warning": True, "with_serialization": False})
-            _patch_wrapper(work_dir / f"{identifier}_wrap.c", work_dir / "modelDescription.xml", plant.name)
+            time_vr = _patch_wrapper(work_dir / f"{identifier}_wrap.c", work_dir / "modelDescription.xml", plant.name)
             files = dae.compile_fmu(files, {
                 "include_dirs": [str(FMPY_HEADERS)],
                 # only the FMI functions are exported (fmi3Functions.h gives them default visibility), and the
@@ -626,7 +653,7 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
                 # computed its own equations on this one's memory
                 "compiler_options": {"flags": ["-O2", "-fvisibility=hidden"], "linker_flags": ["-lm", "-Wl,-Bsymbolic"]},
             })
-            repair_model_description(work_dir / "modelDescription.xml", plant)
+            repair_model_description(work_dir / "modelDescription.xml", plant, time_vr)
             repair_build_description(work_dir / "buildDescription.xml")
             packed = dae.pack_fmu(files, {"path": str(Path(fmu_path).resolve())})
         except RuntimeError as exc:

@@ -279,3 +279,27 @@ def test_what_the_fmu_does_not_provide_is_an_error_not_fatal(fmu_paths, capsys):
         assert lib.fmi3GetFMUState(c, byref(state)) == 3  # canGetAndSetFMUState is not declared
         assert "fmi3GetFMUState: not provided by this FMU" in capsys.readouterr().out
         assert np.isfinite(fmu.getFloat64([vr["x"]])[0])  # the instance goes on
+
+
+def test_the_independent_variable_time_can_be_read(fmu_paths, capsys):
+    """FMI 3.0 section 2.4.7.4: the independent variable's value is startTime, then what fmi3SetTime set, and an
+    importer may read it by fmi3GetFloat64 (the Reference FMUs answer it). CasADi declared it with value reference
+    4294967295 and refused to read it; it is not set by fmi3SetFloat64."""
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_paths["me"]))
+    (time,) = [v for v in md.modelVariables if v.causality == "independent"]
+    assert time.name == "time" and time.valueReference < 2**32 - 1
+    with instantiated(fmu_paths["me"]) as (fmu, vr):
+        assert vr["time"] == time.valueReference
+        assert refused(lambda: fmu.getFloat64([vr["time"]]))     # not set before initialisation
+        assert "time is not set before fmi3EnterInitializationMode" in capsys.readouterr().out
+        fmu.enterInitializationMode(startTime=1.5)
+        assert fmu.getFloat64([vr["time"]]) == [1.5]
+        assert refused(lambda: fmu.setFloat64([vr["time"]], [2.0]))
+        fmu.exitInitializationMode()
+        fmu.enterContinuousTimeMode()
+        fmu.setTime(2.25)
+        x, q1 = fmu.getFloat64([vr["x"], vr["q[1]"]])
+        assert fmu.getFloat64([vr["x"], vr["time"], vr["q[1]"]]) == [x, 2.25, q1]      # among other variables
+        assert refused(lambda: fmu.getFloat64([vr["time"], 10_000]))                  # the others still checked
