@@ -168,11 +168,12 @@ def unplanned_stop_warning(metrics: dict) -> str | None:
     over = {k: v["count"] for k, v in after["limit_violations"].items() if v["count"]}
     if not over:
         return None
+    stopped = f"; the simulation stopped early: {after['stopped_early']}" if after.get("stopped_early") else ""
     return (f"the plan has no braking, and the client's stop after the release (its hold of the release pose, "
-            f"{after['simulated_s']:.3f} s simulated) exceeds the limits: "
+            f"{after['simulated_s']:.3f} s simulated{stopped}) exceeds the limits: "
             + ", ".join(f"{k} at {n} samples" for k, n in over.items())
             + " (report.md \"After the release\"). A real arm would make this stop: give it a plan with a braking "
-            "(plan.json braking.reason says why this one has none)")
+            "(the planner's plan.json braking.reason says why one has none)")
 
 
 @contextmanager

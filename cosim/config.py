@@ -115,11 +115,12 @@ def _number(path, where, key, v, lo=None, hi=None, integer=False, above=None):
 
 
 def _extra_time(path, v):
-    """[run] extra_time: seconds in [0, 10], or "braking" (through the plan's braking segment)."""
+    """[run] extra_time: seconds in [0, 10], or "braking" (through the plan's braking segment, or the stop of a plan
+    without one: CosimSession.time_after_release)."""
     if isinstance(v, str):
         if v != "braking":
             raise ConfigError(f'{path}: [run] extra_time must be a number of seconds in [0, 10] or "braking" (through '
-                              f"the plan's braking segment), got {v!r}")
+                              f"the plan's braking segment, or 0.5 s of the stop of a plan without one), got {v!r}")
         return v
     return float(_number(path, "run", "extra_time", v, 0.0, 10.0))
 

@@ -255,6 +255,9 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "payload": payload,
         # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
         # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
+        # the time after the release that the run was to simulate ([run] extra_time), and why it ended sooner (a
+        # diverged arm), also where not one tick after the release was simulated (after_release is None then)
+        "time_after_release_s": session.time_after_release(), "stopped_early": stopped_early,
         "braking": {"planned": plan.braking_end is not None, "end_s": plan.braking_end,
                     "reason": (plan.raw.get("braking") or {}).get("reason") if plan.braking_end is None else None},
         "after_release": None if after is None else {

@@ -51,13 +51,16 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     if after:   # [run] extra_time: the braking segment (or the hold) after the throw
         how = "planned braking to rest" if after.get("braking_planned") else "hold, no braking planned"
         rows.append(("after the release", f"{after['simulated_s']:.3f} s ({how}): " + ", ".join(
-            f"{k} {v['count']}" for k, v in after["limit_violations"].items())))
+            f"{k} {v['count']}" for k, v in after["limit_violations"].items())
+            + (f"; the simulation stopped early: {after['stopped_early']}" if after.get("stopped_early") else "")))
         if after.get("max_tracking_error_deg"):
             rows.append(("tracking after the release", ", ".join(
                 f"{k} {v:.3f} deg" for k, v in after["max_tracking_error_deg"].items())))
     elif not (m.get("braking") or {}).get("planned", True):     # a plan that ends at its release, run to it alone
-        rows.append(("after the release", "not simulated ([run] extra_time = 0), and the plan has no braking "
-                                          "(plan.json braking.reason)"))
+        why = ("[run] extra_time = 0" if not m.get("time_after_release_s") else
+               f"the simulation stopped early: {m['stopped_early']}" if m.get("stopped_early") else
+               "the run ended within one tick of the release")
+        rows.append(("after the release", f"not simulated ({why}), and the plan has no braking"))
     # over the whole run; with time after the release, how many of them before it (the span of "limit violations")
     split = "commands_lost_before_release" in m and (m["commands_lost_before_release"], m["status_lost_before_release"]) \
         != (m["commands_lost"], m["status_lost"])

@@ -684,8 +684,8 @@ class CosimSession:
         extra, plan = self.config.extra_time, self.plan
         if extra != "braking":
             return extra
-        if plan.braking_end is None:
-            return STOP_WITHOUT_BRAKING_S
+        if plan.braking_end is None:     # counted from the hold's start (t_e + 0.05 s with release = "theta")
+            return self.release_window_end() - plan.release_time + STOP_WITHOUT_BRAKING_S
         return plan.braking_end - plan.release_time + HOLD_AFTER_BRAKING_S
 
     def n_ticks(self) -> int:

@@ -25,8 +25,8 @@ variable's name through the importer's logger; fmi3InstantiateModelExchange
 refusing an instantiationToken other than its own (CasADi ignores it); and
 around its functions (`_GUARDS`) what a generic importer relies on and CasADi
 does not check: the FMI 3.0 state machine (each call in the states the
-standard allows, a state only settable before initialisation ends, a tunable
-parameter outside Continuous-Time Mode), value references that
+standard allows, FMI 3.0.2's: a state settable by fmi3SetFloat64 until
+termination, a tunable parameter outside Continuous-Time Mode), value references that
 modelDescription.xml declares (an output or a derivative cannot be set), the
 array lengths the importer passes (state vectors, values, seeds and
 sensitivities of the directional and adjoint derivatives), both flags of

@@ -1,5 +1,6 @@
-"""The planar chain's points from the plant's own outputs (eq. (15), Fig. 1): the one kinematics that the planner
-and the co-simulation share, with no link length, name or count typed anywhere.
+"""The planar chain's points from the plant's own outputs (eq. (15), Fig. 1), with no link length, name or count
+typed anywhere: the co-simulation's path variable and arm (cosim/plan.py ChainKinematics) and the planner's link
+angles. The planner builds its joint points by the same rule on its own symbols (planner/dynamics.py says why).
 
 Input: a `model.Plant` whose outputs include the ball holder's position `x`, `z` (eq. (15)).
 Outputs:
@@ -7,7 +8,7 @@ Outputs:
   positions are motor angles of elastic joints, which the kinematics do not see);
 - `tool_point(plant)`: CasADi Function (q, p) -> (x, z), q the link angles in that order, p the parameter vector;
 - `chain_points(plant)`: CasADi Function (q, p) -> 2 x (n + 1) points in the x-z plane, the joints 1..n and the
-  tool point, for the figures (Fig. 3) and the planner's floor clearance of every moving joint.
+  tool point (the co-simulation's figures, Fig. 3).
 
 Joint j is the centre of the circle that the tool point traces when q_j turns, i.e. the mean of the tool points at
 q_j and q_j + pi: this holds where q_j rotates the distal links about joint j (a chain of relative angles, as

@@ -190,6 +190,10 @@ def test_the_ball_flies_at_the_gravity_of_the_plan(synplan, fmu_paths, tmp_path)
     del raw["release"]["g"]
     (moved / "plan.json").write_text(json.dumps(raw))
     assert load_plan(moved, plant).g == pytest.approx(float(plant.parameter_vector({})[plant.parameter_names.index("g")]))
+    # the plant's g at the plan's parameters, not its default
+    raw["parameters"] = {**raw["parameters"], "g": 9.7}
+    (moved / "plan.json").write_text(json.dumps(raw))
+    assert load_plan(moved, plant).g == 9.7
     raw["release"]["g"] = -9.81
     (moved / "plan.json").write_text(json.dumps(raw))
     with pytest.raises(PlanMismatch, match=r"release.g must be > 0, got -9.81"):
@@ -320,6 +324,18 @@ def test_a_plan_without_a_braking_has_the_stop_after_its_release_simulated_and_r
     k = nominal.release["tick"] + 1
     assert np.array_equal(r.log.y[: k + 1], nominal.log.y[: k + 1])
     assert dict(summary_rows(nominal.metrics))["after the release"].startswith("not simulated ([run] extra_time = 0)")
+    # with release = "theta" the hold starts 0.05 s after t_e, and 0.5 s of it is simulated
+    s = _session(synplan, fmu_paths["cs"], extra_time="braking", release="theta")
+    assert s.time_after_release() == pytest.approx(s.release_window_end() - s.plan.release_time + STOP_WITHOUT_BRAKING_S)
+    assert s.release_window_end() - s.plan.release_time == pytest.approx(0.05)
+    s.close()
+    # a time after the release shorter than a tick simulates none of it, and the row says so, not extra_time = 0
+    s = _session(synplan, fmu_paths["cs"], extra_time=0.0004)
+    r = s.run()
+    s.close()
+    assert r.metrics["after_release"] is None and r.metrics["time_after_release_s"] == 0.0004
+    assert dict(summary_rows(r.metrics))["after the release"].startswith(
+        "not simulated (the run ended within one tick of the release)")
 
 
 def test_the_arm_leaving_its_range_after_the_release_ends_the_simulation_not_the_run(synplan, fmu_paths):
@@ -332,6 +348,12 @@ def test_the_arm_leaving_its_range_after_the_release_ends_the_simulation_not_the
     assert r.log.ticks < s.n_ticks() and "diverged" in a["stopped_early"] and len(r.t) == r.log.ticks + 1
     assert a["limit_violations"]["position"]["count"] > 0                # counted, in its own section
     assert np.isfinite(r.metrics["cosim_distance_m"])
+    # and said where its counts are: the summary row and the CLI's warning of the unplanned stop
+    from cosim.cli import unplanned_stop_warning
+    from cosim.report import summary_rows
+
+    assert f"the simulation stopped early: {a['stopped_early']}" in dict(summary_rows(r.metrics))["after the release"]
+    assert f"simulated; the simulation stopped early: {a['stopped_early']}" in unplanned_stop_warning(r.metrics)
     # the same divergence before the end of the release window is still a failed run (test_cosim_errors)
 
 

@@ -91,6 +91,28 @@ def test_newton_euler_matches_lagrange(name):
 
 
 @pytest.mark.parametrize("name", sorted(CHAINS))
+def test_the_chains_points_of_the_plants_outputs_are_its_joints(name):
+    """model/kinematics.py: the link angles are the positions x, z depend on (not the motor angle), and the joints
+    (the centre of the circle the tool point traces as q_j turns) are eq. (15)'s link ends, computed here from the
+    Modelica source's lengths and shoulder height, as the co-simulation's hand-written kinematics had it."""
+    from model.kinematics import chain_points, link_positions, tool_point
+
+    plant = load_plant(name)
+    par = {v.name: v.value for v in plant.parameters}
+    links = link_positions(plant)
+    n = len(links)
+    assert links == [f"q[{k}]" for k in range(1, n + 1)]
+    lengths = np.array([par[f"l[{k}]"] for k in range(1, n + 1)])
+    points, tool, p = chain_points(plant), tool_point(plant), plant.parameter_vector()
+    for q in np.random.default_rng(3).uniform(-2, 2, (20, n)):
+        phi = np.cumsum(q)
+        ends = np.column_stack([np.concatenate([[0.0], np.cumsum(lengths * np.cos(phi))]),
+                                par["z0"] + np.concatenate([[0.0], np.cumsum(lengths * np.sin(phi))])])
+        np.testing.assert_allclose(np.array(points(q, p)).T, ends, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.array(tool(q, p)).ravel(), ends[-1], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(CHAINS))
 def test_second_order_residual_is_consistent_with_ode(name):
     plant = load_plant(name)
     p = plant.parameter_vector()
