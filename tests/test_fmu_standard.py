@@ -213,3 +213,46 @@ def test_two_fmus_built_from_their_sources_link_into_one_program(fmu_paths, buil
     assert link.returncode == 0, link.stderr[-2000:]
     lib = ctypes.CDLL(str(so))
     assert all(hasattr(lib, f"{p}fmi3InstantiateModelExchange") for p in prefixes)
+
+
+def test_two_fmi2_fmus_built_from_their_sources_link_into_one_program(fmu_paths, build_model_fmus, tmp_path):
+    """The same for the FMI 2.0 FMUs, each compiled with its own FMI2_FUNCTION_PREFIX. fmpy's copy of
+    fmi2Functions.h ignores the prefix (its fmi2FullName adds none); the standard's definition is put back in a
+    copy here. The CasADi functions were fmu_step, fmu_eval and their helpers in every model ("multiple
+    definition of `fmu_step'"); they are the model's, <id>_step, ..."""
+    import ctypes
+    import shutil
+    import subprocess
+
+    import fmpy
+
+    headers = tmp_path / "headers"
+    shutil.copytree(Path(fmpy.__file__).parent / "c-code", headers)
+    fmi2 = headers / "fmi2Functions.h"
+    ignoring = "#define fmi2FullName(name) name"
+    assert ignoring in fmi2.read_text()
+    fmi2.write_text(fmi2.read_text().replace(ignoring, """#ifdef FMI2_FUNCTION_PREFIX
+#define fmi2Paste(a, b) a ## b
+#define fmi2PasteB(a, b) fmi2Paste(a, b)
+#define fmi2FullName(name) fmi2PasteB(FMI2_FUNCTION_PREFIX, name)
+#else
+#define fmi2FullName(name) name
+#endif"""))
+    objects, prefixes = [], []
+    for path in (fmu_paths["cs"], build_model_fmus("LWRPitch.TwoLinkElasticElbow")["cs"]):
+        unzipped = tmp_path / path.stem
+        with zipfile.ZipFile(path) as zf:
+            zf.extractall(unzipped)
+        prefix = f"{path.stem}_"
+        prefixes.append(prefix)
+        for source in sorted((unzipped / "sources").glob("*.c")):
+            obj = tmp_path / f"{path.stem}-{source.name}.o"
+            subprocess.run(["gcc", "-c", "-fPIC", "-O0", f"-DFMI2_FUNCTION_PREFIX={prefix}",
+                            f"-I{unzipped / 'sources'}", f"-I{headers}", str(source), "-o", str(obj)], check=True,
+                           capture_output=True)
+            objects.append(str(obj))
+    so = tmp_path / "both.so"
+    link = subprocess.run(["gcc", "-shared", *objects, "-o", str(so), "-lm"], capture_output=True, text=True)
+    assert link.returncode == 0, link.stderr[-2000:]
+    lib = ctypes.CDLL(str(so))
+    assert all(hasattr(lib, f"{p}fmi2Instantiate") and hasattr(lib, f"{p}fmi2DoStep") for p in prefixes)

@@ -8,10 +8,12 @@
  *   fmu_model.h   variable tables: FMU_NVAR real variables laid out by value
  *                 reference as [x | der(x) | u | p | h | y], with names,
  *                 kinds, start values and declared ranges (min/max),
- *                 FMU_GUID and the block offsets.
- *   fmu_casadi.h  CasADi C functions
+ *                 FMU_GUID and the block offsets; it includes <id>_casadi.h,
+ *                 the model's CasADi C functions, and names them for this file
  *                   fmu_step(x, u, p, h) -> x_next   one RK4 step of size h
  *                   fmu_eval(x, u, p)    -> (y, xdot) outputs and derivatives
+ *                 (their own names are the model's: <id>_step, <id>_eval, so that
+ *                 FMUs of two models link into one program)
  * Behaviour, Co-Simulation (fmi2Instantiate with fmi2CoSimulation):
  *   fmi2DoStep(t, H), t the FMU's current time (fmi2Error otherwise), takes floor(H/h) internal RK4 steps of size h (h is the
  *   tunable parameter at FMU_VR_H) plus one shorter step for the remainder, so
@@ -43,8 +45,7 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
-#include "fmu_casadi.h"
-#include "fmu_model.h"
+#include "fmu_model.h"   /* the model's tables, and its CasADi functions (<id>_casadi.h) as fmu_step, fmu_eval */
 
 /* MODE_STEP: Co-Simulation after initialisation; MODE_EVENT and MODE_CONTINUOUS: Model Exchange's Event and
    Continuous-Time Modes */
