@@ -55,6 +55,16 @@ def test_fmu_state_save_restore_and_serialize(fmu_paths, plant):
         fmu.setFMUstate(restored)
         fmu.doStep(5e-3, 7e-3)
         assert np.array_equal(states(fmu, vr, plant), after)
+        # the same state serializes to the same bytes, padding included (4 bytes were left as the buffer held them):
+        # back at blob's state, taken into the buffer of `saved` overwritten with 0xFF first
+        import ctypes
+
+        fmu.setFMUstate(restored)
+        size = ctypes.c_size_t()
+        assert fmu.fmi2SerializedFMUstateSize(fmu.component, saved, ctypes.byref(size)) == 0
+        ctypes.memset(saved.value, 0xFF, size.value)
+        assert fmu.fmi2GetFMUstate(fmu.component, ctypes.byref(saved)) == 0
+        assert bytes(fmu.serializeFMUstate(saved)) == bytes(blob)
         fmu.freeFMUstate(saved)
         fmu.freeFMUstate(restored)
 

@@ -353,6 +353,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     if (!check_instance(c, "fmi2GetFMUstate") || !FMUstate) return fmi2Error;
     s = (SavedState *)(*FMUstate ? *FMUstate : malloc(sizeof(SavedState)));
     if (!s) return fmi2Error;
+    memset(s, 0, sizeof *s);   /* the padding too: the same state serializes to the same bytes */
     s->magic = STATE_MAGIC;
     s->type = inst->type;
     s->t = inst->t;
