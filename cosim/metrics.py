@@ -253,13 +253,13 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         # the ball's mass in the plant, set to 0 at the release (cosim/payload_release.py); None: the plan names no
         # payload, or [run] release_payload = false (the plant keeps it)
         "payload": payload,
-        # None without [run] extra_time; else the hold after the release window (PitchClient.reference)
-        # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
         # the time after the release that the run was to simulate ([run] extra_time), and why it ended sooner (a
         # diverged arm), also where not one tick after the release was simulated (after_release is None then)
         "time_after_release_s": session.time_after_release(), "stopped_early": stopped_early,
+        # the plan's braking segment after the release (braking.csv), or why it has none (plan.json braking.reason)
         "braking": {"planned": plan.braking_end is not None, "end_s": plan.braking_end,
                     "reason": (plan.raw.get("braking") or {}).get("reason") if plan.braking_end is None else None},
+        # None without time simulated after the release; else the braking and the hold (PitchClient.reference)
         "after_release": None if after is None else {
             "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.hold_after(),
             "braking_planned": session.plan.braking_end is not None,

@@ -547,6 +547,8 @@ class ChainKinematics:
     def tool(self, q: np.ndarray) -> np.ndarray:
         """(N, 2): x, z of the ball holder at each row of q (eq. (15))."""
         q = np.atleast_2d(np.asarray(q, dtype=float))
+        if q.shape[0] == 1:     # once per tick with [run] release = "theta" (payload_release.py): no map to build
+            return np.array(self._tool(q[0], self._p)).T
         return np.array(self._tool.map(q.shape[0])(q.T, self._p)).T
 
     def theta(self, q: np.ndarray, psi: float) -> np.ndarray:
