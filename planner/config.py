@@ -303,13 +303,16 @@ def unit_warnings(cfg: PlannerConfig) -> list[str]:
     then at most 12.6 deg wide, the velocities at most 6.3 deg/s). Planned as they are, they gave an error of the
     acos guard of eq. (16), or a plan at 2 deg/s that looked fine; a warning, since such limits can be meant."""
     lim, two_pi = cfg.limits, 2 * math.pi
-    deg = lambda xs: [round(math.degrees(x), 6) for x in xs]    # noqa: E731 - the file's own numbers
     fields = (("q_min_deg and q_max_deg", lim.q_min + lim.q_max, "deg"), ("qd_max_deg_s", lim.qd_max, "deg/s"),
               ("motor_q_min_deg and motor_q_max_deg", [lim.motor_q_min, lim.motor_q_max], "deg"),
               ("motor_qd_max_deg_s", [lim.motor_qd_max], "deg/s"))
-    return [f"{cfg.source} [limits] {name} {deg(values)}: every entry is within 2 pi ({two_pi:.2f}), as if in "
-            f"radians; these fields are in {unit}" for name, values, unit in fields
-            if all(abs(math.degrees(x)) < two_pi for x in values)]
+    notes = []
+    for name, radians, unit in fields:
+        written = [round(math.degrees(x), 6) for x in radians]      # the file's own numbers
+        if all(abs(x) < two_pi for x in written):
+            notes.append(f"{cfg.source} [limits] {name} {written}: every entry is within 2 pi ({two_pi:.2f}), as if "
+                         f"in radians; these fields are in {unit}")
+    return notes
 
 
 def _limits(lim: dict, where: str) -> Limits:
