@@ -188,31 +188,39 @@ def test_two_fmus_built_from_their_sources_link_into_one_program(fmu_paths, buil
     """Static linking, what FMI3_FUNCTION_PREFIX is for: the FMI 3.0 FMUs of two models, each compiled from its
     sources/ with its own prefix, link into one shared object. CasADi's wrapper defined evaluate, start, x_vr,
     var_offset, ... with external linkage in both ("multiple definition of `evaluate'")."""
+    import fmpy
+
+    lib, prefixes = _linked_with_prefixes((fmu_paths["me"], build_model_fmus("LWRPitch.TwoLinkElasticElbow")["me"]),
+                                          tmp_path, Path(fmpy.__file__).parent / "c-code", "FMI3_FUNCTION_PREFIX")
+    assert all(hasattr(lib, f"{p}fmi3InstantiateModelExchange") for p in prefixes)
+
+
+def _linked_with_prefixes(fmus, tmp_path: Path, headers: Path, prefix_macro: str):
+    """Each FMU compiled from its sources/ (those its buildDescription.xml lists, or every .c) with `prefix_macro`
+    its own prefix, <file stem>_, and all linked into one shared object: (the loaded object, the prefixes)."""
     import ctypes
     import subprocess
 
-    import fmpy
-
-    headers = Path(fmpy.__file__).parent / "c-code"
     objects, prefixes = [], []
-    for path in (fmu_paths["me"], build_model_fmus("LWRPitch.TwoLinkElasticElbow")["me"]):
+    for path in fmus:
         unzipped = tmp_path / path.stem
         with zipfile.ZipFile(path) as zf:
             zf.extractall(unzipped)
         sources = unzipped / "sources"
+        description = sources / "buildDescription.xml"
+        names = ([el.get("name") for el in etree.parse(str(description)).iter("SourceFile")] if description.is_file()
+                 else sorted(p.name for p in sources.glob("*.c")))
         prefix = f"{path.stem}_"
         prefixes.append(prefix)
-        for el in etree.parse(str(sources / "buildDescription.xml")).iter("SourceFile"):
-            obj = tmp_path / f"{path.stem}-{el.get('name')}.o"
-            subprocess.run(["gcc", "-c", "-fPIC", "-O0", f"-DFMI3_FUNCTION_PREFIX={prefix}", f"-I{sources}",
-                            f"-I{headers}", str(sources / el.get("name")), "-o", str(obj)], check=True,
-                           capture_output=True)
+        for name in names:
+            obj = tmp_path / f"{path.stem}-{name}.o"
+            subprocess.run(["gcc", "-c", "-fPIC", "-O0", f"-D{prefix_macro}={prefix}", f"-I{sources}", f"-I{headers}",
+                            str(sources / name), "-o", str(obj)], check=True, capture_output=True)
             objects.append(str(obj))
     so = tmp_path / "both.so"
     link = subprocess.run(["gcc", "-shared", *objects, "-o", str(so), "-lm"], capture_output=True, text=True)
     assert link.returncode == 0, link.stderr[-2000:]
-    lib = ctypes.CDLL(str(so))
-    assert all(hasattr(lib, f"{p}fmi3InstantiateModelExchange") for p in prefixes)
+    return ctypes.CDLL(str(so)), prefixes
 
 
 def test_two_fmi2_fmus_built_from_their_sources_link_into_one_program(fmu_paths, build_model_fmus, tmp_path):
@@ -220,9 +228,7 @@ def test_two_fmi2_fmus_built_from_their_sources_link_into_one_program(fmu_paths,
     fmi2Functions.h ignores the prefix (its fmi2FullName adds none); the standard's definition is put back in a
     copy here. The CasADi functions were fmu_step, fmu_eval and their helpers in every model ("multiple
     definition of `fmu_step'"); they are the model's, <id>_step, ..."""
-    import ctypes
     import shutil
-    import subprocess
 
     import fmpy
 
@@ -238,21 +244,6 @@ def test_two_fmi2_fmus_built_from_their_sources_link_into_one_program(fmu_paths,
 #else
 #define fmi2FullName(name) name
 #endif"""))
-    objects, prefixes = [], []
-    for path in (fmu_paths["cs"], build_model_fmus("LWRPitch.TwoLinkElasticElbow")["cs"]):
-        unzipped = tmp_path / path.stem
-        with zipfile.ZipFile(path) as zf:
-            zf.extractall(unzipped)
-        prefix = f"{path.stem}_"
-        prefixes.append(prefix)
-        for source in sorted((unzipped / "sources").glob("*.c")):
-            obj = tmp_path / f"{path.stem}-{source.name}.o"
-            subprocess.run(["gcc", "-c", "-fPIC", "-O0", f"-DFMI2_FUNCTION_PREFIX={prefix}",
-                            f"-I{unzipped / 'sources'}", f"-I{headers}", str(source), "-o", str(obj)], check=True,
-                           capture_output=True)
-            objects.append(str(obj))
-    so = tmp_path / "both.so"
-    link = subprocess.run(["gcc", "-shared", *objects, "-o", str(so), "-lm"], capture_output=True, text=True)
-    assert link.returncode == 0, link.stderr[-2000:]
-    lib = ctypes.CDLL(str(so))
+    lib, prefixes = _linked_with_prefixes((fmu_paths["cs"], build_model_fmus("LWRPitch.TwoLinkElasticElbow")["cs"]),
+                                          tmp_path, headers, "FMI2_FUNCTION_PREFIX")
     assert all(hasattr(lib, f"{p}fmi2Instantiate") and hasattr(lib, f"{p}fmi2DoStep") for p in prefixes)
