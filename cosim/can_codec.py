@@ -4,9 +4,12 @@ The frames are defined once, in `cosim/bus.dbc`; this module only maps the
 fields of the transport messages (cosim/transport.py) to the DBC signals and
 adds end-to-end protection:
 
-- byte 0 of every frame is an AUTOSAR E2E profile-2 CRC-8 (CRC-8H2F, the CRC of
-  `cantools.autosar.compute_profile2_crc`) over bytes 1..end and a data ID (the
-  low byte of the frame ID), so a corrupted frame is detected. The CRC is taken
+- byte 0 of every frame is a CRC-8 of AUTOSAR E2E profile 2's kind (CRC-8H2F, the
+  CRC of `cantools.autosar.compute_profile2_crc` given one data ID) over bytes
+  1..end and a data ID, the low byte of the frame ID, so a corrupted frame is
+  detected. It is not profile 2 itself: that takes the data ID from a list of 16
+  indexed by a 4-bit counter, where this counter has 8 bits and the data ID is
+  fixed (0x101 and 0x701 share theirs); a profile-2 receiver would refuse these frames. The CRC is taken
   from a 256-entry table built once by `crccheck` (cantools' own CRC backend),
   because crccheck's bitwise loop costs ~15 us per frame, more than the cantools
   encoding itself; tests check it against `compute_profile2_crc`;
@@ -71,7 +74,8 @@ _CRC_XOR_OUT = crccheck.crc.Crc8Autosar._xor_output
 
 
 def e2e_crc(payload: bytes, data_id: int) -> int:
-    """AUTOSAR E2E profile-2 CRC of a payload (byte 0 excluded): equals cantools.autosar.compute_profile2_crc."""
+    """The profile-2 CRC of a payload (byte 0 excluded) with one data ID: equals cantools.autosar.compute_profile2_crc
+    given that data ID as an integer."""
     reg = _CRC_INIT
     for b in payload[1:]:
         reg = _CRC_TABLE[reg ^ b]

@@ -4,8 +4,14 @@
 plant status it hands the controller the status frames recorded in a BLF/ASC
 log (read with python-can's readers) at the same co-simulation time, through
 the same receiver logic as the live run (cosim/can_bus.FrameReceiver): the
-controller sees exactly the messages, holds and rejections it saw when the log
-was recorded. The commands the controller now computes are encoded with the
+controller sees the messages, holds and rejections of the bus that it saw when
+the log was recorded. A scenario's loss rates act after the bus
+(cosim/packet_loss.py), so they are not in the log: replay under the scenario the
+log was recorded with, whose seed draws them again (its bus_faults are in the log
+and are not injected again; the master drops them, and a [bus] table's recording
+settings, for a replay). The log's time stamps are the run's, from 0, as --can-log
+writes them: a log of another time origin (a hardware logger's epoch time) finds
+no frame at the run's ticks. The commands the controller now computes are encoded with the
 same DBC codec and compared byte for byte with the recorded command frames:
 
 - a recorded frame with the current tick's counter is compared with this tick's
@@ -15,8 +21,11 @@ same DBC codec and compared byte for byte with the recorded command frames:
   is counted as `frames_uncomparable`; frames the recording lost are absent.
 
 stats(): frames_compared, frames_matched, frames_mismatched, frames_uncomparable,
-ticks_without_log, plus the controller-side receiver counters; `mismatches`
-lists (tick, frame name, recorded hex, replayed hex) of the first 20 mismatches.
+ticks_without_log, frames_after_the_run (the log's command frames later than the
+last tick replayed: the log is of a longer run, and those were not checked), plus
+the controller-side receiver counters; `mismatches` lists (tick, frame name,
+recorded hex, replayed hex) of the first 20 mismatches. `unchecked()` says what a
+replay that found no difference did not check (nothing compared, frames after the run).
 exchange_command returns the live command, so the master's plant keeps running.
 
 `replay_controller(log, step, n_joints)` drives a controller function without a
@@ -62,6 +71,7 @@ class ReplayTransport:
         self._replayed: dict[tuple[int, int], bytes] = {}  # (frame id, counter) -> replayed payload
         self.c = dict(frames_compared=0, frames_matched=0, frames_mismatched=0, frames_uncomparable=0, ticks_without_log=0)
         self.mismatches: list[tuple[int, str, str, str]] = []
+        self._last_t = None     # the time of the last tick whose commands were replayed
 
     def _at(self, t: float) -> list[can.Message]:
         lo = bisect.bisect_left(self._times, t - TIME_TOLERANCE_S)
@@ -79,6 +89,7 @@ class ReplayTransport:
         return self.status_rx.end()
 
     def exchange_command(self, tick: int, t: float, command: JointCommand) -> JointCommand | None:
+        self._last_t = t
         counter = tick & 0xFF
         for frame in self.codec.encode_command(command, tick, t):
             self._replayed[(frame.arbitration_id, counter)] = bytes(frame.data)
@@ -101,8 +112,28 @@ class ReplayTransport:
                     self.mismatches.append((tick, name, bytes(frame.data).hex(), replayed.hex() if replayed else "-"))
         return command
 
+    def frames_after_the_run(self) -> int:
+        """The log's command frames later than the last tick replayed (all of them before any tick)."""
+        after = float("-inf") if self._last_t is None else self._last_t + TIME_TOLERANCE_S
+        return sum(1 for f in self.frames if f.arbitration_id in self._command_ids and f.timestamp > after)
+
+    def unchecked(self) -> str | None:
+        """Why a replay without a mismatch checked less than its log: no command frame compared (a log without
+        them, or with every one corrupted), or command frames after the run's end. None if it checked them all."""
+        reasons = []
+        if self.c["frames_compared"] == 0:
+            reasons.append(f"no command frame of the log was compared ({self.c['frames_uncomparable']} failed their "
+                           "CRC)")
+        after = self.frames_after_the_run()
+        if after:
+            reasons.append(f"{after} command frames of the log come after the run's last tick (a log of a longer "
+                           "run?)")
+        return "; ".join(reasons) or None
+
     def stats(self) -> dict:
         out = dict(self.c)
+        out["frames_after_the_run"] = self.frames_after_the_run()
+        out["unchecked"] = self.unchecked()
         for key, v in self.status_rx.c.items():
             out[key] = v
         out["status_held"] = out.pop("messages_held")

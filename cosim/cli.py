@@ -156,6 +156,11 @@ def _run(args) -> int:
               f"{ts['ticks_without_log']} ticks have no logged traffic (metrics.json transport_stats."
               "first_mismatches)", file=sys.stderr)
         return 4
+    if ts.get("unchecked"):
+        # nor is a replay that compared nothing, or only part of its log, a pass (it had exited 0)
+        print(f"cosim: the replay did not check the whole log: {ts['unchecked']} (metrics.json transport_stats)",
+              file=sys.stderr)
+        return 4
     return 0
 
 
@@ -180,9 +185,16 @@ def unplanned_stop_warning(metrics: dict) -> str | None:
 def _earlier_bus_log_kept(log: Path | None):
     """The bus log as it was before the run, put back if the command ends by an exception after the run wrote it
     (the transport writes its log when the loop ends, the run folder comes after the metrics and figures: a
-    Ctrl-C between them left a new log beside the earlier results it did not belong to)."""
+    Ctrl-C between them left a new log beside the earlier results it did not belong to), or none if there was
+    none (a Ctrl-C there left the new log although the CLI said nothing was written)."""
     if log is None or not log.is_file():
-        yield
+        # no earlier log: one the run wrote is removed if the command then fails (it would stand beside no results)
+        try:
+            yield
+        except BaseException:
+            if log is not None:
+                log.unlink(missing_ok=True)
+            raise
         return
     backup = log.with_name(f".{log.name}.before-run")
     shutil.copy2(log, backup)

@@ -72,7 +72,12 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     if "frames_compared" in ts:     # a replay: how the replayed controller's commands compare with the log's
         rows.append(("replay of the log", f"{ts['frames_compared']} command frames compared, {ts['frames_mismatched']} "
                                           f"differ, {ts['frames_uncomparable']} uncomparable, "
-                                          f"{ts['ticks_without_log']} ticks without a log"))
+                                          f"{ts['ticks_without_log']} ticks without a log"
+                                          + (f"; not checked: {ts['unchecked']}" if ts.get("unchecked") else "")))
+        # what the other rows are of: the controller saw the log's status, the plant took its live commands
+        rows.append(("replay's other figures", "of this run's plant under the commands the replayed controller "
+                                               "computed from the log's status: neither the recorded run nor a "
+                                               "co-simulation of its own"))
     rows.append(("real-time factor", f"{m['realtime_factor']:.1f} x" if m["realtime_factor"] else "n/a"))
     return rows
 

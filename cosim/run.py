@@ -731,9 +731,15 @@ class CosimSession:
 
             inner = DirectTransport()
         else:
-            from .can_bus import TransportConfigError, make_transport
+            from .can_bus import TransportConfigError, make_transport, parse_spec
 
             faults = sc.bus_faults if (sc.bus_faults and (cfg.transport != "none" or cfg.bus)) else None
+            if parse_spec(spec)["kind"] == "replay":
+                # the settings the log was recorded with, which a replay was refused under: the scenario's bus
+                # faults are in the log already, and a [bus] table's log, interface and timing are the recording's
+                faults = None
+                if isinstance(spec, dict):
+                    spec = {k: v for k, v in spec.items() if k in ("kind", "replay", "dbc")}
             try:
                 inner = make_transport(spec, self.n, faults=faults, log_path=log_path)
             except TransportConfigError:

@@ -188,7 +188,7 @@ def test_master_cli_runs_over_the_virtual_bus(fmu_paths, tmp_path):
     assert m["transport"] == "virtual" and m["transport_stats"]["frames_received"] > 0
 
 
-def test_master_cli_logs_bus_traffic_and_refuses_a_log_without_a_bus(fmu_paths, tmp_path):
+def test_master_cli_logs_bus_traffic_and_refuses_a_log_without_a_bus(fmu_paths, tmp_path, capsys):
     import can
 
     from cosim.cli import main
@@ -217,6 +217,28 @@ def test_master_cli_logs_bus_traffic_and_refuses_a_log_without_a_bus(fmu_paths, 
     m = json.loads((tmp_path / "replay2" / "metrics.json").read_text())["transport_stats"]
     assert m["frames_mismatched"] > 0 and len(m["first_mismatches"]) == min(20, m["frames_mismatched"])
     assert "replay of the log" in (tmp_path / "replay2" / "report.md").read_text()
+    # a replay that checks less than its log is no pass (both had exited 0): a log without its command frames,
+    # and the log of a longer run, of which the frames after this run's end were never compared
+    command_ids = set(JointFrameCodec(3).command_ids)
+    bare = tmp_path / "no_commands.asc"
+    with can.ASCWriter(str(bare)) as writer:
+        for frame in frames:
+            if frame.arbitration_id not in command_ids:
+                writer.on_message_received(frame)
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "replay3"), "--transport", f"replay:{bare}"]) == 4
+    assert "the replay did not check the whole log: no command frame of the log was compared" in capsys.readouterr().err
+    longer = tmp_path / "longer.toml"
+    longer.write_text(CONFIG.read_text().replace('extra_time = "braking"', "extra_time = 1.0", 1))
+    long_log = tmp_path / "longer.asc"
+    assert main(["--config", str(longer)] + args[2:] + ["--out", str(tmp_path / "long"), "--transport", "virtual",
+                                                        "--can-log", str(long_log)]) == 0
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "replay4"), "--transport", f"replay:{long_log}"]) == 4
+    err = capsys.readouterr().err
+    assert "command frames of the log come after the run's last tick" in err, err
+    unchecked = json.loads((tmp_path / "replay4" / "metrics.json").read_text())["transport_stats"]
+    assert unchecked["frames_mismatched"] == 0 and unchecked["frames_after_the_run"] > 0
 
 
 @pytest.mark.parametrize("suffix", [".blf", ".asc"])
@@ -252,3 +274,31 @@ def test_an_interrupt_after_the_run_puts_the_earlier_bus_log_back(fmu_paths, tmp
     assert main(args + ["--scenario", "realistic"]) == 130
     assert (tmp_path / "can.blf").read_bytes() == earlier
     assert sorted(p.name for p in tmp_path.iterdir()) == ["can.blf", "run"]
+    # without an earlier log the new one is removed: the CLI says nothing was written, and it had stayed
+    fresh = [a if a != str(tmp_path / "can.blf") else str(tmp_path / "new.blf") for a in args]
+    assert main(fresh + ["--scenario", "realistic"]) == 130
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["can.blf", "run"]
+
+
+def test_a_log_replays_under_the_scenario_and_bus_table_it_was_recorded_with(fmu_paths, tmp_path, capsys):
+    """A replay was refused under the recording's own settings: a scenario's bus_faults ("settings ['faults'] do
+    not apply to a replay") and a [bus] table's log and timing. The faults are in the log; the scenario's loss
+    rates act after the bus (cosim/packet_loss.py) and are drawn again with its seed, so the same scenario replays
+    the log without a difference."""
+    from cosim.cli import main
+
+    recorded = tmp_path / "faulted.toml"
+    recorded.write_text(CONFIG.read_text() + '\n[scenarios.faulted]\ndescription = "bus faults and lost status"\n'
+                        "seed = 5\nstatus_loss_rate = 0.02\ncommand_loss_rate = 0.01\n"
+                        "bus_faults = { drop_rate = 0.01, delay_rate = 0.01, delay_ticks = 1, corrupt_rate = 0.01, "
+                        "seed = 2 }\n\n[bus]\nkind = \"virtual\"\nheartbeat_period = 20\n")
+    args = ["--config", str(recorded), "--plan", str(synthetic_plan_dir()), "--fmu", str(fmu_paths["cs"]), "--quiet",
+            "--scenario", "faulted"]
+    log = tmp_path / "faulted.blf"
+    assert main(args + ["--out", str(tmp_path / "run"), "--can-log", str(log)]) == 0
+    faults = json.loads((tmp_path / "run" / "metrics.json").read_text())["transport_stats"]
+    assert faults["injected_dropped"] > 0 and faults["frames_rejected"] > 0 and faults["scenario_status_dropped"] > 0
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "replay"), "--transport", f"replay:{log}"]) == 0, capsys.readouterr().err
+    m = json.loads((tmp_path / "replay" / "metrics.json").read_text())["transport_stats"]
+    assert m["frames_compared"] > 0 and m["frames_mismatched"] == 0 and m["unchecked"] is None
