@@ -188,7 +188,9 @@ class CanTransport:
         self.interface = interface
         self.channel = channel if channel is not None else (f"cosim-{uuid.uuid4().hex[:8]}" if interface == "virtual" else None)
         if self.channel is None:
-            raise TransportConfigError(f"transport '{interface}': a channel is required (e.g. '{interface}:vcan0')")
+            # an example of the interface's own kind of channel (udp_multicast's is an IP multicast group)
+            example = CHANNEL_EXAMPLES.get(interface, "vcan0")
+            raise TransportConfigError(f"transport '{interface}': a channel is required (e.g. '{interface}:{example}')")
         self.virtual = interface == "virtual"
         self.rx_timeout_s = 0.0 if self.virtual else float(DEFAULT_RX_TIMEOUT_S if rx_timeout_s is None else rx_timeout_s)
         self.heartbeat_period = heartbeat_period
@@ -350,6 +352,9 @@ def _split_faults(faults: dict | None) -> tuple[FaultInjector, FaultInjector]:
         raise TransportConfigError(str(exc)) from None
 
 
+# python-can's own defaults or usual names (udp_multicast: UdpMulticastBus.DEFAULT_GROUP_IPv4)
+CHANNEL_EXAMPLES = {"udp_multicast": "239.74.163.2", "pcan": "PCAN_USBBUS1", "kvaser": "0", "ixxat": "0",
+                    "vector": "0", "slcan": "/dev/ttyACM0", "serial": "/dev/ttyUSB0"}
 SPEC_KEYS = {"kind", "interface", "channel", "log", "faults", "heartbeat_period", "rx_timeout_s", "bus_kwargs", "replay", "dbc"}
 
 

@@ -365,3 +365,15 @@ def test_vcan0_socketcan_loop():
         s = tr.stats()
     assert s["frames_lost"] == s["injected_dropped"] and s["frames_rejected"] == 0
     assert s["frames_received"] == 2 * N * 300 - s["injected_dropped"]
+
+
+def test_a_missing_channel_is_asked_for_with_an_example_of_the_interfaces_own_kind():
+    # udp_multicast was given 'udp_multicast:vcan0' as its example, no multicast group
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    from cosim.can_bus import TransportConfigError, make_transport
+
+    with pytest.raises(TransportConfigError, match=f"e.g. 'udp_multicast:{UdpMulticastBus.DEFAULT_GROUP_IPv4}'"):
+        make_transport("udp_multicast", 3)
+    with pytest.raises(TransportConfigError, match="e.g. 'socketcan:vcan0'"):
+        make_transport("socketcan", 3)
