@@ -18,7 +18,8 @@ adds end-to-end protection:
 
 Signals are encoded with `Message.encode(..., strict=False)` after clipping each
 value to the signal's [minimum, maximum] from the DBC (a drive saturates, it does
-not refuse); every clipped value is counted in `signals_clipped`.
+not refuse); a NaN, for which no safe value exists, is sent as 0; every clipped or
+NaN value is counted in `signals_clipped` (metrics.json transport_stats).
 
 Inputs/outputs:
     encode_status(status, counter, t)   -> list[can.Message]   (n_joints frames)
