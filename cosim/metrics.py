@@ -292,6 +292,12 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "commands_lost_before_release": int(log.command_lost[:k_rel].sum()),
         "status_lost_before_release": int(log.status_lost[:k_rel].sum()),
         "plant_parameters": plant_parameters,
+        # what the scenario changed of the plant the plan was made for (friction, mismatch, parameters): plan's and
+        # run's value; the plant record's "matches" is of the plan and the FMU against the source, not of this
+        "plant_changed_by_scenario": {
+            k: [float(planned), float(plant_parameters[k])] for k in sorted(plant_parameters)
+            for planned in [plan.parameters.get(k, session.parameter_defaults.get(k, float("nan")))]
+            if not float(plant_parameters[k]) == float(planned)},
         "controller": {k: v for k, v in cfg.controller.items()},
         "elastic_joints": [j + 1 for j in session.elastic_joints],
         "plan_model": plan.model,

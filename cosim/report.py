@@ -4,9 +4,46 @@ from __future__ import annotations
 import math
 
 
+# what the "checks" row holds a run to: the landing within 1 % of the planned distance (the planner's own target,
+# issue 3), no limit exceeded at any tick, before the release or after it, and every joint and motor within 1 deg
+# of its reference (the nominal run: 0.005 deg before the release, 0.014 deg after it)
+DISTANCE_CHECK_REL = 0.01
+TRACKING_CHECK_DEG = 1.0
+
+
+def checks(m: dict) -> list[str]:
+    """The checks a run failed, in words (empty: it passed them all): the go/no-go summary of report.md."""
+    failed = []
+    if abs(m["distance_error_rel"]) > DISTANCE_CHECK_REL:
+        failed.append(f"the landing is {100 * m['distance_error_rel']:+.2f} % off the planned distance (more than "
+                      f"{100 * DISTANCE_CHECK_REL:g} %)")
+    if m.get("release_below_floor"):
+        failed.append("the ball holder was below the floor at the release")
+    spans = [("before the release", m["limit_violations"])]
+    if m.get("after_release"):
+        spans.append(("after it", m["after_release"]["limit_violations"]))
+    for span, viol in spans:
+        over = [f"{v['count']} {k}" for k, v in viol.items() if v["count"]]
+        if over:
+            failed.append(f"samples over a limit {span}: {', '.join(over)}")
+    tracking = [("before the release", m["max_tracking_error_deg"])]
+    if (m.get("after_release") or {}).get("max_tracking_error_deg"):
+        tracking.append(("after it", m["after_release"]["max_tracking_error_deg"]))
+    for span, errors in tracking:
+        far = [f"{k} {v:.2f} deg" for k, v in errors.items() if v > TRACKING_CHECK_DEG]
+        if far:
+            failed.append(f"more than {TRACKING_CHECK_DEG:g} deg from the reference {span}: {', '.join(far)}")
+    return failed
+
+
 def summary_rows(m: dict) -> list[tuple[str, str]]:
     """(quantity, value) rows shared by report.md and the CLI's summary table."""
+    failed = checks(m)
     rows = [
+        ("checks", f"passed: the landing within {100 * DISTANCE_CHECK_REL:g} % of the planned distance, no limit "
+                   f"exceeded, every joint within {TRACKING_CHECK_DEG:g} deg of its reference"
+                   + (" (after the release too)" if m.get("after_release") else "") if not failed else
+                   "FAILED: " + "; ".join(failed)),
         ("scenario", f"{m['scenario']} (seed {m['seed']})"),
         ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")
          + (f", relative tolerance {m['cvode_rtol']:g}" if m.get("cvode_rtol") else "")),
@@ -25,7 +62,15 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
                          + ("at the planned t_e" if m["release_mode"] == "time" else
                             "when theta reached theta_e" if m["release_mode"] == "theta" else m["release_mode"]) + ")"),
         ("release speed error", f"{100 * m['release_speed_error_rel']:+.3f} %"),
+        ("release angle", "planned {:.2f} deg, co-simulated {:.2f} deg".format(
+            *(math.degrees(math.atan2(s["zd"], s["xd"])) for s in (m["release_state_planned"], m["release_state_cosim"])))),
     ]
+    changed = m.get("plant_changed_by_scenario")
+    if changed:     # the scenario's friction, mismatch and parameters: the plant the run had, not the planned one
+        rows.append(("plant changed by the scenario", ", ".join(f"{k} {a:g} -> {b:g}" for k, (a, b) in changed.items())))
+    if m.get("friction_compensation"):
+        rows.append(("friction compensated by the controller", ", ".join(
+            f"{k} {v:g}" for k, v in m["friction_compensation"].items())))
     pay = m.get("payload")
     if pay and pay.get("released_at_s") is not None:    # the ball left the plant (cosim/payload_release.py)
         rows.append(("ball left the plant", f"at {pay['released_at_s']:.4f} s ({pay['parameter']} "
@@ -117,7 +162,8 @@ def write_report(result, path) -> None:
              m.get("scenario_description", ""), "",
              "| quantity | value |", "|---|---|"]
     lines += [f"| {a} | {b} |" for a, b in summary_rows(m)]
-    lines += ["", "## Limit violations (samples over the limit, worst excess)", ""] + _violation_table(m["limit_violations"])
+    lines += ["", "## Limit violations until the release, the tick after it included (samples over the limit, worst "
+              "excess; after the release: its own section below)", ""] + _violation_table(m["limit_violations"])
     lines += ["", f"The plan's own samples ({m['plan_sample_rate_hz']:g} Hz) against the same limits, over the same span:", ""]
     lines += _violation_table(m.get("limit_violations_of_the_plan", {}))
     lines += ["", "`torque` counts commanded torques clipped at the joint's limit (the applied torque never exceeds it).", "",
@@ -128,9 +174,9 @@ def write_report(result, path) -> None:
     after = m.get("after_release")
     if after:
         if after.get("braking_planned"):
-            what = (f"The plan's braking segment (braking.csv) brings the arm to rest at {after['hold_after_s']:.4f} s; "
-                    "from then the client holds that pose (velocity reference 0, feed-forward its static gravity "
-                    "torque)" + (", the compliant joint by its motor, where it came to rest." if after.get("compliant_hold")
+            what = (f"The plan's braking segment (braking.csv), played by the client, is planned to bring the arm to "
+                    f"rest at {after['hold_after_s']:.4f} s; from then the client holds that pose (velocity reference 0, feed-forward its static gravity "
+                    "torque)" + (", the compliant joint by its motor, where it is then." if after.get("compliant_hold")
                                  else "; the compliant joint stays in pure torque mode ([controller] compliant_hold "
                                       "= false), not held."))
         else:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -117,8 +118,12 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
         assert np.max(np.abs(end[f"dq{i + 1}_ref"])) == 0.0 and np.max(np.abs(end[f"dq{i + 1}"])) < 0.01
         assert np.max(np.abs(df[f"q{i + 1}"] - df[f"q{i + 1}_ref"])) < np.radians(0.5)
     assert a["compliant_hold"] is True
-    assert ("The plan's braking segment (braking.csv) brings the arm to rest" in (out / "report.md").read_text()
-            and "the compliant joint by its motor, where it came to rest" in (out / "report.md").read_text())
+    report = (out / "report.md").read_text()
+    # what the client plays, not a claim about the arm (the realistic run's wrist ends 51 deg off the planned rest)
+    assert "The plan's braking segment (braking.csv), played by the client, is planned to bring the arm to rest" in \
+        report and "the compliant joint by its motor, where it is then" in report
+    assert "| checks | passed: the landing within 1 % of the planned distance, no limit exceeded, every joint within " \
+        "1 deg of its reference (after the release too) |" in report
 
 
 def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fmu_paths):
@@ -263,6 +268,18 @@ def test_realistic_completes_without_nan_and_reports_degradation(realistic_runs,
     # friction, mismatch and delay must show: tracking is worse than nominal
     nom = nominal_cs[0].metrics
     assert max(m["max_tracking_error_rad"].values()) > max(nom["max_tracking_error_rad"].values())
+    # and the summary says so in one row, with the plant the scenario made (its report gave numbers, no verdict,
+    # and "record matches" as if the planned plant had run)
+    rows = dict(summary_rows(m))
+    assert rows["checks"].startswith("FAILED: the landing is ") and "samples over a limit before the release: " \
+        in rows["checks"] and re.search(r"more than 1 deg from the reference before the release: [^;]*q3 2\d\.", rows["checks"])
+    assert "wrist.Ks 200 -> 190" in rows["plant changed by the scenario"] and "wrist.fc 0 -> 4.72" in \
+        rows["plant changed by the scenario"]
+    assert m["plant_changed_by_scenario"]["b1"] == [0.0, 15.3]
+    angles = [float(a) for a in re.findall(r"(-?[\d.]+) deg", rows["release angle"])]
+    assert angles[0] == pytest.approx(math.degrees(a.plan.psi), abs=0.01) and abs(angles[1] - angles[0]) > 1
+    assert "checks" in dict(summary_rows(nom)) and dict(summary_rows(nom))["checks"].startswith("passed")
+    assert "plant changed by the scenario" not in dict(summary_rows(nom))
 
 
 def test_friction_compensation_recovers_most_of_the_distance_lost_to_friction(plan_dir, fmu_paths, realistic_runs):
