@@ -117,14 +117,15 @@ class ReplayTransport:
         after = float("-inf") if self._last_t is None else self._last_t + TIME_TOLERANCE_S
         return sum(1 for f in self.frames if f.arbitration_id in self._command_ids and f.timestamp > after)
 
-    def unchecked(self) -> str | None:
+    def unchecked(self, after: int | None = None) -> str | None:
         """Why a replay without a mismatch checked less than its log: no command frame compared (a log without
-        them, or with every one corrupted), or command frames after the run's end. None if it checked them all."""
+        them, or with every one corrupted), or command frames after the run's end (`after`, counted here if not
+        given). None if it checked them all."""
         reasons = []
         if self.c["frames_compared"] == 0:
             reasons.append(f"no command frame of the log was compared ({self.c['frames_uncomparable']} failed their "
                            "CRC)")
-        after = self.frames_after_the_run()
+        after = self.frames_after_the_run() if after is None else after
         if after:
             reasons.append(f"{after} command frames of the log come after the run's last tick (a log of a longer "
                            "run?)")
@@ -132,8 +133,8 @@ class ReplayTransport:
 
     def stats(self) -> dict:
         out = dict(self.c)
-        out["frames_after_the_run"] = self.frames_after_the_run()
-        out["unchecked"] = self.unchecked()
+        out["frames_after_the_run"] = after = self.frames_after_the_run()
+        out["unchecked"] = self.unchecked(after)
         for key, v in self.status_rx.c.items():
             out[key] = v
         out["status_held"] = out.pop("messages_held")
