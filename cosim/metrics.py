@@ -213,6 +213,7 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     if lim.tau_rate_max is not None:
         viol_plan["torque_rate"] = _violations(np.diff(ptau, axis=0) / np.diff(pt)[:, None], -lim.tau_rate_max,
                                                lim.tau_rate_max, torque_names)
+    planned = {**session.parameter_defaults, **plan.parameters}    # the plant the plan was made for, by name
     planned_d = plan.planned_distance
     compare_d = release["planned_flight"].distance if cfg.ball.get("drag") else planned_d
     d = release["flight"].distance
@@ -294,10 +295,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "plant_parameters": plant_parameters,
         # what the scenario changed of the plant the plan was made for (friction, mismatch, parameters): plan's and
         # run's value; the plant record's "matches" is of the plan and the FMU against the source, not of this
-        "plant_changed_by_scenario": {
-            k: [float(planned), float(plant_parameters[k])] for k in sorted(plant_parameters)
-            for planned in [plan.parameters.get(k, session.parameter_defaults.get(k, float("nan")))]
-            if not float(plant_parameters[k]) == float(planned)},
+        "plant_changed_by_scenario": {k: [float(planned[k]), float(v)] for k, v in sorted(plant_parameters.items())
+                                      if float(v) != float(planned[k])},
         "controller": {k: v for k, v in cfg.controller.items()},
         "elastic_joints": [j + 1 for j in session.elastic_joints],
         "plan_model": plan.model,

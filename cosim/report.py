@@ -5,8 +5,8 @@ import math
 
 
 # what the "checks" row holds a run to: the landing within 1 % of the planned distance (the planner's own target,
-# issue 3), no limit exceeded at any tick, before the release or after it, and every joint and motor within 1 deg
-# of its reference (the nominal run: 0.005 deg before the release, 0.014 deg after it)
+# issue 3), no limit exceeded at any tick, before the release or after it, and every joint within 1 deg of its
+# reference (after the release every motor too; the nominal run: 0.005 deg before the release, 0.014 deg after it)
 DISTANCE_CHECK_REL = 0.01
 TRACKING_CHECK_DEG = 1.0
 
