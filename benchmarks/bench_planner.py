@@ -121,7 +121,8 @@ def judge(plant, params, t, X, U, limits):
     after the feed-forward simulation), sim_err (largest |simulated - planned| link velocity
     at release, rad/s), sim_max_velocity_ratio (the simulated states against the velocity limits).
     """
-    from planner.baseline_collocation import BaselineError, pitch_distance, simulate_feedforward
+    from model.ballistics import pitch_distance
+    from planner.baseline_collocation import BaselineError, simulate_feedforward
 
     names = plant.state_names
     out = {"worst": {}, "violations": 0}

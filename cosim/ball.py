@@ -14,12 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from model.ballistics import pitch_distance
+
 
 def vacuum_distance(x, z, xd, zd, g) -> float:
-    """Eq. (2): d = x_e + xd_e zd_e / g + xd_e sqrt(zd_e^2 / g^2 + 2 z_e / g)."""
+    """Eq. (2) (model.ballistics, the planner's formula) for a release above the floor."""
     if z < 0:
         raise ValueError(f"release height z_e = {z} m is below the floor")
-    return float(x + xd * zd / g + xd * math.sqrt(zd**2 / g**2 + 2 * z / g))
+    return float(pitch_distance(x, z, xd, zd, g))
 
 
 @dataclass

@@ -56,6 +56,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from atomicdir import sigterm_as_interrupt
+from model.ballistics import pitch_distance
 
 from .nlp import solve_nlp
 
@@ -140,16 +141,7 @@ class CollocationOptions:
     ipopt: dict = field(default_factory=dict)
 
 
-# --- eq. (2) --------------------------------------------------------------------
-def pitch_distance(x, z, xd, zd, g):
-    """Landing distance d of eq. (2) from the release position (x, z) and velocity (xd, zd).
-
-    Works on floats, numpy arrays and CasADi expressions alike.
-    """
-    sqrt = ca.sqrt if isinstance(x, (ca.DM, ca.SX, ca.MX)) else np.sqrt
-    return x + xd * zd / g + xd * sqrt(zd**2 / g**2 + 2 * z / g)
-
-
+# --- eq. (2), from model.ballistics ---------------------------------------------
 def _plant_distance(plant, x, u, p):
     """d of eq. (2) from the plant's own ball outputs x, z, xd, zd (no second copy of the kinematics)."""
     y = plant.output(x, u, p)

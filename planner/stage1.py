@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from model.ballistics import pitch_distance
+
 from .errors import PlanError
 from .nlp import solve_nlp
 
@@ -43,14 +45,6 @@ class Stage1Result:
     active: list[str]
     local_optima: list[float] = field(default_factory=list)
     solver: dict = field(default_factory=dict)
-
-
-def pitch_distance(x, z, xd, zd, g, sqrt=np.sqrt):
-    """Eq. (2): distance of the ballistic flight (1) from release (x, z, xd, zd) to the floor z = 0.
-
-    Pass sqrt=ca.sqrt for symbolic arguments.
-    """
-    return x + xd * zd / g + xd * sqrt(zd**2 / g**2 + 2 * z / g)
 
 
 def compliant_velocity_cap(cfg, dyn, k: float) -> float:
@@ -113,7 +107,7 @@ def solve_stage1(dyn, cfg, p: np.ndarray, k: float, *, qd_cap_c: float | None = 
         qf[i] = ql[j]
         vf[i] = vl[j]
     x, z, xd, zd = ca.vertsplit(dyn.kinematics(qf, vf, p))
-    d = pitch_distance(x, z, xd, zd, g, sqrt=ca.sqrt)
+    d = pitch_distance(x, z, xd, zd, g)
     psi = ca.atan2(zd, xd) if cfg.psi is None else cfg.psi
     a, R, ph = dyn.theta_sinusoid(qf, psi, p)
     theta = dyn.theta(qf, psi, p)

@@ -29,8 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from model.ballistics import pitch_distance
+
 from .dynamics import column_names
-from .stage1 import pitch_distance
 
 FINE = 4000
 

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 
 from model import load_plant
+from model.ballistics import pitch_distance
 from planner.baseline_collocation import (
     BaselineError,
     BaselineLimits,
     CollocationOptions,
     ReleaseTarget,
-    pitch_distance,
     solve_baseline,
 )
 
