@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 
-from .config import DEFAULT_CONFIG
+from .config import DEFAULT_CONFIG, UnitWarning
 from .errors import PlanError
 
 
@@ -56,7 +57,9 @@ def main(argv=None) -> int:
         return 2
     try:
         # within sigterm_as_interrupt: a `kill` cleans up
-        r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UnitWarning)     # printed by _check_model, before the plan
+            r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)
     except PlanError as e:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2

@@ -13,12 +13,13 @@ realises them as a verified plan (k_search.py, realise.py); the braking after th
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from atomicdir import NotAResultFolder, check_replaceable
 
-from .config import PlannerConfig, check_against_plant, load_config
+from .config import PlannerConfig, UnitWarning, check_against_plant, load_config, unit_warnings
 from .errors import PlanError
 from .k_search import KSearch
 from .realise import brakeable_release
@@ -78,6 +79,8 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
     t0 = time.perf_counter()
     clear_fine_tables()
     cfg = load_config(config)
+    for note in unit_warnings(cfg):     # limits that look like radians: a library caller is told too
+        warnings.warn(note, UnitWarning, stacklevel=3)
     if out_dir is not None:
         _check_out_dir(out_dir)     # before the run, not after it
     # a model of the user's own package: the same --modelica-dir as the export's, so that the plan and the FMUs

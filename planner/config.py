@@ -298,6 +298,11 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     return c
 
 
+class UnitWarning(UserWarning):
+    """A config field whose numbers look like another unit than the field's (`unit_warnings`): warned by
+    `planner.plan()` (the CLI prints it itself, before it plans, and silences this one)."""
+
+
 def unit_warnings(cfg: PlannerConfig) -> list[str]:
     """[limits] fields of degrees whose every entry is within 2 pi: radians, most likely (the positions' ranges
     then at most 12.6 deg wide, the velocities at most 6.3 deg/s). Planned as they are, they gave an error of the

@@ -327,6 +327,17 @@ def test_limits_that_look_like_radians_are_warned_of_before_planning(tmp_path, c
     err = capsys.readouterr().err
     assert [line for line in err.splitlines() if "planner: warning:" in line] == [f"planner: warning: {n}" for n in notes]
     assert "planner: error:" in err and not (tmp_path / "out").exists()
+    # a library caller of planner.plan() is warned too (before anything else: here the --out that is a file)
+    from planner.config import UnitWarning
+
+    (tmp_path / "a_file").write_text("not a plan folder")
+    with pytest.warns(UnitWarning) as caught, pytest.raises(PlanError, match="--out"):
+        plan(path, out_dir=tmp_path / "a_file")
+    assert [str(w.message) for w in caught] == notes
+    # the CLI prints each warning once: plan()'s own is silenced
+    assert main(["--config", str(path), "--out", str(tmp_path / "a_file")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("planner: warning:") == 2 and "UnitWarning" not in err
 
 
 def test_no_braking_found_is_said_or_fails_the_plan_as_configured(base_cfg, tmp_path, capsys):
