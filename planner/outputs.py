@@ -156,26 +156,44 @@ def nearest_k_without_plan(attempts, k: float) -> dict | None:
     return min(above, key=lambda a: a["k"]) if above else None
 
 
-def _figure(path: Path, dyn, traj, sw, plan):
-    """Fig. 3 of the paper: the whole arm (base, joints, tool) at release and at the held pose, the
-    ball-holder path of the whole plan (onset/charging and swing), the ballistic flight, the floor and z_min."""
+def _figure(path: Path, dyn, traj, sw, plan, braking=None):
+    """release.png (`release_figure`)."""
+    import matplotlib.pyplot as plt
+
+    fig = release_figure(dyn, sw.params, traj.frame, traj.release_q, plan,
+                         braking.frame if braking is not None else None)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def release_figure(dyn, p, frame, release_q, plan: dict, braking_frame=None):
+    """Fig. 3 of the paper, as a matplotlib Figure: the whole arm (base, joints, tool) at release and at the held
+    pose, the ball-holder path of the whole plan (onset/charging, swing and, with a braking (`braking_frame`), the
+    stop after the release and the arm at its end), each path labelled with its length, the ballistic flight, the
+    floor and z_min. `p`: the plant's parameters along the swing; `frame`: trajectory.csv's."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    p = sw.params
-    fr = traj.frame
     names = column_names(dyn)
-    Q = np.array([fr[names[n]].to_numpy() for n in dyn.plant.positions])
-    pts = np.array(dyn.joint_points.map(Q.shape[1])(Q, p))          # (2, n_points * samples)
     npt = len(dyn.link_idx) + 1
-    tool = pts[:, npt - 1:: npt]
+
+    def tool_path(fr):
+        Q = np.array([fr[names[n]].to_numpy() for n in dyn.plant.positions])
+        return np.array(dyn.joint_points.map(Q.shape[1])(Q, p))[:, npt - 1:: npt]       # (2, samples)
+
     fig, ax = plt.subplots(figsize=(9, 5))
-    seg = fr["segment"].to_numpy()
-    for sname, style in ((sw_kind, ":") for sw_kind in dict.fromkeys(seg)):
-        m = seg == sname
-        ax.plot(tool[0, m], tool[1, m], style if sname != "swing" else "-", color="C0" if sname == "swing" else "C2",
-                lw=1.5, label=f"ball holder path ({sname})")
+    frames = [frame] + ([braking_frame] if braking_frame is not None else [])
+    colors = {"swing": "C0", "braking": "C4"}
+    for fr in frames:
+        tool, seg = tool_path(fr), fr["segment"].to_numpy()
+        for sname in dict.fromkeys(seg):
+            m = seg == sname
+            length = float(np.sum(np.hypot(*np.diff(tool[:, m], axis=1))))
+            # the length in the label: the onset's path is about 1 mm, hidden under the held pose's marker
+            size = f"{1e3 * length:.0f} mm" if length < 0.1 else f"{length:.2f} m"
+            ax.plot(tool[0, m], tool[1, m], "-" if sname == "swing" else ":", color=colors.get(sname, "C2"),
+                    lw=1.5, label=f"ball holder path ({sname}, {size})")
     r = plan["release"]
 
     def arm(q, color, label, lw):
@@ -187,7 +205,9 @@ def _figure(path: Path, dyn, traj, sw, plan):
         ax.plot(jp[0, -1], jp[1, -1], "s", color=color, ms=6)
 
     arm(np.array(plan_state(dyn, plan["segments"][0]["held_pose"], names)), "0.6", "held pose (t = 0)", 3)
-    arm(traj.release_q, "k", "release configuration", 4)
+    arm(release_q, "k", "release configuration", 4)
+    if braking_frame is not None:
+        arm(np.array(plan_state(dyn, plan["braking"]["held_pose"], names)), "C4", "at rest after the braking", 1.5)
     g = r["g"]
     tf = (r["zd"] + np.sqrt(r["zd"] ** 2 + 2 * g * r["z"])) / g
     t = np.linspace(0, tf, 200)
@@ -199,8 +219,7 @@ def _figure(path: Path, dyn, traj, sw, plan):
     ax.set_title(f"release psi = {r['psi_deg']:.1f} deg, d = {plan['distance']['planned']:.3f} m (d_opt {plan['distance']['d_opt']:.3f} m)")
     ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def plan_state(dyn, state: dict, names: dict) -> list[float]:
@@ -264,7 +283,7 @@ def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw, braking=No
                          if (tmp / name).is_file()}
         with open(tmp / "plan.json", "w") as f:
             json.dump(plan, f, indent=2, default=_jsonable)
-        _figure(tmp / "release.png", dyn, traj, sw, plan)
+        _figure(tmp / "release.png", dyn, traj, sw, plan, braking)
 
 
 def _jsonable(o):

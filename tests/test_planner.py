@@ -165,6 +165,43 @@ def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
     assert "release_reshaped" not in res.plan["braking"]     # the default release has a braking as it is
 
 
+def test_release_figure_draws_every_segments_path_with_its_length_and_the_rest_after_the_braking(lwr_plan):
+    """release.png (Fig. 3): the ball holder's path of each segment, the braking's after the release too, each
+    labelled with its length (the onset's, about 1 mm, is otherwise hidden under the held pose's marker),
+    recomputed here from model/kinematics' tool point; the arm at rest ends the braking's path."""
+    import matplotlib.pyplot as plt
+
+    from model.kinematics import link_positions, tool_point
+    from planner.outputs import release_figure
+
+    res, _ = lwr_plan
+    plant, dyn = plant_and_dynamics(res)
+    names = column_names(dyn)
+    p = plant.parameter_vector(res.parameters)
+    frames = {"trajectory": res.trajectory, "braking": res.braking.frame}
+    q_e = np.array([res.trajectory[names[n]].iloc[-1] for n in plant.positions])
+    fig = release_figure(dyn, p, frames["trajectory"], q_e, res.plan, frames["braking"])
+    try:
+        lines = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}
+        tool = tool_point(plant)
+        expected = []
+        for fr in frames.values():
+            for seg in dict.fromkeys(fr["segment"]):
+                q = fr.loc[fr["segment"] == seg, [names[n] for n in link_positions(plant)]].to_numpy()
+                xz = np.array(tool.map(len(q))(q.T, p))
+                length = float(np.sum(np.hypot(*np.diff(xz, axis=1))))
+                label = f"ball holder path ({seg}, " + (f"{1e3 * length:.0f} mm)" if length < 0.1 else f"{length:.2f} m)")
+                assert label in lines, (label, list(lines))
+                expected.append(seg)
+                path = lines[label].get_xydata().T
+                np.testing.assert_allclose(path, xz, rtol=0, atol=1e-12)
+        assert expected == ["onset", "swing", "braking"]
+        rest = lines["at rest after the braking"].get_xydata()
+        np.testing.assert_allclose(rest[-1], path[:, -1], rtol=0, atol=1e-9)   # the braking's path ends at its tool
+    finally:
+        plt.close(fig)
+
+
 def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
     """A NaN passes every limit comparison (NaN > limit is false): the 1 kHz check of the plan's own samples let
     one through as within the limits; it is a PlanError naming the sample."""
