@@ -6,7 +6,7 @@ import math
 
 # what the "checks" row holds a run to: the landing within 1 % of the planned distance (the planner's own target,
 # issue 3), no limit exceeded at any tick, before the release or after it, and every joint within 1 deg of its
-# reference (after the release every motor too; the nominal run: 0.005 deg before the release, 0.014 deg after it)
+# reference, and so every motor (the nominal run: 0.005 deg before the release, 0.014 deg after it)
 DISTANCE_CHECK_REL = 0.01
 TRACKING_CHECK_DEG = 1.0
 
@@ -26,7 +26,11 @@ def checks(m: dict) -> list[str]:
         over = [f"{v['count']} {k}" for k, v in viol.items() if v["count"]]
         if over:
             failed.append(f"samples over a limit {span}: {', '.join(over)}")
-    tracking = [("before the release", m["max_tracking_error_deg"])]
+    # before the release the motors' errors are kept apart from the joints' (metrics.json max_motor_error_rad);
+    # after it they are in one table
+    before = {**m["max_tracking_error_deg"],
+              **{k: math.degrees(v) for k, v in (m.get("max_motor_error_rad") or {}).items()}}
+    tracking = [("before the release", before)]
     if (m.get("after_release") or {}).get("max_tracking_error_deg"):
         tracking.append(("after it", m["after_release"]["max_tracking_error_deg"]))
     for span, errors in tracking:
@@ -41,7 +45,7 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     failed = checks(m)
     rows = [
         ("checks", f"passed: the landing within {100 * DISTANCE_CHECK_REL:g} % of the planned distance, no limit "
-                   f"exceeded, every joint within {TRACKING_CHECK_DEG:g} deg of its reference"
+                   f"exceeded, every joint and motor within {TRACKING_CHECK_DEG:g} deg of its reference"
                    + (" (after the release too)" if m.get("after_release") else "") if not failed else
                    "FAILED: " + "; ".join(failed)),
         ("scenario", f"{m['scenario']} (seed {m['seed']})"),

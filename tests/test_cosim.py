@@ -122,8 +122,8 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
     # what the client plays, not a claim about the arm (the realistic run's wrist ends 51 deg off the planned rest)
     assert "The plan's braking segment (braking.csv), played by the client, is planned to bring the arm to rest" in \
         report and "the compliant joint by its motor, where it is then" in report
-    assert "| checks | passed: the landing within 1 % of the planned distance, no limit exceeded, every joint within " \
-        "1 deg of its reference (after the release too) |" in report
+    assert "| checks | passed: the landing within 1 % of the planned distance, no limit exceeded, every joint and motor " \
+        "within 1 deg of its reference (after the release too) |" in report
 
 
 def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fmu_paths):
@@ -279,6 +279,12 @@ def test_realistic_completes_without_nan_and_reports_degradation(realistic_runs,
     angles = [float(a) for a in re.findall(r"(-?[\d.]+) deg", rows["release angle"])]
     assert angles[0] == pytest.approx(math.degrees(a.plan.psi), abs=0.01) and abs(angles[1] - angles[0]) > 1
     assert "checks" in dict(summary_rows(nom)) and dict(summary_rows(nom))["checks"].startswith("passed")
+    # a motor off its reference before the release fails the checks too (they had held the joints alone there)
+    from cosim.report import checks
+
+    motor = next(iter(nom["max_motor_error_rad"]))
+    off = {**nom, "max_motor_error_rad": {**nom["max_motor_error_rad"], motor: math.radians(1.5)}}
+    assert checks(off) == [f"more than 1 deg from the reference before the release: {motor} 1.50 deg"]
     assert "plant changed by the scenario" not in dict(summary_rows(nom))
 
 
