@@ -9,9 +9,13 @@ the log was recorded. A scenario's loss rates act after the bus
 (cosim/packet_loss.py), so they are not in the log: replay under the scenario the
 log was recorded with, whose seed draws them again (its bus_faults are in the log
 and are not injected again; the master drops them, and a [bus] table's recording
-settings, for a replay). The log's time stamps are the run's, from 0, as --can-log
-writes them: a log of another time origin (a hardware logger's epoch time) finds
-no frame at the run's ticks. The commands the controller now computes are encoded with the
+settings, for a replay). The log's frames are put on the run's ticks by the plant's
+heartbeats, which carry their tick (DBC `Tick`): a least-squares line through their
+(tick, time stamp) gives the log's time origin and tick period, so a log of another
+time origin (a hardware logger's epoch time) or with jitter of its time stamps
+(up to a third of a period) replays as one from --can-log does, whose stamps are the
+run's, from 0. A log with fewer than two valid plant heartbeats is read by time
+stamp alone (the run's times). The commands the controller now computes are encoded with the
 same DBC codec and compared byte for byte with the recorded command frames:
 
 - a recorded frame with the current tick's counter is compared with this tick's
@@ -22,7 +26,8 @@ same DBC codec and compared byte for byte with the recorded command frames:
 
 stats(): frames_compared, frames_matched, frames_mismatched, frames_uncomparable,
 ticks_without_log, frames_after_the_run (the log's command frames later than the
-last tick replayed: the log is of a longer run, and those were not checked), plus
+last tick replayed: the log is of a longer run, and those were not checked),
+log_clock (the heartbeats' time origin and tick period, or None), plus
 the controller-side receiver counters; `mismatches` lists (tick, frame name,
 recorded hex, replayed hex) of the first 20 mismatches. `unchecked()` says what a
 replay that found no difference did not check (nothing compared, frames after the run).
@@ -44,6 +49,11 @@ from .can_log import read_log
 from .transport import JointCommand, JointStatus
 
 TIME_TOLERANCE_S = 1e-5  # frames of one tick share its time stamp; ASC keeps microseconds
+# a frame is put on the tick nearest its time stamp by the heartbeats' clock; a heartbeat farther than this (in
+# periods) from that clock's line means the log is not of one tick clock
+HEARTBEAT_SCATTER_MAX = 1.0 / 3.0
+# the run's period against the log's: more apart than this (relative) and the log is of another rate
+PERIOD_MISMATCH_REL = 1e-3
 
 
 class ReplayError(ValueError):
@@ -72,6 +82,55 @@ class ReplayTransport:
         self.c = dict(frames_compared=0, frames_matched=0, frames_mismatched=0, frames_uncomparable=0, ticks_without_log=0)
         self.mismatches: list[tuple[int, str, str, str]] = []
         self._last_t = None     # the time of the last tick whose commands were replayed
+        self._last_tick = None
+        self._run_period = None     # t / tick of the run's latest tick > 0 (against the log's period)
+        self.clock = self._heartbeat_clock()    # (origin, period) of the log's ticks, or None: by time stamp
+        if self.clock is not None:
+            self._by_tick: dict[int, list[can.Message]] = {}
+            for f in self.frames:
+                self._by_tick.setdefault(self._tick_of(f.timestamp), []).append(f)
+
+    def _heartbeat_clock(self) -> tuple[float, float] | None:
+        """The log's tick clock from the plant's heartbeats (any node state, CRC intact): origin + tick x period,
+        fitted by least squares; None with fewer than two ticks among them. ReplayError where the heartbeats are
+        not on one clock (a heartbeat more than a third of a period off the line, a period <= 0)."""
+        import numpy as np
+
+        hb_id = self.codec.heartbeat_msgs["Plant"].frame_id
+        beats = []
+        for frame in self.frames:
+            if frame.arbitration_id == hb_id:
+                try:
+                    _, _, tick, _ = self.codec.decode_heartbeat(frame)
+                except FrameError:
+                    continue
+                beats.append((tick, frame.timestamp))
+        if len({k for k, _ in beats}) < 2:
+            return None
+        k, t = np.array(beats, dtype=float).T
+        period, origin = np.polyfit(k, t, 1)
+        if not period > 0:
+            raise ReplayError(f"bus log '{self.log_path}': the plant heartbeats' ticks do not increase with their time "
+                              f"stamps (period {period:g} s)")
+        scatter = np.abs(t - (origin + period * k)) / period
+        worst = int(np.argmax(scatter))
+        if scatter[worst] > HEARTBEAT_SCATTER_MAX:
+            raise ReplayError(f"bus log '{self.log_path}': the plant heartbeats are not on one tick clock: the one of "
+                              f"tick {int(k[worst])} at {t[worst]:.6f} s is {scatter[worst]:.2f} periods off the line "
+                              f"through them all (origin {origin:.6f} s, period {1e3 * period:.6f} ms)")
+        return float(origin), float(period)
+
+    def _tick_of(self, timestamp: float) -> int:
+        origin, period = self.clock
+        return int(round((timestamp - origin) / period))
+
+    def _frames(self, tick: int, t: float) -> list[can.Message]:
+        """The log's frames of the run's tick: by the heartbeats' clock, or by time stamp without one."""
+        if self.clock is None:
+            return self._at(t)
+        if tick > 0:
+            self._run_period = t / tick
+        return self._by_tick.get(tick, [])
 
     def _at(self, t: float) -> list[can.Message]:
         lo = bisect.bisect_left(self._times, t - TIME_TOLERANCE_S)
@@ -79,7 +138,7 @@ class ReplayTransport:
         return self.frames[lo:hi]
 
     def exchange_status(self, tick: int, t: float, status: JointStatus) -> JointStatus | None:
-        frames = self._at(t)
+        frames = self._frames(tick, t)
         if not frames:
             self.c["ticks_without_log"] += 1
         self.status_rx.begin(tick)
@@ -89,11 +148,11 @@ class ReplayTransport:
         return self.status_rx.end()
 
     def exchange_command(self, tick: int, t: float, command: JointCommand) -> JointCommand | None:
-        self._last_t = t
+        self._last_t, self._last_tick = t, tick
         counter = tick & 0xFF
         for frame in self.codec.encode_command(command, tick, t):
             self._replayed[(frame.arbitration_id, counter)] = bytes(frame.data)
-        for frame in self._at(t):
+        for frame in self._frames(tick, t):
             if frame.arbitration_id not in self._command_ids:
                 continue
             try:
@@ -114,8 +173,12 @@ class ReplayTransport:
 
     def frames_after_the_run(self) -> int:
         """The log's command frames later than the last tick replayed (all of them before any tick)."""
+        commands = [f for f in self.frames if f.arbitration_id in self._command_ids]
+        if self.clock is not None:
+            last = float("-inf") if self._last_tick is None else self._last_tick
+            return sum(1 for f in commands if self._tick_of(f.timestamp) > last)
         after = float("-inf") if self._last_t is None else self._last_t + TIME_TOLERANCE_S
-        return sum(1 for f in self.frames if f.arbitration_id in self._command_ids and f.timestamp > after)
+        return sum(1 for f in commands if f.timestamp > after)
 
     def unchecked(self, after: int | None = None) -> str | None:
         """Why a replay without a mismatch checked less than its log: no command frame compared (a log without
@@ -129,12 +192,18 @@ class ReplayTransport:
         if after:
             reasons.append(f"{after} command frames of the log come after the run's last tick (a log of a longer "
                            "run?)")
+        if self.clock is not None and self._run_period is not None \
+                and abs(self._run_period / self.clock[1] - 1) > PERIOD_MISMATCH_REL:
+            reasons.append(f"the log ticks every {1e3 * self.clock[1]:.6g} ms (its plant heartbeats), the run every "
+                           f"{1e3 * self._run_period:.6g} ms: its frames were compared by tick number")
         return "; ".join(reasons) or None
 
     def stats(self) -> dict:
         out = dict(self.c)
         out["frames_after_the_run"] = after = self.frames_after_the_run()
         out["unchecked"] = self.unchecked(after)
+        out["log_clock"] = (None if self.clock is None else
+                            {"origin_s": self.clock[0], "period_s": self.clock[1]})
         for key, v in self.status_rx.c.items():
             out[key] = v
         out["status_held"] = out.pop("messages_held")
@@ -148,9 +217,13 @@ class ReplayTransport:
 
     # -- the log's clock -----------------------------------------------------
     def ticks(self) -> list[tuple[int, float]]:
-        """(tick, t) of every tick the log covers, from the plant's operational heartbeats (Tick, time stamp)."""
-        beats = []
+        """(tick, t) of every tick the log covers: from the plant's first operational heartbeat to its last frame,
+        t on the run's clock (tick x the heartbeats' period, from 0, whatever the log's time origin)."""
+        if self.clock is None:
+            raise ReplayError(f"bus log '{self.log_path}': fewer than two plant heartbeats, the tick clock cannot be "
+                              "recovered")
         hb_id = self.codec.heartbeat_msgs["Plant"].frame_id
+        operational = []
         for frame in self.frames:
             if frame.arbitration_id == hb_id:
                 try:
@@ -158,14 +231,12 @@ class ReplayTransport:
                 except FrameError:
                     continue
                 if state == 1:
-                    beats.append((tick, frame.timestamp))
-        if len(beats) < 2:
-            raise ReplayError(f"bus log '{self.log_path}': fewer than two plant heartbeats, the tick clock cannot be recovered")
-        (k0, t0), (k1, t1) = beats[0], beats[-1]
-        dt = (t1 - t0) / (k1 - k0)
-        last_t = max(f.timestamp for f in self.frames if f.arbitration_id in self._plant_ids)
-        n = int(round((last_t - t0) / dt)) + 1
-        return [(k0 + i, t0 + i * dt) for i in range(n)]
+                    operational.append(tick)
+        if not operational:
+            raise ReplayError(f"bus log '{self.log_path}': no operational plant heartbeat, the run's ticks are unknown")
+        last = max(self._tick_of(f.timestamp) for f in self.frames if f.arbitration_id in self._plant_ids)
+        period = self.clock[1]
+        return [(k, k * period) for k in range(operational[0], last + 1)]
 
 
 def replay_controller(log_path: str | Path, step: Callable[[int, float, JointStatus | None], JointCommand],

@@ -19,7 +19,7 @@ from cantools.autosar import compute_profile2_crc
 from cosim.can_bus import CanTransport, TransportConfigError, make_transport
 from cosim.can_codec import JointFrameCodec, e2e_crc
 from cosim.can_log import LogPathError, read_log
-from cosim.can_replay import ReplayTransport, replay_controller
+from cosim.can_replay import ReplayError, ReplayTransport, replay_controller
 from cosim.transport import DirectTransport, JointCommand, JointStatus
 
 N = 3
@@ -269,6 +269,76 @@ def test_replayed_log_reproduces_the_controller_commands(tmp_path, suffix, fault
     assert s["frames_matched"] + s["frames_uncomparable"] == command_frames_on_bus
     # the controller saw what it saw in the recording
     assert s["status_held"] == rec["status_held"]
+
+
+def _restamped(path, out, stamp, first=None):
+    """The log at `path` written to `out` with each frame's time stamp t replaced by stamp(i, t), after the frame
+    `first` if given."""
+    writer = can.ASCWriter(str(out)) if out.suffix == ".asc" else can.BLFWriter(str(out))
+    if first is not None:
+        writer.on_message_received(first)
+    for i, m in enumerate(read_log(path)):
+        m.timestamp = stamp(i, m.timestamp)
+        writer.on_message_received(m)
+    writer.stop()
+    return out
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_a_log_of_another_time_origin_with_jitter_replays_by_its_heartbeats_clock(tmp_path, suffix):
+    """A hardware logger stamps frames with its own clock (epoch time, jitter): such a log found no frame at the
+    run's ticks and exited 4. The plant heartbeats carry their tick, so the log's clock is recovered from them."""
+    path = tmp_path / f"can{suffix}"
+    with make_transport("virtual", N, log_path=path, faults=dict(drop_rate=0.02, delay_rate=0.02, seed=4)) as tr:
+        toy_loop(tr, 600)
+    own = replay_controller(path, ToyController(), N).stats()
+    assert own["log_clock"]["origin_s"] == pytest.approx(0.0, abs=1e-9)
+    assert own["log_clock"]["period_s"] == pytest.approx(DT, rel=1e-9)
+    # epoch time, a clock 20 ppm fast, each tick's frames stamped up to 0.15 ms late and 25 us apart on the bus
+    epoch, rng, seen = 1.7654e9, np.random.default_rng(5), {}
+
+    def stamp(_i, t):
+        k = round(t / DT)
+        if k not in seen:
+            seen[k] = [rng.uniform(0.0, 0.15e-3), 0]
+        late, n = seen[k]
+        seen[k][1] += 1
+        return epoch + t * (1 + 2e-5) + late + 25e-6 * n
+
+    # the logger started 3.2 s before the run and saw another node's frame then (ASC stamps from its first frame)
+    other = can.Message(timestamp=epoch - 3.2, arbitration_id=0x321, data=bytes(8), is_extended_id=False)
+    moved = _restamped(path, tmp_path / f"hw{suffix}", stamp, first=other)
+    rep = replay_controller(moved, ToyController(), N)
+    s = rep.stats()
+    assert s["frames_mismatched"] == 0 and s["ticks_without_log"] == 0 and s["unchecked"] is None, rep.mismatches
+    for key in ("frames_matched", "frames_uncomparable", "status_held", "frames_late", "frames_lost"):
+        assert s[key] == own[key], key
+    assert s["log_clock"]["origin_s"] == pytest.approx(epoch if suffix == ".blf" else 3.2, abs=2e-4)
+    assert s["log_clock"]["period_s"] == pytest.approx(DT * (1 + 2e-5), rel=1e-4)
+    # as a transport of the master, whose ticks are at k x DT
+    live = make_transport(f"replay:{moved}", N)
+    toy_loop(live, 600)
+    assert live.stats()["frames_mismatched"] == 0 and live.stats()["frames_matched"] == own["frames_matched"]
+    # heartbeats that are not on one clock (one of them a tick ahead of its time stamp) are refused, naming it
+    codec = JointFrameCodec(N)
+    hb = codec.heartbeat_msgs["Plant"].frame_id
+    frames = read_log(path)
+    off = [i for i, m in enumerate(frames) if m.arbitration_id == hb][30]
+    _, counter, tick, state = codec.decode_heartbeat(frames[off])
+    frames[off] = codec.encode_heartbeat("Plant", counter, tick + 1, state, frames[off].timestamp)
+    bad = tmp_path / f"bad{suffix}"
+    writer = can.ASCWriter(str(bad)) if suffix == ".asc" else can.BLFWriter(str(bad))
+    for m in frames:
+        writer.on_message_received(m)
+    writer.stop()
+    with pytest.raises(ReplayError, match=rf"not on one tick clock: the one of tick {tick + 1} at .* 0\.9\d periods off"):
+        ReplayTransport(bad, N)
+    # a run at another rate than the log's is not a check of it
+    slow = make_transport(f"replay:{path}", N)
+    for k in range(100):
+        slow.exchange_status(k, 2 * k * DT, None)
+        slow.exchange_command(k, 2 * k * DT, JointCommand(k, np.zeros(N), np.zeros(N), np.zeros(N), np.zeros(N)))
+    assert "the log ticks every 1 ms (its plant heartbeats), the run every 2 ms" in slow.stats()["unchecked"]
 
 
 def test_replay_detects_a_changed_controller(tmp_path):
