@@ -13,8 +13,8 @@ joint-impedance law (cosim/impedance_controller.py):
 - compliant joint j:  k_j = 0 and tau_add = -D_j(xi) - G_j(q_msr) + tau_c(t_k + lookahead)
                       (the paper's 'pure torque' mode), so the robot applies the planned torque tau_c.
 D(xi) = -d dq_msr with the same damping design as the robot (d = 2 xi sqrt(k m), zero at k = 0).
-The feed-forward torque is sampled `lookahead_ticks` ahead (default 1.5 = the known one-tick delay
-plus half a zero-order-hold step), which centres each held torque on the interval it acts on.
+The feed-forward torque is sampled `lookahead_ticks` ahead (by default [controller] delay_ticks + 0.5 = 1.5: the known
+one-tick delay plus half a zero-order-hold step), which centres each held torque on the interval it acts on.
 
 After `hold_after` the reference is a hold of the planned pose there: q_ref = q_plan(hold_after), dq_ref = 0, and
 the feed-forward torque the static gravity torque G(q_ref) of that pose, by `hold_model` (the robot model after
@@ -31,8 +31,8 @@ told from the measured link angle and spring torque (FRI's measured joint torque
 with delta_hold the motor angle so measured at the hold's first tick (where the wrist is: pulling a wrist that
 friction left 51 deg behind the plan back to it, in the realistic scenario, exceeded the torque limits 98
 times), Ks the controller's model of the spring (RobotModel.spring_stiffness), d = 2 xi sqrt(Ks J) with the
-motor's inertia J and the joint's damping ratio, and dtau_msr/dt the difference of the last two measurements (0
-when a status is lost). A PD on the motor with the static torque fed forward holds an elastic joint (Tomei
+motor's inertia J and the joint's damping ratio, and dtau_msr/dt the difference of the last two measurements over
+the ticks between them (0 when a status is lost). A PD on the motor with the static torque fed forward holds an elastic joint (Tomei
 1991). Without a planned braking the arm reaches the hold at speed, and the compliant joint stays in pure torque
 mode there: catching it is a braking, not a hold.
 
@@ -54,6 +54,14 @@ from .transport import JointCommand, JointStatus
 def sample(t_plan: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Linear interpolation of each column of `values` at times t, held at the ends."""
     return np.column_stack([np.interp(t, t_plan, values[:, i]) for i in range(values.shape[1])])
+
+
+def measured_torque_rate(last: JointStatus | None, status: JointStatus, h: float) -> np.ndarray:
+    """d tau_msr / dt between the last status received and this one, over the ticks between their measurements
+    (seq, the tick each was measured at; h the tick): after a lost status the last one is two or more ticks old,
+    and dividing by one tick had doubled the rate. 0 without an earlier status (or a repeated one)."""
+    gap = status.seq - last.seq if last is not None else 0
+    return (status.tau_msr - last.tau_msr) / (gap * h) if gap > 0 else np.zeros_like(status.tau_msr, dtype=float)
 
 
 class PitchClient:
@@ -120,8 +128,7 @@ class PitchClient:
         if status is None:      # lost: the last one again, and no change of the measured torques
             status, tau_rate = self._last_status, np.zeros(len(self.compliant))
         else:
-            last = self._last_status
-            tau_rate = (status.tau_msr - last.tau_msr) / self.h if last is not None else np.zeros(len(self.compliant))
+            tau_rate = measured_torque_rate(self._last_status, status, self.h)
             self._last_status = status
         gravity, inertia = self.model.evaluate(status.q_msr)
         d = damping_coefficient(self.stiffness, self.damping, inertia)
