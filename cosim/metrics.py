@@ -154,10 +154,12 @@ def _violations(values: np.ndarray, lo, hi, names) -> dict:
 
 
 def _run_violations(session, log, states: slice, ticks: slice) -> dict:
-    """Every limit of the plan against the logged states (`states`: rows of log.y) and the torques of the
-    ticks (`ticks`: commanded before saturation, and the rate between each applied torque and the one before,
-    the tick before the first included)."""
+    """Every limit of the plan against the logged states (`states`: rows of log.y) and the torques that act in
+    the ticks (`ticks`: rows of log.tau_applied, each held over [t_k, t_k+1)): as commanded before saturation,
+    which was computed the command delay earlier (log.tau_raw, by the tick it was computed at), and the rate
+    between each applied torque and the one before, the tick before the first included."""
     lim, L, step = session.plan.limits, session.layout, session.config.step
+    commands = _computed(ticks, session.command_delay_ticks())
     y = log.y[states]
     n = session.plan.n_joints
     joint_names = [f"q{i + 1}" for i in range(n)]
@@ -167,7 +169,7 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     viol = {
         "position": _violations(y[:, L["q"]], lim.q_min, lim.q_max, joint_names),
         "velocity": _violations(y[:, L["dq"]], -lim.dq_max, lim.dq_max, joint_names),
-        "torque": _violations(log.tau_raw[ticks], -lim.tau_max, lim.tau_max, torque_names),
+        "torque": _violations(log.tau_raw[commands], -lim.tau_max, lim.tau_max, torque_names),
     }
     if lim.tau_rate_max is not None and log.ticks > 1:
         first = max((ticks.start or 0) - 1, 0)
@@ -178,6 +180,12 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     if lim.motor_dq_max is not None and mq.shape[1]:
         viol["motor_velocity"] = _violations(mdq, -lim.motor_dq_max, lim.motor_dq_max, motor_names)
     return viol
+
+
+def _computed(ticks: slice, delay: int) -> slice:
+    """The rows of log.tau_raw (by the tick a command was computed at) of the commands that act in `ticks`."""
+    start = max((ticks.start or 0) - delay, 0)
+    return slice(start, None if ticks.stop is None else max(ticks.stop - delay, start))
 
 
 def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters, stopped_early=None,
@@ -262,7 +270,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
                     "reason": (plan.raw.get("braking") or {}).get("reason") if plan.braking_end is None else None},
         # None without time simulated after the release; else the braking and the hold (PitchClient.reference)
         "after_release": None if after is None else {
-            "simulated_s": float((log.ticks - k_rel) * cfg.step), "hold_after_s": session.hold_after(),
+            # from the release instant to the run's end (it had been counted from the tick after the release)
+            "simulated_s": float(log.ticks * cfg.step - release["time"]), "hold_after_s": session.hold_after(),
             "braking_planned": session.plan.braking_end is not None,
             # the compliant joints held by their motors after the braking ([controller] compliant_hold, PitchClient)
             "compliant_hold": session.compliant_hold(),
@@ -270,7 +279,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
             "max_tracking_error_deg": dict(zip(joint_names + motor_names, map(float, np.degrees(np.max(np.abs(
                 np.hstack([q, mq])[k_rel + 1:] - np.hstack([ref["q"], ref["motor_q"]])[k_rel + 1:]), axis=0))))),
             "stopped_early": stopped_early, "limit_violations": after},
-        "commanded_torque_saturated_samples": int(np.sum(np.any(log.tau_raw[:k_rel] != log.tau_cmd[:k_rel], axis=1))),
+        "commanded_torque_saturated_samples": int(np.sum(np.any(
+            (log.tau_raw != log.tau_cmd)[_computed(slice(0, k_rel), session.command_delay_ticks())], axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
         "simulated_time_s": sim_time,
         "wall_time_s": log.wall_time,

@@ -688,6 +688,11 @@ class CosimSession:
             return self.release_window_end() - plan.release_time + STOP_WITHOUT_BRAKING_S
         return plan.braking_end - plan.release_time + HOLD_AFTER_BRAKING_S
 
+    def command_delay_ticks(self) -> int:
+        """Ticks from a command's computation to the tick it acts in ([controller] delay_ticks + the scenario's
+        extra_delay_ticks; cosim/loop.py step 5)."""
+        return int(self.config.controller["delay_ticks"]) + self.config.scenario.extra_delay_ticks
+
     def n_ticks(self) -> int:
         t_end = max(self.plan.release_time + self.time_after_release(), self.release_window_end())
         return int(math.ceil(t_end / self.config.step - 1e-9))
@@ -773,7 +778,7 @@ class CosimSession:
         lim = plan.limits
         q_bound = np.maximum(np.abs(lim.q_min), np.abs(lim.q_max)) + math.pi  # far outside any joint range
         dq_bound = 10.0 * lim.dq_max
-        delay = int(ctrl["delay_ticks"]) + sc.extra_delay_ticks
+        delay = self.command_delay_ticks()
         progress = cfg.progress and n_ticks >= 5000
         self.loop_used = "python"
         stopped_early = None        # why the time after the release ended before its end, if it did
