@@ -429,7 +429,7 @@ class CoSimulationPlant(PlantSide):
             raise SimulationDiverged(f"the simulation diverged: FMU {self.path}: fmi2DoStep from t = {self.time:.4f} s "
                                      f"returned status {status} (non-finite state or integrator failure)")
         self.time += self.h
-        self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out)
+        self._read_outputs()    # its status checked: an FMU of another tool may fail there
 
     def raw_calls(self):
         """(fn, head, tail) triples for set_inputs, step and get_outputs as bare C calls on the FMU's own
@@ -613,7 +613,8 @@ class ModelExchangePlant(PlantSide):
                 self._checked(self._rk4(t0 + j * dt, dt, 1), t0 + j * dt)
                 self._completed_integrator_step(t0 + (j + 1) * dt)
         self.time = t0 + self.h
-        self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail)
+        if self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail) > 1:
+            raise FmuError(f"FMU {self.path}: {self._API[self.fmi]['get']} of the outputs failed at t = {self.time}")
 
     def _rk4(self, t0: float, h: float, n_sub: int) -> int:
         """`n_sub` RK4 steps over [t0, t0 + h] (the C kernel, or rk4-python); the FMI status."""
