@@ -50,7 +50,7 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
-    from .config import ConfigError, load_config
+    from .config import ConfigError, controller_notes, load_config
     from .fmu_plant import FmuError, fmu_kind
     from .plan import PlanMismatch
     from .report import summary_rows
@@ -108,7 +108,7 @@ def _run(args) -> int:
             raise ConfigError(wrong)
         note = (library_model_note(cfg.plant["model"], args.modelica_dir, f"{args.config} [plant] model")
                 if args.modelica_dir is not None else None)
-        if note:
+        for note in ([note] if note else []) + controller_notes(cfg):
             print(f"cosim: warning: {note}", file=sys.stderr)
         if cfg.progress:
             print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)

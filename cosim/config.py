@@ -137,6 +137,19 @@ def _float_table(path, where, key, v):
 _DEFAULTS = DefaultConfig(DEFAULT_CONFIG)
 
 
+def controller_notes(cfg: "CosimConfig") -> list[str]:
+    """Warnings of a [controller] that runs, but likely not as meant: a feed-forward lookahead that is not the
+    command delay + half a tick (a config copied from the default and given another delay_ticks keeps 1.5, and
+    the planned torques then act a tick off their time, silently)."""
+    ctrl, notes = cfg.controller, []
+    centred = ctrl["delay_ticks"] + 0.5
+    if ctrl["lookahead_ticks"] != centred:
+        notes.append(f"{cfg.path} [controller] lookahead_ticks = {ctrl['lookahead_ticks']:g} is not delay_ticks + 0.5 "
+                     f"= {centred:g}: the planned torques are fed forward off the centre of the tick they act in "
+                     f"(leave lookahead_ticks out to have it so)")
+    return notes
+
+
 def _default(section: str, key: str):
     """A [run], [controller] or [ball] field that a config leaves out takes the default config's value
     (DEFAULT_CONFIG documents each one), so that the numbers live in one place: before, config.py had its own
@@ -220,8 +233,10 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
     for i, c in enumerate(ctrl["compliant"]):
         if c and ctrl["stiffness"][i] != 0:
             raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper IV.A)")
-    for key in ("feedforward", "delay_ticks", "lookahead_ticks", "compliant_hold"):
+    for key in ("feedforward", "delay_ticks", "compliant_hold"):
         ctrl.setdefault(key, _default("controller", key))
+    # left out, the feed-forward is centred on the interval each command acts in: its delay + half a tick
+    ctrl.setdefault("lookahead_ticks", ctrl["delay_ticks"] + 0.5 if isinstance(ctrl["delay_ticks"], int) else None)
     for key in ("feedforward", "compliant_hold"):
         if not isinstance(ctrl[key], bool):
             raise ConfigError(f"{path}: [controller] {key} must be true or false, got {ctrl[key]!r}")

@@ -4,8 +4,8 @@ Discrete block, sample time h (1 ms, the fastest FRI cycle), zero-order hold on 
 
     tau_cmd = k (q_ref - q_msr) + D(xi) + f_dyn + tau_add,     saturated at +-tau_max
 
-- D(xi) = -d dq_msr, with the published DLR damping design for one joint
-  (Albu-Schaeffer 2003; KUKA does not document its own):  d = 2 xi sqrt(k m),
+- D(xi) = -d dq_msr, with the published DLR damping design in a decoupled, joint-by-joint form
+  (Albu-Schaeffer 2003 factorise the whole mass matrix; KUKA does not document its own):  d = 2 xi sqrt(k m),
   m the apparent inertia of the joint's drive from the robot's own model
   (`RobotModel`). With k = 0 (the paper's compliant joint) d = 0.
 - f_dyn = G(q_msr), the gravity vector of the robot's own model (the only

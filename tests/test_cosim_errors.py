@@ -566,6 +566,28 @@ def test_cosim_fields_left_out_take_the_default_config_values(tmp_path):
     assert short.ball == full.ball and short.controller == full.controller and short.scenario == full.scenario
 
 
+def test_a_lookahead_off_the_command_delay_is_derived_or_warned_of(tmp_path, synplan, fmu_paths, capsys):
+    """[controller] lookahead_ticks centres the fed-forward torque on the tick it acts in: delay_ticks + 0.5. A
+    config copied from the default and given delay_ticks = 2 had kept 1.5 in silence; left out it is derived, and
+    a value given that is not delay + 0.5 is warned of by the CLI."""
+    from cosim.config import controller_notes, load_config
+
+    assert load_config(CONFIG).controller["lookahead_ticks"] == 1.5 and controller_notes(load_config(CONFIG)) == []
+    text = CONFIG.read_text()
+    assert "\ndelay_ticks = 1 " in text
+    derived = tmp_path / "delay2.toml"
+    derived.write_text(text.replace("\ndelay_ticks = 1 ", "\ndelay_ticks = 2 ", 1))
+    cfg = load_config(derived)
+    assert cfg.controller["lookahead_ticks"] == 2.5 and controller_notes(cfg) == []
+    kept = tmp_path / "delay2_kept.toml"
+    kept.write_text(derived.read_text().replace("\ncompliant_hold = ", "\nlookahead_ticks = 1.5\ncompliant_hold = ", 1))
+    notes = controller_notes(load_config(kept))
+    assert notes == [f"{kept} [controller] lookahead_ticks = 1.5 is not delay_ticks + 0.5 = 2.5: the planned torques "
+                     "are fed forward off the centre of the tick they act in (leave lookahead_ticks out to have it so)"]
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", config=kept)
+    assert code == 0 and f"cosim: warning: {notes[0]}" in err, err
+
+
 def test_diverging_simulation_keeps_partial_log_and_earlier_results(tmp_path, synplan, fmu_paths, good_run, capsys):
     # a spring 10^6 times stiffer: the FMU's RK4 (h = 0.25 ms) is far outside its stability region
     cfg = tmp_path / "stiff.toml"

@@ -253,6 +253,79 @@ def test_friction_compensation_is_the_plants_friction_at_the_planned_velocities(
     np.testing.assert_allclose(u[:, 2], 2.26 * mdq[:, 0] + 4.72 * np.tanh(mdq[:, 0] / w_eps), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("loop", ["python", "auto"])
+def test_an_fmu_that_fails_to_give_its_outputs_after_a_step_stops_the_run(synplan, fmu_paths, loop):
+    """The outputs' read after each step (fmi2GetReal) had its status ignored, in both loops: an FMU of another
+    tool that fails there gave the run the last outputs again, as if it had stepped."""
+    from cosim.fmu_plant import FmuError
+
+    s = _session(synplan, fmu_paths["cs"], loop=loop)
+    ps = s.plant_side
+    calls, failing_after = {"n": 0}, 100
+
+    def failing(get):
+        def call(*args):
+            calls["n"] += 1
+            return 3 if calls["n"] > failing_after else get(*args)
+        return call
+
+    if loop == "python":
+        ps._get_real = failing(ps._get_real)
+    else:
+        raw = ps.raw_calls
+
+        def raw_calls():
+            (set_in, sh, st), step, (get_out, gh, gt) = raw()
+            return (set_in, sh, st), step, (failing(get_out), gh, gt)
+        ps.raw_calls = raw_calls
+    try:
+        with pytest.raises(FmuError, match=r"(fmi2GetReal failed|reading of its outputs after the step) .*0\.10\d*"):
+            s.run()
+    finally:
+        s.close()
+    assert s.loop_used == ("compiled" if loop == "auto" else "python")
+
+
+def test_the_measured_torque_rate_is_over_the_ticks_between_the_measurements():
+    """The compliant joint's motor hold damps with d tau_msr/dt (pitch_client.py): after a lost status the last
+    one received is two ticks old, and dividing by one tick had doubled the rate (2000 for 1000 N m/s)."""
+    from cosim.pitch_client import measured_torque_rate
+    from cosim.transport import JointStatus
+
+    def status(k):      # the spring torque rising 1 N m per tick
+        return JointStatus(k, np.zeros(3), np.zeros(3), np.array([0.0, 0.0, 1.0 * k]))
+
+    h = 1e-3
+    assert measured_torque_rate(None, status(0), h).tolist() == [0.0, 0.0, 0.0]
+    assert measured_torque_rate(status(2), status(3), h)[2] == pytest.approx(1000.0)
+    assert measured_torque_rate(status(2), status(4), h)[2] == pytest.approx(1000.0)     # status 3 lost
+    assert measured_torque_rate(status(4), status(4), h).tolist() == [0.0, 0.0, 0.0]    # the same again
+
+
+def test_a_torque_is_checked_in_the_span_it_acts_in_after_the_command_delay():
+    """Before/after the release (metrics._run_violations): the command computed at tick k acts over
+    [t_k+d, t_k+d+1); it had been counted by the tick it was computed at, so a command computed at the release's
+    tick, which acts after it, was counted before it."""
+    from types import SimpleNamespace
+
+    from cosim.metrics import _run_violations
+
+    n, ticks, delay = 2, 10, 2
+    lim = SimpleNamespace(q_min=-np.ones(n), q_max=np.ones(n), dq_max=np.ones(n), tau_max=np.ones(n),
+                          tau_rate_max=None, motor_q_min=None, motor_dq_max=None)
+    session = SimpleNamespace(plan=SimpleNamespace(limits=lim, n_joints=n), config=SimpleNamespace(step=1e-3),
+                              layout={"q": slice(0, n), "dq": slice(n, 2 * n), "motor_q": slice(0, 0),
+                                      "motor_dq": slice(0, 0)},
+                              elastic_joints=[], command_delay_ticks=lambda: delay)
+    raw = np.zeros((ticks, n))
+    raw[4, 1] = 2.0                     # computed at tick 4, acts over [t_6, t_7)
+    log = SimpleNamespace(y=np.zeros((ticks + 1, 2 * n)), tau_raw=raw, tau_applied=np.zeros((ticks, n)),
+                          ticks=ticks)
+    count = [_run_violations(session, log, slice(0, k + 1), slice(0, k))["torque"]["count"] for k in (6, 7)]
+    after = [_run_violations(session, log, slice(k + 1, None), slice(k, None))["torque"]["count"] for k in (6, 7)]
+    assert count == [0, 1] and after == [1, 0]
+
+
 def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_limit():
     from cosim.metrics import _violations
 
@@ -295,7 +368,9 @@ def test_after_the_release_the_client_holds_the_planned_pose_and_the_run_reports
     assert nominal.metrics["after_release"] is None
     # the time after the release is checked on its own: its velocity count is the log's
     a, k = r.metrics["after_release"], r.release["tick"] + 1
-    assert a["simulated_s"] == pytest.approx((r.log.ticks - k) * s.config.step)
+    # from the release instant to the run's end: extra_time (it had been counted from the tick after, 1 ms short)
+    assert a["simulated_s"] == pytest.approx(r.log.ticks * s.config.step - r.release["time"], abs=1e-12)
+    assert a["simulated_s"] == pytest.approx(0.05, abs=1e-9)
     dq = r.log.y[k + 1:, r.layout["dq"]]
     assert a["limit_violations"]["velocity"]["count"] == int((np.abs(dq) > s.plan.limits.dq_max + 1e-9).sum())
 
