@@ -93,7 +93,7 @@ def vhc_samples(result, plant, dyn):
     for pos, vel in zip(plant.positions, plant.velocities):
         X[:, plant.state_index(pos)] = frame[cols[pos]].to_numpy()
         X[:, plant.state_index(vel)] = frame["d" + cols[pos]].to_numpy()
-    U = frame[plant.input_names].to_numpy()
+    U = frame[[cols[u] for u in plant.input_names]].to_numpy()
     rel = result.release
     t_e = float(rel.get("t_e", t[-1]))
     if t_e > t[-1] + 1e-9 and "state" in rel:
@@ -103,7 +103,7 @@ def vhc_samples(result, plant, dyn):
         x_row = np.zeros(len(plant.state_names))
         for name, val in zip(order, x_e):
             x_row[plant.state_index(name)] = val
-        rate_cols = ["d" + u for u in plant.input_names]
+        rate_cols = ["d" + cols[u] for u in plant.input_names]
         du = frame[rate_cols].to_numpy()[-1] if all(c in frame for c in rate_cols) else np.zeros(len(plant.input_names))
         t = np.append(t, t_e)
         X = np.vstack([X, x_row])

@@ -276,11 +276,15 @@ def build_dynamics(plant, stiffness_parameter: str, where: str = "config") -> Ch
 
 
 def column_names(dyn: ChainDynamics) -> dict[str, str]:
-    """CSV names per position: link q[i] -> 'q{i}', motor of joint i -> 'delta{i}' (trajectory.csv)."""
+    """CSV names (trajectory.csv, braking.csv) per plant position and input, whatever the model calls them: link
+    i -> 'q{i}', the motor of joint i -> 'delta{i}', the k-th input -> 'tau{k}' (in the plant's input order; the
+    co-simulation reads these names, and a model's inputs named otherwise had planned columns it refused)."""
     out = {}
     for k, n in enumerate(dyn.link_names):
         out[n] = f"q{k + 1}"
     ci = dyn.link_names.index(dyn.compliant_link) + 1
     for n in dyn.motor_names:
         out[n] = f"delta{ci}"
+    for k, u in enumerate(dyn.plant.input_names):
+        out[u] = f"tau{k + 1}"
     return out

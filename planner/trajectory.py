@@ -138,11 +138,11 @@ def sample_frame(dyn, ts, Q, V, A, TAU, TH, SEG) -> pd.DataFrame:
     cols[mname] = Q[dyn.i_m]
     cols["d" + mname] = V[dyn.i_m]
     for k, u in enumerate(dyn.plant.input_names):
-        cols[u] = TAU[k]
+        cols[names[u]] = TAU[k]
     cols["dd" + mname] = A[dyn.i_m]
     dtau = np.gradient(TAU, ts, axis=1) if len(ts) > 2 else np.zeros_like(TAU)
     for k, u in enumerate(dyn.plant.input_names):
-        cols["d" + u] = dtau[k]
+        cols["d" + names[u]] = dtau[k]
     cols["theta"] = TH
     cols["segment"] = SEG
     return pd.DataFrame(cols)

@@ -68,11 +68,11 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
     A = np.array([fr[acc_name[n]].to_numpy() for n in plant.positions])
     ns = Q.shape[1]
     _require_finite(fr, [names[n] for n in plant.positions] + ["d" + names[n] for n in plant.positions]
-                    + list(acc_name.values()) + list(plant.input_names) + ["t"])
+                    + list(acc_name.values()) + [names[u] for u in plant.input_names] + ["t"])
     r0 = np.array(plant.residual.map(ns)(Q, V, A, np.zeros((dyn.nu, ns)), params))   # = S u at the samples
     tau = dyn.S_pinv @ r0
     passive = float(np.max(np.abs(dyn.B @ r0))) if ns else 0.0
-    tau_csv = np.array([fr[u].to_numpy() for u in plant.input_names])
+    tau_csv = np.array([fr[names[u]].to_numpy() for u in plant.input_names])
     mismatch = float(np.max(np.abs(tau_csv - tau))) if ns else 0.0
     t = fr["t"].to_numpy()
     rate = np.diff(tau, axis=1) / np.diff(t)[None, :]

@@ -1008,6 +1008,41 @@ def test_second_chain_two_link_elastic_elbow(second_chain_plan):
     check_limits(res, continuity=False)
 
 
+def test_the_csv_names_a_models_inputs_tau_k_whatever_it_calls_them(second_chain_plan, tmp_path):
+    """The torque columns of trajectory.csv and braking.csv are tau1..taum in the plant's input order, as the joint
+    columns are q1..qn whatever the model calls its coordinates: a model with inputs u_sh, u_el had its columns
+    named so, which the co-simulation (tau1..taun) refused after the plan. The 1 kHz check reads them so too."""
+    import shutil
+
+    from model import MODELICA_DIR
+    from planner.trajectory import sample_frame
+    from planner.verify import check_samples
+
+    src = tmp_path / "modelica"
+    shutil.copytree(MODELICA_DIR, src)
+    mo = src / "LWRPitch" / "TwoLinkElasticElbow.mo"
+    text = mo.read_text()
+    for old, new in (("input Real tau1(", "input Real u_sh("), ("input Real tau2(", "input Real u_el("),
+                     ("tau_j[1] = tau1;", "tau_j[1] = u_sh;"), ("elbow.tau_m = tau2;", "elbow.tau_m = u_el;")):
+        assert old in text
+        text = text.replace(old, new, 1)
+    mo.write_text(text)
+    plant = load_plant("LWRPitch.TwoLinkElasticElbow", src)
+    assert plant.input_names == ["u_sh", "u_el"]
+    dyn = build_dynamics(plant, second_chain_plan.config.stiffness_parameter)
+    names = column_names(dyn)
+    assert {u: names[u] for u in plant.input_names} == {"u_sh": "tau1", "u_el": "tau2"}
+    # the second chain's plan, sampled again on the renamed plant: the same columns, and its 1 kHz check passes
+    res = second_chain_plan
+    fr, orig = res.trajectory, column_names(plant_and_dynamics(res)[1])
+    Q, V, A = (np.array([fr[p + orig[n]].to_numpy() for n in plant.positions]) for p in ("", "d", "dd"))
+    TAU = np.array([fr[f"tau{k + 1}"].to_numpy() for k in range(2)])
+    frame = sample_frame(dyn, fr["t"].to_numpy(), Q, V, A, TAU, fr["theta"].to_numpy(), fr["segment"].to_numpy())
+    assert list(frame.columns) == list(fr.columns)
+    params = plant.parameter_vector(res.parameters)
+    assert not check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params).violations
+
+
 def test_a_braking_re_solve_whose_limits_exclude_its_release_is_not_made(lwr_plan, monkeypatch):
     """The braking NLP starts at the release state, so its rows there are constants: a verify round whose
     tightened limits exclude the release velocity cannot converge, and that grid's verify loop stops at once,
