@@ -488,16 +488,20 @@ class CosimSession:
         return PayloadRelease(name, self.payload_mass(), cfg.release, plan.release_time, cfg.step, plan.theta_e,
                               theta_of)
 
-    def _ball_mass(self) -> float:
+    def _ball_mass(self) -> float | None:
         """[ball] mass in kg (the drag's): a number, or "plan": the mass of the payload that leaves the plant at the
         release, so that the ball that flies is the one that left the arm: the plan's payload parameter (the
-        plant's m_tip) with the run's value, the plan's or the one a scenario sets or scales (`plant_parameters`)."""
+        plant's m_tip) with the run's value, the plan's or the one a scenario sets or scales (`plant_parameters`).
+        None where no drag uses it and the plan names no payload (an arm of one's own without one had to give a
+        mass that nothing used)."""
         mass, pay = self.config.ball["mass"], self.plan.payload
         if mass != "plan":
             return float(mass)
+        if pay is None and not self.config.ball.get("drag"):
+            return None
         if pay is None:
             raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
-                             f"{self.plan.directory / 'plan.json'} release.payload names none: give the mass in kg")
+                             f"{self.plan.directory / 'plan.json'} release.payload names none: give the mass in kg for the drag")
         run_mass = self.payload_mass()
         if not run_mass > 0:
             where = (f"{self.plan.directory / 'plan.json'} release.payload" if pay["mass"] == run_mass else

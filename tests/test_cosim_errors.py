@@ -268,9 +268,6 @@ BAD_PLANS = [
      ["plan.json: release.payload.parameter 'm_ball' is not a parameter of LWRPitch.LWR4PlusPitch"]),
     ("payload-negative", [_set("release.payload", {"parameter": "m_tip", "mass": -0.057})], None,
      ["plan.json: release.payload.mass must be >= 0 kg, got -0.057"]),
-    ("payload-none-ball-mass-from-plan", [_set("release.payload", None)], None,
-     ['[ball] mass = "plan" takes the ball\'s mass from the plan, but', "release.payload names none: give the mass "
-                                                                        "in kg"]),
     ("payload-text", [_set("release.payload", "ball")], None,
      ["plan.json: release.payload must be null or an object {\"parameter\": name of a plant parameter"]),
     # 7. a trajectory cut short was blamed on plan.json's release time
@@ -289,6 +286,23 @@ def test_bad_plan_is_refused_before_the_run_naming_file_and_field(tmp_path, synp
         assert message in err, err
     assert err.count("cosim: error:") == 1 and "Traceback" not in err and err.count("\n") == 1, err
     assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed").exists()
+
+
+def test_a_plan_without_a_payload_needs_a_ball_mass_only_for_the_drag(tmp_path, synplan, fmu_paths, capsys):
+    """[ball] mass = "plan" (the default) takes the mass of the payload the plan releases. A plan of an arm without
+    one was refused even with the drag off, where no mass is used; with the drag on it is refused, naming why."""
+    d = _write_plan(tmp_path, synplan, [_set("release.payload", None)])
+    code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run")
+    assert code == 0, err
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["payload"] is None
+    text = CONFIG.read_text()
+    assert "\ndrag = false" in text
+    dragged = tmp_path / "drag.toml"
+    dragged.write_text(text.replace("\ndrag = false", "\ndrag = true", 1))
+    code, _, err = _cli(capsys, d, fmu_paths["cs"], tmp_path / "run2", config=dragged)
+    assert code == 2 and '[ball] mass = "plan" takes the ball\'s mass from the plan, but' in err and \
+        "release.payload names none: give the mass in kg for the drag" in err, err
+    assert not (tmp_path / "run2").exists()
 
 
 def test_a_braking_file_of_another_plan_is_refused(tmp_path, synplan, fmu_paths, capsys):
