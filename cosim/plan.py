@@ -387,10 +387,11 @@ def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str],
 
 
 def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / CONTROLLER_RATE_HZ,
-              parameters_set=()) -> Plan:
+              parameters_set=(), cosim_config: str | Path | None = None) -> Plan:
     """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant
     (`check_against_plant`, which leaves out the plant parameters in `parameters_set`: those a run sets to values
-    of its own), and that its samples suit a controller ticking every `controller_step` s (`_check_sample_rate`)."""
+    of its own), and that its samples suit a controller ticking every `controller_step` s (`_check_sample_rate`).
+    `cosim_config`: the run's config, named in a message that says how to plan again (make cosim COSIM_CONFIG=)."""
     directory = Path(directory)
     pj, tc = directory / "plan.json", directory / "trajectory.csv"
     if directory.is_file():
@@ -516,7 +517,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
     if braking is not None:
         plan.braking_end = float(t[-1])
     if plant is not None:
-        check_against_plant(plan, plant, parameters_set)   # before the kinematics: an unknown parameter is named
+        check_against_plant(plan, plant, parameters_set, cosim_config)   # before the kinematics: an unknown parameter is named
     if math.isnan(plan.theta_e) and plant is not None:
         plan.theta_e = float(ChainKinematics(plant, params).theta(q_e[None, :], psi)[0])
     if plan.g is None and plant is not None:
@@ -576,7 +577,7 @@ def _payload(raw, where: str) -> dict | None:
     return {"parameter": raw["parameter"], "mass": mass}
 
 
-def check_against_plant(plan: Plan, plant, parameters_set=()) -> None:
+def check_against_plant(plan: Plan, plant, parameters_set=(), cosim_config=None) -> None:
     """The plan must be for this plant: same model, known parameter names, same number of joints and motors, and
     (`_check_planned_plant`) the plant it was planned for, but for the parameters in `parameters_set`."""
     where = str(plan.directory / "plan.json")
@@ -600,7 +601,7 @@ def check_against_plant(plan: Plan, plant, parameters_set=()) -> None:
     n_motor = len(plant.positions) - plan.n_joints
     if plan.motor_q.shape[1] != n_motor:
         raise PlanMismatch(f"{where}: the plan has {plan.motor_q.shape[1]} motor columns, {plant.name} has {n_motor} elastic joints")
-    _check_planned_plant(plan, plant, where, parameters_set)
+    _check_planned_plant(plan, plant, where, parameters_set, cosim_config)
 
 
 def plant_record_of(plan: Plan):
@@ -609,7 +610,7 @@ def plant_record_of(plan: Plan):
     return section.get("record") if isinstance(section, dict) else None
 
 
-def _check_planned_plant(plan: Plan, plant, where: str, parameters_set=()) -> None:
+def _check_planned_plant(plan: Plan, plant, where: str, parameters_set=(), cosim_config=None) -> None:
     """plan.json's `plant.record` (model/provenance.py) against the plant loaded now: a plan made before the
     Modelica source changed (a mass edited, an equation rewritten) is refused, not co-simulated against another
     robot. Left out: the plan's own parameters and `parameters_set`, which the run sets whatever the source
@@ -625,7 +626,7 @@ def _check_planned_plant(plan: Plan, plant, where: str, parameters_set=()) -> No
     if problems:
         raise PlanMismatch(
             f"{where}: the plan was made for another plant than model {plant.name} as {source_folder(plant)} declares it now: "
-            f"{'; '.join(problems)}. Plan again for this model: {_plan_again(plan, plant)}; or co-simulate with the "
+            f"{'; '.join(problems)}. Plan again for this model: {_plan_again(plan, plant, cosim_config)}; or co-simulate with the "
             f"Modelica source that the plan was made from (--modelica-dir)")
 
 
@@ -642,8 +643,10 @@ def source_make_variables(plant) -> tuple[Path, list[str]]:
     return folder, made + ([] if plant.name == "LWRPitch.LWR4PlusPitch" else [f"MODEL={plant.name}"])
 
 
-def _plan_again(plan: Plan, plant) -> str:
-    """The commands that plan `plan` again from the Modelica source `plant` was read from, into its own folder."""
+def _plan_again(plan: Plan, plant, cosim_config=None) -> str:
+    """The commands that plan `plan` again from the Modelica source `plant` was read from, into its own folder;
+    the make command with the run's config (`cosim_config`, where it is not the Makefile's default: without it
+    make co-simulated with cosim/configs/default.toml, of another model, and said to edit that)."""
     import shlex
 
     folder, variables = source_make_variables(plant)
@@ -652,6 +655,9 @@ def _plan_again(plan: Plan, plant) -> str:
     config = shlex.quote(src) if isinstance(src, str) and src and not src.startswith("<") else "CONFIG"
     out = shlex.quote(str(plan.directory))
     make = ["make cosim", *variables, f"PLAN_CONFIG={config}", f"PLAN_DIR={out}"]
+    default_cosim = Path(__file__).resolve().parent / "configs" / "default.toml"
+    if cosim_config is not None and Path(cosim_config).resolve() != default_cosim:
+        make.append(f"COSIM_CONFIG={shlex.quote(str(cosim_config))}")
     said = (f"python -m planner --config {config} --modelica-dir {shlex.quote(str(folder))} --out {out} (or "
             f"{' '.join(make)}, which exports the FMUs from that source too)")
     return said + ("; CONFIG: the planner config it was made with" if config == "CONFIG" else "")

@@ -118,7 +118,7 @@ class CosimSession:
         except ModelicaError as exc:
             raise CosimError(f"{config.path}: [plant] model '{pc['model']}' cannot be loaded: {exc}") from exc
         self.plan = load_plan(plan_dir, self.plant, controller_step=config.step,
-                              parameters_set=self._parameters_set_absolutely())
+                              parameters_set=self._parameters_set_absolutely(), cosim_config=config.path)
         # the plant's declared defaults, by name: the values of the parameters that a plan.json leaves out
         self.parameter_defaults = dict(zip(self.plant.parameter_names, self.plant.parameter_vector()))
         self.ball_mass = self._ball_mass()

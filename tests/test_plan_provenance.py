@@ -80,6 +80,13 @@ def test_a_plan_made_before_the_model_changed_is_refused(tmp_path, plan_dir, fmu
             f"(or make cosim MODELICA_DIR={src} PLAN_CONFIG={config} PLAN_DIR={plan_dir}, which exports the FMUs from "
             "that source too)") in said, said
     assert "Traceback" not in said and not (tmp_path / "run").exists()
+    # a run of its own config is told to plan again with it (make cosim had co-simulated the default config then,
+    # of another model, and said to edit that)
+    own = tmp_path / "my_cosim.toml"
+    own.write_text(CONFIG.read_text())
+    code, said = _cli(capsys, plan_dir, fmu_paths["cs"], tmp_path / "run", "--modelica-dir", str(src), "--config",
+                      str(own))
+    assert code == 2 and f"PLAN_DIR={plan_dir} COSIM_CONFIG={own}, which exports" in said, said
 
 
 def test_an_edit_that_changes_no_equation_keeps_the_plan(tmp_path, plan_dir):
