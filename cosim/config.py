@@ -232,7 +232,9 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         _number(path, "controller", f"damping_ratio[{i}]{of}", xi, 0.0, 1.0)
     for i, c in enumerate(ctrl["compliant"]):
         if c and ctrl["stiffness"][i] != 0:
-            raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper IV.A)")
+            raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper "
+                              f"IV.A); the compliant joints are the model's elastic ones, each driven by its motor "
+                              f"(drive_coordinates): check that compliant marks those")
     for key in ("feedforward", "delay_ticks", "compliant_hold"):
         ctrl.setdefault(key, _default("controller", key))
     # left out, the feed-forward is centred on the interval each command acts in: its delay + half a tick

@@ -6,7 +6,7 @@ import argparse
 import sys
 import warnings
 
-from .config import DEFAULT_CONFIG, UnitWarning
+from .config import DEFAULT_CONFIG, PlannerWarning, UnitWarning
 from .errors import PlanError
 
 
@@ -59,6 +59,14 @@ def main(argv=None) -> int:
         # within sigterm_as_interrupt: a `kill` cleans up
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UnitWarning)     # printed by _check_model, before the plan
+            default_show = warnings.showwarning
+
+            def show(message, category, *args, **kwargs):   # the planner's own as one line, when they arise
+                if issubclass(category, PlannerWarning):
+                    print(f"planner: warning: {message}", file=sys.stderr)
+                else:
+                    default_show(message, category, *args, **kwargs)
+            warnings.showwarning = show
             r = plan(a.config, out_dir=a.out, quiet=a.quiet, modelica_dir=a.modelica_dir)
     except PlanError as e:
         print(f"planner: error: {e}", file=sys.stderr)

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from atomicdir import NotAResultFolder, check_replaceable
 
-from .config import PlannerConfig, UnitWarning, check_against_plant, load_config, unit_warnings
+from .config import (PayloadWarning, PlannerConfig, UnitWarning, check_against_plant, load_config, payload_warnings,
+                     unit_warnings)
 from .errors import PlanError
 from .k_search import KSearch
 from .realise import brakeable_release
@@ -94,6 +95,8 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
         raise PlanError(f"{cfg.source} [plant]: cannot load model '{cfg.model}': {e}") from None
     dyn = build_dynamics(plant, cfg.stiffness_parameter, where=str(cfg.source))
     check_against_plant(cfg, dyn)
+    for note in payload_warnings(cfg, plant):
+        warnings.warn(note, PayloadWarning, stacklevel=3)
     try:
         p = plant.parameter_vector(cfg.overrides)
     except ParameterRangeError as e:

@@ -298,9 +298,35 @@ def load_config(cfg: str | Path | dict | None) -> PlannerConfig:
     return c
 
 
-class UnitWarning(UserWarning):
+class PlannerWarning(UserWarning):
+    """A config that plans, but likely not as meant: warned by `planner.plan()`; the CLI prints it as
+    "planner: warning: ..."."""
+
+
+class UnitWarning(PlannerWarning):
     """A config field whose numbers look like another unit than the field's (`unit_warnings`): warned by
     `planner.plan()` (the CLI prints it itself, before it plans, and silences this one)."""
+
+
+class PayloadWarning(PlannerWarning):
+    """A payload of the plant that stays in the arm after the release because the config names none
+    (`payload_warnings`)."""
+
+
+def payload_warnings(cfg: "PlannerConfig", plant) -> list[str]:
+    """[plant] payload_parameter left out ("": nothing leaves the arm) where the plant has the default config's
+    payload parameter (the chain's m_tip) at a mass > 0: that ball then stays in the arm through the braking and
+    the co-simulation, without a word (a model of one's own whose ball has another name cannot be told apart)."""
+    name = _DEFAULTS.value("plant", "payload_parameter")
+    if "payload_parameter" in (cfg.raw.get("plant") or {}) or name not in plant.parameter_names:
+        return []
+    mass = float(plant.parameter_vector(cfg.overrides)[plant.parameter_names.index(name)])
+    if not mass > 0:
+        return []
+    return [f"{cfg.source} [plant] payload_parameter is left out, so nothing leaves the arm at the release, but "
+            f"{plant.name}'s {name} = {mass:g} kg (the default config's payload): it stays in the arm through the "
+            f"braking and the co-simulation. Set payload_parameter = \"{name}\" if it is the ball, or \"\" to keep it "
+            f"(and this warning goes)"]
 
 
 def unit_warnings(cfg: PlannerConfig) -> list[str]:

@@ -377,6 +377,35 @@ def test_limits_that_look_like_radians_are_warned_of_before_planning(tmp_path, c
     assert err.count("planner: warning:") == 2 and "UnitWarning" not in err
 
 
+def test_a_payload_of_the_plant_that_the_config_leaves_in_the_arm_is_warned_of(base_cfg, monkeypatch, capsys):
+    """[plant] payload_parameter left out is "": nothing leaves the arm at the release. With the LWR4+ model's m_tip
+    of 0.057 kg the ball then stayed in the arm through the braking and the co-simulation without a word (the
+    README had said the default config, which names m_tip, fills it). Named, or "" given, it is not warned of;
+    the CLI prints the warning as one line."""
+    from planner.__main__ import main
+    from planner.config import PayloadWarning, payload_warnings
+
+    plant = load_plant("LWRPitch.LWR4PlusPitch")
+    assert payload_warnings(load_config(copy.deepcopy(base_cfg)), plant) == []
+    c = copy.deepcopy(base_cfg)
+    del c["plant"]["payload_parameter"]
+    notes = payload_warnings(load_config(c), plant)
+    assert len(notes) == 1 and "m_tip = 0.057 kg" in notes[0] and 'payload_parameter = "m_tip"' in notes[0]
+    c["plant"]["payload_parameter"] = ""
+    assert payload_warnings(load_config(c), plant) == []
+
+    def warned_plan(*_args, **_kwargs):
+        import warnings
+
+        warnings.warn(notes[0], PayloadWarning)
+        raise PlanError("stopped here")
+    monkeypatch.setattr("planner.api.plan", warned_plan)
+    capsys.readouterr()
+    assert main(["--config", str(DEFAULT), "--out", "/nonexistent/never"]) == 2
+    err = capsys.readouterr().err
+    assert f"planner: warning: {notes[0]}\n" in err and "PayloadWarning" not in err, err
+
+
 def test_no_braking_found_is_said_or_fails_the_plan_as_configured(base_cfg, tmp_path, capsys):
     """From the default release (1.9-3.2 rad/s) the arm cannot stop within the torque limits in 50 ms: with
     `[braking] required = false` the pitch is still written, without braking.csv, and plan.json and the CLI say
