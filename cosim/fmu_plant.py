@@ -181,7 +181,9 @@ class PlantSide:
         if said:
             raise FmuError(f"FMU {self.path} ({self.md.modelName}, {self.kind}) lacks variables that the config's "
                            f"[plant] name mapping names: {'; '.join(said)}. Fix the mapping in the [plant] section of "
-                           "the config")
+                           "the config, or, for a quantity of the model that is not exported (an FMU has the "
+                           "model's states, inputs, outputs and parameters: a spring torque is none of them), "
+                           "declare it an output of the Modelica model and export again")
 
     @property
     def instantiated_once_only(self) -> bool:

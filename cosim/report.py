@@ -95,7 +95,8 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     if "spring" in str(checked.get("compliant_rule")):  # a link faster than the config's LWR4+ limit, by design
         rows.append(("velocity limits checked", "plan.json's: " + ", ".join(
             f"{j} {math.degrees(v):.1f} deg/s" for j, v in checked["qd_max_rad_s"].items())
-            + f" (the compliant link's {checked['compliant_rule']}: a variable-stiffness joint, not the LWR4+'s)"))
+            + f" (the compliant link's {checked['compliant_rule']}: a spring faster than its motor by design, as of a "
+                 "variable-stiffness actuator, not a fixed joint limit)"))
     after = m.get("after_release")
     if after:   # [run] extra_time: the braking segment (or the hold) after the throw
         how = "planned braking to rest" if after.get("braking_planned") else "hold, no braking planned"

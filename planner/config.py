@@ -171,7 +171,8 @@ def _get(d: dict, key: str, where: str, kind, default=None):
             raise PlanError(f"{where}: every entry of '{key}' must be finite, got {val!r}")
         return [float(x) for x in val]
     if not isinstance(val, kind) or (kind in (int, float) and isinstance(val, bool)):
-        raise PlanError(f"{where}: field '{key}' must be {kind.__name__}, got {val!r}")
+        one = " (one number, not a list)" if kind in (int, float) and isinstance(val, list) else ""
+        raise PlanError(f"{where}: field '{key}' must be {kind.__name__}{one}, got {val!r}")
     if kind is float and not math.isfinite(val):
         raise PlanError(f"{where}: field '{key}' must be finite, got {val!r}")
     return val
@@ -528,7 +529,10 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
     if len(cfg.limits.tau_max) != nu:
         raise PlanError(f"{cfg.source} [limits]: tau_max has {len(cfg.limits.tau_max)} entries but {cfg.model} has inputs {dyn.plant.input_names}")
     if cfg.gravity_parameter not in dyn.plant.parameter_names:
-        raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of {cfg.model}")
+        accel = [v.name for v in dyn.plant.parameters if (v.unit or "").replace(" ", "") in ("m/s2", "m/s^2", "m.s-2")]
+        raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of "
+                        f"{cfg.model} (" + (f"its parameters in m/s2: {', '.join(accel)}" if accel else
+                                            f"its parameters: {', '.join(dyn.plant.parameter_names)}") + ")")
     if cfg.payload_parameter:
         payload = next((v for v in dyn.plant.parameters if v.name == cfg.payload_parameter), None)
         if payload is None:

@@ -1454,7 +1454,10 @@ BAD_FIELDS = [
                                                  r"input \(torque\) of the model"),
     ("plant", "overrides", 3.0, r"\[plant\]: 'overrides' must be a table of parameter = number"),
     ("plant", "overrides", {"m[9]": 1.0}, r"\[plant\]: override 'm\[9\]' is not a parameter of LWRPitch.LWR4PlusPitch"),
-    ("plant", "gravity_parameter", "gee", r"\[plant\]: gravity_parameter 'gee' is not a parameter"),
+    ("plant", "gravity_parameter", "gee", r"\[plant\]: gravity_parameter 'gee' is not a parameter of "
+                                          r"LWRPitch.LWR4PlusPitch \(its parameters in m/s2: g\)"),
+    ("limits", "motor_qd_max_deg_s", [128.0, 128.0], r"\[limits\]: field 'motor_qd_max_deg_s' must be float \(one "
+                                                     r"number, not a list\), got \[128.0, 128.0\]"),
     ("plant", "model", "LWRPitch.NoSuchArm", r"\[plant\]: cannot load model 'LWRPitch.NoSuchArm'"),
     ("vhc", "grid", 2, r"\[vhc\].*degree must be >= 3 and grid >= 4 \(got degree=5, grid=2\)"),
     ("stiffness", "ks_min", 6000.0, r"\[stiffness\].*ks_init <= ks_max \(got ks_min=6000.0, ks_init=1000.0"),
