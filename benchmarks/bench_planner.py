@@ -112,7 +112,7 @@ def vhc_samples(result, plant, dyn):
 
 
 # --- judging: the same for both plans ---------------------------------------------------------
-def judge(plant, params, t, X, U, limits):
+def judge(plant, params, t, X, U, limits, gravity_param: str = "g"):
     """Re-check every limit at the samples and forward-simulate the landing point.
 
     Returns a dict: worst[group] = largest value / limit over the samples (<= 1 holds; for
@@ -181,7 +181,7 @@ def judge(plant, params, t, X, U, limits):
         y = np.array(plant.output(x, u, params)).ravel()
         o = plant.output_names
         return float(pitch_distance(*(y[o.index(k)] for k in ("x", "z", "xd", "zd")),
-                                    params[plant.parameter_names.index("g")]))
+                                    params[plant.parameter_names.index(gravity_param)]))
 
     out["d_plan"] = d_of(X[-1], U[-1])
     vel = [names.index(n) for n in plant.velocities]
@@ -270,7 +270,7 @@ def run_baseline(result, mesh, ks_mode, ks_value, T_guess, speed_max=2.0):
     overrides = dict(cfg.overrides)
     overrides[cfg.stiffness_parameter] = ks_value
     params = plant.parameter_vector(overrides)
-    opts = CollocationOptions(n_intervals=mesh, ks=ks_mode, stiffness_param=cfg.stiffness_parameter, T_guess=T_guess,
+    opts = CollocationOptions(n_intervals=mesh, ks=ks_mode, stiffness_param=cfg.stiffness_parameter, gravity_param=cfg.gravity_parameter, T_guess=T_guess,
                               speed_max=speed_max, ipopt={"max_wall_time": 600.0})
     c0 = cpu_time()
     t0 = time.perf_counter()
@@ -278,7 +278,7 @@ def run_baseline(result, mesh, ks_mode, ks_value, T_guess, speed_max=2.0):
     wall = time.perf_counter() - t0
     sol.cpu_time = cpu_time() - c0
     t, X, U, _ = sol.sample(1000.0)
-    return sol, wall, judge(plant, sol.params, t, X, U, limits)
+    return sol, wall, judge(plant, sol.params, t, X, U, limits, cfg.gravity_parameter)
 
 
 def _fmt_judge(j):
@@ -317,7 +317,7 @@ def compare(title, config, meshes, ks_mode, ks_value_of, T_guess, extra_first_k=
         plant, dyn, limits, _ = baseline_inputs(result)
         params_vhc = plant.parameter_vector(result.parameters)
         tv, Xv, Uv = vhc_samples(result, plant, dyn)
-        jv = judge(plant, params_vhc, tv, Xv, Uv, limits)
+        jv = judge(plant, params_vhc, tv, Xv, Uv, limits, result.config.gravity_parameter)
         print(f"VHC planner: wall {vhc_wall:.2f} s (build + solve, stages 1 and 2, 1 kHz trajectory), "
               f"solve {vhc_solve:.2f} s (stage 1 {result.timings.get('stage1', 0):.2f} s, swing + onset + verify {vhc_swing:.2f} s, "
               f"with the builds while the screens run ahead {result.timings.get('build_while_screening', 0):.2f} s), "

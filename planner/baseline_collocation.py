@@ -119,6 +119,7 @@ class CollocationOptions:
     T_guess, T_bounds: swing duration guess and bounds (s).
     ks: None keeps the plant's Ks (or the `params` override); 'free' optimises it within limits.ks_bounds.
     stiffness_param: plant parameter name of the spring (for ks='free').
+    gravity_param: plant parameter name of gravity, for eq. (2) (the planner's [plant] gravity_parameter).
     time_weight: weight of T / T_guess added to -d: among the swings of (nearly) equal
         pitch prefer the shortest (the pitch alone leaves the swing undetermined).
     regularisation: weight of the mean squared scaled torque rate added to -d (smooths
@@ -135,6 +136,7 @@ class CollocationOptions:
     T_bounds: tuple[float, float] = (0.05, 5.0)
     ks: str | None = None
     stiffness_param: str = "wrist.Ks"
+    gravity_param: str = "g"
     time_weight: float = 1e-4
     regularisation: float = 1e-6
     print_level: int = 0
@@ -142,7 +144,7 @@ class CollocationOptions:
 
 
 # --- eq. (2), from model.ballistics ---------------------------------------------
-def _plant_distance(plant, x, u, p):
+def _plant_distance(plant, x, u, p, gravity_param: str = "g"):
     """d of eq. (2) from the plant's own ball outputs x, z, xd, zd (no second copy of the kinematics)."""
     y = plant.output(x, u, p)
     names = plant.output_names
@@ -150,7 +152,10 @@ def _plant_distance(plant, x, u, p):
         bx, bz, bxd, bzd = (y[names.index(n)] for n in ("x", "z", "xd", "zd"))
     except ValueError as exc:
         raise BaselineError(f"plant {plant.name} lacks the ball outputs x, z, xd, zd (has {names})") from exc
-    g = p[plant.parameter_names.index("g")]
+    if gravity_param not in plant.parameter_names:
+        raise BaselineError(f"plant {plant.name} has no gravity parameter '{gravity_param}' "
+                            f"(CollocationOptions.gravity_param)")
+    g = p[plant.parameter_names.index(gravity_param)]
     return pitch_distance(bx, bz, bxd, bzd, g)
 
 
@@ -540,7 +545,7 @@ def _transcription(plant, m: _Mesh, limits: BaselineLimits, target: ReleaseTarge
         g_lo.append(np.array([m.x_lo[i] / m.x_scale[i] for i in bounded]))
         g_hi.append(np.array([m.x_hi[i] / m.x_scale[i] for i in bounded]))
 
-    dist = _plant_distance(plant, X_end, us_dm * Um[:, N], p_sym)
+    dist = _plant_distance(plant, X_end, us_dm * Um[:, N], p_sym, options.gravity_param)
     objective = -dist + options.time_weight * Ts + options.regularisation * ca.sum2(R)
     return w, objective, g, g_lo, g_hi
 
@@ -648,7 +653,7 @@ def solve_baseline(plant, limits: BaselineLimits, target: ReleaseTarget, options
     if m.ks_index is not None:
         params_out[m.ks_index] = Ksv
     x_nodes = np.vstack([Xc[:, 0, :], XNv])
-    dist_val = float(_plant_distance(plant, XNv, Uv[-1], params_out))
+    dist_val = float(_plant_distance(plant, XNv, Uv[-1], params_out, options.gravity_param))
     return BaselineSolution(
         plant=plant, params=params_out, options=options, tau=m.tau, T=Tv, Ks=Ksv,
         t_nodes=np.linspace(0.0, Tv, N + 1), x_nodes=x_nodes, x_colloc=Xc, u_nodes=Uv,
