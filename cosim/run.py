@@ -270,7 +270,10 @@ class CosimSession:
                 f"in {source_folder(self.plant)}: {'; '.join(stale[:5])}{f'; and {len(stale) - 5} more' if len(stale) > 5 else ''}. The "
                 f"FMU was exported from another version of the model: "
                 f"{_export_again(self.plant, self.fmu_path, foreign=record is None)}")
-        probed = self._probe_fmu_equations() if record is None else ""
+        # the project's FMUs too (10-20 ms): the record is the XML's, and an edit of the XML (two value references
+        # swapped) left it matching while the binary computed another variable under a name (-37 % had run, "record
+        # matches"); a probe that passes says nothing more for them
+        probed = self._probe_fmu_equations()
         # what was checked, for metrics.json `plant_source` and the report
         self.plant_source = {
             "modelica": source_folder(self.plant),
@@ -461,6 +464,13 @@ class CosimSession:
                 raise self._mapping_error(mapped)
         else:               # besides the outputs named above (a stiffer spring's tau_s3 is not a mapping error too)
             differ += self._mapping_problems(probe, refs, {f: v for f, v in values.items() if f not in outputs})
+        if differ and ps.plant_record() is not None:
+            # the project's FMU, whose record matched: its modelDescription.xml does not describe its binary
+            raise CosimError(
+                f"FMU {self.fmu_path}: its binary computes other values than its modelDescription.xml says, where the "
+                f"plant record that the XML holds matches model {plant.name}: {'; '.join(differ)}, at the probe "
+                f"points of model/provenance.py. The XML was edited (value references swapped?) or belongs to "
+                f"another build: {_export_again(plant, self.fmu_path)}")
         if differ:
             raise CosimError(
                 f"FMU {self.fmu_path} has other equations than model {plant.name} as {source_folder(plant)} declares "

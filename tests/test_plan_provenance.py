@@ -356,6 +356,36 @@ def _edited_record(edit):
     return edit_description
 
 
+def _swapped_references(a: str, b: str):
+    """A modelDescription.xml edit: the value references of variables `a` and `b` swapped (either FMI version's
+    element, whatever the order of its attributes)."""
+    def edit_description(md):
+        refs = {}
+        for name in (a, b):
+            m = re.search(rf'<[^>]*\bname="{re.escape(name)}"[^>]*>', md)
+            refs[name] = (m.group(0), re.search(r'valueReference="(\d+)"', m.group(0)).group(1))
+        for name, other in ((a, b), (b, a)):
+            element, _ = refs[name]
+            md = md.replace(element, re.sub(r'valueReference="\d+"', f'valueReference="{refs[other][1]}"', element), 1)
+        return md
+    return edit_description
+
+
+@pytest.mark.parametrize("kind, a, b", [("cs", "x", "z"), ("me", "q1", "q2")])
+def test_an_fmu_whose_description_no_longer_fits_its_binary_is_refused(tmp_path, fmu_paths, capsys, kind, a, b):
+    """The project's FMUs were checked by the plant record their modelDescription.xml holds, not by their binary:
+    with the value references of x and z swapped in the XML the run went ahead and landed at -37 %, "FMU: record
+    matches"; of q1 and q2, it diverged (exit 3). The binary is probed at the record's points now (10-20 ms)."""
+    integrator = ("--integrator", "rk4") if kind == "me" else ()
+    swapped = _rewritten_fmu(fmu_paths[kind], tmp_path / f"swapped_{kind}.fmu", edit_description=_swapped_references(a, b))
+    code, said = _cli(capsys, synthetic_plan_dir(), swapped, tmp_path / "run", *integrator)
+    assert code == 2, said
+    assert (f"cosim: error: FMU {swapped}: its binary computes other values than its modelDescription.xml says, where "
+            f"the plant record that the XML holds matches model {MODEL}: ") in said and f" {a} at probe point " in said \
+        and "The XML was edited (value references swapped?) or belongs to another build: export it again" in said, said
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("kind", ["cs", "me"])
 def test_an_fmu_whose_record_is_of_other_numbers_is_refused_unless_the_run_sets_them(tmp_path, fmu_paths, capsys,
                                                                                        kind):
