@@ -33,6 +33,7 @@ import ctypes
 import re
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 import fmpy
@@ -84,6 +85,8 @@ def open_fmu(path: Path) -> tuple[zipfile.ZipFile, etree._Element]:
     try:
         zf = zipfile.ZipFile(path)
         bad = zf.testzip()
+    except zlib.error as exc:   # a member's compressed data corrupt before its CRC is reached (testzip raises it)
+        raise ExportError(f"{path}: not a valid FMU: an archive member's compressed data is corrupt ({exc})") from None
     except (zipfile.BadZipFile, OSError, EOFError) as exc:
         raise ExportError(f"{path}: not a valid FMU: the file is not a readable zip archive ({exc})") from None
     if bad is not None:

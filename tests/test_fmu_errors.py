@@ -136,6 +136,25 @@ def test_cli_check_corrupt_fmu(fmu_paths, tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+def test_cli_check_an_fmu_whose_compressed_data_is_corrupt(fmu_paths, tmp_path):
+    """16 bytes flipped inside the deflated modelDescription.xml: zipfile's testzip raised zlib.error there (exit 1,
+    a traceback) before any CRC was compared; now a message and exit 2, as for a corrupt binary."""
+    import zipfile
+
+    with zipfile.ZipFile(fmu_paths["cs"]) as z:
+        info = z.getinfo("modelDescription.xml")
+        assert info.compress_type == zipfile.ZIP_DEFLATED
+    data = bytearray(fmu_paths["cs"].read_bytes())
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    middle = start + info.compress_size // 2
+    data[middle:middle + 16] = bytes(b ^ 0xA5 for b in data[middle:middle + 16])
+    bad = tmp_path / "deflate.fmu"
+    bad.write_bytes(bytes(data))
+    proc = run_export("--check", bad)
+    assert proc.returncode == 2 and "deflate.fmu: not a valid FMU: " in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
 def test_cli_check_good_fmus(fmu_paths):
     proc = run_export("--check", fmu_paths["me"], fmu_paths["cs"])
     assert proc.returncode == 0, proc.stdout + proc.stderr
