@@ -378,6 +378,9 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
             raise ModelicaError(f"{where}: output '{o}' is neither a state nor an algebraic variable")
     y_expr = ca.vertcat(*y_list)
 
+    if not len(X):      # a block of equations without a der() (a function-like model, JointFriction)
+        raise ModelicaError(f"{where}: the model has no states (no der() of any variable): not a mechanism the "
+                            "pipeline can simulate or plan for")
     # Generalised coordinates: states whose derivative is another state.
     positions, velocities = [], []
     for i, name in enumerate(names_x):

@@ -333,6 +333,13 @@ def test_unknown_model(tmp_path):
         load_plant("LWRPitch.NoSuchArm")
 
 
+def test_a_model_without_states_is_refused_naming_it():
+    """LWRPitch.JointFriction (a friction law, no der()): a 0 x 0 mass matrix gave numpy's "zero-size array to
+    reduction operation maximum", a traceback in the three CLIs."""
+    with pytest.raises(ModelicaError, match=r"JointFriction.*the model has no states \(no der\(\) of any variable\)"):
+        load_plant("LWRPitch.JointFriction")
+
+
 def test_nonlinear_block_names_the_variable(tmp_path):
     src = _broken_copy(tmp_path, "J*der(ddelta) = tau_m", "J*der(ddelta)^2 = tau_m")
     with pytest.raises(ModelicaError, match=r"determine der\(wrist\.ddelta\) are nonlinear"):
