@@ -192,8 +192,8 @@ def _earlier_bus_log_kept(log: Path | None):
         try:
             yield
         except BaseException:
-            if log is not None:
-                log.unlink(missing_ok=True)
+            if log is not None and log.is_file():     # never a folder given as the log (refused before the run)
+                log.unlink()
             raise
         return
     backup = log.with_name(f".{log.name}.before-run")
@@ -213,6 +213,19 @@ def _check_can_log_outside(can_log: Path | None, *run_dirs: Path) -> None:
 
     if can_log is None:
         return
+    # before the plant and the FMU are loaded: a folder, or a path under a file or where nothing can be written,
+    # had failed after the run with a traceback (of the clean-up, over the real error)
+    from .can_log import LogPathError, check_log_path
+
+    try:
+        check_log_path(can_log)
+    except LogPathError as exc:
+        raise CosimError(f"--can-log (or [bus] log): {exc}") from None
+    existing = next(p for p in [can_log.parent, *can_log.parent.parents] if p.exists())
+    if not existing.is_dir():
+        raise CosimError(f"--can-log (or [bus] log) {can_log}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise CosimError(f"--can-log (or [bus] log) {can_log}: {existing} cannot be written to")
     where = can_log.resolve()
     for d in run_dirs:
         if where.is_relative_to(Path(d).resolve()):

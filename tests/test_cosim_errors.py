@@ -580,6 +580,21 @@ def test_cosim_fields_left_out_take_the_default_config_values(tmp_path):
     assert short.ball == full.ball and short.controller == full.controller and short.scenario == full.scenario
 
 
+def test_a_bus_log_path_that_cannot_be_written_is_refused_before_the_run(tmp_path, synplan, fmu_paths, capsys):
+    """--can-log a folder, or a path under a file: the run went ahead and the clean-up (which removed the new log)
+    raised IsADirectoryError / NotADirectoryError over the real error, a traceback and exit 1."""
+    folder = tmp_path / "logs.blf"
+    folder.mkdir()
+    (tmp_path / "afile").write_text("x")
+    for log, said in ((folder, "is a folder: give a file name"), (tmp_path / "afile" / "x.blf", "afile is a file, not a folder"),
+                      (tmp_path / "x.txt", "the suffix must be one of")):
+        code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run", "--transport", "virtual", "--can-log",
+                            str(log))
+        assert code == 2 and said in err and "Traceback" not in err and err.count("\n") == 1, err
+        assert not (tmp_path / "run").exists()
+    assert folder.is_dir()
+
+
 def test_a_lookahead_off_the_command_delay_is_derived_or_warned_of(tmp_path, synplan, fmu_paths, capsys):
     """[controller] lookahead_ticks centres the fed-forward torque on the tick it acts in: delay_ticks + 0.5. A
     config copied from the default and given delay_ticks = 2 had kept 1.5 in silence; left out it is derived, and
