@@ -5,7 +5,9 @@ Builds <out>/<Model>_me.fmu (FMI 3.0 Model Exchange) and <out>/<Model>_cs.fmu
 Exit status: 0 success; 2 bad input: a Modelica source error (message names file and line), an --out or
 --modelica-dir that cannot be used (refused before any build work), an FMU given to --check that is not
 readable or not standard (each FMU's problems are listed); 1 export failure (a built FMU failing its checks,
-gcc). Errors are printed as one paragraph, no traceback.
+gcc); 130 Ctrl-C, 143 SIGTERM (the build's temporary files removed; within the ME FMU's compile, which is
+CasADi's and runs through system(), which ignores SIGINT, only a SIGTERM ends it, after that compile). Errors are
+printed as one paragraph, no traceback.
 """
 from __future__ import annotations
 
@@ -29,6 +31,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kinds", default=",".join(KINDS), help="which FMUs: me, cs or me,cs")
     ap.add_argument("--check", nargs="+", type=Path, metavar="FMU", help="only check these FMUs for standardness")
     args = ap.parse_args(argv)
+    from atomicdir import sigterm_as_interrupt
+
+    # a `kill` (SIGTERM) ends the export as Ctrl-C does, by an exception: the build's temporary folder, its
+    # compiler and an --out folder it made are removed (the process had ended at once, leaving them)
+    with sigterm_as_interrupt():
+        try:
+            return _main(ap, args)
+        except KeyboardInterrupt:
+            print(f"export: interrupted; {args.out} holds the FMUs it held before (none of this build's were put "
+                  "there, or both of them were)" if not args.check else "export: interrupted", file=sys.stderr)
+            return 130
+
+
+def _main(ap, args) -> int:
     try:
         if args.check:
             bad = 0

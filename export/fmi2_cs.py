@@ -26,7 +26,9 @@ the wrapper addresses each block by its offset.
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
+import signal
 import subprocess
 import uuid
 import zipfile
@@ -269,7 +271,15 @@ def _compile(work: Path, sources: list[Path], out: Path) -> None:
     # its own definitions, as for the ME FMU (export/fmi3_me.py): another FMU loaded with RTLD_GLOBAL takes none
     cmd = [gcc, "-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wl,-Bsymbolic", "-Wall",
            "-Wno-unused-function", f"-I{FMPY_HEADERS}", f"-I{work}", *map(str, sources), "-o", str(out), "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # in a session of its own, so that an interrupt kills the compiler's whole group (cc1, as), not gcc alone
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, stderr = proc.communicate()
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise
+    proc = subprocess.CompletedProcess(cmd, proc.returncode, "", stderr)
     if proc.returncode != 0:
         raise ExportError(f"{sources[0]}: gcc failed to build {out.name}:\n{proc.stderr.strip()}")
     warnings = [ln for ln in proc.stderr.splitlines() if "warning" in ln]

@@ -47,6 +47,7 @@ import casadi as ca
 import fmpy
 from lxml import etree
 
+from atomicdir import raise_pending_interrupt
 from model.units import derivative_unit
 
 from .errors import ExportError
@@ -659,5 +660,8 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
         except RuntimeError as exc:
             if isinstance(exc, ExportError):
                 raise
+            # CasADi catches an interrupt in its compiler call and fails ("Compilation failed"): the interrupt, not
+            # an export failure (atomicdir.sigterm_as_interrupt recorded it)
+            raise_pending_interrupt()
             raise ExportError(f"{fmu_path}: CasADi could not export the ME FMU: {exc}") from None
     return Path(packed)

@@ -155,6 +155,32 @@ def test_cli_check_an_fmu_whose_compressed_data_is_corrupt(fmu_paths, tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.parametrize("kind, code", [("cs", 143), ("cs", 130), ("me", 143)])
+def test_an_interrupted_export_leaves_no_build_folder_nor_its_compiler(tmp_path, kind, code):
+    """SIGTERM ended the export at once: its .build-* folder, the new --out folder and gcc's cc1 stayed behind;
+    Ctrl-C gave a traceback. Now both end it as an interrupt during the C compile, with nothing of the build left
+    (the ME FMU's compile is CasADi's, whose system() call ignores SIGINT: a SIGTERM ends the export after it)."""
+    import signal
+    import time
+
+    out = tmp_path / "new"
+    proc = subprocess.Popen([sys.executable, "-m", "export", "--out", str(out), "--kinds", kind], cwd=PROJECT_DIR,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # until the compiler runs (a process whose parent is the export, or its child), then interrupt it
+    deadline, compiling = time.monotonic() + 120, False
+    while time.monotonic() < deadline and proc.poll() is None and not compiling:
+        time.sleep(0.05)
+        compiling = subprocess.run(["pgrep", "-f", f"{out}/.build-.*work_{kind}"], capture_output=True).returncode == 0
+    assert compiling and proc.poll() is None, "the export ended before its compiler ran"
+    proc.send_signal(signal.SIGTERM if code == 143 else signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err
+    assert "Traceback" not in err and "could not export" not in err, err
+    assert not out.exists()
+    time.sleep(0.5)
+    assert subprocess.run(["pgrep", "-f", f"{out}/.build-"], capture_output=True).returncode == 1, "compiler left"
+
+
 def test_cli_check_good_fmus(fmu_paths):
     proc = run_export("--check", fmu_paths["me"], fmu_paths["cs"])
     assert proc.returncode == 0, proc.stdout + proc.stderr
