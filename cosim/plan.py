@@ -596,6 +596,21 @@ def check_against_plant(plan: Plan, plant, parameters_set=(), cosim_config=None)
         # a negative or NaN Ks is not a plant: the FMU would take it, the controller's model refused it mid-setup
         raise PlanMismatch(f"{where}: {plan.parameters_field}: {'; '.join(bad)} (the declarations in {plant.name}'s "
                            f"Modelica source)")
+    planned = dict(zip(plant.parameter_names, map(float, plant.parameter_vector(plan.parameters))))
+    if plan.payload is not None:
+        # the mass that leaves the plant at the release is the plant's (a link mass named there had been set to 0)
+        name, mass = plan.payload["parameter"], planned[plan.payload["parameter"]]
+        if not math.isclose(plan.payload["mass"], mass, rel_tol=1e-9, abs_tol=1e-12):
+            raise PlanMismatch(f"{where}: release.payload.mass = {plan.payload['mass']:g} kg, but the planned plant's "
+                               f"{name} = {mass:g}: the payload that leaves at the release must be that parameter")
+    gravity = (plan.raw.get("plant") or {}).get("gravity_parameter") if isinstance(plan.raw.get("plant"), dict) else None
+    if gravity is not None and plan.g is not None:
+        # the ball flies at release.g, the arm at the plant's: one gravity (plan.json plant.gravity_parameter)
+        if gravity not in planned:
+            raise PlanMismatch(f"{where}: plant.gravity_parameter '{gravity}' is not a parameter of {plant.name}")
+        if not math.isclose(plan.g, planned[gravity], rel_tol=1e-9):
+            raise PlanMismatch(f"{where}: release.g = {plan.g:g} m/s2, but the planned plant's {gravity} = "
+                               f"{planned[gravity]:g}: the ball would fly at another gravity than the arm swings in")
     if plan.n_joints != len(plant.input_names):
         raise PlanMismatch(f"{where}: the plan has {plan.n_joints} joints, {plant.name} has {len(plant.input_names)} inputs")
     n_motor = len(plant.positions) - plan.n_joints

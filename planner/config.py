@@ -521,6 +521,16 @@ def _check_ranges(c: PlannerConfig, w) -> None:
                         f"rates), got {list(c.path_margin)!r}")
 
 
+def _unit_is(declared: str | None, unit: str) -> bool:
+    """Whether a declared unit string is `unit` in SI base units ('N.m/rad' and 'kg.m2/(s2.rad)' alike)."""
+    from model.units import UnitError, base_units
+
+    try:
+        return declared is not None and base_units(declared) == base_units(unit)
+    except UnitError:
+        return False
+
+
 def check_against_plant(cfg: PlannerConfig, dyn) -> None:
     """Array lengths must match the plant's links and inputs."""
     n, nu = len(dyn.link_names), dyn.nu
@@ -528,18 +538,34 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
         raise PlanError(f"{cfg.source} [limits]: q_min_deg has {len(cfg.limits.q_min)} entries but {cfg.model} has {n} links {dyn.link_names}")
     if len(cfg.limits.tau_max) != nu:
         raise PlanError(f"{cfg.source} [limits]: tau_max has {len(cfg.limits.tau_max)} entries but {cfg.model} has inputs {dyn.plant.input_names}")
+    accel = [v.name for v in dyn.plant.parameters if _unit_is(v.unit, "m/s2")]
     if cfg.gravity_parameter not in dyn.plant.parameter_names:
-        accel = [v.name for v in dyn.plant.parameters if (v.unit or "").replace(" ", "") in ("m/s2", "m/s^2", "m.s-2")]
         raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of "
                         f"{cfg.model} (" + (f"its parameters in m/s2: {', '.join(accel)}" if accel else
                                             f"its parameters: {', '.join(dyn.plant.parameter_names)}") + ")")
+    # each role by its unit: a link mass named as g had planned a 3.43 m pitch at g = 4.6 (and the co-simulation,
+    # whose arm ran at 9.81, confirmed it), a mass named as the stiffness a 200 kg upper arm "at Ks = 200 N m/rad"
+    by_name = {v.name: v for v in dyn.plant.parameters}
+    for field_name, name, unit, what in (("gravity_parameter", cfg.gravity_parameter, "m/s2", "gravity"),
+                                         ("stiffness_parameter", cfg.stiffness_parameter, "N.m/rad",
+                                          "the compliant joint's spring stiffness")):
+        declared = by_name[name].unit
+        if not _unit_is(declared, unit):
+            alike = [v.name for v in dyn.plant.parameters if _unit_is(v.unit, unit)]
+            raise PlanError(f"{cfg.source} [plant]: {field_name} '{name}' must be {what}, a parameter in {unit}; "
+                            f"{cfg.model} declares it in {declared!r}"
+                            + (f" (its parameters in {unit}: {', '.join(alike)})" if alike else ""))
+    g = float(cfg.overrides.get(cfg.gravity_parameter, by_name[cfg.gravity_parameter].value))
+    if not g > 0:
+        raise PlanError(f"{cfg.source} [plant]: gravity {cfg.gravity_parameter} = {g:g} m/s2: eq. (1)'s ball does not "
+                        "fall (the pitch distance of eq. (2) divides by g); give g > 0")
     if cfg.payload_parameter:
         payload = next((v for v in dyn.plant.parameters if v.name == cfg.payload_parameter), None)
         if payload is None:
             raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' is not a parameter of "
                             f"{cfg.model} (its parameters: {dyn.plant.parameter_names}); \"\" if nothing leaves the "
                             "arm at the release")
-        if payload.unit != "kg":    # it is set to 0 after the release: a length or g there is no plant
+        if not _unit_is(payload.unit, "kg"):    # it is set to 0 after the release: a length or g there is no plant
             raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' must be a mass (unit "
                             f"kg) of {cfg.model}, the mass that leaves the arm at the release; its unit is "
                             f"{payload.unit!r}")

@@ -72,7 +72,8 @@ def build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, attempts, rigid, ti
     d = {
         "format": "longest-pitch-plan/1",
         "plant": {"model": plant.name, "parameter_overrides": dict(cfg.overrides),
-                  "stiffness_parameter": cfg.stiffness_parameter, "Ks": _f(sw.ks),
+                  "stiffness_parameter": cfg.stiffness_parameter, "gravity_parameter": cfg.gravity_parameter,
+                  "Ks": _f(sw.ks),
                   "parameters_used": parameters_used(cfg, sw.ks),
                   "coordinates": plant.positions, "inputs": plant.input_names, "csv_names": names,
                   "record": planned_plant(plant, cfg, p, sw.ks)},

@@ -268,6 +268,14 @@ BAD_PLANS = [
      ["plan.json: release.payload.parameter 'm_ball' is not a parameter of LWRPitch.LWR4PlusPitch"]),
     ("payload-negative", [_set("release.payload", {"parameter": "m_tip", "mass": -0.057})], None,
      ["plan.json: release.payload.mass must be >= 0 kg, got -0.057"]),
+    # the payload and the ball's gravity are the planned plant's (a link mass named as the payload was set to 0 at
+    # the release; a plan of g = 4.6 flew the ball there while the arm swung at 9.81)
+    ("payload-another-mass", [_set("release.payload", {"parameter": "m[1]", "mass": 0.057})], None,
+     ["plan.json: release.payload.mass = 0.057 kg, but the planned plant's m[1] = 4.606: the payload that leaves "
+      "at the release must be that parameter"]),
+    ("g-not-the-plants", [_set("plant.gravity_parameter", "g"), _set("release.g", 4.606)], None,
+     ["plan.json: release.g = 4.606 m/s2, but the planned plant's g = 9.81: the ball would fly at another gravity "
+      "than the arm swings in"]),
     ("payload-text", [_set("release.payload", "ball")], None,
      ["plan.json: release.payload must be null or an object {\"parameter\": name of a plant parameter"]),
     # 7. a trajectory cut short was blamed on plan.json's release time

@@ -1456,6 +1456,13 @@ BAD_FIELDS = [
     ("plant", "overrides", {"m[9]": 1.0}, r"\[plant\]: override 'm\[9\]' is not a parameter of LWRPitch.LWR4PlusPitch"),
     ("plant", "gravity_parameter", "gee", r"\[plant\]: gravity_parameter 'gee' is not a parameter of "
                                           r"LWRPitch.LWR4PlusPitch \(its parameters in m/s2: g\)"),
+    # a parameter of another role (a link mass as g planned 3.43 m at g = 4.6, as the stiffness a 200 kg arm)
+    ("plant", "gravity_parameter", "m[1]", r"\[plant\]: gravity_parameter 'm\[1\]' must be gravity, a parameter in "
+                                           r"m/s2; LWRPitch.LWR4PlusPitch declares it in 'kg' \(its parameters in m/s2: g\)"),
+    ("plant", "stiffness_parameter", "m[1]", r"\[plant\]: stiffness_parameter 'm\[1\]' must be the compliant joint's "
+                                             r"spring stiffness, a parameter in N.m/rad; .* in 'kg' \(its parameters in "
+                                             r"N.m/rad: wrist.Ks\)"),
+    ("plant", "overrides", {"g": 0.0}, r"\[plant\]: gravity g = 0 m/s2: eq. \(1\)'s ball does not fall"),
     ("limits", "motor_qd_max_deg_s", [128.0, 128.0], r"\[limits\]: field 'motor_qd_max_deg_s' must be float \(one "
                                                      r"number, not a list\), got \[128.0, 128.0\]"),
     ("plant", "model", "LWRPitch.NoSuchArm", r"\[plant\]: cannot load model 'LWRPitch.NoSuchArm'"),
