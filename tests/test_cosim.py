@@ -318,7 +318,12 @@ def test_release_at_theta_e_and_with_drag(plan_dir, fmu_paths, nominal_cs):
     finally:
         s.close()
     m = r.metrics
-    assert abs(m["release_time_s"] - r.plan.release_time) < 2e-3
+    # the nominal run tracks the plan to micro-radians: theta reaches theta_e within microseconds of t_e, and the
+    # release state is interpolated there (a release snapped to the tick after it is 1 ms and 2 mm off)
+    assert abs(m["release_time_s"] - r.plan.release_time) < 1e-4
+    planned, cosim = m["release_state_planned"], m["release_state_cosim"]
+    assert all(abs(cosim[k] - planned[k]) < 2e-4 for k in ("x", "z")), (cosim, planned)
+    assert all(abs(cosim[k] - planned[k]) < 2e-3 for k in ("xd", "zd")), (cosim, planned)
     # the ball left the plant at the first tick at or after that release
     assert m["payload"]["rule"] == "theta" and 0 <= m["payload"]["released_at_s"] - m["release_time_s"] < cfg.step
     assert abs(m["distance_error_rel"]) <= 0.01  # against the planned release flown with the same drag

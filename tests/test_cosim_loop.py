@@ -52,6 +52,45 @@ def test_compiled_tick_and_python_blocks_give_the_same_run(cs_runs):
     assert np.max(np.abs(fast.log.tau_applied - slow.log.tau_applied)) < 1e-8
 
 
+def test_a_command_beyond_the_torque_limit_is_saturated_in_both_loops_and_counted(synplan, fmu_paths, tmp_path):
+    """The law's saturation at +-tau_max (plan.json), the arm's last safety net: no test had a command beyond it,
+    so either loop could drop the clip, and the metrics could count the clipped command, unnoticed. Here A2's
+    limit is below its planned torque: both loops clip alike, the unclipped command is counted over the limit,
+    and the torque-rate figures are the applied torques' own (recomputed from the log)."""
+    import json
+    import shutil
+
+    from cosim.metrics import _violations
+
+    plan = tmp_path / "plan"
+    shutil.copytree(synplan, plan)
+    doc = json.loads((plan / "plan.json").read_text())
+    doc["limits"]["tau_max"][0] = 80.0          # the synthetic plan's tau1 peaks at 105 N m
+    (plan / "plan.json").write_text(json.dumps(doc))
+    runs = {}
+    for loop in ("auto", "python"):
+        s = _session(plan, fmu_paths["cs"], loop=loop)
+        runs[loop] = (s.run(), s.loop_used, s)
+        s.close()
+    (fast, used_fast, s), (slow, used_slow, _) = runs["auto"], runs["python"]
+    assert (used_fast, used_slow) == ("compiled", "python")
+    tmax, step = s.plan.limits.tau_max, s.config.step
+    for r in (fast, slow):
+        log, m = r.log, r.metrics
+        assert np.array_equal(log.tau_cmd, np.clip(log.tau_raw, -tmax, tmax))
+        assert np.max(np.abs(log.tau_cmd[:, 0])) == tmax[0] < np.max(np.abs(log.tau_raw[:, 0]))
+        k_rel, d = r.release["tick"] + 1, s.command_delay_ticks()
+        acting = slice(0, k_rel - d)        # the commands that act before the release
+        over = np.abs(log.tau_raw[acting]) > tmax + 1e-9
+        assert m["limit_violations"]["torque"]["count"] == int(over.sum()) > 0
+        assert m["commanded_torque_saturated_samples"] == int(np.any(over, axis=1).sum())
+        rate = np.diff(log.tau_applied[:k_rel], axis=0) / step
+        expected = _violations(rate, -s.plan.limits.tau_rate_max, s.plan.limits.tau_rate_max, ["tau1", "tau2", "tau3"])
+        assert m["limit_violations"]["torque_rate"] == expected
+    assert np.max(np.abs(fast.log.y - slow.log.y)) < 1e-9
+    assert np.max(np.abs(fast.log.tau_cmd - slow.log.tau_cmd)) < 1e-8
+
+
 def test_nominal_run_reproduces_a_dynamics_consistent_plan(cs_runs):
     m = cs_runs["auto"][0].metrics
     assert abs(m["distance_error_rel"]) < 1e-3
@@ -111,7 +150,23 @@ def test_gravity_model_holds_the_arm_still(synplan, fmu_paths):
     moved = np.max(np.abs(ps.outputs[:3] - q))
     s.close()
     assert moved < 1e-6
-    assert np.all(inertia > 0)
+    # the apparent inertia of each drive (its damping d = 2 xi sqrt(k m)) is 1 / (M^-1)_ii of the plant's mass
+    # matrix M = dr/dqdd (eq. (5)) at that pose, i the coordinate the input drives; the wrist's motor its rotor J
+    import casadi as ca
+
+    plant = s.plant
+    p = plant.parameter_vector(s.plan.parameters)
+    n = len(plant.positions)
+    q_full = np.zeros(n)
+    for k, name in enumerate(s.config.controller["link_coordinates"]):
+        q_full[plant.positions.index(name)] = q[k]
+    qdd = ca.SX.sym("qdd", n)
+    M = np.array(ca.Function("M", [qdd], [ca.jacobian(plant.residual(q_full, np.zeros(n), qdd, np.zeros(len(
+        plant.input_names)), p), qdd)])(np.zeros(n)))
+    drives = [plant.positions.index(d) for d in s.config.controller["drive_coordinates"]]
+    expected = 1.0 / np.diag(np.linalg.inv(M))[drives]
+    np.testing.assert_allclose(inertia, expected, rtol=1e-9)
+    assert inertia[2] == pytest.approx(p[plant.parameter_names.index("wrist.J")], rel=1e-12)
 
 
 def test_a_spring_that_holds_no_torque_at_the_start_is_named(synplan, fmu_paths, tmp_path):
@@ -165,6 +220,20 @@ def test_ball_flight_vacuum_and_drag():
     assert z + zd * t_land - 0.5 * g * t_land**2 == pytest.approx(0.0, abs=1e-9)
     drag = fly(x, z, xd, zd, g, drag={"mass": 0.057, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
     assert x < drag.distance < f.distance
+    # against an integration of its own: F = -1/2 rho Cd A |v| v on a 57 g ball of 33.5 mm radius
+    from scipy.integrate import solve_ivp
+
+    k = 0.5 * 1.2 * 0.55 * math.pi * 0.0335**2 / 0.057
+
+    def ball(_t, s):
+        v = math.hypot(s[2], s[3])
+        return [s[2], s[3], -k * v * s[2], -g - k * v * s[3]]
+
+    def floor(_t, s):
+        return s[1]
+    floor.terminal, floor.direction = True, -1
+    ref = solve_ivp(ball, (0, 10), [x, z, xd, zd], method="DOP853", events=floor, rtol=1e-12, atol=1e-12)
+    assert drag.distance == pytest.approx(ref.y_events[0][0][0], rel=1e-8)
     # negligible drag -> the vacuum result
     tiny = fly(x, z, xd, zd, g, drag={"mass": 1e6, "radius": 0.0335, "drag_coefficient": 0.55, "air_density": 1.2})
     assert tiny.distance == pytest.approx(f.distance, rel=1e-6)
@@ -333,6 +402,9 @@ def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_lim
     assert v["count"] == 2 and v["worst_joint"] == "q2"
     assert v["worst_excess"] == pytest.approx(0.8) and v["worst_excess_of_limit"] == pytest.approx(0.2)
     assert _violations(np.zeros((3, 2)), -1.0, 1.0, ["q1", "q2"])["worst_excess_of_limit"] == 0.0
+    # an excess of a micro-unit is one (the threshold is round-off only, 1e-9), one of 1e-10 is not
+    small = _violations(np.array([[1.0 + 1e-6, 0.0], [1.0 + 1e-10, -1.0 - 2e-6]]), -1.0, 1.0, ["q1", "q2"])
+    assert small["count"] == 2 and small["worst_joint"] == "q2" and small["worst_excess"] == pytest.approx(2e-6)
     # how close each joint came: q1 over by 0.1 (110 % of its limit), q2 within 0.2 of it (mid-range 0)
     assert v["closest"]["q1"] == pytest.approx({"use_of_limit": 1.1, "margin": -0.1})
     assert v["closest"]["q2"] == pytest.approx({"use_of_limit": 1.2, "margin": -0.8})
