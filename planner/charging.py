@@ -30,11 +30,11 @@ Output: `OnsetSegment` with the coefficients, duration, held pose, and `sample(t
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from math import comb
 
 import casadi as ca
 import numpy as np
 
+from .bezier import bernstein
 from .errors import PlanError
 from .nlp import solve_nlp
 from .stage2 import LOCAL_INFEASIBILITY, ConstraintRows, expanded_nlp, ipopt_options, violated_blocks
@@ -66,7 +66,7 @@ def _segment_function(dyn, D: int) -> ca.Function:
     C = ca.SX.sym("c", n, D + 1)
     T = ca.SX.sym("T")
     p = ca.SX.sym("p", dyn.plant.p.numel())
-    bern = ca.vertcat(*[comb(D, k) * sig**k * (1 - sig) ** (D - k) for k in range(D + 1)])
+    bern = bernstein(D, sig)
     ql = ca.mtimes(C, bern)
     d1 = ca.jacobian(ql, sig) / T
     d2 = ca.jacobian(d1, sig) / T

@@ -54,12 +54,11 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from math import comb
 
 import casadi as ca
 import numpy as np
 
-from .bezier import basis
+from .bezier import basis, bernstein
 from .config import SWING_GUESS_DURATIONS
 from .errors import PlanError
 from .nlp import solve_nlp
@@ -127,7 +126,7 @@ class SwingProblem:
         dscale = ca.SX.sym("dscale")   # motor row: delta_c = q_c(theta) + dscale / Ks * Bezier (spring-torque form)
         p = ca.SX.sym("p", npar)
         pk = ca.vertcat(p[: dyn.ks_index], ks, p[dyn.ks_index + 1:])
-        bern = ca.vertcat(*[comb(N, k) * s**k * (1 - s) ** (N - k) for k in range(N + 1)])
+        bern = bernstein(N, s)
         phi = ca.mtimes(coef, bern)
         q = ca.SX.zeros(npos)
         for j, i in enumerate(dyn.vhc_idx):
@@ -1011,7 +1010,7 @@ def _initial_guesses(prob, cfg, st1, qe_full, ve_full, thd_e, theta_e, p):
         dfl = np.array([float(dyn.motor_from_links(qs[:, i], P1[:, i] * np.sqrt(Yg[i]), P2[:, i] * Yg[i] + P1[:, i] * thdd, pk))
                         for i in range(len(s))]) - qs[dyn.i_c]
         Dv = dfl * cfg.ks_init / SPRING_TORQUE_SCALE
-        B0, _, _ = basis(N, s)
+        B0 = basis(N, s)
         m_end = Dv[-1]
         m_end1 = m_end - (ve_full[dyn.i_m] - ve_full[dyn.i_c]) * cfg.ks_init / SPRING_TORQUE_SCALE * dth / (N * thd_e)
         rhs = Dv - B0[:, N] * m_end - B0[:, N - 1] * m_end1

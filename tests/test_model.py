@@ -112,6 +112,23 @@ def test_the_chains_points_of_the_plants_outputs_are_its_joints(name):
         np.testing.assert_allclose(np.array(tool(q, p)).ravel(), ends[-1], rtol=0, atol=1e-12)
 
 
+def test_the_bernstein_basis_of_eq_12_symbolic_and_numeric():
+    """planner/bezier.py: the symbolic basis (the VHC, the time-domain segments) and the numeric one (the motor
+    guess's fit) are the same polynomials, a partition of unity, with b_k's maximum at s = k / N."""
+    from planner.bezier import basis, bernstein
+
+    s_sym = ca.SX.sym("s")
+    for N in (5, 11):
+        f = ca.Function("b", [s_sym], [bernstein(N, s_sym)])
+        s = np.linspace(0.0, 1.0, 41)
+        B = basis(N, s)
+        np.testing.assert_allclose(np.hstack([np.array(f(x)) for x in s]).T, B, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(B.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+        for k in range(N + 1):
+            fine = np.linspace(0.0, 1.0, 2001)
+            assert fine[np.argmax(basis(N, fine)[:, k])] == pytest.approx(k / N, abs=1e-3)
+
+
 def test_the_pitch_distance_is_where_the_flight_of_eq_1_meets_the_floor():
     """model/ballistics.py, eq. (2), which stage 1, the baseline, the trajectory and the co-simulation share: the
     ball's flight x + xd t, z + zd t - g t^2 / 2 (eq. (1)) is at the floor at x = d, for throws up, down and

@@ -124,6 +124,12 @@ def test_lwr_plan_limits_and_outputs(lwr_plan):
         assert d["k_search"]["d_opt_there"] == pytest.approx(d["d_opt"], rel=1e-9)
     # the sampled release matches plan.json (test_the_release_is_on_a_sample: the last sample is at t_e)
     assert abs(res.trajectory["t"].iloc[-1] - pj["release"]["t_e"]) < 1e-12
+    # the torque-rate columns are the rates of the torque columns (a 1000 x too small dtau had passed: nothing read
+    # them; check_limits recomputes the rates from tau)
+    tr = pd.read_csv(out / "trajectory.csv")
+    for k in (1, 2, 3):
+        np.testing.assert_allclose(tr[f"dtau{k}"], np.gradient(tr[f"tau{k}"], tr["t"]), rtol=1e-6, atol=1e-3)
+        assert np.max(np.abs(tr[f"dtau{k}"])) > 100.0
 
 
 def test_the_release_is_on_a_sample_after_a_hold_at_the_held_pose(lwr_plan):
