@@ -240,3 +240,38 @@ def test_earlier_results_in_a_read_only_folder_are_removed_after_the_swap(tmp_pa
     with atomic_directory(target, NAMES) as tmp:
         (tmp / "plan.json").write_text("new")
     assert (target / "plan.json").read_text() == "new" and _siblings(target) == ["out"]
+
+
+def test_when_neither_rename_succeeds_the_earlier_results_are_kept_where_the_error_says(tmp_path, monkeypatch):
+    """The new results could not be moved in and the earlier ones not back: they are the only copy, in the `.old-`
+    folder the error names; the clean-up must not remove it (it did so only once the swap succeeded, untested)."""
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    real_replace = os.replace
+
+    def only_the_first_works(src, dst):
+        if Path(src) == target:
+            return real_replace(src, dst)        # the earlier results moved aside
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(os, "replace", only_the_first_works)
+    with pytest.raises(OSError, match=r"nor the earlier ones back: they are in (\S+)") as caught:
+        with atomic_directory(target, NAMES) as tmp:
+            (tmp / "plan.json").write_text("new")
+    kept = Path(str(caught.value).rsplit("they are in ", 1)[1])
+    assert kept.name.startswith(".out.old-") and (kept / "plan.json").read_text() == "earlier"
+
+
+def test_a_target_that_became_foreign_while_the_block_ran_is_not_replaced(tmp_path):
+    """The folder is checked again when the block ends: a file that another program put there meanwhile would
+    have been deleted with the earlier results."""
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "plan.json").write_text("earlier")
+    with pytest.raises(NotAResultFolder, match="holds entries that this command does not write"):
+        with atomic_directory(target, NAMES) as tmp:
+            (tmp / "plan.json").write_text("new")
+            (target / "notes.txt").write_text("a user's file, written during the run")
+    assert (target / "notes.txt").is_file() and (target / "plan.json").read_text() == "earlier"
+    assert _siblings(target) == ["out"]

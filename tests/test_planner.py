@@ -223,6 +223,41 @@ def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
         check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
 
 
+def test_the_1khz_check_finds_an_excess_of_a_thousandth_of_each_limit(lwr_plan):
+    """verify.check_samples, the planner's own judge of every 1 kHz sample: each limit moved to 0.1 % inside the
+    plan's peak (position, velocity, torque, torque rate, height) is a violation of that limit and joint, named.
+    A 1 % tolerance put into the check had passed the fast tests (the default plan needs no verify round)."""
+    import dataclasses
+
+    from planner.verify import check_samples
+
+    res, _ = lwr_plan
+    plant, dyn = plant_and_dynamics(res)
+    params = plant.parameter_vector(res.parameters)
+    traj = SimpleNamespace(frame=res.trajectory)
+    cfg, lim = res.config, res.config.limits
+    base = check_samples(dyn, cfg, res.swing.k, traj, params)
+    assert not base.violations
+    q2, dq2 = res.trajectory["q2"].to_numpy(), res.trajectory["dq2"].to_numpy()
+    heights = np.array(dyn.heights.map(len(q2))(np.array([res.trajectory[column_names(dyn)[n]].to_numpy()
+                                                          for n in plant.positions]), params))
+
+    def inside(values, limit):      # a limit 0.1 % inside the peak of |values|
+        return float(np.max(np.abs(values))) * (1 - 1e-3) if limit else None
+
+    moved = {"q_max": ("q_max", [lim.q_max[0], float(np.max(q2)) - 1e-3, lim.q_max[2]]),
+             "qd": ("qd_max", [lim.qd_max[0], inside(dq2, 1), lim.qd_max[2]]),
+             "tau": ("tau_max", [lim.tau_max[0], inside(base.tau[1], 1), lim.tau_max[2]]),
+             "tau_rate": ("tau_rate_max", [lim.tau_rate_max[0], inside(base.tau_rate[1], 1), lim.tau_rate_max[2]]),
+             "z": ("z_min", float(heights.min()) + 1e-3)}
+    for kind, (field_name, value) in moved.items():
+        tight = dataclasses.replace(cfg, limits=dataclasses.replace(lim, **{field_name: value}))
+        found = check_samples(dyn, tight, res.swing.k, traj, params).violations
+        assert found and {v.limit for v in found} == {kind}, (kind, found)
+        assert kind == "z" or {v.index for v in found} == {plant.positions.index("q[2]") if kind in ("q_max", "qd")
+                                                           else 1}, (kind, found)
+
+
 def swing_at_release(res, col: str) -> float:
     """trajectory.csv's column `col` at the release t_e: its last sample, which is at t_e (the plan's hold before
     the onset puts t_e on a sample; across t_e the ball's leaving steps the accelerations)."""
