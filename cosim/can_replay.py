@@ -45,7 +45,7 @@ from typing import Callable
 import can
 
 from .can_codec import FrameError, JointFrameCodec
-from .can_log import read_log
+from .can_log import LogPathError, read_log
 from .transport import JointCommand, JointStatus
 
 TIME_TOLERANCE_S = 1e-5  # frames of one tick share its time stamp; ASC keeps microseconds
@@ -68,7 +68,13 @@ class ReplayTransport:
 
         self.log_path = Path(log_path)
         self.codec = JointFrameCodec(n_joints, dbc_path)
-        self.frames = read_log(self.log_path)
+        try:
+            self.frames = read_log(self.log_path)
+        except (FileNotFoundError, LogPathError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - python-can's readers raise struct.error, ValueError, zlib.error...
+            raise ReplayError(f"bus log '{self.log_path}' cannot be read as a {self.log_path.suffix[1:].upper()} log "
+                              f"(python-can: {type(exc).__name__}: {exc}): not such a log, or a damaged one") from None
         if not self.frames:
             raise ReplayError(f"bus log '{self.log_path}' holds no frames")
         self._times = [f.timestamp for f in self.frames]

@@ -5,8 +5,8 @@ Timing of tick k (t_k = k h):
   2. the robot sends JointStatus(q_msr, dq_msr, tau_msr) over the transport; the
      client (if the status arrived; else with the last one) computes a JointCommand;
   3. the command goes back over the transport; if it is lost the robot holds the last one;
-  4. the robot's joint-impedance law computes tau_cmd from that command and its own fresh
-     q_msr, saturated at the torque limits;
+  4. the robot's joint-impedance law computes tau_cmd from that command and the measurement of
+     tick k (the one the client saw), saturated at the torque limits;
   5. tau_cmd is applied (zero-order hold) over [t_{k+d}, t_{k+d+1}), d = delay_ticks
      (1 = "measured at one tick, applied at the next"; the realistic scenario adds one);
      before the first command arrives the plant gets the plan's initial torque (the

@@ -216,6 +216,8 @@ def _limits(raw: dict, n: int, m: int, where: str) -> Limits:
             k = int(np.argmin(hi - lo))
             raise PlanMismatch(f"{where}: limits.{name}_min must be below limits.{name}_max, entry {k + 1} is "
                                f"{lo[k]:g} >= {hi[k]:g} rad")
+    if lim.get("z_min") is not None:     # the floor clearance: drawn in the figures, a finite height in m
+        _number(lim["z_min"], where, "limits.z_min")
     return limits
 
 

@@ -8,6 +8,7 @@ run over the bus is tested in tests/test_can_cosim.py.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 
@@ -447,3 +448,13 @@ def test_a_missing_channel_is_asked_for_with_an_example_of_the_interfaces_own_ki
         make_transport("udp_multicast", 3)
     with pytest.raises(TransportConfigError, match="e.g. 'socketcan:vcan0'"):
         make_transport("socketcan", 3)
+
+
+@pytest.mark.parametrize("junk", [b"not a log at all", b"LOGG" + bytes(40), bytes(range(256)) * 3])
+def test_a_file_that_is_no_bus_log_is_refused_naming_it(tmp_path, junk):
+    """python-can's readers raise struct.error ("unpack requires a buffer of 72 bytes") and the like on a damaged
+    or foreign file: the replay says what the file is not."""
+    path = tmp_path / "junk.blf"
+    path.write_bytes(junk)
+    with pytest.raises(ReplayError, match=rf"bus log '{re.escape(str(path))}' cannot be read as a BLF log"):
+        ReplayTransport(path, N)

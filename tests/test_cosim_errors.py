@@ -226,6 +226,7 @@ BAD_PLANS = [
      ["plan.json: plant.parameters_used: wrist.Ks = -200 N.m/rad is outside its declared range"]),
     # 4. every limit's sign, finiteness and length (a negative tau_max was exit 3 with a .failed folder)
     ("tau_max-negative", [_set("limits.tau_max.0", -176.0)], None, ["plan.json: limits.tau_max must be > 0 for every joint"]),
+    ("z_min-infinite", [_set("limits.z_min", float("inf"))], None, ["plan.json: limits.z_min must be a finite number, got inf"]),
     ("qd_max-zero", [_set("limits.qd_max.2", 0.0)], None, ["plan.json: limits.qd_max must be > 0 for every joint"]),
     ("tau_rate-nan", [_set("limits.tau_rate_max.1", NAN)], None, ["plan.json: limits.tau_rate_max must be finite numbers"]),
     ("q_min-inf", [_set("limits.q_min.0", float("-inf"))], None, ["plan.json: limits.q_min must be finite numbers"]),
@@ -476,6 +477,12 @@ BAD_COSIM_FIELDS = [
     ("parameter_names = {}", 'parameter_names = { "m[1]" = 1 }', "[plant] parameter_names must be a table of name = \"FMU variable\""),
     ("fmu_parameters = {}", 'fmu_parameters = { "rk4.h" = "fast" }', "[plant] fmu_parameters must be a table of name = number"),
     ("[scenarios.nominal]\n", '[scenarios.nominal]\nbus_faults = "some"\n', "[scenarios.nominal] bus_faults must be a table"),
+    # checked when the config is read, naming the field, whatever the transport (under a CAN one it was refused
+    # after the FMU had loaded, as "transport.faults: ...", without the file)
+    ("[scenarios.nominal]\n", "[scenarios.nominal]\nbus_faults = { drop_rate = 2.0 }\n",
+     "[scenarios.nominal] bus_faults: bus fault 'drop_rate' = 2.0: must be a probability in [0, 1]"),
+    ('[scenarios.nominal]\ndescription = "plant equal to the planner\'s model, direct transport, exact sensors"\n',
+     "[scenarios.nominal]\n", "[scenarios.nominal] has no description"),
     ("[run]\n", "bus = 3\n[run]\n", "[bus] must be a table"),
     # a bad field in a scenario that is not run (the test runs nominal) surfaced only when that one was run
     ("command_loss_rate = 0.01 ", "command_loss_rate = 1.5 ", "[scenarios.realistic] command_loss_rate = 1.5 must be"),
