@@ -102,15 +102,7 @@ class ReplayTransport:
         not on one clock (a heartbeat more than a third of a period off the line, a period <= 0)."""
         import numpy as np
 
-        hb_id = self.codec.heartbeat_msgs["Plant"].frame_id
-        beats = []
-        for frame in self.frames:
-            if frame.arbitration_id == hb_id:
-                try:
-                    _, _, tick, _ = self.codec.decode_heartbeat(frame)
-                except FrameError:
-                    continue
-                beats.append((tick, frame.timestamp))
+        beats = [(tick, stamp) for tick, _, stamp in self._plant_heartbeats()]
         if len({k for k, _ in beats}) < 2:
             return None
         k, t = np.array(beats, dtype=float).T
@@ -125,6 +117,18 @@ class ReplayTransport:
                               f"tick {int(k[worst])} at {t[worst]:.6f} s is {scatter[worst]:.2f} periods off the line "
                               f"through them all (origin {origin:.6f} s, period {1e3 * period:.6f} ms)")
         return float(origin), float(period)
+
+    def _plant_heartbeats(self) -> list[tuple[int, int, float]]:
+        """(tick, node state, time stamp) of every plant heartbeat of the log whose CRC is intact."""
+        hb_id, beats = self.codec.heartbeat_msgs["Plant"].frame_id, []
+        for frame in self.frames:
+            if frame.arbitration_id == hb_id:
+                try:
+                    _, _, tick, state = self.codec.decode_heartbeat(frame)
+                except FrameError:
+                    continue
+                beats.append((tick, state, frame.timestamp))
+        return beats
 
     def _tick_of(self, timestamp: float) -> int:
         origin, period = self.clock
@@ -228,16 +232,7 @@ class ReplayTransport:
         if self.clock is None:
             raise ReplayError(f"bus log '{self.log_path}': fewer than two plant heartbeats, the tick clock cannot be "
                               "recovered")
-        hb_id = self.codec.heartbeat_msgs["Plant"].frame_id
-        operational = []
-        for frame in self.frames:
-            if frame.arbitration_id == hb_id:
-                try:
-                    _, _, tick, state = self.codec.decode_heartbeat(frame)
-                except FrameError:
-                    continue
-                if state == 1:
-                    operational.append(tick)
+        operational = [tick for tick, state, _ in self._plant_heartbeats() if state == 1]
         if not operational:
             raise ReplayError(f"bus log '{self.log_path}': no operational plant heartbeat, the run's ticks are unknown")
         last = max(self._tick_of(f.timestamp) for f in self.frames if f.arbitration_id in self._plant_ids)
