@@ -48,8 +48,9 @@ def cs_runs(synplan, fmu_paths):
 def test_compiled_tick_and_python_blocks_give_the_same_run(cs_runs):
     (fast, used_fast), (slow, used_slow) = cs_runs["auto"], cs_runs["python"]
     assert (used_fast, used_slow) == ("compiled", "python")
-    assert np.max(np.abs(fast.log.y - slow.log.y)) < 1e-9
-    assert np.max(np.abs(fast.log.tau_applied - slow.log.tau_applied)) < 1e-8
+    # cosim/README says they agree to 1e-12: measured 2.2e-12 (states) and 6.9e-13 N m (torques) on this run
+    assert np.max(np.abs(fast.log.y - slow.log.y)) < 1e-11
+    assert np.max(np.abs(fast.log.tau_applied - slow.log.tau_applied)) < 1e-11
 
 
 def test_a_command_beyond_the_torque_limit_is_saturated_in_both_loops_and_counted(synplan, fmu_paths, tmp_path):
