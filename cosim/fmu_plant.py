@@ -113,6 +113,20 @@ class PlantSide:
 
     kind = "abstract"
 
+    def _outputs_failed(self, call: str) -> FmuError:
+        """The error of a failed read of the outputs, naming those that fail when read alone (a value reference
+        of modelDescription.xml that the binary does not have): the message had named no variable."""
+        read = getattr(self.fmu, "getFloat64", None) or self.fmu.getReal
+        failing = []
+        for name, vr in zip(self.output_names, self._vr_out):
+            try:
+                read([int(vr)])
+            except Exception:  # noqa: BLE001 - fmpy raises on an error status
+                failing.append(f"{name} (value reference {int(vr)})")
+        which = (f": {', '.join(failing)} cannot be read (a value reference its binary does not have? export it "
+                 "again)" if failing else "")
+        return FmuError(f"FMU {self.path}: {call} of the outputs failed at t = {self.time:g} s{which}")
+
     def __init__(self, path: Path, input_names: list[str], output_names: list[str], h: float,
                  expected_model: str | None = None, expected_states: int | None = None,
                  mapped: dict[str, tuple[str, list[str]]] | None = None, reserved=()):
@@ -418,7 +432,7 @@ class CoSimulationPlant(PlantSide):
 
     def _read_outputs(self):
         if self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out) > 1:
-            raise FmuError(f"FMU {self.path}: fmi2GetReal failed at t = {self.time}")
+            raise self._outputs_failed("fmi2GetReal")
 
     def set_inputs(self, u: np.ndarray) -> None:
         self.inputs[:] = u
@@ -616,7 +630,7 @@ class ModelExchangePlant(PlantSide):
                 self._completed_integrator_step(t0 + (j + 1) * dt)
         self.time = t0 + self.h
         if self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail) > 1:
-            raise FmuError(f"FMU {self.path}: {self._API[self.fmi]['get']} of the outputs failed at t = {self.time}")
+            raise self._outputs_failed(self._API[self.fmi]["get"])
 
     def _rk4(self, t0: float, h: float, n_sub: int) -> int:
         """`n_sub` RK4 steps over [t0, t0 + h] (the C kernel, or rk4-python); the FMI status."""

@@ -314,6 +314,21 @@ def test_a_plan_without_a_payload_needs_a_ball_mass_only_for_the_drag(tmp_path, 
     assert not (tmp_path / "run2").exists()
 
 
+def test_an_fmu_whose_description_names_a_value_reference_its_binary_lacks(tmp_path, synplan, fmu_paths, capsys):
+    """An output's valueReference edited to one the binary does not have: "fmi2GetReal failed at t = 0.0", which
+    named no variable; now the output and its reference."""
+    import re
+
+    def unknown_reference(md):
+        element = re.search(r'<ScalarVariable[^>]*\bname="x"[^>]*>', md).group(0)
+        return md.replace(element, re.sub(r'valueReference="\d+"', 'valueReference="999"', element), 1)
+
+    bad = _rewritten_fmu(fmu_paths["cs"], tmp_path / "vr999.fmu", edit_description=unknown_reference)
+    code, _, err = _cli(capsys, synplan, bad, tmp_path / "run")
+    assert code == 2 and "fmi2GetReal of the outputs failed at t = 0 s: x (value reference 999) cannot be read" in err, err
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_braking_file_of_another_plan_is_refused(tmp_path, synplan, fmu_paths, capsys):
     """braking.csv must continue trajectory.csv's grid from the sample after its last one: rows of another plan
     (here trajectory.csv's own last rows) would be played after the release."""

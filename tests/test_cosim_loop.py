@@ -349,7 +349,7 @@ def test_an_fmu_that_fails_to_give_its_outputs_after_a_step_stops_the_run(synpla
             return (set_in, sh, st), step, (failing(get_out), gh, gt)
         ps.raw_calls = raw_calls
     try:
-        with pytest.raises(FmuError, match=r"(fmi2GetReal failed|reading of its outputs after the step) .*0\.10\d*"):
+        with pytest.raises(FmuError, match=r"(fmi2GetReal of the outputs failed|reading of its outputs after the step) .*0\.1"):
             s.run()
     finally:
         s.close()
