@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from model.ballistics import pitch_distance
+from model.ballistics import flight_time, pitch_distance
 
 
 def vacuum_distance(x, z, xd, zd, g) -> float:
@@ -42,7 +42,7 @@ def fly(x, z, xd, zd, g, drag: dict | None = None, samples: int = 200) -> Flight
         return Flight(float(x), np.zeros(1), np.array([x]), np.array([z]), below_floor=True)
     if not drag:
         d = vacuum_distance(x, z, xd, zd, g)
-        t_land = (zd + math.sqrt(zd**2 + 2 * g * z)) / g
+        t_land = float(flight_time(z, zd, g))
         t = np.linspace(0.0, t_land, samples)
         return Flight(d, t, x + xd * t, z + zd * t - 0.5 * g * t**2)
     area = math.pi * drag["radius"] ** 2

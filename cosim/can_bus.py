@@ -194,7 +194,7 @@ class CanTransport:
         self.virtual = interface == "virtual"
         self.rx_timeout_s = 0.0 if self.virtual else float(DEFAULT_RX_TIMEOUT_S if rx_timeout_s is None else rx_timeout_s)
         self.heartbeat_period = heartbeat_period
-        status_faults, command_faults = _split_faults(faults)
+        status_faults, command_faults = split_faults(faults)
         self._log = BusLogWriter(log_path) if log_path is not None else None
         buses = []
         try:
@@ -336,18 +336,18 @@ def _open_bus(interface: str, channel: str, bus_kwargs: dict | None) -> can.BusA
         raise TransportConfigError(f"cannot open python-can bus interface '{interface}' channel '{channel}': {exc}{hint}") from exc
 
 
-def _split_faults(faults: dict | None) -> tuple[FaultInjector, FaultInjector]:
-    """One config for both directions, or per direction {'status': {...}, 'command': {...}}."""
+def split_faults(faults: dict | None, where: str = "transport.faults") -> tuple[FaultInjector, FaultInjector]:
+    """One config for both directions, or per direction {'status': {...}, 'command': {...}}; `where` names the
+    table in a message (the config's [scenarios.<name>] bus_faults, checked when the config is read)."""
     faults = dict(faults or {})
     try:
         if set(faults) & {"status", "command"}:
             unknown = set(faults) - {"status", "command"}
             if unknown:
-                raise FaultConfigError(f"transport.faults: mix of per-direction tables and settings {sorted(unknown)}")
-            return (FaultInjector.from_config(faults.get("status"), "transport.faults.status", 0),
-                    FaultInjector.from_config(faults.get("command"), "transport.faults.command", 1))
-        return (FaultInjector.from_config(faults, "transport.faults", 0),
-                FaultInjector.from_config(faults, "transport.faults", 1))
+                raise FaultConfigError(f"{where}: mix of per-direction tables and settings {sorted(unknown)}")
+            return (FaultInjector.from_config(faults.get("status"), f"{where}.status", 0),
+                    FaultInjector.from_config(faults.get("command"), f"{where}.command", 1))
+        return (FaultInjector.from_config(faults, where, 0), FaultInjector.from_config(faults, where, 1))
     except FaultConfigError as exc:
         raise TransportConfigError(str(exc)) from None
 

@@ -176,13 +176,12 @@ def _scenario(path: Path, name: str, sc_raw) -> "Scenario":
     if not isinstance(sc.bus_faults, dict):
         raise ConfigError(f"{path}: [{where}] bus_faults must be a table")
     if sc.bus_faults:   # checked here, whatever the transport: under a CAN one it had been refused after the FMU
-        from .can_bus import TransportConfigError, _split_faults      # loaded, without the file or the field
+        from .can_bus import TransportConfigError, split_faults      # loaded, without the file or the field
 
         try:
-            _split_faults(sc.bus_faults)
+            split_faults(sc.bus_faults, f"[{where}] bus_faults")
         except TransportConfigError as exc:
-            said = str(exc).replace("transport.faults: ", "").replace("transport.faults.", "")
-            raise ConfigError(f"{path}: [{where}] bus_faults: {said}") from None
+            raise ConfigError(f"{path}: {exc}") from None
     if "description" not in sc_raw:     # the one field default.toml documents as required
         raise ConfigError(f"{path}: [{where}] has no description: give one line saying what the scenario changes "
                           "against the plan (its report's title)")

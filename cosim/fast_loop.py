@@ -26,7 +26,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from .fmu_plant import FmuError, SimulationDiverged
+from .fmu_plant import FmuCallFailed, SimulationDiverged
 from .impedance_controller import non_finite_command
 from .loop import LoopLog, _diverged
 from .native import FastFunction
@@ -132,7 +132,7 @@ def run_fast_loop(plant, tick_fn: ca.Function, ref_rows: np.ndarray, noise_rows:
                 raise SimulationDiverged(f"the simulation diverged: the FMU's step from t = {k * h:.4f} s failed "
                                          f"(FMI status {status}; non-finite state or integrator failure)")
             if get_out(*get_head, y0 + (k + 1) * ys, *get_tail) > 1:     # an FMU of another tool may fail there
-                raise FmuError(f"the FMU's reading of its outputs after the step from t = {k * h:.4f} s failed")
+                raise FmuCallFailed(f"the FMU's reading of its outputs after the step from t = {k * h:.4f} s failed")
             if release_due is not None and release_due(k + 1, Y[k + 1]):
                 release.apply(plant, k + 1)
                 release_due = None

@@ -61,6 +61,11 @@ class SimulationDiverged(RuntimeError):
     pass
 
 
+class FmuCallFailed(RuntimeError):
+    """An FMU call that failed during the run (its outputs not read after a step): a failed simulation (exit 3,
+    its partial log kept), not bad input, which FmuError is (the same call failing before the run)."""
+
+
 class ProbeNotApplicable(FmuError):
     """The FMU's equations cannot be probed at a point of one's choosing the way its kind allows (a Co-Simulation
     FMU whose initialisation moves the states it is given): a reason to run it unprobed, not a fault."""
@@ -113,7 +118,7 @@ class PlantSide:
 
     kind = "abstract"
 
-    def _outputs_failed(self, call: str) -> FmuError:
+    def _outputs_failed(self, call: str, during_run: bool = False) -> FmuError | FmuCallFailed:
         """The error of a failed read of the outputs, naming those that fail when read alone (a value reference
         of modelDescription.xml that the binary does not have): the message had named no variable."""
         read = getattr(self.fmu, "getFloat64", None) or self.fmu.getReal
@@ -125,7 +130,8 @@ class PlantSide:
                 failing.append(f"{name} (value reference {int(vr)})")
         which = (f": {', '.join(failing)} cannot be read (a value reference its binary does not have? export it "
                  "again)" if failing else "")
-        return FmuError(f"FMU {self.path}: {call} of the outputs failed at t = {self.time:g} s{which}")
+        return (FmuCallFailed if during_run else FmuError)(
+            f"FMU {self.path}: {call} of the outputs failed at t = {self.time:g} s{which}")
 
     def __init__(self, path: Path, input_names: list[str], output_names: list[str], h: float,
                  expected_model: str | None = None, expected_states: int | None = None,
@@ -445,7 +451,8 @@ class CoSimulationPlant(PlantSide):
             raise SimulationDiverged(f"the simulation diverged: FMU {self.path}: fmi2DoStep from t = {self.time:.4f} s "
                                      f"returned status {status} (non-finite state or integrator failure)")
         self.time += self.h
-        self._read_outputs()    # its status checked: an FMU of another tool may fail there
+        if self._get_real(self._c, self._p_vr_out, self._n_out, self._p_out) > 1:   # an FMU of another tool may fail
+            raise self._outputs_failed("fmi2GetReal", during_run=True)
 
     def raw_calls(self):
         """(fn, head, tail) triples for set_inputs, step and get_outputs as bare C calls on the FMU's own
@@ -630,7 +637,7 @@ class ModelExchangePlant(PlantSide):
                 self._completed_integrator_step(t0 + (j + 1) * dt)
         self.time = t0 + self.h
         if self._get_f64(self._c, self._p_vr_out, self._n_out, self._p_out, *self._out_tail) > 1:
-            raise self._outputs_failed(self._API[self.fmi]["get"])
+            raise self._outputs_failed(self._API[self.fmi]["get"], during_run=True)
 
     def _rk4(self, t0: float, h: float, n_sub: int) -> int:
         """`n_sub` RK4 steps over [t0, t0 + h] (the C kernel, or rk4-python); the FMI status."""

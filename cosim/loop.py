@@ -6,7 +6,8 @@ Timing of tick k (t_k = k h):
      client (if the status arrived; else with the last one) computes a JointCommand;
   3. the command goes back over the transport; if it is lost the robot holds the last one;
   4. the robot's joint-impedance law computes tau_cmd from that command and the measurement of
-     tick k (the one the client saw), saturated at the torque limits;
+     tick k (the client computed from it too where the status arrived; after a lost one, from an
+     older one), saturated at the torque limits;
   5. tau_cmd is applied (zero-order hold) over [t_{k+d}, t_{k+d+1}), d = delay_ticks
      (1 = "measured at one tick, applied at the next"; the realistic scenario adds one);
      before the first command arrives the plant gets the plan's initial torque (the

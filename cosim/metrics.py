@@ -159,7 +159,7 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     which was computed the command delay earlier (log.tau_raw, by the tick it was computed at), and the rate
     between each applied torque and the one before, the tick before the first included."""
     lim, L, step = session.plan.limits, session.layout, session.config.step
-    commands = _computed(ticks, session.command_delay_ticks())
+    commands = _computed(ticks, session.command_delay_ticks(), len(log.tau_raw))
     y = log.y[states]
     n = session.plan.n_joints
     joint_names = [f"q{i + 1}" for i in range(n)]
@@ -182,10 +182,12 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     return viol
 
 
-def _computed(ticks: slice, delay: int) -> slice:
-    """The rows of log.tau_raw (by the tick a command was computed at) of the commands that act in `ticks`."""
+def _computed(ticks: slice, delay: int, n_rows: int) -> slice:
+    """The rows of log.tau_raw (by the tick a command was computed at, `n_rows` of them) of the commands that act
+    in `ticks`: an open end is the run's end, so the last `delay` commands, which never act, are left out."""
     start = max((ticks.start or 0) - delay, 0)
-    return slice(start, None if ticks.stop is None else max(ticks.stop - delay, start))
+    stop = n_rows if ticks.stop is None else ticks.stop
+    return slice(start, max(min(stop, n_rows) - delay, start))
 
 
 def compute_metrics(session, log, t, ref, release, transport_stats, plant_parameters, stopped_early=None,
@@ -280,7 +282,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
                 np.hstack([q, mq])[k_rel + 1:] - np.hstack([ref["q"], ref["motor_q"]])[k_rel + 1:]), axis=0))))),
             "stopped_early": stopped_early, "limit_violations": after},
         "commanded_torque_saturated_samples": int(np.sum(np.any(
-            (log.tau_raw != log.tau_cmd)[_computed(slice(0, k_rel), session.command_delay_ticks())], axis=1))),
+            (log.tau_raw != log.tau_cmd)[_computed(slice(0, k_rel), session.command_delay_ticks(), len(log.tau_raw))],
+            axis=1))),
         "realtime_factor": sim_time / log.wall_time if log.wall_time > 0 else None,
         "simulated_time_s": sim_time,
         "wall_time_s": log.wall_time,

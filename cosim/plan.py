@@ -598,10 +598,30 @@ def check_against_plant(plan: Plan, plant, parameters_set=(), cosim_config=None)
         # a negative or NaN Ks is not a plant: the FMU would take it, the controller's model refused it mid-setup
         raise PlanMismatch(f"{where}: {plan.parameters_field}: {'; '.join(bad)} (the declarations in {plant.name}'s "
                            f"Modelica source)")
-    planned = dict(zip(plant.parameter_names, map(float, plant.parameter_vector(plan.parameters))))
+    if plan.n_joints != len(plant.input_names):
+        raise PlanMismatch(f"{where}: the plan has {plan.n_joints} joints, {plant.name} has {len(plant.input_names)} inputs")
+    n_motor = len(plant.positions) - plan.n_joints
+    if plan.motor_q.shape[1] != n_motor:
+        raise PlanMismatch(f"{where}: the plan has {plan.motor_q.shape[1]} motor columns, {plant.name} has {n_motor} elastic joints")
+    _check_planned_plant(plan, plant, where, parameters_set, cosim_config)
+    _check_release_against_planned_plant(plan, plant, where)
+
+
+def _check_release_against_planned_plant(plan: Plan, plant, where: str) -> None:
+    """The payload that leaves at the release and the ball's gravity (plan.json release.payload, release.g) are
+    parameters of the plant the plan was made for: its record's values (after `_check_planned_plant`, so that a
+    changed model gets its own message), or without a record the source's with the plan's parameters. A link mass
+    named as the payload had been set to 0 at the release; a plan of g = 4.6 flew the ball there while the arm
+    swung at 9.81."""
+    record = plant_record_of(plan)
+    planned = (dict(record["parameters"]) if record is not None else
+               dict(zip(plant.parameter_names, map(float, plant.parameter_vector(plan.parameters)))))
     if plan.payload is not None:
         # the mass that leaves the plant at the release is the plant's (a link mass named there had been set to 0)
-        name, mass = plan.payload["parameter"], planned[plan.payload["parameter"]]
+        name = plan.payload["parameter"]
+        if name not in planned:
+            raise PlanMismatch(f"{where}: release.payload.parameter '{name}' is not in the plan's plant.record")
+        mass = float(planned[name])
         if not math.isclose(plan.payload["mass"], mass, rel_tol=1e-9, abs_tol=1e-12):
             raise PlanMismatch(f"{where}: release.payload.mass = {plan.payload['mass']:g} kg, but the planned plant's "
                                f"{name} = {mass:g}: the payload that leaves at the release must be that parameter")
@@ -613,12 +633,6 @@ def check_against_plant(plan: Plan, plant, parameters_set=(), cosim_config=None)
         if not math.isclose(plan.g, planned[gravity], rel_tol=1e-9):
             raise PlanMismatch(f"{where}: release.g = {plan.g:g} m/s2, but the planned plant's {gravity} = "
                                f"{planned[gravity]:g}: the ball would fly at another gravity than the arm swings in")
-    if plan.n_joints != len(plant.input_names):
-        raise PlanMismatch(f"{where}: the plan has {plan.n_joints} joints, {plant.name} has {len(plant.input_names)} inputs")
-    n_motor = len(plant.positions) - plan.n_joints
-    if plan.motor_q.shape[1] != n_motor:
-        raise PlanMismatch(f"{where}: the plan has {plan.motor_q.shape[1]} motor columns, {plant.name} has {n_motor} elastic joints")
-    _check_planned_plant(plan, plant, where, parameters_set, cosim_config)
 
 
 def plant_record_of(plan: Plan):

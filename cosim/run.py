@@ -382,7 +382,8 @@ class CosimSession:
         return self._springs_not_compared(refs)
 
     def _probe_fmu_equations(self) -> str:
-        """An FMU without the project's record (another tool's): its own equations evaluated at the source's probe
+        """Any FMU, another tool's and the project's own (whose record is its XML's, so that an XML edited after the
+        export is caught here): its own equations evaluated at the source's probe
         points (model/provenance.py: every parameter moved off its value, states and inputs off rest) and
         compared with the source's there: the state derivatives through the [plant] name mapping (start,
         parameter_names, the order of inputs; [plant] fmu_parameters set as in the run), the outputs that the FMU
@@ -502,22 +503,24 @@ class CosimSession:
         """[ball] mass in kg (the drag's): a number, or "plan": the mass of the payload that leaves the plant at the
         release, so that the ball that flies is the one that left the arm: the plan's payload parameter (the
         plant's m_tip) with the run's value, the plan's or the one a scenario sets or scales (`plant_parameters`).
-        None where no drag uses it and the plan names no payload (an arm of one's own without one had to give a
-        mass that nothing used)."""
-        mass, pay = self.config.ball["mass"], self.plan.payload
+        None where no drag uses it and the plan names no payload, or one of 0 kg (an arm of one's own without one
+        had to give a mass that nothing used)."""
+        mass, pay, drag = self.config.ball["mass"], self.plan.payload, self.config.ball.get("drag")
         if mass != "plan":
             return float(mass)
-        if pay is None and not self.config.ball.get("drag"):
+        if pay is None and not drag:
             return None
         if pay is None:
             raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
                              f"{self.plan.directory / 'plan.json'} release.payload names none: give the mass in kg for the drag")
         run_mass = self.payload_mass()
+        if not run_mass > 0 and not drag:
+            return None
         if not run_mass > 0:
             where = (f"{self.plan.directory / 'plan.json'} release.payload" if pay["mass"] == run_mass else
                      f"[scenarios.{self.config.scenario.name}] ({pay['parameter']} = {run_mass:g})")
             raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
-                             f"{where} is 0 kg: give the mass in kg")
+                             f"{where} is 0 kg: give the mass in kg for the drag")
         return run_mass
 
     def payload_mass(self) -> float | None:

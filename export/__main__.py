@@ -35,13 +35,18 @@ def main(argv: list[str] | None = None) -> int:
 
     # a `kill` (SIGTERM) ends the export as Ctrl-C does, by an exception: the build's temporary folder, its
     # compiler and an --out folder it made are removed (the process had ended at once, leaving them)
+    existed = args.out.exists()
     with sigterm_as_interrupt():
         try:
             return _main(ap, args)
-        except KeyboardInterrupt:
-            print(f"export: interrupted; {args.out} holds the FMUs it held before (none of this build's were put "
-                  "there, or both of them were)" if not args.check else "export: interrupted", file=sys.stderr)
-            return 130
+        except (KeyboardInterrupt, SystemExit) as exc:
+            code = 130 if isinstance(exc, KeyboardInterrupt) else exc.code
+            if code not in (130, 143):      # a SystemExit of argparse's (--help, a usage error): as it is
+                raise
+            held = ("nothing was written" if not existed or not args.out.exists() else
+                    f"{args.out} holds the FMUs it held before (none of this build's were put there, or all were)")
+            print(f"export: interrupted{'' if args.check else f'; {held}'}", file=sys.stderr)
+            return code
 
 
 def _main(ap, args) -> int:

@@ -522,7 +522,7 @@ def _check_ranges(c: PlannerConfig, w) -> None:
 
 
 def _unit_is(declared: str | None, unit: str) -> bool:
-    """Whether a declared unit string is `unit` in SI base units ('N.m/rad' and 'kg.m2/(s2.rad)' alike)."""
+    """Whether a declared unit string is `unit` in SI base units ('N.m/rad' and 'kg.m2.s-2.rad-1' alike; no parentheses)."""
     from model.units import UnitError, base_units
 
     try:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from atomicdir import atomic_directory
+from model.ballistics import flight_time
 from model.provenance import plant_record
 
 from .dynamics import column_names
@@ -191,8 +192,9 @@ def release_figure(dyn, p, frame, release_q, plan: dict, braking_frame=None):
         for sname in dict.fromkeys(seg):
             m = seg == sname
             length = float(np.sum(np.hypot(*np.diff(tool[:, m], axis=1))))
-            # the length in the label: the onset's path is about 1 mm, hidden under the held pose's marker
-            size = f"{1e3 * length:.0f} mm" if length < 0.1 else f"{length:.2f} m"
+            # the length in the label: the onset's path is a few mm, hidden under the held pose's marker
+            size = (f"{1e3 * length:.1f} mm" if length < 0.01 else f"{1e3 * length:.0f} mm" if length < 0.1 else
+                    f"{length:.2f} m")
             ax.plot(tool[0, m], tool[1, m], "-" if sname == "swing" else ":", color=colors.get(sname, "C2"),
                     lw=1.5, label=f"ball holder path ({sname}, {size})")
     r = plan["release"]
@@ -210,7 +212,7 @@ def release_figure(dyn, p, frame, release_q, plan: dict, braking_frame=None):
     if braking_frame is not None:
         arm(np.array(plan_state(dyn, plan["braking"]["held_pose"], names)), "C4", "at rest after the braking", 1.5)
     g = r["g"]
-    tf = (r["zd"] + np.sqrt(r["zd"] ** 2 + 2 * g * r["z"])) / g
+    tf = flight_time(r["z"], r["zd"], g)
     t = np.linspace(0, tf, 200)
     ax.plot(r["x"] + r["xd"] * t, r["z"] + r["zd"] * t - g * t**2 / 2, "--", color="C1", label="ballistic flight (eq. (1))")
     ax.axhline(0, color="0.3", lw=0.8)

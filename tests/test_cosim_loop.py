@@ -209,8 +209,13 @@ def test_the_ball_that_flies_is_the_one_that_the_plant_carried(synplan, fmu_path
             assert s.payload_release().mass == pytest.approx(expected)      # metrics.json payload.mass
         finally:
             s.close()
-    with pytest.raises(CosimError, match=r"\[scenarios.no_ball\] \(m_tip = 0\) is 0 kg: give the mass in kg"):
+    with pytest.raises(CosimError, match=r"\[scenarios.no_ball\] \(m_tip = 0\) is 0 kg: give the mass in kg for the drag"):
         CosimSession(load_config(cfg_path, scenario="no_ball"), synplan, fmu_paths["cs"])
+    # without the drag no mass is used: a ball of 0 kg is no reason to refuse the run
+    cfg_path.write_text(text.replace("drag = true", "drag = false"))
+    s = CosimSession(load_config(cfg_path, scenario="no_ball"), synplan, fmu_paths["cs"])
+    s.close()
+    assert s.ball_mass is None
 
 
 def test_ball_flight_vacuum_and_drag():
@@ -327,7 +332,7 @@ def test_friction_compensation_is_the_plants_friction_at_the_planned_velocities(
 def test_an_fmu_that_fails_to_give_its_outputs_after_a_step_stops_the_run(synplan, fmu_paths, loop):
     """The outputs' read after each step (fmi2GetReal) had its status ignored, in both loops: an FMU of another
     tool that fails there gave the run the last outputs again, as if it had stepped."""
-    from cosim.fmu_plant import FmuError
+    from cosim.fmu_plant import FmuCallFailed
 
     s = _session(synplan, fmu_paths["cs"], loop=loop)
     ps = s.plant_side
@@ -349,8 +354,11 @@ def test_an_fmu_that_fails_to_give_its_outputs_after_a_step_stops_the_run(synpla
             return (set_in, sh, st), step, (failing(get_out), gh, gt)
         ps.raw_calls = raw_calls
     try:
-        with pytest.raises(FmuError, match=r"(fmi2GetReal of the outputs failed|reading of its outputs after the step) .*0\.1"):
+        # a failed simulation (the CLI's exit 3 with the partial log), not bad input
+        with pytest.raises(FmuCallFailed, match=r"(fmi2GetReal of the outputs failed|reading of its outputs after the "
+                                                r"step) .*0\.1") as caught:
             s.run()
+        assert 0 < caught.value.partial_log.ticks <= failing_after     # what was simulated, kept
     finally:
         s.close()
     assert s.loop_used == ("compiled" if loop == "auto" else "python")
@@ -394,6 +402,12 @@ def test_a_torque_is_checked_in_the_span_it_acts_in_after_the_command_delay():
     count = [_run_violations(session, log, slice(0, k + 1), slice(0, k))["torque"]["count"] for k in (6, 7)]
     after = [_run_violations(session, log, slice(k + 1, None), slice(k, None))["torque"]["count"] for k in (6, 7)]
     assert count == [0, 1] and after == [1, 0]
+    # the last `delay` commands, computed in the final ticks, never act: not counted after the release either
+    raw[:] = 0.0
+    raw[ticks - 1, 0] = 2.0
+    assert _run_violations(session, log, slice(7, None), slice(6, None))["torque"]["count"] == 0
+    raw[ticks - 1 - delay, 0] = 2.0     # computed at tick 7, acts over the last tick [t_9, t_10)
+    assert _run_violations(session, log, slice(7, None), slice(6, None))["torque"]["count"] == 1
 
 
 def test_limit_violations_give_the_worst_excess_in_units_and_relative_to_the_limit():

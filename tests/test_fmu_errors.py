@@ -176,6 +176,7 @@ def test_an_interrupted_export_leaves_no_build_folder_nor_its_compiler(tmp_path,
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == code, err
     assert "Traceback" not in err and "could not export" not in err, err
+    assert err.strip() == "export: interrupted; nothing was written", err      # one line, for SIGTERM too
     assert not out.exists()
     time.sleep(0.5)
     assert subprocess.run(["pgrep", "-f", f"{out}/.build-"], capture_output=True).returncode == 1, "compiler left"

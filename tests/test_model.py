@@ -133,13 +133,14 @@ def test_the_pitch_distance_is_where_the_flight_of_eq_1_meets_the_floor():
     """model/ballistics.py, eq. (2), which stage 1, the baseline, the trajectory and the co-simulation share: the
     ball's flight x + xd t, z + zd t - g t^2 / 2 (eq. (1)) is at the floor at x = d, for throws up, down and
     level; CasADi expressions (a symbolic g) give the float's value."""
-    from model.ballistics import pitch_distance
+    from model.ballistics import flight_time, pitch_distance
 
     g_sym = ca.SX.sym("g")
     for x, z, xd, zd, g in [(0.5, 1.2, 6.0, 4.0, 9.81), (-0.2, 0.8, 3.0, -2.0, 9.0), (0.0, 2.0, 4.0, 0.0, 1.62)]:
         d = pitch_distance(x, z, xd, zd, g)
         t = (d - x) / xd
         assert t > 0 and z + zd * t - 0.5 * g * t**2 == pytest.approx(0.0, abs=1e-12)
+        assert flight_time(z, zd, g) == pytest.approx(t, rel=1e-12)
         symbolic = ca.Function("d", [g_sym], [pitch_distance(x, z, xd, zd, g_sym)])
         assert float(symbolic(g)) == pytest.approx(d, rel=1e-15)
 

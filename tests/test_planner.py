@@ -173,7 +173,7 @@ def test_braking_brings_the_arm_to_rest_within_every_limit(lwr_plan):
 
 def test_release_figure_draws_every_segments_path_with_its_length_and_the_rest_after_the_braking(lwr_plan):
     """release.png (Fig. 3): the ball holder's path of each segment, the braking's after the release too, each
-    labelled with its length (the onset's, about 1 mm, is otherwise hidden under the held pose's marker),
+    labelled with its length (the onset's, 2 mm, is otherwise hidden under the held pose's marker),
     recomputed here from model/kinematics' tool point; the arm at rest ends the braking's path."""
     import matplotlib.pyplot as plt
 
@@ -196,7 +196,8 @@ def test_release_figure_draws_every_segments_path_with_its_length_and_the_rest_a
                 q = fr.loc[fr["segment"] == seg, [names[n] for n in link_positions(plant)]].to_numpy()
                 xz = np.array(tool.map(len(q))(q.T, p))
                 length = float(np.sum(np.hypot(*np.diff(xz, axis=1))))
-                label = f"ball holder path ({seg}, " + (f"{1e3 * length:.0f} mm)" if length < 0.1 else f"{length:.2f} m)")
+                label = f"ball holder path ({seg}, " + (f"{1e3 * length:.1f} mm)" if length < 0.01 else
+                                                        f"{1e3 * length:.0f} mm)" if length < 0.1 else f"{length:.2f} m)")
                 assert label in lines, (label, list(lines))
                 expected.append(seg)
                 path = lines[label].get_xydata().T
