@@ -967,7 +967,9 @@ def test_every_missing_variable_of_the_mapping_is_named_at_once_and_a_backwards_
     assert (f"cosim: error: FMU {renamed} (LWRPitch.LWR4PlusPitch, FMI 2.0 Co-Simulation) lacks variables that the "
             "config's [plant] name mapping names: [plant] q: q1 (the FMU's outputs that the mapping does not name: "
             "theta1); [plant] parameter_names (the parameters this run sets): wrist.Ks (the FMU has Ks_wrist). Fix the "
-            "mapping in the [plant] section of the config\n") == err, err
+            "mapping in the [plant] section of the config, or, for a quantity of the model that is not exported (an FMU "
+            "has the model's states, inputs, outputs and parameters: a spring torque is none of them), declare it an "
+            "output of the Modelica model and export again\n") == err, err
     assert not (tmp_path / "run").exists()
     # a state named otherwise: the message says that the [plant] start values are the FMU's names
     phi = _rewritten_fmu(fmu_paths["cs"], tmp_path / "phi.fmu", edit_description=lambda md: md.replace(

@@ -164,8 +164,11 @@ def test_an_interrupted_export_leaves_no_build_folder_nor_its_compiler(tmp_path,
     import time
 
     out = tmp_path / "new"
+    # SIGINT as a terminal's Ctrl-C finds it: a test run in the background (nohup, a CI job's shell) ignores it,
+    # and a Python started with SIGINT ignored installs no KeyboardInterrupt handler
     proc = subprocess.Popen([sys.executable, "-m", "export", "--out", str(out), "--kinds", kind], cwd=PROJECT_DIR,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # until the compiler runs (a process whose parent is the export, or its child), then interrupt it
     deadline, compiling = time.monotonic() + 120, False
     while time.monotonic() < deadline and proc.poll() is None and not compiling:
