@@ -179,6 +179,12 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
         viol["motor_position"] = _violations(mq, lim.motor_q_min, lim.motor_q_max, motor_names)
     if lim.motor_dq_max is not None and mq.shape[1]:
         viol["motor_velocity"] = _violations(mdq, -lim.motor_dq_max, lim.motor_dq_max, motor_names)
+    if lim.z_min is not None and len(y):
+        # the floor clearance the plan holds the moving joints and the ball holder to: drawn before, never checked
+        kin = session.kinematics
+        heights = kin.heights(y[:, L["q"]])
+        cols = heights.shape[1]
+        viol["height"] = _violations(heights, np.full(cols, lim.z_min), np.full(cols, np.inf), kin.height_names())
     return viol
 
 
@@ -223,6 +229,10 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
     if lim.tau_rate_max is not None:
         viol_plan["torque_rate"] = _violations(np.diff(ptau, axis=0) / np.diff(pt)[:, None], -lim.tau_rate_max,
                                                lim.tau_rate_max, torque_names)
+    if lim.z_min is not None and n_plan:
+        heights = session.kinematics.heights(pq)
+        viol_plan["height"] = _violations(heights, np.full(heights.shape[1], lim.z_min), np.full(heights.shape[1], np.inf),
+                                          session.kinematics.height_names())
     planned = {**session.parameter_defaults, **plan.parameters}    # the plant the plan was made for, by name
     planned_d = plan.planned_distance
     compare_d = release["planned_flight"].distance if cfg.ball.get("drag") else planned_d

@@ -63,6 +63,7 @@ class Limits:
     motor_q_min: np.ndarray | None = None  # rad, per elastic joint motor
     motor_q_max: np.ndarray | None = None
     motor_dq_max: np.ndarray | None = None
+    z_min: float | None = None  # m, the floor clearance of the moving joints and the ball holder (plan.json)
 
     def as_dict(self) -> dict:
         return {k: (None if v is None else np.asarray(v).tolist()) for k, v in self.__dict__.items()}
@@ -216,8 +217,8 @@ def _limits(raw: dict, n: int, m: int, where: str) -> Limits:
             k = int(np.argmin(hi - lo))
             raise PlanMismatch(f"{where}: limits.{name}_min must be below limits.{name}_max, entry {k + 1} is "
                                f"{lo[k]:g} >= {hi[k]:g} rad")
-    if lim.get("z_min") is not None:     # the floor clearance: drawn in the figures, a finite height in m
-        _number(lim["z_min"], where, "limits.z_min")
+    if lim.get("z_min") is not None:     # the floor clearance of the joints and the ball holder: checked too
+        limits.z_min = _number(lim["z_min"], where, "limits.z_min")
     return limits
 
 
@@ -563,6 +564,17 @@ class ChainKinematics:
     def points(self, q: np.ndarray) -> np.ndarray:
         """(n + 1, 2): the joints 1..n and the tool point at one configuration q (Fig. 3)."""
         return np.array(self._points(np.asarray(q, dtype=float), self._p)).T
+
+    def heights(self, q: np.ndarray) -> np.ndarray:
+        """(N, n): the heights of the joints 2..n and of the tool point at each row of q, the points that the
+        planner holds above z_min (joint 1 is the base's, fixed)."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        n_pts = len(self.links) + 1
+        z = np.array(self._points.map(q.shape[0])(q.T, self._p))[1]      # (n_pts * N,), point-major per sample
+        return z.reshape(q.shape[0], n_pts)[:, 1:]
+
+    def height_names(self) -> list[str]:
+        return [f"joint {j}" for j in range(2, len(self.links) + 1)] + ["ball holder"]
 
 
 def _payload(raw, where: str) -> dict | None:

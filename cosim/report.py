@@ -133,7 +133,7 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
 
 
 VIOLATION_UNITS = {"position": "rad", "velocity": "rad/s", "torque": "N.m", "torque_rate": "N.m/s",
-                   "motor_position": "rad", "motor_velocity": "rad/s"}
+                   "motor_position": "rad", "motor_velocity": "rad/s", "height": "m"}
 
 
 def _violation_table(violations: dict) -> list[str]:
@@ -142,7 +142,8 @@ def _violation_table(violations: dict) -> list[str]:
     for kind, v in violations.items():
         rel = v.get("worst_excess_of_limit", 0.0)
         rows.append(f"| {kind} | {v['count']} | {v['worst_excess']:.4g} {VIOLATION_UNITS.get(kind, '')} | "
-                    f"{100 * rel:.3g} % | {v['worst_joint'] or '-'} |")
+                    f"{100 * rel:.3g} % | {v['worst_joint'] or '-'} |" if kind != "height" else  # z_min: no % of it
+                    f"| {kind} | {v['count']} | {v['worst_excess']:.4g} m below z_min | - | {v['worst_joint'] or '-'} |")
     return rows
 
 

@@ -92,6 +92,38 @@ def test_a_command_beyond_the_torque_limit_is_saturated_in_both_loops_and_counte
     assert np.max(np.abs(fast.log.tau_cmd - slow.log.tau_cmd)) < 1e-8
 
 
+def test_the_floor_clearance_is_checked_for_the_joints_and_the_ball_holder(synplan, fmu_paths, tmp_path):
+    """plan.json limits.z_min (the planner's floor clearance of the moving joints and the ball holder) was drawn in
+    the figures and never checked, though "no limit exceeded" claimed every limit of plan.json. Raised above the
+    synthetic plan's lowest point, it is exceeded at the samples where a point is below it, and the checks fail."""
+    import json
+    import shutil
+
+    from cosim.report import checks
+
+    plan = tmp_path / "plan"
+    shutil.copytree(synplan, plan)
+    doc = json.loads((plan / "plan.json").read_text())
+    s = _session(synplan, fmu_paths["cs"])
+    r = s.run()
+    s.close()
+    q = r.log.y[:, r.layout["q"]]
+    heights = np.array([s.kinematics.points(row)[1:, 1] for row in q])      # joints 2..n and the tool, row by row
+    assert "height" not in r.metrics["limit_violations"]        # the synthetic plan names no z_min
+    k_rel = r.release["tick"] + 1
+    z_min = float(np.min(heights[:k_rel + 1])) + 0.01
+    doc["limits"]["z_min"] = z_min
+    (plan / "plan.json").write_text(json.dumps(doc))
+    s = _session(plan, fmu_paths["cs"])
+    m = s.run().metrics
+    s.close()
+    below = heights[:k_rel + 1] < z_min - 1e-9
+    assert m["limit_violations"]["height"]["count"] == int(below.sum()) > 0
+    names = ["joint 2", "joint 3", "ball holder"]
+    assert m["limit_violations"]["height"]["worst_joint"] == names[int(np.argmin(heights[:k_rel + 1].min(axis=0)))]
+    assert any(c.startswith("samples over a limit before the release: ") and "height" in c for c in checks(m))
+
+
 def test_nominal_run_reproduces_a_dynamics_consistent_plan(cs_runs):
     m = cs_runs["auto"][0].metrics
     assert abs(m["distance_error_rel"]) < 1e-3
