@@ -46,7 +46,6 @@ def release_state(session, log, t) -> dict:
     """End-effector state at the release (plan's instant, or theta = theta_e), interpolated between ticks."""
     cfg, plan, L = session.config, session.plan, session.layout
     y = log.y
-    ee = y[:, L["ee"]]
     if cfg.release == "theta":
         theta = session.kinematics.theta(y[:, L["q"]], plan.psi)
         above = np.nonzero(theta >= plan.theta_e)[0]
@@ -58,21 +57,48 @@ def release_state(session, log, t) -> dict:
         t_rel = t[k1 - 1] + a * (t[k1] - t[k1 - 1])
     else:
         t_rel = plan.release_time
-    k0 = min(int(math.floor(t_rel / cfg.step + 1e-9)), len(t) - 2)
+    k0, s, cosim = _ee_state_at(session, log, t, t_rel)
     k1 = k0 + 1
-    s = (t_rel - t[k0]) / (t[k1] - t[k0])
-    x = _hermite(t[k0], t[k1], ee[k0, 0], ee[k1, 0], ee[k0, 2], ee[k1, 2], t_rel)
-    z = _hermite(t[k0], t[k1], ee[k0, 1], ee[k1, 1], ee[k0, 3], ee[k1, 3], t_rel)
-    xd = (1 - s) * ee[k0, 2] + s * ee[k1, 2]
-    zd = (1 - s) * ee[k0, 3] + s * ee[k1, 3]
     g = gravity(session)
     drag = _drag(cfg, session.ball_mass)
-    cosim = np.array([x, z, xd, zd])
     flight = fly(*cosim, g=g, drag=drag)
     planned_flight = fly(*plan.release_ee, g=g, drag=drag)
     q_rel = (1 - s) * y[k0, L["q"]] + s * y[k1, L["q"]]
     return {"time": float(t_rel), "tick": k0, "state": cosim, "flight": flight, "planned_flight": planned_flight,
             "arm": arm_points(session, q_rel)}
+
+
+def _ee_state_at(session, log, t, t_rel: float):
+    """(k0, s, [x, z, xd, zd]): the ball holder's state at t_rel, between ticks k0 and k0 + 1 (s the fraction),
+    positions by the cubic Hermite of the ticks' positions and velocities, velocities linearly."""
+    cfg, ee = session.config, log.y[:, session.layout["ee"]]
+    k0 = min(int(math.floor(t_rel / cfg.step + 1e-9)), len(t) - 2)
+    k1 = k0 + 1
+    s = (t_rel - t[k0]) / (t[k1] - t[k0])
+    x = _hermite(t[k0], t[k1], ee[k0, 0], ee[k1, 0], ee[k0, 2], ee[k1, 2], t_rel)
+    z = _hermite(t[k0], t[k1], ee[k0, 1], ee[k1, 1], ee[k0, 3], ee[k1, 3], t_rel)
+    return k0, s, np.array([x, z, (1 - s) * ee[k0, 2] + s * ee[k1, 2], (1 - s) * ee[k0, 3] + s * ee[k1, 3]])
+
+
+RELEASE_TIMING_S = (-0.005, 0.005)      # a gripper's opening a few ms off the release instant
+
+
+def release_timing(session, log, t, release) -> dict:
+    """The landing had the ball left the ball holder RELEASE_TIMING_S off the release instant, relative to the
+    co-simulated landing, from the co-simulated ball holder's path (after the release the arm's without the ball,
+    which a late opening would still carry: a first-order estimate). {"+5 ms": rel, ...}; a time outside the run
+    is left out. What a gripper's latency costs: the release is a sample of the plan, the opening is not."""
+    g, drag = gravity(session), _drag(session.config, session.ball_mass)
+    out = {}
+    for dt in RELEASE_TIMING_S:
+        t_off = release["time"] + dt
+        if not t[0] <= t_off <= t[-1]:
+            continue
+        state = _ee_state_at(session, log, t, t_off)[2]
+        if state[1] < 0:
+            continue
+        out[f"{1e3 * dt:+g} ms"] = float(fly(*state, g=g, drag=drag).distance / release["flight"].distance - 1.0)
+    return out
 
 
 def arm_points(session, q) -> np.ndarray:
@@ -258,6 +284,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "release_speed_error_rel": v_cos / v_plan - 1.0,
         "release_below_floor": bool(release["flight"].below_floor),
         "min_ball_holder_height_m": float(np.min(y[sl, L["ee"]][:, 1])),
+        # the landing were the ball let go 5 ms early or late (a gripper's latency), relative to the co-simulated one
+        "release_timing_rel": release_timing(session, log, t, release),
         "release_angle_error_rad": math.atan2(release["state"][3], release["state"][2]) - math.atan2(plan.release_ee[3], plan.release_ee[2]),
         "max_tracking_error_rad": dict(zip(joint_names, map(float, np.max(np.abs(err), axis=0)))),
         "rms_tracking_error_rad": dict(zip(joint_names, map(float, np.sqrt(np.mean(err**2, axis=0))))),

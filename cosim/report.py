@@ -68,6 +68,12 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         ("release speed error", f"{100 * m['release_speed_error_rel']:+.3f} %"),
         ("release angle", "planned {:.2f} deg, co-simulated {:.2f} deg".format(
             *(math.degrees(math.atan2(s["zd"], s["xd"])) for s in (m["release_state_planned"], m["release_state_cosim"])))),
+        # what a gripper opening a few ms off the release instant would cost
+        *([("release timing", "landing " + ", ".join(f"{100 * v:+.2f} % if released {k.lstrip('+-')} "
+                                                     f"{'early' if k.startswith('-') else 'late'}"
+                                                     for k, v in m["release_timing_rel"].items())
+            + " (the co-simulated ball holder's path; the gripper's latency is not modelled)")]
+          if m.get("release_timing_rel") else []),
     ]
     changed = m.get("plant_changed_by_scenario")
     if changed:     # the scenario's friction, mismatch and parameters: the plant the run had, not the planned one

@@ -70,6 +70,24 @@ def test_nominal_landing_distance_within_1_percent(nominal_cs):
     assert m["cosim_distance_m"] > 0
 
 
+def test_the_report_says_what_a_release_5_ms_off_would_cost(nominal_cs):
+    """metrics.json release_timing_rel: the landing had the ball left 5 ms early or late, from the co-simulated ball
+    holder's state then (here on ticks: the release is at a sample, t_e = 0.627 s), and the report's row."""
+    from cosim.ball import vacuum_distance
+    from cosim.report import summary_rows
+
+    r = nominal_cs[0]
+    m, ee = r.metrics, r.log.y[:, r.layout["ee"]]
+    k = round(m["release_time_s"] / r.config.step)
+    assert abs(k * r.config.step - m["release_time_s"]) < 1e-12
+    for key, dk in (("-5 ms", -5), ("+5 ms", 5)):
+        d = vacuum_distance(*ee[k + dk], g=r.plan.g)
+        assert m["release_timing_rel"][key] == pytest.approx(d / m["cosim_distance_m"] - 1.0, rel=1e-9, abs=1e-12)
+    assert m["release_timing_rel"]["+5 ms"] < -0.005 < m["release_timing_rel"]["-5 ms"] < 0     # late costs more
+    row = dict(summary_rows(m))["release timing"]
+    assert row.startswith("landing -0.2") and "% if released 5 ms early, -0.8" in row and "5 ms late" in row, row
+
+
 def test_nominal_rigid_joints_track_within_half_a_degree(nominal_cs):
     r = nominal_cs[0]
     rigid = [f"q{i + 1}" for i, c in enumerate(r.config.controller["compliant"]) if not c]
