@@ -422,7 +422,7 @@ def test_a_torque_is_checked_in_the_span_it_acts_in_after_the_command_delay():
 
     n, ticks, delay = 2, 10, 2
     lim = SimpleNamespace(q_min=-np.ones(n), q_max=np.ones(n), dq_max=np.ones(n), tau_max=np.ones(n),
-                          tau_rate_max=None, motor_q_min=None, motor_dq_max=None)
+                          tau_rate_max=None, motor_q_min=None, motor_dq_max=None, z_min=None)
     session = SimpleNamespace(plan=SimpleNamespace(limits=lim, n_joints=n), config=SimpleNamespace(step=1e-3),
                               layout={"q": slice(0, n), "dq": slice(n, 2 * n), "motor_q": slice(0, 0),
                                       "motor_dq": slice(0, 0)},
