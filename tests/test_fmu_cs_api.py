@@ -100,6 +100,13 @@ def test_outputs_cannot_be_set_and_unknown_vr_is_refused(fmu_paths):
             fmu.setReal([vr["x"]], [1.0])
         with pytest.raises(FMICallException):
             fmu.getReal([10_000])
+        # at the boundary: the references are 0..n-1, and n is one past the wrapper's array (FMU_NVAR)
+        n = max(vr.values()) + 1
+        assert sorted(vr.values()) == list(range(n))
+        fmu.getReal([n - 1])
+        for call in (lambda: fmu.getReal([n]), lambda: fmu.setReal([n], [0.0])):
+            with pytest.raises(FMICallException):
+                call()
         fmu.doStep(0.0, 1e-3)  # the instance is still usable
 
 

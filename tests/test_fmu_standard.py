@@ -121,6 +121,40 @@ def test_cs_model_structure_indices(fmu_paths, plant):
     assert sorted(names[int(i) - 1] for i in x_deps.get("dependencies").split()) == ["q[1]", "q[2]", "q[3]"]
 
 
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_every_derivative_and_output_declares_the_states_and_inputs_it_depends_on(fmu_paths, plant, kind):
+    """<ModelStructure> of both FMUs against the plant's own Jacobian sparsity (states and inputs): the inputs had
+    been droppable from the derivatives' dependencies unnoticed (a mutation review; only x's were tested)."""
+    import casadi as ca
+
+    root = model_description(fmu_paths[kind])
+    elements = list(root.find("ModelVariables"))
+    if kind == "cs":        # FMI 2.0: 1-based indices into ModelVariables
+        name_of = {str(i + 1): el.get("name") for i, el in enumerate(elements)}
+        unknowns = {"Derivatives": root.iterfind("ModelStructure/Derivatives/Unknown"),
+                    "Outputs": root.iterfind("ModelStructure/Outputs/Unknown")}
+        key = "index"
+    else:                   # FMI 3.0: value references
+        name_of = {el.get("valueReference"): el.get("name") for el in elements}
+        unknowns = {"Derivatives": root.iterfind("ModelStructure/ContinuousStateDerivative"),
+                    "Outputs": root.iterfind("ModelStructure/Output")}
+        key = "valueReference"
+    expected = {}
+    for rows, names in ((plant.xdot, [f"der({n})" for n in plant.state_names]), (plant.y, plant.output_names)):
+        for wrt, wrt_names in ((plant.x, plant.state_names), (plant.u, plant.input_names)):
+            r, c = ca.jacobian(rows, wrt).sparsity().get_triplet()
+            for i, j in zip(r, c):
+                expected.setdefault(names[i], set()).add(wrt_names[j])
+    seen = 0
+    for part, elements_of in unknowns.items():
+        for u in elements_of:
+            name = name_of[u.get(key)]
+            declared = {name_of[d] for d in (u.get("dependencies") or "").split()}
+            assert declared == expected.get(name, set()), (part, name, declared, expected.get(name))
+            seen += 1
+    assert seen == len(plant.state_names) + len(plant.output_names)
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_simulates_with_validation(fmu_paths, plant, kind):
     res = simulate_fmu(str(fmu_paths[kind]), validate=True, stop_time=0.2, output_interval=1e-3,

@@ -246,17 +246,50 @@ def test_the_1khz_check_finds_an_excess_of_a_thousandth_of_each_limit(lwr_plan):
     def inside(values, limit):      # a limit 0.1 % inside the peak of |values|
         return float(np.max(np.abs(values))) * (1 - 1e-3) if limit else None
 
-    moved = {"q_max": ("q_max", [lim.q_max[0], float(np.max(q2)) - 1e-3, lim.q_max[2]]),
-             "qd": ("qd_max", [lim.qd_max[0], inside(dq2, 1), lim.qd_max[2]]),
-             "tau": ("tau_max", [lim.tau_max[0], inside(base.tau[1], 1), lim.tau_max[2]]),
-             "tau_rate": ("tau_rate_max", [lim.tau_rate_max[0], inside(base.tau_rate[1], 1), lim.tau_rate_max[2]]),
-             "z": ("z_min", float(heights.min()) + 1e-3)}
-    for kind, (field_name, value) in moved.items():
+    q1, motor_v = res.trajectory["q1"].to_numpy(), res.trajectory["ddelta3"].to_numpy()
+    i_q1, i_q2, i_motor = (plant.positions.index(n) for n in ("q[1]", "q[2]", "wrist.delta"))
+    moved = [("q_max", "q_max", [lim.q_max[0], float(np.max(q2)) - 1e-3, lim.q_max[2]], i_q2),
+             ("q_min", "q_min", [float(np.min(q1)) + 1e-3, lim.q_min[1], lim.q_min[2]], i_q1),
+             ("qd", "qd_max", [lim.qd_max[0], inside(dq2, 1), lim.qd_max[2]], i_q2),
+             ("qd", "motor_qd_max", inside(motor_v, 1), i_motor),
+             ("tau", "tau_max", [lim.tau_max[0], inside(base.tau[1], 1), lim.tau_max[2]], 1),
+             ("tau", "tau_max", [inside(base.tau[0], 1), lim.tau_max[1], lim.tau_max[2]], 0),
+             ("tau_rate", "tau_rate_max", [lim.tau_rate_max[0], inside(base.tau_rate[1], 1), lim.tau_rate_max[2]], 1),
+             ("z", "z_min", float(heights.min()) + 1e-3, None)]
+    for kind, field_name, value, index in moved:
         tight = dataclasses.replace(cfg, limits=dataclasses.replace(lim, **{field_name: value}))
         found = check_samples(dyn, tight, res.swing.k, traj, params).violations
-        assert found and {v.limit for v in found} == {kind}, (kind, found)
-        assert kind == "z" or {v.index for v in found} == {plant.positions.index("q[2]") if kind in ("q_max", "qd")
-                                                           else 1}, (kind, found)
+        assert found and {v.limit for v in found} == {kind}, (kind, field_name, found)
+        assert index is None or {v.index for v in found} == {index}, (kind, field_name, found)
+
+
+def test_theta_of_time_on_the_fine_table_is_exact_for_a_piecewise_linear_thetad_squared():
+    """trajectory.theta_at, the time parametrisation t(theta) inverted (mind the start at rest): with Y = thetad^2
+    = 4 theta, thetadd = 2 and theta = t^2 exactly from rest; on a table of other slopes theta is continuous at the
+    table's points and its derivative is sqrt(Y) (a quarter of the t^2 term made a half had passed every plan
+    test: a mutation review)."""
+    from planner.trajectory import theta_at
+
+    def table(theta_f, Y_f):
+        dt = 2 * np.diff(theta_f) / (np.sqrt(Y_f[:-1]) + np.sqrt(Y_f[1:]))
+        return np.concatenate([[0.0], np.cumsum(dt)])
+
+    theta_f = np.linspace(0.0, 1.0, 11)
+    Y_f = 4.0 * theta_f
+    t_f = table(theta_f, Y_f)
+    t = np.linspace(0.0, t_f[-1], 1001)
+    th, Y = theta_at(t, theta_f, Y_f, t_f)
+    np.testing.assert_allclose(th, t**2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Y, 4 * t**2, rtol=0, atol=1e-12)
+    # other slopes, from a moving start: continuous, and d theta / dt = sqrt(Y)
+    Y_f = np.array([0.5, 0.9, 0.7, 1.6, 2.0, 1.2, 1.3, 2.5, 3.0, 2.2, 2.8])
+    t_f = table(theta_f, Y_f)
+    th_f, Y_at_f = theta_at(t_f, theta_f, Y_f, t_f)
+    np.testing.assert_allclose(th_f, theta_f, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Y_at_f, Y_f, rtol=0, atol=1e-12)
+    t = np.linspace(0.0, t_f[-1], 20001)
+    th, Y = theta_at(t, theta_f, Y_f, t_f)
+    np.testing.assert_allclose(np.gradient(th, t)[1:-1], np.sqrt(Y)[1:-1], rtol=0, atol=2e-3)
 
 
 def swing_at_release(res, col: str) -> float:
@@ -1489,6 +1522,9 @@ BAD_FIELDS = [
     ("release", "k", "fast", r"\[release\]: field 'k' must be float, got 'fast'"),
     ("release", "k", float("inf"), r"\[release\]: field 'k' must be finite, got inf"),
     ("limits", "motor_q_min_deg", 200.0, r"motor_q_min_deg >= motor_q_max_deg \(infeasible limits\)"),
+    # the bounds themselves (a mutation review: an empty motor range and k_factor = 1, which never ends, passed)
+    ("limits", "motor_q_min_deg", 120.0, r"motor_q_min_deg >= motor_q_max_deg \(infeasible limits\)"),
+    ("release", "k_factor", 1.0, r"need 0 < k_min <= k and 0 < k_factor < 1 \(got .*k_factor=1.0\)"),
     ("limits", "motor_qd_max_deg_s", 0.0, r"motor_qd_max_deg_s must be > 0 \(infeasible limits\)"),
     ("limits", "q_min_deg", [-30.0, 120.0, -120.0], r"q_min_deg\[1\] >= q_max_deg\[1\] \(joint 2: empty position range"),
     ("limits", "q_max_deg", [210.0, 120.0], r"q_max_deg has 2 entries and q_min_deg 3: each has one entry per joint of the model"),
