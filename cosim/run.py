@@ -505,23 +505,21 @@ class CosimSession:
         plant's m_tip) with the run's value, the plan's or the one a scenario sets or scales (`plant_parameters`).
         None where no drag uses it and the plan names no payload, or one of 0 kg (an arm of one's own without one
         had to give a mass that nothing used)."""
-        mass, pay, drag = self.config.ball["mass"], self.plan.payload, self.config.ball.get("drag")
+        mass, pay = self.config.ball["mass"], self.plan.payload
         if mass != "plan":
             return float(mass)
-        if pay is None and not drag:
+        run_mass = self.payload_mass()      # None where the plan names no payload
+        if run_mass is not None and run_mass > 0:
+            return run_mass
+        if not self.config.ball.get("drag"):
             return None
         if pay is None:
             raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
                              f"{self.plan.directory / 'plan.json'} release.payload names none: give the mass in kg for the drag")
-        run_mass = self.payload_mass()
-        if not run_mass > 0 and not drag:
-            return None
-        if not run_mass > 0:
-            where = (f"{self.plan.directory / 'plan.json'} release.payload" if pay["mass"] == run_mass else
-                     f"[scenarios.{self.config.scenario.name}] ({pay['parameter']} = {run_mass:g})")
-            raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
-                             f"{where} is 0 kg: give the mass in kg for the drag")
-        return run_mass
+        where = (f"{self.plan.directory / 'plan.json'} release.payload" if pay["mass"] == run_mass else
+                 f"[scenarios.{self.config.scenario.name}] ({pay['parameter']} = {run_mass:g})")
+        raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
+                         f"{where} is 0 kg: give the mass in kg for the drag")
 
     def payload_mass(self) -> float | None:
         """The mass of the plan's payload in this run's plant (kg): the plan's, or the scenario's where it sets or
