@@ -73,6 +73,15 @@ def base_units(unit: str) -> tuple[float, dict[str, int]]:
     return factor, {k: v for k, v in exps.items() if v}
 
 
+def same_unit(declared: str | None, unit: str) -> bool:
+    """Whether a declared unit string is `unit` in SI base units ('N.m/rad' and 'kg.m2.s-2.rad-1' alike; no
+    parentheses); False for none or one that base_units cannot express."""
+    try:
+        return declared is not None and base_units(declared) == base_units(unit)
+    except UnitError:
+        return False
+
+
 def unit_problems(variables) -> list[str]:
     """Why variables (with .name, .kind, .unit) cannot be declared in the FMUs: no unit (every FMU variable
     has one: the README promises it, and an importer cannot convert or check a value without; a dimensionless

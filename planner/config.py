@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from model.units import same_unit
 from tomlconfig import DefaultConfig, check_fields, read_toml
 
 from .errors import PlanError
@@ -521,16 +522,6 @@ def _check_ranges(c: PlannerConfig, w) -> None:
                         f"rates), got {list(c.path_margin)!r}")
 
 
-def _unit_is(declared: str | None, unit: str) -> bool:
-    """Whether a declared unit string is `unit` in SI base units ('N.m/rad' and 'kg.m2.s-2.rad-1' alike; no parentheses)."""
-    from model.units import UnitError, base_units
-
-    try:
-        return declared is not None and base_units(declared) == base_units(unit)
-    except UnitError:
-        return False
-
-
 def check_against_plant(cfg: PlannerConfig, dyn) -> None:
     """Array lengths must match the plant's links and inputs."""
     n, nu = len(dyn.link_names), dyn.nu
@@ -538,7 +529,7 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
         raise PlanError(f"{cfg.source} [limits]: q_min_deg has {len(cfg.limits.q_min)} entries but {cfg.model} has {n} links {dyn.link_names}")
     if len(cfg.limits.tau_max) != nu:
         raise PlanError(f"{cfg.source} [limits]: tau_max has {len(cfg.limits.tau_max)} entries but {cfg.model} has inputs {dyn.plant.input_names}")
-    accel = [v.name for v in dyn.plant.parameters if _unit_is(v.unit, "m/s2")]
+    accel = [v.name for v in dyn.plant.parameters if same_unit(v.unit, "m/s2")]
     if cfg.gravity_parameter not in dyn.plant.parameter_names:
         raise PlanError(f"{cfg.source} [plant]: gravity_parameter '{cfg.gravity_parameter}' is not a parameter of "
                         f"{cfg.model} (" + (f"its parameters in m/s2: {', '.join(accel)}" if accel else
@@ -550,8 +541,8 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
                                          ("stiffness_parameter", cfg.stiffness_parameter, "N.m/rad",
                                           "the compliant joint's spring stiffness")):
         declared = by_name[name].unit
-        if not _unit_is(declared, unit):
-            alike = [v.name for v in dyn.plant.parameters if _unit_is(v.unit, unit)]
+        if not same_unit(declared, unit):
+            alike = [v.name for v in dyn.plant.parameters if same_unit(v.unit, unit)]
             raise PlanError(f"{cfg.source} [plant]: {field_name} '{name}' must be {what}, a parameter in {unit}; "
                             f"{cfg.model} declares it in {declared!r}"
                             + (f" (its parameters in {unit}: {', '.join(alike)})" if alike else ""))
@@ -565,7 +556,7 @@ def check_against_plant(cfg: PlannerConfig, dyn) -> None:
             raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' is not a parameter of "
                             f"{cfg.model} (its parameters: {dyn.plant.parameter_names}); \"\" if nothing leaves the "
                             "arm at the release")
-        if not _unit_is(payload.unit, "kg"):    # it is set to 0 after the release: a length or g there is no plant
+        if not same_unit(payload.unit, "kg"):    # it is set to 0 after the release: a length or g there is no plant
             raise PlanError(f"{cfg.source} [plant]: payload_parameter '{cfg.payload_parameter}' must be a mass (unit "
                             f"kg) of {cfg.model}, the mass that leaves the arm at the release; its unit is "
                             f"{payload.unit!r}")

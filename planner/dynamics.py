@@ -192,7 +192,7 @@ SI_UNITS = {"x": "m", "z": "m", "xd": "m/s", "zd": "m/s"}
 def _check_si_units(plant) -> None:
     """PlanError naming every ball-holder output, coordinate and input whose declared unit is not the SI one the
     planner computes in (a model's `x(unit="mm")` would be planned as metres without a word)."""
-    from model.units import UnitError, base_units
+    from model.units import same_unit
 
     expected = {o.name: SI_UNITS[o.name] for o in plant.outputs if o.name in SI_UNITS}
     for st in plant.states:
@@ -204,11 +204,7 @@ def _check_si_units(plant) -> None:
     declared = {v.name: v.unit for v in plant.outputs + plant.states + plant.inputs}
     wrong = []
     for name, unit in expected.items():
-        try:
-            same = declared[name] is not None and base_units(declared[name]) == base_units(unit)
-        except UnitError:
-            same = False
-        if not same:
+        if not same_unit(declared[name], unit):
             wrong.append(f"{name} has unit {declared[name]!r}, not {unit!r}")
     if wrong:
         raise PlanError(f"plant {plant.name}: {'; '.join(wrong)} (the planner computes in SI units: eq. (1), (15) "
