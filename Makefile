@@ -12,6 +12,7 @@ PLAN_CONFIG  ?= planner/configs/lwr4plus.toml
 PLAN_DIR     ?= out/plan
 COSIM_CONFIG ?= cosim/configs/default.toml
 RUN_DIR      ?= runs/nominal
+SWEEP_DIR    ?= runs/sweep
 SCENARIO     ?=
 QUIET        ?=
 QUIET_FLAG   := $(if $(filter-out 0 no false,$(QUIET)),--quiet)
@@ -23,7 +24,7 @@ PLANNER_SRC  := $(shell find planner -type f \( -name '*.py' -o -name '*.toml' \
 SHARED_SRC   := $(wildcard atomicdir/*.py tomlconfig/*.py)
 COSIM_SRC    := $(shell find cosim -type f \( -name '*.py' -o -name '*.toml' -o -name '*.dbc' \) 2>/dev/null)
 
-.PHONY: setup fmu plan cosim test bench clean
+.PHONY: setup fmu plan cosim sweep test bench clean
 
 # What the FMUs and the plan were made from: the model, its folder (and the plan's config). File times alone miss
 # a switch of MODELICA_DIR back to an older source, or to a model of the same last name (fmus/ holds one FMU pair
@@ -57,6 +58,10 @@ $(PLAN_DIR)/plan.json: $(STAMP) $(MODELICA_SRC) $(MODEL_SRC) $(PLANNER_SRC) $(SH
 
 cosim: fmu plan
 	$(PY) -m cosim --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(RUN_DIR) $(if $(SCENARIO),--scenario $(SCENARIO)) $(QUIET_FLAG)
+
+# the plan under one model error at a time ([sweep] of COSIM_CONFIG; SCENARIO names its base): cosim/sweep.py
+sweep: fmu plan
+	$(PY) -m cosim --sweep --config $(COSIM_CONFIG) --modelica-dir $(MODELICA_DIR) --model $(MODEL) --plan $(PLAN_DIR) --fmu $(FMU_CS) --out $(SWEEP_DIR) $(if $(SCENARIO),--scenario $(SCENARIO)) $(QUIET_FLAG)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

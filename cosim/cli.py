@@ -1,8 +1,9 @@
 """Command line: python -m cosim --config cosim/configs/default.toml --plan out/plan --fmu fmus/LWR4PlusPitch_cs.fmu
 --out runs/nominal [--scenario realistic] [--transport none|virtual|...] [--can-log FILE.blf|.asc]
-[--interface auto|cs|me] [--integrator rk4|rk4-python|cvode] [--modelica-dir DIR] [--model NAME]
+[--interface auto|cs|me] [--integrator rk4|rk4-python|cvode] [--modelica-dir DIR] [--model NAME] [--sweep]
 
-Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out.
+Runs one co-simulation (cosim/run.py), prints a summary table, writes the results atomically to --out. With
+--sweep, the config's [sweep] cases instead (cosim/sweep.py: one model error at a time), their table to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
 a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact --, 4 a replay
 (--transport replay:<log>) that differs from its log (the run's results are written), 130 Ctrl-C.
@@ -36,12 +37,15 @@ def main(argv=None) -> int:
     ap.add_argument("--model", help="the model that the config's [plant] model must name (the Makefile passes its "
                                     "MODEL); refused if it names another")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
+    ap.add_argument("--sweep", action="store_true",
+                    help="run the config's [sweep] cases (one model error each, on [sweep] base or --scenario) and "
+                         "write their table (sweep.csv, sweep.md) to --out")
     args = ap.parse_args(argv)
     from atomicdir import sigterm_as_interrupt
 
     try:
         with sigterm_as_interrupt():        # a `kill` cleans up as Ctrl-C does: no half-written run folder
-            return _run(args)
+            return _sweep(args) if args.sweep else _run(args)
     except KeyboardInterrupt:   # Ctrl-C: one line, not a traceback of wherever the run was (SIGTERM: 143)
         held = (f"{args.out} holds its earlier results (or, if the run was just being put in place, the new ones, "
                 "complete)" if args.out.exists() else f"nothing was written to {args.out}")
@@ -49,18 +53,17 @@ def main(argv=None) -> int:
         return 130
 
 
-def _run(args) -> int:
-    from .config import ConfigError, controller_notes, load_config
-    from .fmu_plant import FmuError, fmu_kind
+def _bad_input() -> tuple[type[BaseException], ...]:
+    """The exceptions that are bad input (exit 2): a config, plan or FMU refused, whichever block finds it."""
+    from .config import ConfigError
+    from .fmu_plant import FmuError
     from .plan import PlanMismatch
-    from .report import summary_rows
     from .robot_model import RobotModelError
-    from .run import FAILED_FILES, RUN_FILES, CosimError, CosimSession, failed_dir, partial_table, write_failed, write_run
+    from .run import CosimError
 
-    from atomicdir import NotAResultFolder, check_replaceable
+    from atomicdir import NotAResultFolder
 
     from model import ParameterRangeError
-    from model.modelica_import import library_model_note
 
     # ParameterRangeError: a parameter value outside its Modelica declaration's range (a plan's or a scenario's) is
     # bad input, whichever block finds it first
@@ -72,44 +75,65 @@ def _run(args) -> int:
         bad_input = bad_input + (TransportConfigError, FaultConfigError)
     except ImportError:  # CAN transports not installed: only 'none'
         pass
+    return bad_input
+
+
+def _configured(args):
+    """The config of the command line, checked against the FMU's kind and --model, its warnings printed."""
+    from .config import ConfigError, controller_notes, load_config
+    from .fmu_plant import fmu_kind
+
+    from model.modelica_import import library_model_note
+
+    cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator,
+                      interface=args.interface)
+    if args.quiet:
+        cfg.progress = False
+    kind = fmu_kind(args.fmu, cfg.interface)
+    if kind == "cs":
+        # a CS FMU integrates itself: the config's [run] integrator is for ME FMUs, but one asked for by name
+        # on the command line would be ignored in silence
+        if args.integrator not in (None, "fmu"):
+            also = (f"; it has a Model Exchange interface too: --interface me runs that with --integrator "
+                    f"{args.integrator}" if fmu_kind(args.fmu, "me") == "me" else "")
+            raise ConfigError(f"--integrator {args.integrator}: {args.fmu} is run as a Co-Simulation FMU, which "
+                              "integrates itself; the integrators rk4, rk4-python and cvode are for a Model "
+                              f"Exchange FMU{also}")
+        cfg.integrator = "fmu"
+    elif kind == "me" and cfg.integrator == "fmu":
+        where = "--integrator fmu" if args.integrator else f"{args.config}: [run] integrator = \"fmu\""
+        raise ConfigError(f"{where} is a Co-Simulation FMU's own integration, but {args.fmu} is not one: choose "
+                          "rk4, rk4-python or cvode for a Model Exchange FMU")
+    # before the session: a plan made for the folder's model is then refused as made for another plant
+    from tomlconfig import model_mismatch
+
+    wrong = model_mismatch(args.config, cfg.plant["model"], args.model, "the planner's config")
+    if wrong:
+        raise ConfigError(wrong)
+    note = (library_model_note(cfg.plant["model"], args.modelica_dir, f"{args.config} [plant] model")
+            if args.modelica_dir is not None else None)
+    for note in ([note] if note else []) + controller_notes(cfg):
+        print(f"cosim: warning: {note}", file=sys.stderr)
+    return cfg
+
+
+def _run(args) -> int:
+    from .report import summary_rows
+    from .run import FAILED_FILES, RUN_FILES, CosimSession, failed_dir, partial_table, write_failed, write_run
+
+    from atomicdir import check_replaceable
+
+    bad_input = _bad_input()
     session = None
     try:
-        cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator,
-                          interface=args.interface)
+        cfg = _configured(args)
         # the run's folder and its .failed sibling are replaced as a whole: refuse foreign ones before the run
         check_replaceable(args.out, RUN_FILES)
         check_replaceable(failed_dir(args.out), FAILED_FILES)
         bus_log = cfg.bus.get("log")          # [bus] is a table (config.py)
         _check_can_log_outside(args.can_log or (Path(bus_log) if isinstance(bus_log, str) else None), args.out,
                                failed_dir(args.out))
-        if args.quiet:
-            cfg.progress = False
-        kind = fmu_kind(args.fmu, cfg.interface)
-        if kind == "cs":
-            # a CS FMU integrates itself: the config's [run] integrator is for ME FMUs, but one asked for by name
-            # on the command line would be ignored in silence
-            if args.integrator not in (None, "fmu"):
-                also = (f"; it has a Model Exchange interface too: --interface me runs that with --integrator "
-                        f"{args.integrator}" if fmu_kind(args.fmu, "me") == "me" else "")
-                raise ConfigError(f"--integrator {args.integrator}: {args.fmu} is run as a Co-Simulation FMU, which "
-                                  "integrates itself; the integrators rk4, rk4-python and cvode are for a Model "
-                                  f"Exchange FMU{also}")
-            cfg.integrator = "fmu"
-        elif kind == "me" and cfg.integrator == "fmu":
-            where = "--integrator fmu" if args.integrator else f"{args.config}: [run] integrator = \"fmu\""
-            raise ConfigError(f"{where} is a Co-Simulation FMU's own integration, but {args.fmu} is not one: choose "
-                              "rk4, rk4-python or cvode for a Model Exchange FMU")
         t0 = time.perf_counter()
-        # before the session: a plan made for the folder's model is then refused as made for another plant
-        from tomlconfig import model_mismatch
-
-        wrong = model_mismatch(args.config, cfg.plant["model"], args.model, "the planner's config")
-        if wrong:
-            raise ConfigError(wrong)
-        note = (library_model_note(cfg.plant["model"], args.modelica_dir, f"{args.config} [plant] model")
-                if args.modelica_dir is not None else None)
-        for note in ([note] if note else []) + controller_notes(cfg):
-            print(f"cosim: warning: {note}", file=sys.stderr)
         if cfg.progress:
             print(f"cosim: loading plant, plan {args.plan} and FMU {args.fmu} ...", file=sys.stderr, flush=True)
         session = CosimSession(cfg, args.plan, args.fmu, modelica_dir=args.modelica_dir)
@@ -161,6 +185,43 @@ def _run(args) -> int:
         print(f"cosim: the replay did not check the whole log: {ts['unchecked']} (metrics.json transport_stats)",
               file=sys.stderr)
         return 4
+    return 0
+
+
+def _sweep(args) -> int:
+    """--sweep: every [sweep] case run (cosim/sweep.py), the table written as a whole; exit 0 when the sweep ran,
+    whether or not its cases pass the checks (what they find is the sweep's result), 2 for bad input."""
+    from .config import ConfigError
+    from .sweep import SWEEP_FILES, sweep_table, write_sweep
+
+    from atomicdir import check_replaceable
+
+    try:
+        if args.can_log is not None:
+            raise ConfigError("--can-log logs one run's bus traffic, and a sweep runs many: log a case by running "
+                              "it alone (--scenario)")
+        cfg = _configured(args)
+        if cfg.sweep is None:
+            raise ConfigError(f"{args.config}: --sweep needs a [sweep] table (its cases: factors of plant parameters, "
+                              "extra_delay_ticks); cosim/configs/default.toml has one to copy")
+        if args.scenario is not None:   # --scenario names the sweep's base (the config has checked it)
+            cfg.sweep.base = args.scenario
+        cfg.bus = {k: v for k, v in cfg.bus.items() if k != "log"}   # each case would overwrite the one log
+        check_replaceable(args.out, SWEEP_FILES)
+        t0 = time.perf_counter()
+        table = sweep_table(cfg, args.plan, args.fmu, modelica_dir=args.modelica_dir, bad_input=_bad_input())
+        write_sweep(table, cfg, args.out, args.plan, args.fmu)
+    except _bad_input() as exc:
+        print(f"cosim: error: {exc}", file=sys.stderr)
+        return 2
+    ran = table[table["error"] == ""]
+    print(f"sweep of {len(table)} cases -> {args.out}/ ({time.perf_counter() - t0:.1f} s): {int(ran['passed'].sum())} "
+          f"pass the checks" + (f", {len(table) - len(ran)} failed to run" if len(ran) < len(table) else ""))
+    for _, r in table.iterrows():
+        what = (f"failed to run: {r['error']}" if r["error"] else
+                f"{r['distance_m']:.4f} m ({r['distance_error_pct']:+.3f} %), "
+                + ("passed" if r["passed"] else f"FAILED: {r['checks']}"))
+        print(f"  {r['case']:<20}  {what}")
     return 0
 
 

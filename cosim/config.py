@@ -1,7 +1,7 @@
 """Co-simulation configuration: the TOML file (cosim/configs/*.toml) read, checked and merged with a scenario.
 
 Input: a TOML file with sections [run], [plant], [controller], [ball], [scenarios.<name>]
-(and optionally [bus] for the CAN transports of cosim/can_bus.py), see
+(and optionally [bus] for the CAN transports of cosim/can_bus.py, [sweep] for `--sweep`: cosim/sweep.py), see
 cosim/configs/default.toml for every field and its meaning.
 Output: a `CosimConfig`; any malformed or unknown field raises `ConfigError`
 naming the file and the field.
@@ -33,6 +33,9 @@ BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
 SCENARIO_KEYS = {"description", "seed", "friction", "friction_compensation", "mismatch", "encoder_resolution", "encoder_noise",
                  "velocity_noise", "extra_delay_ticks", "command_loss_rate", "status_loss_rate", "bus_faults",
                  "parameters"}
+SWEEP_KEYS = {"base", "factors", "extra_delay_ticks"}
+# a [sweep] factor scales a plant parameter: beyond these it is no model error but another robot (a typo's 100)
+SWEEP_FACTOR_BOUNDS = (0.1, 10.0)
 
 
 @dataclass
@@ -53,6 +56,18 @@ class Scenario:
     command_loss_rate: float = 0.0
     status_loss_rate: float = 0.0
     bus_faults: dict = field(default_factory=dict)  # handed to the CAN transport
+    table: str = ""     # the config table it comes from, for messages (default: scenarios.<name>; a sweep case's)
+
+    def __post_init__(self):
+        self.table = self.table or f"scenarios.{self.name}"
+
+
+@dataclass
+class SweepSpec:
+    """[sweep]: the cases of `python -m cosim --sweep` (cosim/sweep.py), one model error at a time on `base`."""
+    base: str                                   # the scenario each case changes
+    factors: dict[str, list[float]]             # plant parameter -> factors of its value in `base`, one case each
+    extra_delay_ticks: list[int]                # ticks of delay added to base's, one case each
 
 
 @dataclass
@@ -75,6 +90,7 @@ class CosimConfig:
     bus: dict
     scenarios: list[str]
     interface: str = "auto"     # which interface of an FMU with both (fmu_plant.open_plant): auto | cs | me
+    sweep: SweepSpec | None = None      # [sweep], if the config has one
 
 
 # Upper bounds of the sensor and ball fields: far beyond any encoder or ball, but an absurd value was run as if it
@@ -188,11 +204,44 @@ def _scenario(path: Path, name: str, sc_raw) -> "Scenario":
     return sc
 
 
+def _sweep(path: Path, table, scenarios: dict[str, "Scenario"], default_base: str) -> SweepSpec:
+    """[sweep], every field checked: `base` a defined scenario (default: [run] scenario), `factors` a table of
+    parameter name = list of factors within SWEEP_FACTOR_BOUNDS, `extra_delay_ticks` a list of integers 1..100;
+    at least one case. Whether each name is a parameter of the plant is checked by the sweep (cosim/sweep.py),
+    which has the plant."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [sweep] must be a table")
+    _check_keys("sweep", table, SWEEP_KEYS, path)
+    base = table.get("base", default_base)
+    if not isinstance(base, str) or base not in scenarios:
+        raise ConfigError(f"{path}: [sweep] base must name a [scenarios.<name>] table, got {base!r}; defined: "
+                          f"{', '.join(scenarios)}")
+    factors = table.get("factors", {})
+    if not isinstance(factors, dict):
+        raise ConfigError(f"{path}: [sweep] factors must be a table of parameter name = list of factors, e.g. "
+                          f'{{ "m[1]" = [0.95, 1.05] }}, got {factors!r}')
+    lo, hi = SWEEP_FACTOR_BOUNDS
+    parsed = {}
+    for name, values in factors.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{path}: [sweep] factors \"{name}\" must be a non-empty list of factors, got {values!r}")
+        parsed[name] = [float(_number(path, "sweep", f'factors "{name}"[{i}]', v, lo, hi))
+                        for i, v in enumerate(values)]
+    delays = table.get("extra_delay_ticks", [])
+    if not isinstance(delays, list):
+        raise ConfigError(f"{path}: [sweep] extra_delay_ticks must be a list of ticks, e.g. [1, 2], got {delays!r}")
+    delays = [_number(path, "sweep", f"extra_delay_ticks[{i}]", v, 1, 100, integer=True) for i, v in enumerate(delays)]
+    if not parsed and not delays:
+        raise ConfigError(f"{path}: [sweep] has no case: give factors (a plant parameter scaled) or extra_delay_ticks")
+    return SweepSpec(base=base, factors=parsed, extra_delay_ticks=delays)
+
+
 def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
                 integrator: str | None = None, interface: str | None = None) -> CosimConfig:
     path = Path(path)
     raw = read_toml(path, ConfigError)
-    check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus"}, str(path), ConfigError, kind="section")
+    check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus", "sweep"}, str(path), ConfigError,
+                 kind="section")
     missing = [sec for sec in ("plant", "controller", "scenarios") if sec not in raw]
     if missing:     # all of them in one message: one at a time, a config of a few lines took a run per section
         one = len(missing) == 1
@@ -317,8 +366,9 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         raise ConfigError(f"{path}: [bus] must be a table")
     if transport is not None and transport.strip().lower() in ("none", "direct"):
         bus = {}    # --transport none: direct calls, as its help says, over a [bus] table (it ran on the bus)
+    sweep = _sweep(path, raw["sweep"], parsed, run["scenario"]) if "sweep" in raw else None
     return CosimConfig(
-        path=path, scenario=sc,
+        path=path, scenario=sc, sweep=sweep,
         transport=transport_used,
         step=float(_number(path, "run", "step", run["step"], 1e-5, 0.1)),
         integrator=integ, interface=iface,
