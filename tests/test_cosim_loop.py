@@ -412,6 +412,50 @@ def test_the_measured_torque_rate_is_over_the_ticks_between_the_measurements():
     assert measured_torque_rate(status(4), status(4), h).tolist() == [0.0, 0.0, 0.0]    # the same again
 
 
+def test_the_client_computes_a_lost_status_tick_from_the_last_status_and_the_rate_over_the_gap(synplan, fmu_paths):
+    """PitchClient.command through a lost status (None): the tick's command is the last status's, with the plan's
+    reference of this tick and no torque rate; the next status's rate is over the two ticks since the last one.
+    Checked against the motor hold's law written out (pitch_client.py: u = Ks (delta_hold - delta) - d (dq +
+    dtau/dt / Ks)) on the compliant wrist, and against a client that lost nothing for the rigid joints."""
+    from cosim.pitch_client import PitchClient
+    from cosim.transport import JointStatus
+
+    s = _session(synplan, fmu_paths["cs"])
+    try:
+        plan, model, h = s.plan, s.robot_model, 1e-3
+        ctrl = s.config.controller
+
+        def client():
+            return PitchClient(model, plan.t, plan.q, plan.dq, plan.tau, 10, h, ctrl["stiffness"],
+                               ctrl["damping_ratio"], ctrl["compliant"], hold_after=0.0, hold_compliant=True)
+    finally:
+        s.close()
+    q, dq = plan.q[0] + np.array([0.01, -0.02, 0.03]), np.array([0.1, -0.2, 0.3])
+    s1 = JointStatus(1, q, dq, np.array([5.0, 2.0, 0.4]))
+    s3 = JointStatus(3, q + 0.001, dq, np.array([5.0, 2.0, 0.6]))     # the spring torque up 0.2 N m over 2 ticks
+    lossy, steady = client(), client()
+    mask, ks, d = lossy.hold_gains
+    assert mask.tolist() == [False, False, True]
+    lossy.command(1, s1)
+    lost = lossy.command(2, None)
+    # the rigid joints: as computed from s1 at tick 2 by a client that received it then
+    steady.command(1, s1)
+    again = steady.command(2, JointStatus(2, s1.q_msr, s1.dq_msr, s1.tau_msr))
+    assert lost.seq == 2 and np.array_equal(lost.q_ref, lossy.q_ref[2])
+    np.testing.assert_allclose(lost.tau_add[:2], again.tau_add[:2], rtol=0, atol=1e-12)
+    # the wrist: no rate on the lost tick (the status did not change), the rate over 2 ticks on the next
+    delta1, delta3 = s1.q_msr + s1.tau_msr / ks, s3.q_msr + s3.tau_msr / ks
+    gravity, _ = model.evaluate(s1.q_msr)
+    base1 = -gravity + lossy.tau_ref[2]         # the feed-forward of tick 2: in the hold, G(q_hold)
+    assert lost.tau_add[2] == pytest.approx(base1[2] + (ks * (delta1 - delta1) - d * s1.dq_msr)[2], abs=1e-12)
+    nxt = lossy.command(3, s3)
+    gravity3, _ = model.evaluate(s3.q_msr)
+    rate = (s3.tau_msr - s1.tau_msr) / (2 * h)
+    assert rate[2] == pytest.approx(100.0)
+    hold = ks * (delta1 - delta3) - d * (s3.dq_msr + rate / ks)
+    assert nxt.tau_add[2] == pytest.approx(-gravity3[2] + lossy.tau_ref[3][2] + hold[2], abs=1e-12)
+
+
 def test_a_torque_is_checked_in_the_span_it_acts_in_after_the_command_delay():
     """Before/after the release (metrics._run_violations): the command computed at tick k acts over
     [t_k+d, t_k+d+1); it had been counted by the tick it was computed at, so a command computed at the release's
