@@ -1,6 +1,6 @@
 """Figures of a run, after the paper: Fig. 4 (joint angles, velocities, torques and torque rates: reference
-against co-simulation, each joint's limits as thick lines of its colour, the release and the end of the planned
-braking marked) and Fig. 3 (release configuration and ball flight, planned against co-simulated). Input: a
+against co-simulation, each joint's limits as thick lines of its colour, each elastic joint's motor angle and
+velocity in black with its motor's velocity limit, the release and the end of the planned braking marked) and Fig. 3 (release configuration and ball flight, planned against co-simulated). Input: a
 RunResult; output: PNG files.
 """
 from __future__ import annotations
@@ -13,6 +13,14 @@ import numpy as np  # noqa: E402
 
 
 def figure_joints(result, path):
+    fig = joints_figure(result)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def joints_figure(result):
+    """Fig. 4 of `result` as a matplotlib Figure (figure_joints saves it): the axes are angles, velocities,
+    torques and torque rates, each line labelled with what it shows (e.g. "ddelta3 co-sim")."""
     plan, log, L = result.plan, result.log, result.layout
     n = plan.n_joints
     # to the release, or through the time simulated after it ([run] extra_time), which was left out
@@ -44,8 +52,18 @@ def figure_joints(result, path):
             for v in (lo, hi):
                 ax.axhline(v, color=c, lw=2.0, alpha=0.35, label=f"limit {i + 1}" if v == hi else None)
     for j in range(plan.motor_q.shape[1]):
-        axes[0].plot(t, np.degrees(y[:, L["motor_q"]][:, j]), ":", color="k", lw=1.0,
-                     label=f"delta{result.metrics['elastic_joints'][j]} co-sim")
+        # each elastic joint's motor, in black (its angle and velocity; the limits of its motor thin): the wrist's
+        # motor runs open loop (stiffness 0), so its velocity is what a model error moves first (make sweep)
+        jid = result.metrics["elastic_joints"][j]
+        axes[0].plot(t, np.degrees(result.ref["motor_q"][:k, j]), "-.", color="k", lw=1.0, label=f"delta{jid} plan")
+        axes[0].plot(t, np.degrees(y[:, L["motor_q"]][:, j]), ":", color="k", lw=1.0, label=f"delta{jid} co-sim")
+        axes[1].plot(t, np.degrees(result.ref["motor_dq"][:k, j]), "-.", color="k", lw=1.0,
+                     label=f"ddelta{jid} plan")
+        axes[1].plot(t, np.degrees(y[:, L["motor_dq"]][:, j]), ":", color="k", lw=1.0, label=f"ddelta{jid} co-sim")
+        if lim.motor_dq_max is not None:
+            for v in (-lim.motor_dq_max[j], lim.motor_dq_max[j]):
+                axes[1].axhline(np.degrees(v), color="k", lw=0.8, alpha=0.5,
+                                label=f"motor limit {jid}" if v > 0 else None)
     axes[0].set_ylabel("joint angle [deg]")
     axes[1].set_ylabel("joint velocity [deg/s]")
     axes[2].set_ylabel("motor torque [N m]")
@@ -61,8 +79,7 @@ def figure_joints(result, path):
     m = result.metrics
     axes[0].set_title(f"{m['scenario']}: reference (dashed), co-simulation (solid), limits (thick)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def figure_flight(result, path):

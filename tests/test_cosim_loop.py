@@ -396,6 +396,32 @@ def test_an_fmu_that_fails_to_give_its_outputs_after_a_step_stops_the_run(synpla
     assert s.loop_used == ("compiled" if loop == "auto" else "python")
 
 
+def test_fig4_draws_each_motor_against_its_reference(cs_runs, monkeypatch):
+    """fig4_joints.png: besides the joints, the elastic joint's motor angle and velocity, planned and co-simulated
+    (the motor runs open loop, so its velocity is what a model error moves first: make sweep), with its motor's
+    velocity limit; each line the run's own data."""
+    import matplotlib.pyplot as plt
+
+    from cosim.figures import joints_figure
+
+    result, _ = cs_runs["auto"]
+    assert result.plan.limits.motor_dq_max is None      # the synthetic plan's: a motor limit of its own here
+    monkeypatch.setattr(result.plan.limits, "motor_dq_max", np.array([3.0]))
+    fig = joints_figure(result)
+    try:
+        lines = [{ln.get_label(): ln for ln in ax.get_lines()} for ax in fig.axes[:2]]
+        y, L, k = result.log.y, result.layout, len(result.t) if result.metrics.get("after_release") else \
+            result.release["tick"] + 2
+        for ax, role in ((0, "motor_q"), (1, "motor_dq")):
+            name = "delta3" if role == "motor_q" else "ddelta3"
+            np.testing.assert_allclose(lines[ax][f"{name} co-sim"].get_ydata(), np.degrees(y[:k, L[role]][:, 0]))
+            np.testing.assert_allclose(lines[ax][f"{name} plan"].get_ydata(), np.degrees(result.ref[role][:k, 0]))
+        limit = lines[1]["motor limit 3"].get_ydata()
+        assert limit[0] == pytest.approx(np.degrees(3.0))
+    finally:
+        plt.close(fig)
+
+
 def test_the_measured_torque_rate_is_over_the_ticks_between_the_measurements():
     """The compliant joint's motor hold damps with d tau_msr/dt (pitch_client.py): after a lost status the last
     one received is two ticks old, and dividing by one tick had doubled the rate (2000 for 1000 N m/s)."""
