@@ -20,6 +20,8 @@ Outputs (dict, JSON-ready):
   the release, the largest distance of each joint and motor from its reference there (the braking, then the
   hold), the time the client's hold began, and `stopped_early`, why the simulation of that time ended
   before its end (the arm far outside its range: `stopped_early` of compute_metrics);
+- ball_clearance: how the ball and the arm part after the release (the time the ball is a radius away from the
+  links' centre lines, and whether the arm comes back within a radius of it: `ball_clearance`);
 - payload: the ball's mass that left the plant at the release (cosim/payload_release.py: its parameter, mass,
   the release rule and the time it was set to 0), None where the plant keeps it;
 - realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
@@ -78,6 +80,48 @@ def _ee_state_at(session, log, t, t_rel: float):
     x = _hermite(t[k0], t[k1], ee[k0, 0], ee[k1, 0], ee[k0, 2], ee[k1, 2], t_rel)
     z = _hermite(t[k0], t[k1], ee[k0, 1], ee[k1, 1], ee[k0, 3], ee[k1, 3], t_rel)
     return k0, s, np.array([x, z, (1 - s) * ee[k0, 2] + s * ee[k1, 2], (1 - s) * ee[k0, 3] + s * ee[k1, 3]])
+
+
+def ball_clearance(session, log, t, release) -> dict | None:
+    """How the arm and the ball part after the release: at each tick after it, within the simulated time and the
+    ball's flight, the distance from the ball's centre (its co-simulated flight, release["flight"]) to the arm's
+    centre lines (each link a segment between its joints, the last one ending at the ball holder). The ball
+    starts at the ball holder; it has left the arm where that distance first reaches its radius ([ball] radius).
+    Returns {radius_m, left_after_s (None: still within a radius when the simulated time or its flight ends),
+    simulated_s, comes_back (the arm within a radius of the ball again after it left: report.checks fails), and
+    where it does, back_at_s, back_link and back_min_m (the first tick of it, the link, the least distance)}; None
+    where no tick after the release was simulated or the ball was released below the floor. The links' own
+    thickness is not modelled: what a
+    distance means for the arm's shell (and a gripper's) is the user's to judge."""
+    flight = release["flight"]
+    if flight.below_floor or session.time_after_release() <= 0:
+        return None
+    k0 = release["tick"] + 1
+    tb = t[k0:log.ticks + 1] - release["time"]     # time since the release at the ticks after it
+    tb = tb[(tb > 0) & (tb <= flight.t[-1])]
+    if not tb.size:
+        return None
+    ks = np.arange(k0, k0 + tb.size)
+    ball = np.column_stack([np.interp(tb, flight.t, flight.x), np.interp(tb, flight.t, flight.z)])    # (N, 2)
+    pts = session.kinematics.all_points(log.y[ks][:, session.layout["q"]])                          # (N, n+1, 2)
+    a, b = pts[:, :-1], pts[:, 1:]                                                                  # the links
+    ab, ap = b - a, ball[:, None, :] - a
+    s = np.clip(np.sum(ap * ab, axis=2) / np.maximum(np.sum(ab * ab, axis=2), 1e-300), 0.0, 1.0)
+    dist = np.linalg.norm(ap - s[..., None] * ab, axis=2)                                           # (N, n)
+    nearest, link = dist.min(axis=1), dist.argmin(axis=1)
+    radius = float(session.config.ball["radius"])
+    out = {"radius_m": radius, "left_after_s": None, "simulated_s": float(tb[-1]), "comes_back": False,
+           "back_at_s": None, "back_link": None, "back_min_m": None}
+    away = np.nonzero(nearest >= radius)[0]
+    if away.size:
+        i0 = int(away[0])
+        back = i0 + np.nonzero(nearest[i0:] < radius)[0]
+        out["left_after_s"] = float(tb[i0])
+        if back.size:
+            j = int(back[np.argmin(nearest[back])])
+            out.update(comes_back=True, back_at_s=float(tb[back[0]]), back_link=int(link[j]) + 1,
+                       back_min_m=float(nearest[j]))
+    return out
 
 
 RELEASE_TIMING_S = (-0.005, 0.005)      # a gripper's opening a few ms off the release instant
@@ -286,6 +330,8 @@ def compute_metrics(session, log, t, ref, release, transport_stats, plant_parame
         "min_ball_holder_height_m": float(np.min(y[sl, L["ee"]][:, 1])),
         # the landing were the ball let go 5 ms early or late (a gripper's latency), relative to the co-simulated one
         "release_timing_rel": release_timing(session, log, t, release),
+        # how the ball and the arm part after the release (None without time simulated after it)
+        "ball_clearance": ball_clearance(session, log, t, release),
         "release_angle_error_rad": math.atan2(release["state"][3], release["state"][2]) - math.atan2(plan.release_ee[3], plan.release_ee[2]),
         "max_tracking_error_rad": dict(zip(joint_names, map(float, np.max(np.abs(err), axis=0)))),
         "rms_tracking_error_rad": dict(zip(joint_names, map(float, np.sqrt(np.mean(err**2, axis=0))))),

@@ -565,13 +565,16 @@ class ChainKinematics:
         """(n + 1, 2): the joints 1..n and the tool point at one configuration q (Fig. 3)."""
         return np.array(self._points(np.asarray(q, dtype=float), self._p)).T
 
+    def all_points(self, q: np.ndarray) -> np.ndarray:
+        """(N, n + 1, 2): the joints 1..n and the tool point (x, z) at each row of q."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        xz = np.array(self._points.map(q.shape[0])(q.T, self._p))      # (2, (n + 1) * N), point-major per sample
+        return xz.T.reshape(q.shape[0], len(self.links) + 1, 2)
+
     def heights(self, q: np.ndarray) -> np.ndarray:
         """(N, n): the heights of the joints 2..n and of the tool point at each row of q, the points that the
         planner holds above z_min (joint 1 is the base's, fixed)."""
-        q = np.atleast_2d(np.asarray(q, dtype=float))
-        n_pts = len(self.links) + 1
-        z = np.array(self._points.map(q.shape[0])(q.T, self._p))[1]      # (n_pts * N,), point-major per sample
-        return z.reshape(q.shape[0], n_pts)[:, 1:]
+        return self.all_points(q)[:, 1:, 1]
 
     def height_names(self) -> list[str]:
         return [f"joint {j}" for j in range(2, len(self.links) + 1)] + ["ball holder"]

@@ -6,7 +6,8 @@ import math
 
 # what the "checks" row holds a run to: the landing within 1 % of the planned distance (the planner's own target,
 # issue 3), no limit exceeded at any tick, before the release or after it, and every joint within 1 deg of its
-# reference, and so every motor (the nominal run: 0.005 deg before the release, 0.014 deg after it)
+# reference, and so every motor (the nominal run: 0.005 deg before the release, 0.014 deg after it); after the
+# release, the arm not back within a ball radius of the ball once it left (metrics.ball_clearance)
 DISTANCE_CHECK_REL = 0.01
 TRACKING_CHECK_DEG = 1.0
 
@@ -19,6 +20,11 @@ def checks(m: dict) -> list[str]:
                       f"{100 * DISTANCE_CHECK_REL:g} %)")
     if m.get("release_below_floor"):
         failed.append("the ball holder was below the floor at the release")
+    back = m.get("ball_clearance") or {}
+    if back.get("comes_back"):
+        failed.append(f"the arm comes back within a ball radius of the ball after the release (link "
+                      f"{back['back_link']}, {1e3 * back['back_min_m']:.0f} mm from its centre, "
+                      f"{back['back_at_s']:.3f} s after the release)")
     spans = [("before the release", m["limit_violations"])]
     if m.get("after_release"):
         spans.append(("after it", m["after_release"]["limit_violations"]))
@@ -46,7 +52,9 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     rows = [
         ("checks", f"passed: the landing within {100 * DISTANCE_CHECK_REL:g} % of the planned distance, no limit "
                    f"exceeded, every joint and motor within {TRACKING_CHECK_DEG:g} deg of its reference"
-                   + (" (after the release too)" if m.get("after_release") else "") if not failed else
+                   + (" (after the release too)" if m.get("after_release") else "")
+                   + (", the arm clear of the ball once it left" if (m.get("ball_clearance") or {}).get("left_after_s")
+                      is not None else "") if not failed else
                    "FAILED: " + "; ".join(failed)),
         ("scenario", f"{m['scenario']} (seed {m['seed']})"),
         ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")
@@ -75,6 +83,19 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
             + " (the co-simulated ball holder's path; the gripper's latency is not modelled)")]
           if m.get("release_timing_rel") else []),
     ]
+    clearance = m.get("ball_clearance")
+    if clearance:       # how the arm and the ball part (metrics.ball_clearance)
+        r = f"one ball radius, {1e3 * clearance['radius_m']:g} mm"
+        if clearance["left_after_s"] is None:
+            text = (f"the ball is still within {r}, of the arm when the time simulated after the release ends "
+                    f"({clearance['simulated_s']:.3f} s)")
+        else:
+            text = f"the ball leaves the arm ({r} from the links' centre lines) {1e3 * clearance['left_after_s']:.0f} ms after the release; "
+            text += (f"the arm comes back within {1e3 * clearance['back_min_m']:.0f} mm of it (link "
+                     f"{clearance['back_link']}, {clearance['back_at_s']:.3f} s after the release)"
+                     if clearance["comes_back"] else
+                     f"it does not come back within a radius ({clearance['simulated_s']:.3f} s simulated)")
+        rows.append(("ball clearance", text))
     changed = m.get("plant_changed_by_scenario")
     if changed:     # the scenario's friction, mismatch and parameters: the plant the run had, not the planned one
         rows.append(("plant changed by the scenario", ", ".join(f"{k} {a:g} -> {b:g}" for k, (a, b) in changed.items())))

@@ -143,8 +143,8 @@ def sweep_table(cfg: CosimConfig, plan_dir, fmu_path, modelica_dir=None, bad_inp
 
 
 # what each of report.checks' sentences is about, for sweep.md's short "checks" cell
-_CHECK_TAGS = (("the landing", "landing"), ("the ball holder", "floor"), ("samples over", "limits"),
-               ("more than", "tracking"))
+_CHECK_TAGS = (("the landing", "landing"), ("the ball holder", "floor"), ("the arm comes back", "ball"),
+               ("samples over", "limits"), ("more than", "tracking"))
 
 
 def _checks_text(r) -> str:
@@ -190,8 +190,8 @@ def sweep_markdown(table: pd.DataFrame, cfg: CosimConfig, plan_dir, fmu_path) ->
                      f"{r['max_tracking_error_deg']:.3f} deg |")
     lines += ["", "Samples over a limit and the peak use of it (100 % at the limit) count the run up to the release "
               "and after it; the tracking error is the largest of any joint or motor from its reference. A failed "
-              "check: the landing more than 1 % off, the ball holder below the floor at the release, a limit "
-              "exceeded, or tracking beyond 1 deg. Data: `sweep.csv` (every column of every case; `checks` in "
+              "check: the landing more than 1 % off, the ball holder below the floor at the release, the arm back "
+              "within a ball radius of the ball after it left, a limit exceeded, or tracking beyond 1 deg. Data: `sweep.csv` (every column of every case; `checks` in "
               "full).", ""]
     return "\n".join(lines)
 

@@ -117,6 +117,20 @@ def test_nominal_outputs_written(nominal_cs):
     assert "fig4_joints.png" in report and "| velocity | 0 | 0 rad/s | 0 % | - |" in report
     assert all("worst_excess_of_limit" in v for v in m["limit_violations"].values())
     assert "## How close each joint came to its limits" in report
+    # the planned braking moves the arm away from the ball: it leaves the holder's radius within 0.2 s (83 ms on
+    # the default plan, 2026-12-18) and the arm does not come back to it
+    c = m["ball_clearance"]
+    assert 0.0 < c["left_after_s"] < 0.2 and c["comes_back"] is False and c["radius_m"] == 0.0335
+    assert "ms after the release; it does not come back within a radius" in report
+    # an arm that came back to the ball fails the run's checks, naming the link and the time
+    from cosim.report import checks, summary_rows
+
+    came_back = {**m, "ball_clearance": {**c, "comes_back": True, "back_at_s": 0.25, "back_link": 3,
+                                         "back_min_m": 0.012}}
+    assert checks(m) == [] and checks(came_back) == [
+        "the arm comes back within a ball radius of the ball after the release (link 3, 12 mm from its centre, "
+        "0.250 s after the release)"]
+    assert dict(summary_rows(came_back))["checks"].startswith("FAILED: the arm comes back")
 
 
 def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(nominal_cs):
@@ -141,7 +155,7 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
     assert "The plan's braking segment (braking.csv), played by the client, is planned to bring the arm to rest" in \
         report and "the compliant joint by its motor, where it is then" in report
     assert "| checks | passed: the landing within 1 % of the planned distance, no limit exceeded, every joint and motor " \
-        "within 1 deg of its reference (after the release too) |" in report
+        "within 1 deg of its reference (after the release too), the arm clear of the ball once it left |" in report
 
 
 def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fmu_paths):

@@ -422,6 +422,67 @@ def test_fig4_draws_each_motor_against_its_reference(cs_runs, monkeypatch):
         plt.close(fig)
 
 
+def _clearance_case(arm_at, ball_xz, radius=0.03, h=1e-3, n_ticks=200, release_tick=10):
+    """metrics.ball_clearance on a made-up run: `arm_at(tb)` gives the arm's points (n + 1, 2) at the time tb after
+    the release, `ball_xz(tb)` the ball's centre; the log's one column is the tick, which the stand-in kinematics
+    maps back to the arm's points there."""
+    from types import SimpleNamespace
+
+    from cosim.ball import Flight
+    from cosim.metrics import ball_clearance
+
+    t = np.arange(n_ticks + 1) * h
+    t_rel = (release_tick + 0.4) * h
+    tf = np.linspace(0.0, 0.5, 2001)
+    xz = np.array([ball_xz(x) for x in tf])
+    flight = Flight(float(xz[-1, 0]), tf, xz[:, 0], xz[:, 1])
+    kin = SimpleNamespace(all_points=lambda q: np.array([arm_at(t[int(k)] - t_rel) for k in q[:, 0]]))
+    session = SimpleNamespace(kinematics=kin, layout={"q": slice(0, 1)}, config=SimpleNamespace(ball={"radius": radius}),
+                              time_after_release=lambda: 1.0)
+    log = SimpleNamespace(y=np.arange(n_ticks + 1, dtype=float)[:, None], ticks=n_ticks)
+    return ball_clearance(session, log, t, {"flight": flight, "tick": release_tick, "time": t_rel})
+
+
+def test_the_ball_clearance_is_the_distance_from_the_ball_to_the_links():
+    """metrics.ball_clearance: the ball's centre against each link as a segment, the first tick it is a radius
+    away, and whether the arm comes back within a radius after that (a failed check), on made-up runs whose
+    answer is known in closed form."""
+    base = np.array([[0.0, 0.0], [0.0, 1.0]])
+
+    def arm(tip):       # a link from (0, 1) to the holder at `tip`, after a fixed one from the origin
+        return np.vstack([base, tip])
+
+    # the holder stops at (1, 1), the ball flies off along +x at 1 m/s: a radius (0.03 m) away after 30 ms
+    c = _clearance_case(lambda tb: arm([1.0, 1.0]), lambda tb: np.array([1.0 + tb, 1.0]))
+    assert c["left_after_s"] == pytest.approx(0.030, abs=1.01e-3) and c["left_after_s"] >= 0.030 - 1e-12
+    assert not c["comes_back"] and c["back_at_s"] is None and c["radius_m"] == 0.03
+    # the ball rises past the link's middle: its distance is to the segment, not to the joints (0.5 m away)
+    c = _clearance_case(lambda tb: arm([1.0, 1.0]), lambda tb: np.array([0.5, 1.0 + tb]))
+    assert c["left_after_s"] == pytest.approx(0.030, abs=1.01e-3)
+    # after the ball left (up and right at 0.63 m/s), the link swings up through it: the arm comes back (link 2)
+    def tip_of(tb):
+        return np.array([1.0, 1.0 + 1.5 * max(0.0, tb - 0.06)])
+
+    def ball_of(tb):
+        return np.array([1.0 + 0.2 * tb, 1.0 + 0.6 * tb])
+
+    c = _clearance_case(lambda tb: arm(tip_of(tb)), ball_of)
+    assert c["comes_back"] and c["back_link"] == 2
+    # against the distance to the link sampled along it, at the ticks after the release (t_k - t_e)
+    tb = np.arange(1, 190) * 1e-3 - 0.4e-3
+    seg = np.linspace(0.0, 1.0, 20001)
+    dist = np.array([np.min(np.hypot(seg * tip_of(x)[0] - ball_of(x)[0],
+                                     1.0 + seg * (tip_of(x)[1] - 1.0) - ball_of(x)[1])) for x in tb])
+    left = np.nonzero(dist >= 0.03)[0][0]
+    back = left + np.nonzero(dist[left:] < 0.03)[0]
+    assert c["left_after_s"] == pytest.approx(tb[left], abs=1e-9)
+    assert c["back_at_s"] == pytest.approx(tb[back[0]], abs=1e-9)
+    assert c["back_min_m"] == pytest.approx(dist[back].min(), abs=1e-6)
+    # never a radius away in the simulated time: no leaving claimed, nothing to come back from
+    c = _clearance_case(lambda tb: arm([1.0 + tb, 1.0]), lambda tb: np.array([1.0 + tb, 1.0]))
+    assert c["left_after_s"] is None and not c["comes_back"]
+
+
 def test_the_measured_torque_rate_is_over_the_ticks_between_the_measurements():
     """The compliant joint's motor hold damps with d tau_msr/dt (pitch_client.py): after a lost status the last
     one received is two ticks old, and dividing by one tick had doubled the rate (2000 for 1000 N m/s)."""
