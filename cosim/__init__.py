@@ -11,6 +11,6 @@ Modules, in data-flow order:
     ball.py, metrics.py, figures.py, report.py, run.py, cli.py   results; `python -m cosim`
     sweep.py                 the plan under one model error at a time (`python -m cosim --sweep`, [sweep])
     reference_plant.py, synthetic_plan.py                        references and a stand-in plan (tests, benchmarks)
-    kuka_joints.py           the plan's joint angles, velocities, torques in the KUKA axes' senses (A2, A3, A5): a
-                             library for an FRI client of the real arm (tested; the co-simulation does not need it)
+    kuka_joints.py           the plan's joint angles, velocities, torques in the KUKA axes' senses (A2, A3, A5), and
+                             a run's fri_reference.csv ([controller] kuka_axes): for an FRI client of the real arm
 """

@@ -27,7 +27,7 @@ RUN_KEYS = {"loop", "scenario", "transport", "step", "interface", "integrator", 
             "release_payload"}
 PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torque", "end_effector", "start",
               "parameter_names", "fmu_parameters", "fmu_model_name"}
-CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward",
+CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward", "kuka_axes",
                    "delay_ticks", "lookahead_ticks", "compliant_hold"}
 BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
 SCENARIO_KEYS = {"description", "seed", "friction", "friction_compensation", "mismatch", "encoder_resolution", "encoder_noise",
@@ -102,6 +102,10 @@ SENSOR_BOUNDS = {"encoder_resolution": 0.1,     # rad per count: 63 counts per t
 BALL_BOUNDS = {"radius": 1.0,                   # m
                "drag_coefficient": 10.0,        # a sphere's is 0.1-0.5, a flat plate's about 2
                "air_density": 1000.0}           # kg/m^3: water
+
+
+def _toml_list_of(names) -> str:
+    return "[" + ", ".join(f'"{n}"' for n in names) + "]"
 
 
 def _check_keys(where: str, table: dict, allowed: set[str], path: Path):
@@ -294,6 +298,13 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
             raise ConfigError(f"{path}: [controller] joint {i + 1} is compliant, so its stiffness must be 0 (paper "
                               f"IV.A); the compliant joints are the model's elastic ones, each driven by its motor "
                               f"(drive_coordinates): check that compliant marks those")
+    if "kuka_axes" in ctrl:     # fri_reference.csv in the run folder: the only mapping known (cosim/kuka_joints.py)
+        from .kuka_joints import AXES
+
+        if ctrl["kuka_axes"] != list(AXES):
+            raise ConfigError(f"{path}: [controller] kuka_axes must be {_toml_list_of(AXES)} (the LWR4+ axes of the "
+                              f"joints, A1 = E1 = A4 = A6 = 0: the one mapping cosim/kuka_joints.py knows), got "
+                              f"{ctrl['kuka_axes']!r}; leave it out for another arm")
     for key in ("feedforward", "delay_ticks", "compliant_hold"):
         ctrl.setdefault(key, _default("controller", key))
     # left out, the feed-forward is centred on the interval each command acts in: its delay + half a tick

@@ -14,11 +14,16 @@ Other values of the held axes (E1 = 180 deg flips A3 and A5, A4 = 180 deg flips 
 module is for the zero pose of the held axes, which is what the DH table describes.
 
 Inputs/outputs in radians (angles), rad/s, N.m; arrays of shape (..., 3) in the plan's joint order (A2, A3, A5).
+
+`fri_reference_table` is what a run's FRI client commanded as its reference, in these axes (the run folder's
+fri_reference.csv where the config's [controller] kuka_axes names them): for an FRI client of the real arm.
 """
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
+ALL_AXES = ("A1", "A2", "E1", "A3", "A4", "A5", "A6")         # the LWR4+'s axes in their chain order
 HELD_AXES = {"A1": 0.0, "E1": 0.0, "A4": 0.0, "A6": 0.0}   # rad, the held axes this mapping is for
 AXES = ("A2", "A3", "A5")                                      # KUKA axis of plan joint 1, 2, 3
 SIGNS = np.array([1.0, -1.0, 1.0])                             # d q_paper / d q_kuka per joint
@@ -47,3 +52,30 @@ def kuka_axis_angles(q) -> np.ndarray:
     zero = np.zeros_like(a2)
     return np.stack([zero + HELD_AXES["A1"], a2, zero + HELD_AXES["E1"], a3, zero + HELD_AXES["A4"], a5,
                      zero + HELD_AXES["A6"]], axis=-1)
+
+
+def fri_reference_table(t, q_ref, dq_ref, tau_ref, holding, stiffness, damping_ratio, compliant) -> pd.DataFrame:
+    """The reference an FRI client of the real arm plays, in its axes: one row per 1 kHz tick t_k of the client's
+    own reference (cosim/pitch_client.py PitchClient: q_ref, dq_ref of the plan or the hold at t_k, tau_ref the
+    planned torque `lookahead_ticks` ahead), converted by the mapping above:
+    - `q_<axis>` [rad] for the seven axes ALL_AXES (the held ones at HELD_AXES), `dq_<axis>` [rad/s] and
+      `tau_c_<axis>` [N.m] for A2, A3, A5 (tau_c: the torque reference of the paper's eq. of IV.A; the FRI added
+      torque is computed from it and the measured state online: tau_c - G(q_msr) + d dq_ref on a rigid joint,
+      -D(xi) - G(q_msr) + tau_c on the compliant one);
+    - `stiffness_<axis>` [N.m/rad] and `damping_<axis>` (the normalised xi) of the joint impedance mode, from the
+      run's [controller]; `compliant_<axis>` 1 where the joint is in the paper's pure torque mode;
+    - `hold`: 1 from the tick the client holds the pose after the planned braking (a compliant joint's motor is then
+      held from its measured spring torque: pitch_client.py), 0 before.
+    Inputs are in the plan's joint order, shape (N, 3) per tick (stiffness, damping_ratio, compliant: (3,))."""
+    q = kuka_axis_angles(q_ref)
+    cols = {"t": np.asarray(t, dtype=float)}
+    cols.update({f"q_{a}": q[:, i] for i, a in enumerate(ALL_AXES)})
+    dq, tau = kuka_rates(dq_ref) + 0.0, kuka_rates(tau_ref) + 0.0      # + 0.0: no -0 of a sign flip
+    for j, a in enumerate(AXES):
+        cols[f"dq_{a}"], cols[f"tau_c_{a}"] = dq[:, j], tau[:, j]
+    for j, a in enumerate(AXES):
+        cols[f"stiffness_{a}"] = np.full(len(cols["t"]), float(stiffness[j]))
+        cols[f"damping_{a}"] = np.full(len(cols["t"]), float(damping_ratio[j]))
+        cols[f"compliant_{a}"] = np.full(len(cols["t"]), int(bool(compliant[j])))
+    cols["hold"] = np.asarray(holding, dtype=int)
+    return pd.DataFrame(cols)

@@ -94,6 +94,8 @@ class RunResult:
     output_names: list[str]
     layout: dict  # role -> slice into log.y columns
     plant_parameters: dict = field(default_factory=dict)
+    # what the FRI client commanded as its reference at each tick (PitchClient: q_ref, dq_ref, tau_ref, holding)
+    commanded: dict = field(default_factory=dict)
 
 
 class CosimSession:
@@ -840,7 +842,8 @@ class CosimSession:
         payload = release.summary() if release is not None else None
         release = release_state(self, log, t)
         metrics = compute_metrics(self, log, t, ref, release, transport_stats, params, stopped_early, payload)
-        return RunResult(cfg, plan, log, t, ref, release, metrics, self.output_names, self.layout, params)
+        commanded = {"q": client.q_ref, "dq": client.dq_ref, "tau": client.tau_ref, "holding": client.holding}
+        return RunResult(cfg, plan, log, t, ref, release, metrics, self.output_names, self.layout, params, commanded)
 
     def _fast_loop_applies(self, transport) -> bool:
         """The compiled-tick loop (cosim/fast_loop.py) runs the same controller; it needs direct calls."""
@@ -894,7 +897,8 @@ def cosim_table(result: RunResult) -> pd.DataFrame:
     return pd.DataFrame(cols)
 
 
-RUN_FILES = ("cosim.csv", "metrics.json", "fig4_joints.png", "fig3_flight.png", "report.md")   # write_run
+RUN_FILES = ("cosim.csv", "metrics.json", "fig4_joints.png", "fig3_flight.png", "report.md",  # write_run
+             "fri_reference.csv")     # where [controller] kuka_axes is set
 FAILED_FILES = ("FAILED", "error.txt", "cosim_partial.csv")                                   # write_failed
 
 
@@ -909,6 +913,15 @@ def write_run(result: RunResult, out_dir: str | Path) -> Path:
         figure_joints(result, tmp / "fig4_joints.png")
         figure_flight(result, tmp / "fig3_flight.png")
         write_report(result, tmp / "report.md")
+        ctrl = result.config.controller
+        if ctrl.get("kuka_axes") and result.commanded:
+            from .kuka_joints import fri_reference_table
+
+            c = result.commanded
+            # the client's whole reference, every tick it was made for (a run that stopped early simulated fewer)
+            fri_reference_table(np.arange(len(c["q"])) * result.config.step, c["q"], c["dq"], c["tau"], c["holding"], ctrl["stiffness"],
+                                ctrl["damping_ratio"], ctrl["compliant"]).to_csv(
+                tmp / "fri_reference.csv", index=False, float_format="%.10g")
     # a failed attempt's partial log next to it is superseded by this run: left there, it read as this folder's
     # latest state (the CLI checked before the run that it holds only a failed run's files)
     failed = failed_dir(out_dir)

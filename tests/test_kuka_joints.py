@@ -77,3 +77,60 @@ def test_a3_turns_the_other_way_and_the_limits_map_onto_the_kuka_table():
     assert kuka_rates(qd) == pytest.approx(v, rel=1e-6)
     assert kuka_rates(tau) @ v == pytest.approx(tau @ qd, rel=1e-6)
     assert kuka_rates(tau)[1] == -12.0 * -1
+
+
+def test_a_run_writes_the_clients_reference_in_the_kuka_axes(tmp_path, fmu_paths):
+    """fri_reference.csv ([controller] kuka_axes): the FRI client's own reference of every tick (PitchClient
+    q_ref, dq_ref, tau_ref, the hold), in the seven LWR4+ axes and their senses: mapped back it is the client's to
+    the CSV's 10 digits, the DH chain at its angles puts the flange where the plant does, and the gains are the
+    config's."""
+    import pandas as pd
+
+    from cosim.config import load_config
+    from cosim.run import CosimSession, write_run
+    from test_cosim_support import synthetic_plan_dir
+
+    cfg = load_config(ROOT / "cosim" / "configs" / "default.toml")
+    cfg.progress = False
+    s = CosimSession(cfg, synthetic_plan_dir(), fmu_paths["cs"])
+    try:
+        result = s.run()
+    finally:
+        s.close()
+    write_run(result, tmp_path / "run")
+    df = pd.read_csv(tmp_path / "run" / "fri_reference.csv")
+    c = result.commanded
+    assert len(df) == len(c["q"]) == s.n_ticks() and np.allclose(np.diff(df["t"]), 1e-3, atol=1e-12)
+    q_paper = paper_from_kuka(df[["q_A2", "q_A3", "q_A5"]].to_numpy())
+    np.testing.assert_allclose(q_paper, c["q"], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(df[["dq_A2", "dq_A3", "dq_A5"]].to_numpy() * [1, -1, 1], c["dq"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(df[["tau_c_A2", "tau_c_A3", "tau_c_A5"]].to_numpy() * [1, -1, 1], c["tau"], rtol=1e-9,
+                               atol=1e-12)
+    assert (df[["q_A1", "q_E1", "q_A4", "q_A6"]].to_numpy() == 0).all()
+    assert df["hold"].tolist() == c["holding"].astype(int).tolist()
+    ctrl = cfg.controller
+    for j, a in enumerate(("A2", "A3", "A5")):
+        assert set(df[f"stiffness_{a}"]) == {ctrl["stiffness"][j]} and set(df[f"damping_{a}"]) == {ctrl["damping_ratio"][j]}
+        assert set(df[f"compliant_{a}"]) == {int(ctrl["compliant"][j])}
+    plant = s.plant
+    for k in (0, len(df) // 2, len(df) - 1):
+        flange = dh_origins(df.loc[k, ["q_A1", "q_A2", "q_E1", "q_A3", "q_A4", "q_A5", "q_A6"]].to_numpy(float))[6]
+        x, z = _tool(plant, c["q"][k], 0.39, 0.078)
+        assert flange[0] == pytest.approx(x, abs=1e-8) and flange[2] == pytest.approx(z, abs=1e-8)
+
+
+@pytest.mark.parametrize("axes", ['["A2", "A4", "A5"]', '["A2", "A3"]', '"A2"'])
+def test_kuka_axes_other_than_the_known_mapping_are_refused(tmp_path, axes):
+    from cosim.config import ConfigError, load_config
+
+    text = (ROOT / "cosim" / "configs" / "default.toml").read_text()
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text.replace('kuka_axes = ["A2", "A3", "A5"]', f"kuka_axes = {axes}", 1))
+    with pytest.raises(ConfigError, match=r"c\.toml: \[controller\] kuka_axes must be \[\"A2\", \"A3\", \"A5\"\]"):
+        load_config(cfg)
+
+
+def test_another_arms_run_writes_no_kuka_reference():
+    from cosim.config import load_config
+
+    assert "kuka_axes" not in load_config(ROOT / "cosim" / "configs" / "twolink_elbow.toml").controller
