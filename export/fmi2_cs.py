@@ -42,6 +42,7 @@ from lxml import etree
 
 from model.units import derivative_unit
 
+from .archive import normalise_permissions
 from .errors import ExportError
 from .plant_record import record_annotation
 from .structure import dependencies
@@ -316,4 +317,5 @@ def build_cs_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
         zf.write(binary, f"binaries/{PLATFORM}/{identifier}.so")
         for name in source_names:
             zf.write(work / name, f"sources/{name}")
+    normalise_permissions(fmu_path)
     return fmu_path

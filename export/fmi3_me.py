@@ -50,6 +50,7 @@ from lxml import etree
 from atomicdir import raise_pending_interrupt
 from model.units import derivative_unit
 
+from .archive import normalise_permissions
 from .errors import ExportError
 from .plant_record import record_annotation
 from .structure import dependencies
@@ -354,9 +355,21 @@ FMI3_Export fmi3Status fmi3GetContinuousStates(fmi3Instance instance, fmi3Float6
 FMI3_Export fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, fmi3Float64 derivatives[],
     size_t nContinuousStates) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  fmi3Status status;
+  size_t i;
   if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetContinuousStateDerivatives")) return fmi3Error;
   if (!fmu_count(m, "fmi3GetContinuousStateDerivatives", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
-  return casadi_fmi3GetContinuousStateDerivatives(instance, derivatives, N_X);
+  status = casadi_fmi3GetContinuousStateDerivatives(instance, derivatives, N_X);
+  /* a parameter within its declared range can make the model singular (a motor inertia of 0): its NaN had been
+     returned with fmi3OK, to surface later as the importer's integrator failing */
+  for (i = 0; status == fmi3OK && i < N_X; ++i)
+    if (!isfinite(derivatives[i])) {
+      fmu_log_error(m, "fmi3GetContinuousStateDerivatives: the derivative of '%s' is %g: the model is singular there "
+                    "(a parameter at the end of its declared range, e.g. an inertia or mass of 0, or states far "
+                    "outside their range)", var_name[x_vr[i]], derivatives[i]);
+      return fmi3Error;
+    }
+  return status;
 }
 FMI3_Export fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 nominals[],
     size_t nContinuousStates) {
@@ -471,6 +484,20 @@ _FILE_LOCAL = re.compile(r"^(const size_t var_offset\[|casadi_real start\[|fmi3V
 _FILE_LOCAL_COUNT = 14      # var_offset, start, 8 value-reference tables, evaluate{,_forward,_adjoint,_transition}
 
 
+def _iso_c_arrays(text: str) -> str:
+    """CasADi sizes its tables and buffers by macros that are 0 for a model without algebraic variables or events
+    (N_Z, N_ZERO, SZ_IW), and initialises the empty tables with {}: zero-size arrays and empty braces are not ISO C,
+    and MSVC refuses them (the only way to the ME FMU on Windows is a build of its sources/). Each such array gets
+    one unused element, its table the initialiser {0}; the code indexes them below their macro, so never that one."""
+    zero = re.findall(r"^#define (\w+) 0$", text, re.M)
+    for macro in zero:
+        text = re.sub(rf"(\w\[){macro}\] = \{{\}};", rf"\g<1>{macro} + 1] = {{0}};  /* + 1: ISO C has no zero-size "
+                      "array */", text)
+        text = re.sub(rf"^(\s+[\w ]+ \w+\[){macro}\];", rf"\g<1>{macro} + 1];  /* + 1: ISO C has no zero-size array */",
+                      text, flags=re.M)
+    return text
+
+
 def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> int:
     """Checks CasADi's generated wrapper lacks, so that the ME FMU refuses what the FMI 2.0 CS FMU refuses:
     - fmi3SetFloat64/GetFloat64: a value reference out of bounds (the value array is indexed without a check);
@@ -482,7 +509,9 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> i
       checks (state machine, declared value references by kind, lengths);
     - CasADi's tables and evaluation functions become static (_FILE_LOCAL);
     - fmi3GetFloat64 answers the independent variable time, under the value reference returned (CasADi declares it
-      with 4294967295 and refuses to read it)."""
+      with 4294967295 and refuses to read it);
+    - the zero-size arrays and empty initialisers of a model without algebraic variables or events are made ISO C
+      (`_iso_c_arrays`)."""
     text = wrapper.read_text()
     anchors = (_VR_GUARD, _SET_COPY, _MEMORY_FIELDS, _MEMORY_END, _KEEP_LOGGER, _TOKEN_CHECK, _OFFSETS, _END)
     found = [text.count(a) for a, _, _ in anchors]
@@ -534,6 +563,7 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> i
         text = definition.sub(f"static fmi3Status casadi_{name}(", text)
     text = text.replace(_END[0], _GUARDS + _END[0])
     text = _NOT_PROVIDED.sub(_not_provided, text)
+    text = _iso_c_arrays(text)
     wrapper.write_text(text)
     return n       # the value reference of the independent variable time (FMU_TIME_VR): the first past the table
 
@@ -657,6 +687,7 @@ def build_me_fmu(plant, work_dir: Path, fmu_path: Path) -> Path:
             repair_model_description(work_dir / "modelDescription.xml", plant, time_vr)
             repair_build_description(work_dir / "buildDescription.xml")
             packed = dae.pack_fmu(files, {"path": str(Path(fmu_path).resolve())})
+            normalise_permissions(Path(packed))
         except RuntimeError as exc:
             if isinstance(exc, ExportError):
                 raise

@@ -25,6 +25,7 @@ from fmpy:
   and instantiates with the guid (FMI 3.0: instantiationToken) of
   modelDescription.xml: a binary of another build refuses it, and the
   instance is freed again.
+- no archive entry unpacks world-writable (`archive.permission_problems`).
 Then fmpy's `validate_fmu` is run as a second opinion.
 """
 from __future__ import annotations
@@ -39,6 +40,7 @@ from pathlib import Path
 import fmpy
 from lxml import etree
 
+from .archive import permission_problems
 from .binary import platform_binary, restored_cwd, truncation
 from .errors import ExportError
 
@@ -234,6 +236,7 @@ def check_fmu(path: Path) -> list[str]:
         problems.append(f"declares none of {' or '.join(f'<{t}>' for t in tables)}, the interfaces checked here")
     for ident, kinds in interfaces.items():
         problems += _binary_problems(zf, root, version, ident, kinds)
+    problems += permission_problems(zf)
     zf.close()
     problems += [f"fmpy: {p}" for p in validate_fmu(str(path))]
     return problems

@@ -164,6 +164,48 @@ def test_divergence_is_reported(fmu_paths):
         assert fmu.getRealStatus(2) == pytest.approx(k * 0.05)
 
 
+def test_a_failed_step_leaves_the_states_of_the_last_successful_time(fmu_paths, plant, capsys):
+    """A step that diverges puts the states back where it began: those of fmi2LastSuccessfulTime (they had been
+    left NaN, so the state the FMU reported as its last good one could not be read back)."""
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        for k in range(3):
+            fmu.doStep(k * 1e-3, 1e-3)
+        good = states(fmu, vr, plant)
+        fmu.setReal([vr["tau3"]], [1e200])      # finite, so the setter takes it; the step overflows
+        with pytest.raises(FMICallException):
+            fmu.doStep(3e-3, 1e-3)
+        assert fmu.getRealStatus(2) == pytest.approx(3e-3)
+        assert np.array_equal(states(fmu, vr, plant), good)
+    assert "is not finite after an internal step from t=0.003" in capsys.readouterr().out
+
+
+def test_a_step_of_more_internal_steps_than_a_long_counts_is_refused(fmu_paths, capsys):
+    """floor(H / h) is cast to a long: a step of 1e300 s (undefined beyond LONG_MAX) had run one internal step and
+    reported a divergence. It is refused, naming the internal step."""
+    with cs_instance(fmu_paths["cs"], START) as (fmu, vr):
+        with pytest.raises(FMICallException):
+            fmu.doStep(0.0, 1e300)
+        assert "a communication step of 1e+300 s is" in capsys.readouterr().out
+        assert fmu.getRealStatus(2) == 0.0
+
+
+@pytest.mark.parametrize("kind", ["cs", "cs-me", "me"])
+def test_a_parameter_that_makes_the_model_singular_is_refused_at_the_first_evaluation(fmu_paths, kind, capsys):
+    """wrist.J = 0 is within its declared range (min = 0) but divides the motor's equation: the derivatives are
+    NaN. The FMUs had returned them with OK, and the error surfaced later as a diverged integrator; now the first
+    evaluation refuses with fmiError, naming the derivative."""
+    fmi_type = "ModelExchange" if kind != "cs" else "CoSimulation"
+    path = fmu_paths["me" if kind == "me" else "cs"]
+    # fmpy's CVode (FMI 3.0 ME) turns the FMU's error into its own: "the right-hand side routine failed"
+    with pytest.raises(FMICallException if kind != "me" else RuntimeError) as err:
+        simulate_fmu(str(path), fmi_type=fmi_type, start_values={"wrist.J": 0.0}, stop_time=0.01)
+    out = capsys.readouterr().out
+    assert "fmi2ExitInitializationMode" in str(err.value) if kind != "me" else "right-hand side" in str(err.value)
+    fn = "fmi2ExitInitializationMode: 'der(wrist.ddelta)' is" if kind != "me" else \
+        "fmi3GetContinuousStateDerivatives: the derivative of 'wrist.ddelta' is"
+    assert fn in out and "the model is singular there" in out, out
+
+
 def test_me_unknown_value_reference_is_refused(fmu_paths, plant):
     with me_instance(fmu_paths["me"]) as (fmu, vr):
         with pytest.raises(FMICallException):

@@ -43,6 +43,34 @@ def test_independent_check_reports_no_problem(fmu_paths, kind):
     assert check_fmu(fmu_paths[kind]) == []
 
 
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_archive_unpacks_readable_and_not_world_writable(fmu_paths, kind, tmp_path):
+    """An importer that keeps the archive's modes (unzip, shutil.unpack_archive) had unpacked the ME FMU's files
+    0666, its shared library included, and the CS FMU's modelDescription.xml 0600 (export/archive.py); the check
+    names such an entry."""
+    import shutil
+    import stat
+
+    from export.archive import permission_problems
+
+    with zipfile.ZipFile(fmu_paths[kind]) as zf:
+        modes = {i.filename: stat.S_IMODE(i.external_attr >> 16) for i in zf.infolist()}
+        assert permission_problems(zf) == []
+    assert all(m == (0o755 if name.startswith("binaries/") or name.endswith("/") else 0o644)
+               for name, m in modes.items()), modes
+    shutil.unpack_archive(fmu_paths[kind], tmp_path / "x", "zip")
+    xml = tmp_path / "x" / "modelDescription.xml"
+    assert stat.S_IMODE(xml.stat().st_mode) & 0o444 == 0o444
+    # an archive as CasADi packed it: world-writable entries, named
+    bad = tmp_path / "bad.fmu"
+    with zipfile.ZipFile(fmu_paths[kind]) as src, zipfile.ZipFile(bad, "w") as dst:
+        for info in src.infolist():
+            info.external_attr = (0o100666 << 16)
+            dst.writestr(info, src.read(info.filename))
+    with zipfile.ZipFile(bad) as zf:
+        assert any("modelDescription.xml unpacks world-writable (mode 666)" in p for p in permission_problems(zf))
+
+
 def test_structured_name_grammar():
     good = ["q[1]", "wrist.delta", "der(q[1])", "der(wrist.ddelta)", "a.b[2,3].c", "rk4.h", "der(x,2)"]
     bad = ["__assign__der(q[1])__", "q[]", "1x", "der(q[1]", "wrist..delta", "q[1].", "a b"]
@@ -163,6 +191,29 @@ def test_simulates_with_validation(fmu_paths, plant, kind):
     assert len(res) == 201
     assert all(np.all(np.isfinite(res[n])) for n in plant.output_names)
     assert res["q1"][0] == 0.5 and res["q1"][-1] != 0.5
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_its_sources_are_iso_c(fmu_paths, kind, tmp_path):
+    """Another platform builds the FMU from its sources/ (the only route to Windows): MSVC refuses what ISO C does
+    not have, and CasADi's wrapper had zero-size arrays and empty initialisers (export/fmi3_me.py _iso_c_arrays).
+    Every source file compiles with gcc -std=c99 -pedantic-errors."""
+    import shutil
+    import subprocess
+
+    import fmpy
+
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc")
+    with zipfile.ZipFile(fmu_paths[kind]) as zf:
+        zf.extractall(tmp_path)
+    sources = sorted((tmp_path / "sources").glob("*.c"))
+    assert sources
+    for c in sources:
+        r = subprocess.run(["gcc", "-std=c99", "-pedantic-errors", "-c", f"-I{Path(fmpy.__file__).parent / 'c-code'}",
+                            f"-I{tmp_path / 'sources'}", str(c), "-o", str(tmp_path / (c.stem + ".o"))],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, f"{c.name}:\n{r.stderr[:2000]}"
 
 
 @pytest.mark.parametrize("kind", KINDS)

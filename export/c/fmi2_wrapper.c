@@ -63,12 +63,14 @@ typedef struct {
     double t;             /* current time */
     double t_start;
     int evaluated;        /* outputs and derivatives in v[] match x, u, p */
+    int bad_vr;           /* after eval_outputs returned 2: the value reference that is not finite */
     /* CasADi work memory, sized for the larger of the two functions */
     const casadi_real **arg;
     casadi_real **res;
     casadi_int *iw;
     casadi_real *w;
     double x_next[FMU_NX];
+    double x_start[FMU_NX];   /* the states where fmi2DoStep began */
 } Instance;
 
 typedef struct {
@@ -80,6 +82,7 @@ typedef struct {
 } SavedState;
 
 #define STATE_MAGIC 0x52b4c5u
+#define MAX_INTERNAL_STEPS 1e9    /* internal RK4 steps of one fmi2DoStep: its count is a long */
 
 static void log_msg(Instance *c, fmi2Status status, const char *category, const char *fmt, ...) {
     char buf[512];
@@ -108,6 +111,19 @@ static int check_instance(fmi2Component c, const char *fn) {
 }
 
 /* ---- model evaluation ---------------------------------------------------- */
+/* the first output or derivative that is not finite (its value reference), or -1: a parameter within its declared
+   range can still make the model singular (a motor inertia of 0, a chain without mass at its tip), and the NaN it
+   gives had returned fmi2OK, to surface later as a diverged integrator */
+static int not_finite(const Instance *c) {
+    int i;
+    for (i = 0; i < FMU_NX; i++)
+        if (!isfinite(c->v[FMU_VR_DX + i])) return FMU_VR_DX + i;
+    for (i = 0; i < FMU_NY; i++)
+        if (!isfinite(c->v[FMU_VR_Y + i])) return FMU_VR_Y + i;
+    return -1;
+}
+
+/* 0: outputs and derivatives evaluated and finite; 1: the evaluation failed; 2: one is not finite (c->bad_vr) */
 static int eval_outputs(Instance *c) {
     if (c->evaluated) return 0;
     c->arg[0] = c->v + FMU_VR_X;
@@ -116,8 +132,18 @@ static int eval_outputs(Instance *c) {
     c->res[0] = c->v + FMU_VR_Y;
     c->res[1] = c->v + FMU_VR_DX;
     if (fmu_eval(c->arg, c->res, c->iw, c->w, 0)) return 1;
+    c->bad_vr = not_finite(c);
+    if (c->bad_vr >= 0) return 2;
     c->evaluated = 1;
     return 0;
+}
+
+/* the message of an eval_outputs failure `why` (1 or 2) at time t, in `fn` */
+static fmi2Status eval_failed(Instance *c, int why, const char *fn) {
+    if (why == 1) return fail(c, "%s: model evaluation failed at t=%g", fn, c->t);
+    return fail(c, "%s: '%s' is %g at t=%g: the model is singular there (a parameter at the end of its declared range, "
+                "e.g. an inertia or mass of 0, or states far outside their range)", fn, fmu_var_name[c->bad_vr],
+                c->v[c->bad_vr], c->t);
 }
 
 static int rk4_step(Instance *c, double h) {
@@ -236,11 +262,13 @@ fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
 
 fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     Instance *inst = (Instance *)c;
+    int why;
     if (!check_instance(c, "fmi2ExitInitializationMode")) return fmi2Error;
     if (inst->mode != MODE_INITIALIZATION) return fail(inst, "fmi2ExitInitializationMode: not in initialization mode");
     if (inst->type == fmi2CoSimulation && !(inst->v[FMU_VR_H] > 0.0))
         return fail(inst, "parameter %s must be > 0, is %g", fmu_var_name[FMU_VR_H], inst->v[FMU_VR_H]);
-    if (eval_outputs(inst)) return fail(inst, "model evaluation failed at initialization (t=%g)", inst->t);
+    why = eval_outputs(inst);
+    if (why) return eval_failed(inst, why, "fmi2ExitInitializationMode");
     /* FMI 2.0 ME: Event Mode follows the initialisation; CS: stepping */
     inst->mode = inst->type == fmi2ModelExchange ? MODE_EVENT : MODE_STEP;
     return fmi2OK;
@@ -273,7 +301,8 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         if (vr[i] >= FMU_NVAR) return fail(inst, "fmi2GetReal: no variable with value reference %u", (unsigned)vr[i]);
     for (i = 0; i < nvr; i++) {
         if (fmu_var_kind[vr[i]] == FMU_KIND_OUTPUT || fmu_var_kind[vr[i]] == FMU_KIND_DERIVATIVE) {
-            if (eval_outputs(inst)) return fail(inst, "model evaluation failed at t=%g", inst->t);
+            int why = eval_outputs(inst);
+            if (why) return eval_failed(inst, why, "fmi2GetReal");
             break;
         }
     }
@@ -438,9 +467,9 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     Instance *inst = (Instance *)c;
-    double h, H = communicationStepSize, rest;
+    double h, H = communicationStepSize, rest, failed_at = 0.0;
     long n, k;
-    int i;
+    int i, bad = -1, failed = 0;
     (void)noSetFMUStatePriorToCurrentPoint;
     if (!check_instance(c, "fmi2DoStep")) return fmi2Error;
     if (inst->type != fmi2CoSimulation) return fail(inst, "fmi2DoStep: a Model Exchange instance is not stepped");
@@ -456,21 +485,35 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
                     "the last step ended, or restore an FMU state first)", currentCommunicationPoint, inst->t);
     h = inst->v[FMU_VR_H];
     /* integer number of internal steps plus one remainder step; a remainder
-       below 1e-9 internal steps is rounding of H, not a step */
+       below 1e-9 internal steps is rounding of H, not a step. The count is bounded before it is cast (a cast
+       beyond LONG_MAX is undefined: a step of 1e300 s had run one internal step) */
+    if (H / h > MAX_INTERNAL_STEPS)
+        return fail(inst, "fmi2DoStep: a communication step of %g s is %g internal steps of %s = %g s, more than %g",
+                    H, H / h, fmu_var_name[FMU_VR_H], h, (double)MAX_INTERNAL_STEPS);
     n = (long)floor(H / h + 1e-9);
     rest = H - (double)n * h;
     if (rest < 1e-9 * h) rest = 0.0;
-    for (k = 0; k < n; k++)
-        if (rk4_step(inst, h)) return fail(inst, "model evaluation failed at t=%g", currentCommunicationPoint + k * h);
-    if (rest > 0.0 && rk4_step(inst, rest)) return fail(inst, "model evaluation failed at t=%g", currentCommunicationPoint + n * h);
+    /* the states at the step's start, put back if it fails: they are the ones of fmi2LastSuccessfulTime */
+    memcpy(inst->x_start, inst->v + FMU_VR_X, sizeof inst->x_start);
+    for (k = 0; k <= n && !failed; k++) {
+        double hk = k < n ? h : rest;
+        if (hk > 0.0 && rk4_step(inst, hk)) failed = 1;
+        for (i = 0; i < FMU_NX && !failed; i++)
+            if (!isfinite(inst->v[FMU_VR_X + i])) {
+                failed = 1;
+                bad = i;
+            }
+        if (failed) failed_at = currentCommunicationPoint + (double)k * h;
+    }
     inst->evaluated = 0;
-    for (i = 0; i < FMU_NX; i++) {
-        if (!isfinite(inst->v[FMU_VR_X + i])) {
-            /* the FMU's time stays where the last successful step ended (fmi2LastSuccessfulTime) */
-            inst->mode = MODE_ERROR;
-            return fail(inst, "state '%s' is not finite at t=%g (integrator diverged: reduce the internal step or the inputs)",
-                        fmu_var_name[FMU_VR_X + i], currentCommunicationPoint + H);
-        }
+    if (failed) {
+        memcpy(inst->v + FMU_VR_X, inst->x_start, sizeof inst->x_start);
+        inst->mode = MODE_ERROR;
+        /* the FMU's time stays where the last successful step ended (fmi2LastSuccessfulTime), its states too */
+        if (bad < 0) return fail(inst, "model evaluation failed at t=%g", failed_at);
+        return fail(inst, "state '%s' is not finite after an internal step from t=%g (integrator diverged: reduce the "
+                    "internal step or the inputs); the states are left at t=%g", fmu_var_name[FMU_VR_X + bad],
+                    failed_at, inst->t);
     }
     inst->t = currentCommunicationPoint + H;
     return fmi2OK;
@@ -593,10 +636,12 @@ fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t n
 
 fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
     Instance *inst = (Instance *)c;
+    int why;
     if (!check_instance(c, "fmi2GetDerivatives")) return fmi2Error;
     if (!is_me(inst, "fmi2GetDerivatives", initialised(inst) || inst->mode == MODE_TERMINATED)) return fmi2Error;
     if (nx != FMU_NX || !derivatives) return fail(inst, "fmi2GetDerivatives: %u derivatives asked for, the FMU has %d", (unsigned)nx, FMU_NX);
-    if (eval_outputs(inst)) return fail(inst, "model evaluation failed at t=%g", inst->t);
+    why = eval_outputs(inst);
+    if (why) return eval_failed(inst, why, "fmi2GetDerivatives");
     memcpy(derivatives, inst->v + FMU_VR_DX, sizeof(double) * FMU_NX);
     return fmi2OK;
 }
