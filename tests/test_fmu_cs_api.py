@@ -189,6 +189,8 @@ def test_a_step_of_more_internal_steps_than_a_long_counts_is_refused(fmu_paths, 
         assert fmu.getRealStatus(2) == 0.0
 
 
+# fmpy's CVode callback raises inside ctypes for the ME FMU's error, which Python reports as unraisable
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("kind", ["cs", "cs-me", "me"])
 def test_a_parameter_that_makes_the_model_singular_is_refused_at_the_first_evaluation(fmu_paths, kind, capsys):
     """wrist.J = 0 is within its declared range (min = 0) but divides the motor's equation: the derivatives are
