@@ -86,7 +86,7 @@ def _configured(args):
     from model.modelica_import import library_model_note
 
     cfg = load_config(args.config, scenario=args.scenario, transport=args.transport, integrator=args.integrator,
-                      interface=args.interface)
+                      interface=args.interface, sweep_base=args.scenario if getattr(args, "sweep", False) else None)
     if args.quiet:
         cfg.progress = False
     kind = fmu_kind(args.fmu, cfg.interface)
@@ -189,9 +189,11 @@ def _run(args) -> int:
 
 
 def _sweep(args) -> int:
-    """--sweep: every [sweep] case run (cosim/sweep.py), the table written as a whole; exit 0 when the sweep ran,
-    whether or not its cases pass the checks (what they find is the sweep's result), 2 for bad input."""
+    """--sweep: every [sweep] case run (cosim/sweep.py), the table written as a whole. Exit 0 when the sweep ran,
+    whether or not its cases pass the checks (what they find is the sweep's result); 3 when its base failed to run
+    (the table is written: a sweep around a base that does not run measures nothing); 2 for bad input."""
     from .config import ConfigError
+    from .run import transport_spec
     from .sweep import SWEEP_FILES, sweep_table, write_sweep
 
     from atomicdir import check_replaceable
@@ -204,13 +206,34 @@ def _sweep(args) -> int:
         if cfg.sweep is None:
             raise ConfigError(f"{args.config}: --sweep needs a [sweep] table (its cases: factors of plant parameters, "
                               "extra_delay_ticks); cosim/configs/default.toml has one to copy")
-        if args.scenario is not None:   # --scenario names the sweep's base (the config has checked it)
-            cfg.sweep.base = args.scenario
-        cfg.bus = {k: v for k, v in cfg.bus.items() if k != "log"}   # each case would overwrite the one log
+        base = cfg.scenario_defs[cfg.sweep.base]
+        transport = transport_spec(cfg)
+        kind = transport if isinstance(transport, str) else str(transport.get("kind", ""))
+        if kind.startswith("replay"):
+            # in a replay the controller works from the log's recorded status, not from the case's own plant
+            raise ConfigError(f"a sweep cannot replay a bus log ({kind}): each case needs a plant of its own; replay "
+                              "the log in one run (without --sweep)")
+        if "log" in cfg.bus:   # each case would overwrite the one log
+            print(f"cosim: warning: {args.config} [bus] log is not written by a sweep, which runs many runs: log a "
+                  "case by running it alone (--scenario)", file=sys.stderr)
+            cfg.bus = {k: v for k, v in cfg.bus.items() if k != "log"}
+        if base.bus_faults and transport == "none":
+            print(f"cosim: warning: scenario '{base.name}' has bus_faults, which need a CAN transport (--transport "
+                  "virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)
         check_replaceable(args.out, SWEEP_FILES)
         t0 = time.perf_counter()
-        table = sweep_table(cfg, args.plan, args.fmu, modelica_dir=args.modelica_dir, bad_input=_bad_input())
-        write_sweep(table, cfg, args.out, args.plan, args.fmu)
+
+        def progress(i, n, case, r):
+            if cfg.progress:
+                what = (f"failed to run: {r['error']}" if r["error"] else f"{r['distance_m']:.4f} m "
+                        f"({r['distance_error_pct']:+.3f} %), {'passed' if r['passed'] else 'FAILED the checks'}")
+                print(f"cosim: sweep {i + 1}/{n} {case.label}: {what}", file=sys.stderr, flush=True)
+
+        table = sweep_table(cfg, args.plan, args.fmu, modelica_dir=args.modelica_dir, bad_input=_bad_input(),
+                            progress=progress)
+        setting = (f"{cfg.interface} interface, integrator {cfg.integrator}, transport "
+                   f"{transport if isinstance(transport, str) else kind}, release by {cfg.release}")
+        write_sweep(table, cfg, args.out, args.plan, args.fmu, run_setting=setting)
     except _bad_input() as exc:
         print(f"cosim: error: {exc}", file=sys.stderr)
         return 2
@@ -220,8 +243,13 @@ def _sweep(args) -> int:
     for _, r in table.iterrows():
         what = (f"failed to run: {r['error']}" if r["error"] else
                 f"{r['distance_m']:.4f} m ({r['distance_error_pct']:+.3f} %), "
-                + ("passed" if r["passed"] else f"FAILED: {r['checks']}"))
+                + ("passed" if r["passed"] else f"FAILED: {r['checks']}")
+                + (f" (the time after the release ended early: {r['stopped_early']})" if r["stopped_early"] else ""))
         print(f"  {r['case']:<20}  {what}")
+    if table["error"].iloc[0]:
+        print(f"cosim: the sweep's base, scenario '{cfg.sweep.base}', failed to run: {table['error'].iloc[0]}",
+              file=sys.stderr)
+        return 3
     return 0
 
 

@@ -56,10 +56,10 @@ class Scenario:
     command_loss_rate: float = 0.0
     status_loss_rate: float = 0.0
     bus_faults: dict = field(default_factory=dict)  # handed to the CAN transport
-    table: str = ""     # the config table it comes from, for messages (default: scenarios.<name>; a sweep case's)
+    table: str = ""     # where it comes from, for messages (default: [scenarios.<name>]; a sweep case's own)
 
     def __post_init__(self):
-        self.table = self.table or f"scenarios.{self.name}"
+        self.table = self.table or f"[scenarios.{self.name}]"
 
 
 @dataclass
@@ -91,6 +91,7 @@ class CosimConfig:
     scenarios: list[str]
     interface: str = "auto"     # which interface of an FMU with both (fmu_plant.open_plant): auto | cs | me
     sweep: SweepSpec | None = None      # [sweep], if the config has one
+    scenario_defs: dict = field(default_factory=dict)   # every [scenarios.<name>], read and checked
 
 
 # Upper bounds of the sensor and ball fields: far beyond any encoder or ball, but an absurd value was run as if it
@@ -208,15 +209,15 @@ def _scenario(path: Path, name: str, sc_raw) -> "Scenario":
     return sc
 
 
-def _sweep(path: Path, table, scenarios: dict[str, "Scenario"], default_base: str) -> SweepSpec:
-    """[sweep], every field checked: `base` a defined scenario (default: [run] scenario), `factors` a table of
-    parameter name = list of factors within SWEEP_FACTOR_BOUNDS, `extra_delay_ticks` a list of integers 1..100;
-    at least one case. Whether each name is a parameter of the plant is checked by the sweep (cosim/sweep.py),
-    which has the plant."""
+def _sweep(path: Path, table, scenarios: dict[str, "Scenario"], default_base: str, base_given: str | None) -> SweepSpec:
+    """[sweep], every field checked: `base` a defined scenario (default: [run] scenario; `base_given` instead,
+    --scenario's), `factors` a table of parameter name = list of factors within SWEEP_FACTOR_BOUNDS, neither 1 nor
+    given twice, `extra_delay_ticks` a list of integers 1..100 (with the base's own at most 100); at least one case.
+    Whether each name is a parameter of the plant is checked by the sweep (cosim/sweep.py), which has the plant."""
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: [sweep] must be a table")
     _check_keys("sweep", table, SWEEP_KEYS, path)
-    base = table.get("base", default_base)
+    base = table.get("base", default_base) if base_given is None else base_given
     if not isinstance(base, str) or base not in scenarios:
         raise ConfigError(f"{path}: [sweep] base must name a [scenarios.<name>] table, got {base!r}; defined: "
                           f"{', '.join(scenarios)}")
@@ -231,17 +232,32 @@ def _sweep(path: Path, table, scenarios: dict[str, "Scenario"], default_base: st
             raise ConfigError(f"{path}: [sweep] factors \"{name}\" must be a non-empty list of factors, got {values!r}")
         parsed[name] = [float(_number(path, "sweep", f'factors "{name}"[{i}]', v, lo, hi))
                         for i, v in enumerate(values)]
+        # a case the same as another, or as the base, is a typo: its row would pass for a finding
+        same = sorted({f for f in parsed[name] if parsed[name].count(f) > 1 or f == 1.0})
+        if same:
+            raise ConfigError(f"{path}: [sweep] factors \"{name}\" = {values}: {', '.join(f'{f:g}' for f in same)} "
+                              f"{'is' if len(same) == 1 else 'are'} "
+                              f"{'the base itself' if same == [1.0] else 'given twice, or 1 (the base itself)'}")
     delays = table.get("extra_delay_ticks", [])
     if not isinstance(delays, list):
         raise ConfigError(f"{path}: [sweep] extra_delay_ticks must be a list of ticks, e.g. [1, 2], got {delays!r}")
     delays = [_number(path, "sweep", f"extra_delay_ticks[{i}]", v, 1, 100, integer=True) for i, v in enumerate(delays)]
+    if len(set(delays)) < len(delays):
+        raise ConfigError(f"{path}: [sweep] extra_delay_ticks = {delays} gives a delay twice")
+    over = [d for d in delays if scenarios[base].extra_delay_ticks + d > 100]
+    if over:    # the bound of a scenario's own extra_delay_ticks, for the delay the case runs
+        raise ConfigError(f"{path}: [sweep] extra_delay_ticks {over[0]} with the {scenarios[base].extra_delay_ticks} "
+                          f"of {scenarios[base].table} is more than 100 ticks")
     if not parsed and not delays:
         raise ConfigError(f"{path}: [sweep] has no case: give factors (a plant parameter scaled) or extra_delay_ticks")
     return SweepSpec(base=base, factors=parsed, extra_delay_ticks=delays)
 
 
 def load_config(path: str | Path, scenario: str | None = None, transport: str | None = None,
-                integrator: str | None = None, interface: str | None = None) -> CosimConfig:
+                integrator: str | None = None, interface: str | None = None,
+                sweep_base: str | None = None) -> CosimConfig:
+    """The config at `path`, every field checked; `scenario` (--scenario) the one to run, `sweep_base` the [sweep]
+    base instead of its own (--sweep --scenario)."""
     path = Path(path)
     raw = read_toml(path, ConfigError)
     check_fields(raw, {"run", "plant", "controller", "ball", "scenarios", "bus", "sweep"}, str(path), ConfigError,
@@ -377,9 +393,9 @@ def load_config(path: str | Path, scenario: str | None = None, transport: str | 
         raise ConfigError(f"{path}: [bus] must be a table")
     if transport is not None and transport.strip().lower() in ("none", "direct"):
         bus = {}    # --transport none: direct calls, as its help says, over a [bus] table (it ran on the bus)
-    sweep = _sweep(path, raw["sweep"], parsed, run["scenario"]) if "sweep" in raw else None
+    sweep = _sweep(path, raw["sweep"], parsed, run["scenario"], sweep_base) if "sweep" in raw else None
     return CosimConfig(
-        path=path, scenario=sc, sweep=sweep,
+        path=path, scenario=sc, sweep=sweep, scenario_defs=parsed,
         transport=transport_used,
         step=float(_number(path, "run", "step", run["step"], 1e-5, 0.1)),
         integrator=integ, interface=iface,

@@ -7,8 +7,8 @@ cosim/robot_model.py, the law of cosim/impedance_controller.py, the client of
 cosim/pitch_client.py, the sensors of cosim/sensors.py) and compiled to C
 (cosim/native.py). The loop stays a Python loop over fmpy's FMU instance: per tick
 it calls the controller, then the FMU's own set-inputs, step and get-outputs
-functions (fmi2SetReal/fmi2DoStep/fmi2GetReal, or fmi3SetFloat64/RK4 kernel/
-fmi3GetFloat64), passing addresses into preallocated log arrays so that nothing is
+functions (fmi2SetReal/fmi2DoStep/fmi2GetReal of a Co-Simulation FMU, or the set/RK4
+kernel/get of a Model Exchange one, FMI 3.0 fmi3SetFloat64/fmi3GetFloat64 or FMI 2.0 fmi2SetReal/fmi2GetReal), passing addresses into preallocated log arrays so that nothing is
 copied in Python. `tests/test_cosim_loop.py` checks that both loops give the same run.
 
 Controller tick function (one per run, constants baked in):

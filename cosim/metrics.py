@@ -223,6 +223,10 @@ def _violations(values: np.ndarray, lo, hi, names) -> dict:
             "worst_excess_of_limit": rel if over.any() else 0.0, "closest": closest}
 
 
+# the limit kinds of _run_violations, in its order (a run has those its plan's limits define)
+LIMIT_KINDS = ("position", "velocity", "torque", "torque_rate", "motor_position", "motor_velocity", "height")
+
+
 def _run_violations(session, log, states: slice, ticks: slice) -> dict:
     """Every limit of the plan against the logged states (`states`: rows of log.y) and the torques that act in
     the ticks (`ticks`: rows of log.tau_applied, each held over [t_k, t_k+1)): as commanded before saturation,

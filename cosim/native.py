@@ -8,8 +8,8 @@ Two things are compiled with the system C compiler and cached by content hash
   preallocated buffers (~1 us per call instead of ~15 us for a CasADi call).
   Used for the controller's internal robot model (gravity vector, mass-matrix
   diagonal). Without a compiler it falls back to calling CasADi.
-- `rk4_library()`: a fixed-step RK4 over the FMI 3.0 Model-Exchange functions
-  of an FMU (`rk4_kernel.c`), so that one ctypes call integrates one 1 ms
+- `rk4_library()`: a fixed-step RK4 over the Model-Exchange functions of an
+  FMU, FMI 3.0 or FMI 2.0 (`rk4_kernel.c`), so that one ctypes call integrates one 1 ms
   communication step with all its sub-steps (the master-side integrator of the
   ME FMU; fmpy still loads, instantiates, parameterises and reads the FMU).
 """

@@ -12,38 +12,59 @@ DISTANCE_CHECK_REL = 0.01
 TRACKING_CHECK_DEG = 1.0
 
 
-def checks(m: dict) -> list[str]:
-    """The checks a run failed, in words (empty: it passed them all): the go/no-go summary of report.md."""
-    failed = []
-    if abs(m["distance_error_rel"]) > DISTANCE_CHECK_REL:
-        failed.append(f"the landing is {100 * m['distance_error_rel']:+.2f} % off the planned distance (more than "
-                      f"{100 * DISTANCE_CHECK_REL:g} %)")
-    if m.get("release_below_floor"):
-        failed.append("the ball holder was below the floor at the release")
-    back = m.get("ball_clearance") or {}
-    if back.get("comes_back"):
-        failed.append(f"the arm comes back within a ball radius of the ball after the release (link "
-                      f"{back['back_link']}, {1e3 * back['back_min_m']:.0f} mm from its centre, "
-                      f"{back['back_at_s']:.3f} s after the release)")
+def violation_spans(m: dict) -> list[tuple[str, dict]]:
+    """(span, limit_violations) of a run's metrics: before the release (the tick after it included), and after it
+    where time after it was simulated."""
     spans = [("before the release", m["limit_violations"])]
     if m.get("after_release"):
         spans.append(("after it", m["after_release"]["limit_violations"]))
-    for span, viol in spans:
-        over = [f"{v['count']} {k}" for k, v in viol.items() if v["count"]]
-        if over:
-            failed.append(f"samples over a limit {span}: {', '.join(over)}")
-    # before the release the motors' errors are kept apart from the joints' (metrics.json max_motor_error_rad);
-    # after it they are in one table
+    return spans
+
+
+def tracking_spans(m: dict) -> list[tuple[str, dict[str, float]]]:
+    """(span, {joint or motor: largest distance from its reference, deg}) of a run's metrics, as violation_spans.
+    Before the release the motors' errors are kept apart from the joints' (metrics.json max_motor_error_rad);
+    after it they are in one table."""
     before = {**m["max_tracking_error_deg"],
               **{k: math.degrees(v) for k, v in (m.get("max_motor_error_rad") or {}).items()}}
-    tracking = [("before the release", before)]
+    spans = [("before the release", before)]
     if (m.get("after_release") or {}).get("max_tracking_error_deg"):
-        tracking.append(("after it", m["after_release"]["max_tracking_error_deg"]))
-    for span, errors in tracking:
+        spans.append(("after it", m["after_release"]["max_tracking_error_deg"]))
+    return spans
+
+
+# what each failed check is about (failed_checks' first element)
+CHECK_KINDS = ("landing", "floor", "ball", "limits", "tracking")
+
+
+def failed_checks(m: dict) -> list[tuple[str, str]]:
+    """The checks a run failed, as (kind of CHECK_KINDS, what in words); empty: it passed them all."""
+    failed = []
+    if abs(m["distance_error_rel"]) > DISTANCE_CHECK_REL:
+        failed.append(("landing", f"the landing is {100 * m['distance_error_rel']:+.2f} % off the planned distance "
+                                  f"(more than {100 * DISTANCE_CHECK_REL:g} %)"))
+    if m.get("release_below_floor"):
+        failed.append(("floor", "the ball holder was below the floor at the release"))
+    back = m.get("ball_clearance") or {}
+    if back.get("comes_back"):
+        failed.append(("ball", f"the arm comes back within a ball radius of the ball after the release (link "
+                               f"{back['back_link']}, {1e3 * back['back_min_m']:.0f} mm from its centre, "
+                               f"{back['back_at_s']:.3f} s after the release)"))
+    for span, viol in violation_spans(m):
+        over = [f"{v['count']} {k}" for k, v in viol.items() if v["count"]]
+        if over:
+            failed.append(("limits", f"samples over a limit {span}: {', '.join(over)}"))
+    for span, errors in tracking_spans(m):
         far = [f"{k} {v:.2f} deg" for k, v in errors.items() if v > TRACKING_CHECK_DEG]
         if far:
-            failed.append(f"more than {TRACKING_CHECK_DEG:g} deg from the reference {span}: {', '.join(far)}")
+            failed.append(("tracking", f"more than {TRACKING_CHECK_DEG:g} deg from the reference {span}: "
+                                       f"{', '.join(far)}"))
     return failed
+
+
+def checks(m: dict) -> list[str]:
+    """The checks a run failed, in words (empty: it passed them all): the go/no-go summary of report.md."""
+    return [text for _, text in failed_checks(m)]
 
 
 def summary_rows(m: dict) -> list[tuple[str, str]]:

@@ -98,6 +98,18 @@ class RunResult:
     commanded: dict = field(default_factory=dict)
 
 
+def transport_spec(cfg: CosimConfig):
+    """The exchange a run of `cfg` uses: "none" (direct calls), or what cosim/can_bus.py's make_transport takes: the
+    [bus] table with --transport's kind over its own (cfg.transport), or the --transport string."""
+    if not cfg.bus:
+        return cfg.transport
+    spec = dict(cfg.bus)
+    if cfg.transport != "none":
+        spec.pop("interface", None)
+        spec["kind"] = cfg.transport
+    return spec
+
+
 class CosimSession:
     """Plant model + plan + FMU, loaded once; `run()` as often as needed (module docstring)."""
 
@@ -519,7 +531,7 @@ class CosimSession:
             raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
                              f"{self.plan.directory / 'plan.json'} release.payload names none: give the mass in kg for the drag")
         where = (f"{self.plan.directory / 'plan.json'} release.payload" if pay["mass"] == run_mass else
-                 f"[{self.config.scenario.table}] ({pay['parameter']} = {run_mass:g})")
+                 f"{self.config.scenario.table} ({pay['parameter']} = {run_mass:g})")
         raise CosimError(f"{self.config.path}: [ball] mass = \"plan\" takes the ball's mass from the plan, but "
                          f"{where} is 0 kg: give the mass in kg for the drag")
 
@@ -583,7 +595,7 @@ class CosimSession:
         for table, what in ((sc.friction, "friction"), (sc.parameters, "parameters"), (sc.mismatch, "mismatch")):
             unknown = [k for k in table if k not in defaults]
             if unknown:
-                raise CosimError(f"{self.config.path}: [{sc.table}] {what} names {unknown} are not parameters "
+                raise CosimError(f"{self.config.path}: {sc.table} {what} names {unknown} are not parameters "
                                  f"of {self.plant.name}")
         values.update(sc.friction)
         values.update(sc.parameters)
@@ -593,7 +605,7 @@ class CosimSession:
         if bad:
             # a negative friction or mass (a mismatch factor below 0, a hand-edited plan) is not a plant: the FMU
             # would simulate it without complaint
-            raise CosimError(f"{self.config.path}: [{sc.table}] with the plan's parameters gives "
+            raise CosimError(f"{self.config.path}: {sc.table} with the plan's parameters gives "
                              f"{'; '.join(bad)} (the declarations in {self.plant.name}'s Modelica source)")
         return values
 
@@ -609,7 +621,7 @@ class CosimSession:
             return friction_compensation(self.plant, plan.parameters, sc.friction_compensation, self.links, plan.q,
                                          plan.dq, plan.motor_q, plan.motor_dq)
         except (KeyError, ParameterRangeError, RobotModelError) as exc:      # a name, a value, an undriven row
-            raise CosimError(f"{self.config.path}: [{sc.table}] friction_compensation: {exc.args[0]}") from None
+            raise CosimError(f"{self.config.path}: {sc.table} friction_compensation: {exc.args[0]}") from None
 
     def start_state(self, parameters: dict[str, float]) -> dict[str, float]:
         """Plant state at t = 0: the plan's first sample; a motor starting at rest sits at the plant's static equilibrium."""
@@ -667,7 +679,7 @@ class CosimSession:
             # then refused as "wrist.delta = nan". A parameter that is not finite (a mismatch factor's product
             # overflowing) is left to the check of the FMU's values, which names it.
             sc = self.config.scenario
-            raise CosimError(f"{self.config.path}: [{sc.table}]: the plan starts at rest, but in this "
+            raise CosimError(f"{self.config.path}: {sc.table}: the plan starts at rest, but in this "
                              f"scenario's plant no angle of the motor {self.motors[j]} holds the link at the plan's "
                              f"first pose (its equations do not depend on that angle: a spring stiffness of 0?); "
                              f"parameters given: {', '.join(f'{n} = {v:g}' for n, v in sorted(parameters.items())) or 'none'}")
@@ -715,16 +727,7 @@ class CosimSession:
         return int(math.ceil(t_end / self.config.step - 1e-9))
 
     def _transport_spec(self):
-        """The exchange the run uses: "none" (direct calls), or what cosim/can_bus.py's make_transport takes: the
-        [bus] table with --transport's kind over its own (cfg.transport), or the --transport string."""
-        cfg = self.config
-        if not cfg.bus:
-            return cfg.transport
-        spec = dict(cfg.bus)
-        if cfg.transport != "none":
-            spec.pop("interface", None)
-            spec["kind"] = cfg.transport
-        return spec
+        return transport_spec(self.config)
 
     @property
     def transport_used(self) -> str:
