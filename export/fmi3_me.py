@@ -39,8 +39,10 @@ fmi3OK for no value references (`_NOT_PROVIDED`).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import re
+import uuid
 from pathlib import Path
 
 import casadi as ca
@@ -529,10 +531,17 @@ def _patch_wrapper(wrapper: Path, model_description: Path, model_name: str) -> i
             f"{found} times, expected {expected}; N_VAR {'found' if m else 'missing'}); "
             "the CasADi version changed, review export/fmi3_me.py"
         )
-    root = etree.parse(str(model_description)).getroot()
-    token = root.get("instantiationToken")
-    if not token:
+    tree = etree.parse(str(model_description))
+    root = tree.getroot()
+    if not root.get("instantiationToken"):
         raise ExportError(f"{model_description}: CasADi wrote no instantiationToken")
+    # CasADi's token is random per build: the same model, the same code gets the same token here (as the CS FMU's
+    # guid), so that an importer caching FMUs by token sees a rebuild of identical sources as the same FMU
+    generated = wrapper.with_name(wrapper.name.replace("_wrap.c", ".c"))
+    digest = hashlib.sha256((text + (generated.read_text() if generated.is_file() else "")).encode()).hexdigest()
+    token = "{" + str(uuid.UUID(digest[:32])) + "}"
+    root.set("instantiationToken", token)
+    tree.write(str(model_description), xml_declaration=True, encoding="UTF-8")
     declared = {}
     for el in root.find("ModelVariables"):
         if el.get("valueReference") is not None:

@@ -26,7 +26,9 @@ from fmpy:
   modelDescription.xml: a binary of another build refuses it, and the
   instance is freed again.
 - no archive entry unpacks world-writable (`archive.permission_problems`).
-Then fmpy's `validate_fmu` is run as a second opinion.
+Then fmpy's `validate_fmu` is run as a second opinion, and an FMU that carries the project's plant record is
+evaluated at its probe points through its XML's names (`record_problems`): an XML edited after the export, whose
+value references no longer name what the binary computes, is named.
 """
 from __future__ import annotations
 
@@ -239,7 +241,78 @@ def check_fmu(path: Path) -> list[str]:
     problems += permission_problems(zf)
     zf.close()
     problems += [f"fmpy: {p}" for p in validate_fmu(str(path))]
+    if not problems:    # a binary that loads, instantiates and is standard: does its XML describe it?
+        problems += record_problems(path, root)
     return problems
+
+
+def record_problems(path: Path, root: etree._Element) -> list[str]:
+    """An FMU that carries a plant record (export/plant_record.py: the project's own) evaluated at the record's
+    probe points through its modelDescription.xml's names and value references, by its Model Exchange interface:
+    its derivatives and outputs must be the record's (model/provenance.py's tolerance). An XML edited after the
+    export (two value references swapped) still validates and instantiates, and had been "ok" here while its
+    binary computed other variables under those names. [] for an FMU without a record or a Model Exchange
+    interface (nothing to compare against)."""
+    import numpy as np
+    from fmpy import extract, instantiate_fmu, read_model_description
+
+    from model.provenance import probe_value_differences
+
+    from .plant_record import read_record
+
+    try:
+        record = read_record(root)
+    except ValueError as exc:
+        return [f"plant record: {exc}"]
+    if record is None or root.find("ModelExchange") is None:
+        return []
+    probe = record.get("probe") or {}
+    try:
+        states, inputs, outputs = probe["states"], probe["inputs"], probe["outputs"]
+        x, u, xdot, y = (np.array(probe[k], dtype=float) for k in ("x", "u", "xdot", "y"))
+        params = {str(k): float(v) for k, v in probe["parameters"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        return [f"plant record: its probe is malformed ({exc!r})"]
+    if not len(x):
+        return []
+    md = read_model_description(str(path))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    missing = [n for n in [*states, *inputs, *outputs, *params, *(f"der({s})" for s in states)] if n not in vr]
+    if missing:
+        return [f"modelDescription.xml lacks the variables {', '.join(missing[:5])} of its plant record"]
+    fmi3 = md.fmiVersion.startswith("3")
+    unzipdir = extract(str(path))
+    got_xdot, got_y = np.zeros_like(xdot), np.zeros_like(y)
+    try:
+        with restored_cwd():
+            fmu = instantiate_fmu(unzipdir, md, fmi_type="ModelExchange")
+        get, put = (fmu.getFloat64, fmu.setFloat64) if fmi3 else (fmu.getReal, fmu.setReal)
+        try:
+            for r in range(len(x)):
+                if r:
+                    fmu.reset()
+                if not fmi3:
+                    fmu.setupExperiment(startTime=0.0)
+                fmu.enterInitializationMode()
+                put([vr[n] for n in params], list(params.values()))
+                put([vr[n] for n in states], list(x[r]))
+                put([vr[n] for n in inputs], list(u[r]))
+                fmu.exitInitializationMode()
+                got_xdot[r] = get([vr[f"der({n})"] for n in states])
+                got_y[r] = get([vr[n] for n in outputs])
+        finally:
+            fmu.freeInstance()
+    except Exception as exc:  # noqa: BLE001 - fmpy raises its own exceptions for a failed call
+        return [f"evaluating it at its plant record's probe points failed: {exc}"]
+    finally:
+        import shutil
+
+        shutil.rmtree(unzipdir, ignore_errors=True)
+    # "the model": the FMU's own plant record (what it was exported from)
+    of = "the binary, read through modelDescription.xml's names and value references"
+    found = [probe_value_differences(xdot, got_xdot, states, "state derivatives", of),
+             probe_value_differences(y, got_y, outputs, "outputs", of)]
+    return [f"modelDescription.xml does not describe its binary: {d}" for d in found if d]
 
 
 def _binary_problems(zf: zipfile.ZipFile, root: etree._Element, version: str, ident: str,

@@ -402,3 +402,32 @@ def test_variable_without_a_unit_the_fmus_can_declare_is_refused(tmp_path, unit,
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert f"{path}: {message}" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kind", ["cs", "me"])
+def test_cli_check_names_an_xml_that_does_not_describe_its_binary(fmu_paths, tmp_path, kind):
+    """modelDescription.xml edited after the export, the value references of the outputs x and z swapped: the FMU
+    still validates and instantiates, and --check had said "ok". Read at its plant record's probe points through
+    its names, its x is the binary's z: named, exit 2 (the co-simulation refuses such an FMU too)."""
+    import re
+
+    def swapped(md: str) -> str:
+        # each element's valueReference attribute, wherever it stands among the attributes (FMI 2.0 and 3.0 order
+        # them differently)
+        elements = {n: re.search(rf'<\w+ [^>]*\bname="{n}"[^>]*>', md).group(0) for n in ("x", "z")}
+        refs = {n: re.search(r'valueReference="(\d+)"', e).group(1) for n, e in elements.items()}
+        for n, other in (("x", "z"), ("z", "x")):
+            md = md.replace(elements[n], elements[n].replace(f'valueReference="{refs[n]}"',
+                                                             f'valueReference="{refs[other]}"'), 1)
+        return md
+
+    good = run_export("--check", fmu_paths[kind])
+    assert good.returncode == 0 and "ok" in good.stdout, good.stdout + good.stderr
+    bad = tmp_path / fmu_paths[kind].name
+    with zipfile.ZipFile(fmu_paths[kind]) as z:
+        text = z.read("modelDescription.xml").decode()
+    rewrite_zip(fmu_paths[kind], bad, replace={"modelDescription.xml": swapped(text).encode()})
+    proc = run_export("--check", bad)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "modelDescription.xml does not describe its binary: x at probe point" in proc.stdout, proc.stdout
+    assert "in the binary, read through modelDescription.xml's names and value references" in proc.stdout

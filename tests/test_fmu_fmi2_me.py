@@ -190,3 +190,57 @@ def test_an_fmu_state_of_one_interface_is_refused_by_the_other(fmu_paths, capsys
         assert "a state of a Model Exchange instance, this is a Co-Simulation one" in capsys.readouterr().out
         cs.freeFMUstate(state)
         cs.doStep(0.0, 1e-3)
+
+
+def test_directional_derivatives_are_the_jacobian_of_the_equations(fmu_paths, plant, capsys):
+    """fmi2GetDirectionalDerivative (providesDirectionalDerivative = true, both interfaces): for seeds on the states
+    and inputs, and on a parameter in Initialization Mode, it is the Jacobian of the derivatives and outputs by
+    central differences (an FMI 2.0 importer's implicit integrator had had to take those itself); a parameter after
+    initialisation, or an unknown that is no derivative or output, is refused with a message."""
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_paths["cs"]))
+    assert md.modelExchange.providesDirectionalDerivative and md.coSimulation.providesDirectionalDerivative
+    start = {**START, "q[2]": 0.6, "dq[3]": -0.8, "wrist.delta": 0.05}
+    unknowns = [f"der({n})" for n in plant.state_names] + list(plant.output_names)
+    knowns = list(plant.state_names) + list(plant.input_names)
+    rng = np.random.default_rng(5)
+    seed = rng.normal(size=len(knowns))
+
+    nx = len(plant.state_names)
+    x0 = np.array([start.get(k, 0.0) for k in plant.state_names])
+    u0 = np.array([start.get(k, 0.0) for k in plant.input_names])
+
+    def values_at(fmu, vr, offset):
+        x = (x0 + offset[:nx]).astype(float)
+        fmu.setContinuousStates((c_double * nx)(*x), nx)
+        fmu.setReal([vr[k] for k in plant.input_names], list(u0 + offset[nx:]))
+        return np.array(fmu.getReal([vr[n] for n in unknowns]))
+
+    with fmi2_model(fmu_paths["cs"], start) as (fmu, vr):
+        values_at(fmu, vr, 0 * seed)
+        d = np.array(fmu.getDirectionalDerivative([vr[n] for n in unknowns], [vr[k] for k in knowns], list(seed)))
+        h = 1e-6
+        fd = (values_at(fmu, vr, h * seed) - values_at(fmu, vr, -h * seed)) / (2 * h)
+        scale = np.maximum(1.0, np.abs(fd))
+        assert np.max(np.abs(d - fd) / scale) < 1e-5, np.max(np.abs(d - fd) / scale)
+        assert np.max(np.abs(d)) > 1.0      # the seed moves them
+        with pytest.raises(FMICallException):
+            fmu.getDirectionalDerivative([vr[unknowns[0]]], [vr["wrist.Ks"]], [1.0])
+        assert "known" in capsys.readouterr().out
+        with pytest.raises(FMICallException):
+            fmu.getDirectionalDerivative([vr["q[1]"]], [vr["q[1]"]], [1.0])
+        assert "is not a derivative or an output" in capsys.readouterr().out
+    # a parameter is a known in Initialization Mode: d der(wrist.ddelta) / d wrist.Ks by differences
+    with fmi2_model(fmu_paths["cs"], initialise=False) as (fmu, vr):
+        fmu.setupExperiment(startTime=0.0)
+        fmu.setReal([vr[k] for k in start], list(start.values()))
+        fmu.enterInitializationMode()
+        target = vr["der(wrist.ddelta)"]
+        d = fmu.getDirectionalDerivative([target], [vr["wrist.Ks"]], [1.0])[0]
+        ks = fmu.getReal([vr["wrist.Ks"]])[0]
+        vals = []
+        for k in (ks + 1e-3, ks - 1e-3):
+            fmu.setReal([vr["wrist.Ks"]], [k])
+            vals.append(fmu.getReal([target])[0])
+        assert d == pytest.approx((vals[0] - vals[1]) / 2e-3, rel=1e-6)

@@ -71,6 +71,19 @@ def test_the_archive_unpacks_readable_and_not_world_writable(fmu_paths, kind, tm
         assert any("modelDescription.xml unpacks world-writable (mode 666)" in p for p in permission_problems(zf))
 
 
+def test_a_rebuild_of_the_same_model_has_the_same_identity(fmu_paths, plant, tmp_path):
+    """The ME FMU's instantiationToken, like the CS FMU's guid, comes from its sources: a rebuild of the same model
+    has the same one (CasADi's was random per build, so a tool that caches FMUs by token re-imported each)."""
+    from export.fmi3_me import build_me_fmu
+
+    again = build_me_fmu(plant, tmp_path / "work", tmp_path / fmu_paths["me"].name)
+    tokens = [model_description(p).get("instantiationToken") for p in (fmu_paths["me"], again)]
+    assert tokens[0] == tokens[1] and tokens[0].startswith("{"), tokens
+    with zipfile.ZipFile(again) as zf:      # the token the binary checks is the XML's
+        wrap = next(n for n in zf.namelist() if n.endswith("_wrap.c"))
+        assert f'FMU_INSTANTIATION_TOKEN "{tokens[1]}"' in zf.read(wrap).decode()
+
+
 def test_structured_name_grammar():
     good = ["q[1]", "wrist.delta", "der(q[1])", "der(wrist.ddelta)", "a.b[2,3].c", "rk4.h", "der(x,2)"]
     bad = ["__assign__der(q[1])__", "q[]", "1x", "der(q[1]", "wrist..delta", "q[1].", "a b"]

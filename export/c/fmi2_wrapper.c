@@ -12,6 +12,8 @@
  *                 the model's CasADi C functions, and names them for this file
  *                   fmu_step(x, u, p, h) -> x_next   one RK4 step of size h
  *                   fmu_eval(x, u, p)    -> (y, xdot) outputs and derivatives
+ *                   fmu_fwd(x, u, p, dx, du, dp) -> (dy, dxdot) their forward derivative
+ *                   (fmi2GetDirectionalDerivative, both interfaces)
  *                 (their own names are the model's: <id>_step, <id>_eval, so that
  *                 FMUs of two models link into one program)
  * Behaviour, Co-Simulation (fmi2Instantiate with fmi2CoSimulation):
@@ -207,6 +209,11 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     c->logging = loggingOn ? 1 : 0;
     fmu_step_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
     fmu_eval_work(&a2, &r2, &i2, &w2);
+    if (a2 > sz_arg) sz_arg = a2;
+    if (r2 > sz_res) sz_res = r2;
+    if (i2 > sz_iw) sz_iw = i2;
+    if (w2 > sz_w) sz_w = w2;
+    fmu_fwd_work(&a2, &r2, &i2, &w2);
     if (a2 > sz_arg) sz_arg = a2;
     if (r2 > sz_res) sz_res = r2;
     if (i2 > sz_iw) sz_iw = i2;
@@ -444,11 +451,61 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     return fmi2OK;
 }
 
+/* d(unknowns)/d(knowns) . dvKnown (FMI 2.0 section 2.1.9): unknowns are derivatives and outputs, knowns states
+   and inputs, and parameters too before initialisation ends (the initial unknowns' dependencies); from fmu_fwd,
+   CasADi's forward derivative of the same equations as fmu_eval */
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
                                         const fmi2ValueReference vKnown_ref[], size_t nKnown,
                                         const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
-    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
-    return fail((Instance *)c, "fmi2GetDirectionalDerivative is not provided (providesDirectionalDerivative=false)");
+    Instance *inst = (Instance *)c;
+    double seed[FMU_NX + FMU_NU + FMU_NP] = {0.0}, dy[FMU_NY + 1], dxdot[FMU_NX];
+    size_t i;
+    int in_init;
+    if (!check_instance(c, "fmi2GetDirectionalDerivative")) return fmi2Error;
+    in_init = inst->mode == MODE_INITIALIZATION;
+    if (!(in_init || initialised(inst)))
+        return fail(inst, "fmi2GetDirectionalDerivative: only allowed from fmi2EnterInitializationMode until "
+                    "fmi2Terminate");
+    if ((nUnknown > 0 && (!vUnknown_ref || !dvUnknown)) || (nKnown > 0 && (!vKnown_ref || !dvKnown)))
+        return fail(inst, "fmi2GetDirectionalDerivative: a NULL array");
+    for (i = 0; i < nKnown; i++) {
+        fmi2ValueReference vr = vKnown_ref[i];
+        int kind = vr < FMU_NVAR ? fmu_var_kind[vr] : -1;
+        if (kind == FMU_KIND_STATE) seed[vr - FMU_VR_X] += dvKnown[i];
+        else if (kind == FMU_KIND_INPUT) seed[FMU_NX + vr - FMU_VR_U] += dvKnown[i];
+        else if (kind == FMU_KIND_PARAMETER && in_init && vr != FMU_VR_H)
+            seed[FMU_NX + FMU_NU + vr - FMU_VR_P] += dvKnown[i];
+        else
+            return fail(inst, "fmi2GetDirectionalDerivative: known %u (%s) is not a state or an input%s",
+                        (unsigned)vr, vr < FMU_NVAR ? fmu_var_name[vr] : "no variable",
+                        in_init ? " or a parameter of the equations" : " (parameters: in initialization mode)");
+        if (!isfinite(dvKnown[i]))
+            return fail(inst, "fmi2GetDirectionalDerivative: the seed of '%s' is not finite", fmu_var_name[vr]);
+    }
+    for (i = 0; i < nUnknown; i++) {
+        fmi2ValueReference vr = vUnknown_ref[i];
+        if (vr >= FMU_NVAR || (fmu_var_kind[vr] != FMU_KIND_DERIVATIVE && fmu_var_kind[vr] != FMU_KIND_OUTPUT))
+            return fail(inst, "fmi2GetDirectionalDerivative: unknown %u (%s) is not a derivative or an output",
+                        (unsigned)vr, vr < FMU_NVAR ? fmu_var_name[vr] : "no variable");
+    }
+    inst->arg[0] = inst->v + FMU_VR_X;
+    inst->arg[1] = inst->v + FMU_VR_U;
+    inst->arg[2] = inst->v + FMU_VR_P;
+    inst->arg[3] = seed;
+    inst->arg[4] = seed + FMU_NX;
+    inst->arg[5] = seed + FMU_NX + FMU_NU;
+    inst->res[0] = dy;
+    inst->res[1] = dxdot;
+    if (fmu_fwd(inst->arg, inst->res, inst->iw, inst->w, 0))
+        return fail(inst, "fmi2GetDirectionalDerivative: model evaluation failed at t=%g", inst->t);
+    for (i = 0; i < nUnknown; i++) {
+        fmi2ValueReference vr = vUnknown_ref[i];
+        dvUnknown[i] = fmu_var_kind[vr] == FMU_KIND_DERIVATIVE ? dxdot[vr - FMU_VR_DX] : dy[vr - FMU_VR_Y];
+        if (!isfinite(dvUnknown[i]))
+            return fail(inst, "fmi2GetDirectionalDerivative: d '%s' is %g at t=%g: the model is singular there",
+                        fmu_var_name[vr], dvUnknown[i], inst->t);
+    }
+    return fmi2OK;
 }
 
 /* ---- co-simulation ------------------------------------------------------- */
