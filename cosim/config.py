@@ -29,7 +29,7 @@ PLANT_KEYS = {"model", "inputs", "q", "dq", "motor_q", "motor_dq", "spring_torqu
               "parameter_names", "fmu_parameters", "fmu_model_name"}
 CONTROLLER_KEYS = {"link_coordinates", "drive_coordinates", "compliant", "stiffness", "damping_ratio", "feedforward", "kuka_axes",
                    "delay_ticks", "lookahead_ticks", "compliant_hold"}
-BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density"}
+BALL_KEYS = {"drag", "mass", "radius", "drag_coefficient", "air_density", "arm_radius"}
 SCENARIO_KEYS = {"description", "seed", "friction", "friction_compensation", "mismatch", "encoder_resolution", "encoder_noise",
                  "velocity_noise", "extra_delay_ticks", "command_loss_rate", "status_loss_rate", "bus_faults",
                  "parameters"}
@@ -101,6 +101,7 @@ SENSOR_BOUNDS = {"encoder_resolution": 0.1,     # rad per count: 63 counts per t
                  "encoder_noise": 0.1,          # rad, standard deviation (the LWR4+'s is about 2e-5)
                  "velocity_noise": 10.0}        # rad/s, standard deviation (the LWR4+'s joints are capped at 1.7-3.1)
 BALL_BOUNDS = {"radius": 1.0,                   # m
+               "arm_radius": 1.0,               # m
                "drag_coefficient": 10.0,        # a sphere's is 0.1-0.5, a flat plate's about 2
                "air_density": 1000.0}           # kg/m^3: water
 

@@ -30,6 +30,44 @@ SIGNS = np.array([1.0, -1.0, 1.0])                             # d q_paper / d q
 OFFSETS = np.array([np.pi / 2, 0.0, 0.0])                      # q_paper at q_kuka = 0 (arm upright)
 
 
+# the LWR4+ standard DH table (lwr4plus-facts.md; a = 0): the chain the mapping is for
+DH_D = (0.3105, 0.0, 0.4, 0.0, 0.39, 0.0, 0.078)                                      # m
+DH_ALPHA = (np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0)  # rad
+
+
+def dh_origins(axes7) -> np.ndarray:
+    """(7, 3): the origins of the DH frames 1..7 in the base frame at the seven axis angles ALL_AXES (standard DH):
+    A2's at 2 (index 1), the elbow A3's at 3, the wrist A5's at 5, the flange at 7."""
+    T = np.eye(4)
+    out = []
+    for th, d, al in zip(axes7, DH_D, DH_ALPHA):
+        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+        T = T @ np.array([[ct, -st * ca, st * sa, 0.0], [st, ct * ca, -ct * sa, 0.0], [0.0, sa, ca, d],
+                          [0.0, 0.0, 0.0, 1.0]])
+        out.append(T[:3, 3].copy())
+    return np.array(out)
+
+
+def mapping_problem(points, q) -> str | None:
+    """None if a plant's joints are where the LWR4+ DH chain puts A3 and A5 at the mapped axis angles, for each
+    row of q (the plan's joint angles) and its joints `points` ((N, n + 1, 2): x, z of joints 1..n and the tool
+    point, cosim/plan.py ChainKinematics.all_points); else what differs. A model of another arm, or of this one in
+    other coordinates, would get a reference in the KUKA axes that drives the real arm elsewhere."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    if q.shape[1] != len(AXES):
+        return f"the plan has {q.shape[1]} joints, the mapping {len(AXES)} ({', '.join(AXES)})"
+    for k in range(q.shape[0]):
+        origins = dh_origins(kuka_axis_angles(q[k]))
+        for j, (axis, frame) in enumerate((("A3", 2), ("A5", 4)), start=1):
+            dh = origins[frame][[0, 2]]
+            off = float(np.hypot(*(np.asarray(points[k][j]) - dh)))
+            if off > 1e-6:
+                return (f"at the plan's joint angles {np.round(q[k], 4).tolist()} rad its joint {j + 1} is at x, z = "
+                        f"{np.round(points[k][j], 4).tolist()} m, the LWR4+ DH chain's {axis} at "
+                        f"{np.round(dh, 4).tolist()} m ({off:.3g} m off)")
+    return None
+
+
 def kuka_from_paper(q) -> np.ndarray:
     """KUKA axis angles (A2, A3, A5) [rad] of the paper's joint angles (q1, q2, q3) [rad]."""
     return SIGNS * (np.asarray(q, dtype=float) - OFFSETS)
@@ -59,9 +97,10 @@ def fri_reference_table(t, q_ref, dq_ref, tau_ref, holding, stiffness, damping_r
     own reference (cosim/pitch_client.py PitchClient: q_ref, dq_ref of the plan or the hold at t_k, tau_ref the
     planned torque `lookahead_ticks` ahead), converted by the mapping above:
     - `q_<axis>` [rad] for the seven axes ALL_AXES (the held ones at HELD_AXES), `dq_<axis>` [rad/s] and
-      `tau_c_<axis>` [N.m] for A2, A3, A5 (tau_c: the torque reference of the paper's eq. of IV.A; the FRI added
-      torque is computed from it and the measured state online: tau_c - G(q_msr) + d dq_ref on a rigid joint,
-      -D(xi) - G(q_msr) + tau_c on the compliant one);
+      `tau_ff_<axis>` [N.m] for A2, A3, A5 (the torque the client feeds forward, tau_c of the paper's IV.A: the
+      planned torque, plus the friction compensation of the run's scenario where it has one; the FRI added torque
+      is computed from it and the measured state online: tau_ff - G(q_msr) + d dq_ref on a rigid joint,
+      -D(xi) - G(q_msr) + tau_ff on the compliant one);
     - `stiffness_<axis>` [N.m/rad] and `damping_<axis>` (the normalised xi) of the joint impedance mode, from the
       run's [controller]; `compliant_<axis>` 1 where the joint is in the paper's pure torque mode;
     - `hold`: 1 from the tick the client holds the pose after the planned braking (a compliant joint's motor is then
@@ -72,7 +111,7 @@ def fri_reference_table(t, q_ref, dq_ref, tau_ref, holding, stiffness, damping_r
     cols.update({f"q_{a}": q[:, i] for i, a in enumerate(ALL_AXES)})
     dq, tau = kuka_rates(dq_ref) + 0.0, kuka_rates(tau_ref) + 0.0      # + 0.0: no -0 of a sign flip
     for j, a in enumerate(AXES):
-        cols[f"dq_{a}"], cols[f"tau_c_{a}"] = dq[:, j], tau[:, j]
+        cols[f"dq_{a}"], cols[f"tau_ff_{a}"] = dq[:, j], tau[:, j]
     for j, a in enumerate(AXES):
         cols[f"stiffness_{a}"] = np.full(len(cols["t"]), float(stiffness[j]))
         cols[f"damping_{a}"] = np.full(len(cols["t"]), float(damping_ratio[j]))

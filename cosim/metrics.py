@@ -82,17 +82,26 @@ def _ee_state_at(session, log, t, t_rel: float):
     return k0, s, np.array([x, z, (1 - s) * ee[k0, 2] + s * ee[k1, 2], (1 - s) * ee[k0, 3] + s * ee[k1, 3]])
 
 
+def run_kinematics(session):
+    """The joints and the tool point of the run's own plant (a scenario's parameters, e.g. a link of another
+    length: CosimSession.run_kinematics), for what is physical (the floor clearance, the ball's clearance from the
+    arm); the plan's (session.kinematics) is the controller's model, for the path variable theta."""
+    return getattr(session, "run_kinematics", None) or session.kinematics
+
+
 def ball_clearance(session, log, t, release) -> dict | None:
     """How the arm and the ball part after the release: at each tick after it, within the simulated time and the
     ball's flight, the distance from the ball's centre (its co-simulated flight, release["flight"]) to the arm's
-    centre lines (each link a segment between its joints, the last one ending at the ball holder). The ball
-    starts at the ball holder; it has left the arm where that distance first reaches its radius ([ball] radius).
-    Returns {radius_m, left_after_s (None: still within a radius when the simulated time or its flight ends),
-    simulated_s, comes_back (the arm within a radius of the ball again after it left: report.checks fails), and
-    where it does, back_at_s, back_link and back_min_m (the first tick of it, the link, the least distance)}; None
-    where no tick after the release was simulated or the ball was released below the floor. The links' own
-    thickness is not modelled: what a
-    distance means for the arm's shell (and a gripper's) is the user's to judge."""
+    centre lines (each link a segment between its joints, the last one ending at the ball holder; the run's own
+    arm, run_kinematics). They touch within the ball's radius plus the links' half-width about their centre lines
+    ([ball] radius + [ball] arm_radius, the contact distance). The ball starts in the holder; it has left the arm
+    where that distance first reaches the contact distance.
+    Returns {radius_m, arm_radius_m, contact_m, left_after_s (None: still within the contact distance when the
+    simulated time or its flight ends), simulated_s (the time after the release the check covers), comes_back (the
+    arm within the contact distance of the ball again after it left: report.checks fails), and where it does,
+    back_at_s (its first tick), back_min_m and back_link (the least distance and the link there, 1 = joint 1 to
+    joint 2, n = joint n to the ball holder)}; None where no tick after the release was simulated or the ball was
+    released below the floor. A gripper's own shape is not modelled: the holder is the last link's end."""
     flight = release["flight"]
     if flight.below_floor or session.time_after_release() <= 0:
         return None
@@ -103,19 +112,21 @@ def ball_clearance(session, log, t, release) -> dict | None:
         return None
     ks = np.arange(k0, k0 + tb.size)
     ball = np.column_stack([np.interp(tb, flight.t, flight.x), np.interp(tb, flight.t, flight.z)])    # (N, 2)
-    pts = session.kinematics.all_points(log.y[ks][:, session.layout["q"]])                          # (N, n+1, 2)
+    pts = run_kinematics(session).all_points(log.y[ks][:, session.layout["q"]])                     # (N, n+1, 2)
     a, b = pts[:, :-1], pts[:, 1:]                                                                  # the links
     ab, ap = b - a, ball[:, None, :] - a
     s = np.clip(np.sum(ap * ab, axis=2) / np.maximum(np.sum(ab * ab, axis=2), 1e-300), 0.0, 1.0)
     dist = np.linalg.norm(ap - s[..., None] * ab, axis=2)                                           # (N, n)
     nearest, link = dist.min(axis=1), dist.argmin(axis=1)
-    radius = float(session.config.ball["radius"])
-    out = {"radius_m": radius, "left_after_s": None, "simulated_s": float(tb[-1]), "comes_back": False,
-           "back_at_s": None, "back_link": None, "back_min_m": None}
-    away = np.nonzero(nearest >= radius)[0]
+    radius, arm = float(session.config.ball["radius"]), float(session.config.ball["arm_radius"])
+    contact = radius + arm
+    out = {"radius_m": radius, "arm_radius_m": arm, "contact_m": contact, "left_after_s": None,
+           "simulated_s": float(tb[-1]), "links": int(dist.shape[1]), "comes_back": False, "back_at_s": None,
+           "back_link": None, "back_min_m": None}
+    away = np.nonzero(nearest >= contact)[0]
     if away.size:
         i0 = int(away[0])
-        back = i0 + np.nonzero(nearest[i0:] < radius)[0]
+        back = i0 + np.nonzero(nearest[i0:] < contact)[0]
         out["left_after_s"] = float(tb[i0])
         if back.size:
             j = int(back[np.argmin(nearest[back])])
@@ -255,7 +266,7 @@ def _run_violations(session, log, states: slice, ticks: slice) -> dict:
         viol["motor_velocity"] = _violations(mdq, -lim.motor_dq_max, lim.motor_dq_max, motor_names)
     if lim.z_min is not None and len(y):
         # the floor clearance the plan holds the moving joints and the ball holder to: drawn before, never checked
-        kin = session.kinematics
+        kin = run_kinematics(session)
         heights = kin.heights(y[:, L["q"]])
         cols = heights.shape[1]
         viol["height"] = _violations(heights, np.full(cols, lim.z_min), np.full(cols, np.inf), kin.height_names())

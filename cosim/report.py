@@ -7,9 +7,18 @@ import math
 # what the "checks" row holds a run to: the landing within 1 % of the planned distance (the planner's own target,
 # issue 3), no limit exceeded at any tick, before the release or after it, and every joint within 1 deg of its
 # reference, and so every motor (the nominal run: 0.005 deg before the release, 0.014 deg after it); after the
-# release, the arm not back within a ball radius of the ball once it left (metrics.ball_clearance)
+# release, the arm not back to the ball once it left (metrics.ball_clearance), and the time after the release
+# simulated to its end (not stopped early by an arm far outside its range)
 DISTANCE_CHECK_REL = 0.01
 TRACKING_CHECK_DEG = 1.0
+
+
+def link_name(clearance: dict) -> str:
+    """The link of metrics.ball_clearance's back_link in words: link k joins joint k to joint k + 1, the last one
+    ends at the ball holder."""
+    k, n = clearance["back_link"], clearance.get("links")
+    return f"link {k}, joint {k} to " + ("the ball holder" if n is not None and k == n else f"joint {k + 1}"
+                                         if n is not None else "the next joint or the ball holder")
 
 
 def violation_spans(m: dict) -> list[tuple[str, dict]]:
@@ -34,7 +43,7 @@ def tracking_spans(m: dict) -> list[tuple[str, dict[str, float]]]:
 
 
 # what each failed check is about (failed_checks' first element)
-CHECK_KINDS = ("landing", "floor", "ball", "limits", "tracking")
+CHECK_KINDS = ("landing", "floor", "stopped", "ball", "limits", "tracking")
 
 
 def failed_checks(m: dict) -> list[tuple[str, str]]:
@@ -45,11 +54,13 @@ def failed_checks(m: dict) -> list[tuple[str, str]]:
                                   f"(more than {100 * DISTANCE_CHECK_REL:g} %)"))
     if m.get("release_below_floor"):
         failed.append(("floor", "the ball holder was below the floor at the release"))
+    if m.get("stopped_early"):     # the arm left its range by far after the release: no pitch to trust
+        failed.append(("stopped", f"the simulation after the release stopped early: {m['stopped_early']}"))
     back = m.get("ball_clearance") or {}
     if back.get("comes_back"):
-        failed.append(("ball", f"the arm comes back within a ball radius of the ball after the release (link "
-                               f"{back['back_link']}, {1e3 * back['back_min_m']:.0f} mm from its centre, "
-                               f"{back['back_at_s']:.3f} s after the release)"))
+        failed.append(("ball", f"the arm comes back to the ball after the release: within "
+                               f"{1e3 * back['contact_m']:g} mm of its centre from {back['back_at_s']:.3f} s after the "
+                               f"release on, {1e3 * back['back_min_m']:.0f} mm at the closest ({link_name(back)})"))
     for span, viol in violation_spans(m):
         over = [f"{v['count']} {k}" for k, v in viol.items() if v["count"]]
         if over:
@@ -74,8 +85,8 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
         ("checks", f"passed: the landing within {100 * DISTANCE_CHECK_REL:g} % of the planned distance, no limit "
                    f"exceeded, every joint and motor within {TRACKING_CHECK_DEG:g} deg of its reference"
                    + (" (after the release too)" if m.get("after_release") else "")
-                   + (", the arm clear of the ball once it left" if (m.get("ball_clearance") or {}).get("left_after_s")
-                      is not None else "") if not failed else
+                   + (", the arm not back to the ball once it left" if (m.get("ball_clearance") or {}).get(
+                       "left_after_s") is not None else "") if not failed else
                    "FAILED: " + "; ".join(failed)),
         ("scenario", f"{m['scenario']} (seed {m['seed']})"),
         ("plant FMU", f"{m['fmu_kind']}, integrator {m['integrator']}" + (f", {m['substeps']} sub-steps" if m.get("substeps") else "")
@@ -106,17 +117,22 @@ def summary_rows(m: dict) -> list[tuple[str, str]]:
     ]
     clearance = m.get("ball_clearance")
     if clearance:       # how the arm and the ball part (metrics.ball_clearance)
-        r = f"one ball radius, {1e3 * clearance['radius_m']:g} mm"
+        r = (f"{1e3 * clearance['contact_m']:g} mm from the links' centre lines: the ball's radius and the arm's "
+             "half-width, [ball] radius + arm_radius")
         if clearance["left_after_s"] is None:
-            text = (f"the ball is still within {r}, of the arm when the time simulated after the release ends "
-                    f"({clearance['simulated_s']:.3f} s)")
+            text = (f"not checked: the ball is still within {r}, of the arm when the time simulated after the "
+                    f"release ends ({clearance['simulated_s']:.3f} s)")
         else:
-            text = f"the ball leaves the arm ({r} from the links' centre lines) {1e3 * clearance['left_after_s']:.0f} ms after the release; "
-            text += (f"the arm comes back within {1e3 * clearance['back_min_m']:.0f} mm of it (link "
-                     f"{clearance['back_link']}, {clearance['back_at_s']:.3f} s after the release)"
+            text = f"the ball leaves the arm ({r}) {1e3 * clearance['left_after_s']:.0f} ms after the release; "
+            text += (f"the arm comes back to it, within {1e3 * clearance['back_min_m']:.0f} mm ({link_name(clearance)}, "
+                     f"from {clearance['back_at_s']:.3f} s after the release)"
                      if clearance["comes_back"] else
-                     f"it does not come back within a radius ({clearance['simulated_s']:.3f} s simulated)")
+                     f"the arm does not come back to it ({clearance['simulated_s']:.3f} s simulated after the release)")
         rows.append(("ball clearance", text))
+    if (m.get("controller") or {}).get("kuka_axes"):     # [controller] kuka_axes: cosim/run.py write_run
+        rows.append(("FRI reference", "fri_reference.csv: the client's reference in the LWR4+ axes "
+                                      f"({', '.join(m['controller']['kuka_axes'])})" if not failed else
+                     "fri_reference.csv not written: the run failed its checks"))
     changed = m.get("plant_changed_by_scenario")
     if changed:     # the scenario's friction, mismatch and parameters: the plant the run had, not the planned one
         rows.append(("plant changed by the scenario", ", ".join(f"{k} {a:g} -> {b:g}" for k, (a, b) in changed.items())))

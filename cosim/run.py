@@ -113,6 +113,7 @@ def transport_spec(cfg: CosimConfig):
 class CosimSession:
     """Plant model + plan + FMU, loaded once; `run()` as often as needed (module docstring)."""
 
+    run_kinematics = None   # the run's plant's joints, set by run() (cosim/metrics.py run_kinematics)
     closed = False      # set by close(), after which run() is refused (the plant side may be another kind than
                         # an FMU's: benchmarks/bench_cosim.py runs its CasADi reference plant)
 
@@ -150,6 +151,16 @@ class CosimSession:
         self._check_controller_joints()
         # the tool point and joints of the plant's outputs (the path variable theta, the figures' arm)
         self.kinematics = ChainKinematics(self.plant, self.plan.parameters)
+        if config.controller.get("kuka_axes"):
+            # fri_reference.csv maps the plan onto the LWR4+ axes: only for a plant whose joints are where its DH
+            # chain puts them (a two-link arm had crashed after the run; another three-link arm got a wrong mapping)
+            from .kuka_joints import mapping_problem
+
+            q = self.plan.q[[0, len(self.plan.q) // 2, -1]]
+            wrong = mapping_problem(self.kinematics.all_points(q), q)
+            if wrong:
+                raise CosimError(f"{config.path}: [controller] kuka_axes maps the joints onto the LWR4+ axes, but "
+                                 f"{self.plant.name} is not that arm: {wrong}; leave kuka_axes out for another arm")
         if self.kinematics.links != list(links):
             raise CosimError(f"{config.path}: [controller] link_coordinates {_toml_list(links)} are not the link "
                              f"angles of {self.plant.name}'s ball holder x, z, {_toml_list(self.kinematics.links)}: "
@@ -785,6 +796,8 @@ class CosimSession:
         h = cfg.step
         n_ticks = self.n_ticks()
         params = self.plant_parameters()
+        # the run's plant's joints (a scenario may change a link): the floor and ball clearances (cosim/metrics.py)
+        self.run_kinematics = ChainKinematics(self.plant, params)
         self.plant_side.reset(self.fmu_parameters(params), self.start_state(params))
         ctrl = cfg.controller
         law = JointImpedanceLaw(self.robot_model, plan.limits.tau_max)
@@ -907,7 +920,7 @@ FAILED_FILES = ("FAILED", "error.txt", "cosim_partial.csv")                     
 
 def write_run(result: RunResult, out_dir: str | Path) -> Path:
     from .figures import figure_flight, figure_joints
-    from .report import write_report
+    from .report import checks, write_report
 
     out_dir = Path(out_dir)
     with atomic_directory(out_dir, RUN_FILES) as tmp:
@@ -917,11 +930,11 @@ def write_run(result: RunResult, out_dir: str | Path) -> Path:
         figure_flight(result, tmp / "fig3_flight.png")
         write_report(result, tmp / "report.md")
         ctrl = result.config.controller
-        if ctrl.get("kuka_axes") and result.commanded:
+        if ctrl.get("kuka_axes") and result.commanded and not checks(result.metrics):
+            # only for a run that passed its checks: the reference a real arm's client would play, validated
             from .kuka_joints import fri_reference_table
 
             c = result.commanded
-            # the client's whole reference, every tick it was made for (a run that stopped early simulated fewer)
             fri_reference_table(np.arange(len(c["q"])) * result.config.step, c["q"], c["dq"], c["tau"], c["holding"], ctrl["stiffness"],
                                 ctrl["damping_ratio"], ctrl["compliant"]).to_csv(
                 tmp / "fri_reference.csv", index=False, float_format="%.10g")

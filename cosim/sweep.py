@@ -171,7 +171,8 @@ def sweep_markdown(table: pd.DataFrame, cfg: CosimConfig, plan_dir, fmu_path, ru
              "from the model in one parameter (factor x its value in the base scenario) or in its command delay "
              "(ticks the controller does not know of). The checks are a run's (report.md): the landing within "
              f"{tol} of the planned distance, no limit exceeded before or after the release, every joint and motor "
-             f"within {deg} of its reference, and the arm not back within a ball radius of the ball once it left.", "",
+             f"within {deg} of its reference, the arm not back to the ball once it left, and the time after the release "
+             "simulated to its end.", "",
              f"**{int(ran['passed'].sum())} of {len(table)} cases pass the checks**"
              + (f"; {len(table) - len(ran)} failed to run" if len(ran) < len(table) else "") + ".", ""]
     if len(ran):
@@ -191,7 +192,9 @@ def sweep_markdown(table: pd.DataFrame, cfg: CosimConfig, plan_dir, fmu_path, ru
     lines += ["", "Samples over a limit and the peak use of it (100 % at the limit) count the run up to the release "
               "and after it; the tracking error is the largest of any joint or motor from its reference. A failed "
               f"check is about the landing (more than {tol} off), the floor (the ball holder below it at the "
-              "release), the ball (the arm back within a radius of it after it left), limits, or tracking (beyond "
+              "release), stopped (the simulation after the release ended early), the ball (the arm back to it after it "
+              "left), "
+              "limits, or tracking (beyond "
               f"{deg}). Data: `sweep.csv` (every column of every case; `checks` in full, `stopped_early` why the "
               "time after the release ended early).", ""]
     return "\n".join(lines)

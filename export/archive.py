@@ -39,6 +39,8 @@ def normalise_permissions(fmu_path: Path) -> None:
                 kind = stat.S_IFDIR if info.filename.endswith("/") else stat.S_IFREG
                 out.external_attr = ((kind | _mode(info.filename)) << 16) | (0x10 if kind == stat.S_IFDIR else 0)
                 dst.writestr(out, src.read(info.filename))
+        # the archive file keeps its own mode (mkstemp's 0600 had made the FMU unreadable to other users)
+        os.chmod(tmp, stat.S_IMODE(fmu_path.stat().st_mode))
         os.replace(tmp, fmu_path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -148,6 +148,16 @@ static void fmu_log_error(casadi_fmi_memory* m, const char* fmt, ...) {
   va_end(ap);
   m->log_message(m->log_env, fmi3Error, "logStatusError", buf);
 }
+/* a message of another status than fmi3Error (fmi3Discard: a value outside the model's domain) */
+static void fmu_log(casadi_fmi_memory* m, fmi3Status status, const char* fmt, ...) {
+  char buf[512];
+  va_list ap;
+  if (!m || !m->log_message) return;
+  va_start(ap, fmt);
+  vsnprintf(buf, sizeof buf, fmt, ap);
+  va_end(ap);
+  m->log_message(m->log_env, status, status == fmi3Discard ? "logStatusDiscard" : "logStatusError", buf);
+}
 /* a value fmi3SetFloat64 may store: finite (NaN passes every comparison, so the range check alone
    lets it through) and within the variable's declared min/max */
 static int fmu_settable(casadi_fmi_memory* m, fmi3ValueReference vr, double value) {
@@ -254,7 +264,21 @@ FMI3_Export fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Bo
 }
 FMI3_Export fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)instance;
+  fmi3Float64 xdot[N_X];
+  size_t i;
+  fmi3Status status;
   if (!fmu_allowed(m, FMU_INITIALIZATION, "fmi3ExitInitializationMode")) return fmi3Error;
+  /* a parameter within its declared range can make the model singular (a motor inertia of 0): refused here, where
+     the importer can still change it, as the FMI 2.0 FMU does (the instance stays in Initialization Mode) */
+  status = casadi_fmi3GetContinuousStateDerivatives(instance, xdot, N_X);
+  for (i = 0; status == fmi3OK && i < N_X; ++i)
+    if (!isfinite(xdot[i])) {
+      fmu_log_error(m, "fmi3ExitInitializationMode: the derivative of '%s' is %g at the start: the model is "
+                    "singular there (a parameter at the end of its declared range, e.g. an inertia or mass of 0)",
+                    var_name[x_vr[i]], xdot[i]);
+      return fmi3Error;
+    }
+  if (status != fmi3OK) return status;
   m->mode = FMU_EVENT;
   return casadi_fmi3ExitInitializationMode(instance);
 }
@@ -333,7 +357,18 @@ FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueRefe
   }
   if (!fmu_declared(m, "fmi3GetFloat64", valueReferences, nValueReferences, &n)) return fmi3Error;
   if (!fmu_count(m, "fmi3GetFloat64", "nValues", nValues, n) || (n > 0 && !values)) return fmi3Error;
-  return casadi_fmi3GetFloat64(instance, valueReferences, nValueReferences, values, nValues);
+  status = casadi_fmi3GetFloat64(instance, valueReferences, nValueReferences, values, nValues);
+  /* a calculated value (derivative, output) that is not finite after the initialisation: fmi3Discard, as in the
+     derivatives' getter (in Initialization Mode fmi3ExitInitializationMode refuses a singular model itself) */
+  for (i = 0, n = 0; status == fmi3OK && (m->mode & (FMU_EVENT | FMU_CONTINUOUS_TIME)) && i < nValueReferences;
+       n += var_offset[valueReferences[i] + 1] -
+       var_offset[valueReferences[i]], ++i)
+    if (var_kind[valueReferences[i]] == FMU_CALCULATED && !isfinite(values[n])) {
+      fmu_log(m, fmi3Discard, "fmi3GetFloat64: '%s' is not finite at these states and parameters: outside the "
+              "model's domain", var_name[valueReferences[i]]);
+      return fmi3Discard;
+    }
+  return status;
 }
 /* CasADi's state vector functions copy N_X values whatever length the importer passes */
 FMI3_Export fmi3Status fmi3SetContinuousStates(fmi3Instance instance, const fmi3Float64 continuousStates[],
@@ -362,14 +397,14 @@ FMI3_Export fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, 
   if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetContinuousStateDerivatives")) return fmi3Error;
   if (!fmu_count(m, "fmi3GetContinuousStateDerivatives", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
   status = casadi_fmi3GetContinuousStateDerivatives(instance, derivatives, N_X);
-  /* a parameter within its declared range can make the model singular (a motor inertia of 0): its NaN had been
-     returned with fmi3OK, to surface later as the importer's integrator failing */
+  /* states far outside their range (an integrator's trial step) can make a derivative non-finite: its NaN had been
+     returned with fmi3OK. fmi3Discard, as FMI 3.0 has it for a function outside its domain: the integrator may
+     retry with a smaller step (a singular parameter is refused at fmi3ExitInitializationMode) */
   for (i = 0; status == fmi3OK && i < N_X; ++i)
     if (!isfinite(derivatives[i])) {
-      fmu_log_error(m, "fmi3GetContinuousStateDerivatives: the derivative of '%s' is %g: the model is singular there "
-                    "(a parameter at the end of its declared range, e.g. an inertia or mass of 0, or states far "
-                    "outside their range)", var_name[x_vr[i]], derivatives[i]);
-      return fmi3Error;
+      fmu_log(m, fmi3Discard, "fmi3GetContinuousStateDerivatives: the derivative of '%s' is %g at these states: "
+              "outside the model's domain (a smaller step may recover)", var_name[x_vr[i]], derivatives[i]);
+      return fmi3Discard;
     }
   return status;
 }

@@ -117,20 +117,41 @@ def test_nominal_outputs_written(nominal_cs):
     assert "fig4_joints.png" in report and "| velocity | 0 | 0 rad/s | 0 % | - |" in report
     assert all("worst_excess_of_limit" in v for v in m["limit_violations"].values())
     assert "## How close each joint came to its limits" in report
-    # the planned braking moves the arm away from the ball: it leaves the holder's radius within 0.2 s (83 ms on
-    # the default plan, 2026-12-18) and the arm does not come back to it
+    # the planned braking moves the arm away from the ball: it is the contact distance (the ball's radius and the
+    # arm's half-width, 98.5 mm) from the links after 136 ms on the default plan (2026-12-18), and the arm does not
+    # come back to it
     c = m["ball_clearance"]
-    assert 0.0 < c["left_after_s"] < 0.2 and c["comes_back"] is False and c["radius_m"] == 0.0335
-    assert "ms after the release; it does not come back within a radius" in report
+    assert 0.10 < c["left_after_s"] < 0.17 and c["comes_back"] is False and c["contact_m"] == pytest.approx(0.0985)
+    assert "ms after the release; the arm does not come back to it" in report
     # an arm that came back to the ball fails the run's checks, naming the link and the time
     from cosim.report import checks, summary_rows
 
     came_back = {**m, "ball_clearance": {**c, "comes_back": True, "back_at_s": 0.25, "back_link": 3,
                                          "back_min_m": 0.012}}
     assert checks(m) == [] and checks(came_back) == [
-        "the arm comes back within a ball radius of the ball after the release (link 3, 12 mm from its centre, "
-        "0.250 s after the release)"]
+        "the arm comes back to the ball after the release: within 98.5 mm of its centre from 0.250 s after the "
+        "release on, 12 mm at the closest (link 3, joint 3 to the ball holder)"]
     assert dict(summary_rows(came_back))["checks"].startswith("FAILED: the arm comes back")
+
+
+def test_the_ball_clearance_is_of_the_runs_own_arm(plan_dir, fmu_paths, tmp_path):
+    """A scenario whose last link is 30 mm longer: the ball starts at the run's own holder, so it leaves the arm
+    about when the nominal's does; measured against the plan's links (the controller's model) it had left after
+    28 ms instead of 78 ms, with the ball's radius alone as the contact distance (cosim/metrics.py
+    run_kinematics)."""
+    cfg_path = tmp_path / "long.toml"
+    cfg_path.write_text(CONFIG.read_text() + '\n[scenarios.long]\ndescription = "last link 30 mm longer"\n'
+                                             'parameters = { "l[3]" = 0.208 }\n')
+    left = {}
+    for scenario in ("nominal", "long"):
+        cfg = load_config(cfg_path, scenario=scenario)
+        cfg.progress, cfg.ball["arm_radius"] = False, 0.0     # the ball's radius alone: a change of 30 mm shows
+        s = CosimSession(cfg, plan_dir, fmu_paths["cs"])
+        try:
+            left[scenario] = s.run().metrics["ball_clearance"]["left_after_s"]
+        finally:
+            s.close()
+    assert left["long"] == pytest.approx(left["nominal"], rel=0.25), left
 
 
 def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(nominal_cs):
@@ -155,7 +176,7 @@ def test_nominal_braking_after_the_release_holds_every_limit_and_ends_at_rest(no
     assert "The plan's braking segment (braking.csv), played by the client, is planned to bring the arm to rest" in \
         report and "the compliant joint by its motor, where it is then" in report
     assert "| checks | passed: the landing within 1 % of the planned distance, no limit exceeded, every joint and motor " \
-        "within 1 deg of its reference (after the release too), the arm clear of the ball once it left |" in report
+        "within 1 deg of its reference (after the release too), the arm not back to the ball once it left |" in report
 
 
 def test_after_the_braking_the_compliant_joint_is_held_by_its_motor(plan_dir, fmu_paths):

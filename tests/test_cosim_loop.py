@@ -422,7 +422,7 @@ def test_fig4_draws_each_motor_against_its_reference(cs_runs, monkeypatch):
         plt.close(fig)
 
 
-def _clearance_case(arm_at, ball_xz, radius=0.03, h=1e-3, n_ticks=200, release_tick=10):
+def _clearance_case(arm_at, ball_xz, radius=0.03, h=1e-3, n_ticks=200, release_tick=10, arm_radius=0.0):
     """metrics.ball_clearance on a made-up run: `arm_at(tb)` gives the arm's points (n + 1, 2) at the time tb after
     the release, `ball_xz(tb)` the ball's centre; the log's one column is the tick, which the stand-in kinematics
     maps back to the arm's points there."""
@@ -437,7 +437,8 @@ def _clearance_case(arm_at, ball_xz, radius=0.03, h=1e-3, n_ticks=200, release_t
     xz = np.array([ball_xz(x) for x in tf])
     flight = Flight(float(xz[-1, 0]), tf, xz[:, 0], xz[:, 1])
     kin = SimpleNamespace(all_points=lambda q: np.array([arm_at(t[int(k)] - t_rel) for k in q[:, 0]]))
-    session = SimpleNamespace(kinematics=kin, layout={"q": slice(0, 1)}, config=SimpleNamespace(ball={"radius": radius}),
+    session = SimpleNamespace(kinematics=kin, layout={"q": slice(0, 1)},
+                              config=SimpleNamespace(ball={"radius": radius, "arm_radius": arm_radius}),
                               time_after_release=lambda: 1.0)
     log = SimpleNamespace(y=np.arange(n_ticks + 1, dtype=float)[:, None], ticks=n_ticks)
     return ball_clearance(session, log, t, {"flight": flight, "tick": release_tick, "time": t_rel})
@@ -455,7 +456,11 @@ def test_the_ball_clearance_is_the_distance_from_the_ball_to_the_links():
     # the holder stops at (1, 1), the ball flies off along +x at 1 m/s: a radius (0.03 m) away after 30 ms
     c = _clearance_case(lambda tb: arm([1.0, 1.0]), lambda tb: np.array([1.0 + tb, 1.0]))
     assert c["left_after_s"] == pytest.approx(0.030, abs=1.01e-3) and c["left_after_s"] >= 0.030 - 1e-12
-    assert not c["comes_back"] and c["back_at_s"] is None and c["radius_m"] == 0.03
+    assert not c["comes_back"] and c["back_at_s"] is None and c["radius_m"] == 0.03 and c["links"] == 2
+    assert c["simulated_s"] == pytest.approx(0.2 - 10.4e-3, abs=1e-12)     # the last tick after the release
+    # with the arm's half-width the contact distance is the sum: 0.05 m, left after 50 ms
+    c = _clearance_case(lambda tb: arm([1.0, 1.0]), lambda tb: np.array([1.0 + tb, 1.0]), arm_radius=0.02)
+    assert c["contact_m"] == pytest.approx(0.05) and c["left_after_s"] == pytest.approx(0.050, abs=1.01e-3)
     # the ball rises past the link's middle: its distance is to the segment, not to the joints (0.5 m away)
     c = _clearance_case(lambda tb: arm([1.0, 1.0]), lambda tb: np.array([0.5, 1.0 + tb]))
     assert c["left_after_s"] == pytest.approx(0.030, abs=1.01e-3)
@@ -481,6 +486,33 @@ def test_the_ball_clearance_is_the_distance_from_the_ball_to_the_links():
     # never a radius away in the simulated time: no leaving claimed, nothing to come back from
     c = _clearance_case(lambda tb: arm([1.0 + tb, 1.0]), lambda tb: np.array([1.0 + tb, 1.0]))
     assert c["left_after_s"] is None and not c["comes_back"]
+
+
+def test_the_clearances_are_of_the_runs_own_arm(synplan, fmu_paths, tmp_path):
+    """A scenario may change a link (here the last one 30 mm longer): the floor and ball clearances are the run's
+    plant's (CosimSession.run_kinematics, whose tool point is the FMU's ball holder), the path variable the
+    controller's model's, the plan's (session.kinematics). The plan's kinematics had put the ball 30 mm from the
+    holder at the release, and the ball left the arm 50 ms early."""
+    text = CONFIG.read_text()
+    cfg_path = tmp_path / "long.toml"
+    cfg_path.write_text(text + '\n[scenarios.long]\ndescription = "last link 30 mm longer"\n'
+                               'parameters = { "l[3]" = 0.208 }\n')
+    cfg = load_config(cfg_path, scenario="long")
+    cfg.progress, cfg.extra_time = False, 0.2
+    s = CosimSession(cfg, synplan, fmu_paths["cs"])
+    try:
+        r = s.run()
+    finally:
+        s.close()
+    y, L = r.log.y, r.layout
+    held = y[:: 50, L["q"]]
+    np.testing.assert_allclose(s.run_kinematics.tool(held), y[:: 50, L["ee"]][:, :2], atol=1e-9)
+    assert np.max(np.abs(s.kinematics.tool(held) - y[:: 50, L["ee"]][:, :2])) > 0.02
+    np.testing.assert_allclose(s.run_kinematics.heights(held)[:, -1], y[:: 50, L["ee"]][:, 1], atol=1e-9)
+    # the ball starts at the run's holder: a radius away within the ticks its speed needs, not at once
+    c = r.metrics["ball_clearance"]
+    speed = math.hypot(*r.release["state"][2:])
+    assert c["left_after_s"] >= 0.8 * c["radius_m"] / speed
 
 
 def test_the_measured_torque_rate_is_over_the_ticks_between_the_measurements():

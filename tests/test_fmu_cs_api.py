@@ -189,23 +189,57 @@ def test_a_step_of_more_internal_steps_than_a_long_counts_is_refused(fmu_paths, 
         assert fmu.getRealStatus(2) == 0.0
 
 
-# fmpy's CVode callback raises inside ctypes for the ME FMU's error, which Python reports as unraisable
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("kind", ["cs", "cs-me", "me"])
-def test_a_parameter_that_makes_the_model_singular_is_refused_at_the_first_evaluation(fmu_paths, kind, capsys):
+def test_a_parameter_that_makes_the_model_singular_is_refused_at_initialisation(fmu_paths, kind, capsys):
     """wrist.J = 0 is within its declared range (min = 0) but divides the motor's equation: the derivatives are
-    NaN. The FMUs had returned them with OK, and the error surfaced later as a diverged integrator; now the first
-    evaluation refuses with fmiError, naming the derivative."""
+    NaN. The FMUs had returned them with OK, and the error surfaced later as a diverged integrator; now
+    fmiExitInitializationMode refuses with fmiError, naming the derivative, where the importer can still change
+    the parameter."""
     fmi_type = "ModelExchange" if kind != "cs" else "CoSimulation"
     path = fmu_paths["me" if kind == "me" else "cs"]
-    # fmpy's CVode (FMI 3.0 ME) turns the FMU's error into its own: "the right-hand side routine failed"
-    with pytest.raises(FMICallException if kind != "me" else RuntimeError) as err:
+    with pytest.raises(FMICallException) as err:
         simulate_fmu(str(path), fmi_type=fmi_type, start_values={"wrist.J": 0.0}, stop_time=0.01)
     out = capsys.readouterr().out
-    assert "fmi2ExitInitializationMode" in str(err.value) if kind != "me" else "right-hand side" in str(err.value)
+    assert err.value.status == 3 and "ExitInitializationMode" in str(err.value)
     fn = "fmi2ExitInitializationMode: 'der(wrist.ddelta)' is" if kind != "me" else \
-        "fmi3GetContinuousStateDerivatives: the derivative of 'wrist.ddelta' is"
+        "fmi3ExitInitializationMode: the derivative of 'wrist.ddelta' is"
     assert fn in out and "the model is singular there" in out, out
+
+
+def test_states_outside_the_models_domain_are_a_discard_in_model_exchange(fmu_paths, plant, capsys):
+    """An integrator's trial step can put the states where the equations are not finite (here a velocity of
+    1e160 rad/s): in Model Exchange that is fmiDiscard (FMI 2.0 section 2.1.3, FMI 3.0 likewise: the integrator
+    may retry with a smaller step), not fmiError, and the instance evaluates again at good states."""
+    from test_fmu_fmi2_me import fmi2_model
+
+    good = np.array([v.start for v in plant.states]) + 0.1
+    bad = good.copy()
+    bad[plant.state_names.index("dq[1]")] = 1e160
+    with fmi2_model(fmu_paths["cs"], START) as (fmu, vr):
+        with pytest.raises(FMICallException) as err:
+            me_derivatives(fmu, bad)
+        assert err.value.status == 2 and "outside the model's domain" in capsys.readouterr().out
+        assert np.all(np.isfinite(me_derivatives(fmu, good)))
+    with me_instance(fmu_paths["me"], START) as (fmu, vr):
+        with pytest.raises(FMICallException) as err:
+            me_derivatives(fmu, bad)
+        assert err.value.status == 2 and "outside the model's domain" in capsys.readouterr().out
+        assert np.all(np.isfinite(me_derivatives(fmu, good)))
+
+
+def test_a_step_that_diverges_at_a_later_internal_step_leaves_the_states_of_its_start(fmu_paths, plant, capsys):
+    """With a far too large internal step RK4 blows up within one communication step (at its fourth internal
+    step here): the states go back to where that step began, not to where the failing internal step began, and the
+    instance is in its error state (a further step is refused)."""
+    with cs_instance(fmu_paths["cs"], {**START, "rk4.h": 0.05}) as (fmu, vr):
+        start = states(fmu, vr, plant)
+        with pytest.raises(FMICallException):
+            fmu.doStep(0.0, 0.2)
+        assert "is not finite after an internal step from t=0.15" in capsys.readouterr().out
+        assert np.array_equal(states(fmu, vr, plant), start) and fmu.getRealStatus(2) == 0.0
+        with pytest.raises(FMICallException):
+            fmu.doStep(0.0, 0.2)
+        assert "only allowed after fmi2ExitInitializationMode" in capsys.readouterr().out
 
 
 def test_me_unknown_value_reference_is_refused(fmu_paths, plant):

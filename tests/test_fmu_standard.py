@@ -48,11 +48,16 @@ def test_the_archive_unpacks_readable_and_not_world_writable(fmu_paths, kind, tm
     """An importer that keeps the archive's modes (unzip, shutil.unpack_archive) had unpacked the ME FMU's files
     0666, its shared library included, and the CS FMU's modelDescription.xml 0600 (export/archive.py); the check
     names such an entry."""
+    import os
     import shutil
     import stat
 
     from export.archive import permission_problems
 
+    # the file itself as an export writes any file (umask), not mkstemp's 0600 of the rewrite
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(fmu_paths[kind].stat().st_mode) == 0o666 & ~umask
     with zipfile.ZipFile(fmu_paths[kind]) as zf:
         modes = {i.filename: stat.S_IMODE(i.external_attr >> 16) for i in zf.infolist()}
         assert permission_problems(zf) == []

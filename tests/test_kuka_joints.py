@@ -17,20 +17,14 @@ from cosim.kuka_joints import kuka_axis_angles, kuka_from_paper, kuka_rates, pap
 from model import load_plant
 from test_cosim_support import ROOT
 
-DH_D = [0.3105, 0.0, 0.4, 0.0, 0.39, 0.0, 0.078]                                   # m (facts file)
-DH_ALPHA = [np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0]  # rad (facts file)
-
-
 def dh_origins(axes7):
-    """Origins of DH frames 1..7 in the base frame (standard DH, a = 0)."""
-    T = np.eye(4)
-    out = []
-    for th, d, al in zip(axes7, DH_D, DH_ALPHA):
-        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
-        T = T @ np.array([[ct, -st * ca, st * sa, 0.0], [st, ct * ca, -ct * sa, 0.0], [0.0, sa, ca, d],
-                          [0.0, 0.0, 0.0, 1.0]])
-        out.append(T[:3, 3].copy())
-    return out
+    """Origins of DH frames 1..7 in the base frame (standard DH, a = 0): cosim/kuka_joints.py's, whose table is
+    checked here against the facts file's."""
+    from cosim.kuka_joints import DH_ALPHA, DH_D, dh_origins as origins
+
+    assert DH_D == (0.3105, 0.0, 0.4, 0.0, 0.39, 0.0, 0.078)                                    # m (facts file)
+    assert DH_ALPHA == (np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, 0.0)  # rad (facts file)
+    return list(origins(axes7))
 
 
 @pytest.fixture(scope="module")
@@ -80,34 +74,43 @@ def test_a3_turns_the_other_way_and_the_limits_map_onto_the_kuka_table():
 
 
 def test_a_run_writes_the_clients_reference_in_the_kuka_axes(tmp_path, fmu_paths):
-    """fri_reference.csv ([controller] kuka_axes): the FRI client's own reference of every tick (PitchClient
-    q_ref, dq_ref, tau_ref, the hold), in the seven LWR4+ axes and their senses: mapped back it is the client's to
-    the CSV's 10 digits, the DH chain at its angles puts the flange where the plant does, and the gains are the
-    config's."""
+    """fri_reference.csv ([controller] kuka_axes), for a run that passed its checks: the FRI client's reference of
+    every tick in the seven LWR4+ axes and their senses: mapped back it is the plan at the tick (the torque
+    `lookahead_ticks` ahead, as the client feeds it forward) to the CSV's 10 digits, the DH chain at its angles
+    puts the flange where the plant does, and the gains are the config's, axis by axis. A run that failed its
+    checks writes none, and its report says so."""
     import pandas as pd
 
     from cosim.config import load_config
+    from cosim.report import summary_rows
     from cosim.run import CosimSession, write_run
     from test_cosim_support import synthetic_plan_dir
 
     cfg = load_config(ROOT / "cosim" / "configs" / "default.toml")
-    cfg.progress = False
+    cfg.progress, cfg.extra_time = False, 0.0      # the synthetic plan has no braking: to the release only
+    cfg.controller["damping_ratio"] = [0.5, 0.6, 0.7]
     s = CosimSession(cfg, synthetic_plan_dir(), fmu_paths["cs"])
     try:
         result = s.run()
     finally:
         s.close()
     write_run(result, tmp_path / "run")
+    assert dict(summary_rows(result.metrics))["FRI reference"].startswith("fri_reference.csv: the client's")
     df = pd.read_csv(tmp_path / "run" / "fri_reference.csv")
-    c = result.commanded
-    assert len(df) == len(c["q"]) == s.n_ticks() and np.allclose(np.diff(df["t"]), 1e-3, atol=1e-12)
+    plan, h = result.plan, cfg.step
+    assert len(df) == s.n_ticks() and np.allclose(df["t"].to_numpy(), np.arange(len(df)) * h, rtol=0, atol=1e-12)
+    t = df["t"].to_numpy()
+    q_plan = np.column_stack([np.interp(t, plan.t, plan.q[:, i]) for i in range(3)])
+    dq_plan = np.column_stack([np.interp(t, plan.t, plan.dq[:, i]) for i in range(3)])
+    tau_plan = np.column_stack([np.interp(t + cfg.controller["lookahead_ticks"] * h, plan.t, plan.tau[:, i])
+                                for i in range(3)])
     q_paper = paper_from_kuka(df[["q_A2", "q_A3", "q_A5"]].to_numpy())
-    np.testing.assert_allclose(q_paper, c["q"], rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(df[["dq_A2", "dq_A3", "dq_A5"]].to_numpy() * [1, -1, 1], c["dq"], rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(df[["tau_c_A2", "tau_c_A3", "tau_c_A5"]].to_numpy() * [1, -1, 1], c["tau"], rtol=1e-9,
-                               atol=1e-12)
+    np.testing.assert_allclose(q_paper, q_plan, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(df[["dq_A2", "dq_A3", "dq_A5"]].to_numpy() * [1, -1, 1], dq_plan, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(df[["tau_ff_A2", "tau_ff_A3", "tau_ff_A5"]].to_numpy() * [1, -1, 1], tau_plan,
+                               rtol=1e-9, atol=1e-12)
     assert (df[["q_A1", "q_E1", "q_A4", "q_A6"]].to_numpy() == 0).all()
-    assert df["hold"].tolist() == c["holding"].astype(int).tolist()
+    assert df["hold"].tolist() == result.commanded["holding"].astype(int).tolist()
     ctrl = cfg.controller
     for j, a in enumerate(("A2", "A3", "A5")):
         assert set(df[f"stiffness_{a}"]) == {ctrl["stiffness"][j]} and set(df[f"damping_{a}"]) == {ctrl["damping_ratio"][j]}
@@ -115,8 +118,42 @@ def test_a_run_writes_the_clients_reference_in_the_kuka_axes(tmp_path, fmu_paths
     plant = s.plant
     for k in (0, len(df) // 2, len(df) - 1):
         flange = dh_origins(df.loc[k, ["q_A1", "q_A2", "q_E1", "q_A3", "q_A4", "q_A5", "q_A6"]].to_numpy(float))[6]
-        x, z = _tool(plant, c["q"][k], 0.39, 0.078)
+        x, z = _tool(plant, q_plan[k], 0.39, 0.078)
         assert flange[0] == pytest.approx(x, abs=1e-8) and flange[2] == pytest.approx(z, abs=1e-8)
+    # the same run failing its checks (the synthetic plan's stop after its release exceeds the limits): no file
+    cfg.extra_time = "braking"
+    s = CosimSession(cfg, synthetic_plan_dir(), fmu_paths["cs"])
+    try:
+        failed = s.run()
+    finally:
+        s.close()
+    write_run(failed, tmp_path / "failed")
+    assert not (tmp_path / "failed" / "fri_reference.csv").exists()
+    assert "fri_reference.csv not written: the run failed its checks" in (tmp_path / "failed" / "report.md").read_text()
+
+
+def test_an_arm_the_mapping_is_not_for_is_refused_before_the_run(tmp_path, fmu_paths):
+    """kuka_axes on a plant whose joints are not where the LWR4+ DH chain puts A3 and A5 (here the LWR4+ model with
+    a forearm of another length, through the plan's parameters): refused naming the joint, before the run (a
+    two-link arm had crashed after it, exit 1)."""
+    import json
+    import shutil
+
+    from cosim.config import load_config
+    from cosim.run import CosimError, CosimSession
+    from test_cosim_support import synthetic_plan_dir
+
+    cfg = load_config(ROOT / "cosim" / "configs" / "default.toml")
+    cfg.progress = False
+    plan = tmp_path / "plan"
+    shutil.copytree(synthetic_plan_dir(), plan)
+    doc = json.loads((plan / "plan.json").read_text())
+    doc["parameters"]["l[2]"] = 0.45
+    (plan / "plan.json").write_text(json.dumps(doc))
+    with pytest.raises(CosimError, match=r"\[controller\] kuka_axes maps the joints onto the LWR4\+ axes, but "
+                                         r"LWRPitch\.LWR4PlusPitch is not that arm: .* its joint 3 is at .* the LWR4\+ "
+                                         r"DH chain's A5 at"):
+        CosimSession(cfg, plan, fmu_paths["cs"]).close()
 
 
 @pytest.mark.parametrize("axes", ['["A2", "A4", "A5"]', '["A2", "A3"]', '"A2"'])

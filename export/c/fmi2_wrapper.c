@@ -140,9 +140,21 @@ static int eval_outputs(Instance *c) {
     return 0;
 }
 
-/* the message of an eval_outputs failure `why` (1 or 2) at time t, in `fn` */
+static int initialised(const Instance *c);
+
+/* the message of an eval_outputs failure `why` (1 or 2) at time t, in `fn`. A value that is not finite at the
+   start (fmi2ExitInitializationMode) is a singular model, fmi2Error; later, in Model Exchange, states an
+   integrator's trial step put outside the model's domain: fmi2Discard, so that it may retry with a smaller step
+   (FMI 2.0 section 2.1.3) */
 static fmi2Status eval_failed(Instance *c, int why, const char *fn) {
+    char buf[512];
     if (why == 1) return fail(c, "%s: model evaluation failed at t=%g", fn, c->t);
+    if (c->type == fmi2ModelExchange && initialised(c)) {
+        snprintf(buf, sizeof buf, "%s: '%s' is %g at t=%g, at these states: outside the model's domain (a smaller step "
+                 "may recover)", fn, fmu_var_name[c->bad_vr], c->v[c->bad_vr], c->t);
+        log_msg(c, fmi2Discard, "logStatusDiscard", "%s", buf);
+        return fmi2Discard;
+    }
     return fail(c, "%s: '%s' is %g at t=%g: the model is singular there (a parameter at the end of its declared range, "
                 "e.g. an inertia or mass of 0, or states far outside their range)", fn, fmu_var_name[c->bad_vr],
                 c->v[c->bad_vr], c->t);
