@@ -139,24 +139,24 @@ _OFFSETS = ("const size_t var_offset[N_VAR + 1]", 1, None)  # the tables go befo
 
 _HELPERS = r"""} casadi_fmi_memory;
 /* export/fmi3_me.py: errors are logged through the importer's logger, naming the variable */
-static void fmu_log_error(casadi_fmi_memory* m, const char* fmt, ...) {
+static void fmu_vlog(casadi_fmi_memory* m, fmi3Status status, const char* fmt, va_list ap) {
   char buf[512];
-  va_list ap;
   if (!m || !m->log_message) return;
-  va_start(ap, fmt);
   vsnprintf(buf, sizeof buf, fmt, ap);
+  m->log_message(m->log_env, status, status == fmi3Discard ? "logStatusDiscard" : "logStatusError", buf);
+}
+static void fmu_log_error(casadi_fmi_memory* m, const char* fmt, ...) {
+  va_list ap;
+  va_start(ap, fmt);
+  fmu_vlog(m, fmi3Error, fmt, ap);
   va_end(ap);
-  m->log_message(m->log_env, fmi3Error, "logStatusError", buf);
 }
 /* a message of another status than fmi3Error (fmi3Discard: a value outside the model's domain) */
 static void fmu_log(casadi_fmi_memory* m, fmi3Status status, const char* fmt, ...) {
-  char buf[512];
   va_list ap;
-  if (!m || !m->log_message) return;
   va_start(ap, fmt);
-  vsnprintf(buf, sizeof buf, fmt, ap);
+  fmu_vlog(m, status, fmt, ap);
   va_end(ap);
-  m->log_message(m->log_env, status, status == fmi3Discard ? "logStatusDiscard" : "logStatusError", buf);
 }
 /* a value fmi3SetFloat64 may store: finite (NaN passes every comparison, so the range check alone
    lets it through) and within the variable's declared min/max */

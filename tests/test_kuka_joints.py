@@ -73,6 +73,17 @@ def test_a3_turns_the_other_way_and_the_limits_map_onto_the_kuka_table():
     assert kuka_rates(tau)[1] == -12.0 * -1
 
 
+def _session_run(cfg, plan, fmu):
+    """(the session, closed, and its run's result)."""
+    from cosim.run import CosimSession
+
+    s = CosimSession(cfg, plan, fmu)
+    try:
+        return s, s.run()
+    finally:
+        s.close()
+
+
 def test_a_run_writes_the_clients_reference_in_the_kuka_axes(tmp_path, fmu_paths):
     """fri_reference.csv ([controller] kuka_axes), for a run that passed its checks: the FRI client's reference of
     every tick in the seven LWR4+ axes and their senses: mapped back it is the plan at the tick (the torque
@@ -83,17 +94,13 @@ def test_a_run_writes_the_clients_reference_in_the_kuka_axes(tmp_path, fmu_paths
 
     from cosim.config import load_config
     from cosim.report import summary_rows
-    from cosim.run import CosimSession, write_run
+    from cosim.run import write_run
     from test_cosim_support import synthetic_plan_dir
 
     cfg = load_config(ROOT / "cosim" / "configs" / "default.toml")
     cfg.progress, cfg.extra_time = False, 0.0      # the synthetic plan has no braking: to the release only
     cfg.controller["damping_ratio"] = [0.5, 0.6, 0.7]
-    s = CosimSession(cfg, synthetic_plan_dir(), fmu_paths["cs"])
-    try:
-        result = s.run()
-    finally:
-        s.close()
+    s, result = _session_run(cfg, synthetic_plan_dir(), fmu_paths["cs"])
     write_run(result, tmp_path / "run")
     assert dict(summary_rows(result.metrics))["FRI reference"].startswith("fri_reference.csv: the client's")
     df = pd.read_csv(tmp_path / "run" / "fri_reference.csv")
@@ -122,11 +129,7 @@ def test_a_run_writes_the_clients_reference_in_the_kuka_axes(tmp_path, fmu_paths
         assert flange[0] == pytest.approx(x, abs=1e-8) and flange[2] == pytest.approx(z, abs=1e-8)
     # the same run failing its checks (the synthetic plan's stop after its release exceeds the limits): no file
     cfg.extra_time = "braking"
-    s = CosimSession(cfg, synthetic_plan_dir(), fmu_paths["cs"])
-    try:
-        failed = s.run()
-    finally:
-        s.close()
+    _, failed = _session_run(cfg, synthetic_plan_dir(), fmu_paths["cs"])
     write_run(failed, tmp_path / "failed")
     assert not (tmp_path / "failed" / "fri_reference.csv").exists()
     assert "fri_reference.csv not written: the run failed its checks" in (tmp_path / "failed" / "report.md").read_text()
