@@ -122,12 +122,19 @@ _MEMORY_FIELDS = ("  const char* instance_name;\n", 1,
                   "  fmi3LogMessageCallback log_message;\n"
                   "  fmi3InstanceEnvironment log_env;\n"
                   "  // the FMI 3.0 state the instance is in (export/fmi3_me.py: CasADi's wrapper keeps none)\n"
-                  "  int mode;\n")
+                  "  int mode;\n"
+                  "  // a parameter set since the last finite evaluation: a value not finite then is a singular model\n"
+                  "  // (fmi3Error), not states outside the model's domain (fmi3Discard); export/fmi3_me.py\n"
+                  "  int parameter_set;\n"
+                  "  // inside fmi3GetContinuousStateDerivatives, whose own check names it (CasADi reads by GetFloat64)\n"
+                  "  int in_derivatives;\n")
 _MEMORY_END = ("} casadi_fmi_memory;\n", 1, None)  # replaced by _HELPERS, which need the complete type
 _KEEP_LOGGER = ("    m->instance_name = instanceName;\n", 1,
                 "    m->instance_name = instanceName;\n"
                 "    m->log_message = logMessage;\n"
-                "    m->log_env = instanceEnvironment;\n")
+                "    m->log_env = instanceEnvironment;\n"
+                "    m->parameter_set = 0;\n"
+                "    m->in_derivatives = 0;\n")
 _TOKEN_CHECK = ("  // Allocate memory structure\n", 1,
                 "  // A modelDescription.xml of another build: its variables need not be this binary's\n"
                 "  if (!instantiationToken || strcmp(instantiationToken, FMU_INSTANTIATION_TOKEN) != 0) {\n"
@@ -203,6 +210,21 @@ static const char* fmu_mode_name(int mode) {
     default: return "Terminated";
   }
 }
+/* a derivative or output that is not finite: where states an integrator's trial step put outside the model's domain
+   (after the initialisation, the parameters unchanged since the last finite evaluation), fmi3Discard, as FMI 3.0
+   has it for a function outside its domain, so that the integrator may retry with a smaller step; else (in
+   Initialization Mode, or after a parameter was set) a singular model, fmi3Error. Its NaN had been returned with
+   fmi3OK, to surface later as the importer's integrator failing */
+static fmi3Status fmu_not_finite(casadi_fmi_memory* m, const char* fn, const char* name, double value) {
+  if ((m->mode & (FMU_EVENT | FMU_CONTINUOUS_TIME)) && !m->parameter_set) {
+    fmu_log(m, fmi3Discard, "%s: '%s' is %g at these states: outside the model's domain (a smaller step may "
+            "recover)", fn, name, value);
+    return fmi3Discard;
+  }
+  fmu_log_error(m, "%s: '%s' is %g: the model is singular there (a parameter at the end of its declared range, e.g. "
+                "an inertia or mass of 0)", fn, name, value);
+  return fmi3Error;
+}
 static int fmu_allowed(casadi_fmi_memory* m, int modes, const char* fn) {
   if (!m) return 0;
   if (m->mode & modes) return 1;
@@ -270,7 +292,9 @@ FMI3_Export fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
   if (!fmu_allowed(m, FMU_INITIALIZATION, "fmi3ExitInitializationMode")) return fmi3Error;
   /* a parameter within its declared range can make the model singular (a motor inertia of 0): refused here, where
      the importer can still change it, as the FMI 2.0 FMU does (the instance stays in Initialization Mode) */
+  m->in_derivatives = 1;
   status = casadi_fmi3GetContinuousStateDerivatives(instance, xdot, N_X);
+  m->in_derivatives = 0;
   for (i = 0; status == fmi3OK && i < N_X; ++i)
     if (!isfinite(xdot[i])) {
       fmu_log_error(m, "fmi3ExitInitializationMode: the derivative of '%s' is %g at the start: the model is "
@@ -280,6 +304,7 @@ FMI3_Export fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
     }
   if (status != fmi3OK) return status;
   m->mode = FMU_EVENT;
+  m->parameter_set = 0;
   return casadi_fmi3ExitInitializationMode(instance);
 }
 FMI3_Export fmi3Status fmi3EnterEventMode(fmi3Instance instance) {
@@ -328,6 +353,8 @@ FMI3_Export fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueRefe
   /* the value first (its message names what is wrong with it), then whether it may be set now */
   for (i = 0, k = 0; i < nValueReferences; k += var_offset[valueReferences[i] + 1] - var_offset[valueReferences[i]], ++i)
     if (!fmu_settable(m, valueReferences[i], values[k]) || !fmu_may_set(m, valueReferences[i])) return fmi3Error;
+  for (i = 0; i < nValueReferences; ++i)
+    if (var_kind[valueReferences[i]] == FMU_PARAMETER) m->parameter_set = 1;
   return casadi_fmi3SetFloat64(instance, valueReferences, nValueReferences, values, nValues);
 }
 FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
@@ -358,16 +385,12 @@ FMI3_Export fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueRefe
   if (!fmu_declared(m, "fmi3GetFloat64", valueReferences, nValueReferences, &n)) return fmi3Error;
   if (!fmu_count(m, "fmi3GetFloat64", "nValues", nValues, n) || (n > 0 && !values)) return fmi3Error;
   status = casadi_fmi3GetFloat64(instance, valueReferences, nValueReferences, values, nValues);
-  /* a calculated value (derivative, output) that is not finite after the initialisation: fmi3Discard, as in the
-     derivatives' getter (in Initialization Mode fmi3ExitInitializationMode refuses a singular model itself) */
-  for (i = 0, n = 0; status == fmi3OK && (m->mode & (FMU_EVENT | FMU_CONTINUOUS_TIME)) && i < nValueReferences;
-       n += var_offset[valueReferences[i] + 1] -
-       var_offset[valueReferences[i]], ++i)
-    if (var_kind[valueReferences[i]] == FMU_CALCULATED && !isfinite(values[n])) {
-      fmu_log(m, fmi3Discard, "fmi3GetFloat64: '%s' is not finite at these states and parameters: outside the "
-              "model's domain", var_name[valueReferences[i]]);
-      return fmi3Discard;
-    }
+  if (m->in_derivatives || status != fmi3OK) return status;
+  /* a calculated value (derivative, output) that is not finite: fmu_not_finite's status */
+  for (i = 0, n = 0; i < nValueReferences; n += var_offset[valueReferences[i] + 1] - var_offset[valueReferences[i]], ++i)
+    if (var_kind[valueReferences[i]] == FMU_CALCULATED && !isfinite(values[n]))
+      return fmu_not_finite(m, "fmi3GetFloat64", var_name[valueReferences[i]], values[n]);
+  if (nValueReferences > 0) m->parameter_set = 0;
   return status;
 }
 /* CasADi's state vector functions copy N_X values whatever length the importer passes */
@@ -396,16 +419,13 @@ FMI3_Export fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, 
   size_t i;
   if (!fmu_allowed(m, FMU_EVALUATED, "fmi3GetContinuousStateDerivatives")) return fmi3Error;
   if (!fmu_count(m, "fmi3GetContinuousStateDerivatives", "nContinuousStates", nContinuousStates, N_X)) return fmi3Error;
+  m->in_derivatives = 1;       /* CasADi reads them by fmi3GetFloat64: checked here, under this name */
   status = casadi_fmi3GetContinuousStateDerivatives(instance, derivatives, N_X);
-  /* states far outside their range (an integrator's trial step) can make a derivative non-finite: its NaN had been
-     returned with fmi3OK. fmi3Discard, as FMI 3.0 has it for a function outside its domain: the integrator may
-     retry with a smaller step (a singular parameter is refused at fmi3ExitInitializationMode) */
+  m->in_derivatives = 0;
   for (i = 0; status == fmi3OK && i < N_X; ++i)
-    if (!isfinite(derivatives[i])) {
-      fmu_log(m, fmi3Discard, "fmi3GetContinuousStateDerivatives: the derivative of '%s' is %g at these states: "
-              "outside the model's domain (a smaller step may recover)", var_name[x_vr[i]], derivatives[i]);
-      return fmi3Discard;
-    }
+    if (!isfinite(derivatives[i]))
+      return fmu_not_finite(m, "fmi3GetContinuousStateDerivatives", var_name[x_vr[i] + 0], derivatives[i]);
+  if (status == fmi3OK) m->parameter_set = 0;
   return status;
 }
 FMI3_Export fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 nominals[],

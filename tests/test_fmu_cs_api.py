@@ -227,6 +227,30 @@ def test_states_outside_the_models_domain_are_a_discard_in_model_exchange(fmu_pa
         assert np.all(np.isfinite(me_derivatives(fmu, good)))
 
 
+def test_a_parameter_set_in_event_mode_that_makes_the_model_singular_is_an_error(fmu_paths, plant, capsys):
+    """A tunable parameter set in Event Mode (wrist.J = 0, its declared min): the next evaluation's NaN is a
+    singular model, fmiError, not the fmiDiscard of states outside the model's domain (a smaller step cannot help)."""
+    from test_fmu_fmi2_me import fmi2_model
+
+    x = np.array([v.start for v in plant.states]) + 0.1
+    with fmi2_model(fmu_paths["cs"], START) as (fmu, vr):
+        fmu.enterEventMode()
+        fmu.setReal([vr["wrist.J"]], [0.0])
+        fmu.enterContinuousTimeMode()
+        with pytest.raises(FMICallException) as err:
+            me_derivatives(fmu, x)
+        assert err.value.status == 3 and "the model is singular there" in capsys.readouterr().out
+    with me_instance(fmu_paths["me"], START) as (fmu, vr):
+        fmu.enterEventMode()
+        fmu.setFloat64([vr["wrist.J"]], [0.0])
+        fmu.enterContinuousTimeMode()
+        with pytest.raises(FMICallException) as err:
+            me_derivatives(fmu, x)
+        out = capsys.readouterr().out
+        assert err.value.status == 3 and "fmi3GetContinuousStateDerivatives: 'wrist.ddelta' is" in out and \
+            "the model is singular there" in out, out
+
+
 def test_a_step_that_diverges_at_a_later_internal_step_leaves_the_states_of_its_start(fmu_paths, plant, capsys):
     """With a far too large internal step RK4 blows up within one communication step (at its fourth internal
     step here): the states go back to where that step began, not to where the failing internal step began, and the

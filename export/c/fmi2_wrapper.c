@@ -66,6 +66,7 @@ typedef struct {
     double t_start;
     int evaluated;        /* outputs and derivatives in v[] match x, u, p */
     int bad_vr;           /* after eval_outputs returned 2: the value reference that is not finite */
+    int parameter_set;    /* a parameter set since the last finite evaluation (eval_failed: a singular model) */
     /* CasADi work memory, sized for the larger of the two functions */
     const casadi_real **arg;
     casadi_real **res;
@@ -137,19 +138,20 @@ static int eval_outputs(Instance *c) {
     c->bad_vr = not_finite(c);
     if (c->bad_vr >= 0) return 2;
     c->evaluated = 1;
+    c->parameter_set = 0;
     return 0;
 }
 
 static int initialised(const Instance *c);
 
 /* the message of an eval_outputs failure `why` (1 or 2) at time t, in `fn`. A value that is not finite at the
-   start (fmi2ExitInitializationMode) is a singular model, fmi2Error; later, in Model Exchange, states an
-   integrator's trial step put outside the model's domain: fmi2Discard, so that it may retry with a smaller step
-   (FMI 2.0 section 2.1.3) */
+   start (fmi2ExitInitializationMode), or after a parameter was set (in Event Mode), is a singular model,
+   fmi2Error; else, in Model Exchange, states an integrator's trial step put outside the model's domain:
+   fmi2Discard, so that it may retry with a smaller step (FMI 2.0 section 2.1.3) */
 static fmi2Status eval_failed(Instance *c, int why, const char *fn) {
     char buf[512];
     if (why == 1) return fail(c, "%s: model evaluation failed at t=%g", fn, c->t);
-    if (c->type == fmi2ModelExchange && initialised(c)) {
+    if (c->type == fmi2ModelExchange && initialised(c) && !c->parameter_set) {
         snprintf(buf, sizeof buf, "%s: '%s' is %g at t=%g, at these states: outside the model's domain (a smaller step "
                  "may recover)", fn, fmu_var_name[c->bad_vr], c->v[c->bad_vr], c->t);
         log_msg(c, fmi2Discard, "logStatusDiscard", "%s", buf);
@@ -181,6 +183,7 @@ static void reset_values(Instance *c) {
     c->t = 0.0;
     c->t_start = 0.0;
     c->evaluated = 0;
+    c->parameter_set = 0;
     c->mode = MODE_INSTANTIATED;
 }
 
@@ -363,7 +366,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
             return fail(inst, "fmi2SetReal: parameter '%s' is settable in Event Mode, not in Continuous-Time Mode "
                         "(fmi2EnterEventMode first)", fmu_var_name[vr[i]]);
     }
-    for (i = 0; i < nvr; i++) inst->v[vr[i]] = value[i];
+    for (i = 0; i < nvr; i++) {
+        inst->v[vr[i]] = value[i];
+        if (fmu_var_kind[vr[i]] == FMU_KIND_PARAMETER) inst->parameter_set = 1;
+    }
     if (nvr > 0) inst->evaluated = 0;
     return fmi2OK;
 }
@@ -513,9 +519,12 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
     for (i = 0; i < nUnknown; i++) {
         fmi2ValueReference vr = vUnknown_ref[i];
         dvUnknown[i] = fmu_var_kind[vr] == FMU_KIND_DERIVATIVE ? dxdot[vr - FMU_VR_DX] : dy[vr - FMU_VR_Y];
-        if (!isfinite(dvUnknown[i]))
-            return fail(inst, "fmi2GetDirectionalDerivative: d '%s' is %g at t=%g: the model is singular there",
-                        fmu_var_name[vr], dvUnknown[i], inst->t);
+        if (!isfinite(dvUnknown[i])) {     /* as eval_failed decides: Discard at states outside the domain */
+            inst->bad_vr = (int)vr;
+            inst->v[vr] = dvUnknown[i];     /* the message's value (the variable is re-evaluated before any read) */
+            inst->evaluated = 0;
+            return eval_failed(inst, 2, "fmi2GetDirectionalDerivative");
+        }
     }
     return fmi2OK;
 }
