@@ -16,7 +16,9 @@ module is for the zero pose of the held axes, which is what the DH table describ
 Inputs/outputs in radians (angles), rad/s, N.m; arrays of shape (..., 3) in the plan's joint order (A2, A3, A5).
 
 `fri_reference_table` is what a run's FRI client commanded as its reference, in these axes (the run folder's
-fri_reference.csv where the config's [controller] kuka_axes names them): for an FRI client of the real arm.
+fri_reference.csv where the config's [controller] kuka_axes names them and the run passed its checks;
+`mapping_problem` refuses, before the run, a plant whose joints are not where the DH chain puts them): for an FRI
+client of the real arm.
 """
 from __future__ import annotations
 

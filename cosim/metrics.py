@@ -20,8 +20,9 @@ Outputs (dict, JSON-ready):
   the release, the largest distance of each joint and motor from its reference there (the braking, then the
   hold), the time the client's hold began, and `stopped_early`, why the simulation of that time ended
   before its end (the arm far outside its range: `stopped_early` of compute_metrics);
-- ball_clearance: how the ball and the arm part after the release (the time the ball is a radius away from the
-  links' centre lines, and whether the arm comes back within a radius of it: `ball_clearance`);
+- ball_clearance: how the ball and the arm part after the release (the time the ball is the contact distance,
+  [ball] radius + arm_radius, away from the links' centre lines, and whether the arm comes back within it:
+  `ball_clearance`);
 - payload: the ball's mass that left the plant at the release (cosim/payload_release.py: its parameter, mass,
   the release rule and the time it was set to 0), None where the plant keeps it;
 - realtime_factor (simulated time / wall time of the loop), scenario, seed, transport statistics,
