@@ -141,9 +141,7 @@ def _run(args) -> int:
         if cfg.progress:
             print(f"cosim: scenario '{cfg.scenario.name}', {session.n_ticks()} ticks of {cfg.step * 1e3:g} ms, "
                   f"transport {session.transport_used}", file=sys.stderr, flush=True)
-        if cfg.scenario.bus_faults and session.transport_used == "none":
-            print(f"cosim: warning: scenario '{cfg.scenario.name}' has bus_faults, which need a CAN transport "
-                  "(--transport virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)
+        _warn_of_bus_faults_without_a_bus(cfg.scenario, session.transport_used)
         with _earlier_bus_log_kept(args.can_log or (Path(bus_log) if isinstance(bus_log, str) else None)):
             try:
                 result = session.run()
@@ -188,6 +186,13 @@ def _run(args) -> int:
     return 0
 
 
+def _warn_of_bus_faults_without_a_bus(scenario, transport: str) -> None:
+    """A scenario's bus_faults are injected on a CAN transport only: with direct calls ("none") they were dropped."""
+    if scenario.bus_faults and transport == "none":
+        print(f"cosim: warning: scenario '{scenario.name}' has bus_faults, which need a CAN transport (--transport "
+              "virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)
+
+
 def _sweep(args) -> int:
     """--sweep: every [sweep] case run (cosim/sweep.py), the table written as a whole. Exit 0 when the sweep ran,
     whether or not its cases pass the checks (what they find is the sweep's result); 3 when its base failed to run
@@ -217,9 +222,7 @@ def _sweep(args) -> int:
             print(f"cosim: warning: {args.config} [bus] log is not written by a sweep, which runs many runs: log a "
                   "case by running it alone (--scenario)", file=sys.stderr)
             cfg.bus = {k: v for k, v in cfg.bus.items() if k != "log"}
-        if base.bus_faults and transport == "none":
-            print(f"cosim: warning: scenario '{base.name}' has bus_faults, which need a CAN transport (--transport "
-                  "virtual or a [bus] table): with direct calls they are not injected", file=sys.stderr)
+        _warn_of_bus_faults_without_a_bus(base, transport if isinstance(transport, str) else kind)
         check_replaceable(args.out, SWEEP_FILES)
         t0 = time.perf_counter()
 

@@ -265,3 +265,14 @@ def test_the_default_configs_sweeps_are_valid():
         assert spec is not None and spec.base == "nominal" and spec.extra_delay_ticks == [1]
         assert all(fs in ([0.95, 1.05], [0.9, 1.1]) for fs in spec.factors.values())
         assert set(spec.factors) <= set(load_plant(model).parameter_names), name
+
+
+def test_bus_faults_without_a_bus_are_warned_of_by_a_run_and_by_a_sweep(tmp_path, synplan, fmu_paths, capsys):
+    # a scenario's bus_faults act on a CAN transport only: with direct calls a run and a sweep say they are dropped
+    cfg = _config(tmp_path, sweep='[sweep]\nbase = "faulty"\nextra_delay_ticks = [1]\n',
+                  extra='\n[scenarios.faulty]\ndescription = "lossy bus"\nbus_faults = { drop_rate = 0.01 }\n')
+    said = "cosim: warning: scenario 'faulty' has bus_faults, which need a CAN transport"
+    code, _, err = _cli(capsys, cfg, synplan, fmu_paths["cs"], tmp_path / "run", "--scenario", "faulty")
+    assert code == 0 and said in err, err
+    code, _, err = _cli(capsys, cfg, synplan, fmu_paths["cs"], tmp_path / "sweep", "--sweep")
+    assert code == 0 and said in err, err
