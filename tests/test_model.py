@@ -206,6 +206,26 @@ def test_metadata_units_outputs_and_experiment():
     assert y["z"] == pytest.approx(par["z0"])
 
 
+EXAMPLE_DIR = Path(__file__).resolve().parents[1] / "examples" / "my_arms" / "modelica"
+
+
+@pytest.mark.parametrize("package_dir, package", [(MODELICA_DIR, "LWRPitch"), (EXAMPLE_DIR, "MyArms")])
+def test_every_shipped_model_is_balanced_on_its_own(package_dir, package):
+    """MLS 3.x, balanced models: a non-partial model has as many equations as unknowns by itself, its inputs
+    given, as a full Modelica tool's check of a class requires (ElasticJoint had 3 equations for 5 unknowns while
+    its motor torque and link angle were plain variables that the arm set by equations; pymoca checks only the
+    flattened top level). A component's inputs are bound in its declaration instead."""
+    from model.modelica_import import _parse_all, transfer
+
+    classes = _parse_all(package_dir).classes[package].classes
+    models = [name for name, c in classes.items() if c.type == "model" and not c.partial]
+    assert models
+    for name in models:
+        pm = transfer(f"{package}.{name}", package_dir)
+        assert len(pm.equations) == len(pm.states) + len(pm.alg_states), \
+            (name, len(pm.equations), [v.symbol.name() for v in pm.states + pm.alg_states])
+
+
 def test_parameter_override_by_name():
     plant = load_plant()
     p = plant.parameter_vector({"wrist.Ks": 1234.0})
@@ -272,7 +292,7 @@ def test_parameter_ranges_come_from_the_modelica_declarations(tmp_path):
                                                   r"wrist.fc = -2 N.m is outside"):
         plant.parameter_vector({"m[2]": -1.0, "wrist.fc": -2.0})
     # a default that its own declaration excludes is an error of the model, named with its file
-    src = _broken_copy(tmp_path, "wrist(Ks = 700.0, J = 0.39)", "wrist(Ks = 700.0, J = -0.39)", file="LWR4PlusPitch.mo")
+    src = _broken_copy(tmp_path, "wrist(Ks = 700.0, J = 0.39,", "wrist(Ks = 700.0, J = -0.39,", file="LWR4PlusPitch.mo")
     with pytest.raises(ModelicaError, match=r"LWR4PlusPitch\.mo: parameter 'wrist.J' = -0.39 is outside its "
                                             r"declared range \[0, inf\]"):
         load_plant("LWRPitch.LWR4PlusPitch", src)
@@ -292,7 +312,7 @@ def test_a_default_outside_its_range_is_named_before_the_structural_checks(tmp_p
     ("  tau_s = Ks*(delta - q_link);\n", "", r"71 equations for 72 unknowns; .*1 unknown\(s\) without an equation, "
                                             r"among .*wrist\.tau_s"),
     ("  der(delta) = ddelta;\n", "  der(delta) = ddelta;\n  tau_s = 3*ddelta;\n",
-     r"73 equations for 72 unknowns; .*1 equation\(s\) too many, among those of wrist\.q_link, wrist\.tau_s$"),
+     r"73 equations for 72 unknowns; .*1 equation\(s\) too many, among those of wrist\.q_link, wrist\.tau_s, q3$"),
 ])
 def test_an_unbalanced_model_names_the_variables(tmp_path, old, new, message):
     # it gave the counts alone: pymoca's equations carry no line numbers, so the unknowns are what can be named

@@ -165,7 +165,7 @@ def test_friction_of_a_model_is_named_and_cured_by_an_override_to_zero(tmp_path)
 
     root = write_own_package(tmp_path / "modelica")
     arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
-    arm.write_text(arm.read_text().replace("shoulder(Ks = 150.0, J = 0.2)", "shoulder(Ks = 150.0, J = 0.2, b = 0.1)"))
+    arm.write_text(arm.read_text().replace("shoulder(Ks = 150.0, J = 0.2,", "shoulder(Ks = 150.0, J = 0.2, b = 0.1,"))
     with pytest.raises(PlanError, match=r"not quadratic in the velocities .*set shoulder.b = 0.1 to 0"):
         plan(shoulder_config(), modelica_dir=root)
     cfg = shoulder_config()
@@ -182,7 +182,7 @@ def test_friction_of_a_model_is_named_and_cured_by_an_override_to_zero(tmp_path)
     (('input Real tau2(unit="N.m")', 'input Real tau2(unit="N.mm")'), r"tau2 has unit 'N.mm', not 'N.m'"),
     # two compliant joints: the planner's eq. (9) has one passive row
     (("  tau_j[2] = tau2 - Jr2*der(dq[2]);",
-      '  tau_j[2] = elbow.tau_s;\n  elbow.tau_m = tau2;\n  elbow.q_link = q[2];'),
+      '  tau_j[2] = elbow.tau_s;'),
      r"2 passive rows .*coordinates q\[1\], q\[2\], (shoulder|elbow).delta, (shoulder|elbow).delta; inputs tau1, tau2\)"
      r"; the planner handles one compliant joint"),
 ])
@@ -193,9 +193,9 @@ def test_a_users_modelling_mistake_is_one_message_before_planning(tmp_path, edit
     root = write_own_package(tmp_path / "modelica")
     arm = root / "MyArms" / "TwoLinkElasticShoulder.mo"
     text = arm.read_text().replace(*edit)
-    if "elbow.tau_m" in text:
-        text = text.replace('  input Real tau1', '  ElasticJoint elbow(Ks = 150.0, J = 0.05) "elastic elbow";\n'
-                            '  input Real tau1')
+    if "elbow.tau_s" in text:
+        text = text.replace('  input Real tau1', '  ElasticJoint elbow(Ks = 150.0, J = 0.05, tau_m = tau2, q_link = q2) '
+                            '"elastic elbow";\n  input Real tau1')
     arm.write_text(text)
     with pytest.raises(PlanError, match=message):
         plan(shoulder_config(), modelica_dir=root, out_dir=tmp_path / "plan")

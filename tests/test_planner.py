@@ -1127,7 +1127,7 @@ def test_the_csv_names_a_models_inputs_tau_k_whatever_it_calls_them(second_chain
     mo = src / "LWRPitch" / "TwoLinkElasticElbow.mo"
     text = mo.read_text()
     for old, new in (("input Real tau1(", "input Real u_sh("), ("input Real tau2(", "input Real u_el("),
-                     ("tau_j[1] = tau1;", "tau_j[1] = u_sh;"), ("elbow.tau_m = tau2;", "elbow.tau_m = u_el;")):
+                     ("tau_j[1] = tau1;", "tau_j[1] = u_sh;"), ("tau_m = tau2,", "tau_m = u_el,")):
         assert old in text
         text = text.replace(old, new, 1)
     mo.write_text(text)

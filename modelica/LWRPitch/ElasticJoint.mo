@@ -5,8 +5,8 @@ model ElasticJoint "Motor of inertia J driving a link through a linear torsional
   parameter Real b(unit="N.m.s/rad", min=0) = 0.0 "motor-side viscous friction";
   parameter Real fc(unit="N.m", min=0) = 0.0 "motor-side Coulomb friction";
   parameter Real w_eps(unit="rad/s", min=1e-9) = 0.01 "velocity scale of the smooth Coulomb sign (positive: it divides)";
-  Real tau_m(unit="N.m") "motor torque (connect to an input)";
-  Real q_link(unit="rad") "link-side joint angle (connect to the chain)";
+  input Real tau_m(unit="N.m") "motor torque (an input: bound where the joint is declared, e.g. wrist(tau_m = tau3))";
+  input Real q_link(unit="rad") "link-side joint angle (an input: bound where the joint is declared, e.g. wrist(q_link = q3))";
   Real delta(unit="rad", fixed=true) "motor angle";
   Real ddelta(unit="rad/s", fixed=true) "motor velocity";
   Real tau_s(unit="N.m") "spring torque Ks*(delta - q_link), applied to the link";

@@ -20,7 +20,7 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
   parameter Real fc1(unit="N.m", min=0) = 0.0 "A2 Coulomb friction";
   parameter Real fc2(unit="N.m", min=0) = 0.0 "A3 Coulomb friction";
   parameter Real w_eps(unit="rad/s", min=1e-9) = 0.01 "velocity scale of A2's and A3's smooth Coulomb sign (positive: it divides; A5's is wrist.w_eps)";
-  ElasticJoint wrist(Ks = 700.0, J = 0.39) "compliant A5";
+  ElasticJoint wrist(Ks = 700.0, J = 0.39, tau_m = tau3, q_link = q3) "compliant A5";
   input Real tau1(unit="N.m") "A2 motor torque";
   input Real tau2(unit="N.m") "A3 motor torque";
   input Real tau3(unit="N.m") "A5 motor torque";
@@ -40,8 +40,6 @@ model LWR4PlusPitch "KUKA LWR4+ planar vertical pitch: rigid A2, A3, compliant w
 equation
   tau_j[1] = tau1 - Jr1*der(dq[1]) - JointFriction(dq[1], b1, fc1, w_eps);
   tau_j[2] = tau2 - Jr2*der(dq[2]) - JointFriction(dq[2], b2, fc2, w_eps);
-  wrist.tau_m = tau3;
-  wrist.q_link = q[3];
   tau_j[3] = wrist.tau_s;
   q1 = q[1];
   q2 = q[2];

@@ -7,7 +7,7 @@ model TwoLinkElasticElbow "Two-link arm with an actuated shoulder and an elastic
     m = {2.0, 1.0},
     c = {0.175, 0.25},
     I = {0.02, 0.015});
-  ElasticJoint elbow(Ks = 150.0, J = 0.05) "elastic elbow";
+  ElasticJoint elbow(Ks = 150.0, J = 0.05, tau_m = tau2, q_link = q2) "elastic elbow";
   input Real tau1(unit="N.m") "shoulder torque";
   input Real tau2(unit="N.m") "elbow motor torque";
   output Real q1(unit="rad") "shoulder angle from the horizontal";
@@ -23,8 +23,6 @@ model TwoLinkElasticElbow "Two-link arm with an actuated shoulder and an elastic
   output Real zd(unit="m/s") "hand velocity, vertical";
 equation
   tau_j[1] = tau1;
-  elbow.tau_m = tau2;
-  elbow.q_link = q[2];
   tau_j[2] = elbow.tau_s;
   q1 = q[1];
   q2 = q[2];

@@ -5,7 +5,7 @@ model TwoLinkElasticShoulder "Two-link arm with an elastic shoulder and a rigid 
   extends LWRPitch.PlanarChain(n = 2, z0 = 1.0, l = {0.35, 0.40}, m = {2.0, 1.0}, c = {0.175, 0.25},
     I = {0.02, 0.015});
   parameter Real Jr2(unit="kg.m2", min=0) = 0.05 "elbow rotor inertia";
-  LWRPitch.ElasticJoint shoulder(Ks = 150.0, J = 0.2) "elastic shoulder";
+  LWRPitch.ElasticJoint shoulder(Ks = 150.0, J = 0.2, tau_m = tau1, q_link = q1) "elastic shoulder";
   input Real tau1(unit="N.m") "shoulder motor torque";
   input Real tau2(unit="N.m") "elbow torque";
   output Real q1(unit="rad") "shoulder link-side angle";
@@ -20,8 +20,6 @@ model TwoLinkElasticShoulder "Two-link arm with an elastic shoulder and a rigid 
   output Real xd(unit="m/s") "hand velocity, horizontal";
   output Real zd(unit="m/s") "hand velocity, vertical";
 equation
-  shoulder.tau_m = tau1;
-  shoulder.q_link = q[1];
   tau_j[1] = shoulder.tau_s;
   tau_j[2] = tau2 - Jr2*der(dq[2]);
   q1 = q[1];
