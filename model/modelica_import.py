@@ -85,7 +85,7 @@ def source_files(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
 
 def _package_files(folder: Path) -> list[Path]:
     """The .mo files directly in `folder`, and those of its sub-folders that are packages (hold a package.mo)."""
-    out = list(folder.glob("*.mo"))
+    out = [p for p in folder.glob("*.mo") if p.is_file()]      # a folder named X.mo is no source file
     for sub in folder.iterdir():
         if _is_package(sub):
             out += _package_files(sub)
@@ -101,6 +101,19 @@ def _is_package(path: Path) -> bool:
         return False
 
 
+def read_source(path: Path) -> str:
+    """The text of a .mo file, or a ModelicaError naming the file and the first byte that is not UTF-8 (Modelica
+    sources are UTF-8 text, MLS 3.x section 13.4; a file saved as Latin-1 had ended in a UnicodeDecodeError
+    traceback)."""
+    data = Path(path).read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise ModelicaError(f"{path}:{line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}): "
+                            "Modelica files are UTF-8; save the file as UTF-8") from None
+
+
 def _folders_without_package(modelica_dir: Path) -> list[Path]:
     """Sub-folders of `modelica_dir` that hold .mo files but no package.mo (not read: `source_files`)."""
     d = Path(modelica_dir)
@@ -113,8 +126,10 @@ def _parse_all(modelica_dir: Path):
     from pymoca import parser
 
     root = None
+    for order in package_orders(modelica_dir):
+        _check_package_order(order)
     for path in source_files(modelica_dir):
-        text = path.read_text(encoding="utf-8")
+        text = read_source(path)
         err = io.StringIO()
         try:
             with contextlib.redirect_stderr(err):
@@ -148,6 +163,27 @@ def _code_only(text: str) -> str:
 _CLASS_OPEN = re.compile(r"\b(model|package|block|function|record|class|connector|type)\s+(extends\s+)?([A-Za-z_]\w*)"
                          r"(\s*=)?")
 _CLASS_END = re.compile(r"\bend\s+([A-Za-z_]\w*)\s*;")
+
+
+def package_orders(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
+    """The package.order files of the package folders that `source_files` reads (a tool loads a package in that
+    order and refuses a name in it that the package does not define)."""
+    return sorted({p.parent / "package.order" for p in source_files(modelica_dir)
+                   if p.name == "package.mo" and (p.parent / "package.order").is_file()})
+
+
+def _check_package_order(order: Path) -> None:
+    """ModelicaError for a name in `order` that its package does not define (no <name>.mo, no <name>/ package
+    folder, no class <name> in its package.mo): a Modelica tool refuses to load the package then; pymoca does
+    not read package.order, so the pipeline had gone on in silence."""
+    pkg = order.parent
+    defined = {m.group(3) for m in _CLASS_OPEN.finditer(_code_only(read_source(pkg / "package.mo")))}
+    for i, line in enumerate(read_source(order).splitlines(), 1):
+        name = line.strip()
+        if name and not ((pkg / f"{name}.mo").is_file() or _is_package(pkg / name) or name in defined):
+            raise ModelicaError(f"{order}:{i}: package {pkg.name} lists '{name}', which it does not define (no "
+                                f"{name}.mo, no {name}/package.mo, no class {name} in its package.mo): remove the "
+                                "line or add the class")
 
 
 def _check_class_structure(tree, path: Path, text: str) -> None:
@@ -281,7 +317,7 @@ def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
     if candidate in files:      # not one in a folder without a package.mo, which is not read
         return candidate
     for path in files:
-        if re.search(rf"\bmodel\s+{re.escape(parts[-1])}\b", path.read_text(encoding="utf-8")):
+        if re.search(rf"\bmodel\s+{re.escape(parts[-1])}\b", read_source(path)):
             # the name the file's place gives the class (a package's file, or its package.mo holding it)
             folder = next(d for d in library_dirs(modelica_dir) if path.is_relative_to(d))
             within = list(path.relative_to(folder).with_suffix("").parts)
@@ -332,7 +368,7 @@ def read_symbols(model_name: str, modelica_dir: Path = MODELICA_DIR) -> dict[str
 
 def read_experiment(model_name: str, modelica_dir: Path = MODELICA_DIR) -> dict[str, float]:
     """The model's annotation(experiment(...)), which pymoca ignores."""
-    text = model_file(model_name, modelica_dir).read_text(encoding="utf-8")
+    text = read_source(model_file(model_name, modelica_dir))
     m = re.search(r"experiment\s*\(([^)]*)\)", text)
     exp = {"StartTime": 0.0, "StopTime": 1.0, "Tolerance": 1e-6, "Interval": 1e-3}
     if m:
@@ -391,7 +427,7 @@ def _where_written(name: str, modelica_dir: Path) -> str:
     word = re.compile(rf"(?<![\w.]){re.escape(name.rsplit('.', 1)[-1])}\b")
     spots = []
     for path in source_files(modelica_dir):
-        code = _code_only(path.read_text(encoding="utf-8"))
+        code = _code_only(read_source(path))
         spots += [f"{path}:{i}" for i, line in enumerate(code.splitlines(), 1) if word.search(line)]
     return f" (written at {', '.join(spots[:5])})" if spots else ""
 

@@ -32,6 +32,7 @@ from .modelica_import import (
     read_experiment,
     read_symbols,
     scalar_base,
+    _where_written,
     source_files,
     transfer,
 )
@@ -315,6 +316,33 @@ def _bound(value, unbounded: float, v, where: str) -> float:
                             f"got {value!r}") from None
 
 
+def _refuse_free_symbols(eqs, declared, where: str, modelica_dir: Path) -> None:
+    """ModelicaError naming what the equations use beyond the states, variables, inputs and parameters: `time`
+    (valid Modelica, but the plant must be time-invariant: the reduced dynamics (8a) and the FMUs' steps take
+    their right-hand side from the state, inputs and parameters alone) or der() of a parameter. Why: CasADi
+    refused them with a traceback ('variables [time] are free ... allow_free') naming neither file nor line."""
+    if not isinstance(eqs, (ca.SX, ca.MX)):     # no equations (an empty DM): nothing free
+        return
+    known = {s.name() for s in declared}
+    free = [s.name() for s in ca.symvar(eqs) if s.name() not in known]
+    if not free:
+        return
+    why = []
+    if "time" in free:
+        why.append("'time' makes the plant time-varying, and the planner's reduced dynamics (8a) and the FMUs "
+                   "assume a time-invariant one: give a time-dependent excitation as an input instead")
+    ders = [f for f in free if f.startswith("der(")]
+    if ders:
+        why.append(f"{', '.join(ders)}: der() of a parameter or constant (zero; write 0, or make it a state)")
+    rest = [f for f in free if f != "time" and f not in ders]
+    if rest:
+        why.append(f"{', '.join(rest)}: neither a state, a variable, an input nor a parameter")
+    first = next(iter(ders + rest), "time")
+    raise ModelicaError(f"{where}: the equations use {', '.join(free)}, which the pipeline does not support"
+                        f"{_where_written(first[4:-1] if first.startswith('der(') else first, modelica_dir)}: "
+                        + "; ".join(why))
+
+
 def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant:
     """Translate `model_name` from the Modelica package in `modelica_dir` into a `Plant` (no cache)."""
     modelica_dir = Path(modelica_dir)
@@ -357,6 +385,7 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     eqs = ca.vertcat(*pm.equations)
     if Psub:
         eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
+    _refuse_free_symbols(eqs, X + XD + Z + U + P, where, modelica_dir)
     F = ca.Function("F", [ca.vertcat(*X), ca.vertcat(*XD), ca.vertcat(*Z), ca.vertcat(*U), ca.vertcat(*P)], [eqs])
     F = F.expand()
     res = F(x, xd, z, u, p)

@@ -10,7 +10,7 @@ the ODE's generated C code is identical to a fresh translation's (tested). The n
 the experiment are stored as JSON. The Modelica source stays the one source of truth; the cache is
 derived from it like the FMUs are.
 
-Key: sha256 of the model name, every `.mo` file of the package (relative path and bytes), the source of
+Key: sha256 of the model name, every `.mo` file of the package (relative path and bytes) and its package.order files, the source of
 this package (`model/*.py`, the translation code) and the casadi and pymoca versions. A changed source is a
 different key: it is translated anew, and a Modelica error is raised as before (nothing is cached then).
 
@@ -39,7 +39,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from .modelica_import import library_dirs, source_files
+from .modelica_import import library_dirs, package_orders, source_files
 from .plant import Plant, Variable
 
 FORMAT = 2     # 2: variables carry their declared min/max
@@ -64,6 +64,10 @@ def cache_key(model_name: str, modelica_dir: Path) -> str:
     for path in source_files(modelica_dir):      # the user's folder and the shipped library it may use
         folder = next(d for d in library_dirs(modelica_dir) if path.is_relative_to(d))
         h.update(f"mo {path.relative_to(folder).as_posix()}\n".encode())
+        h.update(path.read_bytes())
+    for path in package_orders(modelica_dir):     # checked by the translation: an edited one is translated anew
+        folder = next(d for d in library_dirs(modelica_dir) if path.is_relative_to(d))
+        h.update(f"order {path.relative_to(folder).as_posix()}\n".encode())
         h.update(path.read_bytes())
     for path in _TRANSLATION_CODE:
         h.update(f"py {path.name}\n".encode())

@@ -243,6 +243,48 @@ def _broken_copy(tmp_path: Path, old: str, new: str, file: str = "ElasticJoint.m
     return dst
 
 
+@pytest.mark.parametrize("old, new, message", [
+    # valid Modelica the pipeline cannot plan or export: CasADi's traceback ('variables [time] are free ...
+    # allow_free') named neither; now the file, where it is written and why
+    ("  q1 = q[1];", "  q1 = if time > 0.5 then q[1] else 2*q[1];",
+     r"LWR4PlusPitch\.mo: the equations use time, which the pipeline does not support \(written at "
+     r".*LWR4PlusPitch\.mo:\d+\): 'time' makes the plant time-varying"),
+    ("  q1 = q[1];", "  q1 = q[1] + der(Jr1);",
+     r"LWR4PlusPitch\.mo: the equations use der\(Jr1\), .* der\(\) of a parameter or constant"),
+])
+def test_time_or_der_of_a_parameter_is_named_with_where_it_is_written(tmp_path, old, new, message):
+    src = _broken_copy(tmp_path, old, new, file="LWR4PlusPitch.mo")
+    with pytest.raises(ModelicaError, match=message):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_a_file_that_is_not_utf8_is_named_and_a_folder_named_mo_is_no_source(tmp_path):
+    """Both had ended in a traceback (UnicodeDecodeError, IsADirectoryError) from the source reader."""
+    src = _broken_copy(tmp_path, "within LWRPitch;", "within LWRPitch;", file="JointFriction.mo")
+    (src / "LWRPitch" / "Extra.mo").mkdir()
+    assert load_plant("LWRPitch.LWR4PlusPitch", src).input_names == ["tau1", "tau2", "tau3"]
+    latin1 = tmp_path / "latin1"       # another folder: load_plant keeps one plant per (model, folder) in a process
+    shutil.copytree(MODELICA_DIR, latin1)
+    f = latin1 / "LWRPitch" / "JointFriction.mo"
+    f.write_bytes(f.read_bytes() + b"// caf\xe9\n")
+    lines = f.read_bytes().count(b"\n")
+    with pytest.raises(ModelicaError, match=rf"JointFriction\.mo:{lines}: not UTF-8 text \(byte 0xe9 at offset \d+\)"):
+        load_plant("LWRPitch.LWR4PlusPitch", latin1)
+
+
+def test_a_package_order_that_lists_a_class_the_package_lacks_is_named(tmp_path):
+    """pymoca does not read package.order, and a Modelica tool refuses such a package: the pipeline had gone on in
+    silence. The plant cache's key holds package.order, so an edit after a cached load is checked too."""
+    src = _broken_copy(tmp_path, "TwoLinkElasticElbow", "TwoLinkElasticElbow", file="package.order")
+    assert load_plant("LWRPitch.LWR4PlusPitch", src).input_names == ["tau1", "tau2", "tau3"]
+    load_plant.cache_clear()        # the process's memo; the on-disk cache is what is tested
+    order = src / "LWRPitch" / "package.order"
+    order.write_text(order.read_text() + "Missing\n")
+    with pytest.raises(ModelicaError, match=r"package\.order:6: package LWRPitch lists 'Missing', which it does not "
+                                            r"define \(no Missing\.mo, no Missing/package\.mo"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
 def test_syntax_error_names_file_and_line(tmp_path):
     src = _broken_copy(tmp_path, "tau_s = Ks*(delta - q_link);", "tau_s = Ks*(delta - q_link;")
     with pytest.raises(ModelicaError, match=r"ElasticJoint\.mo:\d+:\d+: Modelica syntax error"):
