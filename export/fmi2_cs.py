@@ -25,6 +25,7 @@ the wrapper addresses each block by its offset.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -284,7 +285,8 @@ def _compile(work: Path, sources: list[Path], out: Path) -> None:
     try:
         _, stderr = proc.communicate()
     except BaseException:
-        os.killpg(proc.pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):      # the group may be gone already (gcc had finished)
+            os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         raise
     proc = subprocess.CompletedProcess(cmd, proc.returncode, "", stderr)

@@ -311,6 +311,10 @@ def _subfolders(folder: Path) -> list[Path]:
 
 def model_file(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Path:
     """File that defines `model_name` (package directory layout, one class per file)."""
+    if not re.fullmatch(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*", model_name or ""):
+        # '' had been looked up as a class and reported as "a model  is defined in ...ElasticJoint.mo"
+        raise ModelicaError(f"{modelica_dir}: {model_name!r} is not a Modelica class name (a dotted name such as "
+                            "'LWRPitch.LWR4PlusPitch')")
     parts = model_name.split(".")
     candidate = Path(modelica_dir).joinpath(*parts[:-1], parts[-1] + ".mo")
     files = source_files(modelica_dir)

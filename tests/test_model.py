@@ -7,6 +7,7 @@ using the plant's own parameter values (read by name, not retyped).
 """
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -411,6 +412,10 @@ def test_loop_in_function_is_refused_with_file_and_line(tmp_path):
 def test_unknown_model(tmp_path):
     with pytest.raises(ModelicaError, match="not defined"):
         load_plant("LWRPitch.NoSuchArm")
+    # not a class name at all (--model ""): it had been looked up, "a model  is defined in ...ElasticJoint.mo"
+    for name in ("", "LWRPitch.", "1abc"):
+        with pytest.raises(ModelicaError, match=rf"'{re.escape(name)}' is not a Modelica class name"):
+            load_plant(name)
 
 
 def test_a_model_without_states_is_refused_naming_it():
