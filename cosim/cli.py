@@ -6,7 +6,7 @@ Runs one co-simulation (cosim/run.py), prints a summary table, writes the result
 --sweep, the config's [sweep] cases instead (cosim/sweep.py: one model error at a time), their table to --out.
 Exit codes: 0 ok, 2 bad input (config, plan, FMU, mismatch), 3 the simulation failed (diverged) --
 a failed run's partial log goes to <out>.failed/ and the earlier results in <out> stay intact --, 4 a replay
-(--transport replay:<log>) that differs from its log (the run's results are written), 130 Ctrl-C.
+(--transport replay:<log>) that differs from its log (the run's results are written), 130 Ctrl-C, 143 SIGTERM.
 """
 from __future__ import annotations
 
@@ -46,11 +46,14 @@ def main(argv=None) -> int:
     try:
         with sigterm_as_interrupt():        # a `kill` cleans up as Ctrl-C does: no half-written run folder
             return _sweep(args) if args.sweep else _run(args)
-    except KeyboardInterrupt:   # Ctrl-C: one line, not a traceback of wherever the run was (SIGTERM: 143)
+    except (KeyboardInterrupt, SystemExit) as exc:    # Ctrl-C or a kill: one line, not a traceback or nothing
+        code = 130 if isinstance(exc, KeyboardInterrupt) else exc.code
+        if code not in (130, 143):          # a SystemExit of another cause
+            raise
         held = (f"{args.out} holds its earlier results (or, if the run was just being put in place, the new ones, "
                 "complete)" if args.out.exists() else f"nothing was written to {args.out}")
-        print(f"cosim: interrupted; {held}", file=sys.stderr)
-        return 130
+        print(f"cosim: {'interrupted' if code == 130 else 'terminated'}; {held}", file=sys.stderr)
+        return code
 
 
 def _bad_input() -> tuple[type[BaseException], ...]:

@@ -84,6 +84,9 @@ FMI3_ME_FUNCTIONS = [
 def open_fmu(path: Path) -> tuple[zipfile.ZipFile, etree._Element]:
     """The archive and the parsed modelDescription.xml, or ExportError naming the file and the defect."""
     path = Path(path)
+    if path.is_dir():       # it had said "no such FMU file"
+        held = sorted(f.name for f in path.glob("*.fmu"))
+        raise ExportError(f"{path}: a folder, not an FMU file" + (f" (it holds {', '.join(held)})" if held else ""))
     if not path.is_file():
         raise ExportError(f"{path}: no such FMU file")
     try:

@@ -779,6 +779,14 @@ def test_ctrl_c_ends_the_cli_with_one_line_and_130(tmp_path, synplan, fmu_paths,
     (tmp_path / "run").mkdir()
     code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
     assert code == 130 and "holds its earlier results" in err and len(err.strip().splitlines()) == 1, err
+    # a kill (SIGTERM: atomicdir.sigterm_as_interrupt's SystemExit 143) had ended the run in silence
+
+    def killed(self):
+        raise SystemExit(143)
+
+    monkeypatch.setattr(cosim.run.CosimSession, "run", killed)
+    code, _, err = _cli(capsys, synplan, fmu_paths["cs"], tmp_path / "run")
+    assert code == 143 and err.strip().startswith(f"cosim: terminated; {tmp_path / 'run'} holds its earlier"), err
 
 
 # --- FMUs that cannot be loaded: a message, exit 2, and no unzipped copy left behind --------------------------------

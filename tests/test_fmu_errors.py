@@ -134,6 +134,9 @@ def test_cli_check_corrupt_fmu(fmu_paths, tmp_path):
     assert proc.returncode == 2
     assert "corrupt.fmu: not a valid FMU" in proc.stderr
     assert "Traceback" not in proc.stderr
+    # a folder given as the FMU (it had said "no such FMU file"): named as a folder, with the FMUs it holds
+    proc = run_export("--check", tmp_path)
+    assert proc.returncode == 2 and f"{tmp_path}: a folder, not an FMU file (it holds corrupt.fmu)" in proc.stderr
 
 
 def test_cli_check_an_fmu_whose_compressed_data_is_corrupt(fmu_paths, tmp_path):
