@@ -128,7 +128,8 @@ def _plan(config, out_dir, quiet, modelica_dir=None) -> PlanResult:
     verification = {"sample_rate": cfg.sample_rate, "rounds": rounds,
                     "margins": {seg: margins_as_dict(dyn, m) for seg, m in margins.items()},
                     "worst_ratio_to_limit": chk.worst_ratio,
-                    "torque_recomputed_max_diff": chk.torque_mismatch, "passive_row_residual_max": chk.passive_residual}
+                    "torque_recomputed_max_diff": chk.torque_mismatch, "passive_row_residual_max": chk.passive_residual,
+                    "motion_residual_max": chk.motion_residual}
     plan_dict = build_plan_dict(dyn, cfg, p, st1, sw, kind, onset, traj, search.attempts, search.rigid, timings,
                                 braking, no_braking, reshaped)
     plan_dict["verification"] = verification

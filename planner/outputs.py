@@ -265,7 +265,8 @@ def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
         "solver": braking.reversed_onset.stats,
         "verification": {"rounds": braking.rounds, "worst_ratio_to_limit": chk.worst_ratio,
                          "torque_recomputed_max_diff": chk.torque_mismatch,
-                         "passive_row_residual_max": chk.passive_residual},
+                         "passive_row_residual_max": chk.passive_residual,
+                         "motion_residual_max": chk.motion_residual},
     }
 
 

@@ -955,10 +955,14 @@ def violated_blocks(problem, gv, tol=1e-6) -> list[str]:
     """The named constraint blocks of an NLP (`gnames`, `lbg`, `ubg`: the swing, onset and chained problems)
     that `gv` violates by more than tol, with the largest excess in the NLP's scaling (mostly / the limit)."""
     out, i = [], 0
+    inputs = problem.dyn.plant.input_names
     for label, n in problem.gnames:
         v = np.maximum(problem.lbg[i: i + n] - gv[i: i + n], gv[i: i + n] - problem.ubg[i: i + n])
         if np.nanmax(v) > tol:
-            out.append(f"{label} (violated by {np.nanmax(v):.3g}, scaled)")
+            # the torque rows are (input, point) with the inputs fastest in every NLP: the worst row's input named
+            # ('torque (violated by 176, scaled)' had not said which)
+            who = f" {inputs[int(np.nanargmax(v)) % len(inputs)]}" if label in ("torque", "torque rate") else ""
+            out.append(f"{label}{who} (violated by {np.nanmax(v):.3g}, scaled)")
         i += n
     return out
 

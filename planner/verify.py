@@ -8,6 +8,8 @@ Output: `check_samples(...) -> SampleCheck`: the torques recomputed from `plant.
 ~0: the samples are a motion of the plant), and a list of `Violation`s: limit name, index,
 segment, worst excess and where. Torque rates are finite differences of consecutive samples
 (what a controller sampling at 1 kHz sees); heights are the tool point and the moving joints.
+Samples that are not a motion of the plant (the passive row not ~0, or q, qd, qdd that disagree in
+time) are a PlanError, not a violation: no tightened limit mends them.
 
 `tighten(margins, violations, limits)` turns violations into larger margins for the NLPs of the
 segment where they occur: margin += excess + MARGIN_EXTRA x limit (realise.py's verify-and-tighten loop).
@@ -23,6 +25,10 @@ from .errors import PlanError
 
 MARGIN_EXTRA = 2e-3      # added to each excess when tightening, relative to the limit
 TOL = 1e-9               # relative tolerance of the check (round-off only)
+PASSIVE_TOL = 1e-6       # passive-row residual over the largest torque limit: round-off (1.8e-14 N m, default plan)
+MOTION_TOL = 0.02        # trapezoid residual of two consecutive samples over h x the coordinate's velocity limit
+                         # (largest |acceleration|): at most 6e-5 (3.6e-3) on the default plan's samples; 0.5-1.5
+                         # with the ODE of Y (eq. (10)) off by its factor 2 while thetadd kept the reduced dynamics
 
 
 @dataclass
@@ -45,6 +51,7 @@ class SampleCheck:
     tau_rate: np.ndarray              # (nu, n_samples - 1)
     passive_residual: float           # max |B^T r| over the samples (N m)
     torque_mismatch: float            # max |tau_csv - tau_recomputed| (N m)
+    motion_residual: dict = field(default_factory=dict)  # 'velocity' / 'acceleration' -> worst ratio (_motion_residuals)
     violations: list[Violation] = field(default_factory=list)
     worst_ratio: dict = field(default_factory=dict)   # limit name -> max |value| / limit over the samples
 
@@ -75,10 +82,12 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
     tau_csv = np.array([fr[names[u]].to_numpy() for u in plant.input_names])
     mismatch = float(np.max(np.abs(tau_csv - tau))) if ns else 0.0
     t = fr["t"].to_numpy()
-    rate = np.diff(tau, axis=1) / np.diff(t)[None, :]
-    H = np.array(dyn.heights.map(ns)(Q, params))
     seg = fr["segment"].to_numpy()
     lv = limit_vectors(dyn, cfg, k)
+    motion = _require_a_motion(plant, cfg, t, seg, Q, V, A, np.atleast_2d(dyn.B @ r0) if ns else np.zeros((0, 0)),
+                               lv["vmax"])
+    rate = np.diff(tau, axis=1) / np.diff(t)[None, :]
+    H = np.array(dyn.heights.map(ns)(Q, params))
     out: list[Violation] = []
     ratios = {}
 
@@ -122,7 +131,55 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
         scan("z", 0, f"height of the {label}", lv["zmin"] - H[j], lv["zmin"], seg)
     ratios["lowest height [m]"] = float(H.min()) if H.size else float("nan")
     return SampleCheck(tau=tau, tau_rate=rate, passive_residual=passive, torque_mismatch=mismatch,
-                       violations=out, worst_ratio=ratios)
+                       motion_residual=motion, violations=out, worst_ratio=ratios)
+
+
+def _motion_residuals(t, seg, Q, V, A, vmax) -> dict:
+    """Whether the samples are one motion in time: for each pair of consecutive samples and each coordinate,
+    |q_k+1 - q_k - h (qd_k + qd_k+1) / 2| over h x its velocity limit `vmax` (the trapezoid rule, exact to O(h^3)
+    on a smooth motion), and the same of qd against qdd over h x its largest |qdd| within a segment (qdd may jump
+    at a junction: the ball's release). Returns {'velocity' | 'acceleration': (worst ratio, coordinate index,
+    first sample of the pair)}."""
+    out = {}
+    h = np.diff(t)[None, :]
+    same = seg[1:] == seg[:-1]
+    for kind, X, D, pairs in (("velocity", Q, V, np.ones_like(same)), ("acceleration", V, A, same)):
+        if X.shape[1] < 2 or not pairs.any():
+            out[kind] = (0.0, 0, 0)
+            continue
+        res = np.abs(np.diff(X, axis=1) - h * (D[:, 1:] + D[:, :-1]) / 2)
+        peak = np.asarray(vmax, float)[:, None] if kind == "velocity" else np.max(np.abs(D), axis=1, keepdims=True)
+        scale = h * np.maximum(peak, 1e-12)
+        ratio = np.where(pairs[None, :], res / scale, 0.0)
+        i, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+        out[kind] = (float(ratio[i, j]), int(i), int(j))
+    return out
+
+
+def _require_a_motion(plant, cfg, t, seg, Q, V, A, passive_rows, vmax) -> dict:
+    """PlanError unless the samples are a motion of the plant: the passive row (eq. (8a), B^T r = 0) holds at
+    every sample, and q, qd, qdd agree in time (_motion_residuals). Why: the limit checks and the torques
+    recomputed from plant.residual judge each sample alone, so a time parametrisation that disagreed with the
+    reduced dynamics (the ODE of Y, eq. (10)) or a wrong beta (eq. (9)) planned, passed every limit and landed
+    elsewhere in a simulation. Returns the motion residuals ({kind: worst ratio}) for plan.json."""
+    scale = max(1.0, float(np.max(np.abs(cfg.limits.tau_max))))
+    found = []
+    if passive_rows.size and np.max(np.abs(passive_rows)) > PASSIVE_TOL * scale:
+        j = int(np.argmax(np.max(np.abs(passive_rows), axis=0)))
+        found.append(f"the passive row of eq. (8a) is {float(np.max(np.abs(passive_rows[:, j]))):.3g} N m at t = "
+                     f"{t[j]:.4f} s ({seg[j]} segment; round-off is below {PASSIVE_TOL * scale:.2g})")
+    motion = _motion_residuals(t, seg, Q, V, A, vmax)
+    for kind, (ratio, i, j) in motion.items():
+        if ratio > MOTION_TOL:
+            what = "position and velocity" if kind == "velocity" else "velocity and acceleration"
+            found.append(f"{plant.positions[i]}'s {what} disagree between t = {t[j]:.4f} and {t[j + 1]:.4f} s "
+                         f"({seg[j]} segment) by {ratio:.3g} x h x its "
+                         f"{'velocity limit' if kind == 'velocity' else 'largest acceleration'} (at most {MOTION_TOL:g})")
+    if found:
+        raise PlanError("the plan's samples are not a motion of the plant: " + "; ".join(found) + ". A defect of "
+                        "the time parametrisation or of the reduced dynamics, not of a limit, so no re-solve can "
+                        "mend it; no plan is written")
+    return {kind: ratio for kind, (ratio, _, _) in motion.items()}
 
 
 def _require_finite(frame, columns: list[str]) -> None:

@@ -94,6 +94,9 @@ def check_limits(res, rtol=RTOL, continuity=True, params=None):
     # the tool point and every moving joint stay above z_min along the whole plan (not only at release)
     heights = np.array(dyn.heights.map(Q.shape[1])(Q, p))
     assert heights.min() >= lim.z_min - 1e-9, f"height {heights.min():.4f} m below z_min {lim.z_min} m"
+    # the gain of section II.B at the release (stage 1: qd_e of the compliant link = k x its motor's velocity)
+    v_link, v_motor = fr["d" + names[dyn.compliant_link]].iloc[-1], fr["d" + mname].iloc[-1]
+    assert v_link == pytest.approx(res.release["k"] * v_motor, rel=1e-6), (v_link / v_motor, res.release["k"])
     if not continuity:
         return
     # continuity of the chained trajectory (position and velocity) at 1 kHz
@@ -221,6 +224,33 @@ def test_a_sample_that_is_not_finite_fails_the_1khz_check(lwr_plan):
     assert not check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params).violations
     frame.loc[100, "dq2"] = np.nan
     with pytest.raises(PlanError, match=r"samples are not finite: dq2 = nan at sample 100 \(t = 0\.1000 s"):
+        check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
+
+
+@pytest.mark.parametrize("column, factor, message", [
+    # the swing's accelerations 10 % off: they no longer integrate to its velocities, and the passive row no longer
+    # holds (the ODE of Y without its factor 2, eq. (10), had planned, passed every limit and landed 0.58 m short)
+    ("ddq2", 1.1, r"q\[2\]'s velocity and acceleration disagree between t = \S+ and \S+ s \(swing segment\)"),
+    ("ddq2", 1.1, r"the passive row of eq\. \(8a\) is [0-9.e-]+ N m at t = \S+ s \(swing segment"),
+    # the swing's time stretched by 10 %: its positions and velocities disagree
+    ("t", 1.1, r"\S+'s position and velocity disagree"),
+])
+def test_samples_that_are_not_a_motion_of_the_plant_fail_the_1khz_check(lwr_plan, column, factor, message):
+    """verify._require_a_motion: each sample's torques are recomputed on the plant, so a sample alone cannot
+    tell a time parametrisation that disagrees with the reduced dynamics; consecutive samples and the passive
+    row do. A PlanError, not a violation: no tightened limit mends it."""
+    from planner.verify import MOTION_TOL, check_samples
+
+    res, _ = lwr_plan
+    plant, dyn = plant_and_dynamics(res)
+    params = plant.parameter_vector(res.parameters)
+    frame = res.trajectory.copy()
+    good = check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
+    assert max(good.motion_residual.values()) < MOTION_TOL / 4 and good.passive_residual < 1e-9
+    assert res.plan["verification"]["motion_residual_max"] == pytest.approx(good.motion_residual)
+    swing = frame["segment"] == "swing"
+    frame.loc[swing, column] = frame.loc[swing, column] * factor
+    with pytest.raises(PlanError, match=message):
         check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
 
 
@@ -1847,3 +1877,15 @@ def test_a_single_failed_candidate_is_named_in_the_error():
     assert err.binding == ["thetad^2 > 0"]
     search.attempts = search.attempts[:2]          # nothing realised and failed: the last error as it is
     assert search.failure() is search.errors_all[-1]
+
+
+def test_a_violated_torque_block_names_its_input():
+    """stage2.violated_blocks, the failure message of a swing, onset or braking NLP: tau_max = [1, 1, 1] said
+    'torque (violated by 176, scaled)', not which input. The torque rows are (input, point), inputs fastest."""
+    from planner.stage2 import violated_blocks
+
+    prob = SimpleNamespace(dyn=SimpleNamespace(plant=SimpleNamespace(input_names=["tau1", "tau2"])),
+                           gnames=[("velocity", 2), ("torque", 4), ("torque rate", 4)],
+                           lbg=-np.ones(10), ubg=np.ones(10))
+    g = np.array([0.0, 1.2, 0.5, -0.5, 0.3, -1.5, 0.0, 0.0, 0.0, 0.0])
+    assert violated_blocks(prob, g) == ["velocity (violated by 0.2, scaled)", "torque tau2 (violated by 0.5, scaled)"]

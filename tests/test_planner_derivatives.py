@@ -44,3 +44,19 @@ def test_onset_hessian_of_lagrangian_matches_casadi(model, ks):
         lam_b[i: i + m] = lam_g[i: i + m]
         np.testing.assert_allclose(np.array(op.hess_lag(x0, pv, 0.0, lam_b)), np.array(auto(x0, pv, 0.0, lam_b)),
                                    rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(H_auto))), err_msg=label)
+
+
+def test_the_integral_of_y_and_its_hermite_midpoints_on_a_known_solution():
+    """stage2._integrate_Y, eq. (10) as dY/ds = dth (A Y + Bc): RK4 at the nodes, the slopes there, and Y at the
+    interval midpoints (where the path constraints are imposed) by the cubic Hermite interpolant. On
+    dY/ds = a Y + b (A, Bc constant), Y = (Y0 + b/a) exp(a s) - b/a: a flipped sign of the midpoint's slope term
+    had passed every planner test, the 1 kHz re-check absorbing it."""
+    from planner.stage2 import _integrate_Y
+
+    K, dth, a, b, y0 = 16, 1.5, 0.8, -0.3, 2.0
+    Y, fn, Yf = _integrate_Y(dth, [a] * (2 * K + 1), [b] * (2 * K + 1), y0, K)
+    s = np.linspace(0, 1, 2 * K + 1)
+    exact = (y0 + b / a) * np.exp(a * dth * s) - b / a
+    np.testing.assert_allclose(np.array(ca.DM(ca.vertcat(*Y))).ravel(), exact[::2], rtol=1e-6)
+    np.testing.assert_allclose(np.array(ca.DM(ca.vertcat(*fn))).ravel(), dth * (a * exact[::2] + b), rtol=1e-6)
+    np.testing.assert_allclose(np.array(ca.DM(Yf)).ravel(), exact, rtol=2e-6)
