@@ -389,6 +389,26 @@ def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str],
     return arr
 
 
+def _check_seal(raw: dict, where: str) -> None:
+    """plan.json `seal` (planner/outputs.py plan_seal): SHA-256 of its fields but `seal` and `files`, as JSON with
+    sorted keys and no spaces. An edited plan.json had been co-simulated in silence: the plan's Ks doubled (a
+    plant other than the planned one, "checks passed"), a friction the planner refuses, `limits.z_min` deleted
+    (the height check gone). A plan without a seal (another tool's, the synthetic plan) is not checked."""
+    seal = raw.get("seal")
+    if seal is None:
+        return
+    if not isinstance(seal, dict) or not isinstance(seal.get("sha256"), str):
+        raise PlanMismatch(f"{where}: field seal must be an object {{\"sha256\": hex digest}}, got {_show(seal)}")
+    fields = {k: v for k, v in raw.items() if k not in ("seal", "files")}
+    digest = hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    if digest != seal["sha256"].lower():
+        raise PlanMismatch(
+            f"{where} is not the plan.json that the planner wrote (its fields hash to SHA-256 {digest[:12]}..., its "
+            f"seal says {seal['sha256'][:12]}...): edited after planning, its plant parameters, limits or release "
+            "need not be the ones the plan was solved and verified for. Plan again (make plan); to co-simulate an "
+            "edited plan.json all the same, delete its `seal` field")
+
+
 def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / CONTROLLER_RATE_HZ,
               parameters_set=(), cosim_config: str | Path | None = None) -> Plan:
     """Read and check a plan directory; with `plant` (model.Plant) also check it matches the plant
@@ -521,6 +541,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
         plan.braking_end = float(t[-1])
     if plant is not None:
         check_against_plant(plan, plant, parameters_set, cosim_config)   # before the kinematics: an unknown parameter is named
+    _check_seal(raw, where)     # last: an edit that a check above names is named by it
     if math.isnan(plan.theta_e) and plant is not None:
         plan.theta_e = float(ChainKinematics(plant, params).theta(q_e[None, :], psi)[0])
     if plan.g is None and plant is not None:

@@ -270,6 +270,17 @@ def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
     }
 
 
+SEAL_OF = "every field but seal and files, as JSON with sorted keys and no spaces (json.dumps sort_keys, separators)"
+
+
+def plan_seal(plan: dict) -> str:
+    """SHA-256 of plan.json's fields but `seal` and `files` (SEAL_OF), as they read back from the file: by it the
+    co-simulation tells a plan.json edited after planning (a plant parameter, a limit deleted) from the one
+    verified here (cosim/plan.py). `files` is left out: deleting it is how an edited trajectory is played."""
+    fields = json.loads(json.dumps({k: v for k, v in plan.items() if k not in ("seal", "files")}, default=_jsonable))
+    return hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def file_digest(path: Path) -> dict:
     """plan.json `files` entry of one written file: its SHA-256 and size, by which the co-simulation tells a
     trajectory edited, or copied from another plan, from the one verified here (cosim/plan.py)."""
@@ -285,6 +296,7 @@ def write_outputs(out_dir: Path, plan: dict, traj, dyn, cfg, st1, sw, braking=No
             braking.frame.to_csv(tmp / "braking.csv", index=False, float_format="%.9g")
         plan["files"] = {name: file_digest(tmp / name) for name in ("trajectory.csv", "braking.csv")
                          if (tmp / name).is_file()}
+        plan["seal"] = {"sha256": plan_seal(plan), "of": SEAL_OF}
         with open(tmp / "plan.json", "w") as f:
             json.dump(plan, f, indent=2, default=_jsonable)
         _figure(tmp / "release.png", dyn, traj, sw, plan, braking)

@@ -304,6 +304,42 @@ def test_a_plan_file_edited_or_of_another_plan_is_refused(tmp_path, plan_dir, na
     assert load_plan(d).braking_end is not None
 
 
+@pytest.mark.parametrize("edit", [
+    lambda doc: doc["plant"]["parameters_used"].update({"wrist.Ks": 2 * doc["plant"]["parameters_used"]["wrist.Ks"]}),
+    lambda doc: doc["plant"]["parameters_used"].update({"b1": 3.0}),         # a friction the planner refuses
+    lambda doc: doc["limits"].pop("z_min"),                                  # the height check gone
+    lambda doc: doc["limits"].update({"z_min": None}),
+], ids=["Ks doubled", "friction", "z_min deleted", "z_min null"])
+def test_a_plan_json_edited_after_planning_is_refused_by_its_seal(tmp_path, plan_dir, edit):
+    """Each of these edits had been co-simulated in silence ("checks: passed"). plan.json's seal (planner/outputs.py
+    plan_seal: its fields but seal and files) tells it from the plan the planner verified; without the seal (deleted
+    by hand, or another tool's plan) it is read as it stands. Sealing is checked last, so an edit that another check
+    names keeps its message."""
+    from cosim.plan import PlanMismatch, load_plan
+    from model import load_plant
+
+    plant = load_plant("LWRPitch.LWR4PlusPitch")
+    d = tmp_path / "plan"
+    shutil.copytree(plan_dir, d)
+    doc = json.loads((d / "plan.json").read_text())
+    assert set(doc["seal"]) == {"sha256", "of"}
+    load_plan(d, plant)
+    (d / "plan.json").write_text(json.dumps(doc))          # the same fields, written otherwise: still the plan
+    load_plan(d, plant)
+    edit(doc)
+    (d / "plan.json").write_text(json.dumps(doc, indent=1))
+    with pytest.raises(PlanMismatch, match=rf"^{re.escape(str(d / 'plan.json'))} is not the plan.json that the "
+                                           r"planner wrote \(its fields hash to SHA-256 [0-9a-f]{12}\.\.\., its seal "
+                                           r"says [0-9a-f]{12}\.\.\.\): edited after planning.*delete its `seal` field"):
+        load_plan(d, plant)
+    del doc["seal"]
+    (d / "plan.json").write_text(json.dumps(doc))
+    load_plan(d, plant)
+    (d / "plan.json").write_text(json.dumps({**doc, "seal": "abc"}))
+    with pytest.raises(PlanMismatch, match=r"field seal must be an object"):
+        load_plan(d, plant)
+
+
 def test_a_malformed_files_entry_is_named(tmp_path, plan_dir):
     from cosim.plan import PlanMismatch, load_plan
 
