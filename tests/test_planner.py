@@ -1388,8 +1388,10 @@ def test_planner_stopped_by_a_signal_exits_with_its_code_and_keeps_earlier_resul
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
     assert "Traceback" not in err, err
-    if signame == "SIGINT":
-        assert "planner: interrupted" in err.strip().splitlines()[-1], err
+    # one line, for a kill too (SIGTERM had ended the planner in silence)
+    said = "interrupted" if signame == "SIGINT" else "terminated"
+    assert err.strip().splitlines()[-1] == f"planner: {said}; {out} holds its earlier results (or, if the plan was " \
+        "just being put in place, the new ones, complete)", err
     assert (out / "plan.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plan", "psi45.toml"]
 
