@@ -7,7 +7,7 @@ partial model PlanarChain "n-link planar chain in a vertical plane, recursive Ne
   parameter Real m[n](each unit="kg", each min=0) "link masses";
   parameter Real c[n](each unit="m") "centre of mass of link k along the link from joint k";
   parameter Real I[n](each unit="kg.m2", each min=0) "link inertia about its centre of mass, normal to the plane";
-  parameter Real m_tip(unit="kg", min=0) = 0.0 "point mass carried at the tool point, a payload that may leave (a thrown ball): tunable, set 0 at its release";
+  parameter Real m_tip(unit="kg", min=0) = 0.0 "point mass carried at the tool point, a payload that may leave (a thrown ball): a parameter, constant in a Modelica simulation; the exported FMUs declare it tunable, and the co-simulation sets it to 0 at the release";
   Real q[n](each unit="rad", each fixed=true) "joint angles (q1 from the horizontal, the others relative)";
   Real dq[n](each unit="rad/s", each fixed=true) "joint velocities";
   Real tau_j[n](each unit="N.m") "torque that link k-1 applies to link k through joint k";
