@@ -148,6 +148,7 @@ def _parse_all(modelica_dir: Path):
             raise ModelicaError(f"{where}: Modelica syntax error: {detail}")
         _check_class_structure(parsed, path, text)
         _check_functions(parsed, path, text)
+        _check_no_events(path, text)
         root = parsed if root is None else (root.extend(parsed) or root)
     if root is None:
         raise ModelicaError(f"{modelica_dir}: no .mo files found")
@@ -241,6 +242,24 @@ def _has_array(node) -> bool:
     if isinstance(node, ast.Node):
         return any(_has_array(v) for v in vars(node).values())
     return False
+
+
+# the when-clause (keywords) and the event operators as calls; not sample/change, which may name a variable
+_EVENTS = re.compile(r"\b(?:(when|elsewhen)\b|(reinit|pre|edge)\s*\(|(initial|terminal)\s*\(\s*\))")
+
+
+def _check_no_events(path: Path, text: str) -> None:
+    """ModelicaError at the first `when`, `reinit(`, `pre(`, `edge(`, `initial()`, `terminal()`:
+    events are valid Modelica, but the pipeline plans and exports a smooth ODE (the FMUs declare no event
+    indicators), and pymoca failed on them with 'Tried to look up expression before it was reached by the tree
+    walker'. `initial equation` (a section, no call) is not an event. On the code alone (strings, comments blanked)."""
+    code = _code_only(text)
+    for m in _EVENTS.finditer(code):
+        word = next(g for g in m.groups() if g)
+        line = code.count("\n", 0, m.start()) + 1
+        raise ModelicaError(f"{path}:{line}: '{word}' is an event (a when-clause or an event operator), which the "
+                            "pipeline does not support: the plant must be a smooth ODE (its FMUs declare no event "
+                            "indicators); write a discontinuity as a smooth function (e.g. tanh) instead")
 
 
 def _check_functions(tree, path: Path, text: str) -> None:
@@ -415,6 +434,11 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
             name = next((g for g in semantic.groups() if g), "") if semantic else ""
             raise ModelicaError(f"{path}: pymoca cannot translate '{model_name}': {exc}"
                                 f"{_where_written(name, modelica_dir)}") from None
+        if "Wrong number or type of arguments" in str(exc):
+            # CasADi's SWIG overload list (ten lines of MX prototypes) of a value that is no Real expression
+            raise ModelicaError(f"{path}: pymoca cannot translate '{model_name}': an equation or binding holds a value "
+                                "that is not a Real expression (a String, or a Boolean where a Real is expected)"
+                                ) from None
         raise ModelicaError(
             f"{path}: pymoca cannot translate '{model_name}' ({type(exc).__name__}: {exc}). "
             "Supported: scalar statements in functions, for-loops and matrix equations in equation "

@@ -252,8 +252,14 @@ def _broken_copy(tmp_path: Path, old: str, new: str, file: str = "ElasticJoint.m
      r".*LWR4PlusPitch\.mo:\d+\): 'time' makes the plant time-varying"),
     ("  q1 = q[1];", "  q1 = q[1] + der(Jr1);",
      r"LWR4PlusPitch\.mo: the equations use der\(Jr1\), .* der\(\) of a parameter or constant"),
+    # pymoca: 'Tried to look up expression before it was reached by the tree walker', no line
+    ("  q1 = q[1];", "  q1 = q[1];\n  when q[1] > 1 then\n    reinit(dq[1], 0);\n  end when;",
+     r"LWR4PlusPitch\.mo:45: 'when' is an event .* the plant must be a smooth ODE"),
+    ("  q1 = q[1];", "  q1 = q[1];\n  dq1 = pre(dq[1]);", r"LWR4PlusPitch\.mo:45: 'pre' is an event"),
+    # CasADi's ten lines of SWIG prototypes ('new_MX ... You have: (str)')
+    ("  q1 = q[1];", '  q1 = "abc";', r"an equation or binding holds a value that is not a Real expression \(a String"),
 ])
-def test_time_or_der_of_a_parameter_is_named_with_where_it_is_written(tmp_path, old, new, message):
+def test_time_events_or_der_of_a_parameter_are_named_with_where_they_are_written(tmp_path, old, new, message):
     src = _broken_copy(tmp_path, old, new, file="LWR4PlusPitch.mo")
     with pytest.raises(ModelicaError, match=message):
         load_plant("LWRPitch.LWR4PlusPitch", src)
