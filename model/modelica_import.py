@@ -148,7 +148,6 @@ def _parse_all(modelica_dir: Path):
             raise ModelicaError(f"{where}: Modelica syntax error: {detail}")
         _check_class_structure(parsed, path, text)
         _check_functions(parsed, path, text)
-        _check_no_events(path, text)
         root = parsed if root is None else (root.extend(parsed) or root)
     if root is None:
         raise ModelicaError(f"{modelica_dir}: no .mo files found")
@@ -174,17 +173,19 @@ def package_orders(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
 
 
 def _check_package_order(order: Path) -> None:
-    """ModelicaError for a name in `order` that its package does not define (no <name>.mo, no <name>/ package
-    folder, no class <name> in its package.mo): a Modelica tool refuses to load the package then; pymoca does
-    not read package.order, so the pipeline had gone on in silence."""
+    """ModelicaError for a name in `order` that its package does not define: no <name>.mo, no <name>/ package
+    folder, and not a name in its package.mo (a class or a constant there, MLS 3.x section 13.4.2.2). The MLS
+    leaves such an order to the tool (a warning may be given); the pipeline refuses it, since a stale line is most
+    likely a class deleted or renamed by mistake, and pymoca does not read package.order at all (it had gone on in
+    silence)."""
     pkg = order.parent
-    defined = {m.group(3) for m in _CLASS_OPEN.finditer(_code_only(read_source(pkg / "package.mo")))}
+    declared = set(re.findall(r"[A-Za-z_]\w*", _code_only(read_source(pkg / "package.mo"))))
     for i, line in enumerate(read_source(order).splitlines(), 1):
-        name = line.strip()
-        if name and not ((pkg / f"{name}.mo").is_file() or _is_package(pkg / name) or name in defined):
+        name = line.strip().lstrip("\ufeff").strip()      # a byte-order mark is whitespace there (MLS 13.4.2.2)
+        if name and not ((pkg / f"{name}.mo").is_file() or _is_package(pkg / name) or name in declared):
             raise ModelicaError(f"{order}:{i}: package {pkg.name} lists '{name}', which it does not define (no "
-                                f"{name}.mo, no {name}/package.mo, no class {name} in its package.mo): remove the "
-                                "line or add the class")
+                                f"{name}.mo, no {name}/package.mo, no class or constant {name} in its package.mo): "
+                                "remove the line or add the class")
 
 
 def _check_class_structure(tree, path: Path, text: str) -> None:
@@ -248,18 +249,22 @@ def _has_array(node) -> bool:
 _EVENTS = re.compile(r"\b(?:(when|elsewhen)\b|(reinit|pre|edge)\s*\(|(initial|terminal)\s*\(\s*\))")
 
 
-def _check_no_events(path: Path, text: str) -> None:
-    """ModelicaError at the first `when`, `reinit(`, `pre(`, `edge(`, `initial()`, `terminal()`:
-    events are valid Modelica, but the pipeline plans and exports a smooth ODE (the FMUs declare no event
-    indicators), and pymoca failed on them with 'Tried to look up expression before it was reached by the tree
-    walker'. `initial equation` (a section, no call) is not an event. On the code alone (strings, comments blanked)."""
-    code = _code_only(text)
-    for m in _EVENTS.finditer(code):
-        word = next(g for g in m.groups() if g)
-        line = code.count("\n", 0, m.start()) + 1
-        raise ModelicaError(f"{path}:{line}: '{word}' is an event (a when-clause or an event operator), which the "
-                            "pipeline does not support: the plant must be a smooth ODE (its FMUs declare no event "
-                            "indicators); write a discontinuity as a smooth function (e.g. tanh) instead")
+def _raise_if_events(modelica_dir: Path, model_name: str) -> None:
+    """When pymoca failed to translate a model: ModelicaError at the first `when`, `reinit(`, `pre(`, `edge(`,
+    `initial()`, `terminal()` of the package's sources, if there is one. Events are valid Modelica, but the
+    pipeline plans and exports a smooth ODE (the FMUs declare no event indicators), and pymoca failed on them with
+    'Tried to look up expression before it was reached by the tree walker'. Only after a failure: another model of
+    the package (a test bench) may have events that the model translated does not use. `initial equation` (a
+    section, no call) is not an event. On the code alone (strings, comments blanked)."""
+    for path in source_files(modelica_dir):
+        code = _code_only(read_source(path))
+        for m in _EVENTS.finditer(code):
+            word = next(g for g in m.groups() if g)
+            line = code.count("\n", 0, m.start()) + 1
+            raise ModelicaError(f"{path}:{line}: pymoca cannot translate '{model_name}', and '{word}' here is an "
+                                "event (a when-clause or an event operator), which the pipeline does not support: "
+                                "the plant must be a smooth ODE (its FMUs declare no event indicators); write a "
+                                "discontinuity as a smooth function (e.g. tanh) instead") from None
 
 
 def _check_functions(tree, path: Path, text: str) -> None:
@@ -426,6 +431,7 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
             "construct pymoca does not support, such as a reduction sum(... for i in ...)."
         ) from None
     except Exception as exc:
+        _raise_if_events(modelica_dir, model_name)
         semantic = re.search(r"Unknown function (\S+)|Extends name (\S+) not found|Type (\S+) of symbol \S+ not found",
                              str(exc))
         if semantic or type(exc).__name__ == "ModelicaSemanticError":

@@ -316,6 +316,13 @@ def _bound(value, unbounded: float, v, where: str) -> float:
                             f"got {value!r}") from None
 
 
+def _is_number(value) -> bool:
+    try:
+        return np.isfinite(float(value))
+    except (TypeError, ValueError):
+        return False
+
+
 def _refuse_free_symbols(eqs, declared, where: str, modelica_dir: Path) -> None:
     """ModelicaError naming what the equations use beyond the states, variables, inputs and parameters: `time`
     (valid Modelica, but the plant must be time-invariant: the reduced dynamics (8a) and the FMUs' steps take
@@ -336,7 +343,8 @@ def _refuse_free_symbols(eqs, declared, where: str, modelica_dir: Path) -> None:
         why.append(f"{', '.join(ders)}: der() of a parameter or constant (zero; write 0, or make it a state)")
     rest = [f for f in free if f != "time" and f not in ders]
     if rest:
-        why.append(f"{', '.join(rest)}: neither a state, a variable, an input nor a parameter")
+        why.append(f"{', '.join(rest)}: neither a state, a variable, an input, a parameter nor a constant of a "
+                   "numeric value")
     first = next(iter(ders + rest), "time")
     raise ModelicaError(f"{where}: the equations use {', '.join(free)}, which the pipeline does not support"
                         f"{_where_written(first[4:-1] if first.startswith('der(') else first, modelica_dir)}: "
@@ -385,6 +393,11 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     eqs = ca.vertcat(*pm.equations)
     if Psub:
         eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
+    # a `constant` by its value (pymoca leaves it a symbol; CasADi had refused it as a free variable)
+    consts = [v for v in getattr(pm, "constants", []) if isinstance(v.symbol, ca.MX) and _is_number(v.value)]
+    if consts and isinstance(eqs, ca.MX):
+        eqs = ca.substitute(eqs, ca.vertcat(*[v.symbol for v in consts]),
+                            ca.vertcat(*[ca.MX(float(v.value)) for v in consts]))
     _refuse_free_symbols(eqs, X + XD + Z + U + P, where, modelica_dir)
     F = ca.Function("F", [ca.vertcat(*X), ca.vertcat(*XD), ca.vertcat(*Z), ca.vertcat(*U), ca.vertcat(*P)], [eqs])
     F = F.expand()

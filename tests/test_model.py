@@ -254,8 +254,8 @@ def _broken_copy(tmp_path: Path, old: str, new: str, file: str = "ElasticJoint.m
      r"LWR4PlusPitch\.mo: the equations use der\(Jr1\), .* der\(\) of a parameter or constant"),
     # pymoca: 'Tried to look up expression before it was reached by the tree walker', no line
     ("  q1 = q[1];", "  q1 = q[1];\n  when q[1] > 1 then\n    reinit(dq[1], 0);\n  end when;",
-     r"LWR4PlusPitch\.mo:45: 'when' is an event .* the plant must be a smooth ODE"),
-    ("  q1 = q[1];", "  q1 = q[1];\n  dq1 = pre(dq[1]);", r"LWR4PlusPitch\.mo:45: 'pre' is an event"),
+     r"LWR4PlusPitch\.mo:45: pymoca cannot translate 'LWRPitch\.LWR4PlusPitch', and 'when' here is an event .* "
+     r"the plant must be a smooth ODE"),
     # CasADi's ten lines of SWIG prototypes ('new_MX ... You have: (str)')
     ("  q1 = q[1];", '  q1 = "abc";', r"an equation or binding holds a value that is not a Real expression \(a String"),
 ])
@@ -263,6 +263,23 @@ def test_time_events_or_der_of_a_parameter_are_named_with_where_they_are_written
     src = _broken_copy(tmp_path, old, new, file="LWR4PlusPitch.mo")
     with pytest.raises(ModelicaError, match=message):
         load_plant("LWRPitch.LWR4PlusPitch", src)
+
+
+def test_a_constant_is_its_value_and_another_models_events_do_not_stop_this_one(tmp_path):
+    """A `constant` (valid Modelica; pymoca leaves it a symbol) had been refused as a free variable. A test bench
+    with a when-clause beside the arm in its package is not translated, so it does not stop the arm."""
+    src = _broken_copy(tmp_path, "  q1 = q[1];", "  q1 = c0*q[1]/2;", file="LWR4PlusPitch.mo")
+    arm = src / "LWRPitch" / "LWR4PlusPitch.mo"
+    arm.write_text(arm.read_text().replace("  parameter Real Jr1(", "  constant Real c0 = 2.0;\n  parameter Real Jr1(", 1))
+    (src / "LWRPitch" / "Counter.mo").write_text(
+        "within LWRPitch;\nmodel Counter\n  Integer n(start=0, fixed=true);\n  Real x(start=0, fixed=true);\n"
+        "equation\n  der(x) = 1;\n  when x > 1 then\n    n = pre(n) + 1;\n  end when;\nend Counter;\n")
+    order = src / "LWRPitch" / "package.order"
+    order.write_text(order.read_text() + "Counter\n")
+    plant, shipped = load_plant("LWRPitch.LWR4PlusPitch", src), load_plant("LWRPitch.LWR4PlusPitch")
+    x, u = np.linspace(-0.5, 0.5, 8), np.ones(3)
+    np.testing.assert_array_equal(np.array(plant.output(x, u, plant.parameter_vector())),
+                                  np.array(shipped.output(x, u, shipped.parameter_vector())))
 
 
 def test_a_file_that_is_not_utf8_is_named_and_a_folder_named_mo_is_no_source(tmp_path):
@@ -280,14 +297,19 @@ def test_a_file_that_is_not_utf8_is_named_and_a_folder_named_mo_is_no_source(tmp
 
 
 def test_a_package_order_that_lists_a_class_the_package_lacks_is_named(tmp_path):
-    """pymoca does not read package.order, and a Modelica tool refuses such a package: the pipeline had gone on in
-    silence. The plant cache's key holds package.order, so an edit after a cached load is checked too."""
+    """pymoca does not read package.order: a stale line (a class deleted or renamed) had gone on in silence. The
+    plant cache's key holds package.order, so an edit after a cached load is checked too. A constant of
+    package.mo may be listed (MLS 13.4.2.2), and a byte-order mark is whitespace."""
     src = _broken_copy(tmp_path, "TwoLinkElasticElbow", "TwoLinkElasticElbow", file="package.order")
+    pkg = src / "LWRPitch" / "package.mo"
+    pkg.write_text(pkg.read_text().replace("  annotation(Documentation", "  constant Real g0 = 9.81;\n  annotation("
+                                           "Documentation", 1))
+    order = src / "LWRPitch" / "package.order"
+    order.write_text("\ufeffg0\n" + order.read_text())
     assert load_plant("LWRPitch.LWR4PlusPitch", src).input_names == ["tau1", "tau2", "tau3"]
     load_plant.cache_clear()        # the process's memo; the on-disk cache is what is tested
-    order = src / "LWRPitch" / "package.order"
     order.write_text(order.read_text() + "Missing\n")
-    with pytest.raises(ModelicaError, match=r"package\.order:6: package LWRPitch lists 'Missing', which it does not "
+    with pytest.raises(ModelicaError, match=r"package\.order:7: package LWRPitch lists 'Missing', which it does not "
                                             r"define \(no Missing\.mo, no Missing/package\.mo"):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
