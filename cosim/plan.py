@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from model.provenance import record_differences, source_folder
+from model.provenance import json_digest, record_differences, source_folder
 
 # plan.json `format` values this reader understands (planner/outputs.py writes the first)
 SUPPORTED_FORMATS = ("longest-pitch-plan/1",)
@@ -339,7 +339,7 @@ def _check_file_digests(directory: Path, raw: dict, where: str) -> list[str] | N
                 f"{entry['sha256'][:12]}...): "
                 f"edited, or copied from another plan, it would be played with this plan's release time, distance "
                 f"and limits. Plan again (make plan); to co-simulate an edited trajectory all the same, delete the "
-                f"`files` entry of plan.json")
+                f"`files` entry and the `seal` of plan.json")
     return checked
 
 
@@ -390,17 +390,17 @@ def _braking_samples(directory: Path, raw: dict, where: str, columns: list[str],
 
 
 def _check_seal(raw: dict, where: str) -> None:
-    """plan.json `seal` (planner/outputs.py plan_seal): SHA-256 of its fields but `seal` and `files`, as JSON with
-    sorted keys and no spaces. An edited plan.json had been co-simulated in silence: the plan's Ks doubled (a
-    plant other than the planned one, "checks passed"), a friction the planner refuses, `limits.z_min` deleted
-    (the height check gone). A plan without a seal (another tool's, the synthetic plan) is not checked."""
+    """plan.json `seal` (planner/outputs.py plan_seal): SHA-256 of its other fields, `files` included, as JSON with
+    sorted keys and no spaces (model.provenance.json_digest). An edited plan.json had been co-simulated in
+    silence: the plan's Ks doubled (a plant other than the planned one, "checks passed"), a friction the planner
+    refuses, `limits.z_min` deleted (the height check gone); with `files` in it, another plan's CSVs cannot come
+    with their digests. A plan without a seal (another tool's, the synthetic plan) is not checked."""
     seal = raw.get("seal")
     if seal is None:
         return
     if not isinstance(seal, dict) or not isinstance(seal.get("sha256"), str):
         raise PlanMismatch(f"{where}: field seal must be an object {{\"sha256\": hex digest}}, got {_show(seal)}")
-    fields = {k: v for k, v in raw.items() if k not in ("seal", "files")}
-    digest = hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    digest = json_digest({k: v for k, v in raw.items() if k != "seal"})
     if digest != seal["sha256"].lower():
         raise PlanMismatch(
             f"{where} is not the plan.json that the planner wrote (its fields hash to SHA-256 {digest[:12]}..., its "
@@ -541,7 +541,7 @@ def load_plan(directory: str | Path, plant=None, controller_step: float = 1.0 / 
         plan.braking_end = float(t[-1])
     if plant is not None:
         check_against_plant(plan, plant, parameters_set, cosim_config)   # before the kinematics: an unknown parameter is named
-    _check_seal(raw, where)     # last: an edit that a check above names is named by it
+    _check_seal(raw, where)     # last of the plan's own checks: an edit that a check above names is named by it
     if math.isnan(plan.theta_e) and plant is not None:
         plan.theta_e = float(ChainKinematics(plant, params).theta(q_e[None, :], psi)[0])
     if plan.g is None and plant is not None:

@@ -24,6 +24,8 @@ written into the record, so a reader needs no copy of this rule.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 from collections import Counter
@@ -34,6 +36,12 @@ PROBE_POINTS = 3
 # the relative tolerance of the comparisons: the same equations agree to round-off (1e-15 relative) and a
 # parameter written with repr's 17 digits exactly; another tool may round to 15 digits; an edit moves them by far more
 PROBE_RTOL = 1e-9
+
+
+def json_digest(fields: dict) -> str:
+    """SHA-256 of `fields` as JSON with sorted keys and no spaces: plan.json's `seal` (planner/outputs.py writes
+    it, cosim/plan.py checks it), the same for any JSON that reads back to the same values."""
+    return hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def source_folder(plant) -> str:

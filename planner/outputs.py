@@ -20,7 +20,7 @@ import numpy as np
 
 from atomicdir import atomic_directory
 from model.ballistics import flight_time
-from model.provenance import plant_record
+from model.provenance import json_digest, plant_record
 
 from .dynamics import column_names
 from .stage2 import SPRING_TORQUE_SCALE, limit_vectors
@@ -270,15 +270,14 @@ def _braking(dyn, cfg, braking, no_braking=None, reshaped=None) -> dict:
     }
 
 
-SEAL_OF = "every field but seal and files, as JSON with sorted keys and no spaces (json.dumps sort_keys, separators)"
+SEAL_OF = "every other field, files included, as JSON with sorted keys and no spaces (json.dumps sort_keys, separators)"
 
 
 def plan_seal(plan: dict) -> str:
-    """SHA-256 of plan.json's fields but `seal` and `files` (SEAL_OF), as they read back from the file: by it the
-    co-simulation tells a plan.json edited after planning (a plant parameter, a limit deleted) from the one
-    verified here (cosim/plan.py). `files` is left out: deleting it is how an edited trajectory is played."""
-    fields = json.loads(json.dumps({k: v for k, v in plan.items() if k not in ("seal", "files")}, default=_jsonable))
-    return hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    """SHA-256 of plan.json's fields but `seal` (SEAL_OF, model.provenance.json_digest), as they read back from
+    the file: by it the co-simulation tells a plan.json edited after planning (a plant parameter, a limit deleted,
+    the `files` digests of another plan's CSVs) from the one verified here (cosim/plan.py)."""
+    return json_digest(json.loads(json.dumps({k: v for k, v in plan.items() if k != "seal"}, default=_jsonable)))
 
 
 def file_digest(path: Path) -> dict:

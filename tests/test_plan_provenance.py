@@ -301,6 +301,10 @@ def test_a_plan_file_edited_or_of_another_plan_is_refused(tmp_path, plan_dir, na
     doc = json.loads((d / "plan.json").read_text())
     del doc["files"]
     (d / "plan.json").write_text(json.dumps(doc))
+    with pytest.raises(PlanMismatch, match=r"is not the plan.json that the planner wrote"):
+        load_plan(d)            # the seal holds `files`: another plan's CSVs cannot come with their digests
+    del doc["seal"]
+    (d / "plan.json").write_text(json.dumps(doc))
     assert load_plan(d).braking_end is not None
 
 
@@ -312,9 +316,9 @@ def test_a_plan_file_edited_or_of_another_plan_is_refused(tmp_path, plan_dir, na
 ], ids=["Ks doubled", "friction", "z_min deleted", "z_min null"])
 def test_a_plan_json_edited_after_planning_is_refused_by_its_seal(tmp_path, plan_dir, edit):
     """Each of these edits had been co-simulated in silence ("checks: passed"). plan.json's seal (planner/outputs.py
-    plan_seal: its fields but seal and files) tells it from the plan the planner verified; without the seal (deleted
-    by hand, or another tool's plan) it is read as it stands. Sealing is checked last, so an edit that another check
-    names keeps its message."""
+    plan_seal: its other fields, files included) tells it from the plan the planner verified; without the seal
+    (deleted by hand, or another tool's plan) it is read as it stands. The seal is the plan file's last check, so
+    an edit that another check names keeps its message."""
     from cosim.plan import PlanMismatch, load_plan
     from model import load_plant
 
@@ -338,6 +342,26 @@ def test_a_plan_json_edited_after_planning_is_refused_by_its_seal(tmp_path, plan
     (d / "plan.json").write_text(json.dumps({**doc, "seal": "abc"}))
     with pytest.raises(PlanMismatch, match=r"field seal must be an object"):
         load_plan(d, plant)
+
+
+def test_a_trajectory_that_comes_with_its_own_files_entry_is_refused_by_the_seal(tmp_path, plan_dir):
+    """A trajectory.csv edited (or another plan's) and plan.json's `files` digest made to match it: the digest
+    check passes, the seal, which holds `files`, does not."""
+    import hashlib
+
+    from cosim.plan import PlanMismatch, load_plan
+
+    d = tmp_path / "plan"
+    shutil.copytree(plan_dir, d)
+    lines = (d / "trajectory.csv").read_text().splitlines()
+    lines[10] = lines[10].replace(",", ",1", 1)
+    (d / "trajectory.csv").write_text("\n".join(lines) + "\n")
+    doc = json.loads((d / "plan.json").read_text())
+    data = (d / "trajectory.csv").read_bytes()
+    doc["files"]["trajectory.csv"] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+    (d / "plan.json").write_text(json.dumps(doc))
+    with pytest.raises(PlanMismatch, match=r"is not the plan.json that the planner wrote"):
+        load_plan(d)
 
 
 def test_a_malformed_files_entry_is_named(tmp_path, plan_dir):
