@@ -340,6 +340,11 @@ class SwingProblem:
             # the exact Hessian was 70 % of the evaluation time and most of the build: stage 2 17 s -> 9 s
             opts = ipopt_options(quiet, max_iter, expand=False, print_every=10, warm_start=warm_start,
                                  quasi_newton="sherman-morrison" if charging else "extended")
+            # y0, fixed by its bounds in a swing from rest: IPOPT's default treatment computes its bound multiplier
+            # every iteration, and CasADi evaluated grad_f twice per iteration for it (52 calls in 25 iterations
+            # of the default plan's phase 1); without that dual the same iterates, its lam_x 0 (never used: y0 stays
+            # fixed in every warm re-solve of a swing from rest)
+            opts["ipopt.fixed_variable_treatment"] = "make_parameter_nodual"
             # the SX graph and its derivatives are built once and shared by the solvers of every budget and
             # warm-start setting: each built its own before (0.7 s each, three per plan), now 0.45 s once and
             # 0.16 s per solver
