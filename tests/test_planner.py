@@ -254,6 +254,26 @@ def test_samples_that_are_not_a_motion_of_the_plant_fail_the_1khz_check(lwr_plan
         check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
 
 
+@pytest.mark.parametrize("every", [2, 4, 10])
+def test_the_motion_check_passes_the_same_motion_sampled_coarser(lwr_plan, every):
+    """[output] sample_rate may be 10 Hz .. 100 kHz: the trapezoid rule's error grows as h^2, and a fixed tolerance
+    tuned at 1 kHz had refused the default plan at 500, 200 and 100 Hz (its braking dropped, at 100 Hz every swing
+    candidate). The default plan's samples taken every `every`-th (500, 250, 100 Hz) are the same motion."""
+    import dataclasses
+
+    from planner.verify import MOTION_TOL, check_samples
+
+    res, _ = lwr_plan
+    plant, dyn = plant_and_dynamics(res)
+    params = plant.parameter_vector(res.parameters)
+    fr = res.trajectory
+    rows = sorted(set(range(0, len(fr), every)) | {len(fr) - 1})
+    coarse = fr.iloc[rows].reset_index(drop=True)
+    cfg = dataclasses.replace(res.config, sample_rate=res.config.sample_rate / every)
+    found = check_samples(dyn, cfg, res.swing.k, SimpleNamespace(frame=coarse), params).motion_residual
+    assert max(found.values()) < MOTION_TOL, found
+
+
 def test_the_1khz_check_finds_an_excess_of_a_thousandth_of_each_limit(lwr_plan):
     """verify.check_samples, the planner's own judge of every 1 kHz sample: each limit moved to 0.1 % inside the
     plan's peak (position, velocity, torque, torque rate, height) is a violation of that limit and joint, named.
