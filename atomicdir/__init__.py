@@ -125,6 +125,20 @@ def _interrupt(signum: int) -> BaseException:
     return KeyboardInterrupt() if signum == signal.SIGINT else SystemExit(128 + signum)
 
 
+def interruption(exc: BaseException, out: str | Path, what: str) -> tuple[int, str]:
+    """A CLI's exit code and one-line note for an interrupt that ended it within `sigterm_as_interrupt()`:
+    KeyboardInterrupt (Ctrl-C, 130) or its SystemExit 143 (SIGTERM), with what `out`, the --out folder of the
+    `what` ('plan', 'run') being put in place atomically, holds now. Raises `exc` again for another SystemExit
+    (argparse's --help, a usage error)."""
+    code = 130 if isinstance(exc, KeyboardInterrupt) else getattr(exc, "code", None)
+    if code not in (130, 143):
+        raise exc
+    out = Path(out)
+    held = (f"{out} holds its earlier results (or, if the {what} was just being put in place, the new ones, "
+            "complete)" if out.exists() else f"nothing was written to {out}")
+    return code, f"{'interrupted' if code == 130 else 'terminated'}; {held}"
+
+
 def raise_pending_interrupt() -> None:
     """Raise again the interrupt (KeyboardInterrupt, or SystemExit 128 + signal) that arrived within
     `sigterm_as_interrupt()`, if one did: for a caller of a library that may have caught it (see there)."""

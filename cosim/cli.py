@@ -41,18 +41,14 @@ def main(argv=None) -> int:
                     help="run the config's [sweep] cases (one model error each, on [sweep] base or --scenario) and "
                          "write their table (sweep.csv, sweep.md) to --out")
     args = ap.parse_args(argv)
-    from atomicdir import sigterm_as_interrupt
+    from atomicdir import interruption, sigterm_as_interrupt
 
     try:
         with sigterm_as_interrupt():        # a `kill` cleans up as Ctrl-C does: no half-written run folder
             return _sweep(args) if args.sweep else _run(args)
     except (KeyboardInterrupt, SystemExit) as exc:    # Ctrl-C or a kill: one line, not a traceback or nothing
-        code = 130 if isinstance(exc, KeyboardInterrupt) else exc.code
-        if code not in (130, 143):          # a SystemExit of another cause
-            raise
-        held = (f"{args.out} holds its earlier results (or, if the run was just being put in place, the new ones, "
-                "complete)" if args.out.exists() else f"nothing was written to {args.out}")
-        print(f"cosim: {'interrupted' if code == 130 else 'terminated'}; {held}", file=sys.stderr)
+        code, note = interruption(exc, args.out, "run")
+        print(f"cosim: {note}", file=sys.stderr)
         return code
 
 

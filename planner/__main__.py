@@ -72,14 +72,10 @@ def main(argv=None) -> int:
         print(f"planner: error: {e}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, SystemExit) as exc:    # Ctrl-C or a kill: one line, not a traceback or nothing
-        from pathlib import Path
+        from atomicdir import interruption
 
-        code = 130 if isinstance(exc, KeyboardInterrupt) else exc.code
-        if code not in (130, 143):          # a SystemExit of another cause
-            raise
-        held = (f"{a.out} holds its earlier results (or, if the plan was just being put in place, the new ones, "
-                "complete)" if Path(a.out).exists() else f"nothing was written to {a.out}")
-        print(f"planner: {'interrupted' if code == 130 else 'terminated'}; {held}", file=sys.stderr)
+        code, note = interruption(exc, a.out, "plan")
+        print(f"planner: {note}", file=sys.stderr)
         return code
     d = r.plan["distance"]
     print(f"planner: d_opt = {d['d_opt']:.4f} m, planned = {d['planned']:.4f} m ({100 * d['fraction_of_d_opt']:.2f} %), "
