@@ -11,11 +11,16 @@ file, or a folder holding anything else (`--out .` or `--out ~` by mistake), is 
 `NotAResultFolder` before anything is written or removed. `check_replaceable(target, names)` is the same
 check, for a command line to call before its run instead of after it. `with sigterm_as_interrupt():` makes a
 `kill` clean up as Ctrl-C does, and `raise_pending_interrupt()` raises again an interrupt that a library caught.
+What a SIGKILL leaves (no handler runs then: the hidden `.<name>.tmp-<host>-<pid>-*` folder of partial results) is
+removed by the next run into the same folder (`_remove_stale_siblings`).
 """
 from __future__ import annotations
 
+import glob
 import os
+import re
 import shutil
+import socket
 import tempfile
 import time
 from contextlib import contextmanager
@@ -151,14 +156,15 @@ def atomic_directory(target: str | Path, names):
     target = _absolute(target)
     check_replaceable(target, names)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    _remove_stale_siblings(target)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-{_HOST}-{os.getpid()}-", dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())      # mkdtemp makes it 0700: results are for other users to read too
     old, swapped = None, False
     try:
         yield tmp
         if target.exists():
             check_replaceable(target, names)    # again: it may have changed while the block ran
-            old = target.parent / f".{target.name}.old-{os.getpid()}-{time.time_ns()}"
+            old = target.parent / f".{target.name}.old-{_HOST}-{os.getpid()}-{time.time_ns()}"
         with _signals_deferred():
             _swap(target, tmp, old)
             swapped = True
@@ -169,6 +175,41 @@ def atomic_directory(target: str | Path, names):
     finally:
         if swapped and old is not None:     # only once the new results are in place: else `old` may be all there is
             _remove_tree(old)
+
+
+_HOST = re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "host"
+STALE_S = 86400.0       # a temporary sibling this old is stale whoever made it (another host's, an older name)
+
+
+def _remove_stale_siblings(target: Path) -> None:
+    """Remove the temporary folders of earlier runs into `target` that were killed (SIGKILL, a power cut) before
+    they could clean up: `.<name>.tmp-<host>-<pid>-*` (new results being written) and `.<name>.old-<host>-<pid>-*`
+    (earlier results moved aside) of a process of this host that is gone, or older than STALE_S (another host's,
+    an older name); an `.old-` one only where `target` exists, since a kill between the two renames of `_swap`
+    leaves the earlier results there alone. Why: a killed run left its partial results in a hidden folder beside
+    the new ones for good."""
+    now = time.time()
+    for kind in ("tmp", "old"):
+        named = re.compile(rf"\.{re.escape(target.name)}\.{kind}-(?P<host>[A-Za-z0-9._]+)-(?P<pid>\d+)-[^-]+")
+        for sib in target.parent.glob(f".{glob.escape(target.name)}.{kind}-*"):
+            try:
+                age = now - sib.lstat().st_mtime
+            except OSError:
+                continue
+            m = named.fullmatch(sib.name)
+            gone = m is not None and m["host"] == _HOST and not _alive(int(m["pid"]))
+            if (gone or age > STALE_S) and (kind == "tmp" or target.exists()):
+                _remove_tree(sib)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:     # another user's process
+        return True
+    return True
 
 
 def _umask() -> int:

@@ -1,6 +1,7 @@
 """atomicdir.atomic_directory: a result folder appears complete or not at all."""
 import os
 import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -275,3 +276,33 @@ def test_a_target_that_became_foreign_while_the_block_ran_is_not_replaced(tmp_pa
             (target / "notes.txt").write_text("a user's file, written during the run")
     assert (target / "notes.txt").is_file() and (target / "plan.json").read_text() == "earlier"
     assert _siblings(target) == ["out"]
+
+
+def test_the_temporary_folders_of_a_killed_run_are_removed_by_the_next(tmp_path):
+    """A run killed by SIGKILL (no handler runs) left its partial results in `.out.tmp-*`, and the earlier ones
+    moved aside in `.out.old-*`, for good; the next run into `out` removes those of a process of this host that is
+    gone, or older than a day, and never an `.old-` folder while `out` is missing (then it holds the earlier
+    results alone), nor one of a live process (a run into the same folder at the same time)."""
+    import subprocess
+    import sys
+
+    import atomicdir
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    host = atomicdir._HOST
+    stale = [f".out.tmp-{host}-{gone}-abcd1234", f".out.old-{host}-{gone}-1", ".out.tmp-k3j2h1g0"]
+    live = [f".out.tmp-{host}-{os.getpid()}-live0000", f".out.tmp-otherhost-{gone}-abcd1234"]
+    for name in stale + live:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "plan.json").write_text("partial")
+    day_old = time.time() - atomicdir.STALE_S - 60
+    os.utime(tmp_path / ".out.tmp-k3j2h1g0", (day_old, day_old))      # a name without host and pid: by its age
+    # `out` missing: the `.old-` folder of the dead run is what holds the earlier results, kept
+    with atomic_directory(tmp_path / "out", NAMES) as tmp:
+        (tmp / "plan.json").write_text("new")
+    assert _siblings(tmp_path / "out") == sorted(["out", f".out.old-{host}-{gone}-1"] + live)
+    with atomic_directory(tmp_path / "out", NAMES) as tmp:
+        (tmp / "plan.json").write_text("newer")
+    assert _siblings(tmp_path / "out") == sorted(["out"] + live)
+    assert (tmp_path / "out" / "plan.json").read_text() == "newer"
