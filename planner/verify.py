@@ -26,10 +26,11 @@ from .errors import PlanError
 MARGIN_EXTRA = 2e-3      # added to each excess when tightening, relative to the limit
 TOL = 1e-9               # relative tolerance of the check (round-off only)
 PASSIVE_TOL = 1e-6       # passive-row residual over the largest torque limit: round-off (1.8e-14 N m, default plan)
-MOTION_TOL = 0.02        # trapezoid residual of two consecutive samples beyond twice its error estimate, over h x
-                         # the coordinate's velocity limit (largest |acceleration|); 0.5-1.5 with the ODE of Y (eq.
-                         # (10)) off by its factor 2 while thetadd kept the reduced dynamics
-MOTION_H = 1e-3          # s: a sample period longer than this widens MOTION_TOL by (h / MOTION_H)^2 (_motion_residuals)
+MOTION_TOL = 0.03        # trapezoid residual of two consecutive samples over h x the coordinate's velocity limit
+                         # (largest |acceleration|): at 1 kHz at most 0.0036 on the default plan, 0.011 on a braking
+                         # planned with 3 % margins; 0.5-1.5 with the ODE of Y (eq. (10)) off by its factor 2 while
+                         # thetadd kept the reduced dynamics
+MOTION_H = 1e-3          # s: a sample period longer than this widens the ratio's scale by h / MOTION_H
 
 
 @dataclass
@@ -137,12 +138,10 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
 
 def _motion_residuals(t, seg, Q, V, A, vmax) -> dict:
     """Whether the samples are one motion in time: for each pair of consecutive samples and each coordinate, the
-    trapezoid rule's residual |q_k+1 - q_k - h (qd_k + qd_k+1) / 2| beyond twice its own error estimate
-    h |second difference of qd| / 12 (the rule's error is h^3 q^(3) / 12, so that a smooth motion passes at any
-    sample rate), over h x the coordinate's velocity limit `vmax`; and the same of qd against qdd over h x its
-    largest |qdd|, within a segment (qdd may jump at a junction: the ball's release). Below 1 kHz both are widened
-    by (h / MOTION_H)^2, so that the check tells a defect of the factor-2 kind at 1 kHz (the default, FRI's rate)
-    and above, and less surely at a coarse sample rate. Returns
+    trapezoid rule's residual |q_k+1 - q_k - h (qd_k + qd_k+1) / 2| over h x the coordinate's velocity limit
+    `vmax`, and the same of qd against qdd over h x its largest |qdd| within a segment (qdd may jump at a
+    junction: the ball's release); below 1 kHz over h / MOTION_H times that too, since the rule's own error grows
+    with h (as h^1.7 on the default plan's braking: 0.0026 of the ratio at 1 kHz, 0.12 at 100 Hz). Returns
     {'velocity' | 'acceleration': (worst ratio, coordinate index, first sample of the pair)}."""
     out = {}
     h = np.diff(t)[None, :]
@@ -152,14 +151,11 @@ def _motion_residuals(t, seg, Q, V, A, vmax) -> dict:
             out[kind] = (0.0, 0, 0)
             continue
         res = np.abs(np.diff(X, axis=1) - h * (D[:, 1:] + D[:, :-1]) / 2)
-        d2 = np.zeros_like(D)
-        d2[:, 1:-1] = np.abs(D[:, 2:] - 2 * D[:, 1:-1] + D[:, :-2])
-        estimate = h * np.maximum(d2[:, :-1], d2[:, 1:]) / 12       # of the pair (k, k+1): at k or at k+1
         peak = np.asarray(vmax, float)[:, None] if kind == "velocity" else np.max(np.abs(D), axis=1, keepdims=True)
-        # below 1 kHz also h^2 / (1 ms)^2: there the samples resolve the spring's mode (about 45 Hz on the default
-        # arm) too coarsely for the estimate (a 100 Hz braking's motor: 0.044); at 1 kHz and above, 1
-        scale = h * np.maximum(peak, 1e-12) * np.maximum(1.0, (h / MOTION_H) ** 2)
-        ratio = np.where(pairs[None, :], np.maximum(res - 2 * estimate, 0.0) / scale, 0.0)
+        # the pair's own h widens it: a stretched time widens its own tolerance too, but only as h, where the
+        # defects this is for (a time parametrisation off, a wrong qdd) grow the residual as h itself
+        scale = h * np.maximum(peak, 1e-12) * np.maximum(1.0, h / MOTION_H)
+        ratio = np.where(pairs[None, :], res / scale, 0.0)
         i, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
         out[kind] = (float(ratio[i, j]), int(i), int(j))
     return out

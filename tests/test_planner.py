@@ -254,6 +254,22 @@ def test_samples_that_are_not_a_motion_of_the_plant_fail_the_1khz_check(lwr_plan
         check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
 
 
+@pytest.mark.parametrize("column", ["dddelta3", "ddelta3", "dq2"])
+def test_a_one_sample_spike_is_not_a_motion(lwr_plan, column):
+    """One sample's motor acceleration (which the passive row does not see), motor velocity or link velocity off by
+    a tenth of its peak: an error estimate from the samples' own second differences had excused such a spike."""
+    from planner.verify import check_samples
+
+    res, _ = lwr_plan
+    plant, dyn = plant_and_dynamics(res)
+    params = plant.parameter_vector(res.parameters)
+    frame = res.trajectory.copy()
+    j = int(np.flatnonzero(frame["segment"].to_numpy() == "swing")[len(frame) // 4])
+    frame.loc[j, column] += 0.1 * float(np.max(np.abs(frame[column])))
+    with pytest.raises(PlanError, match=r"not a motion of the plant: .*disagree"):
+        check_samples(dyn, res.config, res.swing.k, SimpleNamespace(frame=frame), params)
+
+
 @pytest.mark.parametrize("every", [2, 4, 10])
 def test_the_motion_check_passes_the_same_motion_sampled_coarser(lwr_plan, every):
     """[output] sample_rate may be 10 Hz .. 100 kHz: the trapezoid rule's error grows as h^2, and a fixed tolerance
