@@ -174,12 +174,14 @@ def package_orders(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
 
 def _check_package_order(order: Path) -> None:
     """ModelicaError for a name in `order` that its package does not define: no <name>.mo, no <name>/ package
-    folder, and not a name in its package.mo (a class or a constant there, MLS 3.x section 13.4.2.2). The MLS
+    folder, and no class or constant of that name in its package.mo (MLS 3.x section 13.4.2.2). The MLS
     leaves such an order to the tool (a warning may be given); the pipeline refuses it, since a stale line is most
     likely a class deleted or renamed by mistake, and pymoca does not read package.order at all (it had gone on in
     silence)."""
     pkg = order.parent
-    declared = set(re.findall(r"[A-Za-z_]\w*", _code_only(read_source(pkg / "package.mo"))))
+    code = _code_only(read_source(pkg / "package.mo"))
+    declared = ({m.group(3) for m in _CLASS_OPEN.finditer(code)}
+                | set(re.findall(r"\bconstant\s+[A-Za-z_][\w.]*(?:\s*\[[^\]]*\])?\s+([A-Za-z_]\w*)", code)))
     for i, line in enumerate(read_source(order).splitlines(), 1):
         name = line.strip().lstrip("\ufeff").strip()      # a byte-order mark is whitespace there (MLS 13.4.2.2)
         if name and not ((pkg / f"{name}.mo").is_file() or _is_package(pkg / name) or name in declared):
@@ -250,13 +252,15 @@ _EVENTS = re.compile(r"\b(?:(when|elsewhen)\b|(reinit|pre|edge)\s*\(|(initial|te
 
 
 def _raise_if_events(modelica_dir: Path, model_name: str) -> None:
-    """When pymoca failed to translate a model: ModelicaError at the first `when`, `reinit(`, `pre(`, `edge(`,
-    `initial()`, `terminal()` of the package's sources, if there is one. Events are valid Modelica, but the
+    """When pymoca failed to translate a model on an event ('Tried to look up expression before it was reached by
+    the tree walker'): ModelicaError at the first `when`, `reinit(`, `pre(`, `edge(`, `initial()`, `terminal()` of
+    the package's sources (the model's own file first), if there is one. Events are valid Modelica, but the
     pipeline plans and exports a smooth ODE (the FMUs declare no event indicators), and pymoca failed on them with
     'Tried to look up expression before it was reached by the tree walker'. Only after a failure: another model of
     the package (a test bench) may have events that the model translated does not use. `initial equation` (a
     section, no call) is not an event. On the code alone (strings, comments blanked)."""
-    for path in source_files(modelica_dir):
+    own = model_file(model_name, modelica_dir)
+    for path in sorted(source_files(modelica_dir), key=lambda f: f != own):
         code = _code_only(read_source(path))
         for m in _EVENTS.finditer(code):
             word = next(g for g in m.groups() if g)
@@ -431,7 +435,10 @@ def transfer(model_name: str, modelica_dir: Path = MODELICA_DIR):
             "construct pymoca does not support, such as a reduction sum(... for i in ...)."
         ) from None
     except Exception as exc:
-        _raise_if_events(modelica_dir, model_name)
+        if "before it was reached by the tree walker" in str(exc):
+            # pymoca's failure on a when-clause or an event operator: name it (not on another failure, which an
+            # event of another model of the package, a test bench, would have been blamed for)
+            _raise_if_events(modelica_dir, model_name)
         semantic = re.search(r"Unknown function (\S+)|Extends name (\S+) not found|Type (\S+) of symbol \S+ not found",
                              str(exc))
         if semantic or type(exc).__name__ == "ModelicaSemanticError":

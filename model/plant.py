@@ -316,11 +316,15 @@ def _bound(value, unbounded: float, v, where: str) -> float:
                             f"got {value!r}") from None
 
 
-def _is_number(value) -> bool:
+def _constant_value(value):
+    """A constant's value as an MX: a finite number, or an expression (of parameters, say 2*Jr2); None otherwise."""
+    if isinstance(value, ca.MX):
+        return value if value.is_scalar() else None
     try:
-        return np.isfinite(float(value))
-    except (TypeError, ValueError):
-        return False
+        number = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        return None
+    return ca.MX(number) if np.isfinite(number) else None
 
 
 def _refuse_free_symbols(eqs, declared, where: str, modelica_dir: Path) -> None:
@@ -393,11 +397,14 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     eqs = ca.vertcat(*pm.equations)
     if Psub:
         eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
-    # a `constant` by its value (pymoca leaves it a symbol; CasADi had refused it as a free variable)
-    consts = [v for v in getattr(pm, "constants", []) if isinstance(v.symbol, ca.MX) and _is_number(v.value)]
+    # a `constant` by its value, a number or an expression of the parameters (pymoca leaves it a symbol; CasADi
+    # had refused it as a free variable)
+    consts = [(v.symbol, _constant_value(v.value)) for v in getattr(pm, "constants", []) if isinstance(v.symbol, ca.MX)]
+    consts = [(sym, val) for sym, val in consts if val is not None]
     if consts and isinstance(eqs, ca.MX):
-        eqs = ca.substitute(eqs, ca.vertcat(*[v.symbol for v in consts]),
-                            ca.vertcat(*[ca.MX(float(v.value)) for v in consts]))
+        eqs = ca.substitute(eqs, ca.vertcat(*[c[0] for c in consts]), ca.vertcat(*[c[1] for c in consts]))
+        if Psub:
+            eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
     _refuse_free_symbols(eqs, X + XD + Z + U + P, where, modelica_dir)
     F = ca.Function("F", [ca.vertcat(*X), ca.vertcat(*XD), ca.vertcat(*Z), ca.vertcat(*U), ca.vertcat(*P)], [eqs])
     F = F.expand()

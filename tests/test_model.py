@@ -280,6 +280,12 @@ def test_a_constant_is_its_value_and_another_models_events_do_not_stop_this_one(
     x, u = np.linspace(-0.5, 0.5, 8), np.ones(3)
     np.testing.assert_array_equal(np.array(plant.output(x, u, plant.parameter_vector())),
                                   np.array(shipped.output(x, u, shipped.parameter_vector())))
+    # another error of the arm is its own, not blamed on the test bench's when-clause
+    arm.write_text(arm.read_text().replace("JointFriction(dq[1]", "JointFrictio(dq[1]", 1))
+    load_plant.cache_clear()        # the process's memo of (model, folder)
+    with pytest.raises(ModelicaError, match=r"JointFrictio\b") as err:
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+    assert "event" not in str(err.value) and "Counter" not in str(err.value), err.value
 
 
 def test_a_file_that_is_not_utf8_is_named_and_a_folder_named_mo_is_no_source(tmp_path):
@@ -311,6 +317,10 @@ def test_a_package_order_that_lists_a_class_the_package_lacks_is_named(tmp_path)
     order.write_text(order.read_text() + "Missing\n")
     with pytest.raises(ModelicaError, match=r"package\.order:7: package LWRPitch lists 'Missing', which it does not "
                                             r"define \(no Missing\.mo, no Missing/package\.mo"):
+        load_plant("LWRPitch.LWR4PlusPitch", src)
+    # a word of package.mo that is no class or constant there (an annotation's) is no class either
+    order.write_text(order.read_text().replace("Missing\n", "Documentation\n"))
+    with pytest.raises(ModelicaError, match=r"package\.order:7: package LWRPitch lists 'Documentation'"):
         load_plant("LWRPitch.LWR4PlusPitch", src)
 
 
