@@ -166,8 +166,8 @@ _CLASS_END = re.compile(r"\bend\s+([A-Za-z_]\w*)\s*;")
 
 
 def package_orders(modelica_dir: Path = MODELICA_DIR) -> list[Path]:
-    """The package.order files of the package folders that `source_files` reads (a tool loads a package in that
-    order and refuses a name in it that the package does not define)."""
+    """The package.order files of the package folders that `source_files` reads (the order in which a Modelica
+    tool lists a package's classes; `_check_package_order`)."""
     return sorted({p.parent / "package.order" for p in source_files(modelica_dir)
                    if p.name == "package.mo" and (p.parent / "package.order").is_file()})
 
@@ -255,10 +255,9 @@ def _raise_if_events(modelica_dir: Path, model_name: str) -> None:
     """When pymoca failed to translate a model on an event ('Tried to look up expression before it was reached by
     the tree walker'): ModelicaError at the first `when`, `reinit(`, `pre(`, `edge(`, `initial()`, `terminal()` of
     the package's sources (the model's own file first), if there is one. Events are valid Modelica, but the
-    pipeline plans and exports a smooth ODE (the FMUs declare no event indicators), and pymoca failed on them with
-    'Tried to look up expression before it was reached by the tree walker'. Only after a failure: another model of
-    the package (a test bench) may have events that the model translated does not use. `initial equation` (a
-    section, no call) is not an event. On the code alone (strings, comments blanked)."""
+    pipeline plans and exports a smooth ODE (the FMUs declare no event indicators). Only after that failure:
+    another model of the package (a test bench) may have events that the model translated does not use.
+    `initial equation` (a section, no call) is not an event. On the code alone (strings, comments blanked)."""
     own = model_file(model_name, modelica_dir)
     for path in sorted(source_files(modelica_dir), key=lambda f: f != own):
         code = _code_only(read_source(path))

@@ -395,16 +395,14 @@ def translate_plant(model_name: str, modelica_dir: Path = MODELICA_DIR) -> Plant
     u = ca.SX.sym("u", len(U))
     p = ca.SX.sym("p", len(P))
     eqs = ca.vertcat(*pm.equations)
-    if Psub:
-        eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
     # a `constant` by its value, a number or an expression of the parameters (pymoca leaves it a symbol; CasADi
-    # had refused it as a free variable)
+    # had refused it as a free variable); first, since a value may hold a structural parameter
     consts = [(v.symbol, _constant_value(v.value)) for v in getattr(pm, "constants", []) if isinstance(v.symbol, ca.MX)]
     consts = [(sym, val) for sym, val in consts if val is not None]
     if consts and isinstance(eqs, ca.MX):
         eqs = ca.substitute(eqs, ca.vertcat(*[c[0] for c in consts]), ca.vertcat(*[c[1] for c in consts]))
-        if Psub:
-            eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
+    if Psub:
+        eqs = ca.substitute(eqs, ca.vertcat(*Psub), ca.vertcat(*[ca.MX(float(v.value)) for v in structural]))
     _refuse_free_symbols(eqs, X + XD + Z + U + P, where, modelica_dir)
     F = ca.Function("F", [ca.vertcat(*X), ca.vertcat(*XD), ca.vertcat(*Z), ca.vertcat(*U), ca.vertcat(*P)], [eqs])
     F = F.expand()

@@ -10,9 +10,10 @@ the ODE's generated C code is identical to a fresh translation's (tested). The n
 the experiment are stored as JSON. The Modelica source stays the one source of truth; the cache is
 derived from it like the FMUs are.
 
-Key: sha256 of the model name, every `.mo` file of the package (relative path and bytes) and its package.order files, the source of
-this package (`model/*.py`, the translation code) and the casadi and pymoca versions. A changed source is a
-different key: it is translated anew, and a Modelica error is raised as before (nothing is cached then).
+Key: sha256 of the model name, every `.mo` file of the package (relative path and bytes) and its package.order
+files, the source of this package (`model/*.py`, the translation code) and the casadi and pymoca versions. A
+changed source is a different key: it is translated anew, and a Modelica error is raised as before (nothing is
+cached then).
 
 Location: `build/plant-cache/` of the project, or the directory in `$PLANT_CACHE` (`off` disables the
 cache). Entries are written atomically (temporary file, then rename). An entry that cannot be read (a

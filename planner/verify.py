@@ -176,10 +176,10 @@ def _require_a_motion(plant, cfg, t, seg, Q, V, A, passive_rows, vmax) -> dict:
     motion = _motion_residuals(t, seg, Q, V, A, vmax)
     for kind, (ratio, i, j) in motion.items():
         if ratio > MOTION_TOL:
-            what = "position and velocity" if kind == "velocity" else "velocity and acceleration"
+            what, scale = (("position and velocity", "velocity limit") if kind == "velocity" else
+                           ("velocity and acceleration", "largest acceleration"))
             found.append(f"{plant.positions[i]}'s {what} disagree between t = {t[j]:.4f} and {t[j + 1]:.4f} s "
-                         f"({seg[j]} segment) by {ratio:.3g} x h x its "
-                         f"{'velocity limit' if kind == 'velocity' else 'largest acceleration'} (at most {MOTION_TOL:g})")
+                         f"({seg[j]} segment) by {ratio:.3g} x h x its {scale} (at most {MOTION_TOL:g})")
     if found:
         raise PlanError("the plan's samples are not a motion of the plant: " + "; ".join(found) + ". A defect of "
                         "the time parametrisation or of the reduced dynamics, not of a limit, so no re-solve can "
