@@ -176,7 +176,10 @@ def test_a_failed_step_leaves_the_states_of_the_last_successful_time(fmu_paths, 
             fmu.doStep(3e-3, 1e-3)
         assert fmu.getRealStatus(2) == pytest.approx(3e-3)
         assert np.array_equal(states(fmu, vr, plant), good)
-    assert "is not finite after an internal step from t=0.003" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "is not finite after an internal step from t=0.003" in said
+    # a cause a smaller step cannot mend is named too (a scenario's wrist.J = 0 had read as a step-size problem)
+    assert "or a parameter makes the model singular, e.g. an inertia of 0" in said
 
 
 def test_a_step_of_more_internal_steps_than_a_long_counts_is_refused(fmu_paths, capsys):

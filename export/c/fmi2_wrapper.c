@@ -589,9 +589,11 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
         inst->mode = MODE_ERROR;
         /* the FMU's time stays where the last successful step ended (fmi2LastSuccessfulTime), its states too */
         if (bad < 0) return fail(inst, "model evaluation failed at t=%g", failed_at);
+        /* a parameter within its declared range may make the model singular (wrist.J = 0 with finite derivatives
+           at the start state): named as a cause too, since a smaller step cannot mend that */
         return fail(inst, "state '%s' is not finite after an internal step from t=%g (integrator diverged: reduce the "
-                    "internal step or the inputs); the states are left at t=%g", fmu_var_name[FMU_VR_X + bad],
-                    failed_at, inst->t);
+                    "internal step or the inputs; or a parameter makes the model singular, e.g. an inertia of 0); "
+                    "the states are left at t=%g", fmu_var_name[FMU_VR_X + bad], failed_at, inst->t);
     }
     inst->t = currentCommunicationPoint + H;
     return fmi2OK;
