@@ -80,14 +80,14 @@ def check_samples(dyn, cfg, k: float, traj, params, tick_after_end: bool = True)
                     + list(acc_name.values()) + [names[u] for u in plant.input_names] + ["t"])
     r0 = np.array(plant.residual.map(ns)(Q, V, A, np.zeros((dyn.nu, ns)), params))   # = S u at the samples
     tau = dyn.S_pinv @ r0
-    passive = float(np.max(np.abs(dyn.B @ r0))) if ns else 0.0
+    passive_rows = np.atleast_2d(dyn.B @ r0) if ns else np.zeros((0, 0))      # B^T r, eq. (8a): ~0 at every sample
+    passive = float(np.max(np.abs(passive_rows))) if ns else 0.0
     tau_csv = np.array([fr[names[u]].to_numpy() for u in plant.input_names])
     mismatch = float(np.max(np.abs(tau_csv - tau))) if ns else 0.0
     t = fr["t"].to_numpy()
     seg = fr["segment"].to_numpy()
     lv = limit_vectors(dyn, cfg, k)
-    motion = _require_a_motion(plant, cfg, t, seg, Q, V, A, np.atleast_2d(dyn.B @ r0) if ns else np.zeros((0, 0)),
-                               lv["vmax"])
+    motion = _require_a_motion(plant, cfg, t, seg, Q, V, A, passive_rows, lv["vmax"])
     rate = np.diff(tau, axis=1) / np.diff(t)[None, :]
     H = np.array(dyn.heights.map(ns)(Q, params))
     out: list[Violation] = []
